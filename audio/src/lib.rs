@@ -1,0 +1,1 @@
+//! awm audio front end.

@@ -1,0 +1,1 @@
+//! awm camera front end.
