@@ -1,0 +1,1 @@
+//! cpal (ALSA) capture devices. (Filled in by the device work.)

@@ -1,0 +1,519 @@
+//! Audio sources behind one interface. Every source delivers mono `f32` samples of one channel at
+//! its native rate into a [`RingProducer`], stamped on the monotonic clock, and reports what happens
+//! to it (start, errors, reopen, end of stream) as [`SourceEvent`]s.
+//!
+//! * [`crate::device::DeviceSource`]: a cpal (ALSA) capture device.
+//! * [`WavSource`]: a WAV file, paced at real time or as fast as the consumer reads, looped or not.
+//! * [`SyntheticSource`]: generated signals for tests (tones, chirps, seeded noise, silence).
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::SyncSender;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use awm_core::{MonotonicClock, Timestamp};
+
+use crate::AudioError;
+use crate::ring::RingProducer;
+use crate::wav::read_wav;
+
+/// Something that happened to a source, for the supervisor and the logs.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SourceEvent {
+    /// Delivery started.
+    Started {
+        /// The source.
+        source: String,
+    },
+    /// The stream failed (e.g. the device was unplugged).
+    StreamError {
+        /// The source.
+        source: String,
+        /// What the backend said.
+        message: String,
+    },
+    /// The source will try to reopen after `delay`.
+    Reopening {
+        /// The source.
+        source: String,
+        /// Attempt number, from 1.
+        attempt: u32,
+        /// Back-off before this attempt.
+        delay: Duration,
+    },
+    /// A finite source delivered its last sample.
+    EndOfStream {
+        /// The source.
+        source: String,
+        /// Samples delivered.
+        samples: u64,
+    },
+}
+
+/// Where a source sends its events; a full channel drops the event rather than block the source.
+#[derive(Debug, Clone)]
+pub struct EventSink(Option<SyncSender<SourceEvent>>);
+
+impl EventSink {
+    /// Events go to `tx`.
+    pub fn new(tx: SyncSender<SourceEvent>) -> Self {
+        Self(Some(tx))
+    }
+
+    /// Events are discarded.
+    pub fn none() -> Self {
+        Self(None)
+    }
+
+    /// Sends without blocking.
+    pub fn send(&self, ev: SourceEvent) {
+        if let Some(tx) = &self.0 {
+            let _ = tx.try_send(ev);
+        }
+    }
+}
+
+/// What a source delivers.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SourceInfo {
+    /// A human-readable name (device name, file path, signal).
+    pub name: String,
+    /// Samples per second of what goes into the ring.
+    pub sample_rate: u32,
+    /// Channels the underlying stream has.
+    pub channels: u16,
+    /// The channel taken from it.
+    pub channel: u16,
+    /// Sample format of the underlying stream (`i16`, `i24`, `i32`, `f32`, ...).
+    pub format: String,
+}
+
+/// A running source; dropping it (or [`SourceHandle::stop`]) stops delivery.
+#[derive(Debug)]
+pub struct SourceHandle {
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl SourceHandle {
+    /// A handle over a delivery thread that watches `stop`.
+    pub fn new(stop: Arc<AtomicBool>, thread: JoinHandle<()>) -> Self {
+        Self {
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    /// Whether delivery has ended on its own (end of a finite source).
+    pub fn is_finished(&self) -> bool {
+        self.thread.as_ref().is_none_or(JoinHandle::is_finished)
+    }
+
+    /// Stops delivery and waits for the thread.
+    pub fn stop(mut self) {
+        self.shutdown();
+    }
+
+    /// Waits until a finite source has delivered everything.
+    pub fn join(mut self) {
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+
+    fn shutdown(&mut self) {
+        self.stop.store(true, Ordering::Release);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for SourceHandle {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}
+
+/// The one interface of all audio sources.
+pub trait AudioSource: Send {
+    /// What this source delivers.
+    fn info(&self) -> &SourceInfo;
+
+    /// Starts delivering into `ring`. The ring's sample rate must equal `info().sample_rate`.
+    fn start(
+        self: Box<Self>,
+        ring: RingProducer,
+        events: EventSink,
+    ) -> Result<SourceHandle, AudioError>;
+}
+
+/// How a file or synthetic source is paced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Pacing {
+    /// One block per block duration of wall time, on absolute deadlines, like a microphone.
+    /// Samples are stamped with their ideal capture time.
+    RealTime,
+    /// As fast as the consumer reads: waits for ring space, never overruns. Samples are stamped as
+    /// if captured in real time from the start.
+    AsFastAsPossible,
+}
+
+/// Pacing block: 10 ms (one fbank hop) of samples per push.
+const BLOCK_SECS_DIV: u32 = 100;
+
+/// A generator of mono samples; returns how many it wrote (0 = end of signal).
+trait Generator: Send + 'static {
+    fn fill(&mut self, out: &mut [f32]) -> usize;
+    fn rewind(&mut self) -> bool;
+}
+
+fn check_ring(ring: &RingProducer, info: &SourceInfo) -> Result<(), AudioError> {
+    if ring.sample_rate() != info.sample_rate {
+        return Err(AudioError::Config {
+            what: "audio source",
+            why: format!(
+                "{} delivers {} Hz but the ring was made for {} Hz",
+                info.name,
+                info.sample_rate,
+                ring.sample_rate()
+            ),
+        });
+    }
+    Ok(())
+}
+
+fn spawn_paced(
+    info: &SourceInfo,
+    mut generator: impl Generator,
+    pacing: Pacing,
+    looped: bool,
+    mut ring: RingProducer,
+    events: EventSink,
+) -> Result<SourceHandle, AudioError> {
+    check_ring(&ring, info)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let stop2 = stop.clone();
+    let name = info.name.clone();
+    let rate = info.sample_rate as u64;
+    let block = (info.sample_rate / BLOCK_SECS_DIV).max(1) as usize;
+    let thread = std::thread::Builder::new()
+        .name("awm-audio-src".into())
+        .spawn(move || {
+            events.send(SourceEvent::Started {
+                source: name.clone(),
+            });
+            let mut buf = vec![0.0f32; block];
+            let start = MonotonicClock::now();
+            let mut delivered: u64 = 0;
+            while !stop2.load(Ordering::Acquire) {
+                let mut n = generator.fill(&mut buf);
+                if n == 0 && looped && generator.rewind() {
+                    n = generator.fill(&mut buf);
+                }
+                if n == 0 {
+                    events.send(SourceEvent::EndOfStream {
+                        source: name.clone(),
+                        samples: delivered,
+                    });
+                    return;
+                }
+                let stamp = start.add_nanos(delivered * 1_000_000_000 / rate);
+                match pacing {
+                    Pacing::RealTime => {
+                        // Deliver a block once its last sample would have been captured.
+                        let due = start.add_nanos((delivered + n as u64) * 1_000_000_000 / rate);
+                        sleep_until(due, &stop2);
+                        ring.push(&buf[..n], stamp);
+                    }
+                    Pacing::AsFastAsPossible => {
+                        while ring.free() < n {
+                            if stop2.load(Ordering::Acquire) {
+                                return;
+                            }
+                            std::thread::sleep(Duration::from_micros(200));
+                        }
+                        ring.push(&buf[..n], stamp);
+                    }
+                }
+                delivered += n as u64;
+            }
+        })
+        .map_err(|e| AudioError::Config {
+            what: "audio source",
+            why: format!("cannot spawn the delivery thread: {e}"),
+        })?;
+    Ok(SourceHandle::new(stop, thread))
+}
+
+fn sleep_until(due: Timestamp, stop: &AtomicBool) {
+    loop {
+        let now = MonotonicClock::now();
+        if now >= due || stop.load(Ordering::Acquire) {
+            return;
+        }
+        // Short sleeps keep stop responsive; absolute `due` keeps the pace free of drift.
+        std::thread::sleep(Duration::from_nanos(due.since(now).min(20_000_000)));
+    }
+}
+
+struct BufferGen {
+    samples: Arc<[f32]>,
+    pos: usize,
+}
+
+impl Generator for BufferGen {
+    fn fill(&mut self, out: &mut [f32]) -> usize {
+        let n = out.len().min(self.samples.len() - self.pos);
+        out[..n].copy_from_slice(&self.samples[self.pos..self.pos + n]);
+        self.pos += n;
+        n
+    }
+    fn rewind(&mut self) -> bool {
+        self.pos = 0;
+        !self.samples.is_empty()
+    }
+}
+
+/// A WAV file as a source.
+#[derive(Debug)]
+pub struct WavSource {
+    info: SourceInfo,
+    samples: Arc<[f32]>,
+    pacing: Pacing,
+    looped: bool,
+}
+
+impl WavSource {
+    /// Opens and decodes `path` (channel `channel`); errors name the file.
+    pub fn open(
+        path: impl Into<PathBuf>,
+        channel: u16,
+        pacing: Pacing,
+        looped: bool,
+    ) -> Result<Self, AudioError> {
+        let path = path.into();
+        let wav = read_wav(&path, channel)?;
+        Ok(Self {
+            info: SourceInfo {
+                name: path.display().to_string(),
+                sample_rate: wav.sample_rate,
+                channels: wav.channels,
+                channel,
+                format: wav.format,
+            },
+            samples: wav.samples.into(),
+            pacing,
+            looped,
+        })
+    }
+
+    /// Samples in one pass of the file.
+    pub fn len(&self) -> usize {
+        self.samples.len()
+    }
+
+    /// Whether the file holds no samples (never true: empty files are refused at open).
+    pub fn is_empty(&self) -> bool {
+        self.samples.is_empty()
+    }
+}
+
+impl AudioSource for WavSource {
+    fn info(&self) -> &SourceInfo {
+        &self.info
+    }
+
+    fn start(
+        self: Box<Self>,
+        ring: RingProducer,
+        events: EventSink,
+    ) -> Result<SourceHandle, AudioError> {
+        let generator = BufferGen {
+            samples: self.samples.clone(),
+            pos: 0,
+        };
+        spawn_paced(
+            &self.info,
+            generator,
+            self.pacing,
+            self.looped,
+            ring,
+            events,
+        )
+    }
+}
+
+/// A generated test signal.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Signal {
+    /// `amplitude · sin(2π f t)`.
+    Sine {
+        /// Hz.
+        freq: f64,
+        /// Peak amplitude.
+        amplitude: f32,
+    },
+    /// A linear chirp from `f0` to `f1` over `seconds`, repeating.
+    Chirp {
+        /// Start frequency, Hz.
+        f0: f64,
+        /// End frequency, Hz.
+        f1: f64,
+        /// Sweep duration, s.
+        seconds: f64,
+        /// Peak amplitude.
+        amplitude: f32,
+    },
+    /// Uniform white noise from a seeded generator.
+    Noise {
+        /// Seed.
+        seed: u64,
+        /// Peak amplitude.
+        amplitude: f32,
+    },
+    /// Digital silence.
+    Silence,
+    /// The sample index itself, scaled: sample `i` is `(i mod 2^20) / 2^20`. Makes every sample's
+    /// position checkable downstream.
+    Ramp,
+}
+
+impl Signal {
+    /// Sample `i` of the signal at `rate` Hz (noise needs `state`).
+    fn sample(&self, i: u64, rate: f64, state: &mut u64) -> f32 {
+        let t = i as f64 / rate;
+        match *self {
+            Signal::Sine { freq, amplitude } => {
+                amplitude * (2.0 * std::f64::consts::PI * freq * t).sin() as f32
+            }
+            Signal::Chirp {
+                f0,
+                f1,
+                seconds,
+                amplitude,
+            } => {
+                let tt = t % seconds;
+                let phase = f0 * tt + 0.5 * (f1 - f0) / seconds * tt * tt;
+                amplitude * (2.0 * std::f64::consts::PI * phase).sin() as f32
+            }
+            Signal::Noise { amplitude, .. } => {
+                // xorshift64*: deterministic and allocation-free.
+                *state ^= *state >> 12;
+                *state ^= *state << 25;
+                *state ^= *state >> 27;
+                let r = state.wrapping_mul(0x2545_F491_4F6C_DD1D);
+                amplitude * ((r >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0)
+            }
+            Signal::Silence => 0.0,
+            Signal::Ramp => (i % (1 << 20)) as f32 / (1 << 20) as f32,
+        }
+    }
+
+    /// `n` samples at `rate` Hz from the start of the signal.
+    pub fn render(&self, rate: u32, n: usize) -> Vec<f32> {
+        let mut state = self.seed_state();
+        (0..n as u64)
+            .map(|i| self.sample(i, rate as f64, &mut state))
+            .collect()
+    }
+
+    fn seed_state(&self) -> u64 {
+        match self {
+            Signal::Noise { seed, .. } => seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1,
+            _ => 1,
+        }
+    }
+}
+
+struct SignalGen {
+    signal: Signal,
+    rate: f64,
+    index: u64,
+    end: Option<u64>,
+    state: u64,
+}
+
+impl Generator for SignalGen {
+    fn fill(&mut self, out: &mut [f32]) -> usize {
+        let left = self.end.map_or(u64::MAX, |e| e - self.index);
+        let n = (out.len() as u64).min(left) as usize;
+        for o in &mut out[..n] {
+            *o = self.signal.sample(self.index, self.rate, &mut self.state);
+            self.index += 1;
+        }
+        n
+    }
+    fn rewind(&mut self) -> bool {
+        self.index = 0;
+        self.state = self.signal.seed_state();
+        true
+    }
+}
+
+/// A synthetic source: a [`Signal`] at a chosen rate, for a duration or forever.
+#[derive(Debug, Clone)]
+pub struct SyntheticSource {
+    info: SourceInfo,
+    signal: Signal,
+    samples: Option<u64>,
+    pacing: Pacing,
+    looped: bool,
+}
+
+impl SyntheticSource {
+    /// `samples = None` runs forever; `looped` restarts a finite signal at its end.
+    pub fn new(
+        signal: Signal,
+        sample_rate: u32,
+        samples: Option<u64>,
+        pacing: Pacing,
+        looped: bool,
+    ) -> Self {
+        Self {
+            info: SourceInfo {
+                name: format!("synthetic {signal:?}"),
+                sample_rate,
+                channels: 1,
+                channel: 0,
+                format: "f32".into(),
+            },
+            signal,
+            samples,
+            pacing,
+            looped,
+        }
+    }
+}
+
+impl AudioSource for SyntheticSource {
+    fn info(&self) -> &SourceInfo {
+        &self.info
+    }
+
+    fn start(
+        self: Box<Self>,
+        ring: RingProducer,
+        events: EventSink,
+    ) -> Result<SourceHandle, AudioError> {
+        let generator = SignalGen {
+            state: self.signal.seed_state(),
+            signal: self.signal.clone(),
+            rate: self.info.sample_rate as f64,
+            index: 0,
+            end: self.samples,
+        };
+        spawn_paced(
+            &self.info,
+            generator,
+            self.pacing,
+            self.looped,
+            ring,
+            events,
+        )
+    }
+}
