@@ -1,7 +1,8 @@
 //! Resampling of capture rates to the filterbank's 44.1 kHz, on rubato's synchronous FFT resampler.
 //!
-//! The input is cut into fixed blocks (by default 40 ms, so that 48, 96 and 192 kHz all give a whole
-//! number of output samples per block); rubato's `Fft` resampler is allocation-free in
+//! The input is cut into fixed blocks of 20 ms: 48, 96 and 192 kHz then all give 882 output samples
+//! per block, an even FFT size, so the filter's delay (half a block) is a whole number of samples
+//! and can be trimmed exactly (10 ms blocks give a 220.5-sample delay and a half-sample skew); rubato's `Fft` resampler is allocation-free in
 //! `process_into_buffer`, and all buffers are allocated in [`StreamResampler::new`]. The resampler's
 //! start-up delay is trimmed, so output sample `k` corresponds to input time `k / 44100` s exactly
 //! as for an ideal converter; [`StreamResampler::delay_secs`] says how far output lags input in a
@@ -16,7 +17,7 @@ use crate::AudioError;
 pub const SUPPORTED_RATES: [u32; 4] = [44_100, 48_000, 96_000, 192_000];
 
 /// Length of one resampler block in milliseconds (see the module documentation).
-pub const DEFAULT_BLOCK_MS: u32 = 40;
+pub const DEFAULT_BLOCK_MS: u32 = 20;
 
 /// Sub-chunks per block given to rubato: fewer means a longer filter (sharper, more delay).
 const SUB_CHUNKS: usize = 1;
