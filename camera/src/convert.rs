@@ -60,7 +60,12 @@ pub fn ycbcr_to_rgb(y: u8, cb: u8, cr: u8) -> [u8; 3] {
 ///
 /// Errors: odd or zero width, zero height, `yuyv.len() != width*height*2`,
 /// `rgb.len() != width*height*3`.
-pub fn yuyv_to_rgb(yuyv: &[u8], width: u32, height: u32, rgb: &mut [u8]) -> Result<(), CameraError> {
+pub fn yuyv_to_rgb(
+    yuyv: &[u8],
+    width: u32,
+    height: u32,
+    rgb: &mut [u8],
+) -> Result<(), CameraError> {
     let expected = image_len("YUYV frame", width, height, 2)?;
     if yuyv.len() != expected {
         return Err(CameraError::BufferSize {
@@ -84,7 +89,7 @@ pub fn yuyv_to_rgb_strided(
     rgb: &mut [u8],
 ) -> Result<(), CameraError> {
     let out_len = image_len("YUYV frame", width, height, 3)?;
-    if width % 2 != 0 {
+    if !width.is_multiple_of(2) {
         return Err(CameraError::Dimensions {
             what: "YUYV frame",
             width,
@@ -238,7 +243,11 @@ fn jpeg_err(data: &[u8], origin: &str, reason: impl Into<String>) -> CameraError
 /// Walks a JPEG's marker segments from SOI to the first SOS.
 pub fn scan_jpeg_header(data: &[u8]) -> Result<JpegHeaderScan, CameraError> {
     if data.len() < 4 || data[0] != 0xff || data[1] != 0xd8 {
-        return Err(jpeg_err(data, "", "missing SOI marker (FF D8) at the start"));
+        return Err(jpeg_err(
+            data,
+            "",
+            "missing SOI marker (FF D8) at the start",
+        ));
     }
     let mut pos = 2;
     let mut has_dht = false;
@@ -248,7 +257,9 @@ pub fn scan_jpeg_header(data: &[u8]) -> Result<JpegHeaderScan, CameraError> {
             return Err(jpeg_err(
                 data,
                 "",
-                format!("expected a marker at offset {pos} before the first SOS (truncated or corrupt header)"),
+                format!(
+                    "expected a marker at offset {pos} before the first SOS (truncated or corrupt header)"
+                ),
             ));
         }
         while pos < data.len() && data[pos] == 0xff {
@@ -270,21 +281,32 @@ pub fn scan_jpeg_header(data: &[u8]) -> Result<JpegHeaderScan, CameraError> {
             0xd9 => return Err(jpeg_err(data, "", "EOI before any SOS: no image data")),
             0x01 | 0xd0..=0xd7 => continue, // stand-alone markers
             0x00 => {
-                return Err(jpeg_err(data, "", format!("invalid marker FF 00 at offset {marker_at}")));
+                return Err(jpeg_err(
+                    data,
+                    "",
+                    format!("invalid marker FF 00 at offset {marker_at}"),
+                ));
             }
             _ => {
                 if marker == 0xc4 {
                     has_dht = true;
                 }
                 if pos + 2 > data.len() {
-                    return Err(jpeg_err(data, "", format!("segment FF {marker:02X} at offset {marker_at} is truncated")));
+                    return Err(jpeg_err(
+                        data,
+                        "",
+                        format!("segment FF {marker:02X} at offset {marker_at} is truncated"),
+                    ));
                 }
                 let len = usize::from(u16::from_be_bytes([data[pos], data[pos + 1]]));
                 if len < 2 || pos + len > data.len() {
                     return Err(jpeg_err(
                         data,
                         "",
-                        format!("segment FF {marker:02X} at offset {marker_at} has length {len}, beyond the {} bytes present", data.len()),
+                        format!(
+                            "segment FF {marker:02X} at offset {marker_at} has length {len}, beyond the {} bytes present",
+                            data.len()
+                        ),
                     ));
                 }
                 pos += len;
@@ -317,7 +339,11 @@ pub fn mjpeg_to_rgb(jpeg: &[u8], rgb: &mut Vec<u8>) -> Result<(u32, u32), Camera
     decode_jpeg_with_origin(jpeg, rgb, "")
 }
 
-pub(crate) fn decode_jpeg_with_origin(jpeg: &[u8], rgb: &mut Vec<u8>, origin: &str) -> Result<(u32, u32), CameraError> {
+pub(crate) fn decode_jpeg_with_origin(
+    jpeg: &[u8],
+    rgb: &mut Vec<u8>,
+    origin: &str,
+) -> Result<(u32, u32), CameraError> {
     use zune_jpeg::JpegDecoder;
     use zune_jpeg::zune_core::bytestream::ZCursor;
     use zune_jpeg::zune_core::colorspace::ColorSpace;
@@ -342,9 +368,13 @@ pub(crate) fn decode_jpeg_with_origin(jpeg: &[u8], rgb: &mut Vec<u8>, origin: &s
     let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
         let mut dec = JpegDecoder::new_with_options(ZCursor::new(&data[..]), options);
         dec.decode_headers().map_err(|e| e.to_string())?;
-        let info = dec.info().ok_or_else(|| "no header information".to_owned())?;
+        let info = dec
+            .info()
+            .ok_or_else(|| "no header information".to_owned())?;
         let (w, h) = (u32::from(info.width), u32::from(info.height));
-        let size = dec.output_buffer_size().ok_or_else(|| "output size overflows".to_owned())?;
+        let size = dec
+            .output_buffer_size()
+            .ok_or_else(|| "output size overflows".to_owned())?;
         if size != w as usize * h as usize * 3 {
             return Err(format!("decoder output is {size} bytes, not RGB8 {w}x{h}"));
         }
@@ -369,7 +399,11 @@ pub fn png_to_rgb(data: &[u8], rgb: &mut Vec<u8>) -> Result<(u32, u32), CameraEr
     decode_png_with_origin(data, rgb, "")
 }
 
-pub(crate) fn decode_png_with_origin(data: &[u8], rgb: &mut Vec<u8>, origin: &str) -> Result<(u32, u32), CameraError> {
+pub(crate) fn decode_png_with_origin(
+    data: &[u8],
+    rgb: &mut Vec<u8>,
+    origin: &str,
+) -> Result<(u32, u32), CameraError> {
     let err = |reason: String| CameraError::Png {
         len: data.len(),
         origin: origin.to_owned(),
@@ -382,7 +416,9 @@ pub(crate) fn decode_png_with_origin(data: &[u8], rgb: &mut Vec<u8>, origin: &st
         .output_buffer_size()
         .ok_or_else(|| err("image too large".to_owned()))?;
     let mut raw = vec![0u8; size];
-    let info = reader.next_frame(&mut raw).map_err(|e| err(e.to_string()))?;
+    let info = reader
+        .next_frame(&mut raw)
+        .map_err(|e| err(e.to_string()))?;
     let (w, h) = (info.width, info.height);
     let n = image_len("PNG image", w, h, 3)?;
     let channels = match info.color_type {
@@ -395,7 +431,10 @@ pub(crate) fn decode_png_with_origin(data: &[u8], rgb: &mut Vec<u8>, origin: &st
         }
     };
     if info.bit_depth != png::BitDepth::Eight {
-        return Err(err(format!("unexpected bit depth {:?} after normalisation", info.bit_depth)));
+        return Err(err(format!(
+            "unexpected bit depth {:?} after normalisation",
+            info.bit_depth
+        )));
     }
     let line = info.line_size;
     if line < w as usize * channels || raw.len() < line * h as usize {
@@ -422,7 +461,10 @@ mod tests {
     fn default_dht_is_well_formed() {
         let seg = &DEFAULT_DHT_SEGMENT;
         assert_eq!(&seg[..2], &[0xff, 0xc4]);
-        assert_eq!(usize::from(u16::from_be_bytes([seg[2], seg[3]])) + 2, seg.len());
+        assert_eq!(
+            usize::from(u16::from_be_bytes([seg[2], seg[3]])) + 2,
+            seg.len()
+        );
         // Each table's value count equals the sum of its code-length counts.
         let mut pos = 4;
         for id in [0x00, 0x10, 0x01, 0x11] {

@@ -134,7 +134,9 @@ pub enum CameraError {
         spec: PathBuf,
     },
     /// An image in a sequence whose size differs from the sequence's first image.
-    #[error("image {path} is {width}x{height} but the sequence (first image {first}) is {seq_width}x{seq_height}")]
+    #[error(
+        "image {path} is {width}x{height} but the sequence (first image {first}) is {seq_width}x{seq_height}"
+    )]
     ImageSizeMismatch {
         /// The odd image.
         path: PathBuf,

@@ -109,7 +109,12 @@ impl FrameMeta {
 }
 
 /// `width * height * bpp` with overflow and zero checks.
-pub(crate) fn image_len(what: &'static str, width: u32, height: u32, bpp: usize) -> Result<usize, CameraError> {
+pub(crate) fn image_len(
+    what: &'static str,
+    width: u32,
+    height: u32,
+    bpp: usize,
+) -> Result<usize, CameraError> {
     if width == 0 || height == 0 {
         return Err(CameraError::Dimensions {
             what,
@@ -141,7 +146,7 @@ mod tests {
             assert_eq!(PixelFormat::from_fourcc(f.fourcc_u32()), Some(f));
         }
         assert_eq!(PixelFormat::Mjpeg.to_string(), "MJPG");
-        assert_eq!(fourcc_to_string(0x0000_4142), "AB??");
+        assert_eq!(fourcc_to_string(0x0000_4241), "AB??");
     }
 
     #[test]
@@ -155,9 +160,15 @@ mod tests {
         let max = Duration::from_millis(100);
         assert!(!m.is_stale(Timestamp(1_100_000_000), max));
         assert!(m.is_stale(Timestamp(1_100_000_001), max));
-        assert!(!m.is_stale(Timestamp(0), max), "future frames are not stale");
+        assert!(
+            !m.is_stale(Timestamp(0), max),
+            "future frames are not stale"
+        );
         let e = m.check_fresh(Timestamp(1_250_000_000), max).unwrap_err();
         let msg = e.to_string();
-        assert!(msg.contains("frame 7") && msg.contains("250.0 ms") && msg.contains("100.0 ms"), "{msg}");
+        assert!(
+            msg.contains("frame 7") && msg.contains("250.0 ms") && msg.contains("100.0 ms"),
+            "{msg}"
+        );
     }
 }

@@ -229,13 +229,13 @@ impl Preprocessor {
                 cfg.out_w, cfg.out_h
             )));
         }
-        if let Some(roi) = cfg.roi {
-            if roi.w == 0 || roi.h == 0 {
-                return Err(CameraError::Config(format!(
-                    "ROI x={} y={} w={} h={} is empty",
-                    roi.x, roi.y, roi.w, roi.h
-                )));
-            }
+        if let Some(roi) = cfg.roi
+            && (roi.w == 0 || roi.h == 0)
+        {
+            return Err(CameraError::Config(format!(
+                "ROI x={} y={} w={} h={} is empty",
+                roi.x, roi.y, roi.w, roi.h
+            )));
         }
         let (scale, bias) = cfg.norm.affine()?;
         let ow = cfg.out_w as usize;
@@ -255,7 +255,11 @@ impl Preprocessor {
 
     /// As [`new`](Self::new), also validating the ROI against and building the tables for a
     /// `width × height` input.
-    pub fn with_input_size(cfg: PreprocessConfig, width: u32, height: u32) -> Result<Self, CameraError> {
+    pub fn with_input_size(
+        cfg: PreprocessConfig,
+        width: u32,
+        height: u32,
+    ) -> Result<Self, CameraError> {
         let mut p = Self::new(cfg)?;
         p.prepare(width, height)?;
         Ok(p)
@@ -391,7 +395,13 @@ impl Preprocessor {
     /// (`3 * out_w * out_h` floats, in the configured layout). Allocates nothing.
     ///
     /// Errors: `rgb.len() != width*height*3`, wrong `out` length, ROI outside the frame.
-    pub fn process(&mut self, rgb: &[u8], width: u32, height: u32, out: &mut [f32]) -> Result<(), CameraError> {
+    pub fn process(
+        &mut self,
+        rgb: &[u8],
+        width: u32,
+        height: u32,
+        out: &mut [f32],
+    ) -> Result<(), CameraError> {
         self.check_output("f32 output", out.len())?;
         self.check_input(rgb, width, height)?;
         let (scale, bias) = (self.scale, self.bias);
@@ -422,7 +432,13 @@ impl Preprocessor {
 
     /// As [`process`](Self::process) with `u8` output (`v` rounded half up); the configuration
     /// must use [`Norm::Raw`]. Allocates nothing on success.
-    pub fn process_u8(&mut self, rgb: &[u8], width: u32, height: u32, out: &mut [u8]) -> Result<(), CameraError> {
+    pub fn process_u8(
+        &mut self,
+        rgb: &[u8],
+        width: u32,
+        height: u32,
+        out: &mut [u8],
+    ) -> Result<(), CameraError> {
         if self.cfg.norm != Norm::Raw {
             return Err(CameraError::Config(format!(
                 "u8 output needs Norm::Raw, the configuration has {:?}",
@@ -491,11 +507,15 @@ mod tests {
         assert!(e.contains("channel 1"), "{e}");
         let mut p = Preprocessor::new(PreprocessConfig::default()).unwrap();
         let rgb = vec![0u8; 8 * 8 * 3];
-        let e = p.process_u8(&rgb, 8, 8, &mut [0u8; 3 * 224 * 224]).unwrap_err();
+        let e = p
+            .process_u8(&rgb, 8, 8, &mut [0u8; 3 * 224 * 224])
+            .unwrap_err();
         assert!(matches!(e, CameraError::Config(_)));
         let e = p.process(&rgb, 8, 8, &mut [0.0; 10]).unwrap_err();
         assert!(e.to_string().contains("150528"), "{e}");
-        let e = p.process(&rgb[1..], 8, 8, &mut vec![0.0; 3 * 224 * 224]).unwrap_err();
+        let e = p
+            .process(&rgb[1..], 8, 8, &mut vec![0.0; 3 * 224 * 224])
+            .unwrap_err();
         assert!(e.to_string().contains("192"), "{e}");
     }
 }

@@ -1,0 +1,258 @@
+//! Lock-free latest-frame handoff between the camera thread and the control loop: a triple
+//! buffer of pre-allocated frame slots exchanged through one atomic byte.
+//!
+//! The writer ([`FrameWriter`]) fills its private slot and publishes it with one atomic swap; it
+//! never waits. The reader ([`FrameReader`]) takes the most recently published slot with one
+//! atomic swap when there is something new, and otherwise keeps reading the slot it has; it never
+//! waits either. Frames the reader did not get to in time are overwritten (latest wins), which is
+//! what a control loop wants from a camera.
+//!
+//! # Protocol
+//!
+//! Three slots. At any instant each slot index is held by exactly one party: the writer
+//! (`FrameWriter::write`), the reader (`FrameReader::read`), or the shared "back" position
+//! (`Shared::back`, low two bits). Bit `NEW` of `back` says the back slot holds a frame the reader
+//! has not taken yet. Publishing swaps the writer's slot into `back` (setting `NEW`) and takes
+//! whatever was there as its next slot; taking swaps the reader's slot into `back` (clearing
+//! `NEW`) and reads what was there. Both swaps are `AcqRel` read-modify-writes on the same atomic,
+//! so every exchange synchronises with the one before it: the writer's stores into a slot happen
+//! before the reader's loads from it, and the reader's loads from a slot happen before the writer
+//! next stores into it.
+
+use std::cell::UnsafeCell;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU8, Ordering};
+use std::time::Duration;
+
+use awm_core::Timestamp;
+
+use crate::{CameraError, FrameMeta};
+
+const INDEX_MASK: u8 = 0b011;
+const NEW: u8 = 0b100;
+
+#[derive(Debug)]
+struct Slot {
+    meta: FrameMeta,
+    len: usize,
+    data: Box<[u8]>,
+}
+
+struct Shared {
+    slots: [UnsafeCell<Slot>; 3],
+    back: AtomicU8,
+    capacity: usize,
+}
+
+// SAFETY: a slot is only accessed through the index its holder owns under the protocol in the
+// module docs: the writer touches only `slots[write]`, the reader only `slots[read]`, and the
+// back slot is touched by nobody until an `AcqRel` swap hands it to one side. The three indices
+// are always distinct (a swap exchanges two of them), so no slot is ever accessed by both
+// threads at once, and the swaps order every hand-over. `Slot` itself is `Send` (plain data).
+unsafe impl Sync for Shared {}
+
+impl std::fmt::Debug for Shared {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Shared")
+            .field("back", &self.back.load(Ordering::Relaxed))
+            .field("capacity", &self.capacity)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Creates a handoff whose slots each hold up to `capacity` bytes (e.g. the largest RGB8 frame,
+/// `width * height * 3`). All memory is allocated here; publishing and reading allocate nothing.
+pub fn frame_handoff(capacity: usize) -> (FrameWriter, FrameReader) {
+    let slot = || {
+        UnsafeCell::new(Slot {
+            meta: FrameMeta::default(),
+            len: 0,
+            data: vec![0u8; capacity].into_boxed_slice(),
+        })
+    };
+    let shared = Arc::new(Shared {
+        slots: [slot(), slot(), slot()],
+        back: AtomicU8::new(1),
+        capacity,
+    });
+    (
+        FrameWriter {
+            shared: Arc::clone(&shared),
+            write: 0,
+        },
+        FrameReader {
+            shared,
+            read: 2,
+            has_frame: false,
+        },
+    )
+}
+
+/// The producer end (camera thread). Not `Clone`: one writer.
+#[derive(Debug)]
+pub struct FrameWriter {
+    shared: Arc<Shared>,
+    write: u8,
+}
+
+impl FrameWriter {
+    /// Slot capacity in bytes.
+    pub fn capacity(&self) -> usize {
+        self.shared.capacity
+    }
+
+    /// The writer's private slot, all `capacity` bytes, to fill in place before
+    /// [`commit`](Self::commit) (saves a copy when a conversion can write straight into it).
+    pub fn slot_mut(&mut self) -> &mut [u8] {
+        // SAFETY: `self.write` is owned by the writer (see `Shared`'s Sync impl); `&mut self`
+        // makes this the only live reference into that slot from the writer side.
+        unsafe { &mut (*self.shared.slots[self.write as usize].get()).data }
+    }
+
+    /// Publishes the first `len` bytes of the private slot as the frame `meta`, making it the
+    /// latest. Never blocks.
+    pub fn commit(&mut self, meta: FrameMeta, len: usize) -> Result<(), CameraError> {
+        if len > self.shared.capacity {
+            return Err(CameraError::FrameTooLarge {
+                len,
+                capacity: self.shared.capacity,
+            });
+        }
+        {
+            // SAFETY: as in `slot_mut`; the reference ends before the swap hands the slot over.
+            let slot = unsafe { &mut *self.shared.slots[self.write as usize].get() };
+            slot.meta = meta;
+            slot.len = len;
+        }
+        let prev = self.shared.back.swap(self.write | NEW, Ordering::AcqRel);
+        self.write = prev & INDEX_MASK;
+        Ok(())
+    }
+
+    /// Copies `data` into the private slot and publishes it as the frame `meta`. Never blocks.
+    pub fn publish(&mut self, meta: FrameMeta, data: &[u8]) -> Result<(), CameraError> {
+        if data.len() > self.shared.capacity {
+            return Err(CameraError::FrameTooLarge {
+                len: data.len(),
+                capacity: self.shared.capacity,
+            });
+        }
+        self.slot_mut()[..data.len()].copy_from_slice(data);
+        self.commit(meta, data.len())
+    }
+}
+
+/// The latest frame as the reader sees it; borrowed from the reader's slot until the next call.
+#[derive(Debug, Clone, Copy)]
+pub struct LatestFrame<'a> {
+    /// The frame's metadata.
+    pub meta: FrameMeta,
+    /// Its bytes (packed RGB8 for frames from a [`crate::CameraSource`]).
+    pub data: &'a [u8],
+    /// Whether this frame was published since the previous read.
+    pub is_new: bool,
+}
+
+/// The consumer end (control loop). Not `Clone`: one reader.
+#[derive(Debug)]
+pub struct FrameReader {
+    shared: Arc<Shared>,
+    read: u8,
+    has_frame: bool,
+}
+
+impl FrameReader {
+    /// Whether a frame newer than the one last read is waiting. One atomic load.
+    pub fn has_new(&self) -> bool {
+        self.shared.back.load(Ordering::Acquire) & NEW != 0
+    }
+
+    /// The latest complete frame, or `None` if none has been published yet. Never blocks.
+    pub fn latest(&mut self) -> Option<LatestFrame<'_>> {
+        let is_new = if self.has_new() {
+            let prev = self.shared.back.swap(self.read, Ordering::AcqRel);
+            self.read = prev & INDEX_MASK;
+            self.has_frame = true;
+            true
+        } else {
+            false
+        };
+        if !self.has_frame {
+            return None;
+        }
+        // SAFETY: `self.read` is owned by the reader; the returned borrow is tied to `&mut self`,
+        // so the reader cannot hand the slot back while it is in use.
+        let slot = unsafe { &*self.shared.slots[self.read as usize].get() };
+        Some(LatestFrame {
+            meta: slot.meta,
+            data: &slot.data[..slot.len],
+            is_new,
+        })
+    }
+
+    /// The latest frame if it is no older than `max_age` at `now`; [`CameraError::NoFrame`] before
+    /// the first frame and [`CameraError::StaleFrame`] once the camera has stopped delivering.
+    pub fn latest_fresh(
+        &mut self,
+        now: Timestamp,
+        max_age: Duration,
+    ) -> Result<LatestFrame<'_>, CameraError> {
+        let f = self.latest().ok_or(CameraError::NoFrame)?;
+        f.meta.check_fresh(now, max_age)?;
+        Ok(f)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn meta(seq: u64) -> FrameMeta {
+        FrameMeta {
+            ts: Timestamp(seq * 10),
+            seq,
+            width: 1,
+            height: 1,
+        }
+    }
+
+    #[test]
+    fn latest_wins_and_new_flag() {
+        let (mut w, mut r) = frame_handoff(4);
+        assert!(r.latest().is_none());
+        assert!(!r.has_new());
+        w.publish(meta(0), &[0, 0]).unwrap();
+        w.publish(meta(1), &[1, 1, 1]).unwrap();
+        assert!(r.has_new());
+        let f = r.latest().unwrap();
+        assert_eq!((f.meta.seq, f.data, f.is_new), (1, &[1u8, 1, 1][..], true));
+        let f = r.latest().unwrap();
+        assert_eq!((f.meta.seq, f.is_new), (1, false));
+        w.publish(meta(2), &[2]).unwrap();
+        let f = r.latest().unwrap();
+        assert_eq!((f.meta.seq, f.data, f.is_new), (2, &[2u8][..], true));
+        assert!(matches!(
+            w.publish(meta(3), &[0; 5]),
+            Err(CameraError::FrameTooLarge {
+                len: 5,
+                capacity: 4
+            })
+        ));
+    }
+
+    #[test]
+    fn freshness() {
+        let (mut w, mut r) = frame_handoff(1);
+        let max = Duration::from_millis(50);
+        assert!(matches!(
+            r.latest_fresh(Timestamp(0), max),
+            Err(CameraError::NoFrame)
+        ));
+        w.publish(meta(1), &[1]).unwrap();
+        assert!(r.latest_fresh(Timestamp(10 + 50_000_000), max).is_ok());
+        assert!(matches!(
+            r.latest_fresh(Timestamp(10 + 50_000_001), max),
+            Err(CameraError::StaleFrame { seq: 1, .. })
+        ));
+    }
+}
