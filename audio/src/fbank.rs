@@ -134,14 +134,16 @@ pub fn mel_banks(cfg: &FbankConfig) -> Vec<Vec<f64>> {
     let mel_low = mel_scale(cfg.low_freq);
     let mel_high = mel_scale(cfg.effective_high_freq());
     let delta = (mel_high - mel_low) / (cfg.n_mels as f64 + 1.0);
+    let bin_mels: Vec<f64> = (0..num_fft_bins)
+        .map(|k| mel_scale(bin_width * k as f64))
+        .collect();
     (0..cfg.n_mels)
         .map(|m| {
             let left = mel_low + m as f64 * delta;
             let centre = mel_low + (m as f64 + 1.0) * delta;
             let right = mel_low + (m as f64 + 2.0) * delta;
             let mut row = vec![0.0; num_fft_bins + 1];
-            for (k, w) in row.iter_mut().take(num_fft_bins).enumerate() {
-                let mel = mel_scale(bin_width * k as f64);
+            for (w, &mel) in row.iter_mut().zip(&bin_mels) {
                 let up = (mel - left) / (centre - left);
                 let down = (right - mel) / (right - centre);
                 *w = up.min(down).max(0.0);
@@ -149,6 +151,19 @@ pub fn mel_banks(cfg: &FbankConfig) -> Vec<Vec<f64>> {
             row
         })
         .collect()
+}
+
+/// The mean of `x` in f64, with independent partial sums so the compiler can vectorise it.
+fn mean_f64(x: &[f32]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let chunks = x.chunks_exact(8);
+    let tail: f64 = chunks.remainder().iter().map(|&v| v as f64).sum();
+    for c in chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += v as f64;
+        }
+    }
+    (acc.iter().sum::<f64>() + tail) / x.len() as f64
 }
 
 /// One mel filter as its non-zero span of FFT bins.
@@ -266,20 +281,24 @@ impl Fbank {
     fn compute_frame(&mut self) {
         let len = self.cfg.frame_length;
         let frame = &mut self.frame[..];
-        frame[..len].copy_from_slice(&self.pending);
-        if self.cfg.remove_dc_offset {
-            let mean = (frame[..len].iter().map(|&x| x as f64).sum::<f64>() / len as f64) as f32;
-            frame[..len].iter_mut().for_each(|x| *x -= mean);
-        }
+        let p = &self.pending[..];
+        let mean = if self.cfg.remove_dc_offset {
+            mean_f64(p) as f32
+        } else {
+            0.0
+        };
+        // DC removal, pre-emphasis and window in one forward pass:
+        // y[i] = w[i] · ((p[i] - m) - k (p[i-1] - m)), with p[-1] := p[0] (Kaldi's convention).
         let k = self.cfg.preemphasis;
-        if k != 0.0 {
-            for i in (1..len).rev() {
-                frame[i] -= k * frame[i - 1];
-            }
-            frame[0] -= k * frame[0];
-        }
-        for (x, w) in frame[..len].iter_mut().zip(&self.window) {
-            *x *= w;
+        let w = &self.window[..];
+        frame[0] = w[0] * ((p[0] - mean) - k * (p[0] - mean));
+        for (((y, &wi), &xi), &xp) in frame[1..len]
+            .iter_mut()
+            .zip(&w[1..])
+            .zip(&p[1..])
+            .zip(&p[..len - 1])
+        {
+            *y = wi * ((xi - mean) - k * (xp - mean));
         }
         frame[len..].iter_mut().for_each(|x| *x = 0.0);
         // Lengths are fixed at construction, so the only error (a length mismatch) cannot occur.

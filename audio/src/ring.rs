@@ -207,7 +207,7 @@ impl RingConsumer {
             let ns = s.anchor_ns.load(Ordering::Relaxed);
             fence(Ordering::Acquire);
             let s2 = s.anchor_seq.load(Ordering::Relaxed);
-            if s1 == s2 && s1 % 2 == 0 {
+            if s1 == s2 && s1.is_multiple_of(2) {
                 break (idx, ns);
             }
             std::hint::spin_loop();

@@ -43,21 +43,21 @@ pub fn read_wav(path: &Path, channel: u16) -> Result<WavAudio, AudioError> {
     let channels = spec.channels as usize;
     let (format, interleaved): (String, Result<Vec<f32>, String>) =
         match (spec.sample_format, spec.bits_per_sample) {
-            (hound::SampleFormat::Float, 32) => ("f32".into(), collect::<f32, f32>(reader, |x| x)),
+            (hound::SampleFormat::Float, 32) => ("f32".into(), collect::<f32>(reader, |x| x)),
             (hound::SampleFormat::Int, 8) => (
                 "u8".into(),
                 // hound returns 8-bit PCM already re-centred as i8.
-                collect::<i8, f32>(reader, |x| x as f32 / 128.0),
+                collect::<i8>(reader, |x| x as f32 / 128.0),
             ),
             (hound::SampleFormat::Int, 16) => {
-                ("i16".into(), collect::<i16, f32>(reader, i16::into_f32))
+                ("i16".into(), collect::<i16>(reader, i16::into_f32))
             }
             (hound::SampleFormat::Int, 24) => (
                 "i24".into(),
-                collect::<i32, f32>(reader, |x| I24(x).into_f32()),
+                collect::<i32>(reader, |x| I24(x).into_f32()),
             ),
             (hound::SampleFormat::Int, 32) => {
-                ("i32".into(), collect::<i32, f32>(reader, i32::into_f32))
+                ("i32".into(), collect::<i32>(reader, i32::into_f32))
             }
             (f, b) => {
                 return Err(err(format!(
@@ -84,7 +84,7 @@ pub fn read_wav(path: &Path, channel: u16) -> Result<WavAudio, AudioError> {
     })
 }
 
-fn collect<S, T>(
+fn collect<S>(
     reader: hound::WavReader<std::io::BufReader<std::fs::File>>,
     f: impl Fn(S) -> f32,
 ) -> Result<Vec<f32>, String>
