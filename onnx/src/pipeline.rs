@@ -1,0 +1,455 @@
+//! The per-tick pipeline: encoder → world-model integration → decoder → image encoder →
+//! policy_obs → policy integration → action chunk.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+use crate::contract::{Contract, GraphMeta};
+use crate::engine::{EngineConfig, GraphSession, Runtime};
+use crate::error::{GraphId, OnnxError, TickError};
+use crate::flow::{FlowScratch, Integrator, integrate};
+use crate::noise::Noise;
+
+/// Pipeline configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineConfig {
+    /// Engine and threads.
+    pub engine: EngineConfig,
+    /// Folder holding `<graph>.onnx` for the six graphs.
+    pub model_dir: PathBuf,
+    /// Per-graph file overrides (graph name → path; relative paths are under `model_dir`).
+    pub files: BTreeMap<String, PathBuf>,
+    /// World-model integration steps; default `awm.default_steps` of `world_model_field`.
+    pub world_steps: Option<u32>,
+    /// Policy integration steps; default `awm.default_steps` of `policy_field`.
+    pub policy_steps: Option<u32>,
+    /// World-model integration scheme.
+    pub world_integrator: Integrator,
+    /// Policy integration scheme.
+    pub policy_integrator: Integrator,
+    /// Seed of the noise generator.
+    pub seed: u64,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            engine: EngineConfig::default(),
+            model_dir: PathBuf::from("onnx/models/realtime"),
+            files: BTreeMap::new(),
+            world_steps: None,
+            policy_steps: None,
+            world_integrator: Integrator::Euler,
+            policy_integrator: Integrator::Euler,
+            seed: 0,
+        }
+    }
+}
+
+impl PipelineConfig {
+    /// The file of `graph`.
+    pub fn file(&self, graph: GraphId) -> PathBuf {
+        match self.files.get(graph.name()) {
+            Some(p) if p.is_absolute() => p.clone(),
+            Some(p) => self.model_dir.join(p),
+            None => self.model_dir.join(format!("{}.onnx", graph.name())),
+        }
+    }
+}
+
+/// Resolved sizes of the loaded graphs (`awm.dims`, agreed by all six).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Dims {
+    /// Observed spectrogram frames.
+    pub t_in: usize,
+    /// Predicted spectrogram frames.
+    pub t_out: usize,
+    /// Mel bins.
+    pub m: usize,
+    /// Observed latent tokens.
+    pub l_in: usize,
+    /// Predicted latent tokens.
+    pub l_out: usize,
+    /// Latent channels.
+    pub c: usize,
+    /// Frame-condition channels.
+    pub c_f: usize,
+    /// Image feature width.
+    pub d_img: usize,
+    /// Observation-conditioning width.
+    pub d_obs: usize,
+    /// Action horizon.
+    pub h: usize,
+    /// Action dimension.
+    pub a: usize,
+}
+
+/// Inputs of one tick (caller-owned, C order).
+#[derive(Debug, Clone, Copy)]
+pub struct TickInput<'a> {
+    /// Normalised log-Mel window [1, 1, T_in, M].
+    pub spec: &'a [f32],
+    /// Preprocessed image [1, 3, 224, 224].
+    pub image: &'a [f32],
+    /// Frame-wise condition of the future tokens [1, L_out, C_f].
+    pub frame_cond: &'a [f32],
+}
+
+/// Outputs of one tick (caller-owned, sized by [`Pipeline::new_output`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TickOutput {
+    /// Action chunk [1, H, A].
+    pub actions: Vec<f32>,
+    /// Current latents [1, L_in, C].
+    pub current_latents: Vec<f32>,
+    /// Predicted future latents [1, L_out, C].
+    pub future_latents: Vec<f32>,
+    /// Predicted normalised spectrogram [1, 1, T_out, M].
+    pub predicted_spec: Vec<f32>,
+    /// Image features [1, D_img].
+    pub image_features: Vec<f32>,
+    /// Policy observation conditioning [1, D_obs].
+    pub obs_cond: Vec<f32>,
+}
+
+/// The six sessions with the integration state, all buffers allocated at load.
+#[derive(Debug)]
+pub struct Pipeline {
+    sessions: Vec<GraphSession>,
+    dims: Dims,
+    world_steps: u32,
+    policy_steps: u32,
+    world_integrator: Integrator,
+    policy_integrator: Integrator,
+    noise: Noise,
+    cur: Vec<f32>,
+    fut: Vec<f32>,
+    spec_out: Vec<f32>,
+    act: Vec<f32>,
+    ctx: Vec<f32>,
+    world_scratch: FlowScratch,
+    policy_scratch: FlowScratch,
+}
+
+// Input/output indices fixed by the contract order.
+const ENC_SPEC: usize = 0;
+const WM_X: usize = 0;
+const WM_T: usize = 1;
+const WM_CTX: usize = 2;
+const WM_FC: usize = 3;
+const IMG_IN: usize = 0;
+const OBS_CUR: usize = 0;
+const OBS_FUT: usize = 1;
+const OBS_IMG: usize = 2;
+const POL_OBS: usize = 0;
+const POL_X: usize = 1;
+const POL_T: usize = 2;
+
+fn dim(meta: &GraphMeta, k: &str) -> Result<usize, OnnxError> {
+    meta.dims
+        .get(k)
+        .map(|&v| v as usize)
+        .ok_or_else(|| OnnxError::ContractMismatch {
+            graph: meta.graph.clone(),
+            path: String::new(),
+            mismatches: vec![format!(
+                "metadata awm.dims[{k}]: expected present, found missing"
+            )],
+        })
+}
+
+impl Pipeline {
+    /// Installs the engine, loads, checks and warms up the six graphs.
+    pub fn load(cfg: &PipelineConfig) -> Result<Pipeline, OnnxError> {
+        let rt = Runtime::init(&cfg.engine)?;
+        let contract = Contract::embedded()?;
+        let mut sessions = Vec::new();
+        for g in GraphId::ALL {
+            sessions.push(GraphSession::load(
+                rt,
+                &cfg.engine,
+                &contract,
+                g,
+                &cfg.file(g),
+            )?);
+        }
+        // All graphs must agree on every dimension they share.
+        let mut seen: BTreeMap<&str, (i64, &str)> = BTreeMap::new();
+        let mut bad = Vec::new();
+        for s in &sessions {
+            for (k, &v) in &s.meta().dims {
+                match seen.get(k.as_str()) {
+                    Some(&(w, g)) if w != v => bad.push(format!(
+                        "awm.dims[{k}]: expected {w} (as in {g}), found {v} in {}",
+                        s.id()
+                    )),
+                    Some(_) => {}
+                    None => {
+                        seen.insert(k, (v, s.id().name()));
+                    }
+                }
+            }
+        }
+        if !bad.is_empty() {
+            return Err(OnnxError::ContractMismatch {
+                graph: "(all graphs)".into(),
+                path: cfg.model_dir.display().to_string(),
+                mismatches: bad,
+            });
+        }
+        let m = |g: GraphId| sessions[g as usize].meta();
+        let wm = m(GraphId::WorldModelField);
+        let pf = m(GraphId::PolicyField);
+        let dims = Dims {
+            t_in: dim(m(GraphId::AudioEncoder), "T_in")?,
+            m: dim(m(GraphId::AudioEncoder), "M")?,
+            t_out: dim(m(GraphId::AudioDecoder), "T_out")?,
+            l_in: dim(wm, "L_in")?,
+            l_out: dim(wm, "L_out")?,
+            c: dim(wm, "C")?,
+            c_f: dim(wm, "C_f")?,
+            d_img: dim(m(GraphId::ImageEncoder), "D_img")?,
+            d_obs: dim(pf, "D_obs")?,
+            h: dim(pf, "H")?,
+            a: dim(pf, "A")?,
+        };
+        let world_steps = cfg.world_steps.or(wm.default_steps).unwrap_or(1).max(1);
+        let policy_steps = cfg.policy_steps.or(pf.default_steps).unwrap_or(1).max(1);
+        let ctx = vec![0.0; dims.l_in * dims.c];
+        Ok(Pipeline {
+            dims,
+            world_steps,
+            policy_steps,
+            world_integrator: cfg.world_integrator,
+            policy_integrator: cfg.policy_integrator,
+            noise: Noise::new(cfg.seed),
+            cur: vec![0.0; dims.l_in * dims.c],
+            fut: vec![0.0; dims.l_out * dims.c],
+            spec_out: vec![0.0; dims.t_out * dims.m],
+            act: vec![0.0; dims.h * dims.a],
+            ctx,
+            world_scratch: FlowScratch::new(dims.l_out * dims.c),
+            policy_scratch: FlowScratch::new(dims.h * dims.a),
+            sessions,
+        })
+    }
+
+    /// Sizes.
+    pub fn dims(&self) -> Dims {
+        self.dims
+    }
+
+    /// World-model steps in use.
+    pub fn world_steps(&self) -> u32 {
+        self.world_steps
+    }
+
+    /// Policy steps in use.
+    pub fn policy_steps(&self) -> u32 {
+        self.policy_steps
+    }
+
+    /// Metadata of a graph.
+    pub fn meta(&self, g: GraphId) -> &GraphMeta {
+        self.sessions[g as usize].meta()
+    }
+
+    /// A graph's session (for per-graph timing).
+    pub fn session_mut(&mut self, g: GraphId) -> &mut GraphSession {
+        &mut self.sessions[g as usize]
+    }
+
+    /// Restarts the noise sequence.
+    pub fn reseed(&mut self, seed: u64) {
+        self.noise = Noise::new(seed);
+    }
+
+    /// Output buffers of the right sizes for [`Pipeline::tick`] (allocate once, reuse).
+    pub fn new_output(&self) -> TickOutput {
+        let d = self.dims;
+        TickOutput {
+            actions: vec![0.0; d.h * d.a],
+            current_latents: vec![0.0; d.l_in * d.c],
+            future_latents: vec![0.0; d.l_out * d.c],
+            predicted_spec: vec![0.0; d.t_out * d.m],
+            image_features: vec![0.0; d.d_img],
+            obs_cond: vec![0.0; d.d_obs],
+        }
+    }
+
+    /// Runs the audio encoder on `spec` into the pipeline's current latents.
+    fn encode(&mut self, spec: &[f32]) -> Result<(), TickError> {
+        let s = &mut self.sessions[GraphId::AudioEncoder as usize];
+        s.set_input(ENC_SPEC, spec)?;
+        s.run()?;
+        let o = s.output(0);
+        if o.len() != self.cur.len() {
+            return Err(TickError::BadBuffer(GraphId::AudioEncoder));
+        }
+        self.cur.copy_from_slice(o);
+        Ok(())
+    }
+
+    /// Integrates the world model from noise with `self.ctx` as context into `self.fut`.
+    fn predict(&mut self, frame_cond: &[f32]) -> Result<(), TickError> {
+        let s = &mut self.sessions[GraphId::WorldModelField as usize];
+        s.set_input(WM_CTX, &self.ctx)?;
+        s.set_input(WM_FC, frame_cond)?;
+        let (scheme, steps) = (self.world_integrator, self.world_steps);
+        integrate(
+            scheme,
+            steps,
+            &mut self.fut,
+            &mut self.world_scratch,
+            |t, x, v, k| {
+                s.set_input(WM_X, x)?;
+                s.input_mut(WM_T).fill(t);
+                s.run_step(k)?;
+                let o = s.output(0);
+                if o.len() != v.len() {
+                    return Err(TickError::BadBuffer(GraphId::WorldModelField));
+                }
+                v.copy_from_slice(o);
+                Ok(())
+            },
+        )
+    }
+
+    fn decode(&mut self) -> Result<(), TickError> {
+        let s = &mut self.sessions[GraphId::AudioDecoder as usize];
+        s.set_input(0, &self.fut)?;
+        s.run()?;
+        let o = s.output(0);
+        if o.len() != self.spec_out.len() {
+            return Err(TickError::BadBuffer(GraphId::AudioDecoder));
+        }
+        self.spec_out.copy_from_slice(o);
+        Ok(())
+    }
+
+    /// One control tick with the initial noise of both integrations drawn from the pipeline's
+    /// seeded generator (world model first, then policy). On success writes every field of `out`;
+    /// on error writes nothing. Allocates nothing in this crate.
+    pub fn tick(&mut self, inp: &TickInput<'_>, out: &mut TickOutput) -> Result<(), TickError> {
+        self.noise.fill_normal(&mut self.fut);
+        self.noise.fill_normal(&mut self.act);
+        self.tick_inner(inp, out)
+    }
+
+    /// [`Pipeline::tick`] with given initial noise: `noise_wm` [1, L_out, C], `noise_policy`
+    /// [1, H, A] (the PyTorch whole-tick fixture supplies its own).
+    pub fn tick_with_noise(
+        &mut self,
+        inp: &TickInput<'_>,
+        noise_wm: &[f32],
+        noise_policy: &[f32],
+        out: &mut TickOutput,
+    ) -> Result<(), TickError> {
+        if noise_wm.len() != self.fut.len() {
+            return Err(TickError::BadBuffer(GraphId::WorldModelField));
+        }
+        if noise_policy.len() != self.act.len() {
+            return Err(TickError::BadBuffer(GraphId::PolicyField));
+        }
+        self.fut.copy_from_slice(noise_wm);
+        self.act.copy_from_slice(noise_policy);
+        self.tick_inner(inp, out)
+    }
+
+    fn tick_inner(&mut self, inp: &TickInput<'_>, out: &mut TickOutput) -> Result<(), TickError> {
+        let d = self.dims;
+        if out.actions.len() != d.h * d.a
+            || out.current_latents.len() != self.cur.len()
+            || out.future_latents.len() != self.fut.len()
+            || out.predicted_spec.len() != self.spec_out.len()
+            || out.image_features.len() != d.d_img
+            || out.obs_cond.len() != d.d_obs
+        {
+            return Err(TickError::BadBuffer(GraphId::PolicyField));
+        }
+        self.encode(inp.spec)?;
+        self.ctx.copy_from_slice(&self.cur);
+        self.predict(inp.frame_cond)?;
+        self.decode()?;
+
+        let [_, _, _, img, obs, pol] = &mut self.sessions[..] else {
+            return Err(TickError::BadBuffer(GraphId::ImageEncoder));
+        };
+        img.set_input(IMG_IN, inp.image)?;
+        img.run()?;
+        obs.set_input(OBS_CUR, &self.cur)?;
+        obs.set_input(OBS_FUT, &self.fut)?;
+        obs.set_input(OBS_IMG, img.output(0))?;
+        obs.run()?;
+        pol.set_input(POL_OBS, obs.output(0))?;
+        integrate(
+            self.policy_integrator,
+            self.policy_steps,
+            &mut self.act,
+            &mut self.policy_scratch,
+            |t, x, v, k| {
+                pol.set_input(POL_X, x)?;
+                pol.input_mut(POL_T).fill(t);
+                pol.run_step(k)?;
+                let o = pol.output(0);
+                if o.len() != v.len() {
+                    return Err(TickError::BadBuffer(GraphId::PolicyField));
+                }
+                v.copy_from_slice(o);
+                Ok(())
+            },
+        )?;
+        if let Some(index) = self.act.iter().position(|v| !v.is_finite()) {
+            return Err(TickError::NonFinite(crate::error::NonFinite {
+                graph: GraphId::PolicyField,
+                index,
+                step: self.policy_steps,
+            }));
+        }
+        out.actions.copy_from_slice(&self.act);
+        out.current_latents.copy_from_slice(&self.cur);
+        out.future_latents.copy_from_slice(&self.fut);
+        out.predicted_spec.copy_from_slice(&self.spec_out);
+        out.image_features.copy_from_slice(img.output(0));
+        out.obs_cond.copy_from_slice(obs.output(0));
+        Ok(())
+    }
+
+    /// Autoregressive rollout of `windows` predicted windows: the first context is the encoding of
+    /// `spec`; each next context is the last L_in latents of the previous prediction.
+    /// `frame_conds` holds `windows` × [1, L_out, C_f]; window `w` is written to
+    /// `latents[w·L_out·C ..]` and `specs[w·T_out·M ..]` once it has succeeded.
+    pub fn rollout(
+        &mut self,
+        spec: &[f32],
+        frame_conds: &[f32],
+        windows: usize,
+        latents: &mut [f32],
+        specs: &mut [f32],
+    ) -> Result<(), TickError> {
+        let d = self.dims;
+        let (nl, ns, nf) = (d.l_out * d.c, d.t_out * d.m, d.l_out * d.c_f);
+        if d.l_out < d.l_in
+            || frame_conds.len() != windows * nf
+            || latents.len() != windows * nl
+            || specs.len() != windows * ns
+        {
+            return Err(TickError::BadBuffer(GraphId::WorldModelField));
+        }
+        self.encode(spec)?;
+        self.ctx.copy_from_slice(&self.cur);
+        for w in 0..windows {
+            self.noise.fill_normal(&mut self.fut);
+            self.predict(&frame_conds[w * nf..(w + 1) * nf])?;
+            self.decode()?;
+            latents[w * nl..(w + 1) * nl].copy_from_slice(&self.fut);
+            specs[w * ns..(w + 1) * ns].copy_from_slice(&self.spec_out);
+            let tail = (d.l_out - d.l_in) * d.c;
+            self.ctx.copy_from_slice(&self.fut[tail..]);
+        }
+        Ok(())
+    }
+}

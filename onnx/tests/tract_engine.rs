@@ -1,0 +1,289 @@
+//! The tract engine (this test binary's process installs tract; ort's API is process-global).
+
+mod common;
+
+use std::path::Path;
+
+use awm_onnx::{
+    Contract, EngineConfig, EngineKind, GraphId, GraphSession, Integrator, OnnxError, Pipeline,
+    PipelineConfig, Runtime, TickError, TickInput,
+};
+use common::*;
+
+fn rt() -> &'static Runtime {
+    Runtime::init(&EngineConfig::default()).unwrap()
+}
+
+fn load(id: GraphId, path: &Path) -> Result<GraphSession, OnnxError> {
+    GraphSession::load(
+        rt(),
+        &EngineConfig::default(),
+        &Contract::embedded().unwrap(),
+        id,
+        path,
+    )
+}
+
+#[test]
+fn tract_is_the_default_and_the_other_engine_is_refused() {
+    let r = rt();
+    assert_eq!(r.kind(), EngineKind::Tract);
+    assert!(r.version().contains("tract"), "{}", r.version());
+    let e = Runtime::init(&EngineConfig {
+        engine: EngineKind::OnnxRuntime,
+        ..EngineConfig::default()
+    })
+    .unwrap_err();
+    assert!(
+        matches!(
+            e,
+            OnnxError::EngineConflict {
+                active: "tract",
+                ..
+            }
+        ),
+        "{e}"
+    );
+}
+
+#[test]
+fn graphs_run_and_outputs_are_right() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(dir.path(), "audio_encoder", &audio_encoder());
+    let mut s = load(GraphId::AudioEncoder, &p).unwrap();
+    assert!(s.runs() >= 3, "warm-up runs");
+    let x: Vec<f32> = (0..(T_IN * M)).map(|i| i as f32).collect();
+    s.set_input(0, &x).unwrap();
+    s.run().unwrap();
+    let want: Vec<f32> = x.iter().map(|v| v * 0.5).collect();
+    assert_eq!(s.output(0), &want[..]);
+    // A wrong-length buffer is an error value, not a panic.
+    assert_eq!(
+        s.set_input(0, &x[1..]),
+        Err(TickError::BadBuffer(GraphId::AudioEncoder))
+    );
+}
+
+fn analytic_run(s: &mut GraphSession, scheme: Integrator, steps: u32, x0: &[f32]) -> Vec<f32> {
+    let mut x = x0.to_vec();
+    let mut scratch = awm_onnx::FlowScratch::new(x.len());
+    awm_onnx::integrate(scheme, steps, &mut x, &mut scratch, |t, x, v, k| {
+        s.set_input(1, x)?;
+        s.input_mut(2).fill(t);
+        s.run_step(k)?;
+        v.copy_from_slice(s.output(0));
+        Ok::<(), TickError>(())
+    })
+    .unwrap();
+    x
+}
+
+#[test]
+fn euler_and_heun_through_a_graph_on_an_analytic_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(dir.path(), "policy_field", &policy_field_analytic());
+    let mut s = load(GraphId::PolicyField, &p).unwrap();
+    let n = (H * A) as usize;
+    let x0: Vec<f32> = (0..n).map(|i| (i as f32 / n as f32) - 0.5).collect();
+    let exact: Vec<f64> = x0
+        .iter()
+        .map(|&x| (x as f64 + 1.0) * std::f64::consts::E - 2.0)
+        .collect();
+    let err = |x: &[f32]| -> f64 {
+        x.iter()
+            .zip(&exact)
+            .map(|(&a, &b)| (a as f64 - b).abs())
+            .fold(0.0, f64::max)
+    };
+    // Euler through the graph equals Euler in plain Rust, bit for bit.
+    let steps = 8;
+    let mut want = x0.clone();
+    for k in 0..steps {
+        let t = (k as f64 / steps as f64) as f32;
+        for x in want.iter_mut() {
+            *x += (1.0 / steps as f32) * (*x + t);
+        }
+    }
+    let euler = analytic_run(&mut s, Integrator::Euler, steps, &x0);
+    assert_eq!(euler, want);
+    let heun = analytic_run(&mut s, Integrator::Heun, steps, &x0);
+    let mid = analytic_run(&mut s, Integrator::Midpoint, steps, &x0);
+    let (ee, eh, em) = (err(&euler), err(&heun), err(&mid));
+    eprintln!("max error at 8 steps: euler {ee:.2e}, heun {eh:.2e}, midpoint {em:.2e}");
+    assert!(ee > 0.05 && eh < 0.01 && em < 0.01, "{ee} {eh} {em}");
+}
+
+#[test]
+fn nan_and_inf_outputs_are_error_values_naming_the_graph() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(dir.path(), "image_encoder", &image_encoder(true));
+    let mut s = load(GraphId::ImageEncoder, &p).unwrap();
+    s.input_mut(0).fill(-1.0); // log(-1) = NaN
+    match s.run() {
+        Err(TickError::NonFinite(n)) => {
+            assert_eq!(n.graph, GraphId::ImageEncoder);
+            assert_eq!(n.index, 0);
+        }
+        other => panic!("expected NonFinite, got {other:?}"),
+    }
+    s.input_mut(0).fill(0.0); // log(0) = -inf
+    assert!(matches!(s.run(), Err(TickError::NonFinite(_))));
+    s.input_mut(0).fill(2.0);
+    s.run().unwrap();
+    assert!((s.output(0)[0] - 2f32.ln()).abs() < 1e-6);
+}
+
+#[test]
+fn nan_in_a_tick_leaves_the_callers_outputs_untouched() {
+    let dir = tempfile::tempdir().unwrap();
+    write_all(dir.path(), true);
+    let mut p = Pipeline::load(&PipelineConfig {
+        model_dir: dir.path().to_path_buf(),
+        ..PipelineConfig::default()
+    })
+    .unwrap();
+    let mut out = p.new_output();
+    let spec = vec![0.1_f32; (T_IN * M) as usize];
+    let fc = vec![0.0_f32; (L_OUT * C_F) as usize];
+    let good = vec![1.5_f32; 3 * 224 * 224];
+    p.tick(
+        &TickInput {
+            spec: &spec,
+            image: &good,
+            frame_cond: &fc,
+        },
+        &mut out,
+    )
+    .unwrap();
+    let before = out.clone();
+    let bad = vec![-1.0_f32; 3 * 224 * 224];
+    let e = p
+        .tick(
+            &TickInput {
+                spec: &spec,
+                image: &bad,
+                frame_cond: &fc,
+            },
+            &mut out,
+        )
+        .unwrap_err();
+    assert!(
+        matches!(e, TickError::NonFinite(n) if n.graph == GraphId::ImageEncoder),
+        "{e}"
+    );
+    assert_eq!(
+        e.to_string(),
+        "graph image_encoder: non-finite output at element 0 (step 0)"
+    );
+    assert_eq!(out, before);
+}
+
+#[test]
+fn unsupported_operator_names_graph_and_op() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(dir.path(), "image_encoder", &image_encoder_det());
+    let e = load(GraphId::ImageEncoder, &p).unwrap_err();
+    let s = e.to_string();
+    assert!(
+        matches!(
+            e,
+            OnnxError::Load {
+                engine: "tract",
+                ..
+            }
+        ),
+        "{e:?}"
+    );
+    assert!(
+        s.contains("graph image_encoder") && s.contains("Det"),
+        "{s}"
+    );
+}
+
+#[test]
+fn missing_and_corrupt_files_fail_pipeline_load() {
+    let dir = tempfile::tempdir().unwrap();
+    write_all(dir.path(), false);
+    std::fs::remove_file(dir.path().join("policy_obs.onnx")).unwrap();
+    let cfg = PipelineConfig {
+        model_dir: dir.path().to_path_buf(),
+        ..PipelineConfig::default()
+    };
+    let e = Pipeline::load(&cfg).unwrap_err().to_string();
+    assert!(
+        e.contains("graph policy_obs") && e.contains("policy_obs.onnx"),
+        "{e}"
+    );
+    std::fs::write(
+        dir.path().join("policy_obs.onnx"),
+        b"\x08\x07garbage that is not protobuf",
+    )
+    .unwrap();
+    let e = Pipeline::load(&cfg).unwrap_err().to_string();
+    assert!(
+        e.contains("graph policy_obs") && e.contains("not a valid ONNX model"),
+        "{e}"
+    );
+}
+
+#[test]
+fn tick_is_deterministic_per_seed_and_rollout_chains_context() {
+    let dir = tempfile::tempdir().unwrap();
+    write_all(dir.path(), false);
+    let cfg = PipelineConfig {
+        model_dir: dir.path().to_path_buf(),
+        seed: 9,
+        ..PipelineConfig::default()
+    };
+    let mut p = Pipeline::load(&cfg).unwrap();
+    assert_eq!((p.world_steps(), p.policy_steps()), (4, 4));
+    assert_eq!(p.dims().d_obs, D_OBS as usize);
+    let spec: Vec<f32> = (0..(T_IN * M)).map(|i| (i as f32 * 0.37).sin()).collect();
+    let fc: Vec<f32> = (0..(L_OUT * C_F))
+        .map(|i| (i as f32 * 0.11).cos() * 0.05)
+        .collect();
+    let img: Vec<f32> = (0..3 * 224 * 224).map(|i| (i % 7) as f32 * 0.1).collect();
+    let inp = TickInput {
+        spec: &spec,
+        image: &img,
+        frame_cond: &fc,
+    };
+    let (mut a, mut b) = (p.new_output(), p.new_output());
+    p.tick(&inp, &mut a).unwrap();
+    p.reseed(9);
+    p.tick(&inp, &mut b).unwrap();
+    assert_eq!(a, b);
+    p.tick(&inp, &mut b).unwrap();
+    assert_ne!(a.actions, b.actions, "the noise moves on between ticks");
+    assert!(a.actions.iter().all(|v| v.is_finite()));
+    // current latents are 0.5·spec (the tiny encoder)
+    assert_eq!(a.current_latents[5], spec[5] * 0.5);
+
+    // Rollout: window 0 equals the tick's prediction with the same noise; window 1 uses the last
+    // L_in latents of window 0 as context (the tiny field adds mean(context) to the velocity).
+    let w = 3;
+    let mut lat = vec![0.0; w * (L_OUT * C) as usize];
+    let mut sp = vec![0.0; w * (T_OUT * M) as usize];
+    let fcs: Vec<f32> = fc.iter().cycle().take(w * fc.len()).copied().collect();
+    p.reseed(9);
+    p.rollout(&spec, &fcs, w, &mut lat, &mut sp).unwrap();
+    let nl = (L_OUT * C) as usize;
+    assert_eq!(&lat[..nl], &a.future_latents[..]);
+    assert_eq!(&sp[..(T_OUT * M) as usize], &a.predicted_spec[..]);
+    assert_ne!(&lat[nl..2 * nl], &lat[..nl]);
+    assert!(p.rollout(&spec, &fcs, w + 1, &mut lat, &mut sp).is_err());
+}
+
+#[test]
+fn config_rejects_unknown_fields() {
+    let e =
+        serde_json::from_str::<EngineConfig>(r#"{"engine": "tract", "threads": 2}"#).unwrap_err();
+    assert!(e.to_string().contains("unknown field `threads`"), "{e}");
+    let c: PipelineConfig = serde_json::from_str(
+        r#"{"engine": {"engine": "onnxruntime", "ort_library": "/x/libonnxruntime.so"}, "world_steps": 8, "policy_integrator": "heun"}"#,
+    )
+    .unwrap();
+    assert_eq!(c.engine.engine, EngineKind::OnnxRuntime);
+    assert_eq!(c.policy_integrator, Integrator::Heun);
+    assert!(!c.engine.allow_spinning);
+}
