@@ -49,16 +49,11 @@ pub fn read_wav(path: &Path, channel: u16) -> Result<WavAudio, AudioError> {
                 // hound returns 8-bit PCM already re-centred as i8.
                 collect::<i8>(reader, |x| x as f32 / 128.0),
             ),
-            (hound::SampleFormat::Int, 16) => {
-                ("i16".into(), collect::<i16>(reader, i16::into_f32))
+            (hound::SampleFormat::Int, 16) => ("i16".into(), collect::<i16>(reader, i16::into_f32)),
+            (hound::SampleFormat::Int, 24) => {
+                ("i24".into(), collect::<i32>(reader, |x| I24(x).into_f32()))
             }
-            (hound::SampleFormat::Int, 24) => (
-                "i24".into(),
-                collect::<i32>(reader, |x| I24(x).into_f32()),
-            ),
-            (hound::SampleFormat::Int, 32) => {
-                ("i32".into(), collect::<i32>(reader, i32::into_f32))
-            }
+            (hound::SampleFormat::Int, 32) => ("i32".into(), collect::<i32>(reader, i32::into_f32)),
             (f, b) => {
                 return Err(err(format!(
                     "unsupported sample format {f:?} with {b} bits"

@@ -44,8 +44,15 @@ fn front_end_thread_allocates_nothing_after_warm_up() {
                 r.snapshot(&mut snap).unwrap();
             }
         });
-        assert_eq!(n, 0, "{rate} Hz: {n} allocations in 1.5 s of steady-state front end");
-        assert!(worker.stats().frames > 280, "{rate} Hz: {:?}", worker.stats());
+        assert_eq!(
+            n, 0,
+            "{rate} Hz: {n} allocations in 1.5 s of steady-state front end"
+        );
+        assert!(
+            worker.stats().frames > 280,
+            "{rate} Hz: {:?}",
+            worker.stats()
+        );
         assert!(snap.iter().all(|v| (-1.0..=1.0).contains(v)));
     }
 }

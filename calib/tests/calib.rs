@@ -227,7 +227,7 @@ fn python_reader_normalises_to_the_same_numbers() {
         );
     }
     assert!(
-        py.iter().any(|&v| v == 1.0) && py.iter().any(|&v| v == -1.0),
+        py.contains(&1.0) && py.contains(&-1.0),
         "range is clipped"
     );
 }
