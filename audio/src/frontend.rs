@@ -178,6 +178,12 @@ impl FrontendWorker {
     /// Processes everything available now; returns the number of frames written. No allocation,
     /// no lock, no syscall.
     pub fn poll(&mut self) -> u64 {
+        self.poll_each(|_, _, _| {})
+    }
+
+    /// As [`FrontendWorker::poll`], and also hands each frame (its index since the last restart,
+    /// its first sample's time, its values) to `on_frame` after it went into the window.
+    pub fn poll_each(&mut self, mut on_frame: impl FnMut(u64, Timestamp, &[f32])) -> u64 {
         let before = self.stats.frames;
         loop {
             let over = self.ring.overruns();
@@ -208,8 +214,10 @@ impl FrontendWorker {
             frontend.push(&chunk[..n], |index, frame| {
                 let first_out = index * shift;
                 let first_in = base + first_out * in_rate / FBANK_SAMPLE_RATE as u64;
-                window.push(frame, ring.timestamp_of(first_in));
+                let ts = ring.timestamp_of(first_in);
+                window.push(frame, ts);
                 stats.frames += 1;
+                on_frame(index, ts, frame);
             });
         }
         self.stats.frames - before

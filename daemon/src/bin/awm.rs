@@ -4,15 +4,21 @@
 //!   them (same resampler, filterbank and normaliser code), for training.
 //! * `awm calib audio DIR --out FILE`: normalisation statistics of a folder of WAVs.
 //! * `awm devices`: capture devices (audio and video) and their configurations.
+//! * `awm capture --device NAME --rate R --out OUT.npy`: features of a live device through the
+//!   daemon's real-time front end.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use awm_audio::FbankConfig;
-use awm_audio::frontend::Frontend;
+use awm_audio::device::{DeviceConfig, DeviceFormat, DeviceSource};
+use awm_audio::frontend::{Frontend, FrontendWorker};
 use awm_audio::npy::write_npy_f32;
+use awm_audio::ring::sample_ring;
+use awm_audio::source::{AudioSource, EventSink};
 use awm_audio::wav::read_wav;
+use awm_audio::window::spectrogram_window;
 use awm_calib::{AudioCalibration, CalibrationFile, compute_audio_stats, load_normaliser};
 use clap::{Parser, Subcommand};
 
@@ -53,6 +59,37 @@ enum Command {
     },
     /// List audio capture devices and video devices with their supported configurations.
     Devices,
+    /// Capture from a live ALSA device through the daemon's real-time front end (ring, resampler,
+    /// fbank, normaliser) and write every frame to a float32 .npy of shape [frames, 128].
+    Capture {
+        /// ALSA device name, as `awm devices` lists it (e.g. "hw:1,0", "default").
+        #[arg(long)]
+        device: String,
+        /// Sample rate to open the device at (44100, 48000, 96000, 192000).
+        #[arg(long)]
+        rate: u32,
+        /// Channels to open the device with.
+        #[arg(long, default_value_t = 1)]
+        channels: u16,
+        /// The channel to take (0-based).
+        #[arg(long, default_value_t = 0)]
+        channel: u16,
+        /// Sample format: i16, i24, i32 or f32.
+        #[arg(long, default_value = "i16")]
+        format: String,
+        /// Device period in frames (default: the driver's).
+        #[arg(long)]
+        buffer_frames: Option<u32>,
+        /// How long to capture.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        /// Where to write the .npy.
+        #[arg(long)]
+        out: PathBuf,
+        /// Normalise with the statistics of this calibration file.
+        #[arg(long)]
+        calib: Option<PathBuf>,
+    },
 }
 
 #[derive(Subcommand, Debug)]
@@ -122,7 +159,77 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Devices => devices(),
+        Command::Capture {
+            device,
+            rate,
+            channels,
+            channel,
+            format,
+            buffer_frames,
+            seconds,
+            out,
+            calib,
+        } => {
+            let format = DeviceFormat::ALL
+                .into_iter()
+                .find(|f| f.as_str() == format)
+                .with_context(|| format!("--format {format:?}: expected i16, i24, i32 or f32"))?;
+            let mut cfg = DeviceConfig::new(device, rate, channels, format);
+            cfg.channel = channel;
+            cfg.buffer_frames = buffer_frames;
+            capture(cfg, seconds, &out, calib.as_deref())
+        }
     }
+}
+
+fn capture(
+    cfg: DeviceConfig,
+    seconds: f64,
+    out: &std::path::Path,
+    calib: Option<&std::path::Path>,
+) -> Result<()> {
+    let fbank_cfg = FbankConfig::default();
+    let norm = calib.map(|p| load_normaliser(p, &fbank_cfg)).transpose()?;
+    let rate = cfg.sample_rate;
+    let name = cfg.name.clone();
+    let source = DeviceSource::open(cfg)?;
+    let (tx, rx) = sample_ring(rate as usize, rate);
+    let (window_tx, _window_rx) = spectrogram_window(128, fbank_cfg.n_mels, 64);
+    let frontend = Frontend::new(rate, fbank_cfg, norm, &name)?;
+    let mut worker = FrontendWorker::new(rx, frontend, window_tx, (rate / 100) as usize);
+    let (etx, erx) = std::sync::mpsc::sync_channel(64);
+    let handle = Box::new(source).start(tx, EventSink::new(etx))?;
+    let want = (seconds * 100.0).round().max(1.0) as usize;
+    let mut frames: Vec<f32> = Vec::with_capacity(want * 128);
+    let mut got = 0usize;
+    let mut last_progress = std::time::Instant::now();
+    while got < want {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+        let n = worker.poll_each(|_, _, f| {
+            if got < want {
+                frames.extend_from_slice(f);
+                got += 1;
+            }
+        });
+        for ev in erx.try_iter() {
+            eprintln!("awm: {name}: {ev:?}");
+        }
+        if n > 0 {
+            last_progress = std::time::Instant::now();
+        } else if last_progress.elapsed() > std::time::Duration::from_secs(5) {
+            anyhow::bail!("{name}: no audio for 5 s after {got} frames");
+        }
+    }
+    handle.stop();
+    let stats = worker.stats();
+    write_npy_f32(out, &[got, 128], &frames)?;
+    println!(
+        "{name}: {got} frames ({} gaps, {} samples dropped) → {}",
+        stats.gaps,
+        stats.dropped_samples,
+        out.display()
+    );
+    Ok(())
 }
 
 fn fbank(
