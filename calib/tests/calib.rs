@@ -226,8 +226,5 @@ fn python_reader_normalises_to_the_same_numbers() {
             "value {i}: rust {a} python {b}"
         );
     }
-    assert!(
-        py.contains(&1.0) && py.contains(&-1.0),
-        "range is clipped"
-    );
+    assert!(py.contains(&1.0) && py.contains(&-1.0), "range is clipped");
 }
