@@ -1,0 +1,60 @@
+//! `awm-kortex-sim`: a protocol-level Kinova Gen3 on a TCP and a UDP socket.
+//!
+//! Prints `tcp=<addr> udp=<addr>` as its first stdout line once both sockets are bound (so a
+//! test can start it with `--tcp-port 0 --udp-port 0` and read the ephemeral ports), then serves
+//! until killed.
+
+use std::io::Write;
+use std::net::{IpAddr, SocketAddr};
+
+use anyhow::Context;
+use awm_kortex::{OverLimit, SimConfig, Simulator};
+use clap::Parser;
+
+/// A simulated Kinova Gen3 speaking the Kortex protocol.
+#[derive(Debug, Parser)]
+#[command(name = "awm-kortex-sim", version)]
+struct Args {
+    /// TCP port (every service); 0 picks a free port.
+    #[arg(long, default_value_t = 10000)]
+    tcp_port: u16,
+    /// UDP port (Session and BaseCyclic); 0 picks a free port.
+    #[arg(long, default_value_t = 10001)]
+    udp_port: u16,
+    /// Address to bind; loopback by default.
+    #[arg(long, default_value = "127.0.0.1")]
+    bind: IpAddr,
+    /// Accepted user name.
+    #[arg(long, default_value = "admin")]
+    username: String,
+    /// Accepted password.
+    #[arg(long, default_value = "admin")]
+    password: String,
+    /// Refuse over-limit twists (ERROR_DEVICE / VALUE_IS_ABOVE_MAXIMUM) instead of saturating.
+    #[arg(long)]
+    reject_over_limit: bool,
+}
+
+fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let config = SimConfig {
+        tcp_addr: SocketAddr::new(args.bind, args.tcp_port),
+        udp_addr: SocketAddr::new(args.bind, args.udp_port),
+        username: args.username,
+        password: args.password,
+        over_limit: if args.reject_over_limit {
+            OverLimit::Reject
+        } else {
+            OverLimit::Saturate
+        },
+        ..SimConfig::default()
+    };
+    let sim = Simulator::start(config).context("starting the simulator")?;
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "tcp={} udp={}", sim.tcp_addr(), sim.udp_addr()).context("writing stdout")?;
+    out.flush().context("flushing stdout")?;
+    drop(out);
+    loop {
+        std::thread::park();
+    }
+}
