@@ -607,17 +607,7 @@ impl AudioSource for DeviceSource {
         ring: RingProducer,
         events: EventSink,
     ) -> Result<SourceHandle, AudioError> {
-        if ring.sample_rate() != self.info.sample_rate {
-            return Err(AudioError::Config {
-                what: "audio source",
-                why: format!(
-                    "{} delivers {} Hz but the ring was made for {} Hz",
-                    self.info.name,
-                    self.info.sample_rate,
-                    ring.sample_rate()
-                ),
-            });
-        }
+        crate::source::check_ring(&ring, &self.info)?;
         let stop = Arc::new(AtomicBool::new(false));
         let (ready_tx, ready_rx) = sync_channel(1);
         let supervisor = Supervisor {

@@ -171,7 +171,8 @@ trait Generator: Send + 'static {
     fn rewind(&mut self) -> bool;
 }
 
-fn check_ring(ring: &RingProducer, info: &SourceInfo) -> Result<(), AudioError> {
+/// Refuses a ring whose rate differs from what the source delivers.
+pub(crate) fn check_ring(ring: &RingProducer, info: &SourceInfo) -> Result<(), AudioError> {
     if ring.sample_rate() != info.sample_rate {
         return Err(AudioError::Config {
             what: "audio source",
