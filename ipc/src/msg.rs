@@ -1,0 +1,737 @@
+//! The `#[repr(C)]` payloads that travel through shared memory.
+//!
+//! Every message starts with a [`MsgHeader`] that carries [`SCHEMA_VERSION`], a [`MessageKind`], a
+//! `CLOCK_MONOTONIC` timestamp ([`awm_core::Timestamp`] nanoseconds) and a per-publisher sequence
+//! number. All types are `Copy`, hold no pointers, spell out their padding as `reserved` fields
+//! (always written as zero) and have their size asserted at compile time, so the Rust layout, the
+//! Python `ctypes` mirror (`ipc/python/awm_ipc.py`) and the iceoryx2 type check agree.
+//!
+//! Enums travel as `u32` (0 is never a valid value, so a zeroed message fails [`check`]).
+//!
+//! [`check`]: TwistCommand::check
+
+use awm_core::Timestamp;
+use iceoryx2::prelude::ZeroCopySend;
+
+use crate::IpcError;
+
+/// Version of the wire layout of every awm message. Bumped on any change of a field's meaning,
+/// type, order or of a message's size; the iceoryx2 type names carry it too (`awm.TwistCommand.v1`),
+/// so peers built against different versions fail to open the service with `IncompatibleTypes`
+/// instead of misreading memory.
+pub const SCHEMA_VERSION: u32 = 1;
+
+/// Which message a header belongs to (a cross-check against a payload being read as the wrong
+/// type).
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum MessageKind {
+    /// [`TwistCommand`].
+    TwistCommand = 1,
+    /// [`ArmState`].
+    ArmState = 2,
+    /// [`AudioChunk`].
+    AudioChunk = 3,
+    /// [`CameraFrameHeader`].
+    CameraFrame = 4,
+    /// [`Heartbeat`].
+    Heartbeat = 5,
+    /// [`Telemetry`].
+    Telemetry = 6,
+}
+
+impl MessageKind {
+    /// The kind with the wire value `v`.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Some(match v {
+            1 => Self::TwistCommand,
+            2 => Self::ArmState,
+            3 => Self::AudioChunk,
+            4 => Self::CameraFrame,
+            5 => Self::Heartbeat,
+            6 => Self::Telemetry,
+            _ => return None,
+        })
+    }
+
+    /// The message's name, for errors.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Self::TwistCommand => "TwistCommand",
+            Self::ArmState => "ArmState",
+            Self::AudioChunk => "AudioChunk",
+            Self::CameraFrame => "CameraFrame",
+            Self::Heartbeat => "Heartbeat",
+            Self::Telemetry => "Telemetry",
+        }
+    }
+}
+
+/// The 24-byte header at offset 0 of every message.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("awm.MsgHeader.v1")]
+pub struct MsgHeader {
+    /// [`SCHEMA_VERSION`] of the writer.
+    pub schema_version: u32,
+    /// [`MessageKind`] as `u32`.
+    pub kind: u32,
+    /// `CLOCK_MONOTONIC` nanoseconds ([`awm_core::MonotonicClock`]); for [`AudioChunk`] the time
+    /// of the first sample, for [`CameraFrameHeader`] the exposure time.
+    pub timestamp_ns: u64,
+    /// Per-publisher counter, +1 per message; gaps mean dropped messages.
+    pub sequence: u64,
+}
+
+impl MsgHeader {
+    /// A header of the current schema.
+    pub const fn new(kind: MessageKind, timestamp: Timestamp, sequence: u64) -> Self {
+        Self {
+            schema_version: SCHEMA_VERSION,
+            kind: kind as u32,
+            timestamp_ns: timestamp.0,
+            sequence,
+        }
+    }
+
+    /// The timestamp.
+    pub const fn timestamp(&self) -> Timestamp {
+        Timestamp(self.timestamp_ns)
+    }
+
+    /// Rejects a foreign schema version or a header of another message kind.
+    pub fn check(&self, expected: MessageKind) -> Result<(), IpcError> {
+        if self.schema_version != SCHEMA_VERSION {
+            return Err(IpcError::SchemaVersion {
+                message: expected.name(),
+                found: self.schema_version,
+                expected: SCHEMA_VERSION,
+            });
+        }
+        if self.kind != expected as u32 {
+            return Err(IpcError::WrongKind {
+                message: expected.name(),
+                found: self.kind,
+            });
+        }
+        Ok(())
+    }
+}
+
+fn finite(message: &'static str, field: &'static str, v: &[f64]) -> Result<(), IpcError> {
+    match v.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(IpcError::NonFinite {
+            message,
+            field,
+            index: i,
+        }),
+    }
+}
+
+fn unknown(message: &'static str, field: &'static str, value: u32) -> IpcError {
+    IpcError::UnknownEnum {
+        message,
+        field,
+        value,
+    }
+}
+
+macro_rules! wire_enum {
+    ($(#[$m:meta])* $name:ident { $($(#[$vm:meta])* $var:ident = $val:literal),+ $(,)? }) => {
+        $(#[$m])*
+        #[repr(u32)]
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+        pub enum $name { $($(#[$vm])* $var = $val),+ }
+
+        impl $name {
+            /// Every variant.
+            pub const ALL: &'static [$name] = &[$($name::$var),+];
+
+            /// The variant with the wire value `v`.
+            pub fn from_u32(v: u32) -> Option<Self> {
+                match v { $($val => Some(Self::$var),)+ _ => None }
+            }
+        }
+    };
+}
+
+wire_enum! {
+    /// The frame a [`TwistCommand`] is expressed in.
+    Frame {
+        /// The tool (end-effector) frame.
+        Tool = 1,
+        /// The robot base frame.
+        Base = 2,
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+
+/// A 6-DoF velocity command from `awmd` to the arm driver (80 bytes).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("awm.TwistCommand.v1")]
+pub struct TwistCommand {
+    /// Kind [`MessageKind::TwistCommand`]; timestamp = when the command was computed.
+    pub header: MsgHeader,
+    /// Linear velocity x, y, z in m/s.
+    pub linear: [f64; 3],
+    /// Angular velocity about x, y, z in rad/s.
+    pub angular: [f64; 3],
+    /// [`Frame`] as `u32`.
+    pub frame: u32,
+    /// Zero.
+    pub reserved: u32,
+}
+const _: () = assert!(size_of::<TwistCommand>() == 80 && align_of::<TwistCommand>() == 8);
+
+impl TwistCommand {
+    /// A command of the current schema.
+    pub const fn new(
+        timestamp: Timestamp,
+        sequence: u64,
+        frame: Frame,
+        linear: [f64; 3],
+        angular: [f64; 3],
+    ) -> Self {
+        Self {
+            header: MsgHeader::new(MessageKind::TwistCommand, timestamp, sequence),
+            linear,
+            angular,
+            frame: frame as u32,
+            reserved: 0,
+        }
+    }
+
+    /// The zero twist ("stop") in `frame`.
+    pub const fn zero(timestamp: Timestamp, sequence: u64, frame: Frame) -> Self {
+        Self::new(timestamp, sequence, frame, [0.0; 3], [0.0; 3])
+    }
+
+    /// The frame, if known.
+    pub fn frame(&self) -> Option<Frame> {
+        Frame::from_u32(self.frame)
+    }
+
+    /// Rejects a wrong schema version or kind, NaN/Inf components and an unknown frame.
+    pub fn check(&self) -> Result<(), IpcError> {
+        const M: &str = "TwistCommand";
+        self.header.check(MessageKind::TwistCommand)?;
+        finite(M, "linear", &self.linear)?;
+        finite(M, "angular", &self.angular)?;
+        self.frame()
+            .ok_or_else(|| unknown(M, "frame", self.frame))?;
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+
+wire_enum! {
+    /// What the arm driver is doing.
+    ArmMode {
+        /// Connected, not moving, accepting no commands.
+        Idle = 1,
+        /// Following [`TwistCommand`]s.
+        Velocity = 2,
+        /// Holding position (e.g. commands went stale).
+        Holding = 3,
+        /// Stopped because of a fault (see [`ArmState::fault_flags`]).
+        Fault = 4,
+        /// The driver lost its connection to the arm.
+        Disconnected = 5,
+    }
+}
+
+/// Bits of [`ArmState::fault_flags`].
+#[derive(Debug, Clone, Copy)]
+pub struct FaultFlags;
+
+impl FaultFlags {
+    /// The emergency stop is pressed.
+    pub const ESTOP: u32 = 1 << 0;
+    /// A joint or workspace limit was hit.
+    pub const LIMIT: u32 = 1 << 1;
+    /// Commands arrived too late or not at all.
+    pub const COMMAND_TIMEOUT: u32 = 1 << 2;
+    /// A command failed [`TwistCommand::check`].
+    pub const INVALID_COMMAND: u32 = 1 << 3;
+    /// The controller reported a fault.
+    pub const CONTROLLER: u32 = 1 << 4;
+    /// Communication with the arm failed.
+    pub const COMMUNICATION: u32 = 1 << 5;
+    /// Every defined bit.
+    pub const ALL: u32 = (1 << 6) - 1;
+}
+
+/// The arm driver's measured state (136 bytes). Orientation is a unit quaternion in
+/// `[x, y, z, w]` order (scalar last, as ROS and Eigen's `coeffs()`), rotating tool-frame vectors
+/// into the base frame.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("awm.ArmState.v1")]
+pub struct ArmState {
+    /// Kind [`MessageKind::ArmState`]; timestamp = when the state was measured.
+    pub header: MsgHeader,
+    /// Tool position in the base frame, m.
+    pub position: [f64; 3],
+    /// Tool orientation, unit quaternion `[x, y, z, w]`.
+    pub orientation: [f64; 4],
+    /// Measured linear tool velocity in the base frame, m/s.
+    pub twist_linear: [f64; 3],
+    /// Measured angular tool velocity in the base frame, rad/s.
+    pub twist_angular: [f64; 3],
+    /// [`ArmMode`] as `u32`.
+    pub mode: u32,
+    /// [`FaultFlags`] bits.
+    pub fault_flags: u32,
+}
+const _: () = assert!(size_of::<ArmState>() == 136 && align_of::<ArmState>() == 8);
+
+impl ArmState {
+    /// The mode, if known.
+    pub fn mode(&self) -> Option<ArmMode> {
+        ArmMode::from_u32(self.mode)
+    }
+
+    /// Rejects a wrong schema version or kind, NaN/Inf, a quaternion whose norm is off 1 by more
+    /// than 1e-3, an unknown mode and undefined fault bits.
+    pub fn check(&self) -> Result<(), IpcError> {
+        const M: &str = "ArmState";
+        self.header.check(MessageKind::ArmState)?;
+        finite(M, "position", &self.position)?;
+        finite(M, "orientation", &self.orientation)?;
+        finite(M, "twist_linear", &self.twist_linear)?;
+        finite(M, "twist_angular", &self.twist_angular)?;
+        let norm = self.orientation.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if (norm - 1.0).abs() > 1e-3 {
+            return Err(IpcError::Invalid {
+                message: M,
+                field: "orientation",
+                why: "quaternion norm is not 1",
+            });
+        }
+        self.mode().ok_or_else(|| unknown(M, "mode", self.mode))?;
+        if self.fault_flags & !FaultFlags::ALL != 0 {
+            return Err(unknown(M, "fault_flags", self.fault_flags));
+        }
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+
+/// Capacity of [`AudioChunk::samples`] (23 ms at 44.1 kHz).
+pub const AUDIO_MAX_SAMPLES: usize = 1024;
+
+/// A block of mono audio samples of one channel (4136 bytes).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("awm.AudioChunk.v1")]
+pub struct AudioChunk {
+    /// Kind [`MessageKind::AudioChunk`]; timestamp = capture time of `samples[0]`.
+    pub header: MsgHeader,
+    /// Sample rate, Hz (> 0).
+    pub sample_rate_hz: u32,
+    /// Which input channel (0-based) the samples belong to.
+    pub channel: u32,
+    /// How many entries of `samples` are valid (≤ [`AUDIO_MAX_SAMPLES`]).
+    pub count: u32,
+    /// Zero.
+    pub reserved: u32,
+    /// Samples in [-1, 1] (not enforced), only the first `count` are meaningful.
+    pub samples: [f32; AUDIO_MAX_SAMPLES],
+}
+const _: () = assert!(size_of::<AudioChunk>() == 40 + 4 * AUDIO_MAX_SAMPLES);
+const _: () = assert!(align_of::<AudioChunk>() == 8);
+
+impl AudioChunk {
+    /// A chunk holding `samples` (at most [`AUDIO_MAX_SAMPLES`]; the rest is zero).
+    pub fn new(
+        timestamp: Timestamp,
+        sequence: u64,
+        sample_rate_hz: u32,
+        channel: u32,
+        samples: &[f32],
+    ) -> Result<Self, IpcError> {
+        if samples.len() > AUDIO_MAX_SAMPLES {
+            return Err(IpcError::OutOfRange {
+                message: "AudioChunk",
+                field: "count",
+                value: samples.len() as u64,
+                max: AUDIO_MAX_SAMPLES as u64,
+            });
+        }
+        let mut s = [0.0; AUDIO_MAX_SAMPLES];
+        s[..samples.len()].copy_from_slice(samples);
+        Ok(Self {
+            header: MsgHeader::new(MessageKind::AudioChunk, timestamp, sequence),
+            sample_rate_hz,
+            channel,
+            count: samples.len() as u32,
+            reserved: 0,
+            samples: s,
+        })
+    }
+
+    /// The valid samples (clamped to the capacity).
+    pub fn samples(&self) -> &[f32] {
+        &self.samples[..(self.count as usize).min(AUDIO_MAX_SAMPLES)]
+    }
+
+    /// Rejects a wrong schema version or kind, `count` over capacity, a zero sample rate and
+    /// NaN/Inf samples.
+    pub fn check(&self) -> Result<(), IpcError> {
+        const M: &str = "AudioChunk";
+        self.header.check(MessageKind::AudioChunk)?;
+        if self.count as usize > AUDIO_MAX_SAMPLES {
+            return Err(IpcError::OutOfRange {
+                message: M,
+                field: "count",
+                value: self.count.into(),
+                max: AUDIO_MAX_SAMPLES as u64,
+            });
+        }
+        if self.sample_rate_hz == 0 {
+            return Err(IpcError::Invalid {
+                message: M,
+                field: "sample_rate_hz",
+                why: "is zero",
+            });
+        }
+        if let Some(i) = self.samples().iter().position(|x| !x.is_finite()) {
+            return Err(IpcError::NonFinite {
+                message: M,
+                field: "samples",
+                index: i,
+            });
+        }
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+
+wire_enum! {
+    /// Pixel layout of a [`CameraFrameHeader`]'s payload.
+    PixelFormat {
+        /// 3 bytes per pixel, R G B.
+        Rgb8 = 1,
+        /// 3 bytes per pixel, B G R.
+        Bgr8 = 2,
+        /// 1 byte per pixel.
+        Gray8 = 3,
+    }
+}
+
+impl PixelFormat {
+    /// Bytes per pixel.
+    pub const fn bytes_per_pixel(self) -> u32 {
+        match self {
+            Self::Rgb8 | Self::Bgr8 => 3,
+            Self::Gray8 => 1,
+        }
+    }
+}
+
+/// Largest frame the camera service carries: 640×480 RGB8 (921 600 bytes). Publishers reserve
+/// this much per sample.
+pub const CAMERA_MAX_BYTES: usize = 640 * 480 * 3;
+
+/// The iceoryx2 *user header* of a camera frame (48 bytes). The pixels are the sample's payload, a
+/// dynamic `[u8]` slice of exactly `byte_len` bytes, so small frames do not copy or reserve a
+/// fixed 900 KB struct on any stack, and a sample holds only the bytes that were written.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("awm.CameraFrameHeader.v1")]
+pub struct CameraFrameHeader {
+    /// Kind [`MessageKind::CameraFrame`]; timestamp = exposure time.
+    pub header: MsgHeader,
+    /// Pixels per row.
+    pub width: u32,
+    /// Rows.
+    pub height: u32,
+    /// Bytes per row (≥ width × bytes per pixel).
+    pub stride: u32,
+    /// [`PixelFormat`] as `u32`.
+    pub format: u32,
+    /// Payload length = stride × height (≤ [`CAMERA_MAX_BYTES`]).
+    pub byte_len: u32,
+    /// Zero.
+    pub reserved: u32,
+}
+const _: () = assert!(size_of::<CameraFrameHeader>() == 48);
+const _: () = assert!(align_of::<CameraFrameHeader>() == 8);
+
+impl CameraFrameHeader {
+    /// A header for a tightly packed frame (stride = width × bytes per pixel).
+    pub const fn new(
+        timestamp: Timestamp,
+        sequence: u64,
+        width: u32,
+        height: u32,
+        format: PixelFormat,
+    ) -> Self {
+        let stride = width * format.bytes_per_pixel();
+        Self {
+            header: MsgHeader::new(MessageKind::CameraFrame, timestamp, sequence),
+            width,
+            height,
+            stride,
+            format: format as u32,
+            byte_len: stride * height,
+            reserved: 0,
+        }
+    }
+
+    /// The pixel format, if known.
+    pub fn format(&self) -> Option<PixelFormat> {
+        PixelFormat::from_u32(self.format)
+    }
+
+    /// Rejects a wrong schema version or kind, an unknown format, inconsistent geometry and a
+    /// payload of another length than `byte_len`.
+    pub fn check(&self, payload_len: usize) -> Result<(), IpcError> {
+        const M: &str = "CameraFrame";
+        self.header.check(MessageKind::CameraFrame)?;
+        let f = self
+            .format()
+            .ok_or_else(|| unknown(M, "format", self.format))?;
+        let invalid = |field, why| IpcError::Invalid {
+            message: M,
+            field,
+            why,
+        };
+        if u64::from(self.stride) < u64::from(self.width) * u64::from(f.bytes_per_pixel()) {
+            return Err(invalid("stride", "shorter than a row"));
+        }
+        if u64::from(self.byte_len) != u64::from(self.stride) * u64::from(self.height) {
+            return Err(invalid("byte_len", "is not stride × height"));
+        }
+        if self.byte_len as usize > CAMERA_MAX_BYTES {
+            return Err(IpcError::OutOfRange {
+                message: M,
+                field: "byte_len",
+                value: self.byte_len.into(),
+                max: CAMERA_MAX_BYTES as u64,
+            });
+        }
+        if payload_len != self.byte_len as usize {
+            return Err(invalid("payload", "length is not byte_len"));
+        }
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+
+wire_enum! {
+    /// Life-cycle state of `awmd` as announced by its [`Heartbeat`].
+    DaemonState {
+        /// Initialising; not commanding the arm yet.
+        Starting = 1,
+        /// Control loop running.
+        Running = 2,
+        /// Running with a degraded input (e.g. a sensor is missing).
+        Degraded = 3,
+        /// Shutting down; peers should stop the arm.
+        Stopping = 4,
+        /// Stopped by a fault.
+        Faulted = 5,
+    }
+}
+
+/// Daemon liveness, published every control tick or at a fixed rate (40 bytes).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("awm.Heartbeat.v1")]
+pub struct Heartbeat {
+    /// Kind [`MessageKind::Heartbeat`]; timestamp = when it was sent.
+    pub header: MsgHeader,
+    /// Process id of the sender.
+    pub pid: u32,
+    /// [`DaemonState`] as `u32`.
+    pub state: u32,
+    /// Control-loop tick counter (monotonic, may skip when ticks overrun).
+    pub tick: u64,
+}
+const _: () = assert!(size_of::<Heartbeat>() == 40 && align_of::<Heartbeat>() == 8);
+
+impl Heartbeat {
+    /// A heartbeat of this process.
+    pub fn new(timestamp: Timestamp, sequence: u64, state: DaemonState, tick: u64) -> Self {
+        Self {
+            header: MsgHeader::new(MessageKind::Heartbeat, timestamp, sequence),
+            pid: std::process::id(),
+            state: state as u32,
+            tick,
+        }
+    }
+
+    /// The state, if known.
+    pub fn state(&self) -> Option<DaemonState> {
+        DaemonState::from_u32(self.state)
+    }
+
+    /// Rejects a wrong schema version or kind and an unknown state.
+    pub fn check(&self) -> Result<(), IpcError> {
+        self.header.check(MessageKind::Heartbeat)?;
+        self.state()
+            .ok_or_else(|| unknown("Heartbeat", "state", self.state))?;
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+
+/// Number of stage slots in [`Telemetry`].
+pub const TELEMETRY_STAGES: usize = 8;
+
+/// What each [`Telemetry`] stage slot measures (index = slot). Renaming a slot's meaning is a
+/// schema change.
+pub const TELEMETRY_STAGE_NAMES: [&str; TELEMETRY_STAGES] = [
+    "sense", "audio", "vision", "infer", "plan", "smooth", "publish", "other",
+];
+
+/// Control-loop timing of one tick (160 bytes).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("awm.Telemetry.v1")]
+pub struct Telemetry {
+    /// Kind [`MessageKind::Telemetry`]; timestamp = tick deadline.
+    pub header: MsgHeader,
+    /// Control-loop tick this describes.
+    pub tick: u64,
+    /// Nominal tick period, ns.
+    pub period_ns: u64,
+    /// Wake-up minus deadline of this tick, ns (negative = early).
+    pub lateness_ns: i64,
+    /// Largest lateness since start, ns.
+    pub max_lateness_ns: i64,
+    /// Duration of each stage in this tick, ns ([`TELEMETRY_STAGE_NAMES`]); 0 = not run.
+    pub stage_ns: [u64; TELEMETRY_STAGES],
+    /// Ticks that missed their deadline since start.
+    pub overruns: u64,
+    /// Per-stage count of ticks where the stage exceeded its budget since start.
+    pub stage_overruns: [u32; TELEMETRY_STAGES],
+}
+const _: () = assert!(size_of::<Telemetry>() == 160 && align_of::<Telemetry>() == 8);
+
+impl Telemetry {
+    /// All-zero counters for `tick`.
+    pub const fn new(timestamp: Timestamp, sequence: u64, tick: u64, period_ns: u64) -> Self {
+        Self {
+            header: MsgHeader::new(MessageKind::Telemetry, timestamp, sequence),
+            tick,
+            period_ns,
+            lateness_ns: 0,
+            max_lateness_ns: 0,
+            stage_ns: [0; TELEMETRY_STAGES],
+            overruns: 0,
+            stage_overruns: [0; TELEMETRY_STAGES],
+        }
+    }
+
+    /// Rejects a wrong schema version or kind.
+    pub fn check(&self) -> Result<(), IpcError> {
+        self.header.check(MessageKind::Telemetry)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn twist() -> TwistCommand {
+        TwistCommand::new(
+            Timestamp(5),
+            1,
+            Frame::Tool,
+            [0.1, 0.2, 0.3],
+            [0.0, 0.0, 1.0],
+        )
+    }
+
+    #[test]
+    fn twist_check_rejects_bad_values() {
+        assert!(twist().check().is_ok());
+        let mut t = twist();
+        t.linear[1] = f64::NAN;
+        assert!(matches!(
+            t.check(),
+            Err(IpcError::NonFinite {
+                field: "linear",
+                index: 1,
+                ..
+            })
+        ));
+        let mut t = twist();
+        t.angular[2] = f64::INFINITY;
+        assert!(matches!(t.check(), Err(IpcError::NonFinite { .. })));
+        let mut t = twist();
+        t.header.schema_version = SCHEMA_VERSION + 1;
+        assert!(matches!(
+            t.check(),
+            Err(IpcError::SchemaVersion { found, .. }) if found == SCHEMA_VERSION + 1
+        ));
+        let mut t = twist();
+        t.frame = 7;
+        assert!(matches!(
+            t.check(),
+            Err(IpcError::UnknownEnum {
+                field: "frame",
+                value: 7,
+                ..
+            })
+        ));
+        let mut t = twist();
+        t.header.kind = MessageKind::ArmState as u32;
+        assert!(matches!(t.check(), Err(IpcError::WrongKind { .. })));
+        // A zeroed message is never valid.
+        let z: TwistCommand = unsafe { std::mem::zeroed() };
+        assert!(z.check().is_err());
+    }
+
+    #[test]
+    fn other_checks() {
+        let mut a = ArmState {
+            header: MsgHeader::new(MessageKind::ArmState, Timestamp(1), 0),
+            position: [0.0; 3],
+            orientation: [0.0, 0.0, 0.0, 1.0],
+            twist_linear: [0.0; 3],
+            twist_angular: [0.0; 3],
+            mode: ArmMode::Velocity as u32,
+            fault_flags: FaultFlags::ESTOP | FaultFlags::LIMIT,
+        };
+        assert!(a.check().is_ok());
+        a.orientation = [0.0, 0.0, 0.0, 2.0];
+        assert!(a.check().is_err());
+        a.orientation = [0.0, 0.0, 0.0, 1.0];
+        a.fault_flags = 1 << 31;
+        assert!(a.check().is_err());
+
+        let c = AudioChunk::new(Timestamp(1), 0, 48_000, 0, &[0.5; 10]).unwrap();
+        assert_eq!(c.samples().len(), 10);
+        assert!(c.check().is_ok());
+        assert!(AudioChunk::new(Timestamp(1), 0, 48_000, 0, &[0.0; 1025]).is_err());
+        let mut c2 = c;
+        c2.count = 2000;
+        assert!(c2.check().is_err());
+        c2.count = 10;
+        c2.samples[3] = f32::NAN;
+        assert!(c2.check().is_err());
+
+        let h = CameraFrameHeader::new(Timestamp(1), 0, 640, 480, PixelFormat::Rgb8);
+        assert_eq!(h.byte_len as usize, CAMERA_MAX_BYTES);
+        assert!(h.check(CAMERA_MAX_BYTES).is_ok());
+        assert!(h.check(10).is_err());
+        let big = CameraFrameHeader::new(Timestamp(1), 0, 1280, 720, PixelFormat::Rgb8);
+        assert!(big.check(big.byte_len as usize).is_err());
+
+        let hb = Heartbeat::new(Timestamp(1), 0, DaemonState::Running, 3);
+        assert!(hb.check().is_ok());
+        assert_eq!(hb.pid, std::process::id());
+        assert!(Telemetry::new(Timestamp(1), 0, 1, 1).check().is_ok());
+    }
+}

@@ -1,0 +1,324 @@
+//! Every awm service: its name and limits, in one place, and one opener per service.
+//!
+//! The full name is `<namespace>/<suffix>` (namespace `awm` unless `AWM_IPC_NAMESPACE` is set),
+//! e.g. `awm/twist_cmd`. Openers use `open_or_create` with the limits below, so whichever process
+//! starts first creates the service and every other one opens it with the same requirements; a
+//! peer built with other limits or another schema fails loudly (`IncompatibleTypes`,
+//! `DoesNotSupportRequested...`) instead of connecting.
+
+use core::fmt::Debug;
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::{AllocationStrategy, PortFactory as _, ServiceName, ZeroCopySend};
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+
+use crate::msg::*;
+use crate::{AwmNode, IpcError, Svc};
+
+/// Name suffix and limits of one publish-subscribe service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ServiceSpec {
+    /// Name after `<namespace>/`.
+    pub suffix: &'static str,
+    /// Publishers that may exist at once (a restarting publisher overlaps its dead predecessor
+    /// until cleanup, hence ≥ 2).
+    pub max_publishers: usize,
+    /// Subscribers that may exist at once.
+    pub max_subscribers: usize,
+    /// Samples queued per subscriber; when full the oldest is overwritten (safe overflow), so a
+    /// slow reader sees the newest data, never blocks the publisher.
+    pub subscriber_buffer: usize,
+    /// Samples a subscriber may hold (borrow) at once.
+    pub subscriber_max_borrowed: usize,
+    /// Samples a late-joining subscriber receives from the past (0 = none).
+    pub history: usize,
+    /// Processes that may open the service at once.
+    pub max_nodes: usize,
+}
+
+/// `awm/twist_cmd`: [`TwistCommand`] from `awmd` to `awm-arm`. No history: a driver that starts
+/// late must never execute an old velocity command.
+pub const TWIST_CMD: ServiceSpec = ServiceSpec {
+    suffix: "twist_cmd",
+    max_publishers: 2,
+    max_subscribers: 4,
+    subscriber_buffer: 4,
+    subscriber_max_borrowed: 2,
+    history: 0,
+    max_nodes: 16,
+};
+
+/// `awm/arm_state`: [`ArmState`] from `awm-arm`. History 1 so a late `awmd` gets the last state
+/// (check its timestamp).
+pub const ARM_STATE: ServiceSpec = ServiceSpec {
+    suffix: "arm_state",
+    max_publishers: 2,
+    max_subscribers: 4,
+    subscriber_buffer: 4,
+    subscriber_max_borrowed: 2,
+    history: 1,
+    max_nodes: 16,
+};
+
+/// `awm/audio`: [`AudioChunk`] from an audio capture process. 16 chunks of 1024 samples ≈ 370 ms
+/// of buffering at 44.1 kHz.
+pub const AUDIO: ServiceSpec = ServiceSpec {
+    suffix: "audio",
+    max_publishers: 2,
+    max_subscribers: 4,
+    subscriber_buffer: 16,
+    subscriber_max_borrowed: 4,
+    history: 0,
+    max_nodes: 16,
+};
+
+/// `awm/camera`: [`CameraFrameHeader`] + pixel slice. Each sample reserves
+/// [`CAMERA_MAX_BYTES`]; a publisher preallocates about (subscribers × buffer + borrowed + 2)
+/// samples, ≈ 12 MB here.
+pub const CAMERA: ServiceSpec = ServiceSpec {
+    suffix: "camera",
+    max_publishers: 2,
+    max_subscribers: 4,
+    subscriber_buffer: 2,
+    subscriber_max_borrowed: 1,
+    history: 0,
+    max_nodes: 16,
+};
+
+/// `awm/heartbeat`: [`Heartbeat`] of `awmd`. History 1 so a new peer sees the daemon's state at
+/// once.
+pub const HEARTBEAT: ServiceSpec = ServiceSpec {
+    suffix: "heartbeat",
+    max_publishers: 2,
+    max_subscribers: 8,
+    subscriber_buffer: 2,
+    subscriber_max_borrowed: 2,
+    history: 1,
+    max_nodes: 16,
+};
+
+/// `awm/telemetry`: [`Telemetry`] of `awmd`, one per tick.
+pub const TELEMETRY: ServiceSpec = ServiceSpec {
+    suffix: "telemetry",
+    max_publishers: 2,
+    max_subscribers: 4,
+    subscriber_buffer: 16,
+    subscriber_max_borrowed: 4,
+    history: 0,
+    max_nodes: 16,
+};
+
+/// Every service, for tools that list or remove them.
+pub const ALL: [ServiceSpec; 6] = [TWIST_CMD, ARM_STATE, AUDIO, CAMERA, HEARTBEAT, TELEMETRY];
+
+/// A fixed-size message and the service it travels on.
+pub trait Message: Debug + Copy + ZeroCopySend + 'static {
+    /// Its service.
+    const SPEC: ServiceSpec;
+    /// The message's own validation (`TwistCommand::check`, ...).
+    fn validate(&self) -> Result<(), IpcError>;
+}
+
+macro_rules! message {
+    ($t:ty, $spec:expr) => {
+        impl Message for $t {
+            const SPEC: ServiceSpec = $spec;
+            fn validate(&self) -> Result<(), IpcError> {
+                self.check()
+            }
+        }
+    };
+}
+message!(TwistCommand, TWIST_CMD);
+message!(ArmState, ARM_STATE);
+message!(AudioChunk, AUDIO);
+message!(Heartbeat, HEARTBEAT);
+message!(Telemetry, TELEMETRY);
+
+/// The port factory of a fixed-size message's service.
+pub type Service<T> = PortFactory<Svc, T, ()>;
+/// The port factory of the camera service.
+pub type CameraService = PortFactory<Svc, [u8], CameraFrameHeader>;
+
+fn service_name(node: &AwmNode, spec: &ServiceSpec) -> Result<(String, ServiceName), IpcError> {
+    let full = node.settings().service_name(spec.suffix);
+    let name = ServiceName::new(&full).map_err(|e| IpcError::BadName {
+        what: "service name",
+        value: full.clone(),
+        why: format!("{e:?}"),
+    })?;
+    Ok((full, name))
+}
+
+macro_rules! apply_limits {
+    ($builder:expr, $spec:expr) => {
+        $builder
+            .max_publishers($spec.max_publishers)
+            .max_subscribers($spec.max_subscribers)
+            .subscriber_max_buffer_size($spec.subscriber_buffer)
+            .subscriber_max_borrowed_samples($spec.subscriber_max_borrowed)
+            .history_size($spec.history)
+            .max_nodes($spec.max_nodes)
+            .enable_safe_overflow(true)
+    };
+}
+
+/// Opens (or creates) the service of `T` with [`Message::SPEC`]'s limits.
+pub fn open<T: Message>(node: &AwmNode) -> Result<Service<T>, IpcError> {
+    let spec = T::SPEC;
+    let (full, name) = service_name(node, &spec)?;
+    apply_limits!(
+        node.node().service_builder(&name).publish_subscribe::<T>(),
+        spec
+    )
+    .open_or_create()
+    .map_err(|source| IpcError::Service {
+        service: full,
+        source,
+    })
+}
+
+/// `awm/twist_cmd`.
+pub fn twist_cmd(node: &AwmNode) -> Result<Service<TwistCommand>, IpcError> {
+    open::<TwistCommand>(node)
+}
+
+/// `awm/arm_state`.
+pub fn arm_state(node: &AwmNode) -> Result<Service<ArmState>, IpcError> {
+    open::<ArmState>(node)
+}
+
+/// `awm/audio`.
+pub fn audio(node: &AwmNode) -> Result<Service<AudioChunk>, IpcError> {
+    open::<AudioChunk>(node)
+}
+
+/// `awm/heartbeat`.
+pub fn heartbeat(node: &AwmNode) -> Result<Service<Heartbeat>, IpcError> {
+    open::<Heartbeat>(node)
+}
+
+/// `awm/telemetry`.
+pub fn telemetry(node: &AwmNode) -> Result<Service<Telemetry>, IpcError> {
+    open::<Telemetry>(node)
+}
+
+/// `awm/camera`: user header [`CameraFrameHeader`], payload a `[u8]` slice.
+pub fn camera(node: &AwmNode) -> Result<CameraService, IpcError> {
+    let (full, name) = service_name(node, &CAMERA)?;
+    apply_limits!(
+        node.node()
+            .service_builder(&name)
+            .publish_subscribe::<[u8]>()
+            .user_header::<CameraFrameHeader>(),
+        CAMERA
+    )
+    .open_or_create()
+    .map_err(|source| IpcError::Service {
+        service: full,
+        source,
+    })
+}
+
+/// A publisher on a fixed-size message's service.
+pub fn publisher<T: Message>(service: &Service<T>) -> Result<Publisher<Svc, T, ()>, IpcError> {
+    service
+        .publisher_builder()
+        .create()
+        .map_err(|source| IpcError::Publisher {
+            service: service.name().to_string(),
+            source,
+        })
+}
+
+/// A subscriber with the service's full buffer.
+pub fn subscriber<T: Message>(service: &Service<T>) -> Result<Subscriber<Svc, T, ()>, IpcError> {
+    service
+        .subscriber_builder()
+        .buffer_size(T::SPEC.subscriber_buffer)
+        .create()
+        .map_err(|source| IpcError::Subscriber {
+            service: service.name().to_string(),
+            source,
+        })
+}
+
+/// A camera publisher whose samples hold up to [`CAMERA_MAX_BYTES`], preallocated (no growth at
+/// run time).
+pub fn camera_publisher(
+    service: &CameraService,
+) -> Result<Publisher<Svc, [u8], CameraFrameHeader>, IpcError> {
+    service
+        .publisher_builder()
+        .initial_max_slice_len(CAMERA_MAX_BYTES)
+        .allocation_strategy(AllocationStrategy::Static)
+        .create()
+        .map_err(|source| IpcError::Publisher {
+            service: service.name().to_string(),
+            source,
+        })
+}
+
+/// A camera subscriber.
+pub fn camera_subscriber(
+    service: &CameraService,
+) -> Result<Subscriber<Svc, [u8], CameraFrameHeader>, IpcError> {
+    service
+        .subscriber_builder()
+        .buffer_size(CAMERA.subscriber_buffer)
+        .create()
+        .map_err(|source| IpcError::Subscriber {
+            service: service.name().to_string(),
+            source,
+        })
+}
+
+/// Sends `msg` (copied once into shared memory).
+pub fn send<T: Message>(publisher: &Publisher<Svc, T, ()>, msg: T) -> Result<(), IpcError> {
+    publisher
+        .send_copy(msg)
+        .map(|_| ())
+        .map_err(|source| IpcError::Send {
+            service: T::SPEC.suffix.to_string(),
+            source,
+        })
+}
+
+/// Sends one camera frame: `header` plus `pixels` (`pixels.len()` must equal `header.byte_len`).
+pub fn send_camera_frame(
+    publisher: &Publisher<Svc, [u8], CameraFrameHeader>,
+    header: CameraFrameHeader,
+    pixels: &[u8],
+) -> Result<(), IpcError> {
+    header.check(pixels.len())?;
+    let mut sample = publisher
+        .loan_slice_uninit(pixels.len())
+        .map_err(|source| IpcError::Loan {
+            service: CAMERA.suffix.to_string(),
+            source,
+        })?;
+    *sample.user_header_mut() = header;
+    let sample = sample.write_from_slice(pixels);
+    sample.send().map(|_| ()).map_err(|source| IpcError::Send {
+        service: CAMERA.suffix.to_string(),
+        source,
+    })
+}
+
+/// Takes the next message, if any, and validates it. `Ok(None)` = nothing queued; `Err` with a
+/// check error = a message arrived but is invalid (it is consumed).
+pub fn receive<T: Message>(subscriber: &Subscriber<Svc, T, ()>) -> Result<Option<T>, IpcError> {
+    match subscriber.receive() {
+        Ok(None) => Ok(None),
+        Ok(Some(sample)) => {
+            let m = *sample.payload();
+            m.validate()?;
+            Ok(Some(m))
+        }
+        Err(source) => Err(IpcError::Receive {
+            service: T::SPEC.suffix.to_string(),
+            source,
+        }),
+    }
+}
