@@ -1,0 +1,377 @@
+//! Zero heap allocations in the streamer's hot path — Rust **and C++** — after warm-up.
+//!
+//! A Rust `#[global_allocator]` sees only Rust allocations; ruckig's C++ (`operator new` in
+//! libstdc++ → `malloc`) goes straight to glibc. This test binary therefore defines `malloc`,
+//! `calloc`, `realloc`, `free`, `posix_memalign`, `aligned_alloc`, `memalign`, `valloc` and
+//! `pvalloc` itself, forwarding to glibc's `__libc_*` entry points. An executable's symbols take
+//! precedence over libc's for every object in the process (libstdc++'s `operator new` included),
+//! and Rust's `System` allocator calls them too, so the count covers C, C++ and Rust. Counting
+//! allocates nothing: an "armed" flag, the armed thread's `pthread_self()` in an `AtomicU64`, and
+//! static atomic counters. The Rust side is additionally counted by `awm_core`'s `CountingAlloc`.
+//!
+//! Positive controls: `libc::malloc` from Rust, `Vec::with_capacity`, one `new int` inside the
+//! shim's C++ library, and constructing the ruckig instance (`new Shim`) are all counted.
+
+#![allow(clippy::needless_range_loop)] // index loops over the 6 axes read best
+
+use std::ffi::{c_int, c_void};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::Relaxed, Ordering::SeqCst, fence};
+
+use awm_core::Timestamp;
+use awm_core::alloc_count::{CountingAlloc, count};
+use awm_streamer::*;
+
+mod common;
+use common::*;
+
+#[global_allocator]
+static A: CountingAlloc = CountingAlloc;
+
+// ---------------------------------------------------------------------------------------------
+// The interposer.
+
+unsafe extern "C" {
+    fn __libc_malloc(n: usize) -> *mut c_void;
+    fn __libc_calloc(n: usize, m: usize) -> *mut c_void;
+    fn __libc_realloc(p: *mut c_void, n: usize) -> *mut c_void;
+    fn __libc_free(p: *mut c_void);
+    fn __libc_memalign(align: usize, n: usize) -> *mut c_void;
+    fn __libc_valloc(n: usize) -> *mut c_void;
+    fn __libc_pvalloc(n: usize) -> *mut c_void;
+}
+
+static ARMED: AtomicBool = AtomicBool::new(false);
+static ARMED_THREAD: AtomicU64 = AtomicU64::new(0);
+/// Allocations (malloc, calloc, realloc, memalign family) on the armed thread.
+static MINE: AtomicU64 = AtomicU64::new(0);
+/// Frees on the armed thread.
+static FREES: AtomicU64 = AtomicU64::new(0);
+
+#[inline(always)]
+fn on_armed_thread() -> bool {
+    // SAFETY: pthread_self reads the thread pointer; it neither allocates nor fails.
+    ARMED.load(Relaxed) && unsafe { libc::pthread_self() } as u64 == ARMED_THREAD.load(Relaxed)
+}
+
+#[inline(always)]
+fn note_alloc() {
+    if on_armed_thread() {
+        MINE.fetch_add(1, Relaxed);
+    }
+}
+
+/// # Safety
+/// The C `malloc` contract.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn malloc(n: usize) -> *mut c_void {
+    note_alloc();
+    // SAFETY: forwarded unchanged to glibc.
+    unsafe { __libc_malloc(n) }
+}
+
+/// # Safety
+/// The C `calloc` contract.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn calloc(n: usize, m: usize) -> *mut c_void {
+    note_alloc();
+    // SAFETY: forwarded unchanged to glibc.
+    unsafe { __libc_calloc(n, m) }
+}
+
+/// # Safety
+/// The C `realloc` contract.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn realloc(p: *mut c_void, n: usize) -> *mut c_void {
+    note_alloc();
+    // SAFETY: forwarded unchanged to glibc.
+    unsafe { __libc_realloc(p, n) }
+}
+
+/// # Safety
+/// The C `free` contract.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn free(p: *mut c_void) {
+    if !p.is_null() && on_armed_thread() {
+        FREES.fetch_add(1, Relaxed);
+    }
+    // SAFETY: forwarded unchanged to glibc.
+    unsafe { __libc_free(p) }
+}
+
+/// # Safety
+/// The C `posix_memalign` contract.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn posix_memalign(out: *mut *mut c_void, align: usize, n: usize) -> c_int {
+    note_alloc();
+    if !align.is_power_of_two() || !align.is_multiple_of(std::mem::size_of::<usize>()) {
+        return libc::EINVAL;
+    }
+    // SAFETY: valid alignment; glibc's memalign.
+    let p = unsafe { __libc_memalign(align, n) };
+    if p.is_null() {
+        return libc::ENOMEM;
+    }
+    // SAFETY: `out` is valid by contract.
+    unsafe { *out = p };
+    0
+}
+
+/// # Safety
+/// The C `aligned_alloc` contract.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn aligned_alloc(align: usize, n: usize) -> *mut c_void {
+    note_alloc();
+    // SAFETY: forwarded to glibc.
+    unsafe { __libc_memalign(align, n) }
+}
+
+/// # Safety
+/// The C `memalign` contract.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn memalign(align: usize, n: usize) -> *mut c_void {
+    note_alloc();
+    // SAFETY: forwarded to glibc.
+    unsafe { __libc_memalign(align, n) }
+}
+
+/// # Safety
+/// The C `valloc` contract.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn valloc(n: usize) -> *mut c_void {
+    note_alloc();
+    // SAFETY: forwarded to glibc.
+    unsafe { __libc_valloc(n) }
+}
+
+/// # Safety
+/// The C `pvalloc` contract.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn pvalloc(n: usize) -> *mut c_void {
+    note_alloc();
+    // SAFETY: forwarded to glibc.
+    unsafe { __libc_pvalloc(n) }
+}
+
+/// Allocation counts of one armed section on the calling thread.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Counts {
+    /// C-level allocations (everything: C, C++, Rust).
+    c_allocs: u64,
+    /// C-level frees.
+    c_frees: u64,
+    /// Rust allocations seen by `awm_core`'s counting global allocator.
+    rust_allocs: u64,
+}
+
+/// Serialises the armed sections (the counters are process-global).
+static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Runs `f` armed on this thread.
+fn counted<R>(f: impl FnOnce() -> R) -> (R, Counts) {
+    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    MINE.store(0, Relaxed);
+    FREES.store(0, Relaxed);
+    // SAFETY: as above.
+    ARMED_THREAD.store(unsafe { libc::pthread_self() } as u64, Relaxed);
+    fence(SeqCst);
+    ARMED.store(true, Relaxed);
+    let (r, rust) = count(f);
+    ARMED.store(false, Relaxed);
+    fence(SeqCst);
+    let r = std::hint::black_box(r);
+    (
+        r,
+        Counts {
+            c_allocs: MINE.load(Relaxed),
+            c_frees: FREES.load(Relaxed),
+            rust_allocs: rust,
+        },
+    )
+}
+
+// ---------------------------------------------------------------------------------------------
+// Positive controls: the interposer really sees each kind of allocation.
+
+#[test]
+fn positive_control_libc_malloc_from_rust() {
+    let (p, c) = counted(|| {
+        // SAFETY: plain malloc/free.
+        let p = unsafe { libc::malloc(64) };
+        unsafe { libc::free(p) };
+        p as usize
+    });
+    assert_ne!(p, 0);
+    assert_eq!((c.c_allocs, c.c_frees, c.rust_allocs), (1, 1, 0), "{c:?}");
+}
+
+#[test]
+fn positive_control_rust_vec() {
+    let (len, c) = counted(|| {
+        let v: Vec<u64> = Vec::with_capacity(1000);
+        std::hint::black_box(&v);
+        v.capacity()
+    });
+    assert!(len >= 1000);
+    assert_eq!((c.c_allocs, c.rust_allocs), (1, 1), "{c:?}");
+}
+
+#[test]
+fn positive_control_cxx_new_inside_the_shim() {
+    let (v, c) = counted(otg::cxx_probe_new);
+    assert_eq!(v, 42);
+    assert_eq!((c.c_allocs, c.c_frees, c.rust_allocs), (1, 1, 0), "{c:?}");
+}
+
+#[test]
+fn positive_control_ruckig_constructor_and_streamer_new() {
+    let (o, c) =
+        counted(|| Otg::new(0.025, &[1.0; 6], &[10.0; 6], Synchronization::Phase).unwrap());
+    assert_eq!((c.c_allocs, c.rust_allocs), (1, 0), "new Shim: {c:?}");
+    let (_, c) = counted(|| drop(o));
+    assert_eq!(c.c_frees, 1, "delete Shim: {c:?}");
+    let (s, c) = counted(|| Streamer::new(StreamerConfig::kinova_default()).unwrap());
+    // The ring (Rust) + the ruckig instance (C++).
+    assert_eq!((c.c_allocs, c.rust_allocs), (2, 1), "{c:?}");
+    drop(s);
+}
+
+// ---------------------------------------------------------------------------------------------
+// The claim.
+
+/// A workload that runs every branch of the cycle: ensembling over overlapping chunks, tool → base
+/// rotation with a changing orientation, calibration rotation + lever arm, target and output
+/// velocity clamps, the workspace box on target and output, stalls (hold and decay), max-age
+/// expiry, rejected NaN / wrong-length / outdated chunks, and invalid feedback.
+fn workload(s: &mut Streamer, rng: &mut Rng, k0: u64, cycles: u64, pos: &mut [f64; 3]) -> u64 {
+    let mut sum = 0u64;
+    for k in k0..k0 + cycles {
+        let now = k * PERIOD_NS;
+        let phase = k % 400;
+        if k % 2 == 0 && phase < 300 {
+            let mut ch = [[0.0f32; 6]; 16];
+            for row in ch.iter_mut() {
+                for v in row.iter_mut() {
+                    *v = (rng.next() * 0.6) as f32;
+                }
+            }
+            if k % 50 == 0 {
+                ch[5][4] = f32::NAN;
+            }
+            let _ = s.submit_chunk(&ch, Timestamp(now.saturating_sub(40 * MS)));
+            if k % 70 == 0 {
+                let _ = s.submit_flat(&[0.0; 7], Timestamp(now));
+                let _ = s.submit_chunk(&ch, Timestamp(now.saturating_sub(10_000 * MS)));
+            }
+        }
+        let ang = (k as f64 * 0.01).sin() * 2.0;
+        let mut fb = ArmFeedback {
+            tool_position_m: *pos,
+            tool_orientation_xyzw: quat([0.0, 0.6, 0.8], ang),
+        };
+        if k % 997 == 0 {
+            fb.tool_orientation_xyzw = [f64::NAN; 4];
+        }
+        let o = s.cycle(Timestamp(now), &fb);
+        for i in 0..3 {
+            pos[i] = (pos[i] + o.linear[i] as f64 * 0.025).clamp(-0.6, 0.9);
+        }
+        sum = sum.wrapping_add(o.to_array().iter().map(|v| v.to_bits() as u64).sum::<u64>());
+    }
+    sum
+}
+
+fn exercising_config(on_stall: OnStall) -> StreamerConfig {
+    let mut c = StreamerConfig::kinova_default();
+    c.frames.policy = Frame::Tool;
+    c.frames.arm = Frame::Base;
+    c.frames.calib_rotation_xyzw = quat([1.0, 0.0, 0.0], 0.3);
+    c.frames.lever_arm_m = [0.0, 0.0, 0.12];
+    c.stall.on_stall = on_stall;
+    c.chunk.sample = Sample::Linear;
+    c.workspace = Some(WorkspaceConfig {
+        min_m: [-0.3, -0.3, 0.05],
+        max_m: [0.3, 0.3, 0.6],
+        mode: BoxMode::Clip,
+        target_lookahead_s: 0.2,
+    });
+    c
+}
+
+#[test]
+fn streamer_cycles_allocate_nothing_rust_or_cxx() {
+    for (cfg, name) in [
+        (exercising_config(OnStall::Decay), "decay"),
+        (exercising_config(OnStall::HoldLast), "hold_last"),
+        (
+            {
+                let mut c = exercising_config(OnStall::HoldLast);
+                c.frames.policy = Frame::Base;
+                c.frames.arm = Frame::Tool;
+                c.workspace.as_mut().unwrap().mode = BoxMode::Zero;
+                c.limits.synchronization = Synchronization::None;
+                c
+            },
+            "base_to_tool",
+        ),
+    ] {
+        let mut s = Streamer::new(cfg).unwrap();
+        let mut rng = Rng(42);
+        let mut pos = [0.0, 0.0, 0.3];
+        // Warm-up (nothing is expected to need it; lazily-initialised runtime state would).
+        workload(&mut s, &mut rng, 0, 1000, &mut pos);
+        let before = s.stats();
+        let cycles = 20_000;
+        let (sum, c) = counted(|| workload(&mut s, &mut rng, 1000, cycles, &mut pos));
+        let st = s.stats();
+        eprintln!("{name}: {cycles} cycles, checksum {sum:#x}, counts {c:?}, stats {st:?}");
+        assert_eq!(
+            c,
+            Counts {
+                c_allocs: 0,
+                c_frees: 0,
+                rust_allocs: 0
+            },
+            "{name}: the hot path allocated"
+        );
+        // The workload did exercise the branches.
+        assert_eq!(st.cycles - before.cycles, cycles);
+        assert!(
+            st.chunks_accepted > before.chunks_accepted + 1000,
+            "{name}: {st:?}"
+        );
+        assert!(st.chunks_rejected_nonfinite > before.chunks_rejected_nonfinite);
+        assert!(st.chunks_rejected_length > before.chunks_rejected_length);
+        assert!(st.chunks_rejected_outdated > before.chunks_rejected_outdated);
+        assert!(st.stalled_cycles > before.stalled_cycles);
+        assert!(st.expired_cycles > before.expired_cycles);
+        assert!(st.feedback_invalid_cycles > before.feedback_invalid_cycles);
+        assert!(
+            st.workspace_target_limited_cycles > before.workspace_target_limited_cycles,
+            "{name}: {st:?}"
+        );
+    }
+}
+
+/// The anchor: the official crate's Rust wrapper allocates on every cycle (why the streamer does
+/// not use it), and the interposer sees those allocations (C++ `std::vector`s from cxx included).
+#[test]
+fn official_wrapper_allocates_per_cycle() {
+    let mut otg = ruckig::Ruckig::new_direct(6, 0.025);
+    let mut inp = ruckig::InputParameter::new(6);
+    let mut out = ruckig::OutputParameter::new_direct(6);
+    inp.control_interface = ruckig::ControlInterface::Velocity;
+    inp.max_acceleration = vec![1.0; 6];
+    inp.max_jerk = vec![10.0; 6];
+    inp.max_velocity = vec![1e9; 6];
+    for _ in 0..10 {
+        otg.update(&mut inp, &mut out);
+        out.pass_to_input(&mut inp);
+    }
+    let (_, up) = counted(|| {
+        inp.target_velocity[0] += 0.01;
+        otg.update(&mut inp, &mut out)
+    });
+    let (_, pass) = counted(|| out.pass_to_input(&mut inp));
+    eprintln!("official wrapper: update {up:?}, pass_to_input {pass:?}");
+    assert!(up.c_allocs >= 3 && pass.c_allocs >= 12, "{up:?} {pass:?}");
+}
