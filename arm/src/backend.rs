@@ -1,0 +1,87 @@
+//! The [`Backend`] trait every arm backend implements (mock now, Kortex later).
+//!
+//! Every call takes the current monotonic time explicitly, so a backend that simulates (the
+//! [`MockBackend`](crate::mock::MockBackend)) is pure logic that unit tests drive with a virtual
+//! clock; a hardware backend ignores it (or uses it for keep-alive pacing).
+
+use awm_core::Timestamp;
+use awm_ipc::{ArmMode, Frame};
+
+use crate::ArmError;
+
+/// A Cartesian velocity command: `linear` in m/s, `angular` in rad/s, in `frame`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Twist {
+    /// Linear velocity x, y, z, m/s.
+    pub linear: [f64; 3],
+    /// Angular velocity about x, y, z, rad/s.
+    pub angular: [f64; 3],
+    /// Frame the components are expressed in.
+    pub frame: Frame,
+}
+
+impl Twist {
+    /// The zero twist (in the base frame).
+    pub const ZERO: Self = Self {
+        linear: [0.0; 3],
+        angular: [0.0; 3],
+        frame: Frame::Base,
+    };
+
+    /// Every component is exactly zero.
+    pub fn is_zero(&self) -> bool {
+        self.linear.iter().chain(&self.angular).all(|v| *v == 0.0)
+    }
+}
+
+/// What a backend reports about the arm.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BackendState {
+    /// When the state was measured.
+    pub timestamp: Timestamp,
+    /// Tool position in the base frame, m.
+    pub position: [f64; 3],
+    /// Tool orientation, unit quaternion `[x, y, z, w]`, tool → base.
+    pub orientation: [f64; 4],
+    /// Measured linear tool velocity in the base frame, m/s.
+    pub twist_linear: [f64; 3],
+    /// Measured angular tool velocity in the base frame, rad/s.
+    pub twist_angular: [f64; 3],
+    /// The set-point the arm is executing right now (after its latency), base frame.
+    pub active_setpoint: Twist,
+    /// Backend-level mode: `Velocity` while a set-point is active, `Idle` after `stop`,
+    /// `Fault` / `Disconnected` from a hardware backend. The driver may override it with its own
+    /// view (e.g. `Holding` after a dead-man stop).
+    pub mode: ArmMode,
+    /// Backend fault bits ([`awm_ipc::FaultFlags`]).
+    pub fault_flags: u32,
+}
+
+impl BackendState {
+    /// The measured twist is exactly zero.
+    pub fn is_still(&self) -> bool {
+        self.twist_linear
+            .iter()
+            .chain(&self.twist_angular)
+            .all(|v| *v == 0.0)
+    }
+}
+
+/// An arm the driver can command. The calls map one-to-one onto the Kortex client
+/// (`awm_kortex::Client::send_twist`, `halt` = zero twist + `Stop`, `CyclicClient::refresh_feedback`),
+/// so a Kortex backend is a thin adapter.
+pub trait Backend {
+    /// Short name for logs ("mock", "kortex").
+    fn name(&self) -> &'static str;
+
+    /// Streams a velocity set-point received at `now`. A set-point persists until the next one or
+    /// [`stop`](Self::stop) (Kortex semantics: the arm has no watchdog of its own; the driver's
+    /// dead-man is the watchdog).
+    fn send_twist(&mut self, now: Timestamp, twist: Twist) -> Result<(), ArmError>;
+
+    /// Commands zero velocity and stops (Kortex `halt`: zero twist then `Stop`).
+    fn stop(&mut self, now: Timestamp) -> Result<(), ArmError>;
+
+    /// The arm's state at `now` (a simulating backend advances its model up to `now` first).
+    fn read_state(&mut self, now: Timestamp) -> Result<BackendState, ArmError>;
+}

@@ -1,0 +1,325 @@
+//! The driver's TOML configuration (`awm-arm --config FILE`). Every table and field is optional
+//! (defaults below); unknown fields are errors, and a malformed file names the field and the file.
+//!
+//! ```toml
+//! [driver]
+//! node_name = "awm-arm"
+//! loop_rate_hz = 200          # poll + ArmState publish rate
+//! streamer_period_ms = 25     # awmd's twist period (40 Hz); a command older than 2 periods is dead
+//! heartbeat_timeout_ms = 60   # heartbeat older than this → dead-man stop
+//!
+//! [mock]
+//! rate_hz = 1000              # internal integration rate
+//! latency_ms = 5              # a command takes effect this long after it was received
+//! max_linear_velocity = [0.5, 0.5, 0.5]         # m/s per base axis
+//! max_angular_velocity = [1.0, 1.0, 1.0]        # rad/s
+//! max_linear_acceleration = [2.0, 2.0, 2.0]     # m/s²
+//! max_angular_acceleration = [4.0, 4.0, 4.0]    # rad/s²
+//! initial_position = [0.4, 0.0, 0.3]            # m, base frame
+//! initial_orientation = [0.0, 0.0, 0.0, 1.0]    # [x, y, z, w]
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use crate::ArmError;
+
+/// The whole file.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// `[driver]`.
+    pub driver: DriverConfig,
+    /// `[mock]`: the mock backend.
+    pub mock: MockConfig,
+}
+
+/// `[driver]`: loop rate and dead-man thresholds.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DriverConfig {
+    /// iceoryx2 node name.
+    pub node_name: String,
+    /// Rate of the driver loop (receive, dead-man check, ArmState publish), Hz.
+    pub loop_rate_hz: f64,
+    /// awmd's command period, ms. A command older than 2 periods is stale.
+    pub streamer_period_ms: u64,
+    /// A heartbeat older than this stops the arm, ms.
+    pub heartbeat_timeout_ms: u64,
+}
+
+impl Default for DriverConfig {
+    fn default() -> Self {
+        Self {
+            node_name: "awm-arm".to_string(),
+            loop_rate_hz: 200.0,
+            streamer_period_ms: 25,
+            heartbeat_timeout_ms: 60,
+        }
+    }
+}
+
+impl DriverConfig {
+    /// The command age limit: two streamer periods, ns.
+    pub fn max_command_age_ns(&self) -> u64 {
+        2 * self.streamer_period_ms * 1_000_000
+    }
+
+    /// [`heartbeat_timeout_ms`](Self::heartbeat_timeout_ms) in ns.
+    pub fn heartbeat_timeout_ns(&self) -> u64 {
+        self.heartbeat_timeout_ms * 1_000_000
+    }
+
+    /// The loop period, ns.
+    pub fn loop_period_ns(&self) -> u64 {
+        (1e9 / self.loop_rate_hz).round() as u64
+    }
+}
+
+/// `[mock]`: the mock backend's model.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MockConfig {
+    /// Integration rate, Hz.
+    pub rate_hz: f64,
+    /// Command latency, ms.
+    pub latency_ms: u64,
+    /// Per base axis, m/s.
+    pub max_linear_velocity: [f64; 3],
+    /// Per base axis, rad/s.
+    pub max_angular_velocity: [f64; 3],
+    /// Per base axis, m/s².
+    pub max_linear_acceleration: [f64; 3],
+    /// Per base axis, rad/s².
+    pub max_angular_acceleration: [f64; 3],
+    /// Start position, m.
+    pub initial_position: [f64; 3],
+    /// Start orientation, unit quaternion `[x, y, z, w]`.
+    pub initial_orientation: [f64; 4],
+}
+
+impl Default for MockConfig {
+    fn default() -> Self {
+        Self {
+            rate_hz: 1000.0,
+            latency_ms: 5,
+            max_linear_velocity: [0.5; 3],
+            max_angular_velocity: [1.0; 3],
+            max_linear_acceleration: [2.0; 3],
+            max_angular_acceleration: [4.0; 3],
+            initial_position: [0.4, 0.0, 0.3],
+            initial_orientation: [0.0, 0.0, 0.0, 1.0],
+        }
+    }
+}
+
+fn invalid(file: &Path, field: &'static str, why: impl Into<String>) -> ArmError {
+    ArmError::ConfigInvalid {
+        path: file.to_path_buf(),
+        field,
+        why: why.into(),
+    }
+}
+
+fn positive(file: &Path, field: &'static str, v: &[f64]) -> Result<(), ArmError> {
+    match v.iter().find(|x| !(x.is_finite() && **x > 0.0)) {
+        None => Ok(()),
+        Some(x) => Err(invalid(file, field, format!("{x} must be finite and > 0"))),
+    }
+}
+
+impl MockConfig {
+    /// Rejects non-positive rates and limits and a non-unit quaternion. `file` is named in the
+    /// error.
+    pub fn validate(&self, file: &Path) -> Result<(), ArmError> {
+        positive(file, "mock.rate_hz", &[self.rate_hz])?;
+        positive(file, "mock.max_linear_velocity", &self.max_linear_velocity)?;
+        positive(
+            file,
+            "mock.max_angular_velocity",
+            &self.max_angular_velocity,
+        )?;
+        positive(
+            file,
+            "mock.max_linear_acceleration",
+            &self.max_linear_acceleration,
+        )?;
+        positive(
+            file,
+            "mock.max_angular_acceleration",
+            &self.max_angular_acceleration,
+        )?;
+        if !self.initial_position.iter().all(|x| x.is_finite()) {
+            return Err(invalid(file, "mock.initial_position", "must be finite"));
+        }
+        let n = self
+            .initial_orientation
+            .iter()
+            .map(|x| x * x)
+            .sum::<f64>()
+            .sqrt();
+        if !n.is_finite() || (n - 1.0).abs() > 1e-6 {
+            return Err(invalid(
+                file,
+                "mock.initial_orientation",
+                format!("quaternion norm {n} is not 1"),
+            ));
+        }
+        if self.latency_ms > 10_000 {
+            return Err(invalid(file, "mock.latency_ms", "must be ≤ 10000"));
+        }
+        Ok(())
+    }
+}
+
+impl Config {
+    /// Reads and validates `path`.
+    pub fn load(path: &Path) -> Result<Self, ArmError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ArmError::ConfigRead {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses and validates `text`; `path` is only used in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Self, ArmError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| ArmError::ConfigParse {
+            path: path.to_path_buf(),
+            field: error_field(text, &e),
+            source: Box::new(e),
+        })?;
+        cfg.validate(path)?;
+        Ok(cfg)
+    }
+
+    /// Range checks of every field; `file` is named in the error.
+    pub fn validate(&self, file: &Path) -> Result<(), ArmError> {
+        let d = &self.driver;
+        positive(file, "driver.loop_rate_hz", &[d.loop_rate_hz])?;
+        if d.loop_rate_hz > 10_000.0 {
+            return Err(invalid(file, "driver.loop_rate_hz", "must be ≤ 10000"));
+        }
+        if d.streamer_period_ms == 0 || d.streamer_period_ms > 1_000 {
+            return Err(invalid(
+                file,
+                "driver.streamer_period_ms",
+                "must be 1..=1000",
+            ));
+        }
+        if d.heartbeat_timeout_ms == 0 || d.heartbeat_timeout_ms > 10_000 {
+            return Err(invalid(
+                file,
+                "driver.heartbeat_timeout_ms",
+                "must be 1..=10000",
+            ));
+        }
+        if d.node_name.is_empty() {
+            return Err(invalid(file, "driver.node_name", "must not be empty"));
+        }
+        self.mock.validate(file)
+    }
+
+    /// The defaults, for running without a file.
+    pub fn defaults() -> Self {
+        Self::default()
+    }
+}
+
+/// The dotted key the TOML error points at (`driver.loop_rate_hz`), from the error's span, or
+/// the unknown field's name; `"?"` when neither is available.
+fn error_field(text: &str, e: &toml::de::Error) -> String {
+    let msg = e.message();
+    if let Some(rest) = msg.strip_prefix("unknown field `")
+        && let Some(end) = rest.find('`')
+    {
+        return rest[..end].to_string();
+    }
+    let Some(span) = e.span() else {
+        return "?".to_string();
+    };
+    // Walk the lines up to the span: the last `[table]` header and the key on the span's line.
+    let mut table = String::new();
+    let mut key = String::new();
+    let mut offset = 0;
+    for line in text.split_inclusive('\n') {
+        let trimmed = line.trim();
+        if trimmed.starts_with('[') && !trimmed.starts_with("[[") {
+            if offset <= span.start {
+                table = trimmed
+                    .trim_matches(|c| c == '[' || c == ']')
+                    .trim()
+                    .to_string();
+            }
+        } else if offset <= span.start
+            && span.start < offset + line.len()
+            && let Some((k, _)) = trimmed.split_once('=')
+        {
+            key = k.trim().to_string();
+        }
+        offset += line.len();
+        if offset > span.start {
+            break;
+        }
+    }
+    match (table.is_empty(), key.is_empty()) {
+        (_, true) if !table.is_empty() => table,
+        (true, false) => key,
+        (false, false) => format!("{table}.{key}"),
+        _ => "?".to_string(),
+    }
+}
+
+/// The path shown for a run without `--config`.
+pub fn builtin_path() -> PathBuf {
+    PathBuf::from("<built-in defaults>")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(s: &str) -> Result<Config, ArmError> {
+        Config::parse(s, Path::new("/etc/awm/arm.toml"))
+    }
+
+    #[test]
+    fn empty_file_is_the_defaults() {
+        assert_eq!(parse("").unwrap(), Config::default());
+        assert_eq!(Config::default().driver.max_command_age_ns(), 50_000_000);
+    }
+
+    #[test]
+    fn unknown_field_names_field_and_file() {
+        let e = parse("[driver]\nloop_rate = 100\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("/etc/awm/arm.toml"), "{e}");
+        assert!(e.contains("loop_rate"), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_names_dotted_field_and_file() {
+        let e = parse("[mock]\nrate_hz = 1000.0\nlatency_ms = \"five\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("/etc/awm/arm.toml"), "{e}");
+        assert!(e.contains("mock.latency_ms"), "{e}");
+    }
+
+    #[test]
+    fn out_of_range_names_field_and_file() {
+        let e = parse("[driver]\nstreamer_period_ms = 0\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("driver.streamer_period_ms") && e.contains("arm.toml"),
+            "{e}"
+        );
+        let e = parse("[mock]\ninitial_orientation = [0.0, 0.0, 0.0, 2.0]\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("mock.initial_orientation"), "{e}");
+    }
+}

@@ -1,0 +1,404 @@
+//! The dead-man rules, as pure logic with explicit time.
+//!
+//! A command is **executed** only if it passed `check()`, was at most `max_command_age`
+//! (2 streamer periods) old when it arrived, is **newer** than the last executed command
+//! (later timestamp and, from the same daemon process, a higher sequence) and a valid, fresh
+//! heartbeat of a daemon in `Running`/`Degraded` state is present.
+//!
+//! While executing, the arm is **stopped** (zero twist + stop, [`Action::Stop`]) as soon as
+//! * the executed command becomes older than `max_command_age` (no newer one arrived), or
+//! * the newest heartbeat is older than `heartbeat_timeout` or reports another state, or
+//! * an invalid command arrives (treated as zero; counted).
+//!
+//! After a stop nothing is replayed: motion resumes only with a new command that passes every
+//! rule above. The heartbeat's pid identifies the daemon process: a restarted daemon starts its
+//! sequence again, so the sequence rule restarts with a new pid (the timestamp rule does not).
+
+use awm_core::Timestamp;
+use awm_ipc::{ArmMode, DaemonState, FaultFlags, Heartbeat, IpcError, TwistCommand};
+
+use crate::backend::Twist;
+
+/// What the backend must do after an input or a check.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Action {
+    /// Nothing changes.
+    None,
+    /// Stream this set-point.
+    Send(Twist),
+    /// Zero twist and stop.
+    Stop,
+}
+
+impl Action {
+    /// `later` overrides `self` unless it is [`Action::None`] (collapsing one tick's actions).
+    pub fn then(self, later: Action) -> Action {
+        match later {
+            Action::None => self,
+            a => a,
+        }
+    }
+}
+
+/// Counters of everything the dead-man saw.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Counters {
+    /// Valid commands received.
+    pub commands: u64,
+    /// Commands executed.
+    pub accepted: u64,
+    /// Commands older than the age limit on arrival (ignored).
+    pub stale: u64,
+    /// Commands not newer than the last executed one (ignored).
+    pub replayed: u64,
+    /// Commands that failed `check()` (treated as zero).
+    pub invalid: u64,
+    /// Valid, fresh commands ignored because no fresh heartbeat was present.
+    pub no_heartbeat: u64,
+    /// Valid heartbeats received.
+    pub heartbeats: u64,
+    /// Heartbeats that failed `check()` (ignored).
+    pub invalid_heartbeats: u64,
+    /// Dead-man stops of a moving arm (command timeout or heartbeat loss).
+    pub trips: u64,
+}
+
+/// Why the last dead-man stop happened.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TripReason {
+    /// The executed command grew older than 2 streamer periods.
+    CommandTimeout,
+    /// The heartbeat grew older than its timeout.
+    HeartbeatTimeout,
+    /// The daemon's heartbeat reported a state other than running/degraded.
+    DaemonState,
+    /// An invalid command arrived.
+    InvalidCommand,
+}
+
+/// The supervisor. See the module docs.
+#[derive(Debug, Clone)]
+pub struct DeadMan {
+    max_command_age_ns: u64,
+    heartbeat_timeout_ns: u64,
+    last_heartbeat: Option<Heartbeat>,
+    /// Daemon pid of the sequence numbers in `last_seq`.
+    epoch_pid: Option<u32>,
+    /// Timestamp of the last executed command (never reset).
+    last_ts: Option<Timestamp>,
+    /// Sequence of the last executed command of the current daemon process.
+    last_seq: Option<u64>,
+    /// The command being executed; `None` = stopped.
+    active: Option<TwistCommand>,
+    ever_active: bool,
+    fault_flags: u32,
+    last_trip: Option<TripReason>,
+    counters: Counters,
+}
+
+impl DeadMan {
+    /// A supervisor with the given limits (ns).
+    pub fn new(max_command_age_ns: u64, heartbeat_timeout_ns: u64) -> Self {
+        Self {
+            max_command_age_ns,
+            heartbeat_timeout_ns,
+            last_heartbeat: None,
+            epoch_pid: None,
+            last_ts: None,
+            last_seq: None,
+            active: None,
+            ever_active: false,
+            fault_flags: 0,
+            last_trip: None,
+            counters: Counters::default(),
+        }
+    }
+
+    /// The counters.
+    pub fn counters(&self) -> Counters {
+        self.counters
+    }
+
+    /// The command being executed.
+    pub fn active(&self) -> Option<&TwistCommand> {
+        self.active.as_ref()
+    }
+
+    /// Why the last stop happened.
+    pub fn last_trip(&self) -> Option<TripReason> {
+        self.last_trip
+    }
+
+    /// `Velocity` while executing, `Holding` after a stop, `Idle` before the first command.
+    pub fn mode(&self) -> ArmMode {
+        match (&self.active, self.ever_active || self.fault_flags != 0) {
+            (Some(_), _) => ArmMode::Velocity,
+            (None, true) => ArmMode::Holding,
+            (None, false) => ArmMode::Idle,
+        }
+    }
+
+    /// `COMMAND_TIMEOUT` after a timeout stop, `INVALID_COMMAND` after an invalid command;
+    /// cleared by the next executed command.
+    pub fn fault_flags(&self) -> u32 {
+        self.fault_flags
+    }
+
+    /// The heartbeat is valid, fresh at `now` and reports a running daemon.
+    pub fn heartbeat_ok(&self, now: Timestamp) -> Result<(), TripReason> {
+        let Some(hb) = &self.last_heartbeat else {
+            return Err(TripReason::HeartbeatTimeout);
+        };
+        if now.since(hb.header.timestamp()) > self.heartbeat_timeout_ns {
+            return Err(TripReason::HeartbeatTimeout);
+        }
+        match hb.state() {
+            Some(DaemonState::Running | DaemonState::Degraded) => Ok(()),
+            _ => Err(TripReason::DaemonState),
+        }
+    }
+
+    /// A heartbeat (or a heartbeat that failed `check()`) arrived.
+    pub fn on_heartbeat(&mut self, hb: Result<Heartbeat, IpcError>) {
+        match hb {
+            Err(_) => self.counters.invalid_heartbeats += 1,
+            Ok(hb) => {
+                self.counters.heartbeats += 1;
+                if self.epoch_pid != Some(hb.pid) {
+                    self.epoch_pid = Some(hb.pid);
+                    self.last_seq = None;
+                }
+                // Keep the newest (a restarted daemon's history sample may be older).
+                let newer = self
+                    .last_heartbeat
+                    .is_none_or(|old| hb.header.timestamp_ns >= old.header.timestamp_ns);
+                if newer {
+                    self.last_heartbeat = Some(hb);
+                }
+            }
+        }
+    }
+
+    /// A command (or a command that failed `check()`) arrived at `now`.
+    pub fn on_command(&mut self, now: Timestamp, cmd: Result<TwistCommand, IpcError>) -> Action {
+        let cmd = match cmd {
+            Ok(c) => c,
+            Err(_) => {
+                self.counters.invalid += 1;
+                self.fault_flags |= FaultFlags::INVALID_COMMAND;
+                return self.stop(TripReason::InvalidCommand, false);
+            }
+        };
+        self.counters.commands += 1;
+        let ts = cmd.header.timestamp();
+        if now.since(ts) > self.max_command_age_ns {
+            self.counters.stale += 1;
+            return Action::None;
+        }
+        let older_ts = self.last_ts.is_some_and(|last| ts <= last);
+        let older_seq = self
+            .last_seq
+            .is_some_and(|last| cmd.header.sequence <= last);
+        if older_ts || older_seq {
+            self.counters.replayed += 1;
+            return Action::None;
+        }
+        if self.heartbeat_ok(now).is_err() {
+            self.counters.no_heartbeat += 1;
+            return Action::None;
+        }
+        self.counters.accepted += 1;
+        self.last_ts = Some(ts);
+        self.last_seq = Some(cmd.header.sequence);
+        self.active = Some(cmd);
+        self.ever_active = true;
+        self.fault_flags &= !(FaultFlags::COMMAND_TIMEOUT | FaultFlags::INVALID_COMMAND);
+        Action::Send(Twist {
+            linear: cmd.linear,
+            angular: cmd.angular,
+            // `check()` passed, so the frame is known.
+            frame: cmd.frame().unwrap_or(awm_ipc::Frame::Base),
+        })
+    }
+
+    /// The periodic check at `now`: stops a moving arm whose command or heartbeat went stale.
+    pub fn check(&mut self, now: Timestamp) -> Action {
+        let Some(cmd) = &self.active else {
+            return Action::None;
+        };
+        if now.since(cmd.header.timestamp()) > self.max_command_age_ns {
+            self.fault_flags |= FaultFlags::COMMAND_TIMEOUT;
+            return self.stop(TripReason::CommandTimeout, true);
+        }
+        if let Err(reason) = self.heartbeat_ok(now) {
+            self.fault_flags |= FaultFlags::COMMAND_TIMEOUT;
+            return self.stop(reason, true);
+        }
+        Action::None
+    }
+
+    /// Stops for shutdown (no fault).
+    pub fn shutdown(&mut self) -> Action {
+        self.active = None;
+        Action::Stop
+    }
+
+    fn stop(&mut self, reason: TripReason, trip: bool) -> Action {
+        if self.active.take().is_none() {
+            // Already stopped; an invalid command while stopped changes nothing.
+            return Action::None;
+        }
+        if trip {
+            self.counters.trips += 1;
+        }
+        self.last_trip = Some(reason);
+        Action::Stop
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use awm_ipc::Frame;
+
+    const MS: u64 = 1_000_000;
+
+    fn dm() -> DeadMan {
+        DeadMan::new(50 * MS, 60 * MS)
+    }
+
+    fn hb(t_ms: u64, pid: u32) -> Result<Heartbeat, IpcError> {
+        let mut h = Heartbeat::new(Timestamp(t_ms * MS), t_ms, DaemonState::Running, t_ms);
+        h.pid = pid;
+        Ok(h)
+    }
+
+    fn cmd(t_ms: u64, seq: u64) -> Result<TwistCommand, IpcError> {
+        let c = TwistCommand::new(
+            Timestamp(t_ms * MS),
+            seq,
+            Frame::Base,
+            [0.1, 0.0, 0.0],
+            [0.0; 3],
+        );
+        c.check().map(|_| c)
+    }
+
+    fn at(ms: u64) -> Timestamp {
+        Timestamp(ms * MS)
+    }
+
+    #[test]
+    fn fresh_command_with_heartbeat_is_executed() {
+        let mut d = dm();
+        d.on_heartbeat(hb(1000, 7));
+        assert!(matches!(
+            d.on_command(at(1001), cmd(1000, 1)),
+            Action::Send(_)
+        ));
+        assert_eq!(d.mode(), ArmMode::Velocity);
+        assert_eq!(d.check(at(1040)), Action::None);
+    }
+
+    #[test]
+    fn command_timeout_stops_exactly_after_two_periods() {
+        let mut d = dm();
+        d.on_heartbeat(hb(1000, 7));
+        d.on_command(at(1000), cmd(1000, 1));
+        d.on_heartbeat(hb(1040, 7));
+        assert_eq!(d.check(at(1050)), Action::None, "50 ms old is still valid");
+        assert_eq!(d.check(at(1050).add_nanos(1)), Action::Stop);
+        assert_eq!(d.last_trip(), Some(TripReason::CommandTimeout));
+        assert_eq!(d.mode(), ArmMode::Holding);
+        assert_eq!(d.fault_flags(), FaultFlags::COMMAND_TIMEOUT);
+        assert_eq!(d.check(at(1100)), Action::None, "stop is issued once");
+        assert_eq!(d.counters().trips, 1);
+    }
+
+    #[test]
+    fn heartbeat_loss_stops_even_with_fresh_commands() {
+        let mut d = dm();
+        d.on_heartbeat(hb(1000, 7));
+        for (i, t) in (1000..1070).step_by(10).enumerate() {
+            d.on_command(at(t), cmd(t, i as u64 + 1));
+        }
+        assert_eq!(d.check(at(1060)), Action::None);
+        assert_eq!(d.check(at(1061)), Action::Stop);
+        assert_eq!(d.last_trip(), Some(TripReason::HeartbeatTimeout));
+        // A fresh command without a fresh heartbeat does not resume.
+        assert_eq!(d.on_command(at(1070), cmd(1070, 99)), Action::None);
+        assert_eq!(d.counters().no_heartbeat, 1);
+    }
+
+    #[test]
+    fn stale_command_is_ignored() {
+        let mut d = dm();
+        d.on_heartbeat(hb(1000, 7));
+        assert_eq!(d.on_command(at(1051), cmd(1000, 1)), Action::None);
+        assert_eq!(d.counters().stale, 1);
+        assert_eq!(d.mode(), ArmMode::Idle);
+    }
+
+    #[test]
+    fn no_replay_after_a_stop_only_newer_commands_resume() {
+        let mut d = dm();
+        d.on_heartbeat(hb(1000, 7));
+        d.on_command(at(1000), cmd(1000, 5));
+        assert_eq!(d.check(at(1051)), Action::Stop);
+        d.on_heartbeat(hb(1052, 7));
+        // The old command again: stale. A fresh one with the same or an older sequence: replay.
+        assert_eq!(d.on_command(at(1052), cmd(1000, 5)), Action::None);
+        assert_eq!(d.counters().stale, 1);
+        assert_eq!(d.on_command(at(1052), cmd(1052, 5)), Action::None);
+        assert_eq!(d.on_command(at(1052), cmd(1052, 4)), Action::None);
+        assert_eq!(d.counters().replayed, 2);
+        assert!(matches!(
+            d.on_command(at(1053), cmd(1053, 6)),
+            Action::Send(_)
+        ));
+        assert_eq!(d.fault_flags(), 0);
+    }
+
+    #[test]
+    fn restarted_daemon_restarts_the_sequence_but_not_the_clock() {
+        let mut d = dm();
+        d.on_heartbeat(hb(1000, 7));
+        d.on_command(at(1000), cmd(1000, 500));
+        d.check(at(1100));
+        d.on_heartbeat(hb(2000, 8));
+        assert!(matches!(
+            d.on_command(at(2000), cmd(2000, 0)),
+            Action::Send(_)
+        ));
+    }
+
+    #[test]
+    fn invalid_command_is_zero_and_counted() {
+        let mut d = dm();
+        d.on_heartbeat(hb(1000, 7));
+        d.on_command(at(1000), cmd(1000, 1));
+        let mut bad = TwistCommand::new(at(1010), 2, Frame::Base, [f64::NAN, 0.0, 0.0], [0.0; 3]);
+        let r = bad.check().map(|_| bad);
+        assert_eq!(d.on_command(at(1010), r), Action::Stop);
+        assert_eq!(d.counters().invalid, 1);
+        assert_eq!(d.fault_flags(), FaultFlags::INVALID_COMMAND);
+        bad.header.sequence = 3;
+        assert_eq!(
+            d.on_command(at(1011), bad.check().map(|_| bad)),
+            Action::None
+        );
+        assert_eq!(d.counters().invalid, 2);
+    }
+
+    #[test]
+    fn stopping_daemon_state_stops() {
+        let mut d = dm();
+        d.on_heartbeat(hb(1000, 7));
+        d.on_command(at(1000), cmd(1000, 1));
+        let mut h = Heartbeat::new(at(1010), 2, DaemonState::Stopping, 2);
+        h.pid = 7;
+        d.on_heartbeat(Ok(h));
+        assert_eq!(d.check(at(1011)), Action::Stop);
+        assert_eq!(d.last_trip(), Some(TripReason::DaemonState));
+    }
+}
