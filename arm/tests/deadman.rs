@@ -287,7 +287,9 @@ fn kill_and_measure(env: &Env, w: &Watcher, mut d: Proc, phase_ms: u64, label: &
     );
     assert_eq!(z.mode(), Some(ArmMode::Holding));
     assert_ne!(z.fault_flags & FaultFlags::COMMAND_TIMEOUT, 0);
-    ms
+    // The bound applies to when the arm was at zero (the driver's own monotonic stamp of that
+    // state), not to when this test process got around to reading it.
+    ms_measured
 }
 
 #[test]
