@@ -4,8 +4,10 @@
 //!   carries a [`clock::Timestamp`] in nanoseconds of `CLOCK_MONOTONIC`, so the control loop can pair
 //!   an image with the audio window it belongs to.
 //! * [`alloc_count`]: a counting global allocator for tests that prove a hot path allocates nothing.
+//! * [`c_alloc`]: a counting C allocator (`malloc` interposer) that sees C and C++ allocations too.
 
 pub mod alloc_count;
+pub mod c_alloc;
 pub mod clock;
 
 pub use clock::{Clock, MonotonicClock, Timestamp};

@@ -23,178 +23,20 @@
 //!
 //! The ONNX Runtime cases need `ORT_DYLIB_PATH`; without it they print a loud SKIP and pass.
 
-use std::ffi::{CString, c_char, c_int, c_void};
+use std::ffi::{CString, c_char, c_void};
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering::Relaxed};
 
 use awm_onnx::{
     Contract, EngineConfig, EngineKind, GraphId, Pipeline, PipelineConfig, TickInput, TickOutput,
 };
 
 // ---------------------------------------------------------------------------------------------
-// The interposer.
+// The interposer (shared with the streamer's test: `awm_core::c_alloc`).
 
-unsafe extern "C" {
-    fn __libc_malloc(n: usize) -> *mut c_void;
-    fn __libc_calloc(n: usize, m: usize) -> *mut c_void;
-    fn __libc_realloc(p: *mut c_void, n: usize) -> *mut c_void;
-    fn __libc_free(p: *mut c_void);
-    fn __libc_memalign(align: usize, n: usize) -> *mut c_void;
-    fn __libc_valloc(n: usize) -> *mut c_void;
-    fn __libc_pvalloc(n: usize) -> *mut c_void;
-    fn pthread_self() -> usize;
-}
+awm_core::c_alloc_interposer!();
 
-static ARMED: AtomicBool = AtomicBool::new(false);
-static ARMED_THREAD: AtomicUsize = AtomicUsize::new(0);
-/// Allocations (malloc, calloc, realloc, memalign family) on the armed thread.
-static MINE: AtomicU64 = AtomicU64::new(0);
-/// Allocations on any other thread while armed.
-static OTHER: AtomicU64 = AtomicU64::new(0);
-/// Frees on the armed thread.
-static FREES: AtomicU64 = AtomicU64::new(0);
-
-#[inline(always)]
-fn note_alloc() {
-    if ARMED.load(Relaxed) {
-        // SAFETY: pthread_self reads the thread pointer; it neither allocates nor fails.
-        if unsafe { pthread_self() } == ARMED_THREAD.load(Relaxed) {
-            MINE.fetch_add(1, Relaxed);
-        } else {
-            OTHER.fetch_add(1, Relaxed);
-        }
-    }
-}
-
-/// # Safety
-/// The C `malloc` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn malloc(n: usize) -> *mut c_void {
-    note_alloc();
-    // SAFETY: forwarded unchanged to glibc.
-    unsafe { __libc_malloc(n) }
-}
-
-/// # Safety
-/// The C `calloc` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn calloc(n: usize, m: usize) -> *mut c_void {
-    note_alloc();
-    // SAFETY: forwarded unchanged to glibc.
-    unsafe { __libc_calloc(n, m) }
-}
-
-/// # Safety
-/// The C `realloc` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn realloc(p: *mut c_void, n: usize) -> *mut c_void {
-    note_alloc();
-    // SAFETY: forwarded unchanged to glibc.
-    unsafe { __libc_realloc(p, n) }
-}
-
-/// # Safety
-/// The C `free` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn free(p: *mut c_void) {
-    // SAFETY: pthread_self never fails or allocates.
-    if !p.is_null()
-        && ARMED.load(Relaxed)
-        && unsafe { pthread_self() } == ARMED_THREAD.load(Relaxed)
-    {
-        FREES.fetch_add(1, Relaxed);
-    }
-    // SAFETY: forwarded unchanged to glibc.
-    unsafe { __libc_free(p) }
-}
-
-/// # Safety
-/// The C `posix_memalign` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn posix_memalign(out: *mut *mut c_void, align: usize, n: usize) -> c_int {
-    note_alloc();
-    if !align.is_power_of_two() || !align.is_multiple_of(std::mem::size_of::<usize>()) {
-        return 22; // EINVAL
-    }
-    // SAFETY: valid alignment; glibc's memalign.
-    let p = unsafe { __libc_memalign(align, n) };
-    if p.is_null() {
-        return 12; // ENOMEM
-    }
-    // SAFETY: `out` is a valid pointer by contract.
-    unsafe { *out = p };
-    0
-}
-
-/// # Safety
-/// The C `aligned_alloc` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn aligned_alloc(align: usize, n: usize) -> *mut c_void {
-    note_alloc();
-    // SAFETY: forwarded to glibc.
-    unsafe { __libc_memalign(align, n) }
-}
-
-/// # Safety
-/// The C `memalign` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn memalign(align: usize, n: usize) -> *mut c_void {
-    note_alloc();
-    // SAFETY: forwarded to glibc.
-    unsafe { __libc_memalign(align, n) }
-}
-
-/// # Safety
-/// The C `valloc` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn valloc(n: usize) -> *mut c_void {
-    note_alloc();
-    // SAFETY: forwarded to glibc.
-    unsafe { __libc_valloc(n) }
-}
-
-/// # Safety
-/// The C `pvalloc` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn pvalloc(n: usize) -> *mut c_void {
-    note_alloc();
-    // SAFETY: forwarded to glibc.
-    unsafe { __libc_pvalloc(n) }
-}
-
-/// Allocation counts of one armed section.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-struct Counts {
-    /// On the calling thread.
-    mine: u64,
-    /// On other threads meanwhile.
-    other: u64,
-    /// Frees on the calling thread.
-    frees: u64,
-}
-
-/// Runs `f` armed on this thread and returns its result with the counts.
-fn counted<R>(f: impl FnOnce() -> R) -> (R, Counts) {
-    MINE.store(0, Relaxed);
-    OTHER.store(0, Relaxed);
-    FREES.store(0, Relaxed);
-    // SAFETY: as above.
-    ARMED_THREAD.store(unsafe { pthread_self() }, Relaxed);
-    std::sync::atomic::fence(std::sync::atomic::Ordering::SeqCst);
-    ARMED.store(true, Relaxed);
-    let r = std::hint::black_box(f());
-    ARMED.store(false, Relaxed);
-    std::sync::atomic::fence(std::sync::atomic::Ordering::SeqCst);
-    (
-        r,
-        Counts {
-            mine: MINE.load(Relaxed),
-            other: OTHER.load(Relaxed),
-            frees: FREES.load(Relaxed),
-        },
-    )
-}
+use awm_core::c_alloc::{CCounts as Counts, counted};
 
 /// Serialises the armed sections of this process (the globals are shared).
 static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());

@@ -14,9 +14,6 @@
 
 #![allow(clippy::needless_range_loop)] // index loops over the 6 axes read best
 
-use std::ffi::{c_int, c_void};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::Relaxed, Ordering::SeqCst, fence};
-
 use awm_core::Timestamp;
 use awm_core::alloc_count::{CountingAlloc, count};
 use awm_streamer::*;
@@ -30,127 +27,7 @@ static A: CountingAlloc = CountingAlloc;
 // ---------------------------------------------------------------------------------------------
 // The interposer.
 
-unsafe extern "C" {
-    fn __libc_malloc(n: usize) -> *mut c_void;
-    fn __libc_calloc(n: usize, m: usize) -> *mut c_void;
-    fn __libc_realloc(p: *mut c_void, n: usize) -> *mut c_void;
-    fn __libc_free(p: *mut c_void);
-    fn __libc_memalign(align: usize, n: usize) -> *mut c_void;
-    fn __libc_valloc(n: usize) -> *mut c_void;
-    fn __libc_pvalloc(n: usize) -> *mut c_void;
-}
-
-static ARMED: AtomicBool = AtomicBool::new(false);
-static ARMED_THREAD: AtomicU64 = AtomicU64::new(0);
-/// Allocations (malloc, calloc, realloc, memalign family) on the armed thread.
-static MINE: AtomicU64 = AtomicU64::new(0);
-/// Frees on the armed thread.
-static FREES: AtomicU64 = AtomicU64::new(0);
-
-#[inline(always)]
-fn on_armed_thread() -> bool {
-    // SAFETY: pthread_self reads the thread pointer; it neither allocates nor fails.
-    ARMED.load(Relaxed) && unsafe { libc::pthread_self() } as u64 == ARMED_THREAD.load(Relaxed)
-}
-
-#[inline(always)]
-fn note_alloc() {
-    if on_armed_thread() {
-        MINE.fetch_add(1, Relaxed);
-    }
-}
-
-/// # Safety
-/// The C `malloc` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn malloc(n: usize) -> *mut c_void {
-    note_alloc();
-    // SAFETY: forwarded unchanged to glibc.
-    unsafe { __libc_malloc(n) }
-}
-
-/// # Safety
-/// The C `calloc` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn calloc(n: usize, m: usize) -> *mut c_void {
-    note_alloc();
-    // SAFETY: forwarded unchanged to glibc.
-    unsafe { __libc_calloc(n, m) }
-}
-
-/// # Safety
-/// The C `realloc` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn realloc(p: *mut c_void, n: usize) -> *mut c_void {
-    note_alloc();
-    // SAFETY: forwarded unchanged to glibc.
-    unsafe { __libc_realloc(p, n) }
-}
-
-/// # Safety
-/// The C `free` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn free(p: *mut c_void) {
-    if !p.is_null() && on_armed_thread() {
-        FREES.fetch_add(1, Relaxed);
-    }
-    // SAFETY: forwarded unchanged to glibc.
-    unsafe { __libc_free(p) }
-}
-
-/// # Safety
-/// The C `posix_memalign` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn posix_memalign(out: *mut *mut c_void, align: usize, n: usize) -> c_int {
-    note_alloc();
-    if !align.is_power_of_two() || !align.is_multiple_of(std::mem::size_of::<usize>()) {
-        return libc::EINVAL;
-    }
-    // SAFETY: valid alignment; glibc's memalign.
-    let p = unsafe { __libc_memalign(align, n) };
-    if p.is_null() {
-        return libc::ENOMEM;
-    }
-    // SAFETY: `out` is valid by contract.
-    unsafe { *out = p };
-    0
-}
-
-/// # Safety
-/// The C `aligned_alloc` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn aligned_alloc(align: usize, n: usize) -> *mut c_void {
-    note_alloc();
-    // SAFETY: forwarded to glibc.
-    unsafe { __libc_memalign(align, n) }
-}
-
-/// # Safety
-/// The C `memalign` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn memalign(align: usize, n: usize) -> *mut c_void {
-    note_alloc();
-    // SAFETY: forwarded to glibc.
-    unsafe { __libc_memalign(align, n) }
-}
-
-/// # Safety
-/// The C `valloc` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn valloc(n: usize) -> *mut c_void {
-    note_alloc();
-    // SAFETY: forwarded to glibc.
-    unsafe { __libc_valloc(n) }
-}
-
-/// # Safety
-/// The C `pvalloc` contract.
-#[unsafe(no_mangle)]
-pub unsafe extern "C" fn pvalloc(n: usize) -> *mut c_void {
-    note_alloc();
-    // SAFETY: forwarded to glibc.
-    unsafe { __libc_pvalloc(n) }
-}
+awm_core::c_alloc_interposer!();
 
 /// Allocation counts of one armed section on the calling thread.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -163,27 +40,15 @@ struct Counts {
     rust_allocs: u64,
 }
 
-/// Serialises the armed sections (the counters are process-global).
-static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-/// Runs `f` armed on this thread.
+/// Runs `f` armed on this thread (C level through `awm_core::c_alloc`, Rust level through
+/// `awm_core::alloc_count`).
 fn counted<R>(f: impl FnOnce() -> R) -> (R, Counts) {
-    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
-    MINE.store(0, Relaxed);
-    FREES.store(0, Relaxed);
-    // SAFETY: as above.
-    ARMED_THREAD.store(unsafe { libc::pthread_self() } as u64, Relaxed);
-    fence(SeqCst);
-    ARMED.store(true, Relaxed);
-    let (r, rust) = count(f);
-    ARMED.store(false, Relaxed);
-    fence(SeqCst);
-    let r = std::hint::black_box(r);
+    let ((r, rust), c) = awm_core::c_alloc::counted(|| count(f));
     (
         r,
         Counts {
-            c_allocs: MINE.load(Relaxed),
-            c_frees: FREES.load(Relaxed),
+            c_allocs: c.mine,
+            c_frees: c.frees,
             rust_allocs: rust,
         },
     )
