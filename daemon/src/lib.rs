@@ -15,3 +15,7 @@ pub mod notify;
 pub mod period;
 pub mod rt;
 pub mod rtlog;
+
+// awmd, the control-loop daemon: its configuration and its threads.
+pub mod config;
+pub mod run;
