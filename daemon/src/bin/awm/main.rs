@@ -4,8 +4,11 @@
 //!   them (same resampler, filterbank and normaliser code), for training.
 //! * `awm calib audio DIR --out FILE`: normalisation statistics of a folder of WAVs.
 //! * `awm devices`: capture devices (audio and video) and their configurations.
+//! * `awm run`: the whole chain (daemon + mock arm driver) with a status line per second.
 //! * `awm capture --device NAME --rate R --out OUT.npy`: features of a live device through the
 //!   daemon's real-time front end.
+
+mod chain;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -35,6 +38,10 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Run the whole chain: the daemon (awmd: microphone, camera, models, 50 ms loop, streamer)
+    /// and the arm driver (awm-arm, mock arm by default) as processes, with a status line each
+    /// second; Ctrl-C stops the daemon (arm commanded to zero), then the driver.
+    Run(chain::RunArgs),
     /// Compute Kaldi log-Mel features of a WAV file into a float32 .npy of shape [frames, 128].
     ///
     /// Input of any supported rate (44.1, 48, 96, 192 kHz) and sample format is resampled to
@@ -123,6 +130,7 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Run(args) => chain::run(args),
         Command::Fbank {
             input,
             out,

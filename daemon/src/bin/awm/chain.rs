@@ -1,0 +1,422 @@
+//! `awm run`: the whole chain on one machine. Starts the arm driver (`awm-arm`, mock backend
+//! unless told otherwise) and the daemon (`awmd`) as child processes on a private iceoryx2
+//! namespace, listens to their topics and prints one status line per second. Ctrl-C (or
+//! `--duration`) stops the daemon first (it commands zero), waits until the arm reports zero
+//! velocity, then stops the driver.
+//!
+//! The children run in their own process group, so a terminal's Ctrl-C reaches only this process
+//! and the shutdown keeps its order; if this process dies, the kernel sends them SIGTERM
+//! (`PR_SET_PDEATHSIG`).
+
+use std::os::unix::process::CommandExt as _;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use awm_ipc::{
+    ArmMode, ArmState, AwmNode, Heartbeat, IpcSettings, Telemetry, TwistCommand,
+    services,
+};
+
+/// Options of `awm run`.
+#[derive(Debug, clap::Args)]
+pub struct RunArgs {
+    /// awmd configuration (default: the embedded one: bundled WAV microphone, synthetic camera,
+    /// bundled models on tract).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// awm-arm configuration (default: its built-in mock-arm settings).
+    #[arg(long)]
+    pub arm_config: Option<PathBuf>,
+    /// Arm backend passed to awm-arm (`mock`, or `kortex` with an arm or awm-kortex-sim).
+    #[arg(long, default_value = "mock")]
+    pub backend: String,
+    /// Stop by itself after this many seconds (default: run until Ctrl-C).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// iceoryx2 namespace of this run (default: a private one per run, so runs never collide).
+    #[arg(long)]
+    pub namespace: Option<String>,
+    /// Folder of awmd and awm-arm (default: the folder of this executable).
+    #[arg(long)]
+    pub bin_dir: Option<PathBuf>,
+}
+
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_interrupt(_signal: libc::c_int) {
+    // Only an atomic store: async-signal-safe.
+    INTERRUPTED.store(true, Ordering::SeqCst);
+}
+
+fn install_interrupt_handler() -> Result<()> {
+    for signal in [libc::SIGINT, libc::SIGTERM] {
+        let handler = on_interrupt as extern "C" fn(libc::c_int) as libc::sighandler_t;
+        // SAFETY: the handler performs one atomic store (async-signal-safe); SIGINT and SIGTERM
+        // are catchable.
+        if unsafe { libc::signal(signal, handler) } == libc::SIG_ERR {
+            bail!(
+                "installing the handler of signal {signal}: {}",
+                std::io::Error::last_os_error()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// A child process, SIGKILLed and reaped if still running when dropped.
+struct Proc {
+    name: &'static str,
+    child: Option<Child>,
+}
+
+impl Proc {
+    fn spawn(name: &'static str, mut cmd: Command) -> Result<Self> {
+        // SAFETY: the closure runs between fork and exec and calls only prctl(2), which is
+        // async-signal-safe; it allocates nothing.
+        unsafe {
+            cmd.pre_exec(|| {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+        let child = cmd
+            .process_group(0)
+            .stdin(Stdio::null())
+            .spawn()
+            .with_context(|| format!("starting {name} ({:?})", cmd.get_program()))?;
+        Ok(Self {
+            name,
+            child: Some(child),
+        })
+    }
+
+    fn pid(&self) -> Option<i32> {
+        self.child.as_ref().map(|c| c.id() as i32)
+    }
+
+    fn signal(&self, signal: libc::c_int) {
+        if let Some(pid) = self.pid() {
+            // SAFETY: kill(2) on our own, not yet reaped child.
+            unsafe { libc::kill(pid, signal) };
+        }
+    }
+
+    /// The exit status if the child has exited (reaps it).
+    fn exited(&mut self) -> Result<Option<ExitStatus>> {
+        let Some(c) = self.child.as_mut() else {
+            return Ok(None);
+        };
+        let s = c
+            .try_wait()
+            .with_context(|| format!("waiting for {}", self.name))?;
+        if s.is_some() {
+            self.child = None;
+        }
+        Ok(s)
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            c.kill().ok();
+            c.wait().ok();
+        }
+    }
+}
+
+/// What the topics said so far.
+#[derive(Default)]
+struct View {
+    tick_ns: Vec<u64>,
+    last_telemetry: Option<Telemetry>,
+    heartbeat: Option<Heartbeat>,
+    command: Option<TwistCommand>,
+    commands: u64,
+    arm: Option<ArmState>,
+    bad_messages: u64,
+}
+
+impl View {
+    fn percentile_ms(&self, q: f64) -> Option<f64> {
+        if self.tick_ns.is_empty() {
+            return None;
+        }
+        let mut v = self.tick_ns.clone();
+        v.sort_unstable();
+        let i = ((v.len() - 1) as f64 * q).round() as usize;
+        Some(v[i] as f64 / 1e6)
+    }
+
+    fn status_line(&self, elapsed: Duration) -> String {
+        let ms = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.1}ms"));
+        let state = self
+            .heartbeat
+            .and_then(|h| h.state())
+            .map_or("-".to_string(), |s| format!("{s:?}"));
+        let (ticks, missed) = self
+            .last_telemetry
+            .map_or((0, 0), |t| (t.tick, t.overruns));
+        let cmd = self.command.map_or("-".to_string(), |c| {
+            format!(
+                "v=[{:+.3} {:+.3} {:+.3}] w=[{:+.3} {:+.3} {:+.3}]",
+                c.linear[0], c.linear[1], c.linear[2], c.angular[0], c.angular[1], c.angular[2]
+            )
+        });
+        let arm = self.arm.map_or("-".to_string(), |a| {
+            let mode = a.mode().map_or("?".to_string(), |m| format!("{m:?}"));
+            format!(
+                "{mode} p=[{:.3} {:.3} {:.3}]",
+                a.position[0], a.position[1], a.position[2]
+            )
+        });
+        format!(
+            "awm run: t={:>4.0}s {state} ticks={ticks} tick p50={} p99={} missed={missed} \
+             commands={} cmd {cmd} arm {arm}",
+            elapsed.as_secs_f64(),
+            ms(self.percentile_ms(0.5)),
+            ms(self.percentile_ms(0.99)),
+            self.commands,
+        )
+    }
+}
+
+fn sibling(bin_dir: &Path, name: &str) -> Result<PathBuf> {
+    let p = bin_dir.join(name);
+    if !p.is_file() {
+        bail!(
+            "{} not found: build the workspace's binaries first (`cargo build --release --bins`, \
+             or run through ./scripts/awm, which does)",
+            p.display()
+        );
+    }
+    Ok(p)
+}
+
+fn is_zero(c: &TwistCommand) -> bool {
+    c.linear.iter().chain(&c.angular).all(|v| *v == 0.0)
+}
+
+fn arm_still(a: &ArmState) -> bool {
+    a.twist_linear.iter().chain(&a.twist_angular).all(|v| *v == 0.0)
+}
+
+/// Runs the chain until Ctrl-C or `--duration`; an error if a child failed or the arm was not
+/// seen at zero at the end.
+pub fn run(args: RunArgs) -> Result<()> {
+    install_interrupt_handler()?;
+    let bin_dir = match &args.bin_dir {
+        Some(d) => d.clone(),
+        None => std::env::current_exe()
+            .context("locating the awm executable")?
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default(),
+    };
+    let awmd_exe = sibling(&bin_dir, "awmd")?;
+    let arm_exe = sibling(&bin_dir, "awm-arm")?;
+
+    let base = IpcSettings::from_env();
+    let namespace = args
+        .namespace
+        .clone()
+        .unwrap_or_else(|| format!("awm_run_{}", std::process::id()));
+    let mut settings = IpcSettings::new(base.root_path.clone(), namespace.clone());
+    if let Err(e) = settings.ensure_root_dir() {
+        // The systemd default (/run/awm/iceoryx2) needs root or the unit's RuntimeDirectory; an
+        // ordinary user's `awm run` falls back to a folder of its own unless AWM_IPC_ROOT says
+        // where.
+        if std::env::var_os(awm_ipc::config::ROOT_PATH_ENV).is_some() {
+            return Err(e).with_context(|| {
+                format!("iceoryx2 root {} (AWM_IPC_ROOT)", settings.root_path.display())
+            });
+        }
+        // SAFETY: getuid(2) cannot fail.
+        let uid = unsafe { libc::getuid() };
+        let fallback = std::env::temp_dir().join(format!("awm-{uid}")).join("iceoryx2");
+        println!(
+            "awm run: cannot use {} ({e}); using {} instead",
+            settings.root_path.display(),
+            fallback.display()
+        );
+        settings = IpcSettings::new(fallback, namespace.clone());
+        settings
+            .ensure_root_dir()
+            .with_context(|| format!("iceoryx2 root {}", settings.root_path.display()))?;
+    }
+    let node = AwmNode::open(&settings, "awm-run").context("opening the iceoryx2 node")?;
+    let telemetry = services::subscriber(&services::telemetry(&node)?)?;
+    let heartbeat = services::subscriber(&services::heartbeat(&node)?)?;
+    let twist = services::subscriber(&services::twist_cmd(&node)?)?;
+    let arm_state = services::subscriber(&services::arm_state(&node)?)?;
+    println!(
+        "awm run: iceoryx2 root {} namespace {namespace}; starting awm-arm ({}) and awmd",
+        settings.root_path.display(),
+        args.backend
+    );
+
+    // The children's own per-second status logs would interleave with ours: warnings and errors
+    // only, unless the user asks for more with RUST_LOG.
+    let log_filter = std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".to_string());
+    let env = |cmd: &mut Command| {
+        cmd.env("RUST_LOG", &log_filter)
+            .env("AWM_IPC_ROOT", &settings.root_path)
+            .env("AWM_IPC_NAMESPACE", &namespace)
+            .env_remove("NOTIFY_SOCKET");
+    };
+    let mut arm_cmd = Command::new(&arm_exe);
+    arm_cmd.arg("--backend").arg(&args.backend);
+    if let Some(c) = &args.arm_config {
+        arm_cmd.arg("--config").arg(c);
+    }
+    env(&mut arm_cmd);
+    let mut arm = Proc::spawn("awm-arm", arm_cmd)?;
+    let mut awmd_cmd = Command::new(&awmd_exe);
+    if let Some(c) = &args.config {
+        awmd_cmd.arg("--config").arg(c);
+    }
+    env(&mut awmd_cmd);
+    let mut awmd = Proc::spawn("awmd", awmd_cmd)?;
+
+    let start = Instant::now();
+    let mut view = View::default();
+    let mut next_status = start + Duration::from_secs(1);
+    let deadline = args.duration.map(|s| start + Duration::from_secs_f64(s));
+    let poll = |view: &mut View| {
+        while let Ok(r) = services::receive(&telemetry) {
+            match r {
+                Some(t) => {
+                    view.tick_ns.push(t.stage_ns.iter().sum());
+                    view.last_telemetry = Some(t);
+                }
+                None => break,
+            }
+        }
+        loop {
+            match services::receive(&heartbeat) {
+                Ok(Some(h)) => view.heartbeat = Some(h),
+                Ok(None) => break,
+                Err(_) => view.bad_messages += 1,
+            }
+        }
+        loop {
+            match services::receive(&twist) {
+                Ok(Some(c)) => {
+                    view.command = Some(c);
+                    view.commands += 1;
+                }
+                Ok(None) => break,
+                Err(_) => view.bad_messages += 1,
+            }
+        }
+        loop {
+            match services::receive(&arm_state) {
+                Ok(Some(a)) => view.arm = Some(a),
+                Ok(None) => break,
+                Err(_) => view.bad_messages += 1,
+            }
+        }
+    };
+
+    // Run.
+    let mut failure: Option<String> = None;
+    loop {
+        poll(&mut view);
+        if let Some(s) = awmd.exited()? {
+            failure = Some(format!("awmd exited on its own ({s})"));
+            break;
+        }
+        if let Some(s) = arm.exited()? {
+            failure = Some(format!("awm-arm exited on its own ({s})"));
+            break;
+        }
+        if INTERRUPTED.load(Ordering::SeqCst) || deadline.is_some_and(|d| Instant::now() >= d) {
+            break;
+        }
+        let now = Instant::now();
+        if now >= next_status {
+            println!("{}", view.status_line(now - start));
+            next_status += Duration::from_secs(1);
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+
+    // Stop: the daemon first (it publishes zero twists and Stopping), then wait for the arm to
+    // report zero velocity, then the driver.
+    println!("awm run: stopping awmd");
+    awmd.signal(libc::SIGTERM);
+    let t0 = Instant::now();
+    let awmd_status = loop {
+        poll(&mut view);
+        if let Some(s) = awmd.exited()? {
+            break Some(s);
+        }
+        if t0.elapsed() > Duration::from_secs(10) {
+            awmd.signal(libc::SIGKILL);
+            failure.get_or_insert_with(|| "awmd did not stop within 10 s of SIGTERM".into());
+            break None;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    };
+    if let Some(s) = awmd_status
+        && !s.success()
+    {
+        failure.get_or_insert_with(|| format!("awmd exited with {s}"));
+    }
+    // Only states measured after the daemon's exit count.
+    view.arm = None;
+    let t1 = Instant::now();
+    let mut still = false;
+    while t1.elapsed() < Duration::from_secs(3) {
+        poll(&mut view);
+        if view
+            .arm
+            .as_ref()
+            .is_some_and(|a| arm_still(a) && a.mode() != Some(ArmMode::Velocity))
+        {
+            still = true;
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    arm.signal(libc::SIGTERM);
+    let t2 = Instant::now();
+    loop {
+        if let Some(s) = arm.exited()? {
+            if !s.success() {
+                failure.get_or_insert_with(|| format!("awm-arm exited with {s}"));
+            }
+            break;
+        }
+        if t2.elapsed() > Duration::from_secs(5) {
+            failure.get_or_insert_with(|| "awm-arm did not stop within 5 s of SIGTERM".into());
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let last_zero = view.command.as_ref().is_some_and(is_zero);
+    println!("{}", view.status_line(start.elapsed()));
+    println!(
+        "awm run: stopped; last command zero: {}; arm still: {}; ticks with telemetry: {}; \
+         malformed messages: {}",
+        if last_zero { "yes" } else { "no" },
+        if still { "yes" } else { "no" },
+        view.tick_ns.len(),
+        view.bad_messages
+    );
+    if let Some(f) = failure {
+        bail!("{f}");
+    }
+    if view.command.is_some() && !last_zero {
+        bail!("the last command awmd published was not zero");
+    }
+    if !still {
+        bail!("the arm did not report zero velocity within 3 s of the daemon's stop");
+    }
+    Ok(())
+}
