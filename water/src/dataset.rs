@@ -1,0 +1,452 @@
+//! Demonstrations: the expert run over episodes, recorded at the control loop's rates, and the
+//! on-disk dataset format (documented in `water/README.md`, read by
+//! `water/python/awm_water_data.py`).
+
+use std::io::Write;
+use std::path::Path;
+
+use serde_json::{Value, json};
+
+use crate::audio::resonance_hz;
+use crate::config::{EpisodeParams, SAMPLE_RATE, SceneConfig};
+use crate::error::WaterError;
+use crate::expert::{ActionFrame, CHUNK_STEP_S, CHUNK_STEPS, Expert, ExpertConfig, Phase};
+use crate::physics::{Event, EventKind, Failure, Outcome, Status, ToolCommand};
+use crate::scene::Scene;
+
+/// Format name in `dataset.json`.
+pub const DATASET_FORMAT: &str = "awm-water-demos";
+/// Format name in each `episode.json`.
+pub const EPISODE_FORMAT: &str = "awm-water-episode";
+/// Format version of both.
+pub const FORMAT_VERSION: u32 = 1;
+/// The control tick (camera frame, action chunk, state row), s.
+pub const TICK_S: f64 = CHUNK_STEP_S;
+/// Audio samples per tick (50 ms at 44.1 kHz).
+pub const SAMPLES_PER_TICK: usize = 2205;
+/// Columns of `ticks.npy`.
+pub const TICK_COLUMNS: [&str; 14] = [
+    "time_s",
+    "level",
+    "button_pressed",
+    "flowing",
+    "spilled_l",
+    "button_depth_m",
+    "tool_x",
+    "tool_y",
+    "tool_z",
+    "tool_qx",
+    "tool_qy",
+    "tool_qz",
+    "tool_qw",
+    "expert_phase",
+];
+/// Names of the `expert_phase` codes 0..=5.
+pub const PHASES: [&str; 6] = ["approach", "press", "hold", "retract", "return", "done"];
+
+fn phase_code(p: Phase) -> u8 {
+    match p {
+        Phase::Approach => 0,
+        Phase::Press => 1,
+        Phase::Hold => 2,
+        Phase::Retract => 3,
+        Phase::Return => 4,
+        Phase::Done => 5,
+    }
+}
+
+/// How demonstrations are made.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DemoConfig {
+    /// The scene.
+    pub scene: SceneConfig,
+    /// The expert.
+    pub expert: ExpertConfig,
+    /// Side of the square camera frames, pixels.
+    pub image_size: usize,
+    /// Recorded after the expert is back home and the outcome is decided, s.
+    pub tail_s: f64,
+}
+
+impl Default for DemoConfig {
+    fn default() -> Self {
+        DemoConfig {
+            scene: SceneConfig::default(),
+            expert: ExpertConfig::default(),
+            image_size: 112,
+            tail_s: 0.25,
+        }
+    }
+}
+
+/// One recorded episode, in memory (the arrays are C order, as written).
+#[derive(Debug, Clone)]
+pub struct EpisodeData {
+    /// The episode's seed.
+    pub seed: u64,
+    /// Its parameters.
+    pub params: EpisodeParams,
+    /// Its outcome.
+    pub outcome: Outcome,
+    /// Every event.
+    pub events: Vec<Event>,
+    /// Ticks `T` (frames, chunks, state rows).
+    pub ticks: usize,
+    /// Control periods `C = T · periods_per_tick`.
+    pub cycles: usize,
+    /// Frame side, pixels.
+    pub image_size: usize,
+    /// `[T · 2205]` microphone samples.
+    pub audio: Vec<f32>,
+    /// `[T, S, S, 3]` RGB8 frames.
+    pub frames: Vec<u8>,
+    /// `[T, 16, 6]` action chunks, tool frame.
+    pub actions: Vec<f32>,
+    /// `[C, 6]` executed twists, base frame.
+    pub twists: Vec<f32>,
+    /// `[C, 7]` tool pose at the start of each control period.
+    pub cycle_pose: Vec<f32>,
+    /// `[T, 14]` state at each tick, columns [`TICK_COLUMNS`].
+    pub state: Vec<f32>,
+}
+
+/// Runs the expert over the episode of `seed` and records it.
+///
+/// Tick `i` is at `t_i = i · 50 ms`: the state row, the frame and the chunk are taken at `t_i`
+/// (before stepping); then the expert acts for each control period of the tick and the scene
+/// steps; then the tick's 2205 audio samples `[t_i, t_{i+1})` are read. Recording stops
+/// `tail_s` after the expert is back home with the outcome decided, or at the time limit.
+pub fn record_episode(cfg: &DemoConfig, seed: u64) -> Result<EpisodeData, WaterError> {
+    let s = cfg.image_size;
+    if !(crate::render::MIN_SIDE..=crate::render::MAX_SIDE).contains(&s) {
+        return Err(crate::error::param(
+            "image_size",
+            format!("{s} must be in [8, 4096]"),
+        ));
+    }
+    if !(cfg.tail_s.is_finite() && (0.0..=10.0).contains(&cfg.tail_s)) {
+        return Err(crate::error::param("tail_s", "must be in [0, 10] s"));
+    }
+    let mut scene = Scene::new(&cfg.scene, seed)?;
+    let mut expert = Expert::new(cfg.expert, scene.physics())?;
+    let dt = cfg.expert.control_period_s;
+    let per_tick = (TICK_S / dt).round() as usize;
+    let max_ticks = ((cfg.scene.time_limit_s + cfg.tail_s) / TICK_S).ceil() as usize + 1;
+    let tail_ticks = (cfg.tail_s / TICK_S).round() as usize;
+
+    let mut d = EpisodeData {
+        seed,
+        params: *scene.params(),
+        outcome: scene.outcome(),
+        events: Vec::new(),
+        ticks: 0,
+        cycles: 0,
+        image_size: s,
+        audio: Vec::new(),
+        frames: Vec::new(),
+        actions: Vec::new(),
+        twists: Vec::new(),
+        cycle_pose: Vec::new(),
+        state: Vec::new(),
+    };
+    let mut frame = vec![0u8; s * s * 3];
+    let mut tail_left: Option<usize> = None;
+    for _ in 0..max_ticks {
+        let ph = scene.physics();
+        let pose = ph.tool_pose();
+        d.state.extend_from_slice(&[
+            ph.time_s() as f32,
+            ph.level() as f32,
+            f32::from(u8::from(ph.button_pressed())),
+            f32::from(u8::from(ph.flowing())),
+            ph.spilled_l() as f32,
+            ph.button_depth_m() as f32,
+            pose.position[0] as f32,
+            pose.position[1] as f32,
+            pose.position[2] as f32,
+            pose.orientation[0] as f32,
+            pose.orientation[1] as f32,
+            pose.orientation[2] as f32,
+            pose.orientation[3] as f32,
+            f32::from(phase_code(expert.phase())),
+        ]);
+        scene.render(&mut frame, s, s)?;
+        d.frames.extend_from_slice(&frame);
+        let chunk = expert.chunk(scene.physics(), ActionFrame::Tool);
+        d.actions.extend(chunk.iter().flatten());
+        for _ in 0..per_tick {
+            let pose = scene.tool_pose();
+            let tw = expert.act(scene.physics());
+            d.twists.extend(tw.to_array().map(|v| v as f32));
+            d.cycle_pose.extend(pose.position.iter().map(|&v| v as f32));
+            d.cycle_pose
+                .extend(pose.orientation.iter().map(|&v| v as f32));
+            scene.step(dt, ToolCommand::Twist(tw))?;
+            d.cycles += 1;
+        }
+        let n = scene.audio_ready() as usize;
+        let at = d.audio.len();
+        d.audio.resize(at + n, 0.0);
+        scene.audio(&mut d.audio[at..])?;
+        d.ticks += 1;
+        if tail_left.is_none() && expert.phase() == Phase::Done && scene.done() {
+            tail_left = Some(tail_ticks);
+        }
+        if let Some(t) = &mut tail_left {
+            if *t == 0 {
+                break;
+            }
+            *t -= 1;
+        }
+        if scene.time_s() >= cfg.scene.time_limit_s + cfg.tail_s {
+            break;
+        }
+    }
+    if d.audio.len() != d.ticks * SAMPLES_PER_TICK {
+        return Err(WaterError::Dataset {
+            path: format!("episode {seed}"),
+            why: format!(
+                "{} audio samples for {} ticks (expected {} per tick)",
+                d.audio.len(),
+                d.ticks,
+                SAMPLES_PER_TICK
+            ),
+        });
+    }
+    d.outcome = scene.outcome();
+    d.events = scene.events().to_vec();
+    Ok(d)
+}
+
+fn io_err(path: &Path, e: impl std::fmt::Display) -> WaterError {
+    WaterError::Dataset {
+        path: path.display().to_string(),
+        why: e.to_string(),
+    }
+}
+
+/// Writes a `|u1` C-order `.npy` (NumPy format 1.0).
+pub fn write_npy_u8(path: &Path, shape: &[usize], data: &[u8]) -> Result<(), WaterError> {
+    let count: usize = shape.iter().product();
+    if count != data.len() {
+        return Err(io_err(
+            path,
+            format!("{} values do not fill shape {shape:?}", data.len()),
+        ));
+    }
+    let dims = match shape {
+        [one] => format!("({one},)"),
+        _ => format!(
+            "({})",
+            shape
+                .iter()
+                .map(usize::to_string)
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    };
+    let mut header = format!("{{'descr': '|u1', 'fortran_order': False, 'shape': {dims}, }}");
+    let unpadded = 10 + header.len() + 1;
+    header.push_str(&" ".repeat((64 - unpadded % 64) % 64));
+    header.push('\n');
+    let hlen = u16::try_from(header.len()).map_err(|_| io_err(path, "header too long"))?;
+    let mut f = std::io::BufWriter::new(std::fs::File::create(path).map_err(|e| io_err(path, e))?);
+    f.write_all(b"\x93NUMPY\x01\x00")
+        .and_then(|()| f.write_all(&hlen.to_le_bytes()))
+        .and_then(|()| f.write_all(header.as_bytes()))
+        .and_then(|()| f.write_all(data))
+        .and_then(|()| f.flush())
+        .map_err(|e| io_err(path, e))
+}
+
+fn write_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), WaterError> {
+    awm_audio::npy::write_npy_f32(path, shape, data).map_err(|e| io_err(path, e))
+}
+
+/// The status as one word: `success`, `overflow`, `time_limit` or `running`.
+pub fn status_name(s: Status) -> &'static str {
+    match s {
+        Status::Running => "running",
+        Status::Success => "success",
+        Status::Failed(Failure::Overflow) => "overflow",
+        Status::Failed(Failure::TimeLimit) => "time_limit",
+    }
+}
+
+fn event_name(k: EventKind) -> &'static str {
+    match k {
+        EventKind::Press => "press",
+        EventKind::Release => "release",
+        EventKind::FlowStart => "flow_start",
+        EventKind::FlowStop => "flow_stop",
+        EventKind::Overflow => "overflow",
+    }
+}
+
+/// The outcome as JSON (`status` one word).
+pub fn outcome_json(o: &Outcome) -> Value {
+    json!({
+        "status": status_name(o.status),
+        "success": o.success(),
+        "decided_at_s": o.decided_at_s,
+        "final_level": o.final_level,
+        "level_at_release": o.level_at_release,
+        "release_time_s": o.release_time_s,
+        "first_press_s": o.first_press_s,
+        "presses": o.presses,
+        "spilled_l": o.spilled_l,
+        "max_depth_m": o.max_depth_m,
+        "over_travel": o.over_travel,
+    })
+}
+
+/// Writes one episode into `dir` (created if needed): `audio.wav`, `frames.npy`,
+/// `actions.npy`, `twists.npy`, `cycle_pose.npy`, `ticks.npy`, `episode.json`.
+pub fn write_episode(dir: &Path, cfg: &DemoConfig, d: &EpisodeData) -> Result<(), WaterError> {
+    std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
+    let wav = dir.join("audio.wav");
+    awm_audio::wav::write_wav_f32(&wav, &d.audio, SAMPLE_RATE).map_err(|e| io_err(&wav, e))?;
+    let s = d.image_size;
+    write_npy_u8(&dir.join("frames.npy"), &[d.ticks, s, s, 3], &d.frames)?;
+    write_f32(
+        &dir.join("actions.npy"),
+        &[d.ticks, CHUNK_STEPS, 6],
+        &d.actions,
+    )?;
+    write_f32(&dir.join("twists.npy"), &[d.cycles, 6], &d.twists)?;
+    write_f32(&dir.join("cycle_pose.npy"), &[d.cycles, 7], &d.cycle_pose)?;
+    write_f32(
+        &dir.join("ticks.npy"),
+        &[d.ticks, TICK_COLUMNS.len()],
+        &d.state,
+    )?;
+    let p = &d.params;
+    let events: Vec<Value> = d
+        .events
+        .iter()
+        .map(|e| {
+            json!({
+                "sample": e.sample,
+                "time_s": e.sample as f64 / f64::from(SAMPLE_RATE),
+                "kind": event_name(e.kind),
+            })
+        })
+        .collect();
+    let meta = json!({
+        "format": EPISODE_FORMAT,
+        "version": FORMAT_VERSION,
+        "seed": d.seed,
+        "params": p,
+        "derived": {
+            "volume_l": p.volume_l(),
+            "fill_rate_per_s": p.fill_rate_per_s(),
+            "resonance_hz_start": resonance_hz(&cfg.scene.audio, p, p.start_level),
+            "resonance_hz_full": resonance_hz(&cfg.scene.audio, p, 1.0),
+        },
+        "outcome": outcome_json(&d.outcome),
+        "events": events,
+        "sample_rate": SAMPLE_RATE,
+        "tick_s": TICK_S,
+        "samples_per_tick": SAMPLES_PER_TICK,
+        "control_period_s": cfg.expert.control_period_s,
+        "ticks": d.ticks,
+        "cycles": d.cycles,
+        "image": {"height": s, "width": s, "channels": 3},
+        "chunk": {"steps": CHUNK_STEPS, "step_s": CHUNK_STEP_S},
+        "action_frame": "tool",
+        "action_units": "m/s,rad/s",
+        "twist_frame": "base",
+        "tick_columns": TICK_COLUMNS,
+        "phases": PHASES,
+        "files": {
+            "audio": "audio.wav",
+            "frames": "frames.npy",
+            "actions": "actions.npy",
+            "twists": "twists.npy",
+            "cycle_pose": "cycle_pose.npy",
+            "ticks": "ticks.npy",
+        },
+    });
+    write_json(&dir.join("episode.json"), &meta)
+}
+
+fn write_json(path: &Path, v: &Value) -> Result<(), WaterError> {
+    let text = serde_json::to_string_pretty(v).map_err(|e| io_err(path, e))?;
+    std::fs::write(path, text + "\n").map_err(|e| io_err(path, e))
+}
+
+/// One line of the dataset's index.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeSummary {
+    /// Folder name inside the dataset, `episode_00000`.
+    pub dir: String,
+    /// Seed.
+    pub seed: u64,
+    /// Outcome.
+    pub outcome: Outcome,
+    /// Ticks.
+    pub ticks: usize,
+}
+
+/// The folder name of episode `i`.
+pub fn episode_dir_name(i: usize) -> String {
+    format!("episode_{i:05}")
+}
+
+/// Records `episodes` episodes with seeds `seed, seed + 1, …` into `out` (one folder each, plus
+/// `dataset.json`); `progress` sees each episode's summary as it is written.
+pub fn write_dataset(
+    out: &Path,
+    cfg: &DemoConfig,
+    episodes: usize,
+    seed: u64,
+    mut progress: impl FnMut(&EpisodeSummary),
+) -> Result<Vec<EpisodeSummary>, WaterError> {
+    cfg.scene.validate()?;
+    cfg.expert.validate()?;
+    std::fs::create_dir_all(out).map_err(|e| io_err(out, e))?;
+    let mut list = Vec::with_capacity(episodes);
+    for i in 0..episodes {
+        let ep_seed = seed.wrapping_add(i as u64);
+        let d = record_episode(cfg, ep_seed)?;
+        let name = episode_dir_name(i);
+        write_episode(&out.join(&name), cfg, &d)?;
+        let sum = EpisodeSummary {
+            dir: name,
+            seed: ep_seed,
+            outcome: d.outcome,
+            ticks: d.ticks,
+        };
+        progress(&sum);
+        list.push(sum);
+    }
+    let index: Vec<Value> = list
+        .iter()
+        .map(|e| {
+            json!({
+                "dir": e.dir,
+                "seed": e.seed,
+                "ticks": e.ticks,
+                "status": status_name(e.outcome.status),
+                "success": e.outcome.success(),
+                "final_level": e.outcome.final_level,
+                "level_at_release": e.outcome.level_at_release,
+            })
+        })
+        .collect();
+    let meta = json!({
+        "format": DATASET_FORMAT,
+        "version": FORMAT_VERSION,
+        "seed": seed,
+        "episodes": index,
+        "successes": list.iter().filter(|e| e.outcome.success()).count(),
+        "image_size": cfg.image_size,
+        "tail_s": cfg.tail_s,
+        "sample_rate": SAMPLE_RATE,
+        "tick_s": TICK_S,
+        "scene_config": cfg.scene,
+        "expert": cfg.expert,
+    });
+    write_json(&out.join("dataset.json"), &meta)?;
+    Ok(list)
+}

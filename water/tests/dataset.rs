@@ -1,0 +1,161 @@
+//! The demonstration writer: the binary end to end, the files read back with the workspace's own
+//! readers, shapes and cross-file consistency.
+
+use std::path::Path;
+use std::process::Command;
+
+use awm_audio::npy::read_npy;
+use awm_audio::wav::read_wav;
+use awm_water::dataset::{
+    DemoConfig, SAMPLES_PER_TICK, TICK_COLUMNS, record_episode, write_npy_u8,
+};
+use awm_water::math;
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn the_binary_writes_a_readable_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demos");
+    let run = |extra: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_awm-water-demos"))
+            .args([
+                "--episodes",
+                "2",
+                "--seed",
+                "40",
+                "--image-size",
+                "32",
+                "--out",
+            ])
+            .arg(&out)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let o = run(&[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.contains("2/2 expert episodes succeeded"), "{stdout}");
+    // A second run refuses to overwrite without --force.
+    let o = run(&[]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--force"));
+    assert!(run(&["--force"]).status.success());
+
+    let index = json(&out.join("dataset.json"));
+    assert_eq!(index["format"], "awm-water-demos");
+    assert_eq!(index["version"], 1);
+    assert_eq!(index["successes"], 2);
+    let eps = index["episodes"].as_array().unwrap();
+    assert_eq!(eps.len(), 2);
+    for (i, e) in eps.iter().enumerate() {
+        let ep = out.join(e["dir"].as_str().unwrap());
+        let meta = json(&ep.join("episode.json"));
+        assert_eq!(meta["seed"], 40 + i as u64);
+        let t = meta["ticks"].as_u64().unwrap() as usize;
+        let c = meta["cycles"].as_u64().unwrap() as usize;
+        assert_eq!(c, 2 * t);
+        assert_eq!(e["ticks"], t as u64);
+        let wav = read_wav(&ep.join("audio.wav"), 0).unwrap();
+        assert_eq!(wav.sample_rate, 44_100);
+        assert_eq!(wav.format, "f32");
+        assert_eq!(wav.samples.len(), t * SAMPLES_PER_TICK);
+        let frames = std::fs::read(ep.join("frames.npy")).unwrap();
+        assert_eq!(frames.len() % 64, (32 * 32 * 3 * t) % 64);
+        assert!(String::from_utf8_lossy(&frames[..128]).contains(&format!("({t}, 32, 32, 3)")));
+        let actions = read_npy(&ep.join("actions.npy")).unwrap();
+        assert_eq!(actions.shape, vec![t, 16, 6]);
+        let twists = read_npy(&ep.join("twists.npy")).unwrap();
+        assert_eq!(twists.shape, vec![c, 6]);
+        let pose = read_npy(&ep.join("cycle_pose.npy")).unwrap();
+        assert_eq!(pose.shape, vec![c, 7]);
+        let ticks = read_npy(&ep.join("ticks.npy")).unwrap();
+        assert_eq!(ticks.shape, vec![t, TICK_COLUMNS.len()]);
+        assert_eq!(
+            meta["tick_columns"].as_array().unwrap().len(),
+            TICK_COLUMNS.len()
+        );
+        assert_eq!(meta["outcome"]["status"], "success");
+        let events = meta["events"].as_array().unwrap();
+        let kinds: Vec<&str> = events.iter().map(|e| e["kind"].as_str().unwrap()).collect();
+        assert_eq!(kinds, ["press", "flow_start", "release", "flow_stop"]);
+        // The level column never falls and ends where the outcome says.
+        let level: Vec<f64> = (0..t)
+            .map(|r| ticks.data[r * TICK_COLUMNS.len() + 1])
+            .collect();
+        assert!(level.windows(2).all(|w| w[1] >= w[0]));
+        let final_level = meta["outcome"]["final_level"].as_f64().unwrap();
+        assert!((level[t - 1] - final_level).abs() < 1e-6);
+    }
+}
+
+#[test]
+fn records_are_consistent_across_their_arrays() {
+    let cfg = DemoConfig {
+        image_size: 16,
+        ..DemoConfig::default()
+    };
+    let d = record_episode(&cfg, 77).unwrap();
+    assert!(d.outcome.success());
+    assert_eq!(d.audio.len(), d.ticks * SAMPLES_PER_TICK);
+    assert_eq!(d.frames.len(), d.ticks * 16 * 16 * 3);
+    assert_eq!(d.actions.len(), d.ticks * 16 * 6);
+    assert_eq!(d.twists.len(), d.cycles * 6);
+    assert_eq!(d.state.len(), d.ticks * TICK_COLUMNS.len());
+    let cols = TICK_COLUMNS.len();
+    for i in 0..d.ticks {
+        // Tick i's state is at i · 50 ms and its tool pose is the pose of control period 2i.
+        let row = &d.state[i * cols..(i + 1) * cols];
+        assert!((f64::from(row[0]) - 0.05 * i as f64).abs() < 1e-5);
+        assert_eq!(row[6..13], d.cycle_pose[2 * i * 7..2 * i * 7 + 7]);
+        // Chunk step 0 = the mean of the tick's two executed twists, in the tool frame.
+        let q = [9, 10, 11, 12].map(|c| f64::from(row[c]));
+        let q = math::qnormalize(q);
+        let tw = |j: usize| {
+            let v = &d.twists[6 * j..6 * j + 6];
+            let lin = math::rotate_inv(q, [0, 1, 2].map(|a| f64::from(v[a])));
+            let ang = math::rotate_inv(q, [3, 4, 5].map(|a| f64::from(v[a])));
+            [lin[0], lin[1], lin[2], ang[0], ang[1], ang[2]]
+        };
+        let (a, b) = (tw(2 * i), tw(2 * i + 1));
+        for k in 0..6 {
+            let step0 = f64::from(d.actions[i * 96 + k]);
+            assert!(
+                (step0 - 0.5 * (a[k] + b[k])).abs() < 1e-5,
+                "tick {i} axis {k}"
+            );
+        }
+    }
+    // The level column says when the button is pressed and the water flows.
+    assert!(d.state.chunks(cols).any(|r| r[2] == 1.0 && r[3] == 1.0));
+    assert_eq!(d.state.chunks(cols).last().unwrap()[13], 5.0, "expert done");
+    // The same seed records the same episode.
+    let e = record_episode(&cfg, 77).unwrap();
+    assert_eq!(d.audio, e.audio);
+    assert_eq!(d.frames, e.frames);
+    assert_eq!(d.actions, e.actions);
+}
+
+#[test]
+fn npy_u8_header() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("x.npy");
+    write_npy_u8(&p, &[2, 3], &[1, 2, 3, 4, 5, 6]).unwrap();
+    let b = std::fs::read(&p).unwrap();
+    assert_eq!(&b[..8], b"\x93NUMPY\x01\x00");
+    let hlen = u16::from_le_bytes([b[8], b[9]]) as usize;
+    assert_eq!((10 + hlen) % 64, 0);
+    let h = std::str::from_utf8(&b[10..10 + hlen]).unwrap();
+    assert!(h.contains("'descr': '|u1'") && h.contains("(2, 3)") && h.ends_with('\n'));
+    assert_eq!(&b[10 + hlen..], &[1, 2, 3, 4, 5, 6]);
+    assert!(write_npy_u8(&p, &[2, 2], &[1, 2, 3]).is_err());
+    let bad = DemoConfig {
+        image_size: 3,
+        ..DemoConfig::default()
+    };
+    let e = record_episode(&bad, 1).unwrap_err().to_string();
+    assert!(e.contains("image_size"), "{e}");
+}

@@ -1,0 +1,187 @@
+//! The scripted expert and the reactive baseline: anticipation is necessary; the expert's twists
+//! are within the arm's limits; its chunks are its own future.
+
+use awm_water::math;
+use awm_water::{
+    ActionFrame, CHUNK_STEPS, Expert, ExpertConfig, Failure, Outcome, Phase, Scene, SceneConfig,
+    Status, ToolCommand, ToolPose, ToolTwist,
+};
+
+/// Runs an episode to the end (outcome decided and the expert back home, or the time limit).
+fn run(seed: u64, ecfg: ExpertConfig) -> (Outcome, Vec<ToolTwist>) {
+    let cfg = SceneConfig::default();
+    let mut s = Scene::new(&cfg, seed).unwrap();
+    let mut e = Expert::new(ecfg, s.physics()).unwrap();
+    let mut twists = Vec::new();
+    while !(s.done() && e.phase() == Phase::Done) && s.time_s() < cfg.time_limit_s + 1.0 {
+        let tw = e.act(s.physics());
+        twists.push(tw);
+        s.step(ecfg.control_period_s, ToolCommand::Twist(tw))
+            .unwrap();
+    }
+    (s.outcome(), twists)
+}
+
+#[test]
+fn the_anticipating_expert_succeeds_on_100_seeds() {
+    let mut levels = Vec::new();
+    for seed in 0..100 {
+        let (o, _) = run(seed, ExpertConfig::default());
+        assert_eq!(o.status, Status::Success, "seed {seed}: {o:?}");
+        assert!((0.9..=1.0).contains(&o.final_level));
+        assert_eq!(o.presses, 1);
+        assert_eq!(o.spilled_l, 0.0);
+        assert!(!o.over_travel);
+        // It lets go well before the level is high: the release delay is anticipated.
+        assert!(o.level_at_release.unwrap() < 0.93, "seed {seed}: {o:?}");
+        levels.push(o.final_level);
+    }
+    let lo = levels.iter().copied().fold(1.0, f64::min);
+    assert!(lo > 0.93, "stops within one period's rise below 0.95: {lo}");
+}
+
+#[test]
+fn releasing_on_hearing_full_overflows() {
+    let tally = |threshold: f64| {
+        let (mut ok, mut over) = (0, 0);
+        for seed in 0..100 {
+            let (o, _) = run(seed, ExpertConfig::reactive(threshold));
+            match o.status {
+                Status::Success => ok += 1,
+                Status::Failed(Failure::Overflow) => over += 1,
+                _ => {}
+            }
+        }
+        (ok, over)
+    };
+    // Hearing "full" (100 %), or nearly full (95 %): the release delay overflows the bottle.
+    assert_eq!(tally(1.0), (0, 100));
+    let (_, over95) = tally(0.95);
+    assert!(over95 >= 90, "{over95}");
+    // No fixed "sounds full" threshold works: the rise during the release delay varies with the
+    // flow rate, so every threshold either overflows fast fills or stops slow ones short.
+    for threshold in [0.84, 0.86, 0.88, 0.90] {
+        let (ok, over) = tally(threshold);
+        eprintln!("react at {threshold}: {ok} successes, {over} overflows of 100");
+        assert!(ok <= 85, "threshold {threshold}: {ok} successes");
+        assert!(over >= 5, "threshold {threshold}: {over} overflows");
+    }
+}
+
+#[test]
+fn twists_stay_within_the_gen3_and_streamer_limits() {
+    let cfg = ExpertConfig::default();
+    for seed in 0..10 {
+        let (o, twists) = run(seed, cfg);
+        assert!(o.success());
+        let mut prev = ToolTwist::ZERO;
+        for tw in &twists {
+            assert!(math::norm(tw.linear) <= awm_water::expert::GEN3_MAX_LINEAR_M_S);
+            assert!(math::norm(tw.angular) <= awm_water::expert::GEN3_MAX_ANGULAR_RAD_S);
+            // The streamer's defaults: 0.25 m/s and 0.8 rad/s per axis.
+            assert!(tw.linear.iter().all(|v| v.abs() <= 0.25));
+            assert!(tw.angular.iter().all(|v| v.abs() <= 0.8));
+            let dv = math::norm(math::sub(tw.linear, prev.linear)) / cfg.control_period_s;
+            assert!(dv <= cfg.max_accel_m_s2 * (1.0 + 1e-9), "acceleration {dv}");
+            prev = *tw;
+        }
+        assert_eq!(*twists.last().unwrap(), ToolTwist::ZERO, "ends at rest");
+    }
+}
+
+#[test]
+fn a_chunk_is_the_experts_own_next_800_ms() {
+    let cfg = SceneConfig::default();
+    let ecfg = ExpertConfig::default();
+    let mut s = Scene::new(&cfg, 4).unwrap();
+    let mut e = Expert::new(ecfg, s.physics()).unwrap();
+    let mut chunks = Vec::new();
+    let mut executed = Vec::new(); // tool-frame twists of every control period
+    for _ in 0..200 {
+        // 10 s at 20 Hz: approach, press, hold, release (seed 4 releases before 8 s).
+        chunks.push(e.chunk(s.physics(), ActionFrame::Tool));
+        let base = e.chunk(s.physics(), ActionFrame::Base);
+        for _ in 0..2 {
+            let tw = e.act(s.physics());
+            executed.push(tw.to_tool_frame(s.tool_pose().orientation));
+            s.step(0.025, ToolCommand::Twist(tw)).unwrap();
+        }
+        // Base and tool chunks are the same motion in two frames (constant orientation here).
+        let last = chunks.last().unwrap();
+        let q = cfg.tool.orientation_xyzw;
+        for k in 0..CHUNK_STEPS {
+            let b = ToolTwist {
+                linear: [0, 1, 2].map(|i| f64::from(base[k][i])),
+                angular: [3, 4, 5].map(|i| f64::from(base[k][i])),
+            };
+            let t = b.to_tool_frame(q).to_array();
+            for i in 0..6 {
+                assert!((t[i] - f64::from(last[k][i])).abs() < 1e-6);
+            }
+        }
+    }
+    assert!(
+        s.events().len() >= 4,
+        "pressed and released: {:?}",
+        s.events()
+    );
+    for (i, chunk) in chunks.iter().enumerate() {
+        for (k, step) in chunk.iter().enumerate() {
+            let j = 2 * (i + k);
+            if j + 1 >= executed.len() {
+                break;
+            }
+            let mean = [0, 1, 2, 3, 4, 5].map(|a| {
+                let x = (executed[j].to_array()[a] + executed[j + 1].to_array()[a]) / 2.0;
+                x as f32
+            });
+            assert_eq!(*step, mean, "tick {i} step {k}");
+        }
+    }
+}
+
+#[test]
+fn the_expert_also_works_from_measured_poses_at_a_finer_rate() {
+    // As a driver would run it: the arm integrates the twist in 5 ms steps and the scene is
+    // stepped with the measured poses.
+    let cfg = SceneConfig::default();
+    for seed in 100..110 {
+        let mut s = Scene::new(&cfg, seed).unwrap();
+        let mut e = Expert::new(ExpertConfig::default(), s.physics()).unwrap();
+        let mut pose = s.tool_pose();
+        while !(s.done() && e.phase() == Phase::Done) && s.time_s() < cfg.time_limit_s {
+            let tw = e.act(s.physics());
+            for _ in 0..5 {
+                pose = ToolPose {
+                    position: math::add(pose.position, math::scale(tw.linear, 0.005)),
+                    orientation: math::integrate_orientation(pose.orientation, tw.angular, 0.005),
+                };
+                s.step(0.005, ToolCommand::Pose(pose)).unwrap();
+            }
+        }
+        assert!(s.outcome().success(), "seed {seed}: {:?}", s.outcome());
+    }
+}
+
+#[test]
+fn expert_config_is_validated() {
+    let s = Scene::new(&SceneConfig::default(), 1).unwrap();
+    let bad = |c: ExpertConfig| Expert::new(c, s.physics()).unwrap_err().to_string();
+    let e = bad(ExpertConfig {
+        control_period_s: 0.03,
+        ..ExpertConfig::default()
+    });
+    assert!(e.contains("expert.control_period_s"), "{e}");
+    let e = bad(ExpertConfig {
+        approach_speed_m_s: 0.6,
+        ..ExpertConfig::default()
+    });
+    assert!(e.contains("Gen3"), "{e}");
+    let e = bad(ExpertConfig::reactive(1.5));
+    assert!(e.contains("expert.release"), "{e}");
+    let e = bad(ExpertConfig {
+        max_accel_m_s2: f64::NAN,
+        ..ExpertConfig::default()
+    });
+    assert!(e.contains("expert.max_accel_m_s2"), "{e}");
+}
