@@ -1,11 +1,16 @@
 //! Calibration: the numbers a deployment measures once and the daemon loads at start-up.
 //!
-//! Today that is the audio normalisation statistics ([`AudioCalibration`]); camera ROI, frames and
-//! limits join the same file in later stages. The file is TOML; its format is documented in
-//! `calib/README.md` and read by the Python training code with `calib/python/awm_calib.py`, so
-//! training and the daemon normalise with the same numbers.
+//! Today that is the audio normalisation statistics ([`AudioCalibration`]) and the arm's motion
+//! limits, workspace box and policy → arm frame transform ([`ArmCalibration`], the command
+//! streamer's); the camera ROI joins the same file later. The file is TOML; its format is
+//! documented in `calib/README.md` and read by the Python training code with
+//! `calib/python/awm_calib.py`, so training and the daemon normalise with the same numbers.
+
+pub mod arm;
 
 use std::path::{Path, PathBuf};
+
+pub use arm::{ArmBoxMode, ArmCalibration, ArmFrame, ArmFrames, ArmLimits, ArmWorkspace};
 
 use awm_audio::frontend::Frontend;
 use awm_audio::normalise::Normaliser;
@@ -76,7 +81,11 @@ pub struct CalibrationFile {
     /// [`VERSION`].
     pub version: u32,
     /// Audio front-end statistics.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub audio: Option<AudioCalibration>,
+    /// The arm's limits, workspace box and frames (the command streamer's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub arm: Option<ArmCalibration>,
 }
 
 /// Normalisation statistics of log-Mel features, with the front end they were computed with.
@@ -124,6 +133,17 @@ impl CalibrationFile {
             format: FORMAT.into(),
             version: VERSION,
             audio: Some(audio),
+            arm: None,
+        }
+    }
+
+    /// A file holding the arm section only.
+    pub fn with_arm(arm: ArmCalibration) -> Self {
+        Self {
+            format: FORMAT.into(),
+            version: VERSION,
+            audio: None,
+            arm: Some(arm),
         }
     }
 
@@ -194,6 +214,9 @@ impl CalibrationFile {
                 )));
             }
         }
+        if let Some(a) = &self.arm {
+            a.validate(path)?;
+        }
         Ok(())
     }
 
@@ -261,6 +284,12 @@ impl AudioCalibration {
         Normaliser::min_max(self.stats.min as f32, self.stats.max as f32, self.clip)
             .map_err(CalibError::Audio)
     }
+}
+
+/// Loads `path` and returns its `[arm]` section (`None`: the file has none). Errors name the
+/// file and, for a bad value, the field.
+pub fn load_arm(path: &Path) -> Result<Option<ArmCalibration>, CalibError> {
+    Ok(CalibrationFile::load(path)?.arm)
 }
 
 /// Loads `path` and returns the normaliser for a front end running `running`.

@@ -5,13 +5,18 @@
 use std::path::{Path, PathBuf};
 
 use awm_audio::source::Pacing;
+use awm_calib::{ArmBoxMode, ArmCalibration, ArmFrame, ArmFrames, ArmLimits, ArmWorkspace};
 use awm_onnx::PipelineConfig;
+use awm_streamer::{OnStall, StreamerConfig};
 use serde::Deserialize;
 
 use crate::rt::RtConfig;
 
 /// The bundled default configuration (`daemon/config/awmd.toml`), embedded at build time.
 pub const EMBEDDED_DEFAULT: &str = include_str!("../config/awmd.toml");
+
+/// The `source` of the embedded default.
+pub const EMBEDDED_SOURCE: &str = "<embedded daemon/config/awmd.toml>";
 
 /// The workspace root at build time (the base of the embedded default's relative paths).
 pub fn workspace_root() -> PathBuf {
@@ -49,6 +54,29 @@ pub enum ConfigError {
         field: &'static str,
         /// What is wrong.
         why: String,
+    },
+    /// The calibration file the config names was refused (its message names that file and
+    /// the field in it).
+    #[error("config {}: field `{field}`: {source}", path.display())]
+    Calib {
+        /// The config file.
+        path: PathBuf,
+        /// The config field naming the calibration file.
+        field: &'static str,
+        /// Why the calibration file was refused.
+        source: Box<awm_calib::CalibError>,
+    },
+    /// A reload changed a field that only a restart may change.
+    #[error(
+        "config {}: field `{field}` changed, but it is not reloadable (restart awmd to change it); \
+         the running configuration is kept",
+        path.display()
+    )]
+    NotReloadable {
+        /// The file.
+        path: PathBuf,
+        /// The dotted field (or section).
+        field: &'static str,
     },
 }
 
@@ -117,6 +145,19 @@ pub enum TwistFrame {
     Base,
 }
 
+/// What the streamer does while the control loop owes it a chunk (a tick overran its period,
+/// or skipped).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OverrunPolicy {
+    /// Keep executing what the stored chunks still cover (the previous chunk's remaining steps)
+    /// until the newest is older than the streamer's max age, then zero.
+    HoldLast,
+    /// The same, with the target multiplied by `exp(-t / overrun_decay_tau_ms)`, `t` = time
+    /// since the chunk was due: decays to zero, jerk-limited.
+    Decay,
+}
+
 /// `[command]`: the streamer thread.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -127,6 +168,101 @@ pub struct CommandToml {
     /// Zero twists published on shutdown.
     #[serde(default = "default_stop_repeats")]
     pub stop_repeats: u32,
+    /// Streamer (arm command) rate, Hz.
+    #[serde(default = "default_rate_hz")]
+    pub rate_hz: f64,
+    /// Calibration file whose `[arm]` section gives the limits, workspace box and frames;
+    /// absent (or a file without `[arm]`) = the built-in Kinova defaults.
+    #[serde(default)]
+    pub calib: Option<PathBuf>,
+    /// What the streamer does on a control-loop overrun.
+    #[serde(default = "default_on_overrun")]
+    pub on_overrun: OverrunPolicy,
+    /// Time constant of [`OverrunPolicy::Decay`], ms.
+    #[serde(default = "default_overrun_tau_ms")]
+    pub overrun_decay_tau_ms: f64,
+}
+
+/// `[log]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LogToml {
+    /// `tracing` filter directives (`info`, `awm::rt=debug,info`); `RUST_LOG` overrides it.
+    pub level: String,
+}
+
+impl Default for LogToml {
+    fn default() -> Self {
+        Self {
+            level: "info".into(),
+        }
+    }
+}
+
+/// `[telemetry]`: the per-tick `awm/telemetry` message.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TelemetryToml {
+    /// Budget of each stage (`awm_ipc::TELEMETRY_STAGE_NAMES` order), µs; a tick whose stage
+    /// takes longer counts in that stage's `stage_overruns`.
+    pub stage_budget_us: [u64; awm_ipc::TELEMETRY_STAGES],
+}
+
+impl Default for TelemetryToml {
+    fn default() -> Self {
+        // sense, audio, vision, infer, plan, smooth, publish, other
+        Self {
+            stage_budget_us: [300, 2_000, 2_000, 45_000, 300, 300, 300, 1_000],
+        }
+    }
+}
+
+/// `[virtual]`: the virtual-time mode (`awmd --virtual-time`, `awm_daemon::sim`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VirtualToml {
+    /// Simulated work of every tick, ms: the virtual clock advances by it inside the tick, so
+    /// the chunk reaches the streamer that much after the deadline (0: at the deadline).
+    pub tick_work_ms: f64,
+    /// Start position of the default world's kinematic arm (base frame), m.
+    pub arm_initial_position: [f64; 3],
+    /// Start orientation of the default world's arm, unit quaternion `[x, y, z, w]`.
+    pub arm_initial_orientation: [f64; 4],
+}
+
+impl Default for VirtualToml {
+    fn default() -> Self {
+        Self {
+            tick_work_ms: 0.0,
+            arm_initial_position: [0.4, 0.0, 0.3],
+            arm_initial_orientation: [0.0, 0.0, 0.0, 1.0],
+        }
+    }
+}
+
+/// Where the arm section in use came from (logged at start-up and on reload).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ArmSource {
+    /// `command.calib` is absent: the built-in Kinova defaults.
+    BuiltIn,
+    /// `command.calib` names a file without an `[arm]` section: the built-in defaults.
+    FileWithoutArm(PathBuf),
+    /// The `[arm]` section of this file.
+    File(PathBuf),
+}
+
+impl std::fmt::Display for ArmSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ArmSource::BuiltIn => write!(f, "built-in Kinova defaults (no command.calib)"),
+            ArmSource::FileWithoutArm(p) => write!(
+                f,
+                "built-in Kinova defaults ({} has no [arm] section)",
+                p.display()
+            ),
+            ArmSource::File(p) => write!(f, "[arm] of {}", p.display()),
+        }
+    }
 }
 
 /// `[ipc]`.
@@ -158,6 +294,15 @@ pub struct DaemonToml {
     /// `[rt]`, applied on the control-loop thread.
     #[serde(default)]
     pub rt: RtConfig,
+    /// `[log]`.
+    #[serde(default)]
+    pub log: LogToml,
+    /// `[telemetry]`.
+    #[serde(default)]
+    pub telemetry: TelemetryToml,
+    /// `[virtual]`.
+    #[serde(default, rename = "virtual")]
+    pub virtual_time: VirtualToml,
 }
 
 /// The validated configuration; paths are resolved and exist.
@@ -173,12 +318,22 @@ pub struct DaemonConfig {
     pub pipeline: PipelineConfig,
     /// `[control]`.
     pub control: ControlToml,
-    /// `[command]`.
+    /// `[command]`, `calib` resolved.
     pub command: CommandToml,
+    /// The arm section in use (`command.calib`'s `[arm]` or the built-in defaults).
+    pub arm: ArmCalibration,
+    /// Where `arm` came from.
+    pub arm_source: ArmSource,
     /// `[ipc]`.
     pub ipc: IpcToml,
     /// `[rt]`.
     pub rt: RtConfig,
+    /// `[log]`.
+    pub log: LogToml,
+    /// `[telemetry]`.
+    pub telemetry: TelemetryToml,
+    /// `[virtual]`.
+    pub virtual_time: VirtualToml,
 }
 
 fn yes() -> bool {
@@ -217,6 +372,41 @@ fn default_stop_repeats() -> u32 {
 fn default_node_name() -> String {
     "awmd".to_owned()
 }
+fn default_rate_hz() -> f64 {
+    40.0
+}
+fn default_on_overrun() -> OverrunPolicy {
+    OverrunPolicy::Decay
+}
+fn default_overrun_tau_ms() -> f64 {
+    100.0
+}
+
+/// The arm section the streamer uses without a calibration file: the limits and frames of
+/// `StreamerConfig::kinova_default()` (tool-frame policy), no workspace box.
+pub fn builtin_arm() -> ArmCalibration {
+    let k = StreamerConfig::kinova_default();
+    ArmCalibration {
+        limits: ArmLimits {
+            max_velocity: k.limits.max_velocity,
+            max_acceleration: k.limits.max_acceleration,
+            max_jerk: k.limits.max_jerk,
+        },
+        workspace: None,
+        frames: ArmFrames {
+            policy: ArmFrame::Tool,
+            calib_rotation_xyzw: k.frames.calib_rotation_xyzw,
+            lever_arm_m: k.frames.lever_arm_m,
+        },
+    }
+}
+
+fn streamer_frame(f: ArmFrame) -> awm_streamer::Frame {
+    match f {
+        ArmFrame::Base => awm_streamer::Frame::Base,
+        ArmFrame::Tool => awm_streamer::Frame::Tool,
+    }
+}
 
 impl DaemonConfig {
     /// Reads and validates `path`.
@@ -236,7 +426,7 @@ impl DaemonConfig {
     pub fn embedded_default() -> Result<Self, ConfigError> {
         Self::parse(
             EMBEDDED_DEFAULT,
-            Path::new("<embedded daemon/config/awmd.toml>"),
+            Path::new(EMBEDDED_SOURCE),
             &workspace_root(),
         )
     }
@@ -297,22 +487,180 @@ impl DaemonConfig {
         if control.camera_max_age_ms == 0 {
             return Err(invalid("control.camera_max_age_ms", "must be > 0".into()));
         }
-        if raw.command.stop_repeats > 1000 {
+        let mut command = raw.command;
+        if command.stop_repeats > 1000 {
             return Err(invalid("command.stop_repeats", "must be ≤ 1000".into()));
         }
+        if !(command.rate_hz.is_finite() && command.rate_hz > 0.0 && command.rate_hz <= 1000.0) {
+            return Err(invalid(
+                "command.rate_hz",
+                format!("{}: must be in (0, 1000]", command.rate_hz),
+            ));
+        }
+        let tau = command.overrun_decay_tau_ms;
+        if !(tau.is_finite() && tau > 0.0 && tau <= 60_000.0) {
+            return Err(invalid(
+                "command.overrun_decay_tau_ms",
+                format!("{tau}: must be in (0, 60000]"),
+            ));
+        }
+        let (arm, arm_source) = match &command.calib {
+            None => (builtin_arm(), ArmSource::BuiltIn),
+            Some(c) => {
+                let file =
+                    resolve(base, c).ok_or_else(|| invalid("command.calib", not_found(c)))?;
+                command.calib = Some(file.clone());
+                match awm_calib::load_arm(&file).map_err(|source| ConfigError::Calib {
+                    path: path.to_path_buf(),
+                    field: "command.calib",
+                    source: Box::new(source),
+                })? {
+                    Some(a) => (a, ArmSource::File(file)),
+                    None => (builtin_arm(), ArmSource::FileWithoutArm(file)),
+                }
+            }
+        };
         if raw.ipc.node_name.is_empty() {
             return Err(invalid("ipc.node_name", "must not be empty".into()));
         }
-        Ok(Self {
+        if let Err(e) = tracing_subscriber::EnvFilter::builder().parse(&raw.log.level) {
+            return Err(invalid(
+                "log.level",
+                format!("{:?}: not a tracing filter: {e}", raw.log.level),
+            ));
+        }
+        if let Some((i, b)) = raw
+            .telemetry
+            .stage_budget_us
+            .iter()
+            .enumerate()
+            .find(|(_, b)| **b == 0 || **b > 10_000_000)
+        {
+            return Err(invalid(
+                "telemetry.stage_budget_us",
+                format!(
+                    "stage {i} ({}) = {b}: must be 1..=10000000",
+                    awm_ipc::TELEMETRY_STAGE_NAMES[i]
+                ),
+            ));
+        }
+        let v = &raw.virtual_time;
+        if !(v.tick_work_ms.is_finite() && (0.0..=60_000.0).contains(&v.tick_work_ms)) {
+            return Err(invalid(
+                "virtual.tick_work_ms",
+                format!("{}: must be in [0, 60000]", v.tick_work_ms),
+            ));
+        }
+        if v.arm_initial_position.iter().any(|x| !x.is_finite()) {
+            return Err(invalid(
+                "virtual.arm_initial_position",
+                "must be finite".into(),
+            ));
+        }
+        let qn = v
+            .arm_initial_orientation
+            .iter()
+            .map(|x| x * x)
+            .sum::<f64>()
+            .sqrt();
+        if !(qn.is_finite() && (qn - 1.0).abs() <= 1e-3) {
+            return Err(invalid(
+                "virtual.arm_initial_orientation",
+                format!("must be a unit quaternion [x, y, z, w] (norm {qn})"),
+            ));
+        }
+        let cfg = Self {
             source: path.to_path_buf(),
             audio,
             camera,
             pipeline,
             control,
-            command: raw.command,
+            command,
+            arm,
+            arm_source,
             ipc: raw.ipc,
             rt: raw.rt,
-        })
+            log: raw.log,
+            telemetry: raw.telemetry,
+            virtual_time: raw.virtual_time,
+        };
+        // The streamer's own validation, with the field it names.
+        if let Err(e) = awm_streamer::Streamer::new(cfg.streamer_config()) {
+            return Err(invalid("command", format!("the streamer refuses it: {e}")));
+        }
+        Ok(cfg)
+    }
+
+    /// Reloads this configuration's file (the embedded default re-parses itself).
+    pub fn reload(&self) -> Result<Self, ConfigError> {
+        if self.source == Path::new(EMBEDDED_SOURCE) {
+            Self::embedded_default()
+        } else {
+            Self::load(&self.source)
+        }
+    }
+
+    /// The command streamer's configuration: Kinova's 40 Hz defaults with `command.rate_hz`,
+    /// the arm section's limits, box and frames, the arm frame = `command.frame`. The streamer's
+    /// own stall decay is off (`hold_last`): the daemon applies `command.on_overrun` itself,
+    /// timed from the loop's deadlines (see `stream::StreamCore`); a chunk older than the
+    /// streamer's `max_age_ms` still gives zero.
+    pub fn streamer_config(&self) -> StreamerConfig {
+        let mut s = StreamerConfig::kinova_default();
+        s.rate_hz = self.command.rate_hz;
+        let a = &self.arm;
+        s.limits.max_velocity = a.limits.max_velocity;
+        s.limits.max_acceleration = a.limits.max_acceleration;
+        s.limits.max_jerk = a.limits.max_jerk;
+        s.workspace = a
+            .workspace
+            .map(|w: ArmWorkspace| awm_streamer::WorkspaceConfig {
+                min_m: w.min_m,
+                max_m: w.max_m,
+                mode: match w.mode {
+                    ArmBoxMode::Zero => awm_streamer::BoxMode::Zero,
+                    ArmBoxMode::Clip => awm_streamer::BoxMode::Clip,
+                },
+                target_lookahead_s: w.target_lookahead_s,
+            });
+        s.frames.policy = streamer_frame(a.frames.policy);
+        s.frames.arm = match self.command.frame {
+            TwistFrame::Tool => awm_streamer::Frame::Tool,
+            TwistFrame::Base => awm_streamer::Frame::Base,
+        };
+        s.frames.calib_rotation_xyzw = a.frames.calib_rotation_xyzw;
+        s.frames.lever_arm_m = a.frames.lever_arm_m;
+        s.stall.on_stall = OnStall::HoldLast;
+        s
+    }
+
+    /// Refuses `new` as a reload of `self` if it changes anything only a restart may change:
+    /// `[audio]`, `[camera]`, `[pipeline]` (models, engine, seed), `[control]` (the period),
+    /// `[ipc]`, `[rt]`, `command.frame`, `command.rate_hz`. Reloadable: the rest of
+    /// `[command]` (the arm calibration file and its content: limits, workspace box, frames;
+    /// the overrun policy and its decay; stop repeats), `[log]`, `[telemetry]`, `[virtual]`.
+    pub fn check_reload(&self, new: &DaemonConfig) -> Result<(), ConfigError> {
+        let refuse = |field: &'static str| ConfigError::NotReloadable {
+            path: new.source.clone(),
+            field,
+        };
+        let checks: [(&'static str, bool); 8] = [
+            ("audio", self.audio == new.audio),
+            ("camera", self.camera == new.camera),
+            ("pipeline", self.pipeline == new.pipeline),
+            ("control", self.control == new.control),
+            ("ipc", self.ipc == new.ipc),
+            ("rt", self.rt == new.rt),
+            ("command.frame", self.command.frame == new.command.frame),
+            (
+                "command.rate_hz",
+                self.command.rate_hz == new.command.rate_hz,
+            ),
+        ];
+        match checks.iter().find(|(_, same)| !same) {
+            Some((field, _)) => Err(refuse(field)),
+            None => Ok(()),
+        }
     }
 }
 
@@ -370,5 +718,120 @@ mod tests {
             e.contains("control.period_ms") && e.contains("x.toml"),
             "{e}"
         );
+    }
+
+    fn parse(text: &str) -> Result<DaemonConfig, ConfigError> {
+        DaemonConfig::parse(text, Path::new("t.toml"), &workspace_root())
+    }
+
+    #[test]
+    fn the_embedded_default_uses_the_bundled_arm_calibration() {
+        let c = DaemonConfig::embedded_default().unwrap();
+        match &c.arm_source {
+            ArmSource::File(p) => assert!(p.ends_with("calib/arm/kinova_gen3.toml"), "{p:?}"),
+            other => panic!("{other:?}"),
+        }
+        let s = c.streamer_config();
+        assert_eq!(s.rate_hz, 40.0);
+        assert_eq!(s.limits.max_velocity, [0.25, 0.25, 0.25, 0.8, 0.8, 0.8]);
+        assert!(s.workspace.is_some());
+        assert_eq!(s.stall.on_stall, OnStall::HoldLast);
+        assert_eq!(
+            (s.frames.policy, s.frames.arm),
+            (awm_streamer::Frame::Tool, awm_streamer::Frame::Tool)
+        );
+        assert_eq!(c.command.on_overrun, OverrunPolicy::Decay);
+    }
+
+    #[test]
+    fn without_command_calib_the_builtin_defaults_apply() {
+        let text = EMBEDDED_DEFAULT.replace("calib = \"calib/arm/kinova_gen3.toml\"", "");
+        let c = parse(&text).unwrap();
+        assert_eq!(c.arm_source, ArmSource::BuiltIn);
+        assert_eq!(c.arm, builtin_arm());
+        let k = StreamerConfig::kinova_default();
+        let s = c.streamer_config();
+        assert_eq!(s.limits, k.limits);
+        assert_eq!(s.workspace, None);
+        let e = parse(&EMBEDDED_DEFAULT.replace("calib/arm/kinova_gen3.toml", "nope.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("command.calib") && e.contains("nope.toml"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn new_fields_are_validated_naming_the_field() {
+        for (from, to, field) in [
+            ("rate_hz = 40.0", "rate_hz = 0.0", "command.rate_hz"),
+            (
+                "overrun_decay_tau_ms = 100.0",
+                "overrun_decay_tau_ms = nan",
+                "command.overrun_decay_tau_ms",
+            ),
+            ("level = \"info\"", "level = \"info,[=\"", "log.level"),
+            (
+                "stage_budget_us = [300, 2000,",
+                "stage_budget_us = [0, 2000,",
+                "telemetry.stage_budget_us",
+            ),
+            (
+                "tick_work_ms = 0.0",
+                "tick_work_ms = -1.0",
+                "virtual.tick_work_ms",
+            ),
+            (
+                "arm_initial_orientation = [0.0, 0.0, 0.0, 1.0]",
+                "arm_initial_orientation = [0.0, 0.0, 0.0, 2.0]",
+                "virtual.arm_initial_orientation",
+            ),
+            (
+                "on_overrun = \"decay\"",
+                "on_overrun = \"panic\"",
+                "on_overrun",
+            ),
+        ] {
+            assert!(EMBEDDED_DEFAULT.contains(from), "{from}");
+            let e = parse(&EMBEDDED_DEFAULT.replace(from, to))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(field) && e.contains("t.toml"), "{field}: {e}");
+        }
+    }
+
+    #[test]
+    fn reload_refuses_only_what_needs_a_restart() {
+        let old = parse(EMBEDDED_DEFAULT).unwrap();
+        for ok in [
+            EMBEDDED_DEFAULT.replace("on_overrun = \"decay\"", "on_overrun = \"hold_last\""),
+            EMBEDDED_DEFAULT.replace("overrun_decay_tau_ms = 100.0", "overrun_decay_tau_ms = 7.0"),
+            EMBEDDED_DEFAULT.replace("level = \"info\"", "level = \"debug\""),
+            EMBEDDED_DEFAULT.replace("stop_repeats = 5", "stop_repeats = 2"),
+            EMBEDDED_DEFAULT.replace("calib = \"calib/arm/kinova_gen3.toml\"", ""),
+        ] {
+            let new = parse(&ok).unwrap();
+            old.check_reload(&new).unwrap();
+        }
+        for (from, to, field) in [
+            ("period_ms = 50", "period_ms = 40", "`control`"),
+            ("frame = \"tool\"", "frame = \"base\"", "`command.frame`"),
+            ("rate_hz = 40.0", "rate_hz = 50.0", "`command.rate_hz`"),
+            ("seed = 0", "seed = 3", "`pipeline`"),
+            ("node_name = \"awmd\"", "node_name = \"awmd2\"", "`ipc`"),
+            ("fps = 30.0", "fps = 15.0", "`camera`"),
+            ("poll_ms = 5", "poll_ms = 6", "`audio`"),
+            (
+                "spin_before_deadline_us = 0",
+                "spin_before_deadline_us = 5",
+                "`rt`",
+            ),
+        ] {
+            assert!(EMBEDDED_DEFAULT.contains(from), "{from}");
+            let new = parse(&EMBEDDED_DEFAULT.replace(from, to)).unwrap();
+            let e = old.check_reload(&new).unwrap_err().to_string();
+            assert!(e.contains(field) && e.contains("not reloadable"), "{e}");
+        }
     }
 }

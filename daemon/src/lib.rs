@@ -9,6 +9,12 @@
 //! * [`notify`]: systemd's notify protocol over a Unix datagram socket (no libsystemd), the
 //!   watchdog interval and the [`notify::WatchdogGate`] that pings only while the loop advances.
 //!
+//! * [`tick`] / [`stream`]: the body of a control tick (window + frame → pipeline → chunk) and
+//!   of a streamer cycle (chunk → overrun policy → streamer → command, telemetry), shared by
+//! * [`run`]: `awmd`'s real-time threads, SIGHUP reload, and
+//! * [`sim`]: virtual time — the same loop on a virtual clock against a [`sim::World`],
+//!   deterministic, as fast as the models run.
+//!
 //! See `daemon/README.md` for the design and the unit files in `daemon/systemd/`.
 
 pub mod notify;
@@ -16,6 +22,10 @@ pub mod period;
 pub mod rt;
 pub mod rtlog;
 
-// awmd, the control-loop daemon: its configuration and its threads.
+// awmd, the control-loop daemon: its configuration, the tick and streamer bodies shared by the
+// real-time threads and the virtual-time driver, the threads, and virtual time.
 pub mod config;
 pub mod run;
+pub mod sim;
+pub mod stream;
+pub mod tick;

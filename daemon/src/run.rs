@@ -1,9 +1,14 @@
 //! `awmd`'s threads: audio (the WAV source's own thread + a front-end worker), camera, the 50 ms
 //! control loop, the 40 Hz command streamer and the supervisor (the caller of [`run`]).
 //!
-//! The loop hands action chunks to the streamer thread through [`ChunkSlot`], a seqlock of
-//! atomics (no lock, no allocation); the streamer thread owns the `Streamer` and every iceoryx2
-//! port. The loop and the streamer never call `tracing`: they write [`rtlog`] records.
+//! The loop runs every tick through [`TickCore::tick`] and hands action chunks to the streamer
+//! thread through [`ChunkSlot`] (a seqlock of atomics) and its tick reports through an SPSC ring;
+//! the streamer thread owns every iceoryx2 port and runs each cycle through
+//! [`StreamSide::cycle`] — the same functions the virtual-time driver ([`crate::sim`]) runs.
+//! The loop and the streamer never call `tracing`: they write [`rtlog`] records.
+//!
+//! Signals: SIGTERM / SIGINT stop (zero twists, heartbeat `Stopping`); SIGHUP reloads what is
+//! safe to reload ([`DaemonConfig::check_reload`]) with `RELOADING=1` … `READY=1`.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
@@ -11,30 +16,25 @@ use std::sync::mpsc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use awm_audio::frontend::{Frontend, FrontendWorker};
-use awm_audio::ring::sample_ring;
 use awm_audio::source::{AudioSource, EventSink, SourceHandle, WavSource};
-use awm_audio::window::{WindowError, WindowReader, spectrogram_window};
-use awm_audio::{FbankConfig, Normaliser};
-use awm_camera::{
-    CameraSource, FrameReader, FrameWriter, Norm, PreprocessConfig, Preprocessor, SyntheticConfig,
-    SyntheticSource, frame_handoff,
-};
-use awm_core::{MonotonicClock, Timestamp};
+use awm_audio::window::WindowReader;
+use awm_camera::{CameraSource, FrameReader, SyntheticConfig, SyntheticSource};
+use awm_core::MonotonicClock;
 use awm_ipc::{
-    ArmState, AwmNode, DaemonState, Frame, Heartbeat, IpcSettings, Svc, TwistCommand, services,
+    ArmState, AwmNode, DaemonState, Heartbeat, IpcSettings, Svc, Telemetry, TwistCommand, services,
 };
-use awm_onnx::{GraphId, Pipeline, TickError, TickInput};
-use awm_streamer::{ArmFeedback, Streamer, StreamerConfig};
 
-use crate::config::{DaemonConfig, TwistFrame};
+pub use crate::stream::{ChunkSlot, MAX_CHUNK};
+
+use crate::config::{ArmSource, ConfigError, DaemonConfig};
 use crate::notify::{Notifier, WatchdogGate, watchdog_interval};
 use crate::period::{LatencyHistogram, Periodic};
 use crate::rt::apply_rt;
 use crate::rtlog::{self, Logger, Record, RecordKind};
-
-/// Action chunk capacity of the handoff (H × A values).
-pub const MAX_CHUNK: usize = 64 * 6;
+use crate::stream::{ChunkEvent, Mailbox, Outputs, StreamSettings, StreamSide};
+use crate::tick::{
+    CameraChain, TickCore, TickOutcome, TickReport, audio_chain, camera_chain, publish_frame,
+};
 
 /// Why the daemon could not start.
 #[derive(Debug, thiserror::Error)]
@@ -61,65 +61,24 @@ fn startup(what: &'static str) -> impl FnOnce(String) -> RunError {
     move |why| RunError::Startup { what, why }
 }
 
-/// The latest action chunk and its observation time: one writer (the loop), one reader (the
-/// streamer thread). Seqlock over atomics: odd `seq` = write in progress.
-#[derive(Debug)]
-pub struct ChunkSlot {
-    seq: AtomicU64,
-    obs_ns: AtomicU64,
-    len: AtomicU64,
-    data: Box<[AtomicU32]>,
-}
-
-impl ChunkSlot {
-    /// An empty slot for chunks of up to `cap` values.
-    pub fn new(cap: usize) -> Self {
-        Self {
-            seq: AtomicU64::new(0),
-            obs_ns: AtomicU64::new(0),
-            len: AtomicU64::new(0),
-            data: (0..cap).map(|_| AtomicU32::new(0)).collect(),
-        }
-    }
-
-    /// Publishes `chunk` (single writer only). Wait-free, no allocation.
-    pub fn write(&self, chunk: &[f32], obs: Timestamp) {
-        let s = self.seq.load(Ordering::Relaxed);
-        self.seq.store(s + 1, Ordering::Relaxed);
-        std::sync::atomic::fence(Ordering::Release);
-        let n = chunk.len().min(self.data.len());
-        for (cell, v) in self.data.iter().zip(&chunk[..n]) {
-            cell.store(v.to_bits(), Ordering::Relaxed);
-        }
-        self.len.store(n as u64, Ordering::Relaxed);
-        self.obs_ns.store(obs.nanos(), Ordering::Relaxed);
-        self.seq.store(s + 2, Ordering::Release);
-    }
-
-    /// Copies the chunk into `out` if one newer than `last_seq` is there; returns
-    /// `(seq, len, obs)`. `None`: nothing new, or the writer was mid-write on every retry.
-    pub fn read_new(&self, last_seq: u64, out: &mut [f32]) -> Option<(u64, usize, Timestamp)> {
-        for _ in 0..4 {
-            let s1 = self.seq.load(Ordering::Acquire);
-            if s1 == last_seq || s1 == 0 {
-                return None;
-            }
-            if s1 & 1 == 1 {
-                std::hint::spin_loop();
-                continue;
-            }
-            let n = (self.len.load(Ordering::Relaxed) as usize).min(out.len());
-            for (o, cell) in out[..n].iter_mut().zip(self.data.iter()) {
-                *o = f32::from_bits(cell.load(Ordering::Relaxed));
-            }
-            let obs = Timestamp(self.obs_ns.load(Ordering::Relaxed));
-            std::sync::atomic::fence(Ordering::Acquire);
-            if self.seq.load(Ordering::Relaxed) == s1 {
-                return Some((s1, n, obs));
-            }
-        }
-        None
-    }
+/// Why a reload (SIGHUP) was refused; the running configuration stays in force.
+#[derive(Debug, thiserror::Error)]
+pub enum ReloadError {
+    /// The new file is malformed, invalid, or changes a field that is not reloadable (the
+    /// message names the file and the field).
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// The streamer refused the new settings.
+    #[error("config {}: the streamer refuses it: {source}", path.display())]
+    Streamer {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The error.
+        source: awm_streamer::StreamerError,
+    },
+    /// The streamer thread did not take the new settings in time.
+    #[error("the streamer thread did not take the new settings within {0:?}")]
+    Handover(Duration),
 }
 
 /// Counters and gauges shared by the threads (all atomics).
@@ -139,6 +98,8 @@ pub struct Shared {
     pub tick_errors: AtomicU64,
     /// Missed periods of the loop.
     pub missed: AtomicU64,
+    /// Ticks whose work ran past the next deadline.
+    pub overruns: AtomicU64,
     /// Tick work time p50 / p99 / max (ns) over the ticks that ran the pipeline.
     pub tick_p50_ns: AtomicU64,
     /// See `tick_p50_ns`.
@@ -157,10 +118,20 @@ pub struct Shared {
     pub chunks_rejected: AtomicU64,
     /// ArmState messages received.
     pub arm_states: AtomicU64,
+    /// Streamer cycles during which the loop owed a chunk (overrun or skipped tick).
+    pub late_cycles: AtomicU64,
+    /// Telemetry messages published.
+    pub telemetry: AtomicU64,
+    /// Reloads the streamer thread swapped in.
+    pub reloads: AtomicU64,
     /// The last published twist (f32 bits).
     pub twist: [AtomicU32; 6],
     /// The chunk handoff.
     pub chunk: ChunkSlot,
+    /// New streamer settings from a reload (supervisor → streamer thread).
+    pub incoming: Mailbox<StreamSettings>,
+    /// The settings a reload replaced (streamer thread → supervisor, which drops them).
+    pub retired: Mailbox<StreamSettings>,
 }
 
 impl Shared {
@@ -173,6 +144,7 @@ impl Shared {
             skip_stale: AtomicU64::new(0),
             tick_errors: AtomicU64::new(0),
             missed: AtomicU64::new(0),
+            overruns: AtomicU64::new(0),
             tick_p50_ns: AtomicU64::new(0),
             tick_p99_ns: AtomicU64::new(0),
             tick_max_ns: AtomicU64::new(0),
@@ -182,8 +154,13 @@ impl Shared {
             commands: AtomicU64::new(0),
             chunks_rejected: AtomicU64::new(0),
             arm_states: AtomicU64::new(0),
+            late_cycles: AtomicU64::new(0),
+            telemetry: AtomicU64::new(0),
+            reloads: AtomicU64::new(0),
             twist: std::array::from_fn(|_| AtomicU32::new(0)),
             chunk: ChunkSlot::new(MAX_CHUNK),
+            incoming: Mailbox::new(),
+            retired: Mailbox::new(),
         }
     }
 
@@ -196,17 +173,22 @@ impl Shared {
 // Signals
 
 static TERMINATE: AtomicBool = AtomicBool::new(false);
+static RELOAD: AtomicBool = AtomicBool::new(false);
 
-extern "C" fn on_signal(_signal: libc::c_int) {
-    // Only an atomic store: async-signal-safe.
-    TERMINATE.store(true, Ordering::SeqCst);
+extern "C" fn on_signal(signal: libc::c_int) {
+    // Only atomic stores: async-signal-safe.
+    if signal == libc::SIGHUP {
+        RELOAD.store(true, Ordering::SeqCst);
+    } else {
+        TERMINATE.store(true, Ordering::SeqCst);
+    }
 }
 
-fn install_signal_handlers() -> Result<&'static AtomicBool, RunError> {
-    for signal in [libc::SIGTERM, libc::SIGINT] {
+fn install_signal_handlers() -> Result<(&'static AtomicBool, &'static AtomicBool), RunError> {
+    for signal in [libc::SIGTERM, libc::SIGINT, libc::SIGHUP] {
         let handler = on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
-        // SAFETY: `on_signal` only performs an atomic store (async-signal-safe); SIGTERM and
-        // SIGINT are valid, catchable signals.
+        // SAFETY: `on_signal` only performs atomic stores (async-signal-safe); SIGTERM, SIGINT
+        // and SIGHUP are valid, catchable signals.
         let previous = unsafe { libc::signal(signal, handler) };
         if previous == libc::SIG_ERR {
             return Err(RunError::Startup {
@@ -215,7 +197,7 @@ fn install_signal_handlers() -> Result<&'static AtomicBool, RunError> {
             });
         }
     }
-    Ok(&TERMINATE)
+    Ok((&TERMINATE, &RELOAD))
 }
 
 // rtlog record codes (field `a` of `RecordKind::Event/Error/Warning`).
@@ -224,9 +206,46 @@ const EV_CHUNK_REJECTED: u64 = 2;
 const EV_IPC_SEND: u64 = 3;
 const EV_IPC_RECEIVE: u64 = 4;
 const EV_MISSED: u64 = 5;
+const EV_RELOADED: u64 = 6;
 
-fn graph_code(g: GraphId) -> u64 {
-    g as u64
+/// Hooks of the binary into the daemon.
+#[derive(Default)]
+pub struct RunHooks {
+    /// Applies a `tracing` filter (`log.level`) on reload; `Ok(false)` = deliberately not
+    /// applied (e.g. `RUST_LOG` overrides it). `None`: log levels are not reloadable.
+    #[allow(clippy::type_complexity)]
+    pub log_filter: Option<Box<dyn Fn(&str) -> Result<bool, String> + Send + Sync>>,
+}
+
+impl std::fmt::Debug for RunHooks {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunHooks")
+            .field("log_filter", &self.log_filter.is_some())
+            .finish()
+    }
+}
+
+/// Logs which arm section the streamer uses and its values.
+pub fn log_arm(cfg: &DaemonConfig) {
+    let a = &cfg.arm;
+    let from = match &cfg.arm_source {
+        ArmSource::File(_) => "calibration file",
+        ArmSource::BuiltIn | ArmSource::FileWithoutArm(_) => "built-in defaults",
+    };
+    tracing::info!(
+        source = %cfg.arm_source,
+        max_velocity = ?a.limits.max_velocity,
+        max_acceleration = ?a.limits.max_acceleration,
+        max_jerk = ?a.limits.max_jerk,
+        workspace = ?a.workspace.map(|w| (w.min_m, w.max_m, w.mode)),
+        policy_frame = ?a.frames.policy,
+        command_frame = ?cfg.command.frame,
+        calib_rotation_xyzw = ?a.frames.calib_rotation_xyzw,
+        lever_arm_m = ?a.frames.lever_arm_m,
+        on_overrun = ?cfg.command.on_overrun,
+        overrun_decay_tau_ms = cfg.command.overrun_decay_tau_ms,
+        "streamer limits, workspace and frames from the {from}"
+    );
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -234,28 +253,27 @@ fn graph_code(g: GraphId) -> u64 {
 
 /// Runs the daemon until SIGTERM/SIGINT; `Ok(())` is a clean stop.
 pub fn run(cfg: DaemonConfig) -> Result<(), RunError> {
-    let term = install_signal_handlers()?;
+    run_with(cfg, RunHooks::default())
+}
+
+/// [`run`] with the binary's hooks (log-level reload).
+pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
+    let (term, reload) = install_signal_handlers()?;
     let shared = Arc::new(Shared::new());
     let notifier = Notifier::from_env().map_err(|e| startup("NOTIFY_SOCKET")(e.to_string()))?;
     if !notifier.is_enabled() {
         tracing::info!("NOTIFY_SOCKET not set: systemd notifications off");
     }
     tracing::info!(config = %cfg.source.display(), "awmd starting");
+    if cfg.audio.calib.is_none() {
+        tracing::info!(
+            "no audio.calib configured: normalising with the built-in \
+             Normaliser::min_max(-15.942385, 10.0, clip = true)"
+        );
+    }
+    log_arm(&cfg);
 
     // --- audio
-    let fbank = FbankConfig::default();
-    let norm = match &cfg.audio.calib {
-        Some(p) => awm_calib::load_normaliser(p, &fbank)
-            .map_err(|e| startup("audio.calib")(e.to_string()))?,
-        None => {
-            tracing::info!(
-                "no calibration file configured: normalising with the built-in \
-                 Normaliser::min_max(-15.942385, 10.0, clip = true)"
-            );
-            Normaliser::min_max(-15.942385, 10.0, true)
-                .map_err(|e| startup("normaliser")(e.to_string()))?
-        }
-    };
     let wav = WavSource::open(
         cfg.audio.wav.clone(),
         cfg.audio.channel,
@@ -265,14 +283,12 @@ pub fn run(cfg: DaemonConfig) -> Result<(), RunError> {
     .map_err(|e| startup("audio.wav")(e.to_string()))?;
     let rate = wav.info().sample_rate;
     let name = wav.info().name.clone();
-    let (ring_tx, ring_rx) = sample_ring(rate as usize, rate);
-    let (win_tx, win_rx) = spectrogram_window(cfg.audio.window_frames, fbank.n_mels, 64);
-    let frontend = Frontend::new(rate, fbank, Some(norm), &name)
-        .map_err(|e| startup("audio")(e.to_string()))?;
-    let mut worker = FrontendWorker::new(ring_rx, frontend, win_tx, (rate / 100) as usize);
+    let chain = audio_chain(&cfg, rate, &name).map_err(|e| startup("audio")(e.to_string()))?;
+    let mut worker = chain.worker;
+    let window = chain.window;
     let (etx, erx) = mpsc::sync_channel(64);
     let audio_handle: SourceHandle = Box::new(wav)
-        .start(ring_tx, EventSink::new(etx))
+        .start(chain.ring, EventSink::new(etx))
         .map_err(|e| startup("audio source")(e.to_string()))?;
     tracing::info!(source = %name, rate, "audio source started");
     let poll = Duration::from_millis(cfg.audio.poll_ms);
@@ -301,17 +317,16 @@ pub fn run(cfg: DaemonConfig) -> Result<(), RunError> {
         fps: cfg.camera.fps,
     };
     let mut camera = SyntheticSource::new(cam_cfg).map_err(|e| startup("camera")(e.to_string()))?;
-    let pre_cfg = PreprocessConfig {
-        norm: Norm::ImageNet,
-        ..PreprocessConfig::default()
-    };
-    let mut pre =
-        Preprocessor::new(pre_cfg).map_err(|e| startup("camera preprocess")(e.to_string()))?;
-    let image_len = pre.output_len();
-    let (cam_tx, cam_rx) = frame_handoff(image_len * 4);
+    let CameraChain {
+        pre,
+        tx: cam_tx,
+        rx: cam_rx,
+        image_len,
+        tensor,
+    } = camera_chain().map_err(|e| startup("camera preprocess")(e.to_string()))?;
     let sh = shared.clone();
     let camera_thread = spawn("awm-camera", move || {
-        camera_loop(&sh, &mut camera, &mut pre, cam_tx, image_len);
+        camera_loop(&sh, &mut camera, pre, tensor, cam_tx);
     })?;
 
     // --- control loop (loads the pipeline on its own thread, then runs)
@@ -323,10 +338,20 @@ pub fn run(cfg: DaemonConfig) -> Result<(), RunError> {
             source,
         }
     })?;
+    let (rep_tx, rep_rx) = rtlog::channel::<TickReport>(64);
     let sh = shared.clone();
     let lcfg = cfg.clone();
     let loop_thread = spawn("awm-loop", move || {
-        control_loop(&sh, &lcfg, win_rx, cam_rx, image_len, loop_log_tx, ltx);
+        control_loop(
+            &sh,
+            &lcfg,
+            window,
+            cam_rx,
+            image_len,
+            loop_log_tx,
+            rep_tx,
+            ltx,
+        );
     })?;
 
     // --- streamer + IPC
@@ -341,7 +366,7 @@ pub fn run(cfg: DaemonConfig) -> Result<(), RunError> {
     let sh = shared.clone();
     let scfg = cfg.clone();
     let streamer_thread = spawn("awm-streamer", move || {
-        streamer_loop(&sh, &scfg, str_log_tx, stx);
+        streamer_loop(&sh, &scfg, str_log_tx, rep_rx, stx);
     })?;
 
     let threads = Threads {
@@ -399,6 +424,7 @@ pub fn run(cfg: DaemonConfig) -> Result<(), RunError> {
     let mut next_ping = Instant::now();
     let mut next_status = Instant::now() + Duration::from_secs(1);
     let mut ready = false;
+    let mut current = cfg;
     while !term.load(Ordering::SeqCst) && !shared.stop.load(Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(20));
         if !ready
@@ -410,6 +436,23 @@ pub fn run(cfg: DaemonConfig) -> Result<(), RunError> {
             let _ = notifier.ready();
             let _ = notifier.status("running");
             tracing::info!("ready: first window full, heartbeat Running");
+        }
+        if reload.swap(false, Ordering::SeqCst) {
+            let _ = notifier.reloading(MonotonicClock::now());
+            tracing::info!(config = %current.source.display(), "SIGHUP: reloading");
+            match reload_config(&current, &shared, &hooks) {
+                Ok(new) => {
+                    current = new;
+                    let _ = notifier.status("running (reloaded)");
+                    tracing::info!(config = %current.source.display(), "reloaded");
+                }
+                Err(e) => {
+                    tracing::error!("reload refused, the running configuration is kept: {e}");
+                    let _ = notifier.status(&format!("running; reload refused: {e}"));
+                }
+            }
+            // READY=1 ends the reload either way (the old configuration is in force on error).
+            let _ = notifier.ready();
         }
         if let Some(iv) = wd
             && Instant::now() >= next_ping
@@ -430,24 +473,82 @@ pub fn run(cfg: DaemonConfig) -> Result<(), RunError> {
     Ok(())
 }
 
+/// How long the supervisor waits for the streamer thread to take reloaded settings.
+const HANDOVER_TIMEOUT: Duration = Duration::from_secs(3);
+
+/// Reloads `current`'s file: parse and validate, refuse non-reloadable changes, build the new
+/// streamer settings here (they allocate), hand them to the streamer thread, drop the old ones
+/// here, apply the log level. On any error nothing has changed.
+fn reload_config(
+    current: &DaemonConfig,
+    shared: &Shared,
+    hooks: &RunHooks,
+) -> Result<DaemonConfig, ReloadError> {
+    let new = current.reload()?;
+    current.check_reload(&new)?;
+    let settings = StreamSettings::from_config(&new).map_err(|source| ReloadError::Streamer {
+        path: new.source.clone(),
+        source,
+    })?;
+    drop(shared.retired.take());
+    if let Err(back) = shared.incoming.put(Box::new(settings)) {
+        // Cannot happen (the supervisor is the only writer and waits below); refuse anyway.
+        drop(back);
+        return Err(ReloadError::Handover(Duration::ZERO));
+    }
+    let t0 = Instant::now();
+    loop {
+        if let Some(old) = shared.retired.take() {
+            drop(old);
+            break;
+        }
+        if t0.elapsed() > HANDOVER_TIMEOUT || shared.stop.load(Ordering::Relaxed) {
+            // Take the settings back if the streamer has not; if it took them meanwhile, they
+            // are in force and only the old ones' return is late.
+            if shared.incoming.take().is_some() {
+                return Err(ReloadError::Handover(HANDOVER_TIMEOUT));
+            }
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    log_arm(&new);
+    if new.log != current.log {
+        match &hooks.log_filter {
+            Some(f) => match f(&new.log.level) {
+                Ok(true) => tracing::info!(level = %new.log.level, "log level reloaded"),
+                Ok(false) => {}
+                Err(e) => tracing::warn!(level = %new.log.level, "log level not applied: {e}"),
+            },
+            None => tracing::warn!("log.level changed, but this process cannot reload it"),
+        }
+    }
+    Ok(new)
+}
+
 fn status_line(s: &Shared) {
     let t = s.twist();
     tracing::info!(
         "status: ticks={} ok={} tick_p50={:.2}ms tick_p99={:.2}ms tick_max={:.2}ms missed={} \
-         skipped_filling={} skipped_stale={} tick_errors={} commands={} arm_states={} \
-         chunks_rejected={} cmd=[{:.4} {:.4} {:.4} | {:.4} {:.4} {:.4}]",
+         overruns={} skipped_filling={} skipped_stale={} tick_errors={} commands={} \
+         late_cycles={} arm_states={} chunks_rejected={} telemetry={} reloads={} \
+         cmd=[{:.4} {:.4} {:.4} | {:.4} {:.4} {:.4}]",
         s.ticks.load(Ordering::Relaxed),
         s.ok_ticks.load(Ordering::Relaxed),
         s.tick_p50_ns.load(Ordering::Relaxed) as f64 / 1e6,
         s.tick_p99_ns.load(Ordering::Relaxed) as f64 / 1e6,
         s.tick_max_ns.load(Ordering::Relaxed) as f64 / 1e6,
         s.missed.load(Ordering::Relaxed),
+        s.overruns.load(Ordering::Relaxed),
         s.skip_filling.load(Ordering::Relaxed),
         s.skip_stale.load(Ordering::Relaxed),
         s.tick_errors.load(Ordering::Relaxed),
         s.commands.load(Ordering::Relaxed),
+        s.late_cycles.load(Ordering::Relaxed),
         s.arm_states.load(Ordering::Relaxed),
         s.chunks_rejected.load(Ordering::Relaxed),
+        s.telemetry.load(Ordering::Relaxed),
+        s.reloads.load(Ordering::Relaxed),
         t[0],
         t[1],
         t[2],
@@ -501,26 +602,17 @@ fn spawn(
 fn camera_loop(
     sh: &Shared,
     camera: &mut SyntheticSource,
-    pre: &mut Preprocessor,
-    mut tx: FrameWriter,
-    image_len: usize,
+    mut pre: awm_camera::Preprocessor,
+    mut tensor: Vec<f32>,
+    mut tx: awm_camera::FrameWriter,
 ) {
     let mut rgb = Vec::new();
-    let mut tensor = vec![0.0f32; image_len];
     let clock = MonotonicClock;
     while !sh.stop.load(Ordering::Relaxed) {
         match camera.next_frame(&clock, Duration::from_millis(100), &mut rgb) {
             Ok(Some(meta)) => {
-                if let Err(e) = pre.process(&rgb, meta.width, meta.height, &mut tensor) {
-                    tracing::error!(error = %e, "camera preprocess failed");
-                    continue;
-                }
-                let slot = tx.slot_mut();
-                for (dst, v) in slot.chunks_exact_mut(4).zip(&tensor) {
-                    dst.copy_from_slice(&v.to_ne_bytes());
-                }
-                if let Err(e) = tx.commit(meta, image_len * 4) {
-                    tracing::error!(error = %e, "camera handoff failed");
+                if let Err(e) = publish_frame(&mut pre, &mut tensor, &mut tx, &rgb, meta) {
+                    tracing::error!(error = %e, "camera preprocess / handoff failed");
                 }
             }
             Ok(None) => {}
@@ -535,6 +627,7 @@ fn camera_loop(
 // ---------------------------------------------------------------------------------------------
 // Control loop
 
+#[allow(clippy::too_many_arguments)]
 fn control_loop(
     sh: &Shared,
     cfg: &DaemonConfig,
@@ -542,39 +635,31 @@ fn control_loop(
     mut camera: FrameReader,
     image_len: usize,
     mut log: rtlog::Producer<Record>,
+    mut reports: rtlog::Producer<TickReport>,
     started: mpsc::SyncSender<Result<(usize, usize), String>>,
 ) {
     // RT settings apply to this thread (policy, affinity), before the pipeline's allocations.
     let report = apply_rt(&cfg.rt);
     let rt_text = report.to_string();
-    let mut pipeline = match load_pipeline(cfg, &window) {
-        Ok(p) => p,
+    let mut core = match TickCore::load(cfg, window.frames(), window.bins(), image_len) {
+        Ok(c) => c,
         Err(e) => {
-            let _ = started.send(Err(e));
+            let _ = started.send(Err(e.to_string()));
             return;
         }
     };
-    let d = pipeline.dims();
+    let d = core.pipeline().dims();
     // The only `tracing` of this thread: before the loop starts.
     tracing::info!(rt = %rt_text.replace('\n', "; "), "RT settings of the control loop");
     tracing::info!(
-        world_steps = pipeline.world_steps(),
-        policy_steps = pipeline.policy_steps(),
+        world_steps = core.pipeline().world_steps(),
+        policy_steps = core.pipeline().policy_steps(),
         model_dir = %cfg.pipeline.model_dir.display(),
         "pipeline loaded"
     );
-    let mut out = pipeline.new_output();
-    let mut spec = vec![0.0f32; window.frames() * window.bins()];
-    let mut image = vec![0.0f32; image_len];
-    let mut frame_cond = vec![0.0f32; d.l_out * 6];
-    let mut prev_chunk = vec![0.0f32; d.h * d.a];
-    let mut prev_obs: Option<Timestamp> = None;
-    let step_ns = (StreamerConfig::kinova_default().chunk.step_ms * 1e6) as u64;
-    // A future token covers T_out frames of 10 ms / L_out tokens.
-    let token_ns = (d.t_out as u64 * 10_000_000) / d.l_out.max(1) as u64;
-    let max_age = Duration::from_millis(cfg.control.camera_max_age_ms);
     let mut hist = LatencyHistogram::new();
     let spin = Duration::from_micros(u64::from(cfg.rt.spin_before_deadline_us));
+    let period_ns = cfg.control.period_ms * 1_000_000;
     let mut periodic = match Periodic::new(
         MonotonicClock,
         Duration::from_millis(cfg.control.period_ms),
@@ -588,6 +673,7 @@ fn control_loop(
     };
     sh.warmed.store(true, Ordering::Release);
     let _ = started.send(Ok((d.h, d.a)));
+    let clock = MonotonicClock;
 
     while !sh.stop.load(Ordering::Relaxed) {
         let wake = periodic.wait();
@@ -602,51 +688,21 @@ fn control_loop(
                 0.0,
             ));
         }
-        let meta = match window.snapshot(&mut spec) {
-            Ok(m) => m,
-            Err(
-                WindowError::Filling { .. }
-                | WindowError::Contended(_)
-                | WindowError::BufferSize { .. },
-            ) => {
+        let r = core.tick(&wake, &window, &mut camera, &clock, &clock, |chunk, obs| {
+            sh.chunk.write(chunk, obs, wake.deadline)
+        });
+        match r.outcome {
+            TickOutcome::Filling => {
                 sh.skip_filling.fetch_add(1, Ordering::Relaxed);
-                continue;
             }
-        };
-        sh.window_full.store(true, Ordering::Release);
-        let now = MonotonicClock::now();
-        match camera.latest_fresh(now, max_age) {
-            Ok(f) => {
-                for (v, b) in image.iter_mut().zip(f.data.chunks_exact(4)) {
-                    *v = f32::from_ne_bytes([b[0], b[1], b[2], b[3]]);
-                }
-            }
-            Err(_) => {
+            TickOutcome::StaleCamera => {
+                sh.window_full.store(true, Ordering::Release);
                 sh.skip_stale.fetch_add(1, Ordering::Relaxed);
-                continue;
             }
-        }
-        fill_frame_cond(
-            &mut frame_cond,
-            prev_obs.map(|p| (p, &prev_chunk[..])),
-            meta.newest_ts,
-            step_ns,
-            token_ns,
-        );
-        let input = TickInput {
-            spec: &spec,
-            image: &image,
-            frame_cond: &frame_cond,
-        };
-        match pipeline.tick(&input, &mut out) {
-            Ok(()) => {
-                sh.chunk.write(&out.actions, meta.newest_ts);
-                let n = prev_chunk.len();
-                prev_chunk.copy_from_slice(&out.actions[..n]);
-                prev_obs = Some(meta.newest_ts);
+            TickOutcome::Chunk => {
+                sh.window_full.store(true, Ordering::Release);
                 sh.ok_ticks.fetch_add(1, Ordering::Relaxed);
-                let took = MonotonicClock::now().since(wake.woke);
-                hist.record(took);
+                hist.record(r.end.since(wake.woke));
                 let n = hist.count();
                 if n <= 20 || n.is_multiple_of(20) {
                     sh.tick_p50_ns
@@ -656,141 +712,141 @@ fn control_loop(
                     sh.tick_max_ns.store(hist.max(), Ordering::Relaxed);
                 }
             }
-            Err(e) => {
+            TickOutcome::Failed(g) => {
+                sh.window_full.store(true, Ordering::Release);
                 sh.tick_errors.fetch_add(1, Ordering::Relaxed);
-                let g = match e {
-                    TickError::NonFinite(n) => graph_code(n.graph),
-                    TickError::Engine(g) | TickError::BadBuffer(g) => graph_code(g),
-                };
-                log.push(Record::new(now, RecordKind::Error, EV_TICK_ERROR, g, 0.0));
+                log.push(Record::new(
+                    r.end,
+                    RecordKind::Error,
+                    EV_TICK_ERROR,
+                    g as u64,
+                    0.0,
+                ));
             }
         }
-    }
-}
-
-/// `frame_cond[k]` = the previous chunk's velocity at `t_now + (k + 0.5)·token`, linearly
-/// interpolated between its steps; zeros before the first chunk and past its horizon.
-fn fill_frame_cond(
-    out: &mut [f32],
-    prev: Option<(Timestamp, &[f32])>,
-    t_now: Timestamp,
-    step_ns: u64,
-    token_ns: u64,
-) {
-    out.fill(0.0);
-    let Some((obs, chunk)) = prev else { return };
-    let steps = chunk.len() / 6;
-    if steps == 0 || step_ns == 0 {
-        return;
-    }
-    let base = t_now.since(obs) as f64;
-    for (k, row) in out.chunks_exact_mut(6).enumerate() {
-        let t = base + (k as f64 + 0.5) * token_ns as f64;
-        let p = t / step_ns as f64;
-        if p >= steps as f64 {
-            break;
+        if r.overran(period_ns) {
+            sh.overruns.fetch_add(1, Ordering::Relaxed);
+            let work = r.end.since(wake.deadline);
+            log.push(Record::new(
+                r.end,
+                RecordKind::Overrun,
+                wake.index,
+                work,
+                work as f64 / period_ns as f64,
+            ));
         }
-        let i0 = p.floor() as usize;
-        let i1 = (i0 + 1).min(steps - 1);
-        let a = (p - i0 as f64) as f32;
-        for (j, v) in row.iter_mut().enumerate() {
-            *v = (1.0 - a) * chunk[i0 * 6 + j] + a * chunk[i1 * 6 + j];
-        }
+        // The streamer thread publishes it as awm/telemetry (a full ring drops the report).
+        reports.push(r);
     }
-}
-
-fn load_pipeline(cfg: &DaemonConfig, window: &WindowReader) -> Result<Pipeline, String> {
-    let pipeline = Pipeline::load(&cfg.pipeline).map_err(|e| e.to_string())?;
-    let d = pipeline.dims();
-    if d.t_in != window.frames() || d.m != window.bins() {
-        return Err(format!(
-            "model wants a [{}, {}] spectrogram, the window is [{}, {}] (audio.window_frames)",
-            d.t_in,
-            d.m,
-            window.frames(),
-            window.bins()
-        ));
-    }
-    let steps = StreamerConfig::kinova_default().chunk.steps;
-    if d.h * d.a > MAX_CHUNK || d.a != 6 || d.h != steps {
-        return Err(format!(
-            "action chunk [{}, {}] does not fit the streamer's {steps} × 6",
-            d.h, d.a
-        ));
-    }
-    Ok(pipeline)
 }
 
 type Pub<T> = iceoryx2::port::publisher::Publisher<Svc, T, ()>;
 type Sub<T> = iceoryx2::port::subscriber::Subscriber<Svc, T, ()>;
-type Ports = (
-    AwmNode,
-    usize,
-    Pub<TwistCommand>,
-    Pub<Heartbeat>,
-    Sub<ArmState>,
-    IpcSettings,
-);
+
+struct Ports {
+    _node: AwmNode,
+    dead: usize,
+    twist: Pub<TwistCommand>,
+    heartbeat: Pub<Heartbeat>,
+    telemetry: Pub<Telemetry>,
+    arm: Sub<ArmState>,
+    settings: IpcSettings,
+}
 
 fn open_ipc(cfg: &DaemonConfig) -> Result<Ports, String> {
     let settings = IpcSettings::from_env();
     let node = AwmNode::open(&settings, &cfg.ipc.node_name)
         .map_err(|e| format!("iceoryx2 node {}: {e}", cfg.ipc.node_name))?;
     let dead = node.cleanup_report().dead.len();
-    let twist_pub = services::twist_cmd(&node)
+    let twist = services::twist_cmd(&node)
         .and_then(|s| services::publisher(&s))
         .map_err(|e| e.to_string())?;
-    let hb_pub = services::heartbeat(&node)
+    let heartbeat = services::heartbeat(&node)
         .and_then(|s| services::publisher(&s))
         .map_err(|e| e.to_string())?;
-    let arm_sub = services::arm_state(&node)
+    let telemetry = services::telemetry(&node)
+        .and_then(|s| services::publisher(&s))
+        .map_err(|e| e.to_string())?;
+    let arm = services::arm_state(&node)
         .and_then(|s| services::subscriber(&s))
         .map_err(|e| e.to_string())?;
-    Ok((node, dead, twist_pub, hb_pub, arm_sub, settings))
+    Ok(Ports {
+        _node: node,
+        dead,
+        twist,
+        heartbeat,
+        telemetry,
+        arm,
+        settings,
+    })
+}
+
+/// The streamer thread's outputs: the iceoryx2 publishers.
+struct IpcOut<'a> {
+    sh: &'a Shared,
+    ports: &'a Ports,
+    log: &'a mut rtlog::Producer<Record>,
+}
+
+impl Outputs for IpcOut<'_> {
+    fn twist(&mut self, cmd: &TwistCommand) {
+        if services::send(&self.ports.twist, *cmd).is_err() {
+            self.log.push(Record::new(
+                cmd.header.timestamp(),
+                RecordKind::Warning,
+                EV_IPC_SEND,
+                cmd.header.sequence,
+                0.0,
+            ));
+        }
+        self.sh.commands.fetch_add(1, Ordering::Relaxed);
+    }
+
+    fn telemetry(&mut self, t: &Telemetry) {
+        if services::send(&self.ports.telemetry, *t).is_err() {
+            self.log.push(Record::new(
+                t.header.timestamp(),
+                RecordKind::Warning,
+                EV_IPC_SEND,
+                t.header.sequence,
+                2.0,
+            ));
+        }
+        self.sh.telemetry.fetch_add(1, Ordering::Relaxed);
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
-// Streamer thread: owns the Streamer and every iceoryx2 port
+// Streamer thread: owns the StreamSide and every iceoryx2 port
 
 fn streamer_loop(
     sh: &Shared,
     cfg: &DaemonConfig,
     mut log: rtlog::Producer<Record>,
+    mut reports: rtlog::Consumer<TickReport>,
     started: mpsc::SyncSender<Result<(), String>>,
 ) {
-    let frame = match cfg.command.frame {
-        TwistFrame::Tool => Frame::Tool,
-        TwistFrame::Base => Frame::Base,
-    };
-    let mut scfg = StreamerConfig::kinova_default();
-    scfg.frames.policy = awm_streamer::config::Frame::Tool;
-    scfg.frames.arm = match cfg.command.frame {
-        TwistFrame::Tool => awm_streamer::config::Frame::Tool,
-        TwistFrame::Base => awm_streamer::config::Frame::Base,
-    };
-    let rate_hz = scfg.rate_hz;
-    let steps = scfg.chunk.steps;
-    let streamer = match Streamer::new(scfg) {
+    let mut side = match StreamSide::new(cfg) {
         Ok(s) => s,
         Err(e) => {
             let _ = started.send(Err(format!("streamer: {e}")));
             return;
         }
     };
-    let mut streamer = streamer;
-    let (_node, cleanup, twist_pub, hb_pub, arm_sub, settings) = match open_ipc(cfg) {
+    let ports = match open_ipc(cfg) {
         Ok(x) => x,
         Err(e) => {
             let _ = started.send(Err(e));
             return;
         }
     };
+    let rate_hz = cfg.command.rate_hz;
     tracing::info!(
-        root = %settings.root_path.display(),
+        root = %ports.settings.root_path.display(),
         node = %cfg.ipc.node_name,
-        ?frame,
+        frame = ?side.core.frame(),
         rate_hz,
-        dead_nodes_removed = cleanup,
+        dead_nodes_removed = ports.dead,
         "streamer and IPC ready"
     );
     let period = Duration::from_secs_f64(1.0 / rate_hz);
@@ -802,30 +858,11 @@ fn streamer_loop(
         }
     };
     let _ = started.send(Ok(()));
-    let mut chunk = vec![0.0f32; MAX_CHUNK];
-    let mut last_seq = 0u64;
-    let mut feedback = ArmFeedback::IDENTITY;
-    let mut seq = 0u64;
     let mut hb_seq = 0u64;
-    let send_twist =
-        |seq: &mut u64, log: &mut rtlog::Producer<Record>, lin: [f64; 3], ang: [f64; 3]| {
-            let now = MonotonicClock::now();
-            if services::send(&twist_pub, TwistCommand::new(now, *seq, frame, lin, ang)).is_err() {
-                log.push(Record::new(
-                    now,
-                    RecordKind::Warning,
-                    EV_IPC_SEND,
-                    *seq,
-                    0.0,
-                ));
-            }
-            *seq += 1;
-            sh.commands.fetch_add(1, Ordering::Relaxed);
-        };
     let send_hb = |hb_seq: &mut u64, log: &mut rtlog::Producer<Record>, state: DaemonState| {
         let now = MonotonicClock::now();
         let tick = sh.ticks.load(Ordering::Relaxed);
-        if services::send(&hb_pub, Heartbeat::new(now, *hb_seq, state, tick)).is_err() {
+        if services::send(&ports.heartbeat, Heartbeat::new(now, *hb_seq, state, tick)).is_err() {
             log.push(Record::new(
                 now,
                 RecordKind::Warning,
@@ -836,17 +873,34 @@ fn streamer_loop(
         }
         *hb_seq += 1;
     };
+    let stopwatch = MonotonicClock;
     while !sh.stop.load(Ordering::Relaxed) {
         let wake = periodic.wait();
-        // newest ArmState
+        // A reload: swap the new settings in (no allocation here), return the old ones.
+        if !sh.retired.is_occupied()
+            && let Some(mut new) = sh.incoming.take()
+        {
+            side.core.swap_settings(&mut new);
+            if let Err(old) = sh.retired.put(new) {
+                // Unreachable (checked empty above, the supervisor only takes); keep the
+                // box alive rather than freeing on this thread.
+                std::mem::forget(old);
+            }
+            sh.reloads.fetch_add(1, Ordering::Relaxed);
+            log.push(Record::new(
+                wake.woke,
+                RecordKind::Event,
+                EV_RELOADED,
+                0,
+                0.0,
+            ));
+        }
+        // Newest ArmState.
         loop {
-            match services::receive(&arm_sub) {
+            match services::receive(&ports.arm) {
                 Ok(Some(s)) => {
                     sh.arm_states.fetch_add(1, Ordering::Relaxed);
-                    feedback = ArmFeedback {
-                        tool_position_m: s.position,
-                        tool_orientation_xyzw: s.orientation,
-                    };
+                    side.core.on_arm_state(&s);
                 }
                 Ok(None) => break,
                 Err(_) => {
@@ -861,27 +915,40 @@ fn streamer_loop(
                 }
             }
         }
-        if let Some((s, n, obs)) = sh.chunk.read_new(last_seq, &mut chunk) {
-            last_seq = s;
-            if n == steps * 6 && streamer.submit_flat(&chunk[..n], obs).is_err() {
-                sh.chunks_rejected.fetch_add(1, Ordering::Relaxed);
-                log.push(Record::new(
-                    wake.woke,
-                    RecordKind::Warning,
-                    EV_CHUNK_REJECTED,
-                    s,
-                    0.0,
-                ));
-            }
-        }
         let now = MonotonicClock::now();
-        let tw = streamer.cycle(now, &feedback);
-        for (i, v) in tw.linear.iter().chain(&tw.angular).enumerate() {
+        let out = side.cycle(
+            now,
+            &sh.chunk,
+            &mut reports,
+            &stopwatch,
+            &mut IpcOut {
+                sh,
+                ports: &ports,
+                log: &mut log,
+            },
+        );
+        if let ChunkEvent::Rejected(m, _) = out.chunk {
+            sh.chunks_rejected.fetch_add(1, Ordering::Relaxed);
+            log.push(Record::new(
+                now,
+                RecordKind::Warning,
+                EV_CHUNK_REJECTED,
+                m.seq,
+                0.0,
+            ));
+        }
+        if out.late {
+            sh.late_cycles.fetch_add(1, Ordering::Relaxed);
+        }
+        for (i, v) in out
+            .twist
+            .linear
+            .iter()
+            .chain(&out.twist.angular)
+            .enumerate()
+        {
             sh.twist[i].store(v.to_bits(), Ordering::Relaxed);
         }
-        let lin = tw.linear.map(f64::from);
-        let ang = tw.angular.map(f64::from);
-        send_twist(&mut seq, &mut log, lin, ang);
         let state = if sh.running.load(Ordering::Acquire) {
             DaemonState::Running
         } else {
@@ -890,9 +957,14 @@ fn streamer_loop(
         send_hb(&mut hb_seq, &mut log, state);
     }
     // Stop: zero twists a few times, heartbeat Stopping.
-    streamer.clear();
     for _ in 0..cfg.command.stop_repeats.max(1) {
-        send_twist(&mut seq, &mut log, [0.0; 3], [0.0; 3]);
+        let cmd = side.core.zero_command(MonotonicClock::now());
+        IpcOut {
+            sh,
+            ports: &ports,
+            log: &mut log,
+        }
+        .twist(&cmd);
         send_hb(&mut hb_seq, &mut log, DaemonState::Stopping);
         for a in &sh.twist {
             a.store(0, Ordering::Relaxed);
@@ -904,6 +976,7 @@ fn streamer_loop(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use awm_core::Timestamp;
 
     #[test]
     fn chunk_slot_hands_over_new_chunks_once() {
@@ -911,31 +984,10 @@ mod tests {
         let mut out = [0.0f32; 12];
         assert!(slot.read_new(0, &mut out).is_none());
         let c: Vec<f32> = (0..12).map(|i| i as f32).collect();
-        slot.write(&c, Timestamp(7));
-        let (s, n, obs) = slot.read_new(0, &mut out).unwrap();
-        assert_eq!((n, obs), (12, Timestamp(7)));
+        slot.write(&c, Timestamp(7), Timestamp(9));
+        let m = slot.read_new(0, &mut out).unwrap();
+        assert_eq!((m.len, m.obs, m.deadline), (12, Timestamp(7), Timestamp(9)));
         assert_eq!(&out[..], &c[..]);
-        assert!(slot.read_new(s, &mut out).is_none());
-    }
-
-    #[test]
-    fn frame_cond_interpolates_and_zeros_past_the_horizon() {
-        let mut chunk = vec![0.0f32; 16 * 6];
-        for (i, row) in chunk.chunks_exact_mut(6).enumerate() {
-            row[0] = i as f32;
-        }
-        let mut out = vec![1.0f32; 32 * 6];
-        fill_frame_cond(&mut out, None, Timestamp(0), 50_000_000, 80_000_000);
-        assert!(out.iter().all(|v| *v == 0.0));
-        fill_frame_cond(
-            &mut out,
-            Some((Timestamp(0), &chunk)),
-            Timestamp(0),
-            50_000_000,
-            80_000_000,
-        );
-        assert!((out[0] - 0.8).abs() < 1e-6); // 40 ms / 50 ms
-        assert!((out[6] - 2.4).abs() < 1e-5); // 120 ms
-        assert_eq!(out[10 * 6], 0.0); // 840 ms > 800 ms horizon
+        assert!(slot.read_new(m.seq, &mut out).is_none());
     }
 }

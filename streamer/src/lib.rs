@@ -439,6 +439,46 @@ impl Streamer {
         Ok(())
     }
 
+    /// Takes over the motion state of `previous` (a streamer with another configuration, e.g.
+    /// after a reload): its stored chunks (the newest ones if this ring is smaller), ruckig's
+    /// velocity and acceleration, the last cycle's report and the counters, so the output
+    /// continues smoothly. Both must have the same `chunk.steps`, else nothing is copied and
+    /// `false` is returned. Allocates nothing.
+    pub fn continue_from(&mut self, previous: &Streamer) -> bool {
+        if previous.cfg.chunk.steps != self.cfg.chunk.steps {
+            return false;
+        }
+        for s in self.ring.iter_mut() {
+            s.valid = false;
+        }
+        // Copy the newest `min(capacity)` chunks: repeatedly the newest not yet copied.
+        let mut bound = u64::MAX;
+        let mut include_bound = true;
+        for dst in 0..self.ring.len() {
+            let mut pick: Option<usize> = None;
+            for (i, s) in previous.ring.iter().enumerate() {
+                let below = if include_bound {
+                    s.obs_ns <= bound
+                } else {
+                    s.obs_ns < bound
+                };
+                if s.valid && below && pick.is_none_or(|p| s.obs_ns > previous.ring[p].obs_ns) {
+                    pick = Some(i);
+                }
+            }
+            let Some(i) = pick else { break };
+            self.ring[dst] = previous.ring[i];
+            bound = previous.ring[i].obs_ns;
+            include_bound = false;
+        }
+        self.vel = previous.vel;
+        self.acc = previous.acc;
+        self.last = previous.last;
+        self.stats = previous.stats;
+        self.otg.reset();
+        true
+    }
+
     /// Drops every stored chunk and brings ruckig's state to rest (e.g. after an e-stop).
     pub fn clear(&mut self) {
         for s in self.ring.iter_mut() {
@@ -600,6 +640,24 @@ impl Streamer {
     /// One arm period: the twist to publish now, in the arm's frame. `measured` is the tool pose
     /// at `now`. Never fails: on any doubt the result is [`Twist::ZERO`].
     pub fn cycle(&mut self, now: Timestamp, measured: &ArmFeedback) -> Twist {
+        self.cycle_scaled(now, measured, 1.0)
+    }
+
+    /// [`cycle`](Self::cycle) with the blended policy target multiplied by `target_scale`
+    /// (clamped to `[0, 1]`; NaN counts as 0) before the frames, limits and ruckig, so a caller's
+    /// decay policy (e.g. the daemon's on a control-loop overrun) stays jerk-limited. A scale of
+    /// exactly 1 is bit-identical to [`cycle`](Self::cycle).
+    pub fn cycle_scaled(
+        &mut self,
+        now: Timestamp,
+        measured: &ArmFeedback,
+        target_scale: f64,
+    ) -> Twist {
+        let target_scale = if target_scale.is_nan() {
+            0.0
+        } else {
+            target_scale.clamp(0.0, 1.0)
+        };
         self.stats.cycles += 1;
 
         // Feedback.
@@ -621,7 +679,12 @@ impl Streamer {
         }
 
         // 1. Blend.
-        let (policy_target, source, n) = self.blend(now.nanos());
+        let (mut policy_target, source, n) = self.blend(now.nanos());
+        if target_scale != 1.0 {
+            for v in policy_target.iter_mut() {
+                *v *= target_scale;
+            }
+        }
         match source {
             Source::Stalled => self.stats.stalled_cycles += 1,
             Source::Expired => self.stats.expired_cycles += 1,

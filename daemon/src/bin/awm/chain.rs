@@ -16,8 +16,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use awm_ipc::{
-    ArmMode, ArmState, AwmNode, Heartbeat, IpcSettings, Telemetry, TwistCommand,
-    services,
+    ArmMode, ArmState, AwmNode, Heartbeat, IpcSettings, Telemetry, TwistCommand, services,
 };
 
 /// Options of `awm run`.
@@ -159,9 +158,7 @@ impl View {
             .heartbeat
             .and_then(|h| h.state())
             .map_or("-".to_string(), |s| format!("{s:?}"));
-        let (ticks, missed) = self
-            .last_telemetry
-            .map_or((0, 0), |t| (t.tick, t.overruns));
+        let (ticks, missed) = self.last_telemetry.map_or((0, 0), |t| (t.tick, t.overruns));
         let cmd = self.command.map_or("-".to_string(), |c| {
             format!(
                 "v=[{:+.3} {:+.3} {:+.3}] w=[{:+.3} {:+.3} {:+.3}]",
@@ -203,7 +200,10 @@ fn is_zero(c: &TwistCommand) -> bool {
 }
 
 fn arm_still(a: &ArmState) -> bool {
-    a.twist_linear.iter().chain(&a.twist_angular).all(|v| *v == 0.0)
+    a.twist_linear
+        .iter()
+        .chain(&a.twist_angular)
+        .all(|v| *v == 0.0)
 }
 
 /// Runs the chain until Ctrl-C or `--duration`; an error if a child failed or the arm was not
@@ -233,12 +233,17 @@ pub fn run(args: RunArgs) -> Result<()> {
         // where.
         if std::env::var_os(awm_ipc::config::ROOT_PATH_ENV).is_some() {
             return Err(e).with_context(|| {
-                format!("iceoryx2 root {} (AWM_IPC_ROOT)", settings.root_path.display())
+                format!(
+                    "iceoryx2 root {} (AWM_IPC_ROOT)",
+                    settings.root_path.display()
+                )
             });
         }
         // SAFETY: getuid(2) cannot fail.
         let uid = unsafe { libc::getuid() };
-        let fallback = std::env::temp_dir().join(format!("awm-{uid}")).join("iceoryx2");
+        let fallback = std::env::temp_dir()
+            .join(format!("awm-{uid}"))
+            .join("iceoryx2");
         println!(
             "awm run: cannot use {} ({e}); using {} instead",
             settings.root_path.display(),

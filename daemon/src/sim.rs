@@ -1,0 +1,800 @@
+//! Virtual-time mode: the control loop and the command streamer on a [`VirtualClock`], as fast
+//! as the models run, deterministic (the same configuration, world and seed give the same
+//! commands bit for bit).
+//!
+//! The run is the real-time daemon's code with the threads replaced by one ordered schedule:
+//!
+//! * the loop wakes through [`Periodic`] on the virtual clock (deadlines `start + k·period`);
+//!   before each tick the world's audio up to the deadline goes through the real front end
+//!   ([`audio_chain`]: sample ring → resample → fbank → normalise → window) in 10 ms blocks, and
+//!   the world's newest camera frame through the real preprocessing and handoff
+//!   ([`publish_frame`]); the tick itself is [`TickCore::tick`];
+//! * the streamer wakes through its own [`Periodic`] (`1 / command.rate_hz`, 25 ms at 40 Hz) on
+//!   the same clock, in lock step: every cycle strictly before the next tick runs before it, a
+//!   cycle at the same instant after it. Each cycle is [`StreamSide::cycle`] — the streamer
+//!   thread's function — with the world's arm state as feedback; every command goes to
+//!   [`World::command`] at its virtual time;
+//! * a tick's chunk reaches the streamer at `deadline + World::tick_work(..)`: the loop's clock
+//!   advances by the simulated work inside the tick. Work beyond one period is an overrun — the
+//!   waker skips and counts the missed deadlines, and the streamer applies
+//!   `command.on_overrun`, exactly as in real time.
+//!
+//! Issue 6's simulated scenes implement [`World`]; [`DefaultWorld`] is the daemon's own
+//! configuration: the WAV microphone, the synthetic camera and a [`KinematicArm`].
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use awm_audio::wav::read_wav;
+use awm_camera::FrameMeta;
+use awm_camera::source::synthetic::render;
+use awm_core::{MonotonicClock, Timestamp};
+use awm_ipc::{ArmMode, ArmState, Frame, MessageKind, MsgHeader, Telemetry, TwistCommand};
+
+use crate::config::DaemonConfig;
+use crate::period::{PeriodError, Periodic, VirtualClock, WaitClock};
+use crate::rtlog;
+use crate::stream::{ChunkEvent, ChunkSlot, MAX_CHUNK, Outputs, StreamSide};
+use crate::tick::{
+    AudioChain, CameraChain, STAGE_AUDIO, SetupError, TickCore, TickOutcome, TickReport,
+    audio_chain, camera_chain, publish_frame,
+};
+
+/// An error raised by a [`World`] (its message says what failed).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("world: {0}")]
+pub struct WorldError(pub String);
+
+/// Why a virtual run could not run or stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// Setting up the sensor chains or the models failed.
+    #[error("virtual time: {0}")]
+    Setup(#[from] SetupError),
+    /// The streamer refused its configuration.
+    #[error("virtual time: {0}")]
+    Streamer(#[from] awm_streamer::StreamerError),
+    /// A period is invalid.
+    #[error("virtual time: {0}")]
+    Period(#[from] PeriodError),
+    /// The world failed.
+    #[error("virtual time: {0}")]
+    World(#[from] WorldError),
+    /// A camera frame of the world could not be preprocessed.
+    #[error("virtual time: camera frame at {t_ns} ns: {source}")]
+    Camera {
+        /// Virtual time of the frame.
+        t_ns: u64,
+        /// The error.
+        source: awm_camera::CameraError,
+    },
+    /// An option is out of range.
+    #[error("virtual time: {0}")]
+    Options(String),
+}
+
+/// The simulated sensors and arm of a virtual run, called from one thread; nothing needs to be
+/// real time. Per tick with deadline `d` the calls come in this order: [`World::audio`] for the
+/// blocks ending at or before `d`, [`World::camera`] for the newest frame captured at or before
+/// `d` (so possibly up to one camera period before the last audio sample), [`World::tick_work`],
+/// then for every streamer cycle `c` in `[d, next deadline)`: [`World::arm_state`]`(c)`,
+/// [`World::command`] (stamped `c`) and [`World::telemetry`]. Apart from the camera frame, times
+/// never go backwards, so a stepped scene can advance lazily: to the end of the audio asked for,
+/// and to `c` for the arm state, with the last command in force.
+pub trait World {
+    /// Sample rate of [`World::audio`], Hz: one the front end resamples from
+    /// (`awm_audio::resample::SUPPORTED_RATES`: 44.1, 48, 96, 192 kHz).
+    fn audio_rate(&self) -> u32;
+
+    /// Fills `out` with the microphone samples `first .. first + out.len()`; sample `i` is the
+    /// one captured at `start + i / audio_rate()`. Called in 10 ms blocks, in order, once each,
+    /// as soon as a block's last sample lies at or before the next tick's deadline.
+    fn audio(&mut self, first: u64, out: &mut [f32]) -> Result<(), WorldError>;
+
+    /// Size of the camera frames `(width, height)`, fixed for a run.
+    fn camera_size(&self) -> (u32, u32);
+
+    /// The camera's frame period: frame `k` is captured at `start + k·period`.
+    fn camera_period(&self) -> Duration;
+
+    /// Renders frame `index`, captured at virtual time `t`, into `rgb` (packed RGB8,
+    /// `width·height·3` bytes). Called before a tick for the newest frame captured at or before
+    /// its deadline (frames no tick would see are not asked for).
+    fn camera(&mut self, index: u64, t: Timestamp, rgb: &mut [u8]) -> Result<(), WorldError>;
+
+    /// The measured arm state at virtual time `t`, the streamer's feedback for its cycle at `t`
+    /// (`None`: no new measurement, the last one stays). Called once per streamer cycle, before
+    /// the cycle's [`World::command`].
+    fn arm_state(&mut self, t: Timestamp) -> Option<ArmState>;
+
+    /// A published twist command; `cmd.header.timestamp_ns` is its virtual streamer time,
+    /// `cmd.header.sequence` the cycle number. Every cycle publishes one.
+    fn command(&mut self, cmd: &TwistCommand);
+
+    /// Simulated work of the tick with deadline index `index` (deadline `start + index·period`),
+    /// `ran_pipeline` = whether the models ran: the loop's clock advances by it inside the tick
+    /// and the chunk reaches the streamer that much after the deadline. More than one period is
+    /// an overrun. Default: none.
+    fn tick_work(&mut self, index: u64, deadline: Timestamp, ran_pipeline: bool) -> Duration {
+        let _ = (index, deadline, ran_pipeline);
+        Duration::ZERO
+    }
+
+    /// The telemetry of each tick, as `awm/telemetry` would carry it (its stage durations are
+    /// wall-clock, the only non-deterministic numbers of a run). Default: ignored.
+    fn telemetry(&mut self, t: &Telemetry) {
+        let _ = t;
+    }
+}
+
+impl<W: World + ?Sized> World for &mut W {
+    fn audio_rate(&self) -> u32 {
+        (**self).audio_rate()
+    }
+    fn audio(&mut self, first: u64, out: &mut [f32]) -> Result<(), WorldError> {
+        (**self).audio(first, out)
+    }
+    fn camera_size(&self) -> (u32, u32) {
+        (**self).camera_size()
+    }
+    fn camera_period(&self) -> Duration {
+        (**self).camera_period()
+    }
+    fn camera(&mut self, index: u64, t: Timestamp, rgb: &mut [u8]) -> Result<(), WorldError> {
+        (**self).camera(index, t, rgb)
+    }
+    fn arm_state(&mut self, t: Timestamp) -> Option<ArmState> {
+        (**self).arm_state(t)
+    }
+    fn command(&mut self, cmd: &TwistCommand) {
+        (**self).command(cmd)
+    }
+    fn tick_work(&mut self, index: u64, deadline: Timestamp, ran_pipeline: bool) -> Duration {
+        (**self).tick_work(index, deadline, ran_pipeline)
+    }
+    fn telemetry(&mut self, t: &Telemetry) {
+        (**self).telemetry(t)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The default world
+
+/// A rigid tool that follows the commanded twist exactly: position and orientation integrate
+/// the last command from its time on (no latency, no limits beyond the streamer's).
+#[derive(Debug, Clone, PartialEq)]
+pub struct KinematicArm {
+    position: [f64; 3],
+    orientation: [f64; 4],
+    /// The command in force (in the base frame) and its start time.
+    twist_base: [f64; 6],
+    since: Option<Timestamp>,
+    seq: u64,
+}
+
+fn quat_mul(a: [f64; 4], b: [f64; 4]) -> [f64; 4] {
+    let [ax, ay, az, aw] = a;
+    let [bx, by, bz, bw] = b;
+    [
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ]
+}
+
+/// Rotates `v` by the unit quaternion `q` (`[x, y, z, w]`).
+fn rotate(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
+    let p = quat_mul(
+        quat_mul(q, [v[0], v[1], v[2], 0.0]),
+        [-q[0], -q[1], -q[2], q[3]],
+    );
+    [p[0], p[1], p[2]]
+}
+
+impl KinematicArm {
+    /// At rest at `position` (base frame, m) with `orientation` (`[x, y, z, w]`).
+    pub fn new(position: [f64; 3], orientation: [f64; 4]) -> Self {
+        Self {
+            position,
+            orientation,
+            twist_base: [0.0; 6],
+            since: None,
+            seq: 0,
+        }
+    }
+
+    /// Tool position (base frame, m) as last integrated.
+    pub fn position(&self) -> [f64; 3] {
+        self.position
+    }
+
+    /// Tool orientation `[x, y, z, w]` as last integrated.
+    pub fn orientation(&self) -> [f64; 4] {
+        self.orientation
+    }
+
+    /// Integrates the twist in force up to `t`.
+    pub fn advance_to(&mut self, t: Timestamp) {
+        let Some(t0) = self.since else {
+            self.since = Some(t);
+            return;
+        };
+        let dt = t.since(t0) as f64 * 1e-9;
+        if dt <= 0.0 {
+            return;
+        }
+        let tw = self.twist_base;
+        for (p, v) in self.position.iter_mut().zip(&tw[..3]) {
+            *p += v * dt;
+        }
+        let w = [tw[3], tw[4], tw[5]];
+        let angle = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt() * dt;
+        if angle > 0.0 {
+            let n = angle / dt;
+            let s = (angle / 2.0).sin() / n;
+            let dq = [w[0] * s, w[1] * s, w[2] * s, (angle / 2.0).cos()];
+            let q = quat_mul(dq, self.orientation);
+            let norm = q.iter().map(|x| x * x).sum::<f64>().sqrt();
+            self.orientation = q.map(|x| x / norm);
+        }
+        self.since = Some(t);
+    }
+
+    /// Applies `cmd` from its timestamp on (integrating the previous one up to it).
+    pub fn apply(&mut self, cmd: &TwistCommand) {
+        let t = Timestamp(cmd.header.timestamp_ns);
+        self.advance_to(t);
+        let (v, w) = match cmd.frame() {
+            Some(Frame::Tool) => (
+                rotate(self.orientation, cmd.linear),
+                rotate(self.orientation, cmd.angular),
+            ),
+            _ => (cmd.linear, cmd.angular),
+        };
+        self.twist_base = [v[0], v[1], v[2], w[0], w[1], w[2]];
+    }
+
+    /// The state at `t` (integrated up to it), as the arm driver would publish it.
+    pub fn state_at(&mut self, t: Timestamp) -> ArmState {
+        self.advance_to(t);
+        let tw = self.twist_base;
+        let s = ArmState {
+            header: MsgHeader::new(MessageKind::ArmState, t, self.seq),
+            position: self.position,
+            orientation: self.orientation,
+            twist_linear: [tw[0], tw[1], tw[2]],
+            twist_angular: [tw[3], tw[4], tw[5]],
+            mode: ArmMode::Velocity as u32,
+            fault_flags: 0,
+        };
+        self.seq += 1;
+        s
+    }
+}
+
+/// The daemon's own sensors in virtual time: the configured WAV file as the microphone (looped
+/// if `audio.looped`, else silence after its end), the synthetic camera at `camera.fps`, and a
+/// [`KinematicArm`] starting at `virtual.arm_initial_*`. Every tick's simulated work is
+/// `virtual.tick_work_ms` when the models ran (0 otherwise), unless [`inject_work`] says
+/// otherwise for that tick.
+///
+/// [`inject_work`]: DefaultWorld::inject_work
+#[derive(Debug, Clone)]
+pub struct DefaultWorld {
+    samples: Arc<[f32]>,
+    rate: u32,
+    looped: bool,
+    width: u32,
+    height: u32,
+    camera_period: Duration,
+    arm: KinematicArm,
+    tick_work: Duration,
+    injected: BTreeMap<u64, Duration>,
+}
+
+impl DefaultWorld {
+    /// From the configuration (reads the WAV file).
+    pub fn from_config(cfg: &DaemonConfig) -> Result<Self, SimError> {
+        let wav = read_wav(&cfg.audio.wav, cfg.audio.channel).map_err(SetupError::Audio)?;
+        let v = &cfg.virtual_time;
+        Ok(Self {
+            samples: wav.samples.into(),
+            rate: wav.sample_rate,
+            looped: cfg.audio.looped,
+            width: cfg.camera.width,
+            height: cfg.camera.height,
+            camera_period: Duration::from_secs_f64(1.0 / cfg.camera.fps),
+            arm: KinematicArm::new(v.arm_initial_position, v.arm_initial_orientation),
+            tick_work: Duration::from_secs_f64(v.tick_work_ms * 1e-3),
+            injected: BTreeMap::new(),
+        })
+    }
+
+    /// Makes the tick with deadline index `index` take `work` of virtual time (an overrun when
+    /// longer than the period), whatever it does.
+    pub fn inject_work(&mut self, index: u64, work: Duration) -> &mut Self {
+        self.injected.insert(index, work);
+        self
+    }
+
+    /// The arm.
+    pub fn arm(&self) -> &KinematicArm {
+        &self.arm
+    }
+}
+
+impl World for DefaultWorld {
+    fn audio_rate(&self) -> u32 {
+        self.rate
+    }
+
+    fn audio(&mut self, first: u64, out: &mut [f32]) -> Result<(), WorldError> {
+        let n = self.samples.len() as u64;
+        for (i, o) in out.iter_mut().enumerate() {
+            let idx = first + i as u64;
+            *o = if self.looped {
+                self.samples[(idx % n) as usize]
+            } else {
+                self.samples.get(idx as usize).copied().unwrap_or(0.0)
+            };
+        }
+        Ok(())
+    }
+
+    fn camera_size(&self) -> (u32, u32) {
+        (self.width, self.height)
+    }
+
+    fn camera_period(&self) -> Duration {
+        self.camera_period
+    }
+
+    fn camera(&mut self, index: u64, _t: Timestamp, rgb: &mut [u8]) -> Result<(), WorldError> {
+        render(index, self.width, self.height, rgb)
+            .map_err(|e| WorldError(format!("synthetic camera: {e}")))
+    }
+
+    fn arm_state(&mut self, t: Timestamp) -> Option<ArmState> {
+        Some(self.arm.state_at(t))
+    }
+
+    fn command(&mut self, cmd: &TwistCommand) {
+        self.arm.apply(cmd);
+    }
+
+    fn tick_work(&mut self, index: u64, _deadline: Timestamp, ran_pipeline: bool) -> Duration {
+        match self.injected.get(&index) {
+            Some(w) => *w,
+            None if ran_pipeline => self.tick_work,
+            None => Duration::ZERO,
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The run
+
+/// The most simulated work one tick may take (longer values are cut to it): a day.
+pub const MAX_TICK_WORK_NS: u64 = 86_400 * 1_000_000_000;
+
+/// Options of one virtual run.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct VirtualOptions {
+    /// Loop ticks to serve (wakes; the ticks while the window fills count).
+    pub ticks: u64,
+    /// Seed of the models' noise; `None` = `pipeline.seed` of the configuration.
+    pub seed: Option<u64>,
+    /// Virtual time of the start (the first audio sample, camera frame 0); the first tick is
+    /// one period later, the first streamer cycle one streamer period later.
+    pub start: Timestamp,
+}
+
+impl VirtualOptions {
+    /// `ticks` ticks from virtual time 0 with the configured seed.
+    pub fn ticks(ticks: u64) -> Self {
+        Self {
+            ticks,
+            seed: None,
+            start: Timestamp(0),
+        }
+    }
+}
+
+/// One tick of a virtual run (all virtual times; deterministic).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TickRecord {
+    /// Deadline index: `deadline = start + index·period`.
+    pub index: u64,
+    /// The deadline.
+    pub deadline: Timestamp,
+    /// Deadlines skipped before it (the previous tick overran).
+    pub missed: u64,
+    /// What it did.
+    pub outcome: TickOutcome,
+    /// Observation time of its chunk (zero without one).
+    pub obs: Timestamp,
+    /// When its chunk reached the streamer (deadline + simulated work).
+    pub end: Timestamp,
+}
+
+/// One streamer cycle of a virtual run beyond its command (deterministic).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CycleRecord {
+    /// The loop owed the streamer a chunk (overrun or skipped tick).
+    pub late: bool,
+    /// Target scale of the overrun policy.
+    pub scale: f64,
+    /// Deadline of the chunk taken in this cycle, if one arrived.
+    pub chunk_deadline: Option<Timestamp>,
+}
+
+/// What a virtual run did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VirtualReport {
+    /// Seed of the models' noise.
+    pub seed: u64,
+    /// Every tick, in order.
+    pub ticks: Vec<TickRecord>,
+    /// Every published command, in order (what [`World::command`] got).
+    pub commands: Vec<TwistCommand>,
+    /// Per command: the overrun state and the chunk handoff.
+    pub cycles: Vec<CycleRecord>,
+    /// Every tick's telemetry (stage durations are wall-clock).
+    pub telemetry: Vec<Telemetry>,
+    /// Deadlines skipped in total.
+    pub missed: u64,
+    /// Chunks the streamer rejected.
+    pub chunks_rejected: u64,
+    /// Virtual time at the end (the last streamer cycle).
+    pub end: Timestamp,
+    /// Wall-clock time the run took (informational).
+    pub wall: Duration,
+}
+
+impl VirtualReport {
+    /// Ticks with the given outcome.
+    pub fn count(&self, outcome: TickOutcome) -> usize {
+        self.ticks.iter().filter(|t| t.outcome == outcome).count()
+    }
+}
+
+struct VirtualOut<'a, W: World + ?Sized> {
+    world: &'a mut W,
+    commands: &'a mut Vec<TwistCommand>,
+    telemetry: &'a mut Vec<Telemetry>,
+}
+
+impl<W: World + ?Sized> Outputs for VirtualOut<'_, W> {
+    fn twist(&mut self, cmd: &TwistCommand) {
+        self.world.command(cmd);
+        self.commands.push(*cmd);
+    }
+    fn telemetry(&mut self, t: &Telemetry) {
+        self.world.telemetry(t);
+        self.telemetry.push(*t);
+    }
+}
+
+/// Runs virtual episodes on one loaded set of models: [`VirtualRunner::new`] loads and warms up
+/// the pipeline once, each [`VirtualRunner::run`] starts from a fresh front end, camera
+/// handoff, streamer and clock, with the noise generator restarted — so every run is
+/// bit-identical to a run on a freshly loaded pipeline with the same seed.
+#[derive(Debug)]
+pub struct VirtualRunner {
+    cfg: DaemonConfig,
+    core: TickCore,
+}
+
+impl VirtualRunner {
+    /// Loads the models of `cfg`.
+    pub fn new(cfg: &DaemonConfig) -> Result<Self, SimError> {
+        let fbank = awm_audio::FbankConfig::default();
+        let image_len = camera_chain()?.image_len;
+        let core = TickCore::load(cfg, cfg.audio.window_frames, fbank.n_mels, image_len)?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            core,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &DaemonConfig {
+        &self.cfg
+    }
+
+    /// One run of `opts.ticks` ticks against `world`.
+    pub fn run<W: World + ?Sized>(
+        &mut self,
+        world: &mut W,
+        opts: &VirtualOptions,
+    ) -> Result<VirtualReport, SimError> {
+        let wall0 = Instant::now();
+        let cfg = &self.cfg;
+        let seed = opts.seed.unwrap_or(cfg.pipeline.seed);
+        self.core.reset(seed);
+        let rate = world.audio_rate();
+        let AudioChain {
+            ring: mut ring_tx,
+            mut worker,
+            window,
+        } = audio_chain(cfg, rate, "virtual-time world audio")?;
+        let CameraChain {
+            mut pre,
+            tx: mut cam_tx,
+            rx: mut cam_rx,
+            mut tensor,
+            ..
+        } = camera_chain()?;
+        let (cam_w, cam_h) = world.camera_size();
+        let cam_period_ns = u64::try_from(world.camera_period().as_nanos()).unwrap_or(u64::MAX);
+        if cam_period_ns == 0 {
+            return Err(SimError::Options("World::camera_period() is zero".into()));
+        }
+        if cam_w == 0 || cam_h == 0 || cam_w > 8192 || cam_h > 8192 {
+            return Err(SimError::Options(format!(
+                "World::camera_size() {cam_w}×{cam_h}: must be 1..=8192 each"
+            )));
+        }
+        let mut rgb = vec![0u8; cam_w as usize * cam_h as usize * 3];
+        let mut side = StreamSide::new(cfg)?;
+        let slot = ChunkSlot::new(MAX_CHUNK);
+        let (mut rep_tx, mut rep_rx) = rtlog::channel::<TickReport>(64);
+
+        let start = opts.start;
+        let clock = VirtualClock::new(start);
+        let period = Duration::from_millis(cfg.control.period_ms);
+        let period_ns = cfg.control.period_ms * 1_000_000;
+        let stream_period = Duration::from_nanos((1e9 / cfg.command.rate_hz).round() as u64);
+        let mut loop_waker = Periodic::starting_at(&clock, start, period, Duration::ZERO)?;
+        let mut stream_waker = Periodic::starting_at(&clock, start, stream_period, Duration::ZERO)?;
+
+        let block = (rate / 100).max(1) as u64;
+        let mut audio_buf = vec![0.0f32; block as usize];
+        let mut blocks_pushed: u64 = 0;
+        let mut next_frame: u64 = 0;
+
+        let n = usize::try_from(opts.ticks).unwrap_or(usize::MAX);
+        let mut report = VirtualReport {
+            seed,
+            ticks: Vec::with_capacity(n.min(1 << 20)),
+            commands: Vec::new(),
+            cycles: Vec::new(),
+            telemetry: Vec::new(),
+            missed: 0,
+            chunks_rejected: 0,
+            end: start,
+            wall: Duration::ZERO,
+        };
+        // The loop is busy until `free_at`; its chunk (if any) is handed over then.
+        let mut free_at = start;
+        let mut pending: Option<(Timestamp, Timestamp, Timestamp)> = None; // (ready, obs, deadline)
+        let stopwatch = MonotonicClock;
+        let mut done: u64 = 0;
+        loop {
+            // The loop's next deadline: the first not before `free_at` (what the waker skips to).
+            let mut next_tick = loop_waker.next_deadline();
+            if free_at > next_tick {
+                let skip = (free_at.0 - next_tick.0).div_ceil(period_ns);
+                next_tick = next_tick.add_nanos(skip * period_ns);
+            }
+            // Streamer cycles strictly before it.
+            while stream_waker.next_deadline() < next_tick {
+                let c = stream_waker.next_deadline();
+                if let Some((ready, obs, deadline)) = pending
+                    && ready <= c
+                {
+                    slot.write(self.core.chunk(), obs, deadline);
+                    pending = None;
+                }
+                let wake = stream_waker.wait();
+                if let Some(s) = world.arm_state(wake.deadline) {
+                    side.core.on_arm_state(&s);
+                }
+                let out = side.cycle(
+                    wake.deadline,
+                    &slot,
+                    &mut rep_rx,
+                    &stopwatch,
+                    &mut VirtualOut {
+                        world: &mut *world,
+                        commands: &mut report.commands,
+                        telemetry: &mut report.telemetry,
+                    },
+                );
+                report.cycles.push(CycleRecord {
+                    late: out.late,
+                    scale: out.scale,
+                    chunk_deadline: match out.chunk {
+                        ChunkEvent::Accepted(m) | ChunkEvent::Rejected(m, _) => Some(m.deadline),
+                        ChunkEvent::None => None,
+                    },
+                });
+                report.end = wake.deadline;
+            }
+            if done >= opts.ticks {
+                break;
+            }
+            // Its ready time is `free_at` ≤ `next_tick`: handed over before the loop wakes again.
+            if let Some((_, obs, deadline)) = pending.take() {
+                slot.write(self.core.chunk(), obs, deadline);
+            }
+            WaitClock::wait_until(&clock, free_at);
+            // Sensors up to the deadline: audio blocks whose last sample is due, then the
+            // newest camera frame.
+            let t_audio = MonotonicClock::now();
+            loop {
+                let end_sample = (blocks_pushed + 1) * block;
+                let due = start.add_nanos(
+                    u64::try_from(u128::from(end_sample) * 1_000_000_000 / u128::from(rate))
+                        .unwrap_or(u64::MAX),
+                );
+                if due > next_tick {
+                    break;
+                }
+                let first = blocks_pushed * block;
+                world.audio(first, &mut audio_buf)?;
+                let stamp = start.add_nanos(
+                    u64::try_from(u128::from(first) * 1_000_000_000 / u128::from(rate))
+                        .unwrap_or(u64::MAX),
+                );
+                ring_tx.push(&audio_buf, stamp);
+                worker.poll();
+                blocks_pushed += 1;
+            }
+            let audio_ns = MonotonicClock::now().since(t_audio).max(1);
+            let frame = (next_tick.0 - start.0) / cam_period_ns;
+            if frame >= next_frame {
+                let t = start.add_nanos(frame * cam_period_ns);
+                world.camera(frame, t, &mut rgb)?;
+                let meta = FrameMeta {
+                    ts: t,
+                    seq: frame,
+                    width: cam_w,
+                    height: cam_h,
+                };
+                publish_frame(&mut pre, &mut tensor, &mut cam_tx, &rgb, meta)
+                    .map_err(|source| SimError::Camera { t_ns: t.0, source })?;
+                next_frame = frame + 1;
+            }
+            // The tick.
+            let wake = loop_waker.wait();
+            if wake.deadline != next_tick {
+                return Err(SimError::Options(format!(
+                    "internal: the waker served {} ns, the schedule expected {} ns",
+                    wake.deadline.0, next_tick.0
+                )));
+            }
+            let mut chunk_obs = None;
+            let mut r =
+                self.core
+                    .tick(&wake, &window, &mut cam_rx, &clock, &stopwatch, |_, obs| {
+                        chunk_obs = Some(obs)
+                    });
+            r.stage_ns[STAGE_AUDIO] = audio_ns;
+            let work = world.tick_work(wake.index, wake.deadline, r.outcome.ran_pipeline());
+            // At most a day of simulated work per tick (keeps every sum far from overflow).
+            let work_ns = u64::try_from(work.as_nanos())
+                .unwrap_or(u64::MAX)
+                .min(MAX_TICK_WORK_NS);
+            r.end = wake.woke.add_nanos(work_ns);
+            free_at = r.end;
+            if let Some(obs) = chunk_obs {
+                pending = Some((r.end, obs, wake.deadline));
+            }
+            report.missed += wake.missed;
+            report.ticks.push(TickRecord {
+                index: r.index,
+                deadline: r.deadline,
+                missed: r.missed,
+                outcome: r.outcome,
+                obs: r.obs,
+                end: r.end,
+            });
+            rep_tx.push(r);
+            done += 1;
+        }
+        report.chunks_rejected = side.core.stats().chunks_rejected;
+        report.wall = wall0.elapsed();
+        Ok(report)
+    }
+}
+
+/// Loads the models of `cfg` and runs `opts` against `world` (one-shot [`VirtualRunner`]).
+pub fn run_virtual<W: World + ?Sized>(
+    cfg: &DaemonConfig,
+    world: &mut W,
+    opts: &VirtualOptions,
+) -> Result<VirtualReport, SimError> {
+    VirtualRunner::new(cfg)?.run(world, opts)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Recording
+
+/// Format of a command recording (`awmd --virtual-time --record FILE`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RecordFormat {
+    /// One JSON object per line:
+    /// `{"seq":0,"t_ns":25000000,"frame":"tool","linear":[vx,vy,vz],"angular":[wx,wy,wz]}`.
+    /// Numbers are the shortest decimal that parses back to the same `f64` with a correctly
+    /// rounding parser (Rust's `str::parse`, Python's `float`/`json`; serde_json needs its
+    /// `float_roundtrip` feature), so the file is bit-exact.
+    JsonLines,
+    /// The `TwistCommand` wire layout (80 bytes per command, little-endian): `schema_version`
+    /// u32, `kind` u32, `timestamp_ns` u64, `sequence` u64, `linear` 3×f64, `angular` 3×f64,
+    /// `frame` u32, `reserved` u32 — the same bytes as the iceoryx2 payload on x86-64/aarch64.
+    Binary,
+}
+
+impl std::str::FromStr for RecordFormat {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "jsonl" | "json" => Ok(Self::JsonLines),
+            "bin" | "binary" => Ok(Self::Binary),
+            _ => Err(format!("{s:?}: expected jsonl or bin")),
+        }
+    }
+}
+
+fn json_f64(v: f64) -> String {
+    if v.is_finite() {
+        format!("{v:?}")
+    } else {
+        "null".into()
+    }
+}
+
+/// Writes `cmds` to `out` in `format`.
+pub fn write_commands(
+    out: &mut dyn Write,
+    format: RecordFormat,
+    cmds: &[TwistCommand],
+) -> std::io::Result<()> {
+    for c in cmds {
+        match format {
+            RecordFormat::JsonLines => {
+                let frame = match c.frame() {
+                    Some(Frame::Tool) => "tool",
+                    Some(Frame::Base) => "base",
+                    None => "unknown",
+                };
+                let l = c.linear.map(json_f64);
+                let a = c.angular.map(json_f64);
+                writeln!(
+                    out,
+                    "{{\"seq\":{},\"t_ns\":{},\"frame\":\"{frame}\",\"linear\":[{},{},{}],\"angular\":[{},{},{}]}}",
+                    c.header.sequence, c.header.timestamp_ns, l[0], l[1], l[2], a[0], a[1], a[2]
+                )?;
+            }
+            RecordFormat::Binary => {
+                let mut b = [0u8; 80];
+                b[0..4].copy_from_slice(&c.header.schema_version.to_le_bytes());
+                b[4..8].copy_from_slice(&c.header.kind.to_le_bytes());
+                b[8..16].copy_from_slice(&c.header.timestamp_ns.to_le_bytes());
+                b[16..24].copy_from_slice(&c.header.sequence.to_le_bytes());
+                for (i, v) in c.linear.iter().chain(&c.angular).enumerate() {
+                    b[24 + 8 * i..32 + 8 * i].copy_from_slice(&v.to_le_bytes());
+                }
+                b[72..76].copy_from_slice(&c.frame.to_le_bytes());
+                b[76..80].copy_from_slice(&c.reserved.to_le_bytes());
+                out.write_all(&b)?;
+            }
+        }
+    }
+    out.flush()
+}
+
+/// Writes `cmds` to the file `path` (created or truncated).
+pub fn record_to_file(
+    path: &Path,
+    format: RecordFormat,
+    cmds: &[TwistCommand],
+) -> std::io::Result<()> {
+    let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
+    write_commands(&mut f, format, cmds)
+}

@@ -1,0 +1,526 @@
+//! The streamer side of a control tick, shared by the real-time streamer thread
+//! ([`crate::run`]) and the virtual-time driver ([`crate::sim`]): the chunk handoff
+//! ([`ChunkSlot`]), the command streamer with the overrun policy ([`StreamCore`]), the per-tick
+//! telemetry ([`TelemetryAcc`]) and one streamer cycle ([`StreamSide::cycle`]).
+//!
+//! Everything here allocates nothing after construction, takes no lock and makes no system
+//! call (the caller's [`Outputs`] does the IPC).
+
+use std::sync::atomic::{AtomicPtr, AtomicU32, AtomicU64, Ordering};
+
+use awm_core::{Clock, Timestamp};
+use awm_ipc::{ArmState, Frame, TELEMETRY_STAGES, Telemetry, TwistCommand};
+use awm_streamer::{ArmFeedback, ChunkRejected, Streamer, StreamerError, Twist};
+
+use crate::config::{DaemonConfig, OverrunPolicy, TwistFrame};
+use crate::rtlog::Consumer;
+use crate::tick::{STAGE_PUBLISH, STAGE_SMOOTH, TickReport};
+
+/// Action chunk capacity of the handoff (H × A values).
+pub const MAX_CHUNK: usize = 64 * 6;
+
+/// The latest action chunk, its observation time and the deadline of the tick that computed it:
+/// one writer (the loop), one reader (the streamer). Seqlock over atomics: odd `seq` = write in
+/// progress.
+#[derive(Debug)]
+pub struct ChunkSlot {
+    seq: AtomicU64,
+    obs_ns: AtomicU64,
+    deadline_ns: AtomicU64,
+    len: AtomicU64,
+    data: Box<[AtomicU32]>,
+}
+
+/// What [`ChunkSlot::read_new`] copied out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ChunkMeta {
+    /// The slot's sequence number of this chunk.
+    pub seq: u64,
+    /// Values copied.
+    pub len: usize,
+    /// Observation time (the newest audio frame's first sample).
+    pub obs: Timestamp,
+    /// Deadline of the tick that computed it.
+    pub deadline: Timestamp,
+}
+
+impl ChunkSlot {
+    /// An empty slot for chunks of up to `cap` values.
+    pub fn new(cap: usize) -> Self {
+        Self {
+            seq: AtomicU64::new(0),
+            obs_ns: AtomicU64::new(0),
+            deadline_ns: AtomicU64::new(0),
+            len: AtomicU64::new(0),
+            data: (0..cap).map(|_| AtomicU32::new(0)).collect(),
+        }
+    }
+
+    /// Publishes `chunk` (single writer only). Wait-free, no allocation.
+    pub fn write(&self, chunk: &[f32], obs: Timestamp, deadline: Timestamp) {
+        let s = self.seq.load(Ordering::Relaxed);
+        self.seq.store(s + 1, Ordering::Relaxed);
+        std::sync::atomic::fence(Ordering::Release);
+        let n = chunk.len().min(self.data.len());
+        for (cell, v) in self.data.iter().zip(&chunk[..n]) {
+            cell.store(v.to_bits(), Ordering::Relaxed);
+        }
+        self.len.store(n as u64, Ordering::Relaxed);
+        self.obs_ns.store(obs.nanos(), Ordering::Relaxed);
+        self.deadline_ns.store(deadline.nanos(), Ordering::Relaxed);
+        self.seq.store(s + 2, Ordering::Release);
+    }
+
+    /// Copies the chunk into `out` if one newer than `last_seq` is there. `None`: nothing new,
+    /// or the writer was mid-write on every retry.
+    pub fn read_new(&self, last_seq: u64, out: &mut [f32]) -> Option<ChunkMeta> {
+        for _ in 0..4 {
+            let s1 = self.seq.load(Ordering::Acquire);
+            if s1 == last_seq || s1 == 0 {
+                return None;
+            }
+            if s1 & 1 == 1 {
+                std::hint::spin_loop();
+                continue;
+            }
+            let n = (self.len.load(Ordering::Relaxed) as usize).min(out.len());
+            for (o, cell) in out[..n].iter_mut().zip(self.data.iter()) {
+                *o = f32::from_bits(cell.load(Ordering::Relaxed));
+            }
+            let obs = Timestamp(self.obs_ns.load(Ordering::Relaxed));
+            let deadline = Timestamp(self.deadline_ns.load(Ordering::Relaxed));
+            std::sync::atomic::fence(Ordering::Acquire);
+            if self.seq.load(Ordering::Relaxed) == s1 {
+                return Some(ChunkMeta {
+                    seq: s1,
+                    len: n,
+                    obs,
+                    deadline,
+                });
+            }
+        }
+        None
+    }
+}
+
+/// The reloadable part of the streamer side: the streamer (limits, box, frames) and the overrun
+/// policy. Built (allocating) off the real-time threads, handed over by [`Mailbox`].
+#[derive(Debug)]
+pub struct StreamSettings {
+    /// The command streamer.
+    pub streamer: Streamer,
+    /// `command.on_overrun`.
+    pub policy: OverrunPolicy,
+    /// `command.overrun_decay_tau_ms` in ns.
+    pub tau_ns: f64,
+    /// `telemetry.stage_budget_us` in ns.
+    pub budgets_ns: [u64; TELEMETRY_STAGES],
+}
+
+impl StreamSettings {
+    /// From a validated configuration (allocates: the streamer's ring and ruckig).
+    pub fn from_config(cfg: &DaemonConfig) -> Result<Self, StreamerError> {
+        Ok(Self {
+            streamer: Streamer::new(cfg.streamer_config())?,
+            policy: cfg.command.on_overrun,
+            tau_ns: cfg.command.overrun_decay_tau_ms * 1e6,
+            budgets_ns: cfg
+                .telemetry
+                .stage_budget_us
+                .map(|us| us.saturating_mul(1000)),
+        })
+    }
+}
+
+/// What happened to a chunk in a cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ChunkEvent {
+    /// No new chunk.
+    None,
+    /// A new chunk was stored.
+    Accepted(ChunkMeta),
+    /// A new chunk was refused (NaN, length, outdated); nothing of it is used.
+    Rejected(ChunkMeta, ChunkRejected),
+}
+
+/// The result of one [`StreamCore::cycle`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CycleOut {
+    /// The command to publish (timestamp = the cycle's time, sequence = the cycle's number).
+    pub cmd: TwistCommand,
+    /// The same twist in `f32`, as the streamer computed it.
+    pub twist: Twist,
+    /// The loop owed a chunk at this cycle (a tick overran its period, or skipped).
+    pub late: bool,
+    /// Target scale the overrun policy applied (1 unless late with `decay`).
+    pub scale: f64,
+    /// The new chunk, if one arrived.
+    pub chunk: ChunkEvent,
+}
+
+/// The command streamer plus the daemon's overrun policy. One per streamer thread (or virtual
+/// run).
+///
+/// **Overrun policy.** The tick with deadline `d` has one period of work budget, so the chunk of
+/// the tick after the newest chunk's (deadline `d + P`) is due by `d + 2P`. While `now` is past
+/// that, the loop is *late* (it overran, or skipped a tick): with [`OverrunPolicy::HoldLast`] the
+/// streamer keeps executing the stored chunks (the previous chunk's remaining steps); with
+/// [`OverrunPolicy::Decay`] their target is multiplied by `exp(-(now - (d + 2P)) / tau)` before
+/// the limits and ruckig, so the twist decays to zero jerk-limited. Either way a newest chunk
+/// older than the streamer's `stall.max_age_ms` gives a zero target.
+#[derive(Debug)]
+pub struct StreamCore {
+    settings: StreamSettings,
+    loop_period_ns: u64,
+    frame: Frame,
+    steps: usize,
+    chunk: Box<[f32]>,
+    last_seq: u64,
+    newest_deadline: Option<Timestamp>,
+    feedback: ArmFeedback,
+    seq: u64,
+    stats: StreamStats,
+}
+
+/// Counters of a [`StreamCore`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct StreamStats {
+    /// Cycles run (commands produced, the zero commands of a stop included).
+    pub commands: u64,
+    /// Chunks accepted.
+    pub chunks_accepted: u64,
+    /// Chunks rejected.
+    pub chunks_rejected: u64,
+    /// Cycles during which the loop was late.
+    pub late_cycles: u64,
+    /// ArmState messages taken.
+    pub arm_states: u64,
+    /// Settings swapped in by reloads.
+    pub reloads: u64,
+}
+
+fn ipc_frame(f: TwistFrame) -> Frame {
+    match f {
+        TwistFrame::Tool => Frame::Tool,
+        TwistFrame::Base => Frame::Base,
+    }
+}
+
+impl StreamCore {
+    /// A streamer side for `cfg` (allocates).
+    pub fn new(cfg: &DaemonConfig) -> Result<Self, StreamerError> {
+        let settings = StreamSettings::from_config(cfg)?;
+        let steps = settings.streamer.config().chunk.steps;
+        Ok(Self {
+            settings,
+            loop_period_ns: cfg.control.period_ms * 1_000_000,
+            frame: ipc_frame(cfg.command.frame),
+            steps,
+            chunk: vec![0.0; MAX_CHUNK].into_boxed_slice(),
+            last_seq: 0,
+            newest_deadline: None,
+            feedback: ArmFeedback::IDENTITY,
+            seq: 0,
+            stats: StreamStats::default(),
+        })
+    }
+
+    /// The settings in use.
+    pub fn settings(&self) -> &StreamSettings {
+        &self.settings
+    }
+
+    /// The frame of the published commands.
+    pub fn frame(&self) -> Frame {
+        self.frame
+    }
+
+    /// Counters.
+    pub fn stats(&self) -> StreamStats {
+        self.stats
+    }
+
+    /// Takes a measured arm state as the streamer's feedback.
+    pub fn on_arm_state(&mut self, s: &ArmState) {
+        self.stats.arm_states += 1;
+        self.feedback = ArmFeedback {
+            tool_position_m: s.position,
+            tool_orientation_xyzw: s.orientation,
+        };
+    }
+
+    /// The feedback in use.
+    pub fn feedback(&self) -> ArmFeedback {
+        self.feedback
+    }
+
+    /// One streamer cycle at `now`: takes a new chunk from `slot`, applies the overrun policy,
+    /// runs the streamer. Allocation-free.
+    pub fn cycle(&mut self, now: Timestamp, slot: &ChunkSlot) -> CycleOut {
+        let mut event = ChunkEvent::None;
+        if let Some(meta) = slot.read_new(self.last_seq, &mut self.chunk) {
+            self.last_seq = meta.seq;
+            let n = meta.len;
+            let r = if n == self.steps * 6 {
+                self.settings
+                    .streamer
+                    .submit_flat(&self.chunk[..n], meta.obs)
+            } else {
+                Err(ChunkRejected::WrongLength {
+                    got: n,
+                    expected: self.steps * 6,
+                })
+            };
+            event = match r {
+                Ok(()) => {
+                    self.stats.chunks_accepted += 1;
+                    if self.newest_deadline.is_none_or(|d| meta.deadline > d) {
+                        self.newest_deadline = Some(meta.deadline);
+                    }
+                    ChunkEvent::Accepted(meta)
+                }
+                Err(e) => {
+                    self.stats.chunks_rejected += 1;
+                    ChunkEvent::Rejected(meta, e)
+                }
+            };
+        }
+        let (late, scale) = self.overrun_scale(now);
+        if late {
+            self.stats.late_cycles += 1;
+        }
+        let tw = self
+            .settings
+            .streamer
+            .cycle_scaled(now, &self.feedback, scale);
+        let cmd = TwistCommand::new(
+            now,
+            self.seq,
+            self.frame,
+            tw.linear.map(f64::from),
+            tw.angular.map(f64::from),
+        );
+        self.seq += 1;
+        self.stats.commands += 1;
+        CycleOut {
+            cmd,
+            twist: tw,
+            late,
+            scale,
+            chunk: event,
+        }
+    }
+
+    /// `(late, target scale)` at `now`.
+    fn overrun_scale(&self, now: Timestamp) -> (bool, f64) {
+        let Some(d) = self.newest_deadline else {
+            return (false, 1.0);
+        };
+        let due = d.add_nanos(self.loop_period_ns.saturating_mul(2));
+        if now <= due {
+            return (false, 1.0);
+        }
+        match self.settings.policy {
+            OverrunPolicy::HoldLast => (true, 1.0),
+            OverrunPolicy::Decay => {
+                let t = now.since(due) as f64;
+                (true, (-t / self.settings.tau_ns).exp())
+            }
+        }
+    }
+
+    /// A zero command at `now` (shutdown); clears the streamer's chunks and motion state.
+    pub fn zero_command(&mut self, now: Timestamp) -> TwistCommand {
+        self.settings.streamer.clear();
+        let cmd = TwistCommand::zero(now, self.seq, self.frame);
+        self.seq += 1;
+        self.stats.commands += 1;
+        cmd
+    }
+
+    /// Swaps `new` in (a reload), carrying the stored chunks and the motion state over; `new`
+    /// then holds the old settings, to be dropped off the real-time thread. Allocation-free.
+    pub fn swap_settings(&mut self, new: &mut StreamSettings) {
+        new.streamer.continue_from(&self.settings.streamer);
+        std::mem::swap(&mut self.settings, new);
+        self.stats.reloads += 1;
+    }
+}
+
+/// Builds the `awm/telemetry` message of each tick: per-stage durations (the loop's stages from
+/// its [`TickReport`], `smooth` and `publish` from the streamer cycles since the previous
+/// message), lateness, the running maximum, overrun counts and per-stage budget overruns.
+#[derive(Debug, Clone)]
+pub struct TelemetryAcc {
+    seq: u64,
+    period_ns: u64,
+    max_lateness_ns: i64,
+    overruns: u64,
+    stage_overruns: [u32; TELEMETRY_STAGES],
+    smooth_ns: u64,
+    publish_ns: u64,
+}
+
+impl TelemetryAcc {
+    /// For a loop of `period_ns`.
+    pub fn new(period_ns: u64) -> Self {
+        Self {
+            seq: 0,
+            period_ns,
+            max_lateness_ns: 0,
+            overruns: 0,
+            stage_overruns: [0; TELEMETRY_STAGES],
+            smooth_ns: 0,
+            publish_ns: 0,
+        }
+    }
+
+    /// Adds one streamer cycle's work.
+    pub fn on_cycle(&mut self, smooth_ns: u64, publish_ns: u64) {
+        self.smooth_ns = self.smooth_ns.saturating_add(smooth_ns);
+        self.publish_ns = self.publish_ns.saturating_add(publish_ns);
+    }
+
+    /// Ticks that overran so far (their work ended past the next deadline).
+    pub fn overruns(&self) -> u64 {
+        self.overruns
+    }
+
+    /// The message of tick `r`; the streamer accumulators start afresh.
+    pub fn build(&mut self, r: &TickReport, budgets_ns: &[u64; TELEMETRY_STAGES]) -> Telemetry {
+        let mut t = Telemetry::new(r.deadline, self.seq, r.index, self.period_ns);
+        self.seq += 1;
+        let lateness = i64::try_from(r.lateness_ns).unwrap_or(i64::MAX);
+        self.max_lateness_ns = self.max_lateness_ns.max(lateness);
+        if r.overran(self.period_ns) {
+            self.overruns += 1;
+        }
+        t.lateness_ns = lateness;
+        t.max_lateness_ns = self.max_lateness_ns;
+        t.stage_ns = r.stage_ns;
+        t.stage_ns[STAGE_SMOOTH] = std::mem::take(&mut self.smooth_ns);
+        t.stage_ns[STAGE_PUBLISH] = std::mem::take(&mut self.publish_ns);
+        for (i, (ns, budget)) in t.stage_ns.iter().zip(budgets_ns).enumerate() {
+            if ns > budget {
+                self.stage_overruns[i] = self.stage_overruns[i].saturating_add(1);
+            }
+        }
+        t.overruns = self.overruns;
+        t.stage_overruns = self.stage_overruns;
+        t
+    }
+}
+
+/// Where a streamer cycle's messages go: iceoryx2 publishers on the streamer thread, the
+/// [`crate::sim::World`] (and the report) in virtual time.
+pub trait Outputs {
+    /// Publishes a twist command.
+    fn twist(&mut self, cmd: &TwistCommand);
+    /// Publishes a tick's telemetry.
+    fn telemetry(&mut self, t: &Telemetry);
+}
+
+/// The streamer thread's state: [`StreamCore`] + [`TelemetryAcc`].
+#[derive(Debug)]
+pub struct StreamSide {
+    /// The streamer and overrun policy.
+    pub core: StreamCore,
+    /// Telemetry.
+    pub tel: TelemetryAcc,
+}
+
+impl StreamSide {
+    /// For `cfg` (allocates).
+    pub fn new(cfg: &DaemonConfig) -> Result<Self, StreamerError> {
+        Ok(Self {
+            core: StreamCore::new(cfg)?,
+            tel: TelemetryAcc::new(cfg.control.period_ms * 1_000_000),
+        })
+    }
+
+    /// One streamer cycle at `now`: [`StreamCore::cycle`] (stage `smooth`), the twist to
+    /// `out` (stage `publish`), then the telemetry of every tick reported since. `stopwatch`
+    /// times the stages (the monotonic clock, also in virtual time). Allocation-free.
+    pub fn cycle<O: Outputs + ?Sized>(
+        &mut self,
+        now: Timestamp,
+        slot: &ChunkSlot,
+        reports: &mut Consumer<TickReport>,
+        stopwatch: &dyn Clock,
+        out: &mut O,
+    ) -> CycleOut {
+        let t0 = stopwatch.now();
+        let c = self.core.cycle(now, slot);
+        let t1 = stopwatch.now();
+        out.twist(&c.cmd);
+        let t2 = stopwatch.now();
+        self.tel.on_cycle(t1.since(t0).max(1), t2.since(t1).max(1));
+        while let Some(r) = reports.pop() {
+            let t = self.tel.build(&r, &self.core.settings.budgets_ns);
+            out.telemetry(&t);
+        }
+        c
+    }
+}
+
+/// A single-slot, lock-free mailbox for a boxed value: the supervisor [`put`](Self::put)s
+/// (allocated off the real-time thread), the real-time thread [`take`](Self::take)s; no lock,
+/// no allocation on either side (the box moves, it is not freed by `take`).
+#[derive(Debug)]
+pub struct Mailbox<T> {
+    ptr: AtomicPtr<T>,
+}
+
+impl<T> Default for Mailbox<T> {
+    fn default() -> Self {
+        Self {
+            ptr: AtomicPtr::new(std::ptr::null_mut()),
+        }
+    }
+}
+
+impl<T> Mailbox<T> {
+    /// An empty mailbox.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Leaves `v` unless the mailbox is occupied (then `v` comes back).
+    pub fn put(&self, v: Box<T>) -> Result<(), Box<T>> {
+        let p = Box::into_raw(v);
+        match self.ptr.compare_exchange(
+            std::ptr::null_mut(),
+            p,
+            Ordering::AcqRel,
+            Ordering::Acquire,
+        ) {
+            Ok(_) => Ok(()),
+            // SAFETY: `p` came from `Box::into_raw` above and was not published.
+            Err(_) => Err(unsafe { Box::from_raw(p) }),
+        }
+    }
+
+    /// Takes the value, if any.
+    pub fn take(&self) -> Option<Box<T>> {
+        let p = self.ptr.swap(std::ptr::null_mut(), Ordering::AcqRel);
+        // SAFETY: a non-null pointer here was published by `put` from `Box::into_raw` and the
+        // swap gave this caller exclusive ownership.
+        (!p.is_null()).then(|| unsafe { Box::from_raw(p) })
+    }
+
+    /// Whether a value is waiting.
+    pub fn is_occupied(&self) -> bool {
+        !self.ptr.load(Ordering::Acquire).is_null()
+    }
+}
+
+impl<T> Drop for Mailbox<T> {
+    fn drop(&mut self) {
+        drop(self.take());
+    }
+}
+
+// SAFETY: the mailbox hands a `Box<T>` from one thread to another; `T: Send` suffices.
+unsafe impl<T: Send> Send for Mailbox<T> {}
+// SAFETY: all access goes through the atomic pointer; ownership moves with the swap.
+unsafe impl<T: Send> Sync for Mailbox<T> {}

@@ -1,0 +1,460 @@
+//! The body of one control tick — snapshot the spectrogram window and the paired camera frame →
+//! `Pipeline::tick` → action chunk — and the sensor chains that feed it, shared by the real-time
+//! loop ([`crate::run`]) and the virtual-time driver ([`crate::sim`]): both build their audio
+//! chain with [`audio_chain`], their camera handoff with [`camera_chain`] / [`publish_frame`],
+//! and run every tick through [`TickCore::tick`].
+//!
+//! [`TickCore::tick`] allocates nothing, takes no lock and makes no system call but the clocks.
+
+use std::time::Duration;
+
+use awm_audio::frontend::{Frontend, FrontendWorker};
+use awm_audio::ring::{RingProducer, sample_ring};
+use awm_audio::window::{WindowError, WindowReader, spectrogram_window};
+use awm_audio::{FbankConfig, Normaliser};
+use awm_camera::{
+    CameraError, FrameMeta, FrameReader, FrameWriter, Norm, PreprocessConfig, Preprocessor,
+    frame_handoff,
+};
+use awm_core::{Clock, Timestamp};
+use awm_ipc::TELEMETRY_STAGES;
+use awm_onnx::{GraphId, Pipeline, TickError, TickInput, TickOutput};
+
+use crate::config::DaemonConfig;
+use crate::period::Wake;
+use crate::stream::MAX_CHUNK;
+
+/// Telemetry stage slot: window snapshot (`awm_ipc::TELEMETRY_STAGE_NAMES[0]`).
+pub const STAGE_SENSE: usize = 0;
+/// Stage slot: the audio front end. It runs on its own thread in real time (0 there); the
+/// virtual-time driver runs it before each tick and reports it.
+pub const STAGE_AUDIO: usize = 1;
+/// Stage slot: camera frame handoff → model input.
+pub const STAGE_VISION: usize = 2;
+/// Stage slot: `Pipeline::tick` (all six graphs).
+pub const STAGE_INFER: usize = 3;
+/// Stage slot: frame condition + chunk handoff.
+pub const STAGE_PLAN: usize = 4;
+/// Stage slot: the streamer cycles since the previous telemetry message.
+pub const STAGE_SMOOTH: usize = 5;
+/// Stage slot: publishing those cycles' commands.
+pub const STAGE_PUBLISH: usize = 6;
+/// Stage slot: the rest of the tick (bookkeeping).
+pub const STAGE_OTHER: usize = 7;
+
+/// Why a sensor chain or the tick core could not be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum SetupError {
+    /// The normalisation calibration file was refused.
+    #[error("audio.calib: {0}")]
+    Calib(#[from] awm_calib::CalibError),
+    /// The audio front end refused the input.
+    #[error("audio front end: {0}")]
+    Audio(#[from] awm_audio::AudioError),
+    /// The camera preprocessing refused its configuration.
+    #[error("camera preprocessing: {0}")]
+    Camera(#[from] CameraError),
+    /// The models could not be loaded.
+    #[error("pipeline: {0}")]
+    Pipeline(#[from] awm_onnx::OnnxError),
+    /// The models do not fit the window or the streamer.
+    #[error("pipeline: {0}")]
+    Shape(String),
+}
+
+/// The audio chain between a source and the loop: sample ring → front end (resample, fbank,
+/// normalise) → spectrogram window.
+#[derive(Debug)]
+pub struct AudioChain {
+    /// Where the source pushes samples.
+    pub ring: RingProducer,
+    /// Moves samples through the front end into the window ([`FrontendWorker::poll`]).
+    pub worker: FrontendWorker,
+    /// The loop's end of the window.
+    pub window: WindowReader,
+}
+
+/// The normaliser `cfg` asks for: `audio.calib`'s statistics, or the built-in min/max.
+pub fn normaliser(cfg: &DaemonConfig, fbank: &FbankConfig) -> Result<Normaliser, SetupError> {
+    Ok(match &cfg.audio.calib {
+        Some(p) => awm_calib::load_normaliser(p, fbank)?,
+        None => Normaliser::min_max(-15.942385, 10.0, true)?,
+    })
+}
+
+/// Builds the audio chain for a source of `rate` Hz named `name` (for errors).
+pub fn audio_chain(cfg: &DaemonConfig, rate: u32, name: &str) -> Result<AudioChain, SetupError> {
+    let fbank = FbankConfig::default();
+    let norm = normaliser(cfg, &fbank)?;
+    let (ring_tx, ring_rx) = sample_ring(rate as usize, rate);
+    let (win_tx, win_rx) = spectrogram_window(cfg.audio.window_frames, fbank.n_mels, 64);
+    let frontend = Frontend::new(rate, fbank, Some(norm), name)?;
+    let worker = FrontendWorker::new(ring_rx, frontend, win_tx, (rate / 100).max(1) as usize);
+    Ok(AudioChain {
+        ring: ring_tx,
+        worker,
+        window: win_rx,
+    })
+}
+
+/// The camera side between a source and the loop: preprocessing and the latest-frame handoff
+/// of the model input (f32 tensor as native-endian bytes).
+#[derive(Debug)]
+pub struct CameraChain {
+    /// RGB8 → model input.
+    pub pre: Preprocessor,
+    /// The source side of the handoff.
+    pub tx: FrameWriter,
+    /// The loop's side.
+    pub rx: FrameReader,
+    /// f32 values of one model input.
+    pub image_len: usize,
+    /// Scratch tensor for [`publish_frame`].
+    pub tensor: Vec<f32>,
+}
+
+/// Builds the camera chain (ImageNet-normalised 224 × 224, the bundled models' input).
+pub fn camera_chain() -> Result<CameraChain, SetupError> {
+    let pre_cfg = PreprocessConfig {
+        norm: Norm::ImageNet,
+        ..PreprocessConfig::default()
+    };
+    let pre = Preprocessor::new(pre_cfg)?;
+    let image_len = pre.output_len();
+    let (tx, rx) = frame_handoff(image_len * 4);
+    Ok(CameraChain {
+        pre,
+        tx,
+        rx,
+        image_len,
+        tensor: vec![0.0; image_len],
+    })
+}
+
+/// Preprocesses one RGB8 frame and publishes it into the handoff (allocation-free once the
+/// preprocessor has seen the frame size).
+pub fn publish_frame(
+    pre: &mut Preprocessor,
+    tensor: &mut [f32],
+    tx: &mut FrameWriter,
+    rgb: &[u8],
+    meta: FrameMeta,
+) -> Result<(), CameraError> {
+    pre.process(rgb, meta.width, meta.height, tensor)?;
+    let slot = tx.slot_mut();
+    for (dst, v) in slot.chunks_exact_mut(4).zip(tensor.iter()) {
+        dst.copy_from_slice(&v.to_ne_bytes());
+    }
+    tx.commit(meta, tensor.len() * 4)
+}
+
+/// What a tick did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TickOutcome {
+    /// The pipeline ran; a chunk was handed over.
+    Chunk,
+    /// Skipped: the spectrogram window is still filling (or the snapshot failed).
+    Filling,
+    /// Skipped: no camera frame fresh enough.
+    StaleCamera,
+    /// `Pipeline::tick` failed in this graph (nothing handed over).
+    Failed(GraphId),
+}
+
+impl TickOutcome {
+    /// Whether the pipeline ran (successfully or not).
+    pub fn ran_pipeline(self) -> bool {
+        matches!(self, TickOutcome::Chunk | TickOutcome::Failed(_))
+    }
+}
+
+/// What one tick reports (to the telemetry, the status line and the virtual-time report).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TickReport {
+    /// Deadline index ([`Wake::index`]).
+    pub index: u64,
+    /// The deadline (loop clock).
+    pub deadline: Timestamp,
+    /// When the loop woke (loop clock).
+    pub woke: Timestamp,
+    /// `woke − deadline`.
+    pub lateness_ns: u64,
+    /// Deadlines skipped just before this tick.
+    pub missed: u64,
+    /// What the tick did.
+    pub outcome: TickOutcome,
+    /// Observation time of the chunk ([`TickOutcome::Chunk`]; else zero).
+    pub obs: Timestamp,
+    /// Stage durations measured by the stopwatch, ns; 0 = not run in this tick.
+    pub stage_ns: [u64; TELEMETRY_STAGES],
+    /// When the tick's work ended (loop clock): the chunk is available from then on. The
+    /// virtual-time driver adds the simulated work.
+    pub end: Timestamp,
+}
+
+impl TickReport {
+    /// Whether the tick's work ran past the next deadline.
+    pub fn overran(&self, period_ns: u64) -> bool {
+        self.end > self.deadline.add_nanos(period_ns)
+    }
+}
+
+/// The tick body's state: the pipeline, its buffers and the previous chunk (the frame
+/// condition of the next tick). All buffers are allocated in [`TickCore::new`].
+#[derive(Debug)]
+pub struct TickCore {
+    pipeline: Pipeline,
+    seed: u64,
+    out: TickOutput,
+    spec: Vec<f32>,
+    image: Vec<f32>,
+    frame_cond: Vec<f32>,
+    prev_chunk: Vec<f32>,
+    prev_obs: Option<Timestamp>,
+    step_ns: u64,
+    token_ns: u64,
+    max_age: Duration,
+}
+
+impl TickCore {
+    /// Loads and warms up the models for `cfg` and checks that they fit a window of
+    /// `window_frames × bins`, camera inputs of `image_len` and the streamer's chunks.
+    pub fn load(
+        cfg: &DaemonConfig,
+        window_frames: usize,
+        bins: usize,
+        image_len: usize,
+    ) -> Result<Self, SetupError> {
+        let pipeline = Pipeline::load(&cfg.pipeline)?;
+        Self::new(pipeline, cfg, window_frames, bins, image_len)
+    }
+
+    /// As [`TickCore::load`] with an already loaded pipeline (reseeded to `pipeline.seed`).
+    pub fn new(
+        mut pipeline: Pipeline,
+        cfg: &DaemonConfig,
+        window_frames: usize,
+        bins: usize,
+        image_len: usize,
+    ) -> Result<Self, SetupError> {
+        let d = pipeline.dims();
+        if d.t_in != window_frames || d.m != bins {
+            return Err(SetupError::Shape(format!(
+                "model wants a [{}, {}] spectrogram, the window is [{window_frames}, {bins}] \
+                 (audio.window_frames)",
+                d.t_in, d.m
+            )));
+        }
+        let s = cfg.streamer_config();
+        let steps = s.chunk.steps;
+        if d.h * d.a > MAX_CHUNK || d.a != 6 || d.h != steps {
+            return Err(SetupError::Shape(format!(
+                "action chunk [{}, {}] does not fit the streamer's {steps} × 6",
+                d.h, d.a
+            )));
+        }
+        let seed = cfg.pipeline.seed;
+        pipeline.reseed(seed);
+        let out = pipeline.new_output();
+        Ok(Self {
+            seed,
+            out,
+            spec: vec![0.0; window_frames * bins],
+            image: vec![0.0; image_len],
+            frame_cond: vec![0.0; d.l_out * 6],
+            prev_chunk: vec![0.0; d.h * d.a],
+            prev_obs: None,
+            step_ns: (s.chunk.step_ms * 1e6).round() as u64,
+            // A future token covers T_out frames of 10 ms / L_out tokens.
+            token_ns: (d.t_out as u64 * 10_000_000) / d.l_out.max(1) as u64,
+            max_age: Duration::from_millis(cfg.control.camera_max_age_ms),
+            pipeline,
+        })
+    }
+
+    /// The pipeline.
+    pub fn pipeline(&self) -> &Pipeline {
+        &self.pipeline
+    }
+
+    /// The seed the noise generator was last (re)started with.
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    /// Starts afresh: no previous chunk, the noise generator restarted with `seed` (a new
+    /// episode of a virtual run, bit-identical to a fresh load with that seed).
+    pub fn reset(&mut self, seed: u64) {
+        self.pipeline.reseed(seed);
+        self.seed = seed;
+        self.prev_obs = None;
+        self.prev_chunk.fill(0.0);
+    }
+
+    /// The chunk of the last successful tick (`H × 6` values).
+    pub fn chunk(&self) -> &[f32] {
+        &self.out.actions
+    }
+
+    /// The rest of the last successful tick's outputs (predicted spectrogram, latents, …).
+    pub fn output(&self) -> &TickOutput {
+        &self.out
+    }
+
+    /// One tick at `wake`: snapshots `window`, takes the latest frame of `camera` no older than
+    /// `camera_max_age_ms` at `clock.now()`, runs the pipeline and hands the chunk to
+    /// `deliver(chunk, observation time)`. `clock` is the loop's clock (real or virtual);
+    /// `stopwatch` times the stages. Allocation-free.
+    pub fn tick(
+        &mut self,
+        wake: &Wake,
+        window: &WindowReader,
+        camera: &mut FrameReader,
+        clock: &dyn Clock,
+        stopwatch: &dyn Clock,
+        deliver: impl FnOnce(&[f32], Timestamp),
+    ) -> TickReport {
+        let t_start = stopwatch.now();
+        let mut r = TickReport {
+            index: wake.index,
+            deadline: wake.deadline,
+            woke: wake.woke,
+            lateness_ns: wake.lateness_ns,
+            missed: wake.missed,
+            outcome: TickOutcome::Filling,
+            obs: Timestamp(0),
+            stage_ns: [0; TELEMETRY_STAGES],
+            end: wake.woke,
+        };
+        let finish = |r: &mut TickReport| {
+            let total = stopwatch.now().since(t_start).max(1);
+            let staged: u64 = r.stage_ns.iter().sum();
+            r.stage_ns[STAGE_OTHER] = total.saturating_sub(staged).max(1);
+            r.end = clock.now();
+        };
+        let meta = match window.snapshot(&mut self.spec) {
+            Ok(m) => m,
+            Err(
+                WindowError::Filling { .. }
+                | WindowError::Contended(_)
+                | WindowError::BufferSize { .. },
+            ) => {
+                r.stage_ns[STAGE_SENSE] = stopwatch.now().since(t_start).max(1);
+                finish(&mut r);
+                return r;
+            }
+        };
+        let t_sensed = stopwatch.now();
+        r.stage_ns[STAGE_SENSE] = t_sensed.since(t_start).max(1);
+        let now = clock.now();
+        let fresh = match camera.latest_fresh(now, self.max_age) {
+            Ok(f) => {
+                for (v, b) in self.image.iter_mut().zip(f.data.chunks_exact(4)) {
+                    *v = f32::from_ne_bytes([b[0], b[1], b[2], b[3]]);
+                }
+                true
+            }
+            Err(_) => false,
+        };
+        let t_seen = stopwatch.now();
+        r.stage_ns[STAGE_VISION] = t_seen.since(t_sensed).max(1);
+        if !fresh {
+            r.outcome = TickOutcome::StaleCamera;
+            finish(&mut r);
+            return r;
+        }
+        fill_frame_cond(
+            &mut self.frame_cond,
+            self.prev_obs.map(|p| (p, &self.prev_chunk[..])),
+            meta.newest_ts,
+            self.step_ns,
+            self.token_ns,
+        );
+        let t_planned = stopwatch.now();
+        let input = TickInput {
+            spec: &self.spec,
+            image: &self.image,
+            frame_cond: &self.frame_cond,
+        };
+        let result = self.pipeline.tick(&input, &mut self.out);
+        let t_inferred = stopwatch.now();
+        r.stage_ns[STAGE_INFER] = t_inferred.since(t_planned).max(1);
+        match result {
+            Ok(()) => {
+                deliver(&self.out.actions, meta.newest_ts);
+                let n = self.prev_chunk.len();
+                self.prev_chunk.copy_from_slice(&self.out.actions[..n]);
+                self.prev_obs = Some(meta.newest_ts);
+                r.outcome = TickOutcome::Chunk;
+                r.obs = meta.newest_ts;
+            }
+            Err(e) => {
+                r.outcome = TickOutcome::Failed(match e {
+                    TickError::NonFinite(n) => n.graph,
+                    TickError::Engine(g) | TickError::BadBuffer(g) => g,
+                });
+            }
+        }
+        r.stage_ns[STAGE_PLAN] =
+            (t_planned.since(t_seen) + stopwatch.now().since(t_inferred)).max(1);
+        finish(&mut r);
+        r
+    }
+}
+
+/// `frame_cond[k]` = the previous chunk's velocity at `t_now + (k + 0.5)·token`, linearly
+/// interpolated between its steps; zeros before the first chunk and past its horizon.
+pub fn fill_frame_cond(
+    out: &mut [f32],
+    prev: Option<(Timestamp, &[f32])>,
+    t_now: Timestamp,
+    step_ns: u64,
+    token_ns: u64,
+) {
+    out.fill(0.0);
+    let Some((obs, chunk)) = prev else { return };
+    let steps = chunk.len() / 6;
+    if steps == 0 || step_ns == 0 {
+        return;
+    }
+    let base = t_now.since(obs) as f64;
+    for (k, row) in out.chunks_exact_mut(6).enumerate() {
+        let t = base + (k as f64 + 0.5) * token_ns as f64;
+        let p = t / step_ns as f64;
+        if p >= steps as f64 {
+            break;
+        }
+        let i0 = p.floor() as usize;
+        let i1 = (i0 + 1).min(steps - 1);
+        let a = (p - i0 as f64) as f32;
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = (1.0 - a) * chunk[i0 * 6 + j] + a * chunk[i1 * 6 + j];
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frame_cond_interpolates_and_zeros_past_the_horizon() {
+        let mut chunk = vec![0.0f32; 16 * 6];
+        for (i, row) in chunk.chunks_exact_mut(6).enumerate() {
+            row[0] = i as f32;
+        }
+        let mut out = vec![1.0f32; 32 * 6];
+        fill_frame_cond(&mut out, None, Timestamp(0), 50_000_000, 80_000_000);
+        assert!(out.iter().all(|v| *v == 0.0));
+        fill_frame_cond(
+            &mut out,
+            Some((Timestamp(0), &chunk)),
+            Timestamp(0),
+            50_000_000,
+            80_000_000,
+        );
+        assert!((out[0] - 0.8).abs() < 1e-6); // 40 ms / 50 ms
+        assert!((out[6] - 2.4).abs() < 1e-5); // 120 ms
+        assert_eq!(out[10 * 6], 0.0); // 840 ms > 800 ms horizon
+    }
+}
