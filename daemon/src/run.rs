@@ -20,6 +20,7 @@ use awm_audio::source::{AudioSource, EventSink, SourceHandle, WavSource};
 use awm_audio::window::WindowReader;
 use awm_camera::{CameraSource, FrameReader, SyntheticConfig, SyntheticSource};
 use awm_core::MonotonicClock;
+use awm_onnx::{GraphId, TickError};
 use awm_ipc::{
     ArmState, AwmNode, DaemonState, Heartbeat, IpcSettings, Svc, Telemetry, TwistCommand, services,
 };
@@ -200,6 +201,43 @@ fn install_signal_handlers() -> Result<(&'static AtomicBool, &'static AtomicBool
     Ok((&TERMINATE, &RELOAD))
 }
 
+/// Packs a [`TickError`] into a record's `b` (graph index | kind << 8 | step << 16) and `c`
+/// (index of the first non-finite value); [`describe_record`] unpacks it on the logger thread.
+fn encode_tick_error(e: &TickError) -> (u64, f64) {
+    let code = |g: GraphId| GraphId::ALL.iter().position(|x| *x == g).unwrap_or(0xff) as u64;
+    match e {
+        TickError::NonFinite(n) => (
+            code(n.graph) | (1 << 8) | (u64::from(n.step) << 16),
+            n.index as f64,
+        ),
+        TickError::Engine(g) => (code(*g) | (2 << 8), 0.0),
+        TickError::BadBuffer(g) => (code(*g) | (3 << 8), 0.0),
+    }
+}
+
+/// The logger threads' sink: the daemon's own event codes in words, everything else as is.
+fn describe_record(r: &Record) {
+    let graph = |b: u64| GraphId::ALL.get((b & 0xff) as usize).map_or("?", |g| g.name());
+    if r.kind != RecordKind::Error || r.a != EV_TICK_ERROR {
+        rtlog::emit_tracing(r);
+        return;
+    }
+    let ts_s = r.ts.as_secs_f64();
+    let g = graph(r.b);
+    match (r.b >> 8) & 0xff {
+        1 => tracing::error!(
+            target: "awm::rt",
+            ts_s,
+            "tick rejected: non-finite (NaN/Inf) output of graph {g} at step {}, index {}; \
+             nothing reaches the streamer",
+            r.b >> 16,
+            r.c as u64
+        ),
+        2 => tracing::error!(target: "awm::rt", ts_s, "tick failed: the engine's run of graph {g} failed"),
+        _ => tracing::error!(target: "awm::rt", ts_s, "tick failed: wrong buffer length for graph {g}"),
+    }
+}
+
 // rtlog record codes (field `a` of `RecordKind::Event/Error/Warning`).
 const EV_TICK_ERROR: u64 = 1;
 const EV_CHUNK_REJECTED: u64 = 2;
@@ -332,7 +370,7 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
     // --- control loop (loads the pipeline on its own thread, then runs)
     let (ltx, lrx) = mpsc::sync_channel::<Result<(usize, usize), String>>(1);
     let (loop_log_tx, loop_log_rx) = rtlog::channel::<Record>(1024);
-    let loop_logger = Logger::spawn(loop_log_rx, Duration::from_millis(100)).map_err(|source| {
+    let loop_logger = Logger::spawn_with_sink(loop_log_rx, Duration::from_millis(100), describe_record).map_err(|source| {
         RunError::Spawn {
             name: "awm-rtlog",
             source,
@@ -357,7 +395,7 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
     // --- streamer + IPC
     let (stx, srx) = mpsc::sync_channel::<Result<(), String>>(1);
     let (str_log_tx, str_log_rx) = rtlog::channel::<Record>(1024);
-    let str_logger = Logger::spawn(str_log_rx, Duration::from_millis(100)).map_err(|source| {
+    let str_logger = Logger::spawn_with_sink(str_log_rx, Duration::from_millis(100), describe_record).map_err(|source| {
         RunError::Spawn {
             name: "awm-rtlog",
             source,
@@ -712,16 +750,11 @@ fn control_loop(
                     sh.tick_max_ns.store(hist.max(), Ordering::Relaxed);
                 }
             }
-            TickOutcome::Failed(g) => {
+            TickOutcome::Failed(e) => {
                 sh.window_full.store(true, Ordering::Release);
                 sh.tick_errors.fetch_add(1, Ordering::Relaxed);
-                log.push(Record::new(
-                    r.end,
-                    RecordKind::Error,
-                    EV_TICK_ERROR,
-                    g as u64,
-                    0.0,
-                ));
+                let (b, c) = encode_tick_error(&e);
+                log.push(Record::new(r.end, RecordKind::Error, EV_TICK_ERROR, b, c));
             }
         }
         if r.overran(period_ns) {

@@ -18,7 +18,7 @@ use awm_camera::{
 };
 use awm_core::{Clock, Timestamp};
 use awm_ipc::TELEMETRY_STAGES;
-use awm_onnx::{GraphId, Pipeline, TickError, TickInput, TickOutput};
+use awm_onnx::{Pipeline, TickError, TickInput, TickOutput};
 
 use crate::config::DaemonConfig;
 use crate::period::Wake;
@@ -157,8 +157,8 @@ pub enum TickOutcome {
     Filling,
     /// Skipped: no camera frame fresh enough.
     StaleCamera,
-    /// `Pipeline::tick` failed in this graph (nothing handed over).
-    Failed(GraphId),
+    /// `Pipeline::tick` failed (nothing handed over): which graph and why.
+    Failed(TickError),
 }
 
 impl TickOutcome {
@@ -389,10 +389,7 @@ impl TickCore {
                 r.obs = meta.newest_ts;
             }
             Err(e) => {
-                r.outcome = TickOutcome::Failed(match e {
-                    TickError::NonFinite(n) => n.graph,
-                    TickError::Engine(g) | TickError::BadBuffer(g) => g,
-                });
+                r.outcome = TickOutcome::Failed(e);
             }
         }
         r.stage_ns[STAGE_PLAN] =
