@@ -47,7 +47,8 @@ pub struct BackendState {
     pub twist_linear: [f64; 3],
     /// Measured angular tool velocity in the base frame, rad/s.
     pub twist_angular: [f64; 3],
-    /// The set-point the arm is executing right now (after its latency), base frame.
+    /// The set-point the arm is executing right now (after its latency): the mock reports it in
+    /// the base frame, the Kortex backend as sent (in its own frame, after clamping).
     pub active_setpoint: Twist,
     /// Backend-level mode: `Velocity` while a set-point is active, `Idle` after `stop`,
     /// `Fault` / `Disconnected` from a hardware backend. The driver may override it with its own
@@ -55,6 +56,11 @@ pub struct BackendState {
     pub mode: ArmMode,
     /// Backend fault bits ([`awm_ipc::FaultFlags`]).
     pub fault_flags: u32,
+    /// When the current link to the arm was established (monotonic); `None` while
+    /// disconnected. The driver never executes a command stamped at or before this time, so a
+    /// reconnect never resumes a set-point from before it. A backend without a link (the mock)
+    /// reports `Some(Timestamp(0))`.
+    pub connected_since: Option<Timestamp>,
 }
 
 impl BackendState {
@@ -69,7 +75,11 @@ impl BackendState {
 
 /// An arm the driver can command. The calls map one-to-one onto the Kortex client
 /// (`awm_kortex::Client::send_twist`, `halt` = zero twist + `Stop`, `CyclicClient::refresh_feedback`),
-/// so a Kortex backend is a thin adapter.
+/// so the [`KortexBackend`](crate::KortexBackend) is a thin adapter.
+///
+/// Errors: a [fatal](ArmError::is_fatal) error ends the driver; any other (link lost, refused,
+/// fault) is logged, the driver holds the arm and goes on calling the backend, which recovers on
+/// its own (reconnects) and reports its condition through [`BackendState::mode`].
 pub trait Backend {
     /// Short name for logs ("mock", "kortex").
     fn name(&self) -> &'static str;
@@ -83,5 +93,15 @@ pub trait Backend {
     fn stop(&mut self, now: Timestamp) -> Result<(), ArmError>;
 
     /// The arm's state at `now` (a simulating backend advances its model up to `now` first).
+    /// Called once per driver tick, so a backend drives its own keep-alive and reconnect
+    /// attempts from here: they stop when the driver loop stops.
     fn read_state(&mut self, now: Timestamp) -> Result<BackendState, ArmError>;
+
+    /// Hands the backend's log lines (connects, disconnects, reconnect attempts) to `log`.
+    fn drain_log(&mut self, _log: &mut dyn FnMut(&str)) {}
+
+    /// Ends the session with the arm (after the final stop).
+    fn close(&mut self) -> Result<(), ArmError> {
+        Ok(())
+    }
 }

@@ -3,6 +3,7 @@
 //!
 //! ```toml
 //! [driver]
+//! backend = "mock"            # or "kortex"; `awm-arm --backend` overrides it
 //! node_name = "awm-arm"
 //! loop_rate_hz = 200          # poll + ArmState publish rate
 //! streamer_period_ms = 25     # awmd's twist period (40 Hz); a command older than 2 periods is dead
@@ -17,6 +18,9 @@
 //! max_angular_acceleration = [4.0, 4.0, 4.0]    # rad/s²
 //! initial_position = [0.4, 0.0, 0.3]            # m, base frame
 //! initial_orientation = [0.0, 0.0, 0.0, 1.0]    # [x, y, z, w]
+//!
+//! [kortex]                    # see `KortexConfig` and arm/config/kortex.toml
+//! address = "192.168.1.10"
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -33,12 +37,52 @@ pub struct Config {
     pub driver: DriverConfig,
     /// `[mock]`: the mock backend.
     pub mock: MockConfig,
+    /// `[kortex]`: the Kinova Gen3 backend.
+    pub kortex: KortexConfig,
+}
+
+/// Which [`Backend`](crate::Backend) drives the arm (`[driver] backend`, or `--backend`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BackendKind {
+    /// [`MockBackend`](crate::MockBackend): a simulated arm inside the driver.
+    #[default]
+    Mock,
+    /// [`KortexBackend`](crate::KortexBackend): a Kinova Gen3 (or `awm-kortex-sim`) over the
+    /// Kortex protocol.
+    Kortex,
+}
+
+impl BackendKind {
+    /// The name in the config file and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Mock => "mock",
+            Self::Kortex => "kortex",
+        }
+    }
+}
+
+impl std::str::FromStr for BackendKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "mock" => Ok(Self::Mock),
+            "kortex" => Ok(Self::Kortex),
+            _ => Err(format!(
+                "unknown backend `{s}` (expected `mock` or `kortex`)"
+            )),
+        }
+    }
 }
 
 /// `[driver]`: loop rate and dead-man thresholds.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DriverConfig {
+    /// The backend (`"mock"` by default).
+    pub backend: BackendKind,
     /// iceoryx2 node name.
     pub node_name: String,
     /// Rate of the driver loop (receive, dead-man check, ArmState publish), Hz.
@@ -52,6 +96,7 @@ pub struct DriverConfig {
 impl Default for DriverConfig {
     fn default() -> Self {
         Self {
+            backend: BackendKind::Mock,
             node_name: "awm-arm".to_string(),
             loop_rate_hz: 200.0,
             streamer_period_ms: 25,
@@ -111,6 +156,157 @@ impl Default for MockConfig {
             initial_position: [0.4, 0.0, 0.3],
             initial_orientation: [0.0, 0.0, 0.0, 1.0],
         }
+    }
+}
+
+/// Where the Kortex backend reads the arm's state from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FeedbackChannel {
+    /// `BaseCyclic.RefreshFeedback` over UDP (port 10001, its own session): pose, measured
+    /// twist, arm state and fault banks; the arm's real-time channel.
+    Udp,
+    /// The same `BaseCyclic.RefreshFeedback` over the TCP session (port 10000; the arm refreshes
+    /// it every 25 ms), for networks where UDP is filtered.
+    Tcp,
+}
+
+/// `[kortex]`: the Kinova Gen3 backend (`awm_kortex` client). Every field is optional.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct KortexConfig {
+    /// The arm's IP address (factory default 192.168.1.10).
+    pub address: String,
+    /// TCP port (every service), 10000 on a real arm.
+    pub tcp_port: u16,
+    /// UDP port (Session and BaseCyclic), 10001 on a real arm.
+    pub udp_port: u16,
+    /// `CreateSession` user name.
+    pub username: String,
+    /// `CreateSession` password.
+    pub password: String,
+    /// The arm forgets a session after this long without frames, ms.
+    pub session_inactivity_timeout_ms: u64,
+    /// The arm stops motion commanded by a session after this long without frames, ms. The
+    /// second line behind the driver's dead-man: it bounds how long the arm moves if awm-arm
+    /// dies or hangs. Must be > 0 and ≥ 2 × `keep_alive_interval_ms`.
+    pub connection_inactivity_timeout_ms: u64,
+    /// How long one RPC may take before the link is considered lost, ms.
+    pub rpc_timeout_ms: u64,
+    /// TCP connect timeout, ms.
+    pub connect_timeout_ms: u64,
+    /// The driver loop sends `KeepAlive` when the session was idle this long, ms.
+    pub keep_alive_interval_ms: u64,
+    /// First delay between reconnect attempts, ms; doubled after each failure.
+    pub reconnect_backoff_min_ms: u64,
+    /// Longest delay between reconnect attempts, ms.
+    pub reconnect_backoff_max_ms: u64,
+    /// Put the arm in single-level servoing on every connect, if it is not (twist commands
+    /// need it). Off: a wrong mode is reported as an error instead.
+    pub set_single_level_servoing: bool,
+    /// Feedback channel: `"udp"` or `"tcp"`.
+    pub feedback: FeedbackChannel,
+    /// Read the arm's Cartesian soft limits on every connect and saturate each twist to them
+    /// (PROTOCOL.md 9.4: a client should clamp below the limits itself).
+    pub clamp_to_soft_limits: bool,
+}
+
+impl Default for KortexConfig {
+    fn default() -> Self {
+        Self {
+            address: "192.168.1.10".to_string(),
+            tcp_port: 10000,
+            udp_port: 10001,
+            username: "admin".to_string(),
+            password: "admin".to_string(),
+            session_inactivity_timeout_ms: 35_000,
+            connection_inactivity_timeout_ms: 1_000,
+            rpc_timeout_ms: 250,
+            connect_timeout_ms: 500,
+            keep_alive_interval_ms: 150,
+            reconnect_backoff_min_ms: 100,
+            reconnect_backoff_max_ms: 2_000,
+            set_single_level_servoing: true,
+            feedback: FeedbackChannel::Udp,
+            clamp_to_soft_limits: true,
+        }
+    }
+}
+
+impl KortexConfig {
+    /// Range checks; `file` is named in the error.
+    pub fn validate(&self, file: &Path) -> Result<(), ArmError> {
+        if self.address.parse::<std::net::IpAddr>().is_err() {
+            return Err(invalid(
+                file,
+                "kortex.address",
+                format!("{:?} is not an IP address", self.address),
+            ));
+        }
+        if self.tcp_port == 0 {
+            return Err(invalid(file, "kortex.tcp_port", "must not be 0"));
+        }
+        if self.udp_port == 0 {
+            return Err(invalid(file, "kortex.udp_port", "must not be 0"));
+        }
+        if self.username.is_empty() {
+            return Err(invalid(file, "kortex.username", "must not be empty"));
+        }
+        let range = |field: &'static str, v: u64, lo: u64, hi: u64| {
+            if (lo..=hi).contains(&v) {
+                Ok(())
+            } else {
+                Err(invalid(file, field, format!("{v} must be {lo}..={hi}")))
+            }
+        };
+        range(
+            "kortex.session_inactivity_timeout_ms",
+            self.session_inactivity_timeout_ms,
+            1,
+            u64::from(u32::MAX),
+        )?;
+        range(
+            "kortex.connection_inactivity_timeout_ms",
+            self.connection_inactivity_timeout_ms,
+            1,
+            60_000,
+        )?;
+        range("kortex.rpc_timeout_ms", self.rpc_timeout_ms, 1, 10_000)?;
+        range(
+            "kortex.connect_timeout_ms",
+            self.connect_timeout_ms,
+            1,
+            10_000,
+        )?;
+        range(
+            "kortex.keep_alive_interval_ms",
+            self.keep_alive_interval_ms,
+            1,
+            10_000,
+        )?;
+        if 2 * self.keep_alive_interval_ms > self.connection_inactivity_timeout_ms {
+            return Err(invalid(
+                file,
+                "kortex.keep_alive_interval_ms",
+                format!(
+                    "{} must be at most half of connection_inactivity_timeout_ms ({})",
+                    self.keep_alive_interval_ms, self.connection_inactivity_timeout_ms
+                ),
+            ));
+        }
+        range(
+            "kortex.reconnect_backoff_min_ms",
+            self.reconnect_backoff_min_ms,
+            1,
+            60_000,
+        )?;
+        range(
+            "kortex.reconnect_backoff_max_ms",
+            self.reconnect_backoff_max_ms,
+            self.reconnect_backoff_min_ms,
+            600_000,
+        )?;
+        Ok(())
     }
 }
 
@@ -218,7 +414,8 @@ impl Config {
         if d.node_name.is_empty() {
             return Err(invalid(file, "driver.node_name", "must not be empty"));
         }
-        self.mock.validate(file)
+        self.mock.validate(file)?;
+        self.kortex.validate(file)
     }
 
     /// The defaults, for running without a file.
@@ -321,5 +518,46 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("mock.initial_orientation"), "{e}");
+    }
+
+    #[test]
+    fn kortex_table_parses_and_is_checked() {
+        let c = parse(
+            "[driver]\nbackend = \"kortex\"\n[kortex]\naddress = \"127.0.0.1\"\ntcp_port = 20000\n\
+             feedback = \"tcp\"\nset_single_level_servoing = false\n",
+        )
+        .unwrap();
+        assert_eq!(c.driver.backend, BackendKind::Kortex);
+        assert_eq!(c.kortex.tcp_port, 20000);
+        assert_eq!(c.kortex.udp_port, 10001);
+        assert_eq!(c.kortex.feedback, FeedbackChannel::Tcp);
+        assert!(!c.kortex.set_single_level_servoing);
+        for (text, field) in [
+            ("[kortex]\naddress = \"arm.local\"\n", "kortex.address"),
+            ("[kortex]\nfeedback = \"serial\"\n", "kortex.feedback"),
+            ("[driver]\nbackend = \"ros\"\n", "driver.backend"),
+            ("[kortex]\npasword = \"x\"\n", "pasword"),
+            (
+                "[kortex]\nconnection_inactivity_timeout_ms = 0\n",
+                "kortex.connection_inactivity_timeout_ms",
+            ),
+            (
+                "[kortex]\nkeep_alive_interval_ms = 600\n",
+                "kortex.keep_alive_interval_ms",
+            ),
+            (
+                "[kortex]\nreconnect_backoff_min_ms = 500\nreconnect_backoff_max_ms = 100\n",
+                "kortex.reconnect_backoff_max_ms",
+            ),
+        ] {
+            let e = parse(text).unwrap_err().to_string();
+            assert!(e.contains(field) && e.contains("arm.toml"), "{text:?}: {e}");
+        }
+        assert_eq!("kortex".parse::<BackendKind>(), Ok(BackendKind::Kortex));
+        // The example file is valid: the defaults, with the Kortex backend.
+        let c = parse(include_str!("../config/kortex.toml")).unwrap();
+        assert_eq!(c.driver.backend, BackendKind::Kortex);
+        assert_eq!(c.kortex, KortexConfig::default());
+        assert!("ros".parse::<BackendKind>().unwrap_err().contains("mock"));
     }
 }

@@ -13,6 +13,13 @@
 //! After a stop nothing is replayed: motion resumes only with a new command that passes every
 //! rule above. The heartbeat's pid identifies the daemon process: a restarted daemon starts its
 //! sequence again, so the sequence rule restarts with a new pid (the timestamp rule does not).
+//!
+//! The arm side: while the backend reports the arm unavailable (link lost, arm in fault) every
+//! command is refused ([`DeadMan::arm_unavailable`]); when it is back, only commands stamped
+//! **after** the new link was established (and after the last unavailable tick) are executed
+//! ([`DeadMan::arm_available`]). A command the arm refused stops the arm the same way
+//! ([`DeadMan::command_failed`]). So a reconnect never resumes the pre-disconnect set-point: the
+//! driver must see a fresh command newer than the reconnect.
 
 use awm_core::Timestamp;
 use awm_ipc::{ArmMode, DaemonState, FaultFlags, Heartbeat, IpcError, TwistCommand};
@@ -59,7 +66,11 @@ pub struct Counters {
     pub heartbeats: u64,
     /// Heartbeats that failed `check()` (ignored).
     pub invalid_heartbeats: u64,
-    /// Dead-man stops of a moving arm (command timeout or heartbeat loss).
+    /// Valid, fresh commands refused because the arm was unavailable (link down, fault) or
+    /// because they were stamped before the arm became available again.
+    pub unavailable: u64,
+    /// Dead-man stops of a moving arm (command timeout, heartbeat loss, arm unavailable or
+    /// command refused by the arm).
     pub trips: u64,
 }
 
@@ -74,6 +85,12 @@ pub enum TripReason {
     DaemonState,
     /// An invalid command arrived.
     InvalidCommand,
+    /// The backend lost its link to the arm.
+    LinkLost,
+    /// The arm is in fault.
+    ArmFault,
+    /// The arm (or the link) refused the command being sent.
+    CommandFailed,
 }
 
 /// The supervisor. See the module docs.
@@ -94,6 +111,11 @@ pub struct DeadMan {
     fault_flags: u32,
     last_trip: Option<TripReason>,
     counters: Counters,
+    /// The backend reports the arm unavailable: refuse every command.
+    unavailable: bool,
+    /// Commands stamped at or before this are never executed (the last time the arm was
+    /// unavailable or refused a command, or the start of the current link).
+    barrier: Option<Timestamp>,
 }
 
 impl DeadMan {
@@ -111,6 +133,8 @@ impl DeadMan {
             fault_flags: 0,
             last_trip: None,
             counters: Counters::default(),
+            unavailable: false,
+            barrier: None,
         }
     }
 
@@ -195,6 +219,10 @@ impl DeadMan {
             self.counters.stale += 1;
             return Action::None;
         }
+        if self.unavailable || self.barrier.is_some_and(|b| ts <= b) {
+            self.counters.unavailable += 1;
+            return Action::None;
+        }
         let older_ts = self.last_ts.is_some_and(|last| ts <= last);
         let older_seq = self
             .last_seq
@@ -235,6 +263,33 @@ impl DeadMan {
             return self.stop(reason, true);
         }
         Action::None
+    }
+
+    /// The backend reports the arm unavailable at `now` (link lost, arm in fault): stop if
+    /// moving, refuse every command until [`arm_available`](Self::arm_available), and never
+    /// execute a command stamped at or before `now`.
+    pub fn arm_unavailable(&mut self, now: Timestamp, reason: TripReason) -> Action {
+        self.unavailable = true;
+        self.raise_barrier(now);
+        self.stop(reason, true)
+    }
+
+    /// The backend reports the arm available, on a link established at `since`: commands
+    /// stamped after `since` (and after the last unavailable tick) may execute again.
+    pub fn arm_available(&mut self, since: Timestamp) {
+        self.unavailable = false;
+        self.raise_barrier(since);
+    }
+
+    /// Sending the active command failed at `now` (refused by the arm, or the link dropped):
+    /// stop, and never resume it or anything stamped before `now`.
+    pub fn command_failed(&mut self, now: Timestamp) -> Action {
+        self.raise_barrier(now);
+        self.stop(TripReason::CommandFailed, true)
+    }
+
+    fn raise_barrier(&mut self, t: Timestamp) {
+        self.barrier = Some(self.barrier.map_or(t, |b| b.max(t)));
     }
 
     /// Stops for shutdown (no fault).
@@ -388,6 +443,61 @@ mod tests {
             Action::None
         );
         assert_eq!(d.counters().invalid, 2);
+    }
+
+    #[test]
+    fn unavailable_arm_stops_and_only_commands_after_the_reconnect_resume() {
+        let mut d = dm();
+        d.on_heartbeat(hb(1000, 7));
+        assert!(matches!(
+            d.on_command(at(1000), cmd(1000, 1)),
+            Action::Send(_)
+        ));
+        // The link drops at 1010: stop once; fresh commands are refused while it is down.
+        assert_eq!(
+            d.arm_unavailable(at(1010), TripReason::LinkLost),
+            Action::Stop
+        );
+        assert_eq!(d.last_trip(), Some(TripReason::LinkLost));
+        assert_eq!(d.mode(), ArmMode::Holding);
+        assert_eq!(
+            d.arm_unavailable(at(1015), TripReason::LinkLost),
+            Action::None
+        );
+        d.on_heartbeat(hb(1020, 7));
+        assert_eq!(d.on_command(at(1020), cmd(1020, 2)), Action::None);
+        assert_eq!(d.counters().unavailable, 1);
+        // Reconnected at 1032 (last unavailable tick 1030): a command stamped 1031 — fresh by
+        // the age rule, newer than the last executed one — is still refused: it predates the
+        // reconnect. The first command stamped after it moves the arm.
+        d.arm_unavailable(at(1030), TripReason::LinkLost);
+        d.arm_available(at(1032));
+        d.on_heartbeat(hb(1033, 7));
+        assert_eq!(d.on_command(at(1033), cmd(1031, 3)), Action::None);
+        assert_eq!(d.on_command(at(1033), cmd(1032, 4)), Action::None);
+        assert_eq!(d.counters().unavailable, 3);
+        assert!(matches!(
+            d.on_command(at(1034), cmd(1033, 5)),
+            Action::Send(_)
+        ));
+        assert_eq!(d.counters().trips, 1);
+        // An older link start never lowers the barrier.
+        d.arm_available(at(1));
+        assert_eq!(d.on_command(at(1040), cmd(1032, 6)), Action::None);
+    }
+
+    #[test]
+    fn a_refused_command_stops_and_is_not_resumed() {
+        let mut d = dm();
+        d.on_heartbeat(hb(1000, 7));
+        d.on_command(at(1000), cmd(1000, 1));
+        assert_eq!(d.command_failed(at(1001)), Action::Stop);
+        assert_eq!(d.last_trip(), Some(TripReason::CommandFailed));
+        assert_eq!(d.check(at(1010)), Action::None);
+        assert!(matches!(
+            d.on_command(at(1025), cmd(1025, 2)),
+            Action::Send(_)
+        ));
     }
 
     #[test]

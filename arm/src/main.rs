@@ -1,9 +1,8 @@
-//! `awm-arm`: the arm driver (mock backend). See `arm/README.md`.
+//! `awm-arm`: the arm driver (mock or Kortex backend). See `arm/README.md`.
 
 use std::path::PathBuf;
 
-use anyhow::Context as _;
-use awm_arm::{Config, config, driver, signal};
+use awm_arm::{BackendKind, Config, config, driver, signal};
 use awm_ipc::IpcSettings;
 use clap::Parser;
 
@@ -11,20 +10,17 @@ use clap::Parser;
 #[derive(Debug, Parser)]
 #[command(name = "awm-arm")]
 struct Args {
-    /// TOML configuration (`[driver]`, `[mock]`); built-in defaults when absent.
+    /// TOML configuration (`[driver]`, `[mock]`, `[kortex]`); built-in defaults when absent.
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Backend (only `mock` exists yet).
-    #[arg(long, default_value = "mock")]
-    backend: String,
+    /// Backend, `mock` or `kortex`; overrides `[driver] backend` of the config (default `mock`).
+    #[arg(long)]
+    backend: Option<BackendKind>,
 }
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    if args.backend != "mock" {
-        anyhow::bail!("--backend {}: only `mock` is implemented", args.backend);
-    }
-    let cfg = match &args.config {
+    let mut cfg = match &args.config {
         Some(p) => Config::load(p)?,
         None => {
             let c = Config::defaults();
@@ -32,16 +28,20 @@ fn main() -> anyhow::Result<()> {
             c
         }
     };
+    if let Some(b) = args.backend {
+        cfg.driver.backend = b;
+    }
     let terminate = signal::install_termination_handler()?;
     let settings = IpcSettings::from_env();
     let report = driver::run(&cfg, &settings, terminate, |line| {
         eprintln!("awm-arm: {line}")
-    })
-    .context("awm-arm driver loop")?;
+    })?;
     let c = report.counters;
     println!(
-        "awm-arm stats: ticks={} late_ticks={} commands={} accepted={} stale={} replayed={} \
-         invalid={} no_heartbeat={} heartbeats={} invalid_heartbeats={} trips={} still_at_exit={}",
+        "awm-arm stats: backend={} ticks={} late_ticks={} commands={} accepted={} stale={} \
+         replayed={} invalid={} no_heartbeat={} unavailable={} heartbeats={} \
+         invalid_heartbeats={} trips={} backend_errors={} disconnected_ticks={} still_at_exit={}",
+        cfg.driver.backend.name(),
         report.ticks,
         report.late_ticks,
         c.commands,
@@ -50,9 +50,12 @@ fn main() -> anyhow::Result<()> {
         c.replayed,
         c.invalid,
         c.no_heartbeat,
+        c.unavailable,
         c.heartbeats,
         c.invalid_heartbeats,
         c.trips,
+        report.backend_errors,
+        report.disconnected_ticks,
         report.still_at_exit
     );
     Ok(())

@@ -178,6 +178,7 @@ impl Backend for MockBackend {
             active_setpoint,
             mode,
             fault_flags: 0,
+            connected_since: Some(Timestamp(0)),
         })
     }
 }

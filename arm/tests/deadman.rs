@@ -7,15 +7,13 @@
 //! functional deadline of the safety design (2 streamer periods = 50 ms command age limit + one
 //! 5 ms driver tick + 5 ms mock latency + deceleration ≈ 12 ms + delivery), with ~25 ms margin.
 
-use std::io::Read as _;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::path::Path;
+use std::process::Stdio;
 use std::sync::Mutex;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use awm_core::{MonotonicClock, Timestamp};
-use awm_ipc::{ArmMode, ArmState, AwmNode, FaultFlags, IpcSettings, Svc, TwistCommand, services};
-use iceoryx2::port::subscriber::Subscriber;
+use awm_ipc::{ArmMode, ArmState, FaultFlags};
+use awm_tests::{ArmWatcher as Watcher, IpcEnv, Proc, stat};
 
 static SERIAL: Mutex<()> = Mutex::new(());
 
@@ -41,136 +39,38 @@ max_linear_acceleration = [2.0, 2.0, 2.0]
 max_angular_acceleration = [4.0, 4.0, 4.0]
 "#;
 
-/// A child killed (SIGKILL) and reaped on drop.
-struct Proc {
-    child: Option<Child>,
-    name: &'static str,
-}
-
-impl Proc {
-    fn pid(&self) -> i32 {
-        self.child.as_ref().unwrap().id() as i32
-    }
-
-    /// SIGKILL + reap; returns the monotonic time just before the signal was sent.
-    fn sigkill(&mut self) -> Timestamp {
-        let mut c = self.child.take().unwrap();
-        let t = MonotonicClock::now();
-        c.kill().unwrap();
-        c.wait().unwrap();
-        t
-    }
-
-    /// SIGTERM, then wait (≤ 10 s) for the exit; returns status and stdout.
-    fn sigterm_and_wait(&mut self) -> (ExitStatus, String) {
-        // SAFETY: kill(2) on our own child's pid with a valid signal.
-        let rc = unsafe { libc::kill(self.pid(), libc::SIGTERM) };
-        assert_eq!(rc, 0);
-        let mut c = self.child.take().unwrap();
-        let deadline = Instant::now() + Duration::from_secs(10);
-        let status = loop {
-            if let Some(s) = c.try_wait().unwrap() {
-                break s;
-            }
-            if Instant::now() > deadline {
-                c.kill().ok();
-                panic!("{} did not exit within 10 s of SIGTERM", self.name);
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        };
-        let mut out = String::new();
-        c.stdout.take().unwrap().read_to_string(&mut out).unwrap();
-        (status, out)
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            c.kill().ok();
-            c.wait().ok();
-        }
-    }
-}
-
-struct Env {
-    dir: tempfile::TempDir,
-    root: PathBuf,
-    namespace: String,
-}
+/// The shared [`IpcEnv`] with this file's binaries.
+struct Env(IpcEnv);
 
 impl Env {
     fn new(test: &str) -> Self {
-        let dir = tempfile::tempdir().unwrap();
-        let root = dir.path().join("iceoryx2");
-        Self {
-            dir,
-            root,
-            namespace: format!("t{}_{test}", std::process::id()),
-        }
+        Self(IpcEnv::new(test))
     }
 
-    fn settings(&self) -> IpcSettings {
-        IpcSettings::new(&self.root, &self.namespace)
-    }
-
-    fn command(&self, exe: &str) -> Command {
-        let mut c = Command::new(exe);
-        c.env("AWM_IPC_ROOT", &self.root)
-            .env("AWM_IPC_NAMESPACE", &self.namespace)
-            .stdin(Stdio::null());
-        c
-    }
-
-    fn config(&self, text: &str) -> PathBuf {
-        let p = self.dir.path().join("arm.toml");
-        std::fs::write(&p, text).unwrap();
-        p
-    }
-
-    fn log(&self, name: &str) -> std::fs::File {
-        std::fs::File::create(self.dir.path().join(format!("{name}.log"))).unwrap()
+    fn config(&self, text: &str) -> std::path::PathBuf {
+        self.0.write("arm.toml", text)
     }
 
     fn arm(&self, config: &Path) -> Proc {
-        let child = self
-            .command(ARM)
-            .arg("--config")
-            .arg(config)
-            .stdout(Stdio::piped())
-            .stderr(self.log("arm"))
-            .spawn()
-            .unwrap();
-        Proc {
-            child: Some(child),
-            name: "awm-arm",
-        }
+        self.0.spawn(
+            ARM,
+            &["--config".as_ref(), config.as_os_str()],
+            "arm",
+            Stdio::piped(),
+        )
     }
 
     fn daemon(&self, args: &[&str]) -> Proc {
-        let child = self
-            .command(DAEMON)
-            .args(args)
-            .stdout(Stdio::null())
-            .stderr(self.log("daemon"))
-            .spawn()
-            .unwrap();
-        Proc {
-            child: Some(child),
-            name: "awm-arm-fake-daemon",
-        }
+        self.0.spawn(DAEMON, args, "daemon", Stdio::null())
     }
 
     fn arm_log(&self) -> String {
-        std::fs::read_to_string(self.dir.path().join("arm.log")).unwrap_or_default()
+        self.0.log("arm")
     }
-}
 
-struct Watcher {
-    _node: AwmNode,
-    sub: Subscriber<Svc, ArmState, ()>,
-    /// The daemon's commands, to choose the phase of the kill.
-    twist: Subscriber<Svc, TwistCommand, ()>,
+    fn command(&self, exe: &str) -> std::process::Command {
+        self.0.command(exe)
+    }
 }
 
 fn still(s: &ArmState) -> bool {
@@ -182,77 +82,6 @@ fn still(s: &ArmState) -> bool {
 
 fn moving(s: &ArmState) -> bool {
     s.mode() == Some(ArmMode::Velocity) && (s.twist_linear[0] - 0.02).abs() < 1e-9
-}
-
-impl Watcher {
-    fn new(env: &Env) -> Self {
-        let node = AwmNode::open(&env.settings(), "test-watcher").unwrap();
-        let sub = services::subscriber(&services::arm_state(&node).unwrap()).unwrap();
-        let twist = services::subscriber(&services::twist_cmd(&node).unwrap()).unwrap();
-        Self {
-            _node: node,
-            sub,
-            twist,
-        }
-    }
-
-    /// The first ArmState satisfying `pred` within `timeout`, with its arrival time.
-    fn wait_for(
-        &self,
-        timeout: Duration,
-        mut pred: impl FnMut(&ArmState) -> bool,
-    ) -> Option<(Timestamp, ArmState)> {
-        let deadline = Instant::now() + timeout;
-        while Instant::now() < deadline {
-            while let Some(s) = services::receive(&self.sub).unwrap() {
-                if pred(&s) {
-                    return Some((MonotonicClock::now(), s));
-                }
-            }
-            std::thread::sleep(Duration::from_micros(200));
-        }
-        None
-    }
-
-    /// Every ArmState received during `d` (at least one must arrive).
-    fn collect(&self, d: Duration) -> Vec<ArmState> {
-        let mut v = Vec::new();
-        self.wait_for(d, |s| {
-            v.push(*s);
-            false
-        });
-        assert!(!v.is_empty(), "no ArmState within {d:?}");
-        v
-    }
-
-    fn drain(&self) {
-        while services::receive(&self.sub).unwrap().is_some() {}
-    }
-
-    /// Busy-waits for the daemon's next twist command (the previous ones are dropped).
-    fn next_command(&self) {
-        while services::receive(&self.twist).unwrap().is_some() {}
-        let deadline = Instant::now() + Duration::from_secs(5);
-        while services::receive(&self.twist).unwrap().is_none() {
-            assert!(
-                Instant::now() < deadline,
-                "no twist command from the daemon"
-            );
-            std::hint::spin_loop();
-        }
-    }
-}
-
-fn stat(out: &str, key: &str) -> u64 {
-    let line = out
-        .lines()
-        .find(|l| l.starts_with("awm-arm stats:"))
-        .unwrap_or_else(|| panic!("no stats line in {out:?}"));
-    let v = line
-        .split_whitespace()
-        .find_map(|kv| kv.strip_prefix(&format!("{key}=")))
-        .unwrap_or_else(|| panic!("no {key} in {line}"));
-    v.parse().unwrap_or_else(|_| u64::from(v == "true"))
 }
 
 /// Moves the arm with daemon `d`, SIGKILLs it `phase_ms` after one of its commands was
@@ -270,7 +99,7 @@ fn kill_and_measure(env: &Env, w: &Watcher, mut d: Proc, phase_ms: u64, label: &
         last.position[0] > s.position[0] + 0.002,
         "{label}: pose did not advance"
     );
-    w.next_command();
+    let _ = w.next_command();
     std::thread::sleep(Duration::from_millis(phase_ms));
     w.drain();
     let t_kill = d.sigkill();
@@ -296,7 +125,7 @@ fn kill_and_measure(env: &Env, w: &Watcher, mut d: Proc, phase_ms: u64, label: &
 fn sigkill_of_the_daemon_stops_the_arm_within_100_ms_and_only_fresh_commands_resume() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let env = Env::new("kill");
-    let w = Watcher::new(&env);
+    let w = Watcher::new(&env.0);
     let mut arm = env.arm(&env.config(CONFIG));
 
     // 1. Daemon A moves the arm; SIGKILL mid-motion.
@@ -349,7 +178,7 @@ fn sigkill_of_the_daemon_stops_the_arm_within_100_ms_and_only_fresh_commands_res
 fn stale_commands_never_move_the_arm() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let env = Env::new("stale");
-    let w = Watcher::new(&env);
+    let w = Watcher::new(&env.0);
     let mut arm = env.arm(&env.config(CONFIG));
     // 51 ms > 2 × 25 ms on arrival.
     let _d = env.daemon(&["--stale-ms", "51"]);
@@ -370,7 +199,7 @@ fn stale_commands_never_move_the_arm() {
 fn nan_twist_is_rejected_counted_and_the_arm_stays_at_zero() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let env = Env::new("nan");
-    let w = Watcher::new(&env);
+    let w = Watcher::new(&env.0);
     let mut arm = env.arm(&env.config(CONFIG));
     let _d = env.daemon(&["--nan"]);
     let (_, s) = w

@@ -20,10 +20,10 @@ use awm_audio::source::{AudioSource, EventSink, SourceHandle, WavSource};
 use awm_audio::window::WindowReader;
 use awm_camera::{CameraSource, FrameReader, SyntheticConfig, SyntheticSource};
 use awm_core::MonotonicClock;
-use awm_onnx::{GraphId, TickError};
 use awm_ipc::{
     ArmState, AwmNode, DaemonState, Heartbeat, IpcSettings, Svc, Telemetry, TwistCommand, services,
 };
+use awm_onnx::{GraphId, TickError};
 
 pub use crate::stream::{ChunkSlot, MAX_CHUNK};
 
@@ -217,7 +217,11 @@ fn encode_tick_error(e: &TickError) -> (u64, f64) {
 
 /// The logger threads' sink: the daemon's own event codes in words, everything else as is.
 fn describe_record(r: &Record) {
-    let graph = |b: u64| GraphId::ALL.get((b & 0xff) as usize).map_or("?", |g| g.name());
+    let graph = |b: u64| {
+        GraphId::ALL
+            .get((b & 0xff) as usize)
+            .map_or("?", |g| g.name())
+    };
     if r.kind != RecordKind::Error || r.a != EV_TICK_ERROR {
         rtlog::emit_tracing(r);
         return;
@@ -233,8 +237,12 @@ fn describe_record(r: &Record) {
             r.b >> 16,
             r.c as u64
         ),
-        2 => tracing::error!(target: "awm::rt", ts_s, "tick failed: the engine's run of graph {g} failed"),
-        _ => tracing::error!(target: "awm::rt", ts_s, "tick failed: wrong buffer length for graph {g}"),
+        2 => {
+            tracing::error!(target: "awm::rt", ts_s, "tick failed: the engine's run of graph {g} failed")
+        }
+        _ => {
+            tracing::error!(target: "awm::rt", ts_s, "tick failed: wrong buffer length for graph {g}")
+        }
     }
 }
 
@@ -370,12 +378,13 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
     // --- control loop (loads the pipeline on its own thread, then runs)
     let (ltx, lrx) = mpsc::sync_channel::<Result<(usize, usize), String>>(1);
     let (loop_log_tx, loop_log_rx) = rtlog::channel::<Record>(1024);
-    let loop_logger = Logger::spawn_with_sink(loop_log_rx, Duration::from_millis(100), describe_record).map_err(|source| {
-        RunError::Spawn {
-            name: "awm-rtlog",
-            source,
-        }
-    })?;
+    let loop_logger =
+        Logger::spawn_with_sink(loop_log_rx, Duration::from_millis(100), describe_record).map_err(
+            |source| RunError::Spawn {
+                name: "awm-rtlog",
+                source,
+            },
+        )?;
     let (rep_tx, rep_rx) = rtlog::channel::<TickReport>(64);
     let sh = shared.clone();
     let lcfg = cfg.clone();
@@ -395,12 +404,13 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
     // --- streamer + IPC
     let (stx, srx) = mpsc::sync_channel::<Result<(), String>>(1);
     let (str_log_tx, str_log_rx) = rtlog::channel::<Record>(1024);
-    let str_logger = Logger::spawn_with_sink(str_log_rx, Duration::from_millis(100), describe_record).map_err(|source| {
-        RunError::Spawn {
-            name: "awm-rtlog",
-            source,
-        }
-    })?;
+    let str_logger =
+        Logger::spawn_with_sink(str_log_rx, Duration::from_millis(100), describe_record).map_err(
+            |source| RunError::Spawn {
+                name: "awm-rtlog",
+                source,
+            },
+        )?;
     let sh = shared.clone();
     let scfg = cfg.clone();
     let streamer_thread = spawn("awm-streamer", move || {

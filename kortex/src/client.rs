@@ -888,8 +888,10 @@ impl Client {
 /// A session with the arm over UDP (port 10001): Session and BaseCyclic only.
 ///
 /// Datagrams may be lost: each call is sent up to [`ClientConfig::udp_attempts`] times, each
-/// attempt waiting [`ClientConfig::call_timeout`] divided by the attempts. Keep-alive works as
-/// for [`Client`]: the caller's loop drives [`CyclicClient::keep_alive_if_due`].
+/// attempt waiting [`ClientConfig::call_timeout`] divided by the attempts. A refused port (ICMP
+/// port unreachable: the arm's UDP server is gone) is reported at once as
+/// [`KortexError::Io`] (a lost connection), not as a timeout. Keep-alive works as for
+/// [`Client`]: the caller's loop drives [`CyclicClient::keep_alive_if_due`].
 pub struct CyclicClient {
     socket: UdpSocket,
     addr: SocketAddr,
@@ -986,11 +988,9 @@ impl CyclicClient {
                         break;
                     }
                     Err(e) if e.kind() == ErrorKind::Interrupted => {}
-                    // ICMP port unreachable surfaces as ConnectionRefused: treat as loss.
-                    Err(e) if e.kind() == ErrorKind::ConnectionRefused => {
-                        std::thread::sleep(deadline.saturating_duration_since(Instant::now()));
-                        break;
-                    }
+                    // Anything else, ConnectionRefused included (an ICMP port unreachable: no
+                    // one serves the port, the arm's server is gone), is reported at once as a
+                    // lost link rather than after the whole timeout.
                     Err(source) => {
                         return Err(KortexError::Io {
                             op: "receive from",

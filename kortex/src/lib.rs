@@ -20,5 +20,5 @@ pub mod units;
 
 pub use client::{Backoff, Client, ClientConfig, CyclicClient, Notification, ServoingMode};
 pub use error::KortexError;
-pub use sim::{OverLimit, SimConfig, SimSnapshot, Simulator};
+pub use sim::{MotionEvent, MotionKind, OverLimit, SimConfig, SimSnapshot, Simulator};
 pub use units::{CyclicFeedback, KinematicLimits, Pose, ReferenceFrame, Twist};

@@ -14,13 +14,18 @@
 //!   integrator itself never exceeds the current soft limits.
 //! * Unknown services and methods are answered with UNSUPPORTED_SERVICE / UNSUPPORTED_METHOD;
 //!   garbage on TCP closes that connection only.
+//! * Optionally a motion log ([`SimConfig::motion_log`], `--motion-log`): every set-point change
+//!   and session event as a line stamped with the simulator's own `CLOCK_MONOTONIC`
+//!   ([`MotionEvent`], [`read_motion_log`]), for tests in other processes.
 //!
 //! There is no kinematic model: Cartesian motion moves the tool pose and joint-speed motion
 //! moves the joint angles, independently.
 
 use std::collections::HashMap;
+use std::fmt::Write as _;
 use std::io::{ErrorKind, Read, Write};
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream, UdpSocket};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
@@ -79,6 +84,11 @@ pub struct SimConfig {
     pub initial_pose: Pose,
     /// Joint angles at start, deg.
     pub initial_joints: [f64; JOINTS],
+    /// If set, every change of the motion set-point (twist, joint speeds, Stop, e-stop, fault,
+    /// servoing-mode change, connection timeout) and every session created or closed is appended
+    /// to this file as one line stamped with the simulator's own `CLOCK_MONOTONIC` time (see
+    /// [`MotionEvent`]), so a test in another process can tell exactly when the arm stopped.
+    pub motion_log: Option<PathBuf>,
 }
 
 impl Default for SimConfig {
@@ -96,6 +106,7 @@ impl Default for SimConfig {
                 orientation: [deg_to_rad(90.0), 0.0, deg_to_rad(90.0)],
             },
             initial_joints: [0.0, 15.0, 180.0, 230.0, 0.0, 55.0, 90.0],
+            motion_log: None,
         }
     }
 }
@@ -110,6 +121,14 @@ pub enum SimError {
         op: &'static str,
         /// The address.
         addr: SocketAddr,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The motion log could not be opened.
+    #[error("simulator cannot open the motion log {path}: {source}")]
+    MotionLog {
+        /// The file.
+        path: PathBuf,
         /// The OS error.
         source: std::io::Error,
     },
@@ -223,6 +242,206 @@ struct Shared {
     state: Mutex<State>,
     stop: AtomicBool,
     unresponsive: AtomicBool,
+    motion_log: Option<Mutex<std::fs::File>>,
+}
+
+impl Shared {
+    /// Appends one event to the motion log (if any), stamped now. Called with the state lock
+    /// held, so the order of the lines is the order of the set-point changes.
+    fn log_motion(&self, session: u16, kind: MotionKind) {
+        let Some(file) = &self.motion_log else {
+            return;
+        };
+        let line = MotionEvent {
+            t_ns: awm_core::MonotonicClock::now().nanos(),
+            session,
+            kind,
+        }
+        .to_line();
+        let mut f = file.lock().unwrap_or_else(|p| p.into_inner());
+        // A test tool: a failed write loses one line, never the simulator.
+        let _ = f.write_all(line.as_bytes());
+    }
+}
+
+/// One line of the motion log ([`SimConfig::motion_log`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MotionEvent {
+    /// When the simulator applied it, ns of `CLOCK_MONOTONIC` (the clock of
+    /// `awm_core::MonotonicClock`, system-wide).
+    pub t_ns: u64,
+    /// The session it came from (0 for the simulator itself: start, fault, timeouts of no
+    /// session).
+    pub session: u16,
+    /// What happened.
+    pub kind: MotionKind,
+}
+
+/// What a [`MotionEvent`] records.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum MotionKind {
+    /// The simulator started serving.
+    Started,
+    /// A session was created (over UDP if `udp`).
+    SessionCreated {
+        /// Created on the UDP port.
+        udp: bool,
+    },
+    /// A session was closed with CloseSession.
+    SessionClosed,
+    /// A session was forgotten by its inactivity timeout (or after its closed connection's
+    /// connection timeout).
+    SessionExpired,
+    /// A twist set-point was accepted, exactly as decoded from the wire (before saturation).
+    Twist {
+        /// Its reference frame.
+        frame: ReferenceFrame,
+        /// Linear part, m/s.
+        linear: [f32; 3],
+        /// Angular part, **deg/s** (wire units).
+        angular_deg: [f32; 3],
+    },
+    /// A joint-speed set-point was accepted.
+    JointSpeeds,
+    /// `Base.Stop`: motion stopped.
+    Stop,
+    /// `Base.ApplyEmergencyStop`: motion stopped, arm in fault.
+    EmergencyStop,
+    /// A fault was injected: motion stopped, arm in fault.
+    Fault,
+    /// The servoing mode changed (motion stopped) to this wire value.
+    ServoingMode(i32),
+    /// The connection inactivity timeout of the session stopped its motion.
+    ConnectionTimeout,
+}
+
+fn frame_name(f: ReferenceFrame) -> &'static str {
+    match f {
+        ReferenceFrame::Base => "base",
+        ReferenceFrame::Tool => "tool",
+        ReferenceFrame::Mixed => "mixed",
+    }
+}
+
+fn parse3(s: &str) -> Option<[f32; 3]> {
+    let mut it = s.split(',').map(|x| x.parse::<f32>());
+    let v = [it.next()?.ok()?, it.next()?.ok()?, it.next()?.ok()?];
+    it.next().is_none().then_some(v)
+}
+
+impl MotionEvent {
+    /// Whether the event leaves the arm without a (non-zero) set-point: Stop, e-stop, fault,
+    /// mode change, connection timeout, or a zero twist.
+    pub fn stops_motion(&self) -> bool {
+        match self.kind {
+            MotionKind::Stop
+            | MotionKind::EmergencyStop
+            | MotionKind::Fault
+            | MotionKind::ServoingMode(_)
+            | MotionKind::ConnectionTimeout => true,
+            MotionKind::Twist {
+                linear,
+                angular_deg,
+                ..
+            } => linear.iter().chain(&angular_deg).all(|v| *v == 0.0),
+            _ => false,
+        }
+    }
+
+    /// Whether the event is a non-zero twist or joint-speed set-point.
+    pub fn starts_motion(&self) -> bool {
+        matches!(
+            self.kind,
+            MotionKind::Twist { .. } | MotionKind::JointSpeeds
+        ) && !self.stops_motion()
+    }
+
+    /// The log line, newline-terminated: `<t_ns> <kind> session=<id> [details]`.
+    pub fn to_line(&self) -> String {
+        let mut l = format!("{} ", self.t_ns);
+        let _ = match self.kind {
+            MotionKind::Started => write!(l, "started"),
+            MotionKind::SessionCreated { udp } => {
+                write!(l, "session_created {}", if udp { "udp" } else { "tcp" })
+            }
+            MotionKind::SessionClosed => write!(l, "session_closed"),
+            MotionKind::SessionExpired => write!(l, "session_expired"),
+            MotionKind::Twist {
+                frame,
+                linear: v,
+                angular_deg: w,
+            } => write!(
+                l,
+                "twist {} lin={},{},{} ang_deg={},{},{}",
+                frame_name(frame),
+                v[0],
+                v[1],
+                v[2],
+                w[0],
+                w[1],
+                w[2]
+            ),
+            MotionKind::JointSpeeds => write!(l, "joint_speeds"),
+            MotionKind::Stop => write!(l, "stop"),
+            MotionKind::EmergencyStop => write!(l, "estop"),
+            MotionKind::Fault => write!(l, "fault"),
+            MotionKind::ServoingMode(m) => write!(l, "servoing_mode {m}"),
+            MotionKind::ConnectionTimeout => write!(l, "connection_timeout"),
+        };
+        let _ = writeln!(l, " session={}", self.session);
+        l
+    }
+
+    /// Parses a line written by [`to_line`](Self::to_line); `None` if it is not one.
+    pub fn parse(line: &str) -> Option<Self> {
+        let mut w = line.split_whitespace();
+        let t_ns = w.next()?.parse().ok()?;
+        let kind = w.next()?;
+        let mut rest: Vec<&str> = w.collect();
+        let session = rest
+            .iter()
+            .position(|x| x.starts_with("session="))
+            .map(|i| rest.remove(i))?
+            .strip_prefix("session=")?
+            .parse()
+            .ok()?;
+        let kind = match (kind, rest.as_slice()) {
+            ("started", []) => MotionKind::Started,
+            ("session_created", [t]) => MotionKind::SessionCreated { udp: *t == "udp" },
+            ("session_closed", []) => MotionKind::SessionClosed,
+            ("session_expired", []) => MotionKind::SessionExpired,
+            ("twist", [f, lin, ang]) => MotionKind::Twist {
+                frame: match *f {
+                    "base" => ReferenceFrame::Base,
+                    "tool" => ReferenceFrame::Tool,
+                    "mixed" => ReferenceFrame::Mixed,
+                    _ => return None,
+                },
+                linear: parse3(lin.strip_prefix("lin=")?)?,
+                angular_deg: parse3(ang.strip_prefix("ang_deg=")?)?,
+            },
+            ("joint_speeds", []) => MotionKind::JointSpeeds,
+            ("stop", []) => MotionKind::Stop,
+            ("estop", []) => MotionKind::EmergencyStop,
+            ("fault", []) => MotionKind::Fault,
+            ("servoing_mode", [m]) => MotionKind::ServoingMode(m.parse().ok()?),
+            ("connection_timeout", []) => MotionKind::ConnectionTimeout,
+            _ => return None,
+        };
+        Some(Self {
+            t_ns,
+            session,
+            kind,
+        })
+    }
+}
+
+/// Reads a motion log; lines that do not parse (a partial last line) are skipped.
+pub fn read_motion_log(path: &std::path::Path) -> std::io::Result<Vec<MotionEvent>> {
+    Ok(std::fs::read_to_string(path)?
+        .lines()
+        .filter_map(MotionEvent::parse)
+        .collect())
 }
 
 /// Bytes to write to a connection once the state lock is released.
@@ -337,12 +556,27 @@ impl Simulator {
             session_expiries: 0,
             requests: 0,
         };
+        let motion_log = match &config.motion_log {
+            None => None,
+            Some(path) => Some(Mutex::new(
+                std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(path)
+                    .map_err(|source| SimError::MotionLog {
+                        path: path.clone(),
+                        source,
+                    })?,
+            )),
+        };
         let shared = Arc::new(Shared {
             config,
             state: Mutex::new(state),
             stop: AtomicBool::new(false),
             unresponsive: AtomicBool::new(false),
+            motion_log,
         });
+        shared.log_motion(0, MotionKind::Started);
         let conn_threads = Arc::new(Mutex::new(Vec::new()));
         let mut threads = Vec::new();
         {
@@ -418,6 +652,7 @@ impl Simulator {
             advance(&mut st, Instant::now());
             st.arm.fault_a |= bank_a.max(1);
             stop_motion(&mut st.arm);
+            self.shared.log_motion(0, MotionKind::Fault);
             set_arm_state(&mut st, wire::ArmState::InFault as i32)
         };
         flush(out);
@@ -893,6 +1128,12 @@ fn create_session(
             subscriptions: Vec::new(),
         },
     );
+    shared.log_motion(
+        id,
+        MotionKind::SessionCreated {
+            udp: matches!(peer, Peer::Udp(_)),
+        },
+    );
     Ok((id, Vec::new()))
 }
 
@@ -1003,6 +1244,7 @@ fn serve(
     match uid {
         rpc::CLOSE_SESSION => {
             st.sessions.remove(&sid);
+            shared.log_motion(sid, MotionKind::SessionClosed);
             empty
         }
         rpc::KEEP_ALIVE => empty,
@@ -1065,6 +1307,15 @@ fn serve(
                     ),
                 ));
             }
+            let w = cmd.twist.unwrap_or_default();
+            shared.log_motion(
+                sid,
+                MotionKind::Twist {
+                    frame,
+                    linear: [w.linear_x, w.linear_y, w.linear_z],
+                    angular_deg: [w.angular_x, w.angular_y, w.angular_z],
+                },
+            );
             st.arm.last_wire_twist = Some(cmd);
             st.arm.joint_speeds = None;
             st.arm.twist = Some((frame, t.saturated(lin, ang)));
@@ -1111,14 +1362,17 @@ fn serve(
             st.arm.twist = None;
             st.arm.joint_speeds = Some(std::array::from_fn(|i| speeds[i].clamp(-jl[i], jl[i])));
             st.arm.motion_owner = Some(sid);
+            shared.log_motion(sid, MotionKind::JointSpeeds);
             empty
         }
         rpc::STOP => {
             stop_motion(&mut st.arm);
+            shared.log_motion(sid, MotionKind::Stop);
             empty
         }
         rpc::APPLY_EMERGENCY_STOP => {
             stop_motion(&mut st.arm);
+            shared.log_motion(sid, MotionKind::EmergencyStop);
             st.arm.fault_a |= FAULT_EMERGENCY_STOP;
             out.extend(set_arm_state(st, wire::ArmState::InFault as i32));
             empty
@@ -1143,6 +1397,9 @@ fn serve(
                     format!("servoing mode {} is not valid", m.servoing_mode),
                 )),
                 Ok(_) => {
+                    if st.arm.mode != m.servoing_mode {
+                        shared.log_motion(sid, MotionKind::ServoingMode(m.servoing_mode));
+                    }
                     out.extend(set_mode(st, m.servoing_mode));
                     empty
                 }
@@ -1357,7 +1614,7 @@ fn housekeeping_loop(shared: &Shared) {
         let mut st = lock(&shared.state);
         advance(&mut st, now);
         let mut expired = Vec::new();
-        let mut stop = false;
+        let mut stop = None;
         let mut timeouts = 0;
         let owner = st.arm.motion_owner;
         for (&id, s) in st.sessions.iter_mut() {
@@ -1368,7 +1625,7 @@ fn housekeeping_loop(shared: &Shared) {
             {
                 s.connection_timed_out = true;
                 if owner == Some(id) {
-                    stop = true;
+                    stop = Some(id);
                     timeouts += 1;
                 }
             }
@@ -1381,12 +1638,14 @@ fn housekeeping_loop(shared: &Shared) {
                 expired.push((id, s.disconnected));
             }
         }
-        if stop {
+        if let Some(id) = stop {
             stop_motion(&mut st.arm);
+            shared.log_motion(id, MotionKind::ConnectionTimeout);
         }
         st.connection_timeouts += timeouts;
         for (id, disconnected) in expired {
             st.sessions.remove(&id);
+            shared.log_motion(id, MotionKind::SessionExpired);
             if !disconnected {
                 st.session_expiries += 1;
             }
@@ -1512,6 +1771,36 @@ mod tests {
         for i in 0..3 {
             assert!((e[i] - t[i]).abs() < 1e-12, "{e:?} vs {t:?}");
         }
+    }
+
+    #[test]
+    fn motion_log_lines_round_trip() {
+        for kind in [
+            MotionKind::Started,
+            MotionKind::SessionCreated { udp: true },
+            MotionKind::SessionClosed,
+            MotionKind::SessionExpired,
+            MotionKind::Twist {
+                frame: ReferenceFrame::Tool,
+                linear: [0.02, -0.0, 1e-7],
+                angular_deg: [0.0, 0.0, 2.864_789],
+            },
+            MotionKind::JointSpeeds,
+            MotionKind::Stop,
+            MotionKind::EmergencyStop,
+            MotionKind::Fault,
+            MotionKind::ServoingMode(3),
+            MotionKind::ConnectionTimeout,
+        ] {
+            let e = MotionEvent {
+                t_ns: 123_456_789_012,
+                session: 7,
+                kind,
+            };
+            assert_eq!(MotionEvent::parse(&e.to_line()), Some(e), "{}", e.to_line());
+        }
+        assert_eq!(MotionEvent::parse("12 twist base lin=1,2"), None);
+        assert_eq!(MotionEvent::parse("garbage"), None);
     }
 
     #[test]

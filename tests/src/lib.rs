@@ -1,7 +1,17 @@
-//! Helpers of the multi-process tests in `tests/tests/`: finding the workspace's binaries and
-//! scripts, and temporary folders.
+//! Helpers of the multi-process tests (`tests/tests/`, and crates' own multi-process tests such
+//! as `arm/tests/`): finding (and building) the workspace's binaries and scripts, temporary
+//! folders, child processes that die with the test, a private iceoryx2 root per test, and a
+//! watcher of the arm driver's `ArmState`.
 
+use std::io::Read as _;
 use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use awm_core::{MonotonicClock, Timestamp};
+use awm_ipc::{ArmState, AwmNode, IpcSettings, Svc, TwistCommand, services};
+use iceoryx2::port::subscriber::Subscriber;
 
 /// The workspace root.
 pub fn root() -> PathBuf {
@@ -11,22 +21,81 @@ pub fn root() -> PathBuf {
         .unwrap_or_default()
 }
 
+/// `target/<profile>/`: where cargo puts the binaries of the profile this test was built with
+/// (the test binary itself lives in `target/<profile>/deps/`).
+fn profile_dir() -> PathBuf {
+    let exe = std::env::current_exe().unwrap_or_default();
+    exe.parent()
+        .and_then(Path::parent)
+        .map(Path::to_path_buf)
+        .unwrap_or_default()
+}
+
 /// A binary of the workspace, built by the same `cargo test --workspace` run (cargo builds every
 /// package's binaries before it runs any test). The test binary lives in `target/<profile>/deps/`,
 /// the binaries one level up.
 pub fn bin(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().unwrap_or_default();
-    let dir = exe
-        .parent()
-        .and_then(Path::parent)
-        .map(Path::to_path_buf)
-        .unwrap_or_default();
-    let path = dir.join(name);
+    let path = profile_dir().join(name);
     assert!(
         path.exists(),
         "{} is not built: run the tests with `cargo test --workspace` (or `cargo build --bins` first)",
         path.display()
     );
+    path
+}
+
+/// When [`cargo_bin`] runs `cargo build`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Build {
+    /// Always (cheap for small binaries; makes sure the binary is current).
+    Always,
+    /// Only if the binary does not exist yet (for binaries with heavy dependencies, which
+    /// `cargo test --workspace` builds anyway).
+    IfMissing,
+}
+
+/// A binary of another package of the workspace, built with `cargo build -p PACKAGE --bin NAME`
+/// in this test's profile and target folder (once per test process and binary), so that
+/// `cargo test -p <this package>` works alone. Cargo's build lock is not held while tests run.
+pub fn cargo_bin(package: &str, name: &str, when: Build) -> PathBuf {
+    static BUILT: Mutex<Vec<String>> = Mutex::new(Vec::new());
+    let dir = profile_dir();
+    let path = dir.join(name);
+    let mut built = BUILT.lock().unwrap_or_else(|e| e.into_inner());
+    if built.iter().any(|b| b == name) || (when == Build::IfMissing && path.exists()) {
+        return path;
+    }
+    let profile = dir
+        .file_name()
+        .and_then(|p| p.to_str())
+        .unwrap_or("debug")
+        .to_string();
+    let target_dir = dir.parent().map(Path::to_path_buf).unwrap_or_default();
+    let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+    let mut cmd = Command::new(cargo);
+    cmd.arg("build")
+        .arg("--manifest-path")
+        .arg(root().join("Cargo.toml"))
+        .args(["-p", package, "--bin", name])
+        .arg("--target-dir")
+        .arg(&target_dir);
+    match profile.as_str() {
+        "debug" => cmd.args(["--profile", "dev"]),
+        "release" => cmd.arg("--release"),
+        p => cmd.args(["--profile", p]),
+    };
+    eprintln!("building {package}/{name} ({profile}) for the test ...");
+    let out = cmd
+        .stdin(Stdio::null())
+        .output()
+        .unwrap_or_else(|e| panic!("running cargo build for {name}: {e}"));
+    assert!(
+        out.status.success() && path.exists(),
+        "cargo build -p {package} --bin {name} failed ({}):\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    built.push(name.to_string());
     path
 }
 
@@ -36,4 +105,292 @@ pub fn tmpdir(name: &str) -> PathBuf {
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap_or_default();
     d
+}
+
+/// A child process, SIGKILLed and reaped on drop.
+#[derive(Debug)]
+pub struct Proc {
+    child: Option<Child>,
+    name: String,
+}
+
+impl Proc {
+    /// Wraps a spawned child; `name` is used in messages.
+    pub fn new(child: Child, name: &str) -> Self {
+        Self {
+            child: Some(child),
+            name: name.to_string(),
+        }
+    }
+
+    /// Its pid.
+    pub fn pid(&self) -> i32 {
+        self.child.as_ref().map_or(0, |c| c.id() as i32)
+    }
+
+    /// The child (to take its stdout, for example).
+    pub fn child_mut(&mut self) -> &mut Child {
+        self.child.as_mut().expect("process already reaped")
+    }
+
+    /// SIGKILL + reap; returns the monotonic time just before the signal was sent.
+    pub fn sigkill(&mut self) -> Timestamp {
+        let mut c = self.child.take().expect("process already reaped");
+        let t = MonotonicClock::now();
+        c.kill().unwrap();
+        c.wait().unwrap();
+        t
+    }
+
+    /// Sends `signal` (e.g. `libc::SIGTERM`).
+    pub fn signal(&self, signal: i32) {
+        // SAFETY: kill(2) on our own child's pid with a valid signal.
+        let rc = unsafe { libc::kill(self.pid(), signal) };
+        assert_eq!(rc, 0, "kill({}, {signal})", self.pid());
+    }
+
+    /// Exit status if it has exited (and reaps it), else `None`.
+    pub fn try_wait(&mut self) -> Option<ExitStatus> {
+        let s = self.child.as_mut()?.try_wait().unwrap()?;
+        Some(s)
+    }
+
+    /// Waits (≤ `timeout`) for the exit; returns status and the piped stdout (empty if not
+    /// piped). Panics on timeout (after killing it).
+    pub fn wait_exit(&mut self, timeout: Duration) -> (ExitStatus, String) {
+        let mut c = self.child.take().expect("process already reaped");
+        let deadline = Instant::now() + timeout;
+        let status = loop {
+            if let Some(s) = c.try_wait().unwrap() {
+                break s;
+            }
+            if Instant::now() > deadline {
+                c.kill().ok();
+                c.wait().ok();
+                panic!("{} did not exit within {timeout:?}", self.name);
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        };
+        let mut out = String::new();
+        if let Some(mut s) = c.stdout.take() {
+            s.read_to_string(&mut out).ok();
+        }
+        (status, out)
+    }
+
+    /// SIGTERM, then [`wait_exit`](Self::wait_exit) (≤ 10 s).
+    pub fn sigterm_and_wait(&mut self) -> (ExitStatus, String) {
+        self.signal(libc::SIGTERM);
+        self.wait_exit(Duration::from_secs(10))
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            c.kill().ok();
+            c.wait().ok();
+        }
+    }
+}
+
+/// One test's private world: a temp dir with its own iceoryx2 root and namespace (passed to
+/// children as `AWM_IPC_ROOT` / `AWM_IPC_NAMESPACE`), config files and one log file per child.
+#[derive(Debug)]
+pub struct IpcEnv {
+    dir: tempfile::TempDir,
+    root: PathBuf,
+    namespace: String,
+}
+
+impl IpcEnv {
+    /// A fresh environment; `test` goes into the namespace.
+    pub fn new(test: &str) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("iceoryx2");
+        Self {
+            dir,
+            root,
+            namespace: format!("t{}_{test}", std::process::id()),
+        }
+    }
+
+    /// The temp dir.
+    pub fn dir(&self) -> &Path {
+        self.dir.path()
+    }
+
+    /// The iceoryx2 settings of this environment.
+    pub fn settings(&self) -> IpcSettings {
+        IpcSettings::new(&self.root, &self.namespace)
+    }
+
+    /// A node in this environment.
+    pub fn node(&self, name: &str) -> AwmNode {
+        AwmNode::open(&self.settings(), name).unwrap()
+    }
+
+    /// A command for `exe` with this environment's iceoryx2 variables and a null stdin.
+    pub fn command(&self, exe: impl AsRef<std::ffi::OsStr>) -> Command {
+        let mut c = Command::new(exe);
+        c.env("AWM_IPC_ROOT", &self.root)
+            .env("AWM_IPC_NAMESPACE", &self.namespace)
+            .env_remove("NOTIFY_SOCKET")
+            .env_remove("RUST_LOG")
+            .stdin(Stdio::null());
+        c
+    }
+
+    /// Writes `text` to `name` in the temp dir and returns the path.
+    pub fn write(&self, name: &str, text: &str) -> PathBuf {
+        let p = self.dir.path().join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    /// The path of `name`.log in the temp dir.
+    pub fn log_path(&self, name: &str) -> PathBuf {
+        self.dir.path().join(format!("{name}.log"))
+    }
+
+    /// The content of `name`.log so far.
+    pub fn log(&self, name: &str) -> String {
+        std::fs::read_to_string(self.log_path(name)).unwrap_or_default()
+    }
+
+    /// Spawns `exe args` with stderr into `name`.log (appended) and the given stdout.
+    pub fn spawn<S: AsRef<std::ffi::OsStr>>(
+        &self,
+        exe: impl AsRef<std::ffi::OsStr>,
+        args: &[S],
+        name: &str,
+        stdout: Stdio,
+    ) -> Proc {
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(self.log_path(name))
+            .unwrap();
+        let child = self
+            .command(exe)
+            .args(args)
+            .stdout(stdout)
+            .stderr(log)
+            .spawn()
+            .unwrap_or_else(|e| panic!("spawning {name}: {e}"));
+        Proc::new(child, name)
+    }
+}
+
+/// Subscribes to the arm driver's `ArmState` and to the daemon's twist commands.
+pub struct ArmWatcher {
+    _node: AwmNode,
+    sub: Subscriber<Svc, ArmState, ()>,
+    twist: Subscriber<Svc, TwistCommand, ()>,
+}
+
+impl std::fmt::Debug for ArmWatcher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ArmWatcher").finish_non_exhaustive()
+    }
+}
+
+impl ArmWatcher {
+    /// A watcher node in `env`.
+    pub fn new(env: &IpcEnv) -> Self {
+        let node = env.node("test-watcher");
+        let sub = services::subscriber(&services::arm_state(&node).unwrap()).unwrap();
+        let twist = services::subscriber(&services::twist_cmd(&node).unwrap()).unwrap();
+        Self {
+            _node: node,
+            sub,
+            twist,
+        }
+    }
+
+    /// The first ArmState satisfying `pred` within `timeout`, with its arrival time.
+    pub fn wait_for(
+        &self,
+        timeout: Duration,
+        mut pred: impl FnMut(&ArmState) -> bool,
+    ) -> Option<(Timestamp, ArmState)> {
+        let deadline = Instant::now() + timeout;
+        while Instant::now() < deadline {
+            while let Some(s) = services::receive(&self.sub).unwrap() {
+                if pred(&s) {
+                    return Some((MonotonicClock::now(), s));
+                }
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        None
+    }
+
+    /// Every ArmState received during `d` (at least one must arrive).
+    pub fn collect(&self, d: Duration) -> Vec<ArmState> {
+        let mut v = Vec::new();
+        self.wait_for(d, |s| {
+            v.push(*s);
+            false
+        });
+        assert!(!v.is_empty(), "no ArmState within {d:?}");
+        v
+    }
+
+    /// Drops the ArmStates received so far.
+    pub fn drain(&self) {
+        while services::receive(&self.sub).unwrap().is_some() {}
+    }
+
+    /// The daemon's twist commands received since the last call.
+    pub fn commands(&self) -> Vec<TwistCommand> {
+        let mut v = Vec::new();
+        while let Some(c) = services::receive(&self.twist).unwrap() {
+            v.push(c);
+        }
+        v
+    }
+
+    /// Busy-waits (≤ 5 s) for the daemon's next twist command (the previous ones are dropped).
+    pub fn next_command(&self) -> TwistCommand {
+        while services::receive(&self.twist).unwrap().is_some() {}
+        let deadline = Instant::now() + Duration::from_secs(5);
+        loop {
+            if let Some(c) = services::receive(&self.twist).unwrap() {
+                return c;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "no twist command from the daemon"
+            );
+            std::hint::spin_loop();
+        }
+    }
+}
+
+/// The value of `key=` in `awm-arm`'s `awm-arm stats:` line (`true` → 1, `false` → 0).
+pub fn stat(out: &str, key: &str) -> u64 {
+    let line = out
+        .lines()
+        .find(|l| l.starts_with("awm-arm stats:"))
+        .unwrap_or_else(|| panic!("no stats line in {out:?}"));
+    let v = line
+        .split_whitespace()
+        .find_map(|kv| kv.strip_prefix(&format!("{key}=")))
+        .unwrap_or_else(|| panic!("no {key} in {line}"));
+    v.parse().unwrap_or_else(|_| u64::from(v == "true"))
+}
+
+/// Polls `cond` every 5 ms until it returns `Some` or `within` passes.
+pub fn eventually<T>(within: Duration, mut cond: impl FnMut() -> Option<T>) -> Option<T> {
+    let end = Instant::now() + within;
+    loop {
+        if let Some(v) = cond() {
+            return Some(v);
+        }
+        if Instant::now() >= end {
+            return None;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
 }

@@ -50,10 +50,7 @@ fn check_clean_stop(out: &Output) {
         "expected a status line per second, got:\n{stdout}"
     );
     // Once the daemon runs, the status shows tick times from its telemetry and commands flowing.
-    let running: Vec<&&str> = lines
-        .iter()
-        .filter(|l| l.contains(" Running "))
-        .collect();
+    let running: Vec<&&str> = lines.iter().filter(|l| l.contains(" Running ")).collect();
     assert!(
         !running.is_empty(),
         "the daemon never reported Running:\n{stdout}\nstderr:\n{stderr}"
@@ -112,7 +109,10 @@ fn ctrl_c_stops_the_daemon_then_the_driver_with_the_arm_at_zero() {
         if let Some(s) = child.try_wait().unwrap() {
             break s;
         }
-        assert!(Instant::now() < deadline, "awm run did not exit after SIGINT");
+        assert!(
+            Instant::now() < deadline,
+            "awm run did not exit after SIGINT"
+        );
         std::thread::sleep(Duration::from_millis(20));
     };
     let mut stderr = String::new();
@@ -136,9 +136,12 @@ fn ctrl_c_stops_the_daemon_then_the_driver_with_the_arm_at_zero() {
 
 #[test]
 fn a_missing_binary_folder_is_a_clear_error() {
-    let out = awm_run("nobin", &["--bin-dir", "/nonexistent/awm", "--duration", "1"])
-        .output()
-        .unwrap();
+    let out = awm_run(
+        "nobin",
+        &["--bin-dir", "/nonexistent/awm", "--duration", "1"],
+    )
+    .output()
+    .unwrap();
     assert!(!out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(

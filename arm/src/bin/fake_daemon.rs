@@ -24,7 +24,7 @@ struct Args {
     /// Back-date each command by this many ms.
     #[arg(long, default_value_t = 0)]
     stale_ms: u64,
-    /// Send NaN in linear[0].
+    /// Send NaN in `linear[0]`.
     #[arg(long)]
     nan: bool,
     /// First sequence number.

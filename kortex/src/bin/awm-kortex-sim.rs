@@ -6,6 +6,7 @@
 
 use std::io::Write;
 use std::net::{IpAddr, SocketAddr};
+use std::path::PathBuf;
 
 use anyhow::Context;
 use awm_kortex::{OverLimit, SimConfig, Simulator};
@@ -33,6 +34,10 @@ struct Args {
     /// Refuse over-limit twists (ERROR_DEVICE / VALUE_IS_ABOVE_MAXIMUM) instead of saturating.
     #[arg(long)]
     reject_over_limit: bool,
+    /// Append every set-point change (twist, Stop, e-stop, timeouts, sessions) to this file, one
+    /// line each, stamped with CLOCK_MONOTONIC ns (for hardware-in-the-loop tests).
+    #[arg(long)]
+    motion_log: Option<PathBuf>,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -47,6 +52,7 @@ fn main() -> anyhow::Result<()> {
         } else {
             OverLimit::Saturate
         },
+        motion_log: args.motion_log,
         ..SimConfig::default()
     };
     let sim = Simulator::start(config).context("starting the simulator")?;
