@@ -11,7 +11,7 @@
 
 use std::collections::VecDeque;
 
-use awm_core::Timestamp;
+use awm_core::{Timestamp, geom};
 use awm_ipc::{ArmMode, Frame};
 
 use crate::ArmError;
@@ -53,7 +53,7 @@ impl MockBackend {
             pending: VecDeque::with_capacity(64),
             active: Setpoint::Stop,
             position: cfg.initial_position,
-            orientation: normalize(cfg.initial_orientation),
+            orientation: geom::qnormalize(cfg.initial_orientation),
             vel_lin: [0.0; 3],
             vel_ang: [0.0; 3],
             cfg,
@@ -121,12 +121,9 @@ impl MockBackend {
             );
             self.position[i] += self.vel_lin[i] * dt;
         }
-        let half = [
-            self.vel_ang[0] * dt * 0.5,
-            self.vel_ang[1] * dt * 0.5,
-            self.vel_ang[2] * dt * 0.5,
-        ];
-        self.orientation = normalize(mul(exp(half), self.orientation));
+        let rotvec = geom::scale(self.vel_ang, dt);
+        self.orientation =
+            geom::qnormalize(geom::qmul(geom::quat_from_rotvec(rotvec), self.orientation));
     }
 
     /// The time the model has been integrated up to.
@@ -193,37 +190,9 @@ fn approach(v: f64, target: f64, max_dv: f64) -> f64 {
     }
 }
 
-/// Hamilton product `a ⊗ b`, quaternions `[x, y, z, w]`.
-fn mul(a: [f64; 4], b: [f64; 4]) -> [f64; 4] {
-    let [ax, ay, az, aw] = a;
-    let [bx, by, bz, bw] = b;
-    [
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    ]
-}
-
-/// `exp([v, 0])` for a pure quaternion `v` (half the rotation vector).
-fn exp(v: [f64; 3]) -> [f64; 4] {
-    let th = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-    if th < 1e-12 {
-        return [v[0], v[1], v[2], 1.0];
-    }
-    let s = th.sin() / th;
-    [v[0] * s, v[1] * s, v[2] * s, th.cos()]
-}
-
-fn normalize(q: [f64; 4]) -> [f64; 4] {
-    let n = q.iter().map(|x| x * x).sum::<f64>().sqrt();
-    [q[0] / n, q[1] / n, q[2] / n, q[3] / n]
-}
-
 /// Rotates `v` by the unit quaternion `q` (`q v q*`).
 pub fn rotate(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
-    let p = mul(mul(q, [v[0], v[1], v[2], 0.0]), [-q[0], -q[1], -q[2], q[3]]);
-    [p[0], p[1], p[2]]
+    geom::rotate(q, v)
 }
 
 #[cfg(test)]

@@ -96,11 +96,33 @@ pub fn read_npy(path: &Path) -> Result<NpyArray, AudioError> {
 
 /// Writes a `<f4` C-order array of the given shape.
 pub fn write_npy_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), AudioError> {
-    let count: usize = shape.iter().product();
-    if count != data.len() {
+    write_npy(path, "<f4", shape, data.len(), |out| {
+        for v in data {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    })
+}
+
+/// Writes a `|u1` (uint8) C-order array of the given shape (camera frames, masks).
+pub fn write_npy_u8(path: &Path, shape: &[usize], data: &[u8]) -> Result<(), AudioError> {
+    write_npy(path, "|u1", shape, data.len(), |out| {
+        out.extend_from_slice(data)
+    })
+}
+
+/// NumPy format 1.0: magic, version, header length, the header dict padded with spaces so that
+/// the data starts on a 64-byte boundary, then the little-endian values that `body` appends.
+fn write_npy(
+    path: &Path,
+    descr: &str,
+    shape: &[usize],
+    count: usize,
+    body: impl FnOnce(&mut Vec<u8>),
+) -> Result<(), AudioError> {
+    if shape.iter().product::<usize>() != count {
         return Err(bad(
             path,
-            format!("{} values do not fill shape {shape:?}", data.len()),
+            format!("{count} values do not fill shape {shape:?}"),
         ));
     }
     let dims = match shape {
@@ -114,18 +136,16 @@ pub fn write_npy_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), A
                 .join(", ")
         ),
     };
-    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {dims}, }}");
-    // Pad so that magic + version + length + header + '\n' is a multiple of 64.
+    let mut header = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {dims}, }}");
     let unpadded = 10 + header.len() + 1;
     header.push_str(&" ".repeat((64 - unpadded % 64) % 64));
     header.push('\n');
-    let mut out = Vec::with_capacity(10 + header.len() + data.len() * 4);
+    let hlen = u16::try_from(header.len()).map_err(|_| bad(path, "header too long"))?;
+    let mut out = Vec::with_capacity(10 + header.len() + count * 4);
     out.extend_from_slice(b"\x93NUMPY\x01\x00");
-    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    out.extend_from_slice(&hlen.to_le_bytes());
     out.extend_from_slice(header.as_bytes());
-    for v in data {
-        out.extend_from_slice(&v.to_le_bytes());
-    }
+    body(&mut out);
     std::fs::File::create(path)
         .and_then(|mut f| f.write_all(&out))
         .map_err(|e| bad(path, e.to_string()))

@@ -9,5 +9,6 @@
 pub mod alloc_count;
 pub mod c_alloc;
 pub mod clock;
+pub mod geom;
 
 pub use clock::{Clock, MonotonicClock, Timestamp};

@@ -2,7 +2,6 @@
 //! on-disk dataset format (documented in `water/README.md`, read by
 //! `water/python/awm_water_data.py`).
 
-use std::io::Write;
 use std::path::Path;
 
 use serde_json::{Value, json};
@@ -225,38 +224,9 @@ fn io_err(path: &Path, e: impl std::fmt::Display) -> WaterError {
     }
 }
 
-/// Writes a `|u1` C-order `.npy` (NumPy format 1.0).
+/// Writes a `|u1` C-order `.npy` (NumPy format 1.0), through awm-audio's writer.
 pub fn write_npy_u8(path: &Path, shape: &[usize], data: &[u8]) -> Result<(), WaterError> {
-    let count: usize = shape.iter().product();
-    if count != data.len() {
-        return Err(io_err(
-            path,
-            format!("{} values do not fill shape {shape:?}", data.len()),
-        ));
-    }
-    let dims = match shape {
-        [one] => format!("({one},)"),
-        _ => format!(
-            "({})",
-            shape
-                .iter()
-                .map(usize::to_string)
-                .collect::<Vec<_>>()
-                .join(", ")
-        ),
-    };
-    let mut header = format!("{{'descr': '|u1', 'fortran_order': False, 'shape': {dims}, }}");
-    let unpadded = 10 + header.len() + 1;
-    header.push_str(&" ".repeat((64 - unpadded % 64) % 64));
-    header.push('\n');
-    let hlen = u16::try_from(header.len()).map_err(|_| io_err(path, "header too long"))?;
-    let mut f = std::io::BufWriter::new(std::fs::File::create(path).map_err(|e| io_err(path, e))?);
-    f.write_all(b"\x93NUMPY\x01\x00")
-        .and_then(|()| f.write_all(&hlen.to_le_bytes()))
-        .and_then(|()| f.write_all(header.as_bytes()))
-        .and_then(|()| f.write_all(data))
-        .and_then(|()| f.flush())
-        .map_err(|e| io_err(path, e))
+    awm_audio::npy::write_npy_u8(path, shape, data).map_err(|e| io_err(path, e))
 }
 
 fn write_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), WaterError> {

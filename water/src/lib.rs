@@ -19,7 +19,7 @@ pub mod config;
 pub mod dataset;
 pub mod error;
 pub mod expert;
-pub mod math;
+pub use awm_core::geom as math;
 pub mod physics;
 pub mod render;
 pub mod rng;

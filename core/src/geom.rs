@@ -1,4 +1,5 @@
-//! Small fixed-size vector and quaternion helpers (f64, no allocation).
+//! Small fixed-size vector and quaternion helpers (f64, no allocation), shared by the simulated
+//! arms and scenes (awm-arm's mock, the daemon's kinematic arm, the water scene).
 //!
 //! Quaternions are `[x, y, z, w]` like everywhere in awm (`ArmState.orientation`); a tool
 //! orientation `q` is `R_base←tool`.
