@@ -29,3 +29,4 @@ pub mod run;
 pub mod sim;
 pub mod stream;
 pub mod tick;
+pub mod water;

@@ -128,6 +128,13 @@ pub trait World {
     fn telemetry(&mut self, t: &Telemetry) {
         let _ = t;
     }
+
+    /// The world has nothing left to simulate (e.g. a scene's episode is decided): checked
+    /// before each tick; once `true` the run ends early, with the streamer cycles before that
+    /// tick's deadline, as if `VirtualOptions::ticks` had been reached. Default: never.
+    fn finished(&self) -> bool {
+        false
+    }
 }
 
 impl<W: World + ?Sized> World for &mut W {
@@ -157,6 +164,9 @@ impl<W: World + ?Sized> World for &mut W {
     }
     fn telemetry(&mut self, t: &Telemetry) {
         (**self).telemetry(t)
+    }
+    fn finished(&self) -> bool {
+        (**self).finished()
     }
 }
 
@@ -615,7 +625,7 @@ impl VirtualRunner {
                 });
                 report.end = wake.deadline;
             }
-            if done >= opts.ticks {
+            if done >= opts.ticks || world.finished() {
                 break;
             }
             // Its ready time is `free_at` ≤ `next_tick`: handed over before the loop wakes again.

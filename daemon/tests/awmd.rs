@@ -4,11 +4,12 @@
 //! No timing assertions: every wait is a generous timeout (≤ 60 s), never a pass criterion.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::process::Stdio;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use awm_ipc::{ArmState, AwmNode, DaemonState, Frame, IpcSettings, TwistCommand, services};
+use awm_ipc::{ArmState, DaemonState, Frame, TwistCommand, services};
+use awm_tests::{IpcEnv, Proc};
 
 static SERIAL: Mutex<()> = Mutex::new(());
 
@@ -19,95 +20,14 @@ fn bundled_config() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("config/awmd.toml")
 }
 
-struct Env {
-    dir: tempfile::TempDir,
-    root: PathBuf,
-    namespace: String,
-}
-
-impl Env {
-    fn new(test: &str) -> Self {
-        let dir = tempfile::tempdir().unwrap();
-        let root = dir.path().join("iceoryx2");
-        Self {
-            dir,
-            root,
-            namespace: format!("awmd{}_{test}", std::process::id()),
-        }
-    }
-
-    fn node(&self, name: &str) -> AwmNode {
-        AwmNode::open(&IpcSettings::new(&self.root, &self.namespace), name).unwrap()
-    }
-
-    fn log_path(&self, name: &str) -> PathBuf {
-        self.dir.path().join(format!("{name}.log"))
-    }
-
-    fn log(&self, name: &str) -> String {
-        std::fs::read_to_string(self.log_path(name)).unwrap_or_default()
-    }
-
-    fn spawn(&self, exe: &str, args: &[&std::ffi::OsStr], name: &str) -> Proc {
-        let child = Command::new(exe)
-            .args(args)
-            .env("AWM_IPC_ROOT", &self.root)
-            .env("AWM_IPC_NAMESPACE", &self.namespace)
-            .env_remove("NOTIFY_SOCKET")
-            .env_remove("RUST_LOG")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(self.log_path(name)).unwrap())
-            .spawn()
-            .unwrap();
-        Proc { child: Some(child) }
-    }
-
-    fn awmd(&self, config: &Path) -> Proc {
-        self.spawn(AWMD, &["--config".as_ref(), config.as_os_str()], "awmd")
-    }
-}
-
-/// A child killed and reaped on drop.
-struct Proc {
-    child: Option<Child>,
-}
-
-impl Proc {
-    fn sigterm(&self) {
-        let pid = self.child.as_ref().unwrap().id() as i32;
-        // SAFETY: kill(2) on our own child's pid with a valid signal.
-        assert_eq!(unsafe { libc::kill(pid, libc::SIGTERM) }, 0);
-    }
-
-    fn try_wait(&mut self) -> Option<ExitStatus> {
-        self.child.as_mut().unwrap().try_wait().unwrap()
-    }
-
-    fn wait_timeout(&mut self, t: Duration, mut each: impl FnMut()) -> ExitStatus {
-        let deadline = Instant::now() + t;
-        loop {
-            each();
-            if let Some(s) = self.try_wait() {
-                self.child = None;
-                return s;
-            }
-            assert!(
-                Instant::now() < deadline,
-                "process did not exit within {t:?}"
-            );
-            std::thread::sleep(Duration::from_millis(2));
-        }
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            c.kill().ok();
-            c.wait().ok();
-        }
-    }
+/// `awmd --config CONFIG`, stderr into `awmd.log`.
+fn awmd(env: &IpcEnv, config: &Path) -> Proc {
+    env.spawn(
+        AWMD,
+        &["--config".as_ref(), config.as_os_str()],
+        "awmd",
+        Stdio::null(),
+    )
 }
 
 fn finite(c: &TwistCommand) -> bool {
@@ -121,11 +41,11 @@ fn is_zero(c: &TwistCommand) -> bool {
 #[test]
 fn streams_twists_with_a_running_heartbeat_and_stops_with_zero_on_sigterm() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let env = Env::new("stream");
+    let env = IpcEnv::new("stream");
     let node = env.node("test-watcher");
     let twist = services::subscriber(&services::twist_cmd(&node).unwrap()).unwrap();
     let hb = services::subscriber(&services::heartbeat(&node).unwrap()).unwrap();
-    let mut d = env.awmd(&bundled_config());
+    let mut d = awmd(&env, &bundled_config());
 
     // (a) heartbeat Running, then ≥ 40 twist commands: increasing sequence, finite, tool frame.
     let deadline = Instant::now() + TIMEOUT;
@@ -184,7 +104,7 @@ fn streams_twists_with_a_running_heartbeat_and_stops_with_zero_on_sigterm() {
     }
 
     // (b) SIGTERM → exit 0, the last twist received is zero, heartbeat Stopping seen.
-    d.sigterm();
+    d.signal(libc::SIGTERM);
     let mut last: Option<TwistCommand> = None;
     let mut stopping = false;
     let drain = |last: &mut Option<TwistCommand>, stopping: &mut bool| {
@@ -208,12 +128,11 @@ fn streams_twists_with_a_running_heartbeat_and_stops_with_zero_on_sigterm() {
 #[test]
 fn malformed_config_refuses_to_start_naming_key_and_file() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let env = Env::new("badcfg");
+    let env = IpcEnv::new("badcfg");
     let text = std::fs::read_to_string(bundled_config()).unwrap();
     let text = text.replace("[control]\n", "[control]\nbogus_period_key = 3\n");
-    let path = env.dir.path().join("awmd-bad.toml");
-    std::fs::write(&path, text).unwrap();
-    let mut d = env.awmd(&path);
+    let path = env.write("awmd-bad.toml", &text);
+    let mut d = awmd(&env, &path);
     let status = d.wait_timeout(TIMEOUT, || {});
     let log = env.log("awmd");
     assert!(!status.success(), "awmd accepted an unknown key:\n{log}");
@@ -227,26 +146,18 @@ fn malformed_config_refuses_to_start_naming_key_and_file() {
     );
 }
 
-/// `awm-arm` next to this test binary (`target/debug/awm-arm`), if built.
-fn arm_binary() -> Option<PathBuf> {
-    let exe = std::env::current_exe().ok()?;
-    let dir = exe.parent()?.parent()?; // target/debug/deps → target/debug
-    let p = dir.join("awm-arm");
-    p.exists().then_some(p)
-}
-
 #[test]
 fn the_mock_arm_moves_under_awmd() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let Some(arm) = arm_binary() else {
+    let Some(arm) = awm_tests::bin_if_built("awm-arm") else {
         eprintln!("SKIPPED: awm-arm is not built next to the test binary (cargo build -p awm-arm)");
         return;
     };
-    let env = Env::new("arm");
+    let env = IpcEnv::new("arm");
     let node = env.node("test-watcher");
     let states = services::subscriber(&services::arm_state(&node).unwrap()).unwrap();
-    let mut a = env.spawn(arm.to_str().unwrap(), &[], "arm");
-    let mut d = env.awmd(&bundled_config());
+    let mut a = env.spawn(&arm, &[] as &[&str], "arm", Stdio::null());
+    let mut d = awmd(&env, &bundled_config());
     let deadline = Instant::now() + TIMEOUT;
     let mut first: Option<ArmState> = None;
     let mut moved = false;
@@ -274,9 +185,9 @@ fn the_mock_arm_moves_under_awmd() {
         }
         std::thread::sleep(Duration::from_millis(10));
     }
-    d.sigterm();
+    d.signal(libc::SIGTERM);
     let st = d.wait_timeout(TIMEOUT, || {});
-    a.sigterm();
+    a.signal(libc::SIGTERM);
     let _ = a.wait_timeout(TIMEOUT, || {});
     assert!(
         moved,

@@ -11,12 +11,13 @@
 
 use std::os::unix::net::UnixDatagram;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::process::Stdio;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use awm_core::MonotonicClock;
-use awm_ipc::{AwmNode, DaemonState, IpcSettings, Telemetry, TwistCommand, services};
+use awm_ipc::{DaemonState, Telemetry, TwistCommand, services};
+use awm_tests::{IpcEnv, Proc};
 
 static SERIAL: Mutex<()> = Mutex::new(());
 
@@ -31,123 +32,27 @@ fn bundled_calib() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../calib/arm/kinova_gen3.toml")
 }
 
-struct Env {
-    dir: tempfile::TempDir,
-    root: PathBuf,
-    namespace: String,
-}
-
-impl Env {
-    fn new(test: &str) -> Self {
-        let dir = tempfile::tempdir().unwrap();
-        let root = dir.path().join("iceoryx2");
-        Self {
-            dir,
-            root,
-            namespace: format!("awmdops{}_{test}", std::process::id()),
-        }
+/// `awmd --config CONFIG` without a watchdog, with `NOTIFY_SOCKET` if given; stderr into
+/// `awmd.log`.
+fn awmd(env: &IpcEnv, config: &Path, notify: Option<&Path>) -> Proc {
+    let mut cmd = env.command(AWMD);
+    cmd.arg("--config")
+        .arg(config)
+        .env_remove("WATCHDOG_USEC")
+        .env_remove("WATCHDOG_PID");
+    if let Some(n) = notify {
+        cmd.env("NOTIFY_SOCKET", n);
     }
-
-    fn node(&self, name: &str) -> AwmNode {
-        AwmNode::open(&IpcSettings::new(&self.root, &self.namespace), name).unwrap()
-    }
-
-    fn log_path(&self) -> PathBuf {
-        self.dir.path().join("awmd.log")
-    }
-
-    fn log(&self) -> String {
-        std::fs::read_to_string(self.log_path()).unwrap_or_default()
-    }
-
-    fn awmd(&self, config: &Path, notify: Option<&Path>) -> Proc {
-        let mut cmd = Command::new(AWMD);
-        cmd.arg("--config")
-            .arg(config)
-            .env("AWM_IPC_ROOT", &self.root)
-            .env("AWM_IPC_NAMESPACE", &self.namespace)
-            .env_remove("NOTIFY_SOCKET")
-            .env_remove("WATCHDOG_USEC")
-            .env_remove("WATCHDOG_PID")
-            .env_remove("RUST_LOG")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(self.log_path()).unwrap());
-        if let Some(n) = notify {
-            cmd.env("NOTIFY_SOCKET", n);
-        }
-        Proc {
-            child: Some(cmd.spawn().unwrap()),
-        }
-    }
-
-    /// Waits until the log after byte `from` contains `what` (the daemon must stay alive
-    /// meanwhile); returns that part of the log.
-    fn wait_log(&self, d: &mut Proc, from: usize, what: &str) -> String {
-        let deadline = Instant::now() + TIMEOUT;
-        loop {
-            let log = self.log();
-            let new = log.get(from..).unwrap_or("");
-            if new.contains(what) {
-                return new.to_string();
-            }
-            assert!(
-                Instant::now() < deadline,
-                "no {what:?} in the log within {TIMEOUT:?}:\n{log}"
-            );
-            assert!(d.try_wait().is_none(), "awmd exited:\n{log}");
-            std::thread::sleep(Duration::from_millis(10));
-        }
-    }
-}
-
-struct Proc {
-    child: Option<Child>,
-}
-
-impl Proc {
-    fn signal(&self, sig: libc::c_int) {
-        let pid = self.child.as_ref().unwrap().id() as i32;
-        // SAFETY: kill(2) on our own child's pid with a valid signal.
-        assert_eq!(unsafe { libc::kill(pid, sig) }, 0);
-    }
-
-    fn try_wait(&mut self) -> Option<ExitStatus> {
-        self.child.as_mut().unwrap().try_wait().unwrap()
-    }
-
-    fn wait_timeout(&mut self, t: Duration) -> ExitStatus {
-        let deadline = Instant::now() + t;
-        loop {
-            if let Some(s) = self.try_wait() {
-                self.child = None;
-                return s;
-            }
-            assert!(
-                Instant::now() < deadline,
-                "process did not exit within {t:?}"
-            );
-            std::thread::sleep(Duration::from_millis(5));
-        }
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            c.kill().ok();
-            c.wait().ok();
-        }
-    }
+    env.spawn_command(cmd, "awmd", Stdio::null())
 }
 
 #[test]
 fn telemetry_arrives_every_tick_with_sane_values() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let env = Env::new("telemetry");
+    let env = IpcEnv::new("telemetry");
     let node = env.node("test-telemetry");
     let tel = services::subscriber(&services::telemetry(&node).unwrap()).unwrap();
-    let mut d = env.awmd(&bundled_config(), None);
+    let mut d = awmd(&env, &bundled_config(), None);
 
     let deadline = Instant::now() + TIMEOUT;
     let mut got: Vec<Telemetry> = Vec::new();
@@ -158,17 +63,17 @@ fn telemetry_arrives_every_tick_with_sane_values() {
             "{} telemetry messages ({} with a model run) within {TIMEOUT:?}; awmd log:\n{}",
             got.len(),
             got.iter().filter(|t| ran(t)).count(),
-            env.log()
+            env.log("awmd")
         );
-        assert!(d.try_wait().is_none(), "awmd exited:\n{}", env.log());
+        assert!(d.try_wait().is_none(), "awmd exited:\n{}", env.log("awmd"));
         while let Some(t) = services::receive(&tel).unwrap() {
             got.push(t);
         }
         std::thread::sleep(Duration::from_millis(5));
     }
     d.signal(libc::SIGTERM);
-    let st = d.wait_timeout(TIMEOUT);
-    assert!(st.success(), "awmd exit {st:?}:\n{}", env.log());
+    let st = d.wait_timeout(TIMEOUT, || {});
+    assert!(st.success(), "awmd exit {st:?}:\n{}", env.log("awmd"));
 
     for t in &got {
         assert!(t.check().is_ok());
@@ -245,8 +150,8 @@ const VMAX: &str = "max_velocity = [0.25, 0.25, 0.25, 0.8, 0.8, 0.8]";
 #[test]
 fn sighup_reloads_limits_and_refuses_bad_configs_keeping_the_old() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let env = Env::new("reload");
-    let dir = env.dir.path();
+    let env = IpcEnv::new("reload");
+    let dir = env.dir();
     let calib = dir.join("cell.toml");
     std::fs::write(&calib, calib_with(VMAX, VMAX)).unwrap();
     let base = std::fs::read_to_string(bundled_config()).unwrap().replace(
@@ -263,7 +168,7 @@ fn sighup_reloads_limits_and_refuses_bad_configs_keeping_the_old() {
     let twist = services::subscriber(&services::twist_cmd(&node).unwrap()).unwrap();
     let hb = services::subscriber(&services::heartbeat(&node).unwrap()).unwrap();
     let t_start = MonotonicClock::now();
-    let mut d = env.awmd(&config, Some(&sock_path));
+    let mut d = awmd(&env, &config, Some(&sock_path));
 
     let mut notes: Vec<String> = Vec::new();
     let deadline = Instant::now() + TIMEOUT;
@@ -271,14 +176,14 @@ fn sighup_reloads_limits_and_refuses_bad_configs_keeping_the_old() {
         assert!(
             Instant::now() < deadline,
             "no READY=1: {notes:?}\n{}",
-            env.log()
+            env.log("awmd")
         );
-        assert!(d.try_wait().is_none(), "awmd exited:\n{}", env.log());
+        assert!(d.try_wait().is_none(), "awmd exited:\n{}", env.log("awmd"));
         datagrams(&sock, &mut notes);
         while services::receive(&twist).unwrap().is_some() {}
         std::thread::sleep(Duration::from_millis(10));
     }
-    let log = env.log();
+    let log = env.log("awmd");
     assert!(
         log.contains("[arm] of") && log.contains("cell.toml"),
         "the arm section in use is not logged:\n{log}"
@@ -289,7 +194,7 @@ fn sighup_reloads_limits_and_refuses_bad_configs_keeping_the_old() {
         notes.clear();
         datagrams(&sock, &mut notes);
         notes.clear();
-        let before = env.log().len();
+        let before = env.log("awmd").len();
         d.signal(libc::SIGHUP);
         let deadline = Instant::now() + TIMEOUT;
         loop {
@@ -307,12 +212,12 @@ fn sighup_reloads_limits_and_refuses_bad_configs_keeping_the_old() {
             assert!(
                 d.try_wait().is_none(),
                 "awmd exited on SIGHUP:\n{}",
-                env.log()
+                env.log("awmd")
             );
             while services::receive(&twist).unwrap().is_some() {}
             std::thread::sleep(Duration::from_millis(10));
         }
-        let log = env.wait_log(d, before, expect_in_log);
+        let log = env.wait_log("awmd", d, before, expect_in_log, TIMEOUT);
         (notes.clone(), log)
     };
 
@@ -441,7 +346,7 @@ fn sighup_reloads_limits_and_refuses_bad_configs_keeping_the_old() {
         std::thread::sleep(Duration::from_millis(5));
     }
     d.signal(libc::SIGTERM);
-    let st = d.wait_timeout(TIMEOUT);
-    assert!(st.success(), "awmd exit {st:?}:\n{}", env.log());
-    assert!(env.log().contains("reloads=1"), "{}", env.log());
+    let st = d.wait_timeout(TIMEOUT, || {});
+    assert!(st.success(), "awmd exit {st:?}:\n{}", env.log("awmd"));
+    assert!(env.log("awmd").contains("reloads=1"), "{}", env.log("awmd"));
 }

@@ -44,6 +44,13 @@ pub fn bin(name: &str) -> PathBuf {
     path
 }
 
+/// A binary of the workspace in this test's profile folder, if it is built (for tests that skip
+/// themselves when it is not).
+pub fn bin_if_built(name: &str) -> Option<PathBuf> {
+    let path = profile_dir().join(name);
+    path.exists().then_some(path)
+}
+
 /// When [`cargo_bin`] runs `cargo build`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Build {
@@ -158,24 +165,42 @@ impl Proc {
     /// Waits (≤ `timeout`) for the exit; returns status and the piped stdout (empty if not
     /// piped). Panics on timeout (after killing it).
     pub fn wait_exit(&mut self, timeout: Duration) -> (ExitStatus, String) {
+        let (status, mut c) = self.reap(timeout, Duration::from_millis(5), || {});
+        let mut out = String::new();
+        if let Some(mut s) = c.stdout.take() {
+            s.read_to_string(&mut out).ok();
+        }
+        (status, out)
+    }
+
+    /// Waits (≤ `timeout`) for the exit, calling `each` before every poll (to drain subscribers
+    /// meanwhile, for example); returns the status. Panics on timeout (after killing it).
+    pub fn wait_timeout(&mut self, timeout: Duration, each: impl FnMut()) -> ExitStatus {
+        self.reap(timeout, Duration::from_millis(2), each).0
+    }
+
+    /// Polls every `poll` (calling `each` first) until the child exits, ≤ `timeout`; returns its
+    /// status and the reaped child. Panics on timeout (after killing it).
+    fn reap(
+        &mut self,
+        timeout: Duration,
+        poll: Duration,
+        mut each: impl FnMut(),
+    ) -> (ExitStatus, Child) {
         let mut c = self.child.take().expect("process already reaped");
         let deadline = Instant::now() + timeout;
-        let status = loop {
+        loop {
+            each();
             if let Some(s) = c.try_wait().unwrap() {
-                break s;
+                return (s, c);
             }
             if Instant::now() > deadline {
                 c.kill().ok();
                 c.wait().ok();
                 panic!("{} did not exit within {timeout:?}", self.name);
             }
-            std::thread::sleep(Duration::from_millis(5));
-        };
-        let mut out = String::new();
-        if let Some(mut s) = c.stdout.take() {
-            s.read_to_string(&mut out).ok();
+            std::thread::sleep(poll);
         }
-        (status, out)
     }
 
     /// SIGTERM, then [`wait_exit`](Self::wait_exit) (≤ 10 s).
@@ -266,19 +291,51 @@ impl IpcEnv {
         name: &str,
         stdout: Stdio,
     ) -> Proc {
+        let mut cmd = self.command(exe);
+        cmd.args(args);
+        self.spawn_command(cmd, name, stdout)
+    }
+
+    /// Spawns `cmd` (from [`command`](Self::command), with further arguments or variables: a
+    /// `NOTIFY_SOCKET`, say) with stderr into `name`.log (appended) and the given stdout.
+    pub fn spawn_command(&self, mut cmd: Command, name: &str, stdout: Stdio) -> Proc {
         let log = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(self.log_path(name))
             .unwrap();
-        let child = self
-            .command(exe)
-            .args(args)
+        let child = cmd
             .stdout(stdout)
             .stderr(log)
             .spawn()
             .unwrap_or_else(|e| panic!("spawning {name}: {e}"));
         Proc::new(child, name)
+    }
+
+    /// Waits (≤ `timeout`) until `name`.log after byte `from` contains `what`, asserting that
+    /// `p` stays alive meanwhile; returns that part of the log.
+    pub fn wait_log(
+        &self,
+        name: &str,
+        p: &mut Proc,
+        from: usize,
+        what: &str,
+        timeout: Duration,
+    ) -> String {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let log = self.log(name);
+            let new = log.get(from..).unwrap_or("");
+            if new.contains(what) {
+                return new.to_string();
+            }
+            assert!(
+                Instant::now() < deadline,
+                "no {what:?} in {name}.log within {timeout:?}:\n{log}"
+            );
+            assert!(p.try_wait().is_none(), "{} exited:\n{log}", p.name);
+            std::thread::sleep(Duration::from_millis(10));
+        }
     }
 }
 

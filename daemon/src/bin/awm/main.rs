@@ -7,8 +7,11 @@
 //! * `awm run`: the whole chain (daemon + mock arm driver) with a status line per second.
 //! * `awm capture --device NAME --rate R --out OUT.npy`: features of a live device through the
 //!   daemon's real-time front end.
+//! * `awm eval water --trials N --seed S [--json] [--baseline] [--models DIR]`: closed-loop
+//!   trials of the water-filling scene in virtual time (`eval.rs`).
 
 mod chain;
+mod eval;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -66,6 +69,11 @@ enum Command {
     },
     /// List audio capture devices and video devices with their supported configurations.
     Devices,
+    /// Closed-loop evaluation in virtual time, through the daemon's tick and streamer code.
+    Eval {
+        #[command(subcommand)]
+        what: EvalCommand,
+    },
     /// Capture from a live ALSA device through the daemon's real-time front end (ring, resampler,
     /// fbank, normaliser) and write every frame to a float32 .npy of shape [frames, 128].
     Capture {
@@ -97,6 +105,13 @@ enum Command {
         #[arg(long)]
         calib: Option<PathBuf>,
     },
+}
+
+#[derive(Subcommand, Debug)]
+enum EvalCommand {
+    /// N trials of the water-filling scene (awm-water), deterministic per seed: per trial the
+    /// outcome and the level at release, then the success count.
+    Water(eval::WaterArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -167,6 +182,9 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Devices => devices(),
+        Command::Eval {
+            what: EvalCommand::Water(args),
+        } => eval::run(args),
         Command::Capture {
             device,
             rate,

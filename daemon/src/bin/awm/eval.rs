@@ -1,0 +1,297 @@
+//! `awm eval water`: closed-loop trials of the water-filling scene in virtual time, through the
+//! daemon's own tick and streamer code (`awm_daemon::sim::VirtualRunner` against
+//! `awm_daemon::water::WaterWorld`), deterministic per seed. See water/README.md, "Evaluation".
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use awm_daemon::config::{DaemonConfig, workspace_root};
+use awm_daemon::sim::{VirtualOptions, VirtualRunner};
+use awm_daemon::water::{WaterWorld, WaterWorldOptions};
+use awm_water::{Failure, Scene, SceneConfig, Status};
+use serde_json::{Value, json};
+
+/// The default first trial seed. Demonstrations for training use seeds `0..100`
+/// (`train_water.py train --episodes 100 --seed 0`), its offline check `1000..1020`; the
+/// evaluation starts far above both.
+pub const DEFAULT_SEED: u64 = 10_000;
+
+/// The lookahead models, the baseline models and the bundled random-weight fallback.
+const WATER_MODELS: &str = "onnx/models/water";
+const BASELINE_MODELS: &str = "onnx/models/water-baseline";
+const FALLBACK_MODELS: &str = "onnx/models/realtime";
+
+/// `awm eval water` options.
+#[derive(clap::Args, Debug)]
+pub struct WaterArgs {
+    /// Number of trials.
+    #[arg(long, default_value_t = 30)]
+    pub trials: u64,
+    /// First trial seed: trial i runs the scene episode of seed S + i, with the models' noise
+    /// seeded S + i too. The default lies outside the training seeds (0..100).
+    #[arg(long, default_value_t = DEFAULT_SEED)]
+    pub seed: u64,
+    /// Print exactly one JSON object on stdout (the wall time goes to stderr).
+    #[arg(long)]
+    pub json: bool,
+    /// Run the no-lookahead baseline (default models: onnx/models/water-baseline).
+    #[arg(long)]
+    pub baseline: bool,
+    /// Model folder (default: onnx/models/water, or onnx/models/realtime with a warning when it
+    /// does not exist; with --baseline: onnx/models/water-baseline). A calib.toml in it is used
+    /// as audio.calib; its manifest's camera.frame_size sets the camera size (default 112).
+    #[arg(long)]
+    pub models: Option<PathBuf>,
+    /// Time limit of each trial, seconds (default: the scene's, 30 s).
+    #[arg(long)]
+    pub time_limit: Option<f64>,
+    /// Daemon configuration (default: the embedded daemon/config/awmd.toml); its
+    /// pipeline.model_dir is replaced by the models folder.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+/// A path as given if it exists, else under the workspace root.
+fn locate(p: &Path) -> PathBuf {
+    if p.is_absolute() || p.exists() {
+        p.to_path_buf()
+    } else {
+        let w = workspace_root().join(p);
+        if w.exists() { w } else { p.to_path_buf() }
+    }
+}
+
+fn model_dir(args: &WaterArgs) -> Result<PathBuf> {
+    let dir = match (&args.models, args.baseline) {
+        (Some(m), _) => locate(m),
+        (None, true) => {
+            let d = workspace_root().join(BASELINE_MODELS);
+            if !d.is_dir() {
+                bail!(
+                    "--baseline: the baseline models {} do not exist (train them: onnx/python/train_water.py), or name a folder with --models",
+                    d.display()
+                );
+            }
+            d
+        }
+        (None, false) => {
+            let d = workspace_root().join(WATER_MODELS);
+            if d.is_dir() {
+                d
+            } else {
+                let f = workspace_root().join(FALLBACK_MODELS);
+                eprintln!(
+                    "awm eval: warning: {} does not exist; using the bundled random-weight models {} (the trials will not succeed)",
+                    d.display(),
+                    f.display()
+                );
+                f
+            }
+        }
+    };
+    if !dir.is_dir() {
+        bail!("--models {}: not a folder", dir.display());
+    }
+    if !dir.join("manifest.json").is_file() {
+        bail!(
+            "--models {}: no manifest.json in it (not a model bundle)",
+            dir.display()
+        );
+    }
+    Ok(std::fs::canonicalize(&dir).unwrap_or(dir))
+}
+
+/// `camera.frame_size` of the bundle's manifest (the demonstrations' image size), else 112.
+fn frame_size(dir: &Path) -> Result<u32> {
+    let path = dir.join("manifest.json");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let v: Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    match v.pointer("/camera/frame_size") {
+        None | Some(Value::Null) => Ok(WaterWorldOptions::default().camera_size.0),
+        Some(s) => {
+            let n = s
+                .as_u64()
+                .filter(|n| (8..=4096).contains(n))
+                .with_context(|| {
+                    format!(
+                        "{}: camera.frame_size {s}: expected 8..=4096",
+                        path.display()
+                    )
+                })?;
+            Ok(n as u32)
+        }
+    }
+}
+
+fn status_name(s: Status) -> &'static str {
+    match s {
+        Status::Success => "success",
+        Status::Failed(Failure::Overflow) => "overflow",
+        // Undecided at the end of the run counts as the time limit.
+        Status::Failed(Failure::TimeLimit) | Status::Running => "time-limit",
+    }
+}
+
+fn num(v: Option<f64>) -> Value {
+    match v {
+        Some(x) if x.is_finite() => json!(x),
+        _ => Value::Null,
+    }
+}
+
+/// FNV-1a (64-bit) over every command's time and twist bits: equal digests = the same commands.
+fn commands_digest(cmds: &[awm_ipc::TwistCommand]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for c in cmds {
+        let words = std::iter::once(c.header.timestamp_ns)
+            .chain(c.linear.iter().chain(&c.angular).map(|x| x.to_bits()));
+        for w in words {
+            for b in w.to_le_bytes() {
+                h ^= u64::from(b);
+                h = h.wrapping_mul(0x0000_0100_0000_01b3);
+            }
+        }
+    }
+    format!("{h:016x}")
+}
+
+fn fmt3(v: Option<f64>) -> String {
+    v.map_or_else(|| "-".into(), |x| format!("{x:.3}"))
+}
+
+/// Runs `awm eval water`.
+pub fn run(args: WaterArgs) -> Result<()> {
+    let wall0 = Instant::now();
+    let dir = model_dir(&args)?;
+    let mut cfg = match &args.config {
+        Some(p) => DaemonConfig::load(p)?,
+        None => DaemonConfig::embedded_default()?,
+    };
+    cfg.pipeline.model_dir = dir.clone();
+    let calib = dir.join("calib.toml");
+    if calib.is_file() {
+        cfg.audio.calib = Some(calib);
+    }
+    let side = frame_size(&dir)?;
+    let mut scene_cfg = SceneConfig::default();
+    if let Some(t) = args.time_limit {
+        if !(t.is_finite() && t > 0.0 && t <= 3600.0) {
+            bail!("--time-limit {t}: must be in (0, 3600] seconds");
+        }
+        scene_cfg.time_limit_s = t;
+    }
+    scene_cfg.validate().context("the scene configuration")?;
+    let period_s = cfg.control.period_ms as f64 * 1e-3;
+    // Enough ticks that the scene is stepped past its time limit (it decides there).
+    let ticks = (scene_cfg.time_limit_s / period_s).ceil() as u64 + 2;
+    let wopts = WaterWorldOptions {
+        camera_size: (side, side),
+        camera_period: Duration::from_millis(cfg.control.period_ms),
+        tick_work: Duration::from_secs_f64(cfg.virtual_time.tick_work_ms * 1e-3),
+    };
+
+    let mut runner = VirtualRunner::new(&cfg)
+        .with_context(|| format!("loading the models of {}", dir.display()))?;
+    let load_s = wall0.elapsed().as_secs_f64();
+    let mut per_trial = Vec::new();
+    let mut successes = 0u64;
+    let mut out = std::io::stdout().lock();
+    for i in 0..args.trials {
+        let seed = args
+            .seed
+            .checked_add(i)
+            .context("--seed + --trials overflows u64")?;
+        let scene =
+            Scene::new(&scene_cfg, seed).with_context(|| format!("scene of seed {seed}"))?;
+        let fill_rate = scene.params().fill_rate_per_s();
+        let mut world = WaterWorld::new(scene, wopts)?;
+        let report = runner
+            .run(
+                &mut world,
+                &VirtualOptions {
+                    seed: Some(seed),
+                    ..VirtualOptions::ticks(ticks)
+                },
+            )
+            .with_context(|| format!("trial {i} (seed {seed})"))?;
+        if let Some(e) = world.error() {
+            bail!("trial {i} (seed {seed}): {e}");
+        }
+        let o = world.scene().outcome();
+        let status = status_name(o.status);
+        if o.status == Status::Success {
+            successes += 1;
+        }
+        let model_ticks = report
+            .ticks
+            .iter()
+            .filter(|t| t.outcome.ran_pipeline())
+            .count();
+        if !args.json {
+            writeln!(
+                out,
+                "trial {i} seed {seed}: {status} level_at_release={} final_level={:.3} t_release={}",
+                fmt3(o.level_at_release),
+                o.final_level,
+                fmt3(o.release_time_s)
+            )?;
+            out.flush()?;
+        }
+        per_trial.push(json!({
+            "trial": i,
+            "seed": seed,
+            "status": status,
+            "success": o.status == Status::Success,
+            "decided_at_s": num(o.decided_at_s),
+            "final_level": num(Some(o.final_level)),
+            "level_at_release": num(o.level_at_release),
+            "release_time_s": num(o.release_time_s),
+            "first_press_s": num(o.first_press_s),
+            "presses": o.presses,
+            "spilled_l": num(Some(o.spilled_l)),
+            "over_travel": o.over_travel,
+            "fill_rate_per_s": num(Some(fill_rate)),
+            "ticks": report.ticks.len(),
+            "model_ticks": model_ticks,
+            "missed": report.missed,
+            "commands": report.commands.len(),
+            "commands_fnv1a": commands_digest(&report.commands),
+            "tool_final_m": world.scene().tool_pose().position,
+            "virtual_s": report.end.0 as f64 * 1e-9,
+        }));
+    }
+    let wall = wall0.elapsed().as_secs_f64();
+    if args.json {
+        let v = json!({
+            "format": "awm-eval-water",
+            "version": 1,
+            "trials": args.trials,
+            "successes": successes,
+            "baseline": args.baseline,
+            "models": dir.display().to_string(),
+            "calib": cfg.audio.calib.as_ref().map(|p| p.display().to_string()),
+            "seed": args.seed,
+            "seeds": "trial i: scene seed and model noise seed = seed + i",
+            "time_limit_s": scene_cfg.time_limit_s,
+            "camera_size": side,
+            "per_trial": per_trial,
+        });
+        writeln!(out, "{v}")?;
+        eprintln!(
+            "awm eval: {successes}/{} successes, wall {wall:.1} s (model load {load_s:.1} s)",
+            args.trials
+        );
+    } else {
+        writeln!(out, "successes {successes}/{}", args.trials)?;
+        writeln!(
+            out,
+            "wall {wall:.1} s (model load {load_s:.1} s; models {})",
+            dir.display()
+        )?;
+    }
+    Ok(())
+}

@@ -1,0 +1,238 @@
+//! The water-filling scene ([`awm_water::Scene`]) as a virtual-time [`World`]: the daemon's own
+//! tick and streamer code closes the loop on the simulated dispenser (issue 6, `awm eval water`).
+//!
+//! * **Microphone**: the scene's 44.1 kHz audio; the scene is stepped (under the twist in force)
+//!   up to the end of each block before the block is read, so only simulated time is heard.
+//! * **Camera**: [`Scene::render`] at [`WaterWorldOptions::camera_size`] (square, the size the
+//!   demonstrations were recorded at), one frame per [`WaterWorldOptions::camera_period`]
+//!   (default 50 ms: frame `k` at tick `k`'s deadline, when the scene stands exactly there —
+//!   the demonstrations' timing). A frame asked for at a time the scene has passed shows the
+//!   scene now.
+//! * **Arm**: the scene's tool is the arm. [`World::arm_state`] steps the scene to the cycle's
+//!   time and reports the tool pose and the twist in force; [`World::command`] turns the
+//!   published [`TwistCommand`] from its frame (`command.frame`) into the base frame with the
+//!   tool orientation at its time and holds it until the next one (a perfect velocity-controlled
+//!   arm, like [`crate::sim::KinematicArm`]).
+//! * **End**: [`World::finished`] once the scene's outcome is decided, so the run stops there.
+//!
+//! Time is the scene's sample clock: virtual time `t` (the run starting at 0) is sample
+//! `round(t · 44100)`. A scene error inside [`World::command`] (which cannot fail) is kept and
+//! returned by the next [`World::audio`] call.
+
+use std::time::Duration;
+
+use awm_core::Timestamp;
+use awm_ipc::{ArmMode, ArmState, Frame, MessageKind, MsgHeader, TwistCommand};
+use awm_water::{SAMPLE_RATE, Scene, ToolCommand, ToolTwist};
+
+use crate::sim::{World, WorldError};
+
+/// Options of a [`WaterWorld`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WaterWorldOptions {
+    /// Camera frame size `(width, height)`, pixels (8..=4096 each).
+    pub camera_size: (u32, u32),
+    /// Camera frame period.
+    pub camera_period: Duration,
+    /// Simulated work of every tick that ran the models (see [`World::tick_work`]).
+    pub tick_work: Duration,
+}
+
+impl Default for WaterWorldOptions {
+    /// 112×112 (the demonstrations' default `--image-size`), a frame per 50 ms tick, no work.
+    fn default() -> Self {
+        Self {
+            camera_size: (112, 112),
+            camera_period: Duration::from_millis(50),
+            tick_work: Duration::ZERO,
+        }
+    }
+}
+
+/// [`awm_water::Scene`] as a [`World`] (see the module documentation).
+#[derive(Debug, Clone)]
+pub struct WaterWorld {
+    scene: Scene,
+    opts: WaterWorldOptions,
+    /// The twist in force, base frame.
+    twist: ToolTwist,
+    error: Option<WorldError>,
+    seq: u64,
+    commands: u64,
+}
+
+/// Sample index of virtual time `t` (from 0): `round(t · 44100)`.
+pub fn sample_of(t: Timestamp) -> u64 {
+    let r = u128::from(SAMPLE_RATE);
+    u64::try_from((u128::from(t.0) * r + 500_000_000) / 1_000_000_000).unwrap_or(u64::MAX)
+}
+
+/// Rotates `v` by the unit quaternion `q` (`[x, y, z, w]`): `v + 2w (u × v) + 2 u × (u × v)`.
+fn rotate(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
+    let cross = |a: [f64; 3], b: [f64; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
+    let u = [q[0], q[1], q[2]];
+    let t = cross(u, v).map(|x| 2.0 * x);
+    let ut = cross(u, t);
+    [
+        v[0] + q[3] * t[0] + ut[0],
+        v[1] + q[3] * t[1] + ut[1],
+        v[2] + q[3] * t[2] + ut[2],
+    ]
+}
+
+impl WaterWorld {
+    /// The scene as a world. The arm starts at [`Scene::tool_pose`], at rest.
+    pub fn new(scene: Scene, opts: WaterWorldOptions) -> Result<Self, WorldError> {
+        let (w, h) = opts.camera_size;
+        if !(8..=4096).contains(&w) || !(8..=4096).contains(&h) {
+            return Err(WorldError(format!(
+                "water world: camera size {w}×{h} must be 8..=4096 each"
+            )));
+        }
+        if opts.camera_period.is_zero() {
+            return Err(WorldError("water world: camera period is zero".into()));
+        }
+        Ok(Self {
+            scene,
+            opts,
+            twist: ToolTwist::ZERO,
+            error: None,
+            seq: 0,
+            commands: 0,
+        })
+    }
+
+    /// The scene (outcome, level, events, …).
+    pub fn scene(&self) -> &Scene {
+        &self.scene
+    }
+
+    /// The twist in force, base frame.
+    pub fn twist(&self) -> ToolTwist {
+        self.twist
+    }
+
+    /// Commands received.
+    pub fn commands(&self) -> u64 {
+        self.commands
+    }
+
+    /// A scene error raised while applying a command, if any (also returned by the next
+    /// [`World::audio`]).
+    pub fn error(&self) -> Option<&WorldError> {
+        self.error.as_ref()
+    }
+
+    /// Steps the scene under the twist in force to sample `target` (no-op if it is there).
+    fn advance_to(&mut self, target: u64) -> Result<(), WorldError> {
+        // At most 60 s per step (the scene's limit).
+        const MAX: u64 = 60 * SAMPLE_RATE as u64;
+        while self.scene.sample() < target {
+            let n = (target - self.scene.sample()).min(MAX);
+            self.scene
+                .step_samples(n, ToolCommand::Twist(self.twist))
+                .map_err(|e| WorldError(format!("water scene: {e}")))?;
+        }
+        Ok(())
+    }
+
+    fn keep(&mut self, r: Result<(), WorldError>) {
+        if let Err(e) = r
+            && self.error.is_none()
+        {
+            self.error = Some(e);
+        }
+    }
+}
+
+impl World for WaterWorld {
+    fn audio_rate(&self) -> u32 {
+        SAMPLE_RATE
+    }
+
+    fn audio(&mut self, first: u64, out: &mut [f32]) -> Result<(), WorldError> {
+        if let Some(e) = &self.error {
+            return Err(e.clone());
+        }
+        if first != self.scene.audio_position() {
+            return Err(WorldError(format!(
+                "water world: audio asked from sample {first}, the scene is at {}",
+                self.scene.audio_position()
+            )));
+        }
+        self.advance_to(first + out.len() as u64)?;
+        self.scene
+            .audio(out)
+            .map_err(|e| WorldError(format!("water scene: {e}")))
+    }
+
+    fn camera_size(&self) -> (u32, u32) {
+        self.opts.camera_size
+    }
+
+    fn camera_period(&self) -> Duration {
+        self.opts.camera_period
+    }
+
+    fn camera(&mut self, _index: u64, t: Timestamp, rgb: &mut [u8]) -> Result<(), WorldError> {
+        self.advance_to(sample_of(t))?;
+        let (w, h) = self.opts.camera_size;
+        self.scene
+            .render(rgb, w as usize, h as usize)
+            .map_err(|e| WorldError(format!("water scene: render: {e}")))
+    }
+
+    fn arm_state(&mut self, t: Timestamp) -> Option<ArmState> {
+        let r = self.advance_to(sample_of(t));
+        self.keep(r);
+        let pose = self.scene.tool_pose();
+        let s = ArmState {
+            header: MsgHeader::new(MessageKind::ArmState, t, self.seq),
+            position: pose.position,
+            orientation: pose.orientation,
+            twist_linear: self.twist.linear,
+            twist_angular: self.twist.angular,
+            mode: ArmMode::Velocity as u32,
+            fault_flags: 0,
+        };
+        self.seq += 1;
+        Some(s)
+    }
+
+    fn command(&mut self, cmd: &TwistCommand) {
+        self.commands += 1;
+        let r = self.advance_to(sample_of(Timestamp(cmd.header.timestamp_ns)));
+        self.keep(r);
+        let (linear, angular) = match cmd.frame() {
+            Some(Frame::Tool) => {
+                let q = self.scene.tool_pose().orientation;
+                (rotate(q, cmd.linear), rotate(q, cmd.angular))
+            }
+            _ => (cmd.linear, cmd.angular),
+        };
+        let finite = linear.iter().chain(&angular).all(|x| x.is_finite());
+        self.twist = if finite {
+            ToolTwist { linear, angular }
+        } else {
+            ToolTwist::ZERO
+        };
+    }
+
+    fn tick_work(&mut self, _index: u64, _deadline: Timestamp, ran_pipeline: bool) -> Duration {
+        if ran_pipeline {
+            self.opts.tick_work
+        } else {
+            Duration::ZERO
+        }
+    }
+
+    fn finished(&self) -> bool {
+        self.scene.done() || self.error.is_some()
+    }
+}
