@@ -31,7 +31,7 @@ use std::time::{Duration, Instant};
 use awm_audio::wav::read_wav;
 use awm_camera::FrameMeta;
 use awm_camera::source::synthetic::render;
-use awm_core::{MonotonicClock, Timestamp};
+use awm_core::{MonotonicClock, Timestamp, geom};
 use awm_ipc::{ArmMode, ArmState, Frame, MessageKind, MsgHeader, Telemetry, TwistCommand};
 
 use crate::config::DaemonConfig;
@@ -185,26 +185,6 @@ pub struct KinematicArm {
     seq: u64,
 }
 
-fn quat_mul(a: [f64; 4], b: [f64; 4]) -> [f64; 4] {
-    let [ax, ay, az, aw] = a;
-    let [bx, by, bz, bw] = b;
-    [
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    ]
-}
-
-/// Rotates `v` by the unit quaternion `q` (`[x, y, z, w]`).
-fn rotate(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
-    let p = quat_mul(
-        quat_mul(q, [v[0], v[1], v[2], 0.0]),
-        [-q[0], -q[1], -q[2], q[3]],
-    );
-    [p[0], p[1], p[2]]
-}
-
 impl KinematicArm {
     /// At rest at `position` (base frame, m) with `orientation` (`[x, y, z, w]`).
     pub fn new(position: [f64; 3], orientation: [f64; 4]) -> Self {
@@ -242,14 +222,8 @@ impl KinematicArm {
             *p += v * dt;
         }
         let w = [tw[3], tw[4], tw[5]];
-        let angle = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt() * dt;
-        if angle > 0.0 {
-            let n = angle / dt;
-            let s = (angle / 2.0).sin() / n;
-            let dq = [w[0] * s, w[1] * s, w[2] * s, (angle / 2.0).cos()];
-            let q = quat_mul(dq, self.orientation);
-            let norm = q.iter().map(|x| x * x).sum::<f64>().sqrt();
-            self.orientation = q.map(|x| x / norm);
+        if w.iter().any(|x| *x != 0.0) {
+            self.orientation = geom::integrate_orientation(self.orientation, w, dt);
         }
         self.since = Some(t);
     }
@@ -260,8 +234,8 @@ impl KinematicArm {
         self.advance_to(t);
         let (v, w) = match cmd.frame() {
             Some(Frame::Tool) => (
-                rotate(self.orientation, cmd.linear),
-                rotate(self.orientation, cmd.angular),
+                geom::rotate(self.orientation, cmd.linear),
+                geom::rotate(self.orientation, cmd.angular),
             ),
             _ => (cmd.linear, cmd.angular),
         };

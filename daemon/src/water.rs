@@ -21,7 +21,7 @@
 
 use std::time::Duration;
 
-use awm_core::Timestamp;
+use awm_core::{Timestamp, geom};
 use awm_ipc::{ArmMode, ArmState, Frame, MessageKind, MsgHeader, TwistCommand};
 use awm_water::{SAMPLE_RATE, Scene, ToolCommand, ToolTwist};
 
@@ -65,25 +65,6 @@ pub struct WaterWorld {
 pub fn sample_of(t: Timestamp) -> u64 {
     let r = u128::from(SAMPLE_RATE);
     u64::try_from((u128::from(t.0) * r + 500_000_000) / 1_000_000_000).unwrap_or(u64::MAX)
-}
-
-/// Rotates `v` by the unit quaternion `q` (`[x, y, z, w]`): `v + 2w (u × v) + 2 u × (u × v)`.
-fn rotate(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
-    let cross = |a: [f64; 3], b: [f64; 3]| {
-        [
-            a[1] * b[2] - a[2] * b[1],
-            a[2] * b[0] - a[0] * b[2],
-            a[0] * b[1] - a[1] * b[0],
-        ]
-    };
-    let u = [q[0], q[1], q[2]];
-    let t = cross(u, v).map(|x| 2.0 * x);
-    let ut = cross(u, t);
-    [
-        v[0] + q[3] * t[0] + ut[0],
-        v[1] + q[3] * t[1] + ut[1],
-        v[2] + q[3] * t[2] + ut[2],
-    ]
 }
 
 impl WaterWorld {
@@ -212,7 +193,7 @@ impl World for WaterWorld {
         let (linear, angular) = match cmd.frame() {
             Some(Frame::Tool) => {
                 let q = self.scene.tool_pose().orientation;
-                (rotate(q, cmd.linear), rotate(q, cmd.angular))
+                (geom::rotate(q, cmd.linear), geom::rotate(q, cmd.angular))
             }
             _ => (cmd.linear, cmd.angular),
         };

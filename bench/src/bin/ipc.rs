@@ -23,7 +23,8 @@ use awm_core::MonotonicClock;
 use awm_ipc::{AwmNode, Frame, IpcSettings, TwistCommand, services};
 
 const MSG: usize = size_of::<TwistCommand>();
-const USAGE: &str = "ipc [--rounds R] [--messages N] [--gap-us G] [--json PATH] [--quick]";
+const USAGE: &str = "ipc [--rounds R] [--messages N] [--gap-us G] [--rt] [--json PATH] [--quick]\n  \
+     --rt: SCHED_FIFO 80 for the publisher and (inherited) both receivers";
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -31,6 +32,7 @@ fn main() -> Result<()> {
         return child(&args[2..]);
     }
     let (mut rounds, mut n, mut gap_us, mut json) = (6usize, 10_000usize, 50u64, None::<PathBuf>);
+    let mut rt = false;
     let mut it = args.iter().skip(1);
     while let Some(a) = it.next() {
         let mut val = |name: &str| it.next().with_context(|| format!("{name} needs a value"));
@@ -40,6 +42,7 @@ fn main() -> Result<()> {
             "--gap-us" => gap_us = val("--gap-us")?.parse()?,
             "--json" => json = Some(val("--json")?.into()),
             "--quick" => (rounds, n) = (2, 2000),
+            "--rt" => rt = true,
             "-h" | "--help" => {
                 println!("{USAGE}");
                 return Ok(());
@@ -50,6 +53,20 @@ fn main() -> Result<()> {
     let dir = std::env::temp_dir().join(format!("awm-bench-ipc-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let pinned = pin_thread(Some(0));
+    let fifo = if rt {
+        // SAFETY: sched_param is plain data; sched_setscheduler on this thread (pid 0).
+        let rc = unsafe {
+            let p = libc::sched_param { sched_priority: 80 };
+            libc::sched_setscheduler(0, libc::SCHED_FIFO, &p)
+        };
+        if rc == 0 {
+            "SCHED_FIFO 80 (publisher and receivers)".to_string()
+        } else {
+            format!("SCHED_FIFO refused: {}", std::io::Error::last_os_error())
+        }
+    } else {
+        "SCHED_OTHER".to_string()
+    };
 
     let settings = IpcSettings::new(dir.join("iceoryx2"), format!("ipc{}", std::process::id()));
     let node = AwmNode::open(&settings, "bench-pub")?;
@@ -107,6 +124,7 @@ fn main() -> Result<()> {
             Err(e) => format!("publisher not pinned: {e}"),
         },
     );
+    r.note("scheduling", fifo);
     r.note(
         "lost",
         format!("iceoryx2 {iox_lost}, uds {uds_lost} of {}", rounds * n),
