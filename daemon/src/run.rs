@@ -226,8 +226,21 @@ fn describe_record(r: &Record) {
         rtlog::emit_tracing(r);
         return;
     }
+    // A broken model fails every tick: say it at most once a second, with the count since.
+    static LAST_NS: AtomicU64 = AtomicU64::new(0);
+    static SUPPRESSED: AtomicU64 = AtomicU64::new(0);
+    let last = LAST_NS.load(Ordering::Relaxed);
+    if last != 0 && r.ts.nanos().saturating_sub(last) < 1_000_000_000 {
+        SUPPRESSED.fetch_add(1, Ordering::Relaxed);
+        return;
+    }
+    LAST_NS.store(r.ts.nanos().max(1), Ordering::Relaxed);
+    let also = SUPPRESSED.swap(0, Ordering::Relaxed);
     let ts_s = r.ts.as_secs_f64();
     let g = graph(r.b);
+    if also > 0 {
+        tracing::error!(target: "awm::rt", "{also} more tick errors in the last second (not shown)");
+    }
     match (r.b >> 8) & 0xff {
         1 => tracing::error!(
             target: "awm::rt",
