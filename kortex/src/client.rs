@@ -459,6 +459,15 @@ impl Client {
         decode_payload(uid, self.addr, &bytes, message)
     }
 
+    /// An RPC whose request is `Empty`: a read of the arm's state or settings.
+    fn query<R: Message + Default>(
+        &mut self,
+        uid: u32,
+        message: &'static str,
+    ) -> Result<R, KortexError> {
+        self.call(uid, &wire::Empty {}, message)
+    }
+
     fn call_empty<M: Message>(&mut self, uid: u32, body: &M) -> Result<(), KortexError> {
         self.call_raw(uid, body).map(|_| ())
     }
@@ -635,11 +644,7 @@ impl Client {
 
     /// `Session.GetConnections`: the connections the arm knows.
     pub fn get_connections(&mut self) -> Result<wire::ConnectionList, KortexError> {
-        self.call(
-            rpc::GET_CONNECTIONS,
-            &wire::Empty {},
-            "Session.ConnectionList",
-        )
+        self.query(rpc::GET_CONNECTIONS, "Session.ConnectionList")
     }
 
     // ------------------------------------------------------------ motion
@@ -711,11 +716,8 @@ impl Client {
 
     /// `Base.GetServoingMode` (`None` for an unspecified or unknown value).
     pub fn get_servoing_mode(&mut self) -> Result<Option<ServoingMode>, KortexError> {
-        let m: wire::ServoingModeInformation = self.call(
-            rpc::GET_SERVOING_MODE,
-            &wire::Empty {},
-            "Base.ServoingModeInformation",
-        )?;
+        let m: wire::ServoingModeInformation =
+            self.query(rpc::GET_SERVOING_MODE, "Base.ServoingModeInformation")?;
         Ok(ServoingMode::from_wire(m.servoing_mode))
     }
 
@@ -723,31 +725,21 @@ impl Client {
 
     /// `Base.GetMeasuredCartesianPose`, in m and rad.
     pub fn get_measured_cartesian_pose(&mut self) -> Result<Pose, KortexError> {
-        let p: wire::Pose = self.call(
-            rpc::GET_MEASURED_CARTESIAN_POSE,
-            &wire::Empty {},
-            "Base.Pose",
-        )?;
+        let p: wire::Pose = self.query(rpc::GET_MEASURED_CARTESIAN_POSE, "Base.Pose")?;
         Ok(Pose::from_wire(&p))
     }
 
     /// `Base.GetArmState`: the wire `ArmState` value (compare with [`wire::ArmState`]).
     pub fn get_arm_state(&mut self) -> Result<i32, KortexError> {
-        let s: wire::ArmStateInformation = self.call(
-            rpc::GET_ARM_STATE,
-            &wire::Empty {},
-            "Base.ArmStateInformation",
-        )?;
+        let s: wire::ArmStateInformation =
+            self.query(rpc::GET_ARM_STATE, "Base.ArmStateInformation")?;
         Ok(s.active_state)
     }
 
     /// `Base.GetMeasuredJointAngles`, rad.
     pub fn get_measured_joint_angles(&mut self) -> Result<Vec<f64>, KortexError> {
-        let a: wire::JointAngles = self.call(
-            rpc::GET_MEASURED_JOINT_ANGLES,
-            &wire::Empty {},
-            "Base.JointAngles",
-        )?;
+        let a: wire::JointAngles =
+            self.query(rpc::GET_MEASURED_JOINT_ANGLES, "Base.JointAngles")?;
         let mut v: Vec<_> = a
             .joint_angles
             .iter()
@@ -761,21 +753,14 @@ impl Client {
 
     /// `Base.GetActuatorCount`.
     pub fn get_actuator_count(&mut self) -> Result<u32, KortexError> {
-        let a: wire::ActuatorInformation = self.call(
-            rpc::GET_ACTUATOR_COUNT,
-            &wire::Empty {},
-            "Base.ActuatorInformation",
-        )?;
+        let a: wire::ActuatorInformation =
+            self.query(rpc::GET_ACTUATOR_COUNT, "Base.ActuatorInformation")?;
         Ok(a.count)
     }
 
     /// `BaseCyclic.RefreshFeedback` over TCP (25 ms refresh); SI.
     pub fn refresh_feedback(&mut self) -> Result<CyclicFeedback, KortexError> {
-        let f: wire::Feedback = self.call(
-            rpc::REFRESH_FEEDBACK,
-            &wire::Empty {},
-            "BaseCyclic.Feedback",
-        )?;
+        let f: wire::Feedback = self.query(rpc::REFRESH_FEEDBACK, "BaseCyclic.Feedback")?;
         Ok(CyclicFeedback::from_wire(&f))
     }
 
@@ -783,9 +768,8 @@ impl Client {
 
     /// `ControlConfig.GetKinematicHardLimits`, SI.
     pub fn get_kinematic_hard_limits(&mut self) -> Result<KinematicLimits, KortexError> {
-        let l: wire::KinematicLimits = self.call(
+        let l: wire::KinematicLimits = self.query(
             rpc::GET_KINEMATIC_HARD_LIMITS,
-            &wire::Empty {},
             "ControlConfig.KinematicLimits",
         )?;
         Ok(KinematicLimits::from_wire(&l))
@@ -793,9 +777,8 @@ impl Client {
 
     /// `ControlConfig.GetAllKinematicSoftLimits`, SI, one entry per control mode.
     pub fn get_all_kinematic_soft_limits(&mut self) -> Result<Vec<KinematicLimits>, KortexError> {
-        let l: wire::KinematicLimitsList = self.call(
+        let l: wire::KinematicLimitsList = self.query(
             rpc::GET_ALL_KINEMATIC_SOFT_LIMITS,
-            &wire::Empty {},
             "ControlConfig.KinematicLimitsList",
         )?;
         Ok(l.kinematic_limits_list
