@@ -183,29 +183,6 @@ impl Case {
     }
 }
 
-/// A temporary directory removed on drop.
-struct TempDir(PathBuf);
-
-impl TempDir {
-    fn new(tag: &str) -> TempDir {
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos());
-        let p = std::env::temp_dir().join(format!(
-            "awm-alsa-fifo-{}-{tag}-{nanos}",
-            std::process::id()
-        ));
-        std::fs::create_dir_all(&p).unwrap();
-        TempDir(p)
-    }
-}
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
 fn mkfifo(path: &Path) {
     let c = std::ffi::CString::new(path.as_os_str().as_encoded_bytes()).unwrap();
     // SAFETY: `c` is a valid NUL-terminated path.
@@ -222,12 +199,15 @@ fn mkfifo(path: &Path) {
 /// The parent side: a temp HOME with the asoundrc and the FIFO, then the child.
 fn run_case(name: &str) {
     let case = Case::by_name(name);
-    let dir = TempDir::new(name);
-    let fifo = dir.0.join("mic.fifo");
+    let dir = tempfile::Builder::new()
+        .prefix(&format!("awm-alsa-fifo-{name}-"))
+        .tempdir()
+        .unwrap();
+    let fifo = dir.path().join("mic.fifo");
     mkfifo(&fifo);
-    std::fs::write(dir.0.join(".asoundrc"), case.asoundrc(&fifo)).unwrap();
-    let out_path = dir.0.join("child.stdout");
-    let err_path = dir.0.join("child.stderr");
+    std::fs::write(dir.path().join(".asoundrc"), case.asoundrc(&fifo)).unwrap();
+    let out_path = dir.path().join("child.stdout");
+    let err_path = dir.path().join("child.stderr");
     let mut child = Command::new(std::env::current_exe().unwrap())
         .args([
             "--exact",
@@ -237,7 +217,7 @@ fn run_case(name: &str) {
         ])
         .env(CASE_ENV, name)
         .env(FIFO_ENV, &fifo)
-        .env("HOME", &dir.0)
+        .env("HOME", dir.path())
         .env_remove("ALSA_CONFIG_PATH")
         .stdin(Stdio::null())
         .stdout(File::create(&out_path).unwrap())

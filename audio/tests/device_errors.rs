@@ -8,7 +8,6 @@
 //! does nothing in a normal run.
 
 use std::fs::File;
-use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::thread;
 use std::time::{Duration, Instant};
@@ -172,35 +171,16 @@ fn list_input_devices_here_does_not_panic() {
 
 // ---- device errors under a controlled ALSA configuration (child processes) ------------------
 
-struct TempDir(PathBuf);
-
-impl TempDir {
-    fn new(tag: &str) -> TempDir {
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos());
-        let p = std::env::temp_dir().join(format!(
-            "awm-device-errors-{}-{tag}-{nanos}",
-            std::process::id()
-        ));
-        std::fs::create_dir_all(&p).unwrap();
-        TempDir(p)
-    }
-}
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
 fn run_child(case: &str) {
-    let dir = TempDir::new(case);
-    std::fs::write(dir.0.join(".asoundrc"), ASOUNDRC).unwrap();
-    let empty = dir.0.join("empty-alsa.conf");
+    let dir = tempfile::Builder::new()
+        .prefix(&format!("awm-device-errors-{case}-"))
+        .tempdir()
+        .unwrap();
+    std::fs::write(dir.path().join(".asoundrc"), ASOUNDRC).unwrap();
+    let empty = dir.path().join("empty-alsa.conf");
     std::fs::write(&empty, "").unwrap();
-    let out_path = dir.0.join("child.stdout");
-    let err_path = dir.0.join("child.stderr");
+    let out_path = dir.path().join("child.stdout");
+    let err_path = dir.path().join("child.stderr");
     let mut cmd = Command::new(std::env::current_exe().unwrap());
     cmd.args([
         "--exact",
@@ -209,7 +189,7 @@ fn run_child(case: &str) {
         "--test-threads=1",
     ])
     .env(CASE_ENV, case)
-    .env("HOME", &dir.0)
+    .env("HOME", dir.path())
     .env_remove("ALSA_CONFIG_PATH")
     .stdin(Stdio::null())
     .stdout(File::create(&out_path).unwrap())
