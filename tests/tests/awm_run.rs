@@ -99,6 +99,7 @@ fn ctrl_c_stops_the_daemon_then_the_driver_with_the_arm_at_zero() {
         seen.push('\n');
         if line.contains(" Running ")
             && field(&line, "commands").is_some_and(|c| c.parse::<u64>().unwrap_or(0) > 0)
+            && field(&line, "p50").is_some_and(|p| p.ends_with("ms"))
         {
             break;
         }

@@ -43,6 +43,13 @@ pub struct RunArgs {
     pub bin_dir: Option<PathBuf>,
 }
 
+/// Telemetry slot of the inference stage (`TELEMETRY_STAGE_NAMES[3] == "infer"`).
+const STAGE_INFER: usize = 3;
+const _: () = assert!(matches!(
+    awm_ipc::TELEMETRY_STAGE_NAMES[STAGE_INFER].as_bytes(),
+    b"infer"
+));
+
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
 extern "C" fn on_interrupt(_signal: libc::c_int) {
@@ -296,7 +303,11 @@ pub fn run(args: RunArgs) -> Result<()> {
         while let Ok(r) = services::receive(&telemetry) {
             match r {
                 Some(t) => {
-                    view.tick_ns.push(t.stage_ns.iter().sum());
+                    // Tick times of the ticks that ran the models; the ones that skipped (window
+                    // still filling, stale camera) carry no stage times.
+                    if t.stage_ns[STAGE_INFER] > 0 {
+                        view.tick_ns.push(t.stage_ns.iter().sum());
+                    }
                     view.last_telemetry = Some(t);
                 }
                 None => break,
