@@ -8,8 +8,11 @@ misbehaves the way a bad model does in the field:
   --slow GRAPH [--matmuls K]   K extra [N,N] matrix products that depend on the first input and
              [--size N]        add exactly 0 to the output: same values, much slower
 
-The extra products cannot be constant-folded (they depend on an input) and keep their values
-bounded (the factor is the identity), so the output is unchanged to the last bit on both engines.
+The extra products cannot be constant-folded or simplified away: they depend on an input, the
+factor is a random orthogonal matrix (not the identity, which an optimiser may drop; orthogonal
+keeps the values bounded), and their result reaches every output through relu(-1 - r²), which is
+exactly 0 for every finite r but is only known at run time. So the output is unchanged to the
+last bit on both engines, and the graph is really that much slower.
 
     .venv/bin/python onnx/python/fault_models.py onnx/models/realtime /tmp/nan --nan policy_field
     .venv/bin/python onnx/python/fault_models.py onnx/models/realtime /tmp/slow --slow image_encoder --matmuls 8
@@ -52,9 +55,11 @@ def inject_nan(model: onnx.ModelProto) -> onnx.ModelProto:
 def inject_slow(model: onnx.ModelProto, matmuls: int, size: int) -> onnx.ModelProto:
     g = model.graph
     first = g.input[0].name
+    q, _ = np.linalg.qr(np.random.default_rng(0).standard_normal((size, size)))
+    ortho = numpy_helper.from_array(q.astype(np.float32), "fault__q")
     eye = numpy_helper.from_array(np.eye(size, dtype=np.float32), "fault__eye")
-    zero = numpy_helper.from_array(np.array(0.0, dtype=np.float32), "fault__zero")
-    g.initializer.extend([eye, zero])
+    minus_one = numpy_helper.from_array(np.array(-1.0, dtype=np.float32), "fault__minus_one")
+    g.initializer.extend([ortho, eye, minus_one])
     nodes = [
         # s = mean(first input): a scalar that depends on the input (no constant folding).
         helper.make_node("ReduceMean", [first], ["fault__s"], keepdims=0, name="fault__mean"),
@@ -62,11 +67,14 @@ def inject_slow(model: onnx.ModelProto, matmuls: int, size: int) -> onnx.ModelPr
     ]
     for k in range(matmuls):
         nodes.append(
-            helper.make_node("MatMul", [f"fault__m{k}", eye.name], [f"fault__m{k + 1}"], name=f"fault__mm{k}")
+            helper.make_node("MatMul", [f"fault__m{k}", ortho.name], [f"fault__m{k + 1}"], name=f"fault__mm{k}")
         )
     nodes += [
         helper.make_node("ReduceMean", [f"fault__m{matmuls}"], ["fault__r"], keepdims=0, name="fault__mean2"),
-        helper.make_node("Mul", ["fault__r", zero.name], ["fault__z"], name="fault__times0"),
+        # z = relu(-1 - r*r) = 0 for every finite r, known only at run time.
+        helper.make_node("Mul", ["fault__r", "fault__r"], ["fault__r2"], name="fault__square"),
+        helper.make_node("Sub", [minus_one.name, "fault__r2"], ["fault__neg"], name="fault__below0"),
+        helper.make_node("Relu", ["fault__neg"], ["fault__z"], name="fault__zero"),
     ]
     g.node.extend(nodes)
     for out in g.output:

@@ -155,7 +155,6 @@ fn commands_flow_the_dead_man_stops_a_killed_daemon_and_a_restarted_one_drives_a
 }
 
 #[test]
-#[ignore = "tract folds fault_models.py's identity-matrix chain away, so the 'slow' graph is not slow on the default engine (passes only on a loaded machine); needs a non-identity factor"]
 fn a_slow_model_overruns_are_counted_and_the_arm_stays_safe() {
     let env = IpcEnv::new("slow");
     // 40 × a 512³ product (~11 GFLOP) on top of the image encoder: far beyond two 50 ms periods

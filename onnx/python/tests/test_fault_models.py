@@ -6,7 +6,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import onnx
 import onnxruntime as ort
+from onnx import numpy_helper
 
 import fault_models
 from awm_models.contract import validate_file
@@ -30,6 +32,21 @@ def test_slow_graph_keeps_contract_and_values(tmp_path):
     base = ort.InferenceSession(str(BUNDLED / "policy_field.onnx"), providers=["CPUExecutionProvider"])
     feeds = _feeds(base, np.random.default_rng(0))
     assert np.array_equal(_run(BUNDLED / "policy_field.onnx", feeds), _run(tmp_path / "policy_field.onnx", feeds))
+    # The extra products survive an optimiser: ONNX Runtime's full graph optimisation keeps them
+    # (an identity factor or a multiply-by-zero could be simplified away, and the graph would not
+    # be slow; tract's counterpart is the HIL test tests/tests/hil.rs, which counts overruns).
+    def products(path: Path) -> int:
+        so = ort.SessionOptions()
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.optimized_model_filepath = str(path.with_suffix(".opt.onnx"))
+        ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        opt = onnx.load(so.optimized_model_filepath)
+        return sum(n.name.startswith("fault__mm") for n in opt.graph.node)
+
+    assert products(tmp_path / "policy_field.onnx") == 2
+    q = numpy_helper.to_array(next(i for i in onnx.load(str(tmp_path / "policy_field.onnx")).graph.initializer
+                                   if i.name == "fault__q"))
+    assert not np.allclose(q, np.eye(64)) and np.allclose(q @ q.T, np.eye(64), atol=1e-5)
     # The other graphs are plain copies.
     assert (tmp_path / "audio_encoder.onnx").read_bytes() == (BUNDLED / "audio_encoder.onnx").read_bytes()
 
