@@ -124,6 +124,15 @@ impl RingProducer {
         written
     }
 
+    /// Reports `samples` lost before the next push (a source that knows its input has a hole,
+    /// e.g. a sequence gap on IPC): counted like an overrun, so the consumer sees a gap and
+    /// restarts its chain exactly as after the ring dropped samples. Wait-free, no allocation.
+    pub fn report_lost(&mut self, samples: u64) {
+        let s = &*self.shared;
+        s.dropped.fetch_add(samples, Ordering::Relaxed);
+        s.overrun_events.fetch_add(1, Ordering::Relaxed);
+    }
+
     fn set_anchor(&self, index: u64, ts: Timestamp) {
         let s = &*self.shared;
         let seq = s.anchor_seq.load(Ordering::Relaxed);

@@ -201,3 +201,21 @@ fn worker_restarts_the_chain_after_an_overrun() {
     assert_eq!(after.gaps, before.gaps + 1);
     assert!(after.dropped_samples > 0);
 }
+
+#[test]
+fn a_reported_loss_restarts_the_chain_like_an_overrun() {
+    let (mut tx, rx) = sample_ring(4096, 44_100);
+    let (w, _r) = spectrogram_window(4, N_MELS, 4);
+    let fe = Frontend::new(44_100, FbankConfig::default(), None, "test").unwrap();
+    let mut worker = FrontendWorker::new(rx, fe, w, 441);
+    tx.push(&[0.1; 3000], Timestamp(0));
+    worker.poll();
+    let before = worker.stats();
+    assert_eq!(before.gaps, 0);
+    tx.report_lost(441);
+    tx.push(&[0.1; 441], Timestamp(1));
+    worker.poll();
+    let after = worker.stats();
+    assert_eq!(after.gaps, 1);
+    assert_eq!(after.dropped_samples, 441);
+}

@@ -80,13 +80,81 @@ pub enum ConfigError {
     },
 }
 
-/// `[audio]`: the microphone (a WAV file stands in for it).
+/// `audio.source`: where the microphone's samples come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AudioSourceKind {
+    /// `audio.wav`, played as the microphone (the default).
+    #[default]
+    Wav,
+    /// `awm_ipc::AudioChunk`s on the `awm/audio` service (a capture or scene process).
+    Ipc,
+}
+
+/// `camera.source`: where the camera's frames come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CameraSourceKind {
+    /// The synthetic test pattern at `camera.fps`.
+    Synthetic,
+    /// RGB8 frames on the `awm/camera` service (a camera or scene process).
+    Ipc,
+}
+
+/// Sample rates an IPC audio publisher may announce (the front end's input rates).
+pub const IPC_AUDIO_RATES: [u32; 4] = [44_100, 48_000, 96_000, 192_000];
+
+/// The validated microphone source.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum AudioInput {
+    /// This WAV file (resolved, exists), `audio.channel`, `audio.pacing`, `audio.looped`.
+    Wav(PathBuf),
+    /// `awm/audio` chunks of channel `channel` at `sample_rate` Hz; chunks of another rate or
+    /// channel are counted and dropped, a sequence gap restarts the front end (counted).
+    Ipc {
+        /// `audio.sample_rate`: what every chunk must announce.
+        sample_rate: u32,
+        /// `audio.channel`: the `AudioChunk::channel` taken.
+        channel: u32,
+    },
+}
+
+/// The validated camera source.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum CameraInput {
+    /// The synthetic pattern, `width × height` at `fps`.
+    Synthetic {
+        /// Frame width.
+        width: u32,
+        /// Frame height.
+        height: u32,
+        /// Frame rate.
+        fps: f64,
+    },
+    /// `awm/camera` frames, which must be RGB8 of exactly `width × height` (others are
+    /// counted and dropped).
+    Ipc {
+        /// `camera.width`.
+        width: u32,
+        /// `camera.height`.
+        height: u32,
+    },
+}
+
+/// `[audio]`: the microphone (a WAV file stands in for it, or audio chunks over IPC).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AudioToml {
-    /// WAV file played as the microphone.
-    pub wav: PathBuf,
-    /// Channel of the WAV file.
+    /// `wav` (default) or `ipc`.
+    #[serde(default)]
+    pub source: AudioSourceKind,
+    /// WAV file played as the microphone (required with `source = "wav"`, ignored with `ipc`).
+    #[serde(default)]
+    pub wav: Option<PathBuf>,
+    /// `source = "ipc"` only (required there): the sample rate of the chunks, Hz.
+    #[serde(default)]
+    pub sample_rate: Option<u32>,
+    /// Channel of the WAV file; with `source = "ipc"`, the `AudioChunk` channel taken.
     #[serde(default)]
     pub channel: u16,
     /// `real_time` or `as_fast_as_possible`.
@@ -106,19 +174,19 @@ pub struct AudioToml {
     pub poll_ms: u64,
 }
 
-/// `[camera]`: only the synthetic source for now.
+/// `[camera]`: the synthetic source or frames over IPC.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CameraToml {
-    /// `"synthetic"`.
-    pub source: String,
-    /// Frame width.
+    /// `"synthetic"` or `"ipc"`.
+    pub source: CameraSourceKind,
+    /// Frame width (`ipc`: what every frame must have).
     #[serde(default = "default_width")]
     pub width: u32,
-    /// Frame height.
+    /// Frame height (`ipc`: what every frame must have).
     #[serde(default = "default_height")]
     pub height: u32,
-    /// Frame rate.
+    /// Frame rate (synthetic only; an IPC camera's frames come when they come).
     #[serde(default = "default_fps")]
     pub fps: f64,
 }
@@ -312,8 +380,12 @@ pub struct DaemonConfig {
     pub source: PathBuf,
     /// `[audio]`, `wav` and `calib` resolved.
     pub audio: AudioToml,
+    /// The microphone source, validated from `[audio]`.
+    pub audio_input: AudioInput,
     /// `[camera]`.
     pub camera: CameraToml,
+    /// The camera source, validated from `[camera]`.
+    pub camera_input: CameraInput,
     /// `[pipeline]`, `model_dir` resolved.
     pub pipeline: PipelineConfig,
     /// `[control]`.
@@ -443,8 +515,41 @@ impl DaemonConfig {
             why,
         };
         let mut audio = raw.audio;
-        audio.wav =
-            resolve(base, &audio.wav).ok_or_else(|| invalid("audio.wav", not_found(&audio.wav)))?;
+        let audio_input = match audio.source {
+            AudioSourceKind::Wav => {
+                if audio.sample_rate.is_some() {
+                    return Err(invalid(
+                        "audio.sample_rate",
+                        "only with source = \"ipc\" (a WAV file has its own rate)".into(),
+                    ));
+                }
+                let wav = audio
+                    .wav
+                    .as_ref()
+                    .ok_or_else(|| invalid("audio.wav", "required with source = \"wav\"".into()))?;
+                let wav = resolve(base, wav).ok_or_else(|| invalid("audio.wav", not_found(wav)))?;
+                audio.wav = Some(wav.clone());
+                AudioInput::Wav(wav)
+            }
+            AudioSourceKind::Ipc => {
+                let rate = audio.sample_rate.ok_or_else(|| {
+                    invalid(
+                        "audio.sample_rate",
+                        format!("required with source = \"ipc\": one of {IPC_AUDIO_RATES:?}"),
+                    )
+                })?;
+                if !IPC_AUDIO_RATES.contains(&rate) {
+                    return Err(invalid(
+                        "audio.sample_rate",
+                        format!("{rate} Hz: must be one of {IPC_AUDIO_RATES:?}"),
+                    ));
+                }
+                AudioInput::Ipc {
+                    sample_rate: rate,
+                    channel: u32::from(audio.channel),
+                }
+            }
+        };
         if let Some(c) = &audio.calib {
             audio.calib =
                 Some(resolve(base, c).ok_or_else(|| invalid("audio.calib", not_found(c)))?);
@@ -456,12 +561,6 @@ impl DaemonConfig {
             return Err(invalid("audio.poll_ms", "must be 1..=100".into()));
         }
         let camera = raw.camera;
-        if camera.source != "synthetic" {
-            return Err(invalid(
-                "camera.source",
-                format!("{:?}: only \"synthetic\" is supported", camera.source),
-            ));
-        }
         if camera.width < 4 || camera.height < 1 || camera.width > 4096 || camera.height > 4096 {
             return Err(invalid(
                 "camera.width",
@@ -477,6 +576,31 @@ impl DaemonConfig {
                 format!("{}: must be in (0, 1000]", camera.fps),
             ));
         }
+        let camera_input = match camera.source {
+            CameraSourceKind::Synthetic => CameraInput::Synthetic {
+                width: camera.width,
+                height: camera.height,
+                fps: camera.fps,
+            },
+            CameraSourceKind::Ipc => {
+                let bytes = u64::from(camera.width) * u64::from(camera.height) * 3;
+                if bytes > awm_ipc::CAMERA_MAX_BYTES as u64 {
+                    return Err(invalid(
+                        "camera.width",
+                        format!(
+                            "{}×{} RGB8 is {bytes} bytes, more than awm/camera carries ({})",
+                            camera.width,
+                            camera.height,
+                            awm_ipc::CAMERA_MAX_BYTES
+                        ),
+                    ));
+                }
+                CameraInput::Ipc {
+                    width: camera.width,
+                    height: camera.height,
+                }
+            }
+        };
         let mut pipeline = raw.pipeline;
         pipeline.model_dir = resolve(base, &pipeline.model_dir)
             .ok_or_else(|| invalid("pipeline.model_dir", not_found(&pipeline.model_dir)))?;
@@ -572,7 +696,9 @@ impl DaemonConfig {
         let cfg = Self {
             source: path.to_path_buf(),
             audio,
+            audio_input,
             camera,
+            camera_input,
             pipeline,
             control,
             command,
@@ -690,7 +816,14 @@ mod tests {
     #[test]
     fn embedded_default_is_valid() {
         let c = DaemonConfig::embedded_default().unwrap();
-        assert!(c.audio.wav.exists());
+        assert!(matches!(&c.audio_input, AudioInput::Wav(p) if p.exists()));
+        assert_eq!(
+            c.audio.wav.as_deref(),
+            Some(match &c.audio_input {
+                AudioInput::Wav(p) => p.as_path(),
+                AudioInput::Ipc { .. } => Path::new(""),
+            })
+        );
         assert!(c.pipeline.model_dir.exists());
         assert_eq!(c.command.frame, TwistFrame::Tool);
         assert_eq!(c.rt, RtConfig::default());
@@ -833,5 +966,73 @@ mod tests {
             let e = old.check_reload(&new).unwrap_err().to_string();
             assert!(e.contains(field) && e.contains("not reloadable"), "{e}");
         }
+    }
+
+    /// The embedded default with `audio.source = "ipc"` plus `audio` in place of its `wav`
+    /// line, and `camera` in place of the camera's source, width and height.
+    fn ipc_config(audio: &str, camera: &str) -> String {
+        EMBEDDED_DEFAULT
+            .replace(
+                "wav = \"audio/tests/golden/chirp_200_4000_2s.f32.wav\"",
+                &format!("source = \"ipc\"\n{audio}"),
+            )
+            .replace("source = \"synthetic\"\nwidth = 640\nheight = 480", camera)
+    }
+
+    #[test]
+    fn ipc_sources_are_validated_into_typed_inputs() {
+        let c = parse(&ipc_config(
+            "sample_rate = 44100",
+            "source = \"ipc\"\nwidth = 112\nheight = 112",
+        ))
+        .unwrap();
+        assert_eq!(
+            c.audio_input,
+            AudioInput::Ipc {
+                sample_rate: 44_100,
+                channel: 0
+            }
+        );
+        assert_eq!(c.audio.wav, None);
+        assert!(matches!(
+            c.camera_input,
+            CameraInput::Ipc {
+                width: 112,
+                height: 112
+            }
+        ));
+        // The default stays the WAV file and the synthetic camera.
+        let d = parse(EMBEDDED_DEFAULT).unwrap();
+        assert!(matches!(d.audio_input, AudioInput::Wav(_)));
+        assert!(matches!(
+            d.camera_input,
+            CameraInput::Synthetic { width: 640, .. }
+        ));
+    }
+
+    #[test]
+    fn ipc_source_errors_name_the_field() {
+        let synthetic = "source = \"synthetic\"\nwidth = 640\nheight = 480";
+        for (audio, camera, field) in [
+            ("", synthetic, "audio.sample_rate"),
+            ("sample_rate = 22050", synthetic, "audio.sample_rate"),
+            ("sample_rate = 44100", "source = \"v4l2\"", "source"),
+            (
+                "sample_rate = 44100",
+                "source = \"ipc\"\nwidth = 4096\nheight = 4096",
+                "camera.width",
+            ),
+        ] {
+            let e = parse(&ipc_config(audio, camera)).unwrap_err().to_string();
+            assert!(e.contains(field) && e.contains("t.toml"), "{field}: {e}");
+        }
+        // A WAV source needs its file and takes no sample rate.
+        let no_wav =
+            EMBEDDED_DEFAULT.replace("wav = \"audio/tests/golden/chirp_200_4000_2s.f32.wav\"", "");
+        let e = parse(&no_wav).unwrap_err().to_string();
+        assert!(e.contains("audio.wav") && e.contains("required"), "{e}");
+        let rate = EMBEDDED_DEFAULT.replace("channel = 0", "channel = 0\nsample_rate = 44100");
+        let e = parse(&rate).unwrap_err().to_string();
+        assert!(e.contains("audio.sample_rate"), "{e}");
     }
 }

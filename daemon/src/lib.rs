@@ -11,7 +11,8 @@
 //!
 //! * [`tick`] / [`stream`]: the body of a control tick (window + frame → pipeline → chunk) and
 //!   of a streamer cycle (chunk → overrun policy → streamer → command, telemetry), shared by
-//! * [`run`]: `awmd`'s real-time threads, SIGHUP reload, and
+//! * [`run`]: `awmd`'s real-time threads, SIGHUP reload, and its sensor sources over IPC
+//!   ([`ipc_sensors`]), and
 //! * [`sim`]: virtual time — the same loop on a virtual clock against a [`sim::World`],
 //!   deterministic, as fast as the models run.
 //!
@@ -25,6 +26,7 @@ pub mod rtlog;
 // awmd, the control-loop daemon: its configuration, the tick and streamer bodies shared by the
 // real-time threads and the virtual-time driver, the threads, and virtual time.
 pub mod config;
+pub mod ipc_sensors;
 pub mod run;
 pub mod sim;
 pub mod stream;

@@ -27,7 +27,8 @@ use awm_onnx::{GraphId, TickError};
 
 pub use crate::stream::{ChunkSlot, MAX_CHUNK};
 
-use crate::config::{ArmSource, ConfigError, DaemonConfig};
+use crate::config::{ArmSource, AudioInput, CameraInput, ConfigError, DaemonConfig};
+use crate::ipc_sensors::{self, IpcAudioSource, IpcCameraStats, SensorReporter};
 use crate::notify::{Notifier, WatchdogGate, watchdog_interval};
 use crate::period::{LatencyHistogram, Periodic};
 use crate::rt::apply_rt;
@@ -332,21 +333,39 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
     }
     log_arm(&cfg);
 
-    // --- audio
-    let wav = WavSource::open(
-        cfg.audio.wav.clone(),
-        cfg.audio.channel,
-        cfg.audio.pacing,
-        cfg.audio.looped,
-    )
-    .map_err(|e| startup("audio.wav")(e.to_string()))?;
-    let rate = wav.info().sample_rate;
-    let name = wav.info().name.clone();
+    // --- audio: the WAV file or awm/audio, into the same ring → front end → window
+    let mut ipc_audio_stats = None;
+    let source: Box<dyn AudioSource> = match &cfg.audio_input {
+        AudioInput::Wav(path) => Box::new(
+            WavSource::open(
+                path.clone(),
+                cfg.audio.channel,
+                cfg.audio.pacing,
+                cfg.audio.looped,
+            )
+            .map_err(|e| startup("audio.wav")(e.to_string()))?,
+        ),
+        AudioInput::Ipc {
+            sample_rate,
+            channel,
+        } => {
+            let src = IpcAudioSource::new(
+                IpcSettings::from_env(),
+                &format!("{}-audio", cfg.ipc.node_name),
+                *sample_rate,
+                *channel,
+            );
+            ipc_audio_stats = Some(src.stats());
+            Box::new(src)
+        }
+    };
+    let rate = source.info().sample_rate;
+    let name = source.info().name.clone();
     let chain = audio_chain(&cfg, rate, &name).map_err(|e| startup("audio")(e.to_string()))?;
     let mut worker = chain.worker;
     let window = chain.window;
     let (etx, erx) = mpsc::sync_channel(64);
-    let audio_handle: SourceHandle = Box::new(wav)
+    let audio_handle: SourceHandle = source
         .start(chain.ring, EventSink::new(etx))
         .map_err(|e| startup("audio source")(e.to_string()))?;
     tracing::info!(source = %name, rate, "audio source started");
@@ -369,13 +388,7 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
         );
     })?;
 
-    // --- camera
-    let cam_cfg = SyntheticConfig {
-        width: cfg.camera.width,
-        height: cfg.camera.height,
-        fps: cfg.camera.fps,
-    };
-    let mut camera = SyntheticSource::new(cam_cfg).map_err(|e| startup("camera")(e.to_string()))?;
+    // --- camera: synthetic or awm/camera, through the same preprocessing and handoff
     let CameraChain {
         pre,
         tx: cam_tx,
@@ -383,10 +396,44 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
         image_len,
         tensor,
     } = camera_chain().map_err(|e| startup("camera preprocess")(e.to_string()))?;
-    let sh = shared.clone();
-    let camera_thread = spawn("awm-camera", move || {
-        camera_loop(&sh, &mut camera, pre, tensor, cam_tx);
-    })?;
+    let mut ipc_camera_stats = None;
+    let camera_thread = match cfg.camera_input {
+        CameraInput::Synthetic { width, height, fps } => {
+            let cam_cfg = SyntheticConfig { width, height, fps };
+            let mut camera =
+                SyntheticSource::new(cam_cfg).map_err(|e| startup("camera")(e.to_string()))?;
+            let sh = shared.clone();
+            spawn("awm-camera", move || {
+                camera_loop(&sh, &mut camera, pre, tensor, cam_tx);
+            })?
+        }
+        CameraInput::Ipc { width, height } => {
+            let stats = Arc::new(IpcCameraStats::default());
+            ipc_camera_stats = Some(stats.clone());
+            let sh = shared.clone();
+            let started = ipc_sensors::spawn_camera(
+                IpcSettings::from_env(),
+                format!("{}-camera", cfg.ipc.node_name),
+                width,
+                height,
+                stats,
+                pre,
+                tensor,
+                cam_tx,
+                move || sh.stop.load(Ordering::Relaxed),
+            );
+            match started {
+                Ok(t) => t,
+                Err(e) => {
+                    shared.stop.store(true, Ordering::SeqCst);
+                    let _ = frontend_thread.join();
+                    audio_handle.stop();
+                    return Err(startup("camera")(e));
+                }
+            }
+        }
+    };
+    let mut sensors = SensorReporter::new(ipc_audio_stats, ipc_camera_stats);
 
     // --- control loop (loads the pipeline on its own thread, then runs)
     let (ltx, lrx) = mpsc::sync_channel::<Result<(usize, usize), String>>(1);
@@ -524,11 +571,14 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
         if Instant::now() >= next_status {
             next_status += Duration::from_secs(1);
             status_line(&shared);
+            sensors.check();
         }
     }
     tracing::info!("stopping");
     let _ = notifier.stopping();
     status_line(&shared);
+    sensors.check();
+    sensors.totals();
     threads.shutdown();
     tracing::info!("stopped");
     Ok(())

@@ -33,8 +33,9 @@ use awm_camera::FrameMeta;
 use awm_camera::source::synthetic::render;
 use awm_core::{MonotonicClock, Timestamp, geom};
 use awm_ipc::{ArmMode, ArmState, Frame, MessageKind, MsgHeader, Telemetry, TwistCommand};
+use awm_onnx::TickOutput;
 
-use crate::config::DaemonConfig;
+use crate::config::{AudioInput, DaemonConfig};
 use crate::period::{PeriodError, Periodic, VirtualClock, WaitClock};
 use crate::rtlog;
 use crate::stream::{ChunkEvent, ChunkSlot, MAX_CHUNK, Outputs, StreamSide};
@@ -129,6 +130,13 @@ pub trait World {
         let _ = t;
     }
 
+    /// What the models produced at a tick that ran them, right after [`World::tick_work`]
+    /// (for recording: the predicted future spectrogram, the chunk, the latents). Default:
+    /// ignored.
+    fn tick_output(&mut self, tick: &TickView<'_>) {
+        let _ = tick;
+    }
+
     /// The world has nothing left to simulate (e.g. a scene's episode is decided): checked
     /// before each tick; once `true` the run ends early, with the streamer cycles before that
     /// tick's deadline, as if `VirtualOptions::ticks` had been reached. Default: never.
@@ -165,9 +173,27 @@ impl<W: World + ?Sized> World for &mut W {
     fn telemetry(&mut self, t: &Telemetry) {
         (**self).telemetry(t)
     }
+    fn tick_output(&mut self, tick: &TickView<'_>) {
+        (**self).tick_output(tick)
+    }
     fn finished(&self) -> bool {
         (**self).finished()
     }
+}
+
+/// One tick that ran the models, as [`World::tick_output`] sees it.
+#[derive(Debug, Clone, Copy)]
+pub struct TickView<'a> {
+    /// Deadline index.
+    pub index: u64,
+    /// The deadline.
+    pub deadline: Timestamp,
+    /// Filterbank frames the front end had produced when the window was read: the window
+    /// holds frames `frames_written - T_in .. frames_written`, and the predicted spectrogram is
+    /// of frames `frames_written .. frames_written + T_out`.
+    pub frames_written: u64,
+    /// The models' outputs (the chunk is `output.actions`).
+    pub output: &'a TickOutput,
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -283,7 +309,18 @@ pub struct DefaultWorld {
 impl DefaultWorld {
     /// From the configuration (reads the WAV file).
     pub fn from_config(cfg: &DaemonConfig) -> Result<Self, SimError> {
-        let wav = read_wav(&cfg.audio.wav, cfg.audio.channel).map_err(SetupError::Audio)?;
+        let path = match &cfg.audio_input {
+            AudioInput::Wav(p) => p,
+            AudioInput::Ipc { .. } => {
+                return Err(SetupError::Audio(awm_audio::AudioError::Config {
+                    what: "audio.source",
+                    why: "the default virtual-time world plays audio.wav; \"ipc\" has no file"
+                        .into(),
+                })
+                .into());
+            }
+        };
+        let wav = read_wav(path, cfg.audio.channel).map_err(SetupError::Audio)?;
         let v = &cfg.virtual_time;
         Ok(Self {
             samples: wav.samples.into(),
@@ -660,6 +697,14 @@ impl VirtualRunner {
                     });
             r.stage_ns[STAGE_AUDIO] = audio_ns;
             let work = world.tick_work(wake.index, wake.deadline, r.outcome.ran_pipeline());
+            if r.outcome.ran_pipeline() {
+                world.tick_output(&TickView {
+                    index: wake.index,
+                    deadline: wake.deadline,
+                    frames_written: window.frames_written(),
+                    output: self.core.output(),
+                });
+            }
             // At most a day of simulated work per tick (keeps every sum far from overflow).
             let work_ns = u64::try_from(work.as_nanos())
                 .unwrap_or(u64::MAX)

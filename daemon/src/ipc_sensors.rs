@@ -1,0 +1,669 @@
+//! `awmd`'s sensor sources over iceoryx2 (`[audio] source = "ipc"`, `[camera] source = "ipc"`),
+//! for a capture process or a simulated scene (`awm-water-scene`) in another process.
+//!
+//! * **Audio** ([`IpcAudioSource`]): an [`AudioSource`] like the WAV source. Its delivery thread
+//!   (`awm-audio-ipc`) takes the [`AudioChunk`]s of `awm/audio` and pushes their samples into
+//!   the same sample ring, stamped with the chunk's header timestamp (the capture time of its
+//!   first sample); from there the front-end worker, resampler, fbank, normaliser and window are
+//!   the ones every source feeds ([`crate::tick::audio_chain`]). A chunk with another sample
+//!   rate or channel than configured is counted and dropped; an invalid one (NaN, bad count,
+//!   schema) is counted and dropped; a sequence gap (or a sequence that restarts: a new
+//!   publisher) is counted and reported to the ring as lost samples
+//!   ([`RingProducer::report_lost`]), so the front end restarts its chain exactly as after a
+//!   ring overrun. A silent publisher delivers nothing: the window stops filling (the loop's
+//!   ticks skip while it fills, as with any source).
+//! * **Camera** ([`IpcCamera`]): `awm/camera` frames through the same preprocessing and
+//!   latest-frame handoff as the synthetic camera ([`crate::tick::publish_frame`]), stamped with
+//!   the frame header's timestamp, so a tick pairs the frame with its audio window exactly as it
+//!   does for the other sources. Frames must be RGB8 of exactly `camera.width × camera.height`
+//!   (so the preprocessor never rebuilds its tables, i.e. never allocates); others, invalid
+//!   frames and sequence gaps are counted.
+//!
+//! Both threads allocate nothing after start-up, take no lock and never call `tracing`: every
+//! anomaly is an atomic counter ([`IpcAudioStats`], [`IpcCameraStats`]) that the supervisor
+//! reports ([`SensorReporter`]). Each thread opens its own iceoryx2 node (`<ipc.node_name>-audio`,
+//! `<ipc.node_name>-camera`; iceoryx2 ports are single-threaded) and reports whether that
+//! worked before the daemon goes on, so a failure is a start-up error naming the service.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use awm_audio::AudioError;
+use awm_audio::ring::RingProducer;
+use awm_audio::source::{AudioSource, EventSink, SourceEvent, SourceHandle, SourceInfo};
+use awm_camera::{FrameMeta, FrameWriter, Preprocessor};
+use awm_core::Timestamp;
+use awm_ipc::{
+    AudioChunk, AwmNode, CameraFrameHeader, IpcError, IpcSettings, PixelFormat, Svc, services,
+};
+
+use crate::tick::publish_frame;
+
+/// How long a sensor thread may take to open its node and subscriber.
+const OPEN_TIMEOUT: Duration = Duration::from_secs(10);
+/// Poll interval of the sensor threads when nothing is queued.
+const POLL: Duration = Duration::from_millis(1);
+
+fn load(a: &AtomicU64) -> u64 {
+    a.load(Ordering::Relaxed)
+}
+
+fn bump(a: &AtomicU64, n: u64) {
+    a.fetch_add(n, Ordering::Relaxed);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Audio
+
+/// Counters of an [`IpcAudioSource`] (shared with the supervisor).
+#[derive(Debug, Default)]
+pub struct IpcAudioStats {
+    /// Chunks pushed into the ring.
+    pub chunks: AtomicU64,
+    /// Samples the ring accepted.
+    pub samples: AtomicU64,
+    /// Chunks with another `sample_rate_hz` than `audio.sample_rate` (dropped).
+    pub wrong_rate: AtomicU64,
+    /// Chunks of another channel than `audio.channel` (dropped).
+    pub other_channel: AtomicU64,
+    /// Chunks that failed `AudioChunk::check` (dropped).
+    pub invalid: AtomicU64,
+    /// Sequence gaps or restarts (each restarts the front end's chain).
+    pub gaps: AtomicU64,
+    /// Samples missing at those gaps (from the timestamps), reported to the ring as lost.
+    pub lost_samples: AtomicU64,
+    /// Failed receives.
+    pub receive_errors: AtomicU64,
+}
+
+/// A snapshot of [`IpcAudioStats`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct IpcAudioCounts {
+    /// See [`IpcAudioStats::chunks`].
+    pub chunks: u64,
+    /// See [`IpcAudioStats::samples`].
+    pub samples: u64,
+    /// See [`IpcAudioStats::wrong_rate`].
+    pub wrong_rate: u64,
+    /// See [`IpcAudioStats::other_channel`].
+    pub other_channel: u64,
+    /// See [`IpcAudioStats::invalid`].
+    pub invalid: u64,
+    /// See [`IpcAudioStats::gaps`].
+    pub gaps: u64,
+    /// See [`IpcAudioStats::lost_samples`].
+    pub lost_samples: u64,
+    /// See [`IpcAudioStats::receive_errors`].
+    pub receive_errors: u64,
+}
+
+impl IpcAudioStats {
+    /// The counters now.
+    pub fn counts(&self) -> IpcAudioCounts {
+        IpcAudioCounts {
+            chunks: load(&self.chunks),
+            samples: load(&self.samples),
+            wrong_rate: load(&self.wrong_rate),
+            other_channel: load(&self.other_channel),
+            invalid: load(&self.invalid),
+            gaps: load(&self.gaps),
+            lost_samples: load(&self.lost_samples),
+            receive_errors: load(&self.receive_errors),
+        }
+    }
+}
+
+impl std::fmt::Display for IpcAudioCounts {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "chunks={} samples={} wrong_rate={} other_channel={} invalid={} gaps={} \
+             lost_samples={} receive_errors={}",
+            self.chunks,
+            self.samples,
+            self.wrong_rate,
+            self.other_channel,
+            self.invalid,
+            self.gaps,
+            self.lost_samples,
+            self.receive_errors
+        )
+    }
+}
+
+/// What the audio thread does with each received chunk: the rate / channel / sequence checks
+/// and the push into the ring. Allocation-free.
+#[derive(Debug)]
+pub struct ChunkSink {
+    ring: RingProducer,
+    rate: u32,
+    channel: u32,
+    stats: Arc<IpcAudioStats>,
+    /// Sequence and end time (ns) of the previous valid chunk.
+    last: Option<(u64, u64)>,
+}
+
+impl ChunkSink {
+    /// Chunks of `rate` Hz and `channel` go into `ring`.
+    pub fn new(ring: RingProducer, rate: u32, channel: u32, stats: Arc<IpcAudioStats>) -> Self {
+        Self {
+            ring,
+            rate,
+            channel,
+            stats,
+            last: None,
+        }
+    }
+
+    /// One receive result of `awm/audio`: a valid chunk is checked and pushed, an invalid one
+    /// counted. Returns whether to keep receiving now (false: the queue is empty or failed).
+    pub fn on_receive(&mut self, r: Result<Option<AudioChunk>, IpcError>) -> bool {
+        match r {
+            Ok(Some(c)) => {
+                self.on_chunk(&c);
+                true
+            }
+            Ok(None) => false,
+            Err(IpcError::Receive { .. }) => {
+                bump(&self.stats.receive_errors, 1);
+                false
+            }
+            // Consumed but refused by `AudioChunk::check`.
+            Err(_) => {
+                bump(&self.stats.invalid, 1);
+                true
+            }
+        }
+    }
+
+    /// A chunk that passed `AudioChunk::check`.
+    pub fn on_chunk(&mut self, c: &AudioChunk) {
+        let seq = c.header.sequence;
+        let ts = c.header.timestamp_ns;
+        let rate = u64::from(c.sample_rate_hz.max(1));
+        let end = ts.saturating_add(c.count as u64 * 1_000_000_000 / rate);
+        // The sequence is the publisher's, over all its chunks (whatever their channel).
+        let gap = self.last.filter(|(s, _)| seq != s.wrapping_add(1));
+        self.last = Some((seq, end));
+        if c.sample_rate_hz != self.rate {
+            bump(&self.stats.wrong_rate, 1);
+            return;
+        }
+        if c.channel != self.channel {
+            bump(&self.stats.other_channel, 1);
+            return;
+        }
+        if let Some((_, prev_end)) = gap {
+            let lost = ts.saturating_sub(prev_end) * u64::from(self.rate) / 1_000_000_000;
+            bump(&self.stats.gaps, 1);
+            bump(&self.stats.lost_samples, lost);
+            self.ring.report_lost(lost);
+        }
+        let n = self.ring.push(c.samples(), Timestamp(ts));
+        bump(&self.stats.chunks, 1);
+        bump(&self.stats.samples, n as u64);
+    }
+}
+
+/// `awm/audio` as an [`AudioSource`] (see the module documentation).
+#[derive(Debug)]
+pub struct IpcAudioSource {
+    info: SourceInfo,
+    settings: IpcSettings,
+    node_name: String,
+    channel: u32,
+    stats: Arc<IpcAudioStats>,
+}
+
+impl IpcAudioSource {
+    /// Chunks of `sample_rate` Hz, channel `channel`, on `awm/audio` of `settings`; the thread's
+    /// node is `node_name`.
+    pub fn new(settings: IpcSettings, node_name: &str, sample_rate: u32, channel: u32) -> Self {
+        let service = settings.service_name(services::AUDIO.suffix);
+        Self {
+            info: SourceInfo {
+                name: format!("ipc:{service}"),
+                sample_rate,
+                channels: 1,
+                channel: u16::try_from(channel).unwrap_or(u16::MAX),
+                format: "f32".into(),
+            },
+            settings,
+            node_name: node_name.to_owned(),
+            channel,
+            stats: Arc::new(IpcAudioStats::default()),
+        }
+    }
+
+    /// Its counters.
+    pub fn stats(&self) -> Arc<IpcAudioStats> {
+        self.stats.clone()
+    }
+}
+
+impl AudioSource for IpcAudioSource {
+    fn info(&self) -> &SourceInfo {
+        &self.info
+    }
+
+    fn start(
+        self: Box<Self>,
+        ring: RingProducer,
+        events: EventSink,
+    ) -> Result<SourceHandle, AudioError> {
+        if ring.sample_rate() != self.info.sample_rate {
+            return Err(AudioError::Config {
+                what: "audio source",
+                why: format!(
+                    "{} delivers {} Hz but the ring was made for {} Hz",
+                    self.info.name,
+                    self.info.sample_rate,
+                    ring.sample_rate()
+                ),
+            });
+        }
+        let stop = Arc::new(AtomicBool::new(false));
+        let stop2 = stop.clone();
+        let (ready_tx, ready_rx) = mpsc::sync_channel::<Result<(), String>>(1);
+        let me = *self;
+        let thread = std::thread::Builder::new()
+            .name("awm-audio-ipc".into())
+            .spawn(move || {
+                let opened = AwmNode::open(&me.settings, &me.node_name).and_then(|node| {
+                    let sub = services::subscriber(&services::audio(&node)?)?;
+                    Ok((node, sub))
+                });
+                let (_node, sub) = match opened {
+                    Ok(x) => x,
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(format!("{}: {e}", me.info.name)));
+                        return;
+                    }
+                };
+                let _ = ready_tx.send(Ok(()));
+                events.send(SourceEvent::Started {
+                    source: me.info.name.clone(),
+                });
+                let mut sink = ChunkSink::new(ring, me.info.sample_rate, me.channel, me.stats);
+                while !stop2.load(Ordering::Acquire) {
+                    while sink.on_receive(services::receive(&sub)) {}
+                    std::thread::sleep(POLL);
+                }
+            })
+            .map_err(|e| AudioError::Config {
+                what: "audio source",
+                why: format!("cannot spawn the IPC audio thread: {e}"),
+            })?;
+        let handle = SourceHandle::new(stop, thread);
+        match ready_rx.recv_timeout(OPEN_TIMEOUT) {
+            Ok(Ok(())) => Ok(handle),
+            Ok(Err(why)) => Err(AudioError::Config {
+                what: "audio source",
+                why,
+            }),
+            Err(_) => Err(AudioError::Config {
+                what: "audio source",
+                why: format!("the IPC audio thread did not open within {OPEN_TIMEOUT:?}"),
+            }),
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Camera
+
+/// Counters of an [`IpcCamera`] (shared with the supervisor).
+#[derive(Debug, Default)]
+pub struct IpcCameraStats {
+    /// Frames preprocessed into the handoff.
+    pub frames: AtomicU64,
+    /// Frames of another pixel format than RGB8 (dropped).
+    pub wrong_format: AtomicU64,
+    /// Frames of another size than `camera.width × camera.height` (dropped).
+    pub wrong_size: AtomicU64,
+    /// Frames that failed `CameraFrameHeader::check` (dropped).
+    pub invalid: AtomicU64,
+    /// Sequence gaps or restarts.
+    pub gaps: AtomicU64,
+    /// Frames the preprocessing refused.
+    pub preprocess_errors: AtomicU64,
+    /// Failed receives.
+    pub receive_errors: AtomicU64,
+}
+
+/// A snapshot of [`IpcCameraStats`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct IpcCameraCounts {
+    /// See [`IpcCameraStats::frames`].
+    pub frames: u64,
+    /// See [`IpcCameraStats::wrong_format`].
+    pub wrong_format: u64,
+    /// See [`IpcCameraStats::wrong_size`].
+    pub wrong_size: u64,
+    /// See [`IpcCameraStats::invalid`].
+    pub invalid: u64,
+    /// See [`IpcCameraStats::gaps`].
+    pub gaps: u64,
+    /// See [`IpcCameraStats::preprocess_errors`].
+    pub preprocess_errors: u64,
+    /// See [`IpcCameraStats::receive_errors`].
+    pub receive_errors: u64,
+}
+
+impl IpcCameraStats {
+    /// The counters now.
+    pub fn counts(&self) -> IpcCameraCounts {
+        IpcCameraCounts {
+            frames: load(&self.frames),
+            wrong_format: load(&self.wrong_format),
+            wrong_size: load(&self.wrong_size),
+            invalid: load(&self.invalid),
+            gaps: load(&self.gaps),
+            preprocess_errors: load(&self.preprocess_errors),
+            receive_errors: load(&self.receive_errors),
+        }
+    }
+}
+
+impl std::fmt::Display for IpcCameraCounts {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "frames={} wrong_format={} wrong_size={} invalid={} gaps={} preprocess_errors={} \
+             receive_errors={}",
+            self.frames,
+            self.wrong_format,
+            self.wrong_size,
+            self.invalid,
+            self.gaps,
+            self.preprocess_errors,
+            self.receive_errors
+        )
+    }
+}
+
+type CameraSub = iceoryx2::port::subscriber::Subscriber<Svc, [u8], CameraFrameHeader>;
+
+/// The `awm/camera` subscriber of the camera thread (create it on that thread).
+pub struct IpcCamera {
+    _node: AwmNode,
+    sub: CameraSub,
+    width: u32,
+    height: u32,
+    /// Packed copy of a frame whose rows are padded (stride > width × 3).
+    packed: Vec<u8>,
+    delivered: u64,
+    last_seq: Option<u64>,
+    stats: Arc<IpcCameraStats>,
+}
+
+impl std::fmt::Debug for IpcCamera {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("IpcCamera")
+            .field("width", &self.width)
+            .field("height", &self.height)
+            .field("delivered", &self.delivered)
+            .finish_non_exhaustive()
+    }
+}
+
+impl IpcCamera {
+    /// Opens node `node_name` and a subscriber of `awm/camera` for RGB8 frames of
+    /// `width × height`.
+    pub fn open(
+        settings: &IpcSettings,
+        node_name: &str,
+        width: u32,
+        height: u32,
+        stats: Arc<IpcCameraStats>,
+    ) -> Result<Self, IpcError> {
+        let node = AwmNode::open(settings, node_name)?;
+        let sub = services::camera_subscriber(&services::camera(&node)?)?;
+        Ok(Self {
+            _node: node,
+            sub,
+            width,
+            height,
+            packed: vec![0; width as usize * height as usize * 3],
+            delivered: 0,
+            last_seq: None,
+            stats,
+        })
+    }
+
+    /// Takes every queued frame, checks it and preprocesses the good ones into `tx`; returns how
+    /// many were handed over. Allocation-free (the preprocessor sees one frame size only).
+    pub fn poll(
+        &mut self,
+        pre: &mut Preprocessor,
+        tensor: &mut [f32],
+        tx: &mut FrameWriter,
+    ) -> u64 {
+        let mut handed = 0;
+        loop {
+            let sample = match self.sub.receive() {
+                Ok(Some(s)) => s,
+                Ok(None) => break,
+                Err(_) => {
+                    bump(&self.stats.receive_errors, 1);
+                    break;
+                }
+            };
+            let h = *sample.user_header();
+            let px = sample.payload();
+            if h.check(px.len()).is_err() {
+                bump(&self.stats.invalid, 1);
+                continue;
+            }
+            let seq = h.header.sequence;
+            if self.last_seq.is_some_and(|s| seq != s.wrapping_add(1)) {
+                bump(&self.stats.gaps, 1);
+            }
+            self.last_seq = Some(seq);
+            if h.format() != Some(PixelFormat::Rgb8) {
+                bump(&self.stats.wrong_format, 1);
+                continue;
+            }
+            if (h.width, h.height) != (self.width, self.height) {
+                bump(&self.stats.wrong_size, 1);
+                continue;
+            }
+            let row = self.width as usize * 3;
+            let stride = h.stride as usize;
+            let rgb: &[u8] = if stride == row {
+                px
+            } else {
+                for (dst, src) in self.packed.chunks_exact_mut(row).zip(px.chunks(stride)) {
+                    dst.copy_from_slice(&src[..row]);
+                }
+                &self.packed
+            };
+            let meta = FrameMeta {
+                ts: Timestamp(h.header.timestamp_ns),
+                seq: self.delivered,
+                width: self.width,
+                height: self.height,
+            };
+            match publish_frame(pre, tensor, tx, rgb, meta) {
+                Ok(()) => {
+                    self.delivered += 1;
+                    handed += 1;
+                    bump(&self.stats.frames, 1);
+                }
+                Err(_) => bump(&self.stats.preprocess_errors, 1),
+            }
+        }
+        handed
+    }
+}
+
+/// Spawns the camera thread `awm-camera` on `awm/camera`: opens the subscriber there, reports
+/// whether that worked (an error names the service), then polls every millisecond until `stop`
+/// says so.
+#[allow(clippy::too_many_arguments)]
+pub fn spawn_camera(
+    settings: IpcSettings,
+    node_name: String,
+    width: u32,
+    height: u32,
+    stats: Arc<IpcCameraStats>,
+    mut pre: Preprocessor,
+    mut tensor: Vec<f32>,
+    mut tx: FrameWriter,
+    stop: impl Fn() -> bool + Send + 'static,
+) -> Result<JoinHandle<()>, String> {
+    let (ready_tx, ready_rx) = mpsc::sync_channel::<Result<(), String>>(1);
+    let service = settings.service_name(services::CAMERA.suffix);
+    let thread = std::thread::Builder::new()
+        .name("awm-camera".into())
+        .spawn(move || {
+            let mut cam = match IpcCamera::open(&settings, &node_name, width, height, stats) {
+                Ok(c) => c,
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e.to_string()));
+                    return;
+                }
+            };
+            // The preprocessing tables for the one frame size, before the loop.
+            if let Err(e) = pre.prepare(width, height) {
+                let _ = ready_tx.send(Err(e.to_string()));
+                return;
+            }
+            let _ = ready_tx.send(Ok(()));
+            while !stop() {
+                cam.poll(&mut pre, &mut tensor, &mut tx);
+                std::thread::sleep(POLL);
+            }
+        })
+        .map_err(|e| format!("spawning awm-camera: {e}"))?;
+    match ready_rx.recv_timeout(OPEN_TIMEOUT) {
+        Ok(Ok(())) => Ok(thread),
+        Ok(Err(e)) => {
+            let _ = thread.join();
+            Err(format!("ipc:{service}: {e}"))
+        }
+        Err(_) => Err(format!(
+            "ipc:{service}: the camera thread did not open within {OPEN_TIMEOUT:?}"
+        )),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Reporting (supervisor thread)
+
+/// Logs the IPC sensors' counters from the supervisor: a warning whenever an anomaly counter
+/// grew since the last call, and the totals at the end.
+#[derive(Debug, Default)]
+pub struct SensorReporter {
+    audio: Option<(Arc<IpcAudioStats>, IpcAudioCounts)>,
+    camera: Option<(Arc<IpcCameraStats>, IpcCameraCounts)>,
+}
+
+impl SensorReporter {
+    /// Watches `audio` and `camera` (either may be absent: that source is not IPC).
+    pub fn new(audio: Option<Arc<IpcAudioStats>>, camera: Option<Arc<IpcCameraStats>>) -> Self {
+        Self {
+            audio: audio.map(|a| (a, IpcAudioCounts::default())),
+            camera: camera.map(|c| (c, IpcCameraCounts::default())),
+        }
+    }
+
+    /// Warns about anomalies since the last call.
+    pub fn check(&mut self) {
+        if let Some((stats, last)) = &mut self.audio {
+            let now = stats.counts();
+            let bad = |c: &IpcAudioCounts| {
+                c.wrong_rate + c.other_channel + c.invalid + c.gaps + c.receive_errors
+            };
+            if bad(&now) > bad(last) {
+                tracing::warn!("ipc audio: chunks refused or missing: {now}");
+            }
+            *last = now;
+        }
+        if let Some((stats, last)) = &mut self.camera {
+            let now = stats.counts();
+            let bad = |c: &IpcCameraCounts| {
+                c.wrong_format
+                    + c.wrong_size
+                    + c.invalid
+                    + c.gaps
+                    + c.preprocess_errors
+                    + c.receive_errors
+            };
+            if bad(&now) > bad(last) {
+                tracing::warn!("ipc camera: frames refused or missing: {now}");
+            }
+            *last = now;
+        }
+    }
+
+    /// Logs the totals.
+    pub fn totals(&self) {
+        if let Some((stats, _)) = &self.audio {
+            tracing::info!("ipc audio totals: {}", stats.counts());
+        }
+        if let Some((stats, _)) = &self.camera {
+            tracing::info!("ipc camera totals: {}", stats.counts());
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use awm_audio::ring::sample_ring;
+
+    fn chunk(seq: u64, ts_ns: u64, rate: u32, channel: u32, n: usize) -> AudioChunk {
+        let s: Vec<f32> = (0..n).map(|i| (seq as f32) + i as f32 * 1e-4).collect();
+        AudioChunk::new(Timestamp(ts_ns), seq, rate, channel, &s).unwrap()
+    }
+
+    #[test]
+    fn the_sink_pushes_good_chunks_and_counts_the_rest() {
+        let (tx, mut rx) = sample_ring(1 << 14, 44_100);
+        let stats = Arc::new(IpcAudioStats::default());
+        let mut sink = ChunkSink::new(tx, 44_100, 0, stats.clone());
+        // 441 samples = 10 ms per chunk.
+        sink.on_chunk(&chunk(0, 1_000_000_000, 44_100, 0, 441));
+        sink.on_chunk(&chunk(1, 1_010_000_000, 44_100, 0, 441));
+        sink.on_chunk(&chunk(2, 1_020_000_000, 48_000, 0, 480)); // wrong rate
+        sink.on_chunk(&chunk(3, 1_020_000_000, 44_100, 1, 441)); // other channel
+        let c = stats.counts();
+        assert_eq!(
+            (c.chunks, c.samples, c.wrong_rate, c.other_channel),
+            (2, 882, 1, 1)
+        );
+        assert_eq!((c.gaps, c.lost_samples), (0, 0));
+        let mut out = vec![0.0; 2000];
+        let (n, first) = rx.pop(&mut out);
+        assert_eq!((n, first), (882, 0));
+        assert_eq!(out[0], 0.0);
+        assert_eq!(out[441], 1.0);
+        // Sample 441 is stamped with the second chunk's header time.
+        assert_eq!(rx.timestamp_of(441), Timestamp(1_010_000_000));
+        assert_eq!(rx.overruns().events, 0);
+        // Two chunks (seq 4, 5) lost: a gap of 882 samples, reported to the ring.
+        sink.on_chunk(&chunk(6, 1_050_000_000, 44_100, 0, 441));
+        let c = stats.counts();
+        assert_eq!((c.chunks, c.gaps, c.lost_samples), (3, 1, 882));
+        assert_eq!(rx.overruns().events, 1);
+        assert_eq!(rx.timestamp_of(882), Timestamp(1_050_000_000));
+        // A publisher restart (sequence back to 0) is a gap too.
+        sink.on_chunk(&chunk(0, 2_000_000_000, 44_100, 0, 441));
+        assert_eq!(stats.counts().gaps, 2);
+        // Receive results: empty queue stops, an invalid chunk is counted and receiving goes on.
+        assert!(!sink.on_receive(Ok(None)));
+        let invalid = Err(IpcError::Invalid {
+            message: "AudioChunk",
+            field: "sample_rate_hz",
+            why: "is zero",
+        });
+        assert!(sink.on_receive(invalid));
+        assert_eq!(stats.counts().invalid, 1);
+        assert!(sink.on_receive(Ok(Some(chunk(1, 2_010_000_000, 44_100, 0, 10)))));
+        assert_eq!(stats.counts().chunks, 5);
+    }
+}
