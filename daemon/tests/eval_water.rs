@@ -269,3 +269,174 @@ fn a_bad_models_folder_is_a_clear_error() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--time-limit"));
 }
+
+#[test]
+fn jobs_run_trials_side_by_side_with_the_same_results() {
+    let m = realtime();
+    let m = m.to_str().unwrap();
+    let run = |jobs: &str| {
+        let mut v = json(&ok(&eval(&[
+            "--trials", "3", "--seed", "20", "--json", "--models", m, "--jobs", jobs,
+        ])));
+        assert_eq!(v["jobs"].as_u64().unwrap(), jobs.parse::<u64>().unwrap());
+        v["jobs"] = Value::Null;
+        v
+    };
+    let one = run("1");
+    let three = run("3");
+    assert_eq!(one, three, "the results do not depend on --jobs");
+    let seeds: Vec<u64> = one["per_trial"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["seed"].as_u64().unwrap())
+        .collect();
+    assert_eq!(seeds, [20, 21, 22], "in trial order");
+    let out = eval(&["--trials", "1", "--models", m, "--jobs", "0"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--jobs 0"));
+}
+
+/// The shape and the data of a little-endian f32 .npy file (as `awm_audio::npy` writes it).
+fn read_npy_f32(path: &Path) -> (Vec<usize>, Vec<f32>) {
+    let bytes = std::fs::read(path).unwrap();
+    assert_eq!(&bytes[..6], b"\x93NUMPY", "{}", path.display());
+    let len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+    let header = std::str::from_utf8(&bytes[10..10 + len]).unwrap();
+    assert!(header.contains("'descr': '<f4'"), "{header}");
+    let dims = header.split('(').nth(1).unwrap().split(')').next().unwrap();
+    let shape: Vec<usize> = dims
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| s.parse().unwrap())
+        .collect();
+    let data: Vec<f32> = bytes[10 + len..]
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    assert_eq!(
+        data.len(),
+        shape.iter().product::<usize>(),
+        "{}",
+        path.display()
+    );
+    (shape, data)
+}
+
+#[test]
+fn a_recording_holds_the_trials_spectrograms_predictions_and_timeline() {
+    let tmp = tempfile::tempdir().unwrap();
+    let m = realtime();
+    let rec = tmp.path().join("rec");
+    let v = json(&ok(&eval(&[
+        "--trials",
+        "1",
+        "--seed",
+        "5",
+        "--json",
+        "--models",
+        m.to_str().unwrap(),
+        "--time-limit",
+        "3",
+        "--record",
+        rec.to_str().unwrap(),
+        "--record-every",
+        "5",
+    ])));
+    let trial = &v["per_trial"][0];
+    let dir = rec.join("trial-000-seed-5");
+    // Ground truth: 10 ms frames of the audio the world produced (the run's virtual time).
+    let (fshape, features) = read_npy_f32(&dir.join("features.npy"));
+    assert_eq!(fshape[1], 128);
+    let virtual_s = trial["virtual_s"].as_f64().unwrap();
+    let expect = virtual_s * 100.0;
+    assert!(
+        (fshape[0] as f64) > expect - 10.0 && (fshape[0] as f64) <= expect + 1.0,
+        "{} frames for {virtual_s} s",
+        fshape[0]
+    );
+    assert!(
+        features
+            .iter()
+            .all(|x| x.is_finite() && x.abs() <= 1.0 + 1e-6)
+    );
+    // Predictions: every 5th tick that ran the models, each [256, 128], finite.
+    let (pshape, preds) = read_npy_f32(&dir.join("predictions.npy"));
+    assert_eq!(&pshape[1..], &[256, 128]);
+    assert!(preds.iter().all(|x| x.is_finite()));
+    let rows: Vec<Vec<f64>> = std::fs::read_to_string(dir.join("predictions.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|x| x.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len(), pshape[0]);
+    let model_ticks = trial["model_ticks"].as_u64().unwrap() as usize;
+    assert!(rows.len() >= model_ticks / 5 && rows.len() <= model_ticks.div_ceil(5) + 1);
+    for (k, r) in rows.iter().enumerate() {
+        assert_eq!(r[0] as usize, k);
+        assert_eq!(r[1] as u64 % 5, 0, "tick {}", r[1]);
+        assert!(
+            (r[2] - r[1] * 0.05).abs() < 1e-3,
+            "deadline of tick {}",
+            r[1]
+        );
+        assert!(r[3] as usize <= fshape[0]);
+    }
+    for w in rows.windows(2) {
+        // 5 ticks of 50 ms are 25 frames of 10 ms.
+        assert_eq!(w[1][3] - w[0][3], 25.0 * (w[1][1] - w[0][1]) / 5.0);
+    }
+    // The timeline: one line per published command.
+    let timeline = std::fs::read_to_string(dir.join("timeline.csv")).unwrap();
+    let mut lines = timeline.lines();
+    assert!(
+        lines
+            .next()
+            .unwrap()
+            .starts_with("t_s,level,button_pressed,")
+    );
+    let n = lines.clone().count();
+    assert_eq!(n as u64, trial["commands"].as_u64().unwrap());
+    let last: Vec<f64> = lines
+        .last()
+        .unwrap()
+        .split(',')
+        .map(|x| x.parse().unwrap())
+        .collect();
+    assert_eq!(last.len(), 13);
+    assert!((last[1] - trial["final_level"].as_f64().unwrap()).abs() < 0.01);
+    let meta: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("trial.json")).unwrap()).unwrap();
+    assert_eq!(meta["seed"], 5);
+    assert_eq!(meta["trial"], 0);
+    assert!(meta["params"]["bottle_height_m"].is_f64());
+    assert_eq!(meta["outcome"]["final_level"], trial["final_level"]);
+}
+
+#[test]
+fn the_engine_can_be_chosen() {
+    let m = realtime();
+    let m = m.to_str().unwrap();
+    let v = json(&ok(&eval(&[
+        "--trials", "1", "--json", "--models", m, "--engine", "tract",
+    ])));
+    assert_eq!(v["engine"], "tract");
+    if std::env::var_os("ORT_DYLIB_PATH").is_some() {
+        let o = json(&ok(&eval(&[
+            "--trials",
+            "1",
+            "--json",
+            "--models",
+            m,
+            "--engine",
+            "onnxruntime",
+        ])));
+        assert_eq!(o["engine"], "onnxruntime");
+        assert_eq!(o["per_trial"][0]["seed"], v["per_trial"][0]["seed"]);
+    }
+    let bad = eval(&["--trials", "1", "--models", m, "--engine", "cuda"]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--engine"));
+}

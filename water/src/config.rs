@@ -193,7 +193,10 @@ impl Default for SceneConfig {
                 valve_delay_s: Range::new(0.10, 0.30),
                 release_delay_s: Range::new(0.35, 0.45),
                 audio_gain_db: Range::new(-3.0, 3.0),
-                tool_start_jitter_m: 0.03,
+                // Within the button's 15 mm radius on every start (≤ 8·√2 ≈ 11.3 mm off its
+                // axis): reaching is an approach along the tool axis, and the task's difficulty
+                // is where the paper puts it, in the release timing.
+                tool_start_jitter_m: 0.008,
             },
             tool: ToolConfig {
                 start_position_m: [0.45, -0.08, 0.42],

@@ -73,13 +73,13 @@ fn install_interrupt_handler() -> Result<()> {
 }
 
 /// A child process, SIGKILLed and reaped if still running when dropped.
-struct Proc {
+pub(crate) struct Proc {
     name: &'static str,
     child: Option<Child>,
 }
 
 impl Proc {
-    fn spawn(name: &'static str, mut cmd: Command) -> Result<Self> {
+    pub(crate) fn spawn(name: &'static str, mut cmd: Command) -> Result<Self> {
         // SAFETY: the closure runs between fork and exec and calls only prctl(2), which is
         // async-signal-safe; it allocates nothing.
         unsafe {
@@ -105,7 +105,7 @@ impl Proc {
         self.child.as_ref().map(|c| c.id() as i32)
     }
 
-    fn signal(&self, signal: libc::c_int) {
+    pub(crate) fn signal(&self, signal: libc::c_int) {
         if let Some(pid) = self.pid() {
             // SAFETY: kill(2) on our own, not yet reaped child.
             unsafe { libc::kill(pid, signal) };
@@ -113,7 +113,7 @@ impl Proc {
     }
 
     /// The exit status if the child has exited (reaps it).
-    fn exited(&mut self) -> Result<Option<ExitStatus>> {
+    pub(crate) fn exited(&mut self) -> Result<Option<ExitStatus>> {
         let Some(c) = self.child.as_mut() else {
             return Ok(None);
         };
@@ -190,7 +190,7 @@ impl View {
     }
 }
 
-fn sibling(bin_dir: &Path, name: &str) -> Result<PathBuf> {
+pub(crate) fn sibling(bin_dir: &Path, name: &str) -> Result<PathBuf> {
     let p = bin_dir.join(name);
     if !p.is_file() {
         bail!(
@@ -206,7 +206,7 @@ fn is_zero(c: &TwistCommand) -> bool {
     c.linear.iter().chain(&c.angular).all(|v| *v == 0.0)
 }
 
-fn arm_still(a: &ArmState) -> bool {
+pub(crate) fn arm_still(a: &ArmState) -> bool {
     a.twist_linear
         .iter()
         .chain(&a.twist_angular)

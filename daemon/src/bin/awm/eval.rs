@@ -2,15 +2,20 @@
 //! daemon's own tick and streamer code (`awm_daemon::sim::VirtualRunner` against
 //! `awm_daemon::water::WaterWorld`), deterministic per seed. See water/README.md, "Evaluation".
 
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use awm_daemon::config::{DaemonConfig, workspace_root};
 use awm_daemon::sim::{VirtualOptions, VirtualRunner};
 use awm_daemon::water::{WaterWorld, WaterWorldOptions};
+use awm_onnx::EngineKind;
 use awm_water::{Failure, Scene, SceneConfig, Status};
+
+use crate::record::{RecordingWorld, scene_json, trial_dir};
 use serde_json::{Value, json};
 
 /// The default first trial seed. Demonstrations for training use seeds `0..100`
@@ -51,6 +56,29 @@ pub struct WaterArgs {
     /// pipeline.model_dir is replaced by the models folder.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Trials run side by side, each worker with its own loaded models (default: the CPUs
+    /// available, at most --trials). Results do not depend on it: every trial is seeded by
+    /// itself, and the output is in trial order.
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Record every trial into DIR/trial-<i>-seed-<seed>/: the ground-truth and predicted
+    /// spectrograms, the timeline of level, button and command, the outcome (for
+    /// water/python/plot_water.py; water/README.md, "Pictures").
+    #[arg(long, value_name = "DIR")]
+    pub record: Option<PathBuf>,
+    /// The engine that runs the graphs: tract (built in) or onnxruntime (libonnxruntime.so from
+    /// ORT_DYLIB_PATH or the config's pipeline.engine.ort_library; scripts/setup-python
+    /// --print-ort-dylib). Default: the configuration's (tract in the embedded one).
+    #[arg(long, value_parser = ["tract", "onnxruntime", "ort"])]
+    pub engine: Option<String>,
+    /// With --record: keep the predicted spectrogram of every N-th tick (default 10: 0.5 s).
+    #[arg(long, default_value_t = 10, value_name = "N")]
+    pub record_every: u64,
+    /// Run the trials in real time through the real processes: awmd, awm-arm (mock) and
+    /// awm-water-scene on a private iceoryx2 namespace (a trial takes its wall time, up to the
+    /// time limit)
+    #[arg(long)]
+    pub real_time: bool,
 }
 
 /// A path as given if it exists, else under the workspace root.
@@ -63,7 +91,7 @@ fn locate(p: &Path) -> PathBuf {
     }
 }
 
-fn model_dir(args: &WaterArgs) -> Result<PathBuf> {
+pub(crate) fn model_dir(args: &WaterArgs) -> Result<PathBuf> {
     let dir = match (&args.models, args.baseline) {
         (Some(m), _) => locate(m),
         (None, true) => {
@@ -104,7 +132,7 @@ fn model_dir(args: &WaterArgs) -> Result<PathBuf> {
 }
 
 /// `camera.frame_size` of the bundle's manifest (the demonstrations' image size), else 112.
-fn frame_size(dir: &Path) -> Result<u32> {
+pub(crate) fn frame_size(dir: &Path) -> Result<u32> {
     let path = dir.join("manifest.json");
     let text =
         std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
@@ -165,6 +193,9 @@ fn fmt3(v: Option<f64>) -> String {
 
 /// Runs `awm eval water`.
 pub fn run(args: WaterArgs) -> Result<()> {
+    if args.real_time {
+        return crate::eval_rt::run(&args);
+    }
     let wall0 = Instant::now();
     let dir = model_dir(&args)?;
     let mut cfg = match &args.config {
@@ -172,6 +203,11 @@ pub fn run(args: WaterArgs) -> Result<()> {
         None => DaemonConfig::embedded_default()?,
     };
     cfg.pipeline.model_dir = dir.clone();
+    match args.engine.as_deref() {
+        Some("tract") => cfg.pipeline.engine.engine = EngineKind::Tract,
+        Some(_) => cfg.pipeline.engine.engine = EngineKind::OnnxRuntime,
+        None => {}
+    }
     let calib = dir.join("calib.toml");
     if calib.is_file() {
         cfg.audio.calib = Some(calib);
@@ -194,56 +230,201 @@ pub fn run(args: WaterArgs) -> Result<()> {
         tick_work: Duration::from_secs_f64(cfg.virtual_time.tick_work_ms * 1e-3),
     };
 
-    let mut runner = VirtualRunner::new(&cfg)
-        .with_context(|| format!("loading the models of {}", dir.display()))?;
-    let load_s = wall0.elapsed().as_secs_f64();
+    let jobs = match args.jobs {
+        Some(0) => bail!("--jobs 0: must be at least 1"),
+        Some(j) => j,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    }
+    .min(usize::try_from(args.trials).unwrap_or(usize::MAX))
+    .max(1);
+    let seeds = (0..args.trials)
+        .map(|i| {
+            args.seed
+                .checked_add(i)
+                .context("--seed + --trials overflows u64")
+        })
+        .collect::<Result<Vec<_>>>()?;
+    if args.record_every == 0 {
+        bail!("--record-every 0: must be at least 1");
+    }
+    let trial = TrialSetup {
+        cfg: &cfg,
+        scene: &scene_cfg,
+        world: wopts,
+        ticks,
+        record: args.record.as_deref().map(|d| (d, args.record_every)),
+    };
     let mut per_trial = Vec::new();
     let mut successes = 0u64;
+    let mut load_s = 0.0f64;
     let mut out = std::io::stdout().lock();
-    for i in 0..args.trials {
-        let seed = args
-            .seed
-            .checked_add(i)
-            .context("--seed + --trials overflows u64")?;
+    let next = AtomicUsize::new(0);
+    let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<Trial>)>();
+    std::thread::scope(|s| -> Result<()> {
+        let (load_tx, load_rx) = std::sync::mpsc::channel::<Result<f64>>();
+        for _ in 0..jobs {
+            let (tx, load_tx, next, seeds, trial, dir) =
+                (tx.clone(), load_tx.clone(), &next, &seeds, &trial, &dir);
+            s.spawn(move || {
+                let runner = VirtualRunner::new(trial.cfg)
+                    .with_context(|| format!("loading the models of {}", dir.display()));
+                let mut runner = match runner {
+                    Ok(r) => {
+                        let _ = load_tx.send(Ok(wall0.elapsed().as_secs_f64()));
+                        r
+                    }
+                    Err(e) => {
+                        let _ = load_tx.send(Err(e));
+                        return;
+                    }
+                };
+                drop(load_tx);
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(&seed) = seeds.get(i) else { break };
+                    let r = trial
+                        .run(&mut runner, i, seed)
+                        .with_context(|| format!("trial {i} (seed {seed})"));
+                    let failed = r.is_err();
+                    if tx.send((i, r)).is_err() || failed {
+                        // Stop the others early: no later trial is printed after an error.
+                        next.store(usize::MAX / 2, Ordering::Relaxed);
+                        break;
+                    }
+                }
+            });
+        }
+        drop((tx, load_tx));
+        for r in load_rx {
+            load_s = load_s.max(r?);
+        }
+        // Print in trial order as results arrive.
+        let mut pending: BTreeMap<usize, Trial> = BTreeMap::new();
+        for (i, r) in rx {
+            pending.insert(i, r?);
+            while let Some(t) = pending.remove(&per_trial.len()) {
+                let i = per_trial.len();
+                if t.success {
+                    successes += 1;
+                }
+                if !args.json {
+                    writeln!(out, "trial {i} seed {}: {}", seeds[i], t.line)?;
+                    out.flush()?;
+                }
+                per_trial.push(json!({ "trial": i, "seed": seeds[i] }));
+                if let (Some(Value::Object(dst)), Value::Object(src)) =
+                    (per_trial.last_mut(), t.json)
+                {
+                    dst.extend(src);
+                }
+            }
+        }
+        Ok(())
+    })?;
+    if per_trial.len() as u64 != args.trials {
+        bail!(
+            "only {} of {} trials finished",
+            per_trial.len(),
+            args.trials
+        );
+    }
+    let wall = wall0.elapsed().as_secs_f64();
+    if args.json {
+        let v = json!({
+            "format": "awm-eval-water",
+            "version": 1,
+            "trials": args.trials,
+            "successes": successes,
+            "baseline": args.baseline,
+            "models": dir.display().to_string(),
+            "calib": cfg.audio.calib.as_ref().map(|p| p.display().to_string()),
+            "seed": args.seed,
+            "seeds": "trial i: scene seed and model noise seed = seed + i",
+            "time_limit_s": scene_cfg.time_limit_s,
+            "jobs": jobs,
+            "engine": cfg.pipeline.engine.engine.name(),
+            "camera_size": side,
+            "per_trial": per_trial,
+        });
+        writeln!(out, "{v}")?;
+        eprintln!(
+            "awm eval: {successes}/{} successes, wall {wall:.1} s (model load {load_s:.1} s; {jobs} jobs)",
+            args.trials
+        );
+    } else {
+        writeln!(out, "successes {successes}/{}", args.trials)?;
+        writeln!(
+            out,
+            "wall {wall:.1} s (model load {load_s:.1} s; {jobs} jobs; models {})",
+            dir.display()
+        )?;
+    }
+    Ok(())
+}
+
+/// What every trial shares.
+struct TrialSetup<'a> {
+    cfg: &'a DaemonConfig,
+    scene: &'a SceneConfig,
+    world: WaterWorldOptions,
+    ticks: u64,
+    /// `--record DIR` and `--record-every`.
+    record: Option<(&'a Path, u64)>,
+}
+
+/// One finished trial: its outcome line, its JSON fields and whether it succeeded.
+struct Trial {
+    line: String,
+    json: Value,
+    success: bool,
+}
+
+impl TrialSetup<'_> {
+    /// Runs the scene episode of `seed` with the models' noise seeded by `seed` too.
+    fn run(&self, runner: &mut VirtualRunner, i: usize, seed: u64) -> Result<Trial> {
         let scene =
-            Scene::new(&scene_cfg, seed).with_context(|| format!("scene of seed {seed}"))?;
+            Scene::new(self.scene, seed).with_context(|| format!("scene of seed {seed}"))?;
         let fill_rate = scene.params().fill_rate_per_s();
-        let mut world = WaterWorld::new(scene, wopts)?;
-        let report = runner
-            .run(
-                &mut world,
-                &VirtualOptions {
-                    seed: Some(seed),
-                    ..VirtualOptions::ticks(ticks)
-                },
-            )
-            .with_context(|| format!("trial {i} (seed {seed})"))?;
+        let world = WaterWorld::new(scene, self.world)?;
+        let opts = VirtualOptions {
+            seed: Some(seed),
+            ..VirtualOptions::ticks(self.ticks)
+        };
+        let (report, world) = match self.record {
+            None => {
+                let mut world = world;
+                (runner.run(&mut world, &opts)?, world)
+            }
+            Some((root, every)) => {
+                let mut rec = RecordingWorld::new(world, every);
+                let report = runner.run(&mut rec, &opts)?;
+                let dir = trial_dir(root, i, seed);
+                let mut meta = scene_json(rec.inner());
+                meta["trial"] = json!(i);
+                meta["models"] = json!(self.cfg.pipeline.model_dir.display().to_string());
+                meta["period_ms"] = json!(self.cfg.control.period_ms);
+                rec.write(&dir, self.cfg, meta)
+                    .with_context(|| format!("recording into {}", dir.display()))?;
+                (report, rec.into_inner())
+            }
+        };
         if let Some(e) = world.error() {
-            bail!("trial {i} (seed {seed}): {e}");
+            bail!("{e}");
         }
         let o = world.scene().outcome();
         let status = status_name(o.status);
-        if o.status == Status::Success {
-            successes += 1;
-        }
         let model_ticks = report
             .ticks
             .iter()
             .filter(|t| t.outcome.ran_pipeline())
             .count();
-        if !args.json {
-            writeln!(
-                out,
-                "trial {i} seed {seed}: {status} level_at_release={} final_level={:.3} t_release={}",
-                fmt3(o.level_at_release),
-                o.final_level,
-                fmt3(o.release_time_s)
-            )?;
-            out.flush()?;
-        }
-        per_trial.push(json!({
-            "trial": i,
-            "seed": seed,
+        let line = format!(
+            "{status} level_at_release={} final_level={:.3} t_release={}",
+            fmt3(o.level_at_release),
+            o.final_level,
+            fmt3(o.release_time_s)
+        );
+        let json = json!({
             "status": status,
             "success": o.status == Status::Success,
             "decided_at_s": num(o.decided_at_s),
@@ -262,36 +443,11 @@ pub fn run(args: WaterArgs) -> Result<()> {
             "commands_fnv1a": commands_digest(&report.commands),
             "tool_final_m": world.scene().tool_pose().position,
             "virtual_s": report.end.0 as f64 * 1e-9,
-        }));
-    }
-    let wall = wall0.elapsed().as_secs_f64();
-    if args.json {
-        let v = json!({
-            "format": "awm-eval-water",
-            "version": 1,
-            "trials": args.trials,
-            "successes": successes,
-            "baseline": args.baseline,
-            "models": dir.display().to_string(),
-            "calib": cfg.audio.calib.as_ref().map(|p| p.display().to_string()),
-            "seed": args.seed,
-            "seeds": "trial i: scene seed and model noise seed = seed + i",
-            "time_limit_s": scene_cfg.time_limit_s,
-            "camera_size": side,
-            "per_trial": per_trial,
         });
-        writeln!(out, "{v}")?;
-        eprintln!(
-            "awm eval: {successes}/{} successes, wall {wall:.1} s (model load {load_s:.1} s)",
-            args.trials
-        );
-    } else {
-        writeln!(out, "successes {successes}/{}", args.trials)?;
-        writeln!(
-            out,
-            "wall {wall:.1} s (model load {load_s:.1} s; models {})",
-            dir.display()
-        )?;
+        Ok(Trial {
+            line,
+            json,
+            success: o.status == Status::Success,
+        })
     }
-    Ok(())
 }

@@ -8,10 +8,13 @@
 //! * `awm capture --device NAME --rate R --out OUT.npy`: features of a live device through the
 //!   daemon's real-time front end.
 //! * `awm eval water --trials N --seed S [--json] [--baseline] [--models DIR]`: closed-loop
-//!   trials of the water-filling scene in virtual time (`eval.rs`).
+//!   trials of the water-filling scene in virtual time (`eval.rs`); with `--real-time`, through
+//!   the real processes in wall-clock time (`eval_rt.rs`).
 
 mod chain;
 mod eval;
+mod eval_rt;
+mod record;
 
 use std::path::PathBuf;
 use std::process::ExitCode;

@@ -1,0 +1,669 @@
+//! `awm eval water --real-time`: the trials of `awm eval water` through the real processes, in
+//! wall-clock time. Per trial, on a private iceoryx2 namespace:
+//!
+//! * `awm-arm --backend mock` started at the scene's tool pose (`[mock] initial_position` /
+//!   `initial_orientation` of a generated arm config: the virtual eval's arm starts at rest at
+//!   `Scene::tool_pose()` too);
+//! * `awmd` with `[audio] source = "ipc"` (44.1 kHz) and `[camera] source = "ipc"` (RGB8 at the
+//!   bundle's `camera.frame_size`), the models of `--models` (its `calib.toml` as
+//!   `audio.calib`) and `pipeline.seed` = the trial's seed;
+//! * once awmd's loop ticks (its first telemetry: models loaded and warmed up),
+//!   `awm-water-scene --seed S`: the scene in real time, its tool following the arm's measured
+//!   pose, publishing the microphone and the camera; it exits by itself when the outcome is
+//!   decided or at the time limit, with its outcome in a JSON file.
+//!
+//! Then the daemon is stopped first (it publishes zero twists), the arm must report zero
+//! velocity, then the driver is stopped — the order of `awm run` (`chain.rs`).
+//!
+//! Fresh processes per trial rather than one daemon for all: each trial needs the arm at its
+//! own start pose (the mock arm has no reset) and the models' noise seeded by the trial's seed
+//! (`pipeline.seed` is not reloadable), and a fresh daemon also starts with an empty
+//! spectrogram window, no stored chunks and a streamer at rest, as a virtual trial does. The
+//! cost is a model load per trial (about a second in release).
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::{Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use awm_daemon::config::{DaemonConfig, EMBEDDED_DEFAULT, EMBEDDED_SOURCE};
+use awm_ipc::{ArmMode, ArmState, AwmNode, IpcSettings, Telemetry, TwistCommand, services};
+use awm_water::{SAMPLE_RATE, Scene, SceneConfig};
+use serde_json::{Value, json};
+
+use crate::chain::{Proc, arm_still, sibling};
+use crate::eval::{WaterArgs, frame_size, model_dir};
+
+/// Telemetry slot of the inference stage.
+const STAGE_INFER: usize = 3;
+const _: () = assert!(matches!(
+    awm_ipc::TELEMETRY_STAGE_NAMES[STAGE_INFER].as_bytes(),
+    b"infer"
+));
+
+/// How long awmd may take to load its models and start ticking.
+const DAEMON_START: Duration = Duration::from_secs(120);
+/// How long the scene may run past its time limit (its start, the arm check, the JSON).
+const SCENE_MARGIN: Duration = Duration::from_secs(30);
+
+fn fmt3(v: Option<f64>) -> String {
+    v.map_or_else(|| "-".into(), |x| format!("{x:.3}"))
+}
+
+/// FNV-1a (64-bit) over every command's time and twist bits, as the virtual eval's
+/// `commands_fnv1a` (in real time it differs from run to run).
+fn commands_digest(cmds: &[TwistCommand]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for c in cmds {
+        let words = std::iter::once(c.header.timestamp_ns)
+            .chain(c.linear.iter().chain(&c.angular).map(|x| x.to_bits()));
+        for w in words {
+            for b in w.to_le_bytes() {
+                h ^= u64::from(b);
+                h = h.wrapping_mul(0x0000_0100_0000_01b3);
+            }
+        }
+    }
+    format!("{h:016x}")
+}
+
+/// The iceoryx2 root of this run: `AWM_IPC_ROOT` / the default, or (an ordinary user without
+/// `/run/awm`) a folder of this user's, as `awm run` does.
+fn ipc_root() -> Result<PathBuf> {
+    let base = IpcSettings::from_env();
+    let s = IpcSettings::new(base.root_path.clone(), "awm_eval_rt");
+    match s.ensure_root_dir() {
+        Ok(()) => Ok(base.root_path),
+        Err(e) if std::env::var_os(awm_ipc::config::ROOT_PATH_ENV).is_some() => Err(e)
+            .with_context(|| format!("iceoryx2 root {} (AWM_IPC_ROOT)", s.root_path.display())),
+        Err(_) => {
+            // SAFETY: getuid(2) cannot fail.
+            let uid = unsafe { libc::getuid() };
+            let fallback = std::env::temp_dir()
+                .join(format!("awm-{uid}"))
+                .join("iceoryx2");
+            IpcSettings::new(fallback.clone(), "awm_eval_rt")
+                .ensure_root_dir()
+                .with_context(|| format!("iceoryx2 root {}", fallback.display()))?;
+            Ok(fallback)
+        }
+    }
+}
+
+fn set(table: &mut toml::Table, section: &str, key: &str, v: toml::Value) {
+    let t = table
+        .entry(section)
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    if let toml::Value::Table(t) = t {
+        t.insert(key.to_owned(), v);
+    }
+}
+
+fn path_value(p: &Path) -> toml::Value {
+    toml::Value::String(p.display().to_string())
+}
+
+/// The daemon configuration of the trials, as TOML text: the base configuration (embedded or
+/// `--config`) with IPC sensors, the models, their calibration, every path absolute (the file
+/// is written elsewhere); `pipeline.seed` is set per trial.
+struct DaemonToml {
+    table: toml::Table,
+}
+
+impl DaemonToml {
+    fn new(args: &WaterArgs, models: &Path, side: u32) -> Result<(Self, DaemonConfig)> {
+        let (text, cfg) = match &args.config {
+            Some(p) => (
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+                DaemonConfig::load(p)?,
+            ),
+            None => (
+                EMBEDDED_DEFAULT.to_owned(),
+                DaemonConfig::embedded_default()?,
+            ),
+        };
+        let name = args
+            .config
+            .as_ref()
+            .map_or(EMBEDDED_SOURCE.to_owned(), |p| p.display().to_string());
+        let mut table: toml::Table = text.parse().with_context(|| format!("parsing {name}"))?;
+        if let Some(toml::Value::Table(a)) = table.get_mut("audio") {
+            a.remove("wav");
+        }
+        set(&mut table, "audio", "source", "ipc".into());
+        set(
+            &mut table,
+            "audio",
+            "sample_rate",
+            toml::Value::Integer(i64::from(SAMPLE_RATE)),
+        );
+        set(&mut table, "audio", "channel", toml::Value::Integer(0));
+        let calib = models.join("calib.toml");
+        match (calib.is_file(), &cfg.audio.calib) {
+            (true, _) => set(&mut table, "audio", "calib", path_value(&calib)),
+            (false, Some(c)) => set(&mut table, "audio", "calib", path_value(c)),
+            (false, None) => {}
+        }
+        set(&mut table, "camera", "source", "ipc".into());
+        set(&mut table, "camera", "width", i64::from(side).into());
+        set(&mut table, "camera", "height", i64::from(side).into());
+        set(&mut table, "pipeline", "model_dir", path_value(models));
+        if let Some(c) = &cfg.command.calib {
+            set(&mut table, "command", "calib", path_value(c));
+        }
+        Ok((Self { table }, cfg))
+    }
+
+    /// The file of the trial of `seed`, validated as awmd will.
+    fn write(&self, path: &Path, seed: u64) -> Result<DaemonConfig> {
+        let mut t = self.table.clone();
+        let s = i64::try_from(seed).context("--seed: the daemon's pipeline.seed is an i64")?;
+        set(&mut t, "pipeline", "seed", s.into());
+        let text = toml::to_string(&t).context("writing the daemon configuration")?;
+        std::fs::write(path, &text).with_context(|| format!("writing {}", path.display()))?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        DaemonConfig::parse(&text, path, base)
+            .with_context(|| format!("the generated daemon configuration {}", path.display()))
+    }
+}
+
+/// The mock arm's configuration: its defaults, starting at `pose`.
+fn arm_toml(position: [f64; 3], orientation: [f64; 4]) -> Result<String> {
+    let arr = |v: &[f64]| toml::Value::Array(v.iter().map(|x| toml::Value::Float(*x)).collect());
+    let mut mock = toml::Table::new();
+    mock.insert("initial_position".into(), arr(&position));
+    mock.insert("initial_orientation".into(), arr(&orientation));
+    let mut t = toml::Table::new();
+    t.insert("mock".into(), toml::Value::Table(mock));
+    toml::to_string(&t).context("writing the arm configuration")
+}
+
+/// The last `n` lines of a log file.
+fn tail(path: &Path, n: usize) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let lines: Vec<&str> = text.lines().collect();
+    lines[lines.len().saturating_sub(n)..].join("\n")
+}
+
+/// The value of `key=` in the `awm-arm stats:` line.
+fn arm_stat(out: &str, key: &str) -> Option<u64> {
+    let line = out.lines().find(|l| l.starts_with("awm-arm stats:"))?;
+    let v = line
+        .split_whitespace()
+        .find_map(|kv| kv.strip_prefix(key)?.strip_prefix('='))?;
+    match v {
+        "true" => Some(1),
+        "false" => Some(0),
+        _ => v.parse().ok(),
+    }
+}
+
+/// What the trial's topics said.
+#[derive(Default)]
+struct Seen {
+    /// Telemetry messages since the scene started.
+    ticks: u64,
+    model_ticks: u64,
+    missed: u64,
+    last_tick: Option<u64>,
+    last_telemetry: Option<Telemetry>,
+    tick_ns: Vec<u64>,
+    /// Twist commands since the scene started.
+    commands: Vec<TwistCommand>,
+    last_command: Option<TwistCommand>,
+    arm: Option<ArmState>,
+    bad_messages: u64,
+}
+
+type Sub<T> = iceoryx2::port::subscriber::Subscriber<awm_ipc::Svc, T, ()>;
+
+struct Topics {
+    _node: AwmNode,
+    telemetry: Sub<Telemetry>,
+    twist: Sub<TwistCommand>,
+    arm: Sub<ArmState>,
+}
+
+impl Topics {
+    fn open(settings: &IpcSettings) -> Result<Self> {
+        let node = AwmNode::open(settings, "awm-eval-rt").context("opening the iceoryx2 node")?;
+        Ok(Self {
+            telemetry: services::subscriber(&services::telemetry(&node)?)?,
+            twist: services::subscriber(&services::twist_cmd(&node)?)?,
+            arm: services::subscriber(&services::arm_state(&node)?)?,
+            _node: node,
+        })
+    }
+
+    /// Drains every topic; `counting`: the scene runs, so ticks and commands count.
+    fn poll(&self, seen: &mut Seen, counting: bool) {
+        loop {
+            match services::receive(&self.telemetry) {
+                Ok(Some(t)) => {
+                    if counting {
+                        seen.ticks += 1;
+                        if let Some(last) = seen.last_tick
+                            && t.tick > last + 1
+                        {
+                            seen.missed += t.tick - last - 1;
+                        }
+                        seen.last_tick = Some(t.tick);
+                        if t.stage_ns[STAGE_INFER] > 0 {
+                            seen.model_ticks += 1;
+                            seen.tick_ns.push(t.stage_ns.iter().sum());
+                        }
+                    }
+                    seen.last_telemetry = Some(t);
+                }
+                Ok(None) => break,
+                Err(_) => seen.bad_messages += 1,
+            }
+        }
+        loop {
+            match services::receive(&self.twist) {
+                Ok(Some(c)) => {
+                    if counting {
+                        seen.commands.push(c);
+                    }
+                    seen.last_command = Some(c);
+                }
+                Ok(None) => break,
+                Err(_) => seen.bad_messages += 1,
+            }
+        }
+        loop {
+            match services::receive(&self.arm) {
+                Ok(Some(a)) => seen.arm = Some(a),
+                Ok(None) => break,
+                Err(_) => seen.bad_messages += 1,
+            }
+        }
+    }
+}
+
+fn percentile_ms(v: &[u64], q: f64) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    let mut v = v.to_vec();
+    v.sort_unstable();
+    let i = ((v.len() - 1) as f64 * q).round() as usize;
+    Some(v[i] as f64 / 1e6)
+}
+
+/// The binaries and settings every trial shares.
+struct Setup {
+    awmd: PathBuf,
+    arm: PathBuf,
+    scene: PathBuf,
+    root: PathBuf,
+    daemon: DaemonToml,
+    scene_cfg: SceneConfig,
+    side: u32,
+    dir: PathBuf,
+    log_filter: String,
+}
+
+/// One finished trial.
+struct Trial {
+    line: String,
+    json: Value,
+    success: bool,
+}
+
+/// Runs `awm eval water --real-time`.
+pub fn run(args: &WaterArgs) -> Result<()> {
+    let wall0 = Instant::now();
+    let models = model_dir(args)?;
+    let side = frame_size(&models)?;
+    let (daemon, cfg) = DaemonToml::new(args, &models, side)?;
+    let mut scene_cfg = SceneConfig::default();
+    if let Some(t) = args.time_limit {
+        if !(t.is_finite() && t > 0.0 && t <= 3600.0) {
+            bail!("--time-limit {t}: must be in (0, 3600] seconds");
+        }
+        scene_cfg.time_limit_s = t;
+    }
+    scene_cfg.validate().context("the scene configuration")?;
+    if args.jobs.is_some_and(|j| j > 1) {
+        eprintln!("awm eval: --real-time runs one trial at a time (--jobs is ignored)");
+    }
+    let seeds = (0..args.trials)
+        .map(|i| {
+            args.seed
+                .checked_add(i)
+                .context("--seed + --trials overflows u64")
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let bin_dir = std::env::current_exe()
+        .context("locating the awm executable")?
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
+    let dir = std::env::temp_dir().join(format!("awm-eval-rt-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let setup = Setup {
+        awmd: sibling(&bin_dir, "awmd")?,
+        arm: sibling(&bin_dir, "awm-arm")?,
+        scene: sibling(&bin_dir, "awm-water-scene")?,
+        root: ipc_root()?,
+        daemon,
+        scene_cfg,
+        side,
+        dir: dir.clone(),
+        log_filter: std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()),
+    };
+    let calib = {
+        let c = models.join("calib.toml");
+        if c.is_file() {
+            Some(c)
+        } else {
+            cfg.audio.calib
+        }
+    };
+    let mut out = std::io::stdout().lock();
+    let mut per_trial = Vec::new();
+    let mut successes = 0u64;
+    let mut result = Ok(());
+    for (i, &seed) in seeds.iter().enumerate() {
+        match setup
+            .trial(i, seed)
+            .with_context(|| format!("trial {i} (seed {seed}, real time)"))
+        {
+            Ok(t) => {
+                if t.success {
+                    successes += 1;
+                }
+                if !args.json {
+                    writeln!(out, "trial {i} seed {seed}: {}", t.line)?;
+                    out.flush()?;
+                }
+                let mut v = json!({ "trial": i, "seed": seed });
+                if let (Value::Object(dst), Value::Object(src)) = (&mut v, t.json) {
+                    dst.extend(src);
+                }
+                per_trial.push(v);
+            }
+            Err(e) => {
+                result = Err(e);
+                break;
+            }
+        }
+    }
+    if result.is_ok() {
+        let _ = std::fs::remove_dir_all(&dir);
+    } else {
+        eprintln!(
+            "awm eval: the trial's files (logs, configs) are in {}",
+            dir.display()
+        );
+    }
+    result?;
+    let wall = wall0.elapsed().as_secs_f64();
+    if args.json {
+        let v = json!({
+            "format": "awm-eval-water",
+            "version": 1,
+            "real_time": true,
+            "trials": args.trials,
+            "successes": successes,
+            "baseline": args.baseline,
+            "models": models.display().to_string(),
+            "calib": calib.as_ref().map(|p| p.display().to_string()),
+            "seed": args.seed,
+            "seeds": "trial i: scene seed and model noise seed = seed + i",
+            "time_limit_s": setup.scene_cfg.time_limit_s,
+            "jobs": 1,
+            "camera_size": side,
+            "per_trial": per_trial,
+        });
+        writeln!(out, "{v}")?;
+        eprintln!(
+            "awm eval: {successes}/{} successes, wall {wall:.1} s (real time)",
+            args.trials
+        );
+    } else {
+        writeln!(out, "successes {successes}/{}", args.trials)?;
+        writeln!(
+            out,
+            "wall {wall:.1} s (real time; models {})",
+            models.display()
+        )?;
+    }
+    Ok(())
+}
+
+impl Setup {
+    fn command(&self, exe: &Path, namespace: &str, log: &Path) -> Result<Command> {
+        let log =
+            std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
+        let mut c = Command::new(exe);
+        c.env("RUST_LOG", &self.log_filter)
+            .env("AWM_IPC_ROOT", &self.root)
+            .env("AWM_IPC_NAMESPACE", namespace)
+            .env_remove("NOTIFY_SOCKET")
+            .stdout(Stdio::null())
+            .stderr(log);
+        Ok(c)
+    }
+
+    fn trial(&self, index: usize, seed: u64) -> Result<Trial> {
+        let t_start = Instant::now();
+        let tdir = self.dir.join(format!("trial_{index}"));
+        std::fs::create_dir_all(&tdir)?;
+        let namespace = format!("awm_eval_rt_{}_{index}", std::process::id());
+        let settings = IpcSettings::new(self.root.clone(), namespace.clone());
+        let topics = Topics::open(&settings)?;
+
+        // The scene's start pose, for the mock arm.
+        let scene =
+            Scene::new(&self.scene_cfg, seed).with_context(|| format!("scene of seed {seed}"))?;
+        let start = scene.tool_pose();
+        let arm_cfg = tdir.join("arm.toml");
+        std::fs::write(&arm_cfg, arm_toml(start.position, start.orientation)?)?;
+        let awmd_cfg = tdir.join("awmd.toml");
+        self.daemon.write(&awmd_cfg, seed)?;
+        let logs = |name: &str| tdir.join(format!("{name}.log"));
+        let with_logs = |e: anyhow::Error| {
+            let mut msg = format!("{e:#}");
+            for name in ["awmd", "awm-arm", "awm-water-scene"] {
+                let t = tail(&logs(name), 15);
+                if !t.is_empty() {
+                    msg.push_str(&format!("\n--- {name}.log (last lines):\n{t}"));
+                }
+            }
+            anyhow::anyhow!(msg)
+        };
+
+        let mut arm_cmd = self.command(&self.arm, &namespace, &logs("awm-arm"))?;
+        let arm_out = tdir.join("awm-arm.out");
+        arm_cmd
+            .args(["--backend", "mock", "--config"])
+            .arg(&arm_cfg)
+            .stdout(std::fs::File::create(&arm_out)?);
+        let mut arm = Proc::spawn("awm-arm", arm_cmd)?;
+        let mut awmd_cmd = self.command(&self.awmd, &namespace, &logs("awmd"))?;
+        awmd_cmd.arg("--config").arg(&awmd_cfg);
+        let mut awmd = Proc::spawn("awmd", awmd_cmd)?;
+        let mut seen = Seen::default();
+        let mut scene_proc: Option<Proc> = None;
+        let run = (|| -> Result<ExitStatus> {
+            // The daemon ticks (models loaded, sensors subscribed): start the scene.
+            let t0 = Instant::now();
+            while seen.last_telemetry.is_none() {
+                topics.poll(&mut seen, false);
+                if let Some(s) = awmd.exited()? {
+                    bail!("awmd exited during start-up ({s})");
+                }
+                if let Some(s) = arm.exited()? {
+                    bail!("awm-arm exited during start-up ({s})");
+                }
+                if t0.elapsed() > DAEMON_START {
+                    bail!("awmd published no telemetry within {DAEMON_START:?}");
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            let mut scene_cmd = self.command(&self.scene, &namespace, &logs("awm-water-scene"))?;
+            scene_cmd
+                .arg("--seed")
+                .arg(seed.to_string())
+                .arg("--out")
+                .arg(tdir.join("scene.json"))
+                .arg("--time-limit")
+                .arg(self.scene_cfg.time_limit_s.to_string())
+                .arg("--camera-size")
+                .arg(self.side.to_string());
+            let sp = scene_proc.insert(Proc::spawn("awm-water-scene", scene_cmd)?);
+            let limit = Duration::from_secs_f64(self.scene_cfg.time_limit_s) + SCENE_MARGIN;
+            let t1 = Instant::now();
+            loop {
+                topics.poll(&mut seen, true);
+                if let Some(s) = sp.exited()? {
+                    return Ok(s);
+                }
+                if let Some(s) = awmd.exited()? {
+                    bail!("awmd exited during the trial ({s})");
+                }
+                if let Some(s) = arm.exited()? {
+                    bail!("awm-arm exited during the trial ({s})");
+                }
+                if t1.elapsed() > limit {
+                    bail!("awm-water-scene did not finish within {limit:?}");
+                }
+                std::thread::sleep(Duration::from_millis(2));
+            }
+        })();
+
+        // Stop: the daemon first (zero twists, heartbeat Stopping), the arm at zero, then the
+        // driver (and the scene, if it still runs after a failure).
+        awmd.signal(libc::SIGTERM);
+        let t2 = Instant::now();
+        let awmd_status = loop {
+            topics.poll(&mut seen, false);
+            if let Some(s) = awmd.exited()? {
+                break Some(s);
+            }
+            if t2.elapsed() > Duration::from_secs(10) {
+                awmd.signal(libc::SIGKILL);
+                break None;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        };
+        seen.arm = None;
+        let t3 = Instant::now();
+        let mut still = false;
+        while t3.elapsed() < Duration::from_secs(3) {
+            topics.poll(&mut seen, false);
+            if seen
+                .arm
+                .as_ref()
+                .is_some_and(|a| arm_still(a) && a.mode() != Some(ArmMode::Velocity))
+            {
+                still = true;
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        arm.signal(libc::SIGTERM);
+        let t4 = Instant::now();
+        let arm_status = loop {
+            if let Some(s) = arm.exited()? {
+                break Some(s);
+            }
+            if t4.elapsed() > Duration::from_secs(5) {
+                break None;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        };
+        if let Some(sp) = scene_proc.as_mut()
+            && sp.exited()?.is_none()
+        {
+            sp.signal(libc::SIGTERM);
+        }
+        let scene_status = run.map_err(with_logs)?;
+        if !scene_status.success() {
+            return Err(with_logs(anyhow::anyhow!(
+                "awm-water-scene failed ({scene_status})"
+            )));
+        }
+        match awmd_status {
+            Some(s) if s.success() => {}
+            Some(s) => return Err(with_logs(anyhow::anyhow!("awmd exited with {s}"))),
+            None => bail!("awmd did not stop within 10 s of SIGTERM"),
+        }
+        match arm_status {
+            Some(s) if s.success() => {}
+            Some(s) => return Err(with_logs(anyhow::anyhow!("awm-arm exited with {s}"))),
+            None => bail!("awm-arm did not stop within 5 s of SIGTERM"),
+        }
+        if !still {
+            bail!("the arm did not report zero velocity within 3 s of the daemon's stop");
+        }
+        let arm_text = std::fs::read_to_string(&arm_out).unwrap_or_default();
+        let scene_path = tdir.join("scene.json");
+        let sj: Value = serde_json::from_str(
+            &std::fs::read_to_string(&scene_path)
+                .with_context(|| format!("reading {}", scene_path.display()))?,
+        )
+        .with_context(|| format!("parsing {}", scene_path.display()))?;
+        let f = |k: &str| sj.get(k).cloned().unwrap_or(Value::Null);
+        let status = sj
+            .get("status")
+            .and_then(Value::as_str)
+            .unwrap_or("time-limit")
+            .to_owned();
+        let success = sj.get("success").and_then(Value::as_bool).unwrap_or(false);
+        let line = format!(
+            "{status} level_at_release={} final_level={} t_release={}",
+            fmt3(sj.get("level_at_release").and_then(Value::as_f64)),
+            fmt3(sj.get("final_level").and_then(Value::as_f64)),
+            fmt3(sj.get("release_time_s").and_then(Value::as_f64)),
+        );
+        let last_zero = seen
+            .last_command
+            .as_ref()
+            .is_some_and(|c| c.linear.iter().chain(&c.angular).all(|v| *v == 0.0));
+        let json = json!({
+            "status": status,
+            "success": success,
+            "decided_at_s": f("decided_at_s"),
+            "final_level": f("final_level"),
+            "level_at_release": f("level_at_release"),
+            "release_time_s": f("release_time_s"),
+            "first_press_s": f("first_press_s"),
+            "presses": f("presses"),
+            "spilled_l": f("spilled_l"),
+            "over_travel": f("over_travel"),
+            "fill_rate_per_s": f("fill_rate_per_s"),
+            "ticks": seen.ticks,
+            "model_ticks": seen.model_ticks,
+            "missed": seen.missed,
+            "commands": seen.commands.len(),
+            "commands_fnv1a": commands_digest(&seen.commands),
+            "tool_final_m": f("tool_final_m"),
+            // The scene's time when it ended (in real time: the trial's wall-clock span).
+            "virtual_s": f("scene_s"),
+            "real_time": true,
+            "wall_s": t_start.elapsed().as_secs_f64(),
+            "overruns": seen.last_telemetry.map_or(0, |t| t.overruns),
+            "tick_p50_ms": percentile_ms(&seen.tick_ns, 0.5),
+            "tick_p99_ms": percentile_ms(&seen.tick_ns, 0.99),
+            "arm_commands": arm_stat(&arm_text, "commands"),
+            "arm_accepted": arm_stat(&arm_text, "accepted"),
+            "arm_still_at_stop": still,
+            "last_command_zero": last_zero,
+            "scene_audio_chunks": f("audio_chunks"),
+            "scene_frames": f("frames"),
+            "scene_arm_states": f("arm_states"),
+            "scene_late_wakes": f("late_wakes"),
+            "malformed_messages": seen.bad_messages,
+            "processes_exited": true,
+        });
+        Ok(Trial {
+            line,
+            json,
+            success,
+        })
+    }
+}
