@@ -1,0 +1,698 @@
+"""Training the water-filling models (issue 6) from `awm-water-demos` demonstrations.
+
+The data path is the daemon's, step for step:
+
+* **Audio**: `awm calib audio DEMOS --out calib.toml` (min/max over every training WAV) and
+  `awm fbank audio.wav --calib calib.toml` per episode — the daemon's own front end and normaliser
+  (the Rust binary, not a Python re-implementation). The calibration file is bundled with the
+  models: the daemon must run with `audio.calib` pointing at it.
+* **Windows**: at tick `i` (t = 50 ms · i) the daemon's window is the last `T_in` complete frames,
+  `feats[n_i − T_in : n_i]` with `n_i = fbank_frames_available(i)`; the world-model target is the
+  next `T_out` frames `feats[n_i : n_i + T_out]`.
+  - Ticks before the window is full (n_i < T_in, the first 1.3 s) never run in the daemon: it
+    skips them and the arm waits at its start pose. Its first tick therefore sees a window of
+    background noise and the arm at rest at the start, which is the demonstration's tick 0 with a
+    full window of background. Those ticks are kept, their missing frames filled with the
+    episode's own pre-press background frames (the expert never presses before 1.8 s), so the
+    policy learns to start from the start pose after the lead-in.
+  - Future frames past the end of the recording (only for the last 2.56 s, all in the tail where
+    the expert is done and the scene is silent but for background) repeat the recording's last
+    frames. Demonstrations are recorded with `--tail-s 3.0` so real future exists wherever the
+    expert is still moving; of the tail, the first second of ticks is kept ("stay still").
+* **Frame condition**: the daemon's `fill_frame_cond` (daemon/src/tick.rs) of the previous tick's
+  chunk — here the expert's chunk at tick i − 1 (zeros at tick 0), 50 ms old, resampled onto the
+  80 ms future tokens, zero past its 800 ms horizon.
+* **Camera**: the frame of tick i through the daemon's `Preprocessor` (whole frame, bilinear
+  half-pixel resize without anti-aliasing to 224×224, the same as PyTorch's
+  `F.interpolate(bilinear, align_corners=False)`, ImageNet normalisation, NCHW).
+* **Actions**: the expert's chunk at tick i, `[16, 6]`, tool frame, m/s and rad/s.
+
+Training (the paper's recipe, scaled to the real-time size and a CPU budget): the autoencoder
+(AudioMAE reconstruction of 256-frame crops from two 128-frame windows), then — encoder frozen,
+latents standardised per channel by folding mean/std into the encoder's last and the decoder's
+first linear layer — the world model (flow matching + velocity loss, context dropout 0.5), then
+the policy on ground-truth future latents (flow-matching MSE on the chunk), and the baseline
+policy the same way without future audio. AdamW, lr 1.5e-4, weight decay 1e-6, 500 warm-up
+steps, cosine decay; adaLN-Zero initialisation.
+
+The **baseline** ("no lookahead") uses the same six graphs and the same policy architecture; its
+`policy_obs` multiplies `future_latents` by zero at its input, so the predicted future cannot
+reach the policy (the 32 future tokens become constant tokens: position + segment embedding),
+while the graph keeps the contract's inputs and the daemon runs it unchanged. Its audio encoder,
+world model and decoder are the lookahead model's (trained once), so the only difference between
+the two bundles is the policy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from . import losses
+from .config import REALTIME, ModelConfig, TransformerSpec
+from .contract import load_contract, validate_model
+from .models import AudioDecoder, AudioEncoder, ImageEncoder, PolicyField, PolicyObs, WorldModelField
+from .models import param_count
+from .onnx_export import OPSET, export_graph, sha256_bytes
+
+REPO = Path(__file__).resolve().parents[3]
+WATER_PYTHON = REPO / "water" / "python"
+if str(WATER_PYTHON) not in sys.path:
+    sys.path.insert(0, str(WATER_PYTHON))
+import awm_water_data as wd  # noqa: E402
+
+TICK_S = 0.05
+CHUNK_STEP_S = 0.05
+FRAME_S = 0.01
+IMAGE_SIZE = 224
+MAX_BUNDLE_BYTES = 20 * 1024 * 1024
+POLICY_GRAPHS = ("image_encoder", "policy_obs", "policy_field")
+ACTION_SCALE_FLOOR = 0.02
+T_WEIGHT_CLIP = 0.05
+# Seconds of the recorded tail (expert done, arm still) kept as training ticks.
+KEEP_TAIL_S = 1.0
+
+# A tiny configuration for the CI smoke training (same contract dims T/M/L/H/A, small widths).
+TINY = ModelConfig(
+    name="tiny",
+    mel_patch=32,
+    latent_channels=8,
+    encoder=TransformerSpec(32, 1, 2),
+    decoder=TransformerSpec(32, 1, 2),
+    world_model=TransformerSpec(32, 1, 2),
+    image_channels=(8, 8, 16, 16),
+    image_features=16,
+    policy_obs=TransformerSpec(32, 1, 2),
+    policy_field=TransformerSpec(32, 1, 2),
+    obs_cond=16,
+    adaln_zero_init=True,
+)
+REALTIME_TRAINED = dataclasses.replace(REALTIME, adaln_zero_init=True)
+MODEL_CONFIGS = {"realtime": REALTIME_TRAINED, "tiny": TINY}
+
+
+@dataclass
+class TrainConfig:
+    """Steps, batches and optimiser of one training run."""
+
+    model: str = "realtime"
+    ae_steps: int = 600
+    wm_steps: int = 2400
+    policy_steps: int = 1800
+    ae_batch: int = 32
+    wm_batch: int = 64
+    policy_batch: int = 64
+    # The paper's AdamW 1.5e-4 is for ~230k steps (3000 epochs, batch 256); with ~1 % of that on
+    # two CPU cores it underfits (world model, 800 steps: FM loss 0.39 vs 0.27 at 1e-3, predicted
+    # spectrogram MSE 0.063 vs 0.052), so the learning rate is 1e-3. Weight decay, warm-up (500
+    # steps, at most a fifth of a stage) and the cosine decay are the paper's.
+    lr: float = 1e-3
+    weight_decay: float = losses.WEIGHT_DECAY
+    warmup_steps: int = losses.WARMUP_STEPS
+    lambda_fm: float = 1.0
+    lambda_v: float = 1.0
+    context_dropout: float = losses.CONTEXT_DROPOUT
+    max_grad_norm: float = 1.0
+    # Initial gain on the frame-condition projection: planned velocities are ~0.05 m/s, so a
+    # default-initialised Linear would start them near zero (an initialisation, not a graph change).
+    frame_cond_init_gain: float = 10.0
+    # "chunk": ChunkPolicyField (the network predicts the chunk in action-scale units);
+    # "velocity": the plain PolicyField (v-prediction).
+    policy_parametrisation: str = "chunk"
+    # The future latents the policy is trained on: "predicted" (the trained world model's
+    # prediction at every training tick, the daemon's default step count, fresh N(0, I) noise —
+    # what the policy gets at run time) or "truth" (the encoded recorded future, the paper's).
+    policy_future: str = "predicted"
+    seed: int = 0
+    log_every: int = 50
+
+    @property
+    def cfg(self) -> ModelConfig:
+        return MODEL_CONFIGS[self.model]
+
+
+PRESETS = {
+    # The bundled models (onnx/models/water*): ≈ 20 min on the 2-core dev machine.
+    "bundled": TrainConfig(),
+    # CI smoke training: seconds.
+    "smoke": TrainConfig(model="tiny", ae_steps=3, wm_steps=3, policy_steps=3, ae_batch=4,
+                         wm_batch=8, policy_batch=8, warmup_steps=2, log_every=1),
+}
+
+
+# --------------------------------------------------------------------------------------------------
+# Binaries and features
+# --------------------------------------------------------------------------------------------------
+def find_binary(name: str, explicit: str | os.PathLike | None = None) -> Path:
+    """`explicit`, else target/release/NAME, else target/debug/NAME (the first that exists)."""
+    if explicit:
+        p = Path(explicit)
+        if not p.exists():
+            raise FileNotFoundError(f"{p}: no such binary")
+        return p
+    for profile in ("release", "debug"):
+        p = REPO / "target" / profile / name
+        if p.exists():
+            return p
+    raise FileNotFoundError(
+        f"{name} is not built (looked in target/release and target/debug): run "
+        f"`cargo build -p awm-daemon --bin awm -p awm-water --bin awm-water-demos`, or pass its path")
+
+
+def run_tool(cmd: list[str]) -> str:
+    r = subprocess.run([str(c) for c in cmd], capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"`{shlex.join(str(c) for c in cmd)}` failed ({r.returncode}):\n{r.stderr.strip()}")
+    return r.stdout
+
+
+def generate_demos(out: Path, episodes: int, seed: int, image_size: int = 112, tail_s: float = 3.0,
+                   binary: Path | None = None) -> list[str]:
+    exe = find_binary("awm-water-demos", binary)
+    cmd = [str(exe), "--episodes", str(episodes), "--seed", str(seed), "--out", str(out),
+           "--image-size", str(image_size), "--tail-s", str(tail_s), "--force"]
+    run_tool(cmd)
+    return cmd
+
+
+def calibrate(demos: Path, out: Path, awm: Path) -> Path:
+    """`awm calib audio DEMOS --out OUT` over every WAV of the demonstrations."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    run_tool([awm, "calib", "audio", demos, "--out", out])
+    return out
+
+
+def fbank(wav: Path, out: Path, calib: Path, awm: Path) -> np.ndarray:
+    """`awm fbank WAV --calib CALIB`: normalised features [frames, 128] exactly as the daemon."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    run_tool([awm, "fbank", wav, "--out", out, "--calib", calib])
+    return np.load(out)
+
+
+# --------------------------------------------------------------------------------------------------
+# The daemon's view of an episode
+# --------------------------------------------------------------------------------------------------
+def fill_frame_cond(prev_chunk: np.ndarray | None, age_s: float, l_out: int, token_s: float,
+                    step_s: float = CHUNK_STEP_S) -> np.ndarray:
+    """daemon/src/tick.rs `fill_frame_cond`: token k = the previous chunk at
+    age + (k + 0.5)·token, linearly interpolated between its steps; zeros past its horizon."""
+    out = np.zeros((l_out, 6), np.float32)
+    if prev_chunk is None:
+        return out
+    steps = prev_chunk.shape[0]
+    for k in range(l_out):
+        p = (age_s + (k + 0.5) * token_s) / step_s
+        if p >= steps:
+            break
+        i0 = int(math.floor(p))
+        i1 = min(i0 + 1, steps - 1)
+        a = np.float32(p - i0)
+        out[k] = (np.float32(1.0) - a) * prev_chunk[i0] + a * prev_chunk[i1]
+    return out
+
+
+@dataclass
+class EpisodeData:
+    """One episode as the daemon sees it. `padded` = [T_in background | feats | T_out tail]."""
+
+    name: str
+    seed: int
+    padded: np.ndarray  # [T_in + F + T_out, M] float32
+    n_frames: int  # F, real frames
+    n_avail: np.ndarray  # [T] complete frames at each tick
+    frames: np.ndarray  # [T, S, S, 3] uint8 (memory-mapped)
+    actions: np.ndarray  # [T, H, 6] float32
+    frame_cond: np.ndarray  # [T, L_out, 6] float32
+    train_ticks: np.ndarray  # tick indices used for the world model and the policy
+    ticks: np.ndarray  # [T, 14] state (privileged; evaluation only)
+    tick_columns: list
+    meta: dict
+
+    def window(self, i: int, t_in: int) -> np.ndarray:
+        n = int(self.n_avail[i])
+        return self.padded[n: n + t_in]  # padded is offset by t_in
+
+    def future(self, i: int, t_in: int, t_out: int) -> np.ndarray:
+        n = int(self.n_avail[i])
+        return self.padded[t_in + n: t_in + n + t_out]
+
+    def column(self, name: str) -> np.ndarray:
+        return self.ticks[:, self.tick_columns.index(name)]
+
+
+def pad_features(feats: np.ndarray, press_sample: int | None, t_in: int, t_out: int) -> np.ndarray:
+    f = feats.shape[0]
+    if press_sample is not None and press_sample > wd.FBANK_FRAME_LENGTH:
+        n_pre = max(1, min(f, 1 + (press_sample - wd.FBANK_FRAME_LENGTH) // wd.FBANK_FRAME_SHIFT - 2))
+    else:
+        n_pre = max(1, min(f, 50))
+    front = np.take(feats[:n_pre], np.arange(-t_in, 0) % n_pre, axis=0)
+    k = max(1, min(f, 100))
+    back = np.take(feats[f - k:], np.arange(t_out) % k, axis=0)
+    return np.ascontiguousarray(np.concatenate([front, feats, back]), dtype=np.float32)
+
+
+def load_episode(ep: "wd.Episode", feats: np.ndarray, cfg: ModelConfig, tail_s: float) -> EpisodeData:
+    t = ep.n_ticks
+    n_avail = np.array([wd.fbank_frames_available(i) for i in range(t)], np.int64)
+    if n_avail[-1] > feats.shape[0]:
+        raise ValueError(f"{ep.path}: {feats.shape[0]} feature frames, tick {t - 1} needs {n_avail[-1]}")
+    presses = [e["sample"] for e in ep.meta["events"] if e["kind"] == "press"]
+    padded = pad_features(feats, presses[0] if presses else None, cfg.t_in, cfg.t_out)
+    token_s = cfg.t_out * FRAME_S / cfg.l_out
+    fc = np.stack([fill_frame_cond(ep.actions[i - 1] if i > 0 else None, TICK_S, cfg.l_out, token_s)
+                   for i in range(t)])
+    drop = max(0, int(round((tail_s - KEEP_TAIL_S) / TICK_S))) if tail_s > KEEP_TAIL_S else 0
+    return EpisodeData(
+        name=ep.path.name, seed=int(ep.meta["seed"]), padded=padded, n_frames=feats.shape[0],
+        n_avail=n_avail, frames=ep.frames, actions=np.ascontiguousarray(ep.actions, np.float32),
+        frame_cond=fc, train_ticks=np.arange(max(1, t - drop)), ticks=ep.ticks,
+        tick_columns=list(ep.tick_columns), meta=ep.meta)
+
+
+def load_demos(demos: Path, calib: Path, awm: Path, feat_dir: Path, cfg: ModelConfig,
+               log=print) -> list[EpisodeData]:
+    ds = wd.load_dataset(demos)
+    tail_s = float(ds.meta.get("tail_s", 0.25))
+    out = []
+    for ep in ds:
+        feats = fbank(ep.path / ep.meta["files"]["audio"], feat_dir / f"{ep.path.name}.npy", calib, awm)
+        out.append(load_episode(ep, feats, cfg, tail_s))
+    log(f"{len(out)} episodes, {sum(e.frames.shape[0] for e in out)} ticks "
+        f"({sum(len(e.train_ticks) for e in out)} for training), features via {awm}")
+    return out
+
+
+def preprocess_images(frames: np.ndarray, cfg: ModelConfig) -> torch.Tensor:
+    """uint8 [B, S, S, 3] -> [B, 3, 224, 224] as awm_camera::Preprocessor (whole frame, bilinear
+    half-pixel resize without anti-aliasing, ImageNet normalisation). The per-channel affine
+    normalisation commutes with the resize (its weights sum to 1), so it is applied first, on the
+    smaller image."""
+    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).to(torch.float32)
+    mean = torch.tensor(cfg.image_mean).reshape(1, 3, 1, 1)
+    std = torch.tensor(cfg.image_std).reshape(1, 3, 1, 1)
+    x = (x / 255.0 - mean) / std
+    if x.shape[-2:] != (IMAGE_SIZE, IMAGE_SIZE):
+        x = F.interpolate(x, size=(IMAGE_SIZE, IMAGE_SIZE), mode="bilinear", align_corners=False,
+                          antialias=False)
+    return x.contiguous()
+
+
+# --------------------------------------------------------------------------------------------------
+# Models
+# --------------------------------------------------------------------------------------------------
+class NoLookaheadPolicyObs(PolicyObs):
+    """The baseline's policy_obs: the same module with its future input multiplied by zero."""
+
+    def forward(self, current_latents, future_latents, image_features):
+        return super().forward(current_latents, future_latents * 0.0, image_features)
+
+
+class ChunkPolicyField(PolicyField):
+    """The policy's vector field with the action chunk as the network's prediction.
+
+    The network (the PolicyField DiT) predicts the clean chunk in units of a per-axis action
+    scale, ``a_hat = s * f(obs, x_t, t)``, and the graph returns the velocity of the straight
+    flow-matching path through it, ``v = (a_hat - x_t) / (1 - t)``: the same graph inputs, output
+    and Euler integration as the contract's policy_field (for a deterministic target this is the
+    exact optimum of the flow-matching loss, and the last Euler step lands on ``a_hat``). Velocities
+    of ~5 cm/s against N(0, I) noise need ~1 % output precision from a plain v-prediction; the
+    chunk prediction in action-scale units does not. t < 1 always at inference (t ≤ (N−1)/N).
+    """
+
+    def __init__(self, cfg: ModelConfig, action_scale=None) -> None:
+        super().__init__(cfg)
+        scale = torch.ones(cfg.action_dim) if action_scale is None else torch.as_tensor(action_scale, dtype=torch.float32)
+        self.register_buffer("action_scale", scale.reshape(1, 1, cfg.action_dim).clone())
+
+    def predict_chunk(self, obs_cond: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return super().forward(obs_cond, x_t, t) * self.action_scale
+
+    def forward(self, obs_cond: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        a_hat = self.predict_chunk(obs_cond, x_t, t)
+        return (a_hat + x_t * -1.0) / (t * -1.0 + 1.0).reshape(-1, 1, 1)
+
+
+def chunk_policy_loss(policy_obs: nn.Module, field: ChunkPolicyField, current: torch.Tensor,
+                      future: torch.Tensor, image_features: torch.Tensor, actions: torch.Tensor,
+                      generator: torch.Generator | None = None, t_clip: float = T_WEIGHT_CLIP) -> torch.Tensor:
+    """The flow-matching MSE ``mean (v − u)²`` of ChunkPolicyField, computed as
+    ``mean ((a_hat − a) / (1 − t))²`` (identical, since v − u = (a_hat − a)/(1 − t)) with
+    ``1 − t`` floored at ``t_clip`` (t > 0.95: weight capped at 400; never used at inference)."""
+    obs = policy_obs(current, future, image_features)
+    x_t, t, _ = losses.fm_sample(actions, generator)
+    a_hat = field.predict_chunk(obs, x_t, t)
+    w = (1 - t).clamp_min(t_clip).reshape(-1, *([1] * (actions.dim() - 1)))
+    return torch.mean(((a_hat - actions) / w) ** 2)
+
+
+def action_scale(actions: torch.Tensor, floor: float = ACTION_SCALE_FLOOR) -> list[float]:
+    """Per-axis standard deviation of the training chunks, floored (the angular axes are 0 here)."""
+    return actions.reshape(-1, actions.shape[-1]).std(0).clamp_min(floor).tolist()
+
+
+def build_models(cfg: ModelConfig, seed: int, frame_cond_gain: float) -> dict[str, nn.Module]:
+    torch.manual_seed(seed)
+    m = {
+        "audio_encoder": AudioEncoder(cfg),
+        "audio_decoder": AudioDecoder(cfg),
+        "world_model_field": WorldModelField(cfg),
+    }
+    with torch.no_grad():
+        m["world_model_field"].cond_in.weight.mul_(frame_cond_gain)
+    return m
+
+
+def build_policy(cfg: ModelConfig, seed: int, lookahead: bool, scale=None,
+                 parametrisation: str = "chunk") -> dict[str, nn.Module]:
+    torch.manual_seed(seed + 1)
+    return {
+        "image_encoder": ImageEncoder(cfg),
+        "policy_obs": (PolicyObs if lookahead else NoLookaheadPolicyObs)(cfg),
+        "policy_field": ChunkPolicyField(cfg, scale) if parametrisation == "chunk" else PolicyField(cfg),
+    }
+
+
+@torch.no_grad()
+def standardise_latents(enc: AudioEncoder, dec: AudioDecoder, specs: torch.Tensor) -> dict:
+    """Folds per-channel (z − mean)/std of the encoder's latents into enc.to_latent and the inverse
+    into dec.from_latent (exact: both are Linear layers), so the flow targets have unit scale."""
+    z = torch.cat([enc(s) for s in specs.split(64)]).reshape(-1, enc.cfg.latent_channels)
+    mu, sd = z.mean(0), z.std(0).clamp_min(1e-4)
+    enc.to_latent.weight.div_(sd[:, None])
+    enc.to_latent.bias.sub_(mu).div_(sd)
+    dec.from_latent.bias.add_(dec.from_latent.weight @ mu)
+    dec.from_latent.weight.mul_(sd[None, :])
+    return {"mean": mu.tolist(), "std": sd.tolist()}
+
+
+# --------------------------------------------------------------------------------------------------
+# Training
+# --------------------------------------------------------------------------------------------------
+class Curve:
+    """Mean loss per `every` steps."""
+
+    def __init__(self, every: int) -> None:
+        self.every, self.buf, self.points = every, [], []
+
+    def add(self, step: int, loss: float, **parts: float) -> None:
+        self.buf.append([loss, *parts.values()])
+        self._keys = ["loss", *parts]
+        if len(self.buf) == self.every:
+            m = np.mean(self.buf, axis=0)
+            self.points.append({"step": step + 1, **{k: round(float(v), 6) for k, v in zip(self._keys, m)}})
+            self.buf = []
+
+    def final(self, n: int = 4) -> dict:
+        pts = self.points[-n:]
+        return {k: round(float(np.mean([p[k] for p in pts])), 6) for k in pts[0] if k != "step"} if pts else {}
+
+
+def _loop(name: str, params, steps: int, tc: TrainConfig, loss_fn, log) -> tuple[Curve, float]:
+    opt = losses.make_optimizer(params, lr=tc.lr, weight_decay=tc.weight_decay)
+    sched = losses.make_scheduler(opt, steps, min(tc.warmup_steps, max(1, steps // 5)))
+    curve = Curve(max(1, min(tc.log_every, steps)))
+    t0 = time.perf_counter()
+    for step in range(steps):
+        parts: dict = {}
+
+        def fn():
+            loss, p = loss_fn(step)
+            parts.update({k: float(v) for k, v in p.items()})
+            return loss
+
+        loss = losses.train_step(fn, opt, sched, tc.max_grad_norm)
+        if not math.isfinite(loss):
+            raise FloatingPointError(f"{name}: loss is {loss} at step {step}")
+        curve.add(step, loss, **parts)
+        if curve.points and len(curve.buf) == 0 and (len(curve.points) % 10 == 0 or step + 1 == steps):
+            p = curve.points[-1]
+            log(f"  {name} step {p['step']:5d}/{steps}  " +
+                "  ".join(f"{k} {v:.4f}" for k, v in p.items() if k != "step") +
+                f"  ({time.perf_counter() - t0:.0f} s)")
+    return curve, time.perf_counter() - t0
+
+
+@dataclass
+class Latents:
+    """Per training tick: (episode, tick), current [N, L_in, C], true future [N, L_out, C],
+    frame condition [N, L_out, 6], expert chunk [N, H, 6]."""
+
+    index: list
+    current: torch.Tensor
+    future: torch.Tensor
+    frame_cond: torch.Tensor
+    actions: torch.Tensor
+
+
+def _stage_record(steps: int, batch: int, wall: float, curve: Curve) -> dict:
+    return {"steps": steps, "batch": batch, "wall_s": round(wall, 1), "curve": curve.points,
+            "final": curve.final()}
+
+
+def train_autoencoder(enc: AudioEncoder, dec: AudioDecoder, episodes: list[EpisodeData], tc: TrainConfig,
+                      rng: np.random.Generator, log=print) -> dict:
+    """AudioMAE reconstruction of random T_out crops of the (padded) feature streams."""
+    cfg = tc.cfg
+    crop_eps = [e for e in episodes if e.padded.shape[0] >= cfg.t_out]
+
+    def batch(b: int) -> torch.Tensor:
+        out = np.empty((b, 1, cfg.t_out, cfg.n_mels), np.float32)
+        for j in range(b):
+            e = crop_eps[rng.integers(len(crop_eps))]
+            o = rng.integers(e.padded.shape[0] - cfg.t_out + 1)
+            out[j, 0] = e.padded[o: o + cfg.t_out]
+        return torch.from_numpy(out)
+
+    enc.train(), dec.train()
+    log(f"autoencoder: {tc.ae_steps} steps, batch {tc.ae_batch}")
+    curve, wall = _loop("autoencoder", list(enc.parameters()) + list(dec.parameters()), tc.ae_steps, tc,
+                        lambda s: (losses.autoencoder_loss(enc, dec, batch(tc.ae_batch)), {}), log)
+    enc.eval(), dec.eval()
+    return _stage_record(tc.ae_steps, tc.ae_batch, wall, curve)
+
+
+@torch.no_grad()
+def encode_ticks(enc: AudioEncoder, episodes: list[EpisodeData], index: list, cfg: ModelConfig) -> Latents:
+    cur = np.empty((len(index), cfg.l_in, cfg.latent_channels), np.float32)
+    fut = np.empty((len(index), cfg.l_out, cfg.latent_channels), np.float32)
+    for s in range(0, len(index), 256):
+        chunk = index[s: s + 256]
+        w = np.stack([episodes[k].window(i, cfg.t_in) for k, i in chunk])[:, None]
+        f = np.stack([episodes[k].future(i, cfg.t_in, cfg.t_out) for k, i in chunk])[:, None]
+        cur[s: s + len(chunk)] = enc(torch.from_numpy(w)).numpy()
+        halves = [enc(torch.from_numpy(np.ascontiguousarray(h)))
+                  for h in np.split(f, cfg.t_out // cfg.t_in, axis=2)]
+        fut[s: s + len(chunk)] = torch.cat(halves, dim=1).numpy()
+    fcond = np.stack([episodes[k].frame_cond[i] for k, i in index])
+    acts = np.stack([episodes[k].actions[i] for k, i in index])
+    return Latents(index, *map(torch.from_numpy, (cur, fut, fcond, acts)))
+
+
+def train_world_model(wm: WorldModelField, lat: Latents, tc: TrainConfig, rng: np.random.Generator,
+                      gen: torch.Generator, log=print) -> dict:
+    wm.train()
+    log(f"world model: {tc.wm_steps} steps, batch {tc.wm_batch}")
+
+    def loss(step):
+        j = torch.from_numpy(rng.integers(len(lat.index), size=tc.wm_batch))
+        return losses.world_model_loss(wm, lat.future[j], lat.current[j], lat.frame_cond[j], tc.lambda_fm,
+                                       tc.lambda_v, tc.context_dropout, gen)
+
+    curve, wall = _loop("world model", wm.parameters(), tc.wm_steps, tc, loss, log)
+    wm.eval()
+    return _stage_record(tc.wm_steps, tc.wm_batch, wall, curve)
+
+
+def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[EpisodeData], lat: Latents,
+                   tc: TrainConfig, log=print) -> dict[str, dict]:
+    """Flow-matching policies on ground-truth future latents (the paper's recipe), trained in lock
+    step: every step draws one batch (ticks, camera frames preprocessed once) and each policy takes
+    its own optimiser step on it with its own noise generator seeded alike — so the lookahead and
+    the baseline policy see the same data and noise in the same order, exactly as two separate
+    runs with the same seed would, at the cost of one image preprocessing per step."""
+    cfg = tc.cfg
+    steps = tc.policy_steps
+    rng = np.random.default_rng(tc.seed + 17)
+    state = {}
+    for name, p in policies.items():
+        for mod in p.values():
+            mod.train()
+        params = [q for mod in p.values() for q in mod.parameters()]
+        opt = losses.make_optimizer(params, lr=tc.lr, weight_decay=tc.weight_decay)
+        sched = losses.make_scheduler(opt, steps, min(tc.warmup_steps, max(1, steps // 5)))
+        state[name] = {"opt": opt, "sched": sched, "gen": torch.Generator().manual_seed(tc.seed + 17),
+                       "curve": Curve(max(1, min(tc.log_every, steps)))}
+    log(f"policies ({', '.join(policies)}): {steps} steps, batch {tc.policy_batch}")
+    t0 = time.perf_counter()
+    for step in range(steps):
+        j = rng.integers(len(lat.index), size=tc.policy_batch)
+        imgs = preprocess_images(np.stack([episodes[lat.index[q][0]].frames[lat.index[q][1]] for q in j]), cfg)
+        jt = torch.from_numpy(j)
+        cur, fut, acts = lat.current[jt], lat.future[jt], lat.actions[jt]
+        for name, p in policies.items():
+            st = state[name]
+            fn = chunk_policy_loss if isinstance(p["policy_field"], ChunkPolicyField) else losses.policy_loss
+            loss = losses.train_step(lambda: fn(p["policy_obs"], p["policy_field"], cur, fut,
+                                                p["image_encoder"](imgs), acts, st["gen"]),
+                                     st["opt"], st["sched"], tc.max_grad_norm)
+            if not math.isfinite(loss):
+                raise FloatingPointError(f"policy {name}: loss is {loss} at step {step}")
+            st["curve"].add(step, loss)
+        c = next(iter(state.values()))["curve"]
+        if c.points and len(c.buf) == 0 and (len(c.points) % 10 == 0 or step + 1 == steps):
+            log(f"  policies step {step + 1:5d}/{steps}  " +
+                "  ".join(f"{n} {st['curve'].points[-1]['loss']:.4f}" for n, st in state.items()) +
+                f"  ({time.perf_counter() - t0:.0f} s)")
+    wall = time.perf_counter() - t0
+    for p in policies.values():
+        for mod in p.values():
+            mod.eval()
+    return {name: _stage_record(steps, tc.policy_batch, wall, st["curve"]) for name, st in state.items()}
+
+
+@torch.no_grad()
+def predict_futures(wm: WorldModelField, lat: Latents, steps: int, gen: torch.Generator,
+                    batch: int = 512) -> torch.Tensor:
+    """The world model's future latents at every tick (Euler from N(0, I), as the daemon runs it)."""
+    from .integrate import integrate
+
+    out = torch.empty_like(lat.future)
+    for s in range(0, len(lat.index), batch):
+        sl = slice(s, s + batch)
+        x0 = torch.randn(lat.future[sl].shape, generator=gen)
+        cur, fc = lat.current[sl], lat.frame_cond[sl]
+        out[sl] = integrate(lambda x, t: wm(x, t, cur, fc), x0, steps)
+    return out
+
+
+def train(episodes: list[EpisodeData], tc: TrainConfig, log=print) -> dict:
+    """Trains the autoencoder, world model and both policies; returns modules and the record."""
+    cfg = tc.cfg
+    rng = np.random.default_rng(tc.seed)
+    gen = torch.Generator().manual_seed(tc.seed)
+    m = build_models(cfg, tc.seed, tc.frame_cond_init_gain)
+    record: dict = {"train_config": dataclasses.asdict(tc), "stages": {}}
+    enc, dec = m["audio_encoder"], m["audio_decoder"]
+    record["stages"]["autoencoder"] = train_autoencoder(enc, dec, episodes, tc, rng, log)
+
+    # Latents of every training tick (encoder frozen, standardised).
+    t0 = time.perf_counter()
+    index = [(k, int(i)) for k, e in enumerate(episodes) for i in e.train_ticks]
+    pick = rng.choice(len(index), min(len(index), 2048), replace=False)
+    sample = torch.from_numpy(np.stack([episodes[index[j][0]].window(index[j][1], cfg.t_in) for j in pick])[:, None])
+    record["latent_standardisation"] = standardise_latents(enc, dec, sample)
+    lat = encode_ticks(enc, episodes, index, cfg)
+    log(f"latents of {len(index)} ticks in {time.perf_counter() - t0:.0f} s "
+        f"(future latents: mean {lat.future.mean():.3f}, std {lat.future.std():.3f})")
+    record["stages"]["latents"] = {"ticks": len(index), "wall_s": round(time.perf_counter() - t0, 1)}
+
+    record["stages"]["world_model"] = train_world_model(m["world_model_field"], lat, tc, rng, gen, log)
+
+    if tc.policy_future == "predicted":
+        t0 = time.perf_counter()
+        lat = dataclasses.replace(lat, future=predict_futures(m["world_model_field"], lat, cfg.world_model_steps, gen))
+        record["stages"]["predicted_futures"] = {"ticks": len(index), "steps": cfg.world_model_steps,
+                                                 "wall_s": round(time.perf_counter() - t0, 1)}
+        log(f"world-model futures of {len(index)} ticks in {time.perf_counter() - t0:.0f} s")
+    elif tc.policy_future != "truth":
+        raise ValueError(f"policy_future {tc.policy_future!r}: 'predicted' or 'truth'")
+    policies = {}
+    scale = action_scale(lat.actions)
+    record["action_scale"] = scale
+    for variant, lookahead in (("lookahead", True), ("no_lookahead", False)):
+        policies[variant] = build_policy(cfg, tc.seed, lookahead, scale, tc.policy_parametrisation)
+    for variant, rec in train_policies(policies, episodes, lat, tc, log).items():
+        record["stages"][f"policy_{variant}"] = rec
+    return {"models": m, "policies": policies, "record": record}
+
+
+# --------------------------------------------------------------------------------------------------
+# Export
+# --------------------------------------------------------------------------------------------------
+def export_bundle(modules: dict[str, nn.Module], cfg: ModelConfig, out_dir: Path, *, variant: str,
+                  seed: int, command: str | None, dataset: dict, calib: Path, training: dict,
+                  notes: str = "", cache: dict | None = None) -> dict:
+    """Writes the six graphs (awm.trained = "true"), calib.toml, training.json and manifest.json.
+    ``cache`` (a dict kept across calls) reuses the export of a module already exported."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    contract = load_contract()
+    graphs = {}
+    cache = {} if cache is None else cache
+    for graph in contract["graphs"]:
+        module = modules[graph].eval()
+        key = (id(module), graph, variant if graph in POLICY_GRAPHS else None)
+        if key in cache:
+            data, entry = cache[key]
+            (out_dir / entry["file"]).write_bytes(data)
+            graphs[graph] = entry
+            continue
+        model = export_graph(module, cfg, graph, seed)
+        meta = {p.key: p.value for p in model.metadata_props}
+        meta["awm.trained"] = "true"
+        if graph in POLICY_GRAPHS:  # the audio graphs stay byte-identical across variants
+            meta["awm.variant"] = variant
+        meta["awm.dataset_seed"] = str(dataset.get("seed"))
+        del model.metadata_props[:]
+        for k, v in meta.items():
+            p = model.metadata_props.add()
+            p.key, p.value = k, v
+        validate_model(model, graph, contract)
+        data = model.SerializeToString()
+        fname = f"{graph}.onnx"
+        (out_dir / fname).write_bytes(data)
+        graphs[graph] = {"file": fname, "sha256": sha256_bytes(data), "bytes": len(data),
+                         "params": param_count(module), "contract_version": contract["contract_version"],
+                         "trained": True, "opset": OPSET, "ops": sorted({n.op_type for n in model.graph.node})}
+        cache[key] = (data, graphs[graph])
+    shutil.copyfile(calib, out_dir / "calib.toml")
+    (out_dir / "training.json").write_text(json.dumps(training, indent=1) + "\n")
+    manifest = {
+        "contract_version": contract["contract_version"],
+        "model_config": cfg.name,
+        "variant": variant,
+        "trained": True,
+        "seed": seed,
+        "dims": cfg.dims(),
+        "default_steps": {"world_model_field": cfg.world_model_steps, "policy_field": cfg.policy_steps},
+        "command": command,
+        "dataset": dataset,
+        "calib": {"file": "calib.toml", "sha256": sha256_bytes((out_dir / "calib.toml").read_bytes()),
+                  "note": "the daemon must normalise with this file: awmd.toml [audio] calib = "
+                          f"\"{out_dir.as_posix()}/calib.toml\""},
+        "camera": {"frame_size": dataset.get("image_size"), "preprocess": "whole frame, bilinear "
+                   "(half-pixel, no antialias) to 224x224, ImageNet mean/std, NCHW"},
+        "notes": notes,
+        "training": {k: {kk: vv for kk, vv in v.items() if kk != "curve"}
+                     for k, v in training.get("stages", {}).items()},
+        "torch": torch.__version__.split("+")[0],
+        "onnx": onnx.__version__,
+        "graphs": graphs,
+    }
+    total = sum(g["bytes"] for g in graphs.values())
+    manifest["total_bytes"] = total
+    (out_dir / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    return manifest
+
+
+LOOKAHEAD_NOTES = ("Trained on awm-water-demos expert demonstrations (onnx/python/README.md, "
+                   "'Training on the water scene'). The policy reads current and predicted future "
+                   "audio latents and the camera image.")
+BASELINE_NOTES = ("No-lookahead baseline: the same graphs as ../water except policy_obs, whose "
+                  "future_latents input is multiplied by zero (the predicted future cannot reach the "
+                  "policy; the daemon runs the graph set unchanged). Policy trained like ../water's.")

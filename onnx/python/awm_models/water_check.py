@@ -1,0 +1,253 @@
+"""Offline check of trained water models on held-out demonstrations (issue 6, training part).
+
+Every tick the daemon would run (window full) goes through the exported graphs in onnxruntime
+(``runtime.ort_tick``, the daemon's order of operations and default step counts), with the
+episode's recorded audio and camera (open loop: the expert's trajectory) and the frame condition
+from the expert's previous chunk. Measured:
+
+* **World model**: MSE of the predicted 256 frames against the recorded future, against three
+  trivial predictors — repeat the last observed frame, the mean of the observed window, and
+  (a ceiling, not a predictor) the decoder applied to the encoded true future; and the **pitch**
+  (``pitch_hz``: the resonance's fundamental from its odd harmonics, median of 5 frames) at +0.5,
+  +1.0 and +2.0 s where the water runs then, predicted vs recorded, against the last observed
+  frames' pitch (the trivial predictor: no trend).
+* **Policy**: the *release tick*: from the first tick of the expert's hold, the tool's depth in
+  the button is integrated with the first step (50 ms) of each tick's chunk, and the button
+  disengages below 3 mm (``release_tick``; with the expert's own chunks it gives the tick of the
+  expert's release event); compared with the expert's own release tick, and turned into a proxy final level
+  `expert final level + fill rate × (policy release − expert release)` (success if in [0.9, 1.0)).
+  Open loop — after the first decision the recorded observations are the expert's, so only the
+  first release tick is meaningful; the closed-loop evaluation is `awm eval water`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from . import water
+from .runtime import load_sessions, ort_tick
+
+RETRACT_MPS = -0.01
+RELEASE_STEPS = 3
+RELEASE_M = 0.004
+DISENGAGE_M = 0.003
+PITCH_HORIZONS_S = (0.5, 1.0, 2.0)
+PHASE_HOLD = 2
+
+
+def mel_bin_hz(n_mels: int = 128, low: float = 20.0, high: float = 22050.0) -> np.ndarray:
+    """Centre frequency of each Kaldi mel bin (mel = 1127 ln(1 + f/700))."""
+    mel = lambda f: 1127.0 * np.log1p(f / 700.0)  # noqa: E731
+    m = np.linspace(mel(low), mel(high), n_mels + 2)[1:-1]
+    return 700.0 * (np.expm1(m / 1127.0))
+
+
+HZ = mel_bin_hz()
+_MEL = 1127.0 * np.log1p(HZ / 700.0)
+PITCH_CANDIDATES_HZ = np.exp(np.linspace(np.log(250.0), np.log(5500.0), 400))
+
+
+def _bin_of(f: np.ndarray) -> np.ndarray:
+    return np.interp(1127.0 * np.log1p(f / 700.0), _MEL, np.arange(len(_MEL)))
+
+
+def _at(v: np.ndarray, b: np.ndarray) -> np.ndarray:
+    i0 = np.clip(np.floor(b).astype(int), 0, len(_MEL) - 2)
+    a = b - i0
+    return v[..., i0] * (1 - a) + v[..., i0 + 1] * a
+
+
+_B1, _B3, _B5 = (_bin_of(k * PITCH_CANDIDATES_HZ) for k in (1, 3, 5))
+_HAS5 = 5 * PITCH_CANDIDATES_HZ < 20000.0
+
+
+def pitch_hz(frames: np.ndarray) -> np.ndarray:
+    """[..., 128] normalised log-Mel -> the resonance's fundamental, Hz: the candidate f0 with the
+    largest f0 + 3 f0 + 5 f0 (odd harmonics of a quarter-wave resonator) log-Mel sum. (The 3rd
+    harmonic's bin is often the strongest, so a plain arg-max is off by 3x.) Against the physics'
+    c / 4 L_air on held-out flowing frames: median error 1.6 %, 8 % of frames off by > 10 %."""
+    s = _at(frames, _B1) + _at(frames, _B3) + np.where(_HAS5, _at(frames, _B5), -1.0)
+    return PITCH_CANDIDATES_HZ[np.argmax(s, axis=-1)]
+
+
+def releases_now(chunk: np.ndarray) -> bool:
+    """The chunk backs off the button now: its first RELEASE_STEPS steps move the tool point more
+    than RELEASE_M off the button (the expert's chunk does at its release tick, never a tick
+    before: 6.6 mm vs 3.2 mm)."""
+    return float(chunk[:RELEASE_STEPS, 2].sum()) * water.CHUNK_STEP_S < -RELEASE_M
+
+
+def release_tick(ep, chunks: dict[int, np.ndarray]) -> int | None:
+    """Open-loop release: from the first tick of the expert's hold phase, the tool point's depth
+    past the button face (recorded there) is integrated with step 0 of each tick's chunk (its
+    tool-z velocity, the button's axis) for 50 ms; the button disengages below 3 mm. Returns the
+    tick at whose end it does (with the expert's own chunks: its release event's tick)."""
+    phase = ep.column("expert_phase")
+    hold = np.where(phase == PHASE_HOLD)[0]
+    if not hold.size:
+        return None
+    d = float(ep.column("button_depth_m")[hold[0]])
+    for i in range(int(hold[0]), ep.frames.shape[0]):
+        if i not in chunks:
+            continue
+        d += float(chunks[i][0, 2]) * water.TICK_S
+        if d < DISENGAGE_M:
+            return i
+    return None
+
+
+def retract_step(chunk: np.ndarray) -> int | None:
+    """First step whose tool-z velocity is below RETRACT_MPS (backing off the button)."""
+    idx = np.where(chunk[:, 2] < RETRACT_MPS)[0]
+    return int(idx[0]) if idx.size else None
+
+
+def image_tensor(frame: np.ndarray, cfg) -> np.ndarray:
+    return water.preprocess_images(frame[None], cfg).numpy().astype(np.float32)
+
+
+def run_episode(sessions: dict, ep: water.EpisodeData, cfg, steps: tuple[int, int], seed: int,
+                frame_cond: str = "expert", wm_metrics: bool = True) -> dict:
+    """All daemon ticks of one episode through the graphs; returns per-tick records.
+    ``frame_cond``: "expert" (the expert's previous chunk, as in training) or "policy" (the
+    policy's own previous chunk, as the daemon does; zeros at the first tick)."""
+    rng = np.random.default_rng(seed)
+    fps = water.wd.FBANK_FRAME_SHIFT / 44100.0
+    t_in, t_out = cfg.t_in, cfg.t_out
+    token_s = cfg.t_out * water.FRAME_S / cfg.l_out
+    recs = []
+    prev = None
+    for i in range(ep.frames.shape[0]):
+        n = int(ep.n_avail[i])
+        if n < t_in:
+            continue  # the daemon skips ticks while the window fills
+        spec = ep.window(i, t_in)[None, None].astype(np.float32)
+        fc = ep.frame_cond[i] if frame_cond == "expert" else water.fill_frame_cond(prev, water.TICK_S, cfg.l_out, token_s)
+        out = ort_tick(sessions, spec, image_tensor(ep.frames[i], cfg), fc[None],
+                       rng.standard_normal((1, cfg.l_out, cfg.latent_channels)).astype(np.float32),
+                       rng.standard_normal((1, cfg.horizon, cfg.action_dim)).astype(np.float32),
+                       steps[0], steps[1])
+        rec = {"tick": i, "actions": out["actions"][0]}
+        prev = out["actions"][0]
+        if wm_metrics and n + t_out <= ep.n_frames:  # a real future to compare with
+            truth = ep.future(i, t_in, t_out)
+            pred = out["predicted_spec"][0, 0]
+            last = spec[0, 0, -1]
+            rec["mse"] = {
+                "world_model": float(np.mean((pred - truth) ** 2)),
+                "repeat_last": float(np.mean((last[None] - truth) ** 2)),
+                "window_mean": float(np.mean((spec[0, 0].mean(0)[None] - truth) ** 2)),
+            }
+            halves = [sessions["audio_encoder"].run(None, {"spec": np.ascontiguousarray(
+                truth[None, None, k * t_in:(k + 1) * t_in])})[0] for k in range(t_out // t_in)]
+            dec = sessions["audio_decoder"].run(None, {"latents": np.concatenate(halves, 1)})[0][0, 0]
+            rec["mse"]["decode_true_future"] = float(np.mean((dec - truth) ** 2))
+            # Pitch where the water runs at the horizon (and ran in the last observed frame).
+            flowing = ep.column("flowing")
+            t_now = n * fps
+            pit = {}
+            for h in PITCH_HORIZONS_S:
+                k = int(round(h / 0.01))
+                tick_h = int(round((t_now + h) / water.TICK_S))
+                if k < t_out and tick_h < len(flowing) and flowing[tick_h] and flowing[i]:
+                    pit[h] = (float(np.median(pitch_hz(pred[k - 2:k + 3]))),
+                              float(np.median(pitch_hz(truth[k - 2:k + 3]))),
+                              float(np.median(pitch_hz(spec[0, 0, -5:]))))
+            rec["pitch"] = pit
+        recs.append(rec)
+    return {"ticks": recs}
+
+
+def release_analysis(ep: water.EpisodeData, recs: list[dict]) -> dict:
+    pressed = ep.column("button_pressed")
+    press_ticks = np.where(pressed > 0)[0]
+    first_press = int(press_ticks[0]) if press_ticks.size else None
+    expert_rel = release_tick(ep, {i: ep.actions[i] for i in range(ep.frames.shape[0])})
+    pol_rel = release_tick(ep, {r["tick"]: r["actions"] for r in recs})
+    rate = float(ep.meta["derived"]["fill_rate_per_s"])
+    final = float(ep.meta["outcome"]["final_level"])
+    out = {"seed": ep.seed, "first_press_tick": first_press, "expert_release_tick": expert_rel,
+           "policy_release_tick": pol_rel, "fill_rate_per_s": rate, "expert_final_level": final}
+    if expert_rel is not None and pol_rel is not None:
+        dt = (pol_rel - expert_rel) * water.TICK_S
+        out["release_error_s"] = dt
+        out["proxy_final_level"] = min(1.0, final + rate * dt)
+        out["proxy_success"] = bool(0.9 <= final + rate * dt < 1.0)
+    else:
+        out["release_error_s"] = None
+        out["proxy_final_level"] = 1.0 if pol_rel is None else None
+        out["proxy_success"] = False
+    # Chunk error against the expert over every daemon tick.
+    err = [np.mean((r["actions"] - ep.actions[r["tick"]]) ** 2) for r in recs]
+    out["chunk_rmse_mps"] = float(math.sqrt(np.mean(err))) if err else None
+    return out
+
+
+def summarise(results: list[dict]) -> dict:
+    recs = [r for res in results for r in res["ticks"] if "mse" in r]
+    mse = {k: float(np.mean([r["mse"][k] for r in recs])) for k in recs[0]["mse"]} if recs else {}
+    pitch = {}
+    for h in PITCH_HORIZONS_S:
+        rows = np.array([r["pitch"][h] for r in recs if h in r["pitch"]])
+        if len(rows):
+            pred, truth, last = rows.T
+            trend_true = truth - last
+            pitch[f"+{h:g}s"] = {
+                "n": int(len(rows)),
+                "mae_hz_world_model": float(np.mean(np.abs(pred - truth))),
+                "mae_hz_repeat_last": float(np.mean(np.abs(last - truth))),
+                "median_rel_err_world_model": float(np.median(np.abs(pred - truth) / truth)),
+                "median_rel_err_repeat_last": float(np.median(np.abs(last - truth) / truth)),
+                "mean_true_rise_hz": float(np.mean(trend_true)),
+                "mean_predicted_rise_hz": float(np.mean(pred - last)),
+                "trend_corr": float(np.corrcoef(pred - last, trend_true)[0, 1]) if len(rows) > 2 else None,
+            }
+    return {"ticks_compared": len(recs), "mse": mse, "pitch": pitch}
+
+
+def check(model_dir: Path, episodes: list[water.EpisodeData], seed: int = 0, log=print,
+          wm_metrics: bool = True) -> dict:
+    manifest = json.loads((Path(model_dir) / "manifest.json").read_text())
+    cfg = water.MODEL_CONFIGS[manifest["model_config"]]
+    steps = (manifest["default_steps"]["world_model_field"], manifest["default_steps"]["policy_field"])
+    sessions = load_sessions(model_dir)
+    results, releases = [], []
+    own = []
+    for k, ep in enumerate(episodes):
+        res = run_episode(sessions, ep, cfg, steps, seed * 100003 + ep.seed, "expert", wm_metrics)
+        results.append(res)
+        rel = release_analysis(ep, res["ticks"])
+        releases.append(rel)
+        res2 = run_episode(sessions, ep, cfg, steps, seed * 100003 + ep.seed, "policy", False)
+        rel2 = release_analysis(ep, res2["ticks"])
+        own.append(rel2)
+        log(f"  {model_dir.name} seed {ep.seed}: expert release tick {rel['expert_release_tick']}, "
+            f"policy {rel['policy_release_tick']} / {rel2['policy_release_tick']} (expert / own frame_cond), "
+            f"proxy level {_fmt(rel['proxy_final_level'])} / {_fmt(rel2['proxy_final_level'])}, "
+            f"chunk rmse {rel['chunk_rmse_mps']:.4f}")
+    out = {"model_dir": str(model_dir), "variant": manifest.get("variant"), "episodes": len(episodes),
+           "world_model": summarise(results) if wm_metrics else None,
+           "release_expert_frame_cond": _release_summary(releases),
+           "release_own_frame_cond": _release_summary(own)}
+    return out
+
+
+def _fmt(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
+def _release_summary(releases: list[dict]) -> dict:
+    errs = [r["release_error_s"] for r in releases if r["release_error_s"] is not None]
+    return {
+        "per_episode": releases,
+        "released": len(errs),
+        "mean_abs_error_s": float(np.mean(np.abs(errs))) if errs else None,
+        "mean_error_s": float(np.mean(errs)) if errs else None,
+        "max_abs_error_s": float(np.max(np.abs(errs))) if errs else None,
+        "proxy_successes": int(sum(r["proxy_success"] for r in releases)),
+        "chunk_rmse_mps": float(np.mean([r["chunk_rmse_mps"] for r in releases])),
+    }

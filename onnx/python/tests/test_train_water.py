@@ -1,0 +1,237 @@
+"""Smoke training of the water models (CI): 2 tiny episodes from awm-water-demos, features through
+the awm binary, a few steps of every stage on a tiny configuration, export of both bundles,
+contract validation and a tick through onnxruntime. Plus checks of the bundled trained models."""
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+
+import train_water
+from awm_models import water
+from awm_models.contract import load_contract, validate_file
+from awm_models.onnx_export import sha256_bytes
+from awm_models.runtime import load_sessions, ort_tick
+
+REPO = Path(__file__).resolve().parents[3]
+DEMOS_BIN = Path(os.environ.get("AWM_WATER_DEMOS", REPO / "target" / "debug" / "awm-water-demos"))
+AWM_BIN = Path(os.environ.get("AWM_BIN", REPO / "target" / "debug" / "awm"))
+BUNDLES = {"water": "lookahead", "water-baseline": "no_lookahead"}
+GRAPHS = list(load_contract()["graphs"])
+# onnx/CONTRACT.md: the ops the realtime graphs use (tract and ONNX Runtime run all of them).
+ALLOWED_OPS = {"Add", "Concat", "Constant", "Conv", "Cos", "Div", "Erf", "Gather", "Gemm", "Identity",
+               "LayerNormalization", "MatMul", "Mul", "ReduceMean", "Relu", "Reshape", "Sigmoid", "Sin",
+               "Slice", "Softmax", "Split", "Squeeze", "Transpose", "Unsqueeze"}
+
+
+def _binaries():
+    missing = [str(p) for p in (DEMOS_BIN, AWM_BIN) if not p.exists()]
+    if missing:
+        pytest.skip(f"not built: {', '.join(missing)} — run `cargo build -p awm-daemon --bin awm "
+                    f"-p awm-water --bin awm-water-demos` (or set AWM_WATER_DEMOS / AWM_BIN)")
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    _binaries()
+    root = tmp_path_factory.mktemp("train-water")
+    demos = root / "demos"
+    water.generate_demos(demos, episodes=2, seed=7, image_size=32, tail_s=0.25, binary=DEMOS_BIN)
+    out, base = root / "water", root / "water-baseline"
+    rc = train_water.main(["train", "--demos", str(demos), "--preset", "smoke", "--awm", str(AWM_BIN),
+                           "--work", str(root / "work"), "--out", str(out), "--baseline-out", str(base)])
+    assert rc == 0
+    return {"root": root, "demos": demos, "out": out, "base": base}
+
+
+def _tick(model_dir: Path, seed: int = 0, future_scale: float | None = None):
+    m = json.loads((model_dir / "manifest.json").read_text())
+    d = m["dims"]
+    rng = np.random.default_rng(seed)
+    s = load_sessions(model_dir)
+    spec = rng.uniform(-1, 1, (1, 1, d["T_in"], d["M"])).astype(np.float32)
+    image = rng.standard_normal((1, 3, 224, 224)).astype(np.float32)
+    fc = np.zeros((1, d["L_out"], d["C_f"]), np.float32)
+    out = ort_tick(s, spec, image, fc, rng.standard_normal((1, d["L_out"], d["C"])).astype(np.float32),
+                   rng.standard_normal((1, d["H"], d["A"])).astype(np.float32),
+                   m["default_steps"]["world_model_field"], m["default_steps"]["policy_field"])
+    return s, out
+
+
+def test_smoke_training_exports_valid_bundles(smoke):
+    for folder, variant in ((smoke["out"], "lookahead"), (smoke["base"], "no_lookahead")):
+        manifest = json.loads((folder / "manifest.json").read_text())
+        assert manifest["trained"] is True and manifest["variant"] == variant
+        assert manifest["dataset"]["seed"] == 7 and manifest["dataset"]["episodes"] == 2
+        assert "train_water.py train" in manifest["command"]
+        assert (folder / "calib.toml").exists() and (folder / "training.json").exists()
+        for graph in GRAPHS:
+            g = manifest["graphs"][graph]
+            data = (folder / g["file"]).read_bytes()
+            assert sha256_bytes(data) == g["sha256"] and g["trained"] is True
+            validate_file(folder / g["file"], graph)
+            model = onnx.load(str(folder / g["file"]))
+            assert {n.op_type for n in model.graph.node} <= ALLOWED_OPS, graph
+            meta = {p.key: p.value for p in model.metadata_props}
+            assert meta["awm.trained"] == "true"
+            if graph in water.POLICY_GRAPHS:
+                assert meta["awm.variant"] == variant
+        training = json.loads((folder / "training.json").read_text())
+        for stage in ("autoencoder", "world_model", "policy_lookahead", "policy_no_lookahead"):
+            assert training["stages"][stage]["curve"], stage
+            assert all(np.isfinite(p["loss"]) for p in training["stages"][stage]["curve"])
+
+
+def test_smoke_bundles_run_in_onnxruntime(smoke):
+    for folder in (smoke["out"], smoke["base"]):
+        _, out = _tick(folder)
+        assert out["actions"].shape == (1, 16, 6) and np.all(np.isfinite(out["actions"]))
+        assert out["predicted_spec"].shape == (1, 1, 256, 128) and np.all(np.isfinite(out["predicted_spec"]))
+
+
+def test_baseline_shares_audio_graphs_and_ignores_the_future(smoke):
+    a = json.loads((smoke["out"] / "manifest.json").read_text())["graphs"]
+    b = json.loads((smoke["base"] / "manifest.json").read_text())["graphs"]
+    for g in ("audio_encoder", "world_model_field", "audio_decoder"):
+        assert a[g]["sha256"] == b[g]["sha256"], g
+    _assert_future_ignored(smoke["base"], expect_ignored=True)
+
+
+def _assert_future_ignored(folder: Path, expect_ignored: bool):
+    m = json.loads((folder / "manifest.json").read_text())
+    d = m["dims"]
+    s = load_sessions(folder)
+    rng = np.random.default_rng(3)
+    cur = rng.standard_normal((1, d["L_in"], d["C"])).astype(np.float32)
+    img = rng.standard_normal((1, d["D_img"])).astype(np.float32)
+    outs = [s["policy_obs"].run(None, {"current_latents": cur, "image_features": img,
+                                       "future_latents": rng.standard_normal((1, d["L_out"], d["C"])).astype(np.float32)})[0]
+            for _ in range(2)]
+    same = np.allclose(outs[0], outs[1], atol=1e-6)
+    assert same == expect_ignored
+
+
+def test_daemon_view_of_an_episode(smoke):
+    """Windows, targets and frame conditions are the daemon's (daemon/src/tick.rs)."""
+    cfg = water.TINY
+    eps = water.load_demos(smoke["demos"], smoke["root"] / "work" / "calib.toml", AWM_BIN,
+                           smoke["root"] / "work" / "features-test", cfg, log=lambda *_: None)
+    ep = eps[0]
+    feats = np.load(smoke["root"] / "work" / "features-test" / f"{ep.name}.npy")
+    for i in (26, 40, ep.frames.shape[0] - 1):
+        n = water.wd.fbank_frames_available(i)
+        assert n >= 128
+        assert np.array_equal(ep.window(i, 128), feats[n - 128:n])
+        fut = ep.future(i, 128, 256)
+        real = max(0, min(256, feats.shape[0] - n))
+        assert fut.shape == (256, 128) and np.array_equal(fut[:real], feats[n:n + real])
+    # Before the window is full: background frames in front of the frames heard so far.
+    n = water.wd.fbank_frames_available(10)
+    assert np.array_equal(ep.window(10, 128)[128 - n:], feats[:n])
+    # The frame condition: the previous chunk 50 ms old at 80 ms tokens (tick.rs's unit test).
+    chunk = np.zeros((16, 6), np.float32)
+    chunk[:, 0] = np.arange(16)
+    fc = water.fill_frame_cond(chunk, 0.0, 32, 0.08)
+    assert abs(fc[0, 0] - 0.8) < 1e-6 and abs(fc[1, 0] - 2.4) < 1e-5 and fc[10, 0] == 0.0
+    assert np.array_equal(water.fill_frame_cond(None, 0.05, 32, 0.08), np.zeros((32, 6), np.float32))
+    assert np.array_equal(ep.frame_cond[5], water.fill_frame_cond(ep.actions[4], 0.05, 32, 0.08))
+    assert not ep.frame_cond[0].any()
+
+
+def test_image_preprocessing_matches_the_camera_crate():
+    cfg = water.TINY
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (1, 224, 224, 3), dtype=np.uint8)
+    x = water.preprocess_images(img, cfg).numpy()
+    want = (img[0].astype(np.float64) / 255.0 - np.array(cfg.image_mean)) / np.array(cfg.image_std)
+    assert np.allclose(x[0].transpose(1, 2, 0), want, atol=1e-5)  # identity resize at 224
+    # Upscaling 2x with half-pixel centres: output pixel 1 samples input 0.25 (clamped at 0 for 0).
+    small = np.zeros((1, 2, 2, 3), np.uint8)
+    small[0, 0, 1] = 255
+    up = water.preprocess_images(small, cfg).numpy()[0, 0] * cfg.image_std[0] + cfg.image_mean[0]
+    assert abs(up[0, 0]) < 1e-6 and abs(up[0, 223] - 1.0) < 1e-6
+
+
+@pytest.mark.parametrize("name", sorted(BUNDLES))
+def test_bundled_trained_models(name):
+    folder = REPO / "onnx" / "models" / name
+    if not (folder / "manifest.json").exists():
+        pytest.skip(f"{folder} has not been trained yet")
+    m = json.loads((folder / "manifest.json").read_text())
+    assert m["trained"] is True and m["variant"] == BUNDLES[name] and m["model_config"] == "realtime"
+    assert m["command"].startswith("nice -n 19 .venv/bin/python onnx/python/train_water.py train")
+    assert sha256_bytes((folder / "calib.toml").read_bytes()) == m["calib"]["sha256"]
+    for graph in GRAPHS:
+        g = m["graphs"][graph]
+        assert sha256_bytes((folder / g["file"]).read_bytes()) == g["sha256"], graph
+        assert g["trained"] is True and set(g["ops"]) <= ALLOWED_OPS, graph
+        validate_file(folder / g["file"], graph)
+    total = sum(json.loads((REPO / "onnx" / "models" / n / "manifest.json").read_text())["total_bytes"]
+                for n in BUNDLES if (REPO / "onnx" / "models" / n / "manifest.json").exists())
+    assert total <= 20 * 1024 * 1024
+    _, out = _tick(folder)
+    assert np.all(np.isfinite(out["actions"])) and np.abs(out["actions"]).max() < 1.0
+    _assert_future_ignored(folder, expect_ignored=(BUNDLES[name] == "no_lookahead"))
+
+
+def test_chunk_policy_field_is_a_flow_matching_field():
+    """ChunkPolicyField's loss is the flow-matching MSE (t ≤ 0.95), and Euler's last step lands
+    on the predicted chunk."""
+    import torch
+
+    from awm_models.losses import fm_loss, fm_sample
+
+    torch.manual_seed(0)
+    cfg = water.TINY
+    p = water.build_policy(cfg, 0, True, [0.02, 0.02, 0.06, 0.02, 0.02, 0.02])
+    for m in p.values():  # adaLN-Zero starts at zero output; perturb so the check means something
+        for q in m.parameters():
+            q.data.add_(0.05 * torch.randn_like(q))
+    obs_m, field = p["policy_obs"], p["policy_field"]
+    cur, fut = torch.randn(4, cfg.l_in, cfg.latent_channels), torch.randn(4, cfg.l_out, cfg.latent_channels)
+    feats, acts = torch.randn(4, cfg.image_features), 0.05 * torch.randn(4, cfg.horizon, cfg.action_dim)
+    g = torch.Generator().manual_seed(1)
+    _, t, u = fm_sample(acts, g)
+    t = t * 0.95  # the loss floors 1 - t at 0.05
+    x0 = acts - u
+    x_t = (1 - t)[:, None, None] * x0 + t[:, None, None] * acts
+    with torch.no_grad():
+        obs = obs_m(cur, fut, feats)
+        want = fm_loss(field(obs, x_t, t), u)
+        got = water.chunk_policy_loss(obs_m, field, cur, fut, feats, acts, torch.Generator().manual_seed(1))
+    # chunk_policy_loss draws the same x0 and t from the same generator, but t unscaled: recompute
+    with torch.no_grad():
+        a_hat = field.predict_chunk(obs, x_t, t)
+        direct = torch.mean(((a_hat - acts) / (1 - t)[:, None, None]) ** 2)
+    assert torch.allclose(want, direct, rtol=1e-4)
+    assert torch.isfinite(got)
+    # The last Euler step of an 8-step run (t = 7/8, dt = 1/8) lands on the predicted chunk.
+    x = torch.randn(4, cfg.horizon, cfg.action_dim)
+    t8 = torch.full((4,), 7 / 8)
+    with torch.no_grad():
+        assert torch.allclose(x + (1 / 8) * field(obs, x, t8), field.predict_chunk(obs, x, t8), atol=1e-5)
+
+
+@pytest.mark.parametrize("name", sorted(BUNDLES))
+def test_bundled_trained_models_run_in_tract(name):
+    """tract (the daemon's built-in engine) gives onnxruntime's outputs on every trained graph."""
+    tract = pytest.importorskip("tract")
+    from awm_models.onnx_export import example_inputs
+
+    folder = REPO / "onnx" / "models" / name
+    if not (folder / "manifest.json").exists():
+        pytest.skip(f"{folder} has not been trained yet")
+    cfg = water.MODEL_CONFIGS[json.loads((folder / "manifest.json").read_text())["model_config"]]
+    sessions = load_sessions(folder)
+    contract = load_contract()
+    for graph in GRAPHS:
+        ins = example_inputs(cfg, graph, seed=1)
+        names = [s["name"] for s in contract["graphs"][graph]["inputs"]]
+        want = sessions[graph].run(None, ins)[0]
+        model = tract.onnx().load(str(folder / f"{graph}.onnx")).into_model().into_runnable()
+        got = model.run([ins[n] for n in names])[0].to_numpy()
+        tol = 1e-4 * max(1.0, float(np.max(np.abs(want))))  # policy_field divides by 1 - t
+        assert got.shape == want.shape and float(np.max(np.abs(got - want))) <= tol, graph

@@ -1,0 +1,209 @@
+#!/usr/bin/env python3
+"""Trains the water-filling models from awm-water-demos demonstrations and exports them to the
+ONNX contract: the world-model policy (--out) and the no-lookahead baseline (--baseline-out).
+
+    # the bundled models (≈ 20 min on 2 cores; onnx/python/README.md, "Training on the water scene")
+    nice -n 19 .venv/bin/python onnx/python/train_water.py train --episodes 100 --seed 0 \\
+        --out onnx/models/water --baseline-out onnx/models/water-baseline
+
+    # offline check on held-out seeds: world-model prediction vs trivial predictors, release timing
+    .venv/bin/python onnx/python/train_water.py check --models onnx/models/water \\
+        --baseline onnx/models/water-baseline --episodes 20 --seed 1000
+
+`train` generates the demonstrations with target/{release,debug}/awm-water-demos unless --demos
+names a folder, computes the features with `awm calib audio` + `awm fbank` (the daemon's front
+end; --awm PATH, else target/release/awm, else target/debug/awm), trains, and writes each bundle:
+the six graphs (awm.trained = "true"), calib.toml, training.json (loss curves), manifest.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import shlex
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import torch  # noqa: E402
+
+from awm_models import water  # noqa: E402
+from awm_models.contract import validate_file  # noqa: E402
+
+
+def rel(p: Path) -> str:
+    p = Path(p).resolve()
+    try:
+        return p.relative_to(water.REPO).as_posix()
+    except ValueError:
+        return p.as_posix()
+
+
+def cmd_train(a: argparse.Namespace) -> int:
+    t_start = time.perf_counter()
+    torch.set_num_threads(a.threads)
+    tc = water.PRESETS[a.preset]
+    overrides = {k: getattr(a, k) for k in ("ae_steps", "wm_steps", "policy_steps") if getattr(a, k) is not None}
+    if a.train_seed is not None:
+        overrides["seed"] = a.train_seed
+    tc = dataclasses.replace(tc, **overrides)
+    cfg = tc.cfg
+    awm = water.find_binary("awm", a.awm)
+    log = functools.partial(print, flush=True)
+    with tempfile.TemporaryDirectory(prefix="awm-train-water-") as tmp:
+        work = Path(a.work) if a.work else Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        if a.demos:
+            demos = Path(a.demos)
+            demos_cmd = None
+        else:
+            demos = work / "demos"
+            demos_cmd = water.generate_demos(demos, a.episodes, a.seed, a.image_size, a.tail_s,
+                                             water.find_binary("awm-water-demos", a.demos_bin) if a.demos_bin else None)
+            log(f"generated {a.episodes} episodes (seeds {a.seed}..{a.seed + a.episodes - 1}) in "
+                f"{time.perf_counter() - t_start:.0f} s")
+        calib = water.calibrate(demos, work / "calib.toml", awm)
+        episodes = water.load_demos(demos, calib, awm, work / "features", cfg, log)
+        ds_meta = json.loads((demos / "dataset.json").read_text())
+        dataset = {
+            "generator": "awm-water-demos",
+            "seed": ds_meta["seed"],
+            "episodes": len(episodes),
+            "seeds": [e.seed for e in episodes][:1] + [e.seed for e in episodes][-1:],
+            "successes": ds_meta["successes"],
+            "image_size": ds_meta["image_size"],
+            "tail_s": ds_meta["tail_s"],
+            "ticks": int(sum(e.frames.shape[0] for e in episodes)),
+            "training_ticks": int(sum(len(e.train_ticks) for e in episodes)),
+            "command": (f"awm-water-demos --episodes {len(episodes)} --seed {ds_meta['seed']} "
+                        f"--image-size {ds_meta['image_size']} --tail-s {ds_meta['tail_s']}"),
+            "features": "awm calib audio DEMOS --out calib.toml; awm fbank audio.wav --calib calib.toml",
+        }
+        result = water.train(episodes, tc, log)
+        train_wall = time.perf_counter() - t_start
+
+        argv = ["nice", "-n", "19", ".venv/bin/python", "onnx/python/train_water.py", "train"]
+        argv += ["--demos", a.demos] if a.demos else ["--episodes", str(a.episodes), "--seed", str(a.seed)]
+        if not a.demos and a.image_size != 112:
+            argv += ["--image-size", str(a.image_size)]
+        if not a.demos and a.tail_s != 3.0:
+            argv += ["--tail-s", str(a.tail_s)]
+        if a.preset != "bundled":
+            argv += ["--preset", a.preset]
+        for k, v in overrides.items():
+            argv += [f"--{'train-seed' if k == 'seed' else k.replace('_', '-')}", str(v)]
+        argv += ["--out", rel(a.out)]
+        if a.baseline_out:
+            argv += ["--baseline-out", rel(a.baseline_out)]
+        command = shlex.join(argv)
+        record = dict(result["record"], command=command, dataset=dataset,
+                      wall_s_training=round(train_wall, 1), threads=a.threads)
+        m, pols = result["models"], result["policies"]
+        bundles = [(Path(a.out), "lookahead", pols["lookahead"], water.LOOKAHEAD_NOTES)]
+        if a.baseline_out:
+            bundles.append((Path(a.baseline_out), "no_lookahead", pols["no_lookahead"], water.BASELINE_NOTES))
+        total, cache = 0, {}
+        for out, variant, pol, notes in bundles:
+            manifest = water.export_bundle({**m, **pol}, cfg, out, variant=variant, seed=tc.seed,
+                                           command=command, dataset=dataset, calib=calib,
+                                           training=record, notes=notes, cache=cache)
+            for graph, g in manifest["graphs"].items():
+                validate_file(out / g["file"], graph)
+            total += manifest["total_bytes"]
+            log(f"{variant}: {len(manifest['graphs'])} graphs, {manifest['total_bytes'] / 1e6:.2f} MB -> {out}")
+    log(f"done in {time.perf_counter() - t_start:.0f} s (training {train_wall:.0f} s); "
+        f"bundles {total / 1e6:.2f} MB")
+    if total > water.MAX_BUNDLE_BYTES:
+        print(f"error: bundles are {total} bytes, over {water.MAX_BUNDLE_BYTES}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_check(a: argparse.Namespace) -> int:
+    from awm_models import water_check
+
+    t0 = time.perf_counter()
+    awm = water.find_binary("awm", a.awm)
+    bundles = [Path(a.models)] + ([Path(a.baseline)] if a.baseline else [])
+    report = {"command": shlex.join(["onnx/python/train_water.py", *sys.argv[2:]]) if a.argv is None else a.argv,
+              "seeds": [a.seed, a.seed + a.episodes - 1], "bundles": {}}
+    with tempfile.TemporaryDirectory(prefix="awm-check-water-") as tmp:
+        work = Path(a.work) if a.work else Path(tmp)
+        demos = Path(a.demos) if a.demos else work / "demos"
+        if not a.demos:
+            water.generate_demos(demos, a.episodes, a.seed, a.image_size, a.tail_s)
+        for b in bundles:
+            manifest = json.loads((b / "manifest.json").read_text())
+            cfg = water.MODEL_CONFIGS[manifest["model_config"]]
+            episodes = water.load_demos(demos, b / "calib.toml", awm, work / f"features-{b.name}", cfg,
+                                        log=lambda *_: None)
+            print(f"{b}: {len(episodes)} held-out episodes")
+            r = water_check.check(b, episodes, seed=a.noise_seed, log=functools.partial(print, flush=True),
+                                  wm_metrics=(b == bundles[0]))
+            report["bundles"][b.name] = r
+            if r["world_model"]:
+                wmr = r["world_model"]
+                print(f"{b.name}: world-model MSE over {wmr['ticks_compared']} ticks: " +
+                      ", ".join(f"{k} {v:.4f}" for k, v in wmr["mse"].items()))
+                for h, p in wmr["pitch"].items():
+                    print(f"  pitch {h}: MAE world model {p['mae_hz_world_model']:.0f} Hz vs repeat-last "
+                          f"{p['mae_hz_repeat_last']:.0f} Hz (n {p['n']}; true rise {p['mean_true_rise_hz']:.0f} Hz, "
+                          f"predicted {p['mean_predicted_rise_hz']:.0f} Hz, corr {p['trend_corr']:.2f})")
+            for key in ("release_expert_frame_cond", "release_own_frame_cond"):
+                rel = r[key]
+                print(f"  {key}: {rel['released']}/{r['episodes']} released, mean |error| "
+                      f"{rel['mean_abs_error_s']} s (mean {rel['mean_error_s']}, max {rel['max_abs_error_s']}), "
+                      f"proxy successes {rel['proxy_successes']}/{r['episodes']}, chunk RMSE "
+                      f"{rel['chunk_rmse_mps']:.4f} m/s", flush=True)
+    report["wall_s"] = round(time.perf_counter() - t0, 1)
+    if a.json:
+        Path(a.json).write_text(json.dumps(report, indent=1) + "\n")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("train", help="train and export")
+    t.add_argument("--demos", help="an existing awm-water-demos folder (else generated)")
+    t.add_argument("--episodes", type=int, default=100)
+    t.add_argument("--seed", type=int, default=0, help="dataset seed: episode i uses seed + i")
+    t.add_argument("--image-size", type=int, default=112)
+    t.add_argument("--tail-s", type=float, default=3.0)
+    t.add_argument("--preset", choices=sorted(water.PRESETS), default="bundled")
+    t.add_argument("--ae-steps", type=int)
+    t.add_argument("--wm-steps", type=int)
+    t.add_argument("--policy-steps", type=int)
+    t.add_argument("--train-seed", type=int)
+    t.add_argument("--threads", type=int, default=1,
+                   help="torch threads (1: as fast as 2 on the shared 2-core machine, measured)")
+    t.add_argument("--awm", help="the awm binary (default target/release/awm, else target/debug/awm)")
+    t.add_argument("--demos-bin", help="the awm-water-demos binary")
+    t.add_argument("--work", help="keep intermediate files (demos, features, calib) here")
+    t.add_argument("--out", type=Path, required=True, help="the lookahead bundle's folder")
+    t.add_argument("--baseline-out", type=Path, help="the no-lookahead baseline bundle's folder")
+    t.set_defaults(func=cmd_train)
+    c = sub.add_parser("check", help="offline check on held-out seeds")
+    c.add_argument("--models", required=True, help="the lookahead bundle")
+    c.add_argument("--baseline", help="the no-lookahead bundle")
+    c.add_argument("--demos", help="an existing held-out demos folder (else generated)")
+    c.add_argument("--episodes", type=int, default=20)
+    c.add_argument("--seed", type=int, default=1000)
+    c.add_argument("--image-size", type=int, default=112)
+    c.add_argument("--tail-s", type=float, default=3.0)
+    c.add_argument("--noise-seed", type=int, default=0)
+    c.add_argument("--awm")
+    c.add_argument("--work")
+    c.add_argument("--json", help="write the full report here")
+    c.set_defaults(func=cmd_check, argv=None)
+    a = ap.parse_args(argv)
+    return a.func(a)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
