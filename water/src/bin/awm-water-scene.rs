@@ -294,21 +294,14 @@ fn main() -> Result<()> {
             })
         })
         .collect();
-    let v = json!({
+    // The outcome's fields as the dataset writes them, with the eval's status words.
+    let mut v = awm_water::dataset::outcome_json(&o);
+    v["status"] = json!(status);
+    v["success"] = json!(o.status == Status::Success);
+    let extra = json!({
         "format": "awm-water-scene",
         "version": 1,
         "seed": args.seed,
-        "status": status,
-        "success": o.status == Status::Success,
-        "decided_at_s": o.decided_at_s,
-        "final_level": o.final_level,
-        "level_at_release": o.level_at_release,
-        "release_time_s": o.release_time_s,
-        "first_press_s": o.first_press_s,
-        "presses": o.presses,
-        "spilled_l": o.spilled_l,
-        "max_depth_m": o.max_depth_m,
-        "over_travel": o.over_travel,
         "fill_rate_per_s": fill_rate,
         "tool_start_m": start_pose.position,
         "tool_final_m": scene.tool_pose().position,
@@ -326,6 +319,9 @@ fn main() -> Result<()> {
         "max_late_ms": n.max_late_ns as f64 * 1e-6,
         "events": events,
     });
+    if let (Some(dst), serde_json::Value::Object(src)) = (v.as_object_mut(), extra) {
+        dst.extend(src);
+    }
     std::fs::write(&args.out, format!("{v}\n"))
         .with_context(|| format!("writing {}", args.out.display()))?;
     println!(

@@ -155,7 +155,7 @@ pub(crate) fn frame_size(dir: &Path) -> Result<u32> {
     }
 }
 
-fn status_name(s: Status) -> &'static str {
+pub(crate) fn status_name(s: Status) -> &'static str {
     match s {
         Status::Success => "success",
         Status::Failed(Failure::Overflow) => "overflow",
@@ -164,7 +164,7 @@ fn status_name(s: Status) -> &'static str {
     }
 }
 
-fn num(v: Option<f64>) -> Value {
+pub(crate) fn num(v: Option<f64>) -> Value {
     match v {
         Some(x) if x.is_finite() => json!(x),
         _ => Value::Null,
@@ -172,7 +172,7 @@ fn num(v: Option<f64>) -> Value {
 }
 
 /// FNV-1a (64-bit) over every command's time and twist bits: equal digests = the same commands.
-fn commands_digest(cmds: &[awm_ipc::TwistCommand]) -> String {
+pub(crate) fn commands_digest(cmds: &[awm_ipc::TwistCommand]) -> String {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for c in cmds {
         let words = std::iter::once(c.header.timestamp_ns)
@@ -187,7 +187,31 @@ fn commands_digest(cmds: &[awm_ipc::TwistCommand]) -> String {
     format!("{h:016x}")
 }
 
-fn fmt3(v: Option<f64>) -> String {
+/// The scene configuration of `args` (`--time-limit`).
+pub(crate) fn scene_config(args: &WaterArgs) -> Result<SceneConfig> {
+    let mut scene_cfg = SceneConfig::default();
+    if let Some(t) = args.time_limit {
+        if !(t.is_finite() && t > 0.0 && t <= 3600.0) {
+            bail!("--time-limit {t}: must be in (0, 3600] seconds");
+        }
+        scene_cfg.time_limit_s = t;
+    }
+    scene_cfg.validate().context("the scene configuration")?;
+    Ok(scene_cfg)
+}
+
+/// Trial `i`'s seed is `--seed + i`.
+pub(crate) fn trial_seeds(args: &WaterArgs) -> Result<Vec<u64>> {
+    (0..args.trials)
+        .map(|i| {
+            args.seed
+                .checked_add(i)
+                .context("--seed + --trials overflows u64")
+        })
+        .collect()
+}
+
+pub(crate) fn fmt3(v: Option<f64>) -> String {
     v.map_or_else(|| "-".into(), |x| format!("{x:.3}"))
 }
 
@@ -213,14 +237,7 @@ pub fn run(args: WaterArgs) -> Result<()> {
         cfg.audio.calib = Some(calib);
     }
     let side = frame_size(&dir)?;
-    let mut scene_cfg = SceneConfig::default();
-    if let Some(t) = args.time_limit {
-        if !(t.is_finite() && t > 0.0 && t <= 3600.0) {
-            bail!("--time-limit {t}: must be in (0, 3600] seconds");
-        }
-        scene_cfg.time_limit_s = t;
-    }
-    scene_cfg.validate().context("the scene configuration")?;
+    let scene_cfg = scene_config(&args)?;
     let period_s = cfg.control.period_ms as f64 * 1e-3;
     // Enough ticks that the scene is stepped past its time limit (it decides there).
     let ticks = (scene_cfg.time_limit_s / period_s).ceil() as u64 + 2;
@@ -237,13 +254,7 @@ pub fn run(args: WaterArgs) -> Result<()> {
     }
     .min(usize::try_from(args.trials).unwrap_or(usize::MAX))
     .max(1);
-    let seeds = (0..args.trials)
-        .map(|i| {
-            args.seed
-                .checked_add(i)
-                .context("--seed + --trials overflows u64")
-        })
-        .collect::<Result<Vec<_>>>()?;
+    let seeds = trial_seeds(&args)?;
     if args.record_every == 0 {
         bail!("--record-every 0: must be at least 1");
     }

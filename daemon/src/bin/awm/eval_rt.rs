@@ -33,7 +33,9 @@ use awm_water::{SAMPLE_RATE, Scene, SceneConfig};
 use serde_json::{Value, json};
 
 use crate::chain::{Proc, arm_still, sibling};
-use crate::eval::{WaterArgs, frame_size, model_dir};
+use crate::eval::{
+    WaterArgs, commands_digest, fmt3, frame_size, model_dir, scene_config, trial_seeds,
+};
 
 /// Telemetry slot of the inference stage.
 const STAGE_INFER: usize = 3;
@@ -46,27 +48,6 @@ const _: () = assert!(matches!(
 const DAEMON_START: Duration = Duration::from_secs(120);
 /// How long the scene may run past its time limit (its start, the arm check, the JSON).
 const SCENE_MARGIN: Duration = Duration::from_secs(30);
-
-fn fmt3(v: Option<f64>) -> String {
-    v.map_or_else(|| "-".into(), |x| format!("{x:.3}"))
-}
-
-/// FNV-1a (64-bit) over every command's time and twist bits, as the virtual eval's
-/// `commands_fnv1a` (in real time it differs from run to run).
-fn commands_digest(cmds: &[TwistCommand]) -> String {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for c in cmds {
-        let words = std::iter::once(c.header.timestamp_ns)
-            .chain(c.linear.iter().chain(&c.angular).map(|x| x.to_bits()));
-        for w in words {
-            for b in w.to_le_bytes() {
-                h ^= u64::from(b);
-                h = h.wrapping_mul(0x0000_0100_0000_01b3);
-            }
-        }
-    }
-    format!("{h:016x}")
-}
 
 /// The iceoryx2 root of this run: `AWM_IPC_ROOT` / the default, or (an ordinary user without
 /// `/run/awm`) a folder of this user's, as `awm run` does.
@@ -318,24 +299,11 @@ pub fn run(args: &WaterArgs) -> Result<()> {
     let models = model_dir(args)?;
     let side = frame_size(&models)?;
     let (daemon, cfg) = DaemonToml::new(args, &models, side)?;
-    let mut scene_cfg = SceneConfig::default();
-    if let Some(t) = args.time_limit {
-        if !(t.is_finite() && t > 0.0 && t <= 3600.0) {
-            bail!("--time-limit {t}: must be in (0, 3600] seconds");
-        }
-        scene_cfg.time_limit_s = t;
-    }
-    scene_cfg.validate().context("the scene configuration")?;
+    let scene_cfg = scene_config(args)?;
     if args.jobs.is_some_and(|j| j > 1) {
         eprintln!("awm eval: --real-time runs one trial at a time (--jobs is ignored)");
     }
-    let seeds = (0..args.trials)
-        .map(|i| {
-            args.seed
-                .checked_add(i)
-                .context("--seed + --trials overflows u64")
-        })
-        .collect::<Result<Vec<_>>>()?;
+    let seeds = trial_seeds(args)?;
     let bin_dir = std::env::current_exe()
         .context("locating the awm executable")?
         .parent()
