@@ -2,8 +2,10 @@ import copy
 import json
 from pathlib import Path
 
+import numpy as np
 import onnx
 import pytest
+from onnx import numpy_helper
 
 from awm_models import REALTIME, build
 from awm_models.contract import ContractError, load_contract, validate_file, validate_model
@@ -44,9 +46,46 @@ def test_export_is_deterministic(exported, tmp_path):
         assert again["graphs"][graph]["sha256"] == manifest["graphs"][graph]["sha256"], graph
 
 
+def _tensors(model: onnx.ModelProto) -> dict:
+    """Every initializer and Constant-node tensor of a graph, by name."""
+    out = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
+    for n in model.graph.node:
+        for a in n.attribute:
+            if n.op_type == "Constant" and a.type == onnx.AttributeProto.TENSOR:
+                out[n.output[0]] = numpy_helper.to_array(a.t)
+    return out
+
+
+def _same_but_rounding(fresh: Path, committed: Path) -> str | None:
+    """None if the two graphs have the same nodes and tensors up to float32 rounding (1e-6
+    relative): torch's vectorised exp/sin differ in the last bit between CPU generations, so a
+    folded constant (the time embedding's frequencies) may differ by an ulp from machine to
+    machine. Otherwise what differs."""
+    a, b = onnx.load(str(fresh)), onnx.load(str(committed))
+    strip = [(n.op_type, list(n.input), list(n.output)) for n in a.graph.node]
+    if strip != [(n.op_type, list(n.input), list(n.output)) for n in b.graph.node]:
+        return "the nodes differ"
+    if a.metadata_props != b.metadata_props:
+        return "the metadata differs"
+    ta, tb = _tensors(a), _tensors(b)
+    if set(ta) != set(tb):
+        return f"tensors differ: {sorted(set(ta) ^ set(tb))[:5]}"
+    for k, v in ta.items():
+        if v.shape != tb[k].shape or v.dtype != tb[k].dtype:
+            return f"{k}: shape or dtype differs"
+        if v.dtype.kind == "f":
+            if not np.allclose(v, tb[k], rtol=1e-6, atol=1e-12):
+                return f"{k}: values differ beyond rounding"
+        elif not np.array_equal(v, tb[k]):
+            return f"{k}: values differ"
+    return None
+
+
 def test_bundle_is_current(exported):
-    """The committed bundle equals a fresh export (re-run export.py and parity.py --write if not)."""
-    _, manifest = exported
+    """The committed bundle equals a fresh export (re-run export.py and parity.py --write if not):
+    byte for byte on the machine that exported it, up to float32 rounding of folded constants
+    on another CPU."""
+    out, manifest = exported
     bundled = json.loads((BUNDLE / "manifest.json").read_text())
     assert bundled["command"] == (".venv/bin/python onnx/python/export.py --config realtime "
                                   "--out onnx/models/realtime --seed 0")
@@ -55,7 +94,9 @@ def test_bundle_is_current(exported):
         data = (BUNDLE / g["file"]).read_bytes()
         total += len(data)
         assert sha256_bytes(data) == g["sha256"], f"{graph}: file differs from manifest"
-        assert g["sha256"] == manifest["graphs"][graph]["sha256"], f"{graph}: bundle is stale"
+        if g["sha256"] != manifest["graphs"][graph]["sha256"]:
+            why = _same_but_rounding(out / g["file"], BUNDLE / g["file"])
+            assert why is None, f"{graph}: bundle is stale ({why})"
         assert g["trained"] is False and g["contract_version"] == 1
     assert total <= 20 * 1024 * 1024
 
