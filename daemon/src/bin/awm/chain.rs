@@ -213,6 +213,19 @@ pub(crate) fn arm_still(a: &ArmState) -> bool {
         .all(|v| *v == 0.0)
 }
 
+/// Polls `newest` (the newest arm state, if any) for up to 3 s until the arm reports zero
+/// velocity outside velocity mode: whether it did.
+pub(crate) fn wait_arm_stopped(mut newest: impl FnMut() -> Option<ArmState>) -> bool {
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_secs(3) {
+        if newest().is_some_and(|a| arm_still(&a) && a.mode() != Some(ArmMode::Velocity)) {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    false
+}
+
 /// Runs the chain until Ctrl-C or `--duration`; an error if a child failed or the arm was not
 /// seen at zero at the end.
 pub fn run(args: RunArgs) -> Result<()> {
@@ -386,20 +399,10 @@ pub fn run(args: RunArgs) -> Result<()> {
     }
     // Only states measured after the daemon's exit count.
     view.arm = None;
-    let t1 = Instant::now();
-    let mut still = false;
-    while t1.elapsed() < Duration::from_secs(3) {
+    let still = wait_arm_stopped(|| {
         poll(&mut view);
-        if view
-            .arm
-            .as_ref()
-            .is_some_and(|a| arm_still(a) && a.mode() != Some(ArmMode::Velocity))
-        {
-            still = true;
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
+        view.arm
+    });
     arm.signal(libc::SIGTERM);
     let t2 = Instant::now();
     loop {

@@ -28,11 +28,11 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use awm_daemon::config::{DaemonConfig, EMBEDDED_DEFAULT, EMBEDDED_SOURCE};
-use awm_ipc::{ArmMode, ArmState, AwmNode, IpcSettings, Telemetry, TwistCommand, services};
+use awm_ipc::{ArmState, AwmNode, IpcSettings, Telemetry, TwistCommand, services};
 use awm_water::{SAMPLE_RATE, Scene, SceneConfig};
 use serde_json::{Value, json};
 
-use crate::chain::{Proc, arm_still, sibling};
+use crate::chain::{Proc, sibling, wait_arm_stopped};
 use crate::eval::{
     WaterArgs, commands_digest, fmt3, frame_size, model_dir, scene_config, trial_seeds,
 };
@@ -519,20 +519,10 @@ impl Setup {
             std::thread::sleep(Duration::from_millis(2));
         };
         seen.arm = None;
-        let t3 = Instant::now();
-        let mut still = false;
-        while t3.elapsed() < Duration::from_secs(3) {
+        let still = wait_arm_stopped(|| {
             topics.poll(&mut seen, false);
-            if seen
-                .arm
-                .as_ref()
-                .is_some_and(|a| arm_still(a) && a.mode() != Some(ArmMode::Velocity))
-            {
-                still = true;
-                break;
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
+            seen.arm
+        });
         arm.signal(libc::SIGTERM);
         let t4 = Instant::now();
         let arm_status = loop {
