@@ -298,8 +298,9 @@ pub fn run(args: WaterArgs) -> Result<()> {
                         .with_context(|| format!("trial {i} (seed {seed})"));
                     let failed = r.is_err();
                     if tx.send((i, r)).is_err() || failed {
-                        // Stop the others early: no later trial is printed after an error.
-                        next.store(usize::MAX / 2, Ordering::Relaxed);
+                        // Stop the others early (no trial left to take): nothing after an error
+                        // is printed.
+                        next.store(seeds.len(), Ordering::Relaxed);
                         break;
                     }
                 }
@@ -384,10 +385,10 @@ struct TrialSetup<'a> {
 }
 
 /// One finished trial: its outcome line, its JSON fields and whether it succeeded.
-struct Trial {
-    line: String,
-    json: Value,
-    success: bool,
+pub(crate) struct Trial {
+    pub(crate) line: String,
+    pub(crate) json: Value,
+    pub(crate) success: bool,
 }
 
 impl TrialSetup<'_> {

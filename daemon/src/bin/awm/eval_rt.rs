@@ -34,7 +34,7 @@ use serde_json::{Value, json};
 
 use crate::chain::{Proc, sibling, wait_arm_stopped};
 use crate::eval::{
-    WaterArgs, commands_digest, fmt3, frame_size, model_dir, scene_config, trial_seeds,
+    Trial, WaterArgs, commands_digest, fmt3, frame_size, model_dir, scene_config, trial_seeds,
 };
 
 /// Telemetry slot of the inference stage.
@@ -284,13 +284,6 @@ struct Setup {
     side: u32,
     dir: PathBuf,
     log_filter: String,
-}
-
-/// One finished trial.
-struct Trial {
-    line: String,
-    json: Value,
-    success: bool,
 }
 
 /// Runs `awm eval water --real-time`.

@@ -90,10 +90,11 @@ impl RecordingWorld {
             &[k, self.t_out, self.bins],
             &self.predictions,
         )?;
+        let trial = format!("{trial:#}\n");
         let files = [
-            ("predictions.csv", self.rows.clone()),
-            ("timeline.csv", self.timeline.clone()),
-            ("trial.json", format!("{trial:#}\n")),
+            ("predictions.csv", self.rows.as_str()),
+            ("timeline.csv", self.timeline.as_str()),
+            ("trial.json", trial.as_str()),
         ];
         for (name, text) in files {
             let p = dir.join(name);
