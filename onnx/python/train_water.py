@@ -36,6 +36,11 @@ from awm_models import water  # noqa: E402
 from awm_models.contract import validate_file  # noqa: E402
 
 
+# The bundled models' demonstrations: a third of the episodes release late by 0.1-0.8 s.
+LATE_RELEASE_FRACTION = 0.35
+LATE_RELEASE_S = (0.1, 0.8)
+
+
 def rel(p: Path) -> str:
     p = Path(p).resolve()
     try:
@@ -64,7 +69,8 @@ def cmd_train(a: argparse.Namespace) -> int:
         else:
             demos = work / "demos"
             demos_cmd = water.generate_demos(demos, a.episodes, a.seed, a.image_size, a.tail_s,
-                                             water.find_binary("awm-water-demos", a.demos_bin) if a.demos_bin else None)
+                                             water.find_binary("awm-water-demos", a.demos_bin) if a.demos_bin else None,
+                                             a.late_release_fraction, a.late_release_s)
             log(f"generated {a.episodes} episodes (seeds {a.seed}..{a.seed + a.episodes - 1}) in "
                 f"{time.perf_counter() - t_start:.0f} s")
         calib = water.calibrate(demos, work / "calib.toml", awm)
@@ -76,12 +82,16 @@ def cmd_train(a: argparse.Namespace) -> int:
             "episodes": len(episodes),
             "seeds": [e.seed for e in episodes][:1] + [e.seed for e in episodes][-1:],
             "successes": ds_meta["successes"],
+            "late_release": ds_meta.get("late_release"),
+            "perturbed": ds_meta.get("perturbed", 0),
             "image_size": ds_meta["image_size"],
             "tail_s": ds_meta["tail_s"],
             "ticks": int(sum(e.frames.shape[0] for e in episodes)),
             "training_ticks": int(sum(len(e.train_ticks) for e in episodes)),
             "command": (f"awm-water-demos --episodes {len(episodes)} --seed {ds_meta['seed']} "
-                        f"--image-size {ds_meta['image_size']} --tail-s {ds_meta['tail_s']}"),
+                        f"--image-size {ds_meta['image_size']} --tail-s {ds_meta['tail_s']}" +
+                        (f" --late-release-fraction {lr['fraction']} --late-release-s {lr['min_s']},{lr['max_s']}"
+                         if (lr := ds_meta.get("late_release")) and lr["fraction"] > 0 else "")),
             "features": "awm calib audio DEMOS --out calib.toml; awm fbank audio.wav --calib calib.toml",
         }
         result = water.train(episodes, tc, log)
@@ -93,6 +103,10 @@ def cmd_train(a: argparse.Namespace) -> int:
             argv += ["--image-size", str(a.image_size)]
         if not a.demos and a.tail_s != 3.0:
             argv += ["--tail-s", str(a.tail_s)]
+        if not a.demos and a.late_release_fraction != LATE_RELEASE_FRACTION:
+            argv += ["--late-release-fraction", str(a.late_release_fraction)]
+        if not a.demos and tuple(a.late_release_s) != LATE_RELEASE_S:
+            argv += ["--late-release-s", ",".join(map(str, a.late_release_s))]
         if a.preset != "bundled":
             argv += ["--preset", a.preset]
         for k, v in overrides.items():
@@ -175,6 +189,10 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--seed", type=int, default=0, help="dataset seed: episode i uses seed + i")
     t.add_argument("--image-size", type=int, default=112)
     t.add_argument("--tail-s", type=float, default=3.0)
+    t.add_argument("--late-release-fraction", type=float, default=LATE_RELEASE_FRACTION,
+                   help="fraction of demonstrations with a late release (DART-style; water/README.md)")
+    t.add_argument("--late-release-s", type=lambda x: tuple(float(v) for v in x.split(",")),
+                   default=LATE_RELEASE_S, help="the late release's delay range, s: MIN,MAX")
     t.add_argument("--preset", choices=sorted(water.PRESETS), default="bundled")
     t.add_argument("--ae-steps", type=int)
     t.add_argument("--wm-steps", type=int)

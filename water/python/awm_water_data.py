@@ -7,7 +7,8 @@ Standard library + NumPy only. Usage:
     for ep in ds:                       # Episode objects, in order
         ep.audio                        # float32 [T * 2205], 44.1 kHz mono
         ep.frames                       # uint8 [T, S, S, 3] (memory-mapped)
-        ep.actions                      # float32 [T, 16, 6], tool frame, m/s and rad/s
+        ep.actions                      # float32 [T, 16, 6], tool frame, m/s and rad/s (labels)
+        ep.plans                        # float32 [T, 16, 6], the chunks as executed
         ep.twists                       # float32 [2T, 6], base frame, executed at 40 Hz
         ep.cycle_pose                   # float32 [2T, 7], tool pose at each 25 ms period
         ep.ticks                        # float32 [T, 14], columns ep.tick_columns
@@ -95,6 +96,9 @@ class Episode:
     cycle_pose: np.ndarray
     ticks: np.ndarray
     tick_columns: list = field(default_factory=list)
+    # The chunks as executed ([T, 16, 6]); equal to `actions` unless the episode has a late
+    # release (meta["late_release_s"]), where `actions` are the expert's decision (the labels).
+    plans: np.ndarray | None = None
 
     @property
     def n_ticks(self) -> int:
@@ -139,6 +143,8 @@ def load_episode(path, mmap: bool = True) -> Episode:
         ticks=np.load(path / files["ticks"]),
         tick_columns=list(meta["tick_columns"]),
     )
+    # Older datasets have no plans.npy: there the executed chunks are the labels.
+    ep.plans = np.load(path / files["plans"]) if "plans" in files else ep.actions
     t, c = meta["ticks"], meta["cycles"]
     img = meta["image"]
     chunk = meta["chunk"]
@@ -146,6 +152,7 @@ def load_episode(path, mmap: bool = True) -> Episode:
         "audio": (ep.audio.shape, (t * meta["samples_per_tick"],)),
         "frames": (ep.frames.shape, (t, img["height"], img["width"], img["channels"])),
         "actions": (ep.actions.shape, (t, chunk["steps"], 6)),
+        "plans": (ep.plans.shape, (t, chunk["steps"], 6)),
         "twists": (ep.twists.shape, (c, 6)),
         "cycle_pose": (ep.cycle_pose.shape, (c, 7)),
         "ticks": (ep.ticks.shape, (t, len(ep.tick_columns))),

@@ -65,6 +65,68 @@ pub struct DemoConfig {
     pub image_size: usize,
     /// Recorded after the expert is back home and the outcome is decided, s.
     pub tail_s: f64,
+    /// Late-release perturbation of some episodes (off by default).
+    pub late_release: LateRelease,
+}
+
+/// A demonstration perturbation (DART-style): in a fraction of the episodes the executed
+/// release comes late — the arm keeps holding the button for a random delay after the expert's
+/// rule says "let go" — while the recorded chunks stay the expert's own decision from each state
+/// ("retract now"). A policy trained on expert states only never sees a bottle past its release
+/// point and has no example of what to do there; these episodes give it one.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LateRelease {
+    /// Fraction of episodes perturbed, in [0, 1].
+    pub fraction: f64,
+    /// The delay is uniform in `[min_s, max_s]`.
+    pub min_s: f64,
+    /// See `min_s`.
+    pub max_s: f64,
+}
+
+impl LateRelease {
+    /// No perturbation.
+    pub const OFF: LateRelease = LateRelease {
+        fraction: 0.0,
+        min_s: 0.0,
+        max_s: 0.0,
+    };
+
+    fn validate(&self) -> Result<(), WaterError> {
+        if !(self.fraction.is_finite() && (0.0..=1.0).contains(&self.fraction)) {
+            return Err(crate::error::param(
+                "late_release.fraction",
+                "must be in [0, 1]",
+            ));
+        }
+        if !(self.min_s.is_finite()
+            && self.max_s.is_finite()
+            && 0.0 <= self.min_s
+            && self.min_s <= self.max_s
+            && self.max_s <= 5.0)
+        {
+            return Err(crate::error::param(
+                "late_release",
+                format!(
+                    "delay range [{}, {}] s must satisfy 0 <= min <= max <= 5",
+                    self.min_s, self.max_s
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The delay of episode `seed` (s), or `None` when it is not perturbed. Its own stream
+    /// (seed mixed with a constant), so the scene's draws do not change.
+    pub fn delay_for(&self, seed: u64) -> Option<f64> {
+        if self.fraction <= 0.0 {
+            return None;
+        }
+        let mut r = crate::rng::SplitMix64::new(seed ^ 0x6c61_7465_5f72_656c);
+        let u = r.uniform();
+        let d = r.range(self.min_s, self.max_s);
+        (u < self.fraction).then_some(d)
+    }
 }
 
 impl Default for DemoConfig {
@@ -74,6 +136,7 @@ impl Default for DemoConfig {
             expert: ExpertConfig::default(),
             image_size: 112,
             tail_s: 0.25,
+            late_release: LateRelease::OFF,
         }
     }
 }
@@ -99,8 +162,13 @@ pub struct EpisodeData {
     pub audio: Vec<f32>,
     /// `[T, S, S, 3]` RGB8 frames.
     pub frames: Vec<u8>,
-    /// `[T, 16, 6]` action chunks, tool frame.
+    /// `[T, 16, 6]` action chunks, tool frame: the expert's decision from each state (the label).
     pub actions: Vec<f32>,
+    /// `[T, 16, 6]` the chunks as executed (the plan of the perturbed expert); equal to
+    /// `actions` in an episode without perturbation.
+    pub plans: Vec<f32>,
+    /// The late-release delay of this episode (s), `None` when not perturbed.
+    pub late_release_s: Option<f64>,
     /// `[C, 6]` executed twists, base frame.
     pub twists: Vec<f32>,
     /// `[C, 7]` tool pose at the start of each control period.
@@ -126,6 +194,9 @@ pub fn record_episode(cfg: &DemoConfig, seed: u64) -> Result<EpisodeData, WaterE
     if !(cfg.tail_s.is_finite() && (0.0..=10.0).contains(&cfg.tail_s)) {
         return Err(crate::error::param("tail_s", "must be in [0, 10] s"));
     }
+    cfg.late_release.validate()?;
+    let late = cfg.late_release.delay_for(seed);
+    let mut late_pending = late;
     let mut scene = Scene::new(&cfg.scene, seed)?;
     let mut expert = Expert::new(cfg.expert, scene.physics())?;
     let dt = cfg.expert.control_period_s;
@@ -144,6 +215,8 @@ pub fn record_episode(cfg: &DemoConfig, seed: u64) -> Result<EpisodeData, WaterE
         audio: Vec::new(),
         frames: Vec::new(),
         actions: Vec::new(),
+        plans: Vec::new(),
+        late_release_s: late,
         twists: Vec::new(),
         cycle_pose: Vec::new(),
         state: Vec::new(),
@@ -171,9 +244,21 @@ pub fn record_episode(cfg: &DemoConfig, seed: u64) -> Result<EpisodeData, WaterE
         ]);
         scene.render(&mut frame, s, s)?;
         d.frames.extend_from_slice(&frame);
-        let chunk = expert.chunk(scene.physics(), ActionFrame::Tool);
-        d.actions.extend(chunk.iter().flatten());
+        let label = expert.deciding().chunk(scene.physics(), ActionFrame::Tool);
+        d.actions.extend(label.iter().flatten());
+        if late.is_some() {
+            let plan = expert.chunk(scene.physics(), ActionFrame::Tool);
+            d.plans.extend(plan.iter().flatten());
+        } else {
+            d.plans.extend(label.iter().flatten());
+        }
         for _ in 0..per_tick {
+            if let Some(delay) = late_pending
+                && expert.release_due(scene.physics())
+            {
+                expert.delay_release((delay / dt).round() as u32);
+                late_pending = None;
+            }
             let pose = scene.tool_pose();
             let tw = expert.act(scene.physics());
             d.twists.extend(tw.to_array().map(|v| v as f32));
@@ -283,6 +368,7 @@ pub fn write_episode(dir: &Path, cfg: &DemoConfig, d: &EpisodeData) -> Result<()
         &[d.ticks, CHUNK_STEPS, 6],
         &d.actions,
     )?;
+    write_f32(&dir.join("plans.npy"), &[d.ticks, CHUNK_STEPS, 6], &d.plans)?;
     write_f32(&dir.join("twists.npy"), &[d.cycles, 6], &d.twists)?;
     write_f32(&dir.join("cycle_pose.npy"), &[d.cycles, 7], &d.cycle_pose)?;
     write_f32(
@@ -314,6 +400,7 @@ pub fn write_episode(dir: &Path, cfg: &DemoConfig, d: &EpisodeData) -> Result<()
             "resonance_hz_full": resonance_hz(&cfg.scene.audio, p, 1.0),
         },
         "outcome": outcome_json(&d.outcome),
+        "late_release_s": d.late_release_s,
         "events": events,
         "sample_rate": SAMPLE_RATE,
         "tick_s": TICK_S,
@@ -332,6 +419,7 @@ pub fn write_episode(dir: &Path, cfg: &DemoConfig, d: &EpisodeData) -> Result<()
             "audio": "audio.wav",
             "frames": "frames.npy",
             "actions": "actions.npy",
+            "plans": "plans.npy",
             "twists": "twists.npy",
             "cycle_pose": "cycle_pose.npy",
             "ticks": "ticks.npy",
@@ -356,6 +444,8 @@ pub struct EpisodeSummary {
     pub outcome: Outcome,
     /// Ticks.
     pub ticks: usize,
+    /// The late-release delay (s) when the episode was perturbed.
+    pub late_release_s: Option<f64>,
 }
 
 /// The folder name of episode `i`.
@@ -374,6 +464,7 @@ pub fn write_dataset(
 ) -> Result<Vec<EpisodeSummary>, WaterError> {
     cfg.scene.validate()?;
     cfg.expert.validate()?;
+    cfg.late_release.validate()?;
     std::fs::create_dir_all(out).map_err(|e| io_err(out, e))?;
     let mut list = Vec::with_capacity(episodes);
     for i in 0..episodes {
@@ -386,6 +477,7 @@ pub fn write_dataset(
             seed: ep_seed,
             outcome: d.outcome,
             ticks: d.ticks,
+            late_release_s: d.late_release_s,
         };
         progress(&sum);
         list.push(sum);
@@ -401,6 +493,7 @@ pub fn write_dataset(
                 "success": e.outcome.success(),
                 "final_level": e.outcome.final_level,
                 "level_at_release": e.outcome.level_at_release,
+                "late_release_s": e.late_release_s,
             })
         })
         .collect();
@@ -416,6 +509,12 @@ pub fn write_dataset(
         "tick_s": TICK_S,
         "scene_config": cfg.scene,
         "expert": cfg.expert,
+        "late_release": {
+            "fraction": cfg.late_release.fraction,
+            "min_s": cfg.late_release.min_s,
+            "max_s": cfg.late_release.max_s,
+        },
+        "perturbed": list.iter().filter(|e| e.late_release_s.is_some()).count(),
     });
     write_json(&out.join("dataset.json"), &meta)?;
     Ok(list)

@@ -295,6 +295,29 @@ impl Expert {
         self.last
     }
 
+    /// Whether the release rule says to let go now (in [`Phase::Hold`], following the rule;
+    /// whatever [`Expert::delay_release`] did). `self` is untouched.
+    pub fn release_due(&self, physics: &Physics) -> bool {
+        self.phase == Phase::Hold && self.deciding().should_release(physics)
+    }
+
+    /// A demonstration perturbation: while in [`Phase::Hold`], hold for `periods` more control
+    /// periods whatever the release rule says, then retract. Outside the hold it does nothing.
+    pub fn delay_release(&mut self, periods: u32) {
+        if self.phase == Phase::Hold {
+            self.mode = Mode::Scripted { hold_left: periods };
+        }
+    }
+
+    /// A copy that follows the release rule from now on (undoes [`Expert::delay_release`]): what
+    /// the expert would do in this state. Its [`Expert::chunk`] is the label of a perturbed
+    /// demonstration.
+    pub fn deciding(&self) -> Expert {
+        let mut e = self.clone();
+        e.mode = Mode::Decide;
+        e
+    }
+
     fn should_release(&mut self, physics: &Physics) -> bool {
         match self.mode {
             Mode::Scripted { hold_left } => {

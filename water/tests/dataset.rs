@@ -7,7 +7,7 @@ use std::process::Command;
 use awm_audio::npy::read_npy;
 use awm_audio::wav::read_wav;
 use awm_water::dataset::{
-    DemoConfig, SAMPLES_PER_TICK, TICK_COLUMNS, record_episode, write_npy_u8,
+    DemoConfig, LateRelease, SAMPLES_PER_TICK, TICK_COLUMNS, record_episode, write_npy_u8,
 };
 use awm_water::math;
 
@@ -158,4 +158,101 @@ fn npy_u8_header() {
     };
     let e = record_episode(&bad, 1).unwrap_err().to_string();
     assert!(e.contains("image_size"), "{e}");
+}
+
+/// The time (s) of the first event of `kind`.
+fn first_event(d: &awm_water::dataset::EpisodeData, kind: awm_water::physics::EventKind) -> f64 {
+    let e = d.events.iter().find(|e| e.kind == kind).expect("event");
+    e.sample as f64 / 44_100.0
+}
+
+#[test]
+fn a_late_release_holds_on_while_the_labels_say_retract() {
+    use awm_water::physics::EventKind;
+    let clean_cfg = DemoConfig {
+        image_size: 16,
+        ..DemoConfig::default()
+    };
+    let late = LateRelease {
+        fraction: 1.0,
+        min_s: 0.5,
+        max_s: 0.5,
+    };
+    let late_cfg = DemoConfig {
+        late_release: late,
+        ..clean_cfg.clone()
+    };
+    let seed = 77;
+    assert_eq!(late.delay_for(seed), Some(0.5));
+    assert_eq!(LateRelease::OFF.delay_for(seed), None);
+    let clean = record_episode(&clean_cfg, seed).unwrap();
+    let d = record_episode(&late_cfg, seed).unwrap();
+    assert_eq!(clean.late_release_s, None);
+    assert_eq!(clean.plans, clean.actions, "unperturbed: executed = labels");
+    assert_eq!(d.late_release_s, Some(0.5));
+
+    // The executed release is 0.5 s (± one control period) after the expert's.
+    let (r0, r1) = (
+        first_event(&clean, EventKind::Release),
+        first_event(&d, EventKind::Release),
+    );
+    assert!(
+        (r1 - r0 - 0.5).abs() <= 0.026,
+        "release at {r0:.3} s clean, {r1:.3} s late"
+    );
+    // Everything before the expert's decision is the same episode.
+    let before = ((r0 - 0.1) / 0.05) as usize;
+    assert_eq!(d.actions[..before * 96], clean.actions[..before * 96]);
+    assert_eq!(d.plans[..before * 96], d.actions[..before * 96]);
+
+    // During the delay the arm holds (the executed plan presses on: +z in the tool frame, or
+    // zero) while the label backs off the button (-z), and the bottle ends fuller than clean.
+    // The clean release event comes after the decision by the back-off time (< 0.25 s), so
+    // (r0, r0 + 0.25) lies inside the 0.5 s delay.
+    let cols = TICK_COLUMNS.len();
+    let mut differing = 0;
+    for i in 0..d.ticks {
+        let t = f64::from(d.state[i * cols]);
+        if t > r0 && t < r0 + 0.25 {
+            let label_vz = d.actions[i * 96 + 2];
+            let plan_vz = d.plans[i * 96 + 2];
+            assert!(label_vz < -1e-3, "tick {i} (t {t:.2}): label vz {label_vz}");
+            assert!(
+                plan_vz > -1e-4,
+                "tick {i} (t {t:.2}): executed vz {plan_vz}"
+            );
+            assert_eq!(d.state[i * cols + 2], 1.0, "tick {i}: still pressed");
+            differing += 1;
+        }
+    }
+    assert!(differing >= 4, "{differing} ticks inside the delay");
+    assert!(d.outcome.final_level > clean.outcome.final_level);
+    // Deterministic.
+    let e = record_episode(&late_cfg, seed).unwrap();
+    assert_eq!(d.actions, e.actions);
+    assert_eq!(d.plans, e.plans);
+
+    // A fraction picks some episodes, seeded, and bad ranges are refused by name.
+    let some = LateRelease {
+        fraction: 0.35,
+        min_s: 0.1,
+        max_s: 0.8,
+    };
+    let n = (0..200).filter(|s| some.delay_for(*s).is_some()).count();
+    assert!((50..=90).contains(&n), "{n} of 200 perturbed");
+    assert!(
+        (0..200)
+            .filter_map(|s| some.delay_for(s))
+            .all(|d| (0.1..=0.8).contains(&d))
+    );
+    let bad = DemoConfig {
+        late_release: LateRelease {
+            fraction: 0.5,
+            min_s: 0.9,
+            max_s: 0.2,
+        },
+        ..clean_cfg
+    };
+    let err = record_episode(&bad, 1).unwrap_err().to_string();
+    assert!(err.contains("late_release"), "{err}");
 }

@@ -134,6 +134,9 @@ class TrainConfig:
     # "chunk": ChunkPolicyField (the network predicts the chunk in action-scale units);
     # "velocity": the plain PolicyField (v-prediction).
     policy_parametrisation: str = "chunk"
+    # "residual": ResidualWorldModelField (the future predicted as a correction to the last
+    # context token); "velocity": the plain WorldModelField (v-prediction).
+    world_model_parametrisation: str = "residual"
     # The future latents the policy is trained on: "predicted" (the trained world model's
     # prediction at every training tick, the daemon's default step count, fresh N(0, I) noise —
     # what the policy gets at run time) or "truth" (the encoded recorded future, the paper's).
@@ -182,10 +185,14 @@ def run_tool(cmd: list[str]) -> str:
 
 
 def generate_demos(out: Path, episodes: int, seed: int, image_size: int = 112, tail_s: float = 3.0,
-                   binary: Path | None = None) -> list[str]:
+                   binary: Path | None = None, late_release_fraction: float = 0.0,
+                   late_release_s: tuple[float, float] = (0.1, 0.8)) -> list[str]:
     exe = find_binary("awm-water-demos", binary)
     cmd = [str(exe), "--episodes", str(episodes), "--seed", str(seed), "--out", str(out),
            "--image-size", str(image_size), "--tail-s", str(tail_s), "--force"]
+    if late_release_fraction > 0:
+        cmd += ["--late-release-fraction", str(late_release_fraction),
+                "--late-release-s", f"{late_release_s[0]},{late_release_s[1]}"]
     run_tool(cmd)
     return cmd
 
@@ -275,7 +282,10 @@ def load_episode(ep: "wd.Episode", feats: np.ndarray, cfg: ModelConfig, tail_s: 
     presses = [e["sample"] for e in ep.meta["events"] if e["kind"] == "press"]
     padded = pad_features(feats, presses[0] if presses else None, cfg.t_in, cfg.t_out)
     token_s = cfg.t_out * FRAME_S / cfg.l_out
-    fc = np.stack([fill_frame_cond(ep.actions[i - 1] if i > 0 else None, TICK_S, cfg.l_out, token_s)
+    # The frame condition is the previous tick's chunk *as executed* (in the daemon, the policy's
+    # chunk, which the streamer then executes): `plans`, which differ from the labels only during
+    # a late-release perturbation.
+    fc = np.stack([fill_frame_cond(ep.plans[i - 1] if i > 0 else None, TICK_S, cfg.l_out, token_s)
                    for i in range(t)])
     drop = max(0, int(round((tail_s - KEEP_TAIL_S) / TICK_S))) if tail_s > KEEP_TAIL_S else 0
     return EpisodeData(
@@ -348,6 +358,42 @@ class ChunkPolicyField(PolicyField):
         return (a_hat + x_t * -1.0) / (t * -1.0 + 1.0).reshape(-1, 1, 1)
 
 
+class ResidualWorldModelField(WorldModelField):
+    """The world model's vector field with the future latents as the network's prediction,
+    anchored on the present.
+
+    The DiT (WorldModelField) predicts the clean future as a correction to persistence,
+    ``x1_hat = anchor + f(x_t, t | context, frame_cond)`` with ``anchor`` the last context token
+    (the newest 80 ms of the window) repeated over the L_out future tokens, and the graph returns
+    the velocity of the straight path through it, ``v = (x1_hat − x_t) / max(1 − t, 0.05)`` —
+    the contract's inputs and output, integrated by the same Euler steps (t ≤ (N−1)/N < 0.95 at
+    inference, where the floor never acts; in training it caps the weight of t > 0.95).
+
+    Why: with the plain v-prediction and this CPU budget the predicted futures came out as the
+    band-energy average, without the resonance lines that carry the level (water/README.md,
+    "Results"). Persistence keeps the present lines in the prediction from the first step, and
+    the network only has to learn how they move (the pitch's rise), which is small and smooth.
+    With the context dropped (training's context dropout) the anchor is dropped with it.
+    """
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__(cfg)
+        self.register_buffer("spread", torch.ones(1, cfg.l_out, 1), persistent=False)
+
+    def predict_future(self, x_t: torch.Tensor, t: torch.Tensor, context: torch.Tensor,
+                       frame_cond: torch.Tensor, context_keep: torch.Tensor | None = None) -> torch.Tensor:
+        anchor = context[:, -1:, :] * self.spread
+        if context_keep is not None:
+            anchor = anchor * context_keep.reshape(-1, 1, 1).to(anchor.dtype)
+        return anchor + super().forward(x_t, t, context, frame_cond, context_keep)
+
+    def forward(self, x_t: torch.Tensor, t: torch.Tensor, context: torch.Tensor,
+                frame_cond: torch.Tensor, context_keep: torch.Tensor | None = None) -> torch.Tensor:
+        x1_hat = self.predict_future(x_t, t, context, frame_cond, context_keep)
+        denom = torch.clamp_min(t * -1.0 + 1.0, T_WEIGHT_CLIP).reshape(-1, 1, 1)
+        return (x1_hat + x_t * -1.0) / denom
+
+
 def chunk_policy_loss(policy_obs: nn.Module, field: ChunkPolicyField, current: torch.Tensor,
                       future: torch.Tensor, image_features: torch.Tensor, actions: torch.Tensor,
                       generator: torch.Generator | None = None, t_clip: float = T_WEIGHT_CLIP) -> torch.Tensor:
@@ -366,12 +412,15 @@ def action_scale(actions: torch.Tensor, floor: float = ACTION_SCALE_FLOOR) -> li
     return actions.reshape(-1, actions.shape[-1]).std(0).clamp_min(floor).tolist()
 
 
-def build_models(cfg: ModelConfig, seed: int, frame_cond_gain: float) -> dict[str, nn.Module]:
+def build_models(cfg: ModelConfig, seed: int, frame_cond_gain: float,
+                 wm_parametrisation: str = "residual") -> dict[str, nn.Module]:
+    if wm_parametrisation not in ("residual", "velocity"):
+        raise ValueError(f"world_model_parametrisation {wm_parametrisation!r}: 'residual' or 'velocity'")
     torch.manual_seed(seed)
     m = {
         "audio_encoder": AudioEncoder(cfg),
         "audio_decoder": AudioDecoder(cfg),
-        "world_model_field": WorldModelField(cfg),
+        "world_model_field": (ResidualWorldModelField if wm_parametrisation == "residual" else WorldModelField)(cfg),
     }
     with torch.no_grad():
         m["world_model_field"].cond_in.weight.mul_(frame_cond_gain)
@@ -586,7 +635,7 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, log=print) -> dict:
     cfg = tc.cfg
     rng = np.random.default_rng(tc.seed)
     gen = torch.Generator().manual_seed(tc.seed)
-    m = build_models(cfg, tc.seed, tc.frame_cond_init_gain)
+    m = build_models(cfg, tc.seed, tc.frame_cond_init_gain, tc.world_model_parametrisation)
     record: dict = {"train_config": dataclasses.asdict(tc), "stages": {}}
     enc, dec = m["audio_encoder"], m["audio_decoder"]
     record["stages"]["autoencoder"] = train_autoencoder(enc, dec, episodes, tc, rng, log)

@@ -4,7 +4,19 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, bail};
-use awm_water::dataset::{self, DemoConfig, status_name};
+use awm_water::dataset::{self, DemoConfig, LateRelease, status_name};
+
+fn parse_range(s: &str) -> Result<(f64, f64), String> {
+    let (a, b) = s
+        .split_once(',')
+        .ok_or_else(|| format!("{s:?}: expected MIN,MAX"))?;
+    let p = |x: &str| {
+        x.trim()
+            .parse::<f64>()
+            .map_err(|e| format!("{x:?} in {s:?}: {e}"))
+    };
+    Ok((p(a)?, p(b)?))
+}
 
 #[derive(Debug, clap::Parser)]
 #[command(about = "Record scripted-expert demonstrations of the water-filling scene")]
@@ -24,6 +36,13 @@ struct Args {
     /// Seconds recorded after the expert is back at its start.
     #[arg(long, default_value_t = 0.25)]
     tail_s: f64,
+    /// Fraction of episodes with a late release (the arm holds on past the expert's decision
+    /// while the recorded chunks say "retract now"; water/README.md, "Demonstrations").
+    #[arg(long, default_value_t = 0.0)]
+    late_release_fraction: f64,
+    /// The late release's delay range, s: MIN,MAX.
+    #[arg(long, default_value = "0.1,0.8", value_parser = parse_range)]
+    late_release_s: (f64, f64),
     /// Overwrite an existing dataset in --out.
     #[arg(long)]
     force: bool,
@@ -43,12 +62,17 @@ fn main() -> anyhow::Result<()> {
     let cfg = DemoConfig {
         image_size: args.image_size,
         tail_s: args.tail_s,
+        late_release: LateRelease {
+            fraction: args.late_release_fraction,
+            min_s: args.late_release_s.0,
+            max_s: args.late_release_s.1,
+        },
         ..DemoConfig::default()
     };
     let list = dataset::write_dataset(&args.out, &cfg, args.episodes, args.seed, |e| {
         let o = &e.outcome;
         println!(
-            "{} seed {} {} ticks {} final level {:.3} level at release {}",
+            "{} seed {} {} ticks {} final level {:.3} level at release {}{}",
             e.dir,
             e.seed,
             status_name(o.status),
@@ -56,16 +80,30 @@ fn main() -> anyhow::Result<()> {
             o.final_level,
             o.level_at_release
                 .map_or("-".to_string(), |l| format!("{l:.3}")),
+            e.late_release_s
+                .map_or(String::new(), |d| format!(" (late release +{d:.2} s)")),
         );
     })
     .with_context(|| format!("writing the dataset to {}", args.out.display()))?;
     let ok = list.iter().filter(|e| e.outcome.success()).count();
+    let perturbed: Vec<_> = list.iter().filter(|e| e.late_release_s.is_some()).collect();
+    let clean = list.len() - perturbed.len();
+    let clean_ok = list
+        .iter()
+        .filter(|e| e.late_release_s.is_none() && e.outcome.success())
+        .count();
+    if !perturbed.is_empty() {
+        println!(
+            "{} episodes with a late release (labels: the expert's decision; outcomes: as executed)",
+            perturbed.len()
+        );
+    }
     println!(
         "{ok}/{} expert episodes succeeded; dataset in {}",
         list.len(),
         args.out.display()
     );
-    if ok != list.len() {
+    if clean_ok != clean {
         eprintln!(
             "warning: the expert failed some episodes (kept in the dataset, marked in dataset.json)"
         );
