@@ -249,6 +249,10 @@ pub struct CommandToml {
     /// Time constant of [`OverrunPolicy::Decay`], ms.
     #[serde(default = "default_overrun_tau_ms")]
     pub overrun_decay_tau_ms: f64,
+    /// Temporal ensembling of the overlapping chunks: weight `exp(-m · age)` per chunk, `m` in
+    /// 1/s (`> 0` favours the newest chunk, `0` the plain mean, `< 0` the oldest).
+    #[serde(default = "default_ensemble_decay_per_s")]
+    pub ensemble_decay_per_s: f64,
 }
 
 /// `[log]`.
@@ -447,6 +451,9 @@ fn default_node_name() -> String {
 fn default_rate_hz() -> f64 {
     40.0
 }
+fn default_ensemble_decay_per_s() -> f64 {
+    StreamerConfig::kinova_default().blend.decay_per_s
+}
 fn default_on_overrun() -> OverrunPolicy {
     OverrunPolicy::Decay
 }
@@ -621,6 +628,13 @@ impl DaemonConfig {
                 format!("{}: must be in (0, 1000]", command.rate_hz),
             ));
         }
+        let m = command.ensemble_decay_per_s;
+        if !(m.is_finite() && m.abs() <= 200.0) {
+            return Err(invalid(
+                "command.ensemble_decay_per_s",
+                format!("{m}: must be finite with |m| ≤ 200"),
+            ));
+        }
         let tau = command.overrun_decay_tau_ms;
         if !(tau.is_finite() && tau > 0.0 && tau <= 60_000.0) {
             return Err(invalid(
@@ -734,6 +748,7 @@ impl DaemonConfig {
     pub fn streamer_config(&self) -> StreamerConfig {
         let mut s = StreamerConfig::kinova_default();
         s.rate_hz = self.command.rate_hz;
+        s.blend.decay_per_s = self.command.ensemble_decay_per_s;
         let a = &self.arm;
         s.limits.max_velocity = a.limits.max_velocity;
         s.limits.max_acceleration = a.limits.max_acceleration;
@@ -874,6 +889,18 @@ mod tests {
             (awm_streamer::Frame::Tool, awm_streamer::Frame::Tool)
         );
         assert_eq!(c.command.on_overrun, OverrunPolicy::Decay);
+        assert_eq!(s.blend.decay_per_s, 5.0);
+        let text =
+            EMBEDDED_DEFAULT.replace("ensemble_decay_per_s = 5.0", "ensemble_decay_per_s = 20.0");
+        assert_eq!(
+            parse(&text).unwrap().streamer_config().blend.decay_per_s,
+            20.0
+        );
+        let text = EMBEDDED_DEFAULT.replace("ensemble_decay_per_s = 5.0\n", "");
+        assert_eq!(
+            parse(&text).unwrap().streamer_config().blend.decay_per_s,
+            5.0
+        );
     }
 
     #[test]
@@ -899,6 +926,11 @@ mod tests {
     fn new_fields_are_validated_naming_the_field() {
         for (from, to, field) in [
             ("rate_hz = 40.0", "rate_hz = 0.0", "command.rate_hz"),
+            (
+                "ensemble_decay_per_s = 5.0",
+                "ensemble_decay_per_s = inf",
+                "command.ensemble_decay_per_s",
+            ),
             (
                 "overrun_decay_tau_ms = 100.0",
                 "overrun_decay_tau_ms = nan",

@@ -62,9 +62,21 @@ def world_model_loss(field: nn.Module, future: torch.Tensor, context: torch.Tens
     """Returns (total, {"fm": ..., "v": ...})."""
     x_t, t, u = fm_sample(future, generator)
     keep = (torch.rand((future.shape[0],), generator=generator) >= p_drop).to(future.dtype)
-    v = field(x_t, t, context, frame_cond, context_keep=keep)
-    l_fm = fm_loss(v, u)
-    l_v = velocity_loss(v, u, x_t, t)
+    if hasattr(field, "predict_future"):
+        # A field that predicts the clean future x1_hat and returns v = (x1_hat − x_t)/(1 − t):
+        # the same two losses written on x1_hat (v − u = (x1_hat − x1)/(1 − t); L_v is already
+        # (1 − t)²-weighted in v, i.e. plain in x), with 1 − t floored at 0.05 so the weight of
+        # t > 0.95 is capped (those t are never integrated: t ≤ (N−1)/N).
+        x1_hat = field.predict_future(x_t, t, context, frame_cond, context_keep=keep)
+        w = (1 - t).clamp_min(0.05).reshape(-1, 1, 1)
+        l_fm = torch.mean(((x1_hat - future) / w) ** 2)
+        d_hat = x1_hat[:, 1:] - x1_hat[:, :-1]
+        d = future[:, 1:] - future[:, :-1]
+        l_v = torch.mean((d_hat - d) ** 2)
+    else:
+        v = field(x_t, t, context, frame_cond, context_keep=keep)
+        l_fm = fm_loss(v, u)
+        l_v = velocity_loss(v, u, x_t, t)
     return lambda_fm * l_fm + lambda_v * l_v, {"fm": l_fm.detach(), "v": l_v.detach()}
 
 

@@ -365,9 +365,10 @@ class ResidualWorldModelField(WorldModelField):
     The DiT (WorldModelField) predicts the clean future as a correction to persistence,
     ``x1_hat = anchor + f(x_t, t | context, frame_cond)`` with ``anchor`` the last context token
     (the newest 80 ms of the window) repeated over the L_out future tokens, and the graph returns
-    the velocity of the straight path through it, ``v = (x1_hat − x_t) / max(1 − t, 0.05)`` —
-    the contract's inputs and output, integrated by the same Euler steps (t ≤ (N−1)/N < 0.95 at
-    inference, where the floor never acts; in training it caps the weight of t > 0.95).
+    the velocity of the straight path through it, ``v = (x1_hat − x_t) / (1 − t)`` — the
+    contract's inputs and output, integrated by the same Euler steps (t ≤ (N−1)/N < 1 at
+    inference). Trained by `losses.world_model_loss` on x1_hat, with the weight of t > 0.95
+    capped, like the policy's chunk parametrisation.
 
     Why: with the plain v-prediction and this CPU budget the predicted futures came out as the
     band-energy average, without the resonance lines that carry the level (water/README.md,
@@ -390,8 +391,7 @@ class ResidualWorldModelField(WorldModelField):
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, context: torch.Tensor,
                 frame_cond: torch.Tensor, context_keep: torch.Tensor | None = None) -> torch.Tensor:
         x1_hat = self.predict_future(x_t, t, context, frame_cond, context_keep)
-        denom = torch.clamp_min(t * -1.0 + 1.0, T_WEIGHT_CLIP).reshape(-1, 1, 1)
-        return (x1_hat + x_t * -1.0) / denom
+        return (x1_hat + x_t * -1.0) / (t * -1.0 + 1.0).reshape(-1, 1, 1)
 
 
 def chunk_policy_loss(policy_obs: nn.Module, field: ChunkPolicyField, current: torch.Tensor,

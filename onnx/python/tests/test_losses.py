@@ -89,3 +89,42 @@ def test_policy_and_autoencoder_train_steps():
     opt = make_optimizer(list(enc.parameters()) + list(dec.parameters()), lr=1e-3)
     losses = [train_step(lambda: autoencoder_loss(enc, dec, spec), opt) for _ in range(5)]
     assert all(math.isfinite(x) for x in losses) and losses[-1] < losses[0]
+
+
+def test_residual_world_model_field_predicts_persistence_and_matches_the_fm_loss():
+    """ResidualWorldModelField (water.py): zero-initialised it predicts the newest context latent
+    for every future token; its x-space loss equals the v-space FM + velocity loss for t ≤ 0.95;
+    a dropped context drops the anchor."""
+    from awm_models import water
+
+    cfg = water.REALTIME_TRAINED
+    f = water.build_models(cfg, 0, 10.0, "residual")["world_model_field"].eval()
+    assert isinstance(f, water.ResidualWorldModelField)
+    g = torch.Generator().manual_seed(3)
+    x, ctx = torch.randn(3, 32, 16, generator=g), torch.randn(3, 16, 16, generator=g)
+    fc, t = 0.1 * torch.randn(3, 32, 6, generator=g), torch.tensor([0.0, 0.4, 0.75])
+    x1_hat = f.predict_future(x, t, ctx, fc)
+    assert torch.allclose(x1_hat, ctx[:, -1:, :].expand(-1, 32, -1))
+    v = f(x, t, ctx, fc)
+    assert torch.allclose(x + (1 - t)[:, None, None] * v, x1_hat, atol=1e-5)
+    keep = torch.tensor([1.0, 0.0, 1.0])
+    dropped = f.predict_future(x, t, ctx, fc, context_keep=keep)
+    assert torch.allclose(dropped[1], torch.zeros(32, 16)) and torch.allclose(dropped[0], x1_hat[0])
+
+    # Perturb the weights so the prediction is not the anchor, then compare the two loss forms
+    # on samples with t ≤ 0.95 (identical noise, t and dropout through the same generator).
+    with torch.no_grad():
+        for p in f.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+    fut = torch.randn(64, 32, 16, generator=g)
+    ctx, fc = torch.randn(64, 16, 16, generator=g), 0.1 * torch.randn(64, 32, 6, generator=g)
+    class AsVelocity(torch.nn.Module):
+        def forward(self, *a, **k):
+            return f(*a, **k)
+
+    seed = next(s for s in range(1000)
+                if fm_sample(fut, torch.Generator().manual_seed(s))[1].max() <= 0.95)
+    x_loss, xp = world_model_loss(f, fut, ctx, fc, generator=torch.Generator().manual_seed(seed))
+    v_loss, vp = world_model_loss(AsVelocity(), fut, ctx, fc, generator=torch.Generator().manual_seed(seed))
+    assert math.isclose(float(xp["fm"]), float(vp["fm"]), rel_tol=1e-4), (xp, vp)
+    assert math.isclose(float(xp["v"]), float(vp["v"]), rel_tol=1e-4), (xp, vp)

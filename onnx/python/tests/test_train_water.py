@@ -23,7 +23,7 @@ BUNDLES = {"water": "lookahead", "water-baseline": "no_lookahead"}
 GRAPHS = list(load_contract()["graphs"])
 # onnx/CONTRACT.md: the ops the realtime graphs use (tract and ONNX Runtime run all of them).
 ALLOWED_OPS = {"Add", "Concat", "Constant", "Conv", "Cos", "Div", "Erf", "Gather", "Gemm", "Identity",
-               "Clip", "LayerNormalization", "MatMul", "Mul", "ReduceMean", "Relu", "Reshape", "Sigmoid", "Sin",
+               "LayerNormalization", "MatMul", "Mul", "ReduceMean", "Relu", "Reshape", "Sigmoid", "Sin",
                "Slice", "Softmax", "Split", "Squeeze", "Transpose", "Unsqueeze"}
 
 
