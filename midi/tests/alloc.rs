@@ -1,0 +1,48 @@
+//! The per-step goal-state and fingering fill allocate nothing (the roll is built once, at load).
+
+mod common;
+
+use awm_core::alloc_count;
+use awm_midi::{FINGERING_LEN, LoadOptions, PianoRoll, RollConfig, Song, fingering};
+use common::{TICKS_PER_STEP as S, Track, format0};
+
+#[global_allocator]
+static A: alloc_count::CountingAlloc = alloc_count::CountingAlloc;
+
+#[test]
+fn filling_goal_states_and_fingering_does_not_allocate() {
+    let bytes = format0(
+        Track::new()
+            .cc(0, 0, 64, 127)
+            .on(0, 0, 60, 80)
+            .on(0, 0, 67, 80)
+            .off(10 * S, 0, 60)
+            .on(0, 0, 60, 90)
+            .off(10 * S, 0, 60)
+            .off(0, 0, 67),
+    );
+    let mut song = Song::from_bytes("a.mid", &bytes, &LoadOptions::default()).unwrap();
+    let text = format!("{}\n0,60,0\n480,60,1\n0,67,8\n", fingering::HEADER);
+    fingering::apply(
+        &mut song,
+        "a.csv",
+        &fingering::parse("a.csv", &text).unwrap(),
+    )
+    .unwrap();
+    let roll = PianoRoll::build(&song, &RollConfig::default()).unwrap();
+    let mut goal = vec![0.0_f32; PianoRoll::goal_len(10)];
+    let mut fingers = [0.0_f32; FINGERING_LEN];
+    let mut on = 0.0_f32;
+    let (_, n) = alloc_count::count(|| {
+        for t in 0..roll.n_steps() {
+            roll.fill_goal(t, 10, &mut goal).unwrap();
+            roll.fill_fingering(t, &mut fingers).unwrap();
+            on += goal.iter().sum::<f32>() + fingers.iter().sum::<f32>();
+        }
+    });
+    assert_eq!(n, 0, "{n} allocations while filling");
+    assert!(on > 0.0, "the fills wrote something");
+    // The counter does see allocations (the check above can fail).
+    let (_, m) = alloc_count::count(|| std::hint::black_box(vec![0_u8; 16]));
+    assert!(m >= 1);
+}
