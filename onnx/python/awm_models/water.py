@@ -84,6 +84,8 @@ MAX_BUNDLE_BYTES = 20 * 1024 * 1024
 POLICY_GRAPHS = ("image_encoder", "policy_obs", "policy_field")
 ACTION_SCALE_FLOOR = 0.02
 T_WEIGHT_CLIP = 0.05
+# `expert_phase` code of the hold (water/README.md, dataset format).
+PHASE_HOLD = 2
 # Seconds of the recorded tail (expert done, arm still) kept as training ticks.
 KEEP_TAIL_S = 1.0
 
@@ -141,6 +143,13 @@ class TrainConfig:
     # prediction at every training tick, the daemon's default step count, fresh N(0, I) noise —
     # what the policy gets at run time) or "truth" (the encoded recorded future, the paper's).
     policy_future: str = "predicted"
+    # Policy ticks are drawn with weight `release_weight` in the window around each release
+    # decision (`release_window_s` before the end of the hold to `release_after_s` after it, from
+    # the recorded expert phase), 1 elsewhere: the release is the one decision the audio must
+    # time, and it is a few percent of the ticks. 1 = uniform.
+    release_weight: float = 4.0
+    release_window_s: float = 1.0
+    release_after_s: float = 0.3
     seed: int = 0
     log_every: int = 50
 
@@ -568,6 +577,27 @@ def train_world_model(wm: WorldModelField, lat: Latents, tc: TrainConfig, rng: n
     return _stage_record(tc.wm_steps, tc.wm_batch, wall, curve)
 
 
+def release_weights(episodes: list[EpisodeData], index: list, tc: TrainConfig) -> np.ndarray:
+    """Sampling weight of every training tick: `tc.release_weight` from `release_window_s` before
+    the end of each hold (the expert's phase leaves `hold`) to `release_after_s` after it, else 1."""
+    w = np.ones(len(index))
+    if tc.release_weight == 1.0:
+        return w
+    by_ep: dict[int, np.ndarray] = {}
+    for k, e in enumerate(episodes):
+        phase = e.column("expert_phase")
+        ends = [i for i in range(1, len(phase)) if phase[i - 1] == PHASE_HOLD and phase[i] != PHASE_HOLD]
+        mark = np.zeros(len(phase), bool)
+        for i in ends:
+            lo = max(0, i - int(round(tc.release_window_s / TICK_S)))
+            mark[lo: i + int(round(tc.release_after_s / TICK_S)) + 1] = True
+        by_ep[k] = mark
+    for j, (k, i) in enumerate(index):
+        if by_ep[k][i]:
+            w[j] = tc.release_weight
+    return w
+
+
 def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[EpisodeData], lat: Latents,
                    tc: TrainConfig, log=print) -> dict[str, dict]:
     """Flow-matching policies on ground-truth future latents (the paper's recipe), trained in lock
@@ -589,8 +619,12 @@ def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[Epi
                        "curve": Curve(max(1, min(tc.log_every, steps)))}
     log(f"policies ({', '.join(policies)}): {steps} steps, batch {tc.policy_batch}")
     t0 = time.perf_counter()
+    weights = release_weights(episodes, lat.index, tc)
+    p_tick = weights / weights.sum()
+    log(f"  release window: {int((weights > 1).sum())} of {len(weights)} ticks, weight {tc.release_weight:g} "
+        f"({100 * p_tick[weights > 1].sum():.0f} % of the draws)")
     for step in range(steps):
-        j = rng.integers(len(lat.index), size=tc.policy_batch)
+        j = rng.choice(len(lat.index), size=tc.policy_batch, p=p_tick)
         imgs = preprocess_images(np.stack([episodes[lat.index[q][0]].frames[lat.index[q][1]] for q in j]), cfg)
         jt = torch.from_numpy(j)
         cur, fut, acts = lat.current[jt], lat.future[jt], lat.actions[jt]
