@@ -39,6 +39,8 @@ from awm_models.contract import validate_file  # noqa: E402
 # The bundled models' demonstrations: a third of the episodes release late by 0.1-0.8 s.
 LATE_RELEASE_FRACTION = 0.35
 LATE_RELEASE_S = (0.1, 0.8)
+# ... and the policies train on 100 further episodes (cross-fitting, water.train).
+POLICY_EPISODES = 100
 
 
 def rel(p: Path) -> str:
@@ -53,7 +55,8 @@ def cmd_train(a: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     torch.set_num_threads(a.threads)
     tc = water.PRESETS[a.preset]
-    overrides = {k: getattr(a, k) for k in ("ae_steps", "wm_steps", "policy_steps") if getattr(a, k) is not None}
+    overrides = {k: getattr(a, k) for k in ("ae_steps", "wm_steps", "policy_steps", "release_weight")
+                 if getattr(a, k) is not None}
     if a.train_seed is not None:
         overrides["seed"] = a.train_seed
     tc = dataclasses.replace(tc, **overrides)
@@ -75,6 +78,20 @@ def cmd_train(a: argparse.Namespace) -> int:
                 f"{time.perf_counter() - t_start:.0f} s")
         calib = water.calibrate(demos, work / "calib.toml", awm)
         episodes = water.load_demos(demos, calib, awm, work / "features", cfg, log)
+        policy_episodes, pol_ds = None, None
+        if a.policy_episodes > 0:
+            # Cross-fitting: the policies train on another set of episodes (the next seeds), with
+            # the world model's predictions of futures it has not seen; normalised with the
+            # first set's calibration, as the daemon would.
+            pol_seed = a.seed + a.episodes if not a.demos else a.policy_seed
+            pdemos = work / "policy-demos"
+            water.generate_demos(pdemos, a.policy_episodes, pol_seed, a.image_size, a.tail_s,
+                                 water.find_binary("awm-water-demos", a.demos_bin) if a.demos_bin else None,
+                                 a.late_release_fraction, a.late_release_s)
+            policy_episodes = water.load_demos(pdemos, calib, awm, work / "policy-features", cfg, log)
+            pol_ds = {"seeds": [pol_seed, pol_seed + a.policy_episodes - 1], "episodes": a.policy_episodes,
+                      "ticks": int(sum(e.frames.shape[0] for e in policy_episodes))}
+            log(f"policy demonstrations: {a.policy_episodes} episodes (seeds {pol_seed}..{pol_seed + a.policy_episodes - 1})")
         ds_meta = json.loads((demos / "dataset.json").read_text())
         dataset = {
             "generator": "awm-water-demos",
@@ -94,7 +111,9 @@ def cmd_train(a: argparse.Namespace) -> int:
                          if (lr := ds_meta.get("late_release")) and lr["fraction"] > 0 else "")),
             "features": "awm calib audio DEMOS --out calib.toml; awm fbank audio.wav --calib calib.toml",
         }
-        result = water.train(episodes, tc, log)
+        if pol_ds:
+            dataset["policy_demos"] = pol_ds
+        result = water.train(episodes, tc, log, policy_episodes)
         train_wall = time.perf_counter() - t_start
 
         argv = ["nice", "-n", "19", ".venv/bin/python", "onnx/python/train_water.py", "train"]
@@ -107,6 +126,10 @@ def cmd_train(a: argparse.Namespace) -> int:
             argv += ["--late-release-fraction", str(a.late_release_fraction)]
         if not a.demos and tuple(a.late_release_s) != LATE_RELEASE_S:
             argv += ["--late-release-s", ",".join(map(str, a.late_release_s))]
+        if a.policy_episodes != POLICY_EPISODES:
+            argv += ["--policy-episodes", str(a.policy_episodes)]
+        if a.demos and a.policy_episodes > 0:
+            argv += ["--policy-seed", str(a.policy_seed)]
         if a.preset != "bundled":
             argv += ["--preset", a.preset]
         for k, v in overrides.items():
@@ -198,6 +221,14 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--wm-steps", type=int)
     t.add_argument("--policy-steps", type=int)
     t.add_argument("--train-seed", type=int)
+    t.add_argument("--release-weight", type=float,
+                   help="sampling weight of the policy ticks around each release (1: uniform)")
+    t.add_argument("--policy-episodes", type=int, default=POLICY_EPISODES,
+                   help="train the policies on this many further episodes (seeds after --seed + "
+                        "--episodes), with world-model predictions of unseen futures; 0: on the "
+                        "world model's own training episodes")
+    t.add_argument("--policy-seed", type=int, default=100000,
+                   help="with --demos: the first seed of the policy episodes")
     t.add_argument("--threads", type=int, default=1,
                    help="torch threads (1: as fast as 2 on the shared 2-core machine, measured)")
     t.add_argument("--awm", help="the awm binary (default target/release/awm, else target/debug/awm)")

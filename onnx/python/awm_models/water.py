@@ -624,7 +624,10 @@ def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[Epi
     log(f"  release window: {int((weights > 1).sum())} of {len(weights)} ticks, weight {tc.release_weight:g} "
         f"({100 * p_tick[weights > 1].sum():.0f} % of the draws)")
     for step in range(steps):
-        j = rng.choice(len(lat.index), size=tc.policy_batch, p=p_tick)
+        if tc.release_weight == 1.0:  # uniform: the draws of the earlier bundles
+            j = rng.integers(len(lat.index), size=tc.policy_batch)
+        else:
+            j = rng.choice(len(lat.index), size=tc.policy_batch, p=p_tick)
         imgs = preprocess_images(np.stack([episodes[lat.index[q][0]].frames[lat.index[q][1]] for q in j]), cfg)
         jt = torch.from_numpy(j)
         cur, fut, acts = lat.current[jt], lat.future[jt], lat.actions[jt]
@@ -664,8 +667,14 @@ def predict_futures(wm: WorldModelField, lat: Latents, steps: int, gen: torch.Ge
     return out
 
 
-def train(episodes: list[EpisodeData], tc: TrainConfig, log=print) -> dict:
-    """Trains the autoencoder, world model and both policies; returns modules and the record."""
+def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
+          policy_episodes: list[EpisodeData] | None = None) -> dict:
+    """Trains the autoencoder, world model and both policies; returns modules and the record.
+
+    ``policy_episodes`` (cross-fitting): the policies train on these episodes instead, with the
+    world model's predictions of futures it was not trained on — what it gives at run time. On
+    its own training episodes the world model predicts better than on new ones, and a policy that
+    learns to trust those predictions is misled by the ones it gets in a trial."""
     cfg = tc.cfg
     rng = np.random.default_rng(tc.seed)
     gen = torch.Generator().manual_seed(tc.seed)
@@ -687,6 +696,15 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, log=print) -> dict:
 
     record["stages"]["world_model"] = train_world_model(m["world_model_field"], lat, tc, rng, gen, log)
 
+    if policy_episodes is not None:
+        t0 = time.perf_counter()
+        episodes = policy_episodes
+        index = [(k, int(i)) for k, e in enumerate(episodes) for i in e.train_ticks]
+        lat = encode_ticks(enc, episodes, index, cfg)
+        record["stages"]["policy_latents"] = {"episodes": len(episodes), "ticks": len(index),
+                                              "wall_s": round(time.perf_counter() - t0, 1)}
+        log(f"policy episodes: latents of {len(index)} ticks of {len(episodes)} episodes the world "
+            f"model did not see, in {time.perf_counter() - t0:.0f} s")
     if tc.policy_future == "predicted":
         t0 = time.perf_counter()
         lat = dataclasses.replace(lat, future=predict_futures(m["world_model_field"], lat, cfg.world_model_steps, gen))

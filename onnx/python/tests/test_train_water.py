@@ -42,6 +42,8 @@ def smoke(tmp_path_factory):
     water.generate_demos(demos, episodes=2, seed=7, image_size=32, tail_s=0.25, binary=DEMOS_BIN)
     out, base = root / "water", root / "water-baseline"
     rc = train_water.main(["train", "--demos", str(demos), "--preset", "smoke", "--awm", str(AWM_BIN),
+                           "--policy-episodes", "1", "--policy-seed", "50", "--image-size", "32",
+                           "--tail-s", "0.25", "--late-release-fraction", "1.0",
                            "--work", str(root / "work"), "--out", str(out), "--baseline-out", str(base)])
     assert rc == 0
     return {"root": root, "demos": demos, "out": out, "base": base}
@@ -67,6 +69,11 @@ def test_smoke_training_exports_valid_bundles(smoke):
         assert manifest["trained"] is True and manifest["variant"] == variant
         assert manifest["dataset"]["seed"] == 7 and manifest["dataset"]["episodes"] == 2
         assert "train_water.py train" in manifest["command"]
+        # Cross-fitting: the policies trained on one further episode (seed 50), generated with a
+        # late release; the world model on the two demos.
+        assert manifest["dataset"]["policy_demos"]["seeds"] == [50, 50]
+        assert "--policy-episodes 1 --policy-seed 50" in manifest["command"]
+        assert manifest["training"]["policy_latents"]["episodes"] == 1
         assert (folder / "calib.toml").exists() and (folder / "training.json").exists()
         for graph in GRAPHS:
             g = manifest["graphs"][graph]
