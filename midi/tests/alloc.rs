@@ -4,23 +4,14 @@ mod common;
 
 use awm_core::alloc_count;
 use awm_midi::{FINGERING_LEN, LoadOptions, PianoRoll, RollConfig, Song, fingering};
-use common::{TICKS_PER_STEP as S, Track, format0};
+use common::repeated_c4_over;
 
 #[global_allocator]
 static A: alloc_count::CountingAlloc = alloc_count::CountingAlloc;
 
 #[test]
 fn filling_goal_states_and_fingering_does_not_allocate() {
-    let bytes = format0(
-        Track::new()
-            .cc(0, 0, 64, 127)
-            .on(0, 0, 60, 80)
-            .on(0, 0, 67, 80)
-            .off(10 * S, 0, 60)
-            .on(0, 0, 60, 90)
-            .off(10 * S, 0, 60)
-            .off(0, 0, 67),
-    );
+    let bytes = repeated_c4_over(67);
     let mut song = Song::from_bytes("a.mid", &bytes, &LoadOptions::default()).unwrap();
     let text = format!("{}\n0,60,0\n480,60,1\n0,67,8\n", fingering::HEADER);
     fingering::apply(

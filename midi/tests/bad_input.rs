@@ -6,23 +6,14 @@ mod common;
 use std::time::{Duration, Instant};
 
 use awm_midi::{LoadOptions, MidiError, PianoRoll, RollConfig, Song};
-use common::{TICKS_PER_STEP as S, TPQ, Track, format0, smf};
+use common::{TICKS_PER_STEP as S, TPQ, Track, format0, repeated_c4_over, smf};
 
 fn parse(bytes: &[u8]) -> Result<Song, MidiError> {
     Song::from_bytes("bad.mid", bytes, &LoadOptions::default())
 }
 
 fn good_file() -> Vec<u8> {
-    format0(
-        Track::new()
-            .cc(0, 0, 64, 127)
-            .on(0, 0, 60, 80)
-            .on(0, 0, 64, 80)
-            .off(10 * S, 0, 60)
-            .on(0, 0, 60, 90)
-            .off(10 * S, 0, 60)
-            .off(0, 0, 64),
-    )
+    repeated_c4_over(64)
 }
 
 /// Loads and, where that works, builds the roll and every goal state: whatever the bytes, this

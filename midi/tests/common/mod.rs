@@ -77,3 +77,19 @@ pub fn format0(track: Track) -> Vec<u8> {
     t.bytes.extend_from_slice(&track.bytes);
     smf(0, TPQ, &[t.end(0)])
 }
+
+/// A small song: the pedal down, C4 pressed twice in a row (the one-step gap) over a held
+/// `held` key, format 0 at [`TPQ`], 10 steps per press.
+pub fn repeated_c4_over(held: u8) -> Vec<u8> {
+    let s = 10 * TICKS_PER_STEP;
+    format0(
+        Track::new()
+            .cc(0, 0, 64, 127)
+            .on(0, 0, 60, 80)
+            .on(0, 0, held, 80)
+            .off(s, 0, 60)
+            .on(0, 0, 60, 90)
+            .off(s, 0, 60)
+            .off(0, 0, held),
+    )
+}
