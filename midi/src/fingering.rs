@@ -68,29 +68,21 @@ pub fn parse(name: &str, text: &str) -> Result<Vec<FingeringRow>, MidiError> {
         let start_tick = tick
             .parse::<u64>()
             .map_err(|e| err(line_no, format!("start_tick `{tick}`: {e}")))?;
-        let pitch = pitch
-            .parse::<u8>()
-            .ok()
-            .filter(|p| *p <= 127)
-            .ok_or_else(|| {
-                err(
-                    line_no,
-                    format!("pitch `{pitch}` is not a MIDI pitch 0..=127"),
-                )
-            })?;
-        let finger = finger
-            .parse::<u8>()
-            .ok()
-            .filter(|f| *f <= 9)
-            .ok_or_else(|| {
-                err(
-                    line_no,
-                    format!(
-                        "finger `{finger}` is not 0..=9 (0-4 right thumb..pinky, 5-9 left \
+        let pitch = small_int(pitch, 127).ok_or_else(|| {
+            err(
+                line_no,
+                format!("pitch `{pitch}` is not a MIDI pitch 0..=127"),
+            )
+        })?;
+        let finger = small_int(finger, 9).ok_or_else(|| {
+            err(
+                line_no,
+                format!(
+                    "finger `{finger}` is not 0..=9 (0-4 right thumb..pinky, 5-9 left \
                          thumb..pinky)"
-                    ),
-                )
-            })?;
+                ),
+            )
+        })?;
         rows.push(FingeringRow {
             start_tick,
             pitch,
@@ -170,4 +162,9 @@ pub fn to_text(song: &Song) -> String {
         s.push_str(&format!("{},{},{}\n", n.start_tick, n.pitch, n.finger));
     }
     s
+}
+
+/// `s` as an integer in `0..=max`, or `None`.
+fn small_int(s: &str, max: u8) -> Option<u8> {
+    s.parse::<u8>().ok().filter(|v| *v <= max)
 }
