@@ -16,6 +16,9 @@
 //! * [`sim`]: virtual time — the same loop on a virtual clock against a [`sim::World`],
 //!   deterministic, as fast as the models run.
 //!
+//! * [`piano`]: the piano duet's task profile — the same waker and graph runtime with a MIDI
+//!   front end, the MIDI world model and RoboPianist as a lock-step process over iceoryx2.
+//!
 //! See `daemon/README.md` for the design and the unit files in `daemon/systemd/`.
 
 pub mod notify;
@@ -27,6 +30,7 @@ pub mod rtlog;
 // real-time threads and the virtual-time driver, the threads, and virtual time.
 pub mod config;
 pub mod ipc_sensors;
+pub mod piano;
 pub mod run;
 pub mod sim;
 pub mod stream;

@@ -10,6 +10,7 @@ limits against the Rust definitions.
 
     python ipc/python/awm_ipc.py listen twist              # print TwistCommands as JSON lines
     python ipc/python/awm_ipc.py listen heartbeat --count 3
+    python ipc/python/awm_ipc.py listen piano_obs          # the RoboPianist simulator's answers
     python ipc/python/awm_ipc.py layout                    # sizes/offsets/type names as JSON
 
 Root path and namespace follow the Rust defaults: ``$AWM_IPC_ROOT`` or ``/run/awm/iceoryx2/``,
@@ -49,6 +50,31 @@ KIND_AUDIO_CHUNK = 3
 KIND_CAMERA_FRAME = 4
 KIND_HEARTBEAT = 5
 KIND_TELEMETRY = 6
+KIND_PIANO_STEP = 7
+KIND_PIANO_OBS = 8
+
+# The piano duet (issue 7): PianoStep / PianoObs capacities (msg.rs PIANO_*)
+PIANO_ACTION_MAX = 48
+PIANO_LOOKAHEAD_MAX = 16
+PIANO_ROW = 89
+PIANO_OBS_MAX = 1536
+PIANO_ERROR_BYTES = 128
+
+# PianoCommand
+PIANO_CMD_RESET = 1
+PIANO_CMD_STEP = 2
+PIANO_CMD_STOP = 3
+# PianoPolicy
+PIANO_POLICY_DAEMON = 1
+PIANO_POLICY_SCRIPTED = 2
+# PianoStatus
+PIANO_STATUS_RUNNING = 1
+PIANO_STATUS_LAST = 2
+PIANO_STATUS_STOPPED = 3
+PIANO_STATUS_ERROR = 4
+PIANO_COMMANDS = {1: "reset", 2: "step", 3: "stop"}
+PIANO_POLICIES = {1: "daemon", 2: "scripted"}
+PIANO_STATUSES = {1: "running", 2: "last", 3: "stopped", 4: "error"}
 
 FRAMES = {1: "tool", 2: "base"}
 ARM_MODES = {1: "idle", 2: "velocity", 3: "holding", 4: "fault", 5: "disconnected"}
@@ -188,7 +214,64 @@ class Telemetry(ctypes.Structure):
         return "awm.Telemetry.v1"
 
 
-STRUCTS = [MsgHeader, TwistCommand, ArmState, AudioChunk, CameraFrameHeader, Heartbeat, Telemetry]
+class PianoStep(ctypes.Structure):
+    """Daemon -> RoboPianist simulator, one per control step (5944 bytes)."""
+
+    KIND = KIND_PIANO_STEP
+    _fields_ = [
+        ("header", MsgHeader),
+        ("command", c_uint32),
+        ("policy", c_uint32),
+        ("episode_seed", c_uint64),
+        ("step", c_uint64),
+        ("action_len", c_uint32),
+        ("lookahead_rows", c_uint32),
+        ("action", c_float * PIANO_ACTION_MAX),
+        ("future", c_float * (PIANO_LOOKAHEAD_MAX * PIANO_ROW)),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "awm.PianoStep.v1"
+
+
+class PianoObs(ctypes.Structure):
+    """Simulator -> daemon, the answer to each PianoStep (6352 bytes)."""
+
+    KIND = KIND_PIANO_OBS
+    _fields_ = [
+        ("header", MsgHeader),
+        ("step", c_uint64),
+        ("status", c_uint32),
+        ("obs_len", c_uint32),
+        ("reward", c_double),
+        ("f1", c_double),
+        ("precision", c_double),
+        ("recall", c_double),
+        ("song_steps", c_uint64),
+        ("observation", c_float * PIANO_OBS_MAX),
+        ("error", c_uint8 * PIANO_ERROR_BYTES),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "awm.PianoObs.v1"
+
+    def error_text(self) -> str:
+        """The error text up to the first zero byte (lossy UTF-8), as Rust's error_text()."""
+        raw = bytes(self.error)
+        n = raw.find(b"\0")
+        return raw[: n if n >= 0 else len(raw)].decode("utf-8", errors="replace")
+
+    def set_error(self, text: str) -> None:
+        """Writes `text` as zero-padded UTF-8, cut to 127 bytes on a character boundary."""
+        b = text.encode("utf-8")[: PIANO_ERROR_BYTES - 1].decode("utf-8", errors="ignore").encode()
+        ctypes.memset(ctypes.addressof(self.error), 0, PIANO_ERROR_BYTES)
+        ctypes.memmove(ctypes.addressof(self.error), b, len(b))
+
+
+STRUCTS = [MsgHeader, TwistCommand, ArmState, AudioChunk, CameraFrameHeader, Heartbeat, Telemetry,
+           PianoStep, PianoObs]
 
 # Mirror of ipc/src/services.rs: suffix, payload struct, limits.
 SERVICES = {
@@ -204,16 +287,61 @@ SERVICES = {
                       subscriber_buffer=2, subscriber_max_borrowed=2, history=1, max_nodes=16),
     "telemetry": dict(suffix="telemetry", struct=Telemetry, max_publishers=2, max_subscribers=4,
                       subscriber_buffer=16, subscriber_max_borrowed=4, history=0, max_nodes=16),
+    "piano_step": dict(suffix="piano_step", struct=PianoStep, max_publishers=2, max_subscribers=2,
+                       subscriber_buffer=4, subscriber_max_borrowed=2, history=0, max_nodes=8),
+    "piano_obs": dict(suffix="piano_obs", struct=PianoObs, max_publishers=2, max_subscribers=2,
+                      subscriber_buffer=4, subscriber_max_borrowed=2, history=0, max_nodes=8),
 }
 
 
+def _first_non_finite(values) -> int | None:
+    for i, v in enumerate(values):
+        if not math.isfinite(v):
+            return i
+    return None
+
+
+def _check_piano(msg: ctypes.Structure) -> str | None:
+    """PianoStep::check / PianoObs::check of msg.rs, with the same messages."""
+    m = type(msg).__name__
+    if isinstance(msg, PianoStep):
+        if msg.command not in PIANO_COMMANDS:
+            return f"{m}.command = {msg.command} is not a known value"
+        if msg.policy not in PIANO_POLICIES:
+            return f"{m}.policy = {msg.policy} is not a known value"
+        if msg.action_len > PIANO_ACTION_MAX:
+            return f"{m}.action_len = {msg.action_len} exceeds the maximum {PIANO_ACTION_MAX}"
+        if msg.lookahead_rows > PIANO_LOOKAHEAD_MAX:
+            return (f"{m}.lookahead_rows = {msg.lookahead_rows} exceeds the maximum "
+                    f"{PIANO_LOOKAHEAD_MAX}")
+        used = (("action", msg.action[: msg.action_len]),
+                ("future", msg.future[: msg.lookahead_rows * PIANO_ROW]))
+    else:
+        if msg.status not in PIANO_STATUSES:
+            return f"{m}.status = {msg.status} is not a known value"
+        if msg.obs_len > PIANO_OBS_MAX:
+            return f"{m}.obs_len = {msg.obs_len} exceeds the maximum {PIANO_OBS_MAX}"
+        used = (("metrics", [msg.reward, msg.f1, msg.precision, msg.recall]),
+                ("observation", msg.observation[: msg.obs_len]))
+    for field, values in used:
+        i = _first_non_finite(values)
+        if i is not None:
+            return f"{m}.{field}[{i}] is NaN or infinite"
+    return None
+
+
 def check(msg: ctypes.Structure) -> str | None:
-    """The first problem of a received message (schema, kind, non-finite floats), or None."""
+    """The first problem of a received message (schema, kind, non-finite floats), or None.
+
+    For PianoStep / PianoObs the text is the Rust check's (``PianoStep.action[3] is NaN or
+    infinite``); only the used parts of their arrays are looked at."""
     h = msg.header
     if h.schema_version != SCHEMA_VERSION:
         return f"schema version {h.schema_version}, this script speaks {SCHEMA_VERSION}"
     if h.kind != type(msg).KIND:
         return f"header kind {h.kind} is not {type(msg).KIND}"
+    if isinstance(msg, (PianoStep, PianoObs)):
+        return _check_piano(msg)
     for name, ctype in msg._fields_:
         if getattr(ctype, "_type_", None) in (c_double, c_float):
             values = list(getattr(msg, name))
@@ -249,6 +377,16 @@ def to_dict(msg: ctypes.Structure, float_bits: bool = False) -> dict:
         out["samples"] = out["samples"][:n]
         if float_bits:
             out["samples_bits"] = out["samples_bits"][:n]
+    if isinstance(msg, (PianoStep, PianoObs)):
+        used = ({"action": msg.action_len, "future": msg.lookahead_rows * PIANO_ROW}
+                if isinstance(msg, PianoStep) else {"observation": msg.obs_len})
+        for name, n in used.items():
+            n = min(n, len(out[name]))
+            out[name] = out[name][:n]
+            if float_bits:
+                out[name + "_bits"] = out[name + "_bits"][:n]
+        if isinstance(msg, PianoObs):
+            out["error"] = msg.error_text()
     return out
 
 

@@ -38,6 +38,10 @@ pub enum MessageKind {
     Heartbeat = 5,
     /// [`Telemetry`].
     Telemetry = 6,
+    /// [`PianoStep`].
+    PianoStep = 7,
+    /// [`PianoObs`].
+    PianoObs = 8,
 }
 
 impl MessageKind {
@@ -50,6 +54,8 @@ impl MessageKind {
             4 => Self::CameraFrame,
             5 => Self::Heartbeat,
             6 => Self::Telemetry,
+            7 => Self::PianoStep,
+            8 => Self::PianoObs,
             _ => return None,
         })
     }
@@ -63,6 +69,8 @@ impl MessageKind {
             Self::CameraFrame => "CameraFrame",
             Self::Heartbeat => "Heartbeat",
             Self::Telemetry => "Telemetry",
+            Self::PianoStep => "PianoStep",
+            Self::PianoObs => "PianoObs",
         }
     }
 }
@@ -636,6 +644,232 @@ impl Telemetry {
     /// Rejects a wrong schema version or kind.
     pub fn check(&self) -> Result<(), IpcError> {
         self.header.check(MessageKind::Telemetry)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The piano duet (issue 7): the daemon and the RoboPianist simulator process in lock step.
+
+/// Values of a RoboPianist action: 22 joint targets per Shadow Hand (right, then left) and the
+/// sustain pedal (45), rounded up to 48.
+pub const PIANO_ACTION_MAX: usize = 48;
+/// Rows of 89 (88 keys + sustain) of lookahead a [`PianoStep`] carries at most.
+pub const PIANO_LOOKAHEAD_MAX: usize = 16;
+/// Width of one goal row: 88 keys and the sustain pedal.
+pub const PIANO_ROW: usize = 89;
+/// Floats of a flattened RoboPianist observation a [`PianoObs`] carries at most.
+pub const PIANO_OBS_MAX: usize = 1536;
+/// Bytes of the simulator's error text in a [`PianoObs`].
+pub const PIANO_ERROR_BYTES: usize = 128;
+
+wire_enum! {
+    /// What a [`PianoStep`] asks the simulator to do.
+    PianoCommand {
+        /// Reset the episode (seed in `episode_seed`) and answer with the first observation.
+        Reset = 1,
+        /// Apply this step's action and answer with the next observation.
+        Step = 2,
+        /// End: the simulator answers with a final [`PianoStatus::Stopped`] and exits.
+        Stop = 3,
+    }
+}
+
+wire_enum! {
+    /// Who chooses the action of a [`PianoCommand::Step`].
+    PianoPolicy {
+        /// The daemon: `action[..action_len]`, canonical [-1, 1] (an imported actor graph).
+        Daemon = 1,
+        /// The simulator's scripted pianist (it needs MuJoCo's kinematics, so it runs beside the
+        /// physics), fed the daemon's lookahead rows `future[..lookahead_rows * 89]`.
+        Scripted = 2,
+    }
+}
+
+wire_enum! {
+    /// The state a [`PianoObs`] reports.
+    PianoStatus {
+        /// Mid-episode: `observation` is the state after the step.
+        Running = 1,
+        /// The episode's last step: `f1`, `precision`, `recall` are RoboPianist's final metrics.
+        Last = 2,
+        /// Answer to [`PianoCommand::Stop`].
+        Stopped = 3,
+        /// The simulator failed; `error` says why.
+        Error = 4,
+    }
+}
+
+/// Daemon → simulator, one per control step (5 944 bytes).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("awm.PianoStep.v1")]
+pub struct PianoStep {
+    /// Kind [`MessageKind::PianoStep`]; timestamp = the daemon's (virtual) time of the step;
+    /// sequence = request number, echoed by the answer.
+    pub header: MsgHeader,
+    /// [`PianoCommand`] as `u32`.
+    pub command: u32,
+    /// [`PianoPolicy`] as `u32`.
+    pub policy: u32,
+    /// Seed of the episode (used by [`PianoCommand::Reset`]).
+    pub episode_seed: u64,
+    /// The control step this action is for (the step of the observation it answers).
+    pub step: u64,
+    /// Values used in `action`.
+    pub action_len: u32,
+    /// Rows used in `future`.
+    pub lookahead_rows: u32,
+    /// Canonical action in [-1, 1] ([`PianoPolicy::Daemon`]).
+    pub action: [f32; PIANO_ACTION_MAX],
+    /// Lookahead rows t+1 … t+`lookahead_rows`, 89 values each ([`PianoPolicy::Scripted`]).
+    pub future: [f32; PIANO_LOOKAHEAD_MAX * PIANO_ROW],
+}
+const _: () = assert!(size_of::<PianoStep>() == 5944 && align_of::<PianoStep>() == 8);
+
+impl PianoStep {
+    /// A request of the current schema with no action and no lookahead.
+    pub const fn new(
+        timestamp: Timestamp,
+        sequence: u64,
+        command: PianoCommand,
+        policy: PianoPolicy,
+        episode_seed: u64,
+        step: u64,
+    ) -> Self {
+        Self {
+            header: MsgHeader::new(MessageKind::PianoStep, timestamp, sequence),
+            command: command as u32,
+            policy: policy as u32,
+            episode_seed,
+            step,
+            action_len: 0,
+            lookahead_rows: 0,
+            action: [0.0; PIANO_ACTION_MAX],
+            future: [0.0; PIANO_LOOKAHEAD_MAX * PIANO_ROW],
+        }
+    }
+
+    /// Rejects a wrong header, unknown enums, lengths over capacity and non-finite values in
+    /// the used parts.
+    pub fn check(&self) -> Result<(), IpcError> {
+        const M: &str = "PianoStep";
+        self.header.check(MessageKind::PianoStep)?;
+        PianoCommand::from_u32(self.command).ok_or_else(|| unknown(M, "command", self.command))?;
+        PianoPolicy::from_u32(self.policy).ok_or_else(|| unknown(M, "policy", self.policy))?;
+        let a = self.action_len as usize;
+        if a > PIANO_ACTION_MAX {
+            return Err(out_of_range(M, "action_len", a, PIANO_ACTION_MAX));
+        }
+        let r = self.lookahead_rows as usize;
+        if r > PIANO_LOOKAHEAD_MAX {
+            return Err(out_of_range(M, "lookahead_rows", r, PIANO_LOOKAHEAD_MAX));
+        }
+        finite32(M, "action", &self.action[..a])?;
+        finite32(M, "future", &self.future[..r * PIANO_ROW])?;
+        Ok(())
+    }
+}
+
+/// Simulator → daemon, the answer to each [`PianoStep`] (6 352 bytes).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("awm.PianoObs.v1")]
+pub struct PianoObs {
+    /// Kind [`MessageKind::PianoObs`]; sequence = the answered request's sequence.
+    pub header: MsgHeader,
+    /// The control step of this observation (0 after a reset).
+    pub step: u64,
+    /// [`PianoStatus`] as `u32`.
+    pub status: u32,
+    /// Floats used in `observation`.
+    pub obs_len: u32,
+    /// RoboPianist's reward of the step that led here (0 after a reset).
+    pub reward: f64,
+    /// Key-press F1 of the episode ([`PianoStatus::Last`]; RoboPianist's own evaluation).
+    pub f1: f64,
+    /// Key-press precision ([`PianoStatus::Last`]).
+    pub precision: f64,
+    /// Key-press recall ([`PianoStatus::Last`]).
+    pub recall: f64,
+    /// Steps of the song (the episode's length), known from the reset on.
+    pub song_steps: u64,
+    /// The flattened observation (RoboPianist's keys in sorted order, each row-major).
+    pub observation: [f32; PIANO_OBS_MAX],
+    /// UTF-8 error text, zero-padded ([`PianoStatus::Error`]).
+    pub error: [u8; PIANO_ERROR_BYTES],
+}
+const _: () = assert!(size_of::<PianoObs>() == 6352 && align_of::<PianoObs>() == 8);
+
+impl PianoObs {
+    /// An answer of the current schema with an empty observation.
+    pub const fn new(timestamp: Timestamp, sequence: u64, status: PianoStatus, step: u64) -> Self {
+        Self {
+            header: MsgHeader::new(MessageKind::PianoObs, timestamp, sequence),
+            step,
+            status: status as u32,
+            obs_len: 0,
+            reward: 0.0,
+            f1: 0.0,
+            precision: 0.0,
+            recall: 0.0,
+            song_steps: 0,
+            observation: [0.0; PIANO_OBS_MAX],
+            error: [0; PIANO_ERROR_BYTES],
+        }
+    }
+
+    /// The status, if known.
+    pub fn status(&self) -> Option<PianoStatus> {
+        PianoStatus::from_u32(self.status)
+    }
+
+    /// The error text (up to the first zero byte, lossy UTF-8).
+    pub fn error_text(&self) -> String {
+        let n = self
+            .error
+            .iter()
+            .position(|b| *b == 0)
+            .unwrap_or(PIANO_ERROR_BYTES);
+        String::from_utf8_lossy(&self.error[..n]).into_owned()
+    }
+
+    /// Rejects a wrong header, an unknown status, a length over capacity and non-finite values.
+    pub fn check(&self) -> Result<(), IpcError> {
+        const M: &str = "PianoObs";
+        self.header.check(MessageKind::PianoObs)?;
+        self.status()
+            .ok_or_else(|| unknown(M, "status", self.status))?;
+        let n = self.obs_len as usize;
+        if n > PIANO_OBS_MAX {
+            return Err(out_of_range(M, "obs_len", n, PIANO_OBS_MAX));
+        }
+        finite(
+            M,
+            "metrics",
+            &[self.reward, self.f1, self.precision, self.recall],
+        )?;
+        finite32(M, "observation", &self.observation[..n])?;
+        Ok(())
+    }
+}
+
+fn finite32(message: &'static str, field: &'static str, v: &[f32]) -> Result<(), IpcError> {
+    match v.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(IpcError::NonFinite {
+            message,
+            field,
+            index: i,
+        }),
+    }
+}
+
+fn out_of_range(message: &'static str, field: &'static str, value: usize, max: usize) -> IpcError {
+    IpcError::OutOfRange {
+        message,
+        field,
+        value: value as u64,
+        max: max as u64,
     }
 }
 

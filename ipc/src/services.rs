@@ -109,8 +109,34 @@ pub const TELEMETRY: ServiceSpec = ServiceSpec {
     max_nodes: 16,
 };
 
+/// `awm/piano_step`: [`PianoStep`] from the daemon to the RoboPianist simulator process (issue
+/// 7), one request at a time (lock step). No history: a simulator that starts late must not act
+/// on an old request.
+pub const PIANO_STEP: ServiceSpec = ServiceSpec {
+    suffix: "piano_step",
+    max_publishers: 2,
+    max_subscribers: 2,
+    subscriber_buffer: 4,
+    subscriber_max_borrowed: 2,
+    history: 0,
+    max_nodes: 8,
+};
+
+/// `awm/piano_obs`: [`PianoObs`], the simulator's answer to each [`PianoStep`].
+pub const PIANO_OBS: ServiceSpec = ServiceSpec {
+    suffix: "piano_obs",
+    max_publishers: 2,
+    max_subscribers: 2,
+    subscriber_buffer: 4,
+    subscriber_max_borrowed: 2,
+    history: 0,
+    max_nodes: 8,
+};
+
 /// Every service, for tools that list or remove them.
-pub const ALL: [ServiceSpec; 6] = [TWIST_CMD, ARM_STATE, AUDIO, CAMERA, HEARTBEAT, TELEMETRY];
+pub const ALL: [ServiceSpec; 8] = [
+    TWIST_CMD, ARM_STATE, AUDIO, CAMERA, HEARTBEAT, TELEMETRY, PIANO_STEP, PIANO_OBS,
+];
 
 /// A fixed-size message and the service it travels on.
 pub trait Message: Debug + Copy + ZeroCopySend + 'static {
@@ -135,6 +161,18 @@ message!(ArmState, ARM_STATE);
 message!(AudioChunk, AUDIO);
 message!(Heartbeat, HEARTBEAT);
 message!(Telemetry, TELEMETRY);
+message!(PianoStep, PIANO_STEP);
+message!(PianoObs, PIANO_OBS);
+
+/// Opens (or creates) `awm/piano_step`.
+pub fn piano_step(node: &AwmNode) -> Result<Service<PianoStep>, IpcError> {
+    open(node)
+}
+
+/// Opens (or creates) `awm/piano_obs`.
+pub fn piano_obs(node: &AwmNode) -> Result<Service<PianoObs>, IpcError> {
+    open(node)
+}
 
 /// The port factory of a fixed-size message's service.
 pub type Service<T> = PortFactory<Svc, T, ()>;

@@ -576,6 +576,10 @@ fn python_ctypes_layout_matches_rust() {
     check_layout!(Heartbeat; header, pid, state, tick);
     check_layout!(Telemetry; header, tick, period_ns, lateness_ns, max_lateness_ns, stage_ns,
         overruns, stage_overruns);
+    check_layout!(PianoStep; header, command, policy, episode_seed, step, action_len,
+        lookahead_rows, action, future);
+    check_layout!(PianoObs; header, step, status, obs_len, reward, f1, precision, recall,
+        song_steps, observation, error);
 
     // Service limits agree too (an opener may not ask for more than the creator granted).
     let py_services = v["services"].as_object().unwrap();

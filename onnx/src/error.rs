@@ -17,10 +17,14 @@ pub enum GraphId {
     PolicyObs,
     /// `policy_field`
     PolicyField,
+    /// `midi_world_model` (piano profile)
+    MidiWorldModel,
+    /// `piano_actor` (piano profile)
+    PianoActor,
 }
 
 impl GraphId {
-    /// All graphs, in tick order.
+    /// The water (audio) pipeline's graphs, in tick order.
     pub const ALL: [GraphId; 6] = [
         GraphId::AudioEncoder,
         GraphId::WorldModelField,
@@ -29,6 +33,9 @@ impl GraphId {
         GraphId::PolicyObs,
         GraphId::PolicyField,
     ];
+
+    /// The piano profile's graphs (issue 7).
+    pub const PIANO: [GraphId; 2] = [GraphId::MidiWorldModel, GraphId::PianoActor];
 
     /// The graph's name in the contract (and its file stem).
     pub const fn name(self) -> &'static str {
@@ -39,12 +46,17 @@ impl GraphId {
             GraphId::ImageEncoder => "image_encoder",
             GraphId::PolicyObs => "policy_obs",
             GraphId::PolicyField => "policy_field",
+            GraphId::MidiWorldModel => "midi_world_model",
+            GraphId::PianoActor => "piano_actor",
         }
     }
 
     /// The inverse of [`GraphId::name`].
     pub fn from_name(name: &str) -> Option<GraphId> {
-        GraphId::ALL.into_iter().find(|g| g.name() == name)
+        GraphId::ALL
+            .into_iter()
+            .chain(GraphId::PIANO)
+            .find(|g| g.name() == name)
     }
 }
 

@@ -51,7 +51,7 @@ const SCENE_MARGIN: Duration = Duration::from_secs(30);
 
 /// The iceoryx2 root of this run: `AWM_IPC_ROOT` / the default, or (an ordinary user without
 /// `/run/awm`) a folder of this user's, as `awm run` does.
-fn ipc_root() -> Result<PathBuf> {
+pub(crate) fn ipc_root() -> Result<PathBuf> {
     let base = IpcSettings::from_env();
     let s = IpcSettings::new(base.root_path.clone(), "awm_eval_rt");
     match s.ensure_root_dir() {

@@ -13,6 +13,7 @@
 
 mod chain;
 mod eval;
+mod eval_piano;
 mod eval_rt;
 mod record;
 
@@ -115,6 +116,10 @@ enum EvalCommand {
     /// N trials of the water-filling scene (awm-water), deterministic per seed: per trial the
     /// outcome and the level at release, then the success count.
     Water(eval::WaterArgs),
+    /// One episode of a RoboPianist song through the piano profile in virtual time: the MIDI
+    /// front end and the lookahead (ground truth, the MIDI world model, or none) in the daemon,
+    /// the simulator in its own process over iceoryx2; prints RoboPianist's F1, precision, recall.
+    Piano(eval_piano::PianoArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -188,6 +193,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval {
             what: EvalCommand::Water(args),
         } => eval::run(args),
+        Command::Eval {
+            what: EvalCommand::Piano(args),
+        } => eval_piano::run(args),
         Command::Capture {
             device,
             rate,

@@ -1,0 +1,160 @@
+//! `awm eval piano`: one episode of a RoboPianist song through the daemon's piano profile
+//! (`awm_daemon::piano`) in virtual time: the MIDI front end and the lookahead in this process,
+//! the simulator (`midi/python/sim_server.py`) in its own, over iceoryx2 in lock step. Prints
+//! RoboPianist's own key-press F1, precision and recall. See midi/README.md, "Evaluation".
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use awm_daemon::config::workspace_root;
+use awm_daemon::piano::{EpisodeOptions, Lookahead, PolicySpec, SimSpec, run_virtual};
+use awm_ipc::IpcSettings;
+use awm_onnx::{EngineConfig, EngineKind};
+use serde_json::json;
+
+/// The bundled MIDI world model.
+const MIDI_MODEL: &str = "onnx/models/midi/midi_world_model.onnx";
+
+/// `awm eval piano` options.
+#[derive(clap::Args, Debug)]
+pub struct PianoArgs {
+    /// The song: twinkle (Twinkle Twinkle, RoboPianist's TwinkleTwinkleRousseau) or nocturne
+    /// (Chopin's Nocturne Op. 9 No. 2, NocturneRousseau).
+    #[arg(long, value_parser = ["twinkle", "nocturne"])]
+    pub song: String,
+    /// Where the policy's lookahead comes from: the song itself (groundtruth), the MIDI world
+    /// model's generated notes (worldmodel) or nowhere (none).
+    #[arg(long, default_value = "groundtruth")]
+    pub lookahead: Lookahead,
+    /// Lookahead rows (50 ms control steps), at most 16.
+    #[arg(long, default_value_t = 10)]
+    pub horizon: usize,
+    /// The policy: scripted (the scripted pianist beside the simulator; it is not a trained SAC
+    /// agent) or an imported actor graph (--actor FILE, the contract's piano_actor).
+    #[arg(long, value_name = "FILE")]
+    pub actor: Option<PathBuf>,
+    /// The MIDI world model (default: the bundled onnx/models/midi/midi_world_model.onnx).
+    #[arg(long, value_name = "FILE")]
+    pub world_model: Option<PathBuf>,
+    /// Episode seed (the simulator's).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// End the episode after N steps (default: the whole song).
+    #[arg(long)]
+    pub max_steps: Option<u64>,
+    /// Seconds the simulator may take to answer one step before the episode is stopped.
+    #[arg(long, default_value_t = 10.0)]
+    pub step_timeout: f64,
+    /// The engine that runs the graphs: tract (built in) or onnxruntime (ORT_DYLIB_PATH).
+    #[arg(long, value_parser = ["tract", "onnxruntime", "ort"], default_value = "tract")]
+    pub engine: String,
+    /// Print exactly one JSON object (f1, precision, recall and the run's facts).
+    #[arg(long)]
+    pub json: bool,
+    /// A fault for the simulator to act out (tests): stall@N or die@N.
+    #[arg(long, hide = true)]
+    pub sim_fault: Option<String>,
+}
+
+pub fn run(args: PianoArgs) -> Result<()> {
+    let root = workspace_root();
+    let ns = format!("awm_piano_{}", std::process::id());
+    let ipc = IpcSettings::new(crate::eval_rt::ipc_root()?, ns);
+    let mut sim = SimSpec::new(&root, &args.song, ipc);
+    sim.seed = args.seed;
+    sim.max_steps = args.max_steps;
+    sim.fault = args.sim_fault.clone();
+    if !(args.step_timeout.is_finite() && args.step_timeout > 0.0) {
+        anyhow::bail!(
+            "--step-timeout must be > 0 seconds, got {}",
+            args.step_timeout
+        );
+    }
+    sim.step_timeout = std::time::Duration::from_secs_f64(args.step_timeout);
+    let engine = EngineConfig {
+        engine: if args.engine == "tract" {
+            EngineKind::Tract
+        } else {
+            EngineKind::OnnxRuntime
+        },
+        ..EngineConfig::default()
+    };
+    let opts = EpisodeOptions {
+        sim,
+        lookahead: args.lookahead,
+        horizon: args.horizon,
+        policy: match &args.actor {
+            Some(p) => PolicySpec::Actor(p.clone()),
+            None => PolicySpec::Scripted,
+        },
+        world_model: args
+            .world_model
+            .clone()
+            .unwrap_or_else(|| root.join(MIDI_MODEL)),
+        engine,
+    };
+    let r = run_virtual(&opts).with_context(|| {
+        format!(
+            "awm eval piano --song {} --lookahead {}",
+            args.song,
+            args.lookahead.name()
+        )
+    })?;
+    let policy = match &args.actor {
+        Some(p) => format!("actor {}", p.display()),
+        None => "scripted".to_string(),
+    };
+    if args.json {
+        let v = json!({
+            "song": args.song,
+            "lookahead": args.lookahead.name(),
+            "horizon": if args.lookahead == Lookahead::None { 0 } else { args.horizon },
+            "policy": policy,
+            "f1": r.f1,
+            "precision": r.precision,
+            "recall": r.recall,
+            "steps": r.steps,
+            "song_steps": r.song_steps,
+            "reward": r.reward,
+            "goal_mismatches": r.goal_mismatches,
+            "clipped_actions": r.clipped,
+            "step_us": {"p50": r.step_ns.p50 as f64 / 1e3, "p99": r.step_ns.p99 as f64 / 1e3, "max": r.step_ns.max as f64 / 1e3},
+            "lookahead_us": {"p50": r.lookahead_ns.p50 as f64 / 1e3, "p99": r.lookahead_ns.p99 as f64 / 1e3, "max": r.lookahead_ns.max as f64 / 1e3},
+            "wall_s": r.wall.as_secs_f64(),
+        });
+        println!("{v}");
+    } else {
+        println!(
+            "{} ({} lookahead, horizon {}, policy {policy}): {} of {} steps",
+            args.song,
+            args.lookahead.name(),
+            if args.lookahead == Lookahead::None {
+                0
+            } else {
+                args.horizon
+            },
+            r.steps,
+            r.song_steps
+        );
+        println!(
+            "f1 {:.4}  precision {:.4}  recall {:.4}  (RoboPianist's key-press metrics)",
+            r.f1, r.precision, r.recall
+        );
+        println!(
+            "step p50 {:.2} ms p99 {:.2} ms max {:.2} ms; lookahead p50 {:.3} ms p99 {:.3} ms; wall {:.1} s",
+            r.step_ns.p50 as f64 / 1e6,
+            r.step_ns.p99 as f64 / 1e6,
+            r.step_ns.max as f64 / 1e6,
+            r.lookahead_ns.p50 as f64 / 1e6,
+            r.lookahead_ns.p99 as f64 / 1e6,
+            r.wall.as_secs_f64()
+        );
+        if r.goal_mismatches > 0 {
+            println!(
+                "warning: {} steps where the simulator's goal differed from the daemon's front end",
+                r.goal_mismatches
+            );
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,318 @@
+//! The piano profile (`awm_daemon::piano`) against the real RoboPianist simulator process
+//! (`midi/python/sim_server.py`, the project's `.venv`) over iceoryx2: the scripted pianist fed
+//! the daemon's ground-truth lookahead matches RoboPianist run in-process, the daemon's front end
+//! agrees with the simulator's goal at every step, an imported actor graph drives the hands, and a
+//! simulator that stalls or dies ends the episode with an error naming the step, without hanging.
+//! Also the MIDI grid rule of the world model on hand-made rolls.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use awm_daemon::config::workspace_root;
+use awm_daemon::piano::{
+    EpisodeOptions, FutureSource, GroundTruthFuture, Lookahead, PianoError, PolicySpec, SimSpec,
+    expand_future, load_roll, midi_step_k, past_blocks, run_virtual,
+};
+use awm_ipc::{IpcSettings, PIANO_ROW};
+use awm_midi::{LoadOptions, PianoRoll, RollConfig, Song};
+use awm_onnx::EngineConfig;
+
+fn python() -> PathBuf {
+    let py = workspace_root().join(".venv/bin/python");
+    assert!(
+        py.exists(),
+        "{} is missing: run scripts/setup-python (it installs robopianist and iceoryx2)",
+        py.display()
+    );
+    py
+}
+
+fn options(tag: &str, dir: &Path, song: &str, lookahead: Lookahead) -> EpisodeOptions {
+    let ipc = IpcSettings::new(
+        dir.join("iceoryx2"),
+        format!("tp{}_{tag}", std::process::id()),
+    );
+    let mut sim = SimSpec::new(&workspace_root(), song, ipc);
+    sim.python = python();
+    sim.step_timeout = Duration::from_secs(30);
+    sim.ready_timeout = Duration::from_secs(300);
+    EpisodeOptions {
+        sim,
+        lookahead,
+        horizon: 10,
+        policy: PolicySpec::Scripted,
+        world_model: workspace_root().join("onnx/models/midi/midi_world_model.onnx"),
+        engine: EngineConfig::default(),
+    }
+}
+
+// --- a tiny Standard MIDI File: 480 ticks per quarter at 120 bpm, so one 50 ms step = 48 ticks.
+
+fn vlq(mut v: u32, out: &mut Vec<u8>) {
+    let mut bytes = vec![(v & 0x7f) as u8];
+    v >>= 7;
+    while v > 0 {
+        bytes.push(((v & 0x7f) as u8) | 0x80);
+        v >>= 7;
+    }
+    out.extend(bytes.iter().rev());
+}
+
+/// `notes`: (MIDI pitch, first step, steps held).
+fn smf(notes: &[(u8, u32, u32)]) -> Vec<u8> {
+    let mut ev: Vec<(u32, [u8; 3])> = Vec::new();
+    for &(p, s, d) in notes {
+        ev.push((s * 48, [0x90, p, 80]));
+        ev.push(((s + d) * 48, [0x80, p, 0]));
+    }
+    ev.sort_by_key(|(t, m)| (*t, m[0] == 0x90));
+    let mut trk = Vec::new();
+    let mut now = 0;
+    for (t, m) in ev {
+        vlq(t - now, &mut trk);
+        now = t;
+        trk.extend(m);
+    }
+    trk.extend([0x00, 0xff, 0x2f, 0x00]);
+    let mut f = b"MThd".to_vec();
+    f.extend([0, 0, 0, 6, 0, 0, 0, 1, 0x01, 0xe0]);
+    f.extend(b"MTrk");
+    f.extend((trk.len() as u32).to_be_bytes());
+    f.extend(trk);
+    f
+}
+
+fn roll_of(notes: &[(u8, u32, u32)]) -> PianoRoll {
+    let song = Song::from_bytes("test.mid", &smf(notes), &LoadOptions::default()).unwrap();
+    PianoRoll::build(&song, &RollConfig::default()).unwrap()
+}
+
+#[test]
+fn past_blocks_or_the_steps_of_each_block_and_end_at_the_current_step() {
+    // C4 (key 39) on steps 0..4, E4 (key 43) on step 5 only, G4 (key 46) on steps 8..10.
+    let roll = roll_of(&[(60, 0, 4), (64, 5, 1), (67, 8, 2)]);
+    assert!(roll.is_on(5, 43) && !roll.is_on(6, 43));
+    let (past, k) = (4, 2);
+    let mut out = vec![7.0f32; past * 88];
+    // t = 5: blocks cover steps [-2,-1], [0,1], [2,3], [4,5].
+    past_blocks(&roll, 5, past, k, &mut out);
+    let on = |b: usize, key: usize| out[b * 88 + key] == 1.0;
+    assert!(!on(0, 39), "steps before 0 are silent");
+    assert!(on(1, 39) && on(2, 39));
+    assert!(!on(3, 39), "C4 ends before step 4");
+    assert!(
+        on(3, 43),
+        "E4 sounds in step 5, the last step of the last block"
+    );
+    assert_eq!(out.iter().filter(|v| **v != 0.0 && **v != 1.0).count(), 0);
+    assert_eq!(out.iter().filter(|v| **v == 1.0).count(), 3);
+    // t = 9 with k = 1: the last block is step 9 alone.
+    let mut one = vec![0f32; 2 * 88];
+    past_blocks(&roll, 9, 2, 1, &mut one);
+    assert!(
+        one[88 + 46] == 1.0 && one[46] == 1.0,
+        "G4 sounds in steps 8 and 9"
+    );
+    assert_eq!(one.iter().filter(|v| **v == 1.0).count(), 2);
+}
+
+#[test]
+fn expand_future_maps_step_t_plus_j_to_block_j_minus_1_div_k() {
+    let (future, k, h) = (3, 2, 7);
+    let mut prob = vec![0f32; future * 88];
+    prob[10] = 0.5; // block 0, key 10: exactly the threshold counts as on
+    prob[88 + 20] = 0.49; // block 1: below
+    prob[88 + 21] = 0.9;
+    prob[2 * 88 + 30] = 1.0; // block 2
+    let mut rows = vec![9f32; h * PIANO_ROW];
+    expand_future(&prob, future, k, &mut rows);
+    let on = |j: usize, key: usize| rows[(j - 1) * PIANO_ROW + key] == 1.0;
+    for j in 1..=h {
+        assert_eq!(on(j, 10), j <= 2, "step t+{j}");
+        assert!(!on(j, 20));
+        assert_eq!(on(j, 21), (3..=4).contains(&j), "step t+{j}");
+        assert_eq!(on(j, 30), (5..=6).contains(&j), "step t+{j}");
+        assert_eq!(rows[(j - 1) * PIANO_ROW + 88], 0.0, "no pedal prediction");
+    }
+    assert!(
+        rows[6 * PIANO_ROW..].iter().all(|v| *v == 0.0),
+        "t+7 lies past the prediction"
+    );
+}
+
+#[test]
+fn midi_step_must_be_a_whole_number_of_control_steps() {
+    assert_eq!(midi_step_k("0.05"), Ok(1));
+    assert_eq!(midi_step_k(" 0.1 "), Ok(2));
+    assert_eq!(midi_step_k("0.15"), Ok(3));
+    for bad in ["0.07", "0", "-0.1", "abc", "1e9"] {
+        let e = midi_step_k(bad).unwrap_err();
+        assert!(e.contains("awm.midi_step_s"), "{bad}: {e}");
+    }
+}
+
+#[test]
+fn ground_truth_rows_are_the_rolls_next_steps() {
+    let roll = Arc::new(roll_of(&[(60, 0, 4), (64, 5, 1), (67, 8, 2)]));
+    let mut g = GroundTruthFuture::new(Arc::clone(&roll), 4);
+    let mut rows = vec![0f32; 4 * PIANO_ROW];
+    g.fill(4, &mut rows).unwrap();
+    // Rows are steps 5, 6, 7, 8.
+    assert_eq!(rows[43], 1.0);
+    assert!(rows[PIANO_ROW..3 * PIANO_ROW].iter().all(|v| *v == 0.0));
+    assert_eq!(rows[3 * PIANO_ROW + 46], 1.0);
+    // Past the end: silent.
+    g.fill(roll.n_steps() as u64 + 3, &mut rows).unwrap();
+    assert!(rows.iter().all(|v| *v == 0.0));
+}
+
+#[test]
+fn a_malformed_midi_file_is_an_error_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("broken.mid");
+    std::fs::write(&p, b"MThd\x00\x00\x00\x06garbage").unwrap();
+    let e = load_roll(&p).unwrap_err();
+    assert!(matches!(e, PianoError::Midi(_)), "{e}");
+    assert!(e.to_string().contains("broken.mid"), "{e}");
+}
+
+// --- against the simulator process.
+
+#[test]
+fn scripted_ground_truth_through_ipc_matches_robopianist_in_process() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = options("gt", dir.path(), "twinkle", Lookahead::GroundTruth);
+    o.sim.max_steps = Some(60);
+    let r = run_virtual(&o).unwrap();
+    assert_eq!(r.steps, 60);
+    assert_eq!(
+        r.goal_mismatches, 0,
+        "the daemon's roll differs from RoboPianist's goal"
+    );
+    assert!(r.song_steps > 60);
+    // The same prefix, RoboPianist and the policy in one Python process (no daemon, no IPC).
+    let out = Command::new(python())
+        .arg(workspace_root().join("midi/python/eval_piano.py"))
+        .args([
+            "--song",
+            "twinkle",
+            "--lookahead",
+            "groundtruth",
+            "--horizon",
+            "10",
+        ])
+        .args(["--max-steps", "60", "--json"])
+        .env("MUJOCO_GL", "disable")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(out.stdout.trim_ascii()).unwrap();
+    assert_eq!(
+        r.f1,
+        v["f1"].as_f64().unwrap(),
+        "daemon {r:?} vs in-process {v}"
+    );
+    assert_eq!(r.precision, v["precision"].as_f64().unwrap());
+    assert_eq!(r.recall, v["recall"].as_f64().unwrap());
+    assert!(
+        r.f1 > 0.5,
+        "the scripted pianist plays the first 3 s of Twinkle: {r:?}"
+    );
+}
+
+#[test]
+fn an_imported_actor_graph_drives_the_hands() {
+    let dir = tempfile::tempdir().unwrap();
+    let actor = dir.path().join("actor.onnx");
+    let out = Command::new(python())
+        .arg(workspace_root().join("onnx/python/export_piano_actor.py"))
+        .args(["--random", "--song", "twinkle", "--out"])
+        .arg(&actor)
+        .env("MUJOCO_GL", "disable")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut o = options("actor", dir.path(), "twinkle", Lookahead::None);
+    o.policy = PolicySpec::Actor(actor);
+    o.sim.max_steps = Some(20);
+    let r = run_virtual(&o).unwrap();
+    assert_eq!(r.steps, 20);
+    assert!(r.f1.is_finite() && r.reward.is_finite());
+    // A graph of another contract entry is refused at load, naming what it expected.
+    let mut o = options("notactor", dir.path(), "twinkle", Lookahead::None);
+    o.policy = PolicySpec::Actor(o.world_model.clone());
+    o.sim.max_steps = Some(5);
+    let e = run_virtual(&o).unwrap_err();
+    assert!(matches!(e, PianoError::Onnx(_)), "{e}");
+}
+
+#[test]
+fn a_stalled_simulator_ends_the_episode_at_the_timeout() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = options("stall", dir.path(), "twinkle", Lookahead::GroundTruth);
+    o.sim.fault = Some("stall@5".into());
+    o.sim.step_timeout = Duration::from_secs(3);
+    let t0 = Instant::now();
+    let e = run_virtual(&o).unwrap_err();
+    assert!(matches!(e, PianoError::Stalled { step: 5, .. }), "{e}");
+    assert!(e.to_string().contains("step 5"), "{e}");
+    assert!(t0.elapsed() < Duration::from_secs(280), "it must not hang");
+}
+
+#[test]
+fn a_simulator_that_dies_is_reported_with_its_exit_status() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = options("die", dir.path(), "twinkle", Lookahead::None);
+    o.sim.fault = Some("die@7".into());
+    let e = run_virtual(&o).unwrap_err();
+    match &e {
+        PianoError::Died { step, status, .. } => {
+            assert_eq!(*step, 7, "{e}");
+            assert!(status.contains('7'), "{e}");
+        }
+        _ => panic!("expected Died, got {e}"),
+    }
+}
+
+#[test]
+fn an_exception_in_the_simulator_is_reported_with_its_text() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = options("raise", dir.path(), "twinkle", Lookahead::None);
+    o.sim.fault = Some("raise@3".into());
+    let e = run_virtual(&o).unwrap_err();
+    match &e {
+        PianoError::Remote { step, text } => {
+            assert_eq!(*step, 3, "{e}");
+            assert!(text.starts_with("fatal:"), "{e}");
+        }
+        _ => panic!("expected Remote, got {e}"),
+    }
+}
+
+#[test]
+fn the_world_model_supplies_the_lookahead() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = options("wm", dir.path(), "twinkle", Lookahead::WorldModel);
+    assert!(
+        o.world_model.exists(),
+        "{} is missing (onnx/python/train_midi.py train)",
+        o.world_model.display()
+    );
+    let mut o = o;
+    o.sim.max_steps = Some(40);
+    let r = run_virtual(&o).unwrap();
+    assert_eq!(r.steps, 40);
+    assert_eq!(r.goal_mismatches, 0);
+    assert!(r.f1.is_finite());
+    assert_eq!(r.lookahead_ns.count, 40, "one world-model run per step");
+}
