@@ -1154,8 +1154,10 @@ impl PianoEpisode {
                 req.action_len = actor.action_len as u32;
                 actor.act(t, &obs.observation[..obs.obs_len as usize], &mut req.action)?;
             }
-            obs = if t == 0 {
-                *self.sim.exchange_within(&mut req, 1, first)?
+            // The first step (the scripted pianist's calibration) and the last (RoboPianist's
+            // metrics over the whole song) take seconds: they get the start-up limit.
+            obs = if t == 0 || t + 1 >= song_steps {
+                *self.sim.exchange_within(&mut req, t + 1, first)?
             } else {
                 *self.sim.exchange(&mut req, t + 1)?
             };
