@@ -1195,3 +1195,9 @@ impl PianoEpisode {
 pub fn run_virtual(opts: &EpisodeOptions) -> Result<PianoReport, PianoError> {
     PianoEpisode::prepare(opts)?.run(VirtualClock::new(Timestamp(1_000_000_000)))
 }
+
+/// Runs one episode in real time: one step per 50 ms of the monotonic clock (20 Hz), as on the
+/// robot PC; a step that overruns its period is counted in `missed_periods`.
+pub fn run_real_time(opts: &EpisodeOptions) -> Result<PianoReport, PianoError> {
+    PianoEpisode::prepare(opts)?.run(awm_core::MonotonicClock)
+}

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use awm_daemon::config::workspace_root;
 use awm_daemon::piano::{
     EpisodeOptions, FutureSource, GroundTruthFuture, Lookahead, PianoError, PolicySpec, SimSpec,
-    expand_future, load_roll, midi_step_k, past_blocks, run_virtual,
+    expand_future, load_roll, midi_step_k, past_blocks, run_real_time, run_virtual,
 };
 use awm_ipc::{IpcSettings, PIANO_ROW};
 use awm_midi::{LoadOptions, PianoRoll, RollConfig, Song};
@@ -224,6 +224,20 @@ fn scripted_ground_truth_through_ipc_matches_robopianist_in_process() {
         r.f1 > 0.5,
         "the scripted pianist plays the first 3 s of Twinkle: {r:?}"
     );
+}
+
+#[test]
+fn real_time_paces_the_steps_at_20_hz() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = options("rt", dir.path(), "twinkle", Lookahead::GroundTruth);
+    o.sim.max_steps = Some(20);
+    let r = run_real_time(&o).unwrap();
+    assert_eq!(r.steps, 20);
+    assert_eq!(r.goal_mismatches, 0);
+    // 20 periods of 50 ms, minus the ones the first step's calibration overran, pass on the
+    // wall clock (a lower bound only: timing is measured in benchmarks, not asserted).
+    let paced = (20 - r.missed_periods.min(20)) as f64 * 0.05;
+    assert!(r.wall.as_secs_f64() >= paced * 0.9, "{r:?}");
 }
 
 #[test]

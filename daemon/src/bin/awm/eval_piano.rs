@@ -7,7 +7,9 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use awm_daemon::config::workspace_root;
-use awm_daemon::piano::{EpisodeOptions, Lookahead, PolicySpec, SimSpec, run_virtual};
+use awm_daemon::piano::{
+    EpisodeOptions, Lookahead, PolicySpec, SimSpec, run_real_time, run_virtual,
+};
 use awm_ipc::IpcSettings;
 use awm_onnx::{EngineConfig, EngineKind};
 use serde_json::json;
@@ -51,7 +53,10 @@ pub struct PianoArgs {
     /// Print exactly one JSON object (f1, precision, recall and the run's facts).
     #[arg(long)]
     pub json: bool,
-    /// A fault for the simulator to act out (tests): stall@N or die@N.
+    /// Run in real time, one step per 50 ms of wall time (20 Hz), instead of virtual time.
+    #[arg(long)]
+    pub real_time: bool,
+    /// A fault for the simulator to act out (tests): stall@N, die@N or raise@N.
     #[arg(long, hide = true)]
     pub sim_fault: Option<String>,
 }
@@ -93,7 +98,12 @@ pub fn run(args: PianoArgs) -> Result<()> {
             .unwrap_or_else(|| root.join(MIDI_MODEL)),
         engine,
     };
-    let r = run_virtual(&opts).with_context(|| {
+    let run = if args.real_time {
+        run_real_time
+    } else {
+        run_virtual
+    };
+    let r = run(&opts).with_context(|| {
         format!(
             "awm eval piano --song {} --lookahead {}",
             args.song,
@@ -116,6 +126,8 @@ pub fn run(args: PianoArgs) -> Result<()> {
             "steps": r.steps,
             "song_steps": r.song_steps,
             "reward": r.reward,
+            "real_time": args.real_time,
+            "missed_periods": r.missed_periods,
             "goal_mismatches": r.goal_mismatches,
             "clipped_actions": r.clipped,
             "step_us": {"p50": r.step_ns.p50 as f64 / 1e3, "p99": r.step_ns.p99 as f64 / 1e3, "max": r.step_ns.max as f64 / 1e3},
