@@ -270,47 +270,44 @@ fn an_imported_actor_graph_drives_the_hands() {
     assert!(matches!(e, PianoError::Onnx(_)), "{e}");
 }
 
+/// Runs Twinkle with the simulator acting out `fault`; returns the episode's error.
+fn episode_with_fault(tag: &str, fault: &str, step_timeout: Duration) -> PianoError {
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = options(tag, dir.path(), "twinkle", Lookahead::GroundTruth);
+    o.sim.fault = Some(fault.into());
+    o.sim.step_timeout = step_timeout;
+    let e = run_virtual(&o).unwrap_err();
+    assert!(
+        e.to_string().contains("step "),
+        "the error names the step: {e}"
+    );
+    e
+}
+
 #[test]
 fn a_stalled_simulator_ends_the_episode_at_the_timeout() {
-    let dir = tempfile::tempdir().unwrap();
-    let mut o = options("stall", dir.path(), "twinkle", Lookahead::GroundTruth);
-    o.sim.fault = Some("stall@5".into());
-    o.sim.step_timeout = Duration::from_secs(3);
     let t0 = Instant::now();
-    let e = run_virtual(&o).unwrap_err();
+    let e = episode_with_fault("stall", "stall@5", Duration::from_secs(3));
     assert!(matches!(e, PianoError::Stalled { step: 5, .. }), "{e}");
-    assert!(e.to_string().contains("step 5"), "{e}");
     assert!(t0.elapsed() < Duration::from_secs(280), "it must not hang");
 }
 
 #[test]
 fn a_simulator_that_dies_is_reported_with_its_exit_status() {
-    let dir = tempfile::tempdir().unwrap();
-    let mut o = options("die", dir.path(), "twinkle", Lookahead::None);
-    o.sim.fault = Some("die@7".into());
-    let e = run_virtual(&o).unwrap_err();
-    match &e {
-        PianoError::Died { step, status, .. } => {
-            assert_eq!(*step, 7, "{e}");
-            assert!(status.contains('7'), "{e}");
-        }
-        _ => panic!("expected Died, got {e}"),
-    }
+    let e = episode_with_fault("die", "die@7", Duration::from_secs(30));
+    assert!(
+        matches!(&e, PianoError::Died { step: 7, status, .. } if status.contains('7')),
+        "expected Died at step 7 with exit status 7, got {e}"
+    );
 }
 
 #[test]
 fn an_exception_in_the_simulator_is_reported_with_its_text() {
-    let dir = tempfile::tempdir().unwrap();
-    let mut o = options("raise", dir.path(), "twinkle", Lookahead::None);
-    o.sim.fault = Some("raise@3".into());
-    let e = run_virtual(&o).unwrap_err();
-    match &e {
-        PianoError::Remote { step, text } => {
-            assert_eq!(*step, 3, "{e}");
-            assert!(text.starts_with("fatal:"), "{e}");
-        }
-        _ => panic!("expected Remote, got {e}"),
-    }
+    let e = episode_with_fault("raise", "raise@3", Duration::from_secs(30));
+    assert!(
+        matches!(&e, PianoError::Remote { step: 3, text } if text.starts_with("fatal:")),
+        "expected Remote at step 3, got {e}"
+    );
 }
 
 #[test]
