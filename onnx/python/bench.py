@@ -62,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     modules = build(cfg, manifest["seed"])
     results: dict[str, dict] = {"ort": {}, "torch": {}}
 
-    for graph, spec in contract["graphs"].items():
+    for graph in contract["profiles"]["water"]:
+        spec = contract["graphs"][graph]
         ins = example_inputs(cfg, graph)
         s = sessions[graph]
         results["ort"][graph] = stats(timed(lambda: s.run(None, ins), a.calls))
@@ -84,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"config {cfg.name}: {cfg.world_model_steps} world-model + {cfg.policy_steps} policy Euler steps; "
           f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; 1 thread")
     print(f"{'graph':18s} | {'ORT p50':>8s} {'p99':>7s} {'max':>7s} | {'torch p50':>9s} {'p99':>7s} {'max':>7s}  (ms)")
-    for g in list(contract["graphs"]) + ["tick"]:
+    for g in list(contract["profiles"]["water"]) + ["tick"]:
         o, t = results["ort"][g], results["torch"][g]
         print(f"{g:18s} | {o['p50']:8.3f} {o['p99']:7.3f} {o['max']:7.3f} | "
               f"{t['p50']:9.3f} {t['p99']:7.3f} {t['max']:7.3f}")

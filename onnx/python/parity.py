@@ -66,7 +66,8 @@ def graph_parity(models_dir: Path, cfg: ModelConfig, seed: int):
     contract = load_contract()
     modules = build(cfg, seed)
     sessions = load_sessions(models_dir)
-    for graph, spec in contract["graphs"].items():
+    for graph in contract["profiles"]["water"]:
+        spec = contract["graphs"][graph]
         ins = example_inputs(cfg, graph, seed)
         with torch.no_grad():
             y = modules[graph](*(torch.from_numpy(ins[s["name"]]) for s in spec["inputs"]))

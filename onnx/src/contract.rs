@@ -55,6 +55,9 @@ pub struct Contract {
     pub metadata_required: Vec<String>,
     /// The graphs by name.
     pub graphs: BTreeMap<String, GraphSpec>,
+    /// The graphs of each task profile (`water`: the six audio graphs in tick order; `piano`).
+    #[serde(default)]
+    pub profiles: BTreeMap<String, Vec<String>>,
 }
 
 /// `awm.image_norm`: applied as `(x/255 - mean)/std` per channel.

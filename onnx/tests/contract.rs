@@ -21,15 +21,18 @@ fn mismatches(r: Result<awm_onnx::GraphMeta, OnnxError>) -> Vec<String> {
 }
 
 #[test]
-fn embedded_contract_has_the_six_graphs() {
+fn embedded_contract_has_the_graphs_of_both_profiles() {
     let c = Contract::embedded().unwrap();
     assert_eq!(c.contract_version, 1);
     let names: Vec<&str> = c.graphs.keys().map(String::as_str).collect();
-    for g in GraphId::ALL {
+    for g in GraphId::ALL.into_iter().chain(GraphId::PIANO) {
         assert!(names.contains(&g.name()), "{g} missing from contract");
         assert_eq!(GraphId::from_name(g.name()), Some(g));
     }
-    assert_eq!(names.len(), 6);
+    assert_eq!(names.len(), GraphId::ALL.len() + GraphId::PIANO.len());
+    let profile = |p: &str| c.profiles[p].iter().map(String::as_str).collect::<Vec<_>>();
+    assert_eq!(profile("water"), GraphId::ALL.map(GraphId::name).to_vec());
+    assert_eq!(profile("piano"), GraphId::PIANO.map(GraphId::name).to_vec());
 }
 
 #[test]

@@ -34,6 +34,12 @@ def resolve_shape(shape: list, dims: dict[str, int]) -> list[int]:
     return out
 
 
+def profile_graphs(profile: str, contract: dict | None = None) -> list[str]:
+    """The graphs of a task profile ('water': the six audio graphs in tick order; 'piano')."""
+    contract = contract or load_contract()
+    return list(contract["profiles"][profile])
+
+
 def graph_metadata_keys(contract: dict, graph: str) -> list[str]:
     return list(contract["metadata_required"]) + list(contract["graphs"][graph]["metadata"])
 

@@ -134,7 +134,7 @@ def export_all(cfg: ModelConfig, out_dir: Path, seed: int, command: str | None =
     contract = load_contract()
     modules = build(cfg, seed)
     graphs = {}
-    for graph in contract["graphs"]:
+    for graph in contract["profiles"]["water"]:
         model = export_graph(modules[graph], cfg, graph, seed)
         data = model.SerializeToString()
         fname = f"{graph}.onnx"

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from .contract import load_contract
+from .contract import load_contract, profile_graphs
 
-GRAPHS = list(load_contract()["graphs"])
+GRAPHS = profile_graphs("water")
 
 
 def session_options(threads: int = 1) -> ort.SessionOptions:

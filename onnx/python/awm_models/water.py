@@ -735,7 +735,7 @@ def export_bundle(modules: dict[str, nn.Module], cfg: ModelConfig, out_dir: Path
     contract = load_contract()
     graphs = {}
     cache = {} if cache is None else cache
-    for graph in contract["graphs"]:
+    for graph in contract["profiles"]["water"]:
         module = modules[graph].eval()
         key = (id(module), graph, variant if graph in POLICY_GRAPHS else None)
         if key in cache:

@@ -24,7 +24,7 @@ def exported(tmp_path_factory):
 def test_export_validates_against_contract(exported):
     out, manifest = exported
     contract = load_contract()
-    assert set(manifest["graphs"]) == set(contract["graphs"])
+    assert set(manifest["graphs"]) == set(contract["profiles"]["water"])
     for graph, g in manifest["graphs"].items():
         dims = validate_file(out / g["file"], graph)
         assert dims == REALTIME.dims()

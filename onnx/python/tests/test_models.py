@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from awm_models import CONFIGS, PAPER, REALTIME, build, param_count
-from awm_models.contract import load_contract, resolve_shape
+from awm_models.contract import load_contract, profile_graphs, resolve_shape
 from awm_models.onnx_export import example_inputs
 
 
@@ -21,18 +21,21 @@ def _check_shapes(cfg, graphs):
 
 
 def test_realtime_shapes():
-    _check_shapes(REALTIME, list(load_contract()["graphs"]))
+    _check_shapes(REALTIME, profile_graphs("water"))
 
 
 def test_paper_shapes():
     # Forward of every paper graph at batch 1 (a second or two on CPU).
-    _check_shapes(PAPER, list(load_contract()["graphs"]))
+    _check_shapes(PAPER, profile_graphs("water"))
 
 
 def test_dims():
     assert REALTIME.dims() == {"T_in": 128, "T_out": 256, "M": 128, "L_in": 16, "L_out": 32, "C": 16,
                                "C_f": 6, "D_img": 64, "D_obs": 64, "H": 16, "A": 6}
-    assert set(PAPER.dims()) == set(load_contract()["dims"])
+    contract = load_contract()
+    used = {d for g in profile_graphs("water") for side in ("inputs", "outputs")
+            for t in contract["graphs"][g][side] for d in t["shape"] if isinstance(d, str)}
+    assert set(PAPER.dims()) == used
     assert PAPER.l_in == 16 and PAPER.l_out == 32
 
 

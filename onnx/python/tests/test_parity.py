@@ -26,7 +26,8 @@ def test_fixtures_complete_and_small():
     contract = load_contract()
     meta = json.loads((FIX / "parity.json").read_text())
     files = set(meta["files"])
-    for graph, spec in contract["graphs"].items():
+    for graph in contract["profiles"]["water"]:
+        spec = contract["graphs"][graph]
         for s in spec["inputs"]:
             assert f"{graph}.{s['name']}.in.npy" in files
         for s in spec["outputs"]:

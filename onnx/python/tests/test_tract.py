@@ -6,14 +6,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from awm_models.contract import load_contract
+from awm_models.contract import load_contract, profile_graphs
 
 tract = pytest.importorskip("tract")
 
 BUNDLE = Path(__file__).resolve().parents[2] / "models" / "realtime"
 
 
-@pytest.mark.parametrize("graph", list(load_contract()["graphs"]))
+@pytest.mark.parametrize("graph", profile_graphs("water"))
 def test_tract_matches_fixtures(graph):
     spec = load_contract()["graphs"][graph]
     fix = BUNDLE / "parity"

@@ -12,7 +12,7 @@ import pytest
 
 import train_water
 from awm_models import water
-from awm_models.contract import load_contract, validate_file
+from awm_models.contract import load_contract, profile_graphs, validate_file
 from awm_models.onnx_export import sha256_bytes
 from awm_models.runtime import load_sessions, ort_tick
 
@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[3]
 DEMOS_BIN = Path(os.environ.get("AWM_WATER_DEMOS", REPO / "target" / "debug" / "awm-water-demos"))
 AWM_BIN = Path(os.environ.get("AWM_BIN", REPO / "target" / "debug" / "awm"))
 BUNDLES = {"water": "lookahead", "water-baseline": "no_lookahead"}
-GRAPHS = list(load_contract()["graphs"])
+GRAPHS = profile_graphs("water")
 # onnx/CONTRACT.md: the ops the realtime graphs use (tract and ONNX Runtime run all of them).
 ALLOWED_OPS = {"Add", "Concat", "Constant", "Conv", "Cos", "Div", "Erf", "Gather", "Gemm", "Identity",
                "LayerNormalization", "MatMul", "Mul", "ReduceMean", "Relu", "Reshape", "Sigmoid", "Sin",
