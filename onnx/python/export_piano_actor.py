@@ -22,11 +22,9 @@ whose layout differs from the simulator's.
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import os
 import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -35,9 +33,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from awm_models.contract import load_contract, validate_model  # noqa: E402
+from awm_models.contract import load_contract  # noqa: E402
+from awm_models.onnx_export import seal, trace  # noqa: E402
 
-OPSET = 17
 ACTION_DIM = 45
 SONG_ENVS = {
     "twinkle": "RoboPianist-debug-TwinkleTwinkleRousseau-v0",
@@ -75,35 +73,18 @@ def export_actor(module: torch.nn.Module, obs_layout: list, path: Path, trained:
                  model_config: str = "imported") -> onnx.ModelProto:
     contract = load_contract()
     d_o = int(sum(n for _, n in obs_layout))
-    x = torch.zeros(1, d_o)
-    buf = io.BytesIO()
-    module.eval()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(module, (x,), buf, dynamo=False, opset_version=OPSET,
-                          input_names=["observation"], output_names=["action"],
-                          do_constant_folding=True)
-    model = onnx.load_from_string(buf.getvalue())
-    out = model.graph.output[0].type.tensor_type.shape
-    del out.dim[:]
-    for d in (1, ACTION_DIM):
-        out.dim.add().dim_value = d
-    onnx.shape_inference.infer_shapes(model, check_type=True, strict_mode=True)
-    model.producer_name = "awm onnx/python/export_piano_actor.py"
+    dims = {"D_o": d_o, "A_p": ACTION_DIM}
+    model = trace(module.eval(), (torch.zeros(1, d_o),), "piano_actor", contract)
     meta = {
         "awm.contract_version": str(contract["contract_version"]),
         "awm.graph": "piano_actor",
         "awm.model_config": model_config,
         "awm.trained": "true" if trained else "false",
-        "awm.dims": json.dumps({"D_o": d_o, "A_p": ACTION_DIM}, sort_keys=True),
+        "awm.dims": json.dumps(dims, sort_keys=True),
         "awm.obs_layout": json.dumps(obs_layout),
         "awm.action_space": "canonical_[-1,1]",
     }
-    for k, v in meta.items():
-        p = model.metadata_props.add()
-        p.key, p.value = k, v
-    onnx.checker.check_model(model)
-    validate_model(model, "piano_actor", contract)
+    seal(model, "piano_actor", dims, meta, "awm onnx/python/export_piano_actor.py", contract)
     path.parent.mkdir(parents=True, exist_ok=True)
     onnx.save(model, str(path))
     return model

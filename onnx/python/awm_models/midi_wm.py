@@ -43,7 +43,6 @@ from __future__ import annotations
 import dataclasses
 import gzip
 import hashlib
-import io
 import json
 import math
 import os
@@ -704,44 +703,16 @@ def export_onnx(model: MidiWorldModel, trained: bool, seed: int,
                 extra_meta: dict | None = None) -> "onnx.ModelProto":
     """The unrolled greedy decode as an ONNX graph under the contract (static shapes, opset 17,
     metadata), checked by onnx's checker, strict shape inference and ``validate_model``."""
-    import onnx
-
-    from .contract import load_contract, resolve_shape, validate_model
-    from .onnx_export import OPSET
+    from .contract import load_contract
+    from .onnx_export import seal, trace
 
     cfg = model.cfg
     contract = load_contract()
-    spec = contract["graphs"][GRAPH]
     x = torch.zeros(1, cfg.P, K_KEYS)
-    buf = io.BytesIO()
-    model = model.eval()
-    with warnings.catch_warnings(), torch.no_grad():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            model, (x,), buf, dynamo=False, opset_version=OPSET,
-            input_names=[s["name"] for s in spec["inputs"]],
-            output_names=[s["name"] for s in spec["outputs"]],
-            do_constant_folding=True, export_params=True,
-        )
-    m = onnx.load_from_string(buf.getvalue())
+    m = trace(model.eval(), (x,), GRAPH, contract)
     _dedupe_constants(m)
-    dims = cfg.dims()
-    for out, s in zip(m.graph.output, spec["outputs"]):
-        del out.type.tensor_type.shape.dim[:]
-        for d in resolve_shape(s["shape"], dims):
-            out.type.tensor_type.shape.dim.add().dim_value = d
-    del m.graph.value_info[:]
-    onnx.shape_inference.infer_shapes(m, check_type=True, strict_mode=True)
-    m.doc_string = ""
-    m.producer_name = "awm onnx/python/train_midi.py"
-    m.producer_version = f"torch {torch.__version__.split('+')[0]}"
-    del m.metadata_props[:]
-    for key, v in graph_metadata(cfg, trained, seed, extra_meta).items():
-        p = m.metadata_props.add()
-        p.key, p.value = key, v
-    onnx.checker.check_model(m)
-    validate_model(m, GRAPH, contract)
-    return m
+    return seal(m, GRAPH, cfg.dims(), graph_metadata(cfg, trained, seed, extra_meta),
+                "awm onnx/python/train_midi.py", contract)
 
 
 def _dedupe_constants(m) -> None:

@@ -87,13 +87,12 @@ def example_inputs(cfg: ModelConfig, graph: str, seed: int = 0) -> dict[str, np.
     return out
 
 
-def export_graph(module: torch.nn.Module, cfg: ModelConfig, graph: str, seed: int) -> onnx.ModelProto:
-    contract = load_contract()
+def trace(module: torch.nn.Module, args: tuple, graph: str, contract: dict) -> onnx.ModelProto:
+    """``torch.onnx.export`` of ``module`` on ``args`` with the contract's tensor names for ``graph``
+    (opset 17, constants folded)."""
     spec = contract["graphs"][graph]
-    ins = example_inputs(cfg, graph, seed)
-    args = tuple(torch.from_numpy(ins[s["name"]]) for s in spec["inputs"])
     buf = io.BytesIO()
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")
         torch.onnx.export(
             module, args, buf, dynamo=False, opset_version=OPSET,
@@ -101,27 +100,40 @@ def export_graph(module: torch.nn.Module, cfg: ModelConfig, graph: str, seed: in
             output_names=[s["name"] for s in spec["outputs"]],
             do_constant_folding=True, export_params=True,
         )
-    model = onnx.load_from_string(buf.getvalue())
-    # Declare the contract's static output shapes (the exporter leaves some symbolic after a
-    # Slice), then let strict ONNX shape inference confirm they are consistent with the graph.
-    dims = cfg.dims()
-    for out, s in zip(model.graph.output, spec["outputs"]):
-        shape = resolve_shape(s["shape"], dims)
+    return onnx.load_from_string(buf.getvalue())
+
+
+def seal(model: onnx.ModelProto, graph: str, dims: dict, metadata: dict[str, str], producer: str,
+         contract: dict) -> onnx.ModelProto:
+    """Declares the contract's static output shapes (the exporter leaves some symbolic after a
+    Slice), lets strict ONNX shape inference confirm them, writes the producer and the metadata,
+    and checks the result with onnx's checker and ``validate_model``."""
+    for out, s in zip(model.graph.output, contract["graphs"][graph]["outputs"]):
         del out.type.tensor_type.shape.dim[:]
-        for d in shape:
+        for d in resolve_shape(s["shape"], dims):
             out.type.tensor_type.shape.dim.add().dim_value = d
     del model.graph.value_info[:]
     onnx.shape_inference.infer_shapes(model, check_type=True, strict_mode=True)
     model.doc_string = ""
-    model.producer_name = "awm onnx/python/export.py"
+    model.producer_name = producer
     model.producer_version = f"torch {torch.__version__.split('+')[0]}"
     del model.metadata_props[:]
-    for k, v in graph_metadata(cfg, graph, seed).items():
+    for k, v in metadata.items():
         p = model.metadata_props.add()
         p.key, p.value = k, v
     onnx.checker.check_model(model)
     validate_model(model, graph, contract)
     return model
+
+
+def export_graph(module: torch.nn.Module, cfg: ModelConfig, graph: str, seed: int) -> onnx.ModelProto:
+    contract = load_contract()
+    spec = contract["graphs"][graph]
+    ins = example_inputs(cfg, graph, seed)
+    args = tuple(torch.from_numpy(ins[s["name"]]) for s in spec["inputs"])
+    model = trace(module, args, graph, contract)
+    return seal(model, graph, cfg.dims(), graph_metadata(cfg, graph, seed),
+                "awm onnx/python/export.py", contract)
 
 
 def sha256_bytes(b: bytes) -> str:
