@@ -695,7 +695,6 @@ pub struct WorldModelFuture {
     k: usize,
     past: usize,
     future: usize,
-    runs: LatencyHistogram,
 }
 
 /// Control steps per world-model step from `awm.midi_step_s`.
@@ -799,18 +798,12 @@ impl WorldModelFuture {
             k,
             past,
             future,
-            runs: LatencyHistogram::new(),
         })
     }
 
     /// Control steps per world-model step.
     pub fn k(&self) -> usize {
         self.k
-    }
-
-    /// Wall time of each world-model run, ns.
-    pub fn run_times(&self) -> &LatencyHistogram {
-        &self.runs
     }
 
     /// The probabilities of the last run (`F × 88`).
@@ -829,13 +822,11 @@ impl FutureSource for WorldModelFuture {
         self.horizon
     }
     fn fill(&mut self, t: u64, rows: &mut [f32]) -> Result<(), PianoError> {
-        let t0 = Instant::now();
         past_blocks(&self.roll, t, self.past, self.k, self.session.input_mut(0));
         self.session
             .run()
             .map_err(|source| PianoError::Graph { step: t, source })?;
         expand_future(self.session.output(0), self.future, self.k, rows);
-        self.runs.record(t0.elapsed().as_nanos() as u64);
         Ok(())
     }
 }
