@@ -212,7 +212,14 @@ fn scripted_ground_truth_through_ipc_matches_robopianist_in_process() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let v: serde_json::Value = serde_json::from_slice(out.stdout.trim_ascii()).unwrap();
+    let v: serde_json::Value =
+        serde_json::from_slice(out.stdout.trim_ascii()).unwrap_or_else(|e| {
+            panic!(
+                "eval_piano.py --json printed no JSON object ({e}); stdout:\n{}\nstderr:\n{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            )
+        });
     assert_eq!(
         r.f1,
         v["f1"].as_f64().unwrap(),

@@ -102,9 +102,18 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
+    out = sys.stdout
+    if args.json:
+        # Only the JSON object goes to stdout: while the episode runs, fd 1 points at stderr, so
+        # whatever the simulator's libraries print (Python or C) cannot corrupt it.
+        sys.stdout.flush()
+        out = os.fdopen(os.dup(1), "w")
+        os.dup2(2, 1)
+        sys.stdout = sys.stderr
     r = run_episode(args.song, args.lookahead, args.horizon, args.max_steps, args.seed)
     if args.json:
-        print(json.dumps(r))
+        out.write(json.dumps(r) + "\n")
+        out.flush()
     else:
         what = f"first {r['steps']} of {r['song_steps']} steps" if r["prefix"] else f"{r['steps']} steps"
         print(
