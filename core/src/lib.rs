@@ -12,3 +12,49 @@ pub mod clock;
 pub mod geom;
 
 pub use clock::{Clock, MonotonicClock, Timestamp};
+
+/// An error and its chain of causes as one line, `outer: cause: cause`, leaving out a cause whose
+/// text the line already holds (library errors here print their cause in their own message and
+/// also return it as `source()`, so a plain chain would say it twice).
+pub fn error_text(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut line = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        let text = c.to_string();
+        if !line.contains(&text) {
+            line.push_str(": ");
+            line.push_str(&text);
+        }
+        cause = c.source();
+    }
+    line
+}
+
+#[cfg(test)]
+mod error_text_tests {
+    #[derive(Debug)]
+    struct E(&'static str, Option<Box<E>>);
+    impl std::fmt::Display for E {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            f.write_str(self.0)
+        }
+    }
+    impl std::error::Error for E {
+        fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+            self.1.as_deref().map(|e| e as _)
+        }
+    }
+
+    #[test]
+    fn a_cause_already_in_the_message_is_not_repeated() {
+        let inner = E("no such file", None);
+        let mid = E("model.onnx: no such file", Some(Box::new(inner)));
+        let outer = E("loading the world model", Some(Box::new(mid)));
+        assert_eq!(
+            super::error_text(&outer),
+            "loading the world model: model.onnx: no such file"
+        );
+        let plain = E("a", Some(Box::new(E("b", None))));
+        assert_eq!(super::error_text(&plain), "a: b");
+    }
+}

@@ -30,6 +30,7 @@ use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::str::FromStr;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -39,7 +40,10 @@ use awm_ipc::{
     AwmNode, IpcError, IpcSettings, PIANO_LOOKAHEAD_MAX, PIANO_ROW, PianoCommand, PianoObs,
     PianoPolicy, PianoStatus, PianoStep, services,
 };
-use awm_midi::{LoadOptions, MidiError, NUM_KEYS, OutOfRange, PianoRoll, RollConfig, Song};
+use awm_midi::{
+    EventReceiver, EventSender, LiveRoll, LoadOptions, MidiError, NUM_KEYS, OutOfRange, PianoRoll,
+    RollConfig, Song, event_channel,
+};
 use awm_onnx::{Contract, EngineConfig, GraphId, GraphSession, OnnxError, Runtime, TickError};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -648,6 +652,10 @@ pub trait FutureSource {
     fn horizon(&self) -> usize;
     /// Fills `rows` (`horizon() * 89` values). Must not allocate.
     fn fill(&mut self, t: u64, rows: &mut [f32]) -> Result<(), PianoError>;
+    /// The live partner's counters, where the past comes from one.
+    fn live_report(&self) -> Option<LiveReport> {
+        None
+    }
 }
 
 /// The song's own future, from the daemon's piano roll.
@@ -690,6 +698,7 @@ impl FutureSource for GroundTruthFuture {
 #[derive(Debug)]
 pub struct WorldModelFuture {
     roll: Arc<PianoRoll>,
+    live: Option<LivePartner>,
     session: GraphSession,
     horizon: usize,
     k: usize,
@@ -715,18 +724,17 @@ pub fn midi_step_k(step_s: &str) -> Result<usize, String> {
 /// Writes the world model's input at control step `t`: `past` blocks of `k` control steps, the
 /// last block being steps t−k+1 … t; a block's key is 1 where the key sounds in any of its steps;
 /// steps before 0 or past the roll are silent. `out` is `past × 88`, oldest block first.
-pub fn past_blocks(roll: &PianoRoll, t: u64, past: usize, k: usize, out: &mut [f32]) {
+pub fn past_blocks<R: KeyRows + ?Sized>(roll: &R, t: u64, past: usize, k: usize, out: &mut [f32]) {
     out.fill(0.0);
     let t = t as i64;
-    let n = roll.n_steps() as i64;
     for b in 0..past {
         let first = t + 1 - ((past - b) * k) as i64;
         let row = &mut out[b * NUM_KEYS..(b + 1) * NUM_KEYS];
         for s in first..first + k as i64 {
-            if s < 0 || s >= n {
+            let Some(keys) = usize::try_from(s).ok().and_then(|s| roll.key_row(s)) else {
                 continue;
-            }
-            for (o, &v) in row.iter_mut().zip(roll.velocities(s as usize)) {
+            };
+            for (o, &v) in row.iter_mut().zip(keys) {
                 if v > 0 {
                     *o = 1.0;
                 }
@@ -735,14 +743,39 @@ pub fn past_blocks(roll: &PianoRoll, t: u64, past: usize, k: usize, out: &mut [f
     }
 }
 
+/// A piano roll the world model can read: step `s`'s 88 velocities, `None` where the step is not
+/// known (before the start, past a file's end, not yet played or older than a live history).
+pub trait KeyRows {
+    /// Step `s`'s velocities by key.
+    fn key_row(&self, s: usize) -> Option<&[u8]>;
+}
+
+impl KeyRows for PianoRoll {
+    fn key_row(&self, s: usize) -> Option<&[u8]> {
+        (s < self.n_steps()).then(|| self.velocities(s))
+    }
+}
+
+impl KeyRows for LiveRoll {
+    fn key_row(&self, s: usize) -> Option<&[u8]> {
+        self.velocities(s)
+    }
+}
+
 /// Expands the world model's output (`future × 88` probabilities, block 0 right after the current
 /// step) onto the control grid: row j−1 (step t+j, j = 1 … H) is block (j−1) div k, a key on where
 /// its probability is ≥ 0.5; the pedal column is 0 (the model predicts keys only); blocks past the
 /// prediction are silent.
 pub fn expand_future(prob: &[f32], future: usize, k: usize, rows: &mut [f32]) {
+    expand_future_lagged(prob, future, k, 0, rows);
+}
+
+/// [`expand_future`] for a prediction made `lag` steps before the current step (its block 0
+/// starts at step t − lag + 1): row j−1 (step t+j) is block (j−1+lag) div k.
+pub fn expand_future_lagged(prob: &[f32], future: usize, k: usize, lag: usize, rows: &mut [f32]) {
     rows.fill(0.0);
     for (j, row) in rows.chunks_exact_mut(PIANO_ROW).enumerate() {
-        let b = j / k;
+        let b = (j + lag) / k;
         if b >= future {
             break;
         }
@@ -793,12 +826,24 @@ impl WorldModelFuture {
         }
         Ok(Self {
             roll,
+            live: None,
             session,
             horizon,
             k,
             past,
             future,
         })
+    }
+
+    /// Reads the past from a live partner instead of the song's roll (see [`LivePartner`]).
+    pub fn with_live(mut self, live: LivePartner) -> Self {
+        self.live = Some(live);
+        self
+    }
+
+    /// The live partner's counters, if the past comes from one.
+    pub fn live_report(&self) -> Option<LiveReport> {
+        self.live.as_ref().map(LivePartner::report)
     }
 
     /// Control steps per world-model step.
@@ -822,11 +867,232 @@ impl FutureSource for WorldModelFuture {
         self.horizon
     }
     fn fill(&mut self, t: u64, rows: &mut [f32]) -> Result<(), PianoError> {
-        past_blocks(&self.roll, t, self.past, self.k, self.session.input_mut(0));
+        let lag = match self.live.as_mut() {
+            None => {
+                past_blocks(&*self.roll, t, self.past, self.k, self.session.input_mut(0));
+                0
+            }
+            Some(live) => {
+                // At step t's deadline the partner has played steps 0 … t−1; step t is being
+                // played now. The prediction is made from what has been heard.
+                live.hear_until(t, &self.roll)?;
+                match t.checked_sub(1) {
+                    Some(last) => past_blocks(
+                        &live.roll,
+                        last,
+                        self.past,
+                        self.k,
+                        self.session.input_mut(0),
+                    ),
+                    None => self.session.input_mut(0).fill(0.0),
+                }
+                1
+            }
+        };
         self.session
             .run()
             .map_err(|source| PianoError::Graph { step: t, source })?;
-        expand_future(self.session.output(0), self.future, self.k, rows);
+        expand_future_lagged(self.session.output(0), self.future, self.k, lag, rows);
+        Ok(())
+    }
+    fn live_report(&self) -> Option<LiveReport> {
+        WorldModelFuture::live_report(self)
+    }
+}
+
+/// Where a live partner's notes come from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum MidiIn {
+    /// The song's MIDI file played through the live path (the mock keyboard): in virtual time each
+    /// step's messages are sent just before the step is finished, in real time a thread sends
+    /// each message at its time on the wall clock.
+    Replay,
+    /// A live MIDI input port (midir, ALSA sequencer): the first whose name contains this text.
+    Port(String),
+}
+
+impl FromStr for MidiIn {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.split_once(':') {
+            _ if s == "replay" => Ok(MidiIn::Replay),
+            Some(("port", name)) if !name.is_empty() => Ok(MidiIn::Port(name.to_string())),
+            _ => Err(format!(
+                "unknown MIDI input {s:?}: expected replay or port:NAME"
+            )),
+        }
+    }
+}
+
+/// What a live partner's input counted.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LiveReport {
+    /// The queue's counters (received, dropped, skipped).
+    pub input: awm_midi::live::InputStats,
+    /// The roll's counters (steps heard, events, late events).
+    pub roll: awm_midi::live::RollStats,
+    /// Steps where what was heard differs from the song's roll (a replay should have none; a
+    /// partner at a port plays their own way).
+    pub differs_from_song: u64,
+}
+
+enum Keyboard {
+    /// Not started: starts at step 0, so that its time zero is the loop's.
+    Idle(MidiIn),
+    /// Replay in virtual time: the next message to send.
+    Virtual(usize),
+    /// Replay in real time: the sending thread (it stops when the flag is set).
+    Thread(Arc<AtomicBool>, Option<std::thread::JoinHandle<()>>),
+    /// A live port.
+    Port(#[allow(dead_code)] awm_midi::live::PortConnection),
+}
+
+/// A partner heard through the live MIDI path (`awm_midi::live`): a keyboard (a port, or the
+/// song replayed) → lock-free queue → [`LiveRoll`], finished one step per control step.
+pub struct LivePartner {
+    roll: LiveRoll,
+    rx: EventReceiver,
+    tx: EventSender,
+    keyboard: Keyboard,
+    messages: Arc<Vec<(f64, [u8; 3])>>,
+    real_time: bool,
+    differs: u64,
+}
+
+impl std::fmt::Debug for LivePartner {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LivePartner")
+            .field("steps", &self.roll.steps())
+            .field("real_time", &self.real_time)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Drop for LivePartner {
+    fn drop(&mut self) {
+        if let Keyboard::Thread(stop, handle) = &mut self.keyboard {
+            stop.store(true, Ordering::Relaxed);
+            if let Some(h) = handle.take() {
+                let _ = h.join();
+            }
+        }
+    }
+}
+
+/// A port needs the wall clock and must exist.
+fn check_port(name: &str, real_time: bool) -> Result<(), PianoError> {
+    if !real_time {
+        return Err(PianoError::Options(format!(
+            "the MIDI port {name:?} plays in real time: run with --real-time"
+        )));
+    }
+    let ports = awm_midi::live::list_ports()?;
+    if !ports.iter().any(|p| p.contains(name)) {
+        return Err(PianoError::Midi(MidiError::Port {
+            port: name.to_string(),
+            why: format!("no MIDI input port's name contains it; the ports are {ports:?}"),
+        }));
+    }
+    Ok(())
+}
+
+impl LivePartner {
+    /// A partner from `input`; `song` is the file a replay plays. `real_time`: whether the loop
+    /// runs on the wall clock (a port needs it). A missing port is an error here, before the
+    /// episode starts.
+    pub fn new(input: MidiIn, song: &Path, real_time: bool) -> Result<Self, PianoError> {
+        let mut messages = Vec::new();
+        match &input {
+            MidiIn::Replay => {
+                let s = Song::from_file(
+                    song,
+                    &LoadOptions {
+                        out_of_range: OutOfRange::Drop,
+                    },
+                )?;
+                messages = awm_midi::live::song_messages(&s);
+            }
+            MidiIn::Port(name) => check_port(name, real_time)?,
+        }
+        let (tx, rx) = event_channel(4096);
+        Ok(Self {
+            // 1024 steps (51 s) of history: more than any world model's window.
+            roll: LiveRoll::new(CONTROL_DT_S, 1024)?,
+            rx,
+            tx,
+            keyboard: Keyboard::Idle(input),
+            messages: Arc::new(messages),
+            real_time,
+            differs: 0,
+        })
+    }
+
+    /// The live roll (what has been heard).
+    pub fn roll(&self) -> &LiveRoll {
+        &self.roll
+    }
+
+    /// What the input counted.
+    pub fn report(&self) -> LiveReport {
+        LiveReport {
+            input: self.rx.stats(),
+            roll: self.roll.stats(),
+            differs_from_song: self.differs,
+        }
+    }
+
+    fn start(&mut self) -> Result<(), PianoError> {
+        let Keyboard::Idle(input) = &self.keyboard else {
+            return Ok(());
+        };
+        let origin = Instant::now();
+        self.keyboard = match input.clone() {
+            MidiIn::Replay if !self.real_time => Keyboard::Virtual(0),
+            MidiIn::Replay => {
+                let stop = Arc::new(AtomicBool::new(false));
+                let (flag, tx, msgs) = (stop.clone(), self.tx.clone(), self.messages.clone());
+                let h = std::thread::Builder::new()
+                    .name("awm-midi-replay".into())
+                    .spawn(move || {
+                        for (t, bytes) in msgs.iter() {
+                            let at = origin + Duration::from_secs_f64(t.max(0.0));
+                            while let Some(left) = at.checked_duration_since(Instant::now()) {
+                                if flag.load(Ordering::Relaxed) {
+                                    return;
+                                }
+                                std::thread::sleep(left.min(Duration::from_millis(20)));
+                            }
+                            tx.send_raw(origin.elapsed().as_secs_f64(), bytes);
+                        }
+                    })
+                    .map_err(|e| {
+                        PianoError::Options(format!("cannot start the replay thread: {e}"))
+                    })?;
+                Keyboard::Thread(stop, Some(h))
+            }
+            MidiIn::Port(name) => {
+                Keyboard::Port(awm_midi::live::open_port(&name, self.tx.clone(), origin)?)
+            }
+        };
+        Ok(())
+    }
+
+    /// Finishes the steps before `t` (at step t's deadline they have been played).
+    fn hear_until(&mut self, t: u64, song: &PianoRoll) -> Result<(), PianoError> {
+        self.start()?;
+        while (self.roll.steps() as u64) < t {
+            if let Keyboard::Virtual(next) = &mut self.keyboard {
+                let end = self.roll.step_end();
+                while let Some((at, bytes)) = self.messages.get(*next).filter(|m| m.0 < end) {
+                    self.tx.send_raw(*at, bytes);
+                    *next += 1;
+                }
+            }
+            let s = self.roll.finish_step(&mut self.rx);
+            if self.roll.velocities(s) != song.key_row(s).or(Some(&[0; NUM_KEYS])) {
+                self.differs += 1;
+            }
+        }
         Ok(())
     }
 }
@@ -973,6 +1239,8 @@ pub struct PianoReport {
     pub wall: Duration,
     /// Action values the actor graph produced outside [-1, 1] (clipped).
     pub clipped: u64,
+    /// The live partner's counters (`--midi-in`).
+    pub live: Option<LiveReport>,
 }
 
 /// The episode's parts, ready to run.
@@ -1009,6 +1277,9 @@ pub struct EpisodeOptions {
     pub world_model: PathBuf,
     /// The graph engine.
     pub engine: EngineConfig,
+    /// Hear the partner through the live MIDI path instead of reading the song's roll
+    /// ([`Lookahead::WorldModel`] only).
+    pub midi_in: Option<MidiIn>,
 }
 
 /// Loads the song through the daemon's front end as RoboPianist loads it (notes outside the 88
@@ -1027,6 +1298,11 @@ impl PianoEpisode {
     /// Starts the simulator, builds the roll from the MIDI file it plays, loads the graphs and
     /// checks that the daemon and the simulator agree on the song's length.
     pub fn prepare(opts: &EpisodeOptions) -> Result<PianoEpisode, PianoError> {
+        Self::prepare_for(opts, false)
+    }
+
+    /// [`Self::prepare`] for a run on the wall clock (`real_time`) or in virtual time.
+    pub fn prepare_for(opts: &EpisodeOptions, real_time: bool) -> Result<PianoEpisode, PianoError> {
         let horizon = match opts.lookahead {
             Lookahead::None => 0,
             _ => opts.horizon,
@@ -1036,6 +1312,19 @@ impl PianoEpisode {
                 "lookahead {} needs a horizon >= 1",
                 opts.lookahead.name()
             )));
+        }
+        // A live input's options are checked before the simulator starts.
+        if let Some(input) = &opts.midi_in {
+            if opts.lookahead != Lookahead::WorldModel {
+                return Err(PianoError::Options(format!(
+                    "a live MIDI input feeds the world model: it needs --lookahead worldmodel, \
+                     not {}",
+                    opts.lookahead.name()
+                )));
+            }
+            if let MidiIn::Port(name) = input {
+                check_port(name, real_time)?;
+            }
         }
         let mut spec = opts.sim.clone();
         spec.horizon = match opts.policy {
@@ -1056,12 +1345,22 @@ impl PianoEpisode {
         let future: Box<dyn FutureSource> = match opts.lookahead {
             Lookahead::None => Box::new(NoFuture),
             Lookahead::GroundTruth => Box::new(GroundTruthFuture::new(Arc::clone(&roll), horizon)),
-            Lookahead::WorldModel => Box::new(WorldModelFuture::load(
-                Arc::clone(&roll),
-                &opts.world_model,
-                &opts.engine,
-                horizon,
-            )?),
+            Lookahead::WorldModel => {
+                let wm = WorldModelFuture::load(
+                    Arc::clone(&roll),
+                    &opts.world_model,
+                    &opts.engine,
+                    horizon,
+                )?;
+                match &opts.midi_in {
+                    None => Box::new(wm),
+                    Some(input) => Box::new(wm.with_live(LivePartner::new(
+                        input.clone(),
+                        &sim.ready().midi,
+                        real_time,
+                    )?)),
+                }
+            }
         };
         let actor = match &opts.policy {
             PolicySpec::Scripted => None,
@@ -1178,6 +1477,7 @@ impl PianoEpisode {
             lookahead_ns: look_hist.summary(),
             wall: wall.elapsed(),
             clipped: self.actor.as_ref().map_or(0, Actor::clipped),
+            live: self.future.live_report(),
         })
     }
 }
@@ -1190,5 +1490,5 @@ pub fn run_virtual(opts: &EpisodeOptions) -> Result<PianoReport, PianoError> {
 /// Runs one episode in real time: one step per 50 ms of the monotonic clock (20 Hz), as on the
 /// robot PC; a step that overruns its period is counted in `missed_periods`.
 pub fn run_real_time(opts: &EpisodeOptions) -> Result<PianoReport, PianoError> {
-    PianoEpisode::prepare(opts)?.run(awm_core::MonotonicClock)
+    PianoEpisode::prepare_for(opts, true)?.run(awm_core::MonotonicClock)
 }

@@ -12,8 +12,8 @@ use std::time::{Duration, Instant};
 
 use awm_daemon::config::workspace_root;
 use awm_daemon::piano::{
-    EpisodeOptions, FutureSource, GroundTruthFuture, Lookahead, PianoError, PolicySpec, SimSpec,
-    expand_future, load_roll, midi_step_k, past_blocks, run_real_time, run_virtual,
+    EpisodeOptions, FutureSource, GroundTruthFuture, Lookahead, MidiIn, PianoError, PolicySpec,
+    SimSpec, expand_future, load_roll, midi_step_k, past_blocks, run_real_time, run_virtual,
 };
 use awm_ipc::{IpcSettings, PIANO_ROW};
 use awm_midi::{LoadOptions, PianoRoll, RollConfig, Song};
@@ -45,6 +45,7 @@ fn options(tag: &str, dir: &Path, song: &str, lookahead: Lookahead) -> EpisodeOp
         policy: PolicySpec::Scripted,
         world_model: workspace_root().join("onnx/models/midi/midi_world_model.onnx"),
         engine: EngineConfig::default(),
+        midi_in: None,
     }
 }
 
@@ -184,9 +185,10 @@ fn a_malformed_midi_file_is_an_error_naming_it() {
 fn scripted_ground_truth_through_ipc_matches_robopianist_in_process() {
     let dir = tempfile::tempdir().unwrap();
     let mut o = options("gt", dir.path(), "twinkle", Lookahead::GroundTruth);
-    o.sim.max_steps = Some(60);
+    // Twinkle's first note is at 14.7 s (step 293): 340 steps play its first 2.3 s of notes.
+    o.sim.max_steps = Some(340);
     let r = run_virtual(&o).unwrap();
-    assert_eq!(r.steps, 60);
+    assert_eq!(r.steps, 340);
     assert_eq!(
         r.goal_mismatches, 0,
         "the daemon's roll differs from RoboPianist's goal"
@@ -203,7 +205,7 @@ fn scripted_ground_truth_through_ipc_matches_robopianist_in_process() {
             "--horizon",
             "10",
         ])
-        .args(["--max-steps", "60", "--json"])
+        .args(["--max-steps", "340", "--json"])
         .env("MUJOCO_GL", "disable")
         .output()
         .unwrap();
@@ -220,16 +222,22 @@ fn scripted_ground_truth_through_ipc_matches_robopianist_in_process() {
                 String::from_utf8_lossy(&out.stderr)
             )
         });
-    assert_eq!(
-        r.f1,
-        v["f1"].as_f64().unwrap(),
-        "daemon {r:?} vs in-process {v}"
-    );
-    assert_eq!(r.precision, v["precision"].as_f64().unwrap());
-    assert_eq!(r.recall, v["recall"].as_f64().unwrap());
+    // The same episode: equal up to the last bits of the per-step means (numpy's summation
+    // order depends on memory alignment; 1 ulp was seen).
+    for (ours, key) in [
+        (r.f1, "f1"),
+        (r.precision, "precision"),
+        (r.recall, "recall"),
+    ] {
+        let theirs = v[key].as_f64().unwrap();
+        assert!(
+            (ours - theirs).abs() <= 1e-12,
+            "{key}: daemon {ours} vs in-process {theirs}: {r:?} vs {v}"
+        );
+    }
     assert!(
-        r.f1 > 0.5,
-        "the scripted pianist plays the first 3 s of Twinkle: {r:?}"
+        r.f1 > 0.5 && r.f1 < 1.0,
+        "the scripted pianist plays Twinkle's first notes, not perfectly: {r:?}"
     );
 }
 
@@ -333,4 +341,55 @@ fn the_world_model_supplies_the_lookahead() {
     assert_eq!(r.goal_mismatches, 0);
     assert!(r.f1.is_finite());
     assert_eq!(r.lookahead_ns.count, 40, "one world-model run per step");
+}
+
+#[test]
+fn a_partner_replayed_through_the_live_midi_path_is_heard_as_the_song() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = options("live", dir.path(), "twinkle", Lookahead::WorldModel);
+    o.midi_in = Some(MidiIn::Replay);
+    o.sim.max_steps = Some(320); // Twinkle's notes start at step 293
+    let r = run_virtual(&o).unwrap();
+    assert_eq!(r.steps, 320);
+    assert_eq!(r.goal_mismatches, 0);
+    let l = r.live.expect("the live partner's counters");
+    // At step t the partner has played steps 0 … t−1.
+    assert_eq!(l.roll.steps, 319);
+    assert!(l.roll.events > 10, "{l:?}");
+    assert_eq!(
+        l.differs_from_song, 0,
+        "what the live path heard is the song's roll: {l:?}"
+    );
+    assert_eq!((l.roll.late, l.input.dropped_full), (0, 0), "{l:?}");
+    assert!(r.f1.is_finite());
+}
+
+#[test]
+fn live_midi_options_are_checked_before_the_simulator_starts() {
+    let dir = tempfile::tempdir().unwrap();
+    let t0 = Instant::now();
+    let mut o = options("liveopt", dir.path(), "twinkle", Lookahead::GroundTruth);
+    o.midi_in = Some(MidiIn::Replay);
+    let e = run_virtual(&o).unwrap_err();
+    assert!(e.to_string().contains("worldmodel"), "{e}");
+    o.lookahead = Lookahead::WorldModel;
+    o.midi_in = Some(MidiIn::Port("awm-no-such-keyboard".into()));
+    let e = run_virtual(&o).unwrap_err();
+    assert!(e.to_string().contains("--real-time"), "{e}");
+    let e = run_real_time(&o).unwrap_err();
+    let text = e.to_string();
+    assert!(
+        text.contains("/dev/snd/seq") || text.contains("awm-no-such-keyboard"),
+        "{text}"
+    );
+    assert!(
+        "port:".parse::<MidiIn>().is_err() && "keyboard".parse::<MidiIn>().is_err(),
+        "bad --midi-in values are refused"
+    );
+    assert_eq!(
+        "port:KB 1".parse::<MidiIn>(),
+        Ok(MidiIn::Port("KB 1".into()))
+    );
+    // No simulator was started for any of these (it takes seconds to become ready).
+    assert!(t0.elapsed() < Duration::from_secs(5), "{:?}", t0.elapsed());
 }

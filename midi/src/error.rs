@@ -84,6 +84,14 @@ pub enum MidiError {
         /// What is wrong, with the line number where there is one.
         why: String,
     },
+    /// A live MIDI port could not be opened or connected.
+    #[error("MIDI input {port}: {why}")]
+    Port {
+        /// The port asked for (or the sequencer).
+        port: String,
+        /// What failed.
+        why: String,
+    },
     /// A goal state or fingering vector was asked for past the last control step.
     #[error("step {t} is past the end of the piano roll ({n_steps} steps)")]
     StepOutOfRange {

@@ -7,6 +7,8 @@
 //! * [`fingering`]: the CSV side-car that carries each note's finger.
 //! * [`roll`]: the roll on the control grid, built once ([`PianoRoll::build`]), and the per-step
 //!   goal state and fingering vector written into the caller's buffer without allocating.
+//! * [`live`]: a live MIDI port (midir, ALSA sequencer) through a lock-free queue into a roll
+//!   built step by step by the same rules ([`LiveRoll`]).
 //!
 //! ```no_run
 //! use awm_midi::{LoadOptions, PianoRoll, RollConfig, Song};
@@ -26,10 +28,12 @@
 
 pub mod error;
 pub mod fingering;
+pub mod live;
 pub mod roll;
 pub mod smf;
 
 pub use error::MidiError;
+pub use live::{EventReceiver, EventSender, LiveRoll, event_channel};
 pub use roll::{DEFAULT_DT, FINGERING_LEN, GOAL_ROW, MAX_STEPS, PianoRoll, RollConfig};
 pub use smf::{
     LoadOptions, MAX_PITCH, MIN_PITCH, NUM_KEYS, Note, OutOfRange, SUSTAIN_CC, Song, SustainEvent,

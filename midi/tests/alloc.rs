@@ -37,3 +37,30 @@ fn filling_goal_states_and_fingering_does_not_allocate() {
     let (_, m) = alloc_count::count(|| std::hint::black_box(vec![0_u8; 16]));
     assert!(m >= 1);
 }
+
+#[test]
+fn the_live_path_allocates_nothing_after_set_up() {
+    use awm_midi::{LiveRoll, event_channel};
+    let (tx, mut rx) = event_channel(64);
+    let mut roll = LiveRoll::new(0.05, 128).unwrap();
+    let mut heard = 0_u32;
+    let (_, n) = alloc_count::count(|| {
+        for step in 0..400_u32 {
+            let t = f64::from(step) * 0.05;
+            let key = 40 + (step % 20) as u8;
+            tx.send_raw(t + 0.01, &[0x90, key, 90]);
+            tx.send_raw(t + 0.02, &[0xB0, 64, (step % 2 * 127) as u8]);
+            tx.send_raw(t + 0.03, &[0xF8]);
+            tx.send_raw(t + 0.04, &[0x80, key, 0]);
+            let s = roll.finish_step(&mut rx);
+            heard += roll
+                .velocities(s)
+                .unwrap()
+                .iter()
+                .map(|&v| u32::from(v > 0))
+                .sum::<u32>();
+        }
+    });
+    assert_eq!(n, 0, "{n} allocations in 400 live steps");
+    assert_eq!(heard, 400, "one key per step");
+}

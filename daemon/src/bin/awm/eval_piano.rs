@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use awm_daemon::config::workspace_root;
 use awm_daemon::piano::{
-    EpisodeOptions, Lookahead, PolicySpec, SimSpec, run_real_time, run_virtual,
+    EpisodeOptions, Lookahead, MidiIn, PolicySpec, SimSpec, run_real_time, run_virtual,
 };
 use awm_ipc::IpcSettings;
 use awm_onnx::{EngineConfig, EngineKind};
@@ -56,6 +56,12 @@ pub struct PianoArgs {
     /// Run in real time, one step per 50 ms of wall time (20 Hz), instead of virtual time.
     #[arg(long)]
     pub real_time: bool,
+    /// Hear the partner through the live MIDI path and let the world model predict from what was
+    /// heard (steps 0 … t−1 at step t): `replay` plays the song's file into the live input (the
+    /// mock keyboard; in real time on the wall clock), `port:NAME` reads the first MIDI input port
+    /// whose name contains NAME (ALSA sequencer; needs --real-time). Needs --lookahead worldmodel.
+    #[arg(long, value_name = "replay|port:NAME")]
+    pub midi_in: Option<MidiIn>,
     /// A fault for the simulator to act out (tests): stall@N, die@N or raise@N.
     #[arg(long, hide = true)]
     pub sim_fault: Option<String>,
@@ -97,6 +103,7 @@ pub fn run(args: PianoArgs) -> Result<()> {
             .clone()
             .unwrap_or_else(|| root.join(MIDI_MODEL)),
         engine,
+        midi_in: args.midi_in.clone(),
     };
     let run = if args.real_time {
         run_real_time
@@ -133,6 +140,19 @@ pub fn run(args: PianoArgs) -> Result<()> {
             "step_us": {"p50": r.step_ns.p50 as f64 / 1e3, "p99": r.step_ns.p99 as f64 / 1e3, "max": r.step_ns.max as f64 / 1e3},
             "lookahead_us": {"p50": r.lookahead_ns.p50 as f64 / 1e3, "p99": r.lookahead_ns.p99 as f64 / 1e3, "max": r.lookahead_ns.max as f64 / 1e3},
             "wall_s": r.wall.as_secs_f64(),
+            "midi_in": r.live.map(|l| json!({
+                "source": match &args.midi_in {
+                    Some(MidiIn::Port(p)) => format!("port:{p}"),
+                    _ => "replay".to_string(),
+                },
+                "steps_heard": l.roll.steps,
+                "events": l.roll.events,
+                "late_events": l.roll.late,
+                "received": l.input.received,
+                "dropped_queue_full": l.input.dropped_full,
+                "skipped": l.input.unused + l.input.out_of_range + l.input.malformed,
+                "steps_differing_from_song": l.differs_from_song,
+            })),
         });
         println!("{v}");
     } else {
@@ -161,6 +181,18 @@ pub fn run(args: PianoArgs) -> Result<()> {
             r.lookahead_ns.p99 as f64 / 1e6,
             r.wall.as_secs_f64()
         );
+        if let Some(l) = r.live {
+            println!(
+                "midi in: {} steps heard, {} events ({} late), {} dropped (queue full), {} skipped; \
+                 {} steps differ from the song's roll",
+                l.roll.steps,
+                l.roll.events,
+                l.roll.late,
+                l.input.dropped_full,
+                l.input.unused + l.input.out_of_range + l.input.malformed,
+                l.differs_from_song
+            );
+        }
         if r.goal_mismatches > 0 {
             println!(
                 "warning: {} steps where the simulator's goal differed from the daemon's front end",

@@ -427,7 +427,7 @@ impl Setup {
         self.daemon.write(&awmd_cfg, seed)?;
         let logs = |name: &str| tdir.join(format!("{name}.log"));
         let with_logs = |e: anyhow::Error| {
-            let mut msg = format!("{e:#}");
+            let mut msg = awm_core::error_text(e.as_ref());
             for name in ["awmd", "awm-arm", "awm-water-scene"] {
                 let t = tail(&logs(name), 15);
                 if !t.is_empty() {

@@ -145,7 +145,7 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("awm: error: {e:#}");
+            eprintln!("awm: error: {}", awm_core::error_text(e.as_ref()));
             ExitCode::FAILURE
         }
     }
