@@ -108,6 +108,14 @@ fn song(mut notes: Vec<Note>, sustain: Vec<SustainEvent>) -> Song {
     }
 }
 
+fn pedal(time: f64, value: u8) -> SustainEvent {
+    SustainEvent {
+        time,
+        tick: 0,
+        value,
+    }
+}
+
 #[test]
 fn the_roll_rules_hold_for_hand_made_cases() {
     let c4 = 60;
@@ -136,26 +144,10 @@ fn the_roll_rules_hold_for_hand_made_cases() {
         song(
             vec![note(c4, 0, 50, 0.0, 2.0)],
             vec![
-                SustainEvent {
-                    time: 0.26,
-                    tick: 0,
-                    value: 100,
-                },
-                SustainEvent {
-                    time: 0.27,
-                    tick: 0,
-                    value: 10,
-                },
-                SustainEvent {
-                    time: 0.61,
-                    tick: 0,
-                    value: 64,
-                },
-                SustainEvent {
-                    time: 1.5,
-                    tick: 0,
-                    value: 63,
-                },
+                pedal(0.26, 100),
+                pedal(0.27, 10),
+                pedal(0.61, 64),
+                pedal(1.5, 63),
             ],
         ),
     ];
@@ -201,11 +193,7 @@ fn random_performances_played_live_give_the_file_roll() {
             continue;
         }
         let mut sustain: Vec<SustainEvent> = (0..rng.below(6))
-            .map(|_| SustainEvent {
-                time: rng.below(400) as f64 / 80.0,
-                tick: 0,
-                value: rng.below(128) as u8,
-            })
+            .map(|_| pedal(rng.below(400) as f64 / 80.0, rng.below(128) as u8))
             .collect();
         sustain.sort_by(|a, b| a.time.total_cmp(&b.time));
         assert_live_equals_file(&song(notes, sustain), 512);
