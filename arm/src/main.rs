@@ -18,7 +18,18 @@ struct Args {
     backend: Option<BackendKind>,
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
+    match run() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            // One line: the error and each cause it does not already name.
+            eprintln!("awm-arm: error: {}", awm_core::error_text(e.as_ref()));
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run() -> anyhow::Result<()> {
     let args = Args::parse();
     let mut cfg = match &args.config {
         Some(p) => Config::load(p)?,

@@ -80,6 +80,8 @@ class TrainConfig:
     renderings: int = 3  # seeded performances (tempo, transposition, articulation) per piece
     pos_weight: float = 2.0  # BCE weight of a sounding key (vae_loss): on where p >= 1/3
     prev_dropout: float = 0.0  # fraction of teacher-forced "on" cells of the previous row set off
+    onset_weight: float = 1.0  # BCE weight factor of a cell that starts a note (mw.transition_weight)
+    offset_weight: float = 1.0  # BCE weight factor of a cell that releases a note
     val_windows: int = 1024
 
 
@@ -140,7 +142,9 @@ def train_model(cfg: mw.MidiWMConfig, tc: TrainConfig, train_rolls: list, val_ro
             logits, mu, logvar = model.teacher_forced(past, fut, prev=prev)
         else:
             logits, mu, logvar = model.free_running(past, fut, gen=gen)
-        loss, rec, kl = mw.vae_loss(logits, fut, mu, logvar, tc.beta, tc.free_bits, tc.pos_weight)
+        weight = mw.transition_weight(past, fut, tc.onset_weight, tc.offset_weight)
+        loss, rec, kl = mw.vae_loss(logits, fut, mu, logvar, tc.beta, tc.free_bits, tc.pos_weight,
+                                    weight=weight)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -216,6 +220,10 @@ def cmd_train(a: argparse.Namespace) -> int:
         tc = dataclasses.replace(tc, prev_dropout=a.prev_dropout)
     if a.pos_weight is not None:
         tc = dataclasses.replace(tc, pos_weight=a.pos_weight)
+    if a.onset_weight is not None:
+        tc = dataclasses.replace(tc, onset_weight=a.onset_weight)
+    if a.offset_weight is not None:
+        tc = dataclasses.replace(tc, offset_weight=a.offset_weight)
     train_rolls, val_rolls = make_rolls(pieces, tc.renderings, a.seed)
     if a.include_songs:  # each song 50 times (~5 % of the windows), unaugmented
         for song in mw.SONGS:
@@ -452,6 +460,10 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--prev-dropout", type=float, default=None)
     t.add_argument("--pos-weight", type=float, default=None, help="BCE weight of a sounding key (default 2)")
+    t.add_argument("--onset-weight", type=float, default=None,
+                   help="BCE weight factor of cells that start a note (default 1: off)")
+    t.add_argument("--offset-weight", type=float, default=None,
+                   help="BCE weight factor of cells that release a note (default 1: off)")
     t.add_argument("--smoke", action="store_true", help="a few steps on two chorales (< 30 s)")
     t.add_argument("--include-songs", action="store_true",
                    help="in-sample experiment: the two songs join the training data")

@@ -627,16 +627,30 @@ def param_count(m: nn.Module) -> int:
 
 
 def vae_loss(logits: torch.Tensor, future: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor,
-             beta: float, free_bits: float, pos_weight: float = 1.0
+             beta: float, free_bits: float, pos_weight: float = 1.0,
+             weight: torch.Tensor | None = None
              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(loss, reconstruction BCE summed over keys per step, KL per window), batch means.
     ``pos_weight`` > 1 weighs a sounding key's term up: the output then reaches 0.5 where the
-    probability is ``1 / (1 + pos_weight)``, moving the fixed 0.5 threshold toward F1's optimum."""
+    probability is ``1 / (1 + pos_weight)``, moving the fixed 0.5 threshold toward F1's optimum.
+    ``weight`` (``[B, F, 88]``, optional; ``transition_weight``) multiplies each cell's term."""
     pw = None if pos_weight == 1.0 else torch.tensor(pos_weight)
-    rec = Fn.binary_cross_entropy_with_logits(logits, future, reduction="none", pos_weight=pw).sum(-1).mean()
+    rec = Fn.binary_cross_entropy_with_logits(logits, future, reduction="none", pos_weight=pw,
+                                              weight=weight).sum(-1).mean()
     kl = (0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar)).sum(-1).mean()
     loss = rec + beta * torch.clamp(kl, min=free_bits) / logits.shape[1]
     return loss, rec, kl
+
+
+def transition_weight(past: torch.Tensor, future: torch.Tensor, onset: float = 1.0,
+                      offset: float = 1.0) -> torch.Tensor | None:
+    """Per-cell BCE weights that single out the cells "hold" gets wrong: ``onset`` where a key is
+    on in a future step and off in the true step before it (a new note), ``offset`` where it is
+    off and was on (a release), 1 elsewhere. ``None`` when both are 1 (the plain loss)."""
+    if onset == 1.0 and offset == 1.0:
+        return None
+    prev = torch.cat([past[:, -1:], future[:, :-1]], dim=1)
+    return 1.0 + (onset - 1.0) * future * (1 - prev) + (offset - 1.0) * (1 - future) * prev
 
 
 # ------------------------------------------------------------------------------------------------
