@@ -1077,8 +1077,10 @@ impl LivePartner {
         Ok(())
     }
 
-    /// Finishes the steps before `t` (at step t's deadline they have been played).
-    fn hear_until(&mut self, t: u64, song: &PianoRoll) -> Result<(), PianoError> {
+    /// Finishes the steps before `t` (at step t's deadline they have been played); the first
+    /// call starts the keyboard (its time zero). `song` is what a step is compared with
+    /// ([`LiveReport::differs_from_song`]).
+    pub fn hear_until(&mut self, t: u64, song: &PianoRoll) -> Result<(), PianoError> {
         self.start()?;
         while (self.roll.steps() as u64) < t {
             if let Keyboard::Virtual(next) = &mut self.keyboard {

@@ -12,8 +12,9 @@ use std::time::{Duration, Instant};
 
 use awm_daemon::config::workspace_root;
 use awm_daemon::piano::{
-    EpisodeOptions, FutureSource, GroundTruthFuture, Lookahead, MidiIn, PianoError, PolicySpec,
-    SimSpec, expand_future, load_roll, midi_step_k, past_blocks, run_real_time, run_virtual,
+    EpisodeOptions, FutureSource, GroundTruthFuture, LivePartner, Lookahead, MidiIn, PianoError,
+    PolicySpec, SimSpec, expand_future, load_roll, midi_step_k, past_blocks, run_real_time,
+    run_virtual,
 };
 use awm_ipc::{IpcSettings, PIANO_ROW};
 use awm_midi::{LoadOptions, PianoRoll, RollConfig, Song};
@@ -392,4 +393,31 @@ fn live_midi_options_are_checked_before_the_simulator_starts() {
     );
     // No simulator was started for any of these (it takes seconds to become ready).
     assert!(t0.elapsed() < Duration::from_secs(5), "{:?}", t0.elapsed());
+}
+
+#[test]
+fn a_real_time_replay_sends_every_message_from_its_thread() {
+    let dir = tempfile::tempdir().unwrap();
+    let notes = [(60, 0, 2), (64, 1, 3), (60, 4, 2)];
+    let path = dir.path().join("three.mid");
+    std::fs::write(&path, smf(&notes)).unwrap();
+    let roll = roll_of(&notes);
+    let mut p = LivePartner::new(MidiIn::Replay, &path, true).unwrap();
+    p.hear_until(0, &roll).unwrap(); // starts the keyboard thread: its time zero is now
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while p.report().input.received < 6 {
+        assert!(Instant::now() < deadline, "{:?}", p.report());
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    p.hear_until(roll.n_steps() as u64 + 2, &roll).unwrap();
+    let r = p.report();
+    assert_eq!((r.input.queued, r.roll.events), (6, 6), "{r:?}");
+    // Which step a message lands in depends on the wall clock; which keys sounded does not.
+    let heard: std::collections::BTreeSet<usize> = (0..p.roll().steps())
+        .flat_map(|t| {
+            let v = p.roll().velocities(t).unwrap().to_vec();
+            (0..88).filter(move |&k| v[k] > 0)
+        })
+        .collect();
+    assert_eq!(heard, [39, 43].into_iter().collect(), "C4 and E4");
 }
