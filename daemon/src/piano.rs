@@ -38,7 +38,7 @@ use std::time::{Duration, Instant};
 use awm_core::Timestamp;
 use awm_ipc::{
     AwmNode, IpcError, IpcSettings, PIANO_LOOKAHEAD_MAX, PIANO_ROW, PianoCommand, PianoObs,
-    PianoPolicy, PianoStatus, PianoStep, services,
+    PianoPolicy, PianoStatus, PianoStep, TELEMETRY_STAGES, Telemetry, services,
 };
 use awm_midi::{
     EventReceiver, EventSender, LiveRoll, LoadOptions, MidiError, NUM_KEYS, OutOfRange, PianoRoll,
@@ -268,6 +268,8 @@ pub struct SimProcess {
     ready: Ready,
     publisher: Publisher<Svc, PianoStep, ()>,
     subscriber: Subscriber<Svc, PianoObs, ()>,
+    telemetry: Publisher<Svc, Telemetry, ()>,
+    telemetry_sent: u64,
     _node: AwmNode,
     stderr: Arc<Mutex<VecDeque<String>>>,
     step_timeout: Duration,
@@ -470,9 +472,10 @@ impl SimProcess {
             let obs = services::piano_obs(&node)?;
             let publisher = services::publisher(&step)?;
             let subscriber = services::subscriber(&obs)?;
-            Ok((node, publisher, subscriber))
+            let telemetry = services::publisher(&services::telemetry(&node)?)?;
+            Ok((node, publisher, subscriber, telemetry))
         })();
-        let (node, publisher, subscriber) = match ports {
+        let (node, publisher, subscriber, telemetry) = match ports {
             Ok(p) => p,
             Err(e) => return Err(fail(&mut child, "ports", e.to_string())),
         };
@@ -481,6 +484,8 @@ impl SimProcess {
             ready,
             publisher,
             subscriber,
+            telemetry,
+            telemetry_sent: 0,
             _node: node,
             stderr,
             step_timeout: spec.step_timeout,
@@ -493,6 +498,15 @@ impl SimProcess {
     /// What the simulator said at start-up.
     pub fn ready(&self) -> &Ready {
         &self.ready
+    }
+
+    /// Publishes one step's timing on `awm/telemetry`, as the water profile's streamer does (a
+    /// full subscriber queue or no subscriber is not an error; the count is of sends that went
+    /// out).
+    pub fn publish_telemetry(&mut self, t: Telemetry) {
+        if services::send(&self.telemetry, t).is_ok() {
+            self.telemetry_sent += 1;
+        }
     }
 
     /// Sends `req` (its sequence is set here) and waits for the answer with the same sequence.
@@ -1426,15 +1440,17 @@ impl PianoEpisode {
         let mut reward = 0.0;
         let mut mismatches = 0;
         let mut t = 0u64;
-        loop {
-            if let Some(off) = self.goal_offset
-                && (t as usize) < self.roll.n_steps()
-            {
-                self.roll.fill_goal(t as usize, 0, &mut goal)?;
-                if obs.observation[off..off + PIANO_ROW] != goal[..] {
-                    mismatches += 1;
-                }
+        let mut max_lateness = 0i64;
+        let mut sense_ns = 0u64;
+        if let Some(off) = self.goal_offset
+            && self.roll.n_steps() > 0
+        {
+            self.roll.fill_goal(0, 0, &mut goal)?;
+            if obs.observation[off..off + PIANO_ROW] != goal[..] {
+                mismatches += 1;
             }
+        }
+        loop {
             let wake = periodic.wait();
             let t0 = Instant::now();
             req = PianoStep::new(wake.deadline, 0, PianoCommand::Step, policy, self.seed, t);
@@ -1446,6 +1462,8 @@ impl PianoEpisode {
                 req.action_len = actor.action_len as u32;
                 actor.act(t, &obs.observation[..obs.obs_len as usize], &mut req.action)?;
             }
+            let infer_ns = tl.elapsed().as_nanos() as u64;
+            let tx = Instant::now();
             // The first step (the scripted pianist's calibration) and the last (RoboPianist's
             // metrics over the whole song) take seconds: they get the start-up limit.
             obs = if t == 0 || t + 1 >= song_steps {
@@ -1453,7 +1471,40 @@ impl PianoEpisode {
             } else {
                 *self.sim.exchange(&mut req, t + 1)?
             };
-            step_hist.record(t0.elapsed().as_nanos() as u64);
+            let exchange_ns = tx.elapsed().as_nanos() as u64;
+            // The front end's check of the new observation: the simulator's goal row 0 against
+            // the daemon's roll.
+            let ts = Instant::now();
+            if let Some(off) = self.goal_offset
+                && ((t + 1) as usize) < self.roll.n_steps()
+                && obs.status() != Some(PianoStatus::Last)
+            {
+                self.roll.fill_goal((t + 1) as usize, 0, &mut goal)?;
+                if obs.observation[off..off + PIANO_ROW] != goal[..] {
+                    mismatches += 1;
+                }
+            }
+            let check_ns = ts.elapsed().as_nanos() as u64;
+            let total_ns = t0.elapsed().as_nanos() as u64;
+            step_hist.record(total_ns);
+            // Telemetry on the water profile's slots: sense = the front end's goal check,
+            // infer = the lookahead and the actor, publish = the simulator's round trip.
+            let lateness = i64::try_from(wake.lateness_ns).unwrap_or(i64::MAX);
+            max_lateness = max_lateness.max(lateness);
+            let mut tm = Telemetry::new(wake.deadline, t, t, CONTROL_DT_NS);
+            tm.lateness_ns = lateness;
+            tm.max_lateness_ns = max_lateness;
+            let mut stage = [0u64; TELEMETRY_STAGES];
+            stage[crate::tick::STAGE_SENSE] = sense_ns.max(1);
+            stage[crate::tick::STAGE_INFER] = infer_ns.max(1);
+            stage[crate::tick::STAGE_PUBLISH] = exchange_ns.max(1);
+            stage[crate::tick::STAGE_OTHER] = total_ns
+                .saturating_sub(infer_ns + exchange_ns + check_ns)
+                .max(1);
+            tm.stage_ns = stage;
+            tm.overruns = periodic.missed_total();
+            self.sim.publish_telemetry(tm);
+            sense_ns = check_ns;
             reward += obs.reward;
             t += 1;
             if obs.status() == Some(PianoStatus::Last) {

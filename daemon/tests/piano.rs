@@ -16,7 +16,7 @@ use awm_daemon::piano::{
     PolicySpec, SimSpec, expand_future, load_roll, midi_step_k, past_blocks, run_real_time,
     run_virtual,
 };
-use awm_ipc::{IpcSettings, PIANO_ROW};
+use awm_ipc::{IpcSettings, PIANO_ROW, services};
 use awm_midi::{LoadOptions, PianoRoll, RollConfig, Song};
 use awm_onnx::EngineConfig;
 
@@ -420,4 +420,42 @@ fn a_real_time_replay_sends_every_message_from_its_thread() {
         })
         .collect();
     assert_eq!(heard, [39, 43].into_iter().collect(), "C4 and E4");
+}
+
+#[test]
+fn each_step_publishes_its_telemetry_on_the_daemons_service() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = options("tele", dir.path(), "twinkle", Lookahead::GroundTruth);
+    o.sim.max_steps = Some(30);
+    let node = awm_ipc::AwmNode::open(&o.sim.ipc, "test-telemetry").unwrap();
+    let sub = services::subscriber(&services::telemetry(&node).unwrap()).unwrap();
+    let run = std::thread::spawn(move || run_virtual(&o));
+    let mut got = Vec::new();
+    loop {
+        let done = run.is_finished();
+        while let Some(t) = services::receive(&sub).unwrap() {
+            got.push(t);
+        }
+        if done {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let r = run.join().unwrap().unwrap();
+    assert_eq!(r.steps, 30);
+    // The subscriber keeps the newest 16 when it falls behind; the last step is always there.
+    assert_eq!(
+        got.last().map(|t| t.tick),
+        Some(29),
+        "{} received",
+        got.len()
+    );
+    assert!(got.windows(2).all(|w| w[0].tick < w[1].tick));
+    for t in &got {
+        assert_eq!(t.period_ns, 50_000_000);
+        let names = awm_ipc::TELEMETRY_STAGE_NAMES;
+        let stage = |n: &str| t.stage_ns[names.iter().position(|&x| x == n).unwrap()];
+        assert!(stage("infer") > 0 && stage("publish") > 0, "{t:?}");
+        assert_eq!((stage("audio"), stage("vision")), (0, 0), "{t:?}");
+    }
 }
