@@ -142,6 +142,19 @@ impl FrameWriter {
     }
 }
 
+/// Decodes a payload of native-endian f32 values (a preprocessed model input, as the daemon's
+/// camera chain publishes it) into `dst`, in one pass. False, and `dst` untouched, when the
+/// payload does not hold exactly `dst.len()` values.
+pub fn decode_f32(bytes: &[u8], dst: &mut [f32]) -> bool {
+    if bytes.len() != dst.len() * 4 {
+        return false;
+    }
+    for (v, b) in dst.iter_mut().zip(bytes.chunks_exact(4)) {
+        *v = f32::from_ne_bytes([b[0], b[1], b[2], b[3]]);
+    }
+    true
+}
+
 /// The latest frame as the reader sees it; borrowed from the reader's slot until the next call.
 #[derive(Debug, Clone, Copy)]
 pub struct LatestFrame<'a> {
@@ -214,6 +227,18 @@ mod tests {
             width: 1,
             height: 1,
         }
+    }
+
+    #[test]
+    fn decode_f32_reads_native_endian_values_or_refuses_a_wrong_length() {
+        let vals = [1.5_f32, -2.0, f32::MAX];
+        let bytes: Vec<u8> = vals.iter().flat_map(|v| v.to_ne_bytes()).collect();
+        let mut dst = [0.0_f32; 3];
+        assert!(decode_f32(&bytes, &mut dst));
+        assert_eq!(dst, vals);
+        let mut short = [7.0_f32; 2];
+        assert!(!decode_f32(&bytes, &mut short));
+        assert_eq!(short, [7.0; 2]);
     }
 
     #[test]

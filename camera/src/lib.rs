@@ -24,7 +24,7 @@ pub mod v4l2;
 pub use convert::{mjpeg_to_rgb, png_to_rgb, yuyv_to_rgb, yuyv_to_rgb_strided};
 pub use error::CameraError;
 pub use frame::{FrameMeta, PixelFormat, fourcc_to_string};
-pub use handoff::{FrameReader, FrameWriter, LatestFrame, frame_handoff};
+pub use handoff::{FrameReader, FrameWriter, LatestFrame, decode_f32, frame_handoff};
 pub use preprocess::{
     IMAGENET_MEAN, IMAGENET_STD, Layout, Norm, PreprocessConfig, Preprocessor, Roi,
 };

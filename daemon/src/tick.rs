@@ -18,7 +18,7 @@ use awm_camera::{
 };
 use awm_core::{Clock, Timestamp};
 use awm_ipc::TELEMETRY_STAGES;
-use awm_onnx::{Pipeline, TickError, TickInput, TickOutput};
+use awm_onnx::{Pipeline, TickError, TickOutput};
 
 use crate::config::DaemonConfig;
 use crate::period::Wake;
@@ -207,7 +207,6 @@ pub struct TickCore {
     seed: u64,
     out: TickOutput,
     spec: Vec<f32>,
-    image: Vec<f32>,
     frame_cond: Vec<f32>,
     prev_chunk: Vec<f32>,
     prev_obs: Option<Timestamp>,
@@ -253,6 +252,12 @@ impl TickCore {
                 d.h, d.a
             )));
         }
+        let want = pipeline.image_input_mut().len();
+        if want != image_len {
+            return Err(SetupError::Shape(format!(
+                "model wants an image of {want} values, the camera chain gives {image_len}"
+            )));
+        }
         let seed = cfg.pipeline.seed;
         pipeline.reseed(seed);
         let out = pipeline.new_output();
@@ -260,7 +265,6 @@ impl TickCore {
             seed,
             out,
             spec: vec![0.0; window_frames * bins],
-            image: vec![0.0; image_len],
             frame_cond: vec![0.0; d.l_out * 6],
             prev_chunk: vec![0.0; d.h * d.a],
             prev_obs: None,
@@ -349,10 +353,8 @@ impl TickCore {
         let now = clock.now();
         let fresh = match camera.latest_fresh(now, self.max_age) {
             Ok(f) => {
-                for (v, b) in self.image.iter_mut().zip(f.data.chunks_exact(4)) {
-                    *v = f32::from_ne_bytes([b[0], b[1], b[2], b[3]]);
-                }
-                true
+                // Straight into the image encoder's input: one pass over the 602 KB tensor.
+                awm_camera::decode_f32(f.data, self.pipeline.image_input_mut())
             }
             Err(_) => false,
         };
@@ -371,12 +373,9 @@ impl TickCore {
             self.token_ns,
         );
         let t_planned = stopwatch.now();
-        let input = TickInput {
-            spec: &self.spec,
-            image: &self.image,
-            frame_cond: &self.frame_cond,
-        };
-        let result = self.pipeline.tick(&input, &mut self.out);
+        let result = self
+            .pipeline
+            .tick_image_in_place(&self.spec, &self.frame_cond, &mut self.out);
         let t_inferred = stopwatch.now();
         r.stage_ns[STAGE_INFER] = t_inferred.since(t_planned).max(1);
         match result {

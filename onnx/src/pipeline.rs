@@ -336,7 +336,26 @@ impl Pipeline {
     pub fn tick(&mut self, inp: &TickInput<'_>, out: &mut TickOutput) -> Result<(), TickError> {
         self.noise.fill_normal(&mut self.fut);
         self.noise.fill_normal(&mut self.act);
-        self.tick_inner(inp, out)
+        self.tick_inner(inp.spec, Some(inp.image), inp.frame_cond, out)
+    }
+
+    /// The image encoder's input tensor [1, 3, 224, 224]: a caller that writes the image here
+    /// and runs [`Pipeline::tick_image_in_place`] saves one copy of it per tick.
+    pub fn image_input_mut(&mut self) -> &mut [f32] {
+        self.sessions[GraphId::ImageEncoder as usize].input_mut(IMG_IN)
+    }
+
+    /// [`Pipeline::tick`] with the image already written into [`Pipeline::image_input_mut`]
+    /// (`spec` and `frame_cond` as in [`TickInput`]).
+    pub fn tick_image_in_place(
+        &mut self,
+        spec: &[f32],
+        frame_cond: &[f32],
+        out: &mut TickOutput,
+    ) -> Result<(), TickError> {
+        self.noise.fill_normal(&mut self.fut);
+        self.noise.fill_normal(&mut self.act);
+        self.tick_inner(spec, None, frame_cond, out)
     }
 
     /// [`Pipeline::tick`] with given initial noise: `noise_wm` [1, L_out, C], `noise_policy`
@@ -356,10 +375,16 @@ impl Pipeline {
         }
         self.fut.copy_from_slice(noise_wm);
         self.act.copy_from_slice(noise_policy);
-        self.tick_inner(inp, out)
+        self.tick_inner(inp.spec, Some(inp.image), inp.frame_cond, out)
     }
 
-    fn tick_inner(&mut self, inp: &TickInput<'_>, out: &mut TickOutput) -> Result<(), TickError> {
+    fn tick_inner(
+        &mut self,
+        spec: &[f32],
+        image: Option<&[f32]>,
+        frame_cond: &[f32],
+        out: &mut TickOutput,
+    ) -> Result<(), TickError> {
         let d = self.dims;
         if out.actions.len() != d.h * d.a
             || out.current_latents.len() != self.cur.len()
@@ -370,15 +395,17 @@ impl Pipeline {
         {
             return Err(TickError::BadBuffer(GraphId::PolicyField));
         }
-        self.encode(inp.spec)?;
+        self.encode(spec)?;
         self.ctx.copy_from_slice(&self.cur);
-        self.predict(inp.frame_cond)?;
+        self.predict(frame_cond)?;
         self.decode()?;
 
         let [_, _, _, img, obs, pol] = &mut self.sessions[..] else {
             return Err(TickError::BadBuffer(GraphId::ImageEncoder));
         };
-        img.set_input(IMG_IN, inp.image)?;
+        if let Some(image) = image {
+            img.set_input(IMG_IN, image)?;
+        }
         img.run()?;
         obs.set_input(OBS_CUR, &self.cur)?;
         obs.set_input(OBS_FUT, &self.fut)?;

@@ -287,3 +287,39 @@ fn config_rejects_unknown_fields() {
     assert_eq!(c.policy_integrator, Integrator::Heun);
     assert!(!c.engine.allow_spinning);
 }
+
+#[test]
+fn an_image_written_in_place_gives_the_same_tick_as_one_passed_in() {
+    let dir = tempfile::tempdir().unwrap();
+    write_all(dir.path(), true);
+    let mut p = Pipeline::load(&PipelineConfig {
+        model_dir: dir.path().to_path_buf(),
+        ..PipelineConfig::default()
+    })
+    .unwrap();
+    let spec = vec![0.1_f32; (T_IN * M) as usize];
+    let fc = vec![0.0_f32; (L_OUT * C_F) as usize];
+    let image: Vec<f32> = (0..3 * 224 * 224).map(|i| 1.0 + (i % 7) as f32).collect();
+    let mut passed = p.new_output();
+    p.reseed(3);
+    p.tick(
+        &TickInput {
+            spec: &spec,
+            image: &image,
+            frame_cond: &fc,
+        },
+        &mut passed,
+    )
+    .unwrap();
+    let mut in_place = p.new_output();
+    p.image_input_mut().fill(9.0); // whatever the last tick left is overwritten
+    p.image_input_mut().copy_from_slice(&image);
+    p.reseed(3);
+    p.tick_image_in_place(&spec, &fc, &mut in_place).unwrap();
+    assert_eq!(in_place, passed);
+    // And a different image in place gives a different tick.
+    p.image_input_mut().fill(2.0);
+    p.reseed(3);
+    p.tick_image_in_place(&spec, &fc, &mut in_place).unwrap();
+    assert_ne!(in_place.image_features, passed.image_features);
+}

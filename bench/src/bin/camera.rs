@@ -8,7 +8,7 @@ use std::hint::black_box;
 
 use anyhow::Result;
 use awm_bench::{Args, Report, time_ns, timer_overhead_ns};
-use awm_camera::{PreprocessConfig, Preprocessor};
+use awm_camera::{PreprocessConfig, Preprocessor, decode_f32};
 
 const USAGE: &str = "camera [--json] [--quick] [--cpu N | --no-pin]\n\
   camera Preprocessor::process 640x480 / 1280x720 -> 224x224, anchored on memcpy of the frame";
@@ -61,6 +61,35 @@ fn main() -> Result<()> {
         let s_c = rep.row(&name, "memcpy", &mut t_c);
         rep.ratio(&name, "awm/memcpy", &s_p, &s_c);
     }
+    // The loop's side of the handoff: the published 224x224 tensor (602 KB of f32 bytes) into the
+    // image encoder's input. Before: decode into a scratch tensor, then copy it into the input
+    // (`set_input`); now: `decode_f32` straight into the input (`Pipeline::image_input_mut`).
+    let pre = Preprocessor::new(cfg)?;
+    let len = pre.output_len();
+    let payload: Vec<u8> = (0..len)
+        .flat_map(|i| (i as f32 * 1e-3).to_ne_bytes())
+        .collect();
+    let (mut scratch, mut input) = (vec![0.0f32; len], vec![0.0f32; len]);
+    let (mut t_two, mut t_one) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    while t_two.len() < n {
+        for _ in 0..BATCH {
+            t_two.push(time_ns(|| {
+                assert!(decode_f32(black_box(&payload), &mut scratch));
+                input.copy_from_slice(&scratch);
+            }));
+            black_box(&input);
+        }
+        for _ in 0..BATCH {
+            t_one.push(time_ns(|| {
+                assert!(decode_f32(black_box(&payload), &mut input));
+            }));
+            black_box(&input);
+        }
+    }
+    let name = "handoff -> image input (224x224 f32)";
+    let s_two = rep.row(name, "decode + copy (before)", &mut t_two);
+    let s_one = rep.row(name, "decode in place (now)", &mut t_one);
+    rep.ratio(name, "before/now", &s_two, &s_one);
     rep.print(args.json);
     Ok(())
 }
