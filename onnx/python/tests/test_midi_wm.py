@@ -259,3 +259,18 @@ def test_render_notes_equals_robopianist():
         start = np.round(rng.uniform(0, 3, n), int(rng.integers(1, 4)))
         end = start + rng.choice([0.01, 0.05, 0.1, 0.237, 0.5], n)
         np.testing.assert_array_equal(mw.render_notes(pitch, start, end), theirs(pitch, start, end))
+
+
+def test_transition_weight_singles_out_onsets_and_releases():
+    # One key, past ends "on"; future: on, off, off, on.
+    past = torch.tensor([[[0.0], [1.0]]])
+    fut = torch.tensor([[[1.0], [0.0], [0.0], [1.0]]])
+    assert mw.transition_weight(past, fut) is None  # the defaults: the plain loss
+    w = mw.transition_weight(past, fut, onset=3.0, offset=0.5)
+    # held, released, still off, struck again
+    assert w.flatten().tolist() == [1.0, 0.5, 1.0, 3.0]
+    logits = torch.zeros(1, 4, 1)
+    mu = logvar = torch.zeros(1, 2)
+    plain = mw.vae_loss(logits, fut, mu, logvar, 0.0, 0.0)[1]
+    weighted = mw.vae_loss(logits, fut, mu, logvar, 0.0, 0.0, weight=w)[1]
+    assert weighted.item() == pytest.approx(plain.item() * (1 + 0.5 + 1 + 3) / 4)
