@@ -19,14 +19,8 @@ struct Args {
 }
 
 fn main() -> std::process::ExitCode {
-    match run() {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            // One line: the error and each cause it does not already name.
-            eprintln!("awm-arm: error: {}", awm_core::error_text(e.as_ref()));
-            std::process::ExitCode::FAILURE
-        }
-    }
+    // One line: the error and each cause it does not already name.
+    awm_core::exit_with("awm-arm", run())
 }
 
 fn run() -> anyhow::Result<()> {

@@ -30,6 +30,20 @@ pub fn error_text(e: &(dyn std::error::Error + 'static)) -> String {
     line
 }
 
+/// A binary's exit: success, or `name: error: …` ([`error_text`]) on stderr and exit status 1.
+pub fn exit_with<E: std::ops::Deref<Target = dyn std::error::Error + Send + Sync + 'static>>(
+    name: &str,
+    result: Result<(), E>,
+) -> std::process::ExitCode {
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("{name}: error: {}", error_text(&*e));
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
 #[cfg(test)]
 mod error_text_tests {
     #[derive(Debug)]

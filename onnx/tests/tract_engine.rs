@@ -14,6 +14,18 @@ fn rt() -> &'static Runtime {
     Runtime::init(&EngineConfig::default()).unwrap()
 }
 
+/// The pipeline of the synthetic graphs (`common::write_all`), with its folder.
+fn synthetic_pipeline() -> (tempfile::TempDir, Pipeline) {
+    let dir = tempfile::tempdir().unwrap();
+    write_all(dir.path(), true);
+    let p = Pipeline::load(&PipelineConfig {
+        model_dir: dir.path().to_path_buf(),
+        ..PipelineConfig::default()
+    })
+    .unwrap();
+    (dir, p)
+}
+
 fn load(id: GraphId, path: &Path) -> Result<GraphSession, OnnxError> {
     GraphSession::load(
         rt(),
@@ -135,13 +147,7 @@ fn nan_and_inf_outputs_are_error_values_naming_the_graph() {
 
 #[test]
 fn nan_in_a_tick_leaves_the_callers_outputs_untouched() {
-    let dir = tempfile::tempdir().unwrap();
-    write_all(dir.path(), true);
-    let mut p = Pipeline::load(&PipelineConfig {
-        model_dir: dir.path().to_path_buf(),
-        ..PipelineConfig::default()
-    })
-    .unwrap();
+    let (_dir, mut p) = synthetic_pipeline();
     let mut out = p.new_output();
     let spec = vec![0.1_f32; (T_IN * M) as usize];
     let fc = vec![0.0_f32; (L_OUT * C_F) as usize];
@@ -290,13 +296,7 @@ fn config_rejects_unknown_fields() {
 
 #[test]
 fn an_image_written_in_place_gives_the_same_tick_as_one_passed_in() {
-    let dir = tempfile::tempdir().unwrap();
-    write_all(dir.path(), true);
-    let mut p = Pipeline::load(&PipelineConfig {
-        model_dir: dir.path().to_path_buf(),
-        ..PipelineConfig::default()
-    })
-    .unwrap();
+    let (_dir, mut p) = synthetic_pipeline();
     let spec = vec![0.1_f32; (T_IN * M) as usize];
     let fc = vec![0.0_f32; (L_OUT * C_F) as usize];
     let image: Vec<f32> = (0..3 * 224 * 224).map(|i| 1.0 + (i % 7) as f32).collect();

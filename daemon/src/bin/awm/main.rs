@@ -142,13 +142,7 @@ enum CalibCommand {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    match run(cli) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("awm: error: {}", awm_core::error_text(e.as_ref()));
-            ExitCode::FAILURE
-        }
-    }
+    awm_core::exit_with("awm", run(cli))
 }
 
 fn run(cli: Cli) -> Result<()> {
