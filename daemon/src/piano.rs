@@ -1000,13 +1000,7 @@ fn check_port(name: &str, real_time: bool) -> Result<(), PianoError> {
             "the MIDI port {name:?} plays in real time: run with --real-time"
         )));
     }
-    let ports = awm_midi::live::list_ports()?;
-    if !ports.iter().any(|p| p.contains(name)) {
-        return Err(PianoError::Midi(MidiError::Port {
-            port: name.to_string(),
-            why: format!("no MIDI input port's name contains it; the ports are {ports:?}"),
-        }));
-    }
+    awm_midi::live::check_port(name)?;
     Ok(())
 }
 

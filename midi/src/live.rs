@@ -277,6 +277,12 @@ fn step_of(t: f64, fps: f64) -> usize {
     if s > 0.0 { s as usize } else { 0 }
 }
 
+/// The first step a note-off at `t` no longer covers (`ceil(t * fps)`, 0 for negative times).
+fn end_of(t: f64, fps: f64) -> usize {
+    let e = (t * fps).ceil();
+    if e > 0.0 { e as usize } else { 0 }
+}
+
 /// One (key, channel): its open notes and the note that closed in the current step.
 #[derive(Debug, Clone, Copy, Default)]
 struct Slot {
@@ -402,14 +408,11 @@ impl LiveRoll {
                 self.onset[usize::from(key)] = true;
             }
             Message::NoteOff { channel, key } => {
-                let end = (e.t * self.fps).ceil();
-                let end = if end > 0.0 { end as usize } else { 0 };
-                close(&mut self.slots[slot(key, channel)], end);
+                close(&mut self.slots[slot(key, channel)], end_of(e.t, self.fps));
             }
             Message::Sustain { value, .. } => self.pedal = u8::from(value >= 64),
             Message::AllNotesOff { channel } => {
-                let end = (e.t * self.fps).ceil();
-                let end = if end > 0.0 { end as usize } else { 0 };
+                let end = end_of(e.t, self.fps);
                 for key in 0..NUM_KEYS as u8 {
                     close(&mut self.slots[slot(key, channel)], end);
                 }
@@ -541,6 +544,31 @@ pub fn list_ports() -> Result<Vec<String>, MidiError> {
         .collect())
 }
 
+/// The first input port whose name contains `name`, with its full name; an error listing the
+/// ports there are if none does.
+fn find_port(
+    input: &midir::MidiInput,
+    name: &str,
+) -> Result<(midir::MidiInputPort, String), MidiError> {
+    let ports = input.ports();
+    let names: Vec<String> = ports
+        .iter()
+        .map(|p| input.port_name(p).unwrap_or_default())
+        .collect();
+    match names.iter().position(|n| n.contains(name)) {
+        Some(i) => Ok((ports[i].clone(), names[i].clone())),
+        None => Err(MidiError::Port {
+            port: name.into(),
+            why: format!("no MIDI input port's name contains it; the ports are {names:?}"),
+        }),
+    }
+}
+
+/// Checks that an input port whose name contains `name` exists; returns its full name.
+pub fn check_port(name: &str) -> Result<String, MidiError> {
+    Ok(find_port(&client()?, name)?.1)
+}
+
 /// Connects to the first input port whose name contains `name`, and sends its messages, stamped
 /// with seconds since `origin` on arrival, to `sender`.
 pub fn open_port(
@@ -549,21 +577,7 @@ pub fn open_port(
     origin: Instant,
 ) -> Result<PortConnection, MidiError> {
     let input = client()?;
-    let mut names = Vec::new();
-    let mut found = None;
-    for p in input.ports() {
-        let n = input.port_name(&p).unwrap_or_default();
-        if found.is_none() && n.contains(name) {
-            found = Some((p, n.clone()));
-        }
-        names.push(n);
-    }
-    let Some((port, full)) = found else {
-        return Err(MidiError::Port {
-            port: name.into(),
-            why: format!("no MIDI input port's name contains it; the ports are {names:?}"),
-        });
-    };
+    let (port, full) = find_port(&input, name)?;
     let conn = input
         .connect(
             &port,
