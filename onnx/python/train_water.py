@@ -55,8 +55,10 @@ def cmd_train(a: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     torch.set_num_threads(a.threads)
     tc = water.PRESETS[a.preset]
-    overrides = {k: getattr(a, k) for k in ("ae_steps", "wm_steps", "policy_steps", "release_weight")
+    overrides = {k: getattr(a, k) for k in ("ae_steps", "wm_steps", "policy_steps", "release_weight", "ae_pitch_weight")
                  if getattr(a, k) is not None}
+    if a.policy_obs_deltas:
+        overrides["policy_obs_deltas"] = True
     if a.train_seed is not None:
         overrides["seed"] = a.train_seed
     tc = dataclasses.replace(tc, **overrides)
@@ -133,7 +135,8 @@ def cmd_train(a: argparse.Namespace) -> int:
         if a.preset != "bundled":
             argv += ["--preset", a.preset]
         for k, v in overrides.items():
-            argv += [f"--{'train-seed' if k == 'seed' else k.replace('_', '-')}", str(v)]
+            argv += [f"--{k.replace('_', '-')}"] if v is True else \
+                [f"--{'train-seed' if k == 'seed' else k.replace('_', '-')}", str(v)]
         argv += ["--out", rel(a.out)]
         if a.baseline_out:
             argv += ["--baseline-out", rel(a.baseline_out)]
@@ -191,6 +194,13 @@ def cmd_check(a: argparse.Namespace) -> int:
                     print(f"  pitch {h}: MAE world model {p['mae_hz_world_model']:.0f} Hz vs repeat-last "
                           f"{p['mae_hz_repeat_last']:.0f} Hz (n {p['n']}; true rise {p['mean_true_rise_hz']:.0f} Hz, "
                           f"predicted {p['mean_predicted_rise_hz']:.0f} Hz, corr {p['trend_corr']:.2f})")
+            if ap_ := r.get("autoencoder_pitch"):
+                print(f"  autoencoder pitch over {ap_['ticks']} flowing ticks: features "
+                      f"{100 * ap_['features_median_rel_err']:.1f} % (median error), reconstruction "
+                      f"{100 * ap_['reconstruction_median_rel_err']:.1f} % ({100 * ap_['reconstruction_off_by_10pc']:.0f} % "
+                      f"off by > 10 %), linear probe of the latents "
+                      f"{100 * ap_.get('probe_median_rel_err', float('nan')):.1f} % "
+                      f"({100 * ap_.get('probe_off_by_10pc', float('nan')):.0f} % off by > 10 %)")
             for key in ("release_expert_frame_cond", "release_own_frame_cond"):
                 rel = r[key]
                 print(f"  {key}: {rel['released']}/{r['episodes']} released, mean |error| "
@@ -223,6 +233,11 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--train-seed", type=int)
     t.add_argument("--release-weight", type=float,
                    help="sampling weight of the policy ticks around each release (1: uniform)")
+    t.add_argument("--ae-pitch-weight", type=float,
+                   help="weight of the autoencoder's auxiliary pitch regression (water.pitch_labels; "
+                        "training only, the graphs are unchanged); 0: off")
+    t.add_argument("--policy-obs-deltas", action="store_true",
+                   help="policy_obs reads each latent token's change from the one before (water.DeltaPolicyObs)")
     t.add_argument("--policy-episodes", type=int, default=POLICY_EPISODES,
                    help="train the policies on this many further episodes (seeds after --seed + "
                         "--episodes), with world-model predictions of unseen futures; 0: on the "

@@ -148,6 +148,13 @@ class TrainConfig:
     # the recorded expert phase), 1 elsewhere: the release is the one decision the audio must
     # time, and it is a few percent of the ticks. 1 = uniform.
     release_weight: float = 4.0
+    # Auxiliary supervision of the autoencoder's latents (training only; the graphs are
+    # unchanged): a linear head on every latent token regresses the resonance's log-pitch, from
+    # the scene's privileged level, where water runs through the whole token; weight of that
+    # MSE next to the reconstruction's. 0 = off. `pitch_labels` says why.
+    ae_pitch_weight: float = 0.0
+    # policy_obs sees each latent token's change from the one before (DeltaPolicyObs).
+    policy_obs_deltas: bool = False
     release_window_s: float = 1.0
     release_after_s: float = 0.3
     seed: int = 0
@@ -342,6 +349,41 @@ class NoLookaheadPolicyObs(PolicyObs):
         return super().forward(current_latents, future_latents * 0.0, image_features)
 
 
+class DeltaPolicyObs(PolicyObs):
+    """policy_obs whose every latent token also enters with its change from the token before it
+    (the current and the predicted tokens as one sequence along time; the first token's change
+    is zero): ``lat_in(z_i) + delta_in(z_i − z_{i−1})``. The same inputs and output as the
+    contract's policy_obs.
+
+    Why: the release must come earlier the faster the bottle fills, and the fill rate is the
+    slope of the pitch, a difference between tokens. With the pitch in the latents
+    (``TrainConfig.ae_pitch_weight``) the trained policies still let go at the same level
+    whatever the rate (water/README.md, "Results"); the change per token makes the slope a
+    linear read-out."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__(cfg)
+        self.delta_in = nn.Linear(cfg.latent_channels, cfg.policy_obs.width)
+
+    def forward(self, current_latents, future_latents, image_features):
+        z = torch.cat([current_latents, future_latents], dim=1)
+        prev = torch.cat([z[:, :1], z[:, :-1]], dim=1)
+        lat = self.lat_in(z) + self.delta_in(z + prev * -1.0) + self.pos
+        lat = lat + self.seg_mask[..., 0:1] * self.segment[0] + self.seg_mask[..., 1:2] * self.segment[1]
+        img = self.img_in(image_features)[:, None, :]
+        x = torch.cat([img + self.readout, img + self.img_type, lat], dim=1)
+        for blk in self.blocks:
+            x = blk(x)
+        return self.out(self.norm(x[:, 0, :]))
+
+
+class NoLookaheadDeltaPolicyObs(DeltaPolicyObs):
+    """The baseline of DeltaPolicyObs: its future input multiplied by zero."""
+
+    def forward(self, current_latents, future_latents, image_features):
+        return super().forward(current_latents, future_latents * 0.0, image_features)
+
+
 class ChunkPolicyField(PolicyField):
     """The policy's vector field with the action chunk as the network's prediction.
 
@@ -437,11 +479,15 @@ def build_models(cfg: ModelConfig, seed: int, frame_cond_gain: float,
 
 
 def build_policy(cfg: ModelConfig, seed: int, lookahead: bool, scale=None,
-                 parametrisation: str = "chunk") -> dict[str, nn.Module]:
+                 parametrisation: str = "chunk", deltas: bool = False) -> dict[str, nn.Module]:
     torch.manual_seed(seed + 1)
+    if deltas:
+        obs = DeltaPolicyObs if lookahead else NoLookaheadDeltaPolicyObs
+    else:
+        obs = PolicyObs if lookahead else NoLookaheadPolicyObs
     return {
         "image_encoder": ImageEncoder(cfg),
-        "policy_obs": (PolicyObs if lookahead else NoLookaheadPolicyObs)(cfg),
+        "policy_obs": obs(cfg),
         "policy_field": ChunkPolicyField(cfg, scale) if parametrisation == "chunk" else PolicyField(cfg),
     }
 
@@ -523,24 +569,94 @@ def _stage_record(steps: int, batch: int, wall: float, curve: Curve) -> dict:
             "final": curve.final()}
 
 
+SPEED_OF_SOUND_M_S = 343.0
+END_CORRECTION = 0.6
+# log(f0 / Hz) - LOG_PITCH_CENTRE is the auxiliary target (f0: 330 Hz - 5.1 kHz → about ±1.4).
+LOG_PITCH_CENTRE = 7.0
+
+
+def pitch_labels(e: EpisodeData, t_in: int) -> np.ndarray:
+    """Per frame of ``e.padded``: log(f0) − LOG_PITCH_CENTRE of the air column's resonance, from
+    the scene's privileged level (water/README.md, "Audio": f0 = c / 4 (H (1 − level) + 0.6 r)),
+    NaN where no water runs (both ticks around the frame's centre must be flowing) and in the
+    padding.
+
+    Why: trained on reconstruction alone, the real-time autoencoder keeps the band energies but
+    not the resonance line: the pitch of its reconstructions is off by a median 178 % against
+    1.9 % for the features themselves (held-out seeds 1000..1004), so no policy downstream can
+    read the level, let alone its rate, from the latents. The line is a few of 128 bins; its
+    share of the reconstruction MSE is small next to the noise's."""
+    n = e.n_frames
+    out = np.full(e.padded.shape[0], np.nan, np.float32)
+    p = e.meta["params"]
+    h, r = float(p["bottle_height_m"]), float(p["bottle_radius_m"])
+    level, flowing = e.column("level"), e.column("flowing")
+    t = (np.arange(n) * wd.FBANK_FRAME_SHIFT + wd.FBANK_FRAME_LENGTH / 2) / 44100.0
+    k = np.minimum((t / TICK_S).astype(np.int64), len(level) - 1)
+    k1 = np.minimum(k + 1, len(level) - 1)
+    lev = np.interp(t, np.arange(len(level)) * TICK_S, level)
+    f0 = SPEED_OF_SOUND_M_S / (4.0 * (h * (1.0 - lev) + END_CORRECTION * r))
+    ok = (flowing[k] > 0) & (flowing[k1] > 0)
+    out[t_in: t_in + n] = np.where(ok, np.log(f0) - LOG_PITCH_CENTRE, np.nan)
+    return out
+
+
+def token_pitch(labels: np.ndarray, offset: int, frames: int, per_token: int) -> np.ndarray:
+    """Mean label of each token of the crop ``labels[offset: offset + frames]``; NaN if any frame
+    of the token has none."""
+    return labels[offset: offset + frames].reshape(frames // per_token, per_token).mean(axis=1)
+
+
+def autoencoder_pitch_loss(enc: AudioEncoder, dec: AudioDecoder, head: nn.Module, spec_out: torch.Tensor,
+                           pitch: torch.Tensor, weight: float) -> tuple[torch.Tensor, dict]:
+    """``losses.autoencoder_loss`` plus ``weight`` × the MSE of ``head(latent token)`` against the
+    tokens' pitch labels ``pitch`` [B, L_out] (NaN = no label; ignored)."""
+    windows = spec_out.split(enc.cfg.t_in, dim=2)
+    z = torch.cat([enc(w) for w in windows], dim=1)
+    rec = torch.mean((dec(z) - spec_out) ** 2)
+    ok = torch.isfinite(pitch)
+    if weight <= 0:
+        return rec, {"recon": rec.detach()}
+    if not bool(ok.any()):  # no water in the batch: no auxiliary term (reported as 0)
+        return rec, {"recon": rec.detach(), "pitch": torch.zeros(())}
+    aux = torch.mean((head(z)[..., 0][ok] - pitch[ok]) ** 2)
+    return rec + weight * aux, {"recon": rec.detach(), "pitch": aux.detach()}
+
+
 def train_autoencoder(enc: AudioEncoder, dec: AudioDecoder, episodes: list[EpisodeData], tc: TrainConfig,
                       rng: np.random.Generator, log=print) -> dict:
-    """AudioMAE reconstruction of random T_out crops of the (padded) feature streams."""
+    """AudioMAE reconstruction of random T_out crops of the (padded) feature streams, plus, with
+    ``tc.ae_pitch_weight`` > 0, the latents' auxiliary pitch regression (`pitch_labels`)."""
     cfg = tc.cfg
     crop_eps = [e for e in episodes if e.padded.shape[0] >= cfg.t_out]
+    aux = tc.ae_pitch_weight > 0
+    labels = [pitch_labels(e, cfg.t_in) for e in crop_eps] if aux else None
+    with torch.random.fork_rng():  # the global stream (and so the bundles without it) unchanged
+        torch.manual_seed(tc.seed + 29)
+        head = nn.Linear(cfg.latent_channels, 1)
 
-    def batch(b: int) -> torch.Tensor:
+    def batch(b: int) -> tuple[torch.Tensor, torch.Tensor]:
         out = np.empty((b, 1, cfg.t_out, cfg.n_mels), np.float32)
+        pitch = np.full((b, cfg.l_out), np.nan, np.float32)
         for j in range(b):
-            e = crop_eps[rng.integers(len(crop_eps))]
+            q = rng.integers(len(crop_eps))
+            e = crop_eps[q]
             o = rng.integers(e.padded.shape[0] - cfg.t_out + 1)
             out[j, 0] = e.padded[o: o + cfg.t_out]
-        return torch.from_numpy(out)
+            if aux:
+                pitch[j] = token_pitch(labels[q], o, cfg.t_out, cfg.frames_per_latent)
+        return torch.from_numpy(out), torch.from_numpy(pitch)
+
+    def loss(step):
+        if not aux:
+            return losses.autoencoder_loss(enc, dec, batch(tc.ae_batch)[0]), {}
+        return autoencoder_pitch_loss(enc, dec, head, *batch(tc.ae_batch), tc.ae_pitch_weight)
 
     enc.train(), dec.train()
-    log(f"autoencoder: {tc.ae_steps} steps, batch {tc.ae_batch}")
-    curve, wall = _loop("autoencoder", list(enc.parameters()) + list(dec.parameters()), tc.ae_steps, tc,
-                        lambda s: (losses.autoencoder_loss(enc, dec, batch(tc.ae_batch)), {}), log)
+    log(f"autoencoder: {tc.ae_steps} steps, batch {tc.ae_batch}" +
+        (f", pitch weight {tc.ae_pitch_weight:g}" if aux else ""))
+    params = list(enc.parameters()) + list(dec.parameters()) + (list(head.parameters()) if aux else [])
+    curve, wall = _loop("autoencoder", params, tc.ae_steps, tc, loss, log)
     enc.eval(), dec.eval()
     return _stage_record(tc.ae_steps, tc.ae_batch, wall, curve)
 
@@ -717,7 +833,8 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
     scale = action_scale(lat.actions)
     record["action_scale"] = scale
     for variant, lookahead in (("lookahead", True), ("no_lookahead", False)):
-        policies[variant] = build_policy(cfg, tc.seed, lookahead, scale, tc.policy_parametrisation)
+        policies[variant] = build_policy(cfg, tc.seed, lookahead, scale, tc.policy_parametrisation,
+                                         tc.policy_obs_deltas)
     for variant, rec in train_policies(policies, episodes, lat, tc, log).items():
         record["stages"][f"policy_{variant}"] = rec
     return {"models": m, "policies": policies, "record": record}

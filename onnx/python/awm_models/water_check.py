@@ -11,6 +11,12 @@ from the expert's previous chunk. Measured:
   (``pitch_hz``: the resonance's fundamental from its odd harmonics, median of 5 frames) at +0.5,
   +1.0 and +2.0 s where the water runs then, predicted vs recorded, against the last observed
   frames' pitch (the trivial predictor: no trend).
+* **Autoencoder pitch** (``autoencoder_pitch``): at every other tick where the water runs, the
+  pitch of the decoder's reconstruction of the window's last 5 frames against the features' own
+  pitch, and a *linear probe*: ridge regression from the window's last two latent tokens to the
+  resonance's log-pitch (``water.pitch_labels``, from the privileged level), fitted on the even
+  episodes and measured on the odd ones — how much of the level the latents carry for the world
+  model and the policy to read.
 * **Policy**: the *release tick*: from the first tick of the expert's hold, the tool's depth in
   the button is integrated with the first step (50 ms) of each tick's chunk, and the button
   disengages below 3 mm (``release_tick``; with the expert's own chunks it gives the tick of the
@@ -162,6 +168,45 @@ def run_episode(sessions: dict, ep: water.EpisodeData, cfg, steps: tuple[int, in
     return {"ticks": recs}
 
 
+def autoencoder_pitch(sessions: dict, episodes: list, cfg) -> dict:
+    """Reconstruction pitch and the latents' linear pitch probe (module docstring)."""
+    rows = []
+    for k, ep in enumerate(episodes):
+        lab = water.pitch_labels(ep, cfg.t_in)
+        for i in range(0, ep.frames.shape[0], 2):
+            n = int(ep.n_avail[i])
+            if n < cfg.t_in:
+                continue
+            y = lab[n + cfg.t_in - 5: n + cfg.t_in]  # the window's last 5 frames (padded index)
+            if not np.isfinite(y).all():
+                continue
+            w = ep.window(i, cfg.t_in)[None, None].astype(np.float32)
+            z = sessions["audio_encoder"].run(None, {"spec": w})[0]
+            rec = sessions["audio_decoder"].run(None, {"latents": np.concatenate([z] * (cfg.l_out // cfg.l_in), 1)})[0]
+            rows.append((k, z[0, -2:].ravel(), float(y.mean()),
+                         float(np.median(pitch_hz(rec[0, 0, cfg.t_in - 5: cfg.t_in]))),
+                         float(np.median(pitch_hz(w[0, 0, -5:])))))
+    if not rows:
+        return {}
+    ep_k = np.array([r[0] for r in rows])
+    x = np.stack([r[1] for r in rows])
+    y = np.array([r[2] for r in rows])
+    rec_hz, feat_hz = np.array([r[3] for r in rows]), np.array([r[4] for r in rows])
+    true_hz = np.exp(y + water.LOG_PITCH_CENTRE)
+    out = {"ticks": len(rows),
+           "features_median_rel_err": float(np.median(np.abs(feat_hz - true_hz) / true_hz)),
+           "reconstruction_median_rel_err": float(np.median(np.abs(rec_hz - feat_hz) / feat_hz)),
+           "reconstruction_off_by_10pc": float(np.mean(np.abs(rec_hz - feat_hz) / feat_hz > 0.1))}
+    fit, test = ep_k % 2 == 0, ep_k % 2 == 1
+    if fit.sum() > x.shape[1] and test.any():
+        a = np.c_[x[fit], np.ones(fit.sum())]
+        coef = np.linalg.solve(a.T @ a + 1e-2 * np.eye(a.shape[1]), a.T @ y[fit])
+        err = np.abs(np.exp(np.c_[x[test], np.ones(test.sum())] @ coef - y[test]) - 1)
+        out.update(probe_ticks=int(test.sum()), probe_median_rel_err=float(np.median(err)),
+                   probe_off_by_10pc=float(np.mean(err > 0.1)))
+    return out
+
+
 def release_analysis(ep: water.EpisodeData, recs: list[dict]) -> dict:
     pressed = ep.column("button_pressed")
     press_ticks = np.where(pressed > 0)[0]
@@ -231,6 +276,7 @@ def check(model_dir: Path, episodes: list[water.EpisodeData], seed: int = 0, log
             f"chunk rmse {rel['chunk_rmse_mps']:.4f}")
     out = {"model_dir": str(model_dir), "variant": manifest.get("variant"), "episodes": len(episodes),
            "world_model": summarise(results) if wm_metrics else None,
+           "autoencoder_pitch": autoencoder_pitch(sessions, episodes, cfg) if wm_metrics else None,
            "release_expert_frame_cond": _release_summary(releases),
            "release_own_frame_cond": _release_summary(own)}
     return out

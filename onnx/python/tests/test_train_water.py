@@ -44,6 +44,7 @@ def smoke(tmp_path_factory):
     rc = train_water.main(["train", "--demos", str(demos), "--preset", "smoke", "--awm", str(AWM_BIN),
                            "--policy-episodes", "1", "--policy-seed", "50", "--image-size", "32",
                            "--tail-s", "0.25", "--late-release-fraction", "1.0",
+                           "--ae-pitch-weight", "1", "--policy-obs-deltas",
                            "--work", str(root / "work"), "--out", str(out), "--baseline-out", str(base)])
     assert rc == 0
     return {"root": root, "demos": demos, "out": out, "base": base}
@@ -242,3 +243,93 @@ def test_bundled_trained_models_run_in_tract(name):
         got = model.run([ins[n] for n in names])[0].to_numpy()
         tol = 1e-4 * max(1.0, float(np.max(np.abs(want))))  # policy_field divides by 1 - t
         assert got.shape == want.shape and float(np.max(np.abs(got - want))) <= tol, graph
+
+
+def test_pitch_labels_follow_the_recorded_sound(smoke):
+    """The autoencoder's auxiliary pitch labels (water.pitch_labels) come from the privileged
+    level through the scene's c / 4 L_air; checked against the pitch heard in the features
+    themselves, and absent (NaN) wherever no water runs and in the padding."""
+    from awm_models.water_check import pitch_hz
+
+    cfg = water.TINY
+    eps = water.load_demos(smoke["demos"], smoke["root"] / "work" / "calib.toml", AWM_BIN,
+                           smoke["root"] / "work" / "features-pitch", cfg, log=lambda *_: None)
+    for ep in eps:
+        lab = water.pitch_labels(ep, cfg.t_in)
+        assert lab.shape == (ep.padded.shape[0],)
+        assert np.isnan(lab[: cfg.t_in]).all() and np.isnan(lab[cfg.t_in + ep.n_frames:]).all()
+        real = lab[cfg.t_in: cfg.t_in + ep.n_frames]
+        ok = np.isfinite(real)
+        assert 20 < ok.sum() < ep.n_frames, "labels only while water runs"
+        # Frames without flow at either neighbouring tick carry no label.
+        t = (np.arange(ep.n_frames) * 441 + 551) / 44100.0
+        k = np.minimum((t / water.TICK_S).astype(int), ep.frames.shape[0] - 1)
+        assert not ok[ep.column("flowing")[k] == 0].any()
+        # What the features' own resonance says (the estimator is within 1.9 % median).
+        heard = pitch_hz(ep.padded[cfg.t_in: cfg.t_in + ep.n_frames][ok])
+        labelled = np.exp(real[ok] + water.LOG_PITCH_CENTRE)
+        assert labelled.min() > 250 and labelled.max() < 5200
+        assert np.median(np.abs(heard - labelled) / labelled) < 0.05
+    # Token labels: the mean over a token's frames, NaN when one frame has none.
+    lab = np.array([np.nan, 1, 2, 3, 4, 5, 6, 7], np.float32)
+    assert np.isnan(water.token_pitch(lab, 0, 8, 4)[0]) and water.token_pitch(lab, 0, 8, 4)[1] == 5.5
+
+
+def test_autoencoder_pitch_loss():
+    """Weight 0 (the bundled recipe) is the plain reconstruction loss; labels move the loss by
+    the head's regression error only where they exist; the head receives gradient."""
+    import torch
+    from awm_models import losses
+    from awm_models.models import AudioDecoder, AudioEncoder
+
+    cfg = water.TINY
+    torch.manual_seed(0)
+    enc, dec, head = AudioEncoder(cfg), AudioDecoder(cfg), torch.nn.Linear(cfg.latent_channels, 1)
+    spec = torch.rand(2, 1, cfg.t_out, cfg.n_mels) * 2 - 1
+    none = torch.full((2, cfg.l_out), float("nan"))
+    plain = losses.autoencoder_loss(enc, dec, spec)
+    l0, _ = water.autoencoder_pitch_loss(enc, dec, head, spec, none, 1.0)
+    assert torch.allclose(l0, plain)
+    lw0, _ = water.autoencoder_pitch_loss(enc, dec, head, spec, torch.zeros(2, cfg.l_out), 0.0)
+    assert torch.allclose(lw0, plain)
+    pitch = none.clone()
+    pitch[0, 3] = 0.5
+    loss, parts = water.autoencoder_pitch_loss(enc, dec, head, spec, pitch, 2.0)
+    z = torch.cat([enc(w) for w in spec.split(cfg.t_in, dim=2)], dim=1)
+    want = (head(z)[0, 3, 0] - 0.5) ** 2
+    assert torch.allclose(loss, plain + 2.0 * want, atol=1e-6) and torch.allclose(parts["pitch"], want.detach())
+    loss.backward()
+    assert head.weight.grad is not None and head.weight.grad.abs().sum() > 0
+
+
+def test_delta_policy_obs_reads_the_change_between_tokens():
+    """DeltaPolicyObs: the contract's policy_obs inputs and output; each token enters with its
+    change from the one before; its baseline ignores the future."""
+    import torch
+
+    cfg = water.TINY
+    p = water.build_policy(cfg, 0, True, None, "chunk", deltas=True)["policy_obs"].eval()
+    b = water.build_policy(cfg, 0, False, None, "chunk", deltas=True)["policy_obs"].eval()
+    assert isinstance(p, water.DeltaPolicyObs) and isinstance(b, water.NoLookaheadDeltaPolicyObs)
+    g = torch.Generator().manual_seed(0)
+    cur = torch.randn(2, cfg.l_in, cfg.latent_channels, generator=g)
+    fut = torch.randn(2, cfg.l_out, cfg.latent_channels, generator=g)
+    img = torch.randn(2, cfg.image_features, generator=g)
+    with torch.no_grad():
+        out = p(cur, fut, img)
+        assert out.shape == (2, cfg.obs_cond)
+        assert not torch.allclose(out, p(cur, fut + 1.0, img), atol=1e-5), "the future matters"
+        assert torch.allclose(b(cur, fut, img), b(cur, fut * 5.0 + 1.0, img)), "the baseline ignores it"
+        # With delta_in zeroed it is PolicyObs with the same weights.
+        plain = water.PolicyObs(cfg).eval()
+        plain.load_state_dict({k: v for k, v in p.state_dict().items() if not k.startswith("delta_in")})
+        p.delta_in.weight.zero_(), p.delta_in.bias.zero_()
+        assert torch.allclose(p(cur, fut, img), plain(cur, fut, img), atol=1e-6)
+        # ... and the delta path alone carries the change: with lat_in zeroed, shifting every
+        # token by the same vector changes nothing but the first token (whose change stays 0).
+        p.delta_in.weight.normal_(generator=g)
+        p.lat_in.weight.zero_()
+        p.lat_in.bias.zero_()
+        shift = torch.randn(1, 1, cfg.latent_channels, generator=g)
+        assert torch.allclose(p(cur, fut, img), p(cur + shift, fut + shift, img), atol=1e-5)
+        assert not torch.allclose(p(cur, fut, img), p(cur + shift, fut, img), atol=1e-5)
