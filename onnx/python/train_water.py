@@ -201,6 +201,9 @@ def cmd_check(a: argparse.Namespace) -> int:
                       f"off by > 10 %), linear probe of the latents "
                       f"{100 * ap_.get('probe_median_rel_err', float('nan')):.1f} % "
                       f"({100 * ap_.get('probe_off_by_10pc', float('nan')):.0f} % off by > 10 %)")
+                for h, q in ap_.get("predicted", {}).items():
+                    print(f"    probe of the predicted pitch {h}: world model {100 * q['world_model_median_rel_err']:.1f} % "
+                          f"vs repeat-last {100 * q['repeat_last_median_rel_err']:.1f} % (median error, n {q['n']})")
             for key in ("release_expert_frame_cond", "release_own_frame_cond"):
                 rel = r[key]
                 print(f"  {key}: {rel['released']}/{r['episodes']} released, mean |error| "

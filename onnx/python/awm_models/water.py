@@ -152,7 +152,7 @@ class TrainConfig:
     # unchanged): a linear head on every latent token regresses the resonance's log-pitch, from
     # the scene's privileged level, where water runs through the whole token; weight of that
     # MSE next to the reconstruction's. 0 = off. `pitch_labels` says why.
-    ae_pitch_weight: float = 0.0
+    ae_pitch_weight: float = 1.0
     # policy_obs sees each latent token's change from the one before (DeltaPolicyObs).
     policy_obs_deltas: bool = False
     release_window_s: float = 1.0

@@ -13,10 +13,11 @@ from the expert's previous chunk. Measured:
   frames' pitch (the trivial predictor: no trend).
 * **Autoencoder pitch** (``autoencoder_pitch``): at every other tick where the water runs, the
   pitch of the decoder's reconstruction of the window's last 5 frames against the features' own
-  pitch, and a *linear probe*: ridge regression from the window's last two latent tokens to the
+  pitch, and a *linear probe*: ridge regression from the window's newest latent token to the
   resonance's log-pitch (``water.pitch_labels``, from the privileged level), fitted on the even
   episodes and measured on the odd ones — how much of the level the latents carry for the world
-  model and the policy to read.
+  model and the policy to read; and through the same probe, the world model's predicted tokens
+  at +0.5, +1 and +2 s against the pitch there, next to repeating the newest token.
 * **Policy**: the *release tick*: from the first tick of the expert's hold, the tool's depth in
   the button is integrated with the first step (50 ms) of each tick's chunk, and the button
   disengages below 3 mm (``release_tick``; with the expert's own chunks it gives the tick of the
@@ -35,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from . import water
-from .runtime import load_sessions, ort_tick
+from .runtime import euler, load_sessions, ort_tick
 
 RETRACT_MPS = -0.01
 RELEASE_STEPS = 3
@@ -168,8 +169,22 @@ def run_episode(sessions: dict, ep: water.EpisodeData, cfg, steps: tuple[int, in
     return {"ticks": recs}
 
 
-def autoencoder_pitch(sessions: dict, episodes: list, cfg) -> dict:
-    """Reconstruction pitch and the latents' linear pitch probe (module docstring)."""
+PROBE_TOKENS = {0.5: 6, 1.0: 12, 2.0: 25}  # future token k covers [80 k, 80 (k + 1)) ms from now
+
+
+def _ridge(x: np.ndarray, y: np.ndarray, lam: float = 1e-2) -> np.ndarray:
+    a = np.c_[x, np.ones(len(x))]
+    return np.linalg.solve(a.T @ a + lam * np.eye(a.shape[1]), a.T @ y)
+
+
+def _probe_err(coef: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return np.abs(np.exp(np.c_[x, np.ones(len(x))] @ coef - y) - 1)
+
+
+def autoencoder_pitch(sessions: dict, episodes: list, cfg, steps: int, seed: int = 0) -> dict:
+    """Reconstruction pitch, the latents' linear pitch probe and the world model's predicted
+    pitch through that probe (module docstring)."""
+    rng = np.random.default_rng(seed)
     rows = []
     for k, ep in enumerate(episodes):
         lab = water.pitch_labels(ep, cfg.t_in)
@@ -177,33 +192,47 @@ def autoencoder_pitch(sessions: dict, episodes: list, cfg) -> dict:
             n = int(ep.n_avail[i])
             if n < cfg.t_in:
                 continue
-            y = lab[n + cfg.t_in - 5: n + cfg.t_in]  # the window's last 5 frames (padded index)
-            if not np.isfinite(y).all():
+            y = water.token_pitch(lab, n, cfg.t_in, cfg.frames_per_latent)[-1]  # the newest token
+            if not np.isfinite(y):
                 continue
             w = ep.window(i, cfg.t_in)[None, None].astype(np.float32)
             z = sessions["audio_encoder"].run(None, {"spec": w})[0]
             rec = sessions["audio_decoder"].run(None, {"latents": np.concatenate([z] * (cfg.l_out // cfg.l_in), 1)})[0]
-            rows.append((k, z[0, -2:].ravel(), float(y.mean()),
-                         float(np.median(pitch_hz(rec[0, 0, cfg.t_in - 5: cfg.t_in]))),
-                         float(np.median(pitch_hz(w[0, 0, -5:])))))
+            wm = sessions["world_model_field"]
+            fc = ep.frame_cond[i][None]
+            fut = euler(lambda x, t: wm.run(None, {"x_t": x, "t": t, "context": z, "frame_cond": fc})[0],
+                        rng.standard_normal((1, cfg.l_out, cfg.latent_channels)).astype(np.float32), steps)
+            y_fut = water.token_pitch(lab, n + cfg.t_in, cfg.t_out, cfg.frames_per_latent)
+            rows.append({"ep": k, "z": z[0, -1], "y": float(y), "fut": fut[0], "y_fut": y_fut,
+                         "rec_hz": float(np.median(pitch_hz(rec[0, 0, cfg.t_in - 5: cfg.t_in]))),
+                         "feat_hz": float(np.median(pitch_hz(w[0, 0, -5:])))})
     if not rows:
         return {}
-    ep_k = np.array([r[0] for r in rows])
-    x = np.stack([r[1] for r in rows])
-    y = np.array([r[2] for r in rows])
-    rec_hz, feat_hz = np.array([r[3] for r in rows]), np.array([r[4] for r in rows])
+    ep_k = np.array([r["ep"] for r in rows])
+    x = np.stack([r["z"] for r in rows])
+    y = np.array([r["y"] for r in rows])
+    rec_hz, feat_hz = np.array([r["rec_hz"] for r in rows]), np.array([r["feat_hz"] for r in rows])
     true_hz = np.exp(y + water.LOG_PITCH_CENTRE)
     out = {"ticks": len(rows),
            "features_median_rel_err": float(np.median(np.abs(feat_hz - true_hz) / true_hz)),
            "reconstruction_median_rel_err": float(np.median(np.abs(rec_hz - feat_hz) / feat_hz)),
            "reconstruction_off_by_10pc": float(np.mean(np.abs(rec_hz - feat_hz) / feat_hz > 0.1))}
     fit, test = ep_k % 2 == 0, ep_k % 2 == 1
-    if fit.sum() > x.shape[1] and test.any():
-        a = np.c_[x[fit], np.ones(fit.sum())]
-        coef = np.linalg.solve(a.T @ a + 1e-2 * np.eye(a.shape[1]), a.T @ y[fit])
-        err = np.abs(np.exp(np.c_[x[test], np.ones(test.sum())] @ coef - y[test]) - 1)
-        out.update(probe_ticks=int(test.sum()), probe_median_rel_err=float(np.median(err)),
-                   probe_off_by_10pc=float(np.mean(err > 0.1)))
+    if fit.sum() <= x.shape[1] or not test.any():
+        return out
+    coef = _ridge(x[fit], y[fit])
+    err = _probe_err(coef, x[test], y[test])
+    out.update(probe_ticks=int(test.sum()), probe_median_rel_err=float(np.median(err)),
+               probe_off_by_10pc=float(np.mean(err > 0.1)), predicted={})
+    for h, tok in PROBE_TOKENS.items():
+        sel = [j for j in np.where(test)[0] if np.isfinite(rows[j]["y_fut"][tok])]
+        if len(sel) < 3:
+            continue
+        yt = np.array([rows[j]["y_fut"][tok] for j in sel])
+        e_wm = _probe_err(coef, np.stack([rows[j]["fut"][tok] for j in sel]), yt)
+        e_last = _probe_err(coef, x[sel], yt)
+        out["predicted"][f"+{h:g}s"] = {"n": len(sel), "world_model_median_rel_err": float(np.median(e_wm)),
+                                        "repeat_last_median_rel_err": float(np.median(e_last))}
     return out
 
 
@@ -276,7 +305,7 @@ def check(model_dir: Path, episodes: list[water.EpisodeData], seed: int = 0, log
             f"chunk rmse {rel['chunk_rmse_mps']:.4f}")
     out = {"model_dir": str(model_dir), "variant": manifest.get("variant"), "episodes": len(episodes),
            "world_model": summarise(results) if wm_metrics else None,
-           "autoencoder_pitch": autoencoder_pitch(sessions, episodes, cfg) if wm_metrics else None,
+           "autoencoder_pitch": autoencoder_pitch(sessions, episodes, cfg, steps[0], seed) if wm_metrics else None,
            "release_expert_frame_cond": _release_summary(releases),
            "release_own_frame_cond": _release_summary(own)}
     return out
