@@ -202,6 +202,28 @@ fn arm_log(env: &IpcEnv) -> String {
     env.log("arm")
 }
 
+/// The arm's log once `done` holds for it, or as it is after `within`.
+fn wait_for_arm_log(env: &IpcEnv, within: Duration, done: impl Fn(&str) -> bool) -> String {
+    let end = Instant::now() + within;
+    loop {
+        let log = arm_log(env);
+        if done(&log) || Instant::now() >= end {
+            return log;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// N of the last "connected … (attempt N)" line of the arm's log (0: none).
+fn last_connect_attempt(log: &str) -> u64 {
+    log.lines()
+        .filter(|l| l.contains("connected to "))
+        .filter_map(|l| l.split("(attempt ").nth(1))
+        .filter_map(|r| r.split(')').next()?.parse().ok())
+        .next_back()
+        .unwrap_or(0)
+}
+
 /// The tool pose in ArmState agrees with the simulator's Kortex pose: same position, and the
 /// quaternion is the rotation of Kortex's X-Y-Z Euler angles.
 fn assert_same_pose(s: &ArmState, p: &Pose) {
@@ -463,13 +485,12 @@ fn a_simulator_restart_reports_disconnected_reconnects_with_backoff_and_waits_fo
         .unwrap_or_else(|| panic!("never reconnected\n{}", arm_log(&env)));
     assert_eq!(back.mode(), Some(ArmMode::Holding), "{back:?}");
     assert_eq!(back.fault_flags & FaultFlags::COMMUNICATION, 0, "{back:?}");
-    let log = arm_log(&env);
-    let attempt: u64 = log
-        .lines()
-        .filter_map(|l| l.split("(attempt ").nth(1))
-        .filter_map(|r| r.split(')').next()?.parse().ok())
-        .next_back()
-        .unwrap_or(0);
+    // The "connected … (attempt N)" note reaches the log through the logger thread, so it may
+    // land after the state that shows the reconnection: wait for it instead of reading once.
+    let log = wait_for_arm_log(&env, Duration::from_secs(5), |l| {
+        last_connect_attempt(l) >= 2
+    });
+    let attempt = last_connect_attempt(&log);
     assert!(attempt >= 2, "reconnected at attempt {attempt}\n{log}");
     let mut probe = sim_b.probe();
     let p0 = pose(&mut probe);
