@@ -243,9 +243,13 @@ class PolicyObs(nn.Module):
         self.norm = nn.LayerNorm(w)
         self.out = nn.Linear(w, cfg.obs_cond)
 
+    def embed_latents(self, z: torch.Tensor) -> torch.Tensor:
+        """[B, L_in + L_out, C] (current then predicted) -> [B, L_in + L_out, width]."""
+        return self.lat_in(z)
+
     def forward(self, current_latents: torch.Tensor, future_latents: torch.Tensor,
                 image_features: torch.Tensor) -> torch.Tensor:
-        lat = self.lat_in(torch.cat([current_latents, future_latents], dim=1)) + self.pos
+        lat = self.embed_latents(torch.cat([current_latents, future_latents], dim=1)) + self.pos
         lat = lat + self.seg_mask[..., 0:1] * self.segment[0] + self.seg_mask[..., 1:2] * self.segment[1]
         img = self.img_in(image_features)[:, None, :]  # [B, 1, w]
         # The read-out token starts as the image token plus a learned embedding.

@@ -365,16 +365,9 @@ class DeltaPolicyObs(PolicyObs):
         super().__init__(cfg)
         self.delta_in = nn.Linear(cfg.latent_channels, cfg.policy_obs.width)
 
-    def forward(self, current_latents, future_latents, image_features):
-        z = torch.cat([current_latents, future_latents], dim=1)
+    def embed_latents(self, z: torch.Tensor) -> torch.Tensor:
         prev = torch.cat([z[:, :1], z[:, :-1]], dim=1)
-        lat = self.lat_in(z) + self.delta_in(z + prev * -1.0) + self.pos
-        lat = lat + self.seg_mask[..., 0:1] * self.segment[0] + self.seg_mask[..., 1:2] * self.segment[1]
-        img = self.img_in(image_features)[:, None, :]
-        x = torch.cat([img + self.readout, img + self.img_type, lat], dim=1)
-        for blk in self.blocks:
-            x = blk(x)
-        return self.out(self.norm(x[:, 0, :]))
+        return self.lat_in(z) + self.delta_in(z + prev * -1.0)
 
 
 class NoLookaheadDeltaPolicyObs(DeltaPolicyObs):
