@@ -54,6 +54,27 @@ fn phase_code(p: Phase) -> u8 {
     }
 }
 
+/// The `ticks.npy` row of `physics` with the expert in `phase` (columns [`TICK_COLUMNS`]).
+pub fn state_row(ph: &crate::physics::Physics, phase: Phase) -> [f32; 14] {
+    let pose = ph.tool_pose();
+    [
+        ph.time_s() as f32,
+        ph.level() as f32,
+        f32::from(u8::from(ph.button_pressed())),
+        f32::from(u8::from(ph.flowing())),
+        ph.spilled_l() as f32,
+        ph.button_depth_m() as f32,
+        pose.position[0] as f32,
+        pose.position[1] as f32,
+        pose.position[2] as f32,
+        pose.orientation[0] as f32,
+        pose.orientation[1] as f32,
+        pose.orientation[2] as f32,
+        pose.orientation[3] as f32,
+        f32::from(phase_code(phase)),
+    ]
+}
+
 /// How demonstrations are made.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DemoConfig {
@@ -224,24 +245,8 @@ pub fn record_episode(cfg: &DemoConfig, seed: u64) -> Result<EpisodeData, WaterE
     let mut frame = vec![0u8; s * s * 3];
     let mut tail_left: Option<usize> = None;
     for _ in 0..max_ticks {
-        let ph = scene.physics();
-        let pose = ph.tool_pose();
-        d.state.extend_from_slice(&[
-            ph.time_s() as f32,
-            ph.level() as f32,
-            f32::from(u8::from(ph.button_pressed())),
-            f32::from(u8::from(ph.flowing())),
-            ph.spilled_l() as f32,
-            ph.button_depth_m() as f32,
-            pose.position[0] as f32,
-            pose.position[1] as f32,
-            pose.position[2] as f32,
-            pose.orientation[0] as f32,
-            pose.orientation[1] as f32,
-            pose.orientation[2] as f32,
-            pose.orientation[3] as f32,
-            f32::from(phase_code(expert.phase())),
-        ]);
+        d.state
+            .extend_from_slice(&state_row(scene.physics(), expert.phase()));
         scene.render(&mut frame, s, s)?;
         d.frames.extend_from_slice(&frame);
         let label = expert.deciding().chunk(scene.physics(), ActionFrame::Tool);
@@ -482,6 +487,20 @@ pub fn write_dataset(
         progress(&sum);
         list.push(sum);
     }
+    write_index(out, cfg, seed, &list, Value::Null)?;
+    Ok(list)
+}
+
+/// Writes `out/dataset.json`, the index of the episodes in `list` (made with `cfg`, first seed
+/// `seed`). A non-null `source` is added as the field `source` (e.g. how relabelled episodes
+/// were made).
+pub fn write_index(
+    out: &Path,
+    cfg: &DemoConfig,
+    seed: u64,
+    list: &[EpisodeSummary],
+    source: Value,
+) -> Result<(), WaterError> {
     let index: Vec<Value> = list
         .iter()
         .map(|e| {
@@ -497,7 +516,7 @@ pub fn write_dataset(
             })
         })
         .collect();
-    let meta = json!({
+    let mut meta = json!({
         "format": DATASET_FORMAT,
         "version": FORMAT_VERSION,
         "seed": seed,
@@ -516,6 +535,8 @@ pub fn write_dataset(
         },
         "perturbed": list.iter().filter(|e| e.late_release_s.is_some()).count(),
     });
-    write_json(&out.join("dataset.json"), &meta)?;
-    Ok(list)
+    if !source.is_null() {
+        meta["source"] = source;
+    }
+    write_json(&out.join("dataset.json"), &meta)
 }

@@ -59,6 +59,26 @@ pub enum ActionFrame {
     Base,
 }
 
+/// How [`Expert::resume`] reads a state it did not reach itself.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Resume {
+    /// More water is needed while the level the water would stop at (backing off now) is
+    /// below this: the scene's lowest successful level.
+    pub top_up_below: f64,
+    /// The tool point counts as on the button's axis within this distance of it, m.
+    pub on_axis_m: f64,
+}
+
+impl Resume {
+    /// For `scene`: its success band's lower end, and the button's radius less 3 mm.
+    pub fn for_scene(scene: &crate::config::SceneConfig) -> Self {
+        Resume {
+            top_up_below: scene.success_level.min,
+            on_axis_m: (scene.dispenser.button_radius_m - 0.003).max(0.0),
+        }
+    }
+}
+
 /// The expert's gains and limits.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -315,6 +335,50 @@ impl Expert {
     pub fn deciding(&self) -> Expert {
         let mut e = self.clone();
         e.mode = Mode::Decide;
+        e
+    }
+
+    /// The expert taking over in a state it did not reach itself (DAgger relabelling: the
+    /// states a policy visits, labelled with what the expert would do from there). `self` gives
+    /// the home pose and orientation (an expert made at the episode's start); `in_force` is the
+    /// twist the arm is executing now (base frame), from which the expert's velocity ramps.
+    ///
+    /// The phase is read from the state, and the release rule applies from now on:
+    /// * the button is engaged → [`Phase::Hold`] (so the rule may say "retract" at once),
+    ///   except while the tool already moves away from it and backing off would leave the
+    ///   bottle at `resume.top_up_below` or more: [`Phase::Retract`];
+    /// * not engaged, and the water would stop below `resume.top_up_below` if the tool backed
+    ///   off now → more water is needed: [`Phase::Press`] when the tool point is on the button's
+    ///   axis (within `resume.on_axis_m`) and no farther in front of it than the stand-off
+    ///   point, else [`Phase::Approach`];
+    /// * otherwise the bottle is done: [`Phase::Retract`] in that zone in front of the button,
+    ///   else [`Phase::Return`] (then [`Phase::Done`] at home).
+    pub fn resume(&self, physics: &Physics, in_force: ToolTwist, resume: Resume) -> Expert {
+        let mut e = self.clone();
+        e.mode = Mode::Decide;
+        e.last = in_force;
+        let near = physics.button_depth_m() > -(self.cfg.standoff_m + 0.003)
+            && physics.button_offset_m() <= resume.on_axis_m;
+        let (_, axis) = physics.button_frame();
+        let backing_away = math::dot(in_force.linear, axis) < 0.0;
+        let done_if_backing_off = || {
+            let mut b = e.clone();
+            b.phase = Phase::Retract;
+            b.final_level_if_released_after(physics, 0) >= resume.top_up_below
+        };
+        e.phase = if physics.button_pressed() {
+            if backing_away && done_if_backing_off() {
+                Phase::Retract
+            } else {
+                Phase::Hold
+            }
+        } else if !done_if_backing_off() {
+            if near { Phase::Press } else { Phase::Approach }
+        } else if near {
+            Phase::Retract
+        } else {
+            Phase::Return
+        };
         e
     }
 

@@ -29,7 +29,7 @@ pub use audio::resonance_hz;
 pub use config::{EpisodeParams, Range, SAMPLE_RATE, SceneConfig};
 pub use error::WaterError;
 pub use expert::{
-    ActionFrame, CHUNK_STEP_S, CHUNK_STEPS, Expert, ExpertConfig, Phase, ReleaseRule,
+    ActionFrame, CHUNK_STEP_S, CHUNK_STEPS, Expert, ExpertConfig, Phase, ReleaseRule, Resume,
 };
 pub use physics::{
     Event, EventKind, Failure, Outcome, Physics, Status, ToolCommand, ToolPose, ToolTwist,

@@ -3,8 +3,8 @@
 
 use awm_water::math;
 use awm_water::{
-    ActionFrame, CHUNK_STEPS, Expert, ExpertConfig, Failure, Outcome, Phase, Scene, SceneConfig,
-    Status, ToolCommand, ToolPose, ToolTwist,
+    ActionFrame, CHUNK_STEPS, Expert, ExpertConfig, Failure, Outcome, Phase, ReleaseRule, Resume,
+    Scene, SceneConfig, Status, ToolCommand, ToolPose, ToolTwist,
 };
 
 /// Runs an episode to the end (outcome decided and the expert back home, or the time limit).
@@ -184,4 +184,174 @@ fn expert_config_is_validated() {
         ..ExpertConfig::default()
     });
     assert!(e.contains("expert.max_accel_m_s2"), "{e}");
+}
+
+/// Drives the scene with an expert re-made by [`Expert::resume`] from the state at every control
+/// period (what DAgger's labels would make the arm do) until the outcome is decided.
+fn drive_resumed(s: &mut Scene, home: &Expert, mut in_force: ToolTwist) -> Outcome {
+    let cfg = SceneConfig::default();
+    let dt = home.config().control_period_s;
+    while !s.done() && s.time_s() < cfg.time_limit_s + 1.0 {
+        let mut e = home.resume(s.physics(), in_force, Resume::for_scene(&cfg));
+        in_force = e.act(s.physics());
+        s.step(dt, ToolCommand::Twist(in_force)).unwrap();
+    }
+    s.outcome()
+}
+
+#[test]
+fn resumed_on_its_own_states_the_expert_plans_what_it_does() {
+    // From the first hold on, the phase read from the state is the expert's own (or leads to it
+    // at the first act): the resumed chunk is the running expert's, bit for bit.
+    let cfg = SceneConfig::default();
+    let ecfg = ExpertConfig::default();
+    for seed in [3, 11, 27] {
+        let mut s = Scene::new(&cfg, seed).unwrap();
+        let mut e = Expert::new(ecfg, s.physics()).unwrap();
+        let home = e.clone();
+        let (mut compared, mut held) = (0, false);
+        while !(s.done() && e.phase() == Phase::Done) {
+            held |= e.phase() == Phase::Hold;
+            if held {
+                let r = home.resume(s.physics(), e.last_twist(), Resume::for_scene(&cfg));
+                assert_eq!(
+                    r.chunk(s.physics(), ActionFrame::Tool),
+                    e.chunk(s.physics(), ActionFrame::Tool),
+                    "seed {seed} at {:.3} s, phase {:?}",
+                    s.time_s(),
+                    e.phase()
+                );
+                compared += 1;
+            }
+            let tw = e.act(s.physics());
+            s.step(ecfg.control_period_s, ToolCommand::Twist(tw))
+                .unwrap();
+        }
+        assert!(compared > 40, "seed {seed}: {compared} states compared");
+    }
+}
+
+#[test]
+fn resumed_after_an_early_release_the_expert_tops_up_to_success() {
+    // A policy that let go at 60 %: once the water has stopped, the expert resumed from the
+    // state (retracting, bottle short) goes back, presses again and releases in the band.
+    let cfg = SceneConfig::default();
+    let early = ExpertConfig {
+        release: ReleaseRule::React { threshold: 0.6 },
+        ..ExpertConfig::default()
+    };
+    for seed in [2, 8, 15] {
+        let mut s = Scene::new(&cfg, seed).unwrap();
+        let mut e = Expert::new(early, s.physics()).unwrap();
+        let home = Expert::new(ExpertConfig::default(), s.physics()).unwrap();
+        while !(e.phase() == Phase::Retract && s.physics().settled()) {
+            let tw = e.act(s.physics());
+            s.step(early.control_period_s, ToolCommand::Twist(tw))
+                .unwrap();
+        }
+        let level = s.level();
+        assert!(
+            (0.6..0.9).contains(&level),
+            "seed {seed}: stopped at {level}"
+        );
+        let mut r = home.resume(s.physics(), e.last_twist(), Resume::for_scene(&cfg));
+        r.act(s.physics());
+        assert!(
+            matches!(r.phase(), Phase::Approach | Phase::Press),
+            "seed {seed}: resumed at {level:.3} in {:?}",
+            r.phase()
+        );
+        let o = drive_resumed(&mut s, &home, e.last_twist());
+        assert_eq!(o.status, Status::Success, "seed {seed}: {o:?}");
+        assert_eq!(o.presses, 2, "seed {seed}: {o:?}");
+    }
+}
+
+#[test]
+fn resumed_past_its_release_point_the_expert_retracts_at_once() {
+    // A policy still holding 0.3 s after the expert would have let go: the resumed expert's
+    // first act is the retraction, its chunk backs away from the button (tool z is along the
+    // button's axis), and a state before the release point keeps holding.
+    let cfg = SceneConfig::default();
+    let ecfg = ExpertConfig::default();
+    let seed = 5;
+    let mut s = Scene::new(&cfg, seed).unwrap();
+    let mut e = Expert::new(ecfg, s.physics()).unwrap();
+    let home = e.clone();
+    let mut delayed = false;
+    let mut before = None;
+    loop {
+        if e.phase() == Phase::Hold && s.level() > 0.5 && before.is_none() {
+            before = Some((s.physics().clone(), e.last_twist()));
+        }
+        if !delayed && e.release_due(s.physics()) {
+            e.delay_release(12);
+            delayed = true;
+        }
+        let tw = e.act(s.physics());
+        s.step(ecfg.control_period_s, ToolCommand::Twist(tw))
+            .unwrap();
+        if delayed && e.phase() == Phase::Hold && e.release_due(s.physics()) {
+            break;
+        }
+    }
+    let (early_ph, early_tw) = before.unwrap();
+    let mut keep = home.resume(&early_ph, early_tw, Resume::for_scene(&cfg));
+    keep.act(&early_ph);
+    assert_eq!(keep.phase(), Phase::Hold);
+    for _ in 0..11 {
+        let tw = e.act(s.physics());
+        s.step(ecfg.control_period_s, ToolCommand::Twist(tw))
+            .unwrap();
+    }
+    assert!(s.button_pressed());
+    let r = home.resume(s.physics(), e.last_twist(), Resume::for_scene(&cfg));
+    let chunk = r.chunk(s.physics(), ActionFrame::Tool);
+    let mut first = r.clone();
+    first.act(s.physics());
+    assert_eq!(first.phase(), Phase::Retract);
+    assert!(
+        chunk[4][2] < -0.01,
+        "tool-z velocity 200 ms on: {}",
+        chunk[4][2]
+    );
+}
+
+#[test]
+fn resumed_with_the_bottle_done_the_expert_goes_home_without_pressing() {
+    let cfg = SceneConfig::default();
+    let ecfg = ExpertConfig::default();
+    let mut s = Scene::new(&cfg, 9).unwrap();
+    let mut e = Expert::new(ecfg, s.physics()).unwrap();
+    let home = e.clone();
+    while !s.done() {
+        let tw = e.act(s.physics());
+        s.step(ecfg.control_period_s, ToolCommand::Twist(tw))
+            .unwrap();
+    }
+    assert_eq!(s.outcome().status, Status::Success);
+    let mut r = home.resume(s.physics(), e.last_twist(), Resume::for_scene(&cfg));
+    r.act(s.physics());
+    assert!(
+        matches!(r.phase(), Phase::Retract | Phase::Return),
+        "{:?}",
+        r.phase()
+    );
+    let presses = s.outcome().presses;
+    let mut tw = e.last_twist();
+    for _ in 0..200 {
+        let mut r = home.resume(s.physics(), tw, Resume::for_scene(&cfg));
+        tw = r.act(s.physics());
+        s.step(ecfg.control_period_s, ToolCommand::Twist(tw))
+            .unwrap();
+    }
+    assert_eq!(
+        s.events()
+            .iter()
+            .filter(|e| e.kind == awm_water::EventKind::Press)
+            .count() as u32,
+        presses
+    );
+    let start = Scene::new(&cfg, 9).unwrap().tool_pose().position;
+    assert!(math::norm(math::sub(s.tool_pose().position, start)) < 0.005);
 }
