@@ -440,3 +440,76 @@ fn the_engine_can_be_chosen() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--engine"));
 }
+
+#[test]
+fn relabelling_writes_each_trial_as_a_demonstration_and_leaves_the_trials_as_they_were() {
+    let tmp = tempfile::tempdir().unwrap();
+    let m = realtime();
+    let m = m.to_str().unwrap();
+    let rel = tmp.path().join("rel");
+    let args = [
+        "--trials", "2", "--seed", "40", "--json", "--models", m, "--jobs", "2",
+    ];
+    let plain = json(&ok(&eval(&args)));
+    let mut with = args.to_vec();
+    with.extend(["--relabel", rel.to_str().unwrap()]);
+    let relabelled = json(&ok(&eval(&with)));
+    assert_eq!(plain["per_trial"], relabelled["per_trial"]);
+
+    let index: Value =
+        serde_json::from_str(&std::fs::read_to_string(rel.join("dataset.json")).unwrap()).unwrap();
+    assert_eq!(index["format"], "awm-water-demos");
+    assert_eq!(index["tail_s"], 0.0);
+    assert_eq!(index["source"]["baseline"], false);
+    let eps = index["episodes"].as_array().unwrap();
+    assert_eq!(eps.len(), 2);
+    for (k, e) in eps.iter().enumerate() {
+        let trial = &plain["per_trial"][k];
+        assert_eq!(e["seed"], trial["seed"]);
+        assert_eq!(
+            e["status"].as_str().unwrap().replace('_', "-"),
+            trial["status"]
+        );
+        let dir = rel.join(e["dir"].as_str().unwrap());
+        let meta: Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("episode.json")).unwrap())
+                .unwrap();
+        let t = meta["ticks"].as_u64().unwrap() as usize;
+        // A 2 s trial: 40 ticks of 50 ms, two 25 ms streamer cycles each.
+        assert_eq!(t, 40);
+        assert_eq!(meta["cycles"], 80);
+        assert_eq!(meta["outcome"]["final_level"], trial["final_level"]);
+        let (ashape, actions) = read_npy_f32(&dir.join("actions.npy"));
+        let (pshape, plans) = read_npy_f32(&dir.join("plans.npy"));
+        assert_eq!(ashape, [t, 16, 6]);
+        assert_eq!(pshape, [t, 16, 6]);
+        let (sshape, state) = read_npy_f32(&dir.join("ticks.npy"));
+        assert_eq!(sshape, [t, 14]);
+        for i in 0..t {
+            assert!(
+                (state[i * 14] - i as f32 * 0.05).abs() < 1e-4,
+                "tick {i} time"
+            );
+        }
+        // The expert's label at the start: approach, along the tool's z axis (the button's).
+        assert_eq!(state[13], 0.0);
+        assert!(actions[4 * 6 + 2] > 0.05, "label vz {}", actions[4 * 6 + 2]);
+        // The policy's chunks where the models ran (not before the window filled), and they
+        // are not the labels.
+        let ran = |i: usize| plans[i * 96..(i + 1) * 96].iter().any(|&x| x != 0.0);
+        assert!(!ran(0) && ran(t - 1));
+        assert_ne!(&plans[(t - 1) * 96..], &actions[(t - 1) * 96..]);
+        let wav = std::fs::metadata(dir.join("audio.wav")).unwrap().len();
+        assert!(wav >= (t * 2205 * 4) as u64 && wav < (t * 2205 * 4 + 200) as u64);
+    }
+    // Not into a folder that holds a dataset, not with --record, not in real time.
+    let again = eval(&with);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("already holds a dataset"));
+    let rec = tmp.path().join("rec");
+    let mut both = with.clone();
+    both.extend(["--record", rec.to_str().unwrap()]);
+    let both = eval(&both);
+    assert!(!both.status.success());
+    assert!(String::from_utf8_lossy(&both.stderr).contains("cannot be used with"));
+}

@@ -65,27 +65,42 @@ def cmd_train(a: argparse.Namespace) -> int:
     cfg = tc.cfg
     awm = water.find_binary("awm", a.awm)
     log = functools.partial(print, flush=True)
+    pretrained = water.load_checkpoint(Path(a.resume)) if a.resume else None
+    if pretrained is not None:
+        water.check_resumable(pretrained, tc)
     with tempfile.TemporaryDirectory(prefix="awm-train-water-") as tmp:
         work = Path(a.work) if a.work else Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
-        if a.demos:
-            demos = Path(a.demos)
-            demos_cmd = None
+        if pretrained is not None:
+            # The autoencoder and world model come from the checkpoint, and so do their
+            # normalisation and the description of their demonstrations.
+            calib = work / "calib.toml"
+            calib.write_text(pretrained["calib"])
+            episodes, ds_meta, demos = [], pretrained["dataset_meta"], None
         else:
-            demos = work / "demos"
-            demos_cmd = water.generate_demos(demos, a.episodes, a.seed, a.image_size, a.tail_s,
-                                             water.find_binary("awm-water-demos", a.demos_bin) if a.demos_bin else None,
-                                             a.late_release_fraction, a.late_release_s)
-            log(f"generated {a.episodes} episodes (seeds {a.seed}..{a.seed + a.episodes - 1}) in "
-                f"{time.perf_counter() - t_start:.0f} s")
-        calib = water.calibrate(demos, work / "calib.toml", awm)
-        episodes = water.load_demos(demos, calib, awm, work / "features", cfg, log)
+            if a.demos:
+                demos = Path(a.demos)
+            else:
+                demos = work / "demos"
+                water.generate_demos(demos, a.episodes, a.seed, a.image_size, a.tail_s,
+                                     water.find_binary("awm-water-demos", a.demos_bin) if a.demos_bin else None,
+                                     a.late_release_fraction, a.late_release_s)
+                log(f"generated {a.episodes} episodes (seeds {a.seed}..{a.seed + a.episodes - 1}) in "
+                    f"{time.perf_counter() - t_start:.0f} s")
+            calib = water.calibrate(demos, work / "calib.toml", awm)
+            episodes = water.load_demos(demos, calib, awm, work / "features", cfg, log)
+            ds_meta = json.loads((demos / "dataset.json").read_text())
         policy_episodes, pol_ds = None, None
         if a.policy_episodes > 0:
             # Cross-fitting: the policies train on another set of episodes (the next seeds), with
             # the world model's predictions of futures it has not seen; normalised with the
             # first set's calibration, as the daemon would.
-            pol_seed = a.seed + a.episodes if not a.demos else a.policy_seed
+            if a.policy_seed is not None:
+                pol_seed = a.policy_seed
+            elif pretrained is not None:  # the seeds after the checkpoint's own episodes
+                pol_seed = ds_meta["seed"] + len(ds_meta["episodes"])
+            else:
+                pol_seed = a.seed + a.episodes if not a.demos else 100000
             pdemos = work / "policy-demos"
             water.generate_demos(pdemos, a.policy_episodes, pol_seed, a.image_size, a.tail_s,
                                  water.find_binary("awm-water-demos", a.demos_bin) if a.demos_bin else None,
@@ -94,31 +109,59 @@ def cmd_train(a: argparse.Namespace) -> int:
             pol_ds = {"seeds": [pol_seed, pol_seed + a.policy_episodes - 1], "episodes": a.policy_episodes,
                       "ticks": int(sum(e.frames.shape[0] for e in policy_episodes))}
             log(f"policy demonstrations: {a.policy_episodes} episodes (seeds {pol_seed}..{pol_seed + a.policy_episodes - 1})")
-        ds_meta = json.loads((demos / "dataset.json").read_text())
+        relabelled = []
+        for k, rdir in enumerate(a.relabelled or []):
+            # DAgger: closed-loop trials of earlier policies, labelled by the expert
+            # (`awm eval water --relabel DIR`); policy training only.
+            rdir = Path(rdir)
+            r_eps = water.load_demos(rdir, calib, awm, work / f"relabelled-features-{k}", cfg, log)
+            r_meta = json.loads((rdir / "dataset.json").read_text())
+            relabelled.append({"dir": rel(rdir), "episodes": len(r_eps),
+                               "seeds": [r_eps[0].seed, r_eps[-1].seed] if r_eps else [],
+                               "successes": r_meta.get("successes"), "ticks": int(sum(e.frames.shape[0] for e in r_eps)),
+                               "source": r_meta.get("source")})
+            policy_episodes = (policy_episodes if policy_episodes is not None else
+                               ([] if pretrained is not None else list(episodes))) + r_eps
+            log(f"relabelled: {len(r_eps)} episodes from {rdir} ({r_meta.get('successes')} successes)")
+        if pretrained is not None and not policy_episodes:
+            print("error: --resume needs policy episodes (--policy-episodes or --relabelled)", file=sys.stderr)
+            return 2
         dataset = {
             "generator": "awm-water-demos",
             "seed": ds_meta["seed"],
-            "episodes": len(episodes),
-            "seeds": [e.seed for e in episodes][:1] + [e.seed for e in episodes][-1:],
+            "episodes": len(ds_meta["episodes"]),
+            "seeds": [ds_meta["episodes"][0]["seed"], ds_meta["episodes"][-1]["seed"]],
             "successes": ds_meta["successes"],
             "late_release": ds_meta.get("late_release"),
             "perturbed": ds_meta.get("perturbed", 0),
             "image_size": ds_meta["image_size"],
             "tail_s": ds_meta["tail_s"],
-            "ticks": int(sum(e.frames.shape[0] for e in episodes)),
-            "training_ticks": int(sum(len(e.train_ticks) for e in episodes)),
-            "command": (f"awm-water-demos --episodes {len(episodes)} --seed {ds_meta['seed']} "
+            "ticks": int(sum(e["ticks"] for e in ds_meta["episodes"])),
+            "command": (f"awm-water-demos --episodes {len(ds_meta['episodes'])} --seed {ds_meta['seed']} "
                         f"--image-size {ds_meta['image_size']} --tail-s {ds_meta['tail_s']}" +
                         (f" --late-release-fraction {lr['fraction']} --late-release-s {lr['min_s']},{lr['max_s']}"
                          if (lr := ds_meta.get("late_release")) and lr["fraction"] > 0 else "")),
             "features": "awm calib audio DEMOS --out calib.toml; awm fbank audio.wav --calib calib.toml",
         }
+        if pretrained is None:
+            dataset["training_ticks"] = int(sum(len(e.train_ticks) for e in episodes))
+        else:
+            dataset["training_ticks"] = pretrained["dataset"].get("training_ticks")
         if pol_ds:
             dataset["policy_demos"] = pol_ds
-        result = water.train(episodes, tc, log, policy_episodes)
+        if relabelled:
+            dataset["relabelled"] = relabelled
+        result = water.train(episodes, tc, log, policy_episodes, pretrained)
+        if a.checkpoint:
+            water.save_checkpoint(result["checkpoint"], Path(a.checkpoint), calib=Path(calib).read_text(),
+                                  dataset_meta=ds_meta, dataset={k: v for k, v in dataset.items()
+                                                                 if k not in ("policy_demos", "relabelled")})
+            log(f"checkpoint (autoencoder, world model) -> {a.checkpoint}")
         train_wall = time.perf_counter() - t_start
 
         argv = ["nice", "-n", "19", ".venv/bin/python", "onnx/python/train_water.py", "train"]
+        if a.resume:
+            argv += ["--resume", rel(a.resume)]
         argv += ["--demos", a.demos] if a.demos else ["--episodes", str(a.episodes), "--seed", str(a.seed)]
         if not a.demos and a.image_size != 112:
             argv += ["--image-size", str(a.image_size)]
@@ -130,13 +173,15 @@ def cmd_train(a: argparse.Namespace) -> int:
             argv += ["--late-release-s", ",".join(map(str, a.late_release_s))]
         if a.policy_episodes != POLICY_EPISODES:
             argv += ["--policy-episodes", str(a.policy_episodes)]
-        if a.demos and a.policy_episodes > 0:
+        if a.policy_seed is not None and a.policy_episodes > 0:
             argv += ["--policy-seed", str(a.policy_seed)]
         if a.preset != "bundled":
             argv += ["--preset", a.preset]
         for k, v in overrides.items():
             argv += [f"--{k.replace('_', '-')}"] if v is True else \
                 [f"--{'train-seed' if k == 'seed' else k.replace('_', '-')}", str(v)]
+        for rdir in a.relabelled or []:
+            argv += ["--relabelled", rel(rdir)]
         argv += ["--out", rel(a.out)]
         if a.baseline_out:
             argv += ["--baseline-out", rel(a.baseline_out)]
@@ -245,13 +290,22 @@ def main(argv: list[str] | None = None) -> int:
                    help="train the policies on this many further episodes (seeds after --seed + "
                         "--episodes), with world-model predictions of unseen futures; 0: on the "
                         "world model's own training episodes")
-    t.add_argument("--policy-seed", type=int, default=100000,
-                   help="with --demos: the first seed of the policy episodes")
+    t.add_argument("--policy-seed", type=int,
+                   help="the first seed of the policy episodes (default: the seeds after the "
+                        "demonstrations', or after the checkpoint's with --resume; 100000 with --demos)")
     t.add_argument("--threads", type=int, default=1,
                    help="torch threads (1: as fast as 2 on the shared 2-core machine, measured)")
     t.add_argument("--awm", help="the awm binary (default target/release/awm, else target/debug/awm)")
     t.add_argument("--demos-bin", help="the awm-water-demos binary")
     t.add_argument("--work", help="keep intermediate files (demos, features, calib) here")
+    t.add_argument("--relabelled", action="append", metavar="DIR",
+                   help="DAgger: also train the policies on this relabelled dataset (`awm eval water "
+                        "--relabel DIR`: closed-loop states, expert labels); repeatable")
+    t.add_argument("--checkpoint", metavar="FILE",
+                   help="save the trained autoencoder and world model (and what resuming needs) here")
+    t.add_argument("--resume", metavar="FILE",
+                   help="take the autoencoder and world model from this --checkpoint and train only "
+                        "the policies (their demonstrations and calibration come from it)")
     t.add_argument("--out", type=Path, required=True, help="the lookahead bundle's folder")
     t.add_argument("--baseline-out", type=Path, help="the no-lookahead baseline bundle's folder")
     t.set_defaults(func=cmd_train)

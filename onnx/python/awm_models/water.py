@@ -777,33 +777,60 @@ def predict_futures(wm: WorldModelField, lat: Latents, steps: int, gen: torch.Ge
 
 
 def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
-          policy_episodes: list[EpisodeData] | None = None) -> dict:
+          policy_episodes: list[EpisodeData] | None = None, pretrained: dict | None = None) -> dict:
     """Trains the autoencoder, world model and both policies; returns modules and the record.
 
     ``policy_episodes`` (cross-fitting): the policies train on these episodes instead, with the
     world model's predictions of futures it was not trained on — what it gives at run time. On
     its own training episodes the world model predicts better than on new ones, and a policy that
-    learns to trust those predictions is misled by the ones it gets in a trial."""
+    learns to trust those predictions is misled by the ones it gets in a trial.
+
+    ``pretrained`` (a ``checkpoint`` returned by an earlier run, `load_checkpoint`): the
+    autoencoder and the world model are taken from it instead of trained, and the noise
+    generator continues where that run's did, so the policies come out as that run's would
+    have on the same policy episodes. The result's ``checkpoint`` is what a later run resumes."""
     cfg = tc.cfg
     rng = np.random.default_rng(tc.seed)
     gen = torch.Generator().manual_seed(tc.seed)
     m = build_models(cfg, tc.seed, tc.frame_cond_init_gain, tc.world_model_parametrisation)
     record: dict = {"train_config": dataclasses.asdict(tc), "stages": {}}
     enc, dec = m["audio_encoder"], m["audio_decoder"]
-    record["stages"]["autoencoder"] = train_autoencoder(enc, dec, episodes, tc, rng, log)
+    if pretrained is None:
+        record["stages"]["autoencoder"] = train_autoencoder(enc, dec, episodes, tc, rng, log)
 
-    # Latents of every training tick (encoder frozen, standardised).
-    t0 = time.perf_counter()
-    index = [(k, int(i)) for k, e in enumerate(episodes) for i in e.train_ticks]
-    pick = rng.choice(len(index), min(len(index), 2048), replace=False)
-    sample = torch.from_numpy(np.stack([episodes[index[j][0]].window(index[j][1], cfg.t_in) for j in pick])[:, None])
-    record["latent_standardisation"] = standardise_latents(enc, dec, sample)
-    lat = encode_ticks(enc, episodes, index, cfg)
-    log(f"latents of {len(index)} ticks in {time.perf_counter() - t0:.0f} s "
-        f"(future latents: mean {lat.future.mean():.3f}, std {lat.future.std():.3f})")
-    record["stages"]["latents"] = {"ticks": len(index), "wall_s": round(time.perf_counter() - t0, 1)}
+        # Latents of every training tick (encoder frozen, standardised).
+        t0 = time.perf_counter()
+        index = [(k, int(i)) for k, e in enumerate(episodes) for i in e.train_ticks]
+        pick = rng.choice(len(index), min(len(index), 2048), replace=False)
+        sample = torch.from_numpy(np.stack([episodes[index[j][0]].window(index[j][1], cfg.t_in) for j in pick])[:, None])
+        record["latent_standardisation"] = standardise_latents(enc, dec, sample)
+        lat = encode_ticks(enc, episodes, index, cfg)
+        log(f"latents of {len(index)} ticks in {time.perf_counter() - t0:.0f} s "
+            f"(future latents: mean {lat.future.mean():.3f}, std {lat.future.std():.3f})")
+        record["stages"]["latents"] = {"ticks": len(index), "wall_s": round(time.perf_counter() - t0, 1)}
 
-    record["stages"]["world_model"] = train_world_model(m["world_model_field"], lat, tc, rng, gen, log)
+        record["stages"]["world_model"] = train_world_model(m["world_model_field"], lat, tc, rng, gen, log)
+    else:
+        check_resumable(pretrained, tc)
+        for name, mod in m.items():
+            mod.load_state_dict(pretrained["models"][name])
+            mod.eval()
+        gen.set_state(pretrained["gen_state"])
+        for k in ("autoencoder", "latents", "world_model"):
+            record["stages"][k] = pretrained["record"]["stages"][k]
+        record["latent_standardisation"] = pretrained["record"]["latent_standardisation"]
+        record["resumed"] = pretrained.get("source", "a checkpoint")
+        log(f"autoencoder and world model from {record['resumed']}")
+        if policy_episodes is None:
+            policy_episodes = episodes
+    checkpoint = {
+        "format": CHECKPOINT_FORMAT,
+        "models": {name: {k: v.clone() for k, v in mod.state_dict().items()} for name, mod in m.items()},
+        "gen_state": gen.get_state().clone(),
+        "record": {"stages": {k: record["stages"][k] for k in ("autoencoder", "latents", "world_model")},
+                   "latent_standardisation": record["latent_standardisation"]},
+        "train_config": dataclasses.asdict(tc),
+    }
 
     if policy_episodes is not None:
         t0 = time.perf_counter()
@@ -830,7 +857,37 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
                                          tc.policy_obs_deltas)
     for variant, rec in train_policies(policies, episodes, lat, tc, log).items():
         record["stages"][f"policy_{variant}"] = rec
-    return {"models": m, "policies": policies, "record": record}
+    return {"models": m, "policies": policies, "record": record, "checkpoint": checkpoint}
+
+
+CHECKPOINT_FORMAT = "awm-water-checkpoint-1"
+# What the autoencoder and the world model depend on: a checkpoint resumes only a run that agrees.
+RESUME_KEYS = ("model", "ae_steps", "wm_steps", "ae_batch", "wm_batch", "lr", "weight_decay", "warmup_steps",
+               "lambda_fm", "lambda_v", "context_dropout", "max_grad_norm", "frame_cond_init_gain",
+               "world_model_parametrisation", "ae_pitch_weight", "seed")
+
+
+def check_resumable(ckpt: dict, tc: TrainConfig) -> None:
+    """A checkpoint made with other autoencoder or world-model settings is an error naming them."""
+    if ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{ckpt.get('source', 'checkpoint')}: not a {CHECKPOINT_FORMAT} checkpoint")
+    have = ckpt["train_config"]
+    diff = [f"{k}: checkpoint {have.get(k)!r}, this run {getattr(tc, k)!r}" for k in RESUME_KEYS
+            if have.get(k) != getattr(tc, k)]
+    if diff:
+        raise ValueError(f"{ckpt.get('source', 'checkpoint')} was trained with other settings: " + "; ".join(diff))
+
+
+def save_checkpoint(ckpt: dict, path: Path, **extra) -> None:
+    torch.save({**ckpt, **extra}, path)
+
+
+def load_checkpoint(path: Path) -> dict:
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(ckpt, dict):
+        raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
+    ckpt["source"] = str(path)
+    return ckpt
 
 
 # --------------------------------------------------------------------------------------------------

@@ -45,9 +45,10 @@ def smoke(tmp_path_factory):
                            "--policy-episodes", "1", "--policy-seed", "50", "--image-size", "32",
                            "--tail-s", "0.25", "--late-release-fraction", "1.0",
                            "--ae-pitch-weight", "1", "--policy-obs-deltas",
-                           "--work", str(root / "work"), "--out", str(out), "--baseline-out", str(base)])
+                           "--work", str(root / "work"), "--checkpoint", str(root / "checkpoint.pt"),
+                           "--out", str(out), "--baseline-out", str(base)])
     assert rc == 0
-    return {"root": root, "demos": demos, "out": out, "base": base}
+    return {"root": root, "demos": demos, "out": out, "base": base, "checkpoint": root / "checkpoint.pt"}
 
 
 def _tick(model_dir: Path, seed: int = 0, future_scale: float | None = None):
@@ -333,3 +334,66 @@ def test_delta_policy_obs_reads_the_change_between_tokens():
         shift = torch.randn(1, 1, cfg.latent_channels, generator=g)
         assert torch.allclose(p(cur, fut, img), p(cur + shift, fut + shift, img), atol=1e-5)
         assert not torch.allclose(p(cur, fut, img), p(cur + shift, fut, img), atol=1e-5)
+
+
+def _resume(smoke, root: Path, *extra: str) -> int:
+    """The smoke training's policies again, from its checkpoint (same policy episodes)."""
+    return train_water.main(["train", "--resume", str(smoke["checkpoint"]), "--preset", "smoke",
+                             "--awm", str(AWM_BIN), "--policy-episodes", "1", "--policy-seed", "50",
+                             "--image-size", "32", "--tail-s", "0.25", "--late-release-fraction", "1.0",
+                             "--ae-pitch-weight", "1", "--policy-obs-deltas", "--work", str(root / "work"),
+                             *extra, "--out", str(root / "water"), "--baseline-out", str(root / "water-baseline")])
+
+
+def _graph_sha(folder: Path) -> dict:
+    return {g: v["sha256"] for g, v in json.loads((folder / "manifest.json").read_text())["graphs"].items()}
+
+
+def test_resuming_from_the_checkpoint_reproduces_the_full_run(smoke, tmp_path):
+    # The autoencoder and world model from the checkpoint, the noise generator where that run
+    # left it: the same policy episodes give the same six graphs, byte for byte.
+    assert _resume(smoke, tmp_path) == 0
+    for name in ("water", "water-baseline"):
+        assert _graph_sha(tmp_path / name) == _graph_sha(smoke["root"] / name), name
+    man = json.loads((tmp_path / "water" / "manifest.json").read_text())
+    assert man["command"].split().count("--resume") == 1
+    assert (tmp_path / "water" / "calib.toml").read_text() == (smoke["out"] / "calib.toml").read_text()
+
+
+def test_resume_refuses_a_checkpoint_of_other_settings(smoke, tmp_path):
+    with pytest.raises(ValueError, match="ae_pitch_weight: checkpoint 1.0, this run 0.0"):
+        _resume(smoke, tmp_path, "--ae-pitch-weight", "0")
+
+
+def test_a_dagger_round_relabels_closed_loop_trials_and_trains_on_them(smoke, tmp_path):
+    import subprocess
+    import awm_water_data as wd
+
+    # The smoke policy in closed loop for 2 s, every state labelled by the expert.
+    rel = tmp_path / "relabelled"
+    subprocess.run([str(AWM_BIN), "eval", "water", "--models", str(smoke["out"]), "--trials", "2",
+                    "--seed", "300", "--time-limit", "2", "--engine", "tract", "--jobs", "2",
+                    "--relabel", str(rel), "--json"], check=True, capture_output=True)
+    ds = wd.load_dataset(rel)  # checks every shape against episode.json
+    assert [ep.meta["seed"] for ep in ds] == [300, 301]
+    assert ds.meta["source"]["models"] == str(smoke["out"].resolve())
+    for ep in ds:
+        assert ep.n_ticks == 40 and ep.frames.shape[1:] == (32, 32, 3)
+        assert np.isfinite(ep.actions).all()
+        # The labels are the expert's: at the start (tool at rest, far from the button) it
+        # approaches along the tool's z axis (the button's axis), which the random-ish smoke
+        # policy does not do.
+        assert ep.actions[0, 4, 2] > 0.05
+        assert ep.column("expert_phase")[0] == 0  # approach
+        # plans: the policy's chunks at the ticks the models ran, zeros before.
+        ran = np.abs(ep.plans).sum(axis=(1, 2)) > 0
+        assert not ran[0] and ran[-1]
+        assert not np.allclose(ep.plans[ran], ep.actions[ran])
+    assert _resume(smoke, tmp_path, "--relabelled", str(rel)) == 0
+    man = json.loads((tmp_path / "water" / "manifest.json").read_text())
+    assert man["dataset"]["relabelled"][0]["episodes"] == 2
+    assert "--relabelled" in man["command"]
+    new, old = _graph_sha(tmp_path / "water"), _graph_sha(smoke["out"])
+    for g in ("audio_encoder", "world_model_field", "audio_decoder"):
+        assert new[g] == old[g], g
+    assert new["policy_field"] != old["policy_field"]

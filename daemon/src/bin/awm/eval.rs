@@ -16,6 +16,7 @@ use awm_onnx::EngineKind;
 use awm_water::{Failure, Scene, SceneConfig, Status};
 
 use crate::record::{RecordingWorld, scene_json, trial_dir};
+use crate::relabel::RelabelWorld;
 use serde_json::{Value, json};
 
 /// The default first trial seed. Demonstrations for training use seeds `0..100`
@@ -79,6 +80,12 @@ pub struct WaterArgs {
     /// time limit)
     #[arg(long)]
     pub real_time: bool,
+    /// DAgger: write every trial into DIR as a demonstration episode (the awm-water-demos
+    /// format): the states the policy visited, each labelled with the privileged expert's
+    /// chunk from that state (awm_water::Expert::resume). `train_water.py train --relabelled
+    /// DIR` trains the policies on it. Not with --record
+    #[arg(long, value_name = "DIR", conflicts_with = "record")]
+    pub relabel: Option<PathBuf>,
 }
 
 /// A path as given if it exists, else under the workspace root.
@@ -218,6 +225,9 @@ pub(crate) fn fmt3(v: Option<f64>) -> String {
 /// Runs `awm eval water`.
 pub fn run(args: WaterArgs) -> Result<()> {
     if args.real_time {
+        if args.relabel.is_some() {
+            bail!("--relabel: virtual time only (not with --real-time)");
+        }
         return crate::eval_rt::run(&args);
     }
     let wall0 = Instant::now();
@@ -264,7 +274,19 @@ pub fn run(args: WaterArgs) -> Result<()> {
         world: wopts,
         ticks,
         record: args.record.as_deref().map(|d| (d, args.record_every)),
+        relabel: args.relabel.as_deref(),
+        demo: crate::relabel::demo_config(&scene_cfg, side as usize),
     };
+    if let Some(root) = &args.relabel {
+        std::fs::create_dir_all(root).with_context(|| format!("creating {}", root.display()))?;
+        if root.join("dataset.json").exists() {
+            bail!(
+                "--relabel {}: already holds a dataset (dataset.json); choose an empty folder",
+                root.display()
+            );
+        }
+    }
+    let mut relabelled = Vec::new();
     let mut per_trial = Vec::new();
     let mut successes = 0u64;
     let mut load_s = 0.0f64;
@@ -319,6 +341,7 @@ pub fn run(args: WaterArgs) -> Result<()> {
                 if t.success {
                     successes += 1;
                 }
+                relabelled.extend(t.relabelled);
                 if !args.json {
                     writeln!(out, "trial {i} seed {}: {}", seeds[i], t.line)?;
                     out.flush()?;
@@ -339,6 +362,19 @@ pub fn run(args: WaterArgs) -> Result<()> {
             per_trial.len(),
             args.trials
         );
+    }
+    if let Some(root) = &args.relabel {
+        let source = json!({
+            "kind": "relabelled closed-loop trials (DAgger): states of the policy, labels of the expert",
+            "command": std::env::args().collect::<Vec<_>>(),
+            "models": dir.display().to_string(),
+            "baseline": args.baseline,
+            "engine": cfg.pipeline.engine.engine.name(),
+            "labels": "awm_water::Expert::resume from the state at each tick (tool frame)",
+            "plans": "the policy's chunk at each tick (zeros where the models did not run)",
+        });
+        awm_water::dataset::write_index(root, &trial.demo, args.seed, &relabelled, source)
+            .with_context(|| format!("writing {}/dataset.json", root.display()))?;
     }
     let wall = wall0.elapsed().as_secs_f64();
     if args.json {
@@ -382,6 +418,9 @@ struct TrialSetup<'a> {
     ticks: u64,
     /// `--record DIR` and `--record-every`.
     record: Option<(&'a Path, u64)>,
+    /// `--relabel DIR`, and how its episodes are described.
+    relabel: Option<&'a Path>,
+    demo: awm_water::dataset::DemoConfig,
 }
 
 /// One finished trial: its outcome line, its JSON fields and whether it succeeded.
@@ -389,6 +428,8 @@ pub(crate) struct Trial {
     pub(crate) line: String,
     pub(crate) json: Value,
     pub(crate) success: bool,
+    /// With --relabel: the episode's line of the dataset's index.
+    pub(crate) relabelled: Option<awm_water::dataset::EpisodeSummary>,
 }
 
 impl TrialSetup<'_> {
@@ -402,12 +443,23 @@ impl TrialSetup<'_> {
             seed: Some(seed),
             ..VirtualOptions::ticks(self.ticks)
         };
-        let (report, world) = match self.record {
-            None => {
+        let mut relabelled = None;
+        let (report, world) = match (self.record, self.relabel) {
+            (None, Some(root)) => {
+                let mut rel = RelabelWorld::new(world, self.scene)?;
+                let report = runner.run(&mut rel, &opts)?;
+                if let Some(e) = rel.inner().error() {
+                    bail!("{e}");
+                }
+                let (world, episode) = rel.finish()?;
+                relabelled = Some(crate::relabel::write(root, &self.demo, i, &episode)?);
+                (report, world)
+            }
+            (None, None) => {
                 let mut world = world;
                 (runner.run(&mut world, &opts)?, world)
             }
-            Some((root, every)) => {
+            (Some((root, every)), _) => {
                 let mut rec = RecordingWorld::new(world, every);
                 let report = runner.run(&mut rec, &opts)?;
                 let dir = trial_dir(root, i, seed);
@@ -460,6 +512,7 @@ impl TrialSetup<'_> {
             line,
             json,
             success: o.status == Status::Success,
+            relabelled,
         })
     }
 }

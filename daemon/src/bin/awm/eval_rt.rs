@@ -615,6 +615,7 @@ impl Setup {
             line,
             json,
             success,
+            relabelled: None,
         })
     }
 }

@@ -16,6 +16,7 @@ mod eval;
 mod eval_piano;
 mod eval_rt;
 mod record;
+mod relabel;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
