@@ -53,6 +53,9 @@ def rel(p: Path) -> str:
 
 def cmd_train(a: argparse.Namespace) -> int:
     t_start = time.perf_counter()
+    if not (a.out or a.baseline_out):
+        print("error: train: give --out, --baseline-out or both (the bundles to write)", file=sys.stderr)
+        return 2
     torch.set_num_threads(a.threads)
     tc = water.PRESETS[a.preset]
     overrides = {k: getattr(a, k) for k in ("ae_steps", "wm_steps", "policy_steps", "release_weight", "ae_pitch_weight")
@@ -151,7 +154,8 @@ def cmd_train(a: argparse.Namespace) -> int:
             dataset["policy_demos"] = pol_ds
         if relabelled:
             dataset["relabelled"] = relabelled
-        result = water.train(episodes, tc, log, policy_episodes, pretrained)
+        variants = tuple(v for v, folder in (("lookahead", a.out), ("no_lookahead", a.baseline_out)) if folder)
+        result = water.train(episodes, tc, log, policy_episodes, pretrained, variants)
         if a.checkpoint:
             water.save_checkpoint(result["checkpoint"], Path(a.checkpoint), calib=Path(calib).read_text(),
                                   dataset_meta=ds_meta, dataset={k: v for k, v in dataset.items()
@@ -182,14 +186,15 @@ def cmd_train(a: argparse.Namespace) -> int:
                 [f"--{'train-seed' if k == 'seed' else k.replace('_', '-')}", str(v)]
         for rdir in a.relabelled or []:
             argv += ["--relabelled", rel(rdir)]
-        argv += ["--out", rel(a.out)]
+        if a.out:
+            argv += ["--out", rel(a.out)]
         if a.baseline_out:
             argv += ["--baseline-out", rel(a.baseline_out)]
         command = shlex.join(argv)
         record = dict(result["record"], command=command, dataset=dataset,
                       wall_s_training=round(train_wall, 1), threads=a.threads)
         m, pols = result["models"], result["policies"]
-        bundles = [(Path(a.out), "lookahead", pols["lookahead"], water.LOOKAHEAD_NOTES)]
+        bundles = [(Path(a.out), "lookahead", pols["lookahead"], water.LOOKAHEAD_NOTES)] if a.out else []
         if a.baseline_out:
             bundles.append((Path(a.baseline_out), "no_lookahead", pols["no_lookahead"], water.BASELINE_NOTES))
         total, cache = 0, {}
@@ -306,8 +311,10 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--resume", metavar="FILE",
                    help="take the autoencoder and world model from this --checkpoint and train only "
                         "the policies (their demonstrations and calibration come from it)")
-    t.add_argument("--out", type=Path, required=True, help="the lookahead bundle's folder")
-    t.add_argument("--baseline-out", type=Path, help="the no-lookahead baseline bundle's folder")
+    t.add_argument("--out", type=Path, help="the lookahead bundle's folder (its policy is trained only "
+                   "when it is given)")
+    t.add_argument("--baseline-out", type=Path, help="the no-lookahead baseline bundle's folder (likewise; "
+                   "one run per bundle gives what one run with both gives)")
     t.set_defaults(func=cmd_train)
     c = sub.add_parser("check", help="offline check on held-out seeds")
     c.add_argument("--models", required=True, help="the lookahead bundle")

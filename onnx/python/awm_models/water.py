@@ -777,7 +777,8 @@ def predict_futures(wm: WorldModelField, lat: Latents, steps: int, gen: torch.Ge
 
 
 def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
-          policy_episodes: list[EpisodeData] | None = None, pretrained: dict | None = None) -> dict:
+          policy_episodes: list[EpisodeData] | None = None, pretrained: dict | None = None,
+          variants: tuple[str, ...] = ("lookahead", "no_lookahead")) -> dict:
     """Trains the autoencoder, world model and both policies; returns modules and the record.
 
     ``policy_episodes`` (cross-fitting): the policies train on these episodes instead, with the
@@ -853,6 +854,8 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
     scale = action_scale(lat.actions)
     record["action_scale"] = scale
     for variant, lookahead in (("lookahead", True), ("no_lookahead", False)):
+        if variant not in variants:
+            continue
         policies[variant] = build_policy(cfg, tc.seed, lookahead, scale, tc.policy_parametrisation,
                                          tc.policy_obs_deltas)
     for variant, rec in train_policies(policies, episodes, lat, tc, log).items():

@@ -336,13 +336,14 @@ def test_delta_policy_obs_reads_the_change_between_tokens():
         assert not torch.allclose(p(cur, fut, img), p(cur + shift, fut, img), atol=1e-5)
 
 
-def _resume(smoke, root: Path, *extra: str) -> int:
+def _resume(smoke, root: Path, *extra: str, out=("--out", "water", "--baseline-out", "water-baseline")) -> int:
     """The smoke training's policies again, from its checkpoint (same policy episodes)."""
+    outs = [a if a.startswith("--") else str(root / a) for a in out]
     return train_water.main(["train", "--resume", str(smoke["checkpoint"]), "--preset", "smoke",
                              "--awm", str(AWM_BIN), "--policy-episodes", "1", "--policy-seed", "50",
                              "--image-size", "32", "--tail-s", "0.25", "--late-release-fraction", "1.0",
                              "--ae-pitch-weight", "1", "--policy-obs-deltas", "--work", str(root / "work"),
-                             *extra, "--out", str(root / "water"), "--baseline-out", str(root / "water-baseline")])
+                             *extra, *outs])
 
 
 def _graph_sha(folder: Path) -> dict:
@@ -358,6 +359,13 @@ def test_resuming_from_the_checkpoint_reproduces_the_full_run(smoke, tmp_path):
     man = json.loads((tmp_path / "water" / "manifest.json").read_text())
     assert man["command"].split().count("--resume") == 1
     assert (tmp_path / "water" / "calib.toml").read_text() == (smoke["out"] / "calib.toml").read_text()
+
+
+def test_one_policy_per_run_gives_what_the_lockstep_run_gives(smoke, tmp_path):
+    # The smoke run trained both policies in lock step; the baseline alone comes out the same.
+    assert _resume(smoke, tmp_path, out=("--baseline-out", "water-baseline")) == 0
+    assert _graph_sha(tmp_path / "water-baseline") == _graph_sha(smoke["base"])
+    assert not (tmp_path / "water").exists()
 
 
 def test_resume_refuses_a_checkpoint_of_other_settings(smoke, tmp_path):
