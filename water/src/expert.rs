@@ -67,6 +67,9 @@ pub struct Resume {
     pub top_up_below: f64,
     /// The tool point counts as on the button's axis within this distance of it, m.
     pub on_axis_m: f64,
+    /// The button's travel, m: a resumed expert holds where it finds the tool between its hold
+    /// depth and this, and pulls back to this from deeper.
+    pub travel_m: f64,
 }
 
 impl Resume {
@@ -75,6 +78,7 @@ impl Resume {
         Resume {
             top_up_below: scene.success_level.min,
             on_axis_m: (scene.dispenser.button_radius_m - 0.003).max(0.0),
+            travel_m: scene.dispenser.button_travel_m,
         }
     }
 }
@@ -234,6 +238,9 @@ pub struct Expert {
     orientation: Quat,
     mode: Mode,
     cycles: u64,
+    /// Depth the press and hold go to, m: the configuration's, or where a resumed expert
+    /// found the tool deeper (it does not pull back while holding).
+    hold_depth_m: f64,
 }
 
 impl Expert {
@@ -250,6 +257,7 @@ impl Expert {
             orientation: pose.orientation,
             mode: Mode::Decide,
             cycles: 0,
+            hold_depth_m: cfg.hold_depth_m,
         })
     }
 
@@ -274,7 +282,7 @@ impl Expert {
         self.cycles += 1;
         let (button, axis) = physics.button_frame();
         let standoff = math::sub(button, math::scale(axis, self.cfg.standoff_m));
-        let hold = math::add(button, math::scale(axis, self.cfg.hold_depth_m));
+        let hold = math::add(button, math::scale(axis, self.hold_depth_m));
         let p = physics.tool_pose().position;
         let speed = math::norm(self.last.linear);
         // Phase transitions, on the state at the start of the period.
@@ -346,7 +354,10 @@ impl Expert {
     /// The phase is read from the state, and the release rule applies from now on:
     /// * the button is engaged → [`Phase::Hold`] (so the rule may say "retract" at once),
     ///   except while the tool already moves away from it and backing off would leave the
-    ///   bottle at `resume.top_up_below` or more: [`Phase::Retract`];
+    ///   bottle at `resume.top_up_below` or more: [`Phase::Retract`]. Found deeper than its
+    ///   hold depth, it holds there (stops, without pulling back towards the release depth;
+    ///   from beyond `resume.travel_m`, back to it): a policy that imitates a pull-back drifts
+    ///   out of the button;
     /// * not engaged, and the water would stop below `resume.top_up_below` if the tool backed
     ///   off now → more water is needed: [`Phase::Press`] when the tool point is on the button's
     ///   axis (within `resume.on_axis_m`) and no farther in front of it than the stand-off
@@ -357,6 +368,12 @@ impl Expert {
         let mut e = self.clone();
         e.mode = Mode::Decide;
         e.last = in_force;
+        let depth = physics.button_depth_m();
+        e.hold_depth_m = if depth > self.cfg.hold_depth_m && physics.button_pressed() {
+            depth.min(resume.travel_m.max(self.cfg.hold_depth_m))
+        } else {
+            self.cfg.hold_depth_m
+        };
         let near = physics.button_depth_m() > -(self.cfg.standoff_m + 0.003)
             && physics.button_offset_m() <= resume.on_axis_m;
         let (_, axis) = physics.button_frame();

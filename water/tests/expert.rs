@@ -355,3 +355,50 @@ fn resumed_with_the_bottle_done_the_expert_goes_home_without_pressing() {
     let start = Scene::new(&cfg, 9).unwrap().tool_pose().position;
     assert!(math::norm(math::sub(s.tool_pose().position, start)) < 0.005);
 }
+
+#[test]
+fn resumed_deeper_than_its_hold_the_expert_stays_there_within_the_travel() {
+    // A policy that pressed past the 8 mm hold depth: the resumed expert stops where it is
+    // rather than pulling back towards the release depth (3 mm), and from beyond the button's
+    // 12 mm travel it comes back to the travel, not to 8 mm.
+    let cfg = SceneConfig::default();
+    let ecfg = ExpertConfig::default();
+    for (depth_mm, expect_mm) in [(11.0, 11.0), (15.0, 12.0)] {
+        let mut s = Scene::new(&cfg, 21).unwrap();
+        let home = Expert::new(ecfg, s.physics()).unwrap();
+        // Straight along the button's axis (+x) to the depth, then at rest.
+        let (button, _) = s.physics().button_frame();
+        let p = s.tool_pose().position;
+        let target = [button[0] + depth_mm * 1e-3, button[1], button[2]];
+        let d = math::sub(target, p);
+        s.step(
+            1.0,
+            ToolCommand::Twist(ToolTwist {
+                linear: d,
+                angular: [0.0; 3],
+            }),
+        )
+        .unwrap();
+        assert!(s.button_pressed());
+        assert!((s.physics().button_depth_m() - depth_mm * 1e-3).abs() < 1e-6);
+        let r = home.resume(s.physics(), ToolTwist::ZERO, Resume::for_scene(&cfg));
+        let mut e = r.clone();
+        let mut twist = ToolTwist::ZERO;
+        for _ in 0..40 {
+            twist = e.act(s.physics());
+            s.step(ecfg.control_period_s, ToolCommand::Twist(twist))
+                .unwrap();
+        }
+        assert_eq!(e.phase(), Phase::Hold, "from {depth_mm} mm");
+        let got = s.physics().button_depth_m() * 1e3;
+        assert!(
+            (got - expect_mm).abs() < 0.3,
+            "from {depth_mm} mm: held at {got:.2} mm"
+        );
+        assert!(
+            math::norm(twist.linear) < 1e-3,
+            "still moving: {:?}",
+            twist.linear
+        );
+    }
+}
