@@ -67,9 +67,6 @@ pub struct Resume {
     pub top_up_below: f64,
     /// The tool point counts as on the button's axis within this distance of it, m.
     pub on_axis_m: f64,
-    /// The button's travel, m: a resumed expert holds where it finds the tool between its hold
-    /// depth and this, and pulls back to this from deeper.
-    pub travel_m: f64,
 }
 
 impl Resume {
@@ -78,7 +75,6 @@ impl Resume {
         Resume {
             top_up_below: scene.success_level.min,
             on_axis_m: (scene.dispenser.button_radius_m - 0.003).max(0.0),
-            travel_m: scene.dispenser.button_travel_m,
         }
     }
 }
@@ -105,8 +101,13 @@ pub struct ExpertConfig {
     pub max_angular_rad_s: f64,
     /// Distance of the stand-off point in front of the button's face, m.
     pub standoff_m: f64,
-    /// Depth past the button's face held while filling, m.
+    /// Depth past the button's face the press goes to, m: the button's full travel, where the
+    /// dispenser's face stops the tool.
     pub hold_depth_m: f64,
+    /// While holding, the target lies this far beyond `hold_depth_m`, m: the expert keeps
+    /// pushing the button against its stop (at `position_gain_per_s` × this, 8 mm/s) like a
+    /// finger does, so a small error in the commanded velocity cannot let it slip out.
+    pub hold_push_m: f64,
     /// When to let go.
     pub release: ReleaseRule,
 }
@@ -123,7 +124,8 @@ impl Default for ExpertConfig {
             orientation_gain_per_s: 2.0,
             max_angular_rad_s: 0.5,
             standoff_m: 0.02,
-            hold_depth_m: 0.008,
+            hold_depth_m: 0.012,
+            hold_push_m: 0.002,
             release: ReleaseRule::Anticipate { target_level: 0.95 },
         }
     }
@@ -188,6 +190,12 @@ impl ExpertConfig {
         }
         pos("standoff_m", self.standoff_m)?;
         pos("hold_depth_m", self.hold_depth_m)?;
+        if !(self.hold_push_m.is_finite() && (0.0..=0.02).contains(&self.hold_push_m)) {
+            return Err(param(
+                "hold_push_m",
+                format!("{} must be in [0, 0.02] m", self.hold_push_m),
+            ));
+        }
         match self.release {
             ReleaseRule::Anticipate { target_level: l } | ReleaseRule::React { threshold: l } => {
                 if !(l.is_finite() && l > 0.0 && l <= 1.0) {
@@ -238,9 +246,6 @@ pub struct Expert {
     orientation: Quat,
     mode: Mode,
     cycles: u64,
-    /// Depth the press and hold go to, m: the configuration's, or where a resumed expert
-    /// found the tool deeper (it does not pull back while holding).
-    hold_depth_m: f64,
 }
 
 impl Expert {
@@ -257,7 +262,6 @@ impl Expert {
             orientation: pose.orientation,
             mode: Mode::Decide,
             cycles: 0,
-            hold_depth_m: cfg.hold_depth_m,
         })
     }
 
@@ -282,7 +286,8 @@ impl Expert {
         self.cycles += 1;
         let (button, axis) = physics.button_frame();
         let standoff = math::sub(button, math::scale(axis, self.cfg.standoff_m));
-        let hold = math::add(button, math::scale(axis, self.hold_depth_m));
+        let hold = math::add(button, math::scale(axis, self.cfg.hold_depth_m));
+        let push = math::add(hold, math::scale(axis, self.cfg.hold_push_m));
         let p = physics.tool_pose().position;
         let speed = math::norm(self.last.linear);
         // Phase transitions, on the state at the start of the period.
@@ -309,7 +314,8 @@ impl Expert {
         }
         let (target, vmax) = match self.phase {
             Phase::Approach => (standoff, self.cfg.approach_speed_m_s),
-            Phase::Press | Phase::Hold => (hold, self.cfg.press_speed_m_s),
+            Phase::Press => (hold, self.cfg.press_speed_m_s),
+            Phase::Hold => (push, self.cfg.press_speed_m_s),
             Phase::Retract => (standoff, self.cfg.retract_speed_m_s),
             Phase::Return | Phase::Done => (self.home, self.cfg.approach_speed_m_s),
         };
@@ -354,10 +360,7 @@ impl Expert {
     /// The phase is read from the state, and the release rule applies from now on:
     /// * the button is engaged → [`Phase::Hold`] (so the rule may say "retract" at once),
     ///   except while the tool already moves away from it and backing off would leave the
-    ///   bottle at `resume.top_up_below` or more: [`Phase::Retract`]. Found deeper than its
-    ///   hold depth, it holds there (stops, without pulling back towards the release depth;
-    ///   from beyond `resume.travel_m`, back to it): a policy that imitates a pull-back drifts
-    ///   out of the button;
+    ///   bottle at `resume.top_up_below` or more: [`Phase::Retract`];
     /// * not engaged, and the water would stop below `resume.top_up_below` if the tool backed
     ///   off now → more water is needed: [`Phase::Press`] when the tool point is on the button's
     ///   axis (within `resume.on_axis_m`) and no farther in front of it than the stand-off
@@ -368,12 +371,6 @@ impl Expert {
         let mut e = self.clone();
         e.mode = Mode::Decide;
         e.last = in_force;
-        let depth = physics.button_depth_m();
-        e.hold_depth_m = if depth > self.cfg.hold_depth_m && physics.button_pressed() {
-            depth.min(resume.travel_m.max(self.cfg.hold_depth_m))
-        } else {
-            self.cfg.hold_depth_m
-        };
         let near = physics.button_depth_m() > -(self.cfg.standoff_m + 0.003)
             && physics.button_offset_m() <= resume.on_axis_m;
         let (_, axis) = physics.button_frame();

@@ -155,7 +155,8 @@ pub struct Outcome {
     /// Deepest the tool point went past the button's face while within twice the button's
     /// radius of its axis, m (`None`: never that close).
     pub max_depth_m: Option<f64>,
-    /// The tool point went deeper than the button's travel (it would have hit the dispenser).
+    /// The tool was pushed against the dispenser's face: commanded deeper than the button's
+    /// travel, where the face stops it ([`Physics`] clamps the tool point there).
     pub over_travel: bool,
 }
 
@@ -266,6 +267,10 @@ struct Pending {
 }
 
 /// The button geometry the physics needs, copied out of the config.
+/// Around the button's axis, out to this distance, the dispenser's face stops the tool point at
+/// the button's full travel, m (the face is wider; this is the part a press can reach).
+pub const FACE_STOP_LATERAL_M: f64 = 0.05;
+
 #[derive(Debug, Clone, Copy)]
 struct Button {
     pos: V3,
@@ -433,7 +438,7 @@ impl Physics {
 
     fn advance(&mut self, n_end: u64, dt: f64, cmd: ToolCommand) {
         let p0 = self.pose.position;
-        let end_pose = match cmd {
+        let mut end_pose = match cmd {
             ToolCommand::Twist(t) => ToolPose {
                 position: math::add(p0, math::scale(t.linear, dt)),
                 orientation: math::integrate_orientation(self.pose.orientation, t.angular, dt),
@@ -443,6 +448,19 @@ impl Physics {
                 orientation: math::qnormalize(p.orientation),
             },
         };
+        // The dispenser's face (at the button's full travel) is rigid: the tool point stops
+        // there. Depth is linear along the straight path, so clamping its end keeps the whole
+        // step in front of the face.
+        let (depth, lateral) = self.button.measure(end_pose.position);
+        if depth > self.button.travel && lateral <= FACE_STOP_LATERAL_M {
+            end_pose.position = math::sub(
+                end_pose.position,
+                math::scale(self.button.axis, depth - self.button.travel),
+            );
+            if self.outcome.status == Status::Running {
+                self.outcome.over_travel = true;
+            }
+        }
         let p1 = end_pose.position;
         let n0 = self.n;
         let len = n_end - n0;
@@ -515,9 +533,6 @@ impl Physics {
             && o.max_depth_m.is_none_or(|m| depth > m)
         {
             o.max_depth_m = Some(depth);
-            if depth > self.button.travel {
-                o.over_travel = true;
-            }
         }
     }
 

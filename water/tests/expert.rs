@@ -31,7 +31,13 @@ fn the_anticipating_expert_succeeds_on_100_seeds() {
         assert!((0.9..=1.0).contains(&o.final_level));
         assert_eq!(o.presses, 1);
         assert_eq!(o.spilled_l, 0.0);
-        assert!(!o.over_travel);
+        // It presses to the button's full travel and holds it against the dispenser's face,
+        // which stops it there.
+        assert!(o.over_travel);
+        assert!(
+            (o.max_depth_m.unwrap() - 0.012).abs() < 1e-9,
+            "seed {seed}: {o:?}"
+        );
         // It lets go well before the level is high: the release delay is anticipated.
         assert!(o.level_at_release.unwrap() < 0.93, "seed {seed}: {o:?}");
         levels.push(o.final_level);
@@ -143,7 +149,7 @@ fn a_chunk_is_the_experts_own_next_800_ms() {
 #[test]
 fn the_expert_also_works_from_measured_poses_at_a_finer_rate() {
     // As a driver would run it: the arm integrates the twist in 5 ms steps and the scene is
-    // stepped with the measured poses.
+    // stepped with the measured poses (measured where the dispenser's face stopped the tool).
     let cfg = SceneConfig::default();
     for seed in 100..110 {
         let mut s = Scene::new(&cfg, seed).unwrap();
@@ -157,6 +163,7 @@ fn the_expert_also_works_from_measured_poses_at_a_finer_rate() {
                     orientation: math::integrate_orientation(pose.orientation, tw.angular, 0.005),
                 };
                 s.step(0.005, ToolCommand::Pose(pose)).unwrap();
+                pose = s.tool_pose();
             }
         }
         assert!(s.outcome().success(), "seed {seed}: {:?}", s.outcome());
@@ -357,48 +364,46 @@ fn resumed_with_the_bottle_done_the_expert_goes_home_without_pressing() {
 }
 
 #[test]
-fn resumed_deeper_than_its_hold_the_expert_stays_there_within_the_travel() {
-    // A policy that pressed past the 8 mm hold depth: the resumed expert stops where it is
-    // rather than pulling back towards the release depth (3 mm), and from beyond the button's
-    // 12 mm travel it comes back to the travel, not to 8 mm.
+fn holding_the_expert_keeps_pushing_the_button_against_its_stop() {
+    // The dispenser's face stops the tool at the button's 12 mm travel. Resumed in a state
+    // pressed to 9 mm and at rest, the expert pushes on to the stop and keeps pushing there
+    // (8 mm/s into the face): a policy imitating it cannot drift out of the button.
     let cfg = SceneConfig::default();
     let ecfg = ExpertConfig::default();
-    for (depth_mm, expect_mm) in [(11.0, 11.0), (15.0, 12.0)] {
-        let mut s = Scene::new(&cfg, 21).unwrap();
-        let home = Expert::new(ecfg, s.physics()).unwrap();
-        // Straight along the button's axis (+x) to the depth, then at rest.
-        let (button, _) = s.physics().button_frame();
-        let p = s.tool_pose().position;
-        let target = [button[0] + depth_mm * 1e-3, button[1], button[2]];
-        let d = math::sub(target, p);
-        s.step(
-            1.0,
-            ToolCommand::Twist(ToolTwist {
-                linear: d,
-                angular: [0.0; 3],
-            }),
-        )
-        .unwrap();
-        assert!(s.button_pressed());
-        assert!((s.physics().button_depth_m() - depth_mm * 1e-3).abs() < 1e-6);
-        let r = home.resume(s.physics(), ToolTwist::ZERO, Resume::for_scene(&cfg));
-        let mut e = r.clone();
-        let mut twist = ToolTwist::ZERO;
-        for _ in 0..40 {
-            twist = e.act(s.physics());
-            s.step(ecfg.control_period_s, ToolCommand::Twist(twist))
-                .unwrap();
-        }
-        assert_eq!(e.phase(), Phase::Hold, "from {depth_mm} mm");
-        let got = s.physics().button_depth_m() * 1e3;
-        assert!(
-            (got - expect_mm).abs() < 0.3,
-            "from {depth_mm} mm: held at {got:.2} mm"
-        );
-        assert!(
-            math::norm(twist.linear) < 1e-3,
-            "still moving: {:?}",
-            twist.linear
-        );
+    let mut s = Scene::new(&cfg, 21).unwrap();
+    let home = Expert::new(ecfg, s.physics()).unwrap();
+    let (button, axis) = s.physics().button_frame();
+    let p = s.tool_pose().position;
+    let d = math::sub([button[0] + 0.009, button[1], button[2]], p);
+    s.step(
+        1.0,
+        ToolCommand::Twist(ToolTwist {
+            linear: d,
+            angular: [0.0; 3],
+        }),
+    )
+    .unwrap();
+    assert!(s.button_pressed());
+    let mut e = home.resume(s.physics(), ToolTwist::ZERO, Resume::for_scene(&cfg));
+    let mut twist = ToolTwist::ZERO;
+    for _ in 0..40 {
+        twist = e.act(s.physics());
+        s.step(ecfg.control_period_s, ToolCommand::Twist(twist))
+            .unwrap();
     }
+    assert_eq!(e.phase(), Phase::Hold);
+    assert!((s.physics().button_depth_m() - 0.012).abs() < 1e-9);
+    let push = math::dot(twist.linear, axis);
+    assert!((push - 0.008).abs() < 1e-3, "pushing at {push} m/s");
+    // A twist straight into the face moves nothing.
+    s.step(
+        0.5,
+        ToolCommand::Twist(ToolTwist {
+            linear: math::scale(axis, 0.1),
+            angular: [0.0; 3],
+        }),
+    )
+    .unwrap();
+    assert!((s.physics().button_depth_m() - 0.012).abs() < 1e-9);
+    assert!(s.outcome().over_travel);
 }
