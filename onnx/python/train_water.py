@@ -79,7 +79,7 @@ def cmd_train(a: argparse.Namespace) -> int:
             # normalisation and the description of their demonstrations.
             calib = work / "calib.toml"
             calib.write_text(pretrained["calib"])
-            episodes, ds_meta, demos = [], pretrained["dataset_meta"], None
+            episodes, ds_meta = [], pretrained["dataset_meta"]
         else:
             if a.demos:
                 demos = Path(a.demos)

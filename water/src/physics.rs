@@ -266,11 +266,11 @@ struct Pending {
     window: u32,
 }
 
-/// The button geometry the physics needs, copied out of the config.
 /// Around the button's axis, out to this distance, the dispenser's face stops the tool point at
 /// the button's full travel, m (the face is wider; this is the part a press can reach).
 pub const FACE_STOP_LATERAL_M: f64 = 0.05;
 
+/// The button geometry the physics needs, copied out of the config.
 #[derive(Debug, Clone, Copy)]
 struct Button {
     pos: V3,
