@@ -143,6 +143,14 @@ pub trait World {
     fn finished(&self) -> bool {
         false
     }
+
+    /// May replace the chunk the models produced at the tick with deadline index `index`
+    /// (`chunk`: the policy's, `[16 × 6]` in the policy frame) before it reaches the streamer,
+    /// e.g. with a privileged expert's chunk to run it through the daemon's own actuation path.
+    /// Called right after [`World::tick_output`]. Default: the models' chunk.
+    fn replace_chunk(&mut self, index: u64, chunk: &mut [f32]) {
+        let _ = (index, chunk);
+    }
 }
 
 impl<W: World + ?Sized> World for &mut W {
@@ -178,6 +186,9 @@ impl<W: World + ?Sized> World for &mut W {
     }
     fn finished(&self) -> bool {
         (**self).finished()
+    }
+    fn replace_chunk(&mut self, index: u64, chunk: &mut [f32]) {
+        (**self).replace_chunk(index, chunk)
     }
 }
 
@@ -563,6 +574,8 @@ impl VirtualRunner {
         let mut rgb = vec![0u8; cam_w as usize * cam_h as usize * 3];
         let mut side = StreamSide::new(cfg)?;
         let slot = ChunkSlot::new(MAX_CHUNK);
+        // The chunk handed to the streamer (the models', or the world's replacement).
+        let mut chunk = Vec::with_capacity(MAX_CHUNK);
         let (mut rep_tx, mut rep_rx) = rtlog::channel::<TickReport>(64);
 
         let start = opts.start;
@@ -608,7 +621,7 @@ impl VirtualRunner {
                 if let Some((ready, obs, deadline)) = pending
                     && ready <= c
                 {
-                    slot.write(self.core.chunk(), obs, deadline);
+                    slot.write(&chunk, obs, deadline);
                     pending = None;
                 }
                 let wake = stream_waker.wait();
@@ -641,7 +654,7 @@ impl VirtualRunner {
             }
             // Its ready time is `free_at` ≤ `next_tick`: handed over before the loop wakes again.
             if let Some((_, obs, deadline)) = pending.take() {
-                slot.write(self.core.chunk(), obs, deadline);
+                slot.write(&chunk, obs, deadline);
             }
             WaitClock::wait_until(&clock, free_at);
             // Sensors up to the deadline: audio blocks whose last sample is due, then the
@@ -712,6 +725,9 @@ impl VirtualRunner {
             r.end = wake.woke.add_nanos(work_ns);
             free_at = r.end;
             if let Some(obs) = chunk_obs {
+                chunk.clear();
+                chunk.extend_from_slice(self.core.chunk());
+                world.replace_chunk(wake.index, &mut chunk);
                 pending = Some((r.end, obs, wake.deadline));
             }
             report.missed += wake.missed;

@@ -23,7 +23,10 @@ use std::time::Duration;
 
 use awm_core::{Timestamp, geom};
 use awm_ipc::{ArmMode, ArmState, Frame, MessageKind, MsgHeader, TwistCommand};
-use awm_water::{SAMPLE_RATE, Scene, ToolCommand, ToolTwist};
+use awm_water::{
+    ActionFrame, CHUNK_STEPS, Expert, ExpertConfig, Resume, SAMPLE_RATE, Scene, ToolCommand,
+    ToolTwist,
+};
 
 use crate::sim::{World, WorldError};
 
@@ -36,6 +39,11 @@ pub struct WaterWorldOptions {
     pub camera_period: Duration,
     /// Simulated work of every tick that ran the models (see [`World::tick_work`]).
     pub tick_work: Duration,
+    /// Replace each chunk the models produce with the privileged expert's chunk from the
+    /// scene's state at the tick's deadline ([`awm_water::Expert::resume`], tool frame), so the
+    /// expert acts through the daemon's own streamer (ensembling, ruckig, limits): the ceiling
+    /// a learned policy can reach on this actuation path. The models still run (same timing).
+    pub expert_chunks: bool,
 }
 
 impl Default for WaterWorldOptions {
@@ -45,6 +53,7 @@ impl Default for WaterWorldOptions {
             camera_size: (112, 112),
             camera_period: Duration::from_millis(50),
             tick_work: Duration::ZERO,
+            expert_chunks: false,
         }
     }
 }
@@ -59,6 +68,10 @@ pub struct WaterWorld {
     error: Option<WorldError>,
     seq: u64,
     commands: u64,
+    /// With [`WaterWorldOptions::expert_chunks`]: the expert whose home is the start pose, how
+    /// it resumes, and its chunk at the last camera frame (tool frame).
+    expert: Option<(Expert, Resume)>,
+    label: Option<[[f32; 6]; CHUNK_STEPS]>,
 }
 
 /// Sample index of virtual time `t` (from 0): `round(t · 44100)`.
@@ -79,6 +92,13 @@ impl WaterWorld {
         if opts.camera_period.is_zero() {
             return Err(WorldError("water world: camera period is zero".into()));
         }
+        let expert = if opts.expert_chunks {
+            let e = Expert::new(ExpertConfig::default(), scene.physics())
+                .map_err(|e| WorldError(format!("water world: the expert: {e}")))?;
+            Some((e, Resume::for_scene(scene.config())))
+        } else {
+            None
+        };
         Ok(Self {
             scene,
             opts,
@@ -86,6 +106,8 @@ impl WaterWorld {
             error: None,
             seq: 0,
             commands: 0,
+            expert,
+            label: None,
         })
     }
 
@@ -163,6 +185,13 @@ impl World for WaterWorld {
 
     fn camera(&mut self, _index: u64, t: Timestamp, rgb: &mut [u8]) -> Result<(), WorldError> {
         self.advance_to(sample_of(t))?;
+        if let Some((home, resume)) = &self.expert {
+            let ph = self.scene.physics();
+            let chunk = home
+                .resume(ph, self.twist, *resume)
+                .chunk(ph, ActionFrame::Tool);
+            self.label = Some(chunk);
+        }
         let (w, h) = self.opts.camera_size;
         self.scene
             .render(rgb, w as usize, h as usize)
@@ -215,5 +244,17 @@ impl World for WaterWorld {
 
     fn finished(&self) -> bool {
         self.scene.done() || self.error.is_some()
+    }
+
+    fn replace_chunk(&mut self, _index: u64, chunk: &mut [f32]) {
+        // The expert's chunk from the scene at the newest camera frame: the tick's deadline
+        // when the camera period is the control period (the default).
+        if let Some(label) = &self.label
+            && chunk.len() == CHUNK_STEPS * 6
+        {
+            for (dst, src) in chunk.iter_mut().zip(label.iter().flatten()) {
+                *dst = *src;
+            }
+        }
     }
 }

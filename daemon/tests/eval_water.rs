@@ -513,3 +513,54 @@ fn relabelling_writes_each_trial_as_a_demonstration_and_leaves_the_trials_as_the
     assert!(!both.status.success());
     assert!(String::from_utf8_lossy(&both.stderr).contains("cannot be used with"));
 }
+
+/// `--expert`: the privileged expert's chunks replace the models' at every tick and go through
+/// the daemon's own streamer (ensembling, ruckig, limits). On the random-weight models, which
+/// never press, the expert fills every bottle into the success band: the actuation path the
+/// policies use can do the task.
+#[test]
+fn the_expert_through_the_streamer_fills_every_bottle() {
+    let models = realtime();
+    let m = models.to_str().unwrap();
+    let args = [
+        "--trials",
+        "3",
+        "--seed",
+        "10000",
+        "--json",
+        "--models",
+        m,
+        "--time-limit",
+        "20",
+    ];
+    let expert = json(&ok(&eval(&[&args[..], &["--expert"]].concat())));
+    assert_eq!(expert["expert"], true);
+    assert_eq!(expert["successes"], 3, "{expert}");
+    for e in expert["per_trial"].as_array().unwrap() {
+        assert_eq!(e["status"], "success", "{e}");
+        assert_eq!(e["presses"], 1, "{e}");
+        let level = e["final_level"].as_f64().unwrap();
+        assert!((0.93..=0.96).contains(&level), "{e}");
+        // The models still ran (the same timing); their chunks were not used.
+        assert!(e["model_ticks"].as_u64().unwrap() > 0, "{e}");
+    }
+    // The same trial with the models' own chunks: they never press.
+    let policy = json(&ok(&eval(&[
+        "--trials",
+        "1",
+        "--seed",
+        "10000",
+        "--json",
+        "--models",
+        m,
+        "--time-limit",
+        "8",
+    ])));
+    assert_eq!(policy["expert"], false);
+    assert_eq!(policy["per_trial"][0]["presses"], 0, "{policy}");
+    // Virtual time only.
+    let rt = eval(&[&args[..], &["--expert", "--real-time"]].concat());
+    assert!(!rt.status.success());
+    let err = String::from_utf8_lossy(&rt.stderr);
+    assert!(err.contains("--expert"), "{err}");
+}

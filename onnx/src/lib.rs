@@ -17,5 +17,5 @@ pub use contract::{Contract, GraphMeta, ImageNorm};
 pub use engine::{EngineConfig, EngineKind, GraphSession, Provider, Runtime};
 pub use error::{GraphId, NonFinite, OnnxError, TickError};
 pub use flow::{FlowScratch, Integrator, integrate};
-pub use noise::Noise;
+pub use noise::{Noise, NoiseMode};
 pub use pipeline::{Dims, Pipeline, PipelineConfig, TickInput, TickOutput};

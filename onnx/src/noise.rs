@@ -67,3 +67,21 @@ impl Noise {
         }
     }
 }
+
+/// How an integration's initial noise is chosen each tick (`[pipeline] world_noise` /
+/// `policy_noise`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NoiseMode {
+    /// A new draw from the seeded generator every tick: a sample of the learned distribution
+    /// (the paper's sampling).
+    #[default]
+    Fresh,
+    /// One draw per run (at load and at every reseed), reused every tick: the output is a
+    /// fixed function of the observation, so a decision does not flicker from tick to tick
+    /// with the noise, yet a run is still one sample of the distribution.
+    Fixed,
+    /// Zero initial noise every tick: the deterministic path from the prior's mean (for a
+    /// one-dimensional flow, its median).
+    Zero,
+}

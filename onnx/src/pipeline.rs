@@ -10,7 +10,7 @@ use crate::contract::{Contract, GraphMeta};
 use crate::engine::{EngineConfig, GraphSession, Runtime};
 use crate::error::{GraphId, OnnxError, TickError};
 use crate::flow::{FlowScratch, Integrator, integrate};
-use crate::noise::Noise;
+use crate::noise::{Noise, NoiseMode};
 
 /// Pipeline configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -32,6 +32,10 @@ pub struct PipelineConfig {
     pub policy_integrator: Integrator,
     /// Seed of the noise generator.
     pub seed: u64,
+    /// The world model's initial noise per tick.
+    pub world_noise: NoiseMode,
+    /// The policy's initial noise per tick.
+    pub policy_noise: NoiseMode,
 }
 
 impl Default for PipelineConfig {
@@ -45,6 +49,8 @@ impl Default for PipelineConfig {
             world_integrator: Integrator::Euler,
             policy_integrator: Integrator::Euler,
             seed: 0,
+            world_noise: NoiseMode::Fresh,
+            policy_noise: NoiseMode::Fresh,
         }
     }
 }
@@ -125,6 +131,11 @@ pub struct Pipeline {
     world_integrator: Integrator,
     policy_integrator: Integrator,
     noise: Noise,
+    world_noise: NoiseMode,
+    policy_noise: NoiseMode,
+    /// The draws of [`NoiseMode::Fixed`] (world model, policy), made at load and reseed.
+    fixed_fut: Vec<f32>,
+    fixed_act: Vec<f32>,
     cur: Vec<f32>,
     fut: Vec<f32>,
     spec_out: Vec<f32>,
@@ -219,13 +230,17 @@ impl Pipeline {
         let world_steps = cfg.world_steps.or(wm.default_steps).unwrap_or(1).max(1);
         let policy_steps = cfg.policy_steps.or(pf.default_steps).unwrap_or(1).max(1);
         let ctx = vec![0.0; dims.l_in * dims.c];
-        Ok(Pipeline {
+        let mut p = Pipeline {
             dims,
             world_steps,
             policy_steps,
             world_integrator: cfg.world_integrator,
             policy_integrator: cfg.policy_integrator,
             noise: Noise::new(cfg.seed),
+            world_noise: cfg.world_noise,
+            policy_noise: cfg.policy_noise,
+            fixed_fut: vec![0.0; dims.l_out * dims.c],
+            fixed_act: vec![0.0; dims.h * dims.a],
             cur: vec![0.0; dims.l_in * dims.c],
             fut: vec![0.0; dims.l_out * dims.c],
             spec_out: vec![0.0; dims.t_out * dims.m],
@@ -234,7 +249,9 @@ impl Pipeline {
             world_scratch: FlowScratch::new(dims.l_out * dims.c),
             policy_scratch: FlowScratch::new(dims.h * dims.a),
             sessions,
-        })
+        };
+        p.reseed(cfg.seed);
+        Ok(p)
     }
 
     /// Sizes.
@@ -262,9 +279,35 @@ impl Pipeline {
         &mut self.sessions[g as usize]
     }
 
-    /// Restarts the noise sequence.
+    /// Restarts the noise sequence (and redraws the [`NoiseMode::Fixed`] noise from it: world
+    /// model first, then policy, so with both fixed a run's noise is that of its first tick
+    /// with both fresh).
     pub fn reseed(&mut self, seed: u64) {
         self.noise = Noise::new(seed);
+        if self.world_noise == NoiseMode::Fixed || self.policy_noise == NoiseMode::Fixed {
+            let mut n = self.noise.clone();
+            n.fill_normal(&mut self.fixed_fut);
+            n.fill_normal(&mut self.fixed_act);
+        }
+    }
+
+    /// The initial noise of both integrations for a tick, per their [`NoiseMode`]s. The
+    /// generator advances only for the fresh ones.
+    fn draw_noise(&mut self) {
+        self.draw_world_noise();
+        match self.policy_noise {
+            NoiseMode::Fresh => self.noise.fill_normal(&mut self.act),
+            NoiseMode::Fixed => self.act.copy_from_slice(&self.fixed_act),
+            NoiseMode::Zero => self.act.fill(0.0),
+        }
+    }
+
+    fn draw_world_noise(&mut self) {
+        match self.world_noise {
+            NoiseMode::Fresh => self.noise.fill_normal(&mut self.fut),
+            NoiseMode::Fixed => self.fut.copy_from_slice(&self.fixed_fut),
+            NoiseMode::Zero => self.fut.fill(0.0),
+        }
     }
 
     /// Output buffers of the right sizes for [`Pipeline::tick`] (allocate once, reuse).
@@ -334,8 +377,7 @@ impl Pipeline {
     /// seeded generator (world model first, then policy). On success writes every field of `out`;
     /// on error writes nothing. Allocates nothing in this crate.
     pub fn tick(&mut self, inp: &TickInput<'_>, out: &mut TickOutput) -> Result<(), TickError> {
-        self.noise.fill_normal(&mut self.fut);
-        self.noise.fill_normal(&mut self.act);
+        self.draw_noise();
         self.tick_inner(inp.spec, Some(inp.image), inp.frame_cond, out)
     }
 
@@ -353,8 +395,7 @@ impl Pipeline {
         frame_cond: &[f32],
         out: &mut TickOutput,
     ) -> Result<(), TickError> {
-        self.noise.fill_normal(&mut self.fut);
-        self.noise.fill_normal(&mut self.act);
+        self.draw_noise();
         self.tick_inner(spec, None, frame_cond, out)
     }
 
@@ -469,7 +510,7 @@ impl Pipeline {
         self.encode(spec)?;
         self.ctx.copy_from_slice(&self.cur);
         for w in 0..windows {
-            self.noise.fill_normal(&mut self.fut);
+            self.draw_world_noise();
             self.predict(&frame_conds[w * nf..(w + 1) * nf])?;
             self.decode()?;
             latents[w * nl..(w + 1) * nl].copy_from_slice(&self.fut);

@@ -5,8 +5,8 @@ mod common;
 use std::path::Path;
 
 use awm_onnx::{
-    Contract, EngineConfig, EngineKind, GraphId, GraphSession, Integrator, OnnxError, Pipeline,
-    PipelineConfig, Runtime, TickError, TickInput,
+    Contract, EngineConfig, EngineKind, GraphId, GraphSession, Integrator, NoiseMode, OnnxError,
+    Pipeline, PipelineConfig, Runtime, TickError, TickInput,
 };
 use common::*;
 
@@ -278,6 +278,77 @@ fn tick_is_deterministic_per_seed_and_rollout_chains_context() {
     assert_eq!(&sp[..(T_OUT * M) as usize], &a.predicted_spec[..]);
     assert_ne!(&lat[nl..2 * nl], &lat[..nl]);
     assert!(p.rollout(&spec, &fcs, w + 1, &mut lat, &mut sp).is_err());
+}
+
+/// `world_noise` / `policy_noise`: fresh noise moves on every tick; fixed noise is one draw per
+/// seed, reused (the same observation gives the same chunk, another seed another); zero noise
+/// is deterministic whatever the seed.
+#[test]
+fn noise_modes_fresh_fixed_and_zero() {
+    let dir = tempfile::tempdir().unwrap();
+    write_all(dir.path(), false);
+    let spec: Vec<f32> = (0..(T_IN * M)).map(|i| (i as f32 * 0.37).sin()).collect();
+    let fc: Vec<f32> = (0..(L_OUT * C_F))
+        .map(|i| (i as f32 * 0.11).cos() * 0.05)
+        .collect();
+    let img: Vec<f32> = (0..3 * 224 * 224).map(|i| (i % 7) as f32 * 0.1).collect();
+    let inp = TickInput {
+        spec: &spec,
+        image: &img,
+        frame_cond: &fc,
+    };
+    let load = |mode: NoiseMode, seed: u64| {
+        Pipeline::load(&PipelineConfig {
+            model_dir: dir.path().to_path_buf(),
+            seed,
+            world_noise: mode,
+            policy_noise: mode,
+            ..PipelineConfig::default()
+        })
+        .unwrap()
+    };
+    let two_ticks = |p: &mut Pipeline| {
+        let (mut a, mut b) = (p.new_output(), p.new_output());
+        p.tick(&inp, &mut a).unwrap();
+        p.tick(&inp, &mut b).unwrap();
+        (a, b)
+    };
+    let (fresh0, fresh1) = two_ticks(&mut load(NoiseMode::Fresh, 9));
+    assert_ne!(fresh0.actions, fresh1.actions);
+
+    let mut p = load(NoiseMode::Fixed, 9);
+    let (a, b) = two_ticks(&mut p);
+    assert_eq!(a, b, "fixed noise: the same observation, the same outputs");
+    assert_eq!(a, fresh0, "the fixed draw is the first fresh tick's noise");
+    p.reseed(4);
+    let (c, _) = two_ticks(&mut p);
+    assert_ne!(c.actions, a.actions, "another seed, another draw");
+    p.reseed(9);
+    assert_eq!(two_ticks(&mut p).0, a);
+
+    let (z0, z1) = two_ticks(&mut load(NoiseMode::Zero, 9));
+    let (z2, _) = two_ticks(&mut load(NoiseMode::Zero, 123));
+    assert_eq!(z0, z1);
+    assert_eq!(z0, z2, "zero noise does not depend on the seed");
+    assert_ne!(z0.actions, fresh0.actions);
+
+    // Only the policy fixed: the world model's prediction still moves on.
+    let mut p = Pipeline::load(&PipelineConfig {
+        model_dir: dir.path().to_path_buf(),
+        seed: 9,
+        policy_noise: NoiseMode::Fixed,
+        ..PipelineConfig::default()
+    })
+    .unwrap();
+    let (a, b) = two_ticks(&mut p);
+    assert_ne!(a.future_latents, b.future_latents);
+    let c: PipelineConfig =
+        serde_json::from_str(r#"{"world_noise": "zero", "policy_noise": "fixed"}"#).unwrap();
+    assert_eq!(
+        (c.world_noise, c.policy_noise),
+        (NoiseMode::Zero, NoiseMode::Fixed)
+    );
+    assert!(serde_json::from_str::<PipelineConfig>(r#"{"policy_noise": "cold"}"#).is_err());
 }
 
 #[test]

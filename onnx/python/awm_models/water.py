@@ -177,20 +177,37 @@ PRESETS = {
 # --------------------------------------------------------------------------------------------------
 # Binaries and features
 # --------------------------------------------------------------------------------------------------
+# The workspace package of each binary the training runs.
+BINARY_PACKAGES = {"awm": "awm-daemon", "awm-water-demos": "awm-water"}
+
+
 def find_binary(name: str, explicit: str | os.PathLike | None = None) -> Path:
-    """`explicit`, else target/release/NAME, else target/debug/NAME (the first that exists)."""
+    """`explicit` as it is; else target/release/NAME, built first with cargo so that it is the
+    code of this checkout (a binary left from an older checkout would generate demonstrations of
+    an older scene and expert without any sign of it). Without cargo: the newest of
+    target/release/NAME and target/debug/NAME, with a warning that it may be stale."""
     if explicit:
         p = Path(explicit)
         if not p.exists():
             raise FileNotFoundError(f"{p}: no such binary")
         return p
-    for profile in ("release", "debug"):
-        p = REPO / "target" / profile / name
-        if p.exists():
-            return p
-    raise FileNotFoundError(
-        f"{name} is not built (looked in target/release and target/debug): run "
-        f"`cargo build -p awm-daemon --bin awm -p awm-water --bin awm-water-demos`, or pass its path")
+    cargo = shutil.which("cargo")
+    if cargo and name in BINARY_PACKAGES:
+        cmd = [cargo, "build", "--release", "--quiet", "-p", BINARY_PACKAGES[name], "--bin", name]
+        r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+        if r.returncode != 0:
+            raise RuntimeError(f"`{shlex.join(cmd)}` failed ({r.returncode}):\n{r.stderr.strip()}")
+        return REPO / "target" / "release" / name
+    found = [p for p in (REPO / "target" / prof / name for prof in ("release", "debug")) if p.exists()]
+    if not found:
+        raise FileNotFoundError(
+            f"{name} is not built (looked in target/release and target/debug) and cargo is not on "
+            f"PATH: build it (`cargo build --release -p {BINARY_PACKAGES.get(name, '?')} --bin {name}`), "
+            f"or pass its path")
+    p = max(found, key=lambda q: q.stat().st_mtime)
+    print(f"warning: cargo is not on PATH; using {p} as built (it may be older than this checkout)",
+          file=sys.stderr)
+    return p
 
 
 def run_tool(cmd: list[str]) -> str:

@@ -86,6 +86,12 @@ pub struct WaterArgs {
     /// DIR` trains the policies on it. Not with --record
     #[arg(long, value_name = "DIR", conflicts_with = "record")]
     pub relabel: Option<PathBuf>,
+    /// Execute the privileged expert's chunks instead of the policy's: at every model tick
+    /// the chunk of awm_water::Expert::resume from the scene's state replaces the models'
+    /// (which still run), and goes through the same streamer (ensembling, ruckig, limits). The
+    /// ceiling of a learned policy on the daemon's actuation path. Virtual time only
+    #[arg(long)]
+    pub expert: bool,
 }
 
 /// A path as given if it exists, else under the workspace root.
@@ -228,6 +234,9 @@ pub fn run(args: WaterArgs) -> Result<()> {
         if args.relabel.is_some() {
             bail!("--relabel: virtual time only (not with --real-time)");
         }
+        if args.expert {
+            bail!("--expert: virtual time only (not with --real-time)");
+        }
         return crate::eval_rt::run(&args);
     }
     let wall0 = Instant::now();
@@ -255,6 +264,7 @@ pub fn run(args: WaterArgs) -> Result<()> {
         camera_size: (side, side),
         camera_period: Duration::from_millis(cfg.control.period_ms),
         tick_work: Duration::from_secs_f64(cfg.virtual_time.tick_work_ms * 1e-3),
+        expert_chunks: args.expert,
     };
 
     let jobs = match args.jobs {
@@ -369,6 +379,7 @@ pub fn run(args: WaterArgs) -> Result<()> {
             "command": std::env::args().collect::<Vec<_>>(),
             "models": dir.display().to_string(),
             "baseline": args.baseline,
+            "expert": args.expert,
             "engine": cfg.pipeline.engine.engine.name(),
             "labels": "awm_water::Expert::resume from the state at each tick (tool frame)",
             "plans": "the policy's chunk at each tick (zeros where the models did not run)",
@@ -384,6 +395,7 @@ pub fn run(args: WaterArgs) -> Result<()> {
             "trials": args.trials,
             "successes": successes,
             "baseline": args.baseline,
+            "expert": args.expert,
             "models": dir.display().to_string(),
             "calib": cfg.audio.calib.as_ref().map(|p| p.display().to_string()),
             "seed": args.seed,

@@ -191,6 +191,9 @@ impl World for RecordingWorld {
             tick.frames_written
         );
     }
+    fn replace_chunk(&mut self, index: u64, chunk: &mut [f32]) {
+        self.inner.replace_chunk(index, chunk)
+    }
     fn finished(&self) -> bool {
         self.inner.finished()
     }

@@ -214,6 +214,9 @@ impl World for RelabelWorld {
             dst.copy_from_slice(a);
         }
     }
+    fn replace_chunk(&mut self, index: u64, chunk: &mut [f32]) {
+        self.inner.replace_chunk(index, chunk)
+    }
     fn finished(&self) -> bool {
         self.inner.finished()
     }
