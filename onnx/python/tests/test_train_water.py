@@ -405,3 +405,29 @@ def test_a_dagger_round_relabels_closed_loop_trials_and_trains_on_them(smoke, tm
     for g in ("audio_encoder", "world_model_field", "audio_decoder"):
         assert new[g] == old[g], g
     assert new["policy_field"] != old["policy_field"]
+
+
+def test_binaries_are_built_from_this_checkout_before_use(tmp_path, monkeypatch):
+    """Without an explicit path the training builds its binaries with cargo (a stale
+    target/release/awm-water-demos once generated demonstrations of an older scene); an explicit
+    path is used as it is; cargo failing is an error naming the command."""
+    log = tmp_path / "cargo.log"
+    fake = tmp_path / "cargo"
+    fake.write_text(f"#!/bin/sh\necho \"$@\" >> {log}\nexit ${{FAKE_CARGO_RC:-0}}\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{tmp_path}:{os.environ['PATH']}")
+    assert water.find_binary("awm-water-demos") == REPO / "target" / "release" / "awm-water-demos"
+    assert water.find_binary("awm") == REPO / "target" / "release" / "awm"
+    assert log.read_text().splitlines() == [
+        "build --release --quiet -p awm-water --bin awm-water-demos",
+        "build --release --quiet -p awm-daemon --bin awm",
+    ]
+    explicit = tmp_path / "my-demos"
+    explicit.write_text("")
+    assert water.find_binary("awm-water-demos", explicit) == explicit
+    assert len(log.read_text().splitlines()) == 2, "an explicit binary is not rebuilt"
+    with pytest.raises(FileNotFoundError, match="no such binary"):
+        water.find_binary("awm", tmp_path / "missing")
+    monkeypatch.setenv("FAKE_CARGO_RC", "3")
+    with pytest.raises(RuntimeError, match=r"cargo build --release --quiet -p awm-daemon --bin awm.*failed \(3\)"):
+        water.find_binary("awm")
