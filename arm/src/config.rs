@@ -142,6 +142,13 @@ pub struct MockConfig {
     pub initial_position: [f64; 3],
     /// Start orientation, unit quaternion `[x, y, z, w]`.
     pub initial_orientation: [f64; 4],
+    /// Rigid stops of the environment, per base axis, m: the tool position cannot go below
+    /// `stop_min_m` or above `stop_max_m` (e.g. a dispenser's face that the tool presses a
+    /// button against); pushing into one stops that axis, and the measured velocity along it
+    /// is zero. Default: none (±infinity; TOML writes `inf`).
+    pub stop_min_m: [f64; 3],
+    /// See `stop_min_m`.
+    pub stop_max_m: [f64; 3],
 }
 
 impl Default for MockConfig {
@@ -155,6 +162,8 @@ impl Default for MockConfig {
             max_angular_acceleration: [4.0; 3],
             initial_position: [0.4, 0.0, 0.3],
             initial_orientation: [0.0, 0.0, 0.0, 1.0],
+            stop_min_m: [f64::NEG_INFINITY; 3],
+            stop_max_m: [f64::INFINITY; 3],
         }
     }
 }
@@ -365,6 +374,27 @@ impl MockConfig {
         if self.latency_ms > 10_000 {
             return Err(invalid(file, "mock.latency_ms", "must be ≤ 10000"));
         }
+        for i in 0..3 {
+            let (lo, hi, p) = (
+                self.stop_min_m[i],
+                self.stop_max_m[i],
+                self.initial_position[i],
+            );
+            if lo.is_nan() || hi.is_nan() || lo >= hi {
+                return Err(invalid(
+                    file,
+                    "mock.stop_min_m",
+                    format!("axis {i}: the stops [{lo}, {hi}] must be ordered, min < max"),
+                ));
+            }
+            if !(lo..=hi).contains(&p) {
+                return Err(invalid(
+                    file,
+                    "mock.initial_position",
+                    format!("axis {i}: {p} lies outside the stops [{lo}, {hi}]"),
+                ));
+            }
+        }
         Ok(())
     }
 }
@@ -518,6 +548,24 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("mock.initial_orientation"), "{e}");
+        // Rigid stops: TOML's inf for "none", ordered, the start inside.
+        let c =
+            parse("[mock]\nstop_max_m = [0.612, inf, inf]\ninitial_position = [0.45, 0.0, 0.4]\n")
+                .unwrap();
+        assert_eq!(c.mock.stop_max_m[0], 0.612);
+        assert_eq!(c.mock.stop_min_m, [f64::NEG_INFINITY; 3]);
+        let e =
+            parse("[mock]\nstop_max_m = [0.3, inf, inf]\ninitial_position = [0.45, 0.0, 0.4]\n")
+                .unwrap_err()
+                .to_string();
+        assert!(
+            e.contains("mock.initial_position") && e.contains("outside the stops"),
+            "{e}"
+        );
+        let e = parse("[mock]\nstop_min_m = [0.0, 0.0, 1.0]\nstop_max_m = [1.0, 1.0, 1.0]\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("mock.stop_min_m") && e.contains("axis 2"), "{e}");
     }
 
     #[test]

@@ -4,7 +4,8 @@
 //! * The active set-point is converted to the base frame (a tool-frame twist with the current
 //!   orientation), clamped per axis to the velocity limits, and the measured velocity follows it
 //!   with at most the per-axis acceleration limit (so stopping also decelerates, like an arm).
-//! * Position integrates the linear velocity; orientation integrates the base-frame angular
+//! * Position integrates the linear velocity, within the rigid stops (`stop_min_m` /
+//!   `stop_max_m`: at one, the position rests on it and the velocity into it is zero); orientation integrates the base-frame angular
 //!   velocity with the exact quaternion exponential (`q ← exp(ω·dt/2) ⊗ q`, renormalised).
 //!
 //! Pure logic: time only advances through the `now` arguments, in steps of `1 / rate_hz`.
@@ -120,6 +121,15 @@ impl MockBackend {
                 self.cfg.max_angular_acceleration[i] * dt,
             );
             self.position[i] += self.vel_lin[i] * dt;
+            // A rigid stop: the tool rests against it, not moving along that axis.
+            let (lo, hi) = (self.cfg.stop_min_m[i], self.cfg.stop_max_m[i]);
+            if self.position[i] > hi {
+                self.position[i] = hi;
+                self.vel_lin[i] = self.vel_lin[i].min(0.0);
+            } else if self.position[i] < lo {
+                self.position[i] = lo;
+                self.vel_lin[i] = self.vel_lin[i].max(0.0);
+            }
         }
         let rotvec = geom::scale(self.vel_ang, dt);
         self.orientation =
@@ -266,6 +276,38 @@ mod tests {
         let s = m.read_state(t0.add_nanos(561 * MS)).unwrap();
         assert!(s.is_still(), "{s:?}");
         assert_eq!(s.mode, ArmMode::Idle);
+    }
+
+    #[test]
+    fn a_rigid_stop_holds_the_tool_while_it_pushes_and_lets_it_back_at_once() {
+        let mut c = cfg();
+        c.latency_ms = 0;
+        c.stop_max_m = [0.02, f64::INFINITY, f64::INFINITY];
+        c.stop_min_m = [f64::NEG_INFINITY, -0.01, f64::NEG_INFINITY];
+        let mut m = MockBackend::new(c);
+        let t0 = Timestamp(0);
+        // Push +x into the stop at 2 cm for a second, sliding -y into the other at -1 cm.
+        m.send_twist(t0, tw([0.05, -0.02, 0.01], [0.0; 3], Frame::Base))
+            .unwrap();
+        let s = m.read_state(t0.add_nanos(1_000 * MS)).unwrap();
+        assert_eq!(s.position[0], 0.02, "resting on the stop");
+        assert_eq!(s.position[1], -0.01);
+        assert_eq!(s.twist_linear[0], 0.0, "no velocity into the stop");
+        assert_eq!(s.twist_linear[1], 0.0);
+        assert!(
+            (s.twist_linear[2] - 0.01).abs() < 1e-12,
+            "the free axis moves"
+        );
+        assert!(s.position[2] > 0.009, "{s:?}");
+        // Backing off moves at once: no pushed-in travel to undo first.
+        m.send_twist(
+            t0.add_nanos(1_000 * MS),
+            tw([-0.05, 0.0, 0.0], [0.0; 3], Frame::Base),
+        )
+        .unwrap();
+        let s = m.read_state(t0.add_nanos(1_010 * MS)).unwrap();
+        assert!(s.position[0] < 0.02, "{s:?}");
+        assert!(s.twist_linear[0] < 0.0, "{s:?}");
     }
 
     #[test]

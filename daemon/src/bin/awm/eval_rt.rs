@@ -149,15 +149,43 @@ impl DaemonToml {
     }
 }
 
-/// The mock arm's configuration: its defaults, starting at `pose`.
-fn arm_toml(position: [f64; 3], orientation: [f64; 4]) -> Result<String> {
+/// The mock arm's configuration: its defaults, starting at `pose`, with the dispenser's face as
+/// a rigid stop (`[mock] stop_min_m` / `stop_max_m`) when the button's axis lies along a base
+/// axis (the default scene: +x, the face at x = 0.612). Like the scene's tool, the mock arm then
+/// rests against the face while the policy pushes the button, instead of integrating the push
+/// into a pose behind it that a retract would first have to undo.
+fn arm_toml(position: [f64; 3], orientation: [f64; 4], scene: &SceneConfig) -> Result<String> {
     let arr = |v: &[f64]| toml::Value::Array(v.iter().map(|x| toml::Value::Float(*x)).collect());
     let mut mock = toml::Table::new();
     mock.insert("initial_position".into(), arr(&position));
     mock.insert("initial_orientation".into(), arr(&orientation));
+    if let Some((axis, sign)) = face_stop(scene) {
+        let (key, mut stop) = if sign > 0.0 {
+            ("stop_max_m", [f64::INFINITY; 3])
+        } else {
+            ("stop_min_m", [f64::NEG_INFINITY; 3])
+        };
+        stop[axis] = face_coordinate(scene, axis);
+        mock.insert(key.into(), arr(&stop));
+    }
     let mut t = toml::Table::new();
     t.insert("mock".into(), toml::Value::Table(mock));
     toml::to_string(&t).context("writing the arm configuration")
+}
+
+/// The base axis the button is pushed along and the push's sign (`±1`), when the axis is one.
+fn face_stop(scene: &SceneConfig) -> Option<(usize, f64)> {
+    let a = scene.dispenser.button_axis;
+    let n = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+    (0..3).find_map(|i| ((a[i].abs() / n - 1.0).abs() < 1e-9).then(|| (i, a[i].signum())))
+}
+
+/// The face's coordinate along base axis `axis`: the button at its full travel.
+fn face_coordinate(scene: &SceneConfig, axis: usize) -> f64 {
+    let d = &scene.dispenser;
+    let a = d.button_axis;
+    let n = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+    d.button_position_m[axis] + d.button_travel_m * a[axis] / n
 }
 
 /// The last `n` lines of a log file.
@@ -422,7 +450,10 @@ impl Setup {
             Scene::new(&self.scene_cfg, seed).with_context(|| format!("scene of seed {seed}"))?;
         let start = scene.tool_pose();
         let arm_cfg = tdir.join("arm.toml");
-        std::fs::write(&arm_cfg, arm_toml(start.position, start.orientation)?)?;
+        std::fs::write(
+            &arm_cfg,
+            arm_toml(start.position, start.orientation, &self.scene_cfg)?,
+        )?;
         let awmd_cfg = tdir.join("awmd.toml");
         self.daemon.write(&awmd_cfg, seed)?;
         let logs = |name: &str| tdir.join(format!("{name}.log"));
@@ -617,5 +648,42 @@ impl Setup {
             success,
             relabelled: None,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn mock_table(text: &str) -> toml::Table {
+        let t: toml::Table = toml::from_str(text).unwrap();
+        t["mock"].as_table().unwrap().clone()
+    }
+
+    #[test]
+    fn the_mock_arm_gets_the_dispenser_face_as_a_rigid_stop() {
+        let mut scene = SceneConfig::default();
+        let q = [0.0, 0.5f64.sqrt(), 0.0, 0.5f64.sqrt()];
+        let m = mock_table(&arm_toml([0.45, -0.08, 0.42], q, &scene).unwrap());
+        let stop: Vec<f64> = m["stop_max_m"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_float().unwrap())
+            .collect();
+        assert!((stop[0] - 0.612).abs() < 1e-12, "{stop:?}");
+        assert_eq!(&stop[1..], &[f64::INFINITY, f64::INFINITY]);
+        assert!(!m.contains_key("stop_min_m"));
+        // Pushed along -y: a lower stop on y.
+        scene.dispenser.button_axis = [0.0, -2.0, 0.0];
+        let m = mock_table(&arm_toml([0.45, -0.08, 0.42], q, &scene).unwrap());
+        let stop = m["stop_min_m"].as_array().unwrap();
+        let y = scene.dispenser.button_position_m[1] - scene.dispenser.button_travel_m;
+        assert!((stop[1].as_float().unwrap() - y).abs() < 1e-12, "{stop:?}");
+        assert_eq!(stop[0].as_float().unwrap(), f64::NEG_INFINITY);
+        // An oblique axis: no stop along a base axis fits, none is set.
+        scene.dispenser.button_axis = [1.0, 1.0, 0.0];
+        let m = mock_table(&arm_toml([0.45, -0.08, 0.42], q, &scene).unwrap());
+        assert!(!m.contains_key("stop_max_m") && !m.contains_key("stop_min_m"));
     }
 }
