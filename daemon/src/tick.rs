@@ -18,7 +18,7 @@ use awm_camera::{
 };
 use awm_core::{Clock, Timestamp};
 use awm_ipc::TELEMETRY_STAGES;
-use awm_onnx::{Pipeline, TickError, TickOutput};
+use awm_onnx::{FrameCondMode, GraphId, Pipeline, TickError, TickOutput};
 
 use crate::config::DaemonConfig;
 use crate::period::Wake;
@@ -212,6 +212,7 @@ pub struct TickCore {
     prev_obs: Option<Timestamp>,
     step_ns: u64,
     token_ns: u64,
+    frame_cond_mode: FrameCondMode,
     max_age: Duration,
 }
 
@@ -271,6 +272,7 @@ impl TickCore {
             step_ns: (s.chunk.step_ms * 1e6).round() as u64,
             // A future token covers T_out frames of 10 ms / L_out tokens.
             token_ns: (d.t_out as u64 * 10_000_000) / d.l_out.max(1) as u64,
+            frame_cond_mode: pipeline.meta(GraphId::WorldModelField).frame_cond,
             max_age: Duration::from_millis(cfg.control.camera_max_age_ms),
             pipeline,
         })
@@ -371,6 +373,7 @@ impl TickCore {
             meta.newest_ts,
             self.step_ns,
             self.token_ns,
+            self.frame_cond_mode,
         );
         let t_planned = stopwatch.now();
         let result = self
@@ -398,14 +401,18 @@ impl TickCore {
     }
 }
 
-/// `frame_cond[k]` = the previous chunk's velocity at `t_now + (k + 0.5)·token`, linearly
-/// interpolated between its steps; zeros before the first chunk and past its horizon.
+/// The world model's frame condition from the previous chunk (onnx/CONTRACT.md): with
+/// [`FrameCondMode::Plan`], `frame_cond[k]` = the chunk's velocity at `t_now + (k + 0.5)·token`,
+/// linearly interpolated between its steps, zeros past its horizon; with
+/// [`FrameCondMode::Hold`], every token = the chunk's velocity at `t_now` (zeros when that is
+/// past its horizon). Zeros before the first chunk.
 pub fn fill_frame_cond(
     out: &mut [f32],
     prev: Option<(Timestamp, &[f32])>,
     t_now: Timestamp,
     step_ns: u64,
     token_ns: u64,
+    mode: FrameCondMode,
 ) {
     out.fill(0.0);
     let Some((obs, chunk)) = prev else { return };
@@ -415,7 +422,10 @@ pub fn fill_frame_cond(
     }
     let base = t_now.since(obs) as f64;
     for (k, row) in out.chunks_exact_mut(6).enumerate() {
-        let t = base + (k as f64 + 0.5) * token_ns as f64;
+        let t = match mode {
+            FrameCondMode::Plan => base + (k as f64 + 0.5) * token_ns as f64,
+            FrameCondMode::Hold => base,
+        };
         let p = t / step_ns as f64;
         if p >= steps as f64 {
             break;
@@ -440,7 +450,8 @@ mod tests {
             row[0] = i as f32;
         }
         let mut out = vec![1.0f32; 32 * 6];
-        fill_frame_cond(&mut out, None, Timestamp(0), 50_000_000, 80_000_000);
+        let plan = FrameCondMode::Plan;
+        fill_frame_cond(&mut out, None, Timestamp(0), 50_000_000, 80_000_000, plan);
         assert!(out.iter().all(|v| *v == 0.0));
         fill_frame_cond(
             &mut out,
@@ -448,9 +459,48 @@ mod tests {
             Timestamp(0),
             50_000_000,
             80_000_000,
+            plan,
         );
         assert!((out[0] - 0.8).abs() < 1e-6); // 40 ms / 50 ms
         assert!((out[6] - 2.4).abs() < 1e-5); // 120 ms
         assert_eq!(out[10 * 6], 0.0); // 840 ms > 800 ms horizon
+    }
+
+    #[test]
+    fn frame_cond_hold_repeats_the_velocity_now_on_every_token() {
+        let mut chunk = vec![0.0f32; 16 * 6];
+        for (i, row) in chunk.chunks_exact_mut(6).enumerate() {
+            row[0] = i as f32;
+            row[5] = -(i as f32);
+        }
+        let hold = FrameCondMode::Hold;
+        let mut out = vec![1.0f32; 32 * 6];
+        // 75 ms after the chunk's observation: between steps 1 and 2.
+        fill_frame_cond(
+            &mut out,
+            Some((Timestamp(0), &chunk)),
+            Timestamp(75_000_000),
+            50_000_000,
+            80_000_000,
+            hold,
+        );
+        for row in out.chunks_exact(6) {
+            assert!(
+                (row[0] - 1.5).abs() < 1e-6 && (row[5] + 1.5).abs() < 1e-6,
+                "{row:?}"
+            );
+        }
+        // A chunk whose horizon is past: zeros, as in plan mode.
+        fill_frame_cond(
+            &mut out,
+            Some((Timestamp(0), &chunk)),
+            Timestamp(900_000_000),
+            50_000_000,
+            80_000_000,
+            hold,
+        );
+        assert!(out.iter().all(|v| *v == 0.0));
+        fill_frame_cond(&mut out, None, Timestamp(0), 50_000_000, 80_000_000, hold);
+        assert!(out.iter().all(|v| *v == 0.0));
     }
 }

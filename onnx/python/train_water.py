@@ -62,6 +62,8 @@ def cmd_train(a: argparse.Namespace) -> int:
                  if getattr(a, k) is not None}
     if a.policy_obs_deltas:
         overrides["policy_obs_deltas"] = True
+    if a.frame_cond is not None:
+        overrides["frame_cond"] = a.frame_cond
     if a.train_seed is not None:
         overrides["seed"] = a.train_seed
     tc = dataclasses.replace(tc, **overrides)
@@ -91,7 +93,7 @@ def cmd_train(a: argparse.Namespace) -> int:
                 log(f"generated {a.episodes} episodes (seeds {a.seed}..{a.seed + a.episodes - 1}) in "
                     f"{time.perf_counter() - t_start:.0f} s")
             calib = water.calibrate(demos, work / "calib.toml", awm)
-            episodes = water.load_demos(demos, calib, awm, work / "features", cfg, log)
+            episodes = water.load_demos(demos, calib, awm, work / "features", cfg, log, tc.frame_cond)
             ds_meta = json.loads((demos / "dataset.json").read_text())
         policy_episodes, pol_ds = None, None
         if a.policy_episodes > 0:
@@ -108,7 +110,7 @@ def cmd_train(a: argparse.Namespace) -> int:
             water.generate_demos(pdemos, a.policy_episodes, pol_seed, a.image_size, a.tail_s,
                                  water.find_binary("awm-water-demos", a.demos_bin) if a.demos_bin else None,
                                  a.late_release_fraction, a.late_release_s)
-            policy_episodes = water.load_demos(pdemos, calib, awm, work / "policy-features", cfg, log)
+            policy_episodes = water.load_demos(pdemos, calib, awm, work / "policy-features", cfg, log, tc.frame_cond)
             pol_ds = {"seeds": [pol_seed, pol_seed + a.policy_episodes - 1], "episodes": a.policy_episodes,
                       "ticks": int(sum(e.frames.shape[0] for e in policy_episodes))}
             log(f"policy demonstrations: {a.policy_episodes} episodes (seeds {pol_seed}..{pol_seed + a.policy_episodes - 1})")
@@ -117,7 +119,7 @@ def cmd_train(a: argparse.Namespace) -> int:
             # DAgger: closed-loop trials of earlier policies, labelled by the expert
             # (`awm eval water --relabel DIR`); policy training only.
             rdir = Path(rdir)
-            r_eps = water.load_demos(rdir, calib, awm, work / f"relabelled-features-{k}", cfg, log)
+            r_eps = water.load_demos(rdir, calib, awm, work / f"relabelled-features-{k}", cfg, log, tc.frame_cond)
             r_meta = json.loads((rdir / "dataset.json").read_text())
             relabelled.append({"dir": rel(rdir), "episodes": len(r_eps),
                                "seeds": [r_eps[0].seed, r_eps[-1].seed] if r_eps else [],
@@ -201,7 +203,8 @@ def cmd_train(a: argparse.Namespace) -> int:
         for out, variant, pol, notes in bundles:
             manifest = water.export_bundle({**m, **pol}, cfg, out, variant=variant, seed=tc.seed,
                                            command=command, dataset=dataset, calib=calib,
-                                           training=record, notes=notes, cache=cache)
+                                           training=record, notes=notes, cache=cache,
+                                           frame_cond=tc.frame_cond)
             for graph, g in manifest["graphs"].items():
                 validate_file(out / g["file"], graph)
             total += manifest["total_bytes"]
@@ -231,7 +234,7 @@ def cmd_check(a: argparse.Namespace) -> int:
             manifest = json.loads((b / "manifest.json").read_text())
             cfg = water.MODEL_CONFIGS[manifest["model_config"]]
             episodes = water.load_demos(demos, b / "calib.toml", awm, work / f"features-{b.name}", cfg,
-                                        log=lambda *_: None)
+                                        log=lambda *_: None, frame_cond=manifest.get("frame_cond", "plan"))
             print(f"{b}: {len(episodes)} held-out episodes")
             r = water_check.check(b, episodes, seed=a.noise_seed, log=functools.partial(print, flush=True),
                                   wm_metrics=(b == bundles[0]))
@@ -291,6 +294,9 @@ def main(argv: list[str] | None = None) -> int:
                         "training only, the graphs are unchanged); 0: off")
     t.add_argument("--policy-obs-deltas", action="store_true",
                    help="policy_obs reads each latent token's change from the one before (water.DeltaPolicyObs)")
+    t.add_argument("--frame-cond", choices=water.FRAME_COND_MODES,
+                   help="the world model's frame condition: plan (default: the previous chunk over the "
+                        "future tokens) or hold (the velocity executed now, on every token)")
     t.add_argument("--policy-episodes", type=int, default=POLICY_EPISODES,
                    help="train the policies on this many further episodes (seeds after --seed + "
                         "--episodes), with world-model predictions of unseen futures; 0: on the "

@@ -60,6 +60,19 @@ pub struct Contract {
     pub profiles: BTreeMap<String, Vec<String>>,
 }
 
+/// How the world model's `frame_cond` is made from the latest action chunk (`awm.frame_cond`'s
+/// `"mode"`, onnx/CONTRACT.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum FrameCondMode {
+    /// Token `k` = the chunk's planned velocity at `t_now + (k + 0.5)·token` (zeros past its
+    /// horizon): the world model is told what the robot is about to do.
+    #[default]
+    Plan,
+    /// Every token = the chunk's velocity at `t_now`, held: the world model predicts what will
+    /// be heard if the robot keeps doing what it does now.
+    Hold,
+}
+
 /// `awm.image_norm`: applied as `(x/255 - mean)/std` per channel.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 pub struct ImageNorm {
@@ -92,6 +105,8 @@ pub struct GraphMeta {
     pub action_units: Option<String>,
     /// `awm.image_norm`, image encoder.
     pub image_norm: Option<ImageNorm>,
+    /// The `"mode"` of `awm.frame_cond` (world model; [`FrameCondMode::Plan`] when absent).
+    pub frame_cond: FrameCondMode,
     /// Every metadata entry as found.
     pub raw: BTreeMap<String, String>,
     /// Input names and resolved shapes, contract order.
@@ -257,6 +272,29 @@ impl Contract {
             }
         });
 
+        let frame_cond = match md.get("awm.frame_cond") {
+            None => FrameCondMode::Plan,
+            Some(v) => match serde_json::from_str::<serde_json::Value>(v) {
+                Ok(doc) => match doc.get("mode") {
+                    None => FrameCondMode::Plan,
+                    Some(m) if m == "plan" => FrameCondMode::Plan,
+                    Some(m) if m == "hold" => FrameCondMode::Hold,
+                    Some(m) => {
+                        bad.push(format!(
+                            "metadata awm.frame_cond: expected \"mode\" \"plan\" or \"hold\", found {m}"
+                        ));
+                        FrameCondMode::Plan
+                    }
+                },
+                Err(e) => {
+                    bad.push(format!(
+                        "metadata awm.frame_cond: expected JSON, found {v:?} ({e})"
+                    ));
+                    FrameCondMode::Plan
+                }
+            },
+        };
+
         let inputs = check_side("input", &spec.inputs, &info.inputs, &dims, &mut bad);
         let outputs = check_side("output", &spec.outputs, &info.outputs, &dims, &mut bad);
 
@@ -278,6 +316,7 @@ impl Contract {
             action_frame: md.get("awm.action_frame").cloned(),
             action_units: md.get("awm.action_units").cloned(),
             image_norm,
+            frame_cond,
             raw: md.clone(),
             inputs,
             outputs,

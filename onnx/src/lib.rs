@@ -13,7 +13,7 @@ pub mod noise;
 pub mod pipeline;
 pub mod proto;
 
-pub use contract::{Contract, GraphMeta, ImageNorm};
+pub use contract::{Contract, FrameCondMode, GraphMeta, ImageNorm};
 pub use engine::{EngineConfig, EngineKind, GraphSession, Provider, Runtime};
 pub use error::{GraphId, NonFinite, OnnxError, TickError};
 pub use flow::{FlowScratch, Integrator, integrate};

@@ -212,3 +212,41 @@ fn parser_reads_ops_and_opsets() {
     assert_eq!(info.opsets, [(String::new(), 13)]);
     assert_eq!(info.inputs.len(), 4);
 }
+
+#[test]
+fn the_frame_condition_mode_is_read_and_checked() {
+    use awm_onnx::FrameCondMode;
+    let m = check(&world_model_field(), "world_model_field").unwrap();
+    assert_eq!(m.frame_cond, FrameCondMode::Plan, "absent: plan");
+    for (doc, want) in [
+        (r#"{"token_period_s": 0.08}"#, FrameCondMode::Plan),
+        (r#"{"mode": "plan"}"#, FrameCondMode::Plan),
+        (
+            r#"{"mode": "hold", "token_period_s": 0.08}"#,
+            FrameCondMode::Hold,
+        ),
+    ] {
+        let mut g = world_model_field();
+        g.meta("awm.frame_cond", doc);
+        assert_eq!(
+            check(&g, "world_model_field").unwrap().frame_cond,
+            want,
+            "{doc}"
+        );
+    }
+    for (doc, want) in [
+        (
+            r#"{"mode": "later"}"#,
+            r#"metadata awm.frame_cond: expected "mode" "plan" or "hold", found "later""#,
+        ),
+        (
+            "hold",
+            "metadata awm.frame_cond: expected JSON, found \"hold\"",
+        ),
+    ] {
+        let mut g = world_model_field();
+        g.meta("awm.frame_cond", doc);
+        let all = mismatches(check(&g, "world_model_field")).join("\n");
+        assert!(all.contains(want), "missing {want:?} in\n{all}");
+    }
+}

@@ -155,6 +155,10 @@ class TrainConfig:
     ae_pitch_weight: float = 1.0
     # policy_obs sees each latent token's change from the one before (DeltaPolicyObs).
     policy_obs_deltas: bool = False
+    # The world model's frame condition (FRAME_COND_MODES): "plan", the previous chunk's plan
+    # over the future tokens (the world model is told when the robot will let go); "hold", the
+    # velocity executed now, held (what will be heard if the robot keeps on).
+    frame_cond: str = "plan"
     release_window_s: float = 1.0
     release_after_s: float = 0.3
     seed: int = 0
@@ -247,16 +251,25 @@ def fbank(wav: Path, out: Path, calib: Path, awm: Path) -> np.ndarray:
 # --------------------------------------------------------------------------------------------------
 # The daemon's view of an episode
 # --------------------------------------------------------------------------------------------------
+# The frame condition's modes (the world model's `awm.frame_cond` "mode"; absent = "plan").
+FRAME_COND_MODES = ("plan", "hold")
+
+
 def fill_frame_cond(prev_chunk: np.ndarray | None, age_s: float, l_out: int, token_s: float,
-                    step_s: float = CHUNK_STEP_S) -> np.ndarray:
-    """daemon/src/tick.rs `fill_frame_cond`: token k = the previous chunk at
-    age + (k + 0.5)·token, linearly interpolated between its steps; zeros past its horizon."""
+                    step_s: float = CHUNK_STEP_S, mode: str = "plan") -> np.ndarray:
+    """daemon/src/tick.rs `fill_frame_cond`. "plan": token k = the previous chunk at
+    age + (k + 0.5)·token, linearly interpolated between its steps; zeros past its horizon.
+    "hold": every token = the previous chunk now (at age), the velocity the robot executes:
+    the world model predicts what will be heard if the robot keeps doing what it does, and
+    never sees the decisions the chunk plans further on; zeros when now is past its horizon."""
+    if mode not in FRAME_COND_MODES:
+        raise ValueError(f"frame condition mode {mode!r}: one of {FRAME_COND_MODES}")
     out = np.zeros((l_out, 6), np.float32)
     if prev_chunk is None:
         return out
     steps = prev_chunk.shape[0]
     for k in range(l_out):
-        p = (age_s + (k + 0.5) * token_s) / step_s
+        p = (age_s + (k + 0.5) * token_s) / step_s if mode == "plan" else age_s / step_s
         if p >= steps:
             break
         i0 = int(math.floor(p))
@@ -307,7 +320,8 @@ def pad_features(feats: np.ndarray, press_sample: int | None, t_in: int, t_out: 
     return np.ascontiguousarray(np.concatenate([front, feats, back]), dtype=np.float32)
 
 
-def load_episode(ep: "wd.Episode", feats: np.ndarray, cfg: ModelConfig, tail_s: float) -> EpisodeData:
+def load_episode(ep: "wd.Episode", feats: np.ndarray, cfg: ModelConfig, tail_s: float,
+                 frame_cond: str = "plan") -> EpisodeData:
     t = ep.n_ticks
     n_avail = np.array([wd.fbank_frames_available(i) for i in range(t)], np.int64)
     if n_avail[-1] > feats.shape[0]:
@@ -318,7 +332,8 @@ def load_episode(ep: "wd.Episode", feats: np.ndarray, cfg: ModelConfig, tail_s: 
     # The frame condition is the previous tick's chunk *as executed* (in the daemon, the policy's
     # chunk, which the streamer then executes): `plans`, which differ from the labels only during
     # a late-release perturbation.
-    fc = np.stack([fill_frame_cond(ep.plans[i - 1] if i > 0 else None, TICK_S, cfg.l_out, token_s)
+    fc = np.stack([fill_frame_cond(ep.plans[i - 1] if i > 0 else None, TICK_S, cfg.l_out, token_s,
+                                   mode=frame_cond)
                    for i in range(t)])
     drop = max(0, int(round((tail_s - KEEP_TAIL_S) / TICK_S))) if tail_s > KEEP_TAIL_S else 0
     return EpisodeData(
@@ -329,13 +344,13 @@ def load_episode(ep: "wd.Episode", feats: np.ndarray, cfg: ModelConfig, tail_s: 
 
 
 def load_demos(demos: Path, calib: Path, awm: Path, feat_dir: Path, cfg: ModelConfig,
-               log=print) -> list[EpisodeData]:
+               log=print, frame_cond: str = "plan") -> list[EpisodeData]:
     ds = wd.load_dataset(demos)
     tail_s = float(ds.meta.get("tail_s", 0.25))
     out = []
     for ep in ds:
         feats = fbank(ep.path / ep.meta["files"]["audio"], feat_dir / f"{ep.path.name}.npy", calib, awm)
-        out.append(load_episode(ep, feats, cfg, tail_s))
+        out.append(load_episode(ep, feats, cfg, tail_s, frame_cond))
     log(f"{len(out)} episodes, {sum(e.frames.shape[0] for e in out)} ticks "
         f"({sum(len(e.train_ticks) for e in out)} for training), features via {awm}")
     return out
@@ -884,7 +899,7 @@ CHECKPOINT_FORMAT = "awm-water-checkpoint-1"
 # What the autoencoder and the world model depend on: a checkpoint resumes only a run that agrees.
 RESUME_KEYS = ("model", "ae_steps", "wm_steps", "ae_batch", "wm_batch", "lr", "weight_decay", "warmup_steps",
                "lambda_fm", "lambda_v", "context_dropout", "max_grad_norm", "frame_cond_init_gain",
-               "world_model_parametrisation", "ae_pitch_weight", "seed")
+               "world_model_parametrisation", "ae_pitch_weight", "seed", "frame_cond")
 
 
 def check_resumable(ckpt: dict, tc: TrainConfig) -> None:
@@ -892,8 +907,10 @@ def check_resumable(ckpt: dict, tc: TrainConfig) -> None:
     if ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{ckpt.get('source', 'checkpoint')}: not a {CHECKPOINT_FORMAT} checkpoint")
     have = ckpt["train_config"]
-    diff = [f"{k}: checkpoint {have.get(k)!r}, this run {getattr(tc, k)!r}" for k in RESUME_KEYS
-            if have.get(k) != getattr(tc, k)]
+    # A key a checkpoint predates had its default value then.
+    default = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    diff = [f"{k}: checkpoint {have.get(k, default[k])!r}, this run {getattr(tc, k)!r}" for k in RESUME_KEYS
+            if have.get(k, default[k]) != getattr(tc, k)]
     if diff:
         raise ValueError(f"{ckpt.get('source', 'checkpoint')} was trained with other settings: " + "; ".join(diff))
 
@@ -915,7 +932,7 @@ def load_checkpoint(path: Path) -> dict:
 # --------------------------------------------------------------------------------------------------
 def export_bundle(modules: dict[str, nn.Module], cfg: ModelConfig, out_dir: Path, *, variant: str,
                   seed: int, command: str | None, dataset: dict, calib: Path, training: dict,
-                  notes: str = "", cache: dict | None = None) -> dict:
+                  notes: str = "", cache: dict | None = None, frame_cond: str = "plan") -> dict:
     """Writes the six graphs (awm.trained = "true"), calib.toml, training.json and manifest.json.
     ``cache`` (a dict kept across calls) reuses the export of a module already exported."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -936,6 +953,13 @@ def export_bundle(modules: dict[str, nn.Module], cfg: ModelConfig, out_dir: Path
         if graph in POLICY_GRAPHS:  # the audio graphs stay byte-identical across variants
             meta["awm.variant"] = variant
         meta["awm.dataset_seed"] = str(dataset.get("seed"))
+        if graph == "world_model_field" and frame_cond != "plan":  # absent "mode" = "plan"
+            doc = json.loads(meta["awm.frame_cond"])
+            doc["mode"] = frame_cond
+            doc["meaning"] = ("the end-effector velocity (vx, vy, vz, wx, wy, wz) the latest action chunk "
+                              "commands now, the same on every future token (the robot keeps on); zeros "
+                              "where unknown")
+            meta["awm.frame_cond"] = json.dumps(doc)
         del model.metadata_props[:]
         for k, v in meta.items():
             p = model.metadata_props.add()
@@ -958,6 +982,7 @@ def export_bundle(modules: dict[str, nn.Module], cfg: ModelConfig, out_dir: Path
         "seed": seed,
         "dims": cfg.dims(),
         "default_steps": {"world_model_field": cfg.world_model_steps, "policy_field": cfg.policy_steps},
+        "frame_cond": frame_cond,
         "command": command,
         "dataset": dataset,
         "calib": {"file": "calib.toml", "sha256": sha256_bytes((out_dir / "calib.toml").read_bytes()),

@@ -118,10 +118,11 @@ def image_tensor(frame: np.ndarray, cfg) -> np.ndarray:
 
 
 def run_episode(sessions: dict, ep: water.EpisodeData, cfg, steps: tuple[int, int], seed: int,
-                frame_cond: str = "expert", wm_metrics: bool = True) -> dict:
+                frame_cond: str = "expert", wm_metrics: bool = True, mode: str = "plan") -> dict:
     """All daemon ticks of one episode through the graphs; returns per-tick records.
     ``frame_cond``: "expert" (the expert's previous chunk, as in training) or "policy" (the
-    policy's own previous chunk, as the daemon does; zeros at the first tick)."""
+    policy's own previous chunk, as the daemon does; zeros at the first tick); ``mode`` the
+    bundle's frame-condition mode (water.FRAME_COND_MODES)."""
     rng = np.random.default_rng(seed)
     fps = water.wd.FBANK_FRAME_SHIFT / 44100.0
     t_in, t_out = cfg.t_in, cfg.t_out
@@ -133,7 +134,8 @@ def run_episode(sessions: dict, ep: water.EpisodeData, cfg, steps: tuple[int, in
         if n < t_in:
             continue  # the daemon skips ticks while the window fills
         spec = ep.window(i, t_in)[None, None].astype(np.float32)
-        fc = ep.frame_cond[i] if frame_cond == "expert" else water.fill_frame_cond(prev, water.TICK_S, cfg.l_out, token_s)
+        fc = ep.frame_cond[i] if frame_cond == "expert" else water.fill_frame_cond(prev, water.TICK_S, cfg.l_out, token_s,
+                                                                                              mode=mode)
         out = ort_tick(sessions, spec, image_tensor(ep.frames[i], cfg), fc[None],
                        rng.standard_normal((1, cfg.l_out, cfg.latent_channels)).astype(np.float32),
                        rng.standard_normal((1, cfg.horizon, cfg.action_dim)).astype(np.float32),
@@ -292,11 +294,12 @@ def check(model_dir: Path, episodes: list[water.EpisodeData], seed: int = 0, log
     results, releases = [], []
     own = []
     for k, ep in enumerate(episodes):
-        res = run_episode(sessions, ep, cfg, steps, seed * 100003 + ep.seed, "expert", wm_metrics)
+        mode = manifest.get("frame_cond", "plan")
+        res = run_episode(sessions, ep, cfg, steps, seed * 100003 + ep.seed, "expert", wm_metrics, mode)
         results.append(res)
         rel = release_analysis(ep, res["ticks"])
         releases.append(rel)
-        res2 = run_episode(sessions, ep, cfg, steps, seed * 100003 + ep.seed, "policy", False)
+        res2 = run_episode(sessions, ep, cfg, steps, seed * 100003 + ep.seed, "policy", False, mode)
         rel2 = release_analysis(ep, res2["ticks"])
         own.append(rel2)
         log(f"  {model_dir.name} seed {ep.seed}: expert release tick {rel['expert_release_tick']}, "

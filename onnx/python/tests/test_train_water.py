@@ -148,6 +148,13 @@ def test_daemon_view_of_an_episode(smoke):
     assert np.array_equal(water.fill_frame_cond(None, 0.05, 32, 0.08), np.zeros((32, 6), np.float32))
     assert np.array_equal(ep.frame_cond[5], water.fill_frame_cond(ep.actions[4], 0.05, 32, 0.08))
     assert not ep.frame_cond[0].any()
+    # "hold" (tick.rs's frame_cond_hold_... test): the velocity now on every token.
+    chunk[:, 5] = -np.arange(16)
+    fc = water.fill_frame_cond(chunk, 0.075, 32, 0.08, mode="hold")
+    assert np.allclose(fc[:, 0], 1.5) and np.allclose(fc[:, 5], -1.5)
+    assert not water.fill_frame_cond(chunk, 0.9, 32, 0.08, mode="hold").any()
+    with pytest.raises(ValueError, match="frame condition mode"):
+        water.fill_frame_cond(chunk, 0.0, 32, 0.08, mode="later")
 
 
 def test_image_preprocessing_matches_the_camera_crate():
@@ -405,6 +412,32 @@ def test_a_dagger_round_relabels_closed_loop_trials_and_trains_on_them(smoke, tm
     for g in ("audio_encoder", "world_model_field", "audio_decoder"):
         assert new[g] == old[g], g
     assert new["policy_field"] != old["policy_field"]
+
+
+def test_a_hold_frame_condition_is_trained_exported_and_run_by_the_daemon(smoke, tmp_path):
+    """--frame-cond hold: the world model's training condition is the executed velocity held on
+    every token; the graph's awm.frame_cond says so (the daemon reads it); a checkpoint of the
+    other mode is refused."""
+    import subprocess
+
+    with pytest.raises(ValueError, match="frame_cond: checkpoint 'plan', this run 'hold'"):
+        _resume(smoke, tmp_path, "--frame-cond", "hold")
+    out = tmp_path / "hold"
+    rc = train_water.main(["train", "--demos", str(smoke["demos"]), "--preset", "smoke", "--awm", str(AWM_BIN),
+                           "--policy-episodes", "0", "--image-size", "32", "--tail-s", "0.25",
+                           "--frame-cond", "hold", "--work", str(smoke["root"] / "work"), "--out", str(out)])
+    assert rc == 0
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["frame_cond"] == "hold" and json.loads((smoke["out"] / "manifest.json").read_text())["frame_cond"] == "plan"
+    meta = {p.key: p.value for p in onnx.load(out / "world_model_field.onnx").metadata_props}
+    assert json.loads(meta["awm.frame_cond"])["mode"] == "hold"
+    plan_meta = {p.key: p.value for p in onnx.load(smoke["out"] / "world_model_field.onnx").metadata_props}
+    assert "mode" not in json.loads(plan_meta["awm.frame_cond"]), "plan bundles stay as they were"
+    # The daemon loads it (the contract check reads the mode) and runs closed loop.
+    r = subprocess.run([str(AWM_BIN), "eval", "water", "--models", str(out), "--trials", "1", "--seed", "300",
+                        "--time-limit", "2", "--engine", "tract", "--json"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["per_trial"][0]["model_ticks"] > 0
 
 
 def test_binaries_are_built_from_this_checkout_before_use(tmp_path, monkeypatch):
