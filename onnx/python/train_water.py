@@ -295,8 +295,8 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--policy-obs-deltas", action="store_true",
                    help="policy_obs reads each latent token's change from the one before (water.DeltaPolicyObs)")
     t.add_argument("--frame-cond", choices=water.FRAME_COND_MODES,
-                   help="the world model's frame condition: plan (default: the previous chunk over the "
-                        "future tokens) or hold (the velocity executed now, on every token)")
+                   help="the world model's frame condition: hold (default: the velocity executed now, on "
+                        "every future token) or plan (the previous chunk over the future tokens)")
     t.add_argument("--policy-episodes", type=int, default=POLICY_EPISODES,
                    help="train the policies on this many further episodes (seeds after --seed + "
                         "--episodes), with world-model predictions of unseen futures; 0: on the "

@@ -155,10 +155,11 @@ class TrainConfig:
     ae_pitch_weight: float = 1.0
     # policy_obs sees each latent token's change from the one before (DeltaPolicyObs).
     policy_obs_deltas: bool = False
-    # The world model's frame condition (FRAME_COND_MODES): "plan", the previous chunk's plan
-    # over the future tokens (the world model is told when the robot will let go); "hold", the
-    # velocity executed now, held (what will be heard if the robot keeps on).
-    frame_cond: str = "plan"
+    # The world model's frame condition (FRAME_COND_MODES): "hold", the velocity executed now,
+    # held on every future token (what will be heard if the robot keeps on); "plan", the previous
+    # chunk's plan over the future tokens (the world model is told when the robot will let go:
+    # the bundles before "hold", 16 / 30 against 22 / 30 closed loop, water/README.md).
+    frame_cond: str = "hold"
     release_window_s: float = 1.0
     release_after_s: float = 0.3
     seed: int = 0
@@ -902,13 +903,18 @@ RESUME_KEYS = ("model", "ae_steps", "wm_steps", "ae_batch", "wm_batch", "lr", "w
                "world_model_parametrisation", "ae_pitch_weight", "seed", "frame_cond")
 
 
+# Settings whose default changed after checkpoints without them were written.
+LEGACY_DEFAULTS = {"frame_cond": "plan"}
+
+
 def check_resumable(ckpt: dict, tc: TrainConfig) -> None:
     """A checkpoint made with other autoencoder or world-model settings is an error naming them."""
     if ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{ckpt.get('source', 'checkpoint')}: not a {CHECKPOINT_FORMAT} checkpoint")
     have = ckpt["train_config"]
-    # A key a checkpoint predates had its default value then.
-    default = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    # A key a checkpoint predates had the value it had then: the default, except where the
+    # default changed since (LEGACY_DEFAULTS).
+    default = {f.name: f.default for f in dataclasses.fields(TrainConfig)} | LEGACY_DEFAULTS
     diff = [f"{k}: checkpoint {have.get(k, default[k])!r}, this run {getattr(tc, k)!r}" for k in RESUME_KEYS
             if have.get(k, default[k]) != getattr(tc, k)]
     if diff:

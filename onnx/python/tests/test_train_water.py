@@ -2,6 +2,7 @@
 the awm binary, a few steps of every stage on a tiny configuration, export of both bundles,
 contract validation and a tick through onnxruntime. Plus checks of the bundled trained models."""
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -9,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 import pytest
+import torch
 
 import train_water
 from awm_models import water
@@ -414,30 +416,38 @@ def test_a_dagger_round_relabels_closed_loop_trials_and_trains_on_them(smoke, tm
     assert new["policy_field"] != old["policy_field"]
 
 
-def test_a_hold_frame_condition_is_trained_exported_and_run_by_the_daemon(smoke, tmp_path):
-    """--frame-cond hold: the world model's training condition is the executed velocity held on
-    every token; the graph's awm.frame_cond says so (the daemon reads it); a checkpoint of the
-    other mode is refused."""
+def test_the_frame_condition_modes_are_trained_exported_and_run_by_the_daemon(smoke, tmp_path):
+    """The default, "hold": the world model's training condition is the executed velocity held
+    on every token, and the graph's awm.frame_cond says so (the daemon reads it). --frame-cond
+    plan gives graphs as before "hold" existed (no "mode"). A checkpoint of the other mode is
+    refused; one that predates the setting counts as "plan"."""
     import subprocess
 
+    with pytest.raises(ValueError, match="frame_cond: checkpoint 'hold', this run 'plan'"):
+        _resume(smoke, tmp_path, "--frame-cond", "plan")
+    ckpt = torch.load(smoke["checkpoint"], map_location="cpu", weights_only=False)
+    del ckpt["train_config"]["frame_cond"]
+    ckpt["source"] = "old.pt"
     with pytest.raises(ValueError, match="frame_cond: checkpoint 'plan', this run 'hold'"):
-        _resume(smoke, tmp_path, "--frame-cond", "hold")
-    out = tmp_path / "hold"
+        water.check_resumable(ckpt, dataclasses.replace(water.PRESETS["smoke"], ae_pitch_weight=1.0,
+                                                        seed=ckpt["train_config"]["seed"]))
+    out = tmp_path / "plan"
     rc = train_water.main(["train", "--demos", str(smoke["demos"]), "--preset", "smoke", "--awm", str(AWM_BIN),
                            "--policy-episodes", "0", "--image-size", "32", "--tail-s", "0.25",
-                           "--frame-cond", "hold", "--work", str(smoke["root"] / "work"), "--out", str(out)])
+                           "--frame-cond", "plan", "--work", str(smoke["root"] / "work"), "--out", str(out)])
     assert rc == 0
-    man = json.loads((out / "manifest.json").read_text())
-    assert man["frame_cond"] == "hold" and json.loads((smoke["out"] / "manifest.json").read_text())["frame_cond"] == "plan"
-    meta = {p.key: p.value for p in onnx.load(out / "world_model_field.onnx").metadata_props}
-    assert json.loads(meta["awm.frame_cond"])["mode"] == "hold"
-    plan_meta = {p.key: p.value for p in onnx.load(smoke["out"] / "world_model_field.onnx").metadata_props}
-    assert "mode" not in json.loads(plan_meta["awm.frame_cond"]), "plan bundles stay as they were"
-    # The daemon loads it (the contract check reads the mode) and runs closed loop.
-    r = subprocess.run([str(AWM_BIN), "eval", "water", "--models", str(out), "--trials", "1", "--seed", "300",
-                        "--time-limit", "2", "--engine", "tract", "--json"], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["per_trial"][0]["model_ticks"] > 0
+    meta = lambda d: {p.key: p.value for p in onnx.load(d / "world_model_field.onnx").metadata_props}
+    assert json.loads((out / "manifest.json").read_text())["frame_cond"] == "plan"
+    assert "mode" not in json.loads(meta(out)["awm.frame_cond"]), "plan graphs stay as they were"
+    assert json.loads((smoke["out"] / "manifest.json").read_text())["frame_cond"] == "hold"
+    assert json.loads(meta(smoke["out"])["awm.frame_cond"])["mode"] == "hold"
+    # The daemon loads both (the contract check reads the mode) and runs them closed loop.
+    for bundle in (out, smoke["out"]):
+        r = subprocess.run([str(AWM_BIN), "eval", "water", "--models", str(bundle), "--trials", "1",
+                            "--seed", "300", "--time-limit", "2", "--engine", "tract", "--json"],
+                           capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout)["per_trial"][0]["model_ticks"] > 0
 
 
 def test_binaries_are_built_from_this_checkout_before_use(tmp_path, monkeypatch):
