@@ -232,6 +232,16 @@ fn missing_and_corrupt_files_fail_pipeline_load() {
     );
 }
 
+/// A spectrogram, an image and a frame condition for the synthetic graphs.
+fn tick_inputs() -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let spec = (0..(T_IN * M)).map(|i| (i as f32 * 0.37).sin()).collect();
+    let img = (0..3 * 224 * 224).map(|i| (i % 7) as f32 * 0.1).collect();
+    let fc = (0..(L_OUT * C_F))
+        .map(|i| (i as f32 * 0.11).cos() * 0.05)
+        .collect();
+    (spec, img, fc)
+}
+
 #[test]
 fn tick_is_deterministic_per_seed_and_rollout_chains_context() {
     let dir = tempfile::tempdir().unwrap();
@@ -244,11 +254,7 @@ fn tick_is_deterministic_per_seed_and_rollout_chains_context() {
     let mut p = Pipeline::load(&cfg).unwrap();
     assert_eq!((p.world_steps(), p.policy_steps()), (4, 4));
     assert_eq!(p.dims().d_obs, D_OBS as usize);
-    let spec: Vec<f32> = (0..(T_IN * M)).map(|i| (i as f32 * 0.37).sin()).collect();
-    let fc: Vec<f32> = (0..(L_OUT * C_F))
-        .map(|i| (i as f32 * 0.11).cos() * 0.05)
-        .collect();
-    let img: Vec<f32> = (0..3 * 224 * 224).map(|i| (i % 7) as f32 * 0.1).collect();
+    let (spec, img, fc) = tick_inputs();
     let inp = TickInput {
         spec: &spec,
         image: &img,
@@ -287,11 +293,7 @@ fn tick_is_deterministic_per_seed_and_rollout_chains_context() {
 fn noise_modes_fresh_fixed_and_zero() {
     let dir = tempfile::tempdir().unwrap();
     write_all(dir.path(), false);
-    let spec: Vec<f32> = (0..(T_IN * M)).map(|i| (i as f32 * 0.37).sin()).collect();
-    let fc: Vec<f32> = (0..(L_OUT * C_F))
-        .map(|i| (i as f32 * 0.11).cos() * 0.05)
-        .collect();
-    let img: Vec<f32> = (0..3 * 224 * 224).map(|i| (i % 7) as f32 * 0.1).collect();
+    let (spec, img, fc) = tick_inputs();
     let inp = TickInput {
         spec: &spec,
         image: &img,
