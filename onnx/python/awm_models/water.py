@@ -20,8 +20,10 @@ The data path is the daemon's, step for step:
     frames. Demonstrations are recorded with `--tail-s 3.0` so real future exists wherever the
     expert is still moving; of the tail, the first second of ticks is kept ("stay still").
 * **Frame condition**: the daemon's `fill_frame_cond` (daemon/src/tick.rs) of the previous tick's
-  chunk — here the expert's chunk at tick i − 1 (zeros at tick 0), 50 ms old, resampled onto the
-  80 ms future tokens, zero past its 800 ms horizon.
+  chunk — here the expert's chunk at tick i − 1 as executed (zeros at tick 0), 50 ms old. Mode
+  "hold" (`TrainConfig.frame_cond`, the default): its velocity now on all 32 future tokens; mode
+  "plan": resampled onto the 80 ms future tokens, zero past its 800 ms horizon. The low-level
+  loaders default to "plan", the meaning of bundles that do not say.
 * **Camera**: the frame of tick i through the daemon's `Preprocessor` (whole frame, bilinear
   half-pixel resize without anti-aliasing to 224×224, the same as PyTorch's
   `F.interpolate(bilinear, align_corners=False)`, ImageNet normalisation, NCHW).
