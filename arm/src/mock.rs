@@ -5,8 +5,9 @@
 //!   orientation), clamped per axis to the velocity limits, and the measured velocity follows it
 //!   with at most the per-axis acceleration limit (so stopping also decelerates, like an arm).
 //! * Position integrates the linear velocity, within the rigid stops (`stop_min_m` /
-//!   `stop_max_m`: at one, the position rests on it and the velocity into it is zero); orientation integrates the base-frame angular
-//!   velocity with the exact quaternion exponential (`q ← exp(ω·dt/2) ⊗ q`, renormalised).
+//!   `stop_max_m`: at one, the position rests on it and the velocity into it is zero).
+//!   Orientation integrates the base-frame angular velocity with the exact quaternion
+//!   exponential (`q ← exp(ω·dt/2) ⊗ q`, renormalised).
 //!
 //! Pure logic: time only advances through the `now` arguments, in steps of `1 / rate_hz`.
 

@@ -27,6 +27,7 @@ use std::process::{Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+use awm_core::geom;
 use awm_daemon::config::{DaemonConfig, EMBEDDED_DEFAULT, EMBEDDED_SOURCE};
 use awm_ipc::{ArmState, AwmNode, IpcSettings, Telemetry, TwistCommand, services};
 use awm_water::{SAMPLE_RATE, Scene, SceneConfig};
@@ -159,13 +160,13 @@ fn arm_toml(position: [f64; 3], orientation: [f64; 4], scene: &SceneConfig) -> R
     let mut mock = toml::Table::new();
     mock.insert("initial_position".into(), arr(&position));
     mock.insert("initial_orientation".into(), arr(&orientation));
-    if let Some((axis, sign)) = face_stop(scene) {
-        let (key, mut stop) = if sign > 0.0 {
+    if let Some((axis, face)) = face_stop(scene) {
+        let (key, mut stop) = if face.push > 0.0 {
             ("stop_max_m", [f64::INFINITY; 3])
         } else {
             ("stop_min_m", [f64::NEG_INFINITY; 3])
         };
-        stop[axis] = face_coordinate(scene, axis);
+        stop[axis] = face.at;
         mock.insert(key.into(), arr(&stop));
     }
     let mut t = toml::Table::new();
@@ -173,19 +174,25 @@ fn arm_toml(position: [f64; 3], orientation: [f64; 4], scene: &SceneConfig) -> R
     toml::to_string(&t).context("writing the arm configuration")
 }
 
-/// The base axis the button is pushed along and the push's sign (`±1`), when the axis is one.
-fn face_stop(scene: &SceneConfig) -> Option<(usize, f64)> {
-    let a = scene.dispenser.button_axis;
-    let n = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
-    (0..3).find_map(|i| ((a[i].abs() / n - 1.0).abs() < 1e-9).then(|| (i, a[i].signum())))
+/// Where the dispenser's face stops the tool along one base axis.
+struct Face {
+    /// The push's direction along the axis, ±1.
+    push: f64,
+    /// The face's coordinate on the axis: the button at its full travel, m.
+    at: f64,
 }
 
-/// The face's coordinate along base axis `axis`: the button at its full travel.
-fn face_coordinate(scene: &SceneConfig, axis: usize) -> f64 {
+/// The base axis the button is pushed along and its face, when the button's axis is a base axis.
+fn face_stop(scene: &SceneConfig) -> Option<(usize, Face)> {
     let d = &scene.dispenser;
-    let a = d.button_axis;
-    let n = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
-    d.button_position_m[axis] + d.button_travel_m * a[axis] / n
+    let a = geom::normalize(d.button_axis);
+    (0..3).find(|&i| (a[i].abs() - 1.0).abs() < 1e-9).map(|i| {
+        let face = Face {
+            push: a[i].signum(),
+            at: d.button_position_m[i] + d.button_travel_m * a[i],
+        };
+        (i, face)
+    })
 }
 
 /// The last `n` lines of a log file.
