@@ -333,8 +333,8 @@ pub fn json_str(v: &str) -> String {
     s
 }
 
-/// Pins the calling thread to `cpu`, or by default to the last CPU it may run on (CPU 0 takes
-/// most interrupts). Returns the CPU, or why pinning failed (the benchmark then runs unpinned).
+/// Pins the calling thread to `cpu`, or by default to the last CPU it may run on now (CPU 0
+/// takes most interrupts). Returns the CPU, or why pinning failed (the benchmark then runs unpinned).
 pub fn pin_thread(cpu: Option<usize>) -> Result<usize, String> {
     // SAFETY: cpu_set_t is plain data; the libc calls get valid pointers and sizes.
     unsafe {
@@ -349,16 +349,19 @@ pub fn pin_thread(cpu: Option<usize>) -> Result<usize, String> {
         let allowed: Vec<usize> = (0..libc::CPU_SETSIZE as usize)
             .filter(|&c| libc::CPU_ISSET(c, &set))
             .collect();
+        // An explicit CPU may lie outside the current mask: a child process inherits the mask
+        // of the thread that spawned it, so a receiver spawned by a pinned publisher starts
+        // pinned to the publisher's CPU. The kernel still refuses CPUs outside the cpuset.
         let target = match cpu {
-            Some(c) if allowed.contains(&c) => c,
-            Some(c) => return Err(format!("CPU {c} not in the allowed set {allowed:?}")),
+            Some(c) if c < libc::CPU_SETSIZE as usize => c,
+            Some(c) => return Err(format!("CPU {c} is beyond CPU_SETSIZE")),
             None => *allowed.last().ok_or("no CPU allowed")?,
         };
         let mut one: libc::cpu_set_t = std::mem::zeroed();
         libc::CPU_SET(target, &mut one);
         if libc::sched_setaffinity(0, size, &one) != 0 {
             return Err(format!(
-                "sched_setaffinity: {}",
+                "sched_setaffinity to CPU {target} (this thread may run on {allowed:?}): {}",
                 std::io::Error::last_os_error()
             ));
         }

@@ -24,7 +24,9 @@ use awm_ipc::{AwmNode, Frame, IpcSettings, TwistCommand, services};
 
 const MSG: usize = size_of::<TwistCommand>();
 const USAGE: &str = "ipc [--rounds R] [--messages N] [--gap-us G] [--rt] [--json PATH] [--quick]\n  \
-     --rt: SCHED_FIFO 80 for the publisher and (inherited) both receivers";
+     --rt: SCHED_FIFO 80 for the publisher and (inherited) both receivers; the kernel's RT\n  \
+     throttling (kernel.sched_rt_runtime_us, 950000 of 1000000 by default) then stops the spinning\n  \
+     receivers for up to 50 ms a second: their samples are late or lost";
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -52,7 +54,13 @@ fn main() -> Result<()> {
     }
     let dir = std::env::temp_dir().join(format!("awm-bench-ipc-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
-    let pinned = pin_thread(Some(0));
+    // The publisher on the first allowed CPU, each receiver on the last one. The receiver must
+    // be pinned explicitly: a child inherits the CPU mask of the thread that spawns it, so an
+    // "unpinned" receiver would share the publisher's CPU and poll only when the publisher is
+    // descheduled (a scheduler tick, ~4 ms, instead of the transport's latency).
+    let cpus = allowed_cpus();
+    let (pub_cpu, recv_cpu) = (cpus[0], *cpus.last().unwrap_or(&cpus[0]));
+    let pinned = pin_thread(Some(pub_cpu));
     let fifo = if rt {
         // SAFETY: sched_param is plain data; sched_setscheduler on this thread (pid 0).
         let rc = unsafe {
@@ -76,20 +84,32 @@ fn main() -> Result<()> {
 
     let (mut iox, mut uds) = (Vec::new(), Vec::new());
     let (mut iox_lost, mut uds_lost) = (0usize, 0usize);
+    // The CPU mask the receivers report (the same every round: they pin themselves).
+    let mut seen = String::new();
     for round in 0..rounds {
         let root = settings.root_path.display().to_string();
         let out = dir.join(format!("iox{round}.bin"));
-        let got = side(&["iox", &root, &settings.namespace], n, gap_us, &out, |i| {
-            let cmd = TwistCommand::new(MonotonicClock::now(), i, Frame::Tool, [0.1; 3], [0.0; 3]);
-            services::send(&publisher, cmd).map_err(Into::into)
-        })?;
+        let cpu = recv_cpu.to_string();
+        let got = side(
+            &mut seen,
+            &[&cpu, "iox", &root, &settings.namespace],
+            n,
+            gap_us,
+            &out,
+            |i| {
+                let cmd =
+                    TwistCommand::new(MonotonicClock::now(), i, Frame::Tool, [0.1; 3], [0.0; 3]);
+                services::send(&publisher, cmd).map_err(Into::into)
+            },
+        )?;
         iox_lost += n - got.len();
         iox.extend(got);
 
         let out = dir.join(format!("uds{round}.bin"));
         let mut stream: Option<UnixStream> = None;
         let got = side(
-            &["uds", &sock.display().to_string()],
+            &mut seen,
+            &[&cpu, "uds", &sock.display().to_string()],
             n,
             gap_us,
             &out,
@@ -120,8 +140,11 @@ fn main() -> Result<()> {
     r.note(
         "pinning",
         match pinned {
-            Ok(c) => format!("publisher on CPU {c}; receiver unpinned"),
-            Err(e) => format!("publisher not pinned: {e}"),
+            Ok(c) if seen == c.to_string() => {
+                format!("publisher and receivers on CPU {c}: one CPU, the numbers are scheduling")
+            }
+            Ok(c) => format!("publisher on CPU {c}, receivers on CPU {seen}"),
+            Err(e) => format!("publisher not pinned: {e}; receivers on CPU {seen}"),
         },
     );
     r.note("scheduling", fifo);
@@ -131,6 +154,14 @@ fn main() -> Result<()> {
     );
     let a = r.row("publish -> receive", "uds stream (anchor)", &mut uds);
     let o = r.row("publish -> receive", "iceoryx2 (awm)", &mut iox);
+    // `row` sorted `iox`. A lost sample never arrived: count it as later than every received one.
+    r.note(
+        "iceoryx2 p99 with lost samples counted as late",
+        match p99_with_lost(&iox, iox_lost) {
+            Some(ns) => format!("{:.2} us", ns as f64 / 1e3),
+            None => "beyond every received sample (over 1 % lost)".to_string(),
+        },
+    );
     r.ratio("publish -> receive", "uds / iceoryx2", &a, &o);
     print!("{}", r.table());
     if let Some(p) = json {
@@ -149,8 +180,9 @@ fn as_bytes(cmd: &TwistCommand) -> &[u8] {
 }
 
 /// Runs one side: starts the receiver child, sends `n` messages `gap_us` apart, returns the
-/// latencies the child recorded (ns).
+/// latencies the child recorded (ns). `receiver_cpus` gets the CPUs the child said it may run on.
 fn side(
+    receiver_cpus: &mut String,
     child_args: &[&str],
     n: usize,
     gap_us: u64,
@@ -167,9 +199,10 @@ fn side(
     let mut lines = BufReader::new(child.stdout.take().context("child stdout")?);
     let mut line = String::new();
     lines.read_line(&mut line)?;
-    if line.trim() != "READY" {
+    let Some(cpus) = line.trim().strip_prefix("READY ") else {
         bail!("receiver {child_args:?} said {line:?}");
-    }
+    };
+    *receiver_cpus = cpus.to_string();
     std::thread::sleep(Duration::from_millis(100));
     let mut next = Instant::now();
     for i in 0..n as u64 {
@@ -190,7 +223,40 @@ fn side(
         .collect())
 }
 
+/// The nearest-rank 99th percentile of `sorted` received latencies plus `lost` samples that count
+/// as later than all of them; `None` when the rank falls among the lost.
+fn p99_with_lost(sorted: &[u64], lost: usize) -> Option<u64> {
+    let total = sorted.len() + lost;
+    let rank = ((0.99 * total as f64).ceil() as usize).max(1);
+    sorted.get(rank - 1).copied()
+}
+
+/// The allowed CPUs of this thread, comma-separated (what a receiver reports).
+fn mask() -> String {
+    let v: Vec<String> = allowed_cpus().iter().map(usize::to_string).collect();
+    v.join(",")
+}
+
+/// The allowed CPUs of this thread, in order (at least one).
+fn allowed_cpus() -> Vec<usize> {
+    // SAFETY: cpu_set_t is plain data; sched_getaffinity gets a valid pointer and size.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        if libc::sched_getaffinity(0, size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+            return vec![0];
+        }
+        let v: Vec<usize> = (0..libc::CPU_SETSIZE as usize)
+            .filter(|&c| libc::CPU_ISSET(c, &set))
+            .collect();
+        if v.is_empty() { vec![0] } else { v }
+    }
+}
+
+/// A receiver: `child CPU iox ROOT NAMESPACE N OUT` or `child CPU uds SOCKET N OUT`.
 fn child(args: &[String]) -> Result<()> {
+    let cpu: usize = args.first().context("receiver CPU")?.parse()?;
+    pin_thread(Some(cpu)).map_err(anyhow::Error::msg)?;
+    let args = &args[1..];
     let idle = Duration::from_secs(5);
     let (n, out): (usize, &String) = match args[0].as_str() {
         "iox" => (args[3].parse()?, &args[4]),
@@ -204,7 +270,7 @@ fn child(args: &[String]) -> Result<()> {
             let settings = IpcSettings::new(&args[1], args[2].clone());
             let node = AwmNode::open(&settings, "bench-sub")?;
             let sub = services::subscriber(&services::twist_cmd(&node)?)?;
-            println!("READY");
+            println!("READY {}", mask());
             std::io::stdout().flush()?;
             while lat.len() < n && last.elapsed() < idle {
                 if let Some(cmd) = services::receive(&sub)? {
@@ -218,7 +284,7 @@ fn child(args: &[String]) -> Result<()> {
         }
         _ => {
             let mut s = UnixStream::connect(&args[1])?;
-            println!("READY");
+            println!("READY {}", mask());
             std::io::stdout().flush()?;
             s.set_nonblocking(true)?;
             let mut buf = [0u8; MSG];
