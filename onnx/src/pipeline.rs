@@ -36,7 +36,14 @@ pub struct PipelineConfig {
     pub world_noise: NoiseMode,
     /// The policy's initial noise per tick.
     pub policy_noise: NoiseMode,
+    /// Action chunks drawn per tick (1..=[`MAX_POLICY_SAMPLES`], default 1), each from its own
+    /// fresh noise through the same observation; the tick's chunk is their element-wise median
+    /// (per step and axis). More than one needs `policy_noise = "fresh"`.
+    pub policy_samples: u32,
 }
+
+/// The most [`PipelineConfig::policy_samples`].
+pub const MAX_POLICY_SAMPLES: u32 = 15;
 
 impl Default for PipelineConfig {
     fn default() -> Self {
@@ -51,6 +58,7 @@ impl Default for PipelineConfig {
             seed: 0,
             world_noise: NoiseMode::Fresh,
             policy_noise: NoiseMode::Fresh,
+            policy_samples: 1,
         }
     }
 }
@@ -143,6 +151,11 @@ pub struct Pipeline {
     ctx: Vec<f32>,
     world_scratch: FlowScratch,
     policy_scratch: FlowScratch,
+    /// [`PipelineConfig::policy_samples`], the chunks drawn (`samples × H × A`) and one
+    /// element's values across them (the median's scratch).
+    policy_samples: usize,
+    samples: Vec<f32>,
+    column: Vec<f32>,
 }
 
 // Input/output indices fixed by the contract order.
@@ -175,6 +188,19 @@ fn dim(meta: &GraphMeta, k: &str) -> Result<usize, OnnxError> {
 impl Pipeline {
     /// Installs the engine, loads, checks and warms up the six graphs.
     pub fn load(cfg: &PipelineConfig) -> Result<Pipeline, OnnxError> {
+        if !(1..=MAX_POLICY_SAMPLES).contains(&cfg.policy_samples) {
+            return Err(OnnxError::Config(format!(
+                "pipeline.policy_samples = {}: must be 1..={MAX_POLICY_SAMPLES}",
+                cfg.policy_samples
+            )));
+        }
+        if cfg.policy_samples > 1 && cfg.policy_noise != NoiseMode::Fresh {
+            return Err(OnnxError::Config(format!(
+                "pipeline.policy_samples = {} needs policy_noise = \"fresh\" (with {:?} noise \
+                 every sample is the same chunk)",
+                cfg.policy_samples, cfg.policy_noise
+            )));
+        }
         let rt = Runtime::init(&cfg.engine)?;
         let contract = Contract::embedded()?;
         let mut sessions = Vec::new();
@@ -248,6 +274,9 @@ impl Pipeline {
             ctx,
             world_scratch: FlowScratch::new(dims.l_out * dims.c),
             policy_scratch: FlowScratch::new(dims.h * dims.a),
+            policy_samples: cfg.policy_samples as usize,
+            samples: vec![0.0; cfg.policy_samples as usize * dims.h * dims.a],
+            column: vec![0.0; cfg.policy_samples as usize],
             sessions,
         };
         p.reseed(cfg.seed);
@@ -453,29 +482,42 @@ impl Pipeline {
         obs.set_input(OBS_IMG, img.output(0))?;
         obs.run()?;
         pol.set_input(POL_OBS, obs.output(0))?;
-        integrate(
-            self.policy_integrator,
-            self.policy_steps,
-            &mut self.act,
-            &mut self.policy_scratch,
-            |t, x, v, k| {
-                pol.set_input(POL_X, x)?;
-                pol.input_mut(POL_T).fill(t);
-                pol.run_step(k)?;
-                let o = pol.output(0);
-                if o.len() != v.len() {
-                    return Err(TickError::BadBuffer(GraphId::PolicyField));
-                }
-                v.copy_from_slice(o);
-                Ok(())
-            },
-        )?;
-        if let Some(index) = self.act.iter().position(|v| !v.is_finite()) {
-            return Err(TickError::NonFinite(crate::error::NonFinite {
-                graph: GraphId::PolicyField,
-                index,
-                step: self.policy_steps,
-            }));
+        let n = self.act.len();
+        for sample in 0..self.policy_samples {
+            if sample > 0 {
+                // `load` allows several samples only with fresh noise.
+                self.noise.fill_normal(&mut self.act);
+            }
+            integrate(
+                self.policy_integrator,
+                self.policy_steps,
+                &mut self.act,
+                &mut self.policy_scratch,
+                |t, x, v, k| {
+                    pol.set_input(POL_X, x)?;
+                    pol.input_mut(POL_T).fill(t);
+                    pol.run_step(k)?;
+                    let o = pol.output(0);
+                    if o.len() != v.len() {
+                        return Err(TickError::BadBuffer(GraphId::PolicyField));
+                    }
+                    v.copy_from_slice(o);
+                    Ok(())
+                },
+            )?;
+            if let Some(index) = self.act.iter().position(|v| !v.is_finite()) {
+                return Err(TickError::NonFinite(crate::error::NonFinite {
+                    graph: GraphId::PolicyField,
+                    index,
+                    step: self.policy_steps,
+                }));
+            }
+            if self.policy_samples > 1 {
+                self.samples[sample * n..(sample + 1) * n].copy_from_slice(&self.act);
+            }
+        }
+        if self.policy_samples > 1 {
+            median_of_samples(&self.samples, &mut self.column, &mut self.act);
         }
         out.actions.copy_from_slice(&self.act);
         out.current_latents.copy_from_slice(&self.cur);
@@ -519,5 +561,24 @@ impl Pipeline {
             self.ctx.copy_from_slice(&self.fut[tail..]);
         }
         Ok(())
+    }
+}
+
+/// `out[i]` = the median of `samples[s·n + i]` over the `column.len()` samples (`n =
+/// out.len()`); for an even count, the mean of the two middle values. Finite inputs only (the
+/// tick checks each sample first), so the order is total.
+fn median_of_samples(samples: &[f32], column: &mut [f32], out: &mut [f32]) {
+    let n = out.len();
+    let k = column.len();
+    for (i, o) in out.iter_mut().enumerate() {
+        for (s, c) in column.iter_mut().enumerate() {
+            *c = samples[s * n + i];
+        }
+        column.sort_unstable_by(f32::total_cmp);
+        *o = if k % 2 == 1 {
+            column[k / 2]
+        } else {
+            0.5 * (column[k / 2 - 1] + column[k / 2])
+        };
     }
 }

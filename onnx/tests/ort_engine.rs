@@ -142,6 +142,24 @@ fn run_and_tick_allocate_nothing_on_the_rust_side() {
         }
     });
     assert_eq!(n, 0, "Rust allocations in 10 ticks");
+
+    // Three policy samples and their median: the buffers are the load's.
+    let mut p = Pipeline::load(&PipelineConfig {
+        engine: cfg().unwrap(),
+        model_dir: dir.path().to_path_buf(),
+        policy_samples: 3,
+        ..PipelineConfig::default()
+    })
+    .unwrap();
+    for _ in 0..3 {
+        p.tick(&inp, &mut out).unwrap();
+    }
+    let ((), n) = count(|| {
+        for _ in 0..10 {
+            p.tick(&inp, &mut out).unwrap();
+        }
+    });
+    assert_eq!(n, 0, "Rust allocations in 10 ticks of 3 policy samples");
 }
 
 /// Written straight to the process's stderr, past the test harness's capture.

@@ -5,8 +5,8 @@ mod common;
 use std::path::Path;
 
 use awm_onnx::{
-    Contract, EngineConfig, EngineKind, GraphId, GraphSession, Integrator, NoiseMode, OnnxError,
-    Pipeline, PipelineConfig, Runtime, TickError, TickInput,
+    Contract, EngineConfig, EngineKind, GraphId, GraphSession, Integrator, Noise, NoiseMode,
+    OnnxError, Pipeline, PipelineConfig, Runtime, TickError, TickInput,
 };
 use common::*;
 
@@ -351,6 +351,68 @@ fn noise_modes_fresh_fixed_and_zero() {
         (NoiseMode::Zero, NoiseMode::Fixed)
     );
     assert!(serde_json::from_str::<PipelineConfig>(r#"{"policy_noise": "cold"}"#).is_err());
+}
+
+/// `policy_samples = 3`: the tick's chunk is the element-wise median of three chunks, each
+/// integrated from the next fresh draw of the generator through the same observation (checked
+/// against three single-sample ticks given those draws). Bad counts and non-fresh noise are
+/// refused at load.
+#[test]
+fn several_policy_samples_give_their_elementwise_median() {
+    let dir = tempfile::tempdir().unwrap();
+    write_all(dir.path(), false);
+    let (spec, img, fc) = tick_inputs();
+    let inp = TickInput {
+        spec: &spec,
+        image: &img,
+        frame_cond: &fc,
+    };
+    let cfg = |samples: u32| PipelineConfig {
+        model_dir: dir.path().to_path_buf(),
+        seed: 5,
+        policy_samples: samples,
+        ..PipelineConfig::default()
+    };
+    let mut three = Pipeline::load(&cfg(3)).unwrap();
+    let mut got = three.new_output();
+    three.tick(&inp, &mut got).unwrap();
+
+    let mut one = Pipeline::load(&cfg(1)).unwrap();
+    let d = one.dims();
+    let mut noise = Noise::new(5);
+    let mut fut = vec![0.0f32; d.l_out * d.c];
+    noise.fill_normal(&mut fut);
+    let mut chunks = Vec::new();
+    for _ in 0..3 {
+        let mut act = vec![0.0f32; d.h * d.a];
+        noise.fill_normal(&mut act);
+        let mut out = one.new_output();
+        one.tick_with_noise(&inp, &fut, &act, &mut out).unwrap();
+        assert_eq!(out.future_latents, got.future_latents, "one world-model prediction");
+        chunks.push(out.actions);
+    }
+    assert_ne!(chunks[0], chunks[1]);
+    let want: Vec<f32> = (0..d.h * d.a)
+        .map(|i| {
+            let mut v = [chunks[0][i], chunks[1][i], chunks[2][i]];
+            v.sort_by(f32::total_cmp);
+            v[1]
+        })
+        .collect();
+    assert_eq!(got.actions, want);
+    // Not any one sample: the median mixes them.
+    assert!(chunks.iter().all(|c| *c != got.actions));
+
+    for bad in [0, 16] {
+        let e = Pipeline::load(&cfg(bad)).unwrap_err();
+        assert!(e.to_string().contains("pipeline.policy_samples"), "{e}");
+    }
+    let e = Pipeline::load(&PipelineConfig {
+        policy_noise: NoiseMode::Fixed,
+        ..cfg(3)
+    })
+    .unwrap_err();
+    assert!(e.to_string().contains("needs policy_noise = \"fresh\""), "{e}");
 }
 
 #[test]
