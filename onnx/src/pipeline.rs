@@ -376,17 +376,7 @@ impl Pipeline {
             steps,
             &mut self.fut,
             &mut self.world_scratch,
-            |t, x, v, k| {
-                s.set_input(WM_X, x)?;
-                s.input_mut(WM_T).fill(t);
-                s.run_step(k)?;
-                let o = s.output(0);
-                if o.len() != v.len() {
-                    return Err(TickError::BadBuffer(GraphId::WorldModelField));
-                }
-                v.copy_from_slice(o);
-                Ok(())
-            },
+            |t, x, v, k| field_step(s, (WM_X, WM_T), GraphId::WorldModelField, t, x, v, k),
         )
     }
 
@@ -493,17 +483,7 @@ impl Pipeline {
                 self.policy_steps,
                 &mut self.act,
                 &mut self.policy_scratch,
-                |t, x, v, k| {
-                    pol.set_input(POL_X, x)?;
-                    pol.input_mut(POL_T).fill(t);
-                    pol.run_step(k)?;
-                    let o = pol.output(0);
-                    if o.len() != v.len() {
-                        return Err(TickError::BadBuffer(GraphId::PolicyField));
-                    }
-                    v.copy_from_slice(o);
-                    Ok(())
-                },
+                |t, x, v, k| field_step(pol, (POL_X, POL_T), GraphId::PolicyField, t, x, v, k),
             )?;
             if let Some(index) = self.act.iter().position(|v| !v.is_finite()) {
                 return Err(TickError::NonFinite(crate::error::NonFinite {
@@ -562,6 +542,28 @@ impl Pipeline {
         }
         Ok(())
     }
+}
+
+/// One evaluation of a vector field graph: `x` and `t` into the inputs `xt` of `s`, run as
+/// integration step `k`, the velocity into `v`.
+fn field_step(
+    s: &mut GraphSession,
+    xt: (usize, usize),
+    graph: GraphId,
+    t: f32,
+    x: &[f32],
+    v: &mut [f32],
+    k: u32,
+) -> Result<(), TickError> {
+    s.set_input(xt.0, x)?;
+    s.input_mut(xt.1).fill(t);
+    s.run_step(k)?;
+    let o = s.output(0);
+    if o.len() != v.len() {
+        return Err(TickError::BadBuffer(graph));
+    }
+    v.copy_from_slice(o);
+    Ok(())
 }
 
 /// `out[i]` = the median of `samples[s·n + i]` over the `column.len()` samples (`n =

@@ -242,6 +242,22 @@ fn tick_inputs() -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     (spec, img, fc)
 }
 
+/// A folder of the synthetic graphs (`write_all`, unfused) and [`tick_inputs`].
+type Inputs = (Vec<f32>, Vec<f32>, Vec<f32>);
+fn synthetic_tick() -> (tempfile::TempDir, Inputs) {
+    let dir = tempfile::tempdir().unwrap();
+    write_all(dir.path(), false);
+    (dir, tick_inputs())
+}
+
+fn input(t: &Inputs) -> TickInput<'_> {
+    TickInput {
+        spec: &t.0,
+        image: &t.1,
+        frame_cond: &t.2,
+    }
+}
+
 #[test]
 fn tick_is_deterministic_per_seed_and_rollout_chains_context() {
     let dir = tempfile::tempdir().unwrap();
@@ -291,14 +307,8 @@ fn tick_is_deterministic_per_seed_and_rollout_chains_context() {
 /// is deterministic whatever the seed.
 #[test]
 fn noise_modes_fresh_fixed_and_zero() {
-    let dir = tempfile::tempdir().unwrap();
-    write_all(dir.path(), false);
-    let (spec, img, fc) = tick_inputs();
-    let inp = TickInput {
-        spec: &spec,
-        image: &img,
-        frame_cond: &fc,
-    };
+    let (dir, t) = synthetic_tick();
+    let inp = input(&t);
     let load = |mode: NoiseMode, seed: u64| {
         Pipeline::load(&PipelineConfig {
             model_dir: dir.path().to_path_buf(),
@@ -359,14 +369,8 @@ fn noise_modes_fresh_fixed_and_zero() {
 /// refused at load.
 #[test]
 fn several_policy_samples_give_their_elementwise_median() {
-    let dir = tempfile::tempdir().unwrap();
-    write_all(dir.path(), false);
-    let (spec, img, fc) = tick_inputs();
-    let inp = TickInput {
-        spec: &spec,
-        image: &img,
-        frame_cond: &fc,
-    };
+    let (dir, t) = synthetic_tick();
+    let inp = input(&t);
     let cfg = |samples: u32| PipelineConfig {
         model_dir: dir.path().to_path_buf(),
         seed: 5,
@@ -388,7 +392,10 @@ fn several_policy_samples_give_their_elementwise_median() {
         noise.fill_normal(&mut act);
         let mut out = one.new_output();
         one.tick_with_noise(&inp, &fut, &act, &mut out).unwrap();
-        assert_eq!(out.future_latents, got.future_latents, "one world-model prediction");
+        assert_eq!(
+            out.future_latents, got.future_latents,
+            "one world-model prediction"
+        );
         chunks.push(out.actions);
     }
     assert_ne!(chunks[0], chunks[1]);
@@ -412,7 +419,10 @@ fn several_policy_samples_give_their_elementwise_median() {
         ..cfg(3)
     })
     .unwrap_err();
-    assert!(e.to_string().contains("needs policy_noise = \"fresh\""), "{e}");
+    assert!(
+        e.to_string().contains("needs policy_noise = \"fresh\""),
+        "{e}"
+    );
 }
 
 #[test]
