@@ -44,6 +44,10 @@ pub struct WaterWorldOptions {
     /// expert acts through the daemon's own streamer (ensembling, ruckig, limits): the ceiling
     /// a learned policy can reach on this actuation path. The models still run (same timing).
     pub expert_chunks: bool,
+    /// With [`WaterWorldOptions::expert_chunks`]: the expert's configuration
+    /// ([`ExpertConfig::default`]: the anticipating expert; [`ExpertConfig::reactive`]: the
+    /// reactive baseline rule, a pure level threshold).
+    pub expert_config: ExpertConfig,
 }
 
 impl Default for WaterWorldOptions {
@@ -54,6 +58,7 @@ impl Default for WaterWorldOptions {
             camera_period: Duration::from_millis(50),
             tick_work: Duration::ZERO,
             expert_chunks: false,
+            expert_config: ExpertConfig::default(),
         }
     }
 }
@@ -93,7 +98,7 @@ impl WaterWorld {
             return Err(WorldError("water world: camera period is zero".into()));
         }
         let expert = if opts.expert_chunks {
-            let e = Expert::new(ExpertConfig::default(), scene.physics())
+            let e = Expert::new(opts.expert_config, scene.physics())
                 .map_err(|e| WorldError(format!("water world: the expert: {e}")))?;
             Some((e, Resume::for_scene(scene.config())))
         } else {

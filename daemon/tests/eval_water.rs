@@ -563,4 +563,25 @@ fn the_expert_through_the_streamer_fills_every_bottle() {
     assert!(!rt.status.success());
     let err = String::from_utf8_lossy(&rt.stderr);
     assert!(err.contains("--expert"), "{err}");
+
+    // The reactive rule: letting go once the level reads 0.97 is too late on every bottle (the
+    // water runs on for the release delay), where the anticipating expert filled all three.
+    let react = json(&ok(&eval(
+        &[&args[..], &["--expert", "--expert-react", "0.97"]].concat(),
+    )));
+    assert_eq!(react["expert_react"], 0.97);
+    assert_eq!(react["successes"], 0, "{react}");
+    for e in react["per_trial"].as_array().unwrap() {
+        assert_eq!(e["status"], "overflow", "{e}");
+        assert!(e["level_at_release"].as_f64().unwrap() >= 0.97, "{e}");
+    }
+    for bad in [
+        &["--expert-react", "0.9"][..],
+        &["--expert", "--expert-react", "1.5"],
+    ] {
+        let out = eval(&[&args[..], bad].concat());
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("--expert"), "{err}");
+    }
 }

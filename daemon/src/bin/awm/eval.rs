@@ -13,7 +13,7 @@ use awm_daemon::config::{DaemonConfig, workspace_root};
 use awm_daemon::sim::{VirtualOptions, VirtualRunner};
 use awm_daemon::water::{WaterWorld, WaterWorldOptions};
 use awm_onnx::EngineKind;
-use awm_water::{Failure, Scene, SceneConfig, Status};
+use awm_water::{ExpertConfig, Failure, Scene, SceneConfig, Status};
 
 use crate::record::{RecordingWorld, scene_json, trial_dir};
 use crate::relabel::RelabelWorld;
@@ -92,6 +92,11 @@ pub struct WaterArgs {
     /// ceiling of a learned policy on the daemon's actuation path. Virtual time only
     #[arg(long)]
     pub expert: bool,
+    /// With --expert: the expert lets go once the level reaches LEVEL (the reactive rule,
+    /// awm_water::ReleaseRule::React) instead of anticipating: what a policy that releases at
+    /// a fixed level could reach, at best
+    #[arg(long, value_name = "LEVEL", requires = "expert")]
+    pub expert_react: Option<f64>,
 }
 
 /// A path as given if it exists, else under the workspace root.
@@ -265,6 +270,11 @@ pub fn run(args: WaterArgs) -> Result<()> {
         camera_period: Duration::from_millis(cfg.control.period_ms),
         tick_work: Duration::from_secs_f64(cfg.virtual_time.tick_work_ms * 1e-3),
         expert_chunks: args.expert,
+        expert_config: match args.expert_react {
+            Some(l) if l.is_finite() && l > 0.0 && l <= 1.0 => ExpertConfig::reactive(l),
+            Some(l) => bail!("--expert-react {l}: must be a level in (0, 1]"),
+            None => ExpertConfig::default(),
+        },
     };
 
     let jobs = match args.jobs {
@@ -396,6 +406,7 @@ pub fn run(args: WaterArgs) -> Result<()> {
             "successes": successes,
             "baseline": args.baseline,
             "expert": args.expert,
+            "expert_react": args.expert_react,
             "models": dir.display().to_string(),
             "calib": cfg.audio.calib.as_ref().map(|p| p.display().to_string()),
             "seed": args.seed,
