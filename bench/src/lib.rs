@@ -333,40 +333,46 @@ pub fn json_str(v: &str) -> String {
     s
 }
 
+/// The CPUs the calling thread may run on now, ascending (at least one: `[0]` when the mask
+/// cannot be read).
+pub fn allowed_cpus() -> Vec<usize> {
+    // SAFETY: cpu_set_t is plain data; sched_getaffinity gets a valid pointer and size.
+    let v: Vec<usize> = unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        if libc::sched_getaffinity(0, size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+            return vec![0];
+        }
+        (0..libc::CPU_SETSIZE as usize)
+            .filter(|&c| libc::CPU_ISSET(c, &set))
+            .collect()
+    };
+    if v.is_empty() { vec![0] } else { v }
+}
+
 /// Pins the calling thread to `cpu`, or by default to the last CPU it may run on now (CPU 0
 /// takes most interrupts). Returns the CPU, or why pinning failed (the benchmark then runs unpinned).
 pub fn pin_thread(cpu: Option<usize>) -> Result<usize, String> {
-    // SAFETY: cpu_set_t is plain data; the libc calls get valid pointers and sizes.
+    let allowed = allowed_cpus();
+    // An explicit CPU may lie outside the current mask: a child process inherits the mask of
+    // the thread that spawned it, so a receiver spawned by a pinned publisher starts pinned to
+    // the publisher's CPU. The kernel still refuses CPUs outside the cpuset.
+    let target = match cpu {
+        Some(c) if c < libc::CPU_SETSIZE as usize => c,
+        Some(c) => return Err(format!("CPU {c} is beyond CPU_SETSIZE")),
+        None => *allowed.last().ok_or("no CPU allowed")?,
+    };
+    // SAFETY: cpu_set_t is plain data; sched_setaffinity gets a valid pointer and size.
     unsafe {
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        let size = std::mem::size_of::<libc::cpu_set_t>();
-        if libc::sched_getaffinity(0, size, &mut set) != 0 {
-            return Err(format!(
-                "sched_getaffinity: {}",
-                std::io::Error::last_os_error()
-            ));
-        }
-        let allowed: Vec<usize> = (0..libc::CPU_SETSIZE as usize)
-            .filter(|&c| libc::CPU_ISSET(c, &set))
-            .collect();
-        // An explicit CPU may lie outside the current mask: a child process inherits the mask
-        // of the thread that spawned it, so a receiver spawned by a pinned publisher starts
-        // pinned to the publisher's CPU. The kernel still refuses CPUs outside the cpuset.
-        let target = match cpu {
-            Some(c) if c < libc::CPU_SETSIZE as usize => c,
-            Some(c) => return Err(format!("CPU {c} is beyond CPU_SETSIZE")),
-            None => *allowed.last().ok_or("no CPU allowed")?,
-        };
         let mut one: libc::cpu_set_t = std::mem::zeroed();
         libc::CPU_SET(target, &mut one);
-        if libc::sched_setaffinity(0, size, &one) != 0 {
+        if libc::sched_setaffinity(0, size_of::<libc::cpu_set_t>(), &one) != 0 {
             return Err(format!(
                 "sched_setaffinity to CPU {target} (this thread may run on {allowed:?}): {}",
                 std::io::Error::last_os_error()
             ));
         }
-        Ok(target)
     }
+    Ok(target)
 }
 
 /// Command-line options shared by the benchmark binaries.

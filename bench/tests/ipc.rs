@@ -5,18 +5,6 @@
 
 use std::process::Command;
 
-fn allowed_cpus() -> usize {
-    // SAFETY: cpu_set_t is plain data; sched_getaffinity gets a valid pointer and size.
-    unsafe {
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        assert_eq!(
-            libc::sched_getaffinity(0, size_of::<libc::cpu_set_t>(), &mut set),
-            0
-        );
-        libc::CPU_COUNT(&set) as usize
-    }
-}
-
 #[test]
 fn receivers_run_on_their_own_cpu_and_every_message_is_counted() {
     let dir = std::env::temp_dir().join(format!("awm-bench-ipc-test-{}", std::process::id()));
@@ -44,7 +32,7 @@ fn receivers_run_on_their_own_cpu_and_every_message_is_counted() {
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let pinning = v["notes"]["pinning"].as_str().unwrap();
-    if allowed_cpus() >= 2 {
+    if awm_bench::allowed_cpus().len() >= 2 {
         let cpu_after = |what: &str| -> usize {
             let rest =
                 &pinning[pinning.find(what).unwrap_or_else(|| panic!("{pinning}")) + what.len()..];

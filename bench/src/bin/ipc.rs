@@ -18,7 +18,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use awm_bench::{Report, pin_thread};
+use awm_bench::{Report, allowed_cpus, pin_thread};
 use awm_core::MonotonicClock;
 use awm_ipc::{AwmNode, Frame, IpcSettings, TwistCommand, services};
 
@@ -235,21 +235,6 @@ fn p99_with_lost(sorted: &[u64], lost: usize) -> Option<u64> {
 fn mask() -> String {
     let v: Vec<String> = allowed_cpus().iter().map(usize::to_string).collect();
     v.join(",")
-}
-
-/// The allowed CPUs of this thread, in order (at least one).
-fn allowed_cpus() -> Vec<usize> {
-    // SAFETY: cpu_set_t is plain data; sched_getaffinity gets a valid pointer and size.
-    unsafe {
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        if libc::sched_getaffinity(0, size_of::<libc::cpu_set_t>(), &mut set) != 0 {
-            return vec![0];
-        }
-        let v: Vec<usize> = (0..libc::CPU_SETSIZE as usize)
-            .filter(|&c| libc::CPU_ISSET(c, &set))
-            .collect();
-        if v.is_empty() { vec![0] } else { v }
-    }
 }
 
 /// A receiver: `child CPU iox ROOT NAMESPACE N OUT` or `child CPU uds SOCKET N OUT`.

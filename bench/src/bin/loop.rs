@@ -23,7 +23,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use awm_bench::{Report, pin_thread};
+use awm_bench::{Report, allowed_cpus, pin_thread};
 use awm_ipc::{AwmNode, IpcSettings, TELEMETRY_STAGE_NAMES, TELEMETRY_STAGES, Telemetry, services};
 
 const USAGE: &str = "loop [--rounds R] [--seconds S] [--rt] [--loop-cpu C] [--awmd PATH] [--json PATH] [--quick]\n\
@@ -94,19 +94,6 @@ impl Drop for Kill {
     fn drop(&mut self) {
         let _ = self.0.kill();
         let _ = self.0.wait();
-    }
-}
-
-fn allowed_cpus() -> Vec<usize> {
-    // SAFETY: cpu_set_t is plain data; sched_getaffinity gets a valid pointer and size.
-    unsafe {
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        if libc::sched_getaffinity(0, size_of::<libc::cpu_set_t>(), &mut set) != 0 {
-            return vec![0];
-        }
-        (0..libc::CPU_SETSIZE as usize)
-            .filter(|&c| libc::CPU_ISSET(c, &set))
-            .collect()
     }
 }
 
