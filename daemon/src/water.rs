@@ -43,11 +43,11 @@ pub struct WaterWorldOptions {
     /// scene's state at the tick's deadline ([`awm_water::Expert::resume`], tool frame), so the
     /// expert acts through the daemon's own streamer (ensembling, ruckig, limits): the ceiling
     /// a learned policy can reach on this actuation path. The models still run (same timing).
-    pub expert_chunks: bool,
-    /// With [`WaterWorldOptions::expert_chunks`]: the expert's configuration
-    /// ([`ExpertConfig::default`]: the anticipating expert; [`ExpertConfig::reactive`]: the
-    /// reactive baseline rule, a pure level threshold).
-    pub expert_config: ExpertConfig,
+    ///
+    /// The expert's configuration: [`ExpertConfig::default`] is the anticipating expert,
+    /// [`ExpertConfig::reactive`] the reactive rule (a pure level threshold). `None`: the
+    /// models' own chunks.
+    pub expert_chunks: Option<ExpertConfig>,
 }
 
 impl Default for WaterWorldOptions {
@@ -57,8 +57,7 @@ impl Default for WaterWorldOptions {
             camera_size: (112, 112),
             camera_period: Duration::from_millis(50),
             tick_work: Duration::ZERO,
-            expert_chunks: false,
-            expert_config: ExpertConfig::default(),
+            expert_chunks: None,
         }
     }
 }
@@ -97,8 +96,8 @@ impl WaterWorld {
         if opts.camera_period.is_zero() {
             return Err(WorldError("water world: camera period is zero".into()));
         }
-        let expert = if opts.expert_chunks {
-            let e = Expert::new(opts.expert_config, scene.physics())
+        let expert = if let Some(cfg) = opts.expert_chunks {
+            let e = Expert::new(cfg, scene.physics())
                 .map_err(|e| WorldError(format!("water world: the expert: {e}")))?;
             Some((e, Resume::for_scene(scene.config())))
         } else {

@@ -269,11 +269,13 @@ pub fn run(args: WaterArgs) -> Result<()> {
         camera_size: (side, side),
         camera_period: Duration::from_millis(cfg.control.period_ms),
         tick_work: Duration::from_secs_f64(cfg.virtual_time.tick_work_ms * 1e-3),
-        expert_chunks: args.expert,
-        expert_config: match args.expert_react {
-            Some(l) if l.is_finite() && l > 0.0 && l <= 1.0 => ExpertConfig::reactive(l),
-            Some(l) => bail!("--expert-react {l}: must be a level in (0, 1]"),
-            None => ExpertConfig::default(),
+        expert_chunks: match (args.expert, args.expert_react) {
+            (false, _) => None,
+            (true, Some(l)) if l.is_finite() && l > 0.0 && l <= 1.0 => {
+                Some(ExpertConfig::reactive(l))
+            }
+            (true, Some(l)) => bail!("--expert-react {l}: must be a level in (0, 1]"),
+            (true, None) => Some(ExpertConfig::default()),
         },
     };
 
