@@ -151,9 +151,8 @@ pub struct Pipeline {
     ctx: Vec<f32>,
     world_scratch: FlowScratch,
     policy_scratch: FlowScratch,
-    /// [`PipelineConfig::policy_samples`], the chunks drawn (`samples × H × A`) and one
-    /// element's values across them (the median's scratch).
-    policy_samples: usize,
+    /// The chunks drawn (`policy_samples × H × A`) and one element's values across them (the
+    /// median's scratch; its length is [`PipelineConfig::policy_samples`]).
     samples: Vec<f32>,
     column: Vec<f32>,
 }
@@ -274,7 +273,6 @@ impl Pipeline {
             ctx,
             world_scratch: FlowScratch::new(dims.l_out * dims.c),
             policy_scratch: FlowScratch::new(dims.h * dims.a),
-            policy_samples: cfg.policy_samples as usize,
             samples: vec![0.0; cfg.policy_samples as usize * dims.h * dims.a],
             column: vec![0.0; cfg.policy_samples as usize],
             sessions,
@@ -472,8 +470,8 @@ impl Pipeline {
         obs.set_input(OBS_IMG, img.output(0))?;
         obs.run()?;
         pol.set_input(POL_OBS, obs.output(0))?;
-        let n = self.act.len();
-        for sample in 0..self.policy_samples {
+        let (n, samples) = (self.act.len(), self.column.len());
+        for sample in 0..samples {
             if sample > 0 {
                 // `load` allows several samples only with fresh noise.
                 self.noise.fill_normal(&mut self.act);
@@ -492,11 +490,11 @@ impl Pipeline {
                     step: self.policy_steps,
                 }));
             }
-            if self.policy_samples > 1 {
+            if samples > 1 {
                 self.samples[sample * n..(sample + 1) * n].copy_from_slice(&self.act);
             }
         }
-        if self.policy_samples > 1 {
+        if samples > 1 {
             median_of_samples(&self.samples, &mut self.column, &mut self.act);
         }
         out.actions.copy_from_slice(&self.act);
