@@ -375,6 +375,14 @@ impl TickCore {
             self.token_ns,
             self.frame_cond_mode,
         );
+        if let Some(prev) = self.prev_obs {
+            // The previous chunk's steps from the new observation on ([pipeline]
+            // policy_prefix_steps; nothing without it). The age in whole steps, rounded.
+            let shift = (meta.newest_ts.since(prev) + self.step_ns / 2) / self.step_ns.max(1);
+            let shift = usize::try_from(shift).unwrap_or(usize::MAX);
+            // The length is the pipeline's own H × A: this cannot fail.
+            let _ = self.pipeline.set_policy_prefix(&self.prev_chunk, shift);
+        }
         let t_planned = stopwatch.now();
         let result = self
             .pipeline

@@ -18,4 +18,6 @@ pub use engine::{EngineConfig, EngineKind, GraphSession, Provider, Runtime};
 pub use error::{GraphId, NonFinite, OnnxError, TickError};
 pub use flow::{FlowScratch, Integrator, integrate};
 pub use noise::{Noise, NoiseMode};
-pub use pipeline::{Dims, Pipeline, PipelineConfig, TickInput, TickOutput};
+pub use pipeline::{
+    Dims, MAX_POLICY_PREFIX, MAX_POLICY_SAMPLES, Pipeline, PipelineConfig, TickInput, TickOutput,
+};

@@ -40,7 +40,19 @@ pub struct PipelineConfig {
     /// fresh noise through the same observation; the tick's chunk is their element-wise median
     /// (per step and axis). More than one needs `policy_noise = "fresh"`.
     pub policy_samples: u32,
+    /// Steps of the previous tick's chunk that the new chunk keeps (0..[`MAX_POLICY_PREFIX`],
+    /// default 0: off). With `d > 0` the policy integration inpaints the first `d` steps of the
+    /// new chunk with the previous chunk's next `d` steps ([`Pipeline::set_policy_prefix`]):
+    /// at every field evaluation those entries of `x_t` lie on the straight path from their
+    /// noise to the kept actions, and the result holds them exactly, so the network fills in
+    /// the rest of the chunk consistent with what the arm is already doing (a real-time-chunking
+    /// style prefix). Off, every chunk is drawn afresh.
+    pub policy_prefix_steps: u32,
 }
+
+/// The most [`PipelineConfig::policy_prefix_steps`] (the chunk's horizon must leave steps to
+/// decide).
+pub const MAX_POLICY_PREFIX: u32 = 8;
 
 /// The most [`PipelineConfig::policy_samples`].
 pub const MAX_POLICY_SAMPLES: u32 = 15;
@@ -59,6 +71,7 @@ impl Default for PipelineConfig {
             world_noise: NoiseMode::Fresh,
             policy_noise: NoiseMode::Fresh,
             policy_samples: 1,
+            policy_prefix_steps: 0,
         }
     }
 }
@@ -155,6 +168,12 @@ pub struct Pipeline {
     /// median's scratch; its length is [`PipelineConfig::policy_samples`]).
     samples: Vec<f32>,
     column: Vec<f32>,
+    /// [`PipelineConfig::policy_prefix_steps`], the kept actions of the next tick (`H × A`,
+    /// the first `prefix_len × A` in use), and their initial noise during an integration.
+    prefix_steps: usize,
+    prefix: Vec<f32>,
+    prefix_len: usize,
+    prefix_x0: Vec<f32>,
 }
 
 // Input/output indices fixed by the contract order.
@@ -198,6 +217,12 @@ impl Pipeline {
                 "pipeline.policy_samples = {} needs policy_noise = \"fresh\" (with {:?} noise \
                  every sample is the same chunk)",
                 cfg.policy_samples, cfg.policy_noise
+            )));
+        }
+        if cfg.policy_prefix_steps > MAX_POLICY_PREFIX {
+            return Err(OnnxError::Config(format!(
+                "pipeline.policy_prefix_steps = {}: must be 0..={MAX_POLICY_PREFIX}",
+                cfg.policy_prefix_steps
             )));
         }
         let rt = Runtime::init(&cfg.engine)?;
@@ -275,6 +300,10 @@ impl Pipeline {
             policy_scratch: FlowScratch::new(dims.h * dims.a),
             samples: vec![0.0; cfg.policy_samples as usize * dims.h * dims.a],
             column: vec![0.0; cfg.policy_samples as usize],
+            prefix_steps: (cfg.policy_prefix_steps as usize).min(dims.h),
+            prefix: vec![0.0; dims.h * dims.a],
+            prefix_len: 0,
+            prefix_x0: vec![0.0; dims.h * dims.a],
             sessions,
         };
         p.reseed(cfg.seed);
@@ -304,6 +333,29 @@ impl Pipeline {
     /// A graph's session (for per-graph timing).
     pub fn session_mut(&mut self, g: GraphId) -> &mut GraphSession {
         &mut self.sessions[g as usize]
+    }
+
+    /// The previous chunk (`H × A`) for the next tick's prefix
+    /// ([`PipelineConfig::policy_prefix_steps`]): the new chunk's step `k` is this chunk's step
+    /// `shift + k` for `k < d`, `shift` = the chunk's age in steps at the new observation (1
+    /// for the previous tick of a regular loop). Steps past its horizon are not kept. Applies
+    /// to the next tick only; without prefix steps configured it does nothing. Allocates nothing.
+    pub fn set_policy_prefix(&mut self, chunk: &[f32], shift: usize) -> Result<(), TickError> {
+        let d = self.dims;
+        if chunk.len() != d.h * d.a {
+            return Err(TickError::BadBuffer(GraphId::PolicyField));
+        }
+        let len = self.prefix_steps.min(d.h.saturating_sub(shift));
+        if len > 0 {
+            self.prefix[..len * d.a].copy_from_slice(&chunk[shift * d.a..(shift + len) * d.a]);
+        }
+        self.prefix_len = len;
+        Ok(())
+    }
+
+    /// Drops a prefix set for the next tick.
+    pub fn clear_policy_prefix(&mut self) {
+        self.prefix_len = 0;
     }
 
     /// Restarts the noise sequence (and redraws the [`NoiseMode::Fixed`] noise from it: world
@@ -444,6 +496,8 @@ impl Pipeline {
         out: &mut TickOutput,
     ) -> Result<(), TickError> {
         let d = self.dims;
+        // A prefix is for this tick only: taken now, cleared whatever the outcome.
+        let kept = std::mem::take(&mut self.prefix_len) * d.a;
         if out.actions.len() != d.h * d.a
             || out.current_latents.len() != self.cur.len()
             || out.future_latents.len() != self.fut.len()
@@ -476,13 +530,23 @@ impl Pipeline {
                 // `load` allows several samples only with fresh noise.
                 self.noise.fill_normal(&mut self.act);
             }
+            self.prefix_x0[..kept].copy_from_slice(&self.act[..kept]);
+            let keep = Inpaint {
+                actions: &self.prefix[..kept],
+                noise: &self.prefix_x0[..kept],
+            };
             integrate(
                 self.policy_integrator,
                 self.policy_steps,
                 &mut self.act,
                 &mut self.policy_scratch,
-                |t, x, v, k| field_step(pol, (POL_X, POL_T), GraphId::PolicyField, t, x, v, k),
+                |t, x, v, k| {
+                    field_step(pol, (POL_X, POL_T), GraphId::PolicyField, t, x, v, k)?;
+                    keep.velocity(v);
+                    Ok(())
+                },
             )?;
+            self.act[..kept].copy_from_slice(keep.actions);
             if let Some(index) = self.act.iter().position(|v| !v.is_finite()) {
                 return Err(TickError::NonFinite(crate::error::NonFinite {
                     graph: GraphId::PolicyField,
@@ -539,6 +603,23 @@ impl Pipeline {
             self.ctx.copy_from_slice(&self.fut[tail..]);
         }
         Ok(())
+    }
+}
+
+/// The kept prefix of a policy integration: its entries of the state move on the straight
+/// flow-matching path from their initial noise to the kept actions, `x_t = (1 − t)·noise +
+/// t·actions` (constant velocity, exact for every integrator), so each field evaluation sees
+/// them where a training sample of a chunk that starts with those actions would have them.
+struct Inpaint<'a> {
+    actions: &'a [f32],
+    noise: &'a [f32],
+}
+
+impl Inpaint<'_> {
+    fn velocity(&self, v: &mut [f32]) {
+        for ((v, a), z) in v.iter_mut().zip(self.actions).zip(self.noise) {
+            *v = a - z;
+        }
     }
 }
 

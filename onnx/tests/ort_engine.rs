@@ -143,23 +143,33 @@ fn run_and_tick_allocate_nothing_on_the_rust_side() {
     });
     assert_eq!(n, 0, "Rust allocations in 10 ticks");
 
-    // Three policy samples and their median: the buffers are the load's.
+    // Three policy samples and their median, each with a kept prefix of the previous chunk:
+    // the buffers are the load's.
     let mut p = Pipeline::load(&PipelineConfig {
         engine: cfg().unwrap(),
         model_dir: dir.path().to_path_buf(),
         policy_samples: 3,
+        policy_prefix_steps: 2,
         ..PipelineConfig::default()
     })
     .unwrap();
+    let mut prev = out.actions.clone();
     for _ in 0..3 {
+        p.set_policy_prefix(&prev, 1).unwrap();
         p.tick(&inp, &mut out).unwrap();
+        prev.copy_from_slice(&out.actions);
     }
     let ((), n) = count(|| {
         for _ in 0..10 {
+            p.set_policy_prefix(&prev, 1).unwrap();
             p.tick(&inp, &mut out).unwrap();
+            prev.copy_from_slice(&out.actions);
         }
     });
-    assert_eq!(n, 0, "Rust allocations in 10 ticks of 3 policy samples");
+    assert_eq!(
+        n, 0,
+        "Rust allocations in 10 ticks of 3 policy samples with a prefix"
+    );
 }
 
 /// Written straight to the process's stderr, past the test harness's capture.

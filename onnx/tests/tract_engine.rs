@@ -4,6 +4,7 @@ mod common;
 
 use std::path::Path;
 
+use awm_onnx::proto::build::{Attr, fixed};
 use awm_onnx::{
     Contract, EngineConfig, EngineKind, GraphId, GraphSession, Integrator, Noise, NoiseMode,
     OnnxError, Pipeline, PipelineConfig, Runtime, TickError, TickInput,
@@ -467,4 +468,119 @@ fn an_image_written_in_place_gives_the_same_tick_as_one_passed_in() {
     p.reseed(3);
     p.tick_image_in_place(&spec, &fc, &mut in_place).unwrap();
     assert_ne!(in_place.image_features, passed.image_features);
+}
+
+/// A policy field that couples the steps of the chunk: `v = mean(x_t) + 0·mean(obs_cond)`, the
+/// mean over all steps and axes, so the free entries' result depends on where the kept ones are
+/// at every evaluation.
+fn policy_field_mean() -> awm_onnx::proto::build::Graph {
+    let mut g = awm_onnx::proto::build::Graph::new(13);
+    g.input("obs_cond", F32, &fixed(&[1, D_OBS]))
+        .input("x_t", F32, &fixed(&[1, H, A]))
+        .input("t", F32, &fixed(&[1]))
+        .output("velocity", F32, &fixed(&[1, H, A]))
+        .init_f32("zero", &[1], &[0.0])
+        .node(
+            "ReduceMean",
+            &["x_t"],
+            &["mx"],
+            &[("axes", Attr::Ints(vec![1, 2])), ("keepdims", Attr::Int(1))],
+        )
+        .node("Mul", &["x_t", "zero"], &["zx"], &[])
+        .node("Add", &["mx", "zx"], &["a"], &[])
+        .node(
+            "ReduceMean",
+            &["obs_cond"],
+            &["m"],
+            &[("axes", Attr::Ints(vec![1])), ("keepdims", Attr::Int(1))],
+        )
+        .node("Mul", &["m", "zero"], &["z"], &[])
+        .node("Add", &["a", "z"], &["velocity"], &[]);
+    meta(&mut g, "policy_field");
+    g
+}
+
+/// `policy_prefix_steps = 2`: the new chunk's first two steps are the previous chunk's steps
+/// `shift, shift + 1` exactly; while integrating, those entries lie on the straight path from
+/// their noise to the kept actions, which is what the free entries' field sees (checked against
+/// Euler by hand with a field that couples all entries); the prefix serves one tick only; a
+/// shift past the horizon keeps nothing; bad settings and buffers are refused.
+#[test]
+fn a_policy_prefix_keeps_the_previous_chunk_and_the_field_sees_it_on_the_path() {
+    let (dir, t) = synthetic_tick();
+    write(dir.path(), "policy_field", &policy_field_mean());
+    let inp = input(&t);
+    let cfg = |d: u32| PipelineConfig {
+        model_dir: dir.path().to_path_buf(),
+        policy_prefix_steps: d,
+        ..PipelineConfig::default()
+    };
+    let mut p = Pipeline::load(&cfg(2)).unwrap();
+    let d = p.dims();
+    let (n, a) = (d.h * d.a, d.a);
+    let mut noise = Noise::new(11);
+    let mut fut = vec![0.0f32; d.l_out * d.c];
+    let mut act = vec![0.0f32; n];
+    noise.fill_normal(&mut fut);
+    noise.fill_normal(&mut act);
+    let prev: Vec<f32> = (0..n).map(|i| 0.01 * i as f32 - 0.3).collect();
+
+    p.set_policy_prefix(&prev, 1).unwrap();
+    let mut got = p.new_output();
+    p.tick_with_noise(&inp, &fut, &act, &mut got).unwrap();
+    assert_eq!(&got.actions[..2 * a], &prev[a..3 * a], "kept steps exactly");
+
+    // Euler by hand: kept entries on the path, the rest driven by the mean of all.
+    let steps = p.policy_steps();
+    let dt = 1.0 / steps as f32;
+    let mut x = act.clone();
+    for i in 0..steps {
+        let tt = i as f32 / steps as f32;
+        for (k, xk) in x[..2 * a].iter_mut().enumerate() {
+            *xk = (1.0 - tt) * act[k] + tt * prev[a + k];
+        }
+        let mean = x.iter().sum::<f32>() / n as f32;
+        for xk in &mut x[2 * a..] {
+            *xk += dt * mean;
+        }
+    }
+    for (k, (g, w)) in got.actions[2 * a..].iter().zip(&x[2 * a..]).enumerate() {
+        assert!((g - w).abs() < 1e-5, "free entry {k}: {g} vs {w}");
+    }
+    // Without the prefix the free entries come out differently (the field saw other values).
+    let mut plain = p.new_output();
+    p.tick_with_noise(&inp, &fut, &act, &mut plain).unwrap();
+    assert!(
+        plain.actions[2 * a..]
+            .iter()
+            .zip(&got.actions[2 * a..])
+            .any(|(u, v)| (u - v).abs() > 1e-4),
+        "the prefix changed what the field saw"
+    );
+    // ... and that second tick had no prefix: it equals a pipeline without the setting.
+    let mut off = Pipeline::load(&cfg(0)).unwrap();
+    off.set_policy_prefix(&prev, 1).unwrap(); // does nothing when off
+    let mut want = off.new_output();
+    off.tick_with_noise(&inp, &fut, &act, &mut want).unwrap();
+    assert_eq!(plain.actions, want.actions);
+
+    // The kept steps stop at the previous chunk's horizon.
+    p.set_policy_prefix(&prev, d.h - 1).unwrap();
+    let mut one = p.new_output();
+    p.tick_with_noise(&inp, &fut, &act, &mut one).unwrap();
+    assert_eq!(&one.actions[..a], &prev[(d.h - 1) * a..]);
+    assert_ne!(&one.actions[a..2 * a], &prev[..a]);
+    p.set_policy_prefix(&prev, d.h + 3).unwrap();
+    p.tick_with_noise(&inp, &fut, &act, &mut one).unwrap();
+    assert_eq!(one.actions, want.actions, "nothing kept past the horizon");
+
+    assert_eq!(
+        p.set_policy_prefix(&prev[1..], 1),
+        Err(TickError::BadBuffer(GraphId::PolicyField))
+    );
+    let e = Pipeline::load(&cfg(awm_onnx::MAX_POLICY_PREFIX + 1)).unwrap_err();
+    assert!(
+        e.to_string().contains("pipeline.policy_prefix_steps"),
+        "{e}"
+    );
 }

@@ -474,3 +474,47 @@ def test_binaries_are_built_from_this_checkout_before_use(tmp_path, monkeypatch)
     monkeypatch.setenv("FAKE_CARGO_RC", "3")
     with pytest.raises(RuntimeError, match=r"cargo build --release --quiet -p awm-daemon --bin awm.*failed \(3\)"):
         water.find_binary("awm")
+
+
+def test_closed_loop_ticks_replay_in_python(tmp_path):
+    """The daemon in closed loop computes what the Python reference computes from what it
+    recorded: one virtual trial of the bundled lookahead policy through `awm eval water
+    --relabel` (the daemon's streaming front end, camera preprocessing, frame condition and
+    pipeline, on tract), with zero initial noise on both integrations so both sides are
+    deterministic; then every tick with a full window again through `runtime.ort_tick` from the
+    dataset's WAV (`awm fbank`, the bundle's calib), frames and previous chunks. Each chunk must
+    match the one the daemon produced (`plans`)."""
+    if not AWM_BIN.exists():
+        pytest.skip(f"not built: {AWM_BIN}")
+    bundle = REPO / "onnx" / "models" / "water"
+    if not (bundle / "manifest.json").exists():
+        pytest.skip("no trained water bundle")
+    conf = (REPO / "daemon" / "config" / "awmd.toml").read_text()
+    assert "\nseed = 0\n" in conf
+    cfg_file = tmp_path / "zero-noise.toml"
+    cfg_file.write_text(conf.replace("\nseed = 0\n", '\nseed = 0\nworld_noise = "zero"\npolicy_noise = "zero"\n', 1))
+    rdir = tmp_path / "relabel"
+    water.run_tool([AWM_BIN, "eval", "water", "--trials", "1", "--seed", "10006", "--time-limit", "8",
+                    "--jobs", "1", "--config", cfg_file, "--relabel", rdir])
+    man = json.loads((bundle / "manifest.json").read_text())
+    cfg = water.MODEL_CONFIGS[man["model_config"]]
+    (ep,) = water.load_demos(rdir, bundle / "calib.toml", AWM_BIN, tmp_path / "features", cfg,
+                             log=lambda *_: None, frame_cond=man["frame_cond"])
+    (raw,) = list(water.wd.load_dataset(rdir))
+    s = load_sessions(bundle)
+    steps = (man["default_steps"]["world_model_field"], man["default_steps"]["policy_field"])
+    z_wm = np.zeros((1, cfg.l_out, cfg.latent_channels), np.float32)
+    z_p = np.zeros((1, cfg.horizon, cfg.action_dim), np.float32)
+    compared, worst = 0, 0.0
+    for i in range(ep.frames.shape[0]):
+        if int(ep.n_avail[i]) < cfg.t_in:
+            assert not raw.plans[i].any(), f"tick {i}: a chunk before the window was full"
+            continue
+        spec = ep.window(i, cfg.t_in)[None, None].astype(np.float32)
+        image = water.preprocess_images(ep.frames[i][None], cfg).numpy()
+        out = ort_tick(s, spec, image, ep.frame_cond[i][None], z_wm, z_p, *steps)
+        worst = max(worst, float(np.abs(out["actions"][0] - raw.plans[i]).max()))
+        compared += 1
+    assert compared > 100, compared
+    assert np.abs(raw.plans).max() > 0.01, "the policy commanded something"
+    assert worst < 1e-4, f"max |daemon − Python| over {compared} ticks: {worst:.2e}"
