@@ -91,8 +91,14 @@ pub struct ExpertConfig {
     pub press_speed_m_s: f64,
     /// Speed cap retracting, m/s.
     pub retract_speed_m_s: f64,
-    /// Acceleration limit, m/s².
+    /// Acceleration limit, m/s² (retracting: `retract_accel_m_s2`).
     pub max_accel_m_s2: f64,
+    /// Acceleration limit retracting, m/s²: letting go of the button is the one motion whose
+    /// timing decides the task (the water runs until the button is out), so it goes as fast as
+    /// the streamer allows (its default limit is 1 m/s² per axis) and brakes only for the
+    /// stand-off point.
+    #[serde(default = "default_retract_accel")]
+    pub retract_accel_m_s2: f64,
     /// Proportional gain on the position error, 1/s.
     pub position_gain_per_s: f64,
     /// Proportional gain on the orientation error, 1/s.
@@ -118,8 +124,9 @@ impl Default for ExpertConfig {
             control_period_s: 0.025,
             approach_speed_m_s: 0.2,
             press_speed_m_s: 0.05,
-            retract_speed_m_s: 0.10,
+            retract_speed_m_s: 0.20,
             max_accel_m_s2: 0.5,
+            retract_accel_m_s2: default_retract_accel(),
             position_gain_per_s: 4.0,
             orientation_gain_per_s: 2.0,
             max_angular_rad_s: 0.5,
@@ -129,6 +136,10 @@ impl Default for ExpertConfig {
             release: ReleaseRule::Anticipate { target_level: 0.95 },
         }
     }
+}
+
+fn default_retract_accel() -> f64 {
+    1.0
 }
 
 impl ExpertConfig {
@@ -179,6 +190,7 @@ impl ExpertConfig {
             }
         }
         pos("max_accel_m_s2", self.max_accel_m_s2)?;
+        pos("retract_accel_m_s2", self.retract_accel_m_s2)?;
         pos("position_gain_per_s", self.position_gain_per_s)?;
         pos("orientation_gain_per_s", self.orientation_gain_per_s)?;
         pos("max_angular_rad_s", self.max_angular_rad_s)?;
@@ -319,10 +331,10 @@ impl Expert {
             Phase::Retract => (standoff, self.cfg.retract_speed_m_s),
             Phase::Return | Phase::Done => (self.home, self.cfg.approach_speed_m_s),
         };
-        let linear = if self.phase == Phase::Done {
-            self.limit_change(self.last.linear, [0.0; 3], self.cfg.max_accel_m_s2)
-        } else {
-            self.goto(p, target, vmax)
+        let linear = match self.phase {
+            Phase::Done => self.limit_change(self.last.linear, [0.0; 3], self.cfg.max_accel_m_s2),
+            Phase::Retract => self.retract_to(p, target, vmax),
+            _ => self.goto(p, target, vmax),
         };
         let angular = self.hold_orientation(physics.tool_pose().orientation);
         self.last = ToolTwist { linear, angular };
@@ -449,6 +461,21 @@ impl Expert {
         let speed = vmax
             .min(self.cfg.position_gain_per_s * d)
             .min((2.0 * 0.8 * a * d).sqrt());
+        let want = if d > 1e-12 {
+            math::scale(err, speed / d)
+        } else {
+            [0.0; 3]
+        };
+        self.limit_change(self.last.linear, want, a)
+    }
+
+    /// Backing off: at `retract_accel_m_s2` up to `vmax`, braking for `target` (no
+    /// proportional slow-down: the button must come out fast).
+    fn retract_to(&self, p: V3, target: V3, vmax: f64) -> V3 {
+        let err = math::sub(target, p);
+        let d = math::norm(err);
+        let a = self.cfg.retract_accel_m_s2;
+        let speed = vmax.min((2.0 * 0.8 * a * d).sqrt());
         let want = if d > 1e-12 {
             math::scale(err, speed / d)
         } else {

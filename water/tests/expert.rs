@@ -88,7 +88,9 @@ fn twists_stay_within_the_gen3_and_streamer_limits() {
             assert!(tw.linear.iter().all(|v| v.abs() <= 0.25));
             assert!(tw.angular.iter().all(|v| v.abs() <= 0.8));
             let dv = math::norm(math::sub(tw.linear, prev.linear)) / cfg.control_period_s;
-            assert!(dv <= cfg.max_accel_m_s2 * (1.0 + 1e-9), "acceleration {dv}");
+            // The streamer's default acceleration limit is 1 m/s² per axis.
+            let limit = cfg.max_accel_m_s2.max(cfg.retract_accel_m_s2);
+            assert!(dv <= limit * (1.0 + 1e-9) && limit <= 1.0, "acceleration {dv}");
             prev = *tw;
         }
         assert_eq!(*twists.last().unwrap(), ToolTwist::ZERO, "ends at rest");
