@@ -90,7 +90,10 @@ fn twists_stay_within_the_gen3_and_streamer_limits() {
             let dv = math::norm(math::sub(tw.linear, prev.linear)) / cfg.control_period_s;
             // The streamer's default acceleration limit is 1 m/s² per axis.
             let limit = cfg.max_accel_m_s2.max(cfg.retract_accel_m_s2);
-            assert!(dv <= limit * (1.0 + 1e-9) && limit <= 1.0, "acceleration {dv}");
+            assert!(
+                dv <= limit * (1.0 + 1e-9) && limit <= 1.0,
+                "acceleration {dv}"
+            );
             prev = *tw;
         }
         assert_eq!(*twists.last().unwrap(), ToolTwist::ZERO, "ends at rest");
@@ -253,7 +256,9 @@ fn resumed_after_an_early_release_the_expert_tops_up_to_success() {
         let mut s = Scene::new(&cfg, seed).unwrap();
         let mut e = Expert::new(early, s.physics()).unwrap();
         let home = Expert::new(ExpertConfig::default(), s.physics()).unwrap();
-        while !(e.phase() == Phase::Retract && s.physics().settled()) {
+        // Backing off (the retract is quicker than the release delay: it may be on its way
+        // home by the time the water stops).
+        while !(matches!(e.phase(), Phase::Retract | Phase::Return) && s.physics().settled()) {
             let tw = e.act(s.physics());
             s.step(early.control_period_s, ToolCommand::Twist(tw))
                 .unwrap();
