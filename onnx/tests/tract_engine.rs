@@ -4,7 +4,6 @@ mod common;
 
 use std::path::Path;
 
-use awm_onnx::proto::build::{Attr, fixed};
 use awm_onnx::{
     Contract, EngineConfig, EngineKind, GraphId, GraphSession, Integrator, Noise, NoiseMode,
     OnnxError, Pipeline, PipelineConfig, Runtime, TickError, TickInput,
@@ -468,36 +467,6 @@ fn an_image_written_in_place_gives_the_same_tick_as_one_passed_in() {
     p.reseed(3);
     p.tick_image_in_place(&spec, &fc, &mut in_place).unwrap();
     assert_ne!(in_place.image_features, passed.image_features);
-}
-
-/// A policy field that couples the steps of the chunk: `v = mean(x_t) + 0·mean(obs_cond)`, the
-/// mean over all steps and axes, so the free entries' result depends on where the kept ones are
-/// at every evaluation.
-fn policy_field_mean() -> awm_onnx::proto::build::Graph {
-    let mut g = awm_onnx::proto::build::Graph::new(13);
-    g.input("obs_cond", F32, &fixed(&[1, D_OBS]))
-        .input("x_t", F32, &fixed(&[1, H, A]))
-        .input("t", F32, &fixed(&[1]))
-        .output("velocity", F32, &fixed(&[1, H, A]))
-        .init_f32("zero", &[1], &[0.0])
-        .node(
-            "ReduceMean",
-            &["x_t"],
-            &["mx"],
-            &[("axes", Attr::Ints(vec![1, 2])), ("keepdims", Attr::Int(1))],
-        )
-        .node("Mul", &["x_t", "zero"], &["zx"], &[])
-        .node("Add", &["mx", "zx"], &["a"], &[])
-        .node(
-            "ReduceMean",
-            &["obs_cond"],
-            &["m"],
-            &[("axes", Attr::Ints(vec![1])), ("keepdims", Attr::Int(1))],
-        )
-        .node("Mul", &["m", "zero"], &["z"], &[])
-        .node("Add", &["a", "z"], &["velocity"], &[]);
-    meta(&mut g, "policy_field");
-    g
 }
 
 /// `policy_prefix_steps = 2`: the new chunk's first two steps are the previous chunk's steps

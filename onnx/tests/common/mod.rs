@@ -162,8 +162,10 @@ pub fn policy_field() -> Graph {
     g
 }
 
-/// The analytic field v = x + t (+ 0·mean(obs_cond)), exact solution x(1) = (x0 + 1)e − 2.
-pub fn policy_field_analytic() -> Graph {
+/// A policy field graph whose velocity ignores the observation: its inputs and output, and
+/// `z` = 0·mean(obs_cond) (shape [1, 1]) for the caller's nodes to add, so that every input is
+/// used. The caller writes `velocity` and adds the metadata ([`policy_field_from`]).
+fn policy_field_obs_unused() -> Graph {
     let mut g = Graph::new(13);
     g.input("obs_cond", F32, &fixed(&[1, D_OBS]))
         .input("x_t", F32, &fixed(&[1, H, A]))
@@ -176,11 +178,37 @@ pub fn policy_field_analytic() -> Graph {
             &["m"],
             &[("axes", Attr::Ints(vec![1])), ("keepdims", Attr::Int(1))],
         )
-        .node("Mul", &["m", "zero"], &["z"], &[])
-        .node("Add", &["x_t", "t"], &["a"], &[])
-        .node("Add", &["a", "z"], &["velocity"], &[]);
+        .node("Mul", &["m", "zero"], &["z"], &[]);
+    g
+}
+
+fn policy_field_from(mut g: Graph) -> Graph {
     meta(&mut g, "policy_field");
     g
+}
+
+/// The analytic field v = x + t (+ 0·mean(obs_cond)), exact solution x(1) = (x0 + 1)e − 2.
+pub fn policy_field_analytic() -> Graph {
+    let mut g = policy_field_obs_unused();
+    g.node("Add", &["x_t", "t"], &["a"], &[])
+        .node("Add", &["a", "z"], &["velocity"], &[]);
+    policy_field_from(g)
+}
+
+/// A field that couples every entry of the chunk: v = mean(x_t) over all steps and axes
+/// (+ 0·mean(obs_cond)).
+pub fn policy_field_mean() -> Graph {
+    let mut g = policy_field_obs_unused();
+    g.node(
+        "ReduceMean",
+        &["x_t"],
+        &["mx"],
+        &[("axes", Attr::Ints(vec![1, 2])), ("keepdims", Attr::Int(1))],
+    )
+    .node("Mul", &["x_t", "zero"], &["zx"], &[])
+    .node("Add", &["mx", "zx"], &["a"], &[])
+    .node("Add", &["a", "z"], &["velocity"], &[]);
+    policy_field_from(g)
 }
 
 pub fn write(dir: &Path, name: &str, g: &Graph) -> PathBuf {
