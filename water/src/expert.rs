@@ -455,33 +455,32 @@ impl Expert {
     }
 
     fn goto(&self, p: V3, target: V3, vmax: f64) -> V3 {
-        let err = math::sub(target, p);
-        let d = math::norm(err);
-        let a = self.cfg.max_accel_m_s2;
-        let speed = vmax
-            .min(self.cfg.position_gain_per_s * d)
-            .min((2.0 * 0.8 * a * d).sqrt());
-        let want = if d > 1e-12 {
-            math::scale(err, speed / d)
-        } else {
-            [0.0; 3]
-        };
-        self.limit_change(self.last.linear, want, a)
+        let gain = self.cfg.position_gain_per_s;
+        self.move_to(p, target, vmax, self.cfg.max_accel_m_s2, Some(gain))
     }
 
     /// Backing off: at `retract_accel_m_s2` up to `vmax`, braking for `target` (no
     /// proportional slow-down: the button must come out fast).
     fn retract_to(&self, p: V3, target: V3, vmax: f64) -> V3 {
+        self.move_to(p, target, vmax, self.cfg.retract_accel_m_s2, None)
+    }
+
+    /// Towards `target` at up to `vmax`, slowing proportionally to the distance (`gain`, 1/s)
+    /// and braking so it can stop within `accel`; the change per period limited to `accel`.
+    fn move_to(&self, p: V3, target: V3, vmax: f64, accel: f64, gain: Option<f64>) -> V3 {
         let err = math::sub(target, p);
         let d = math::norm(err);
-        let a = self.cfg.retract_accel_m_s2;
-        let speed = vmax.min((2.0 * 0.8 * a * d).sqrt());
+        let mut speed = vmax;
+        if let Some(g) = gain {
+            speed = speed.min(g * d);
+        }
+        let speed = speed.min((2.0 * 0.8 * accel * d).sqrt());
         let want = if d > 1e-12 {
             math::scale(err, speed / d)
         } else {
             [0.0; 3]
         };
-        self.limit_change(self.last.linear, want, a)
+        self.limit_change(self.last.linear, want, accel)
     }
 
     fn hold_orientation(&self, q: Quat) -> V3 {
