@@ -353,11 +353,6 @@ impl Pipeline {
         Ok(())
     }
 
-    /// Drops a prefix set for the next tick.
-    pub fn clear_policy_prefix(&mut self) {
-        self.prefix_len = 0;
-    }
-
     /// Restarts the noise sequence (and redraws the [`NoiseMode::Fixed`] noise from it: world
     /// model first, then policy, so with both fixed a run's noise is that of its first tick
     /// with both fresh).
