@@ -32,7 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "onnx" / "python"))
 
-from awm_models.contract import load_contract  # noqa: E402
+from awm_models.contract import inputs_of, load_contract  # noqa: E402
 
 CONTRACT = load_contract()
 GRAPHS = list(CONTRACT["graphs"])
@@ -45,7 +45,7 @@ def fixture(models: Path, name: str) -> np.ndarray:
 def graph_inputs(models: Path, graph: str) -> dict[str, np.ndarray]:
     """Per-graph fixture inputs (<models>/parity/<graph>.<input>.in.npy)."""
     out = {}
-    for spec in CONTRACT["graphs"][graph]["inputs"]:
+    for spec in inputs_of(CONTRACT["graphs"][graph]):
         p = models / "parity" / f"{graph}.{spec['name']}.in.npy"
         if p.exists():
             out[spec["name"]] = fixture(models, p.name)
@@ -86,7 +86,7 @@ def make_side(side: str, models: Path, intra: int, wm_steps: int, pol_steps: int
             obs = run("policy_obs", cur, fut, feats)
             euler(lambda x, tt: run("policy_field", obs, x, tt), t["noise_policy"], pol_steps)
 
-        order = {g: [s["name"] for s in CONTRACT["graphs"][g]["inputs"]] for g in GRAPHS}
+        order = {g: [s["name"] for s in inputs_of(CONTRACT["graphs"][g])] for g in GRAPHS}
         calls = {g: (lambda g=g: run(g, *(gi[g][n] for n in order[g]))) for g in GRAPHS}
         return tick, calls
     if side == "torch":
@@ -109,7 +109,7 @@ def make_side(side: str, models: Path, intra: int, wm_steps: int, pol_steps: int
         def tick():
             torch_tick(m, tt["spec"], tt["image"], tt["frame_cond"], tt["noise_wm"], tt["noise_policy"], wm_steps, pol_steps)
 
-        targs = {g: tuple(torch.from_numpy(gi[g][s["name"]]) for s in CONTRACT["graphs"][g]["inputs"]) for g in GRAPHS}
+        targs = {g: tuple(torch.from_numpy(gi[g][s["name"]]) for s in inputs_of(CONTRACT["graphs"][g])) for g in GRAPHS}
 
         def call(g):
             with torch.no_grad():

@@ -201,6 +201,9 @@ pub struct ControlToml {
     /// A camera frame older than this skips the tick.
     #[serde(default = "default_camera_max_age_ms")]
     pub camera_max_age_ms: u64,
+    /// For a policy that reads the tool position: an arm state older than this skips the tick.
+    #[serde(default = "default_arm_state_max_age_ms")]
+    pub arm_state_max_age_ms: u64,
 }
 
 /// Frame of the published twist (and of the streamer's arm side).
@@ -439,6 +442,9 @@ fn default_period_ms() -> u64 {
 fn default_camera_max_age_ms() -> u64 {
     200
 }
+fn default_arm_state_max_age_ms() -> u64 {
+    100
+}
 fn default_frame() -> TwistFrame {
     TwistFrame::Tool
 }
@@ -617,6 +623,12 @@ impl DaemonConfig {
         }
         if control.camera_max_age_ms == 0 {
             return Err(invalid("control.camera_max_age_ms", "must be > 0".into()));
+        }
+        if control.arm_state_max_age_ms == 0 {
+            return Err(invalid(
+                "control.arm_state_max_age_ms",
+                "must be > 0".into(),
+            ));
         }
         let mut command = raw.command;
         if command.stop_repeats > 1000 {

@@ -33,7 +33,7 @@ use crate::notify::{Notifier, WatchdogGate, watchdog_interval};
 use crate::period::{LatencyHistogram, Periodic};
 use crate::rt::apply_rt;
 use crate::rtlog::{self, Logger, Record, RecordKind};
-use crate::stream::{ChunkEvent, Mailbox, Outputs, StreamSettings, StreamSide};
+use crate::stream::{ArmPositionCell, ChunkEvent, Mailbox, Outputs, StreamSettings, StreamSide};
 use crate::tick::{
     CameraChain, TickCore, TickOutcome, TickReport, audio_chain, camera_chain, publish_frame,
 };
@@ -96,6 +96,10 @@ pub struct Shared {
     pub skip_filling: AtomicU64,
     /// Ticks skipped: no fresh camera frame.
     pub skip_stale: AtomicU64,
+    /// Ticks skipped: the policy reads the tool position and no arm state was fresh.
+    pub skip_stale_arm: AtomicU64,
+    /// The newest measured tool position (streamer thread → control loop).
+    pub arm_position: ArmPositionCell,
     /// Ticks whose `Pipeline::tick` failed (nothing submitted).
     pub tick_errors: AtomicU64,
     /// Missed periods of the loop.
@@ -144,6 +148,8 @@ impl Shared {
             ok_ticks: AtomicU64::new(0),
             skip_filling: AtomicU64::new(0),
             skip_stale: AtomicU64::new(0),
+            skip_stale_arm: AtomicU64::new(0),
+            arm_position: ArmPositionCell::default(),
             tick_errors: AtomicU64::new(0),
             missed: AtomicU64::new(0),
             overruns: AtomicU64::new(0),
@@ -213,6 +219,7 @@ fn encode_tick_error(e: &TickError) -> (u64, f64) {
         ),
         TickError::Engine(g) => (code(*g) | (2 << 8), 0.0),
         TickError::BadBuffer(g) => (code(*g) | (3 << 8), 0.0),
+        TickError::MissingInput(g) => (code(*g) | (4 << 8), 0.0),
     }
 }
 
@@ -254,6 +261,11 @@ fn describe_record(r: &Record) {
         2 => {
             tracing::error!(target: "awm::rt", ts_s, "tick failed: the engine's run of graph {g} failed")
         }
+        4 => tracing::error!(
+            target: "awm::rt",
+            ts_s,
+            "tick failed: graph {g} declares tool_position and no tool position was given"
+        ),
         _ => {
             tracing::error!(target: "awm::rt", ts_s, "tick failed: wrong buffer length for graph {g}")
         }
@@ -641,7 +653,7 @@ fn status_line(s: &Shared) {
     let t = s.twist();
     tracing::info!(
         "status: ticks={} ok={} tick_p50={:.2}ms tick_p99={:.2}ms tick_max={:.2}ms missed={} \
-         overruns={} skipped_filling={} skipped_stale={} tick_errors={} commands={} \
+         overruns={} skipped_filling={} skipped_stale={} skipped_stale_arm={} tick_errors={} commands={} \
          late_cycles={} arm_states={} chunks_rejected={} telemetry={} reloads={} \
          cmd=[{:.4} {:.4} {:.4} | {:.4} {:.4} {:.4}]",
         s.ticks.load(Ordering::Relaxed),
@@ -653,6 +665,7 @@ fn status_line(s: &Shared) {
         s.overruns.load(Ordering::Relaxed),
         s.skip_filling.load(Ordering::Relaxed),
         s.skip_stale.load(Ordering::Relaxed),
+        s.skip_stale_arm.load(Ordering::Relaxed),
         s.tick_errors.load(Ordering::Relaxed),
         s.commands.load(Ordering::Relaxed),
         s.late_cycles.load(Ordering::Relaxed),
@@ -799,6 +812,9 @@ fn control_loop(
                 0.0,
             ));
         }
+        if let Some((t, p)) = sh.arm_position.read() {
+            core.observe_arm(t, p);
+        }
         let r = core.tick(&wake, &window, &mut camera, &clock, &clock, |chunk, obs| {
             sh.chunk.write(chunk, obs, wake.deadline)
         });
@@ -809,6 +825,10 @@ fn control_loop(
             TickOutcome::StaleCamera => {
                 sh.window_full.store(true, Ordering::Release);
                 sh.skip_stale.fetch_add(1, Ordering::Relaxed);
+            }
+            TickOutcome::StaleArm => {
+                sh.window_full.store(true, Ordering::Release);
+                sh.skip_stale_arm.fetch_add(1, Ordering::Relaxed);
             }
             TickOutcome::Chunk => {
                 sh.window_full.store(true, Ordering::Release);
@@ -1007,6 +1027,7 @@ fn streamer_loop(
                 Ok(Some(s)) => {
                     sh.arm_states.fetch_add(1, Ordering::Relaxed);
                     side.core.on_arm_state(&s);
+                    sh.arm_position.write(s.header.timestamp(), s.position);
                 }
                 Ok(None) => break,
                 Err(_) => {

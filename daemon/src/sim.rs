@@ -627,6 +627,7 @@ impl VirtualRunner {
                 let wake = stream_waker.wait();
                 if let Some(s) = world.arm_state(wake.deadline) {
                     side.core.on_arm_state(&s);
+                    self.core.observe_arm(s.header.timestamp(), s.position);
                 }
                 let out = side.cycle(
                     wake.deadline,

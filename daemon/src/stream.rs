@@ -103,6 +103,52 @@ impl ChunkSlot {
     }
 }
 
+/// The newest measured tool position, from the streamer thread (which receives the arm state)
+/// to the control loop (a policy that reads `tool_position`, onnx/CONTRACT.md). One writer, any
+/// readers; a seqlock over atomics like [`ChunkSlot`]: wait-free, no allocation, no syscall.
+#[derive(Debug, Default)]
+pub struct ArmPositionCell {
+    seq: AtomicU64,
+    t_ns: AtomicU64,
+    xyz: [AtomicU64; 3],
+}
+
+impl ArmPositionCell {
+    /// Publishes the position `xyz` (m, arm base frame) measured at `t` (single writer only).
+    pub fn write(&self, t: Timestamp, xyz: [f64; 3]) {
+        let s = self.seq.load(Ordering::Relaxed);
+        self.seq.store(s + 1, Ordering::Relaxed);
+        std::sync::atomic::fence(Ordering::Release);
+        self.t_ns.store(t.nanos(), Ordering::Relaxed);
+        for (cell, v) in self.xyz.iter().zip(xyz) {
+            cell.store(v.to_bits(), Ordering::Relaxed);
+        }
+        self.seq.store(s + 2, Ordering::Release);
+    }
+
+    /// The newest position and its measurement time; `None` before the first, or when the
+    /// writer was mid-write on every retry.
+    pub fn read(&self) -> Option<(Timestamp, [f64; 3])> {
+        for _ in 0..4 {
+            let s1 = self.seq.load(Ordering::Acquire);
+            if s1 == 0 {
+                return None;
+            }
+            if s1 & 1 == 1 {
+                std::hint::spin_loop();
+                continue;
+            }
+            let t = Timestamp(self.t_ns.load(Ordering::Relaxed));
+            let xyz = [0, 1, 2].map(|i| f64::from_bits(self.xyz[i].load(Ordering::Relaxed)));
+            std::sync::atomic::fence(Ordering::Acquire);
+            if self.seq.load(Ordering::Relaxed) == s1 {
+                return Some((t, xyz));
+            }
+        }
+        None
+    }
+}
+
 /// The reloadable part of the streamer side: the streamer (limits, box, frames) and the overrun
 /// policy. Built (allocating) off the real-time threads, handed over by [`Mailbox`].
 #[derive(Debug)]

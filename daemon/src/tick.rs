@@ -157,6 +157,9 @@ pub enum TickOutcome {
     Filling,
     /// Skipped: no camera frame fresh enough.
     StaleCamera,
+    /// Skipped: the policy reads the tool position (`tool_position`, onnx/CONTRACT.md) and no
+    /// arm state is fresh enough (`control.arm_state_max_age_ms`).
+    StaleArm,
     /// `Pipeline::tick` failed (nothing handed over): which graph and why.
     Failed(TickError),
 }
@@ -214,6 +217,9 @@ pub struct TickCore {
     token_ns: u64,
     frame_cond_mode: FrameCondMode,
     max_age: Duration,
+    /// The newest tool position ([`TickCore::observe_arm`]) and its measurement time.
+    arm: Option<(Timestamp, [f32; 3])>,
+    arm_max_age: Duration,
 }
 
 impl TickCore {
@@ -274,6 +280,8 @@ impl TickCore {
             token_ns: (d.t_out as u64 * 10_000_000) / d.l_out.max(1) as u64,
             frame_cond_mode: pipeline.meta(GraphId::WorldModelField).frame_cond,
             max_age: Duration::from_millis(cfg.control.camera_max_age_ms),
+            arm: None,
+            arm_max_age: Duration::from_millis(cfg.control.arm_state_max_age_ms),
             pipeline,
         })
     }
@@ -295,6 +303,14 @@ impl TickCore {
         self.seed = seed;
         self.prev_obs = None;
         self.prev_chunk.fill(0.0);
+        self.arm = None;
+    }
+
+    /// The newest measured tool position (m, arm base frame) and when it was measured: what a
+    /// policy that reads `tool_position` gets at the next tick, if it is no older than
+    /// `control.arm_state_max_age_ms` then.
+    pub fn observe_arm(&mut self, t: Timestamp, position: [f64; 3]) {
+        self.arm = Some((t, position.map(|v| v as f32)));
     }
 
     /// The chunk of the last successful tick (`H × 6` values).
@@ -366,6 +382,21 @@ impl TickCore {
             r.outcome = TickOutcome::StaleCamera;
             finish(&mut r);
             return r;
+        }
+        if self.pipeline.wants_tool_position() {
+            match self.arm {
+                Some((t, p))
+                    if now.since(t) <= self.arm_max_age.as_nanos() as u64
+                        && p.iter().all(|v| v.is_finite()) =>
+                {
+                    self.pipeline.set_tool_position(p);
+                }
+                _ => {
+                    r.outcome = TickOutcome::StaleArm;
+                    finish(&mut r);
+                    return r;
+                }
+            }
         }
         fill_frame_cond(
             &mut self.frame_cond,

@@ -22,7 +22,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from awm_models.config import get_config  # noqa: E402
-from awm_models.contract import load_contract  # noqa: E402
+from awm_models.contract import inputs_of, load_contract  # noqa: E402
 from awm_models.integrate import tick  # noqa: E402
 from awm_models.models import build  # noqa: E402
 from awm_models.onnx_export import example_inputs  # noqa: E402
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         ins = example_inputs(cfg, graph)
         s = sessions[graph]
         results["ort"][graph] = stats(timed(lambda: s.run(None, ins), a.calls))
-        targs = tuple(torch.from_numpy(ins[x["name"]]) for x in spec["inputs"])
+        targs = tuple(torch.from_numpy(ins[x["name"]]) for x in inputs_of(spec))
         m = modules[graph]
 
         def run_torch(m=m, targs=targs):

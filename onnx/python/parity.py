@@ -26,7 +26,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from awm_models.config import ModelConfig, get_config  # noqa: E402
-from awm_models.contract import load_contract  # noqa: E402
+from awm_models.contract import inputs_of, load_contract  # noqa: E402
 from awm_models.integrate import tick  # noqa: E402
 from awm_models.models import build  # noqa: E402
 from awm_models.onnx_export import example_inputs  # noqa: E402
@@ -70,7 +70,7 @@ def graph_parity(models_dir: Path, cfg: ModelConfig, seed: int):
         spec = contract["graphs"][graph]
         ins = example_inputs(cfg, graph, seed)
         with torch.no_grad():
-            y = modules[graph](*(torch.from_numpy(ins[s["name"]]) for s in spec["inputs"]))
+            y = modules[graph](*(torch.from_numpy(ins[s["name"]]) for s in inputs_of(spec)))
         t_out = {spec["outputs"][0]["name"]: y.numpy()}
         o_out = dict(zip([s["name"] for s in spec["outputs"]], sessions[graph].run(None, ins)))
         yield graph, ins, t_out, o_out

@@ -62,6 +62,8 @@ def cmd_train(a: argparse.Namespace) -> int:
                  if getattr(a, k) is not None}
     if a.policy_obs_deltas:
         overrides["policy_obs_deltas"] = True
+    if a.policy_tool_position:
+        overrides["policy_tool_position"] = True
     if a.frame_cond is not None:
         overrides["frame_cond"] = a.frame_cond
     if a.train_seed is not None:
@@ -294,6 +296,9 @@ def main(argv: list[str] | None = None) -> int:
                         "training only, the graphs are unchanged); 0: off")
     t.add_argument("--policy-obs-deltas", action="store_true",
                    help="policy_obs reads each latent token's change from the one before (water.DeltaPolicyObs)")
+    t.add_argument("--policy-tool-position", action="store_true",
+                   help="policy_obs (both variants) reads the arm's measured tool position, the contract's "
+                        "optional tool_position input (water.add_tool_position)")
     t.add_argument("--frame-cond", choices=water.FRAME_COND_MODES,
                    help="the world model's frame condition: hold (default: the velocity executed now, on "
                         "every future token) or plan (the previous chunk over the future tokens)")

@@ -20,6 +20,11 @@ pub struct TensorSpec {
     pub dtype: String,
     /// Dimensions: numbers or symbolic names resolved from `awm.dims`.
     pub shape: Vec<DimSpec>,
+    /// An input a graph may declare or not (`"optional": true`; e.g. `policy_obs`'s
+    /// `tool_position`). Declared, it is checked like any other; absent, it is not resolved and
+    /// the caller must not feed it.
+    #[serde(default)]
+    pub optional: bool,
 }
 
 /// A contract dimension.
@@ -363,6 +368,9 @@ fn check_side(
             }
         }
         let exp_txt = format!("[{}]", exp_txt.join(", "));
+        if e.optional && !found.iter().any(|f| f.name == e.name) {
+            continue;
+        }
         resolved.push((
             e.name.clone(),
             shape.iter().map(|&v| v.max(0) as usize).collect(),

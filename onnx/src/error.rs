@@ -202,6 +202,9 @@ pub enum TickError {
     Engine(GraphId),
     /// A caller buffer had the wrong length for this graph's tensor.
     BadBuffer(GraphId),
+    /// The graph declares an optional input (`policy_obs`'s `tool_position`) that was not given
+    /// for this tick ([`crate::Pipeline::set_tool_position`]); no graph ran.
+    MissingInput(GraphId),
 }
 
 impl fmt::Display for TickError {
@@ -210,6 +213,10 @@ impl fmt::Display for TickError {
             TickError::NonFinite(n) => n.fmt(f),
             TickError::Engine(g) => write!(f, "graph {g}: engine run failed"),
             TickError::BadBuffer(g) => write!(f, "graph {g}: caller buffer has the wrong length"),
+            TickError::MissingInput(g) => write!(
+                f,
+                "graph {g}: declares tool_position, and no tool position was given for this tick"
+            ),
         }
     }
 }
@@ -222,7 +229,9 @@ impl From<TickError> for OnnxError {
             TickError::NonFinite(n) => OnnxError::NonFinite(n),
             other => OnnxError::Run {
                 graph: match other {
-                    TickError::Engine(g) | TickError::BadBuffer(g) => g.name().to_string(),
+                    TickError::Engine(g) | TickError::BadBuffer(g) | TickError::MissingInput(g) => {
+                        g.name().to_string()
+                    }
                     TickError::NonFinite(n) => n.graph.name().to_string(),
                 },
                 why: other.to_string(),

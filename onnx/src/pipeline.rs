@@ -174,6 +174,11 @@ pub struct Pipeline {
     prefix: Vec<f32>,
     prefix_len: usize,
     prefix_x0: Vec<f32>,
+    /// `policy_obs`'s `tool_position` input index, when the graph declares it; the position
+    /// given for the next tick, and whether one was given.
+    obs_tool: Option<usize>,
+    tool: [f32; 3],
+    tool_set: bool,
 }
 
 // Input/output indices fixed by the contract order.
@@ -186,6 +191,8 @@ const IMG_IN: usize = 0;
 const OBS_CUR: usize = 0;
 const OBS_FUT: usize = 1;
 const OBS_IMG: usize = 2;
+/// The optional `policy_obs` input (onnx/CONTRACT.md): the tool position, m, base frame.
+const OBS_TOOL_NAME: &str = "tool_position";
 const POL_OBS: usize = 0;
 const POL_X: usize = 1;
 const POL_T: usize = 2;
@@ -304,6 +311,9 @@ impl Pipeline {
             prefix: vec![0.0; dims.h * dims.a],
             prefix_len: 0,
             prefix_x0: vec![0.0; dims.h * dims.a],
+            obs_tool: sessions[GraphId::PolicyObs as usize].input_index(OBS_TOOL_NAME),
+            tool: [0.0; 3],
+            tool_set: false,
             sessions,
         };
         p.reseed(cfg.seed);
@@ -351,6 +361,20 @@ impl Pipeline {
         }
         self.prefix_len = len;
         Ok(())
+    }
+
+    /// Whether `policy_obs` declares the contract's optional `tool_position` input: then every
+    /// tick needs [`Pipeline::set_tool_position`] first.
+    pub fn wants_tool_position(&self) -> bool {
+        self.obs_tool.is_some()
+    }
+
+    /// The tool position (arm base frame, m; the newest arm state) for the next tick only, like
+    /// a prefix. A tick of a graph that declares the input fails with
+    /// [`TickError::MissingInput`] without one; a graph without the input ignores it.
+    pub fn set_tool_position(&mut self, position: [f32; 3]) {
+        self.tool = position;
+        self.tool_set = true;
     }
 
     /// Restarts the noise sequence (and redraws the [`NoiseMode::Fixed`] noise from it: world
@@ -493,6 +517,10 @@ impl Pipeline {
         let d = self.dims;
         // A prefix is for this tick only: taken now, cleared whatever the outcome.
         let kept = std::mem::take(&mut self.prefix_len) * d.a;
+        let tool_given = std::mem::take(&mut self.tool_set);
+        if self.obs_tool.is_some() && !tool_given {
+            return Err(TickError::MissingInput(GraphId::PolicyObs));
+        }
         if out.actions.len() != d.h * d.a
             || out.current_latents.len() != self.cur.len()
             || out.future_latents.len() != self.fut.len()
@@ -517,6 +545,9 @@ impl Pipeline {
         obs.set_input(OBS_CUR, &self.cur)?;
         obs.set_input(OBS_FUT, &self.fut)?;
         obs.set_input(OBS_IMG, img.output(0))?;
+        if let Some(i) = self.obs_tool {
+            obs.set_input(i, &self.tool)?;
+        }
         obs.run()?;
         pol.set_input(POL_OBS, obs.output(0))?;
         let (n, samples) = (self.act.len(), self.column.len());

@@ -250,3 +250,39 @@ fn the_frame_condition_mode_is_read_and_checked() {
         assert!(all.contains(want), "missing {want:?} in\n{all}");
     }
 }
+
+#[test]
+fn the_optional_tool_position_may_be_declared_or_not_and_is_checked_when_it_is() {
+    let without = check(&policy_obs(), "policy_obs").unwrap();
+    assert_eq!(without.inputs.len(), 3);
+    assert!(without.inputs.iter().all(|(n, _)| n != "tool_position"));
+    let with = check(&policy_obs_tool(), "policy_obs").unwrap();
+    assert_eq!(
+        with.inputs.last().unwrap(),
+        &("tool_position".to_string(), vec![1, 3])
+    );
+    // Declared, it is checked like any input.
+    let mut g = proto::build::Graph::new(13);
+    g.input("current_latents", F32, &fixed(&[1, L_IN, C]))
+        .input("future_latents", F32, &fixed(&[1, L_OUT, C]))
+        .input("image_features", F32, &fixed(&[1, D_IMG]))
+        .input("tool_position", F32, &fixed(&[1, 4]))
+        .output("obs_cond", F32, &fixed(&[1, D_OBS]))
+        .node("Identity", &["image_features"], &["obs_cond"], &[]);
+    meta(&mut g, "policy_obs");
+    let m = mismatches(check(&g, "policy_obs"));
+    assert_eq!(m.len(), 1, "{m:?}");
+    assert!(
+        m[0].contains("input tool_position: shape: expected [1, 3], found [1, 4]"),
+        "{m:?}"
+    );
+    // Optional only where the contract says so: another graph may not declare it.
+    let mut g = policy_field();
+    g.input("tool_position", F32, &fixed(&[1, 3]));
+    let m = mismatches(check(&g, "policy_field"));
+    assert!(
+        m.iter()
+            .any(|s| s.contains("input tool_position: expected absent")),
+        "{m:?}"
+    );
+}

@@ -553,3 +553,60 @@ fn a_policy_prefix_keeps_the_previous_chunk_and_the_field_sees_it_on_the_path() 
         "{e}"
     );
 }
+
+#[test]
+fn a_policy_obs_with_tool_position_needs_one_every_tick_and_reads_it() {
+    let (dir, t) = synthetic_tick();
+    let inp = input(&t);
+    let cfg = PipelineConfig {
+        model_dir: dir.path().to_path_buf(),
+        ..PipelineConfig::default()
+    };
+    // Without the input declared, a position given is ignored.
+    let mut plain = Pipeline::load(&cfg).unwrap();
+    assert!(!plain.wants_tool_position());
+    let mut a = plain.new_output();
+    plain.reseed(3);
+    plain.tick(&inp, &mut a).unwrap();
+    let mut b = plain.new_output();
+    plain.reseed(3);
+    plain.set_tool_position([1.0, 2.0, 3.0]);
+    plain.tick(&inp, &mut b).unwrap();
+    assert_eq!(a, b);
+
+    write(dir.path(), "policy_obs", &policy_obs_tool());
+    let mut p = Pipeline::load(&cfg).unwrap();
+    assert!(p.wants_tool_position());
+    let mut out = p.new_output();
+    let before = out.clone();
+    assert_eq!(
+        p.tick(&inp, &mut out),
+        Err(TickError::MissingInput(GraphId::PolicyObs))
+    );
+    assert_eq!(out, before, "nothing written without a position");
+    p.reseed(3);
+    p.set_tool_position([0.25, -0.5, 1.0]);
+    p.tick(&inp, &mut out).unwrap();
+    // obs_cond = [mean current | mean future | image features + Σ position].
+    let (c, d_img) = (C as usize, D_IMG as usize);
+    for (k, (v, f)) in out.obs_cond[2 * c..]
+        .iter()
+        .zip(&out.image_features)
+        .enumerate()
+    {
+        assert!(
+            (v - (f + 0.75)).abs() < 1e-6,
+            "obs_cond[{}]: {v} vs {f} + 0.75",
+            2 * c + k
+        );
+    }
+    assert_eq!(out.obs_cond.len(), 2 * c + d_img);
+    // The same tick without the position term is `a`'s: only the image part moved.
+    assert_eq!(out.obs_cond[..2 * c], a.obs_cond[..2 * c]);
+    assert_ne!(out.actions, a.actions, "the policy sees the position");
+    // A position lasts one tick.
+    assert_eq!(
+        p.tick(&inp, &mut out),
+        Err(TickError::MissingInput(GraphId::PolicyObs))
+    );
+}

@@ -118,12 +118,13 @@ fn virtual_time(args: &Args, cfg: &DaemonConfig) -> anyhow::Result<()> {
         .filter(|t| matches!(t.outcome, TickOutcome::Failed(_)))
         .count();
     println!(
-        "virtual time: ticks={} ok={} filling={} stale={} failed={} missed={} commands={} \
+        "virtual time: ticks={} ok={} filling={} stale={} stale_arm={} failed={} missed={} commands={} \
          chunks_rejected={} seed={} virtual_s={:.3} wall_s={:.3}{}",
         r.ticks.len(),
         r.count(TickOutcome::Chunk),
         r.count(TickOutcome::Filling),
         r.count(TickOutcome::StaleCamera),
+        r.count(TickOutcome::StaleArm),
         failed,
         r.missed,
         r.commands.len(),

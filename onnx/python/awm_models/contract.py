@@ -40,6 +40,17 @@ def profile_graphs(profile: str, contract: dict | None = None) -> list[str]:
     return list(contract["profiles"][profile])
 
 
+def inputs_of(spec: dict, optional=()) -> list[dict]:
+    """A graph spec's inputs in contract order: every required one, and the optional ones named in
+    ``optional`` (a module's ``optional_inputs``; a graph may declare any subset of them)."""
+    return [s for s in spec["inputs"] if not s.get("optional") or s["name"] in optional]
+
+
+def module_inputs(spec: dict, module) -> list[dict]:
+    """The inputs ``module`` takes: the required ones and its ``optional_inputs``."""
+    return inputs_of(spec, getattr(module, "optional_inputs", ()))
+
+
 def graph_metadata_keys(contract: dict, graph: str) -> list[str]:
     return list(contract["metadata_required"]) + list(contract["graphs"][graph]["metadata"])
 
@@ -83,7 +94,9 @@ def validate_model(model: onnx.ModelProto, graph: str, contract: dict | None = N
 
     initializers = {i.name for i in model.graph.initializer}
     real_inputs = [i for i in model.graph.input if i.name not in initializers]
-    for kind, want, have in (("input", spec["inputs"], real_inputs),
+    # Optional inputs (contract.json "optional": true) may be declared or not.
+    declared = [i.name for i in real_inputs]
+    for kind, want, have in (("input", inputs_of(spec, declared), real_inputs),
                              ("output", spec["outputs"], list(model.graph.output))):
         if [w["name"] for w in want] != [h.name for h in have]:
             raise ContractError(f"{graph}: {kind}s are {[h.name for h in have]}, "

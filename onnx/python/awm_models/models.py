@@ -247,13 +247,28 @@ class PolicyObs(nn.Module):
         """[B, L_in + L_out, C] (current then predicted) -> [B, L_in + L_out, width]."""
         return self.lat_in(z)
 
+    # The contract's optional inputs this module takes (export and checks read it); a subclass or
+    # `awm_models.water.add_tool_position` adds "tool_position".
+    optional_inputs: tuple[str, ...] = ()
+
+    def embed_tool(self, tool_position: torch.Tensor) -> torch.Tensor:
+        """[B, 3] tool position -> [B, width], for modules with the optional input (a
+        ``tool_embed`` submodule)."""
+        emb = getattr(self, "tool_embed", None)
+        if emb is None:
+            raise TypeError(f"{type(self).__name__} has no tool_position input")
+        return emb(tool_position)
+
     def forward(self, current_latents: torch.Tensor, future_latents: torch.Tensor,
-                image_features: torch.Tensor) -> torch.Tensor:
+                image_features: torch.Tensor, tool_position: torch.Tensor | None = None) -> torch.Tensor:
         lat = self.embed_latents(torch.cat([current_latents, future_latents], dim=1)) + self.pos
         lat = lat + self.seg_mask[..., 0:1] * self.segment[0] + self.seg_mask[..., 1:2] * self.segment[1]
         img = self.img_in(image_features)[:, None, :]  # [B, 1, w]
         # The read-out token starts as the image token plus a learned embedding.
-        x = torch.cat([img + self.readout, img + self.img_type, lat], dim=1)
+        toks = [img + self.readout, img + self.img_type]
+        if tool_position is not None:  # one more token: the arm's own position
+            toks.append(self.embed_tool(tool_position)[:, None, :])
+        x = torch.cat(toks + [lat], dim=1)
         for blk in self.blocks:
             x = blk(x)
         return self.out(self.norm(x[:, 0, :]))

@@ -14,7 +14,7 @@ import onnx
 import torch
 
 from .config import ModelConfig
-from .contract import load_contract, resolve_shape, validate_model
+from .contract import inputs_of, load_contract, module_inputs, resolve_shape, validate_model
 from .models import build, param_count
 
 OPSET = 17
@@ -62,13 +62,14 @@ def graph_metadata(cfg: ModelConfig, graph: str, seed: int) -> dict[str, str]:
     return meta
 
 
-def example_inputs(cfg: ModelConfig, graph: str, seed: int = 0) -> dict[str, np.ndarray]:
-    """Seeded, plausibly ranged float32 inputs for a graph (C order), keyed by contract name."""
+def example_inputs(cfg: ModelConfig, graph: str, seed: int = 0, optional=()) -> dict[str, np.ndarray]:
+    """Seeded, plausibly ranged float32 inputs for a graph (C order), keyed by contract name: the
+    required inputs and the optional ones named in ``optional``."""
     contract = load_contract()
     dims = cfg.dims()
     rng = np.random.default_rng(seed * 7919 + list(contract["graphs"]).index(graph))
     out: dict[str, np.ndarray] = {}
-    for spec in contract["graphs"][graph]["inputs"]:
+    for spec in inputs_of(contract["graphs"][graph], optional):
         shape = resolve_shape(spec["shape"], dims)
         name = spec["name"]
         if name == "spec":
@@ -81,6 +82,8 @@ def example_inputs(cfg: ModelConfig, graph: str, seed: int = 0) -> dict[str, np.
             a = rng.uniform(0.0, 1.0, shape)
         elif name == "frame_cond":
             a = rng.uniform(-0.1, 0.1, shape)
+        elif name == "tool_position":  # near the water scene's press point, m
+            a = np.array([[0.45, 0.0, 0.3]]) + rng.uniform(-0.05, 0.05, shape)
         else:
             a = rng.standard_normal(shape)
         out[name] = np.ascontiguousarray(a, dtype=np.float32)
@@ -89,14 +92,14 @@ def example_inputs(cfg: ModelConfig, graph: str, seed: int = 0) -> dict[str, np.
 
 def trace(module: torch.nn.Module, args: tuple, graph: str, contract: dict) -> onnx.ModelProto:
     """``torch.onnx.export`` of ``module`` on ``args`` with the contract's tensor names for ``graph``
-    (opset 17, constants folded)."""
+    (the module's own optional inputs included; opset 17, constants folded)."""
     spec = contract["graphs"][graph]
     buf = io.BytesIO()
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")
         torch.onnx.export(
             module, args, buf, dynamo=False, opset_version=OPSET,
-            input_names=[s["name"] for s in spec["inputs"]],
+            input_names=[s["name"] for s in module_inputs(spec, module)],
             output_names=[s["name"] for s in spec["outputs"]],
             do_constant_folding=True, export_params=True,
         )
@@ -129,8 +132,8 @@ def seal(model: onnx.ModelProto, graph: str, dims: dict, metadata: dict[str, str
 def export_graph(module: torch.nn.Module, cfg: ModelConfig, graph: str, seed: int) -> onnx.ModelProto:
     contract = load_contract()
     spec = contract["graphs"][graph]
-    ins = example_inputs(cfg, graph, seed)
-    args = tuple(torch.from_numpy(ins[s["name"]]) for s in spec["inputs"])
+    ins = example_inputs(cfg, graph, seed, getattr(module, "optional_inputs", ()))
+    args = tuple(torch.from_numpy(ins[s["name"]]) for s in module_inputs(spec, module))
     model = trace(module, args, graph, contract)
     return seal(model, graph, cfg.dims(), graph_metadata(cfg, graph, seed),
                 "awm onnx/python/export.py", contract)

@@ -30,6 +30,11 @@ def load_sessions(model_dir: Path | str, threads: int = 1) -> dict[str, ort.Infe
                                     providers=["CPUExecutionProvider"]) for g in GRAPHS}
 
 
+def wants_tool_position(policy_obs: ort.InferenceSession) -> bool:
+    """Whether a policy_obs graph declares the optional ``tool_position`` input."""
+    return any(i.name == "tool_position" for i in policy_obs.get_inputs())
+
+
 def euler(field, x0: np.ndarray, steps: int) -> np.ndarray:
     """x <- x + dt * v(x, t), t = i/steps as float32 [1], dt = 1/steps (float32 arithmetic)."""
     x = x0.astype(np.float32)
@@ -42,15 +47,22 @@ def euler(field, x0: np.ndarray, steps: int) -> np.ndarray:
 
 def ort_tick(s: dict[str, ort.InferenceSession], spec: np.ndarray, image: np.ndarray,
              frame_cond: np.ndarray, noise_wm: np.ndarray, noise_policy: np.ndarray,
-             wm_steps: int, policy_steps: int) -> dict[str, np.ndarray]:
+             wm_steps: int, policy_steps: int,
+             tool_position: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """One control tick (onnx/CONTRACT.md). ``tool_position`` [1, 3] is required by, and only
+    given to, a policy_obs graph that declares the optional input."""
     cur = s["audio_encoder"].run(None, {"spec": spec})[0]
     wm = s["world_model_field"]
     fut = euler(lambda x, t: wm.run(None, {"x_t": x, "t": t, "context": cur, "frame_cond": frame_cond})[0],
                 noise_wm, wm_steps)
     spec_out = s["audio_decoder"].run(None, {"latents": fut})[0]
     feats = s["image_encoder"].run(None, {"image": image})[0]
-    obs = s["policy_obs"].run(None, {"current_latents": cur, "future_latents": fut,
-                                     "image_features": feats})[0]
+    feeds = {"current_latents": cur, "future_latents": fut, "image_features": feats}
+    if wants_tool_position(s["policy_obs"]):
+        if tool_position is None:
+            raise ValueError("policy_obs declares tool_position: give the tool position [1, 3]")
+        feeds["tool_position"] = np.asarray(tool_position, dtype=np.float32).reshape(1, 3)
+    obs = s["policy_obs"].run(None, feeds)[0]
     pf = s["policy_field"]
     actions = euler(lambda x, t: pf.run(None, {"obs_cond": obs, "x_t": x, "t": t})[0],
                     noise_policy, policy_steps)

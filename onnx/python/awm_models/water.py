@@ -48,6 +48,7 @@ the two bundles is the policy.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -157,6 +158,9 @@ class TrainConfig:
     ae_pitch_weight: float = 1.0
     # policy_obs sees each latent token's change from the one before (DeltaPolicyObs).
     policy_obs_deltas: bool = False
+    # policy_obs reads the arm's measured tool position (the contract's optional tool_position
+    # input, `add_tool_position`), both variants alike.
+    policy_tool_position: bool = False
     # The world model's frame condition (FRAME_COND_MODES): "hold", the velocity executed now,
     # held on every future token (what will be heard if the robot keeps on); "plan", the previous
     # chunk's plan over the future tokens (the world model is told when the robot will let go:
@@ -296,6 +300,7 @@ class EpisodeData:
     frame_cond: np.ndarray  # [T, L_out, 6] float32
     train_ticks: np.ndarray  # tick indices used for the world model and the policy
     ticks: np.ndarray  # [T, 14] state (privileged; evaluation only)
+    tool_pos: np.ndarray  # [T, 3] the tool position each tick sees (`tool_positions`)
     tick_columns: list
     meta: dict
 
@@ -343,7 +348,7 @@ def load_episode(ep: "wd.Episode", feats: np.ndarray, cfg: ModelConfig, tail_s: 
         name=ep.path.name, seed=int(ep.meta["seed"]), padded=padded, n_frames=feats.shape[0],
         n_avail=n_avail, frames=ep.frames, actions=np.ascontiguousarray(ep.actions, np.float32),
         frame_cond=fc, train_ticks=np.arange(max(1, t - drop)), ticks=ep.ticks,
-        tick_columns=list(ep.tick_columns), meta=ep.meta)
+        tool_pos=tool_positions(ep), tick_columns=list(ep.tick_columns), meta=ep.meta)
 
 
 def load_demos(demos: Path, calib: Path, awm: Path, feat_dir: Path, cfg: ModelConfig,
@@ -380,8 +385,8 @@ def preprocess_images(frames: np.ndarray, cfg: ModelConfig) -> torch.Tensor:
 class NoLookaheadPolicyObs(PolicyObs):
     """The baseline's policy_obs: the same module with its future input multiplied by zero."""
 
-    def forward(self, current_latents, future_latents, image_features):
-        return super().forward(current_latents, future_latents * 0.0, image_features)
+    def forward(self, current_latents, future_latents, image_features, tool_position=None):
+        return super().forward(current_latents, future_latents * 0.0, image_features, tool_position)
 
 
 class DeltaPolicyObs(PolicyObs):
@@ -408,8 +413,53 @@ class DeltaPolicyObs(PolicyObs):
 class NoLookaheadDeltaPolicyObs(DeltaPolicyObs):
     """The baseline of DeltaPolicyObs: its future input multiplied by zero."""
 
-    def forward(self, current_latents, future_latents, image_features):
-        return super().forward(current_latents, future_latents * 0.0, image_features)
+    def forward(self, current_latents, future_latents, image_features, tool_position=None):
+        return super().forward(current_latents, future_latents * 0.0, image_features, tool_position)
+
+
+# The tool position enters policy_obs as (p - centre) / TOOL_POSITION_SCALE_M: the centre is the
+# median pressed pose of the training data, so the button's travel (~1 cm) is ~0.5 units and the
+# approach from home a few units.
+TOOL_POSITION_SCALE_M = 0.02
+
+
+class ToolEmbed(nn.Module):
+    """[B, 3] tool position (base frame, m) -> [B, width]: standardised by constants baked into
+    the graph, then a two-layer MLP."""
+
+    def __init__(self, width: int, centre) -> None:
+        super().__init__()
+        self.register_buffer("centre", torch.tensor(centre, dtype=torch.float32).reshape(1, 3))
+        self.mlp = nn.Sequential(nn.Linear(3, width), nn.GELU(), nn.Linear(width, width))
+
+    def forward(self, p: torch.Tensor) -> torch.Tensor:
+        return self.mlp((p + self.centre * -1.0) * (1.0 / TOOL_POSITION_SCALE_M))
+
+
+def add_tool_position(obs: PolicyObs, centre) -> PolicyObs:
+    """Gives a policy_obs module the contract's optional ``tool_position`` input: one more token,
+    the arm's measured position. Without it the policy cannot tell the first millimetres of its
+    own retract from the hold (water/README.md, "Where it fails")."""
+    obs.tool_embed = ToolEmbed(obs.cfg.policy_obs.width, centre)
+    obs.optional_inputs = ("tool_position",)
+    return obs
+
+
+def tool_positions(ep) -> np.ndarray:
+    """[T, 3] the tool position the daemon's tick `i` sees: the newest arm state before the tick,
+    that of streamer cycle ``per·i − 1`` (the cycles strictly before the deadline run first;
+    daemon/src/sim.rs), cycle 0's at tick 0."""
+    t = ep.n_ticks
+    per = max(1, ep.cycle_pose.shape[0] // max(1, t))
+    idx = np.maximum(np.arange(t) * per - 1, 0)
+    return np.ascontiguousarray(ep.cycle_pose[idx, :3], np.float32)
+
+
+def pressed_centre(episodes: list["EpisodeData"]) -> list[float]:
+    """The median tool position over the ticks with the button pressed (the press pose)."""
+    pos = [e.tool_pos[e.column("button_pressed") > 0.5] for e in episodes]
+    pos = np.concatenate([p for p in pos if len(p)] or [np.zeros((1, 3), np.float32)])
+    return [float(v) for v in np.median(pos, axis=0)]
 
 
 class ChunkPolicyField(PolicyField):
@@ -507,15 +557,21 @@ def build_models(cfg: ModelConfig, seed: int, frame_cond_gain: float,
 
 
 def build_policy(cfg: ModelConfig, seed: int, lookahead: bool, scale=None,
-                 parametrisation: str = "chunk", deltas: bool = False) -> dict[str, nn.Module]:
+                 parametrisation: str = "chunk", deltas: bool = False,
+                 tool_centre=None) -> dict[str, nn.Module]:
+    """The three policy graphs; ``tool_centre`` (the press pose, m) gives policy_obs the optional
+    tool_position input (`add_tool_position`)."""
     torch.manual_seed(seed + 1)
     if deltas:
         obs = DeltaPolicyObs if lookahead else NoLookaheadDeltaPolicyObs
     else:
         obs = PolicyObs if lookahead else NoLookaheadPolicyObs
+    image, obs = ImageEncoder(cfg), obs(cfg)
+    if tool_centre is not None:
+        add_tool_position(obs, tool_centre)
     return {
-        "image_encoder": ImageEncoder(cfg),
-        "policy_obs": obs(cfg),
+        "image_encoder": image,
+        "policy_obs": obs,
         "policy_field": ChunkPolicyField(cfg, scale) if parametrisation == "chunk" else PolicyField(cfg),
     }
 
@@ -583,13 +639,14 @@ def _loop(name: str, params, steps: int, tc: TrainConfig, loss_fn, log) -> tuple
 @dataclass
 class Latents:
     """Per training tick: (episode, tick), current [N, L_in, C], true future [N, L_out, C],
-    frame condition [N, L_out, 6], expert chunk [N, H, 6]."""
+    frame condition [N, L_out, 6], expert chunk [N, H, 6], tool position [N, 3]."""
 
     index: list
     current: torch.Tensor
     future: torch.Tensor
     frame_cond: torch.Tensor
     actions: torch.Tensor
+    tool: torch.Tensor
 
 
 def _stage_record(steps: int, batch: int, wall: float, curve: Curve) -> dict:
@@ -703,7 +760,8 @@ def encode_ticks(enc: AudioEncoder, episodes: list[EpisodeData], index: list, cf
         fut[s: s + len(chunk)] = torch.cat(halves, dim=1).numpy()
     fcond = np.stack([episodes[k].frame_cond[i] for k, i in index])
     acts = np.stack([episodes[k].actions[i] for k, i in index])
-    return Latents(index, *map(torch.from_numpy, (cur, fut, fcond, acts)))
+    tool = np.stack([episodes[k].tool_pos[i] for k, i in index]).astype(np.float32)
+    return Latents(index, *map(torch.from_numpy, (cur, fut, fcond, acts, tool)))
 
 
 def train_world_model(wm: WorldModelField, lat: Latents, tc: TrainConfig, rng: np.random.Generator,
@@ -774,11 +832,14 @@ def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[Epi
             j = rng.choice(len(lat.index), size=tc.policy_batch, p=p_tick)
         imgs = preprocess_images(np.stack([episodes[lat.index[q][0]].frames[lat.index[q][1]] for q in j]), cfg)
         jt = torch.from_numpy(j)
-        cur, fut, acts = lat.current[jt], lat.future[jt], lat.actions[jt]
+        cur, fut, acts, tool = lat.current[jt], lat.future[jt], lat.actions[jt], lat.tool[jt]
         for name, p in policies.items():
             st = state[name]
             fn = chunk_policy_loss if isinstance(p["policy_field"], ChunkPolicyField) else losses.policy_loss
-            loss = losses.train_step(lambda: fn(p["policy_obs"], p["policy_field"], cur, fut,
+            obs_fn = p["policy_obs"]
+            if "tool_position" in obs_fn.optional_inputs:
+                obs_fn = functools.partial(obs_fn, tool_position=tool)
+            loss = losses.train_step(lambda: fn(obs_fn, p["policy_field"], cur, fut,
                                                 p["image_encoder"](imgs), acts, st["gen"]),
                                      st["opt"], st["sched"], tc.max_grad_norm)
             if not math.isfinite(loss):
@@ -888,11 +949,15 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
     policies = {}
     scale = action_scale(lat.actions)
     record["action_scale"] = scale
+    centre = None
+    if tc.policy_tool_position:
+        centre = pressed_centre(episodes)
+        record["tool_position"] = {"centre_m": centre, "scale_m": TOOL_POSITION_SCALE_M}
     for variant, lookahead in (("lookahead", True), ("no_lookahead", False)):
         if variant not in variants:
             continue
         policies[variant] = build_policy(cfg, tc.seed, lookahead, scale, tc.policy_parametrisation,
-                                         tc.policy_obs_deltas)
+                                         tc.policy_obs_deltas, centre)
     for variant, rec in train_policies(policies, episodes, lat, tc, log).items():
         record["stages"][f"policy_{variant}"] = rec
     return {"models": m, "policies": policies, "record": record, "checkpoint": checkpoint}

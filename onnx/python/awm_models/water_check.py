@@ -139,7 +139,7 @@ def run_episode(sessions: dict, ep: water.EpisodeData, cfg, steps: tuple[int, in
         out = ort_tick(sessions, spec, image_tensor(ep.frames[i], cfg), fc[None],
                        rng.standard_normal((1, cfg.l_out, cfg.latent_channels)).astype(np.float32),
                        rng.standard_normal((1, cfg.horizon, cfg.action_dim)).astype(np.float32),
-                       steps[0], steps[1])
+                       steps[0], steps[1], tool_position=ep.tool_pos[i][None])
         rec = {"tick": i, "actions": out["actions"][0]}
         prev = out["actions"][0]
         if wm_metrics and n + t_out <= ep.n_frames:  # a real future to compare with

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from awm_models import CONFIGS, PAPER, REALTIME, build, param_count
-from awm_models.contract import load_contract, profile_graphs, resolve_shape
+from awm_models.contract import inputs_of, load_contract, profile_graphs, resolve_shape
 from awm_models.onnx_export import example_inputs
 
 
@@ -14,7 +14,7 @@ def _check_shapes(cfg, graphs):
         spec = contract["graphs"][g]
         ins = example_inputs(cfg, g)
         with torch.no_grad():
-            y = mods[g](*(torch.from_numpy(ins[s["name"]]) for s in spec["inputs"]))
+            y = mods[g](*(torch.from_numpy(ins[s["name"]]) for s in inputs_of(spec)))
         assert list(y.shape) == resolve_shape(spec["outputs"][0]["shape"], dims), g
         assert y.dtype == torch.float32
         assert torch.isfinite(y).all(), g

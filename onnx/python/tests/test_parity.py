@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import parity
-from awm_models.contract import load_contract
+from awm_models.contract import inputs_of, load_contract
 
 BUNDLE = Path(__file__).resolve().parents[2] / "models" / "realtime"
 FIX = BUNDLE / "parity"
@@ -28,7 +28,7 @@ def test_fixtures_complete_and_small():
     files = set(meta["files"])
     for graph in contract["profiles"]["water"]:
         spec = contract["graphs"][graph]
-        for s in spec["inputs"]:
+        for s in inputs_of(spec):
             assert f"{graph}.{s['name']}.in.npy" in files
         for s in spec["outputs"]:
             assert f"{graph}.{s['name']}.out.npy" in files

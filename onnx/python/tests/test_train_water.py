@@ -16,7 +16,7 @@ import train_water
 from awm_models import water
 from awm_models.contract import load_contract, profile_graphs, validate_file
 from awm_models.onnx_export import sha256_bytes
-from awm_models.runtime import load_sessions, ort_tick
+from awm_models.runtime import load_sessions, ort_tick, wants_tool_position
 
 REPO = Path(__file__).resolve().parents[3]
 DEMOS_BIN = Path(os.environ.get("AWM_WATER_DEMOS", REPO / "target" / "debug" / "awm-water-demos"))
@@ -46,7 +46,7 @@ def smoke(tmp_path_factory):
     rc = train_water.main(["train", "--demos", str(demos), "--preset", "smoke", "--awm", str(AWM_BIN),
                            "--policy-episodes", "1", "--policy-seed", "50", "--image-size", "32",
                            "--tail-s", "0.25", "--late-release-fraction", "1.0",
-                           "--ae-pitch-weight", "1", "--policy-obs-deltas",
+                           "--ae-pitch-weight", "1", "--policy-obs-deltas", "--policy-tool-position",
                            "--work", str(root / "work"), "--checkpoint", str(root / "checkpoint.pt"),
                            "--out", str(out), "--baseline-out", str(base)])
     assert rc == 0
@@ -63,7 +63,8 @@ def _tick(model_dir: Path, seed: int = 0, future_scale: float | None = None):
     fc = np.zeros((1, d["L_out"], d["C_f"]), np.float32)
     out = ort_tick(s, spec, image, fc, rng.standard_normal((1, d["L_out"], d["C"])).astype(np.float32),
                    rng.standard_normal((1, d["H"], d["A"])).astype(np.float32),
-                   m["default_steps"]["world_model_field"], m["default_steps"]["policy_field"])
+                   m["default_steps"]["world_model_field"], m["default_steps"]["policy_field"],
+                   tool_position=np.array([[0.45, 0.0, 0.3]], np.float32))
     return s, out
 
 
@@ -118,7 +119,8 @@ def _assert_future_ignored(folder: Path, expect_ignored: bool):
     rng = np.random.default_rng(3)
     cur = rng.standard_normal((1, d["L_in"], d["C"])).astype(np.float32)
     img = rng.standard_normal((1, d["D_img"])).astype(np.float32)
-    outs = [s["policy_obs"].run(None, {"current_latents": cur, "image_features": img,
+    extra = {"tool_position": np.array([[0.45, 0.0, 0.3]], np.float32)} if wants_tool_position(s["policy_obs"]) else {}
+    outs = [s["policy_obs"].run(None, {"current_latents": cur, "image_features": img, **extra,
                                        "future_latents": rng.standard_normal((1, d["L_out"], d["C"])).astype(np.float32)})[0]
             for _ in range(2)]
     same = np.allclose(outs[0], outs[1], atol=1e-6)
@@ -246,8 +248,8 @@ def test_bundled_trained_models_run_in_tract(name):
     sessions = load_sessions(folder)
     contract = load_contract()
     for graph in GRAPHS:
-        ins = example_inputs(cfg, graph, seed=1)
-        names = [s["name"] for s in contract["graphs"][graph]["inputs"]]
+        names = [i.name for i in sessions[graph].get_inputs()]  # with the optional ones it declares
+        ins = example_inputs(cfg, graph, seed=1, optional=names)
         want = sessions[graph].run(None, ins)[0]
         model = tract.onnx().load(str(folder / f"{graph}.onnx")).into_model().into_runnable()
         got = model.run([ins[n] for n in names])[0].to_numpy()
@@ -351,7 +353,8 @@ def _resume(smoke, root: Path, *extra: str, out=("--out", "water", "--baseline-o
     return train_water.main(["train", "--resume", str(smoke["checkpoint"]), "--preset", "smoke",
                              "--awm", str(AWM_BIN), "--policy-episodes", "1", "--policy-seed", "50",
                              "--image-size", "32", "--tail-s", "0.25", "--late-release-fraction", "1.0",
-                             "--ae-pitch-weight", "1", "--policy-obs-deltas", "--work", str(root / "work"),
+                             "--ae-pitch-weight", "1", "--policy-obs-deltas", "--policy-tool-position",
+                             "--work", str(root / "work"),
                              *extra, *outs])
 
 
@@ -512,9 +515,63 @@ def test_closed_loop_ticks_replay_in_python(tmp_path):
             continue
         spec = ep.window(i, cfg.t_in)[None, None].astype(np.float32)
         image = water.preprocess_images(ep.frames[i][None], cfg).numpy()
-        out = ort_tick(s, spec, image, ep.frame_cond[i][None], z_wm, z_p, *steps)
+        out = ort_tick(s, spec, image, ep.frame_cond[i][None], z_wm, z_p, *steps,
+                       tool_position=ep.tool_pos[i][None])
         worst = max(worst, float(np.abs(out["actions"][0] - raw.plans[i]).max()))
         compared += 1
     assert compared > 100, compared
     assert np.abs(raw.plans).max() > 0.01, "the policy commanded something"
     assert worst < 1e-4, f"max |daemon − Python| over {compared} ticks: {worst:.2e}"
+
+
+def test_smoke_bundles_read_the_tool_position(smoke):
+    """--tool-position: both variants' policy_obs declare the contract's optional input, and
+    its value reaches the conditioning (a millimetre of the press moves it)."""
+    for folder in (smoke["out"], smoke["base"]):
+        m = json.loads((folder / "manifest.json").read_text())
+        d = m["dims"]
+        validate_file(folder / "policy_obs.onnx")
+        s = load_sessions(folder)
+        assert wants_tool_position(s["policy_obs"]), folder
+        shapes = {i.name: i.shape for i in s["policy_obs"].get_inputs()}
+        assert shapes["tool_position"] == [1, 3]
+        rng = np.random.default_rng(5)
+        feeds = {"current_latents": rng.standard_normal((1, d["L_in"], d["C"])).astype(np.float32),
+                 "future_latents": rng.standard_normal((1, d["L_out"], d["C"])).astype(np.float32),
+                 "image_features": rng.standard_normal((1, d["D_img"])).astype(np.float32)}
+        centre = json.loads((folder / "training.json").read_text())["tool_position"]["centre_m"]
+        at = np.array([centre], np.float32)
+        a = s["policy_obs"].run(None, {**feeds, "tool_position": at})[0]
+        b = s["policy_obs"].run(None, {**feeds, "tool_position": at + np.float32([0.0, 0.0, 0.001])})[0]
+        assert not np.allclose(a, b, atol=1e-7), folder
+        with pytest.raises(ValueError, match="tool_position"):
+            ort_tick(s, np.zeros((1, 1, d["T_in"], d["M"]), np.float32), np.zeros((1, 3, 224, 224), np.float32),
+                     np.zeros((1, d["L_out"], d["C_f"]), np.float32), np.zeros((1, d["L_out"], d["C"]), np.float32),
+                     np.zeros((1, d["H"], d["A"]), np.float32), 1, 1)
+
+
+def test_tool_positions_are_the_newest_arm_state_before_each_tick():
+    """`tool_positions`: tick i sees streamer cycle 2i - 1 (the cycles before the deadline run
+    first in daemon/src/sim.rs), tick 0 cycle 0; the module standardises by its baked centre;
+    a policy_obs without the input refuses one."""
+    import torch
+
+    class Ep:
+        n_ticks = 4
+        cycle_pose = np.arange(8 * 7, dtype=np.float32).reshape(8, 7)
+
+    got = water.tool_positions(Ep())
+    assert np.array_equal(got, Ep.cycle_pose[[0, 1, 3, 5], :3])
+    cfg = water.TINY
+    obs = water.build_policy(cfg, 0, True, None, "chunk", tool_centre=[0.4, 0.0, 0.3])["policy_obs"].eval()
+    assert obs.optional_inputs == ("tool_position",)
+    e = obs.tool_embed
+    p = torch.tensor([[0.42, 0.01, 0.29]])
+    with torch.no_grad():
+        want = e.mlp((p - torch.tensor([[0.4, 0.0, 0.3]])) / water.TOOL_POSITION_SCALE_M)
+        assert torch.allclose(e(p), want, atol=1e-6)
+    plain = water.build_policy(cfg, 0, True, None, "chunk")["policy_obs"]
+    assert plain.optional_inputs == ()
+    with pytest.raises(TypeError, match="tool_position"):
+        plain(torch.zeros(1, cfg.l_in, cfg.latent_channels), torch.zeros(1, cfg.l_out, cfg.latent_channels),
+              torch.zeros(1, cfg.image_features), torch.zeros(1, 3))

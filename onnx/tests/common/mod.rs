@@ -143,6 +143,36 @@ pub fn policy_obs() -> Graph {
     g
 }
 
+/// [`policy_obs`] with the contract's optional `tool_position` [1, 3] input: the image part of
+/// `obs_cond` is `image_features + Σ tool_position`.
+pub fn policy_obs_tool() -> Graph {
+    let mut g = Graph::new(13);
+    let rm = || vec![("axes", Attr::Ints(vec![1])), ("keepdims", Attr::Int(0))];
+    g.input("current_latents", F32, &fixed(&[1, L_IN, C]))
+        .input("future_latents", F32, &fixed(&[1, L_OUT, C]))
+        .input("image_features", F32, &fixed(&[1, D_IMG]))
+        .input("tool_position", F32, &fixed(&[1, 3]))
+        .output("obs_cond", F32, &fixed(&[1, D_OBS]))
+        .init_i64("sum_axes", &[1], &[1])
+        .node("ReduceMean", &["current_latents"], &["a"], &rm())
+        .node("ReduceMean", &["future_latents"], &["b"], &rm())
+        .node(
+            "ReduceSum",
+            &["tool_position", "sum_axes"],
+            &["ts"],
+            &[("keepdims", Attr::Int(1))],
+        )
+        .node("Add", &["image_features", "ts"], &["img"], &[])
+        .node(
+            "Concat",
+            &["a", "b", "img"],
+            &["obs_cond"],
+            &[("axis", Attr::Int(1))],
+        );
+    meta(&mut g, "policy_obs");
+    g
+}
+
 /// v = mean(obs_cond) - x_t + t.
 pub fn policy_field() -> Graph {
     let mut g = Graph::new(13);
