@@ -143,8 +143,9 @@ fn run_and_tick_allocate_nothing_on_the_rust_side() {
     });
     assert_eq!(n, 0, "Rust allocations in 10 ticks");
 
-    // Three policy samples and their median, each with a kept prefix of the previous chunk:
-    // the buffers are the load's.
+    // Three policy samples and their median, each with a kept prefix of the previous chunk,
+    // and a policy_obs that reads the tool position: the buffers are the load's.
+    write(dir.path(), "policy_obs", &policy_obs_tool());
     let mut p = Pipeline::load(&PipelineConfig {
         engine: cfg().unwrap(),
         model_dir: dir.path().to_path_buf(),
@@ -153,22 +154,25 @@ fn run_and_tick_allocate_nothing_on_the_rust_side() {
         ..PipelineConfig::default()
     })
     .unwrap();
+    assert!(p.wants_tool_position());
     let mut prev = out.actions.clone();
     for _ in 0..3 {
         p.set_policy_prefix(&prev, 1).unwrap();
+        p.set_tool_position([0.4, 0.0, 0.3]);
         p.tick(&inp, &mut out).unwrap();
         prev.copy_from_slice(&out.actions);
     }
     let ((), n) = count(|| {
-        for _ in 0..10 {
+        for k in 0..10 {
             p.set_policy_prefix(&prev, 1).unwrap();
+            p.set_tool_position([0.4, 0.0, 0.3 + 0.001 * k as f32]);
             p.tick(&inp, &mut out).unwrap();
             prev.copy_from_slice(&out.actions);
         }
     });
     assert_eq!(
         n, 0,
-        "Rust allocations in 10 ticks of 3 policy samples with a prefix"
+        "Rust allocations in 10 ticks of 3 policy samples with a prefix and the tool position"
     );
 }
 
