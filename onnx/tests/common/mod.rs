@@ -125,47 +125,42 @@ pub fn image_encoder_det() -> Graph {
 }
 
 pub fn policy_obs() -> Graph {
-    let mut g = Graph::new(13);
-    let rm = || vec![("axes", Attr::Ints(vec![1])), ("keepdims", Attr::Int(0))];
-    g.input("current_latents", F32, &fixed(&[1, L_IN, C]))
-        .input("future_latents", F32, &fixed(&[1, L_OUT, C]))
-        .input("image_features", F32, &fixed(&[1, D_IMG]))
-        .output("obs_cond", F32, &fixed(&[1, D_OBS]))
-        .node("ReduceMean", &["current_latents"], &["a"], &rm())
-        .node("ReduceMean", &["future_latents"], &["b"], &rm())
-        .node(
-            "Concat",
-            &["a", "b", "image_features"],
-            &["obs_cond"],
-            &[("axis", Attr::Int(1))],
-        );
-    meta(&mut g, "policy_obs");
-    g
+    policy_obs_graph(false)
 }
 
 /// [`policy_obs`] with the contract's optional `tool_position` [1, 3] input: the image part of
 /// `obs_cond` is `image_features + Σ tool_position`.
 pub fn policy_obs_tool() -> Graph {
+    policy_obs_graph(true)
+}
+
+/// `obs_cond = [mean current | mean future | image features (+ Σ tool_position)]`.
+fn policy_obs_graph(tool: bool) -> Graph {
     let mut g = Graph::new(13);
     let rm = || vec![("axes", Attr::Ints(vec![1])), ("keepdims", Attr::Int(0))];
     g.input("current_latents", F32, &fixed(&[1, L_IN, C]))
         .input("future_latents", F32, &fixed(&[1, L_OUT, C]))
-        .input("image_features", F32, &fixed(&[1, D_IMG]))
-        .input("tool_position", F32, &fixed(&[1, 3]))
-        .output("obs_cond", F32, &fixed(&[1, D_OBS]))
-        .init_i64("sum_axes", &[1], &[1])
+        .input("image_features", F32, &fixed(&[1, D_IMG]));
+    let img = if tool {
+        g.input("tool_position", F32, &fixed(&[1, 3]))
+            .init_i64("sum_axes", &[1], &[1])
+            .node(
+                "ReduceSum",
+                &["tool_position", "sum_axes"],
+                &["ts"],
+                &[("keepdims", Attr::Int(1))],
+            )
+            .node("Add", &["image_features", "ts"], &["img"], &[]);
+        "img"
+    } else {
+        "image_features"
+    };
+    g.output("obs_cond", F32, &fixed(&[1, D_OBS]))
         .node("ReduceMean", &["current_latents"], &["a"], &rm())
         .node("ReduceMean", &["future_latents"], &["b"], &rm())
         .node(
-            "ReduceSum",
-            &["tool_position", "sum_axes"],
-            &["ts"],
-            &[("keepdims", Attr::Int(1))],
-        )
-        .node("Add", &["image_features", "ts"], &["img"], &[])
-        .node(
             "Concat",
-            &["a", "b", "img"],
+            &["a", "b", img],
             &["obs_cond"],
             &[("axis", Attr::Int(1))],
         );
