@@ -39,6 +39,8 @@ from awm_models.contract import validate_file  # noqa: E402
 # The bundled models' demonstrations: a third of the episodes release late by 0.1-0.8 s.
 LATE_RELEASE_FRACTION = 0.35
 LATE_RELEASE_S = (0.1, 0.8)
+# Early releases with a top-up (--early-release-fraction, off unless asked): the water stops here.
+EARLY_RELEASE_LEVEL = (0.7, 0.88)
 # ... and the policies train on 100 further episodes (cross-fitting, water.train).
 POLICY_EPISODES = 100
 
@@ -91,7 +93,8 @@ def cmd_train(a: argparse.Namespace) -> int:
                 demos = work / "demos"
                 water.generate_demos(demos, a.episodes, a.seed, a.image_size, a.tail_s,
                                      water.find_binary("awm-water-demos", a.demos_bin) if a.demos_bin else None,
-                                     a.late_release_fraction, a.late_release_s)
+                                     a.late_release_fraction, a.late_release_s,
+                                     a.early_release_fraction, a.early_release_level)
                 log(f"generated {a.episodes} episodes (seeds {a.seed}..{a.seed + a.episodes - 1}) in "
                     f"{time.perf_counter() - t_start:.0f} s")
             calib = water.calibrate(demos, work / "calib.toml", awm)
@@ -111,7 +114,8 @@ def cmd_train(a: argparse.Namespace) -> int:
             pdemos = work / "policy-demos"
             water.generate_demos(pdemos, a.policy_episodes, pol_seed, a.image_size, a.tail_s,
                                  water.find_binary("awm-water-demos", a.demos_bin) if a.demos_bin else None,
-                                 a.late_release_fraction, a.late_release_s)
+                                 a.late_release_fraction, a.late_release_s,
+                                 a.early_release_fraction, a.early_release_level)
             policy_episodes = water.load_demos(pdemos, calib, awm, work / "policy-features", cfg, log, tc.frame_cond)
             pol_ds = {"seeds": [pol_seed, pol_seed + a.policy_episodes - 1], "episodes": a.policy_episodes,
                       "ticks": int(sum(e.frames.shape[0] for e in policy_episodes))}
@@ -141,13 +145,17 @@ def cmd_train(a: argparse.Namespace) -> int:
             "successes": ds_meta["successes"],
             "late_release": ds_meta.get("late_release"),
             "perturbed": ds_meta.get("perturbed", 0),
+            "early_release": ds_meta.get("early_release"),
+            "early_released": ds_meta.get("early_released", 0),
             "image_size": ds_meta["image_size"],
             "tail_s": ds_meta["tail_s"],
             "ticks": int(sum(e["ticks"] for e in ds_meta["episodes"])),
             "command": (f"awm-water-demos --episodes {len(ds_meta['episodes'])} --seed {ds_meta['seed']} "
                         f"--image-size {ds_meta['image_size']} --tail-s {ds_meta['tail_s']}" +
                         (f" --late-release-fraction {lr['fraction']} --late-release-s {lr['min_s']},{lr['max_s']}"
-                         if (lr := ds_meta.get("late_release")) and lr["fraction"] > 0 else "")),
+                         if (lr := ds_meta.get("late_release")) and lr["fraction"] > 0 else "") +
+                        (f" --early-release-fraction {er['fraction']} --early-release-level {er['min_level']},{er['max_level']}"
+                         if (er := ds_meta.get("early_release")) and er["fraction"] > 0 else "")),
             "features": "awm calib audio DEMOS --out calib.toml; awm fbank audio.wav --calib calib.toml",
         }
         if pretrained is None:
@@ -179,6 +187,10 @@ def cmd_train(a: argparse.Namespace) -> int:
             argv += ["--late-release-fraction", str(a.late_release_fraction)]
         if not a.demos and tuple(a.late_release_s) != LATE_RELEASE_S:
             argv += ["--late-release-s", ",".join(map(str, a.late_release_s))]
+        if not a.demos and a.early_release_fraction > 0:
+            argv += ["--early-release-fraction", str(a.early_release_fraction)]
+            if tuple(a.early_release_level) != EARLY_RELEASE_LEVEL:
+                argv += ["--early-release-level", ",".join(map(str, a.early_release_level))]
         if a.policy_episodes != POLICY_EPISODES:
             argv += ["--policy-episodes", str(a.policy_episodes)]
         if a.policy_seed is not None and a.policy_episodes > 0:
@@ -284,6 +296,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="fraction of demonstrations with a late release (DART-style; water/README.md)")
     t.add_argument("--late-release-s", type=lambda x: tuple(float(v) for v in x.split(",")),
                    default=LATE_RELEASE_S, help="the late release's delay range, s: MIN,MAX")
+    t.add_argument("--early-release-fraction", type=float, default=0.0,
+                   help="fraction of other demonstrations that let go early, below the success band, and "
+                        "then top up (water/README.md, Demonstrations); 0: none")
+    t.add_argument("--early-release-level", type=lambda x: tuple(float(v) for v in x.split(",")),
+                   default=EARLY_RELEASE_LEVEL,
+                   help="the early release's range of the level the water stops at: MIN,MAX (below 0.9)")
     t.add_argument("--preset", choices=sorted(water.PRESETS), default="bundled")
     t.add_argument("--ae-steps", type=int)
     t.add_argument("--wm-steps", type=int)

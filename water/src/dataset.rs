@@ -9,7 +9,7 @@ use serde_json::{Value, json};
 use crate::audio::resonance_hz;
 use crate::config::{EpisodeParams, SAMPLE_RATE, SceneConfig};
 use crate::error::WaterError;
-use crate::expert::{ActionFrame, CHUNK_STEP_S, CHUNK_STEPS, Expert, ExpertConfig, Phase};
+use crate::expert::{ActionFrame, CHUNK_STEP_S, CHUNK_STEPS, Expert, ExpertConfig, Phase, Resume};
 use crate::physics::{Event, EventKind, Failure, Outcome, Status, ToolCommand};
 use crate::scene::Scene;
 
@@ -88,6 +88,8 @@ pub struct DemoConfig {
     pub tail_s: f64,
     /// Late-release perturbation of some episodes (off by default).
     pub late_release: LateRelease,
+    /// Early-release perturbation of some other episodes (off by default).
+    pub early_release: EarlyRelease,
 }
 
 /// A demonstration perturbation (DART-style): in a fraction of the episodes the executed
@@ -150,6 +152,83 @@ impl LateRelease {
     }
 }
 
+/// The other demonstration perturbation: in a fraction of the episodes (never one with a late
+/// release) the executed release comes early — the arm lets go once backing off would stop the
+/// water at a level drawn below the success band — and then, back at the stand-off point, the
+/// expert takes over again ([`Expert::resume`]) and tops the bottle up. While it backs off the
+/// recorded chunks are the resumed expert's decision from each state ("push back in", then
+/// "press again"). A policy that let go too early finds itself in such a state, and the expert's
+/// own episodes never show one: no top-up, no short second hold.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EarlyRelease {
+    /// Fraction of episodes perturbed, in [0, 1]; with [`LateRelease::fraction`] at most 1.
+    pub fraction: f64,
+    /// The level the water would stop at is uniform in `[min_level, max_level]`.
+    pub min_level: f64,
+    /// See `min_level`; below the success band's lower end.
+    pub max_level: f64,
+}
+
+impl EarlyRelease {
+    /// No perturbation.
+    pub const OFF: EarlyRelease = EarlyRelease {
+        fraction: 0.0,
+        min_level: 0.0,
+        max_level: 0.0,
+    };
+
+    fn validate(&self, late: &LateRelease, scene: &SceneConfig) -> Result<(), WaterError> {
+        if !(self.fraction.is_finite() && (0.0..=1.0).contains(&self.fraction)) {
+            return Err(crate::error::param(
+                "early_release.fraction",
+                "must be in [0, 1]",
+            ));
+        }
+        if self.fraction + late.fraction > 1.0 + 1e-12 {
+            return Err(crate::error::param(
+                "early_release.fraction",
+                format!(
+                    "{} + late_release.fraction {} must be at most 1 (an episode has one perturbation)",
+                    self.fraction, late.fraction
+                ),
+            ));
+        }
+        if self.fraction > 0.0 {
+            let band = scene.success_level.min;
+            if !(self.min_level.is_finite()
+                && self.max_level.is_finite()
+                && 0.0 < self.min_level
+                && self.min_level <= self.max_level
+                && self.max_level < band)
+            {
+                return Err(crate::error::param(
+                    "early_release",
+                    format!(
+                        "level range [{}, {}] must satisfy 0 < min <= max < {band} (the success band's lower end)",
+                        self.min_level, self.max_level
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The level of episode `seed` at which the arm lets go early, or `None` when it is not
+    /// perturbed. Drawn from the same stream as [`LateRelease::delay_for`]: the episodes with a
+    /// late release are the same with or without this one, and none has both.
+    pub fn level_for(&self, seed: u64, late: &LateRelease) -> Option<f64> {
+        if self.fraction <= 0.0 {
+            return None;
+        }
+        let mut r = crate::rng::SplitMix64::new(seed ^ 0x6c61_7465_5f72_656c);
+        let u = r.uniform();
+        let _late_delay = r.range(late.min_s, late.max_s);
+        let level = r.range(self.min_level, self.max_level);
+        let lo = late.fraction.max(0.0);
+        (u >= lo && u < lo + self.fraction).then_some(level)
+    }
+}
+
 impl Default for DemoConfig {
     fn default() -> Self {
         DemoConfig {
@@ -158,6 +237,7 @@ impl Default for DemoConfig {
             image_size: 112,
             tail_s: 0.25,
             late_release: LateRelease::OFF,
+            early_release: EarlyRelease::OFF,
         }
     }
 }
@@ -190,6 +270,9 @@ pub struct EpisodeData {
     pub plans: Vec<f32>,
     /// The late-release delay of this episode (s), `None` when not perturbed.
     pub late_release_s: Option<f64>,
+    /// The early release's level (where the water would have stopped), `None` when not
+    /// perturbed.
+    pub early_release_level: Option<f64>,
     /// `[C, 6]` executed twists, base frame.
     pub twists: Vec<f32>,
     /// `[C, 7]` tool pose at the start of each control period.
@@ -216,8 +299,14 @@ pub fn record_episode(cfg: &DemoConfig, seed: u64) -> Result<EpisodeData, WaterE
         return Err(crate::error::param("tail_s", "must be in [0, 10] s"));
     }
     cfg.late_release.validate()?;
+    cfg.early_release.validate(&cfg.late_release, &cfg.scene)?;
     let late = cfg.late_release.delay_for(seed);
     let mut late_pending = late;
+    let early = cfg.early_release.level_for(seed, &cfg.late_release);
+    let mut early_pending = early;
+    // Between the early release and the expert taking over again at the stand-off point.
+    let mut backing_off_early = false;
+    let resume = Resume::for_scene(&cfg.scene);
     let mut scene = Scene::new(&cfg.scene, seed)?;
     let mut expert = Expert::new(cfg.expert, scene.physics())?;
     let dt = cfg.expert.control_period_s;
@@ -238,6 +327,7 @@ pub fn record_episode(cfg: &DemoConfig, seed: u64) -> Result<EpisodeData, WaterE
         actions: Vec::new(),
         plans: Vec::new(),
         late_release_s: late,
+        early_release_level: early,
         twists: Vec::new(),
         cycle_pose: Vec::new(),
         state: Vec::new(),
@@ -249,9 +339,15 @@ pub fn record_episode(cfg: &DemoConfig, seed: u64) -> Result<EpisodeData, WaterE
             .extend_from_slice(&state_row(scene.physics(), expert.phase()));
         scene.render(&mut frame, s, s)?;
         d.frames.extend_from_slice(&frame);
-        let label = expert.deciding().chunk(scene.physics(), ActionFrame::Tool);
+        let label = if backing_off_early {
+            expert
+                .resume(scene.physics(), expert.last_twist(), resume)
+                .chunk(scene.physics(), ActionFrame::Tool)
+        } else {
+            expert.deciding().chunk(scene.physics(), ActionFrame::Tool)
+        };
         d.actions.extend(label.iter().flatten());
-        if late.is_some() {
+        if late.is_some() || early.is_some() {
             let plan = expert.chunk(scene.physics(), ActionFrame::Tool);
             d.plans.extend(plan.iter().flatten());
         } else {
@@ -263,6 +359,19 @@ pub fn record_episode(cfg: &DemoConfig, seed: u64) -> Result<EpisodeData, WaterE
             {
                 expert.delay_release((delay / dt).round() as u32);
                 late_pending = None;
+            }
+            if let Some(level) = early_pending
+                && expert.phase() == Phase::Hold
+                && !expert.release_due(scene.physics())
+                && expert.final_level_if_released_after(scene.physics(), 0) >= level
+            {
+                expert.delay_release(0);
+                early_pending = None;
+                backing_off_early = true;
+            }
+            if backing_off_early && expert.phase() == Phase::Return {
+                expert = expert.resume(scene.physics(), expert.last_twist(), resume);
+                backing_off_early = false;
             }
             let pose = scene.tool_pose();
             let tw = expert.act(scene.physics());
@@ -406,6 +515,7 @@ pub fn write_episode(dir: &Path, cfg: &DemoConfig, d: &EpisodeData) -> Result<()
         },
         "outcome": outcome_json(&d.outcome),
         "late_release_s": d.late_release_s,
+        "early_release_level": d.early_release_level,
         "events": events,
         "sample_rate": SAMPLE_RATE,
         "tick_s": TICK_S,
@@ -451,6 +561,8 @@ pub struct EpisodeSummary {
     pub ticks: usize,
     /// The late-release delay (s) when the episode was perturbed.
     pub late_release_s: Option<f64>,
+    /// The early release's level when the episode was perturbed that way.
+    pub early_release_level: Option<f64>,
 }
 
 /// The folder name of episode `i`.
@@ -470,6 +582,7 @@ pub fn write_dataset(
     cfg.scene.validate()?;
     cfg.expert.validate()?;
     cfg.late_release.validate()?;
+    cfg.early_release.validate(&cfg.late_release, &cfg.scene)?;
     std::fs::create_dir_all(out).map_err(|e| io_err(out, e))?;
     let mut list = Vec::with_capacity(episodes);
     for i in 0..episodes {
@@ -483,6 +596,7 @@ pub fn write_dataset(
             outcome: d.outcome,
             ticks: d.ticks,
             late_release_s: d.late_release_s,
+            early_release_level: d.early_release_level,
         };
         progress(&sum);
         list.push(sum);
@@ -513,6 +627,7 @@ pub fn write_index(
                 "final_level": e.outcome.final_level,
                 "level_at_release": e.outcome.level_at_release,
                 "late_release_s": e.late_release_s,
+                "early_release_level": e.early_release_level,
             })
         })
         .collect();
@@ -534,6 +649,12 @@ pub fn write_index(
             "max_s": cfg.late_release.max_s,
         },
         "perturbed": list.iter().filter(|e| e.late_release_s.is_some()).count(),
+        "early_release": {
+            "fraction": cfg.early_release.fraction,
+            "min_level": cfg.early_release.min_level,
+            "max_level": cfg.early_release.max_level,
+        },
+        "early_released": list.iter().filter(|e| e.early_release_level.is_some()).count(),
     });
     if !source.is_null() {
         meta["source"] = source;

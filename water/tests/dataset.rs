@@ -7,7 +7,8 @@ use std::process::Command;
 use awm_audio::npy::read_npy;
 use awm_audio::wav::read_wav;
 use awm_water::dataset::{
-    DemoConfig, LateRelease, SAMPLES_PER_TICK, TICK_COLUMNS, record_episode, write_npy_u8,
+    DemoConfig, EarlyRelease, LateRelease, SAMPLES_PER_TICK, TICK_COLUMNS, record_episode,
+    write_npy_u8,
 };
 use awm_water::math;
 
@@ -255,4 +256,148 @@ fn a_late_release_holds_on_while_the_labels_say_retract() {
     };
     let err = record_episode(&bad, 1).unwrap_err().to_string();
     assert!(err.contains("late_release"), "{err}");
+}
+
+#[test]
+fn an_early_release_lets_go_below_the_band_then_the_expert_tops_up() {
+    use awm_water::physics::EventKind;
+    let clean_cfg = DemoConfig {
+        image_size: 16,
+        ..DemoConfig::default()
+    };
+    let early = EarlyRelease {
+        fraction: 1.0,
+        min_level: 0.8,
+        max_level: 0.8,
+    };
+    let early_cfg = DemoConfig {
+        early_release: early,
+        ..clean_cfg.clone()
+    };
+    let seed = 77;
+    assert_eq!(early.level_for(seed, &LateRelease::OFF), Some(0.8));
+    let clean = record_episode(&clean_cfg, seed).unwrap();
+    let d = record_episode(&early_cfg, seed).unwrap();
+    assert_eq!(clean.early_release_level, None);
+    assert_eq!(d.early_release_level, Some(0.8));
+    assert_eq!(d.late_release_s, None);
+
+    // Two presses: the first let go early, with the water stopping near 0.8 (it is the level
+    // "backing off now" would give, up to one control period's rise), the second a top-up that
+    // the expert ends in the success band.
+    let presses: Vec<_> = d
+        .events
+        .iter()
+        .filter(|e| e.kind == EventKind::Press)
+        .collect();
+    let stops: Vec<_> = d
+        .events
+        .iter()
+        .filter(|e| e.kind == EventKind::FlowStop)
+        .collect();
+    assert_eq!(presses.len(), 2, "{:?}", d.events);
+    assert_eq!(stops.len(), 2, "{:?}", d.events);
+    assert!(d.outcome.success(), "{:?}", d.outcome);
+    assert!((0.9..=1.0).contains(&d.outcome.final_level));
+    let cols = TICK_COLUMNS.len();
+    let stop1 = stops[0].sample as f64 / 44_100.0;
+    let level_after_first = (0..d.ticks)
+        .map(|i| {
+            (
+                f64::from(d.state[i * cols]),
+                f64::from(d.state[i * cols + 1]),
+            )
+        })
+        .find(|&(t, _)| t > stop1)
+        .expect("a tick after the first stop")
+        .1;
+    assert!(
+        (0.79..=0.83).contains(&level_after_first),
+        "level {level_after_first} after the early release"
+    );
+    let r1 = first_event(&d, EventKind::Release);
+    let r0 = first_event(&clean, EventKind::Release);
+    assert!(
+        r1 < r0 - 0.2,
+        "early release at {r1:.2} s, the expert's at {r0:.2} s"
+    );
+
+    // Until the early release the episode is the expert's own; between it and the second press
+    // the executed chunk backs off (-z in the tool frame) and goes home, while the label says
+    // "push back in" or "press again" (+z).
+    let before = ((r1 - 0.1) / 0.05) as usize;
+    assert_eq!(d.actions[..before * 96], clean.actions[..before * 96]);
+    assert_eq!(d.plans[..before * 96], d.actions[..before * 96]);
+    let p2 = presses[1].sample as f64 / 44_100.0;
+    let mut opposed = 0;
+    for i in 0..d.ticks {
+        let t = f64::from(d.state[i * cols]);
+        let differs = d.plans[i * 96..(i + 1) * 96] != d.actions[i * 96..(i + 1) * 96];
+        if t > r1 && t < p2 && differs {
+            assert!(
+                d.plans[i * 96 + 2] < -1e-3,
+                "tick {i}: the executed chunk backs off"
+            );
+            // The label starts from the velocity in force (the expert's acceleration limit),
+            // so it turns back within the chunk: its last step heads in, the plan's does not.
+            let label_end = d.actions[i * 96 + 15 * 6 + 2];
+            let plan_end = d.plans[i * 96 + 15 * 6 + 2];
+            assert!(
+                label_end > 1e-3 && plan_end < label_end - 1e-3,
+                "tick {i} (t {t:.2}): label ends at vz {label_end}, plan at {plan_end}"
+            );
+            opposed += 1;
+        }
+    }
+    assert!(
+        opposed >= 2,
+        "{opposed} ticks backing off against the label"
+    );
+    // Outside that stretch the executed chunks are the labels.
+    let first_differing = (0..d.ticks)
+        .find(|&i| d.plans[i * 96..(i + 1) * 96] != d.actions[i * 96..(i + 1) * 96])
+        .unwrap();
+    let last_differing = (0..d.ticks)
+        .rev()
+        .find(|&i| d.plans[i * 96..(i + 1) * 96] != d.actions[i * 96..(i + 1) * 96])
+        .unwrap();
+    assert!(f64::from(d.state[last_differing * cols]) < p2);
+    // (the button lets go < 0.25 s after the arm starts backing off)
+    assert!(f64::from(d.state[first_differing * cols]) > r1 - 0.3);
+
+    // Late and early releases never share an episode; the late ones do not change.
+    let late = LateRelease {
+        fraction: 0.35,
+        min_s: 0.1,
+        max_s: 0.8,
+    };
+    let some = EarlyRelease {
+        fraction: 0.25,
+        min_level: 0.7,
+        max_level: 0.88,
+    };
+    let mut n = 0;
+    for s in 0..200 {
+        let e = some.level_for(s, &late);
+        if e.is_some() {
+            n += 1;
+            assert!(late.delay_for(s).is_none(), "seed {s} has both");
+            assert!((0.7..=0.88).contains(&e.unwrap()));
+        }
+    }
+    assert!((30..=70).contains(&n), "{n} of 200 early");
+    // Bad ranges and fractions are refused by name.
+    for (fraction, lo, hi) in [(0.5, 0.8, 0.95), (0.5, 0.85, 0.8), (0.7, 0.7, 0.8)] {
+        let bad = DemoConfig {
+            late_release: late,
+            early_release: EarlyRelease {
+                fraction,
+                min_level: lo,
+                max_level: hi,
+            },
+            ..clean_cfg.clone()
+        };
+        let err = record_episode(&bad, 1).unwrap_err().to_string();
+        assert!(err.contains("early_release"), "{err}");
+    }
 }

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, bail};
-use awm_water::dataset::{self, DemoConfig, LateRelease, status_name};
+use awm_water::dataset::{self, DemoConfig, EarlyRelease, LateRelease, status_name};
 
 fn parse_range(s: &str) -> Result<(f64, f64), String> {
     let (a, b) = s
@@ -43,6 +43,13 @@ struct Args {
     /// The late release's delay range, s: MIN,MAX.
     #[arg(long, default_value = "0.1,0.8", value_parser = parse_range)]
     late_release_s: (f64, f64),
+    /// Fraction of other episodes with an early release and a top-up (the arm lets go below the
+    /// success band, then the expert presses again; the recorded chunks say "push back in").
+    #[arg(long, default_value_t = 0.0)]
+    early_release_fraction: f64,
+    /// The early release's range of the level the water would stop at: MIN,MAX (below 0.9).
+    #[arg(long, default_value = "0.7,0.88", value_parser = parse_range)]
+    early_release_level: (f64, f64),
     /// Overwrite an existing dataset in --out.
     #[arg(long)]
     force: bool,
@@ -67,12 +74,17 @@ fn main() -> anyhow::Result<()> {
             min_s: args.late_release_s.0,
             max_s: args.late_release_s.1,
         },
+        early_release: EarlyRelease {
+            fraction: args.early_release_fraction,
+            min_level: args.early_release_level.0,
+            max_level: args.early_release_level.1,
+        },
         ..DemoConfig::default()
     };
     let list = dataset::write_dataset(&args.out, &cfg, args.episodes, args.seed, |e| {
         let o = &e.outcome;
         println!(
-            "{} seed {} {} ticks {} final level {:.3} level at release {}{}",
+            "{} seed {} {} ticks {} final level {:.3} level at release {}{}{}",
             e.dir,
             e.seed,
             status_name(o.status),
@@ -82,16 +94,36 @@ fn main() -> anyhow::Result<()> {
                 .map_or("-".to_string(), |l| format!("{l:.3}")),
             e.late_release_s
                 .map_or(String::new(), |d| format!(" (late release +{d:.2} s)")),
+            e.early_release_level
+                .map_or(String::new(), |l| format!(" (early release at {l:.3})")),
         );
     })
     .with_context(|| format!("writing the dataset to {}", args.out.display()))?;
     let ok = list.iter().filter(|e| e.outcome.success()).count();
     let perturbed: Vec<_> = list.iter().filter(|e| e.late_release_s.is_some()).collect();
-    let clean = list.len() - perturbed.len();
+    let unperturbed = |e: &&dataset::EpisodeSummary| {
+        e.late_release_s.is_none() && e.early_release_level.is_none()
+    };
+    let clean = list.iter().filter(unperturbed).count();
     let clean_ok = list
         .iter()
-        .filter(|e| e.late_release_s.is_none() && e.outcome.success())
+        .filter(unperturbed)
+        .filter(|e| e.outcome.success())
         .count();
+    let early = list
+        .iter()
+        .filter(|e| e.early_release_level.is_some())
+        .count();
+    if early > 0 {
+        let ok = list
+            .iter()
+            .filter(|e| e.early_release_level.is_some() && e.outcome.success())
+            .count();
+        println!(
+            "{early} episodes with an early release and a top-up ({ok} topped up into the band; \
+             a fast fill's top-up can overflow)"
+        );
+    }
     if !perturbed.is_empty() {
         println!(
             "{} episodes with a late release (labels: the expert's decision; outcomes: as executed)",

@@ -27,7 +27,9 @@ use awm_core::Timestamp;
 use awm_daemon::sim::{TickView, World, WorldError};
 use awm_daemon::water::WaterWorld;
 use awm_ipc::{ArmState, Telemetry, TwistCommand};
-use awm_water::dataset::{self, DemoConfig, EpisodeData, EpisodeSummary, LateRelease};
+use awm_water::dataset::{
+    self, DemoConfig, EarlyRelease, EpisodeData, EpisodeSummary, LateRelease,
+};
 use awm_water::{ActionFrame, CHUNK_STEPS, Expert, ExpertConfig, Resume, SceneConfig};
 
 /// Samples of one 50 ms tick at 44.1 kHz.
@@ -52,6 +54,7 @@ pub fn demo_config(scene: &SceneConfig, image_size: usize) -> DemoConfig {
         image_size,
         tail_s: 0.0,
         late_release: LateRelease::OFF,
+        early_release: EarlyRelease::OFF,
     }
 }
 
@@ -76,6 +79,7 @@ impl RelabelWorld {
             actions: Vec::new(),
             plans: Vec::new(),
             late_release_s: None,
+            early_release_level: None,
             twists: Vec::new(),
             cycle_pose: Vec::new(),
             state: Vec::new(),
@@ -138,6 +142,7 @@ pub fn write(root: &Path, cfg: &DemoConfig, i: usize, d: &EpisodeData) -> Result
         outcome: d.outcome,
         ticks: d.ticks,
         late_release_s: None,
+        early_release_level: None,
     })
 }
 
