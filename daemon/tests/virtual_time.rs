@@ -29,6 +29,8 @@ use awm_daemon::stream::{ChunkSlot, MAX_CHUNK, Outputs, StreamSettings, StreamSi
 use awm_daemon::tick::{TickOutcome, TickReport};
 use awm_ipc::{Telemetry, TwistCommand};
 
+mod common;
+
 #[global_allocator]
 static ALLOC: CountingAlloc = CountingAlloc;
 
@@ -528,18 +530,35 @@ fn the_tick_body_allocates_nothing_after_warm_up() {
         assert!(text.contains("TICK-ALLOC-CHILD ok"), "{text}");
         return;
     }
+    let text = EMBEDDED_DEFAULT.replace("engine = \"tract\"", "engine = \"onnxruntime\"");
+    let cfg = DaemonConfig::parse(&text, Path::new("ort.toml"), &workspace_root()).unwrap();
+    let plain = counted_tick_allocations(&cfg, false);
+    // A policy that reads the tool position: the arm state goes in through `observe_arm`
+    // before each tick, inside the counted span, and the tick feeds it to the pipeline.
+    let (_dir, tool_cfg) = common::tool_bundle("onnxruntime");
+    let tool = counted_tick_allocations(&tool_cfg, true);
+    println!(
+        "TICK-ALLOC-CHILD ok: {plain} model ticks (bundle), {tool} (tool position), the last \
+         {} and {} without allocation",
+        plain - 2,
+        tool - 2
+    );
+}
+
+/// Runs 40 ticks of `cfg`'s pipeline through `TickCore::tick` in virtual time and asserts that
+/// every model tick after the first two allocates nothing; with `arm`, each tick is preceded by
+/// `observe_arm` (counted too). Returns the number of model ticks.
+fn counted_tick_allocations(cfg: &DaemonConfig, arm: bool) -> usize {
     use awm_camera::FrameMeta;
     use awm_daemon::period::{Periodic, VirtualClock};
     use awm_daemon::tick::{TickCore, audio_chain, camera_chain, publish_frame};
 
-    let text = EMBEDDED_DEFAULT.replace("engine = \"tract\"", "engine = \"onnxruntime\"");
-    let cfg = DaemonConfig::parse(&text, Path::new("ort.toml"), &workspace_root()).unwrap();
-    let mut world = DefaultWorld::from_config(&cfg).unwrap();
+    let mut world = DefaultWorld::from_config(cfg).unwrap();
     let rate = world.audio_rate();
-    let mut audio = audio_chain(&cfg, rate, "test").unwrap();
+    let mut audio = audio_chain(cfg, rate, "test").unwrap();
     let mut cam = camera_chain().unwrap();
     let mut core = TickCore::load(
-        &cfg,
+        cfg,
         audio.window.frames(),
         audio.window.bins(),
         cam.image_len,
@@ -578,6 +597,10 @@ fn the_tick_body_allocates_nothing_after_warm_up() {
         publish_frame(&mut cam.pre, &mut cam.tensor, &mut cam.tx, &rgb, meta).unwrap();
         let wake = waker.wait();
         let (r, n) = count(|| {
+            if arm {
+                let x = 0.45 + 1e-4 * k as f64;
+                core.observe_arm(t, [x, -0.08, 0.42]);
+            }
             core.tick(
                 &wake,
                 &audio.window,
@@ -598,8 +621,5 @@ fn the_tick_body_allocates_nothing_after_warm_up() {
         }
     }
     assert!(counted >= 8, "{counted} model ticks");
-    println!(
-        "TICK-ALLOC-CHILD ok: {counted} model ticks, the last {} without allocation",
-        counted - 2
-    );
+    counted
 }
