@@ -94,7 +94,7 @@ def cmd_train(a: argparse.Namespace) -> int:
                 water.generate_demos(demos, a.episodes, a.seed, a.image_size, a.tail_s,
                                      water.find_binary("awm-water-demos", a.demos_bin) if a.demos_bin else None,
                                      a.late_release_fraction, a.late_release_s,
-                                     a.early_release_fraction, a.early_release_level)
+                                     a.early_release_fraction, a.early_release_level, a.early_release_labels)
                 log(f"generated {a.episodes} episodes (seeds {a.seed}..{a.seed + a.episodes - 1}) in "
                     f"{time.perf_counter() - t_start:.0f} s")
             calib = water.calibrate(demos, work / "calib.toml", awm)
@@ -112,13 +112,16 @@ def cmd_train(a: argparse.Namespace) -> int:
             else:
                 pol_seed = a.seed + a.episodes if not a.demos else 100000
             pdemos = work / "policy-demos"
+            pol_early = (a.early_release_fraction if a.policy_early_release_fraction is None
+                         else a.policy_early_release_fraction)
             water.generate_demos(pdemos, a.policy_episodes, pol_seed, a.image_size, a.tail_s,
                                  water.find_binary("awm-water-demos", a.demos_bin) if a.demos_bin else None,
                                  a.late_release_fraction, a.late_release_s,
-                                 a.early_release_fraction, a.early_release_level)
+                                 pol_early, a.early_release_level, a.early_release_labels)
             policy_episodes = water.load_demos(pdemos, calib, awm, work / "policy-features", cfg, log, tc.frame_cond)
             pol_ds = {"seeds": [pol_seed, pol_seed + a.policy_episodes - 1], "episodes": a.policy_episodes,
-                      "ticks": int(sum(e.frames.shape[0] for e in policy_episodes))}
+                      "ticks": int(sum(e.frames.shape[0] for e in policy_episodes)),
+                      "early_release_fraction": pol_early}
             log(f"policy demonstrations: {a.policy_episodes} episodes (seeds {pol_seed}..{pol_seed + a.policy_episodes - 1})")
         relabelled = []
         for k, rdir in enumerate(a.relabelled or []):
@@ -155,6 +158,7 @@ def cmd_train(a: argparse.Namespace) -> int:
                         (f" --late-release-fraction {lr['fraction']} --late-release-s {lr['min_s']},{lr['max_s']}"
                          if (lr := ds_meta.get("late_release")) and lr["fraction"] > 0 else "") +
                         (f" --early-release-fraction {er['fraction']} --early-release-level {er['min_level']},{er['max_level']}"
+                         f" --early-release-labels {er.get('labels', 'resumed')}"
                          if (er := ds_meta.get("early_release")) and er["fraction"] > 0 else "")),
             "features": "awm calib audio DEMOS --out calib.toml; awm fbank audio.wav --calib calib.toml",
         }
@@ -189,8 +193,13 @@ def cmd_train(a: argparse.Namespace) -> int:
             argv += ["--late-release-s", ",".join(map(str, a.late_release_s))]
         if not a.demos and a.early_release_fraction > 0:
             argv += ["--early-release-fraction", str(a.early_release_fraction)]
+        if a.policy_early_release_fraction is not None and a.policy_episodes > 0:
+            argv += ["--policy-early-release-fraction", str(a.policy_early_release_fraction)]
+        if (not a.demos and a.early_release_fraction > 0) or (a.policy_early_release_fraction or 0) > 0:
             if tuple(a.early_release_level) != EARLY_RELEASE_LEVEL:
                 argv += ["--early-release-level", ",".join(map(str, a.early_release_level))]
+            if a.early_release_labels != "executed":
+                argv += ["--early-release-labels", a.early_release_labels]
         if a.policy_episodes != POLICY_EPISODES:
             argv += ["--policy-episodes", str(a.policy_episodes)]
         if a.policy_seed is not None and a.policy_episodes > 0:
@@ -302,6 +311,12 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--early-release-level", type=lambda x: tuple(float(v) for v in x.split(",")),
                    default=EARLY_RELEASE_LEVEL,
                    help="the early release's range of the level the water stops at: MIN,MAX (below 0.9)")
+    t.add_argument("--policy-early-release-fraction", type=float,
+                   help="the early-release fraction of the policies' demonstrations (--policy-episodes) "
+                        "alone; default: --early-release-fraction")
+    t.add_argument("--early-release-labels", choices=("executed", "resumed"), default="executed",
+                   help="labels while an early release backs off: the executed back-off and top-up, or the "
+                        "resumed expert's decision (push back in)")
     t.add_argument("--preset", choices=sorted(water.PRESETS), default="bundled")
     t.add_argument("--ae-steps", type=int)
     t.add_argument("--wm-steps", type=int)

@@ -167,6 +167,19 @@ pub struct EarlyRelease {
     pub min_level: f64,
     /// See `min_level`; below the success band's lower end.
     pub max_level: f64,
+    /// What the chunks recorded while backing off say.
+    pub labels: EarlyLabels,
+}
+
+/// The labels of an early release's back-off (from the release to the expert's take-over).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EarlyLabels {
+    /// The resumed expert's decision from each state ("push back in", then "press again"),
+    /// DART-style: the back-off is a perturbation the labels correct.
+    Resumed,
+    /// What is executed (back off, then the take-over and the top-up): the back-off is part of
+    /// the demonstration, and only the top-up is taught.
+    Executed,
 }
 
 impl EarlyRelease {
@@ -175,6 +188,7 @@ impl EarlyRelease {
         fraction: 0.0,
         min_level: 0.0,
         max_level: 0.0,
+        labels: EarlyLabels::Executed,
     };
 
     fn validate(&self, late: &LateRelease, scene: &SceneConfig) -> Result<(), WaterError> {
@@ -339,20 +353,25 @@ pub fn record_episode(cfg: &DemoConfig, seed: u64) -> Result<EpisodeData, WaterE
             .extend_from_slice(&state_row(scene.physics(), expert.phase()));
         scene.render(&mut frame, s, s)?;
         d.frames.extend_from_slice(&frame);
-        let label = if backing_off_early {
-            expert
-                .resume(scene.physics(), expert.last_twist(), resume)
-                .chunk(scene.physics(), ActionFrame::Tool)
+        let plan = if backing_off_early {
+            expert.chunk_resuming(scene.physics(), ActionFrame::Tool, resume)
         } else {
+            expert.chunk(scene.physics(), ActionFrame::Tool)
+        };
+        let label = if backing_off_early {
+            match cfg.early_release.labels {
+                EarlyLabels::Resumed => expert
+                    .resume(scene.physics(), expert.last_twist(), resume)
+                    .chunk(scene.physics(), ActionFrame::Tool),
+                EarlyLabels::Executed => plan,
+            }
+        } else if late.is_some() {
             expert.deciding().chunk(scene.physics(), ActionFrame::Tool)
+        } else {
+            plan
         };
         d.actions.extend(label.iter().flatten());
-        if late.is_some() || early.is_some() {
-            let plan = expert.chunk(scene.physics(), ActionFrame::Tool);
-            d.plans.extend(plan.iter().flatten());
-        } else {
-            d.plans.extend(label.iter().flatten());
-        }
+        d.plans.extend(plan.iter().flatten());
         for _ in 0..per_tick {
             if let Some(delay) = late_pending
                 && expert.release_due(scene.physics())
@@ -653,6 +672,10 @@ pub fn write_index(
             "fraction": cfg.early_release.fraction,
             "min_level": cfg.early_release.min_level,
             "max_level": cfg.early_release.max_level,
+            "labels": match cfg.early_release.labels {
+                EarlyLabels::Resumed => "resumed",
+                EarlyLabels::Executed => "executed",
+            },
         },
         "early_released": list.iter().filter(|e| e.early_release_level.is_some()).count(),
     });

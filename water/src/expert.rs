@@ -502,6 +502,34 @@ impl Expert {
     /// rotated by the pose at each period). Rolls clones forward; `self` and `physics` are
     /// untouched. Step 0 equals what [`Expert::act`] then produces for the next 50 ms.
     pub fn chunk(&self, physics: &Physics, frame: ActionFrame) -> [[f32; 6]; CHUNK_STEPS] {
+        self.chunk_by(physics, frame, |_, _| {})
+    }
+
+    /// [`Expert::chunk`] of an expert that is backing off and will be taken over by
+    /// [`Expert::resume`] once it reaches the stand-off point ([`Phase::Return`]): the plan of
+    /// a demonstration's early release and top-up.
+    pub fn chunk_resuming(
+        &self,
+        physics: &Physics,
+        frame: ActionFrame,
+        resume: Resume,
+    ) -> [[f32; 6]; CHUNK_STEPS] {
+        let mut resumed = false;
+        self.chunk_by(physics, frame, |e, p| {
+            if !resumed && e.phase == Phase::Return {
+                *e = e.resume(p, e.last, resume);
+                resumed = true;
+            }
+        })
+    }
+
+    /// The chunk, with `before_act` called on the rolled-out expert before each period.
+    fn chunk_by(
+        &self,
+        physics: &Physics,
+        frame: ActionFrame,
+        mut before_act: impl FnMut(&mut Expert, &Physics),
+    ) -> [[f32; 6]; CHUNK_STEPS] {
         let mut p = physics.clone();
         let mut e = self.clone();
         let dt = self.cfg.control_period_s;
@@ -510,6 +538,7 @@ impl Expert {
         for step in &mut out {
             let mut sum = [0.0f64; 6];
             for _ in 0..per {
+                before_act(&mut e, &p);
                 let tw = e.act(&p);
                 let expressed = match frame {
                     ActionFrame::Base => tw,

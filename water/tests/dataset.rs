@@ -7,8 +7,8 @@ use std::process::Command;
 use awm_audio::npy::read_npy;
 use awm_audio::wav::read_wav;
 use awm_water::dataset::{
-    DemoConfig, EarlyRelease, LateRelease, SAMPLES_PER_TICK, TICK_COLUMNS, record_episode,
-    write_npy_u8,
+    DemoConfig, EarlyLabels, EarlyRelease, LateRelease, SAMPLES_PER_TICK, TICK_COLUMNS,
+    record_episode, write_npy_u8,
 };
 use awm_water::math;
 
@@ -269,6 +269,7 @@ fn an_early_release_lets_go_below_the_band_then_the_expert_tops_up() {
         fraction: 1.0,
         min_level: 0.8,
         max_level: 0.8,
+        labels: EarlyLabels::Resumed,
     };
     let early_cfg = DemoConfig {
         early_release: early,
@@ -339,12 +340,11 @@ fn an_early_release_lets_go_below_the_band_then_the_expert_tops_up() {
                 "tick {i}: the executed chunk backs off"
             );
             // The label starts from the velocity in force (the expert's acceleration limit),
-            // so it turns back within the chunk: its last step heads in, the plan's does not.
+            // so it turns back within the chunk: its last step heads in.
             let label_end = d.actions[i * 96 + 15 * 6 + 2];
-            let plan_end = d.plans[i * 96 + 15 * 6 + 2];
             assert!(
-                label_end > 1e-3 && plan_end < label_end - 1e-3,
-                "tick {i} (t {t:.2}): label ends at vz {label_end}, plan at {plan_end}"
+                label_end > 1e-3,
+                "tick {i} (t {t:.2}): label ends at vz {label_end}"
             );
             opposed += 1;
         }
@@ -365,6 +365,27 @@ fn an_early_release_lets_go_below_the_band_then_the_expert_tops_up() {
     // (the button lets go < 0.25 s after the arm starts backing off)
     assert!(f64::from(d.state[first_differing * cols]) > r1 - 0.3);
 
+    // With the executed chunks as labels the episode is the same, and the labels are its plans:
+    // backing off, then (from the ticks whose chunk reaches the take-over) heading back in.
+    let exec_cfg = DemoConfig {
+        early_release: EarlyRelease {
+            labels: EarlyLabels::Executed,
+            ..early
+        },
+        ..clean_cfg.clone()
+    };
+    let x = record_episode(&exec_cfg, seed).unwrap();
+    assert_eq!(x.events, d.events);
+    assert_eq!(x.plans, d.plans);
+    assert_eq!(x.actions, x.plans);
+    let turning = (0..x.ticks)
+        .filter(|&i| {
+            let t = f64::from(x.state[i * cols]);
+            t > r1 && t < p2 && x.plans[i * 96 + 2] < -1e-3 && x.plans[i * 96 + 15 * 6 + 2] > 1e-3
+        })
+        .count();
+    assert!(turning >= 1, "no back-off chunk plans the take-over");
+
     // Late and early releases never share an episode; the late ones do not change.
     let late = LateRelease {
         fraction: 0.35,
@@ -375,6 +396,7 @@ fn an_early_release_lets_go_below_the_band_then_the_expert_tops_up() {
         fraction: 0.25,
         min_level: 0.7,
         max_level: 0.88,
+        labels: EarlyLabels::Executed,
     };
     let mut n = 0;
     for s in 0..200 {
@@ -394,6 +416,7 @@ fn an_early_release_lets_go_below_the_band_then_the_expert_tops_up() {
                 fraction,
                 min_level: lo,
                 max_level: hi,
+                labels: EarlyLabels::Executed,
             },
             ..clean_cfg.clone()
         };

@@ -231,7 +231,8 @@ def run_tool(cmd: list[str]) -> str:
 def generate_demos(out: Path, episodes: int, seed: int, image_size: int = 112, tail_s: float = 3.0,
                    binary: Path | None = None, late_release_fraction: float = 0.0,
                    late_release_s: tuple[float, float] = (0.1, 0.8), early_release_fraction: float = 0.0,
-                   early_release_level: tuple[float, float] = (0.7, 0.88)) -> list[str]:
+                   early_release_level: tuple[float, float] = (0.7, 0.88),
+                   early_release_labels: str = "executed") -> list[str]:
     exe = find_binary("awm-water-demos", binary)
     cmd = [str(exe), "--episodes", str(episodes), "--seed", str(seed), "--out", str(out),
            "--image-size", str(image_size), "--tail-s", str(tail_s), "--force"]
@@ -240,7 +241,8 @@ def generate_demos(out: Path, episodes: int, seed: int, image_size: int = 112, t
                 "--late-release-s", f"{late_release_s[0]},{late_release_s[1]}"]
     if early_release_fraction > 0:
         cmd += ["--early-release-fraction", str(early_release_fraction),
-                "--early-release-level", f"{early_release_level[0]},{early_release_level[1]}"]
+                "--early-release-level", f"{early_release_level[0]},{early_release_level[1]}",
+                "--early-release-labels", early_release_labels]
     run_tool(cmd)
     return cmd
 

@@ -59,19 +59,24 @@ def test_generated_demos_can_release_early_and_top_up(tmp_path):
     # two presses, the drawn level, labels that differ from the executed chunks while backing off.
     if not DEMOS_BIN.exists():
         pytest.skip(f"not built: {DEMOS_BIN}")
-    demos = tmp_path / "demos"
-    cmd = water.generate_demos(demos, episodes=1, seed=77, image_size=16, tail_s=0.25, binary=DEMOS_BIN,
-                               early_release_fraction=1.0, early_release_level=(0.8, 0.8))
-    assert "--early-release-fraction" in cmd
-    meta = json.loads((demos / "dataset.json").read_text())
-    assert meta["early_release"] == {"fraction": 1.0, "min_level": 0.8, "max_level": 0.8}
-    assert meta["early_released"] == 1 and meta["perturbed"] == 0
-    (ep,) = list(awm_water_data.load_dataset(demos))
-    assert ep.meta["early_release_level"] == 0.8 and ep.meta["late_release_s"] is None
-    assert len(ep.event_times("press")) == 2
-    assert ep.meta["outcome"]["success"]
-    differ = np.any(ep.plans != ep.actions, axis=(1, 2))
-    assert 2 <= differ.sum() < 30
+    for labels in ("executed", "resumed"):
+        demos = tmp_path / labels
+        cmd = water.generate_demos(demos, episodes=1, seed=77, image_size=16, tail_s=0.25, binary=DEMOS_BIN,
+                                   early_release_fraction=1.0, early_release_level=(0.8, 0.8),
+                                   early_release_labels=labels)
+        assert "--early-release-fraction" in cmd
+        meta = json.loads((demos / "dataset.json").read_text())
+        assert meta["early_release"] == {"fraction": 1.0, "min_level": 0.8, "max_level": 0.8, "labels": labels}
+        assert meta["early_released"] == 1 and meta["perturbed"] == 0
+        (ep,) = list(awm_water_data.load_dataset(demos))
+        assert ep.meta["early_release_level"] == 0.8 and ep.meta["late_release_s"] is None
+        assert len(ep.event_times("press")) == 2
+        assert ep.meta["outcome"]["success"]
+        differ = np.any(ep.plans != ep.actions, axis=(1, 2))
+        if labels == "executed":
+            assert not differ.any()
+        else:
+            assert 2 <= differ.sum() < 30
     with pytest.raises(RuntimeError, match="early_release"):
         water.generate_demos(tmp_path / "bad", episodes=1, seed=77, image_size=16, tail_s=0.25,
                              binary=DEMOS_BIN, early_release_fraction=1.0, early_release_level=(0.8, 0.95))

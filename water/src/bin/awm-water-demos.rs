@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, bail};
-use awm_water::dataset::{self, DemoConfig, EarlyRelease, LateRelease, status_name};
+use awm_water::dataset::{self, DemoConfig, EarlyLabels, EarlyRelease, LateRelease, status_name};
 
 fn parse_range(s: &str) -> Result<(f64, f64), String> {
     let (a, b) = s
@@ -50,6 +50,10 @@ struct Args {
     /// The early release's range of the level the water would stop at: MIN,MAX (below 0.9).
     #[arg(long, default_value = "0.7,0.88", value_parser = parse_range)]
     early_release_level: (f64, f64),
+    /// The labels while an early release backs off: "executed" (the back-off and the top-up as
+    /// they happen) or "resumed" (the resumed expert's decision: push back in).
+    #[arg(long, default_value = "executed", value_parser = ["executed", "resumed"])]
+    early_release_labels: String,
     /// Overwrite an existing dataset in --out.
     #[arg(long)]
     force: bool,
@@ -78,6 +82,11 @@ fn main() -> anyhow::Result<()> {
             fraction: args.early_release_fraction,
             min_level: args.early_release_level.0,
             max_level: args.early_release_level.1,
+            labels: if args.early_release_labels == "resumed" {
+                EarlyLabels::Resumed
+            } else {
+                EarlyLabels::Executed
+            },
         },
         ..DemoConfig::default()
     };
