@@ -400,11 +400,10 @@ fn an_early_release_lets_go_below_the_band_then_the_expert_tops_up() {
     };
     let mut n = 0;
     for s in 0..200 {
-        let e = some.level_for(s, &late);
-        if e.is_some() {
+        if let Some(level) = some.level_for(s, &late) {
             n += 1;
             assert!(late.delay_for(s).is_none(), "seed {s} has both");
-            assert!((0.7..=0.88).contains(&e.unwrap()));
+            assert!((0.7..=0.88).contains(&level));
         }
     }
     assert!((30..=70).contains(&n), "{n} of 200 early");
