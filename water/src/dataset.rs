@@ -156,9 +156,9 @@ impl LateRelease {
 /// release) the executed release comes early — the arm lets go once backing off would stop the
 /// water at a level drawn below the success band — and then, back at the stand-off point, the
 /// expert takes over again ([`Expert::resume`]) and tops the bottle up. While it backs off the
-/// recorded chunks are the resumed expert's decision from each state ("push back in", then
-/// "press again"). A policy that let go too early finds itself in such a state, and the expert's
-/// own episodes never show one: no top-up, no short second hold.
+/// recorded chunks are, per [`EarlyLabels`], what is executed or the resumed expert's decision
+/// from each state ("push back in"). A policy that let go too early finds itself in such a
+/// state, and the expert's own episodes never show one: no top-up, no short second hold.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EarlyRelease {
     /// Fraction of episodes perturbed, in [0, 1]; with [`LateRelease::fraction`] at most 1.

@@ -44,7 +44,7 @@ struct Args {
     #[arg(long, default_value = "0.1,0.8", value_parser = parse_range)]
     late_release_s: (f64, f64),
     /// Fraction of other episodes with an early release and a top-up (the arm lets go below the
-    /// success band, then the expert presses again; the recorded chunks say "push back in").
+    /// success band, then the expert presses again; water/README.md, "Demonstrations").
     #[arg(long, default_value_t = 0.0)]
     early_release_fraction: f64,
     /// The early release's range of the level the water would stop at: MIN,MAX (below 0.9).
