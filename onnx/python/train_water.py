@@ -60,7 +60,8 @@ def cmd_train(a: argparse.Namespace) -> int:
         return 2
     torch.set_num_threads(a.threads)
     tc = water.PRESETS[a.preset]
-    overrides = {k: getattr(a, k) for k in ("ae_steps", "wm_steps", "policy_steps", "release_weight", "ae_pitch_weight")
+    overrides = {k: getattr(a, k) for k in ("ae_steps", "wm_steps", "policy_steps", "release_weight", "ae_pitch_weight",
+                                            "policy_train_seed", "policy_members")
                  if getattr(a, k) is not None}
     if a.policy_obs_deltas:
         overrides["policy_obs_deltas"] = True
@@ -232,6 +233,15 @@ def cmd_train(a: argparse.Namespace) -> int:
                 validate_file(out / g["file"], graph)
             total += manifest["total_bytes"]
             log(f"{variant}: {len(manifest['graphs'])} graphs, {manifest['total_bytes'] / 1e6:.2f} MB -> {out}")
+        if a.members_out:
+            for variant, ms in result["members"].items():
+                for k, pol in enumerate(ms):
+                    mout = Path(a.members_out) / f"{variant}-member{k}"
+                    water.export_bundle({**m, **pol}, cfg, mout, variant=variant, seed=tc.seed,
+                                        command=command, dataset=dataset, calib=calib, training=record,
+                                        notes=f"member {k} of the ensemble in {a.out if variant == 'lookahead' else a.baseline_out}",
+                                        cache=cache, frame_cond=tc.frame_cond)
+                    log(f"{variant} member {k} -> {mout}")
     log(f"done in {time.perf_counter() - t_start:.0f} s (training {train_wall:.0f} s); "
         f"bundles {total / 1e6:.2f} MB")
     if total > water.MAX_BUNDLE_BYTES:
@@ -322,6 +332,14 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--wm-steps", type=int)
     t.add_argument("--policy-steps", type=int)
     t.add_argument("--train-seed", type=int)
+    t.add_argument("--policy-train-seed", type=int,
+                   help="the policies' own training seed (initialisation, draws, noise; default: "
+                        "--train-seed); a resumed run may change it")
+    t.add_argument("--policy-members", type=int,
+                   help="train each policy as an ensemble of this many (seeds policy-train-seed + "
+                        "1000 k), exported as one graph set whose vector field is their mean (default 1)")
+    t.add_argument("--members-out", type=Path,
+                   help="also export each ensemble member as a bundle of its own: DIR/<variant>-member<k>")
     t.add_argument("--release-weight", type=float,
                    help="sampling weight of the policy ticks around each release (1: uniform)")
     t.add_argument("--ae-pitch-weight", type=float,

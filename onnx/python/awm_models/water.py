@@ -169,11 +169,26 @@ class TrainConfig:
     release_window_s: float = 1.0
     release_after_s: float = 0.3
     seed: int = 0
+    # The policies' own seed (initialisation, tick draws, flow noise); None = `seed`. Not part of
+    # a checkpoint: a resumed run may train its policies from other seeds.
+    policy_train_seed: int | None = None
+    # Policy ensemble: each variant's policy is `policy_members` policies trained from seeds
+    # `policy_train_seed + 1000 k` (member 0 is the single policy), exported as one graph set whose
+    # vector field is the members' mean (`ensemble_policy`).
+    policy_members: int = 1
     log_every: int = 50
 
     @property
     def cfg(self) -> ModelConfig:
         return MODEL_CONFIGS[self.model]
+
+    @property
+    def policy_seeds(self) -> list[int]:
+        base = self.seed if self.policy_train_seed is None else self.policy_train_seed
+        return [base + MEMBER_SEED_STRIDE * k for k in range(self.policy_members)]
+
+
+MEMBER_SEED_STRIDE = 1000
 
 
 PRESETS = {
@@ -491,6 +506,76 @@ class ChunkPolicyField(PolicyField):
     def forward(self, obs_cond: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         a_hat = self.predict_chunk(obs_cond, x_t, t)
         return (a_hat + x_t * -1.0) / (t * -1.0 + 1.0).reshape(-1, 1, 1)
+
+
+class EnsembleImageEncoder(nn.Module):
+    """K image encoders side by side: image -> [B, K·D_img], member k's features in slice k."""
+
+    def __init__(self, members: list[nn.Module]) -> None:
+        super().__init__()
+        self.members = nn.ModuleList(members)
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return torch.cat([m(image) for m in self.members], dim=-1)
+
+
+class EnsemblePolicyObs(nn.Module):
+    """K policy_obs modules: member k reads the shared latents and its own slice of the image
+    features and writes its slice of obs_cond [B, K·D_obs]."""
+
+    def __init__(self, members: list[nn.Module]) -> None:
+        super().__init__()
+        self.members = nn.ModuleList(members)
+        opts = {tuple(getattr(m, "optional_inputs", ())) for m in members}
+        if len(opts) != 1:
+            raise ValueError(f"ensemble members take different optional inputs: {sorted(opts)}")
+        self.optional_inputs = opts.pop()
+
+    def forward(self, current_latents, future_latents, image_features, tool_position=None):
+        feats = image_features.chunk(len(self.members), dim=-1)
+        return torch.cat([m(current_latents, future_latents, f, tool_position)
+                          for m, f in zip(self.members, feats)], dim=-1)
+
+
+class EnsemblePolicyField(nn.Module):
+    """K policy vector fields, each on its slice of obs_cond; the velocity is their mean. For the
+    chunk parametrisation that is the flow through the mean of the members' predicted chunks, so
+    Euler's last step lands on the members' average chunk."""
+
+    def __init__(self, members: list[nn.Module]) -> None:
+        super().__init__()
+        self.members = nn.ModuleList(members)
+
+    def forward(self, obs_cond: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        obs = obs_cond.chunk(len(self.members), dim=-1)
+        v = [m(o, x_t, t) for m, o in zip(self.members, obs)]
+        return torch.stack(v).mean(0)
+
+
+def ensemble_policy(members: list[dict[str, nn.Module]]) -> dict[str, nn.Module]:
+    """The three policy graphs of an ensemble of trained policies (each a `build_policy` dict);
+    export it with `ensemble_config` (D_img and D_obs K times the member's)."""
+    if len(members) < 2:
+        raise ValueError("an ensemble needs at least two members")
+    return {
+        "image_encoder": EnsembleImageEncoder([p["image_encoder"] for p in members]),
+        "policy_obs": EnsemblePolicyObs([p["policy_obs"] for p in members]),
+        "policy_field": EnsemblePolicyField([p["policy_field"] for p in members]),
+    }
+
+
+def policy_members(policy: dict[str, nn.Module]) -> int:
+    """How many policies a policy dict holds: K for an `ensemble_policy`, else 1."""
+    field = policy["policy_field"]
+    return len(field.members) if isinstance(field, EnsemblePolicyField) else 1
+
+
+def ensemble_config(cfg: ModelConfig, members: int) -> ModelConfig:
+    """The model configuration an ensemble of `members` policies exports with."""
+    if members == 1:
+        return cfg
+    return dataclasses.replace(cfg, image_features=cfg.image_features * members,
+                               obs_cond=cfg.obs_cond * members)
 
 
 class ResidualWorldModelField(WorldModelField):
@@ -815,7 +900,8 @@ def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[Epi
     runs with the same seed would, at the cost of one image preprocessing per step."""
     cfg = tc.cfg
     steps = tc.policy_steps
-    rng = np.random.default_rng(tc.seed + 17)
+    seed = tc.policy_seeds[0]
+    rng = np.random.default_rng(seed + 17)
     state = {}
     for name, p in policies.items():
         for mod in p.values():
@@ -823,7 +909,7 @@ def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[Epi
         params = [q for mod in p.values() for q in mod.parameters()]
         opt = losses.make_optimizer(params, lr=tc.lr, weight_decay=tc.weight_decay)
         sched = losses.make_scheduler(opt, steps, min(tc.warmup_steps, max(1, steps // 5)))
-        state[name] = {"opt": opt, "sched": sched, "gen": torch.Generator().manual_seed(tc.seed + 17),
+        state[name] = {"opt": opt, "sched": sched, "gen": torch.Generator().manual_seed(seed + 17),
                        "curve": Curve(max(1, min(tc.log_every, steps)))}
     log(f"policies ({', '.join(policies)}): {steps} steps, batch {tc.policy_batch}")
     t0 = time.perf_counter()
@@ -959,14 +1045,24 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
     if tc.policy_tool_position:
         centre = pressed_centre(episodes)
         record["tool_position"] = {"centre_m": centre, "scale_m": TOOL_POSITION_SCALE_M}
-    for variant, lookahead in (("lookahead", True), ("no_lookahead", False)):
-        if variant not in variants:
-            continue
-        policies[variant] = build_policy(cfg, tc.seed, lookahead, scale, tc.policy_parametrisation,
-                                         tc.policy_obs_deltas, centre)
-    for variant, rec in train_policies(policies, episodes, lat, tc, log).items():
-        record["stages"][f"policy_{variant}"] = rec
-    return {"models": m, "policies": policies, "record": record, "checkpoint": checkpoint}
+    if tc.policy_members < 1:
+        raise ValueError(f"policy_members {tc.policy_members}: at least 1")
+    members: dict[str, list[dict[str, nn.Module]]] = {}
+    for k, pseed in enumerate(tc.policy_seeds):
+        trained = {}
+        for variant, lookahead in (("lookahead", True), ("no_lookahead", False)):
+            if variant in variants:
+                trained[variant] = build_policy(cfg, pseed, lookahead, scale, tc.policy_parametrisation,
+                                                tc.policy_obs_deltas, centre)
+        if tc.policy_members > 1:
+            log(f"ensemble member {k + 1} of {tc.policy_members} (policy seed {pseed})")
+        member_tc = dataclasses.replace(tc, policy_train_seed=pseed, policy_members=1)
+        for variant, rec in train_policies(trained, episodes, lat, member_tc, log).items():
+            record["stages"][f"policy_{variant}" + (f"_member{k}" if k else "")] = rec
+            members.setdefault(variant, []).append(trained[variant])
+    for variant, ms in members.items():
+        policies[variant] = ms[0] if len(ms) == 1 else ensemble_policy(ms)
+    return {"models": m, "policies": policies, "members": members, "record": record, "checkpoint": checkpoint}
 
 
 CHECKPOINT_FORMAT = "awm-water-checkpoint-1"
@@ -1018,9 +1114,12 @@ def export_bundle(modules: dict[str, nn.Module], cfg: ModelConfig, out_dir: Path
     contract = load_contract()
     graphs = {}
     cache = {} if cache is None else cache
+    # An ensemble's graphs are wider (D_img, D_obs); all six graphs carry the same awm.dims.
+    members = policy_members(modules)
+    cfg = ensemble_config(cfg, members)
     for graph in contract["profiles"]["water"]:
         module = modules[graph].eval()
-        key = (id(module), graph, variant if graph in POLICY_GRAPHS else None)
+        key = (id(module), graph, variant if graph in POLICY_GRAPHS else None, members)
         if key in cache:
             data, entry = cache[key]
             (out_dir / entry["file"]).write_bytes(data)
@@ -1031,6 +1130,8 @@ def export_bundle(modules: dict[str, nn.Module], cfg: ModelConfig, out_dir: Path
         meta["awm.trained"] = "true"
         if graph in POLICY_GRAPHS:  # the audio graphs stay byte-identical across variants
             meta["awm.variant"] = variant
+            if members > 1:
+                meta["awm.policy_members"] = str(members)
         meta["awm.dataset_seed"] = str(dataset.get("seed"))
         if graph == "world_model_field" and frame_cond != "plan":  # absent "mode" = "plan"
             doc = json.loads(meta["awm.frame_cond"])
@@ -1059,6 +1160,7 @@ def export_bundle(modules: dict[str, nn.Module], cfg: ModelConfig, out_dir: Path
         "variant": variant,
         "trained": True,
         "seed": seed,
+        "policy_members": members,
         "dims": cfg.dims(),
         "default_steps": {"world_model_field": cfg.world_model_steps, "policy_field": cfg.policy_steps},
         "frame_cond": frame_cond,

@@ -414,6 +414,55 @@ def test_resume_refuses_a_checkpoint_of_other_settings(smoke, tmp_path):
         _resume(smoke, tmp_path, "--ae-pitch-weight", "0")
 
 
+def test_a_policy_ensemble_is_its_members_side_by_side_with_the_mean_field(smoke, tmp_path):
+    """--policy-members 2: member 0 is the single policy (same seed, same graphs); the ensemble's
+    image features and obs_cond are the members' side by side, its velocity their mean; all six
+    graphs agree on the wider dims, and the daemon runs it."""
+    import subprocess
+
+    members = tmp_path / "members"
+    assert _resume(smoke, tmp_path, "--policy-members", "2", "--members-out", str(members)) == 0
+    single = _graph_sha(smoke["out"])
+    for variant, name in (("lookahead", "water"), ("no_lookahead", "water-baseline")):
+        m0, m1 = _graph_sha(members / f"{variant}-member0"), _graph_sha(members / f"{variant}-member1")
+        assert m0 == _graph_sha(smoke["root"] / name), variant
+        assert m1["policy_field"] != m0["policy_field"] and m1["audio_encoder"] == m0["audio_encoder"]
+        man = json.loads((tmp_path / name / "manifest.json").read_text())
+        assert man["policy_members"] == 2 and "--policy-members 2" in man["command"]
+        one = json.loads((members / f"{variant}-member0" / "manifest.json").read_text())
+        assert man["dims"]["D_obs"] == 2 * one["dims"]["D_obs"] and man["dims"]["D_img"] == 2 * one["dims"]["D_img"]
+        for graph, g in man["graphs"].items():
+            validate_file(tmp_path / name / g["file"], graph)
+    assert _graph_sha(tmp_path / "water")["policy_field"] != single["policy_field"]
+
+    ens = load_sessions(tmp_path / "water")
+    mem = [load_sessions(members / f"lookahead-member{k}") for k in range(2)]
+    rng = np.random.default_rng(3)
+    img = rng.standard_normal((1, 3, 224, 224)).astype(np.float32)
+    feats = [s["image_encoder"].run(None, {"image": img})[0] for s in mem]
+    np.testing.assert_allclose(ens["image_encoder"].run(None, {"image": img})[0], np.concatenate(feats, -1),
+                               atol=1e-5)
+    cur = rng.standard_normal((1, 16, 8)).astype(np.float32)
+    fut = rng.standard_normal((1, 32, 8)).astype(np.float32)
+    tool = np.array([[0.6, -0.08, 0.42]], np.float32)
+    obs_in = lambda f: {"current_latents": cur, "future_latents": fut, "image_features": f, "tool_position": tool}
+    obs = [s["policy_obs"].run(None, obs_in(f))[0] for s, f in zip(mem, feats)]
+    ens_obs = ens["policy_obs"].run(None, obs_in(np.concatenate(feats, -1)))[0]
+    np.testing.assert_allclose(ens_obs, np.concatenate(obs, -1), atol=1e-5)
+    x = rng.standard_normal((1, 16, 6)).astype(np.float32)
+    t = np.array([0.375], np.float32)
+    v = [s["policy_field"].run(None, {"obs_cond": o, "x_t": x, "t": t})[0] for s, o in zip(mem, obs)]
+    ens_v = ens["policy_field"].run(None, {"obs_cond": ens_obs, "x_t": x, "t": t})[0]
+    np.testing.assert_allclose(ens_v, (v[0] + v[1]) / 2, atol=1e-5)
+    assert not np.allclose(v[0], v[1], atol=1e-4), "the members must differ for the mean to say anything"
+
+    r = subprocess.run([str(AWM_BIN), "eval", "water", "--models", str(tmp_path / "water"), "--trials", "1",
+                        "--seed", "300", "--time-limit", "2", "--engine", "tract", "--json"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["per_trial"][0]["model_ticks"] > 0
+
+
 def test_a_dagger_round_relabels_closed_loop_trials_and_trains_on_them(smoke, tmp_path):
     import subprocess
     import awm_water_data as wd
