@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import torch  # noqa: E402
 
-from awm_models import water  # noqa: E402
+from awm_models import ensemble, water  # noqa: E402
 from awm_models.contract import validate_file  # noqa: E402
 
 
@@ -302,6 +302,21 @@ def cmd_check(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_ensemble(a: argparse.Namespace) -> int:
+    command = shlex.join([".venv/bin/python", "onnx/python/train_water.py", "ensemble", *map(rel, a.members),
+                          "--combine", a.combine, "--out", rel(a.out)])
+    try:
+        man = ensemble.build_ensemble(a.members, a.out, a.combine, command)
+    except ensemble.EnsembleError as e:
+        print(f"error: ensemble: {e}", file=sys.stderr)
+        return 1
+    print(f"{man['policy_members']} members ({a.combine}), {man['total_bytes'] / 1e6:.2f} MB -> {a.out}")
+    if man["total_bytes"] > water.MAX_BUNDLE_BYTES:
+        print(f"error: the bundle is {man['total_bytes']} bytes, over {water.MAX_BUNDLE_BYTES}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -378,6 +393,12 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--baseline-out", type=Path, help="the no-lookahead baseline bundle's folder (likewise; "
                    "one run per bundle gives what one run with both gives)")
     t.set_defaults(func=cmd_train)
+    e = sub.add_parser("ensemble", help="one bundle from K bundles that share their audio graphs: the "
+                       "policies side by side, the mean or median of their vector fields (awm_models/ensemble.py)")
+    e.add_argument("members", nargs="+", type=Path, help="the member bundles (at least two)")
+    e.add_argument("--combine", choices=ensemble.COMBINES, default="mean")
+    e.add_argument("--out", type=Path, required=True)
+    e.set_defaults(func=cmd_ensemble)
     c = sub.add_parser("check", help="offline check on held-out seeds")
     c.add_argument("--models", required=True, help="the lookahead bundle")
     c.add_argument("--baseline", help="the no-lookahead bundle")

@@ -414,53 +414,99 @@ def test_resume_refuses_a_checkpoint_of_other_settings(smoke, tmp_path):
         _resume(smoke, tmp_path, "--ae-pitch-weight", "0")
 
 
-def test_a_policy_ensemble_is_its_members_side_by_side_with_the_mean_field(smoke, tmp_path):
-    """--policy-members 2: member 0 is the single policy (same seed, same graphs); the ensemble's
-    image features and obs_cond are the members' side by side, its velocity their mean; all six
-    graphs agree on the wider dims, and the daemon runs it."""
+def _eval_one(bundle: Path) -> dict:
     import subprocess
 
+    r = subprocess.run([str(AWM_BIN), "eval", "water", "--models", str(bundle), "--trials", "1",
+                        "--seed", "300", "--time-limit", "2", "--engine", "tract", "--json"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)["per_trial"][0]
+
+
+def test_a_policy_ensemble_is_its_members_side_by_side_with_the_mean_field(smoke, tmp_path):
+    """--policy-members 3: member 0 is the single policy (same seed, same graphs); the ensemble's
+    image features and obs_cond are the members' side by side, its velocity their mean; all six
+    graphs agree on the wider dims, and the daemon runs it. The ONNX-level composer
+    (`train_water.py ensemble`) gives the same mean from the member bundles, and the median."""
+    from awm_models import ensemble
+
     members = tmp_path / "members"
-    assert _resume(smoke, tmp_path, "--policy-members", "2", "--members-out", str(members)) == 0
+    assert _resume(smoke, tmp_path, "--policy-members", "3", "--members-out", str(members)) == 0
     single = _graph_sha(smoke["out"])
     for variant, name in (("lookahead", "water"), ("no_lookahead", "water-baseline")):
         m0, m1 = _graph_sha(members / f"{variant}-member0"), _graph_sha(members / f"{variant}-member1")
         assert m0 == _graph_sha(smoke["root"] / name), variant
         assert m1["policy_field"] != m0["policy_field"] and m1["audio_encoder"] == m0["audio_encoder"]
         man = json.loads((tmp_path / name / "manifest.json").read_text())
-        assert man["policy_members"] == 2 and "--policy-members 2" in man["command"]
+        assert man["policy_members"] == 3 and "--policy-members 3" in man["command"]
         one = json.loads((members / f"{variant}-member0" / "manifest.json").read_text())
-        assert man["dims"]["D_obs"] == 2 * one["dims"]["D_obs"] and man["dims"]["D_img"] == 2 * one["dims"]["D_img"]
+        assert man["dims"]["D_obs"] == 3 * one["dims"]["D_obs"] and man["dims"]["D_img"] == 3 * one["dims"]["D_img"]
         for graph, g in man["graphs"].items():
             validate_file(tmp_path / name / g["file"], graph)
     assert _graph_sha(tmp_path / "water")["policy_field"] != single["policy_field"]
 
-    ens = load_sessions(tmp_path / "water")
-    mem = [load_sessions(members / f"lookahead-member{k}") for k in range(2)]
+    dirs = [members / f"lookahead-member{k}" for k in range(3)]
+    for combine in ensemble.COMBINES:
+        assert train_water.main(["ensemble", *map(str, dirs), "--combine", combine,
+                                 "--out", str(tmp_path / f"onnx-{combine}")]) == 0
+        man = json.loads((tmp_path / f"onnx-{combine}" / "manifest.json").read_text())
+        assert man["policy_members"] == 3 and man["policy_combine"] == combine
+        for graph, g in man["graphs"].items():
+            validate_file(tmp_path / f"onnx-{combine}" / g["file"], graph)
+            assert set(g["ops"]) <= ALLOWED_OPS | {"Min", "Max"}, graph
+
+    torch_ens, mean_ens, median_ens = (load_sessions(d) for d in
+                                       (tmp_path / "water", tmp_path / "onnx-mean", tmp_path / "onnx-median"))
+    mem = [load_sessions(d) for d in dirs]
     rng = np.random.default_rng(3)
     img = rng.standard_normal((1, 3, 224, 224)).astype(np.float32)
     feats = [s["image_encoder"].run(None, {"image": img})[0] for s in mem]
-    np.testing.assert_allclose(ens["image_encoder"].run(None, {"image": img})[0], np.concatenate(feats, -1),
-                               atol=1e-5)
+    for ens in (torch_ens, mean_ens, median_ens):
+        np.testing.assert_allclose(ens["image_encoder"].run(None, {"image": img})[0], np.concatenate(feats, -1),
+                                   atol=1e-5)
     cur = rng.standard_normal((1, 16, 8)).astype(np.float32)
     fut = rng.standard_normal((1, 32, 8)).astype(np.float32)
     tool = np.array([[0.6, -0.08, 0.42]], np.float32)
     obs_in = lambda f: {"current_latents": cur, "future_latents": fut, "image_features": f, "tool_position": tool}
     obs = [s["policy_obs"].run(None, obs_in(f))[0] for s, f in zip(mem, feats)]
-    ens_obs = ens["policy_obs"].run(None, obs_in(np.concatenate(feats, -1)))[0]
+    ens_obs = torch_ens["policy_obs"].run(None, obs_in(np.concatenate(feats, -1)))[0]
     np.testing.assert_allclose(ens_obs, np.concatenate(obs, -1), atol=1e-5)
+    np.testing.assert_allclose(mean_ens["policy_obs"].run(None, obs_in(np.concatenate(feats, -1)))[0], ens_obs,
+                               atol=1e-5)
     x = rng.standard_normal((1, 16, 6)).astype(np.float32)
     t = np.array([0.375], np.float32)
-    v = [s["policy_field"].run(None, {"obs_cond": o, "x_t": x, "t": t})[0] for s, o in zip(mem, obs)]
-    ens_v = ens["policy_field"].run(None, {"obs_cond": ens_obs, "x_t": x, "t": t})[0]
-    np.testing.assert_allclose(ens_v, (v[0] + v[1]) / 2, atol=1e-5)
+    field = lambda s, o: s["policy_field"].run(None, {"obs_cond": o, "x_t": x, "t": t})[0]
+    v = np.stack([field(s, o) for s, o in zip(mem, obs)])
     assert not np.allclose(v[0], v[1], atol=1e-4), "the members must differ for the mean to say anything"
+    np.testing.assert_allclose(field(torch_ens, ens_obs), v.mean(0), atol=1e-5)
+    np.testing.assert_allclose(field(mean_ens, ens_obs), v.mean(0), atol=1e-5)
+    np.testing.assert_allclose(field(median_ens, ens_obs), np.median(v, axis=0), atol=1e-6)
+    assert not np.allclose(np.median(v, axis=0), v.mean(0), atol=1e-5)
 
-    r = subprocess.run([str(AWM_BIN), "eval", "water", "--models", str(tmp_path / "water"), "--trials", "1",
-                        "--seed", "300", "--time-limit", "2", "--engine", "tract", "--json"],
-                       capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["per_trial"][0]["model_ticks"] > 0
+    assert _eval_one(tmp_path / "water")["model_ticks"] > 0
+    # The median of three copies of one policy is that policy: the daemon's commands, bit for bit.
+    same = tmp_path / "same"
+    assert train_water.main(["ensemble", *[str(smoke["out"])] * 3, "--combine", "median", "--out", str(same)]) == 0
+    assert _eval_one(same)["commands_fnv1a"] == _eval_one(smoke["out"])["commands_fnv1a"]
+
+
+def test_the_ensemble_composer_refuses_members_that_do_not_fit(smoke, tmp_path, capsys):
+    from awm_models import ensemble
+
+    def refused(*members, combine="mean"):
+        rc = train_water.main(["ensemble", *map(str, members), "--combine", combine, "--out", str(tmp_path / "e")])
+        assert rc == 1
+        return capsys.readouterr().err
+
+    assert "at least two" in refused(smoke["out"])
+    assert "median of 2 members: give an odd number" in refused(smoke["out"], smoke["out"], combine="median")
+    assert "variant 'no_lookahead'" in refused(smoke["out"], smoke["base"])
+    err = refused(smoke["out"], REPO / "onnx" / "models" / "water")
+    assert "model_config" in err or "differs" in err, err
+    assert "not a bundle" in refused(smoke["out"], tmp_path)
+    with pytest.raises(ensemble.EnsembleError, match="not a policy graph"):
+        ensemble.compose_policy_graph("audio_encoder", [], "mean")
 
 
 def test_a_dagger_round_relabels_closed_loop_trials_and_trains_on_them(smoke, tmp_path):
