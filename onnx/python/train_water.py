@@ -61,7 +61,8 @@ def cmd_train(a: argparse.Namespace) -> int:
     torch.set_num_threads(a.threads)
     tc = water.PRESETS[a.preset]
     overrides = {k: getattr(a, k) for k in ("ae_steps", "wm_steps", "policy_steps", "release_weight", "ae_pitch_weight",
-                                            "policy_train_seed", "policy_members")
+                                            "policy_train_seed", "policy_members", "policy_obs_depth",
+                                            "release_rate_power")
                  if getattr(a, k) is not None}
     if a.policy_obs_deltas:
         overrides["policy_obs_deltas"] = True
@@ -353,8 +354,12 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--policy-members", type=int,
                    help="train each policy as an ensemble of this many (seeds policy-train-seed + "
                         "1000 k), exported as one graph set whose vector field is their mean (default 1)")
+    t.add_argument("--policy-obs-depth", type=int,
+                   help="transformer blocks of policy_obs (default: the model configuration's, 1 in realtime)")
     t.add_argument("--members-out", type=Path,
                    help="also export each ensemble member as a bundle of its own: DIR/<variant>-member<k>")
+    t.add_argument("--release-rate-power", type=float,
+                   help="scale the release window's weight by (fill rate / median) ** P (default 0: off)")
     t.add_argument("--release-weight", type=float,
                    help="sampling weight of the policy ticks around each release (1: uniform)")
     t.add_argument("--ae-pitch-weight", type=float,

@@ -151,6 +151,10 @@ class TrainConfig:
     # the recorded expert phase), 1 elsewhere: the release is the one decision the audio must
     # time, and it is a few percent of the ticks. 1 = uniform.
     release_weight: float = 4.0
+    # The release window's weight also scales with the episode's fill rate: `release_weight ×
+    # (rate / median rate) ** release_rate_power`. A release late by Δt overfills by rate × Δt, so
+    # at power 1 a tick's weight follows what its timing error costs in level. 0 = off.
+    release_rate_power: float = 0.0
     # Auxiliary supervision of the autoencoder's latents (training only; the graphs are
     # unchanged): a linear head on every latent token regresses the resonance's log-pitch, from
     # the scene's privileged level, where water runs through the whole token; weight of that
@@ -176,6 +180,8 @@ class TrainConfig:
     # `policy_train_seed + 1000 k` (member 0 is the single policy), exported as one graph set whose
     # vector field is the members' mean (`ensemble_policy`).
     policy_members: int = 1
+    # Transformer blocks of policy_obs (0: the model configuration's).
+    policy_obs_depth: int = 0
     log_every: int = 50
 
     @property
@@ -872,7 +878,8 @@ def train_world_model(wm: WorldModelField, lat: Latents, tc: TrainConfig, rng: n
 
 def release_weights(episodes: list[EpisodeData], index: list, tc: TrainConfig) -> np.ndarray:
     """Sampling weight of every training tick: `tc.release_weight` from `release_window_s` before
-    the end of each hold (the expert's phase leaves `hold`) to `release_after_s` after it, else 1."""
+    the end of each hold (the expert's phase leaves `hold`) to `release_after_s` after it (times
+    the episode's relative fill rate to `release_rate_power`), else 1."""
     w = np.ones(len(index))
     if tc.release_weight == 1.0:
         return w
@@ -885,10 +892,22 @@ def release_weights(episodes: list[EpisodeData], index: list, tc: TrainConfig) -
             lo = max(0, i - int(round(tc.release_window_s / TICK_S)))
             mark[lo: i + int(round(tc.release_after_s / TICK_S)) + 1] = True
         by_ep[k] = mark
+    scale = np.ones(len(episodes))
+    if tc.release_rate_power:
+        rates = np.array([fill_rate_per_s(e) for e in episodes])
+        scale = (rates / np.median(rates)) ** tc.release_rate_power
     for j, (k, i) in enumerate(index):
         if by_ep[k][i]:
-            w[j] = tc.release_weight
+            w[j] = tc.release_weight * scale[k]
     return w
+
+
+def fill_rate_per_s(e: EpisodeData) -> float:
+    """The level's rise while flowing, fraction of the bottle per second (privileged: the
+    episode's parameters), as the scene computes it (`EpisodeParams::fill_rate_per_s`)."""
+    p = e.meta["params"]
+    volume_l = np.pi * float(p["bottle_radius_m"]) ** 2 * float(p["bottle_height_m"]) * 1000.0
+    return float(p["flow_rate_l_per_s"]) / volume_l
 
 
 def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[EpisodeData], lat: Latents,
@@ -1048,11 +1067,13 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
     if tc.policy_members < 1:
         raise ValueError(f"policy_members {tc.policy_members}: at least 1")
     members: dict[str, list[dict[str, nn.Module]]] = {}
+    pcfg = cfg if not tc.policy_obs_depth else dataclasses.replace(
+        cfg, policy_obs=dataclasses.replace(cfg.policy_obs, depth=tc.policy_obs_depth))
     for k, pseed in enumerate(tc.policy_seeds):
         trained = {}
         for variant, lookahead in (("lookahead", True), ("no_lookahead", False)):
             if variant in variants:
-                trained[variant] = build_policy(cfg, pseed, lookahead, scale, tc.policy_parametrisation,
+                trained[variant] = build_policy(pcfg, pseed, lookahead, scale, tc.policy_parametrisation,
                                                 tc.policy_obs_deltas, centre)
         if tc.policy_members > 1:
             log(f"ensemble member {k + 1} of {tc.policy_members} (policy seed {pseed})")
@@ -1125,7 +1146,10 @@ def export_bundle(modules: dict[str, nn.Module], cfg: ModelConfig, out_dir: Path
             (out_dir / entry["file"]).write_bytes(data)
             graphs[graph] = entry
             continue
-        model = export_graph(module, cfg, graph, seed)
+        gcfg = cfg
+        if isinstance(module, PolicyObs) and module.cfg.policy_obs != cfg.policy_obs:  # --policy-obs-depth
+            gcfg = dataclasses.replace(cfg, policy_obs=module.cfg.policy_obs)
+        model = export_graph(module, gcfg, graph, seed)
         meta = {p.key: p.value for p in model.metadata_props}
         meta["awm.trained"] = "true"
         if graph in POLICY_GRAPHS:  # the audio graphs stay byte-identical across variants

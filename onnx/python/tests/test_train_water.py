@@ -414,6 +414,60 @@ def test_resume_refuses_a_checkpoint_of_other_settings(smoke, tmp_path):
         _resume(smoke, tmp_path, "--ae-pitch-weight", "0")
 
 
+class _PhaseOnly:
+    """What `water.release_weights` reads of an episode: the expert's phase and the parameters."""
+
+    def __init__(self, phase, flow_rate_l_per_s):
+        self.phase = np.asarray(phase, float)
+        self.meta = {"params": {"bottle_radius_m": 0.03, "bottle_height_m": 0.2,
+                                "flow_rate_l_per_s": flow_rate_l_per_s}}
+
+    def column(self, name):
+        assert name == "expert_phase"
+        return self.phase
+
+
+def test_release_weights_scale_with_the_fill_rate():
+    # Two episodes whose hold ends at tick 30; the second fills 3x as fast. The window is
+    # release_window_s (1 s = 20 ticks) before the end to release_after_s (0.3 s) after it.
+    hold, other = water.PHASE_HOLD, water.PHASE_HOLD + 1
+    phase = [hold] * 30 + [other] * 20
+    eps = [_PhaseOnly(phase, 0.02), _PhaseOnly(phase, 0.06)]
+    index = [(k, i) for k in range(2) for i in range(50)]
+    volume = np.pi * 0.03 ** 2 * 0.2 * 1000.0
+    assert water.fill_rate_per_s(eps[1]) == pytest.approx(0.06 / volume)
+    plain = water.release_weights(eps, index, water.PRESETS["bundled"])
+    w = plain.reshape(2, 50)
+    assert set(np.flatnonzero(w[0] > 1)) == set(range(10, 37)), "1 s before to 0.3 s after the end"
+    assert np.array_equal(w[0], w[1]) and w.max() == 4.0
+    tc = dataclasses.replace(water.PRESETS["bundled"], release_rate_power=1.0)
+    w = water.release_weights(eps, index, tc).reshape(2, 50)
+    # The median of 1x and 3x is 2x: weights 4 * 0.5 and 4 * 1.5 in the window, 1 outside.
+    assert w[0, 20] == pytest.approx(2.0) and w[1, 20] == pytest.approx(6.0)
+    assert w[0, 0] == 1.0 and w[1, 45] == 1.0
+
+
+def test_a_deeper_policy_obs_is_trained_exported_and_run_by_the_daemon(smoke, tmp_path):
+    """--policy-obs-depth 2 (with --release-rate-power): the audio graphs stay the checkpoint's,
+    policy_obs has two blocks and says so in awm.config, the contract check passes and the daemon
+    runs it closed loop."""
+    assert _resume(smoke, tmp_path, "--policy-obs-depth", "2", "--release-rate-power", "1",
+                   out=("--out", "water")) == 0
+    got, ref = _graph_sha(tmp_path / "water"), _graph_sha(smoke["out"])
+    for g in ("audio_encoder", "world_model_field", "audio_decoder"):
+        assert got[g] == ref[g], g
+    assert got["policy_obs"] != ref["policy_obs"]
+    conf = lambda d: json.loads({p.key: p.value for p in onnx.load(d / "policy_obs.onnx").metadata_props}
+                                ["awm.config"])
+    depth = conf(tmp_path / "water")["policy_obs"]["depth"]
+    assert depth == 2 and conf(smoke["out"])["policy_obs"]["depth"] != 2
+    n_blocks = lambda d: len({n.name.split("/")[1] for n in onnx.load(d / "policy_obs.onnx").graph.node
+                              if n.name.startswith("/blocks.")})
+    assert n_blocks(tmp_path / "water") == 2 and n_blocks(smoke["out"]) == conf(smoke["out"])["policy_obs"]["depth"]
+    validate_file(tmp_path / "water" / "policy_obs.onnx", "policy_obs", load_contract())
+    assert _eval_one(tmp_path / "water")["model_ticks"] > 0
+
+
 def _eval_one(bundle: Path) -> dict:
     import subprocess
 
