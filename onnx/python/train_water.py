@@ -4,6 +4,7 @@ ONNX contract: the world-model policy (--out) and the no-lookahead baseline (--b
 
     # the bundled models (≈ 20 min on 2 cores; onnx/python/README.md, "Training on the water scene")
     nice -n 19 .venv/bin/python onnx/python/train_water.py train --episodes 100 --seed 0 \\
+        --ae-pitch-weight 1.0 --policy-obs-depth 2 --frame-cond hold \\
         --out onnx/models/water --baseline-out onnx/models/water-baseline
 
     # offline check on held-out seeds: world-model prediction vs trivial predictors, release timing
