@@ -230,7 +230,7 @@ def cmd_train(a: argparse.Namespace) -> int:
             manifest = water.export_bundle({**m, **pol}, cfg, out, variant=variant, seed=tc.seed,
                                            command=command, dataset=dataset, calib=calib,
                                            training=record, notes=notes, cache=cache,
-                                           frame_cond=tc.frame_cond)
+                                           frame_cond=tc.frame_cond, policy_cfg=tc.policy_cfg)
             for graph, g in manifest["graphs"].items():
                 validate_file(out / g["file"], graph)
             total += manifest["total_bytes"]
@@ -242,7 +242,7 @@ def cmd_train(a: argparse.Namespace) -> int:
                     water.export_bundle({**m, **pol}, cfg, mout, variant=variant, seed=tc.seed,
                                         command=command, dataset=dataset, calib=calib, training=record,
                                         notes=f"member {k} of the ensemble in {a.out if variant == 'lookahead' else a.baseline_out}",
-                                        cache=cache, frame_cond=tc.frame_cond)
+                                        cache=cache, frame_cond=tc.frame_cond, policy_cfg=tc.policy_cfg)
                     log(f"{variant} member {k} -> {mout}")
     log(f"done in {time.perf_counter() - t_start:.0f} s (training {train_wall:.0f} s); "
         f"bundles {total / 1e6:.2f} MB")

@@ -183,8 +183,10 @@ def build_ensemble(member_dirs: list[Path], out_dir: Path, combine: str = "mean"
         for key in ("variant", "model_config", "dims", "frame_cond", "contract_version"):
             if man.get(key) != manifests[0].get(key):
                 raise EnsembleError(f"{d}: {key} {man.get(key)!r}, {member_dirs[0]} has {manifests[0].get(key)!r}")
-    if (Path(member_dirs[0]) / "calib.toml").read_bytes() != (Path(member_dirs[-1]) / "calib.toml").read_bytes():
-        raise EnsembleError(f"{member_dirs[-1]}: calib.toml differs from {member_dirs[0]}'s")
+    calib0 = (Path(member_dirs[0]) / "calib.toml").read_bytes()
+    for d in member_dirs[1:]:
+        if (Path(d) / "calib.toml").read_bytes() != calib0:
+            raise EnsembleError(f"{d}: calib.toml differs from {member_dirs[0]}'s")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     graphs = {}

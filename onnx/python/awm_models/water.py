@@ -189,6 +189,14 @@ class TrainConfig:
         return MODEL_CONFIGS[self.model]
 
     @property
+    def policy_cfg(self) -> ModelConfig:
+        """The configuration the policies are built with: `cfg` with `policy_obs_depth` applied."""
+        if not self.policy_obs_depth:
+            return self.cfg
+        return dataclasses.replace(self.cfg, policy_obs=dataclasses.replace(self.cfg.policy_obs,
+                                                                            depth=self.policy_obs_depth))
+
+    @property
     def policy_seeds(self) -> list[int]:
         base = self.seed if self.policy_train_seed is None else self.policy_train_seed
         return [base + MEMBER_SEED_STRIDE * k for k in range(self.policy_members)]
@@ -1067,8 +1075,7 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
     if tc.policy_members < 1:
         raise ValueError(f"policy_members {tc.policy_members}: at least 1")
     members: dict[str, list[dict[str, nn.Module]]] = {}
-    pcfg = cfg if not tc.policy_obs_depth else dataclasses.replace(
-        cfg, policy_obs=dataclasses.replace(cfg.policy_obs, depth=tc.policy_obs_depth))
+    pcfg = tc.policy_cfg
     for k, pseed in enumerate(tc.policy_seeds):
         trained = {}
         for variant, lookahead in (("lookahead", True), ("no_lookahead", False)):
@@ -1128,16 +1135,19 @@ def load_checkpoint(path: Path) -> dict:
 # --------------------------------------------------------------------------------------------------
 def export_bundle(modules: dict[str, nn.Module], cfg: ModelConfig, out_dir: Path, *, variant: str,
                   seed: int, command: str | None, dataset: dict, calib: Path, training: dict,
-                  notes: str = "", cache: dict | None = None, frame_cond: str = "plan") -> dict:
+                  notes: str = "", cache: dict | None = None, frame_cond: str = "plan",
+                  policy_cfg: ModelConfig | None = None) -> dict:
     """Writes the six graphs (awm.trained = "true"), calib.toml, training.json and manifest.json.
-    ``cache`` (a dict kept across calls) reuses the export of a module already exported."""
+    ``cache`` (a dict kept across calls) reuses the export of a module already exported.
+    ``policy_cfg``: the configuration `policy_obs` was built with where it differs from ``cfg``
+    (`TrainConfig.policy_cfg`, `--policy-obs-depth`); that graph's awm.config records it."""
     out_dir.mkdir(parents=True, exist_ok=True)
     contract = load_contract()
     graphs = {}
     cache = {} if cache is None else cache
     # An ensemble's graphs are wider (D_img, D_obs); all six graphs carry the same awm.dims.
     members = policy_members(modules)
-    cfg = ensemble_config(cfg, members)
+    cfg, pcfg = ensemble_config(cfg, members), ensemble_config(policy_cfg or cfg, members)
     for graph in contract["profiles"]["water"]:
         module = modules[graph].eval()
         key = (id(module), graph, variant if graph in POLICY_GRAPHS else None, members)
@@ -1146,10 +1156,7 @@ def export_bundle(modules: dict[str, nn.Module], cfg: ModelConfig, out_dir: Path
             (out_dir / entry["file"]).write_bytes(data)
             graphs[graph] = entry
             continue
-        gcfg = cfg
-        if isinstance(module, PolicyObs) and module.cfg.policy_obs != cfg.policy_obs:  # --policy-obs-depth
-            gcfg = dataclasses.replace(cfg, policy_obs=module.cfg.policy_obs)
-        model = export_graph(module, gcfg, graph, seed)
+        model = export_graph(module, pcfg if graph == "policy_obs" else cfg, graph, seed)
         meta = {p.key: p.value for p in model.metadata_props}
         meta["awm.trained"] = "true"
         if graph in POLICY_GRAPHS:  # the audio graphs stay byte-identical across variants
