@@ -63,7 +63,7 @@ def cmd_train(a: argparse.Namespace) -> int:
     tc = water.PRESETS[a.preset]
     overrides = {k: getattr(a, k) for k in ("ae_steps", "wm_steps", "policy_steps", "release_weight", "ae_pitch_weight",
                                             "policy_train_seed", "policy_members", "policy_obs_depth",
-                                            "release_rate_power")
+                                            "release_rate_power", "policy_future_dropout")
                  if getattr(a, k) is not None}
     if a.policy_obs_deltas:
         overrides["policy_obs_deltas"] = True
@@ -73,7 +73,11 @@ def cmd_train(a: argparse.Namespace) -> int:
         overrides["frame_cond"] = a.frame_cond
     if a.train_seed is not None:
         overrides["seed"] = a.train_seed
-    tc = dataclasses.replace(tc, **overrides)
+    try:
+        tc = dataclasses.replace(tc, **overrides)
+    except ValueError as e:
+        print(f"error: train: {e}", file=sys.stderr)
+        return 2
     cfg = tc.cfg
     awm = water.find_binary("awm", a.awm)
     log = functools.partial(print, flush=True)
@@ -361,6 +365,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="also export each ensemble member as a bundle of its own: DIR/<variant>-member<k>")
     t.add_argument("--release-rate-power", type=float,
                    help="scale the release window's weight by (fill rate / median) ** P (default 0: off)")
+    t.add_argument("--policy-future-dropout", type=float,
+                   help="zero each policy training sample's future latents with this probability "
+                        "(the lookahead policy must read the present too; default 0: off)")
     t.add_argument("--release-weight", type=float,
                    help="sampling weight of the policy ticks around each release (1: uniform)")
     t.add_argument("--ae-pitch-weight", type=float,

@@ -182,7 +182,17 @@ class TrainConfig:
     policy_members: int = 1
     # Transformer blocks of policy_obs (0: the model configuration's).
     policy_obs_depth: int = 0
+    # Future dropout: each training sample's future latents are zeroed (the standardised
+    # latents' mean) with this probability, so the lookahead policy must also read the present
+    # window and cannot lean on the world model's prediction alone (`drop_future`). The
+    # baseline reads no future, so it comes out the same. 0 = off; drawn from its own generator,
+    # so at 0 nothing else changes.
+    policy_future_dropout: float = 0.0
     log_every: int = 50
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.policy_future_dropout < 1.0:
+            raise ValueError(f"policy_future_dropout {self.policy_future_dropout}: in [0, 1)")
 
     @property
     def cfg(self) -> ModelConfig:
@@ -938,7 +948,9 @@ def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[Epi
         sched = losses.make_scheduler(opt, steps, min(tc.warmup_steps, max(1, steps // 5)))
         state[name] = {"opt": opt, "sched": sched, "gen": torch.Generator().manual_seed(seed + 17),
                        "curve": Curve(max(1, min(tc.log_every, steps)))}
-    log(f"policies ({', '.join(policies)}): {steps} steps, batch {tc.policy_batch}")
+    drop_gen = torch.Generator().manual_seed(seed + 29)
+    log(f"policies ({', '.join(policies)}): {steps} steps, batch {tc.policy_batch}" +
+        (f", future dropout {tc.policy_future_dropout:g}" if tc.policy_future_dropout else ""))
     t0 = time.perf_counter()
     weights = release_weights(episodes, lat.index, tc)
     p_tick = weights / weights.sum()
@@ -952,6 +964,8 @@ def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[Epi
         imgs = preprocess_images(np.stack([episodes[lat.index[q][0]].frames[lat.index[q][1]] for q in j]), cfg)
         jt = torch.from_numpy(j)
         cur, fut, acts, tool = lat.current[jt], lat.future[jt], lat.actions[jt], lat.tool[jt]
+        if tc.policy_future_dropout:
+            fut = drop_future(fut, tc.policy_future_dropout, drop_gen)
         for name, p in policies.items():
             st = state[name]
             fn = chunk_policy_loss if isinstance(p["policy_field"], ChunkPolicyField) else losses.policy_loss
@@ -974,6 +988,13 @@ def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[Epi
         for mod in p.values():
             mod.eval()
     return {name: _stage_record(steps, tc.policy_batch, wall, st["curve"]) for name, st in state.items()}
+
+
+def drop_future(future: torch.Tensor, p: float, gen: torch.Generator) -> torch.Tensor:
+    """``future`` [B, T, D] with each sample's tokens zeroed with probability ``p`` (one draw per
+    sample; the others untouched)."""
+    keep = torch.rand(future.shape[0], generator=gen) >= p
+    return future * keep.to(future.dtype).reshape(-1, *([1] * (future.dim() - 1)))
 
 
 @torch.no_grad()

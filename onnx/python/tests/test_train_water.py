@@ -447,6 +447,32 @@ def test_release_weights_scale_with_the_fill_rate():
     assert w[0, 0] == 1.0 and w[1, 45] == 1.0
 
 
+def test_future_dropout_zeroes_whole_samples_at_its_rate():
+    fut = torch.randn(4000, 3, 5) + 2.0
+    got = water.drop_future(fut, 0.25, torch.Generator().manual_seed(1))
+    zeroed = (got == 0).all(dim=(1, 2))
+    kept = (got == fut).all(dim=(1, 2))
+    assert bool((zeroed | kept).all()), "a sample is dropped whole or kept whole"
+    assert 0.22 < zeroed.float().mean() < 0.28
+    assert torch.equal(water.drop_future(fut, 0.0, torch.Generator()), fut)
+
+
+def test_future_dropout_trains_only_the_lookahead_policy_differently(smoke, tmp_path, capsys):
+    """--policy-future-dropout: the baseline reads no future and comes out byte for byte the
+    run without it; the lookahead policy's graphs change, its audio graphs do not, and the
+    manifest's command carries the flag."""
+    assert _resume(smoke, tmp_path, "--policy-future-dropout", "0.5") == 0
+    la, ref = _graph_sha(tmp_path / "water"), _graph_sha(smoke["out"])
+    for g in ("audio_encoder", "world_model_field", "audio_decoder"):
+        assert la[g] == ref[g], g
+    assert la["policy_obs"] != ref["policy_obs"] and la["policy_field"] != ref["policy_field"]
+    assert _graph_sha(tmp_path / "water-baseline") == _graph_sha(smoke["base"])
+    man = json.loads((tmp_path / "water" / "manifest.json").read_text())
+    assert "--policy-future-dropout 0.5" in man["command"]
+    assert _resume(smoke, tmp_path / "bad", "--policy-future-dropout", "1") == 2
+    assert "policy_future_dropout 1.0: in [0, 1)" in capsys.readouterr().err
+
+
 def test_a_deeper_policy_obs_is_trained_exported_and_run_by_the_daemon(smoke, tmp_path):
     """--policy-obs-depth 2 (with --release-rate-power): the audio graphs stay the checkpoint's,
     policy_obs has two blocks and says so in awm.config, the contract check passes and the daemon
