@@ -4,7 +4,7 @@ ONNX contract: the world-model policy (--out) and the no-lookahead baseline (--b
 
     # the bundled models (≈ 20 min on 2 cores; onnx/python/README.md, "Training on the water scene")
     nice -n 19 .venv/bin/python onnx/python/train_water.py train --episodes 100 --seed 0 \\
-        --ae-pitch-weight 1.0 --policy-obs-depth 2 --frame-cond hold \\
+        --ae-pitch-weight 1.0 --policy-obs-depth 2 --frame-cond hold --policy-future-dropout 0.25 \\
         --out onnx/models/water --baseline-out onnx/models/water-baseline
 
     # offline check on held-out seeds: world-model prediction vs trivial predictors, release timing
@@ -178,7 +178,8 @@ def cmd_train(a: argparse.Namespace) -> int:
         if relabelled:
             dataset["relabelled"] = relabelled
         variants = tuple(v for v, folder in (("lookahead", a.out), ("no_lookahead", a.baseline_out)) if folder)
-        result = water.train(episodes, tc, log, policy_episodes, pretrained, variants)
+        result = water.train(episodes, tc, log, policy_episodes, pretrained, variants,
+                             parallel=a.policy_jobs > 1)
         if a.checkpoint:
             water.save_checkpoint(result["checkpoint"], Path(a.checkpoint), calib=Path(calib).read_text(),
                                   dataset_meta=ds_meta, dataset={k: v for k, v in dataset.items()
@@ -224,7 +225,8 @@ def cmd_train(a: argparse.Namespace) -> int:
             argv += ["--baseline-out", rel(a.baseline_out)]
         command = shlex.join(argv)
         record = dict(result["record"], command=command, dataset=dataset,
-                      wall_s_training=round(train_wall, 1), threads=a.threads)
+                      wall_s_training=round(train_wall, 1), threads=a.threads,
+                      policy_jobs=min(a.policy_jobs, len(variants)))
         m, pols = result["models"], result["policies"]
         bundles = [(Path(a.out), "lookahead", pols["lookahead"], water.LOOKAHEAD_NOTES)] if a.out else []
         if a.baseline_out:
@@ -390,6 +392,9 @@ def main(argv: list[str] | None = None) -> int:
                         "demonstrations', or after the checkpoint's with --resume; 100000 with --demos)")
     t.add_argument("--threads", type=int, default=1,
                    help="torch threads (1: as fast as 2 on the shared 2-core machine, measured)")
+    t.add_argument("--policy-jobs", type=int, default=2,
+                   help="train the lookahead and the baseline policy in this many threads side by side "
+                        "(default 2; the same graphs as 1, byte for byte)")
     t.add_argument("--awm", help="the awm binary (default target/release/awm, else target/debug/awm)")
     t.add_argument("--demos-bin", help="the awm-water-demos binary")
     t.add_argument("--work", help="keep intermediate files (demos, features, calib) here")

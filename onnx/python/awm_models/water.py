@@ -47,6 +47,7 @@ the two bundles is the policy.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import json
@@ -929,12 +930,14 @@ def fill_rate_per_s(e: EpisodeData) -> float:
 
 
 def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[EpisodeData], lat: Latents,
-                   tc: TrainConfig, log=print) -> dict[str, dict]:
+                   tc: TrainConfig, log=print, parallel: bool = False) -> dict[str, dict]:
     """Flow-matching policies on ground-truth future latents (the paper's recipe), trained in lock
     step: every step draws one batch (ticks, camera frames preprocessed once) and each policy takes
     its own optimiser step on it with its own noise generator seeded alike — so the lookahead and
     the baseline policy see the same data and noise in the same order, exactly as two separate
-    runs with the same seed would, at the cost of one image preprocessing per step."""
+    runs with the same seed would, at the cost of one image preprocessing per step. With
+    ``parallel`` the policies' steps run in threads side by side (torch releases the GIL in its
+    ops): the same numbers, in about the time of one policy on two cores."""
     cfg = tc.cfg
     steps = tc.policy_steps
     seed = tc.policy_seeds[0]
@@ -956,6 +959,8 @@ def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[Epi
     p_tick = weights / weights.sum()
     log(f"  release window: {int((weights > 1).sum())} of {len(weights)} ticks, weight {tc.release_weight:g} "
         f"({100 * p_tick[weights > 1].sum():.0f} % of the draws)")
+    pool = (concurrent.futures.ThreadPoolExecutor(len(policies), thread_name_prefix="policy")
+            if parallel and len(policies) > 1 else None)
     for step in range(steps):
         if tc.release_weight == 1.0:  # uniform: the draws of the earlier bundles
             j = rng.integers(len(lat.index), size=tc.policy_batch)
@@ -966,24 +971,33 @@ def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[Epi
         cur, fut, acts, tool = lat.current[jt], lat.future[jt], lat.actions[jt], lat.tool[jt]
         if tc.policy_future_dropout:
             fut = drop_future(fut, tc.policy_future_dropout, drop_gen)
-        for name, p in policies.items():
-            st = state[name]
+
+        def policy_step(name: str) -> float:
+            p, st = policies[name], state[name]
             fn = chunk_policy_loss if isinstance(p["policy_field"], ChunkPolicyField) else losses.policy_loss
             obs_fn = p["policy_obs"]
             if "tool_position" in obs_fn.optional_inputs:
                 obs_fn = functools.partial(obs_fn, tool_position=tool)
-            loss = losses.train_step(lambda: fn(obs_fn, p["policy_field"], cur, fut,
+            return losses.train_step(lambda: fn(obs_fn, p["policy_field"], cur, fut,
                                                 p["image_encoder"](imgs), acts, st["gen"]),
                                      st["opt"], st["sched"], tc.max_grad_norm)
+
+        # Each policy's step only reads the shared batch and touches its own modules, optimiser
+        # and generator, so in a pool they run side by side and come out as they do one by one.
+        step_losses = (dict(zip(policies, pool.map(policy_step, policies))) if pool is not None
+                       else {name: policy_step(name) for name in policies})
+        for name, loss in step_losses.items():
             if not math.isfinite(loss):
                 raise FloatingPointError(f"policy {name}: loss is {loss} at step {step}")
-            st["curve"].add(step, loss)
+            state[name]["curve"].add(step, loss)
         c = next(iter(state.values()))["curve"]
         if c.points and len(c.buf) == 0 and (len(c.points) % 10 == 0 or step + 1 == steps):
             log(f"  policies step {step + 1:5d}/{steps}  " +
                 "  ".join(f"{n} {st['curve'].points[-1]['loss']:.4f}" for n, st in state.items()) +
                 f"  ({time.perf_counter() - t0:.0f} s)")
     wall = time.perf_counter() - t0
+    if pool is not None:
+        pool.shutdown()
     for p in policies.values():
         for mod in p.values():
             mod.eval()
@@ -1014,7 +1028,7 @@ def predict_futures(wm: WorldModelField, lat: Latents, steps: int, gen: torch.Ge
 
 def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
           policy_episodes: list[EpisodeData] | None = None, pretrained: dict | None = None,
-          variants: tuple[str, ...] = ("lookahead", "no_lookahead")) -> dict:
+          variants: tuple[str, ...] = ("lookahead", "no_lookahead"), parallel: bool = False) -> dict:
     """Trains the autoencoder, world model and both policies; returns modules and the record.
 
     ``policy_episodes`` (cross-fitting): the policies train on these episodes instead, with the
@@ -1106,7 +1120,7 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
         if tc.policy_members > 1:
             log(f"ensemble member {k + 1} of {tc.policy_members} (policy seed {pseed})")
         member_tc = dataclasses.replace(tc, policy_train_seed=pseed, policy_members=1)
-        for variant, rec in train_policies(trained, episodes, lat, member_tc, log).items():
+        for variant, rec in train_policies(trained, episodes, lat, member_tc, log, parallel).items():
             record["stages"][f"policy_{variant}" + (f"_member{k}" if k else "")] = rec
             members.setdefault(variant, []).append(trained[variant])
     for variant, ms in members.items():

@@ -409,6 +409,16 @@ def test_one_policy_per_run_gives_what_the_lockstep_run_gives(smoke, tmp_path):
     assert not (tmp_path / "water").exists()
 
 
+def test_policies_in_threads_come_out_as_one_after_the_other(smoke, tmp_path):
+    # The smoke run trained its two policies in two threads (--policy-jobs 2, the default);
+    # one thread gives the same six graphs, byte for byte.
+    assert json.loads((smoke["out"] / "training.json").read_text())["policy_jobs"] == 2
+    assert _resume(smoke, tmp_path, "--policy-jobs", "1") == 0
+    assert json.loads((tmp_path / "water" / "training.json").read_text())["policy_jobs"] == 1
+    for name in ("water", "water-baseline"):
+        assert _graph_sha(tmp_path / name) == _graph_sha(smoke["root"] / name), name
+
+
 def test_resume_refuses_a_checkpoint_of_other_settings(smoke, tmp_path):
     with pytest.raises(ValueError, match="ae_pitch_weight: checkpoint 1.0, this run 0.0"):
         _resume(smoke, tmp_path, "--ae-pitch-weight", "0")
