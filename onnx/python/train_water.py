@@ -2,7 +2,7 @@
 """Trains the water-filling models from awm-water-demos demonstrations and exports them to the
 ONNX contract: the world-model policy (--out) and the no-lookahead baseline (--baseline-out).
 
-    # the bundled models (≈ 20 min on 2 cores; onnx/python/README.md, "Training on the water scene")
+    # the bundled models (≈ 25 min on 2 cores; onnx/python/README.md, "Training on the water scene")
     nice -n 19 .venv/bin/python onnx/python/train_water.py train --episodes 100 --seed 0 \\
         --ae-pitch-weight 1.0 --policy-obs-depth 2 --frame-cond hold --policy-future-dropout 0.25 \\
         --out onnx/models/water --baseline-out onnx/models/water-baseline

@@ -217,7 +217,7 @@ MEMBER_SEED_STRIDE = 1000
 
 
 PRESETS = {
-    # The bundled models (onnx/models/water*): ≈ 20 min on the 2-core dev machine.
+    # The bundled models (onnx/models/water*): ≈ 25 min on the 2-core dev machine.
     "bundled": TrainConfig(),
     # CI smoke training: seconds.
     "smoke": TrainConfig(model="tiny", ae_steps=3, wm_steps=3, policy_steps=3, ae_batch=4,
