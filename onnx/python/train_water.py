@@ -73,6 +73,9 @@ def cmd_train(a: argparse.Namespace) -> int:
         overrides["frame_cond"] = a.frame_cond
     if a.train_seed is not None:
         overrides["seed"] = a.train_seed
+    if a.policy_jobs < 1:
+        print(f"error: train: --policy-jobs {a.policy_jobs}: at least 1", file=sys.stderr)
+        return 2
     try:
         tc = dataclasses.replace(tc, **overrides)
     except ValueError as e:

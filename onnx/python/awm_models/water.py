@@ -961,43 +961,45 @@ def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[Epi
         f"({100 * p_tick[weights > 1].sum():.0f} % of the draws)")
     pool = (concurrent.futures.ThreadPoolExecutor(len(policies), thread_name_prefix="policy")
             if parallel and len(policies) > 1 else None)
-    for step in range(steps):
-        if tc.release_weight == 1.0:  # uniform: the draws of the earlier bundles
-            j = rng.integers(len(lat.index), size=tc.policy_batch)
-        else:
-            j = rng.choice(len(lat.index), size=tc.policy_batch, p=p_tick)
-        imgs = preprocess_images(np.stack([episodes[lat.index[q][0]].frames[lat.index[q][1]] for q in j]), cfg)
-        jt = torch.from_numpy(j)
-        cur, fut, acts, tool = lat.current[jt], lat.future[jt], lat.actions[jt], lat.tool[jt]
-        if tc.policy_future_dropout:
-            fut = drop_future(fut, tc.policy_future_dropout, drop_gen)
+    try:
+        for step in range(steps):
+            if tc.release_weight == 1.0:  # uniform: the draws of the earlier bundles
+                j = rng.integers(len(lat.index), size=tc.policy_batch)
+            else:
+                j = rng.choice(len(lat.index), size=tc.policy_batch, p=p_tick)
+            imgs = preprocess_images(np.stack([episodes[lat.index[q][0]].frames[lat.index[q][1]] for q in j]), cfg)
+            jt = torch.from_numpy(j)
+            cur, fut, acts, tool = lat.current[jt], lat.future[jt], lat.actions[jt], lat.tool[jt]
+            if tc.policy_future_dropout:
+                fut = drop_future(fut, tc.policy_future_dropout, drop_gen)
 
-        def policy_step(name: str) -> float:
-            p, st = policies[name], state[name]
-            fn = chunk_policy_loss if isinstance(p["policy_field"], ChunkPolicyField) else losses.policy_loss
-            obs_fn = p["policy_obs"]
-            if "tool_position" in obs_fn.optional_inputs:
-                obs_fn = functools.partial(obs_fn, tool_position=tool)
-            return losses.train_step(lambda: fn(obs_fn, p["policy_field"], cur, fut,
-                                                p["image_encoder"](imgs), acts, st["gen"]),
-                                     st["opt"], st["sched"], tc.max_grad_norm)
+            def policy_step(name: str) -> float:
+                p, st = policies[name], state[name]
+                fn = chunk_policy_loss if isinstance(p["policy_field"], ChunkPolicyField) else losses.policy_loss
+                obs_fn = p["policy_obs"]
+                if "tool_position" in obs_fn.optional_inputs:
+                    obs_fn = functools.partial(obs_fn, tool_position=tool)
+                return losses.train_step(lambda: fn(obs_fn, p["policy_field"], cur, fut,
+                                                    p["image_encoder"](imgs), acts, st["gen"]),
+                                         st["opt"], st["sched"], tc.max_grad_norm)
 
-        # Each policy's step only reads the shared batch and touches its own modules, optimiser
-        # and generator, so in a pool they run side by side and come out as they do one by one.
-        step_losses = (dict(zip(policies, pool.map(policy_step, policies))) if pool is not None
-                       else {name: policy_step(name) for name in policies})
-        for name, loss in step_losses.items():
-            if not math.isfinite(loss):
-                raise FloatingPointError(f"policy {name}: loss is {loss} at step {step}")
-            state[name]["curve"].add(step, loss)
-        c = next(iter(state.values()))["curve"]
-        if c.points and len(c.buf) == 0 and (len(c.points) % 10 == 0 or step + 1 == steps):
-            log(f"  policies step {step + 1:5d}/{steps}  " +
-                "  ".join(f"{n} {st['curve'].points[-1]['loss']:.4f}" for n, st in state.items()) +
-                f"  ({time.perf_counter() - t0:.0f} s)")
-    wall = time.perf_counter() - t0
-    if pool is not None:
-        pool.shutdown()
+            # Each policy's step only reads the shared batch and touches its own modules, optimiser
+            # and generator, so in a pool they run side by side and come out as they do one by one.
+            step_losses = (dict(zip(policies, pool.map(policy_step, policies))) if pool is not None
+                           else {name: policy_step(name) for name in policies})
+            for name, loss in step_losses.items():
+                if not math.isfinite(loss):
+                    raise FloatingPointError(f"policy {name}: loss is {loss} at step {step}")
+                state[name]["curve"].add(step, loss)
+            c = next(iter(state.values()))["curve"]
+            if c.points and len(c.buf) == 0 and (len(c.points) % 10 == 0 or step + 1 == steps):
+                log(f"  policies step {step + 1:5d}/{steps}  " +
+                    "  ".join(f"{n} {st['curve'].points[-1]['loss']:.4f}" for n, st in state.items()) +
+                    f"  ({time.perf_counter() - t0:.0f} s)")
+        wall = time.perf_counter() - t0
+    finally:
+        if pool is not None:
+            pool.shutdown()
     for p in policies.values():
         for mod in p.values():
             mod.eval()
