@@ -48,6 +48,13 @@ pub struct PipelineConfig {
     /// the rest of the chunk consistent with what the arm is already doing (a real-time-chunking
     /// style prefix). Off, every chunk is drawn afresh.
     pub policy_prefix_steps: u32,
+    /// Whether a tick runs the audio decoder on the predicted latents (default true). The
+    /// decoded spectrogram ([`TickOutput::predicted_spec`]) is for people and recordings: no
+    /// graph after it reads it (`policy_obs` takes the latents), so turning it off changes no
+    /// action and saves one graph run per tick. Off, the tick leaves `predicted_spec` as it was
+    /// and sets [`TickOutput::decoded`] to false. [`Pipeline::set_decode_prediction`] switches it
+    /// at run time.
+    pub decode_prediction: bool,
 }
 
 /// The most [`PipelineConfig::policy_prefix_steps`] (the chunk's horizon must leave steps to
@@ -72,6 +79,7 @@ impl Default for PipelineConfig {
             policy_noise: NoiseMode::Fresh,
             policy_samples: 1,
             policy_prefix_steps: 0,
+            decode_prediction: true,
         }
     }
 }
@@ -134,8 +142,12 @@ pub struct TickOutput {
     pub current_latents: Vec<f32>,
     /// Predicted future latents [1, L_out, C].
     pub future_latents: Vec<f32>,
-    /// Predicted normalised spectrogram [1, 1, T_out, M].
+    /// Predicted normalised spectrogram [1, 1, T_out, M]: written only by a tick that ran the
+    /// decoder ([`PipelineConfig::decode_prediction`]); see `decoded`.
     pub predicted_spec: Vec<f32>,
+    /// Whether the last successful tick decoded the prediction into `predicted_spec` (false: it
+    /// holds what an earlier tick wrote, or zeros).
+    pub decoded: bool,
     /// Image features [1, D_img].
     pub image_features: Vec<f32>,
     /// Policy observation conditioning [1, D_obs].
@@ -179,6 +191,8 @@ pub struct Pipeline {
     obs_tool: Option<usize>,
     tool: [f32; 3],
     tool_set: bool,
+    /// [`PipelineConfig::decode_prediction`], as switched at run time.
+    decode: bool,
 }
 
 // Input/output indices fixed by the contract order.
@@ -314,6 +328,7 @@ impl Pipeline {
             obs_tool: sessions[GraphId::PolicyObs as usize].input_index(OBS_TOOL_NAME),
             tool: [0.0; 3],
             tool_set: false,
+            decode: cfg.decode_prediction,
             sessions,
         };
         p.reseed(cfg.seed);
@@ -333,6 +348,17 @@ impl Pipeline {
     /// Policy steps in use.
     pub fn policy_steps(&self) -> u32 {
         self.policy_steps
+    }
+
+    /// Whether ticks run the audio decoder ([`PipelineConfig::decode_prediction`]).
+    pub fn decodes_prediction(&self) -> bool {
+        self.decode
+    }
+
+    /// Switches the audio decoder on or off for the ticks that follow (a recording may want
+    /// only some ticks decoded). Allocates nothing.
+    pub fn set_decode_prediction(&mut self, on: bool) {
+        self.decode = on;
     }
 
     /// Metadata of a graph.
@@ -416,6 +442,7 @@ impl Pipeline {
             current_latents: vec![0.0; d.l_in * d.c],
             future_latents: vec![0.0; d.l_out * d.c],
             predicted_spec: vec![0.0; d.t_out * d.m],
+            decoded: false,
             image_features: vec![0.0; d.d_img],
             obs_cond: vec![0.0; d.d_obs],
         }
@@ -533,7 +560,9 @@ impl Pipeline {
         self.encode(spec)?;
         self.ctx.copy_from_slice(&self.cur);
         self.predict(frame_cond)?;
-        self.decode()?;
+        if self.decode {
+            self.decode()?;
+        }
 
         let [_, _, _, img, obs, pol] = &mut self.sessions[..] else {
             return Err(TickError::BadBuffer(GraphId::ImageEncoder));
@@ -590,7 +619,10 @@ impl Pipeline {
         out.actions.copy_from_slice(&self.act);
         out.current_latents.copy_from_slice(&self.cur);
         out.future_latents.copy_from_slice(&self.fut);
-        out.predicted_spec.copy_from_slice(&self.spec_out);
+        if self.decode {
+            out.predicted_spec.copy_from_slice(&self.spec_out);
+        }
+        out.decoded = self.decode;
         out.image_features.copy_from_slice(img.output(0));
         out.obs_cond.copy_from_slice(obs.output(0));
         Ok(())

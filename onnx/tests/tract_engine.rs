@@ -302,6 +302,49 @@ fn tick_is_deterministic_per_seed_and_rollout_chains_context() {
     assert!(p.rollout(&spec, &fcs, w + 1, &mut lat, &mut sp).is_err());
 }
 
+/// `decode_prediction = false`: the tick skips the audio decoder and changes nothing else (the
+/// actions, latents and observation are those of a decoding pipeline with the same seed); the
+/// spectrogram buffer keeps what it held and `decoded` says so. Switched on at run time, the
+/// next tick decodes exactly what the always-decoding pipeline does.
+#[test]
+fn decoder_off_changes_no_action_and_leaves_the_spectrogram_alone() {
+    let (dir, t) = synthetic_tick();
+    let inp = input(&t);
+    let load = |decode: bool| {
+        Pipeline::load(&PipelineConfig {
+            model_dir: dir.path().to_path_buf(),
+            seed: 4,
+            decode_prediction: decode,
+            ..PipelineConfig::default()
+        })
+        .unwrap()
+    };
+    let (mut on, mut off) = (load(true), load(false));
+    assert!(on.decodes_prediction() && !off.decodes_prediction());
+    let (mut a, mut b) = (on.new_output(), off.new_output());
+    b.predicted_spec.fill(7.0);
+    for tick in 0..3 {
+        on.tick(&inp, &mut a).unwrap();
+        off.tick(&inp, &mut b).unwrap();
+        assert!(a.decoded && !b.decoded, "tick {tick}");
+        assert!(
+            a.predicted_spec.iter().any(|&v| v != 0.0 && v != 7.0),
+            "the decoding pipeline wrote a spectrogram"
+        );
+        assert!(b.predicted_spec.iter().all(|&v| v == 7.0), "tick {tick}");
+        assert_eq!(a.actions, b.actions, "tick {tick}");
+        assert_eq!(a.current_latents, b.current_latents);
+        assert_eq!(a.future_latents, b.future_latents);
+        assert_eq!(a.image_features, b.image_features);
+        assert_eq!(a.obs_cond, b.obs_cond);
+    }
+    off.set_decode_prediction(true);
+    assert!(off.decodes_prediction());
+    on.tick(&inp, &mut a).unwrap();
+    off.tick(&inp, &mut b).unwrap();
+    assert_eq!(a, b, "switched on: the same outputs, spectrogram included");
+}
+
 /// `world_noise` / `policy_noise`: fresh noise moves on every tick; fixed noise is one draw per
 /// seed, reused (the same observation gives the same chunk, another seed another); zero noise
 /// is deterministic whatever the seed.

@@ -48,14 +48,15 @@ def euler(field, x0: np.ndarray, steps: int) -> np.ndarray:
 def ort_tick(s: dict[str, ort.InferenceSession], spec: np.ndarray, image: np.ndarray,
              frame_cond: np.ndarray, noise_wm: np.ndarray, noise_policy: np.ndarray,
              wm_steps: int, policy_steps: int,
-             tool_position: np.ndarray | None = None) -> dict[str, np.ndarray]:
+             tool_position: np.ndarray | None = None, decode: bool = True) -> dict[str, np.ndarray]:
     """One control tick (onnx/CONTRACT.md). ``tool_position`` [1, 3] is required by, and only
-    given to, a policy_obs graph that declares the optional input."""
+    given to, a policy_obs graph that declares the optional input. ``decode=False`` skips the
+    audio decoder (``predicted_spec`` is then None), as ``decode_prediction = false`` does."""
     cur = s["audio_encoder"].run(None, {"spec": spec})[0]
     wm = s["world_model_field"]
     fut = euler(lambda x, t: wm.run(None, {"x_t": x, "t": t, "context": cur, "frame_cond": frame_cond})[0],
                 noise_wm, wm_steps)
-    spec_out = s["audio_decoder"].run(None, {"latents": fut})[0]
+    spec_out = s["audio_decoder"].run(None, {"latents": fut})[0] if decode else None
     feats = s["image_encoder"].run(None, {"image": image})[0]
     feeds = {"current_latents": cur, "future_latents": fut, "image_features": feats}
     if wants_tool_position(s["policy_obs"]):
