@@ -365,6 +365,10 @@ fn a_recording_holds_the_trials_spectrograms_predictions_and_timeline() {
     let (pshape, preds) = read_npy_f32(&dir.join("predictions.npy"));
     assert_eq!(&pshape[1..], &[256, 128]);
     assert!(preds.iter().all(|x| x.is_finite()));
+    // Decoded on every recorded tick, though the shipped configuration skips the decoder.
+    for (k, p) in preds.chunks(256 * 128).enumerate() {
+        assert!(p.iter().any(|&x| x != 0.0), "prediction {k} is all zeros");
+    }
     let rows: Vec<Vec<f64>> = std::fs::read_to_string(dir.join("predictions.csv"))
         .unwrap()
         .lines()

@@ -3,7 +3,8 @@
 //! models on tract, kinematic arm).
 //!
 //! * the same configuration and seed give the same commands bit for bit (a reused runner, a
-//!   freshly loaded one, and two `awmd --virtual-time` processes); another seed does not;
+//!   freshly loaded one, one that runs the audio decoder, and two `awmd --virtual-time`
+//!   processes); another seed does not;
 //! * virtual time: tick deadlines advance by exactly one period, streamer cycles by exactly
 //!   one streamer period, in lock step;
 //! * an overrun injected through the world (a tick taking 300 ms of virtual time): missed
@@ -140,6 +141,24 @@ fn same_config_and_seed_give_the_same_commands_bit_for_bit() {
         bits(&a.commands),
         bits(&fresh.commands),
         "fresh load, same seed"
+    );
+
+    // The shipped configuration skips the audio decoder; running it changes no command (the
+    // policy reads the latents, not the decoded spectrogram).
+    assert!(!cfg.pipeline.decode_prediction);
+    let text = EMBEDDED_DEFAULT.replace("decode_prediction = false", "decode_prediction = true");
+    let decoding = DaemonConfig::parse(&text, Path::new("test.toml"), &workspace_root()).unwrap();
+    assert!(decoding.pipeline.decode_prediction);
+    let with_decoder = run_virtual(
+        &decoding,
+        &mut DefaultWorld::from_config(&decoding).unwrap(),
+        &VirtualOptions::ticks(TICKS),
+    )
+    .unwrap();
+    assert_eq!(
+        bits(&a.commands),
+        bits(&with_decoder.commands),
+        "the decoder on, same seed"
     );
     eprintln!(
         "{} commands ({moving} non-zero), {ok} model ticks, wall {:?} per run",

@@ -251,6 +251,11 @@ pub fn run(args: WaterArgs) -> Result<()> {
         None => DaemonConfig::embedded_default()?,
     };
     cfg.pipeline.model_dir = dir.clone();
+    if args.record.is_some() {
+        // A recording keeps predicted spectrograms, which only the decoder makes; the commands
+        // are the same either way (the policy reads the latents).
+        cfg.pipeline.decode_prediction = true;
+    }
     match args.engine.as_deref() {
         Some("tract") => cfg.pipeline.engine.engine = EngineKind::Tract,
         Some(_) => cfg.pipeline.engine.engine = EngineKind::OnnxRuntime,
