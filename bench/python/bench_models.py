@@ -5,6 +5,10 @@ Starts one long-lived worker per side (Rust: target/release/models serve, one en
 Python: bench/python/models_worker.py), all pinned to the same CPU with taskset, then alternates
 rounds: every side runs N ticks, then the next side, ... R rounds, so that machine noise hits all
 sides. Same graphs, same fixture inputs, same step counts, same tick composition, 1 thread.
+Sides: rust-tract, rust-ort, py-ort, py-tract, torch, and variants of the first four:
+"<side>-nodec" is the tick without the audio decoder (awmd's shipped `decode_prediction = false`),
+"<side>[-nodec]-wW-pP" the tick with W world-model and P policy Euler steps, e.g.
+--sides rust-ort,rust-ort-nodec,py-ort,py-ort-nodec,rust-ort-nodec-w1-p4.
 
     bench_models.py [--rounds 6] [--ticks 50] [--calls 100] [--cpu 1] [--json PATH] [--quick]
     bench_models.py --threads [--rounds 6] [--ticks 50]   ORT intra 1/2 x spinning off/on, idle
@@ -18,6 +22,7 @@ import datetime
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
@@ -96,29 +101,53 @@ def steps_args(a) -> list[str]:
     return ["--world-steps", str(a.world_steps), "--policy-steps", str(a.policy_steps)]
 
 
+BASE_SIDES = ["rust-tract", "rust-ort", "py-ort", "py-tract", "torch"]
+VARIANT = re.compile(r"^(?P<base>rust-tract|rust-ort|py-ort|py-tract|torch)(?P<nodec>-nodec)?(?:-w(?P<w>\d+)-p(?P<p>\d+))?$")
+
+
+def side_variant(name: str, a) -> tuple[str, bool, int, int]:
+    """(base side, decodes, world steps, policy steps) of a side name: a base side, optionally
+    "-nodec" (the tick without the audio decoder, awmd's `decode_prediction = false`) and
+    "-wW-pP" (W world-model and P policy Euler steps instead of --world-steps/--policy-steps)."""
+    m = VARIANT.match(name)
+    if not m or (m["base"] == "torch" and name != "torch"):
+        raise SystemExit(f"--sides: unknown side {name!r} (one of {', '.join(BASE_SIDES)}, "
+                         "optionally + -nodec and/or -wW-pP, not for torch)")
+    w = int(m["w"]) if m["w"] else a.world_steps
+    p = int(m["p"]) if m["p"] else a.policy_steps
+    return m["base"], not m["nodec"], w, p
+
+
 def main_bench(a) -> dict:
     ts = ["taskset", "-c", str(a.cpu)]
     w = str(ROOT / "bench" / "python" / "models_worker.py")
-    specs = [
-        ("rust-tract", ts + [rust_bin(), "serve", "--engine", "tract"] + steps_args(a)),
-        ("rust-ort", ts + [rust_bin(), "serve", "--engine", "onnxruntime"] + steps_args(a)),
-        ("py-ort", ts + [py(), w, "--side", "ort"] + steps_args(a)),
-        ("py-tract", ts + [py(), w, "--side", "tract"] + steps_args(a)),
-        ("torch", ts + [py(), w, "--side", "torch"] + steps_args(a)),
-    ]
-    specs = [s for s in specs if s[0] in a.sides]
+    base = {
+        "rust-tract": ts + [rust_bin(), "serve", "--engine", "tract"],
+        "rust-ort": ts + [rust_bin(), "serve", "--engine", "onnxruntime"],
+        "py-ort": ts + [py(), w, "--side", "ort"],
+        "py-tract": ts + [py(), w, "--side", "tract"],
+        "torch": ts + [py(), w, "--side", "torch"],
+    }
+    specs = []
+    for name in a.sides:
+        b, decode, ws, ps = side_variant(name, a)
+        specs.append((name, base[b] + ["--world-steps", str(ws), "--policy-steps", str(ps)]
+                      + ([] if decode else ["--no-decode"])))
     workers = []
     for name, argv in specs:
         print(f"starting {name}: {' '.join(argv)}", file=sys.stderr)
         workers.append(Worker(name, argv))
     ticks = {wk.name: [] for wk in workers}
-    graphs = {wk.name: {g: [] for g in GRAPHS} for wk in workers}
+    # Each graph alone is the same call whatever the tick around it: only base sides time them.
+    graphs = {wk.name: {g: [] for g in GRAPHS} for wk in workers if wk.name in BASE_SIDES}
     split = {wk.name: {k: [] for k in ["total", "runs"] + GRAPHS} for wk in workers if wk.name.startswith("rust")}
     t0 = time.time()
     for r in range(a.rounds):
         for wk in workers:
             ticks[wk.name] += wk.cmd(f"tick {a.ticks}")["tick"]
         for wk in workers:
+            if wk.name not in graphs:
+                continue
             res = wk.cmd(f"graphs {a.calls}")
             for g in GRAPHS:
                 graphs[wk.name][g] += res[g]
@@ -133,6 +162,28 @@ def main_bench(a) -> dict:
     return {"infos": {wk.name: wk.info for wk in workers}, "ticks": ticks, "graphs": graphs, "split": split}
 
 
+def variant_of(side: str) -> str:
+    """The variant suffix of a side name ("" for a base side)."""
+    return side[len(VARIANT.match(side)["base"]):]
+
+
+def variant_pairs(sides: list[str]) -> list[tuple[str, str]]:
+    """Ratio pairs of the variant sides: Python against Rust of the same variant, and each base
+    side against its variants."""
+    out = []
+    for v in sides:
+        if v in BASE_SIDES:
+            continue
+        b = VARIANT.match(v)["base"]
+        out.append((b, v))
+        if b.startswith("rust-"):
+            py_v = "py-" + v[len("rust-"):]
+            if py_v in sides:
+                out.append((py_v, v))
+            out.append(("py-" + b[len("rust-"):], v))
+    return out
+
+
 def print_main(res: dict, a) -> None:
     S = {k: summ(v) for k, v in res["ticks"].items()}
     print(f"\n== Tick: {a.world_steps} world-model + {a.policy_steps} policy Euler steps, "
@@ -142,10 +193,12 @@ def print_main(res: dict, a) -> None:
         print(f"{k:12s} {s['p50']:9.0f} {s['p99']:9.0f} {s['max']:9.0f} {s['mean']:9.0f}   {res['infos'][k].get('version', '')}")
     print("\nratios (>1: Rust faster)            p50     p99     max")
     for num, den in [("py-ort", "rust-ort"), ("py-tract", "rust-tract"), ("torch", "rust-ort"),
-                     ("torch", "rust-tract"), ("rust-tract", "rust-ort")]:
+                     ("torch", "rust-tract"), ("rust-tract", "rust-ort"),
+                     ] + variant_pairs(list(S)):
         if num in S and den in S:
             r = [S[num][q] / S[den][q] for q in ("p50", "p99", "max")]
-            goal = "  (goal >= 1.3)" if num.startswith("py-") else ""
+            same = num.startswith("py-") and den.startswith("rust-") and variant_of(num) == variant_of(den)
+            goal = "  (goal >= 1.3)" if same else ""
             print(f"  {num + ' / ' + den:30s} {r[0]:6.2f}  {r[1]:6.2f}  {r[2]:6.2f}{goal}")
     print(f"\n== Per graph, each run alone ({a.rounds} rounds x {a.calls} calls), p50 / p99 / max (µs) ==")
     sides = list(res["graphs"])
@@ -159,9 +212,10 @@ def print_main(res: dict, a) -> None:
     print("  ratios per graph p50: " + "; ".join(
         f"{g}: py-ort/rust-ort {summ(res['graphs']['py-ort'][g])['p50'] / summ(res['graphs']['rust-ort'][g])['p50']:.2f}"
         for g in GRAPHS if "py-ort" in res["graphs"] and "rust-ort" in res["graphs"]))
-    calls = {"audio_encoder": 1, "world_model_field": a.world_steps, "audio_decoder": 1, "image_encoder": 1,
-             "policy_obs": 1, "policy_field": a.policy_steps}
     for s, sp in res["split"].items():
+        _, decode, ws, ps = side_variant(s, a)
+        calls = {"audio_encoder": 1, "world_model_field": ws, "audio_decoder": int(decode), "image_encoder": 1,
+                 "policy_obs": 1, "policy_field": ps}
         tot = summ(sp["total"])
         runs = summ(sp["runs"])
         over = [t - r for t, r in zip(sp["total"], sp["runs"])]
@@ -174,7 +228,7 @@ def print_main(res: dict, a) -> None:
         for g in GRAPHS:
             m = summ(sp[g])
             print(f"  {g:18s} {calls[g]:5d} {m['p50']:9.0f} {m['mean']:9.0f} {100 * m['mean'] / runs['mean']:6.1f}% "
-                  f"{m['mean'] / calls[g]:9.0f}")
+                  f"{m['mean'] / max(calls[g], 1):9.0f}")
 
 
 def hog_start(cpu: int):

@@ -3,7 +3,7 @@
 by bench_models.py (the same line protocol as the Rust worker `models serve`).
 
     models_worker.py --side ort|tract|torch [--models DIR] [--world-steps 4] [--policy-steps 8]
-                     [--intra 1]
+                     [--intra 1] [--no-decode]
 
 Commands (one per line; one JSON line answered for each):
     tick N     N control ticks on the PyTorch whole-tick fixture -> {"tick": [us, ...]}
@@ -16,7 +16,7 @@ Sides, each the loop a user would write with that engine, 1 thread, no spinning:
     tract  the `tract` PyPI bindings: onnx().load(f).into_model().into_runnable(), run([arrays])
     torch  PyTorch eager, torch.set_num_threads(1), no_grad, awm_models.integrate.tick
 Same tick composition everywhere: encoder -> WM Euler -> decoder -> image encoder -> policy_obs ->
-policy Euler.
+policy Euler (--no-decode: without the decoder, as awmd's shipped configuration runs it).
 """
 
 from __future__ import annotations
@@ -35,7 +35,10 @@ sys.path.insert(0, str(ROOT / "onnx" / "python"))
 from awm_models.contract import inputs_of, load_contract  # noqa: E402
 
 CONTRACT = load_contract()
-GRAPHS = list(CONTRACT["graphs"])
+# The six graphs of the control tick (the contract also holds the piano task's graphs).
+GRAPHS = ["audio_encoder", "world_model_field", "audio_decoder", "image_encoder", "policy_obs", "policy_field"]
+assert all(g in CONTRACT["graphs"] for g in GRAPHS), "the contract lost a tick graph"
+
 
 
 def fixture(models: Path, name: str) -> np.ndarray:
@@ -54,7 +57,7 @@ def graph_inputs(models: Path, graph: str) -> dict[str, np.ndarray]:
     return out
 
 
-def make_side(side: str, models: Path, intra: int, wm_steps: int, pol_steps: int):
+def make_side(side: str, models: Path, intra: int, wm_steps: int, pol_steps: int, decode: bool = True):
     """Returns (tick(), {graph: call()}) for the side."""
     t = {k: fixture(models, f"tick.{k}.in.npy") for k in ("spec", "image", "frame_cond", "noise_wm", "noise_policy")}
     gi = {g: graph_inputs(models, g) for g in GRAPHS}
@@ -64,7 +67,8 @@ def make_side(side: str, models: Path, intra: int, wm_steps: int, pol_steps: int
         s = load_sessions(models, intra)
 
         def tick():
-            ort_tick(s, t["spec"], t["image"], t["frame_cond"], t["noise_wm"], t["noise_policy"], wm_steps, pol_steps)
+            ort_tick(s, t["spec"], t["image"], t["frame_cond"], t["noise_wm"], t["noise_policy"], wm_steps, pol_steps,
+                     decode=decode)
 
         calls = {g: (lambda g=g: s[g].run(None, gi[g])) for g in GRAPHS}
         return tick, calls
@@ -81,7 +85,8 @@ def make_side(side: str, models: Path, intra: int, wm_steps: int, pol_steps: int
         def tick():
             cur = run("audio_encoder", t["spec"])
             fut = euler(lambda x, tt: run("world_model_field", x, tt, cur, t["frame_cond"]), t["noise_wm"], wm_steps)
-            run("audio_decoder", fut)
+            if decode:
+                run("audio_decoder", fut)
             feats = run("image_encoder", t["image"])
             obs = run("policy_obs", cur, fut, feats)
             euler(lambda x, tt: run("policy_field", obs, x, tt), t["noise_policy"], pol_steps)
@@ -137,8 +142,11 @@ def main() -> int:
     ap.add_argument("--world-steps", type=int, default=4)
     ap.add_argument("--policy-steps", type=int, default=8)
     ap.add_argument("--intra", type=int, default=1)
+    ap.add_argument("--no-decode", action="store_true", help="the tick skips the audio decoder (ort, tract)")
     a = ap.parse_args()
-    tick, calls = make_side(a.side, a.models, a.intra, a.world_steps, a.policy_steps)
+    if a.no_decode and a.side == "torch":
+        ap.error("--no-decode: ort and tract sides only")
+    tick, calls = make_side(a.side, a.models, a.intra, a.world_steps, a.policy_steps, decode=not a.no_decode)
     for _ in range(10):
         tick()
     for c in calls.values():

@@ -5,7 +5,7 @@
 //! and the Python workers (`bench/python/models_worker.py`), so that machine noise hits all sides.
 //!
 //!     models serve --engine tract|onnxruntime [--intra N] [--spin] [--pin-cpu N]
-//!                  [--world-steps 4] [--policy-steps 8] [--models DIR]
+//!                  [--world-steps 4] [--policy-steps 8] [--no-decode] [--models DIR]
 //!         reads commands from stdin, one per line, answers one JSON line each:
 //!           tick N     N × Pipeline::tick_with_noise (the fixture inputs) → {"tick":[µs..]}
 //!           split N    N instrumented ticks (same composition, each graph run timed)
@@ -38,6 +38,7 @@ struct Opts {
     pin_cpu: Option<usize>,
     world_steps: u32,
     policy_steps: u32,
+    decode: bool,
     models: PathBuf,
     json: Option<PathBuf>,
 }
@@ -52,6 +53,7 @@ fn parse() -> Result<Opts> {
         pin_cpu: None,
         world_steps: 4,
         policy_steps: 8,
+        decode: true,
         models: "onnx/models/realtime".into(),
         json: None,
     };
@@ -70,6 +72,7 @@ fn parse() -> Result<Opts> {
             "--pin-cpu" => o.pin_cpu = Some(v()?.parse()?),
             "--world-steps" => o.world_steps = v()?.parse()?,
             "--policy-steps" => o.policy_steps = v()?.parse()?,
+            "--no-decode" => o.decode = false,
             "--models" => o.models = v()?.into(),
             "--json" => o.json = Some(v()?.into()),
             "-h" | "--help" => {
@@ -94,6 +97,7 @@ fn load(o: &Opts) -> Result<Pipeline> {
         model_dir: o.models.clone(),
         world_steps: Some(o.world_steps),
         policy_steps: Some(o.policy_steps),
+        decode_prediction: o.decode,
         ..PipelineConfig::default()
     })
     .with_context(|| format!("loading the graphs of {}", o.models.display()))
@@ -153,8 +157,9 @@ struct Split {
 }
 
 /// The tick of `Pipeline::tick_inner` (encoder → WM Euler → decoder → image encoder → policy_obs →
-/// policy Euler), through the public session API, with every graph run timed into `per` (µs,
-/// indexed by `GraphId as usize`). Returns the total µs.
+/// policy Euler; the decoder only when the pipeline decodes), through the public session API,
+/// with every graph run timed into `per` (µs, indexed by `GraphId as usize`). Returns the total
+/// µs.
 fn split_tick(
     p: &mut Pipeline,
     f: &Fixture,
@@ -195,7 +200,7 @@ fn split_tick(
             },
         )?;
     }
-    {
+    if p.decodes_prediction() {
         let d = p.session_mut(GraphId::AudioDecoder);
         d.set_input(0, &s.fut)?;
         let t = Instant::now();
@@ -274,13 +279,14 @@ fn serve(o: &Opts) -> Result<()> {
     let mut w = stdout.lock();
     writeln!(
         w,
-        "{{\"ready\":true,\"engine\":\"{}\",\"version\":\"{}\",\"intra\":{},\"spin\":{},\"world_steps\":{},\"policy_steps\":{}}}",
+        "{{\"ready\":true,\"engine\":\"{}\",\"version\":\"{}\",\"intra\":{},\"spin\":{},\"world_steps\":{},\"policy_steps\":{},\"decode\":{}}}",
         o.engine.name(),
         version.replace('"', "'"),
         o.intra,
         o.spin,
         p.world_steps(),
-        p.policy_steps()
+        p.policy_steps(),
+        p.decodes_prediction()
     )?;
     w.flush()?;
     let stdin = std::io::stdin();

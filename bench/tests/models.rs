@@ -1,0 +1,143 @@
+//! The model benchmark's workers, not their timing: `models serve` runs the tick it is asked for
+//! (with or without the audio decoder, the step counts given), and `bench_models.py` drives the
+//! Rust and Python workers of every kind of side to a report (a worker that cannot start, as
+//! when the contract grew graphs the Python worker then asked fixtures for, fails it).
+
+use std::io::{BufRead, BufReader, Write};
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+
+use serde_json::Value;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
+}
+
+/// Starts `models serve --engine tract ARGS`, sends `cmds`, returns the ready line and the answers.
+fn serve(args: &[&str], cmds: &[&str]) -> (Value, Vec<Value>) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_models"))
+        .args(["serve", "--engine", "tract"])
+        .args(args)
+        .current_dir(root())
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("starting models serve");
+    let mut stdin = child.stdin.take().unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let mut next = || -> Value {
+        let l = lines.next().expect("an answer").unwrap();
+        serde_json::from_str(&l).unwrap_or_else(|e| panic!("{e}: {l}"))
+    };
+    let ready = next();
+    let mut out = Vec::new();
+    for c in cmds {
+        writeln!(stdin, "{c}").unwrap();
+        stdin.flush().unwrap();
+        out.push(next());
+    }
+    writeln!(stdin, "quit").unwrap();
+    drop(stdin);
+    assert!(child.wait().unwrap().success());
+    (ready, out)
+}
+
+fn nums(v: &Value) -> Vec<f64> {
+    v.as_array()
+        .unwrap_or_else(|| panic!("not a list: {v}"))
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
+#[test]
+fn the_worker_runs_the_decoder_only_when_asked_and_the_steps_given() {
+    let (ready, with) = serve(&[], &["tick 3", "split 3"]);
+    assert_eq!(ready["decode"], true);
+    assert_eq!(
+        (ready["world_steps"].clone(), ready["policy_steps"].clone()),
+        (4.into(), 8.into())
+    );
+    assert_eq!(nums(&with[0]["tick"]).len(), 3);
+    assert!(nums(&with[1]["audio_decoder"]).iter().all(|&t| t > 0.0));
+
+    let (ready, without) = serve(
+        &["--no-decode", "--world-steps", "1", "--policy-steps", "4"],
+        &["split 3"],
+    );
+    assert_eq!(ready["decode"], false);
+    assert_eq!(
+        (ready["world_steps"].clone(), ready["policy_steps"].clone()),
+        (1.into(), 4.into())
+    );
+    let split = &without[0];
+    assert!(nums(&split["audio_decoder"]).iter().all(|&t| t == 0.0));
+    for g in [
+        "audio_encoder",
+        "world_model_field",
+        "image_encoder",
+        "policy_obs",
+        "policy_field",
+    ] {
+        assert!(nums(&split[g]).iter().all(|&t| t > 0.0), "{g}: {split}");
+    }
+    // Every run is inside the tick.
+    for (total, runs) in nums(&split["total"]).iter().zip(nums(&split["runs"])) {
+        assert!(runs > 0.0 && runs <= *total, "{runs} of {total}");
+    }
+}
+
+#[test]
+fn the_orchestrator_drives_rust_and_python_sides_and_their_variants_to_a_report() {
+    let py = root().join(".venv/bin/python");
+    if !py.exists() {
+        eprintln!("SKIP: {} missing (scripts/setup-python)", py.display());
+        return;
+    }
+    let out = Command::new(&py)
+        .arg(root().join("bench/python/bench_models.py"))
+        .args([
+            "--quick",
+            "--sides",
+            "rust-tract,rust-tract-nodec,py-tract,py-tract-nodec-w1-p4,rust-tract-nodec-w1-p4",
+        ])
+        .env("AWM_BENCH_MODELS_BIN", env!("CARGO_BIN_EXE_models"))
+        .current_dir(root())
+        .output()
+        .expect("running bench_models.py");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "bench_models.py failed:\n{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for line in [
+        "py-tract / rust-tract",
+        "rust-tract / rust-tract-nodec",
+        "py-tract-nodec-w1-p4 / rust-tract-nodec-w1-p4",
+        "Where the time goes, rust-tract-nodec-w1-p4",
+    ] {
+        assert!(text.contains(line), "no {line:?} in:\n{text}");
+    }
+    // The lean side's decoder row: no calls.
+    let lean = &text[text
+        .find("Where the time goes, rust-tract-nodec-w1-p4")
+        .unwrap()..];
+    let row = lean
+        .lines()
+        .find(|l| l.trim_start().starts_with("audio_decoder"))
+        .unwrap();
+    assert_eq!(row.split_whitespace().nth(1), Some("0"), "{row}");
+
+    let bad = Command::new(&py)
+        .arg(root().join("bench/python/bench_models.py"))
+        .args(["--quick", "--sides", "torch-nodec"])
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown side 'torch-nodec'"));
+}
