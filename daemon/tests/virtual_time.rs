@@ -131,15 +131,18 @@ fn same_config_and_seed_give_the_same_commands_bit_for_bit() {
     );
 
     // A freshly loaded pipeline gives the same as the reused one.
-    let fresh = run_virtual(
-        &cfg,
-        &mut DefaultWorld::from_config(&cfg).unwrap(),
-        &VirtualOptions::ticks(TICKS),
-    )
-    .unwrap();
+    let fresh_commands = |cfg: &DaemonConfig| {
+        let r = run_virtual(
+            cfg,
+            &mut DefaultWorld::from_config(cfg).unwrap(),
+            &VirtualOptions::ticks(TICKS),
+        )
+        .unwrap();
+        bits(&r.commands)
+    };
     assert_eq!(
         bits(&a.commands),
-        bits(&fresh.commands),
+        fresh_commands(&cfg),
         "fresh load, same seed"
     );
 
@@ -149,15 +152,9 @@ fn same_config_and_seed_give_the_same_commands_bit_for_bit() {
     let text = EMBEDDED_DEFAULT.replace("decode_prediction = false", "decode_prediction = true");
     let decoding = DaemonConfig::parse(&text, Path::new("test.toml"), &workspace_root()).unwrap();
     assert!(decoding.pipeline.decode_prediction);
-    let with_decoder = run_virtual(
-        &decoding,
-        &mut DefaultWorld::from_config(&decoding).unwrap(),
-        &VirtualOptions::ticks(TICKS),
-    )
-    .unwrap();
     assert_eq!(
         bits(&a.commands),
-        bits(&with_decoder.commands),
+        fresh_commands(&decoding),
         "the decoder on, same seed"
     );
     eprintln!(
