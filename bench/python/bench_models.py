@@ -102,7 +102,7 @@ def steps_args(a) -> list[str]:
 
 
 BASE_SIDES = ["rust-tract", "rust-ort", "py-ort", "py-tract", "torch"]
-VARIANT = re.compile(r"^(?P<base>rust-tract|rust-ort|py-ort|py-tract|torch)(?P<nodec>-nodec)?(?:-w(?P<w>\d+)-p(?P<p>\d+))?$")
+VARIANT = re.compile(f"^(?P<base>{'|'.join(BASE_SIDES)})" + r"(?P<nodec>-nodec)?(?:-w(?P<w>\d+)-p(?P<p>\d+))?$")
 
 
 def side_variant(name: str, a) -> tuple[str, bool, int, int]:

@@ -40,7 +40,6 @@ GRAPHS = ["audio_encoder", "world_model_field", "audio_decoder", "image_encoder"
 assert all(g in CONTRACT["graphs"] for g in GRAPHS), "the contract lost a tick graph"
 
 
-
 def fixture(models: Path, name: str) -> np.ndarray:
     return np.ascontiguousarray(np.load(models / "parity" / name), dtype=np.float32)
 
