@@ -224,6 +224,13 @@ def print_main(res: dict, a) -> None:
         print(f"  instrumented tick p50 {tot['p50']:.0f} (Pipeline::tick p50 {summ(res['ticks'][s])['p50']:.0f}); "
               f"Σ graph runs p50 {runs['p50']:.0f}; Rust outside the runs (tick − Σ runs): "
               f"p50 {o['p50']:.1f}, p99 {o['p99']:.1f}, max {o['max']:.1f} = {100 * o['p50'] / tot['p50']:.2f} % of the tick")
+        py = "py-" + s[len("rust-"):]
+        if py in S:
+            # The tick samples of both sides come from the same alternated rounds; the glue is paired
+            # per instrumented tick. (Σ runs of the instrumented rounds is not: its rounds ran later.)
+            bound = S[py]["p50"] / (S[s]["p50"] - o["p50"])
+            print(f"  ceiling of {py} / {s} for any caller of these runs ({py} tick p50 / ({s} tick p50 − "
+                  f"Rust outside the runs p50)): {bound:.2f} (Rust with no cost outside ONNX Runtime's runs)")
         print(f"  {'graph':18s} {'calls':>5s} {'p50/tick':>9s} {'mean/tick':>9s} {'share':>7s} {'mean/call':>9s}  (share of Σ means)")
         for g in GRAPHS:
             m = summ(sp[g])

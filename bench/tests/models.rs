@@ -131,6 +131,26 @@ fn the_orchestrator_drives_rust_and_python_sides_and_their_variants_to_a_report(
         .find(|l| l.trim_start().starts_with("audio_decoder"))
         .unwrap();
     assert_eq!(row.split_whitespace().nth(1), Some("0"), "{row}");
+    // The ceiling for a caller with no cost outside the runs: printed where the Python side of the
+    // same variant ran (a positive ratio), not where it did not (no py-tract-nodec side).
+    let ceiling = |rust: &str| {
+        text.lines()
+            .find(|l| l.contains(&format!("/ {rust} for any caller")))
+            .map(|l| {
+                let v = l
+                    .split("): ")
+                    .nth(1)
+                    .unwrap()
+                    .split_whitespace()
+                    .next()
+                    .unwrap();
+                v.parse::<f64>().unwrap_or_else(|e| panic!("{l}: {e}"))
+            })
+    };
+    let c = ceiling("rust-tract-nodec-w1-p4").expect("no ceiling line for rust-tract-nodec-w1-p4");
+    assert!(c.is_finite() && c > 0.0, "{c}");
+    assert!(ceiling("rust-tract").is_some());
+    assert_eq!(ceiling("rust-tract-nodec"), None);
 
     let bad = Command::new(&py)
         .arg(root().join("bench/python/bench_models.py"))
