@@ -2,6 +2,7 @@
 //! (with or without the audio decoder, the step counts given), and `bench_models.py` drives the
 //! Rust and Python workers of every kind of side to a report (a worker that cannot start, as
 //! when the contract grew graphs the Python worker then asked fixtures for, fails it).
+//! `bench_node_cost.py` counts the nodes a tick runs from the bundle it is given.
 
 use std::io::{BufRead, BufReader, Write};
 use std::path::PathBuf;
@@ -160,4 +161,84 @@ fn the_orchestrator_drives_rust_and_python_sides_and_their_variants_to_a_report(
         .unwrap();
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown side 'torch-nodec'"));
+}
+
+/// `bench_node_cost.py` counts the nodes ONNX Runtime runs per graph after its optimisations (no
+/// more than were exported, none missing), multiplies by the bundle's calls per tick, and prices
+/// a node from its Mul chains.
+#[test]
+fn the_node_cost_script_counts_the_ticks_nodes_from_the_bundle() {
+    let py = root().join(".venv/bin/python");
+    if !py.exists() {
+        eprintln!("SKIP: {} missing (scripts/setup-python)", py.display());
+        return;
+    }
+    let out = Command::new(&py)
+        .arg(root().join("bench/python/bench_node_cost.py"))
+        .args(["--rounds", "1", "--calls", "5"])
+        .current_dir(root())
+        .output()
+        .expect("running bench_node_cost.py");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "bench_node_cost.py failed:\n{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let manifest: Value = serde_json::from_str(
+        &std::fs::read_to_string(root().join("onnx/models/realtime/manifest.json")).unwrap(),
+    )
+    .unwrap();
+    let steps = |g: &str| manifest["default_steps"][g].as_u64().unwrap();
+    let graphs = [
+        ("audio_encoder", 1),
+        ("world_model_field", steps("world_model_field")),
+        ("audio_decoder", 1),
+        ("image_encoder", 1),
+        ("policy_obs", 1),
+        ("policy_field", steps("policy_field")),
+    ];
+    let word = |l: &str, i: usize| -> u64 { l.split_whitespace().nth(i).unwrap().parse().unwrap() };
+    let mut with = 0;
+    let mut without = 0;
+    for (g, calls) in graphs {
+        let l = text
+            .lines()
+            .find(|l| l.starts_with(&format!("{g} ")))
+            .unwrap_or_else(|| panic!("no {g} line in:\n{text}"));
+        let (exported, run) = (word(l, 1), word(l, 4));
+        assert!(run > 0 && run <= exported, "{l}");
+        assert!(l.ends_with(&format!("x {calls} per tick")), "{l}");
+        with += run * calls;
+        if g != "audio_decoder" {
+            without += run * calls;
+        }
+    }
+    for (which, n) in [("with", with), ("without", without)] {
+        let l = text
+            .lines()
+            .find(|l| l.contains(&format!("{which} the decoder)")))
+            .unwrap_or_else(|| panic!("no tick line {which} the decoder in:\n{text}"));
+        assert!(
+            l.contains(&format!("): {n} nodes run")),
+            "{l} (expected {n})"
+        );
+    }
+    let chains: Vec<&str> = text
+        .lines()
+        .filter(|l| l.starts_with("Mul chain"))
+        .collect();
+    assert_eq!(chains.len(), 2, "{text}");
+    for l in chains {
+        let per: f64 = l
+            .rsplit("-> ")
+            .next()
+            .unwrap()
+            .split_whitespace()
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap();
+        assert!(per.is_finite() && per > 0.0, "{l}");
+    }
 }
