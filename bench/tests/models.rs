@@ -5,7 +5,7 @@
 //! `bench_node_cost.py` counts the nodes a tick runs from the bundle it is given.
 
 use std::io::{BufRead, BufReader, Write};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use serde_json::Value;
@@ -15,6 +15,36 @@ fn root() -> PathBuf {
         .parent()
         .unwrap()
         .to_path_buf()
+}
+
+/// The project's Python (scripts/setup-python), or None with a SKIP line where it is missing.
+fn venv_python() -> Option<PathBuf> {
+    let py = root().join(".venv/bin/python");
+    if py.exists() {
+        Some(py)
+    } else {
+        eprintln!("SKIP: {} missing (scripts/setup-python)", py.display());
+        None
+    }
+}
+
+/// Runs `bench/python/SCRIPT ARGS` with `py` from the repository root; panics with its output
+/// unless it succeeds; returns its stdout.
+fn run_script(py: &Path, script: &str, args: &[&str]) -> String {
+    let out = Command::new(py)
+        .arg(root().join("bench/python").join(script))
+        .args(args)
+        .env("AWM_BENCH_MODELS_BIN", env!("CARGO_BIN_EXE_models"))
+        .current_dir(root())
+        .output()
+        .unwrap_or_else(|e| panic!("running {script}: {e}"));
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{script} failed:\n{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    text
 }
 
 /// Starts `models serve --engine tract ARGS`, sends `cmds`, returns the ready line and the answers.
@@ -93,27 +123,15 @@ fn the_worker_runs_the_decoder_only_when_asked_and_the_steps_given() {
 
 #[test]
 fn the_orchestrator_drives_rust_and_python_sides_and_their_variants_to_a_report() {
-    let py = root().join(".venv/bin/python");
-    if !py.exists() {
-        eprintln!("SKIP: {} missing (scripts/setup-python)", py.display());
-        return;
-    }
-    let out = Command::new(&py)
-        .arg(root().join("bench/python/bench_models.py"))
-        .args([
+    let Some(py) = venv_python() else { return };
+    let text = run_script(
+        &py,
+        "bench_models.py",
+        &[
             "--quick",
             "--sides",
             "rust-tract,rust-tract-nodec,py-tract,py-tract-nodec-w1-p4,rust-tract-nodec-w1-p4",
-        ])
-        .env("AWM_BENCH_MODELS_BIN", env!("CARGO_BIN_EXE_models"))
-        .current_dir(root())
-        .output()
-        .expect("running bench_models.py");
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "bench_models.py failed:\n{text}\n{}",
-        String::from_utf8_lossy(&out.stderr)
+        ],
     );
     for line in [
         "py-tract / rust-tract",
@@ -168,22 +186,11 @@ fn the_orchestrator_drives_rust_and_python_sides_and_their_variants_to_a_report(
 /// a node from its Mul chains.
 #[test]
 fn the_node_cost_script_counts_the_ticks_nodes_from_the_bundle() {
-    let py = root().join(".venv/bin/python");
-    if !py.exists() {
-        eprintln!("SKIP: {} missing (scripts/setup-python)", py.display());
-        return;
-    }
-    let out = Command::new(&py)
-        .arg(root().join("bench/python/bench_node_cost.py"))
-        .args(["--rounds", "1", "--calls", "5"])
-        .current_dir(root())
-        .output()
-        .expect("running bench_node_cost.py");
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "bench_node_cost.py failed:\n{text}\n{}",
-        String::from_utf8_lossy(&out.stderr)
+    let Some(py) = venv_python() else { return };
+    let text = run_script(
+        &py,
+        "bench_node_cost.py",
+        &["--rounds", "1", "--calls", "5"],
     );
     let manifest: Value = serde_json::from_str(
         &std::fs::read_to_string(root().join("onnx/models/realtime/manifest.json")).unwrap(),
