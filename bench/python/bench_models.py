@@ -230,7 +230,7 @@ def print_main(res: dict, a) -> None:
             # per instrumented tick. (Σ runs of the instrumented rounds is not: its rounds ran later.)
             bound = S[py]["p50"] / (S[s]["p50"] - o["p50"])
             print(f"  ceiling of {py} / {s} for any caller of these runs ({py} tick p50 / ({s} tick p50 − "
-                  f"Rust outside the runs p50)): {bound:.2f} (Rust with no cost outside ONNX Runtime's runs)")
+                  f"Rust outside the runs p50)): {bound:.2f} (Rust with no cost outside the engine's runs)")
         print(f"  {'graph':18s} {'calls':>5s} {'p50/tick':>9s} {'mean/tick':>9s} {'share':>7s} {'mean/call':>9s}  (share of Σ means)")
         for g in GRAPHS:
             m = summ(sp[g])
