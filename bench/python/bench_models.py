@@ -32,6 +32,12 @@ ROOT = Path(__file__).resolve().parents[2]
 GRAPHS = ["audio_encoder", "world_model_field", "audio_decoder", "image_encoder", "policy_obs", "policy_field"]
 
 
+def calls_per_tick(world_steps: int, policy_steps: int, decode: bool = True) -> dict[str, int]:
+    """How often a control tick runs each graph (onnx/CONTRACT.md, "One control tick")."""
+    return {"audio_encoder": 1, "world_model_field": world_steps, "audio_decoder": int(decode),
+            "image_encoder": 1, "policy_obs": 1, "policy_field": policy_steps}
+
+
 def pct(v: list[float], p: float) -> float:
     """Nearest-rank percentile."""
     s = sorted(v)
@@ -214,8 +220,7 @@ def print_main(res: dict, a) -> None:
         for g in GRAPHS if "py-ort" in res["graphs"] and "rust-ort" in res["graphs"]))
     for s, sp in res["split"].items():
         _, decode, ws, ps = side_variant(s, a)
-        calls = {"audio_encoder": 1, "world_model_field": ws, "audio_decoder": int(decode), "image_encoder": 1,
-                 "policy_obs": 1, "policy_field": ps}
+        calls = calls_per_tick(ws, ps, decode)
         tot = summ(sp["total"])
         runs = summ(sp["runs"])
         over = [t - r for t, r in zip(sp["total"], sp["runs"])]

@@ -29,8 +29,8 @@ import onnx
 import onnxruntime as ort
 from onnx import TensorProto, helper
 
-TICK_GRAPHS = ["audio_encoder", "world_model_field", "audio_decoder", "image_encoder", "policy_obs",
-               "policy_field"]
+from bench_models import GRAPHS, calls_per_tick  # the tick's graphs, one place (this folder)
+
 
 
 def options(level: ort.GraphOptimizationLevel) -> ort.SessionOptions:
@@ -97,16 +97,16 @@ def main() -> int:
         print(f"Mul chain on {c['shape']}: 1 node p50 {c['p50_us'][1]:.1f} us, 101 nodes p50 "
               f"{c['p50_us'][101]:.1f} us -> {c['per_node_us']:.2f} us per node")
     lo, hi = sorted(c["per_node_us"] for c in costs)
-    calls = {"audio_encoder": 1, "world_model_field": steps["world_model_field"], "audio_decoder": 1,
-             "image_encoder": 1, "policy_obs": 1, "policy_field": steps["policy_field"]}
+    calls = calls_per_tick(steps["world_model_field"], steps["policy_field"])
     nodes = {}
-    for g in TICK_GRAPHS:
+    for g in GRAPHS:
         f = a.bundle / manifest["graphs"][g]["file"]
         nodes[g] = optimised_nodes(f)
         print(f"{g:18s} {len(onnx.load(str(f)).graph.node):4d} nodes exported, {nodes[g]:4d} after ORT_ENABLE_ALL, "
               f"x {calls[g]} per tick")
     for decode in (True, False):
-        n = sum(nodes[g] * calls[g] for g in TICK_GRAPHS if decode or g != "audio_decoder")
+        n = sum(nodes[g] * calls_per_tick(steps["world_model_field"], steps["policy_field"], decode)[g]
+                for g in GRAPHS)
         print(f"tick ({steps['world_model_field']} + {steps['policy_field']} steps, "
               f"{'with' if decode else 'without'} the decoder): {n} nodes run, x {lo:.2f}-{hi:.2f} us = "
               f"{n * lo:.0f}-{n * hi:.0f} us of dispatch")

@@ -33,10 +33,10 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "onnx" / "python"))
 
 from awm_models.contract import inputs_of, load_contract  # noqa: E402
+# The six graphs of the control tick (the contract also holds the piano task's graphs).
+from bench_models import GRAPHS  # noqa: E402  (this folder)
 
 CONTRACT = load_contract()
-# The six graphs of the control tick (the contract also holds the piano task's graphs).
-GRAPHS = ["audio_encoder", "world_model_field", "audio_decoder", "image_encoder", "policy_obs", "policy_field"]
 assert all(g in CONTRACT["graphs"] for g in GRAPHS), "the contract lost a tick graph"
 
 
