@@ -814,7 +814,16 @@ impl WorldModelFuture {
     ) -> Result<Self, PianoError> {
         let rt = Runtime::init(engine)?;
         let contract = Contract::embedded()?;
-        let session = GraphSession::load(rt, engine, &contract, GraphId::MidiWorldModel, path)?;
+        let session = GraphSession::load(
+            rt,
+            engine,
+            &contract,
+            GraphId::MidiWorldModel,
+            path,
+            // The piano graphs drive the simulator, never the arm; their manifests (onnx/models/
+            // midi) predate the integrity check's format: not checked yet (daemon/README.md).
+            None,
+        )?;
         let meta = session.meta();
         let dim = |d: &str| meta.dims.get(d).copied().unwrap_or(0) as usize;
         let (past, future) = (dim("P"), dim("F"));
@@ -1137,7 +1146,16 @@ impl Actor {
     pub fn load(path: &Path, engine: &EngineConfig, ready: &Ready) -> Result<Self, PianoError> {
         let rt = Runtime::init(engine)?;
         let contract = Contract::embedded()?;
-        let session = GraphSession::load(rt, engine, &contract, GraphId::PianoActor, path)?;
+        let session = GraphSession::load(
+            rt,
+            engine,
+            &contract,
+            GraphId::PianoActor,
+            path,
+            // The piano graphs drive the simulator, never the arm; their manifests (onnx/models/
+            // midi) predate the integrity check's format: not checked yet (daemon/README.md).
+            None,
+        )?;
         let meta = session.meta();
         let d_o = meta.dims.get("D_o").copied().unwrap_or(0) as usize;
         let a_p = meta.dims.get("A_p").copied().unwrap_or(0) as usize;

@@ -21,6 +21,7 @@ last bit on both engines, and the graph is really that much slower.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import shutil
 import sys
@@ -114,6 +115,11 @@ def main(argv: list[str] | None = None) -> int:
     model = inject_nan(model) if a.nan else inject_slow(model, a.matmuls, a.size)
     onnx.checker.check_model(model)
     onnx.save(model, a.out / file)
+    # The faulty bundle is a bundle of its own: its manifest describes the rewritten graph (the
+    # daemon refuses a graph whose SHA-256 differs from its manifest's).
+    data = (a.out / file).read_bytes()
+    manifest["graphs"][graph]["sha256"] = hashlib.sha256(data).hexdigest()
+    manifest["graphs"][graph]["bytes"] = len(data)
     manifest["fault_injected"] = {"graph": graph, "kind": "nan" if a.nan else "slow",
                                   "matmuls": a.matmuls if a.slow else 0, "size": a.size if a.slow else 0}
     (a.out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")

@@ -22,6 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::contract::{Contract, GraphMeta};
 use crate::error::{GraphId, NonFinite, OnnxError, TickError};
+use crate::manifest::Manifest;
 use crate::proto;
 
 /// Which engine runs the graphs.
@@ -334,19 +335,31 @@ fn tensor_data(v: *mut OrtValue) -> Result<*mut f32, ()> {
 impl GraphSession {
     /// Reads `path`, checks it against the contract as graph `id`, builds the session on the
     /// installed engine and warms it up.
+    ///
+    /// With a `manifest` the file's bytes must first be the ones it lists for `id` (SHA-256 and
+    /// size, [`Manifest::verify`]); the same bytes are then checked and loaded.
     pub fn load(
         rt: &Runtime,
         cfg: &EngineConfig,
         contract: &Contract,
         id: GraphId,
         path: &Path,
+        manifest: Option<&Manifest>,
     ) -> Result<GraphSession, OnnxError> {
-        let (meta, bytes) = contract.check_file(id.name(), path)?;
+        let bytes = std::fs::read(path).map_err(|e| OnnxError::Io {
+            graph: id.name().into(),
+            path: path.display().to_string(),
+            why: e.to_string(),
+        })?;
+        if let Some(m) = manifest {
+            m.verify(id, path, &bytes)?;
+        }
         let info = proto::parse_model(&bytes).map_err(|why| OnnxError::Corrupt {
             graph: id.name().into(),
             path: path.display().to_string(),
             why,
         })?;
+        let meta = contract.check(id.name(), &info, &path.display().to_string())?;
         Self::from_bytes(rt, cfg, id, meta, &info, &bytes, path)
     }
 

@@ -167,6 +167,26 @@ pub enum OnnxError {
     /// Any other ort error.
     #[error("ort: {0}")]
     Ort(String),
+    /// A bundle's `manifest.json` is missing, unreadable or invalid.
+    #[error("bundle manifest {path}: {why}")]
+    Manifest {
+        /// The manifest's path.
+        path: String,
+        /// What is wrong (the field named).
+        why: String,
+    },
+    /// A graph is not the one its bundle's manifest describes.
+    #[error("graph {graph} ({path}) fails the integrity check against {manifest}: {why}")]
+    Integrity {
+        /// Graph name.
+        graph: String,
+        /// File path.
+        path: String,
+        /// The manifest's path.
+        manifest: String,
+        /// Expected against found.
+        why: String,
+    },
 }
 
 /// A graph output held NaN or Inf: the offending graph, returned by the per-tick calls instead of

@@ -9,6 +9,7 @@ pub mod contract;
 pub mod engine;
 pub mod error;
 pub mod flow;
+pub mod manifest;
 pub mod noise;
 pub mod pipeline;
 pub mod proto;
@@ -17,6 +18,7 @@ pub use contract::{Contract, FrameCondMode, GraphMeta, ImageNorm};
 pub use engine::{EngineConfig, EngineKind, GraphSession, Provider, Runtime};
 pub use error::{GraphId, NonFinite, OnnxError, TickError};
 pub use flow::{FlowScratch, Integrator, integrate};
+pub use manifest::{Integrity, Manifest};
 pub use noise::{Noise, NoiseMode};
 pub use pipeline::{
     Dims, MAX_POLICY_PREFIX, MAX_POLICY_SAMPLES, Pipeline, PipelineConfig, TickInput, TickOutput,

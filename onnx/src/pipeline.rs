@@ -10,6 +10,7 @@ use crate::contract::{Contract, GraphMeta};
 use crate::engine::{EngineConfig, GraphSession, Runtime};
 use crate::error::{GraphId, OnnxError, TickError};
 use crate::flow::{FlowScratch, Integrator, integrate};
+use crate::manifest::{Integrity, Manifest};
 use crate::noise::{Noise, NoiseMode};
 
 /// Pipeline configuration.
@@ -55,6 +56,10 @@ pub struct PipelineConfig {
     /// and sets [`TickOutput::decoded`] to false. [`Pipeline::set_decode_prediction`] switches it
     /// at run time.
     pub decode_prediction: bool,
+    /// Whether every graph must be the one `<model_dir>/manifest.json` lists (SHA-256 and size;
+    /// default [`Integrity::Manifest`]: a missing or invalid manifest refuses the bundle).
+    /// [`Integrity::Unchecked`] is for development; the daemon logs a warning when it is used.
+    pub integrity: Integrity,
 }
 
 /// The most [`PipelineConfig::policy_prefix_steps`] (the chunk's horizon must leave steps to
@@ -80,6 +85,7 @@ impl Default for PipelineConfig {
             policy_samples: 1,
             policy_prefix_steps: 0,
             decode_prediction: true,
+            integrity: Integrity::Manifest,
         }
     }
 }
@@ -248,6 +254,10 @@ impl Pipeline {
         }
         let rt = Runtime::init(&cfg.engine)?;
         let contract = Contract::embedded()?;
+        let manifest = match cfg.integrity {
+            Integrity::Manifest => Some(Manifest::load(&cfg.model_dir)?),
+            Integrity::Unchecked => None,
+        };
         let mut sessions = Vec::new();
         for g in GraphId::ALL {
             sessions.push(GraphSession::load(
@@ -256,6 +266,7 @@ impl Pipeline {
                 &contract,
                 g,
                 &cfg.file(g),
+                manifest.as_ref(),
             )?);
         }
         // All graphs must agree on every dimension they share.

@@ -33,6 +33,7 @@ fn load(id: GraphId, path: &Path) -> Result<GraphSession, OnnxError> {
         &Contract::embedded().unwrap(),
         id,
         path,
+        None,
     )
 }
 
@@ -225,11 +226,75 @@ fn missing_and_corrupt_files_fail_pipeline_load() {
         b"\x08\x07garbage that is not protobuf",
     )
     .unwrap();
+    // The manifest's digest catches it first ...
     let e = Pipeline::load(&cfg).unwrap_err().to_string();
+    assert!(
+        e.contains("graph policy_obs") && e.contains("integrity check") && e.contains("size"),
+        "{e}"
+    );
+    // ... and without the check the parser does.
+    let unchecked = PipelineConfig {
+        integrity: awm_onnx::Integrity::Unchecked,
+        ..cfg.clone()
+    };
+    let e = Pipeline::load(&unchecked).unwrap_err().to_string();
     assert!(
         e.contains("graph policy_obs") && e.contains("not a valid ONNX model"),
         "{e}"
     );
+}
+
+#[test]
+fn a_bundle_without_a_valid_manifest_or_with_a_changed_graph_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    write_all(dir.path(), false);
+    let cfg = PipelineConfig {
+        model_dir: dir.path().to_path_buf(),
+        ..PipelineConfig::default()
+    };
+    Pipeline::load(&cfg).unwrap();
+    let manifest = dir.path().join("manifest.json");
+    let sealed = std::fs::read_to_string(&manifest).unwrap();
+
+    // A graph replaced by another valid one (same contract, other weights): its digest differs.
+    std::fs::write(
+        dir.path().join("policy_field.onnx"),
+        policy_field_mean().to_bytes(),
+    )
+    .unwrap();
+    let e = Pipeline::load(&cfg).unwrap_err().to_string();
+    assert!(
+        e.contains("graph policy_field") && e.contains("integrity check") && e.contains("manifest.json"),
+        "{e}"
+    );
+    // With the check off it loads (the development opt-out).
+    Pipeline::load(&PipelineConfig {
+        integrity: awm_onnx::Integrity::Unchecked,
+        ..cfg.clone()
+    })
+    .unwrap();
+
+    // A wrong sha256 in the manifest.
+    write(dir.path(), "policy_field", &policy_field());
+    let good = std::fs::read_to_string(&manifest).unwrap();
+    assert_eq!(good, sealed);
+    let v: serde_json::Value = serde_json::from_str(&good).unwrap();
+    let sha = v["graphs"]["audio_encoder"]["sha256"].as_str().unwrap().to_owned();
+    let flipped = format!("{}{}", if sha.starts_with('0') { "1" } else { "0" }, &sha[1..]);
+    std::fs::write(&manifest, good.replace(&sha, &flipped)).unwrap();
+    let e = Pipeline::load(&cfg).unwrap_err().to_string();
+    assert!(
+        e.contains("graph audio_encoder") && e.contains(&format!("expected {flipped}")),
+        "{e}"
+    );
+
+    // Invalid, then deleted.
+    std::fs::write(&manifest, "{\"graphs\": 3}").unwrap();
+    let e = Pipeline::load(&cfg).unwrap_err().to_string();
+    assert!(e.contains("manifest.json") && e.contains("\"graphs\""), "{e}");
+    std::fs::remove_file(&manifest).unwrap();
+    let e = Pipeline::load(&cfg).unwrap_err().to_string();
+    assert!(e.contains("manifest.json") && e.contains("missing"), "{e}");
 }
 
 /// A spectrogram, an image and a frame condition for the synthetic graphs.

@@ -54,6 +54,8 @@ pub fn tool_bundle(engine: &str) -> (tempfile::TempDir, DaemonConfig) {
         policy_obs_tool(&manifest["dims"]).to_bytes(),
     )
     .unwrap();
+    // A bundle of its own: its manifest lists the replaced policy_obs.
+    awm_onnx::Manifest::seal(dir.path()).unwrap();
     let text = EMBEDDED_DEFAULT
         .replace(
             "model_dir = \"onnx/models/realtime\"",

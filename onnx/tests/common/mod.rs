@@ -239,6 +239,9 @@ pub fn policy_field_mean() -> Graph {
 pub fn write(dir: &Path, name: &str, g: &Graph) -> PathBuf {
     let p = dir.join(format!("{name}.onnx"));
     std::fs::write(&p, g.to_bytes()).unwrap();
+    // The folder is a bundle: its manifest lists every graph written so far (the pipeline
+    // refuses a bundle without one).
+    awm_onnx::Manifest::seal(dir).unwrap();
     p
 }
 
