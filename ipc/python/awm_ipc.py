@@ -406,7 +406,8 @@ def iceoryx_config(root: str):
 def open_node(root: str, name: str = "awm-py"):
     import iceoryx2 as iox2
 
-    os.makedirs(root, exist_ok=True)
+    # Owner only when it creates the root, like awm-ipc (never world-writable: issue 22).
+    os.makedirs(root, mode=0o700, exist_ok=True)
     return (
         iox2.NodeBuilder.new()
         .name(iox2.NodeName.new(name))

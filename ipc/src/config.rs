@@ -122,23 +122,124 @@ impl IpcSettings {
         Ok(config)
     }
 
-    /// Creates the root directory (and parents) if missing. Mode 0o1777 like `/tmp` when this
-    /// call creates it, so processes of other users can add their node files; a directory made by
-    /// systemd-tmpfiles or `RuntimeDirectory=` keeps the mode it was given.
+    /// Creates the root directory (and missing parents) if missing, with mode
+    /// [`CREATED_ROOT_MODE`] (owner only), then checks that the tree is this user's:
+    /// [`check_root_tree`]. A directory made by systemd (`RuntimeDirectory=`, tmpfiles) keeps the
+    /// mode it was given and must pass the same check.
     pub fn ensure_root_dir(&self) -> Result<(), IpcError> {
-        use std::os::unix::fs::PermissionsExt;
+        use std::os::unix::fs::DirBuilderExt;
         let p: &Path = &self.root_path;
-        if p.is_dir() {
-            return Ok(());
+        if std::fs::symlink_metadata(p).is_err() {
+            std::fs::DirBuilder::new()
+                .recursive(true)
+                .mode(CREATED_ROOT_MODE)
+                .create(p)
+                .map_err(|source| IpcError::RootDir {
+                    path: p.to_path_buf(),
+                    source,
+                })?;
         }
-        let err = |source| IpcError::RootDir {
-            path: p.to_path_buf(),
-            source,
-        };
-        std::fs::create_dir_all(p).map_err(err)?;
-        std::fs::set_permissions(p, std::fs::Permissions::from_mode(0o1777)).map_err(err)?;
-        Ok(())
+        check_root_tree(p)
     }
+}
+
+/// Mode of a root directory (and of its missing parents) that [`IpcSettings::ensure_root_dir`]
+/// creates itself: owner only. A root shared by a group is made by systemd
+/// (`RuntimeDirectoryMode=0770`, see `daemon/systemd/`).
+pub const CREATED_ROOT_MODE: u32 = 0o700;
+
+/// The effective uid of this process.
+pub(crate) fn euid() -> u32 {
+    // SAFETY: geteuid(2) has no preconditions and cannot fail.
+    unsafe { libc::geteuid() }
+}
+
+fn stat(path: &Path, follow: bool) -> Result<Option<std::fs::Metadata>, IpcError> {
+    let r = if follow {
+        std::fs::metadata(path)
+    } else {
+        std::fs::symlink_metadata(path)
+    };
+    match r {
+        Ok(m) => Ok(Some(m)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(source) => Err(IpcError::Inspect {
+            path: path.to_path_buf(),
+            source,
+        }),
+    }
+}
+
+/// One directory of the iceoryx2 tree: a directory (not a symlink unless `follow`), owned by
+/// this process's effective uid or by root, and not writable by users outside its owner and
+/// group (`sticky_ok`: unless the sticky bit is set, like `/tmp`, for parents only).
+fn check_dir(
+    what: &'static str,
+    path: &Path,
+    meta: &std::fs::Metadata,
+    sticky_ok: bool,
+) -> Result<(), IpcError> {
+    use std::os::unix::fs::MetadataExt;
+    let me = euid();
+    let untrusted = |why: &'static str| IpcError::UntrustedDir {
+        what,
+        path: path.to_path_buf(),
+        owner: meta.uid(),
+        mode: meta.mode() & 0o7777,
+        euid: me,
+        why,
+    };
+    if !meta.is_dir() {
+        return Err(untrusted("not a directory"));
+    }
+    if meta.uid() != me && meta.uid() != 0 {
+        return Err(untrusted("owned by another user"));
+    }
+    let others_write = meta.mode() & 0o002 != 0;
+    let sticky = meta.mode() & 0o1000 != 0;
+    if others_write && !(sticky_ok && sticky) {
+        return Err(untrusted("writable by users outside its owner and group"));
+    }
+    Ok(())
+}
+
+/// Checks that nobody but this user (and its group, and root) can have planted or can change
+/// awm's iceoryx2 state under `root`, which must exist:
+///
+/// * `root` itself, and its `nodes/` and `services/` subfolders where they exist (iceoryx2 makes
+///   them), must be directories owned by this process's effective uid or by root, and not
+///   writable by other users (sticky or not: in a world-writable root anybody can create
+///   `nodes/` first and lock every awm process out);
+/// * every parent of `root` must be owned by this uid or root and, if others may write to it,
+///   be sticky like `/tmp` (else its owner could swap `root` for a directory of their own).
+///
+/// The error names the path, its owner and its mode.
+pub fn check_root_tree(root: &Path) -> Result<(), IpcError> {
+    let real = std::fs::canonicalize(root).map_err(|source| IpcError::Inspect {
+        path: root.to_path_buf(),
+        source,
+    })?;
+    let meta = stat(&real, true)?.ok_or_else(|| IpcError::Inspect {
+        path: real.clone(),
+        source: std::io::ErrorKind::NotFound.into(),
+    })?;
+    for parent in real.ancestors().skip(1) {
+        if let Some(m) = stat(parent, true)? {
+            check_dir("root's parent", parent, &m, true)?;
+        }
+    }
+    check_dir("root", &real, &meta, false)?;
+    let defaults = Config::default();
+    for (what, sub) in [
+        ("node directory", defaults.global.node.directory),
+        ("service directory", defaults.global.service.directory),
+    ] {
+        let p = real.join(sub.to_string());
+        if let Some(m) = stat(&p, false)? {
+            check_dir(what, &p, &m, false)?;
+        }
+    }
+    Ok(())
 }
 
 /// A node of a dead process whose resources were (or could not be) removed.

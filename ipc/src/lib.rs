@@ -31,7 +31,9 @@ pub mod config;
 pub mod msg;
 pub mod services;
 
-pub use config::{AwmNode, CleanupReport, DeadNode, IpcSettings, cleanup_dead_nodes};
+pub use config::{
+    AwmNode, CleanupReport, DeadNode, IpcSettings, check_root_tree, cleanup_dead_nodes,
+};
 pub use msg::*;
 
 /// The iceoryx2 service flavour awm uses: inter-process, one thread per port (not `Sync`).
@@ -113,7 +115,7 @@ pub enum IpcError {
     },
     /// The iceoryx2 root directory could not be created.
     #[error(
-        "cannot create the iceoryx2 root directory {path} ({source}); create it (systemd-tmpfiles, \
+        "cannot create the iceoryx2 root directory {path} ({source}); create it (the units' \
          RuntimeDirectory=) or set AWM_IPC_ROOT to a writable directory shared by all awm processes"
     )]
     RootDir {
@@ -121,6 +123,65 @@ pub enum IpcError {
         path: std::path::PathBuf,
         /// The I/O error.
         source: std::io::Error,
+    },
+    /// A file or directory of the iceoryx2 tree could not be inspected.
+    #[error("cannot inspect {path} (iceoryx2 root tree): {source}")]
+    Inspect {
+        /// The path.
+        path: std::path::PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// A directory of the iceoryx2 tree (the root, a parent of it, `nodes/`, `services/`) that
+    /// another local user may have created or can write: using it would let them lock awm out or
+    /// squat its services.
+    #[error(
+        "iceoryx2 {what} {path} is {why} (owner uid {owner}, mode {mode:04o}; this process is \
+         uid {euid}): awm uses only directories owned by its own user or root and not writable by \
+         other users; remove it if another user planted it, fix its owner/mode, or set AWM_IPC_ROOT \
+         to a directory of this user"
+    )]
+    UntrustedDir {
+        /// "root", "root's parent", "node directory", "service directory".
+        what: &'static str,
+        /// The directory.
+        path: std::path::PathBuf,
+        /// Its owner's uid.
+        owner: u32,
+        /// Its permission bits (with setuid/setgid/sticky).
+        mode: u32,
+        /// This process's effective uid.
+        euid: u32,
+        /// What is wrong.
+        why: &'static str,
+    },
+    /// An existing service that belongs to another user: its static config file, or a node
+    /// registered at it, is owned by another uid. Joining it would silently connect to whatever
+    /// that user publishes (or receive nothing).
+    #[error(
+        "service {service} is held by another user: {what} {path} is owned by uid {owner}, this \
+         process is uid {euid}; refusing to join it (another local user may be squatting the \
+         name: stop that user's process and remove the file)"
+    )]
+    ServiceSquatted {
+        /// Full service name.
+        service: String,
+        /// "its static config", "its node <id> (pid <pid>)".
+        what: String,
+        /// The file or node directory.
+        path: std::path::PathBuf,
+        /// Its owner's uid.
+        owner: u32,
+        /// This process's effective uid.
+        euid: u32,
+    },
+    /// The nodes registered at a service could not be listed.
+    #[error("listing the nodes of service {service}: {source}")]
+    ServiceNodes {
+        /// Full service name.
+        service: String,
+        /// iceoryx2's error.
+        source: iceoryx2::node::NodeListFailure,
     },
     /// The node could not be created.
     #[error("creating iceoryx2 node {name:?} under {root}: {source}")]

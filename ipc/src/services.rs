@@ -5,14 +5,30 @@
 //! starts first creates the service and every other one opens it with the same requirements; a
 //! peer built with other limits or another schema fails loudly (`IncompatibleTypes`,
 //! `DoesNotSupportRequested...`) instead of connecting.
+//!
+//! A service that already exists must be this user's: before and after opening it, the opener
+//! checks the owner of the service's static config file (`<root>/services/iox2_<hash>.service`,
+//! written by the process that created the service, mode 0400), and refuses a service created by
+//! another uid (root excepted) with [`IpcError::ServiceSquatted`] instead of silently joining a
+//! squatter's service.
 
 use core::fmt::Debug;
+use std::ffi::OsStr;
+use std::os::unix::ffi::OsStrExt;
+use std::os::unix::fs::MetadataExt;
+use std::path::PathBuf;
 
+use iceoryx2::config::Config;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::prelude::{AllocationStrategy, PortFactory as _, ServiceName, ZeroCopySend};
+use iceoryx2::prelude::{
+    AllocationStrategy, MessagingPattern, PortFactory as _, SemanticString, ServiceName,
+    ZeroCopySend,
+};
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+use iceoryx2::service::service_hash::ServiceHash;
 
+use crate::config::euid;
 use crate::msg::*;
 use crate::{AwmNode, IpcError, Svc};
 
@@ -202,18 +218,90 @@ macro_rules! apply_limits {
     };
 }
 
-/// Opens (or creates) the service of `T` with [`Message::SPEC`]'s limits.
+/// The hash iceoryx2 names a publish-subscribe service's files after.
+pub fn service_hash(name: &ServiceName) -> ServiceHash {
+    ServiceHash::new::<<Svc as iceoryx2::service::Service>::ServiceNameHasher>(
+        name,
+        MessagingPattern::PublishSubscribe,
+    )
+}
+
+/// Where iceoryx2 0.10 keeps the static config of the service with `hash` under `config`'s root:
+/// `<root>/services/<prefix><hash><suffix>` (`iox2_<hash>.service` with the defaults).
+pub fn static_config_path(config: &Config, hash: &ServiceHash) -> PathBuf {
+    let g = &config.global;
+    let mut file = Vec::new();
+    file.extend_from_slice(g.prefix.as_bytes());
+    file.extend_from_slice(hash.as_str().as_bytes());
+    file.extend_from_slice(g.service.static_config_storage_suffix.as_bytes());
+    PathBuf::from(OsStr::from_bytes(g.service_dir().as_bytes())).join(OsStr::from_bytes(&file))
+}
+
+/// `Ok(true)` if the service's static config exists and belongs to this user (or root),
+/// `Ok(false)` if it does not exist, [`IpcError::ServiceSquatted`] if another uid created it.
+fn check_owner(node: &AwmNode, service: &str, hash: &ServiceHash) -> Result<bool, IpcError> {
+    let path = static_config_path(node.node().config(), hash);
+    let meta = match std::fs::symlink_metadata(&path) {
+        Ok(m) => m,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(false),
+        Err(source) => return Err(IpcError::Inspect { path, source }),
+    };
+    let me = euid();
+    if meta.uid() != me && meta.uid() != 0 {
+        return Err(IpcError::ServiceSquatted {
+            service: service.to_string(),
+            what: "its static config".to_string(),
+            path,
+            owner: meta.uid(),
+            euid: me,
+        });
+    }
+    Ok(true)
+}
+
+/// Opens (or creates) the service `full`/`name` with `open_or_create`, refusing a service that
+/// another user created (checked before, so that a squatter's service is named rather than
+/// iceoryx2's permission error, and after, on the file the opened service really uses).
+fn open_checked<F: iceoryx2::prelude::PortFactory>(
+    node: &AwmNode,
+    full: String,
+    name: &ServiceName,
+    open_or_create: impl FnOnce() -> Result<
+        F,
+        iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError,
+    >,
+) -> Result<F, IpcError> {
+    check_owner(node, &full, &service_hash(name))?;
+    let factory = open_or_create().map_err(|source| IpcError::Service {
+        service: full.clone(),
+        source,
+    })?;
+    if !check_owner(node, &full, factory.service_hash())? {
+        return Err(IpcError::Inspect {
+            path: static_config_path(node.node().config(), factory.service_hash()),
+            source: std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                format!(
+                    "the static config of the open service {full} is not where awm-ipc looks for \
+                     it (has iceoryx2's file layout changed?)"
+                ),
+            ),
+        });
+    }
+    Ok(factory)
+}
+
+/// Opens (or creates) the service of `T` with [`Message::SPEC`]'s limits; a service created by
+/// another user is refused ([`IpcError::ServiceSquatted`]).
 pub fn open<T: Message>(node: &AwmNode) -> Result<Service<T>, IpcError> {
     let spec = T::SPEC;
     let (full, name) = service_name(node, &spec)?;
-    apply_limits!(
-        node.node().service_builder(&name).publish_subscribe::<T>(),
-        spec
-    )
-    .open_or_create()
-    .map_err(|source| IpcError::Service {
-        service: full,
-        source,
+    open_checked(node, full, &name, || {
+        apply_limits!(
+            node.node().service_builder(&name).publish_subscribe::<T>(),
+            spec
+        )
+        .open_or_create()
     })
 }
 
@@ -245,17 +333,15 @@ pub fn telemetry(node: &AwmNode) -> Result<Service<Telemetry>, IpcError> {
 /// `awm/camera`: user header [`CameraFrameHeader`], payload a `[u8]` slice.
 pub fn camera(node: &AwmNode) -> Result<CameraService, IpcError> {
     let (full, name) = service_name(node, &CAMERA)?;
-    apply_limits!(
-        node.node()
-            .service_builder(&name)
-            .publish_subscribe::<[u8]>()
-            .user_header::<CameraFrameHeader>(),
-        CAMERA
-    )
-    .open_or_create()
-    .map_err(|source| IpcError::Service {
-        service: full,
-        source,
+    open_checked(node, full, &name, || {
+        apply_limits!(
+            node.node()
+                .service_builder(&name)
+                .publish_subscribe::<[u8]>()
+                .user_header::<CameraFrameHeader>(),
+            CAMERA
+        )
+        .open_or_create()
     })
 }
 
