@@ -17,13 +17,17 @@ fn root() -> PathBuf {
         .to_path_buf()
 }
 
-/// The project's Python (scripts/setup-python), or None with a SKIP line where it is missing.
+/// The project's Python (scripts/setup-python), or None with a SKIP line where it is missing (a
+/// failure under `CI=true`: `awm_tests::skip_or_fail`).
 fn venv_python() -> Option<PathBuf> {
     let py = root().join(".venv/bin/python");
     if py.exists() {
         Some(py)
     } else {
-        eprintln!("SKIP: {} missing (scripts/setup-python)", py.display());
+        awm_tests::skip_or_fail(format!(
+            "{} missing (scripts/setup-python): the bench script was NOT run",
+            py.display()
+        ));
         None
     }
 }

@@ -150,7 +150,10 @@ fn malformed_config_refuses_to_start_naming_key_and_file() {
 fn the_mock_arm_moves_under_awmd() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let Some(arm) = awm_tests::bin_if_built("awm-arm") else {
-        eprintln!("SKIPPED: awm-arm is not built next to the test binary (cargo build -p awm-arm)");
+        awm_tests::skip_or_fail(
+            "awm-arm is not built next to the test binary (cargo build -p awm-arm): \
+             the mock arm under awmd was NOT tested",
+        );
         return;
     };
     let env = IpcEnv::new("arm");

@@ -439,6 +439,10 @@ fn the_engine_can_be_chosen() {
         ])));
         assert_eq!(o["engine"], "onnxruntime");
         assert_eq!(o["per_trial"][0]["seed"], v["per_trial"][0]["seed"]);
+    } else {
+        awm_tests::skip_or_fail(
+            "(partial) ORT_DYLIB_PATH is not set: `--engine onnxruntime` NOT tested",
+        );
     }
     let bad = eval(&["--trials", "1", "--models", m, "--engine", "cuda"]);
     assert!(!bad.status.success());

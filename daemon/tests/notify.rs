@@ -273,7 +273,9 @@ fn unit_files_pass_check_units() {
             .output()
             .is_err()
     {
-        eprintln!("!!! SKIPPED unit_files_pass_check_units: systemd-analyze is not installed !!!");
+        awm_tests::skip_or_fail(
+            "systemd-analyze is not installed: unit_files_pass_check_units NOT tested",
+        );
         return;
     }
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/check-units");

@@ -516,14 +516,14 @@ const TICK_ALLOC_CHILD: &str = "AWM_TICK_ALLOC_CHILD";
 /// allocates nothing after warm-up. The engine must not either, so this runs on ONNX Runtime
 /// (0 Rust allocations per run, `onnx/README.md`; tract allocates inside every run), in a child
 /// process because a process has one engine and the other tests here use tract. Without
-/// `ORT_DYLIB_PATH` (set by `scripts/test`) it is skipped loudly.
+/// `ORT_DYLIB_PATH` (set by `scripts/test`) it is skipped loudly (a failure under `CI=true`).
 #[test]
 fn the_tick_body_allocates_nothing_after_warm_up() {
     if std::env::var_os(TICK_ALLOC_CHILD).is_none() {
         if std::env::var_os("ORT_DYLIB_PATH").is_none() {
-            eprintln!(
-                "\n*** SKIP: ORT_DYLIB_PATH is not set: the tick body's allocations were NOT \
-                 measured (scripts/test sets it) ***\n"
+            awm_tests::skip_or_fail(
+                "ORT_DYLIB_PATH is not set: the tick body's allocations were NOT measured \
+                 (scripts/test sets it)",
             );
             return;
         }

@@ -21,7 +21,8 @@
 //!   per-run count;
 //! - `tract`: the tract engine (its counts include Rust allocations of ort-tract and tract).
 //!
-//! The ONNX Runtime cases need `ORT_DYLIB_PATH`; without it they print a loud SKIP and pass.
+//! The ONNX Runtime cases need `ORT_DYLIB_PATH`; without it they print a loud SKIP and pass, or
+//! fail under `CI=true` (`awm_tests::skip_or_fail`).
 
 use std::ffi::{CString, c_char, c_void};
 use std::path::{Path, PathBuf};
@@ -55,10 +56,10 @@ fn ort_path() -> Option<PathBuf> {
 }
 
 fn loud_skip(what: &str) {
-    eprintln!(
-        "\n*** SKIP: ORT_DYLIB_PATH is not set: {what} was NOT measured ***\n\
-         *** set it to libonnxruntime.so.1.31.1 from the PyPI wheel onnxruntime==1.31.1 ***\n"
-    );
+    awm_tests::skip_or_fail(format!(
+        "ORT_DYLIB_PATH is not set: {what} was NOT measured \
+         (set it to libonnxruntime.so.1.31.1 from the PyPI wheel onnxruntime==1.31.1)"
+    ));
 }
 
 /// Runs each graph `n` times after the pipeline's warm-up and returns the counts per run.

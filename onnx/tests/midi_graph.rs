@@ -223,15 +223,9 @@ fn bundled_midi_world_model_matches_onnxruntime_on_both_engines() {
     if ort_path().is_some() {
         run_child("onnxruntime");
     } else {
-        loud(
-            "\n*** SKIP (partial): ORT_DYLIB_PATH is not set: the MIDI world model ran on tract only; \
-             ONNX Runtime NOT tested ***\n",
+        awm_tests::skip_or_fail(
+            "(partial) ORT_DYLIB_PATH is not set: the MIDI world model ran on tract only; \
+             ONNX Runtime NOT tested",
         );
     }
-}
-
-/// Written straight to the process's stderr, past the test harness's capture.
-fn loud(msg: &str) {
-    use std::io::Write;
-    let _ = writeln!(std::io::stderr(), "{msg}");
 }

@@ -1,5 +1,6 @@
 //! The ONNX Runtime engine (needs `ORT_DYLIB_PATH`; without it every test here prints a loud SKIP
-//! and passes). This process installs ONNX Runtime; ort's API is process-global.
+//! and passes, or fails under `CI=true`: `awm_tests::skip_or_fail`). This process installs ONNX
+//! Runtime; ort's API is process-global.
 
 mod common;
 
@@ -23,9 +24,9 @@ fn cfg() -> Option<EngineConfig> {
             ..EngineConfig::default()
         }),
         _ => {
-            loud(
-                "\n*** SKIP: ORT_DYLIB_PATH is not set: the ONNX Runtime engine was NOT tested ***\n\
-                 *** set it to libonnxruntime.so.1.31.1 from the PyPI wheel onnxruntime==1.31.1 ***\n",
+            awm_tests::skip_or_fail(
+                "ORT_DYLIB_PATH is not set: the ONNX Runtime engine was NOT tested \
+                 (set it to libonnxruntime.so.1.31.1 from the PyPI wheel onnxruntime==1.31.1)",
             );
             None
         }
@@ -174,10 +175,4 @@ fn run_and_tick_allocate_nothing_on_the_rust_side() {
         n, 0,
         "Rust allocations in 10 ticks of 3 policy samples with a prefix and the tool position"
     );
-}
-
-/// Written straight to the process's stderr, past the test harness's capture.
-fn loud(msg: &str) {
-    use std::io::Write;
-    let _ = writeln!(std::io::stderr(), "{msg}");
 }

@@ -47,7 +47,9 @@ fn a_library_that_is_not_onnx_runtime() {
     .into_iter()
     .map(PathBuf::from)
     .find(|p| p.exists()) else {
-        eprintln!("SKIP: no libm.so.6 found");
+        awm_tests::skip_or_fail(
+            "no libm.so.6 found: loading a library that is not ONNX Runtime NOT tested",
+        );
         return;
     };
     let s = init(libm).to_string();

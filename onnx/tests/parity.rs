@@ -194,8 +194,9 @@ fn engines() -> Vec<&'static str> {
     if ort_path().is_some() {
         vec!["tract", "onnxruntime"]
     } else {
-        loud(
-            "\n*** SKIP (partial): ORT_DYLIB_PATH is not set: only tract is checked; tract vs ONNX Runtime parity NOT tested ***\n",
+        awm_tests::skip_or_fail(
+            "(partial) ORT_DYLIB_PATH is not set: only tract is checked; \
+             tract vs ONNX Runtime parity NOT tested",
         );
         vec!["tract"]
     }
@@ -245,8 +246,8 @@ fn bundled_graphs_match_pytorch_and_each_other() {
     }
     let models = bundled();
     let Some((files, _)) = manifest(&models) else {
-        loud(&format!(
-            "\n*** SKIP: {} has no manifest.json: bundled-graph parity NOT tested ***\n",
+        awm_tests::skip_or_fail(format!(
+            "{} has no manifest.json: bundled-graph parity NOT tested",
             models.display()
         ));
         return;
@@ -268,8 +269,8 @@ fn bundled_graphs_match_pytorch_and_each_other() {
                 assert!(o.path().join("tick.actions.out.npy").exists());
             }
         } else {
-            loud(&format!(
-                "\n*** SKIP (partial): no {}/parity.json: PyTorch parity NOT tested ***\n",
+            awm_tests::skip_or_fail(format!(
+                "(partial) no {}/parity.json: PyTorch parity NOT tested",
                 fixtures.display()
             ));
         }
@@ -277,10 +278,4 @@ fn bundled_graphs_match_pytorch_and_each_other() {
     if outs.len() == 2 {
         compare_dirs("bundled tract vs ort", outs[0].path(), outs[1].path());
     }
-}
-
-/// Written straight to the process's stderr, past the test harness's capture.
-fn loud(msg: &str) {
-    use std::io::Write;
-    let _ = writeln!(std::io::stderr(), "{msg}");
 }

@@ -1,7 +1,8 @@
 //! Helpers of the multi-process tests (`tests/tests/`, and crates' own multi-process tests such
 //! as `arm/tests/`): finding (and building) the workspace's binaries and scripts, temporary
-//! folders, child processes that die with the test, a private iceoryx2 root per test, and a
-//! watcher of the arm driver's `ArmState`.
+//! folders, child processes that die with the test, a private iceoryx2 root per test, a
+//! watcher of the arm driver's `ArmState`, and [`skip_or_fail`]: the one way a test of the
+//! workspace skips for a missing dependency (a loud SKIP locally, a failure under `CI=true`).
 
 use std::io::Read as _;
 use std::path::{Path, PathBuf};
@@ -49,6 +50,40 @@ pub fn bin(name: &str) -> PathBuf {
 pub fn bin_if_built(name: &str) -> Option<PathBuf> {
     let path = profile_dir().join(name);
     path.exists().then_some(path)
+}
+
+/// Whether this run is CI's: `CI` is set to anything but empty, `0`, `false` or `no` (GitHub and
+/// GitLab set `CI=true`, and so does `.ci/run`).
+pub fn in_ci() -> bool {
+    ci_is_on(std::env::var("CI").ok().as_deref())
+}
+
+/// [`in_ci`] for a value of `CI` (`None`: unset).
+fn ci_is_on(value: Option<&str>) -> bool {
+    value.is_some_and(|v| {
+        !matches!(
+            v.trim().to_ascii_lowercase().as_str(),
+            "" | "0" | "false" | "no"
+        )
+    })
+}
+
+/// A test that cannot check what it says because something it needs is missing: `reason` names
+/// what is missing and what was therefore not tested. Outside CI it writes a loud
+/// `*** SKIP: <reason> ***` straight to the process's stderr (past the test harness's capture,
+/// so it shows in `cargo test`'s output although the test passes) and returns; the caller then
+/// returns (or goes on with the part it can check). Under CI ([`in_ci`]) it panics with the same
+/// reason: a CI run never passes a test that did not run (tests/README.md, "Skips").
+#[track_caller]
+pub fn skip_or_fail(reason: impl std::fmt::Display) {
+    use std::io::Write as _;
+    if in_ci() {
+        panic!(
+            "{reason}\n(CI is set: a test whose dependency is missing fails instead of being \
+             skipped; tests/README.md, \"Skips\")"
+        );
+    }
+    let _ = writeln!(std::io::stderr(), "\n*** SKIP: {reason} ***\n");
 }
 
 /// When [`cargo_bin`] runs `cargo build`.
@@ -449,5 +484,21 @@ pub fn eventually<T>(within: Duration, mut cond: impl FnMut() -> Option<T>) -> O
             return None;
         }
         std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::ci_is_on;
+
+    #[test]
+    fn ci_is_on_for_true_and_any_other_word_and_off_for_unset_empty_0_false_no() {
+        for on in ["true", "TRUE", "1", "yes", "gitlab"] {
+            assert!(ci_is_on(Some(on)), "CI={on}");
+        }
+        for off in ["", " ", "0", "false", "False", "no"] {
+            assert!(!ci_is_on(Some(off)), "CI={off:?}");
+        }
+        assert!(!ci_is_on(None));
     }
 }

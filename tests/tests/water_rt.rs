@@ -169,10 +169,10 @@ const VIRTUAL_FIELDS: [&str; 22] = [
 fn one_real_time_trial_is_decided_with_the_arm_commanded_and_every_process_stopped() {
     let models = root().join("onnx/models/water");
     if !models.join("manifest.json").is_file() {
-        eprintln!(
-            "SKIPPED: {} is not there (train it: onnx/python/train_water.py)",
+        awm_tests::skip_or_fail(format!(
+            "{} is not there (train it: onnx/python/train_water.py): the real-time trial was NOT run",
             models.display()
-        );
+        ));
         return;
     }
     // `awm` finds awmd, awm-arm and awm-water-scene next to itself.
