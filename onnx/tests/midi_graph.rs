@@ -161,6 +161,7 @@ fn child_run() {
         &Contract::embedded().unwrap(),
         GraphId::MidiWorldModel,
         &path,
+        None,
     )
     .unwrap();
     eprintln!(

@@ -65,19 +65,19 @@ fn graphs_run_nan_is_detected_and_det_is_supported() {
     let contract = Contract::embedded().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let p = write(dir.path(), "audio_encoder", &audio_encoder());
-    let mut s = GraphSession::load(rt, &c, &contract, GraphId::AudioEncoder, &p).unwrap();
+    let mut s = GraphSession::load(rt, &c, &contract, GraphId::AudioEncoder, &p, None).unwrap();
     assert_eq!(s.provider(), &Provider::Cpu);
     let x: Vec<f32> = (0..(T_IN * M)).map(|i| i as f32).collect();
     s.set_input(0, &x).unwrap();
     s.run().unwrap();
     assert_eq!(s.output(0)[7], 3.5);
     let p = write(dir.path(), "image_encoder", &image_encoder(true));
-    let mut s = GraphSession::load(rt, &c, &contract, GraphId::ImageEncoder, &p).unwrap();
+    let mut s = GraphSession::load(rt, &c, &contract, GraphId::ImageEncoder, &p, None).unwrap();
     s.input_mut(0).fill(-1.0);
     assert!(matches!(s.run(), Err(TickError::NonFinite(n)) if n.graph == GraphId::ImageEncoder));
     // tract rejects Det at load; ONNX Runtime runs it.
     let p = write(dir.path(), "image_encoder_det", &image_encoder_det());
-    GraphSession::load(rt, &c, &contract, GraphId::ImageEncoder, &p).unwrap();
+    GraphSession::load(rt, &c, &contract, GraphId::ImageEncoder, &p, None).unwrap();
 }
 
 #[test]
@@ -93,6 +93,7 @@ fn cuda_is_tried_and_falls_back_to_cpu() {
         &Contract::embedded().unwrap(),
         GraphId::PolicyObs,
         &p,
+        None,
     )
     .unwrap();
     eprintln!("provider with cuda = true: {:?}", s.provider());

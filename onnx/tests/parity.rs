@@ -79,7 +79,7 @@ fn child_dump() {
     let fixtures = models.join("parity");
     for (g, path) in &files {
         let id = GraphId::from_name(g).expect("graph name");
-        let mut s = GraphSession::load(rt, &cfg, &contract, id, path).unwrap();
+        let mut s = GraphSession::load(rt, &cfg, &contract, id, path, None).unwrap();
         let mut noise = Noise::new(id as u64 + 1);
         for (i, (name, shape)) in s.meta().inputs.clone().iter().enumerate() {
             let f = fixtures.join(format!("{g}.{name}.in.npy"));
@@ -208,21 +208,8 @@ fn engines_agree_on_the_tiny_graphs() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
+    // Writes the graphs and their manifest (file names and SHA-256).
     common::write_all(dir.path(), false);
-    let graphs: serde_json::Map<String, serde_json::Value> = GraphId::ALL
-        .iter()
-        .map(|g| {
-            (
-                g.name().to_string(),
-                serde_json::json!({"file": format!("{}.onnx", g.name())}),
-            )
-        })
-        .collect();
-    std::fs::write(
-        dir.path().join("manifest.json"),
-        serde_json::json!({"graphs": graphs}).to_string(),
-    )
-    .unwrap();
     let engines = engines();
     let outs: Vec<tempfile::TempDir> = engines
         .iter()
