@@ -49,6 +49,22 @@
 //! * Capture overruns (xruns) are recovered by cpal itself; they are reported as a
 //!   [`SourceEvent::StreamError`] (with a count) but do not reopen the device. Any other stream
 //!   error reopens it.
+//! * Every reopen reports a gap to the ring ([`RingProducer::report_lost`] of 0 samples): the
+//!   front end restarts its chain, as the new stream does not continue the old one's signal.
+//! * Counters for whoever watches the source: [`DeviceSource::stats`] ([`DeviceStats`]).
+//!
+//! # Runaway streams
+//!
+//! A device that delivers faster than its clock (a broken driver; the ALSA `file` plugin once
+//! its FIFO has no writer left: every read returns at once with stale data) is not a
+//! microphone. The data callback checks each buffer against the nominal rate (`Pace`: a credit
+//! of `max(4 buffers, 100 ms)` of frames refilled at the sample rate, plus a one-off 2 s
+//! allowance in the stream's first second for a backlog); the first buffer beyond it trips the
+//! stream: it and every later buffer are refused and counted (`runaway_frames`), what was
+//! pushed before is disowned ([`RingProducer::disown_pushed`]: the front end marks those frames
+//! bad), and the supervisor drops the stream and reopens it with back-off as after any stream
+//! error. Opening a FIFO-fed `file` PCM blocks until the FIFO has a writer again, so with the
+//! FIFO the reopen completes when the writer comes back.
 
 use std::fmt;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -270,6 +286,140 @@ impl Backoff {
     pub fn reset(&mut self) {
         self.next = self.initial;
         self.attempt = 0;
+    }
+}
+
+/// Counters of a [`DeviceSource`], shared with whoever watches it (all atomics; the data
+/// callback only adds to them).
+#[derive(Debug, Default)]
+pub struct DeviceStats {
+    /// Frames pushed into the ring (all streams).
+    pub frames: AtomicU64,
+    /// Streams opened (the first one and every reopen).
+    pub opens: AtomicU64,
+    /// Capture overruns (xruns) the backend recovered from.
+    pub xruns: AtomicU64,
+    /// Fatal stream errors (each one drops the stream and reopens it with back-off), runaway
+    /// streams included.
+    pub stream_errors: AtomicU64,
+    /// Frames refused because the device delivered them faster than its clock allows (see
+    /// [`DeviceSource`], "Runaway streams").
+    pub runaway_frames: AtomicU64,
+    /// A stream is open and delivering now.
+    pub streaming: AtomicBool,
+}
+
+/// A snapshot of [`DeviceStats`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DeviceCounts {
+    /// See [`DeviceStats::frames`].
+    pub frames: u64,
+    /// See [`DeviceStats::opens`].
+    pub opens: u64,
+    /// See [`DeviceStats::xruns`].
+    pub xruns: u64,
+    /// See [`DeviceStats::stream_errors`].
+    pub stream_errors: u64,
+    /// See [`DeviceStats::runaway_frames`].
+    pub runaway_frames: u64,
+    /// See [`DeviceStats::streaming`].
+    pub streaming: bool,
+}
+
+impl DeviceStats {
+    /// The counters now.
+    pub fn counts(&self) -> DeviceCounts {
+        let l = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        DeviceCounts {
+            frames: l(&self.frames),
+            opens: l(&self.opens),
+            xruns: l(&self.xruns),
+            stream_errors: l(&self.stream_errors),
+            runaway_frames: l(&self.runaway_frames),
+            streaming: self.streaming.load(Ordering::Relaxed),
+        }
+    }
+}
+
+impl fmt::Display for DeviceCounts {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "frames={} opens={} xruns={} stream_errors={} runaway_frames={} streaming={}",
+            self.frames,
+            self.opens,
+            self.xruns,
+            self.stream_errors,
+            self.runaway_frames,
+            self.streaming
+        )
+    }
+}
+
+/// The data callback's check that a stream delivers no faster than its clock: a credit of
+/// frames that grows with the time between callbacks (at the nominal rate) up to a cap of
+/// `max(4 buffers, 100 ms)` (refilled 5 % above the nominal rate, for clock drift); a callback
+/// whose frames exceed the credit trips it, and a tripped
+/// pace refuses every later callback (the stream is reopened). In the first second after the
+/// first callback a one-off allowance of 2 s of frames absorbs a backlog (what a FIFO or a
+/// driver buffered before the stream started). Arithmetic only: no allocation, no syscall.
+#[derive(Debug, Clone)]
+pub(crate) struct Pace {
+    rate: u64,
+    first_ns: Option<u64>,
+    last_ns: u64,
+    credit: f64,
+    start_credit: f64,
+    tripped: bool,
+}
+
+impl Pace {
+    pub(crate) fn new(rate: u32) -> Self {
+        let rate = u64::from(rate.max(1));
+        Self {
+            rate,
+            first_ns: None,
+            last_ns: 0,
+            credit: 0.0,
+            start_credit: 2.0 * rate as f64,
+            tripped: false,
+        }
+    }
+
+    /// Whether `frames` handed over at `now_ns` are within the clock's pace.
+    pub(crate) fn admit(&mut self, now_ns: u64, frames: usize) -> bool {
+        if self.tripped {
+            return false;
+        }
+        let n = frames as f64;
+        let cap = (4.0 * n).max(self.rate as f64 / 10.0);
+        let first = match self.first_ns {
+            Some(f) => {
+                // Refilled 5 % faster than nominal: a device clock a little fast against
+                // CLOCK_MONOTONIC (ppm) never drains it.
+                let dt = now_ns.saturating_sub(self.last_ns) as f64 * 1e-9;
+                self.credit = (self.credit + dt * self.rate as f64 * 1.05).min(cap);
+                f
+            }
+            None => {
+                self.first_ns = Some(now_ns);
+                self.credit = cap;
+                now_ns
+            }
+        };
+        self.last_ns = now_ns;
+        if n <= self.credit {
+            self.credit -= n;
+            return true;
+        }
+        let short = n - self.credit;
+        if now_ns.saturating_sub(first) <= 1_000_000_000 && short <= self.start_credit {
+            self.start_credit -= short;
+            self.credit = 0.0;
+            return true;
+        }
+        self.tripped = true;
+        false
     }
 }
 
@@ -537,6 +687,7 @@ pub struct DeviceSource {
     info: SourceInfo,
     cfg: DeviceConfig,
     device: cpal::Device,
+    stats: Arc<DeviceStats>,
 }
 
 impl DeviceSource {
@@ -588,12 +739,18 @@ impl DeviceSource {
             },
             cfg,
             device,
+            stats: Arc::new(DeviceStats::default()),
         })
     }
 
     /// The configuration it was opened with.
     pub fn config(&self) -> &DeviceConfig {
         &self.cfg
+    }
+
+    /// Its counters (frames delivered, opens, xruns, stream errors, runaway frames).
+    pub fn stats(&self) -> Arc<DeviceStats> {
+        self.stats.clone()
     }
 }
 
@@ -615,6 +772,7 @@ impl AudioSource for DeviceSource {
             device: self.device,
             events,
             stop: stop.clone(),
+            stats: self.stats,
         };
         let name = supervisor.cfg.name.clone();
         let thread = thread::Builder::new()
@@ -649,15 +807,20 @@ struct StreamShared {
     message: Mutex<Option<String>>,
     /// Overruns cpal recovered from.
     xruns: AtomicU64,
+    /// Frames the data callback refused as faster than the clock ([`Pace`]).
+    runaway: AtomicU64,
+    stats: Arc<DeviceStats>,
     supervisor: Thread,
 }
 
 impl StreamShared {
-    fn new() -> Self {
+    fn new(stats: Arc<DeviceStats>) -> Self {
         Self {
             failed: AtomicBool::new(false),
             message: Mutex::new(None),
             xruns: AtomicU64::new(0),
+            runaway: AtomicU64::new(0),
+            stats,
             supervisor: thread::current(),
         }
     }
@@ -666,6 +829,7 @@ impl StreamShared {
     fn on_error(&self, e: cpal::Error) {
         if e.kind() == cpal::ErrorKind::Xrun {
             self.xruns.fetch_add(1, Ordering::Relaxed);
+            self.stats.xruns.fetch_add(1, Ordering::Relaxed);
             return;
         }
         self.fail(describe(&e));
@@ -744,14 +908,38 @@ where
     let channels = cfg.channels as usize;
     let channel = cfg.channel as usize;
     let rate = cfg.sample_rate as u64;
+    let mut pace = Pace::new(cfg.sample_rate);
+    let cb_shared = shared.clone();
     let data_cb = move |data: &cpal::Data, info: &cpal::InputCallbackInfo| {
-        // Real-time path: one vDSO clock read, arithmetic, and the lock-free ring push.
+        // Real-time path: one vDSO clock read, arithmetic, atomic counters and the lock-free
+        // ring push.
         let now = MonotonicClock::now();
         let (Some(samples), Some(ring)) = (data.as_slice::<T>(), lease.producer.as_mut()) else {
             return;
         };
-        let stamp = first_sample_stamp(now, samples.len() / channels, rate, info);
-        ring.push_iter(channel_samples(samples, channels, channel), stamp);
+        let frames = samples.len() / channels;
+        if !pace.admit(now.0, frames) {
+            // Faster than the clock: not the microphone. Refuse it, disown what the last
+            // callbacks let through, and let the supervisor reopen the stream.
+            if cb_shared
+                .runaway
+                .fetch_add(frames as u64, Ordering::Relaxed)
+                == 0
+            {
+                ring.disown_pushed();
+            }
+            cb_shared
+                .stats
+                .runaway_frames
+                .fetch_add(frames as u64, Ordering::Relaxed);
+            return;
+        }
+        let stamp = first_sample_stamp(now, frames, rate, info);
+        let n = ring.push_iter(channel_samples(samples, channels, channel), stamp);
+        cb_shared
+            .stats
+            .frames
+            .fetch_add(n as u64, Ordering::Relaxed);
     };
     let shared = shared.clone();
     let err_cb = move |e: cpal::Error| shared.on_error(e);
@@ -769,6 +957,7 @@ struct Supervisor {
     device: cpal::Device,
     events: EventSink,
     stop: Arc<AtomicBool>,
+    stats: Arc<DeviceStats>,
 }
 
 impl Supervisor {
@@ -782,6 +971,7 @@ impl Supervisor {
             &self.cfg.name,
             &self.events,
             &self.stop,
+            &self.stats,
             backoff,
             ready,
             |shared| self.open_stream(&home, shared),
@@ -797,11 +987,16 @@ impl Supervisor {
             name: self.cfg.name.clone(),
             why,
         };
-        let producer = home
+        let mut producer = home
             .lock()
             .unwrap_or_else(|e| e.into_inner())
             .take()
             .ok_or_else(|| err("the previous stream still holds the ring".into()))?;
+        if self.stats.opens.load(Ordering::Relaxed) > 0 {
+            // A reopen: the new stream does not continue the old one's signal, so the front end
+            // restarts its chain as after lost samples.
+            producer.report_lost(0);
+        }
         let lease = ProducerLease {
             producer: Some(producer),
             home: home.clone(),
@@ -831,17 +1026,21 @@ impl Supervisor {
 /// The supervisor loop, generic over the stream so that it can be tested without a device.
 /// `open` builds and starts a stream whose callbacks report to the given [`StreamShared`]; the
 /// stream stops when dropped. The first open's result goes to `ready`.
+#[allow(clippy::too_many_arguments)]
 fn supervise<S>(
     name: &str,
     events: &EventSink,
     stop: &AtomicBool,
+    stats: &Arc<DeviceStats>,
     mut backoff: Backoff,
     ready: SyncSender<Result<(), AudioError>>,
     mut open: impl FnMut(&Arc<StreamShared>) -> Result<S, AudioError>,
 ) {
-    let mut shared = Arc::new(StreamShared::new());
+    let mut shared = Arc::new(StreamShared::new(stats.clone()));
     let mut stream = match open(&shared) {
         Ok(s) => {
+            stats.opens.fetch_add(1, Ordering::Relaxed);
+            stats.streaming.store(true, Ordering::Relaxed);
             let _ = ready.send(Ok(()));
             s
         }
@@ -856,10 +1055,12 @@ fn supervise<S>(
     loop {
         let since = Instant::now();
         let failure = watch(name, events, stop, &shared);
+        stats.streaming.store(false, Ordering::Relaxed);
         drop(stream);
         let Some(message) = failure else {
             return;
         };
+        stats.stream_errors.fetch_add(1, Ordering::Relaxed);
         events.send(SourceEvent::StreamError {
             source: source(),
             message,
@@ -877,9 +1078,11 @@ fn supervise<S>(
             if !sleep_unless_stopped(delay, stop) {
                 return;
             }
-            shared = Arc::new(StreamShared::new());
+            shared = Arc::new(StreamShared::new(stats.clone()));
             match open(&shared) {
                 Ok(s) => {
+                    stats.opens.fetch_add(1, Ordering::Relaxed);
+                    stats.streaming.store(true, Ordering::Relaxed);
                     events.send(SourceEvent::Started { source: source() });
                     break s;
                 }
@@ -906,6 +1109,13 @@ fn watch(
         }
         if let Some(m) = shared.take_failure() {
             return Some(m);
+        }
+        let runaway = shared.runaway.load(Ordering::Relaxed);
+        if runaway > 0 {
+            return Some(format!(
+                "the device delivered {runaway} frame(s) faster than its clock allows (a broken \
+                 driver, or a FIFO whose writer is gone); refused, reopening"
+            ));
         }
         let xruns = shared.xruns.load(Ordering::Relaxed);
         if xruns != xruns_seen {
@@ -1041,7 +1251,15 @@ mod tests {
         let (ready_tx, ready_rx) = sync_channel(1);
         let stop2 = stop.clone();
         let t = thread::spawn(move || {
-            supervise("fake", &EventSink::new(tx), &stop2, backoff, ready_tx, open)
+            supervise(
+                "fake",
+                &EventSink::new(tx),
+                &stop2,
+                &Arc::new(DeviceStats::default()),
+                backoff,
+                ready_tx,
+                open,
+            )
         });
         let first = ready_rx.recv().unwrap();
         (stop, rx, first, t)
@@ -1159,6 +1377,44 @@ mod tests {
             t0.elapsed() < Duration::from_secs(50),
             "stop waited out the back-off"
         );
+    }
+
+    #[test]
+    fn pace_admits_the_clock_and_a_start_backlog_and_trips_on_a_runaway() {
+        let ms = 1_000_000u64;
+        // 10 ms buffers at 44.1 kHz, on time: always admitted.
+        let mut p = Pace::new(44_100);
+        for k in 0..500 {
+            assert!(p.admit(k * 10 * ms, 441), "buffer {k}");
+        }
+        // A backlog of 0.74 s right at the start (a FIFO's 64 KiB), then the clock.
+        let mut p = Pace::new(44_100);
+        for k in 0..74 {
+            assert!(p.admit(k * 10_000, 441), "backlog buffer {k}");
+        }
+        for k in 1..300 {
+            assert!(p.admit(k * 10 * ms, 441), "buffer {k}");
+        }
+        // After the first second, buffers coming every 10 µs: tripped within 100 ms of
+        // frames, and refused from then on even when the clock catches up.
+        let mut n = 0;
+        let t0 = 3_000 * ms;
+        while p.admit(t0 + n * 10_000, 441) {
+            n += 1;
+            assert!(n < 20, "a runaway stream was never refused");
+        }
+        assert!(!p.admit(t0 + 10_000 * ms, 441));
+        // A device clock 1 % fast, for a long time: admitted.
+        let mut p = Pace::new(44_100);
+        for k in 0..100_000u64 {
+            assert!(p.admit(k * 9_900_000, 441), "drifting buffer {k}");
+        }
+        // Jittered callbacks (two buffers at once, then a pause) stay admitted.
+        let mut p = Pace::new(48_000);
+        for k in 0..400u64 {
+            let t = (k / 2) * 20 * ms + (k % 2) * 10_000;
+            assert!(p.admit(t, 480), "jittered buffer {k}");
+        }
     }
 
     #[test]

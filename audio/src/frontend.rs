@@ -135,6 +135,57 @@ pub struct WorkerStats {
     pub gaps: u64,
     /// Samples the ring dropped in total.
     pub dropped_samples: u64,
+    /// Non-finite (NaN, ±Inf) input samples. Each is replaced by 0 before the resampler (so
+    /// the chain's state stays finite) and every frame within reach of it is marked bad in
+    /// the window ([`crate::window::SnapshotMeta::bad_frames`]).
+    pub nonfinite_samples: u64,
+    /// Frames written marked bad (non-finite or disowned input).
+    pub bad_frames: u64,
+    /// Times the source disowned what it had pushed ([`crate::ring::RingProducer::disown_pushed`]).
+    pub disowned: u64,
+    /// Episodes of silence longer than [`LevelWatch::silence_after_s`].
+    pub silence_episodes: u64,
+    /// Episodes of clipping longer than [`LevelWatch::clip_after_s`].
+    pub clip_episodes: u64,
+    /// The input is silent now (an episode is running).
+    pub silent_now: bool,
+    /// The input clips now (an episode is running).
+    pub clipping_now: bool,
+}
+
+/// What counts as a microphone delivering silence or clipping, on the input samples in blocks
+/// of the worker's chunk (10 ms): a block is *silent* when its peak `|x|` is at most
+/// `silence_level`, *clipped* when its peak reaches `clip_level`. An episode starts when the
+/// blocks have been silent (clipped) without a break for `silence_after_s` (`clip_after_s`)
+/// and is counted once ([`WorkerStats::silence_episodes`], [`WorkerStats::clip_episodes`]).
+/// A duration of 0 turns that check off.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LevelWatch {
+    /// Peak at or below which a block is silent (full scale 1.0).
+    pub silence_level: f32,
+    /// Seconds of silent blocks that make an episode (0 = off).
+    pub silence_after_s: f64,
+    /// Peak at or above which a block is clipped.
+    pub clip_level: f32,
+    /// Seconds of clipped blocks that make an episode (0 = off).
+    pub clip_after_s: f64,
+}
+
+impl LevelWatch {
+    /// Both checks off.
+    pub const OFF: LevelWatch = LevelWatch {
+        silence_level: 0.0,
+        silence_after_s: 0.0,
+        clip_level: 1.0,
+        clip_after_s: 0.0,
+    };
+}
+
+/// Input samples (absolute ring indices, inclusive) whose frames are bad.
+#[derive(Debug, Clone, Copy)]
+struct Poison {
+    lo: u64,
+    hi: u64,
 }
 
 /// Moves samples from the ring through the chain into the spectrogram window.
@@ -147,6 +198,15 @@ pub struct FrontendWorker {
     /// Ring index of the first sample since the last (re)start of the chain.
     base_index: u64,
     seen_overrun_events: u64,
+    seen_disowned: u64,
+    poison: Option<Poison>,
+    /// Input samples around a bad one whose frames are bad too: the resampler's reach.
+    margin: u64,
+    /// Input samples of one fbank frame (rounded up).
+    frame_in: u64,
+    watch: LevelWatch,
+    silent_run: u64,
+    clip_run: u64,
     stats: WorkerStats,
 }
 
@@ -159,6 +219,12 @@ impl FrontendWorker {
         chunk_len: usize,
     ) -> Self {
         let base_index = ring.read_index();
+        let in_rate = u64::from(frontend.input_rate());
+        let cfg = frontend.fbank_config();
+        let frame_in = (cfg.frame_length as u64 * in_rate).div_ceil(u64::from(FBANK_SAMPLE_RATE));
+        // The resampler's filter reaches `delay` each way; one block of slack on top.
+        let margin =
+            (frontend.resampler_delay_secs() * in_rate as f64).ceil() as u64 + (in_rate / 50) + 2;
         Self {
             ring,
             frontend,
@@ -166,8 +232,20 @@ impl FrontendWorker {
             chunk: vec![0.0; chunk_len.max(1)],
             base_index,
             seen_overrun_events: 0,
+            seen_disowned: 0,
+            poison: None,
+            margin,
+            frame_in,
+            watch: LevelWatch::OFF,
+            silent_run: 0,
+            clip_run: 0,
             stats: WorkerStats::default(),
         }
+    }
+
+    /// Watches the input level for silence and clipping ([`LevelWatch`]; off by default).
+    pub fn set_level_watch(&mut self, watch: LevelWatch) {
+        self.watch = watch;
     }
 
     /// The counters so far.
@@ -179,6 +257,51 @@ impl FrontendWorker {
     /// no lock, no syscall.
     pub fn poll(&mut self) -> u64 {
         self.poll_each(|_, _, _| {})
+    }
+
+    fn add_poison(&mut self, lo: u64, hi: u64) {
+        // Regions closer than 2 s merge (conservative: the clean samples between are bad too);
+        // a region older than that has long been emitted.
+        let far = 2 * u64::from(self.frontend.input_rate());
+        self.poison = Some(match self.poison {
+            Some(p) if lo <= p.hi.saturating_add(far) => Poison {
+                lo: p.lo.min(lo),
+                hi: p.hi.max(hi),
+            },
+            _ => Poison { lo, hi },
+        });
+    }
+
+    /// Watches the level of one block of input samples (all finite).
+    fn watch_level(&mut self, block: &[f32]) {
+        let w = self.watch;
+        let rate = f64::from(self.frontend.input_rate());
+        let peak = block.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+        let n = block.len() as u64;
+        if w.silence_after_s > 0.0 {
+            if peak <= w.silence_level {
+                self.silent_run += n;
+                if !self.stats.silent_now && self.silent_run as f64 >= w.silence_after_s * rate {
+                    self.stats.silent_now = true;
+                    self.stats.silence_episodes += 1;
+                }
+            } else {
+                self.silent_run = 0;
+                self.stats.silent_now = false;
+            }
+        }
+        if w.clip_after_s > 0.0 {
+            if peak >= w.clip_level {
+                self.clip_run += n;
+                if !self.stats.clipping_now && self.clip_run as f64 >= w.clip_after_s * rate {
+                    self.stats.clipping_now = true;
+                    self.stats.clip_episodes += 1;
+                }
+            } else {
+                self.clip_run = 0;
+                self.stats.clipping_now = false;
+            }
+        }
     }
 
     /// As [`FrontendWorker::poll`], and also hands each frame (its index since the last restart,
@@ -195,9 +318,36 @@ impl FrontendWorker {
                 self.frontend.reset();
                 self.base_index = self.ring.read_index();
             }
-            let (n, _) = self.ring.pop(&mut self.chunk);
+            let disowned = self.ring.disowned_before();
+            if disowned > self.seen_disowned {
+                // What the source pushed before this is suspect: the frames already computed
+                // from it and those still to come.
+                self.seen_disowned = disowned;
+                self.stats.disowned += 1;
+                self.window.mark_all_bad();
+                self.add_poison(0, disowned - 1);
+            }
+            let (n, first) = self.ring.pop(&mut self.chunk);
             if n == 0 {
                 break;
+            }
+            let mut bad_lo = None;
+            let mut bad_hi = 0;
+            for (i, x) in self.chunk[..n].iter_mut().enumerate() {
+                if !x.is_finite() {
+                    *x = 0.0;
+                    self.stats.nonfinite_samples += 1;
+                    bad_lo.get_or_insert(first + i as u64);
+                    bad_hi = first + i as u64;
+                }
+            }
+            if let Some(lo) = bad_lo {
+                self.add_poison(lo, bad_hi);
+            }
+            if self.watch.silence_after_s > 0.0 || self.watch.clip_after_s > 0.0 {
+                let chunk = std::mem::take(&mut self.chunk);
+                self.watch_level(&chunk[..n]);
+                self.chunk = chunk;
             }
             let Self {
                 ring,
@@ -206,17 +356,27 @@ impl FrontendWorker {
                 chunk,
                 base_index,
                 stats,
+                poison,
+                margin,
+                frame_in,
                 ..
             } = self;
             let in_rate = frontend.input_rate() as u64;
             let shift = frontend.fbank_config().frame_shift as u64;
             let base = *base_index;
+            let (poison, margin, frame_in) = (*poison, *margin, *frame_in);
             frontend.push(&chunk[..n], |index, frame| {
                 let first_out = index * shift;
                 let first_in = base + first_out * in_rate / FBANK_SAMPLE_RATE as u64;
                 let ts = ring.timestamp_of(first_in);
-                window.push(frame, ts);
+                let bad = poison.is_some_and(|p| {
+                    first_in.saturating_sub(margin) <= p.hi && first_in + frame_in + margin >= p.lo
+                });
+                window.push_marked(frame, ts, bad);
                 stats.frames += 1;
+                if bad {
+                    stats.bad_frames += 1;
+                }
                 on_frame(index, ts, frame);
             });
         }

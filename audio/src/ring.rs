@@ -29,6 +29,8 @@ struct Shared {
     anchor_seq: AtomicU64,
     anchor_index: AtomicU64,
     anchor_ns: AtomicU64,
+    /// Samples with an index below this were disowned by the producer (suspect input).
+    disowned_before: AtomicU64,
 }
 
 // SAFETY: a slot is written only by the single producer while it lies in [tail+cap, head) space
@@ -52,6 +54,7 @@ pub fn sample_ring(capacity: usize, sample_rate: u32) -> (RingProducer, RingCons
         anchor_seq: AtomicU64::new(0),
         anchor_index: AtomicU64::new(0),
         anchor_ns: AtomicU64::new(0),
+        disowned_before: AtomicU64::new(0),
     });
     (
         RingProducer {
@@ -133,6 +136,16 @@ impl RingProducer {
         s.overrun_events.fetch_add(1, Ordering::Relaxed);
     }
 
+    /// Disowns every sample pushed so far: the source found out that its recent input is not
+    /// the microphone's (e.g. a device that suddenly delivers faster than its clock). The
+    /// consumer ([`crate::frontend::FrontendWorker`]) marks every frame computed from them bad.
+    /// Wait-free, no allocation.
+    pub fn disown_pushed(&mut self) {
+        let s = &*self.shared;
+        let head = s.head.load(Ordering::Relaxed);
+        s.disowned_before.fetch_max(head, Ordering::Release);
+    }
+
     fn set_anchor(&self, index: u64, ts: Timestamp) {
         let s = &*self.shared;
         let seq = s.anchor_seq.load(Ordering::Relaxed);
@@ -190,6 +203,12 @@ impl RingConsumer {
             samples: self.shared.dropped.load(Ordering::Relaxed),
             events: self.shared.overrun_events.load(Ordering::Relaxed),
         }
+    }
+
+    /// Samples with an absolute index below this were disowned by the producer
+    /// ([`RingProducer::disown_pushed`]); 0 when none were.
+    pub fn disowned_before(&self) -> u64 {
+        self.shared.disowned_before.load(Ordering::Acquire)
     }
 
     /// Reads up to `out.len()` samples; returns how many, and the absolute index of the first.

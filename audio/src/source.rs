@@ -116,6 +116,25 @@ impl SourceHandle {
         self.shutdown();
     }
 
+    /// Stops delivery and waits up to `timeout` for the thread; `false` if it did not end in
+    /// time (e.g. blocked opening a device that does not answer), in which case it is left
+    /// running detached (it ends with the process).
+    pub fn stop_within(mut self, timeout: Duration) -> bool {
+        self.stop.store(true, Ordering::Release);
+        let Some(t) = self.thread.take() else {
+            return true;
+        };
+        let until = std::time::Instant::now() + timeout;
+        while !t.is_finished() {
+            if std::time::Instant::now() >= until {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let _ = t.join();
+        true
+    }
+
     /// Waits until a finite source has delivered everything.
     pub fn join(mut self) {
         if let Some(t) = self.thread.take() {

@@ -47,6 +47,11 @@ pub struct SnapshotMeta {
     pub oldest_ts: Timestamp,
     /// Retries needed (0 unless the reader was stalled).
     pub retries: u32,
+    /// Frames of the snapshot the writer marked bad ([`WindowWriter::push_marked`],
+    /// [`WindowWriter::mark_all_bad`]: computed from non-finite input samples, or from input the
+    /// source disowned); 0 for a clean window. A count from the newest bad frame on, so it is
+    /// never below the truth.
+    pub bad_frames: u64,
 }
 
 struct Shared {
@@ -57,6 +62,8 @@ struct Shared {
     stamps: Box<[AtomicU64]>,
     started: AtomicU64,
     published: AtomicU64,
+    /// 1 + index of the newest frame marked bad (0: none).
+    bad_end: AtomicU64,
 }
 
 /// Creates a window of `frames` × `bins` with `slack` extra slots for stalled readers.
@@ -75,6 +82,7 @@ pub fn spectrogram_window(
         stamps: (0..slots).map(|_| AtomicU64::new(0)).collect(),
         started: AtomicU64::new(0),
         published: AtomicU64::new(0),
+        bad_end: AtomicU64::new(0),
     });
     (
         WindowWriter {
@@ -100,8 +108,18 @@ impl std::fmt::Debug for WindowWriter {
 impl WindowWriter {
     /// Appends a frame (`bins` values; extra values are ignored, missing ones read as 0).
     pub fn push(&mut self, frame: &[f32], first_sample: Timestamp) {
+        self.push_marked(frame, first_sample, false);
+    }
+
+    /// As [`WindowWriter::push`]; `bad` marks the frame bad: every snapshot that holds it
+    /// reports it in [`SnapshotMeta::bad_frames`]. Wait-free, no allocation.
+    pub fn push_marked(&mut self, frame: &[f32], first_sample: Timestamp, bad: bool) {
         let s = &*self.shared;
         let idx = s.published.load(Ordering::Relaxed);
+        if bad {
+            // Before the frame is published: a snapshot that sees it sees the mark.
+            s.bad_end.store(idx + 1, Ordering::Release);
+        }
         s.started.store(idx + 1, Ordering::Relaxed);
         fence(Ordering::Release);
         let slot = (idx % s.slots as u64) as usize;
@@ -119,6 +137,14 @@ impl WindowWriter {
     /// Frames written so far.
     pub fn frames_written(&self) -> u64 {
         self.shared.published.load(Ordering::Relaxed)
+    }
+
+    /// Marks every frame written so far bad (their input turned out to be suspect after they
+    /// were computed): a snapshot is clean again once N frames have been pushed after this.
+    pub fn mark_all_bad(&mut self) {
+        let s = &*self.shared;
+        let end = s.published.load(Ordering::Relaxed);
+        s.bad_end.fetch_max(end, Ordering::Release);
     }
 }
 
@@ -189,7 +215,9 @@ impl WindowReader {
             // started frame reached back into [first, end).
             let started = s.started.load(Ordering::Relaxed);
             if started <= first + s.slots as u64 {
+                let bad_end = s.bad_end.load(Ordering::Acquire);
                 return Ok(SnapshotMeta {
+                    bad_frames: bad_end.saturating_sub(first).min(s.frames as u64),
                     newest_frame: end - 1,
                     newest_ts: Timestamp(newest),
                     oldest_ts: Timestamp(oldest),

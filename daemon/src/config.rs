@@ -4,8 +4,11 @@
 
 use std::path::{Path, PathBuf};
 
+use awm_audio::device::{DeviceConfig, DeviceFormat};
+use awm_audio::frontend::LevelWatch;
 use awm_audio::source::Pacing;
 use awm_calib::{ArmBoxMode, ArmCalibration, ArmFrame, ArmFrames, ArmLimits, ArmWorkspace};
+use awm_camera::PixelFormat;
 use awm_onnx::PipelineConfig;
 use awm_streamer::{OnStall, StreamerConfig};
 use serde::Deserialize;
@@ -89,6 +92,8 @@ pub enum AudioSourceKind {
     Wav,
     /// `awm_ipc::AudioChunk`s on the `awm/audio` service (a capture or scene process).
     Ipc,
+    /// An ALSA capture device (`audio.device`), through cpal (`awm_audio::device`).
+    Device,
 }
 
 /// `camera.source`: where the camera's frames come from.
@@ -99,6 +104,11 @@ pub enum CameraSourceKind {
     Synthetic,
     /// RGB8 frames on the `awm/camera` service (a camera or scene process).
     Ipc,
+    /// PNG/JPEG files (`camera.path`: a file, a folder or a glob), at `camera.fps`.
+    Images,
+    /// A V4L2 capture node (`camera.path`, `camera.format`, `camera.width × camera.height`,
+    /// `camera.fps`).
+    V4l2,
 }
 
 /// Sample rates an IPC audio publisher may announce (the front end's input rates).
@@ -117,10 +127,13 @@ pub enum AudioInput {
         /// `audio.channel`: the `AudioChunk::channel` taken.
         channel: u32,
     },
+    /// An ALSA capture device opened with this configuration (validated without the device;
+    /// the device itself is checked when awmd opens it).
+    Device(DeviceConfig),
 }
 
 /// The validated camera source.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum CameraInput {
     /// The synthetic pattern, `width × height` at `fps`.
     Synthetic {
@@ -139,24 +152,93 @@ pub enum CameraInput {
         /// `camera.height`.
         height: u32,
     },
+    /// `camera.path` (resolved, exists): PNG/JPEG files played at `fps`, looped or ending
+    /// (then the camera stops delivering and the frames go stale).
+    Images {
+        /// File, folder or glob.
+        path: PathBuf,
+        /// `camera.fps`.
+        fps: f64,
+        /// `camera.looped`.
+        looped: bool,
+    },
+    /// A V4L2 capture node.
+    V4l2 {
+        /// `camera.path` (e.g. `/dev/video0`; not checked until awmd opens it).
+        path: PathBuf,
+        /// `camera.format`: YUYV or MJPEG.
+        format: PixelFormat,
+        /// Requested width.
+        width: u32,
+        /// Requested height.
+        height: u32,
+        /// Requested frame rate.
+        fps: f64,
+    },
+}
+
+/// `camera.format` of a V4L2 camera.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum V4l2Format {
+    /// YUYV 4:2:2.
+    Yuyv,
+    /// Motion JPEG.
+    Mjpeg,
 }
 
 /// `[audio]`: the microphone (a WAV file stands in for it, or audio chunks over IPC).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AudioToml {
-    /// `wav` (default) or `ipc`.
+    /// `wav` (default), `ipc` or `device`.
     #[serde(default)]
     pub source: AudioSourceKind,
-    /// WAV file played as the microphone (required with `source = "wav"`, ignored with `ipc`).
+    /// WAV file played as the microphone (required with `source = "wav"`, ignored otherwise).
     #[serde(default)]
     pub wav: Option<PathBuf>,
-    /// `source = "ipc"` only (required there): the sample rate of the chunks, Hz.
+    /// `source = "ipc"` / `"device"` only (required there): the sample rate of the chunks / the
+    /// device, Hz (44100, 48000, 96000, 192000).
     #[serde(default)]
     pub sample_rate: Option<u32>,
-    /// Channel of the WAV file; with `source = "ipc"`, the `AudioChunk` channel taken.
+    /// Channel of the WAV file; with `source = "ipc"`, the `AudioChunk` channel taken; with
+    /// `"device"`, the device channel taken (0-based, < `channels`).
     #[serde(default)]
     pub channel: u16,
+    /// `source = "device"` only (required there): the ALSA PCM name (`hw:1,0`, `default`, an
+    /// asoundrc PCM), as `awm devices` lists it.
+    #[serde(default)]
+    pub device: Option<String>,
+    /// `source = "device"` only: sample format to open the device with (default `i16`).
+    #[serde(default)]
+    pub format: Option<DeviceFormat>,
+    /// `source = "device"` only: channels to open the device with (default 1).
+    #[serde(default)]
+    pub channels: Option<u16>,
+    /// `source = "device"` only: the device period in frames (default: the driver's).
+    #[serde(default)]
+    pub buffer_frames: Option<u32>,
+    /// `source = "device"` only: first reopen back-off after a stream failure, ms (default
+    /// 100; doubles per failed attempt).
+    #[serde(default)]
+    pub reopen_backoff_ms: Option<u64>,
+    /// `source = "device"` only: largest reopen back-off, ms (default 5000).
+    #[serde(default)]
+    pub reopen_backoff_max_ms: Option<u64>,
+    /// Seconds of silence (every 10 ms block's peak at or below `silence_level`) after which
+    /// the microphone is warned about and counted; 0 = never.
+    #[serde(default = "default_silence_max_s")]
+    pub silence_max_s: f64,
+    /// Peak (full scale 1.0) at or below which a block is silent.
+    #[serde(default = "default_silence_level")]
+    pub silence_level: f32,
+    /// Seconds of clipping (every 10 ms block's peak at or above `clip_level`) after which the
+    /// microphone is warned about and counted; 0 = never.
+    #[serde(default = "default_clip_max_s")]
+    pub clip_max_s: f64,
+    /// Peak at or above which a block is clipped.
+    #[serde(default = "default_clip_level")]
+    pub clip_level: f32,
     /// `real_time` or `as_fast_as_possible`.
     #[serde(default = "default_pacing")]
     pub pacing: Pacing,
@@ -174,21 +256,34 @@ pub struct AudioToml {
     pub poll_ms: u64,
 }
 
-/// `[camera]`: the synthetic source or frames over IPC.
+/// `[camera]`: the synthetic source, image files, a V4L2 camera or frames over IPC.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CameraToml {
-    /// `"synthetic"` or `"ipc"`.
+    /// `"synthetic"`, `"images"`, `"v4l2"` or `"ipc"`.
     pub source: CameraSourceKind,
-    /// Frame width (`ipc`: what every frame must have).
+    /// Frame width (`ipc`: what every frame must have; `v4l2`: requested; `images`: ignored,
+    /// the files have their size).
     #[serde(default = "default_width")]
     pub width: u32,
-    /// Frame height (`ipc`: what every frame must have).
+    /// Frame height (as `width`).
     #[serde(default = "default_height")]
     pub height: u32,
-    /// Frame rate (synthetic only; an IPC camera's frames come when they come).
+    /// Frame rate (synthetic, images, v4l2 (requested); an IPC camera's frames come when they
+    /// come).
     #[serde(default = "default_fps")]
     pub fps: f64,
+    /// `images`: a PNG/JPEG file, a folder of them or a glob (`frames/cam_*.png`); `v4l2`: the
+    /// device node (`/dev/video0`). Required with those two, refused with the others.
+    #[serde(default)]
+    pub path: Option<PathBuf>,
+    /// `v4l2` only: `yuyv` (default) or `mjpeg`.
+    #[serde(default)]
+    pub format: Option<V4l2Format>,
+    /// `images` only: start again after the last image (default); `false`: the camera stops
+    /// delivering after it (its frames go stale).
+    #[serde(default)]
+    pub looped: Option<bool>,
 }
 
 /// `[control]`: the 50 ms loop.
@@ -201,6 +296,10 @@ pub struct ControlToml {
     /// A camera frame older than this skips the tick.
     #[serde(default = "default_camera_max_age_ms")]
     pub camera_max_age_ms: u64,
+    /// A spectrogram window whose newest frame's first sample is older than this skips the
+    /// tick (`StaleAudio`): the microphone stopped delivering.
+    #[serde(default = "default_audio_max_age_ms")]
+    pub audio_max_age_ms: u64,
     /// For a policy that reads the tool position: an arm state older than this skips the tick.
     #[serde(default = "default_arm_state_max_age_ms")]
     pub arm_state_max_age_ms: u64,
@@ -427,6 +526,21 @@ fn default_window_frames() -> usize {
 fn default_poll_ms() -> u64 {
     5
 }
+fn default_silence_max_s() -> f64 {
+    5.0
+}
+fn default_silence_level() -> f32 {
+    1e-4
+}
+fn default_clip_max_s() -> f64 {
+    1.0
+}
+fn default_clip_level() -> f32 {
+    0.999
+}
+fn default_audio_max_age_ms() -> u64 {
+    300
+}
 fn default_width() -> u32 {
     640
 }
@@ -528,12 +642,44 @@ impl DaemonConfig {
             why,
         };
         let mut audio = raw.audio;
+        if audio.source != AudioSourceKind::Device {
+            let device_only: [(&'static str, bool); 6] = [
+                ("audio.device", audio.device.is_some()),
+                ("audio.format", audio.format.is_some()),
+                ("audio.channels", audio.channels.is_some()),
+                ("audio.buffer_frames", audio.buffer_frames.is_some()),
+                ("audio.reopen_backoff_ms", audio.reopen_backoff_ms.is_some()),
+                (
+                    "audio.reopen_backoff_max_ms",
+                    audio.reopen_backoff_max_ms.is_some(),
+                ),
+            ];
+            if let Some((field, _)) = device_only.iter().find(|(_, set)| *set) {
+                return Err(invalid(field, "only with source = \"device\"".into()));
+            }
+        }
+        let rate_of = |audio: &AudioToml, source: &str| -> Result<u32, ConfigError> {
+            let rate = audio.sample_rate.ok_or_else(|| {
+                invalid(
+                    "audio.sample_rate",
+                    format!("required with source = \"{source}\": one of {IPC_AUDIO_RATES:?}"),
+                )
+            })?;
+            if !IPC_AUDIO_RATES.contains(&rate) {
+                return Err(invalid(
+                    "audio.sample_rate",
+                    format!("{rate} Hz: must be one of {IPC_AUDIO_RATES:?}"),
+                ));
+            }
+            Ok(rate)
+        };
         let audio_input = match audio.source {
             AudioSourceKind::Wav => {
                 if audio.sample_rate.is_some() {
                     return Err(invalid(
                         "audio.sample_rate",
-                        "only with source = \"ipc\" (a WAV file has its own rate)".into(),
+                        "only with source = \"ipc\" or \"device\" (a WAV file has its own rate)"
+                            .into(),
                     ));
                 }
                 let wav = audio
@@ -544,25 +690,110 @@ impl DaemonConfig {
                 audio.wav = Some(wav.clone());
                 AudioInput::Wav(wav)
             }
-            AudioSourceKind::Ipc => {
-                let rate = audio.sample_rate.ok_or_else(|| {
-                    invalid(
-                        "audio.sample_rate",
-                        format!("required with source = \"ipc\": one of {IPC_AUDIO_RATES:?}"),
-                    )
-                })?;
-                if !IPC_AUDIO_RATES.contains(&rate) {
+            AudioSourceKind::Ipc => AudioInput::Ipc {
+                sample_rate: rate_of(&audio, "ipc")?,
+                channel: u32::from(audio.channel),
+            },
+            AudioSourceKind::Device => {
+                let name = match audio.device.as_deref().map(str::trim) {
+                    Some(n) if !n.is_empty() => n.to_owned(),
+                    Some(_) => return Err(invalid("audio.device", "must not be empty".into())),
+                    None => {
+                        return Err(invalid(
+                            "audio.device",
+                            "required with source = \"device\": an ALSA PCM name such as \
+                             \"hw:1,0\" or \"default\" (awm devices lists them)"
+                                .into(),
+                        ));
+                    }
+                };
+                let rate = rate_of(&audio, "device")?;
+                let channels = audio.channels.unwrap_or(1);
+                if channels == 0 || channels > 64 {
                     return Err(invalid(
-                        "audio.sample_rate",
-                        format!("{rate} Hz: must be one of {IPC_AUDIO_RATES:?}"),
+                        "audio.channels",
+                        format!("{channels}: must be 1..=64"),
                     ));
                 }
-                AudioInput::Ipc {
-                    sample_rate: rate,
-                    channel: u32::from(audio.channel),
+                if audio.channel >= channels {
+                    return Err(invalid(
+                        "audio.channel",
+                        format!(
+                            "{}: must be below audio.channels ({channels}; channels are 0-based)",
+                            audio.channel
+                        ),
+                    ));
                 }
+                if let Some(b) = audio.buffer_frames
+                    && !(1..=65_536).contains(&b)
+                {
+                    return Err(invalid(
+                        "audio.buffer_frames",
+                        format!("{b}: must be 1..=65536"),
+                    ));
+                }
+                let mut dev = DeviceConfig::new(
+                    name,
+                    rate,
+                    channels,
+                    audio.format.unwrap_or(DeviceFormat::I16),
+                );
+                dev.channel = audio.channel;
+                dev.buffer_frames = audio.buffer_frames;
+                if let Some(b) = audio.reopen_backoff_ms {
+                    if !(1..=60_000).contains(&b) {
+                        return Err(invalid(
+                            "audio.reopen_backoff_ms",
+                            format!("{b}: must be 1..=60000"),
+                        ));
+                    }
+                    dev.reopen_backoff_ms = b;
+                    dev.reopen_backoff_max_ms = dev.reopen_backoff_max_ms.max(b);
+                }
+                if let Some(b) = audio.reopen_backoff_max_ms {
+                    if b < dev.reopen_backoff_ms || b > 600_000 {
+                        return Err(invalid(
+                            "audio.reopen_backoff_max_ms",
+                            format!(
+                                "{b}: must be at least audio.reopen_backoff_ms ({}) and at most \
+                                 600000",
+                                dev.reopen_backoff_ms
+                            ),
+                        ));
+                    }
+                    dev.reopen_backoff_max_ms = b;
+                }
+                dev.validate()
+                    .map_err(|e| invalid("audio.device", e.to_string()))?;
+                AudioInput::Device(dev)
             }
         };
+        for (field, secs) in [
+            ("audio.silence_max_s", audio.silence_max_s),
+            ("audio.clip_max_s", audio.clip_max_s),
+        ] {
+            if !(secs.is_finite() && (0.0..=3600.0).contains(&secs)) {
+                return Err(invalid(
+                    field,
+                    format!("{secs}: must be in [0, 3600] (0 = off)"),
+                ));
+            }
+        }
+        if !(audio.silence_level.is_finite() && (0.0..1.0).contains(&audio.silence_level)) {
+            return Err(invalid(
+                "audio.silence_level",
+                format!("{}: must be in [0, 1)", audio.silence_level),
+            ));
+        }
+        if !(audio.clip_level.is_finite()
+            && audio.clip_level > audio.silence_level
+            && audio.clip_level <= 1.0)
+        {
+            return Err(invalid(
+                "audio.clip_level",
+                format!("{}: must be in (audio.silence_level, 1]", audio.clip_level),
+            ));
+        }
         if let Some(c) = &audio.calib {
             audio.calib =
                 Some(resolve(base, c).ok_or_else(|| invalid("audio.calib", not_found(c)))?);
@@ -589,7 +820,79 @@ impl DaemonConfig {
                 format!("{}: must be in (0, 1000]", camera.fps),
             ));
         }
+        let mut camera = camera;
+        let kind = camera.source;
+        if camera.path.is_some()
+            && !matches!(kind, CameraSourceKind::Images | CameraSourceKind::V4l2)
+        {
+            return Err(invalid(
+                "camera.path",
+                "only with source = \"images\" or \"v4l2\"".into(),
+            ));
+        }
+        if camera.format.is_some() && kind != CameraSourceKind::V4l2 {
+            return Err(invalid(
+                "camera.format",
+                "only with source = \"v4l2\"".into(),
+            ));
+        }
+        if camera.looped.is_some() && kind != CameraSourceKind::Images {
+            return Err(invalid(
+                "camera.looped",
+                "only with source = \"images\"".into(),
+            ));
+        }
         let camera_input = match camera.source {
+            CameraSourceKind::Images => {
+                let p = camera.path.clone().ok_or_else(|| {
+                    invalid(
+                        "camera.path",
+                        "required with source = \"images\": a PNG/JPEG file, a folder or a glob"
+                            .into(),
+                    )
+                })?;
+                // A glob resolves by its folder.
+                let is_glob = p
+                    .file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.contains(['*', '?']));
+                let resolved = if is_glob {
+                    let dir = p.parent().unwrap_or(Path::new(""));
+                    let dir = if dir.as_os_str().is_empty() {
+                        Some(base.to_path_buf())
+                    } else {
+                        resolve(base, dir)
+                    };
+                    dir.map(|d| d.join(p.file_name().unwrap_or_default()))
+                } else {
+                    resolve(base, &p)
+                };
+                let path = resolved.ok_or_else(|| invalid("camera.path", not_found(&p)))?;
+                camera.path = Some(path.clone());
+                CameraInput::Images {
+                    path,
+                    fps: camera.fps,
+                    looped: camera.looped.unwrap_or(true),
+                }
+            }
+            CameraSourceKind::V4l2 => {
+                let path = camera.path.clone().ok_or_else(|| {
+                    invalid(
+                        "camera.path",
+                        "required with source = \"v4l2\": the device node, e.g. /dev/video0".into(),
+                    )
+                })?;
+                CameraInput::V4l2 {
+                    path,
+                    format: match camera.format.unwrap_or(V4l2Format::Yuyv) {
+                        V4l2Format::Yuyv => PixelFormat::Yuyv,
+                        V4l2Format::Mjpeg => PixelFormat::Mjpeg,
+                    },
+                    width: camera.width,
+                    height: camera.height,
+                    fps: camera.fps,
+                }
+            }
             CameraSourceKind::Synthetic => CameraInput::Synthetic {
                 width: camera.width,
                 height: camera.height,
@@ -623,6 +926,12 @@ impl DaemonConfig {
         }
         if control.camera_max_age_ms == 0 {
             return Err(invalid("control.camera_max_age_ms", "must be > 0".into()));
+        }
+        if control.audio_max_age_ms == 0 || control.audio_max_age_ms > 60_000 {
+            return Err(invalid(
+                "control.audio_max_age_ms",
+                "must be 1..=60000".into(),
+            ));
         }
         if control.arm_state_max_age_ms == 0 {
             return Err(invalid(
@@ -743,6 +1052,16 @@ impl DaemonConfig {
         Ok(cfg)
     }
 
+    /// The microphone level checks of `[audio]` (silence and clipping).
+    pub fn level_watch(&self) -> LevelWatch {
+        LevelWatch {
+            silence_level: self.audio.silence_level,
+            silence_after_s: self.audio.silence_max_s,
+            clip_level: self.audio.clip_level,
+            clip_after_s: self.audio.clip_max_s,
+        }
+    }
+
     /// Reloads this configuration's file (the embedded default re-parses itself).
     pub fn reload(&self) -> Result<Self, ConfigError> {
         if self.source == Path::new(EMBEDDED_SOURCE) {
@@ -848,7 +1167,7 @@ mod tests {
             c.audio.wav.as_deref(),
             Some(match &c.audio_input {
                 AudioInput::Wav(p) => p.as_path(),
-                AudioInput::Ipc { .. } => Path::new(""),
+                AudioInput::Ipc { .. } | AudioInput::Device(_) => Path::new(""),
             })
         );
         assert!(c.pipeline.model_dir.exists());
@@ -893,7 +1212,7 @@ mod tests {
         }
         let s = c.streamer_config();
         assert_eq!(s.rate_hz, 40.0);
-        assert_eq!(s.limits.max_velocity, [0.25, 0.25, 0.25, 0.8, 0.8, 0.8]);
+        assert_eq!(s.limits.max_velocity, [0.05, 0.05, 0.05, 0.1, 0.1, 0.1]);
         assert!(s.workspace.is_some());
         assert_eq!(s.stall.on_stall, OnStall::HoldLast);
         assert_eq!(
@@ -1054,13 +1373,162 @@ mod tests {
         ));
     }
 
+    /// The embedded default with `audio` in place of its `wav` line.
+    fn with_audio(audio: &str) -> String {
+        EMBEDDED_DEFAULT.replace(
+            "wav = \"audio/tests/golden/chirp_200_4000_2s.f32.wav\"",
+            audio,
+        )
+    }
+
+    #[test]
+    fn a_device_source_is_validated_into_its_device_config() {
+        let c = parse(&with_audio(
+            "source = \"device\"\ndevice = \"hw:1,0\"\nsample_rate = 48000\nformat = \"i24\"\n\
+             channels = 2\nbuffer_frames = 480",
+        ))
+        .unwrap();
+        let AudioInput::Device(d) = &c.audio_input else {
+            panic!("{:?}", c.audio_input);
+        };
+        assert_eq!(
+            (
+                d.name.as_str(),
+                d.sample_rate,
+                d.format,
+                d.channels,
+                d.channel
+            ),
+            ("hw:1,0", 48_000, DeviceFormat::I24, 2, 0)
+        );
+        assert_eq!(d.buffer_frames, Some(480));
+        for (audio, field) in [
+            ("source = \"device\"\nsample_rate = 48000", "audio.device"),
+            (
+                "source = \"device\"\ndevice = \" \"\nsample_rate = 48000",
+                "audio.device",
+            ),
+            ("source = \"device\"\ndevice = \"mic\"", "audio.sample_rate"),
+            (
+                "source = \"device\"\ndevice = \"mic\"\nsample_rate = 22050",
+                "audio.sample_rate",
+            ),
+            (
+                "source = \"device\"\ndevice = \"mic\"\nsample_rate = 48000\nformat = \"u8\"",
+                "format",
+            ),
+            (
+                "source = \"device\"\ndevice = \"mic\"\nsample_rate = 48000\nchannels = 0",
+                "audio.channels",
+            ),
+            (
+                "source = \"device\"\ndevice = \"mic\"\nsample_rate = 48000\nbuffer_frames = 0",
+                "audio.buffer_frames",
+            ),
+            (
+                "source = \"device\"\ndevice = \"mic\"\nsample_rate = 48000\n\
+                 reopen_backoff_ms = 500\nreopen_backoff_max_ms = 100",
+                "audio.reopen_backoff_max_ms",
+            ),
+            // Device-only keys with another source.
+            (
+                "wav = \"audio/tests/golden/chirp_200_4000_2s.f32.wav\"\ndevice = \"mic\"",
+                "audio.device",
+            ),
+            (
+                "source = \"ipc\"\nsample_rate = 44100\nbuffer_frames = 441",
+                "audio.buffer_frames",
+            ),
+        ] {
+            let e = parse(&with_audio(audio)).unwrap_err().to_string();
+            assert!(e.contains(field) && e.contains("t.toml"), "{field}: {e}");
+        }
+        // The channel must exist on the device (named `audio.channel`).
+        let text =
+            with_audio("source = \"device\"\ndevice = \"mic\"\nsample_rate = 48000\nchannels = 2")
+                .replace("channel = 0", "channel = 2");
+        let e = parse(&text).unwrap_err().to_string();
+        assert!(e.contains("audio.channel") && e.contains("below"), "{e}");
+        // Level checks and the audio age.
+        for (from, to, field) in [
+            (
+                "silence_max_s = 5.0",
+                "silence_max_s = -1.0",
+                "audio.silence_max_s",
+            ),
+            ("clip_level = 0.999", "clip_level = 1.5", "audio.clip_level"),
+            (
+                "audio_max_age_ms = 300",
+                "audio_max_age_ms = 0",
+                "control.audio_max_age_ms",
+            ),
+        ] {
+            assert!(EMBEDDED_DEFAULT.contains(from), "{from}");
+            let e = parse(&EMBEDDED_DEFAULT.replace(from, to))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(field), "{field}: {e}");
+        }
+    }
+
+    #[test]
+    fn images_and_v4l2_cameras_are_validated_naming_the_field() {
+        let cam = |camera: &str| {
+            EMBEDDED_DEFAULT.replace("source = \"synthetic\"\nwidth = 640\nheight = 480", camera)
+        };
+        let c = parse(&cam(
+            "source = \"images\"\npath = \"camera/tests\"\nlooped = false\nwidth = 640\nheight = 480",
+        ))
+        .unwrap();
+        assert!(
+            matches!(&c.camera_input, CameraInput::Images { path, looped: false, .. } if path.is_dir()),
+            "{:?}",
+            c.camera_input
+        );
+        let c = parse(&cam(
+            "source = \"v4l2\"\npath = \"/dev/video7\"\nformat = \"mjpeg\"\nwidth = 1280\nheight = 720",
+        ))
+        .unwrap();
+        assert_eq!(
+            c.camera_input,
+            CameraInput::V4l2 {
+                path: PathBuf::from("/dev/video7"),
+                format: PixelFormat::Mjpeg,
+                width: 1280,
+                height: 720,
+                fps: 30.0
+            }
+        );
+        for (camera, field) in [
+            ("source = \"images\"", "camera.path"),
+            (
+                "source = \"images\"\npath = \"no/such/folder\"",
+                "camera.path",
+            ),
+            ("source = \"v4l2\"", "camera.path"),
+            (
+                "source = \"v4l2\"\npath = \"/dev/video0\"\nformat = \"h264\"",
+                "format",
+            ),
+            ("source = \"synthetic\"\npath = \"x\"", "camera.path"),
+            (
+                "source = \"images\"\npath = \"camera/tests\"\nformat = \"yuyv\"",
+                "camera.format",
+            ),
+            ("source = \"synthetic\"\nlooped = true", "camera.looped"),
+        ] {
+            let e = parse(&cam(camera)).unwrap_err().to_string();
+            assert!(e.contains(field) && e.contains("t.toml"), "{field}: {e}");
+        }
+    }
+
     #[test]
     fn ipc_source_errors_name_the_field() {
         let synthetic = "source = \"synthetic\"\nwidth = 640\nheight = 480";
         for (audio, camera, field) in [
             ("", synthetic, "audio.sample_rate"),
             ("sample_rate = 22050", synthetic, "audio.sample_rate"),
-            ("sample_rate = 44100", "source = \"v4l2\"", "source"),
+            ("sample_rate = 44100", "source = \"webcam\"", "source"),
             (
                 "sample_rate = 44100",
                 "source = \"ipc\"\nwidth = 4096\nheight = 4096",

@@ -32,14 +32,20 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use awm_audio::AudioError;
+use awm_audio::device::{DeviceCounts, DeviceStats};
 use awm_audio::ring::RingProducer;
 use awm_audio::source::{AudioSource, EventSink, SourceEvent, SourceHandle, SourceInfo};
-use awm_camera::{FrameMeta, FrameWriter, Preprocessor};
-use awm_core::Timestamp;
+use awm_camera::v4l2::V4l2Config;
+use awm_camera::{
+    CameraError, CameraSource, FrameMeta, FrameWriter, ImageSequenceConfig, Preprocessor,
+    SourceSpec, SyntheticConfig, open_source,
+};
+use awm_core::{MonotonicClock, Timestamp};
 use awm_ipc::{
     AudioChunk, AwmNode, CameraFrameHeader, IpcError, IpcSettings, PixelFormat, Svc, services,
 };
 
+use crate::config::CameraInput;
 use crate::tick::publish_frame;
 
 /// How long a sensor thread may take to open its node and subscriber.
@@ -500,42 +506,210 @@ impl IpcCamera {
     }
 }
 
-/// Spawns the camera thread `awm-camera` on `awm/camera`: opens the subscriber there, reports
-/// whether that worked (an error names the service), then polls every millisecond until `stop`
-/// says so.
-#[allow(clippy::too_many_arguments)]
+/// Which camera the camera thread runs (opened on that thread).
+#[derive(Debug, Clone)]
+pub enum CameraSpec {
+    /// A [`CameraSource`]: the synthetic pattern, image files or a V4L2 node
+    /// ([`CameraInput`] other than `Ipc`).
+    Source(CameraInput),
+    /// `awm/camera` RGB8 frames of `width × height`.
+    Ipc {
+        /// The iceoryx2 root and namespace.
+        settings: IpcSettings,
+        /// The thread's own node.
+        node_name: String,
+        /// Frame width every frame must have.
+        width: u32,
+        /// Frame height every frame must have.
+        height: u32,
+        /// The IPC-specific counters.
+        stats: Arc<IpcCameraStats>,
+    },
+}
+
+/// Counters of the camera thread, whatever its source (shared with the supervisor).
+#[derive(Debug, Default)]
+pub struct CameraStats {
+    /// Frames handed to the loop.
+    pub frames: AtomicU64,
+    /// Errors of the source or the preprocessing (the thread goes on).
+    pub errors: AtomicU64,
+    /// A finite source (images with `looped = false`) delivered its last frame.
+    pub ended: AtomicBool,
+    /// The newest error's text (written with `try_lock`: the camera thread never waits).
+    last_error: std::sync::Mutex<String>,
+}
+
+impl CameraStats {
+    /// The newest error's text (empty before the first).
+    pub fn last_error(&self) -> String {
+        self.last_error
+            .lock()
+            .map(|s| s.clone())
+            .unwrap_or_default()
+    }
+
+    fn error(&self, e: &CameraError) {
+        bump(&self.errors, 1);
+        if let Ok(mut s) = self.last_error.try_lock() {
+            use std::fmt::Write as _;
+            s.clear();
+            let _ = write!(s, "{e}");
+        }
+    }
+}
+
+/// What the camera thread pumps: a [`CameraSource`] or the IPC subscriber.
+enum Pump {
+    Source {
+        source: Box<dyn CameraSource>,
+        rgb: Vec<u8>,
+    },
+    Ipc(IpcCamera),
+}
+
+impl Pump {
+    fn open(spec: CameraSpec) -> Result<(Self, u32, u32), String> {
+        match spec {
+            CameraSpec::Ipc {
+                settings,
+                node_name,
+                width,
+                height,
+                stats,
+            } => {
+                let service = settings.service_name(services::CAMERA.suffix);
+                let cam = IpcCamera::open(&settings, &node_name, width, height, stats)
+                    .map_err(|e| format!("ipc:{service}: {e}"))?;
+                Ok((Pump::Ipc(cam), width, height))
+            }
+            CameraSpec::Source(input) => {
+                let spec = source_spec(&input)?;
+                let source = open_source(&spec).map_err(|e| match &input {
+                    CameraInput::V4l2 { path, .. } => {
+                        format!("camera.path {}: {e}", path.display())
+                    }
+                    CameraInput::Images { path, .. } => {
+                        format!("camera.path {}: {e}", path.display())
+                    }
+                    _ => e.to_string(),
+                })?;
+                let info = source.info();
+                let (w, h) = (info.width, info.height);
+                let rgb = vec![0; info.rgb_len()];
+                Ok((Pump::Source { source, rgb }, w, h))
+            }
+        }
+    }
+
+    /// Waits briefly for frames and hands them over; the frames handed over.
+    fn pump(
+        &mut self,
+        pre: &mut Preprocessor,
+        tensor: &mut [f32],
+        tx: &mut FrameWriter,
+    ) -> Result<u64, CameraError> {
+        match self {
+            Pump::Ipc(cam) => {
+                let n = cam.poll(pre, tensor, tx);
+                std::thread::sleep(POLL);
+                Ok(n)
+            }
+            Pump::Source { source, rgb } => {
+                match source.next_frame(&MonotonicClock, Duration::from_millis(100), rgb)? {
+                    Some(meta) => {
+                        publish_frame(pre, tensor, tx, rgb, meta)?;
+                        Ok(1)
+                    }
+                    None => Ok(0),
+                }
+            }
+        }
+    }
+}
+
+/// The camera source `input` as `awm_camera` opens it.
+pub fn source_spec(input: &CameraInput) -> Result<SourceSpec, String> {
+    Ok(match input {
+        CameraInput::Synthetic { width, height, fps } => SourceSpec::Synthetic(SyntheticConfig {
+            width: *width,
+            height: *height,
+            fps: *fps,
+        }),
+        CameraInput::Images { path, fps, looped } => SourceSpec::Images {
+            path: path.clone(),
+            config: ImageSequenceConfig {
+                fps: *fps,
+                looped: *looped,
+            },
+        },
+        CameraInput::V4l2 {
+            path,
+            format,
+            width,
+            height,
+            fps,
+        } => SourceSpec::V4l2(V4l2Config {
+            path: path.clone(),
+            width: *width,
+            height: *height,
+            format: *format,
+            fps: Some(fps.round().max(1.0) as u32),
+            ..V4l2Config::default()
+        }),
+        CameraInput::Ipc { .. } => {
+            return Err("an IPC camera is not a CameraSource (CameraSpec::Ipc)".into());
+        }
+    })
+}
+
+/// Spawns the camera thread `awm-camera`, the one camera path of awmd for every source: it
+/// opens `spec` there (an IPC subscriber must live on its thread; a V4L2 node is opened where
+/// it is read), prepares the preprocessing tables for the source's one frame size, reports
+/// whether that worked (an error names the device path, the files or the service), then hands
+/// every frame through the same preprocessing and latest-frame handoff until `stop` says so.
+/// Source errors are counted in `stats` (the supervisor warns); a finite source's end sets
+/// `stats.ended` and the thread idles: its frames go stale and the ticks skip.
 pub fn spawn_camera(
-    settings: IpcSettings,
-    node_name: String,
-    width: u32,
-    height: u32,
-    stats: Arc<IpcCameraStats>,
+    spec: CameraSpec,
+    stats: Arc<CameraStats>,
     mut pre: Preprocessor,
     mut tensor: Vec<f32>,
     mut tx: FrameWriter,
     stop: impl Fn() -> bool + Send + 'static,
 ) -> Result<JoinHandle<()>, String> {
     let (ready_tx, ready_rx) = mpsc::sync_channel::<Result<(), String>>(1);
-    let service = settings.service_name(services::CAMERA.suffix);
     let thread = std::thread::Builder::new()
         .name("awm-camera".into())
         .spawn(move || {
-            let mut cam = match IpcCamera::open(&settings, &node_name, width, height, stats) {
-                Ok(c) => c,
+            let (mut pump, w, h) = match Pump::open(spec) {
+                Ok(x) => x,
                 Err(e) => {
-                    let _ = ready_tx.send(Err(e.to_string()));
+                    let _ = ready_tx.send(Err(e));
                     return;
                 }
             };
             // The preprocessing tables for the one frame size, before the loop.
-            if let Err(e) = pre.prepare(width, height) {
-                let _ = ready_tx.send(Err(e.to_string()));
+            if let Err(e) = pre.prepare(w, h) {
+                let _ = ready_tx.send(Err(format!("{w}×{h} frames: {e}")));
                 return;
             }
             let _ = ready_tx.send(Ok(()));
             while !stop() {
-                cam.poll(&mut pre, &mut tensor, &mut tx);
-                std::thread::sleep(POLL);
+                if stats.ended.load(Ordering::Relaxed) {
+                    std::thread::sleep(Duration::from_millis(20));
+                    continue;
+                }
+                match pump.pump(&mut pre, &mut tensor, &mut tx) {
+                    Ok(n) => bump(&stats.frames, n),
+                    Err(CameraError::EndOfStream { .. }) => {
+                        stats.ended.store(true, Ordering::Relaxed);
+                    }
+                    Err(e) => {
+                        stats.error(&e);
+                        std::thread::sleep(Duration::from_millis(100));
+                    }
+                }
             }
         })
         .map_err(|e| format!("spawning awm-camera: {e}"))?;
@@ -543,11 +717,177 @@ pub fn spawn_camera(
         Ok(Ok(())) => Ok(thread),
         Ok(Err(e)) => {
             let _ = thread.join();
-            Err(format!("ipc:{service}: {e}"))
+            Err(e)
         }
         Err(_) => Err(format!(
-            "ipc:{service}: the camera thread did not open within {OPEN_TIMEOUT:?}"
+            "the camera thread did not open its source within {OPEN_TIMEOUT:?}"
         )),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The audio front end's counters (front-end thread → supervisor)
+
+/// FNV-1a (64 bit) over the bits of every frame since the chain's last (re)start, in order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FeatureDigest {
+    /// Frames hashed.
+    pub frames: u64,
+    /// The hash.
+    pub hash: u64,
+}
+
+impl Default for FeatureDigest {
+    fn default() -> Self {
+        Self {
+            frames: 0,
+            hash: FNV_OFFSET,
+        }
+    }
+}
+
+const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+const FNV_PRIME: u64 = 0x0000_0100_0000_01b3;
+
+impl FeatureDigest {
+    /// Adds frame `index` (index 0 starts over: a new chain).
+    pub fn add(&mut self, index: u64, frame: &[f32]) {
+        if index == 0 {
+            *self = Self::default();
+        }
+        for v in frame {
+            for b in v.to_bits().to_le_bytes() {
+                self.hash = (self.hash ^ u64::from(b)).wrapping_mul(FNV_PRIME);
+            }
+        }
+        self.frames += 1;
+    }
+
+    /// The digest of `frames` (row-major, `bins` values each) from index 0.
+    pub fn of(frames: &[f32], bins: usize) -> Self {
+        let mut d = Self::default();
+        for (i, f) in frames.chunks_exact(bins.max(1)).enumerate() {
+            d.add(i as u64, f);
+        }
+        d
+    }
+}
+
+impl std::fmt::Display for FeatureDigest {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{:016x}", self.frames, self.hash)
+    }
+}
+
+/// The front-end worker's counters as the front-end thread publishes them after each poll.
+#[derive(Debug, Default)]
+pub struct AudioFrontStats {
+    frames: AtomicU64,
+    gaps: AtomicU64,
+    nonfinite: AtomicU64,
+    bad_frames: AtomicU64,
+    disowned: AtomicU64,
+    silence_episodes: AtomicU64,
+    clip_episodes: AtomicU64,
+    silent_now: AtomicBool,
+    clipping_now: AtomicBool,
+    /// Seqlock over the digest (odd while written).
+    digest_seq: AtomicU64,
+    digest_frames: AtomicU64,
+    digest_hash: AtomicU64,
+}
+
+/// A snapshot of [`AudioFrontStats`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct AudioFrontCounts {
+    /// Frames written to the window.
+    pub frames: u64,
+    /// Chain restarts (ring overruns, IPC gaps, device reopens).
+    pub gaps: u64,
+    /// Non-finite (NaN, ±Inf) samples, replaced by 0; their frames are marked bad.
+    pub nonfinite: u64,
+    /// Frames marked bad.
+    pub bad_frames: u64,
+    /// Times the source disowned its recent samples (a runaway device).
+    pub disowned: u64,
+    /// Silence episodes longer than `audio.silence_max_s`.
+    pub silence_episodes: u64,
+    /// Clipping episodes longer than `audio.clip_max_s`.
+    pub clip_episodes: u64,
+    /// Silent now.
+    pub silent_now: bool,
+    /// Clipping now.
+    pub clipping_now: bool,
+}
+
+impl AudioFrontStats {
+    /// Publishes the worker's counters and the digest (front-end thread; atomics only).
+    pub fn publish(&self, w: &awm_audio::frontend::WorkerStats, d: &FeatureDigest) {
+        let r = Ordering::Relaxed;
+        self.frames.store(w.frames, r);
+        self.gaps.store(w.gaps, r);
+        self.nonfinite.store(w.nonfinite_samples, r);
+        self.bad_frames.store(w.bad_frames, r);
+        self.disowned.store(w.disowned, r);
+        self.silence_episodes.store(w.silence_episodes, r);
+        self.clip_episodes.store(w.clip_episodes, r);
+        self.silent_now.store(w.silent_now, r);
+        self.clipping_now.store(w.clipping_now, r);
+        let seq = self.digest_seq.load(r);
+        self.digest_seq.store(seq + 1, r);
+        std::sync::atomic::fence(Ordering::Release);
+        self.digest_frames.store(d.frames, r);
+        self.digest_hash.store(d.hash, r);
+        self.digest_seq.store(seq + 2, Ordering::Release);
+    }
+
+    /// The counters now.
+    pub fn counts(&self) -> AudioFrontCounts {
+        let r = Ordering::Relaxed;
+        AudioFrontCounts {
+            frames: self.frames.load(r),
+            gaps: self.gaps.load(r),
+            nonfinite: self.nonfinite.load(r),
+            bad_frames: self.bad_frames.load(r),
+            disowned: self.disowned.load(r),
+            silence_episodes: self.silence_episodes.load(r),
+            clip_episodes: self.clip_episodes.load(r),
+            silent_now: self.silent_now.load(r),
+            clipping_now: self.clipping_now.load(r),
+        }
+    }
+
+    /// The newest published digest.
+    pub fn digest(&self) -> FeatureDigest {
+        loop {
+            let s1 = self.digest_seq.load(Ordering::Acquire);
+            let frames = self.digest_frames.load(Ordering::Relaxed);
+            let hash = self.digest_hash.load(Ordering::Relaxed);
+            std::sync::atomic::fence(Ordering::Acquire);
+            if s1.is_multiple_of(2) && self.digest_seq.load(Ordering::Relaxed) == s1 {
+                return FeatureDigest { frames, hash };
+            }
+            std::hint::spin_loop();
+        }
+    }
+}
+
+impl std::fmt::Display for AudioFrontCounts {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "frames={} gaps={} nonfinite_samples={} bad_frames={} disowned={} \
+             silence_episodes={} clip_episodes={} silent_now={} clipping_now={}",
+            self.frames,
+            self.gaps,
+            self.nonfinite,
+            self.bad_frames,
+            self.disowned,
+            self.silence_episodes,
+            self.clip_episodes,
+            self.silent_now,
+            self.clipping_now
+        )
     }
 }
 
@@ -560,6 +900,10 @@ pub fn spawn_camera(
 pub struct SensorReporter {
     audio: Option<(Arc<IpcAudioStats>, IpcAudioCounts)>,
     camera: Option<(Arc<IpcCameraStats>, IpcCameraCounts)>,
+    front: Option<(Arc<AudioFrontStats>, AudioFrontCounts)>,
+    device: Option<(Arc<DeviceStats>, DeviceCounts)>,
+    /// The camera thread's counters, its frame count at the last change and when that was.
+    cam_thread: Option<(Arc<CameraStats>, u64, u64, std::time::Instant, bool)>,
 }
 
 impl SensorReporter {
@@ -568,11 +912,127 @@ impl SensorReporter {
         Self {
             audio: audio.map(|a| (a, IpcAudioCounts::default())),
             camera: camera.map(|c| (c, IpcCameraCounts::default())),
+            ..Self::default()
         }
+    }
+
+    /// Also watches the audio front end (non-finite samples, bad frames, silence, clipping).
+    pub fn with_front_end(mut self, front: Arc<AudioFrontStats>) -> Self {
+        self.front = Some((front, AudioFrontCounts::default()));
+        self
+    }
+
+    /// Also watches an ALSA capture device (stream errors, xruns, runaway frames, reopens).
+    pub fn with_device(mut self, device: Option<Arc<DeviceStats>>) -> Self {
+        self.device = device.map(|d| (d, DeviceCounts::default()));
+        self
+    }
+
+    /// Also watches the camera thread (errors, end of a finite source, a stall).
+    pub fn with_camera(mut self, camera: Arc<CameraStats>) -> Self {
+        self.cam_thread = Some((camera, 0, 0, std::time::Instant::now(), false));
+        self
+    }
+
+    /// The audio fields of the status line: `features=N/digest` (frames since the chain's last
+    /// restart and their FNV-1a digest), the device's frames and state.
+    pub fn status_fields(&self) -> String {
+        let mut out = String::new();
+        if let Some((f, _)) = &self.front {
+            let c = f.counts();
+            out.push_str(&format!(
+                " audio_frames={} features={} nonfinite_samples={} bad_audio_frames={}",
+                c.frames,
+                f.digest(),
+                c.nonfinite,
+                c.bad_frames
+            ));
+        }
+        if let Some((d, _)) = &self.device {
+            let c = d.counts();
+            out.push_str(&format!(
+                " device_frames={} device_opens={} device_errors={} xruns={} streaming={}",
+                c.frames, c.opens, c.stream_errors, c.xruns, c.streaming
+            ));
+        }
+        if let Some((c, ..)) = &self.cam_thread {
+            out.push_str(&format!(
+                " camera_frames={} camera_errors={}",
+                load(&c.frames),
+                load(&c.errors)
+            ));
+        }
+        out
     }
 
     /// Warns about anomalies since the last call.
     pub fn check(&mut self) {
+        if let Some((stats, last)) = &mut self.front {
+            let now = stats.counts();
+            if now.nonfinite > last.nonfinite {
+                tracing::warn!(
+                    "microphone: {} non-finite (NaN/Inf) samples since the last report; the \
+                     windows holding their frames are not given to the models: {now}",
+                    now.nonfinite - last.nonfinite
+                );
+            }
+            if now.disowned > last.disowned {
+                tracing::warn!("microphone: the source disowned its recent samples: {now}");
+            }
+            if now.silence_episodes > last.silence_episodes {
+                tracing::warn!("microphone: silent for longer than audio.silence_max_s: {now}");
+            }
+            if now.clip_episodes > last.clip_episodes {
+                tracing::warn!("microphone: clipping for longer than audio.clip_max_s: {now}");
+            }
+            *last = now;
+        }
+        if let Some((stats, last)) = &mut self.device {
+            let now = stats.counts();
+            if now.stream_errors > last.stream_errors
+                || now.xruns > last.xruns
+                || now.runaway_frames > last.runaway_frames
+            {
+                tracing::warn!("audio device: stream errors, xruns or runaway frames: {now}");
+            }
+            if now.opens > last.opens && last.opens > 0 {
+                tracing::info!("audio device: reopened: {now}");
+            }
+            *last = now;
+        }
+        if let Some((stats, errors, frames, since, stalled)) = &mut self.cam_thread {
+            let e = load(&stats.errors);
+            if e > *errors {
+                tracing::warn!(
+                    "camera: {} source error(s) since the last report ({e} in all); the newest: {}",
+                    e - *errors,
+                    stats.last_error()
+                );
+                *errors = e;
+            }
+            let f = load(&stats.frames);
+            if f != *frames {
+                if *stalled {
+                    tracing::info!("camera: delivering again ({f} frames)");
+                }
+                *frames = f;
+                *since = std::time::Instant::now();
+                *stalled = false;
+            } else if !*stalled && since.elapsed() >= Duration::from_secs(1) {
+                *stalled = true;
+                if stats.ended.load(Ordering::Relaxed) {
+                    tracing::warn!(
+                        "camera: the image sequence ended (looped = false) after {f} frames; \
+                         its frames go stale and the ticks skip"
+                    );
+                } else {
+                    tracing::warn!(
+                        "camera: no frame for 1 s ({f} so far); its frames go stale and the ticks \
+                         skip"
+                    );
+                }
+            }
+        }
         if let Some((stats, last)) = &mut self.audio {
             let now = stats.counts();
             let bad = |c: &IpcAudioCounts| {
@@ -602,6 +1062,12 @@ impl SensorReporter {
 
     /// Logs the totals.
     pub fn totals(&self) {
+        if let Some((stats, _)) = &self.front {
+            tracing::info!("audio front end totals: {}", stats.counts());
+        }
+        if let Some((stats, _)) = &self.device {
+            tracing::info!("audio device totals: {}", stats.counts());
+        }
         if let Some((stats, _)) = &self.audio {
             tracing::info!("ipc audio totals: {}", stats.counts());
         }

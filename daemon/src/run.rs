@@ -16,9 +16,11 @@ use std::sync::mpsc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use awm_audio::device::{DeviceSource, DeviceStats};
+use awm_audio::frontend::WorkerStats;
 use awm_audio::source::{AudioSource, EventSink, SourceHandle, WavSource};
 use awm_audio::window::WindowReader;
-use awm_camera::{CameraSource, FrameReader, SyntheticConfig, SyntheticSource};
+use awm_camera::FrameReader;
 use awm_core::MonotonicClock;
 use awm_ipc::{
     ArmState, AwmNode, DaemonState, Heartbeat, IpcSettings, Svc, Telemetry, TwistCommand, services,
@@ -28,15 +30,15 @@ use awm_onnx::{GraphId, TickError};
 pub use crate::stream::{ChunkSlot, MAX_CHUNK};
 
 use crate::config::{ArmSource, AudioInput, CameraInput, ConfigError, DaemonConfig};
-use crate::ipc_sensors::{self, IpcAudioSource, IpcCameraStats, SensorReporter};
+use crate::ipc_sensors::{
+    self, AudioFrontStats, CameraSpec, CameraStats, IpcAudioSource, IpcCameraStats, SensorReporter,
+};
 use crate::notify::{Notifier, WatchdogGate, watchdog_interval};
 use crate::period::{LatencyHistogram, Periodic};
 use crate::rt::apply_rt;
 use crate::rtlog::{self, Logger, Record, RecordKind};
 use crate::stream::{ArmPositionCell, ChunkEvent, Mailbox, Outputs, StreamSettings, StreamSide};
-use crate::tick::{
-    CameraChain, TickCore, TickOutcome, TickReport, audio_chain, camera_chain, publish_frame,
-};
+use crate::tick::{CameraChain, TickCore, TickOutcome, TickReport, audio_chain, camera_chain};
 
 /// Why the daemon could not start.
 #[derive(Debug, thiserror::Error)]
@@ -98,6 +100,10 @@ pub struct Shared {
     pub skip_stale: AtomicU64,
     /// Ticks skipped: the policy reads the tool position and no arm state was fresh.
     pub skip_stale_arm: AtomicU64,
+    /// Ticks skipped: the window's newest frame was older than `control.audio_max_age_ms`.
+    pub skip_stale_audio: AtomicU64,
+    /// Ticks skipped: the window held frames marked bad (non-finite or disowned samples).
+    pub skip_bad_audio: AtomicU64,
     /// The newest measured tool position (streamer thread → control loop).
     pub arm_position: ArmPositionCell,
     /// Ticks whose `Pipeline::tick` failed (nothing submitted).
@@ -149,6 +155,8 @@ impl Shared {
             skip_filling: AtomicU64::new(0),
             skip_stale: AtomicU64::new(0),
             skip_stale_arm: AtomicU64::new(0),
+            skip_stale_audio: AtomicU64::new(0),
+            skip_bad_audio: AtomicU64::new(0),
             arm_position: ArmPositionCell::default(),
             tick_errors: AtomicU64::new(0),
             missed: AtomicU64::new(0),
@@ -347,6 +355,7 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
 
     // --- audio: the WAV file or awm/audio, into the same ring → front end → window
     let mut ipc_audio_stats = None;
+    let mut device_stats: Option<Arc<DeviceStats>> = None;
     let source: Box<dyn AudioSource> = match &cfg.audio_input {
         AudioInput::Wav(path) => Box::new(
             WavSource::open(
@@ -370,6 +379,12 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
             ipc_audio_stats = Some(src.stats());
             Box::new(src)
         }
+        AudioInput::Device(dev) => {
+            let src = DeviceSource::open(dev.clone())
+                .map_err(|e| startup("audio.device")(e.to_string()))?;
+            device_stats = Some(src.stats());
+            Box::new(src)
+        }
     };
     let rate = source.info().sample_rate;
     let name = source.info().name.clone();
@@ -383,19 +398,27 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
     tracing::info!(source = %name, rate, "audio source started");
     let poll = Duration::from_millis(cfg.audio.poll_ms);
     let sh = shared.clone();
+    let front = Arc::new(AudioFrontStats::default());
+    let front2 = front.clone();
     let frontend_thread = spawn("awm-frontend", move || {
+        // FNV-1a over the bits of every frame since the chain's last (re)start: the status
+        // line's `features=N/digest`, to compare a live run with `awm fbank` bit for bit.
+        let mut digest = ipc_sensors::FeatureDigest::default();
         while !sh.stop.load(Ordering::Relaxed) {
-            worker.poll();
+            worker.poll_each(|index, _, frame| digest.add(index, frame));
+            front2.publish(&worker.stats(), &digest);
             for ev in erx.try_iter() {
                 tracing::info!(?ev, "audio source event");
             }
             std::thread::sleep(poll);
         }
-        let s = worker.stats();
+        let s: WorkerStats = worker.stats();
         tracing::info!(
             frames = s.frames,
             gaps = s.gaps,
             dropped = s.dropped_samples,
+            nonfinite_samples = s.nonfinite_samples,
+            bad_frames = s.bad_frames,
             "front end stopped"
         );
     })?;
@@ -409,43 +432,39 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
         tensor,
     } = camera_chain().map_err(|e| startup("camera preprocess")(e.to_string()))?;
     let mut ipc_camera_stats = None;
-    let camera_thread = match cfg.camera_input {
-        CameraInput::Synthetic { width, height, fps } => {
-            let cam_cfg = SyntheticConfig { width, height, fps };
-            let mut camera =
-                SyntheticSource::new(cam_cfg).map_err(|e| startup("camera")(e.to_string()))?;
-            let sh = shared.clone();
-            spawn("awm-camera", move || {
-                camera_loop(&sh, &mut camera, pre, tensor, cam_tx);
-            })?
-        }
+    let spec = match &cfg.camera_input {
         CameraInput::Ipc { width, height } => {
             let stats = Arc::new(IpcCameraStats::default());
             ipc_camera_stats = Some(stats.clone());
-            let sh = shared.clone();
-            let started = ipc_sensors::spawn_camera(
-                IpcSettings::from_env(),
-                format!("{}-camera", cfg.ipc.node_name),
-                width,
-                height,
+            CameraSpec::Ipc {
+                settings: IpcSettings::from_env(),
+                node_name: format!("{}-camera", cfg.ipc.node_name),
+                width: *width,
+                height: *height,
                 stats,
-                pre,
-                tensor,
-                cam_tx,
-                move || sh.stop.load(Ordering::Relaxed),
-            );
-            match started {
-                Ok(t) => t,
-                Err(e) => {
-                    shared.stop.store(true, Ordering::SeqCst);
-                    let _ = frontend_thread.join();
-                    audio_handle.stop();
-                    return Err(startup("camera")(e));
-                }
             }
         }
+        other => CameraSpec::Source(other.clone()),
     };
-    let mut sensors = SensorReporter::new(ipc_audio_stats, ipc_camera_stats);
+    let camera_stats = Arc::new(CameraStats::default());
+    let sh = shared.clone();
+    let started =
+        ipc_sensors::spawn_camera(spec, camera_stats.clone(), pre, tensor, cam_tx, move || {
+            sh.stop.load(Ordering::Relaxed)
+        });
+    let camera_thread = match started {
+        Ok(t) => t,
+        Err(e) => {
+            shared.stop.store(true, Ordering::SeqCst);
+            let _ = frontend_thread.join();
+            stop_audio(audio_handle);
+            return Err(startup("camera")(e));
+        }
+    };
+    let mut sensors = SensorReporter::new(ipc_audio_stats, ipc_camera_stats)
+        .with_front_end(front)
+        .with_device(device_stats)
+        .with_camera(camera_stats);
 
     // --- control loop (loads the pipeline on its own thread, then runs)
     let (ltx, lrx) = mpsc::sync_channel::<Result<(usize, usize), String>>(1);
@@ -582,13 +601,13 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
         }
         if Instant::now() >= next_status {
             next_status += Duration::from_secs(1);
-            status_line(&shared);
+            status_line(&shared, &sensors.status_fields());
             sensors.check();
         }
     }
     tracing::info!("stopping");
     let _ = notifier.stopping();
-    status_line(&shared);
+    status_line(&shared, &sensors.status_fields());
     sensors.check();
     sensors.totals();
     threads.shutdown();
@@ -649,13 +668,14 @@ fn reload_config(
     Ok(new)
 }
 
-fn status_line(s: &Shared) {
+fn status_line(s: &Shared, sensors: &str) {
     let t = s.twist();
     tracing::info!(
         "status: ticks={} ok={} tick_p50={:.2}ms tick_p99={:.2}ms tick_max={:.2}ms missed={} \
-         overruns={} skipped_filling={} skipped_stale={} skipped_stale_arm={} tick_errors={} commands={} \
+         overruns={} skipped_filling={} skipped_stale={} skipped_stale_arm={} skipped_stale_audio={} \
+         skipped_bad_audio={} tick_errors={} commands={} \
          late_cycles={} arm_states={} chunks_rejected={} telemetry={} reloads={} \
-         cmd=[{:.4} {:.4} {:.4} | {:.4} {:.4} {:.4}]",
+         cmd=[{:.4} {:.4} {:.4} | {:.4} {:.4} {:.4}]{}",
         s.ticks.load(Ordering::Relaxed),
         s.ok_ticks.load(Ordering::Relaxed),
         s.tick_p50_ns.load(Ordering::Relaxed) as f64 / 1e6,
@@ -666,6 +686,8 @@ fn status_line(s: &Shared) {
         s.skip_filling.load(Ordering::Relaxed),
         s.skip_stale.load(Ordering::Relaxed),
         s.skip_stale_arm.load(Ordering::Relaxed),
+        s.skip_stale_audio.load(Ordering::Relaxed),
+        s.skip_bad_audio.load(Ordering::Relaxed),
         s.tick_errors.load(Ordering::Relaxed),
         s.commands.load(Ordering::Relaxed),
         s.late_cycles.load(Ordering::Relaxed),
@@ -679,6 +701,7 @@ fn status_line(s: &Shared) {
         t[3],
         t[4],
         t[5],
+        sensors,
     );
 }
 
@@ -699,7 +722,7 @@ impl Threads {
             }
         }
         if let Some(a) = self.audio.take() {
-            a.stop();
+            stop_audio(a);
         }
         for l in self.loggers.drain(..) {
             let st = l.stop();
@@ -707,6 +730,17 @@ impl Threads {
                 tracing::warn!(dropped = st.dropped, "rtlog records dropped");
             }
         }
+    }
+}
+
+/// Stops the audio source; a capture thread blocked in opening its device (a FIFO-fed PCM
+/// without a writer blocks there) is left behind rather than hang the stop.
+fn stop_audio(a: SourceHandle) {
+    if !a.stop_within(Duration::from_secs(2)) {
+        tracing::warn!(
+            "the audio source's thread did not stop within 2 s (blocked opening the device?); \
+             leaving it"
+        );
     }
 }
 
@@ -718,34 +752,6 @@ fn spawn(
         .name(name.into())
         .spawn(f)
         .map_err(|source| RunError::Spawn { name, source })
-}
-
-// ---------------------------------------------------------------------------------------------
-// Camera thread: synthetic source → preprocess → handoff (f32 tensor as native-endian bytes)
-
-fn camera_loop(
-    sh: &Shared,
-    camera: &mut SyntheticSource,
-    mut pre: awm_camera::Preprocessor,
-    mut tensor: Vec<f32>,
-    mut tx: awm_camera::FrameWriter,
-) {
-    let mut rgb = Vec::new();
-    let clock = MonotonicClock;
-    while !sh.stop.load(Ordering::Relaxed) {
-        match camera.next_frame(&clock, Duration::from_millis(100), &mut rgb) {
-            Ok(Some(meta)) => {
-                if let Err(e) = publish_frame(&mut pre, &mut tensor, &mut tx, &rgb, meta) {
-                    tracing::error!(error = %e, "camera preprocess / handoff failed");
-                }
-            }
-            Ok(None) => {}
-            Err(e) => {
-                tracing::error!(error = %e, "camera source failed");
-                std::thread::sleep(Duration::from_millis(100));
-            }
-        }
-    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -825,6 +831,14 @@ fn control_loop(
             TickOutcome::StaleCamera => {
                 sh.window_full.store(true, Ordering::Release);
                 sh.skip_stale.fetch_add(1, Ordering::Relaxed);
+            }
+            TickOutcome::StaleAudio => {
+                sh.window_full.store(true, Ordering::Release);
+                sh.skip_stale_audio.fetch_add(1, Ordering::Relaxed);
+            }
+            TickOutcome::BadAudio => {
+                sh.window_full.store(true, Ordering::Release);
+                sh.skip_bad_audio.fetch_add(1, Ordering::Relaxed);
             }
             TickOutcome::StaleArm => {
                 sh.window_full.store(true, Ordering::Release);

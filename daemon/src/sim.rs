@@ -322,10 +322,11 @@ impl DefaultWorld {
     pub fn from_config(cfg: &DaemonConfig) -> Result<Self, SimError> {
         let path = match &cfg.audio_input {
             AudioInput::Wav(p) => p,
-            AudioInput::Ipc { .. } => {
+            AudioInput::Ipc { .. } | AudioInput::Device(_) => {
                 return Err(SetupError::Audio(awm_audio::AudioError::Config {
                     what: "audio.source",
-                    why: "the default virtual-time world plays audio.wav; \"ipc\" has no file"
+                    why: "the default virtual-time world plays audio.wav; \"ipc\" and \"device\" \
+                          have no file"
                         .into(),
                 })
                 .into());

@@ -89,7 +89,8 @@ pub fn audio_chain(cfg: &DaemonConfig, rate: u32, name: &str) -> Result<AudioCha
     let (ring_tx, ring_rx) = sample_ring(rate as usize, rate);
     let (win_tx, win_rx) = spectrogram_window(cfg.audio.window_frames, fbank.n_mels, 64);
     let frontend = Frontend::new(rate, fbank, Some(norm), name)?;
-    let worker = FrontendWorker::new(ring_rx, frontend, win_tx, (rate / 100).max(1) as usize);
+    let mut worker = FrontendWorker::new(ring_rx, frontend, win_tx, (rate / 100).max(1) as usize);
+    worker.set_level_watch(cfg.level_watch());
     Ok(AudioChain {
         ring: ring_tx,
         worker,
@@ -155,6 +156,12 @@ pub enum TickOutcome {
     Chunk,
     /// Skipped: the spectrogram window is still filling (or the snapshot failed).
     Filling,
+    /// Skipped: the window's newest frame is older than `control.audio_max_age_ms` (the
+    /// microphone stopped delivering: unplugged, stream error, silent publisher).
+    StaleAudio,
+    /// Skipped: the window holds frames marked bad (computed from non-finite microphone samples,
+    /// or from input the source disowned: `SnapshotMeta::bad_frames`).
+    BadAudio,
     /// Skipped: no camera frame fresh enough.
     StaleCamera,
     /// Skipped: the policy reads the tool position (`tool_position`, onnx/CONTRACT.md) and no
@@ -217,6 +224,7 @@ pub struct TickCore {
     token_ns: u64,
     frame_cond_mode: FrameCondMode,
     max_age: Duration,
+    audio_max_age_ns: u64,
     /// The newest tool position ([`TickCore::observe_arm`]) and its measurement time.
     arm: Option<(Timestamp, [f32; 3])>,
     arm_max_age: Duration,
@@ -231,6 +239,13 @@ impl TickCore {
         bins: usize,
         image_len: usize,
     ) -> Result<Self, SetupError> {
+        if cfg.pipeline.integrity == awm_onnx::Integrity::Unchecked {
+            tracing::warn!(
+                model_dir = %cfg.pipeline.model_dir.display(),
+                "pipeline.integrity = \"unchecked\": the graphs are NOT checked against the \
+                 bundle's manifest (development only; never on a robot)"
+            );
+        }
         let pipeline = Pipeline::load(&cfg.pipeline)?;
         Self::new(pipeline, cfg, window_frames, bins, image_len)
     }
@@ -280,6 +295,7 @@ impl TickCore {
             token_ns: (d.t_out as u64 * 10_000_000) / d.l_out.max(1) as u64,
             frame_cond_mode: pipeline.meta(GraphId::WorldModelField).frame_cond,
             max_age: Duration::from_millis(cfg.control.camera_max_age_ms),
+            audio_max_age_ns: cfg.control.audio_max_age_ms * 1_000_000,
             arm: None,
             arm_max_age: Duration::from_millis(cfg.control.arm_state_max_age_ms),
             pipeline,
@@ -323,8 +339,9 @@ impl TickCore {
         &self.out
     }
 
-    /// One tick at `wake`: snapshots `window`, takes the latest frame of `camera` no older than
-    /// `camera_max_age_ms` at `clock.now()`, runs the pipeline and hands the chunk to
+    /// One tick at `wake`: snapshots `window` (skipped while it fills, when it holds frames
+    /// marked bad, or when its newest frame is older than `audio_max_age_ms` at `clock.now()`),
+    /// takes the latest frame of `camera` no older than `camera_max_age_ms` then, runs the pipeline and hands the chunk to
     /// `deliver(chunk, observation time)`. `clock` is the loop's clock (real or virtual);
     /// `stopwatch` times the stages. Allocation-free.
     pub fn tick(
@@ -369,6 +386,16 @@ impl TickCore {
         let t_sensed = stopwatch.now();
         r.stage_ns[STAGE_SENSE] = t_sensed.since(t_start).max(1);
         let now = clock.now();
+        if meta.bad_frames > 0 {
+            r.outcome = TickOutcome::BadAudio;
+            finish(&mut r);
+            return r;
+        }
+        if now.since(meta.newest_ts) > self.audio_max_age_ns {
+            r.outcome = TickOutcome::StaleAudio;
+            finish(&mut r);
+            return r;
+        }
         let fresh = match camera.latest_fresh(now, self.max_age) {
             Ok(f) => {
                 // Straight into the image encoder's input: one pass over the 602 KB tensor.
