@@ -103,22 +103,24 @@ impl Manifest {
         let mut out = BTreeMap::new();
         for (name, g) in graphs {
             let field = |f: &str| format!("graphs.{name}.{f}");
-            let file = g
-                .get("file")
-                .and_then(|f| f.as_str())
-                .ok_or_else(|| invalid(path, format!("{}: missing or not a string", field("file"))))?;
+            let file = g.get("file").and_then(|f| f.as_str()).ok_or_else(|| {
+                invalid(path, format!("{}: missing or not a string", field("file")))
+            })?;
             if file.is_empty() || file.contains('/') || file.contains('\\') || file == ".." {
                 return Err(invalid(
                     path,
-                    format!("{}: {file:?} is not a file name inside the bundle", field("file")),
+                    format!(
+                        "{}: {file:?} is not a file name inside the bundle",
+                        field("file")
+                    ),
                 ));
             }
-            let sha = g
-                .get("sha256")
-                .and_then(|f| f.as_str())
-                .ok_or_else(|| {
-                    invalid(path, format!("{}: missing or not a string", field("sha256")))
-                })?;
+            let sha = g.get("sha256").and_then(|f| f.as_str()).ok_or_else(|| {
+                invalid(
+                    path,
+                    format!("{}: missing or not a string", field("sha256")),
+                )
+            })?;
             if sha.len() != 64 || !sha.bytes().all(|b| b.is_ascii_hexdigit()) {
                 return Err(invalid(
                     path,
@@ -226,7 +228,9 @@ mod tests {
     }
 
     fn one(sha: &str) -> String {
-        format!(r#"{{"graphs": {{"policy_field": {{"file": "policy_field.onnx", "sha256": "{sha}", "bytes": 3}}}}}}"#)
+        format!(
+            r#"{{"graphs": {{"policy_field": {{"file": "policy_field.onnx", "sha256": "{sha}", "bytes": 3}}}}}}"#
+        )
     }
 
     #[test]
@@ -235,11 +239,23 @@ mod tests {
         let m = Manifest::parse(&one(&sha256_hex(b"abc")), p).unwrap();
         let f = Path::new("b/policy_field.onnx");
         m.verify(GraphId::PolicyField, f, b"abc").unwrap();
-        let e = m.verify(GraphId::PolicyField, f, b"abd").unwrap_err().to_string();
-        assert!(e.contains("policy_field") && e.contains("sha256: expected ba7816"), "{e}");
-        let e = m.verify(GraphId::PolicyField, f, b"abcd").unwrap_err().to_string();
+        let e = m
+            .verify(GraphId::PolicyField, f, b"abd")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("policy_field") && e.contains("sha256: expected ba7816"),
+            "{e}"
+        );
+        let e = m
+            .verify(GraphId::PolicyField, f, b"abcd")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("size: expected 3 bytes, found 4"), "{e}");
-        let e = m.verify(GraphId::PolicyObs, f, b"abc").unwrap_err().to_string();
+        let e = m
+            .verify(GraphId::PolicyObs, f, b"abc")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("does not list this graph"), "{e}");
     }
 
@@ -261,7 +277,10 @@ mod tests {
             ),
         ] {
             let e = Manifest::parse(text, p).unwrap_err().to_string();
-            assert!(e.contains("b/manifest.json") && e.contains(needle), "{text}: {e}");
+            assert!(
+                e.contains("b/manifest.json") && e.contains(needle),
+                "{text}: {e}"
+            );
         }
     }
 
@@ -281,6 +300,9 @@ mod tests {
         let m = Manifest::load(d.path()).unwrap();
         m.verify(GraphId::PolicyObs, Path::new("x"), b"graph bytes")
             .unwrap();
-        assert!(m.verify(GraphId::PolicyObs, Path::new("x"), b"graph bytez").is_err());
+        assert!(
+            m.verify(GraphId::PolicyObs, Path::new("x"), b"graph bytez")
+                .is_err()
+        );
     }
 }

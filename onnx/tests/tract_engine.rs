@@ -264,7 +264,9 @@ fn a_bundle_without_a_valid_manifest_or_with_a_changed_graph_is_refused() {
     .unwrap();
     let e = Pipeline::load(&cfg).unwrap_err().to_string();
     assert!(
-        e.contains("graph policy_field") && e.contains("integrity check") && e.contains("manifest.json"),
+        e.contains("graph policy_field")
+            && e.contains("integrity check")
+            && e.contains("manifest.json"),
         "{e}"
     );
     // With the check off it loads (the development opt-out).
@@ -279,8 +281,15 @@ fn a_bundle_without_a_valid_manifest_or_with_a_changed_graph_is_refused() {
     let good = std::fs::read_to_string(&manifest).unwrap();
     assert_eq!(good, sealed);
     let v: serde_json::Value = serde_json::from_str(&good).unwrap();
-    let sha = v["graphs"]["audio_encoder"]["sha256"].as_str().unwrap().to_owned();
-    let flipped = format!("{}{}", if sha.starts_with('0') { "1" } else { "0" }, &sha[1..]);
+    let sha = v["graphs"]["audio_encoder"]["sha256"]
+        .as_str()
+        .unwrap()
+        .to_owned();
+    let flipped = format!(
+        "{}{}",
+        if sha.starts_with('0') { "1" } else { "0" },
+        &sha[1..]
+    );
     std::fs::write(&manifest, good.replace(&sha, &flipped)).unwrap();
     let e = Pipeline::load(&cfg).unwrap_err().to_string();
     assert!(
@@ -291,7 +300,10 @@ fn a_bundle_without_a_valid_manifest_or_with_a_changed_graph_is_refused() {
     // Invalid, then deleted.
     std::fs::write(&manifest, "{\"graphs\": 3}").unwrap();
     let e = Pipeline::load(&cfg).unwrap_err().to_string();
-    assert!(e.contains("manifest.json") && e.contains("\"graphs\""), "{e}");
+    assert!(
+        e.contains("manifest.json") && e.contains("\"graphs\""),
+        "{e}"
+    );
     std::fs::remove_file(&manifest).unwrap();
     let e = Pipeline::load(&cfg).unwrap_err().to_string();
     assert!(e.contains("manifest.json") && e.contains("missing"), "{e}");
