@@ -355,6 +355,12 @@ pub struct CommandToml {
     /// 1/s (`> 0` favours the newest chunk, `0` the plain mean, `< 0` the oldest).
     #[serde(default = "default_ensemble_decay_per_s")]
     pub ensemble_decay_per_s: f64,
+    /// A gap between two streamer cycles longer than this (ms) is a stall (the process was
+    /// stopped, the VM paused, the thread starved): the arm driver's dead-man has stopped the
+    /// arm meanwhile, so the streamer restarts from rest and moves only on a chunk from a tick
+    /// whose deadline is after the stall (daemon/README.md, "Stalls").
+    #[serde(default = "default_stall_reset_ms")]
+    pub stall_reset_ms: f64,
 }
 
 /// `[log]`.
@@ -579,6 +585,11 @@ fn default_on_overrun() -> OverrunPolicy {
 }
 fn default_overrun_tau_ms() -> f64 {
     100.0
+}
+fn default_stall_reset_ms() -> f64 {
+    // Three 40 Hz periods: above the arm driver's command-age dead-man (two periods, 50 ms),
+    // so every gap the arm has reacted to restarts the plan from rest.
+    75.0
 }
 
 /// The arm section the streamer uses without a calibration file: the limits and frames of
@@ -961,6 +972,17 @@ impl DaemonConfig {
             return Err(invalid(
                 "command.overrun_decay_tau_ms",
                 format!("{tau}: must be in (0, 60000]"),
+            ));
+        }
+        let gap = command.stall_reset_ms;
+        let period_ms = 1000.0 / command.rate_hz;
+        if !(gap.is_finite() && gap >= 2.0 * period_ms && gap <= 60_000.0) {
+            return Err(invalid(
+                "command.stall_reset_ms",
+                format!(
+                    "{gap}: must be in [2 streamer periods = {:.1}, 60000]",
+                    2.0 * period_ms
+                ),
             ));
         }
         let (arm, arm_source) = match &command.calib {

@@ -128,6 +128,12 @@ pub struct Shared {
     pub commands: AtomicU64,
     /// Chunks the streamer rejected.
     pub chunks_rejected: AtomicU64,
+    /// Stalls the streamer detected (a gap between its cycles over `command.stall_reset_ms`).
+    pub stalls: AtomicU64,
+    /// The longest such gap, ns.
+    pub stall_max_ns: AtomicU64,
+    /// Chunks refused as plans computed before a stall.
+    pub stale_chunks: AtomicU64,
     /// ArmState messages received.
     pub arm_states: AtomicU64,
     /// Streamer cycles during which the loop owed a chunk (overrun or skipped tick).
@@ -169,6 +175,9 @@ impl Shared {
             running: AtomicBool::new(false),
             commands: AtomicU64::new(0),
             chunks_rejected: AtomicU64::new(0),
+            stalls: AtomicU64::new(0),
+            stall_max_ns: AtomicU64::new(0),
+            stale_chunks: AtomicU64::new(0),
             arm_states: AtomicU64::new(0),
             late_cycles: AtomicU64::new(0),
             telemetry: AtomicU64::new(0),
@@ -238,6 +247,27 @@ fn describe_record(r: &Record) {
             .get((b & 0xff) as usize)
             .map_or("?", |g| g.name())
     };
+    if r.kind == RecordKind::Warning && r.a == EV_STALL {
+        tracing::warn!(
+            target: "awm::rt",
+            ts_s = r.ts.as_secs_f64(),
+            gap_ms = r.c,
+            "stall: no streamer cycle for {:.1} ms (process stopped, VM paused or thread \
+             starved); the plan and motion state were dropped, the arm restarts from rest on a \
+             chunk from a tick after the stall",
+            r.c
+        );
+        return;
+    }
+    if r.kind == RecordKind::Warning && r.a == EV_STALE_CHUNK {
+        tracing::warn!(
+            target: "awm::rt",
+            ts_s = r.ts.as_secs_f64(),
+            "chunk {} refused: its tick's deadline lies before the last stall's end",
+            r.b
+        );
+        return;
+    }
     if r.kind != RecordKind::Error || r.a != EV_TICK_ERROR {
         rtlog::emit_tracing(r);
         return;
@@ -287,6 +317,8 @@ const EV_IPC_SEND: u64 = 3;
 const EV_IPC_RECEIVE: u64 = 4;
 const EV_MISSED: u64 = 5;
 const EV_RELOADED: u64 = 6;
+const EV_STALL: u64 = 7;
+const EV_STALE_CHUNK: u64 = 8;
 
 /// Hooks of the binary into the daemon.
 #[derive(Default)]
@@ -674,8 +706,8 @@ fn status_line(s: &Shared, sensors: &str) {
         "status: ticks={} ok={} tick_p50={:.2}ms tick_p99={:.2}ms tick_max={:.2}ms missed={} \
          overruns={} skipped_filling={} skipped_stale={} skipped_stale_arm={} skipped_stale_audio={} \
          skipped_bad_audio={} tick_errors={} commands={} \
-         late_cycles={} arm_states={} chunks_rejected={} telemetry={} reloads={} \
-         cmd=[{:.4} {:.4} {:.4} | {:.4} {:.4} {:.4}]{}",
+         late_cycles={} arm_states={} chunks_rejected={} stalls={} stall_max={:.1}ms \
+         stale_chunks={} telemetry={} reloads={} cmd=[{:.4} {:.4} {:.4} | {:.4} {:.4} {:.4}]{}",
         s.ticks.load(Ordering::Relaxed),
         s.ok_ticks.load(Ordering::Relaxed),
         s.tick_p50_ns.load(Ordering::Relaxed) as f64 / 1e6,
@@ -693,6 +725,9 @@ fn status_line(s: &Shared, sensors: &str) {
         s.late_cycles.load(Ordering::Relaxed),
         s.arm_states.load(Ordering::Relaxed),
         s.chunks_rejected.load(Ordering::Relaxed),
+        s.stalls.load(Ordering::Relaxed),
+        s.stall_max_ns.load(Ordering::Relaxed) as f64 / 1e6,
+        s.stale_chunks.load(Ordering::Relaxed),
         s.telemetry.load(Ordering::Relaxed),
         s.reloads.load(Ordering::Relaxed),
         t[0],
@@ -1078,6 +1113,27 @@ fn streamer_loop(
                 0.0,
             ));
         }
+        if let ChunkEvent::Stale(m) = out.chunk {
+            sh.stale_chunks.fetch_add(1, Ordering::Relaxed);
+            log.push(Record::new(
+                now,
+                RecordKind::Warning,
+                EV_STALE_CHUNK,
+                m.seq,
+                0.0,
+            ));
+        }
+        if let Some(st) = out.stall {
+            sh.stalls.fetch_add(1, Ordering::Relaxed);
+            sh.stall_max_ns.fetch_max(st.gap_ns(), Ordering::Relaxed);
+            log.push(Record::new(
+                now,
+                RecordKind::Warning,
+                EV_STALL,
+                0,
+                st.gap_ns() as f64 / 1e6,
+            ));
+        }
         if out.late {
             sh.late_cycles.fetch_add(1, Ordering::Relaxed);
         }
@@ -1090,7 +1146,10 @@ fn streamer_loop(
         {
             sh.twist[i].store(v.to_bits(), Ordering::Relaxed);
         }
-        let state = if sh.running.load(Ordering::Acquire) {
+        let state = if out.recovering {
+            // After a stall, until a chunk from a tick after it is accepted.
+            DaemonState::Degraded
+        } else if sh.running.load(Ordering::Acquire) {
             DaemonState::Running
         } else {
             DaemonState::Starting

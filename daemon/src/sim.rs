@@ -645,7 +645,9 @@ impl VirtualRunner {
                     late: out.late,
                     scale: out.scale,
                     chunk_deadline: match out.chunk {
-                        ChunkEvent::Accepted(m) | ChunkEvent::Rejected(m, _) => Some(m.deadline),
+                        ChunkEvent::Accepted(m)
+                        | ChunkEvent::Rejected(m, _)
+                        | ChunkEvent::Stale(m) => Some(m.deadline),
                         ChunkEvent::None => None,
                     },
                 });

@@ -161,6 +161,8 @@ pub struct StreamSettings {
     pub tau_ns: f64,
     /// `telemetry.stage_budget_us` in ns.
     pub budgets_ns: [u64; TELEMETRY_STAGES],
+    /// `command.stall_reset_ms` in ns: a longer gap between two cycles is a stall.
+    pub stall_ns: u64,
 }
 
 impl StreamSettings {
@@ -174,6 +176,7 @@ impl StreamSettings {
                 .telemetry
                 .stage_budget_us
                 .map(|us| us.saturating_mul(1000)),
+            stall_ns: (cfg.command.stall_reset_ms * 1e6) as u64,
         })
     }
 }
@@ -187,6 +190,26 @@ pub enum ChunkEvent {
     Accepted(ChunkMeta),
     /// A new chunk was refused (NaN, length, outdated); nothing of it is used.
     Rejected(ChunkMeta, ChunkRejected),
+    /// A new chunk from a tick whose deadline lies before the last stall's end: a plan computed
+    /// before the stall, never executed.
+    Stale(ChunkMeta),
+}
+
+/// A stall the streamer detected: the gap between two of its cycles exceeded
+/// `command.stall_reset_ms`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Stall {
+    /// The cycle before the gap.
+    pub from: Timestamp,
+    /// The first cycle after it (the streamer restarted from rest here).
+    pub to: Timestamp,
+}
+
+impl Stall {
+    /// The gap, ns.
+    pub fn gap_ns(&self) -> u64 {
+        self.to.since(self.from)
+    }
 }
 
 /// The result of one [`StreamCore::cycle`].
@@ -202,6 +225,11 @@ pub struct CycleOut {
     pub scale: f64,
     /// The new chunk, if one arrived.
     pub chunk: ChunkEvent,
+    /// A stall ended at this cycle: the streamer dropped its chunks and motion state first.
+    pub stall: Option<Stall>,
+    /// No chunk from a tick after the last stall has been accepted yet (the command is zero
+    /// until one is; the heartbeat says `Degraded`).
+    pub recovering: bool,
 }
 
 /// The command streamer plus the daemon's overrun policy. One per streamer thread (or virtual
@@ -214,6 +242,13 @@ pub struct CycleOut {
 /// [`OverrunPolicy::Decay`] their target is multiplied by `exp(-(now - (d + 2P)) / tau)` before
 /// the limits and ruckig, so the twist decays to zero jerk-limited. Either way a newest chunk
 /// older than the streamer's `stall.max_age_ms` gives a zero target.
+///
+/// **Stalls.** A gap between two cycles longer than `command.stall_reset_ms` (the whole process
+/// was stopped, the VM paused, the thread starved) means the arm driver's dead-man has stopped
+/// the arm: the streamer's plan and ruckig's velocity are of a motion that no longer exists.
+/// The first cycle after the gap drops every stored chunk and the motion state (the command is
+/// zero), and a chunk from a tick whose deadline lies before that cycle is refused
+/// ([`ChunkEvent::Stale`]): the arm moves again only on a plan computed after the stall.
 #[derive(Debug)]
 pub struct StreamCore {
     settings: StreamSettings,
@@ -226,6 +261,8 @@ pub struct StreamCore {
     feedback: ArmFeedback,
     seq: u64,
     stats: StreamStats,
+    last_cycle: Option<Timestamp>,
+    resumed_at: Option<Timestamp>,
 }
 
 /// Counters of a [`StreamCore`].
@@ -243,6 +280,12 @@ pub struct StreamStats {
     pub arm_states: u64,
     /// Settings swapped in by reloads.
     pub reloads: u64,
+    /// Stalls detected (gaps between cycles over `command.stall_reset_ms`).
+    pub stalls: u64,
+    /// Chunks refused as plans from before a stall.
+    pub stale_chunks: u64,
+    /// The longest gap between two cycles seen, ns.
+    pub max_gap_ns: u64,
 }
 
 fn ipc_frame(f: TwistFrame) -> Frame {
@@ -268,6 +311,8 @@ impl StreamCore {
             feedback: ArmFeedback::IDENTITY,
             seq: 0,
             stats: StreamStats::default(),
+            last_cycle: None,
+            resumed_at: None,
         })
     }
 
@@ -303,29 +348,40 @@ impl StreamCore {
     /// One streamer cycle at `now`: takes a new chunk from `slot`, applies the overrun policy,
     /// runs the streamer. Allocation-free.
     pub fn cycle(&mut self, now: Timestamp, slot: &ChunkSlot) -> CycleOut {
+        let stall = self.detect_stall(now);
         let mut event = ChunkEvent::None;
         if let Some(meta) = slot.read_new(self.last_seq, &mut self.chunk) {
             self.last_seq = meta.seq;
             let n = meta.len;
-            let r = if n == self.steps * 6 {
-                self.settings
-                    .streamer
-                    .submit_flat(&self.chunk[..n], meta.obs)
+            let r = if self.resumed_at.is_some_and(|r| meta.deadline < r) {
+                None
+            } else if n == self.steps * 6 {
+                Some(
+                    self.settings
+                        .streamer
+                        .submit_flat(&self.chunk[..n], meta.obs),
+                )
             } else {
-                Err(ChunkRejected::WrongLength {
+                Some(Err(ChunkRejected::WrongLength {
                     got: n,
                     expected: self.steps * 6,
-                })
+                }))
             };
             event = match r {
-                Ok(()) => {
+                None => {
+                    self.stats.stale_chunks += 1;
+                    ChunkEvent::Stale(meta)
+                }
+                Some(Ok(())) => {
                     self.stats.chunks_accepted += 1;
                     if self.newest_deadline.is_none_or(|d| meta.deadline > d) {
                         self.newest_deadline = Some(meta.deadline);
                     }
+                    // A plan from after the stall: the recovery is over.
+                    self.resumed_at = None;
                     ChunkEvent::Accepted(meta)
                 }
-                Err(e) => {
+                Some(Err(e)) => {
                     self.stats.chunks_rejected += 1;
                     ChunkEvent::Rejected(meta, e)
                 }
@@ -354,7 +410,28 @@ impl StreamCore {
             late,
             scale,
             chunk: event,
+            stall,
+            recovering: self.resumed_at.is_some(),
         }
+    }
+
+    /// Checks the gap since the previous cycle; after a stall, drops the plan and the motion
+    /// state (the arm was stopped by its dead-man meanwhile) and remembers where it ended.
+    fn detect_stall(&mut self, now: Timestamp) -> Option<Stall> {
+        let prev = self.last_cycle.replace(now)?;
+        let gap = now.since(prev);
+        self.stats.max_gap_ns = self.stats.max_gap_ns.max(gap);
+        if gap <= self.settings.stall_ns {
+            return None;
+        }
+        self.settings.streamer.clear();
+        self.newest_deadline = None;
+        self.resumed_at = Some(now);
+        self.stats.stalls += 1;
+        Some(Stall {
+            from: prev,
+            to: now,
+        })
     }
 
     /// `(late, target scale)` at `now`.
@@ -570,3 +647,110 @@ impl<T> Drop for Mailbox<T> {
 unsafe impl<T: Send> Send for Mailbox<T> {}
 // SAFETY: all access goes through the atomic pointer; ownership moves with the swap.
 unsafe impl<T: Send> Sync for Mailbox<T> {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: u64 = 1_000_000;
+
+    /// A chunk of `steps` rows that all ask for `v` m/s along x.
+    fn chunk(steps: usize, v: f32) -> Vec<f32> {
+        (0..steps * 6)
+            .map(|i| if i % 6 == 0 { v } else { 0.0 })
+            .collect()
+    }
+
+    fn speed(c: &CycleOut) -> f32 {
+        c.twist.linear.iter().map(|v| v.abs()).fold(0.0, f32::max)
+    }
+
+    /// Drives `core` at 25 ms with a fresh 0.2 m/s chunk every 50 ms from `t0` for `ms` ms;
+    /// returns the last cycle and the time after it.
+    fn drive(core: &mut StreamCore, slot: &ChunkSlot, t0: u64, ms: u64) -> (CycleOut, u64) {
+        let steps = core.steps;
+        let c = chunk(steps, 0.2);
+        let mut t = t0;
+        let mut last = None;
+        while t < t0 + ms * MS {
+            if (t - t0).is_multiple_of(50 * MS) {
+                slot.write(&c, Timestamp(t), Timestamp(t));
+            }
+            last = Some(core.cycle(Timestamp(t), slot));
+            t += 25 * MS;
+        }
+        (last.unwrap(), t)
+    }
+
+    #[test]
+    fn after_a_stall_the_streamer_restarts_from_rest_and_refuses_plans_from_before_it() {
+        let cfg = DaemonConfig::embedded_default().unwrap();
+        let mut core = StreamCore::new(&cfg).unwrap();
+        let slot = ChunkSlot::new(MAX_CHUNK);
+        let (moving, t) = drive(&mut core, &slot, 1_000 * MS, 2_000);
+        assert!(
+            speed(&moving) > 0.02,
+            "not moving before the stall: {moving:?}"
+        );
+        assert!(moving.stall.is_none() && !moving.recovering);
+
+        // The process is stopped for 2 s. A tick that was running when it stopped hands over
+        // its chunk (deadline before the stall) as it resumes.
+        let stopped_at = t - 25 * MS;
+        slot.write(
+            &chunk(core.steps, 0.2),
+            Timestamp(stopped_at),
+            Timestamp(stopped_at),
+        );
+        let resume = stopped_at + 2_000 * MS;
+        let first = core.cycle(Timestamp(resume), &slot);
+        assert_eq!(
+            first.stall,
+            Some(Stall {
+                from: Timestamp(stopped_at),
+                to: Timestamp(resume)
+            })
+        );
+        assert!(
+            matches!(first.chunk, ChunkEvent::Stale(_)),
+            "{:?}",
+            first.chunk
+        );
+        assert_eq!(
+            speed(&first),
+            0.0,
+            "the first command after the stall moves: {first:?}"
+        );
+        assert!(first.recovering);
+        assert_eq!(core.settings().streamer.state(), ([0.0; 6], [0.0; 6]));
+
+        // Until a tick after the stall delivers, every command is zero.
+        let second = core.cycle(Timestamp(resume + 25 * MS), &slot);
+        assert_eq!(speed(&second), 0.0);
+        assert!(second.recovering && second.stall.is_none());
+
+        // A fresh plan: the arm moves again, from rest (jerk-limited, so the first step is small).
+        let fresh = resume + 40 * MS;
+        slot.write(&chunk(core.steps, 0.2), Timestamp(fresh), Timestamp(fresh));
+        let third = core.cycle(Timestamp(resume + 50 * MS), &slot);
+        assert!(matches!(third.chunk, ChunkEvent::Accepted(_)));
+        assert!(!third.recovering);
+        assert!(speed(&third) > 0.0 && speed(&third) < speed(&moving));
+        let s = core.stats();
+        assert_eq!((s.stalls, s.stale_chunks), (1, 1));
+        assert_eq!(s.max_gap_ns, 2_000 * MS);
+    }
+
+    #[test]
+    fn gaps_up_to_the_limit_are_not_stalls() {
+        let cfg = DaemonConfig::embedded_default().unwrap();
+        let limit = (cfg.command.stall_reset_ms * 1e6) as u64;
+        let mut core = StreamCore::new(&cfg).unwrap();
+        let slot = ChunkSlot::new(MAX_CHUNK);
+        let (moving, t) = drive(&mut core, &slot, 1_000 * MS, 1_000);
+        let late = core.cycle(Timestamp(t - 25 * MS + limit), &slot);
+        assert!(late.stall.is_none() && !late.recovering);
+        assert!(speed(&late) > 0.0, "{late:?} after {moving:?}");
+        assert_eq!(core.stats().stalls, 0);
+    }
+}
