@@ -134,7 +134,11 @@ fn the_unchecked_opt_out_starts_and_says_so() {
         assert!(d.try_wait().is_none(), "awmd exited:\n{}", env.log("awmd"));
         services::receive(&twist).unwrap()
     });
-    assert!(got.is_some(), "no command within {TIMEOUT:?}:\n{}", env.log("awmd"));
+    assert!(
+        got.is_some(),
+        "no command within {TIMEOUT:?}:\n{}",
+        env.log("awmd")
+    );
     let (st, _) = d.sigterm_and_wait();
     assert!(st.success(), "awmd exit {st}:\n{}", env.log("awmd"));
     let log = env.log("awmd");
