@@ -4,15 +4,28 @@
 //! `awmd --virtual-time --ticks N [--record FILE]` runs the same loop on a virtual clock against
 //! the configured WAV microphone, synthetic camera and a kinematic arm, as fast as the models
 //! run, and exits (no IPC, no signals, no systemd).
+//!
+//! `awmd --check-config FILE` loads and validates FILE and checks what can be checked without
+//! running the loop (the microphone and camera sources, the audio calibration, the model bundle
+//! against its manifest, the arm calibration), one `ok …` line per check; the first failure is
+//! one `Error: …` line on stderr and exit status 2 (a runtime failure of the daemon is 1).
 
 use std::io::IsTerminal as _;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
+use awm_audio::FbankConfig;
+use awm_audio::device::DeviceSource;
+use awm_audio::source::{AudioSource as _, WavSource};
+use awm_camera::{SourceSpec, open_source};
 use awm_core::Timestamp;
-use awm_daemon::config::DaemonConfig;
+use awm_daemon::config::{AudioInput, CameraInput, DaemonConfig};
+use awm_daemon::ipc_sensors::source_spec;
 use awm_daemon::sim::{DefaultWorld, RecordFormat, VirtualOptions, record_to_file, run_virtual};
+use awm_daemon::stream::StreamSettings;
 use awm_daemon::tick::TickOutcome;
+use awm_daemon::tick::{TickCore, camera_chain, normaliser};
+use awm_onnx::{GraphId, Integrity};
 use clap::Parser;
 use tracing_subscriber::EnvFilter;
 use tracing_subscriber::prelude::*;
@@ -22,8 +35,13 @@ use tracing_subscriber::prelude::*;
 struct Args {
     /// Configuration file (TOML). Default: `daemon/config/awmd.toml` if it exists in the working
     /// directory, else the copy embedded at build time.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "check_config")]
     config: Option<PathBuf>,
+    /// Load and validate FILE, check its sources, calibration files and model bundle without
+    /// running the loop, print one `ok` line per check and exit: 0 if all pass, 2 on the first
+    /// failure (`Error: …` on stderr).
+    #[arg(long, value_name = "FILE", conflicts_with = "virtual_time")]
+    check_config: Option<PathBuf>,
     /// Run the loop on a virtual clock (deterministic, as fast as the models run) for `--ticks`
     /// ticks, then exit.
     #[arg(long, requires = "ticks")]
@@ -43,12 +61,124 @@ struct Args {
     seed: Option<u64>,
 }
 
+/// Exit status of a failed `--check-config` (a runtime failure is 1).
+const CHECK_FAILED: u8 = 2;
+
 fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    if let Some(file) = &args.check_config {
+        return match check_config(file, &mut |line| println!("{line}")) {
+            Ok(()) => std::process::ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("Error: {}", awm_core::error_text(&*e));
+                std::process::ExitCode::from(CHECK_FAILED)
+            }
+        };
+    }
     // One line: the error and each cause it does not already name.
-    awm_core::exit_with("awmd", run())
+    awm_core::exit_with("awmd", run(args))
 }
 
-fn run() -> anyhow::Result<()> {
+/// `--check-config FILE`: every check awmd's start-up makes before its loop runs, without IPC,
+/// threads or signals; `ok` reports one line per check passed. Errors name the file and field.
+fn check_config(file: &Path, ok: &mut dyn FnMut(String)) -> anyhow::Result<()> {
+    let cfg = DaemonConfig::load(file)?;
+    let src = file.display();
+    ok(format!("ok config {src}"));
+    EnvFilter::builder().parse(&cfg.log.level).map_err(|e| {
+        anyhow::anyhow!("config {src}: field `log.level`: {:?}: {e}", cfg.log.level)
+    })?;
+    ok(format!("ok log.level {:?}", cfg.log.level));
+
+    // The microphone: what awmd opens at start-up.
+    let field = |f: &str| format!("config {src}: field `{f}`");
+    match &cfg.audio_input {
+        AudioInput::Wav(p) => {
+            let w = WavSource::open(
+                p.clone(),
+                cfg.audio.channel,
+                cfg.audio.pacing,
+                cfg.audio.looped,
+            )
+            .with_context(|| field("audio.wav"))?;
+            let i = w.info();
+            ok(format!(
+                "ok audio.wav {} ({} Hz, {} channel(s), {}, channel {} taken)",
+                p.display(),
+                i.sample_rate,
+                i.channels,
+                i.format,
+                i.channel
+            ));
+        }
+        AudioInput::Device(dev) => {
+            let d = DeviceSource::open(dev.clone()).with_context(|| field("audio.device"))?;
+            let i = d.info();
+            ok(format!(
+                "ok audio.device {} opened ({} Hz, {} channel(s), {})",
+                i.name, i.sample_rate, i.channels, i.format
+            ));
+        }
+        AudioInput::Ipc {
+            sample_rate,
+            channel,
+        } => ok(format!(
+            "skip audio: source = \"ipc\" ({sample_rate} Hz, channel {channel}): another process \
+             publishes awm/audio, nothing to open here"
+        )),
+    }
+    let fbank = FbankConfig::default();
+    normaliser(&cfg, &fbank).with_context(|| field("audio.calib"))?;
+    match &cfg.audio.calib {
+        Some(p) => ok(format!("ok audio.calib {}", p.display())),
+        None => ok("ok audio.calib (none: the built-in min/max normaliser)".to_owned()),
+    }
+
+    // The camera.
+    match &cfg.camera_input {
+        CameraInput::Ipc { width, height } => ok(format!(
+            "skip camera: source = \"ipc\" ({width}x{height}): another process publishes \
+             awm/camera, nothing to open here"
+        )),
+        input => {
+            let spec =
+                source_spec(input).map_err(|e| anyhow::anyhow!("{}: {e}", field("camera")))?;
+            let (what, key) = match &spec {
+                SourceSpec::V4l2(_) => ("v4l2", "camera.path"),
+                SourceSpec::Images { .. } => ("images", "camera.path"),
+                SourceSpec::Synthetic(_) => ("synthetic", "camera"),
+            };
+            let cam = open_source(&spec).with_context(|| field(key))?;
+            let i = cam.info();
+            ok(format!(
+                "ok camera {what}: {} opened ({}x{}, {})",
+                i.name, i.width, i.height, i.native_format
+            ));
+        }
+    }
+
+    // The model bundle: the manifest, every graph's digest and contract, their dimensions
+    // against the window, the camera input and the streamer's chunks.
+    let image_len = camera_chain().with_context(|| field("camera"))?.image_len;
+    TickCore::load(&cfg, cfg.audio.window_frames, fbank.n_mels, image_len)
+        .with_context(|| field("pipeline.model_dir"))?;
+    ok(format!(
+        "ok models {} ({} graphs, {})",
+        cfg.pipeline.model_dir.display(),
+        GraphId::ALL.len(),
+        match cfg.pipeline.integrity {
+            Integrity::Manifest => "manifest verified",
+            Integrity::Unchecked => "integrity = \"unchecked\": NOT verified against a manifest",
+        }
+    ));
+
+    // The streamer: the arm calibration's limits, workspace box and frames.
+    StreamSettings::from_config(&cfg).with_context(|| field("command"))?;
+    ok(format!("ok command.calib {}", cfg.arm_source));
+    Ok(())
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
     let rust_log = std::env::var_os("RUST_LOG").is_some();
     let initial = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
     let (filter, handle) = tracing_subscriber::reload::Layer::new(initial);
@@ -61,7 +191,6 @@ fn run() -> anyhow::Result<()> {
                 .with_ansi(std::io::stderr().is_terminal()),
         )
         .init();
-    let args = Args::parse();
     let cfg = match &args.config {
         Some(p) => DaemonConfig::load(p)?,
         None => {
