@@ -20,7 +20,7 @@ fn root() -> PathBuf {
     awm_tests::root()
 }
 
-fn text(b: &[u8]) -> String {
+fn text_of(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
 }
 
@@ -57,8 +57,13 @@ fn check_config_passes_the_bundled_config_and_refuses_an_unknown_key_with_status
     let dir = tempfile::tempdir().unwrap();
     let good = root().join("daemon/config/awmd.toml");
     let out = check_config(Path::new(AWMD), &good, dir.path());
-    let stdout = text(&out.stdout);
-    assert_eq!(out.status.code(), Some(0), "{stdout}{}", text(&out.stderr));
+    let stdout = text_of(&out.stdout);
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{stdout}{}",
+        text_of(&out.stderr)
+    );
     assert!(
         stdout.contains(&format!("ok config {}", good.display())),
         "{stdout}"
@@ -79,15 +84,20 @@ fn check_config_passes_the_bundled_config_and_refuses_an_unknown_key_with_status
     let bad = dir.path().join("bad.toml");
     std::fs::write(&bad, bad_text).unwrap();
     let out = check_config(Path::new(AWMD), &bad, dir.path());
-    let stderr = text(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{}{stderr}", text(&out.stdout));
+    let stderr = text_of(&out.stderr);
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "{}{stderr}",
+        text_of(&out.stdout)
+    );
     assert!(stderr.starts_with("Error: "), "{stderr}");
     assert!(stderr.contains(&bad.display().to_string()), "{stderr}");
     assert!(stderr.contains("period_msec"), "{stderr}");
     assert!(
-        !text(&out.stdout).contains("ok config"),
+        !text_of(&out.stdout).contains("ok config"),
         "{}",
-        text(&out.stdout)
+        text_of(&out.stdout)
     );
 }
 
@@ -106,7 +116,7 @@ fn check_config_names_the_graph_whose_manifest_digest_is_wrong() {
     std::fs::write(&cfg, config_text(&models)).unwrap();
     // The intact copy passes: what fails below is the digest alone.
     let out = check_config(Path::new(AWMD), &cfg, dir.path());
-    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    assert_eq!(out.status.code(), Some(0), "{}", text_of(&out.stderr));
 
     let manifest = models.join("manifest.json");
     let m = std::fs::read_to_string(&manifest).unwrap();
@@ -121,15 +131,69 @@ fn check_config_names_the_graph_whose_manifest_digest_is_wrong() {
         .collect();
     std::fs::write(&manifest, m.replace(&sha, &wrong)).unwrap();
     let out = check_config(Path::new(AWMD), &cfg, dir.path());
-    let stderr = text(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{}{stderr}", text(&out.stdout));
+    let stderr = text_of(&out.stderr);
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "{}{stderr}",
+        text_of(&out.stdout)
+    );
     assert!(stderr.starts_with("Error: "), "{stderr}");
     assert!(stderr.contains("world_model_field"), "{stderr}");
     assert!(stderr.contains("pipeline.model_dir"), "{stderr}");
     assert!(stderr.contains(&cfg.display().to_string()), "{stderr}");
-    let stdout = text(&out.stdout);
+    let stdout = text_of(&out.stdout);
     assert!(stdout.contains("ok config"), "{stdout}");
     assert!(!stdout.contains("ok models"), "{stdout}");
+}
+
+#[test]
+fn check_config_opens_the_configured_microphone_and_camera_and_names_the_one_missing() {
+    // Devices no machine has: the check must try to open them, not just parse the config.
+    let dir = tempfile::tempdir().unwrap();
+    let base = config_text(&root().join("onnx/models/realtime"));
+    let wav = base
+        .lines()
+        .find(|l| l.starts_with("wav = "))
+        .unwrap()
+        .to_owned();
+    let cases = [
+        (
+            base.replace(
+                &format!("{wav}\n"),
+                "source = \"device\"\ndevice = \"hw:97,0\"\nsample_rate = 48000\n",
+            ),
+            "audio.device",
+            "hw:97,0",
+        ),
+        (
+            base.replace(
+                "source = \"synthetic\"\n",
+                "source = \"v4l2\"\npath = \"/dev/video97\"\n",
+            ),
+            "camera.path",
+            "/dev/video97",
+        ),
+    ];
+    for (i, (text, field, device)) in cases.into_iter().enumerate() {
+        assert!(text.contains(device), "{text}");
+        let cfg = dir.path().join(format!("dev{i}.toml"));
+        std::fs::write(&cfg, text).unwrap();
+        let out = check_config(Path::new(AWMD), &cfg, dir.path());
+        let stderr = text_of(&out.stderr);
+        assert_eq!(
+            out.status.code(),
+            Some(2),
+            "{}{stderr}",
+            text_of(&out.stdout)
+        );
+        assert!(stderr.starts_with("Error: "), "{stderr}");
+        assert!(
+            stderr.contains(&format!("field `{field}`")) && stderr.contains(device),
+            "{stderr}"
+        );
+        assert!(text_of(&out.stdout).contains("ok config"));
+    }
 }
 
 /// `scripts/install --no-build` into `prefix` with the binaries in `bin_dir`.
@@ -147,7 +211,7 @@ fn install(prefix: &Path, bin_dir: &Path) -> String {
         .stdin(Stdio::null())
         .output()
         .expect("running scripts/install");
-    let all = format!("{}{}", text(&out.stdout), text(&out.stderr));
+    let all = format!("{}{}", text_of(&out.stdout), text_of(&out.stderr));
     assert!(out.status.success(), "scripts/install failed:\n{all}");
     all
 }
@@ -216,8 +280,13 @@ fn the_installed_tree_checks_its_config_runs_and_reinstalls_to_the_same() {
     let awmd = bin.join("awmd");
     let cfg = etc.join("awmd.toml");
     let out = check_config(&awmd, &cfg, env.dir());
-    let stdout = text(&out.stdout);
-    assert_eq!(out.status.code(), Some(0), "{stdout}{}", text(&out.stderr));
+    let stdout = text_of(&out.stdout);
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{stdout}{}",
+        text_of(&out.stderr)
+    );
     let s = share.display().to_string();
     for key in ["ok models ", "ok audio.wav ", "ok command.calib "] {
         let line = stdout
@@ -256,7 +325,7 @@ fn the_installed_tree_checks_its_config_runs_and_reinstalls_to_the_same() {
             .arg(&units)
             .output()
             .expect("running scripts/check-units");
-        let all = format!("{}{}", text(&out.stdout), text(&out.stderr));
+        let all = format!("{}{}", text_of(&out.stdout), text_of(&out.stderr));
         assert!(
             out.status.success(),
             "check-units on the installed units:\n{all}"
