@@ -1,9 +1,12 @@
 //! The driver's TOML configuration (`awm-arm --config FILE`). Every table and field is optional
-//! (defaults below); unknown fields are errors, and a malformed file names the field and the file.
+//! (defaults below) but two: the backend must be named (`[driver] backend` or `awm-arm
+//! --backend`; the driver never picks one by itself), and the kortex backend needs a `[kortex]`
+//! table ([`Config::check_backend`]). Unknown fields are errors, and a malformed file names the
+//! field and the file.
 //!
 //! ```toml
 //! [driver]
-//! backend = "mock"            # or "kortex"; `awm-arm --backend` overrides it
+//! backend = "mock"            # or "kortex" (no default); `awm-arm --backend` overrides it
 //! node_name = "awm-arm"
 //! loop_rate_hz = 200          # poll + ArmState publish rate
 //! streamer_period_ms = 25     # awmd's twist period (40 Hz); a command older than 2 periods is dead
@@ -37,16 +40,16 @@ pub struct Config {
     pub driver: DriverConfig,
     /// `[mock]`: the mock backend.
     pub mock: MockConfig,
-    /// `[kortex]`: the Kinova Gen3 backend.
-    pub kortex: KortexConfig,
+    /// `[kortex]`: the Kinova Gen3 backend; `None` when the file has no `[kortex]` table (which
+    /// the kortex backend refuses: [`Config::check_backend`]).
+    pub kortex: Option<KortexConfig>,
 }
 
 /// Which [`Backend`](crate::Backend) drives the arm (`[driver] backend`, or `--backend`).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum BackendKind {
     /// [`MockBackend`](crate::MockBackend): a simulated arm inside the driver.
-    #[default]
     Mock,
     /// [`KortexBackend`](crate::KortexBackend): a Kinova Gen3 (or `awm-kortex-sim`) over the
     /// Kortex protocol.
@@ -81,8 +84,9 @@ impl std::str::FromStr for BackendKind {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DriverConfig {
-    /// The backend (`"mock"` by default).
-    pub backend: BackendKind,
+    /// The backend; no default: `None` until the file or `--backend` names one, and
+    /// [`Config::check_backend`] refuses to run without it.
+    pub backend: Option<BackendKind>,
     /// iceoryx2 node name.
     pub node_name: String,
     /// Rate of the driver loop (receive, dead-man check, ArmState publish), Hz.
@@ -96,7 +100,7 @@ pub struct DriverConfig {
 impl Default for DriverConfig {
     fn default() -> Self {
         Self {
-            backend: BackendKind::Mock,
+            backend: None,
             node_name: "awm-arm".to_string(),
             loop_rate_hz: 200.0,
             streamer_period_ms: 25,
@@ -445,7 +449,39 @@ impl Config {
             return Err(invalid(file, "driver.node_name", "must not be empty"));
         }
         self.mock.validate(file)?;
-        self.kortex.validate(file)
+        match &self.kortex {
+            Some(k) => k.validate(file),
+            None => Ok(()),
+        }
+    }
+
+    /// The backend to run, once the file and `--backend` have had their say: an error naming
+    /// `file` when none is named (`driver.backend`), or when it is `kortex` and the file has no
+    /// `[kortex]` table (the arm's address and credentials must be written down, never assumed).
+    pub fn check_backend(&self, file: &Path) -> Result<BackendKind, ArmError> {
+        match self.driver.backend {
+            None => Err(invalid(
+                file,
+                "driver.backend",
+                "no backend named: set `backend = \"mock\"` or `\"kortex\"` in [driver], or \
+                 pass --backend mock|kortex",
+            )),
+            Some(BackendKind::Kortex) => self.kortex_section(file).map(|_| BackendKind::Kortex),
+            Some(BackendKind::Mock) => Ok(BackendKind::Mock),
+        }
+    }
+
+    /// The `[kortex]` table, or an error naming `file` and the missing section.
+    pub fn kortex_section(&self, file: &Path) -> Result<&KortexConfig, ArmError> {
+        self.kortex.as_ref().ok_or_else(|| {
+            invalid(
+                file,
+                "kortex",
+                "backend kortex needs the [kortex] section (the arm's address, ports and \
+                 credentials; every key with its default: arm/config/kortex.toml), and there \
+                 is none",
+            )
+        })
     }
 
     /// The defaults, for running without a file.
@@ -512,9 +548,44 @@ mod tests {
     }
 
     #[test]
-    fn empty_file_is_the_defaults() {
-        assert_eq!(parse("").unwrap(), Config::default());
+    fn empty_file_is_the_defaults_but_names_no_backend() {
+        let c = parse("").unwrap();
+        assert_eq!(c, Config::default());
         assert_eq!(Config::default().driver.max_command_age_ns(), 50_000_000);
+        // An empty file is no deployment: neither backend is chosen for it.
+        let e = c
+            .check_backend(Path::new("/etc/awm/arm.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("driver.backend") && e.contains("/etc/awm/arm.toml"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn the_kortex_backend_needs_its_section() {
+        let file = Path::new("/etc/awm/arm.toml");
+        for text in [
+            "[driver]\nbackend = \"kortex\"\n",
+            "[mock]\nlatency_ms = 5\n",
+            "",
+        ] {
+            let mut c = parse(text).unwrap();
+            c.driver.backend = Some(BackendKind::Kortex); // as --backend kortex does
+            let e = c.check_backend(file).unwrap_err().to_string();
+            assert!(
+                e.contains("field `kortex`") && e.contains("[kortex] section"),
+                "{text:?}: {e}"
+            );
+            assert!(e.contains("/etc/awm/arm.toml"), "{e}");
+        }
+        // An empty [kortex] table is a decision (all defaults), so it is accepted.
+        let c = parse("[driver]\nbackend = \"kortex\"\n[kortex]\n").unwrap();
+        assert_eq!(c.check_backend(file).unwrap(), BackendKind::Kortex);
+        assert_eq!(c.kortex, Some(KortexConfig::default()));
+        let c = parse("[driver]\nbackend = \"mock\"\n").unwrap();
+        assert_eq!(c.check_backend(file).unwrap(), BackendKind::Mock);
     }
 
     #[test]
@@ -575,11 +646,12 @@ mod tests {
              feedback = \"tcp\"\nset_single_level_servoing = false\n",
         )
         .unwrap();
-        assert_eq!(c.driver.backend, BackendKind::Kortex);
-        assert_eq!(c.kortex.tcp_port, 20000);
-        assert_eq!(c.kortex.udp_port, 10001);
-        assert_eq!(c.kortex.feedback, FeedbackChannel::Tcp);
-        assert!(!c.kortex.set_single_level_servoing);
+        assert_eq!(c.driver.backend, Some(BackendKind::Kortex));
+        let k = c.kortex.unwrap();
+        assert_eq!(k.tcp_port, 20000);
+        assert_eq!(k.udp_port, 10001);
+        assert_eq!(k.feedback, FeedbackChannel::Tcp);
+        assert!(!k.set_single_level_servoing);
         for (text, field) in [
             ("[kortex]\naddress = \"arm.local\"\n", "kortex.address"),
             ("[kortex]\nfeedback = \"serial\"\n", "kortex.feedback"),
@@ -604,8 +676,8 @@ mod tests {
         assert_eq!("kortex".parse::<BackendKind>(), Ok(BackendKind::Kortex));
         // The example file is valid: the defaults, with the Kortex backend.
         let c = parse(include_str!("../config/kortex.toml")).unwrap();
-        assert_eq!(c.driver.backend, BackendKind::Kortex);
-        assert_eq!(c.kortex, KortexConfig::default());
+        assert_eq!(c.driver.backend, Some(BackendKind::Kortex));
+        assert_eq!(c.kortex, Some(KortexConfig::default()));
         assert!("ros".parse::<BackendKind>().unwrap_err().contains("mock"));
     }
 }

@@ -227,7 +227,10 @@ pub fn run(
     terminate: &AtomicBool,
     mut log: impl FnMut(&str),
 ) -> Result<RunReport, ArmError> {
-    match cfg.driver.backend {
+    // The binary has checked this against the file already; a library caller gets the same
+    // refusal (no backend named, or kortex without its section) instead of a guess.
+    let file = crate::config::builtin_path();
+    match cfg.check_backend(&file)? {
         BackendKind::Mock => run_with(
             MockBackend::new(cfg.mock.clone()),
             cfg,
@@ -236,16 +239,17 @@ pub fn run(
             &mut log,
         ),
         BackendKind::Kortex => {
+            let k = cfg.kortex_section(&file)?;
             log(&format!(
                 "kortex: connecting to {} as {:?} (feedback over {:?}, RPC timeout {} ms, \
                  connection inactivity timeout {} ms)",
-                crate::kortex::address(&cfg.kortex),
-                cfg.kortex.username,
-                cfg.kortex.feedback,
-                cfg.kortex.rpc_timeout_ms,
-                cfg.kortex.connection_inactivity_timeout_ms,
+                crate::kortex::address(k),
+                k.username,
+                k.feedback,
+                k.rpc_timeout_ms,
+                k.connection_inactivity_timeout_ms,
             ));
-            let mut backend = KortexBackend::new(&cfg.kortex)?;
+            let mut backend = KortexBackend::new(k)?;
             backend.drain_log(&mut |l| log(&format!("kortex: {l}")));
             run_with(backend, cfg, settings, terminate, &mut log)
         }

@@ -10,10 +10,12 @@ use clap::Parser;
 #[derive(Debug, Parser)]
 #[command(name = "awm-arm")]
 struct Args {
-    /// TOML configuration (`[driver]`, `[mock]`, `[kortex]`); built-in defaults when absent.
+    /// TOML configuration (`[driver]`, `[mock]`, `[kortex]`). Without it only `--backend mock`
+    /// runs (the built-in mock arm): the driver never picks a backend by itself.
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Backend, `mock` or `kortex`; overrides `[driver] backend` of the config (default `mock`).
+    /// Backend, `mock` or `kortex`; overrides `[driver] backend` of the config. Required
+    /// without --config; kortex needs a config with a `[kortex]` section.
     #[arg(long)]
     backend: Option<BackendKind>,
 }
@@ -25,17 +27,23 @@ fn main() -> std::process::ExitCode {
 
 fn run() -> anyhow::Result<()> {
     let args = Args::parse();
-    let mut cfg = match &args.config {
-        Some(p) => Config::load(p)?,
+    let (mut cfg, file) = match &args.config {
+        Some(p) => (Config::load(p)?, p.clone()),
+        None if args.backend.is_none() => anyhow::bail!(
+            "no --config FILE and no --backend: awm-arm does not choose a backend by itself; \
+             pass --config FILE (the installed service: /etc/awm/awm-arm.toml) or --backend mock \
+             for the built-in mock arm"
+        ),
         None => {
             let c = Config::defaults();
             c.validate(&config::builtin_path())?;
-            c
+            (c, config::builtin_path())
         }
     };
     if let Some(b) = args.backend {
-        cfg.driver.backend = b;
+        cfg.driver.backend = Some(b);
     }
+    let backend = cfg.check_backend(&file)?;
     let terminate = signal::install_termination_handler()?;
     let settings = IpcSettings::from_env();
     let report = driver::run(&cfg, &settings, terminate, |line| {
@@ -46,7 +54,7 @@ fn run() -> anyhow::Result<()> {
         "awm-arm stats: backend={} ticks={} late_ticks={} commands={} accepted={} stale={} \
          replayed={} invalid={} no_heartbeat={} unavailable={} heartbeats={} \
          invalid_heartbeats={} trips={} backend_errors={} disconnected_ticks={} still_at_exit={}",
-        cfg.driver.backend.name(),
+        backend.name(),
         report.ticks,
         report.late_ticks,
         c.commands,

@@ -26,6 +26,7 @@ const KILL_TO_ZERO_DEADLINE_MS: f64 = 100.0;
 
 const CONFIG: &str = r#"
 [driver]
+backend = "mock"
 loop_rate_hz = 200
 streamer_period_ms = 25
 heartbeat_timeout_ms = 60

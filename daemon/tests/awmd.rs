@@ -159,7 +159,7 @@ fn the_mock_arm_moves_under_awmd() {
     let env = IpcEnv::new("arm");
     let node = env.node("test-watcher");
     let states = services::subscriber(&services::arm_state(&node).unwrap()).unwrap();
-    let mut a = env.spawn(&arm, &[] as &[&str], "arm", Stdio::null());
+    let mut a = env.spawn(&arm, &["--backend", "mock"], "arm", Stdio::null());
     let mut d = awmd(&env, &bundled_config());
     let deadline = Instant::now() + TIMEOUT;
     let mut first: Option<ArmState> = None;
