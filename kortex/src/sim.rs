@@ -12,6 +12,9 @@
 //!   per-command watchdog, PROTOCOL.md 9.3). Over-limit twists are saturated by default (norms
 //!   scaled to the soft limits, direction kept) or refused ([`OverLimit::Reject`]); the
 //!   integrator itself never exceeds the current soft limits.
+//! * At most [`MAX_TCP_CONNECTIONS`] TCP connections; one without a session is closed after
+//!   [`SimConfig::sessionless_timeout`], and while every slot is taken a newcomer evicts the
+//!   longest session-less one, so idle connections cannot lock clients out.
 //! * Unknown services and methods are answered with UNSUPPORTED_SERVICE / UNSUPPORTED_METHOD;
 //!   garbage on TCP closes that connection only.
 //! * Optionally a motion log ([`SimConfig::motion_log`], `--motion-log`): every set-point change
@@ -49,7 +52,9 @@ pub const JOINTS: usize = 7;
 /// Fault bit set in `fault_bank_a` by ApplyEmergencyStop (a mock value).
 pub const FAULT_EMERGENCY_STOP: u32 = 1;
 
-const MAX_TCP_CONNECTIONS: usize = 64;
+/// TCP connections served at once (the slots); see [`SimConfig::sessionless_timeout`] for how
+/// one client is kept from holding them all.
+pub const MAX_TCP_CONNECTIONS: usize = 64;
 const MAX_SESSIONS: usize = 256;
 const POLL: Duration = Duration::from_millis(20);
 const HOUSEKEEPING: Duration = Duration::from_millis(2);
@@ -89,6 +94,14 @@ pub struct SimConfig {
     /// to this file as one line stamped with the simulator's own `CLOCK_MONOTONIC` time (see
     /// [`MotionEvent`]), so a test in another process can tell exactly when the arm stopped.
     pub motion_log: Option<PathBuf>,
+    /// How long a TCP connection may stay without a session, from its accept or from the end
+    /// of its last session (CloseSession, or the session's own inactivity timeout), before the
+    /// simulator closes it (5 s by default; zero: never). While every one of the
+    /// [`MAX_TCP_CONNECTIONS`] slots is taken, a new connection also evicts the session-less
+    /// connection that has been so the longest, or failing one, the connection quiet the longest
+    /// whose sessions are all past their connection inactivity timeout; only when every slot
+    /// holds a session that is alive by its own timeouts is the newcomer refused (closed).
+    pub sessionless_timeout: Duration,
 }
 
 impl Default for SimConfig {
@@ -107,6 +120,7 @@ impl Default for SimConfig {
             },
             initial_joints: [0.0, 15.0, 180.0, 230.0, 0.0, 55.0, 90.0],
             motion_log: None,
+            sessionless_timeout: Duration::from_secs(5),
         }
     }
 }
@@ -159,6 +173,13 @@ pub struct SimSnapshot {
     pub session_expiries: u64,
     /// Requests answered so far.
     pub requests: u64,
+    /// Open TCP connections.
+    pub tcp_connections: usize,
+    /// TCP connections the simulator closed because they held no live session: by
+    /// [`SimConfig::sessionless_timeout`] or evicted for a newcomer while every slot was taken.
+    pub idle_connections_closed: u64,
+    /// New TCP connections refused (closed at once) because every slot held a live session.
+    pub connections_refused: u64,
     /// Highest linear speed ever integrated, m/s.
     pub max_linear_speed: f64,
     /// Highest angular speed ever integrated, deg/s.
@@ -202,6 +223,9 @@ struct Connection {
     writer: Writer,
     info: String,
     next_handle: u16,
+    /// Since when the connection has had no live session (its accept, or the end of its last
+    /// session); `None` while it has one.
+    sessionless_since: Option<Instant>,
 }
 
 #[derive(Debug)]
@@ -234,6 +258,8 @@ struct State {
     connection_timeouts: u64,
     session_expiries: u64,
     requests: u64,
+    idle_connections_closed: u64,
+    connections_refused: u64,
 }
 
 #[derive(Debug)]
@@ -555,6 +581,8 @@ impl Simulator {
             connection_timeouts: 0,
             session_expiries: 0,
             requests: 0,
+            idle_connections_closed: 0,
+            connections_refused: 0,
         };
         let motion_log = match &config.motion_log {
             None => None,
@@ -633,6 +661,9 @@ impl Simulator {
             connection_timeouts: st.connection_timeouts,
             session_expiries: st.session_expiries,
             requests: st.requests,
+            tcp_connections: st.connections.len(),
+            idle_connections_closed: st.idle_connections_closed,
+            connections_refused: st.connections_refused,
             max_linear_speed: a.max_lin,
             max_angular_speed: a.max_ang,
         }
@@ -1650,7 +1681,79 @@ fn housekeeping_loop(shared: &Shared) {
                 st.session_expiries += 1;
             }
         }
+        close_sessionless(shared, &mut st, now);
     }
+}
+
+/// The TCP connections that hold a live (not disconnected) session.
+fn connections_with_session(st: &State) -> std::collections::HashSet<u32> {
+    st.sessions
+        .values()
+        .filter(|s| !s.disconnected)
+        .filter_map(|s| match s.peer {
+            Peer::Tcp(c) => Some(c),
+            Peer::Udp(_) => None,
+        })
+        .collect()
+}
+
+/// Updates each connection's `sessionless_since` and closes those session-less for
+/// [`SimConfig::sessionless_timeout`].
+fn close_sessionless(shared: &Shared, st: &mut State, now: Instant) {
+    let with = connections_with_session(st);
+    let limit = shared.config.sessionless_timeout;
+    let mut close = Vec::new();
+    for (&id, c) in st.connections.iter_mut() {
+        if with.contains(&id) {
+            c.sessionless_since = None;
+        } else {
+            let since = *c.sessionless_since.get_or_insert(now);
+            if !limit.is_zero() && now.saturating_duration_since(since) >= limit {
+                close.push(id);
+            }
+        }
+    }
+    for id in close {
+        drop_connection(st, id);
+        st.idle_connections_closed += 1;
+    }
+}
+
+/// Closes connection `id` (its thread sees the socket shut and marks its sessions disconnected)
+/// and frees its slot at once.
+fn drop_connection(st: &mut State, id: u32) {
+    if let Some(c) = st.connections.remove(&id) {
+        let _ = lock_writer(&c.writer).shutdown(Shutdown::Both);
+    }
+}
+
+/// With every slot taken: the connection to give up for a newcomer, if any. First the one
+/// session-less the longest; else the one whose sessions are all past their connection
+/// inactivity timeout (the client declared itself dead by its own terms), quiet the longest.
+/// A connection with a session alive by its own timeouts is never chosen.
+fn eviction_candidate(st: &State, now: Instant) -> Option<u32> {
+    let with = connections_with_session(st);
+    let sessionless = st
+        .connections
+        .iter()
+        .filter(|(id, _)| !with.contains(id))
+        .min_by_key(|(_, c)| c.sessionless_since.unwrap_or(now))
+        .map(|(&id, _)| id);
+    if sessionless.is_some() {
+        return sessionless;
+    }
+    let mut quiet: HashMap<u32, (bool, Instant)> = HashMap::new();
+    for s in st.sessions.values().filter(|s| !s.disconnected) {
+        let Peer::Tcp(c) = s.peer else { continue };
+        let e = quiet.entry(c).or_insert((true, s.last_rx));
+        e.0 &= s.connection_timed_out;
+        e.1 = e.1.max(s.last_rx);
+    }
+    quiet
+        .into_iter()
+        .filter(|(id, (dead, _))| *dead && st.connections.contains_key(id))
+        .min_by_key(|(_, (_, last))| *last)
+        .map(|(id, _)| id)
 }
 
 fn accept_loop(shared: &Arc<Shared>, listener: &TcpListener, threads: &Mutex<Vec<JoinHandle<()>>>) {
@@ -1668,9 +1771,25 @@ fn accept_loop(shared: &Arc<Shared>, listener: &TcpListener, threads: &Mutex<Vec
             .unwrap_or_default();
         let conn_id = {
             let mut st = lock(&shared.state);
+            let now = Instant::now();
             if st.connections.len() >= MAX_TCP_CONNECTIONS {
-                let _ = stream.shutdown(Shutdown::Both);
-                continue;
+                // Keep the newcomer if an idle (session-less or timed-out) connection can make
+                // room: an idle client must not lock every other one out (a Kinova client and
+                // awm-arm connect and create their session at once).
+                close_sessionless(shared, &mut st, now);
+                if st.connections.len() >= MAX_TCP_CONNECTIONS {
+                    match eviction_candidate(&st, now) {
+                        Some(id) => {
+                            drop_connection(&mut st, id);
+                            st.idle_connections_closed += 1;
+                        }
+                        None => {
+                            st.connections_refused += 1;
+                            let _ = stream.shutdown(Shutdown::Both);
+                            continue;
+                        }
+                    }
+                }
             }
             let Ok(w) = stream.try_clone() else { continue };
             let _ = stream.set_nodelay(true);
@@ -1683,6 +1802,7 @@ fn accept_loop(shared: &Arc<Shared>, listener: &TcpListener, threads: &Mutex<Vec
                     writer: Arc::new(Mutex::new(w)),
                     info: peer,
                     next_handle: 1,
+                    sessionless_since: Some(now),
                 },
             );
             id

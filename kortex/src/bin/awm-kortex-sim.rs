@@ -38,6 +38,10 @@ struct Args {
     /// line each, stamped with CLOCK_MONOTONIC ns (for hardware-in-the-loop tests).
     #[arg(long)]
     motion_log: Option<PathBuf>,
+    /// Close a TCP connection that holds no session for this long, ms (0: never; while every
+    /// slot is taken a newcomer evicts the longest session-less connection anyway).
+    #[arg(long, default_value_t = 5000)]
+    sessionless_timeout_ms: u64,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -53,6 +57,7 @@ fn main() -> anyhow::Result<()> {
             OverLimit::Saturate
         },
         motion_log: args.motion_log,
+        sessionless_timeout: std::time::Duration::from_millis(args.sessionless_timeout_ms),
         ..SimConfig::default()
     };
     let sim = Simulator::start(config).context("starting the simulator")?;
