@@ -17,8 +17,8 @@
 //! latency_ms = 5              # a command takes effect this long after it was received
 //! max_linear_velocity = [0.5, 0.5, 0.5]         # m/s per base axis
 //! max_angular_velocity = [1.0, 1.0, 1.0]        # rad/s
-//! max_linear_acceleration = [2.0, 2.0, 2.0]     # m/s²
-//! max_angular_acceleration = [4.0, 4.0, 4.0]    # rad/s²
+//! max_linear_acceleration = [2.6, 2.6, 2.6]     # m/s², also the braking (a Gen3's, README)
+//! max_angular_acceleration = [5.2, 5.2, 5.2]    # rad/s²
 //! initial_position = [0.4, 0.0, 0.3]            # m, base frame
 //! initial_orientation = [0.0, 0.0, 0.0, 1.0]    # [x, y, z, w]
 //!
@@ -138,9 +138,11 @@ pub struct MockConfig {
     pub max_linear_velocity: [f64; 3],
     /// Per base axis, rad/s.
     pub max_angular_velocity: [f64; 3],
-    /// Per base axis, m/s².
+    /// Per base axis, m/s²; also the deceleration of a stop. Default 2.6: a Gen3's tool
+    /// under its actuators' 5.2 rad/s² (297.94 deg/s²) at a 0.5 m lever (arm/README.md).
     pub max_linear_acceleration: [f64; 3],
-    /// Per base axis, rad/s².
+    /// Per base axis, rad/s²; also the deceleration of a stop. Default 5.2: the Gen3's
+    /// acceleration limit of its large actuators (arm/README.md).
     pub max_angular_acceleration: [f64; 3],
     /// Start position, m.
     pub initial_position: [f64; 3],
@@ -162,8 +164,8 @@ impl Default for MockConfig {
             latency_ms: 5,
             max_linear_velocity: [0.5; 3],
             max_angular_velocity: [1.0; 3],
-            max_linear_acceleration: [2.0; 3],
-            max_angular_acceleration: [4.0; 3],
+            max_linear_acceleration: [2.6; 3],
+            max_angular_acceleration: [5.2; 3],
             initial_position: [0.4, 0.0, 0.3],
             initial_orientation: [0.0, 0.0, 0.0, 1.0],
             stop_min_m: [f64::NEG_INFINITY; 3],

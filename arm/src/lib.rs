@@ -14,6 +14,8 @@
 //! * [`driver`]: [`Driver`] (dead-man + backend → `ArmState`, pure) and [`driver::run`], the
 //!   iceoryx2 loop.
 //! * [`config`]: the TOML configuration.
+//! * [`stop_budget`]: the worst-case time from the daemon's death to the arm at rest, from the
+//!   configuration (the 100 ms deadline).
 //! * [`signal`]: the SIGTERM/SIGINT flag.
 
 pub mod backend;
@@ -24,6 +26,7 @@ pub mod kortex;
 pub mod mock;
 pub mod orientation;
 pub mod signal;
+pub mod stop_budget;
 
 use std::path::PathBuf;
 

@@ -43,7 +43,7 @@ fn the_bundled_arm_file_loads() {
     let arm = load_arm(&bundled())
         .unwrap()
         .expect("bundled file has [arm]");
-    assert_eq!(arm.limits.max_velocity, [0.25, 0.25, 0.25, 0.8, 0.8, 0.8]);
+    assert_eq!(arm.limits.max_velocity, [0.05, 0.05, 0.05, 0.1, 0.1, 0.1]);
     assert_eq!(arm.frames.policy, ArmFrame::Tool);
     let w = arm.workspace.unwrap();
     assert_eq!(w.mode, ArmBoxMode::Clip);
@@ -101,8 +101,8 @@ fn bad_values_name_file_and_field() {
     let good = std::fs::read_to_string(bundled()).unwrap();
     let cases: [(&str, &str, &str); 7] = [
         (
-            "max_velocity = [0.25, 0.25, 0.25, 0.8, 0.8, 0.8]",
-            "max_velocity = [0.25, 0.25, -1.0, 0.8, 0.8, 0.8]",
+            "max_velocity = [0.05, 0.05, 0.05, 0.1, 0.1, 0.1]",
+            "max_velocity = [0.05, 0.05, -1.0, 0.1, 0.1, 0.1]",
             "arm.limits.max_velocity[2]",
         ),
         (

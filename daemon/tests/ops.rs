@@ -145,7 +145,7 @@ fn calib_with(from: &str, to: &str) -> String {
     text.replace(from, to)
 }
 
-const VMAX: &str = "max_velocity = [0.25, 0.25, 0.25, 0.8, 0.8, 0.8]";
+const VMAX: &str = "max_velocity = [0.05, 0.05, 0.05, 0.1, 0.1, 0.1]";
 
 #[test]
 fn sighup_reloads_limits_and_refuses_bad_configs_keeping_the_old() {

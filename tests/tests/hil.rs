@@ -4,11 +4,16 @@
 //! `onnx/python/fault_models.py` from the bundled ones: a slow image encoder (extra matrix products
 //! that add exactly zero) and a policy field whose every output is NaN.
 //!
-//! The 100 ms kill-to-zero bound is measured in `arm/tests/deadman.rs`; here every wait is a
-//! generous timeout, never a pass criterion.
+//! One time bound is asserted, the 100 ms stop deadline of the safety design (as in
+//! `arm/tests/deadman.rs`, not a benchmark): SIGKILL of the real awmd, right after one of its
+//! commands, → the mock arm's measured twist at zero (at rest, not only commanded to zero),
+//! by the `ArmState`'s own stamp. Every other wait is a generous timeout, never a pass
+//! criterion. The tests of this file run one at a time (a lock), so the slow-model test's load
+//! does not disturb that measurement.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
+use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use awm_ipc::{
@@ -17,6 +22,10 @@ use awm_ipc::{
 use awm_tests::{ArmWatcher, IpcEnv, Proc, bin, eventually, root, stat};
 
 const START: Duration = Duration::from_secs(120);
+/// SIGKILL of the daemon → the arm at rest (arm/README.md, "Why these thresholds").
+const KILL_TO_REST_DEADLINE_MS: f64 = 100.0;
+
+static SERIAL: Mutex<()> = Mutex::new(());
 
 fn python() -> PathBuf {
     let p = root().join(".venv/bin/python");
@@ -103,6 +112,7 @@ fn zero(c: &TwistCommand) -> bool {
 
 #[test]
 fn commands_flow_the_dead_man_stops_a_killed_daemon_and_a_restarted_one_drives_again() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let env = IpcEnv::new("restart");
     let watch = ArmWatcher::new(&env);
     let mut driver = arm(&env);
@@ -117,14 +127,56 @@ fn commands_flow_the_dead_man_stops_a_killed_daemon_and_a_restarted_one_drives_a
         env.log("awm-arm")
     );
 
-    // SIGKILL the daemon mid-motion: the driver's dead-man brings the arm to zero.
-    daemon.sigkill();
+    // SIGKILL the daemon mid-motion, right after one of its commands (the worst phase: the
+    // dead-man's command age limit fires as late as it can): the dead-man commands zero, and the
+    // arm brakes to rest within the deadline.
+    let before = watch.collect(Duration::from_millis(300));
+    let speed = before
+        .iter()
+        .filter(|s| moving(s))
+        .map(|s| {
+            let n = |v: &[f64; 3]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+            (n(&s.twist_linear), n(&s.twist_angular))
+        })
+        .fold((0.0, 0.0), |a: (f64, f64), b| (a.0.max(b.0), a.1.max(b.1)));
+    let _ = watch.next_command();
     watch.drain();
-    let stopped = watch.wait_for(Duration::from_secs(10), still);
+    let t_kill = daemon.sigkill();
+    let mut commanded_zero = None;
+    let (_, rest) = watch
+        .wait_for(Duration::from_secs(10), |s| {
+            if commanded_zero.is_none() && s.mode() != Some(ArmMode::Velocity) {
+                commanded_zero = Some(*s);
+            }
+            still(s)
+        })
+        .unwrap_or_else(|| {
+            panic!(
+                "the arm kept moving after the daemon was killed\nawm-arm log:\n{}",
+                env.log("awm-arm")
+            )
+        });
+    let zero = commanded_zero.expect("the still state is not Velocity");
+    let ms = |s: &ArmState| s.header.timestamp().since(t_kill) as f64 * 1e-6;
+    let (ms_zero, ms_rest) = (ms(&zero), ms(&rest));
+    eprintln!(
+        "SIGKILL of awmd right after a command, at up to {:.3} m/s, {:.3} rad/s: dead-man \
+         (mode {:?}, fault_flags {:#x}) {ms_zero:.1} ms, at rest {ms_rest:.1} ms after the kill",
+        speed.0,
+        speed.1,
+        zero.mode(),
+        zero.fault_flags
+    );
+    assert_eq!(zero.mode(), Some(ArmMode::Holding));
+    assert_ne!(zero.fault_flags & FaultFlags::COMMAND_TIMEOUT, 0);
+    // The deadline applies to when the arm was at rest (the driver's own stamp of that state),
+    // not to when this process got around to reading it.
     assert!(
-        stopped.is_some(),
-        "the arm kept moving after the daemon was killed\nawm-arm log:\n{}",
-        env.log("awm-arm")
+        ms_rest <= KILL_TO_REST_DEADLINE_MS,
+        "SIGKILL → at rest took {ms_rest:.1} ms > {KILL_TO_REST_DEADLINE_MS} ms (commanded zero \
+         after {ms_zero:.1} ms, moving at up to {:.3} m/s, {:.3} rad/s)",
+        speed.0,
+        speed.1
     );
     // ... and stays there while no daemon runs (no replay of the last command).
     let quiet = watch.collect(Duration::from_millis(500));
@@ -156,6 +208,7 @@ fn commands_flow_the_dead_man_stops_a_killed_daemon_and_a_restarted_one_drives_a
 
 #[test]
 fn a_slow_model_overruns_are_counted_and_the_arm_stays_safe() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let env = IpcEnv::new("slow");
     // 40 × a 512³ product (~11 GFLOP) on top of the image encoder: far beyond two 50 ms periods
     // on any CPU this runs on.
@@ -215,6 +268,7 @@ fn a_slow_model_overruns_are_counted_and_the_arm_stays_safe() {
 
 #[test]
 fn nan_from_the_policy_is_rejected_and_the_arm_never_moves() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let env = IpcEnv::new("nan");
     let models = fault_models(&env, &["--nan", "policy_field"]);
     let cfg = config_with_models(&env, &models);
