@@ -53,6 +53,10 @@ struct Args {
     /// How long to wait for the arm's first state, seconds.
     #[arg(long, default_value_t = 10.0)]
     arm_timeout_s: f64,
+    /// Print the scene's state (time, level, button, flow, outcome so far) on stdout every N ms
+    /// (0: never). `awm run` shows it beside its own status line.
+    #[arg(long, default_value_t = 0)]
+    status_every_ms: u64,
 }
 
 /// How far the arm's first pose may be from the scene's start pose (m; quaternion components).
@@ -204,6 +208,8 @@ fn main() -> Result<()> {
     let t0 = MonotonicClock::now();
     let wall0 = Instant::now();
     let mut k = 0u64;
+    let status_ns = args.status_every_ms.saturating_mul(1_000_000);
+    let mut next_status = status_ns;
     loop {
         // Frame 0 at t0 (the scene's first image), then every period; audio every chunk.
         if k > 0 {
@@ -274,6 +280,24 @@ fn main() -> Result<()> {
                 }
                 Err(_) => n.send_errors += 1,
             }
+        }
+        if status_ns > 0 && elapsed >= next_status {
+            next_status += status_ns;
+            println!(
+                "scene: t={:.1}s level={:.3} button={} water={} outcome={}",
+                elapsed as f64 * 1e-9,
+                scene.level(),
+                if scene.button_pressed() {
+                    "pressed"
+                } else {
+                    "released"
+                },
+                if scene.flowing() { "flowing" } else { "off" },
+                match scene.outcome().status {
+                    Status::Running => "running",
+                    st => status_name(st),
+                },
+            );
         }
         // The scene decides at its time limit by itself; the second test is a safety net.
         if scene.done() || elapsed > limit_ns.saturating_add(1_000_000_000) {

@@ -20,12 +20,50 @@ use awm_ipc::{
 };
 
 /// Options of `awm run`.
+///
+/// Without `--config`, `--mic`, `--camera`, `--models`, `--arm-config` or a backend other than
+/// the mock, `awm run` is the water demo: the trained water bundle fills `--bottles` bottles of
+/// the water scene in real time (the scene process as the robot's microphone, camera and arm;
+/// `awm eval water --real-time`). With any of them it runs the chain on those: a robot's
+/// microphone (`--mic`), camera (`--camera`) and arm (`--backend kortex --arm-config FILE`).
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
-    /// awmd configuration (default: the embedded one: bundled WAV microphone, synthetic camera,
-    /// bundled models on tract).
+    /// awmd configuration (default: the embedded one, with `--mic`, `--camera` and `--models`
+    /// applied).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// The microphone: an ALSA capture device (`awm devices` lists them; `[audio] source =
+    /// "device"`), e.g. `hw:1,0` or `plughw:CARD=Mic,DEV=0`.
+    #[arg(long, value_name = "NAME")]
+    pub mic: Option<String>,
+    /// The microphone's sample rate (44100, 48000, 96000 or 192000).
+    #[arg(long, default_value_t = 48_000, requires = "mic")]
+    pub mic_rate: u32,
+    /// The microphone's sample format: i16, i24, i32 or f32.
+    #[arg(long, default_value = "i16", requires = "mic")]
+    pub mic_format: String,
+    /// Channels to open the microphone with (the first is used).
+    #[arg(long, default_value_t = 1, requires = "mic")]
+    pub mic_channels: u16,
+    /// The microphone's period in frames (default: the driver's).
+    #[arg(long, requires = "mic")]
+    pub mic_buffer_frames: Option<u32>,
+    /// The camera: a V4L2 node (`/dev/videoN`: `[camera] source = "v4l2"`, YUYV at 640x480
+    /// 30 fps) or a folder of PNG/JPEG images (`source = "images"`).
+    #[arg(long, value_name = "PATH")]
+    pub camera: Option<PathBuf>,
+    /// Model bundle (default: the configuration's; the embedded configuration names the
+    /// random-weight `onnx/models/realtime` bundle, for benchmarks, whose commands mean
+    /// nothing). Its calib.toml, if any, is the audio calibration.
+    #[arg(long, value_name = "DIR")]
+    pub models: Option<PathBuf>,
+    /// The water demo: how many bottles to fill.
+    #[arg(long, default_value_t = 1)]
+    pub bottles: u64,
+    /// The water demo: the first bottle's scene seed (the default lies outside the training
+    /// seeds).
+    #[arg(long, default_value_t = 10_000)]
+    pub seed: u64,
     /// awm-arm configuration (default: its built-in mock-arm settings).
     #[arg(long)]
     pub arm_config: Option<PathBuf>,
@@ -41,6 +79,148 @@ pub struct RunArgs {
     /// Folder of awmd and awm-arm (default: the folder of this executable).
     #[arg(long)]
     pub bin_dir: Option<PathBuf>,
+}
+
+impl RunArgs {
+    /// No sensor, model, config or arm given: the water demo.
+    fn is_demo(&self) -> bool {
+        self.config.is_none()
+            && self.mic.is_none()
+            && self.camera.is_none()
+            && self.models.is_none()
+            && self.arm_config.is_none()
+            && self.backend == "mock"
+    }
+
+    /// The daemon's configuration file: `--config` as given when nothing overrides it, else a
+    /// copy with `--mic`, `--camera` and `--models` applied (every path absolute), written next
+    /// to the run's iceoryx2 root and validated as awmd will.
+    fn daemon_config(&self, near: &Path) -> Result<Option<PathBuf>> {
+        if self.mic.is_none() && self.camera.is_none() && self.models.is_none() {
+            let cfg = match &self.config {
+                Some(p) => awm_daemon::config::DaemonConfig::load(p)?,
+                None => awm_daemon::config::DaemonConfig::embedded_default()?,
+            };
+            println!("{}", models_line(&cfg.pipeline.model_dir));
+            return Ok(self.config.clone());
+        }
+        let (text, name, base) = match &self.config {
+            Some(p) => (
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+                p.display().to_string(),
+                p.parent().map(Path::to_path_buf).unwrap_or_default(),
+            ),
+            None => (
+                awm_daemon::config::EMBEDDED_DEFAULT.to_owned(),
+                awm_daemon::config::EMBEDDED_SOURCE.to_owned(),
+                awm_daemon::config::workspace_root(),
+            ),
+        };
+        let mut table: toml::Table = text.parse().with_context(|| format!("parsing {name}"))?;
+        // Relative paths of the base file, made absolute: the copy lives elsewhere.
+        let abs = |p: &str| -> toml::Value {
+            let p = Path::new(p);
+            let p = if p.is_absolute() {
+                p.to_path_buf()
+            } else {
+                base.join(p)
+            };
+            toml::Value::String(p.display().to_string())
+        };
+        for (section, key) in [
+            ("audio", "wav"),
+            ("audio", "calib"),
+            ("pipeline", "model_dir"),
+            ("command", "calib"),
+            ("camera", "path"),
+        ] {
+            if let Some(toml::Value::Table(t)) = table.get_mut(section)
+                && let Some(toml::Value::String(v)) = t.get(key).cloned()
+            {
+                t.insert(key.to_owned(), abs(&v));
+            }
+        }
+        let section = |table: &mut toml::Table, name: &str| -> toml::Table {
+            match table.remove(name) {
+                Some(toml::Value::Table(t)) => t,
+                _ => toml::Table::new(),
+            }
+        };
+        if let Some(mic) = &self.mic {
+            let mut a = section(&mut table, "audio");
+            for k in ["wav", "pacing", "looped"] {
+                a.remove(k);
+            }
+            a.insert("source".into(), "device".into());
+            a.insert("device".into(), mic.clone().into());
+            a.insert("sample_rate".into(), i64::from(self.mic_rate).into());
+            a.insert("format".into(), self.mic_format.clone().into());
+            a.insert("channels".into(), i64::from(self.mic_channels).into());
+            a.insert("channel".into(), 0.into());
+            if let Some(n) = self.mic_buffer_frames {
+                a.insert("buffer_frames".into(), i64::from(n).into());
+            }
+            table.insert("audio".into(), a.into());
+        }
+        if let Some(cam) = &self.camera {
+            let mut c = section(&mut table, "camera");
+            let is_node = cam.starts_with("/dev");
+            c.insert(
+                "source".into(),
+                if is_node { "v4l2" } else { "images" }.into(),
+            );
+            c.insert("path".into(), cam.display().to_string().into());
+            if is_node {
+                c.insert("format".into(), "yuyv".into());
+                c.insert("width".into(), 640.into());
+                c.insert("height".into(), 480.into());
+                c.insert("fps".into(), 30.into());
+            }
+            table.insert("camera".into(), c.into());
+        }
+        if let Some(m) = &self.models {
+            let m = if m.is_absolute() {
+                m.clone()
+            } else {
+                std::env::current_dir()?.join(m)
+            };
+            let mut p = section(&mut table, "pipeline");
+            p.insert("model_dir".into(), m.display().to_string().into());
+            table.insert("pipeline".into(), p.into());
+            let calib = m.join("calib.toml");
+            if calib.is_file() {
+                let mut a = section(&mut table, "audio");
+                a.insert("calib".into(), calib.display().to_string().into());
+                table.insert("audio".into(), a.into());
+            }
+        }
+        let text = toml::to_string(&table).context("writing the daemon configuration")?;
+        let dir = near.parent().unwrap_or(near);
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let path = dir.join(format!("awm-run-{}.toml", std::process::id()));
+        std::fs::write(&path, &text).with_context(|| format!("writing {}", path.display()))?;
+        let cfg =
+            awm_daemon::config::DaemonConfig::parse(&text, &path, dir).with_context(|| {
+                format!("the daemon configuration of this run ({})", path.display())
+            })?;
+        println!("awm run: awmd configuration {}", path.display());
+        println!("{}", models_line(&cfg.pipeline.model_dir));
+        Ok(Some(path))
+    }
+}
+
+/// Which models drive the arm, and whether they were trained (the manifest's `trained`).
+fn models_line(dir: &Path) -> String {
+    let trained = std::fs::read_to_string(dir.join("manifest.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v.get("trained").and_then(serde_json::Value::as_bool));
+    let what = match trained {
+        Some(false) => "RANDOM WEIGHTS (a benchmark bundle): the commands mean nothing",
+        Some(true) => "trained",
+        None => "no `trained` field in its manifest",
+    };
+    format!("awm run: models {}: {what}", dir.display())
 }
 
 /// Telemetry slot of the inference stage (`TELEMETRY_STAGE_NAMES[3] == "infer"`).
@@ -229,6 +409,14 @@ pub(crate) fn wait_arm_stopped(mut newest: impl FnMut() -> Option<ArmState>) -> 
 /// Runs the chain until Ctrl-C or `--duration`; an error if a child failed or the arm was not
 /// seen at zero at the end.
 pub fn run(args: RunArgs) -> Result<()> {
+    if args.is_demo() {
+        if args.duration.is_some() {
+            bail!(
+                "--duration: only with the chain (--config, --mic, --camera or --models); the water demo runs --bottles"
+            );
+        }
+        return crate::eval_rt::demo(args.bottles, args.seed);
+    }
     install_interrupt_handler()?;
     let bin_dir = match &args.bin_dir {
         Some(d) => d.clone(),
@@ -302,7 +490,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     env(&mut arm_cmd);
     let mut arm = Proc::spawn("awm-arm", arm_cmd)?;
     let mut awmd_cmd = Command::new(&awmd_exe);
-    if let Some(c) = &args.config {
+    if let Some(c) = args.daemon_config(&settings.root_path)? {
         awmd_cmd.arg("--config").arg(c);
     }
     env(&mut awmd_cmd);

@@ -298,6 +298,27 @@ impl Topics {
     }
 }
 
+/// `awm run`'s tick status line during a bottle.
+fn live_line(index: usize, elapsed: Duration, seen: &Seen) -> String {
+    let ms = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.1}ms"));
+    let cmd = seen.last_command.map_or("-".to_string(), |c| {
+        format!(
+            "v=[{:+.3} {:+.3} {:+.3}] w=[{:+.3} {:+.3} {:+.3}]",
+            c.linear[0], c.linear[1], c.linear[2], c.angular[0], c.angular[1], c.angular[2]
+        )
+    });
+    format!(
+        "awm run: bottle {} t={:.0}s ticks={} model_ticks={} tick p50={} p99={} missed={} cmd {cmd}",
+        index + 1,
+        elapsed.as_secs_f64(),
+        seen.ticks,
+        seen.model_ticks,
+        ms(percentile_ms(&seen.tick_ns, 0.5)),
+        ms(percentile_ms(&seen.tick_ns, 0.99)),
+        seen.missed,
+    )
+}
+
 fn percentile_ms(v: &[u64], q: f64) -> Option<f64> {
     if v.is_empty() {
         return None;
@@ -319,10 +340,45 @@ struct Setup {
     side: u32,
     dir: PathBuf,
     log_filter: String,
+    /// `awm run`'s water demo: the scene's state and a tick status line every second on stdout.
+    live: bool,
 }
 
 /// Runs `awm eval water --real-time`.
 pub fn run(args: &WaterArgs) -> Result<()> {
+    run_with(args, false)
+}
+
+/// `awm run`'s default: `bottles` bottles of the water scene in real time with the trained
+/// water bundle (the scene process as the robot's microphone, camera and arm), each second the
+/// scene's level, button and outcome so far and the daemon's tick, then each bottle's outcome.
+pub fn demo(bottles: u64, seed: u64) -> Result<()> {
+    #[derive(clap::Parser)]
+    struct Demo {
+        #[command(flatten)]
+        water: WaterArgs,
+    }
+    let trials = bottles.to_string();
+    let seed = seed.to_string();
+    let Demo { water } = <Demo as clap::Parser>::try_parse_from([
+        "awm-run",
+        "--real-time",
+        "--trials",
+        &trials,
+        "--seed",
+        &seed,
+    ])?;
+    let models = model_dir(&water)?;
+    println!(
+        "awm run: the water scene in real time ({} bottle(s), seeds {seed}..): awm-water-scene is \
+         the robot's microphone, camera and arm (mock); models {} (the trained water bundle)",
+        water.trials,
+        models.display()
+    );
+    run_with(&water, true)
+}
+
+fn run_with(args: &WaterArgs, live: bool) -> Result<()> {
     let wall0 = Instant::now();
     let models = model_dir(args)?;
     let side = frame_size(&models)?;
@@ -349,6 +405,7 @@ pub fn run(args: &WaterArgs) -> Result<()> {
         side,
         dir: dir.clone(),
         log_filter: std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()),
+        live,
     };
     let calib = {
         let c = models.join("calib.toml");
@@ -371,7 +428,9 @@ pub fn run(args: &WaterArgs) -> Result<()> {
                 if t.success {
                     successes += 1;
                 }
-                if !args.json {
+                if live {
+                    writeln!(out, "awm run: bottle {} (seed {seed}): {}", i + 1, t.line)?;
+                } else if !args.json {
                     writeln!(out, "trial {i} seed {seed}: {}", t.line)?;
                     out.flush()?;
                 }
@@ -397,7 +456,13 @@ pub fn run(args: &WaterArgs) -> Result<()> {
     }
     result?;
     let wall = wall0.elapsed().as_secs_f64();
-    if args.json {
+    if live {
+        writeln!(
+            out,
+            "awm run: {successes}/{} bottles filled, wall {wall:.1} s",
+            args.trials
+        )?;
+    } else if args.json {
         let v = json!({
             "format": "awm-eval-water",
             "version": 1,
@@ -513,11 +578,21 @@ impl Setup {
                 .arg(self.scene_cfg.time_limit_s.to_string())
                 .arg("--camera-size")
                 .arg(self.side.to_string());
+            if self.live {
+                scene_cmd
+                    .args(["--status-every-ms", "1000"])
+                    .stdout(Stdio::inherit());
+            }
             let sp = scene_proc.insert(Proc::spawn("awm-water-scene", scene_cmd)?);
             let limit = Duration::from_secs_f64(self.scene_cfg.time_limit_s) + SCENE_MARGIN;
             let t1 = Instant::now();
+            let mut next_status = t1 + Duration::from_secs(1);
             loop {
                 topics.poll(&mut seen, true);
+                if self.live && Instant::now() >= next_status {
+                    next_status += Duration::from_secs(1);
+                    println!("{}", live_line(index, t1.elapsed(), &seen));
+                }
                 if let Some(s) = sp.exited()? {
                     return Ok(s);
                 }
