@@ -592,13 +592,20 @@ fn default_stall_reset_ms() -> f64 {
     75.0
 }
 
+/// The built-in per-axis velocity limits `[vx, vy, vz, wx, wy, wz]` (m/s, rad/s): the shipped
+/// calibration's, set by the 100 ms stop budget (tested equal in this module).
+pub const BUILTIN_MAX_VELOCITY: [f64; 6] = [0.05, 0.05, 0.05, 0.1, 0.1, 0.1];
+
 /// The arm section the streamer uses without a calibration file: the limits and frames of
 /// `StreamerConfig::kinova_default()` (tool-frame policy), no workspace box.
 pub fn builtin_arm() -> ArmCalibration {
     let k = StreamerConfig::kinova_default();
     ArmCalibration {
         limits: ArmLimits {
-            max_velocity: k.limits.max_velocity,
+            // The stop budget's velocity limits (those of calib/arm/kinova_gen3.toml; arm/README.md,
+            // "Why these thresholds"), not the streamer library's generic 0.25 m/s / 0.8 rad/s:
+            // awmd without a calibration file must stop the arm as fast as with the shipped one.
+            max_velocity: BUILTIN_MAX_VELOCITY,
             max_acceleration: k.limits.max_acceleration,
             max_jerk: k.limits.max_jerk,
         },
@@ -1262,9 +1269,16 @@ mod tests {
         let c = parse(&text).unwrap();
         assert_eq!(c.arm_source, ArmSource::BuiltIn);
         assert_eq!(c.arm, builtin_arm());
+        // The built-in limits are the shipped calibration's (the stop budget's).
+        let shipped = awm_calib::load_arm(&workspace_root().join("calib/arm/kinova_gen3.toml"))
+            .unwrap()
+            .unwrap();
+        assert_eq!(c.arm.limits.max_velocity, shipped.limits.max_velocity);
         let k = StreamerConfig::kinova_default();
         let s = c.streamer_config();
-        assert_eq!(s.limits, k.limits);
+        assert_eq!(s.limits.max_velocity, BUILTIN_MAX_VELOCITY);
+        assert_eq!(s.limits.max_acceleration, k.limits.max_acceleration);
+        assert_eq!(s.limits.max_jerk, k.limits.max_jerk);
         assert_eq!(s.workspace, None);
         let e = parse(&EMBEDDED_DEFAULT.replace("calib/arm/kinova_gen3.toml", "nope.toml"))
             .unwrap_err()

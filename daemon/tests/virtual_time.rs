@@ -45,15 +45,41 @@ fn config() -> DaemonConfig {
     DaemonConfig::embedded_default().unwrap()
 }
 
+/// The embedded default with `policy` and the shipped calibration's velocity limits raised
+/// to the streamer's own defaults (0.25 m/s, 0.8 rad/s): the bundled random-weight policy's
+/// targets then stay below the clamp while they decay, so the policies' difference shows (at
+/// the stop-budget limits both sit at the clamp for the whole overrun).
 fn config_with(policy: OverrunPolicy) -> DaemonConfig {
+    static CALIB: OnceLock<PathBuf> = OnceLock::new();
+    let calib = CALIB.get_or_init(|| {
+        let shipped =
+            std::fs::read_to_string(workspace_root().join("calib/arm/kinova_gen3.toml")).unwrap();
+        let (line, _) = shipped
+            .lines()
+            .map(|l| (l, ()))
+            .find(|(l, _)| l.starts_with("max_velocity"))
+            .expect("max_velocity in the shipped calibration");
+        let text = shipped.replace(line, "max_velocity = [0.25, 0.25, 0.25, 0.8, 0.8, 0.8]");
+        let dir = std::env::temp_dir().join(format!("awm-vt-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("arm.toml");
+        std::fs::write(&p, text).unwrap();
+        p
+    });
     let name = match policy {
         OverrunPolicy::HoldLast => "hold_last",
         OverrunPolicy::Decay => "decay",
     };
-    let text = EMBEDDED_DEFAULT.replace(
-        "on_overrun = \"decay\"",
-        &format!("on_overrun = \"{name}\""),
-    );
+    let text = EMBEDDED_DEFAULT
+        .replace(
+            "on_overrun = \"decay\"",
+            &format!("on_overrun = \"{name}\""),
+        )
+        .replace(
+            "calib = \"calib/arm/kinova_gen3.toml\"",
+            &format!("calib = \"{}\"", calib.display()),
+        );
+    assert!(text.contains(&calib.display().to_string()));
     let c = DaemonConfig::parse(&text, Path::new("test.toml"), &workspace_root()).unwrap();
     assert_eq!(c.command.on_overrun, policy);
     c
@@ -227,18 +253,9 @@ fn overrun_run(policy: OverrunPolicy, at: u64, work: Duration) -> VirtualReport 
     let cfg = config_with(policy);
     let mut world = DefaultWorld::from_config(&cfg).unwrap();
     world.inject_work(at, work);
-    // The runner's configuration is the default (decay); run this policy on its own runner
-    // only if needed — the policy lives in the streamer side, which each run builds from the
-    // runner's configuration, so use one runner per policy.
-    if policy == OverrunPolicy::Decay {
-        let mut r = runner();
-        return run(&mut r, &mut world, None);
-    }
-    static HOLD: OnceLock<Mutex<VirtualRunner>> = OnceLock::new();
-    let mut r = HOLD
-        .get_or_init(|| Mutex::new(VirtualRunner::new(&cfg).unwrap()))
-        .lock()
-        .unwrap_or_else(|e| e.into_inner());
+    // The policy and the limits live in the streamer side, which each run builds from the
+    // runner's configuration: one runner per policy.
+    let mut r = VirtualRunner::new(&cfg).unwrap();
     run(&mut r, &mut world, None)
 }
 
@@ -246,8 +263,8 @@ fn overrun_run(policy: OverrunPolicy, at: u64, work: Duration) -> VirtualReport 
 fn an_injected_overrun_holds_or_decays_per_config() {
     // Where the model ticks start, from a run without an overrun.
     let base = {
-        let cfg = config();
-        let mut r = runner();
+        let cfg = config_with(OverrunPolicy::Decay);
+        let mut r = VirtualRunner::new(&cfg).unwrap();
         run(&mut r, &mut DefaultWorld::from_config(&cfg).unwrap(), None)
     };
     let first_ok = base
