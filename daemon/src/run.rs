@@ -38,7 +38,9 @@ use crate::period::{LatencyHistogram, Periodic};
 use crate::rt::apply_rt;
 use crate::rtlog::{self, Logger, Record, RecordKind};
 use crate::stream::{ArmPositionCell, ChunkEvent, Mailbox, Outputs, StreamSettings, StreamSide};
-use crate::tick::{CameraChain, TickCore, TickOutcome, TickReport, audio_chain, camera_chain};
+use crate::tick::{
+    CameraChain, SensorSpec, TickCore, TickOutcome, TickReport, audio_chain, camera_chain,
+};
 
 /// Why the daemon could not start.
 #[derive(Debug, thiserror::Error)]
@@ -384,6 +386,16 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
         );
     }
     log_arm(&cfg);
+    // What the bundle's graphs declare of their inputs: the chains are built to it.
+    let sensors =
+        SensorSpec::from_bundle(&cfg).map_err(|e| startup("model bundle")(e.to_string()))?;
+    tracing::info!(
+        fbank = ?sensors.fbank,
+        image_w = sensors.image.out_w,
+        image_h = sensors.image.out_h,
+        image_norm = ?sensors.image.norm,
+        "sensor format from the model bundle's metadata"
+    );
 
     // --- audio: the WAV file or awm/audio, into the same ring → front end → window
     let mut ipc_audio_stats = None;
@@ -420,7 +432,8 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
     };
     let rate = source.info().sample_rate;
     let name = source.info().name.clone();
-    let chain = audio_chain(&cfg, rate, &name).map_err(|e| startup("audio")(e.to_string()))?;
+    let chain =
+        audio_chain(&cfg, &sensors, rate, &name).map_err(|e| startup("audio")(e.to_string()))?;
     let mut worker = chain.worker;
     let window = chain.window;
     let (etx, erx) = mpsc::sync_channel(64);
@@ -462,7 +475,7 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
         rx: cam_rx,
         image_len,
         tensor,
-    } = camera_chain().map_err(|e| startup("camera preprocess")(e.to_string()))?;
+    } = camera_chain(&sensors).map_err(|e| startup("camera preprocess")(e.to_string()))?;
     let mut ipc_camera_stats = None;
     let spec = match &cfg.camera_input {
         CameraInput::Ipc { width, height } => {

@@ -40,8 +40,8 @@ use crate::period::{PeriodError, Periodic, VirtualClock, WaitClock};
 use crate::rtlog;
 use crate::stream::{ChunkEvent, ChunkSlot, MAX_CHUNK, Outputs, StreamSide};
 use crate::tick::{
-    AudioChain, CameraChain, STAGE_AUDIO, SetupError, TickCore, TickOutcome, TickReport,
-    audio_chain, camera_chain, publish_frame,
+    AudioChain, CameraChain, STAGE_AUDIO, SensorSpec, SetupError, TickCore, TickOutcome,
+    TickReport, audio_chain, camera_chain, publish_frame,
 };
 
 /// An error raised by a [`World`] (its message says what failed).
@@ -519,17 +519,24 @@ impl<W: World + ?Sized> Outputs for VirtualOut<'_, W> {
 #[derive(Debug)]
 pub struct VirtualRunner {
     cfg: DaemonConfig,
+    sensors: SensorSpec,
     core: TickCore,
 }
 
 impl VirtualRunner {
     /// Loads the models of `cfg`.
     pub fn new(cfg: &DaemonConfig) -> Result<Self, SimError> {
-        let fbank = awm_audio::FbankConfig::default();
-        let image_len = camera_chain()?.image_len;
-        let core = TickCore::load(cfg, cfg.audio.window_frames, fbank.n_mels, image_len)?;
+        let sensors = SensorSpec::from_bundle(cfg)?;
+        let image_len = camera_chain(&sensors)?.image_len;
+        let core = TickCore::load(
+            cfg,
+            cfg.audio.window_frames,
+            sensors.fbank.n_mels,
+            image_len,
+        )?;
         Ok(Self {
             cfg: cfg.clone(),
+            sensors,
             core,
         })
     }
@@ -554,14 +561,14 @@ impl VirtualRunner {
             ring: mut ring_tx,
             mut worker,
             window,
-        } = audio_chain(cfg, rate, "virtual-time world audio")?;
+        } = audio_chain(cfg, &self.sensors, rate, "virtual-time world audio")?;
         let CameraChain {
             mut pre,
             tx: mut cam_tx,
             rx: mut cam_rx,
             mut tensor,
             ..
-        } = camera_chain()?;
+        } = camera_chain(&self.sensors)?;
         let (cam_w, cam_h) = world.camera_size();
         let cam_period_ns = u64::try_from(world.camera_period().as_nanos()).unwrap_or(u64::MAX);
         if cam_period_ns == 0 {

@@ -13,8 +13,8 @@ use awm_audio::ring::{RingProducer, sample_ring};
 use awm_audio::window::{WindowError, WindowReader, spectrogram_window};
 use awm_audio::{FbankConfig, Normaliser};
 use awm_camera::{
-    CameraError, FrameMeta, FrameReader, FrameWriter, Norm, PreprocessConfig, Preprocessor,
-    frame_handoff,
+    CameraError, FrameMeta, FrameReader, FrameWriter, IMAGENET_MEAN, IMAGENET_STD, Norm,
+    PreprocessConfig, Preprocessor, frame_handoff,
 };
 use awm_core::{Clock, Timestamp};
 use awm_ipc::TELEMETRY_STAGES;
@@ -54,12 +54,102 @@ pub enum SetupError {
     /// The camera preprocessing refused its configuration.
     #[error("camera preprocessing: {0}")]
     Camera(#[from] CameraError),
+    /// The model bundle's sensor declarations cannot be met (the file and field named).
+    #[error("model bundle: {0}")]
+    Bundle(String),
     /// The models could not be loaded.
     #[error("pipeline: {0}")]
     Pipeline(#[from] awm_onnx::OnnxError),
     /// The models do not fit the window or the streamer.
     #[error("pipeline: {0}")]
     Shape(String),
+}
+
+/// What the model bundle declares of its sensors, read from its graphs' contract metadata
+/// (`awm.fbank` of `audio_encoder`, `awm.image_norm` and the `image` input's shape of
+/// `image_encoder`; onnx/CONTRACT.md) without building a session: the audio and camera chains
+/// are built to it, so nothing of the models' input format is hard-coded here.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SensorSpec {
+    /// The front end's filterbank (`awm.fbank`).
+    pub fbank: FbankConfig,
+    /// The camera preprocessing: output size from the `image` input, normalisation from
+    /// `awm.image_norm`.
+    pub image: PreprocessConfig,
+}
+
+impl SensorSpec {
+    /// Reads the bundle of `cfg.pipeline`; an error names the graph file and the field.
+    pub fn from_bundle(cfg: &DaemonConfig) -> Result<Self, SetupError> {
+        let contract = awm_onnx::Contract::embedded()?;
+        let bad = |file: &std::path::Path, field: &str, why: String| {
+            SetupError::Bundle(format!("{} ({field}): {why}", file.display()))
+        };
+        let audio_file = cfg.pipeline.file(GraphId::AudioEncoder);
+        let (audio, _) = contract.check_file(GraphId::AudioEncoder.name(), &audio_file)?;
+        let fbank_json = audio.fbank.clone().ok_or_else(|| {
+            bad(
+                &audio_file,
+                "awm.fbank",
+                "missing: the front end's parameters".into(),
+            )
+        })?;
+        let fbank: FbankConfig = serde_json::from_value(fbank_json)
+            .map_err(|e| bad(&audio_file, "awm.fbank", e.to_string()))?;
+        if fbank.sample_rate != awm_audio::FBANK_SAMPLE_RATE {
+            return Err(bad(
+                &audio_file,
+                "awm.fbank.sample_rate",
+                format!(
+                    "{} Hz: the front end computes features at {} Hz (it resamples every \
+                     microphone to that rate)",
+                    fbank.sample_rate,
+                    awm_audio::FBANK_SAMPLE_RATE
+                ),
+            ));
+        }
+        let image_file = cfg.pipeline.file(GraphId::ImageEncoder);
+        let (image, _) = contract.check_file(GraphId::ImageEncoder.name(), &image_file)?;
+        let shape = image
+            .inputs
+            .first()
+            .map(|(_, s)| s.clone())
+            .unwrap_or_default();
+        let [_, 3, h, w] = shape[..] else {
+            return Err(bad(
+                &image_file,
+                "input image",
+                format!("shape {shape:?}: expected [1, 3, H, W]"),
+            ));
+        };
+        let norm = match image.image_norm {
+            None => {
+                return Err(bad(
+                    &image_file,
+                    "awm.image_norm",
+                    "missing: the image normalisation the encoder was trained with".into(),
+                ));
+            }
+            // The preprocessor's own ImageNet path, bit for bit what it always computed.
+            Some(n) if n.mean == IMAGENET_MEAN && n.std == IMAGENET_STD => Norm::ImageNet,
+            Some(n) => Norm::MeanStd {
+                mean: n.mean,
+                std: n.std,
+            },
+        };
+        let to_u32 = |v: usize, what: &str| {
+            u32::try_from(v).map_err(|_| bad(&image_file, what, format!("{v} is too large")))
+        };
+        Ok(Self {
+            fbank,
+            image: PreprocessConfig {
+                out_w: to_u32(w, "input image width")?,
+                out_h: to_u32(h, "input image height")?,
+                norm,
+                ..PreprocessConfig::default()
+            },
+        })
+    }
 }
 
 /// The audio chain between a source and the loop: sample ring → front end (resample, fbank,
@@ -82,9 +172,15 @@ pub fn normaliser(cfg: &DaemonConfig, fbank: &FbankConfig) -> Result<Normaliser,
     })
 }
 
-/// Builds the audio chain for a source of `rate` Hz named `name` (for errors).
-pub fn audio_chain(cfg: &DaemonConfig, rate: u32, name: &str) -> Result<AudioChain, SetupError> {
-    let fbank = FbankConfig::default();
+/// Builds the audio chain for a source of `rate` Hz named `name` (for errors), computing the
+/// features `spec` declares.
+pub fn audio_chain(
+    cfg: &DaemonConfig,
+    spec: &SensorSpec,
+    rate: u32,
+    name: &str,
+) -> Result<AudioChain, SetupError> {
+    let fbank = spec.fbank.clone();
     let norm = normaliser(cfg, &fbank)?;
     let (ring_tx, ring_rx) = sample_ring(rate as usize, rate);
     let (win_tx, win_rx) = spectrogram_window(cfg.audio.window_frames, fbank.n_mels, 64);
@@ -114,13 +210,9 @@ pub struct CameraChain {
     pub tensor: Vec<f32>,
 }
 
-/// Builds the camera chain (ImageNet-normalised 224 × 224, the bundled models' input).
-pub fn camera_chain() -> Result<CameraChain, SetupError> {
-    let pre_cfg = PreprocessConfig {
-        norm: Norm::ImageNet,
-        ..PreprocessConfig::default()
-    };
-    let pre = Preprocessor::new(pre_cfg)?;
+/// Builds the camera chain: the image size and normalisation `spec` declares.
+pub fn camera_chain(spec: &SensorSpec) -> Result<CameraChain, SetupError> {
+    let pre = Preprocessor::new(spec.image)?;
     let image_len = pre.output_len();
     let (tx, rx) = frame_handoff(image_len * 4);
     Ok(CameraChain {
@@ -508,6 +600,73 @@ pub fn fill_frame_cond(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The embedded config on a copy of the bundled realtime models in which `graph`'s bytes
+    /// have `from` replaced by `to` (same length: the protobuf stays valid, only a metadata
+    /// value changes).
+    fn edited_bundle(graph: &str, from: &str, to: &str) -> (tempfile::TempDir, DaemonConfig) {
+        assert_eq!(from.len(), to.len());
+        let src = crate::config::workspace_root().join("onnx/models/realtime");
+        let dir = tempfile::tempdir().unwrap();
+        for e in std::fs::read_dir(&src).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_file() {
+                std::fs::copy(&p, dir.path().join(p.file_name().unwrap())).unwrap();
+            }
+        }
+        let f = dir.path().join(format!("{graph}.onnx"));
+        let bytes = std::fs::read(&f).unwrap();
+        let at = bytes
+            .windows(from.len())
+            .position(|w| w == from.as_bytes())
+            .unwrap_or_else(|| panic!("{from:?} not in {}", f.display()));
+        let mut edited = bytes.clone();
+        edited[at..at + to.len()].copy_from_slice(to.as_bytes());
+        std::fs::write(&f, edited).unwrap();
+        let mut cfg = DaemonConfig::embedded_default().unwrap();
+        cfg.pipeline.model_dir = dir.path().to_path_buf();
+        (dir, cfg)
+    }
+
+    #[test]
+    fn the_bundled_models_declare_what_the_chains_always_computed() {
+        let cfg = DaemonConfig::embedded_default().unwrap();
+        let s = SensorSpec::from_bundle(&cfg).unwrap();
+        assert_eq!(s.fbank, FbankConfig::default());
+        assert_eq!(s.image, PreprocessConfig::default());
+        assert_eq!(s.image.norm, Norm::ImageNet);
+        assert_eq!((s.image.out_w, s.image.out_h), (224, 224));
+    }
+
+    #[test]
+    fn the_image_normalisation_comes_from_the_bundle() {
+        let (_d, cfg) = edited_bundle("image_encoder", "\"mean\": [0.485", "\"mean\": [0.500");
+        let s = SensorSpec::from_bundle(&cfg).unwrap();
+        assert_eq!(
+            s.image.norm,
+            Norm::MeanStd {
+                mean: [0.5, 0.456, 0.406],
+                std: IMAGENET_STD
+            }
+        );
+        assert_eq!(camera_chain(&s).unwrap().pre.config().norm, s.image.norm);
+    }
+
+    #[test]
+    fn a_bundle_whose_features_the_front_end_cannot_compute_is_refused_naming_the_field() {
+        let (_d, cfg) = edited_bundle(
+            "audio_encoder",
+            "\"sample_rate\": 44100",
+            "\"sample_rate\": 48000",
+        );
+        let e = SensorSpec::from_bundle(&cfg).unwrap_err().to_string();
+        assert!(
+            e.contains("audio_encoder.onnx")
+                && e.contains("awm.fbank.sample_rate")
+                && e.contains("48000"),
+            "{e}"
+        );
+    }
 
     #[test]
     fn frame_cond_interpolates_and_zeros_past_the_horizon() {

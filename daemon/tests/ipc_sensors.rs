@@ -25,7 +25,7 @@ use awm_camera::{Norm, PreprocessConfig, Preprocessor};
 use awm_core::{MonotonicClock, Timestamp};
 use awm_daemon::config::{DaemonConfig, EMBEDDED_DEFAULT};
 use awm_daemon::ipc_sensors::{IpcAudioSource, IpcCamera, IpcCameraStats};
-use awm_daemon::tick::{audio_chain, camera_chain, normaliser};
+use awm_daemon::tick::{SensorSpec, audio_chain, camera_chain, normaliser};
 use awm_ipc::{AudioChunk, CameraFrameHeader, PixelFormat, services};
 use awm_tests::IpcEnv;
 
@@ -57,12 +57,24 @@ fn eventually(what: &str, mut f: impl FnMut() -> bool) {
 fn ipc_audio_reaches_the_window_exactly_as_the_front_end_computes_it() {
     let env = IpcEnv::new("ipcaudio");
     let cfg = DaemonConfig::embedded_default().unwrap();
-    let chain = audio_chain(&cfg, 44_100, "ipc test").unwrap();
+    let chain = audio_chain(
+        &cfg,
+        &SensorSpec::from_bundle(&cfg).unwrap(),
+        44_100,
+        "ipc test",
+    )
+    .unwrap();
     let mut worker = chain.worker;
     let src = IpcAudioSource::new(env.settings(), "awmd-audio", 44_100, 0);
     let stats = src.stats();
     // A source of another rate than its ring is refused.
-    let other = audio_chain(&cfg, 48_000, "other").unwrap();
+    let other = audio_chain(
+        &cfg,
+        &SensorSpec::from_bundle(&cfg).unwrap(),
+        48_000,
+        "other",
+    )
+    .unwrap();
     let e = Box::new(IpcAudioSource::new(env.settings(), "x", 44_100, 0))
         .start(other.ring, EventSink::none())
         .unwrap_err()
@@ -180,7 +192,8 @@ fn pattern(w: usize, h: usize, seed: u8) -> Vec<u8> {
 #[test]
 fn ipc_camera_frames_reach_the_handoff_as_preprocessed() {
     let env = IpcEnv::new("ipccam");
-    let mut chain = camera_chain().unwrap();
+    let cfg = DaemonConfig::embedded_default().unwrap();
+    let mut chain = camera_chain(&SensorSpec::from_bundle(&cfg).unwrap()).unwrap();
     let stats = std::sync::Arc::new(IpcCameraStats::default());
     let mut cam = IpcCamera::open(&env.settings(), "awmd-camera", 112, 112, stats.clone()).unwrap();
     let node = env.node("test-camera");

@@ -584,12 +584,13 @@ fn the_tick_body_allocates_nothing_after_warm_up() {
 fn counted_tick_allocations(cfg: &DaemonConfig, arm: bool) -> usize {
     use awm_camera::FrameMeta;
     use awm_daemon::period::{Periodic, VirtualClock};
-    use awm_daemon::tick::{TickCore, audio_chain, camera_chain, publish_frame};
+    use awm_daemon::tick::{SensorSpec, TickCore, audio_chain, camera_chain, publish_frame};
 
     let mut world = DefaultWorld::from_config(cfg).unwrap();
     let rate = world.audio_rate();
-    let mut audio = audio_chain(cfg, rate, "test").unwrap();
-    let mut cam = camera_chain().unwrap();
+    let sensors = SensorSpec::from_bundle(cfg).unwrap();
+    let mut audio = audio_chain(cfg, &sensors, rate, "test").unwrap();
+    let mut cam = camera_chain(&sensors).unwrap();
     let mut core = TickCore::load(
         cfg,
         audio.window.frames(),

@@ -14,7 +14,6 @@ use std::io::IsTerminal as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
-use awm_audio::FbankConfig;
 use awm_audio::device::DeviceSource;
 use awm_audio::source::{AudioSource as _, WavSource};
 use awm_camera::{SourceSpec, open_source};
@@ -24,7 +23,7 @@ use awm_daemon::ipc_sensors::source_spec;
 use awm_daemon::sim::{DefaultWorld, RecordFormat, VirtualOptions, record_to_file, run_virtual};
 use awm_daemon::stream::StreamSettings;
 use awm_daemon::tick::TickOutcome;
-use awm_daemon::tick::{TickCore, camera_chain, normaliser};
+use awm_daemon::tick::{SensorSpec, TickCore, camera_chain, normaliser};
 use awm_onnx::{GraphId, Integrity};
 use clap::Parser;
 use tracing_subscriber::EnvFilter;
@@ -127,8 +126,9 @@ fn check_config(file: &Path, ok: &mut dyn FnMut(String)) -> anyhow::Result<()> {
              publishes awm/audio, nothing to open here"
         )),
     }
-    let fbank = FbankConfig::default();
-    normaliser(&cfg, &fbank).with_context(|| field("audio.calib"))?;
+    // What the bundle declares of its inputs (awm.fbank, the image size and awm.image_norm).
+    let sensors = SensorSpec::from_bundle(&cfg).with_context(|| field("pipeline.model_dir"))?;
+    normaliser(&cfg, &sensors.fbank).with_context(|| field("audio.calib"))?;
     match &cfg.audio.calib {
         Some(p) => ok(format!("ok audio.calib {}", p.display())),
         None => ok("ok audio.calib (none: the built-in min/max normaliser)".to_owned()),
@@ -159,9 +159,16 @@ fn check_config(file: &Path, ok: &mut dyn FnMut(String)) -> anyhow::Result<()> {
 
     // The model bundle: the manifest, every graph's digest and contract, their dimensions
     // against the window, the camera input and the streamer's chunks.
-    let image_len = camera_chain().with_context(|| field("camera"))?.image_len;
-    TickCore::load(&cfg, cfg.audio.window_frames, fbank.n_mels, image_len)
-        .with_context(|| field("pipeline.model_dir"))?;
+    let image_len = camera_chain(&sensors)
+        .with_context(|| field("camera"))?
+        .image_len;
+    TickCore::load(
+        &cfg,
+        cfg.audio.window_frames,
+        sensors.fbank.n_mels,
+        image_len,
+    )
+    .with_context(|| field("pipeline.model_dir"))?;
     ok(format!(
         "ok models {} ({} graphs, {})",
         cfg.pipeline.model_dir.display(),
