@@ -460,6 +460,15 @@ impl ArmWatcher {
     }
 }
 
+/// The arm is in velocity mode and moving (a non-zero measured twist).
+pub fn arm_moving(s: &ArmState) -> bool {
+    s.mode() == Some(awm_ipc::ArmMode::Velocity)
+        && s.twist_linear
+            .iter()
+            .chain(&s.twist_angular)
+            .any(|v| *v != 0.0)
+}
+
 /// The value of `key=` in `awm-arm`'s `awm-arm stats:` line (`true` → 1, `false` → 0).
 pub fn stat(out: &str, key: &str) -> u64 {
     let line = out

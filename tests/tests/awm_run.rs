@@ -85,6 +85,12 @@ fn check_clean_stop(out: &Output) {
 fn awm_run_for_a_duration_runs_the_chain_and_leaves_the_arm_at_zero() {
     let out = awm_run("duration", &["--duration", "8"]).output().unwrap();
     check_clean_stop(&out);
+    // The benchmark bundle is named as such.
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("onnx/models/realtime: RANDOM WEIGHTS"),
+        "the random-weight bundle is not named as such:\n{stdout}"
+    );
 }
 
 #[test]
@@ -145,17 +151,6 @@ fn ctrl_c_stops_the_daemon_then_the_driver_with_the_arm_at_zero() {
     let stdout = String::from_utf8_lossy(&out.stdout).to_string();
     assert!(stdout.contains("stopping awmd"), "{stdout}");
     check_clean_stop(&out);
-}
-
-#[test]
-fn the_chain_names_the_random_weight_bundle_as_such() {
-    let out = awm_run("random", &["--duration", "3"]).output().unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}");
-    assert!(
-        stdout.contains("onnx/models/realtime: RANDOM WEIGHTS"),
-        "the random-weight bundle is not named as such:\n{stdout}"
-    );
 }
 
 #[test]

@@ -86,13 +86,7 @@ fn awmd(env: &IpcEnv, config: Option<&Path>) -> Proc {
     )
 }
 
-fn moving(s: &ArmState) -> bool {
-    s.mode() == Some(ArmMode::Velocity)
-        && s.twist_linear
-            .iter()
-            .chain(&s.twist_angular)
-            .any(|v| *v != 0.0)
-}
+use awm_tests::arm_moving as moving;
 
 fn still(s: &ArmState) -> bool {
     s.mode() != Some(ArmMode::Velocity)

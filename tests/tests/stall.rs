@@ -11,18 +11,10 @@ use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 use awm_core::MonotonicClock;
-use awm_ipc::{ArmMode, ArmState, DaemonState, TwistCommand, services};
-use awm_tests::{ArmWatcher, IpcEnv, Proc, bin, root};
+use awm_ipc::{DaemonState, TwistCommand, services};
+use awm_tests::{ArmWatcher, IpcEnv, Proc, arm_moving as moving, bin, root};
 
 const START: Duration = Duration::from_secs(120);
-
-fn moving(s: &ArmState) -> bool {
-    s.mode() == Some(ArmMode::Velocity)
-        && s.twist_linear
-            .iter()
-            .chain(&s.twist_angular)
-            .any(|v| *v != 0.0)
-}
 
 fn speed(c: &TwistCommand) -> f64 {
     c.linear
