@@ -9,7 +9,7 @@
 use std::sync::atomic::{AtomicPtr, AtomicU32, AtomicU64, Ordering};
 
 use awm_core::{Clock, Timestamp};
-use awm_ipc::{ArmState, Frame, TELEMETRY_STAGES, Telemetry, TwistCommand};
+use awm_ipc::{ArmState, Frame, TELEMETRY_SKIPS, TELEMETRY_STAGES, Telemetry, TwistCommand};
 use awm_streamer::{ArmFeedback, ChunkRejected, Streamer, StreamerError, Twist};
 
 use crate::config::{DaemonConfig, OverrunPolicy, TwistFrame};
@@ -480,6 +480,7 @@ pub struct TelemetryAcc {
     max_lateness_ns: i64,
     overruns: u64,
     stage_overruns: [u32; TELEMETRY_STAGES],
+    skips: [u32; TELEMETRY_SKIPS],
     smooth_ns: u64,
     publish_ns: u64,
 }
@@ -493,6 +494,7 @@ impl TelemetryAcc {
             max_lateness_ns: 0,
             overruns: 0,
             stage_overruns: [0; TELEMETRY_STAGES],
+            skips: [0; TELEMETRY_SKIPS],
             smooth_ns: 0,
             publish_ns: 0,
         }
@@ -509,8 +511,14 @@ impl TelemetryAcc {
         self.overruns
     }
 
-    /// The message of tick `r`; the streamer accumulators start afresh.
-    pub fn build(&mut self, r: &TickReport, budgets_ns: &[u64; TELEMETRY_STAGES]) -> Telemetry {
+    /// The message of tick `r` (`stalls`: the streamer's stalls so far); the streamer
+    /// accumulators start afresh.
+    pub fn build(
+        &mut self,
+        r: &TickReport,
+        budgets_ns: &[u64; TELEMETRY_STAGES],
+        stalls: u64,
+    ) -> Telemetry {
         let mut t = Telemetry::new(r.deadline, self.seq, r.index, self.period_ns);
         self.seq += 1;
         let lateness = i64::try_from(r.lateness_ns).unwrap_or(i64::MAX);
@@ -530,6 +538,16 @@ impl TelemetryAcc {
         }
         t.overruns = self.overruns;
         t.stage_overruns = self.stage_overruns;
+        let code = r.outcome.telemetry_code();
+        if let Some(n) = (code as usize)
+            .checked_sub(1)
+            .and_then(|i| self.skips.get_mut(i))
+        {
+            *n = n.saturating_add(1);
+        }
+        t.outcome = code;
+        t.skips = self.skips;
+        t.stalls = u32::try_from(stalls).unwrap_or(u32::MAX);
         t
     }
 }
@@ -579,7 +597,9 @@ impl StreamSide {
         let t2 = stopwatch.now();
         self.tel.on_cycle(t1.since(t0).max(1), t2.since(t1).max(1));
         while let Some(r) = reports.pop() {
-            let t = self.tel.build(&r, &self.core.settings.budgets_ns);
+            let t = self
+                .tel
+                .build(&r, &self.core.settings.budgets_ns, self.core.stats.stalls);
             out.telemetry(&t);
         }
         c

@@ -264,6 +264,20 @@ pub enum TickOutcome {
 }
 
 impl TickOutcome {
+    /// `awm_ipc::Telemetry::outcome`: 0 for a chunk, else 1 + the slot of
+    /// `awm_ipc::TELEMETRY_SKIP_NAMES`.
+    pub fn telemetry_code(self) -> u32 {
+        match self {
+            TickOutcome::Chunk => 0,
+            TickOutcome::Filling => 1,
+            TickOutcome::StaleAudio => 2,
+            TickOutcome::BadAudio => 3,
+            TickOutcome::StaleCamera => 4,
+            TickOutcome::StaleArm => 5,
+            TickOutcome::Failed(_) => 6,
+        }
+    }
+
     /// Whether the pipeline ran (successfully or not).
     pub fn ran_pipeline(self) -> bool {
         matches!(self, TickOutcome::Chunk | TickOutcome::Failed(_))
@@ -626,6 +640,21 @@ mod tests {
         let mut cfg = DaemonConfig::embedded_default().unwrap();
         cfg.pipeline.model_dir = dir.path().to_path_buf();
         (dir, cfg)
+    }
+
+    #[test]
+    fn telemetry_codes_name_the_skip_slots() {
+        let names = awm_ipc::TELEMETRY_SKIP_NAMES;
+        for (o, name) in [
+            (TickOutcome::Filling, "filling"),
+            (TickOutcome::StaleAudio, "stale_audio"),
+            (TickOutcome::BadAudio, "bad_audio"),
+            (TickOutcome::StaleCamera, "stale_camera"),
+            (TickOutcome::StaleArm, "stale_arm"),
+        ] {
+            assert_eq!(names[o.telemetry_code() as usize - 1], name);
+        }
+        assert_eq!(TickOutcome::Chunk.telemetry_code(), 0);
     }
 
     #[test]

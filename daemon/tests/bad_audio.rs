@@ -102,6 +102,24 @@ fn a_window_holding_nan_samples_never_reaches_the_policy() {
         );
     }
     assert!(bad >= 20, "{bad} BadAudio ticks");
+    // The telemetry says so: each such tick's outcome, and the running count.
+    let slot = awm_ipc::TELEMETRY_SKIP_NAMES
+        .iter()
+        .position(|n| *n == "bad_audio")
+        .unwrap();
+    let tel = &report.telemetry;
+    assert_eq!(
+        tel.iter()
+            .filter(|t| t.outcome as usize == slot + 1)
+            .count(),
+        bad,
+        "telemetry outcomes"
+    );
+    assert_eq!(
+        tel.last().unwrap().skips[slot] as usize,
+        bad,
+        "telemetry count"
+    );
     let chunks_before = report
         .ticks
         .iter()

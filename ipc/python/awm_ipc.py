@@ -42,6 +42,8 @@ AUDIO_MAX_SAMPLES = 1024
 CAMERA_MAX_BYTES = 640 * 480 * 3
 TELEMETRY_STAGES = 8
 TELEMETRY_STAGE_NAMES = ["sense", "audio", "vision", "infer", "plan", "smooth", "publish", "other"]
+TELEMETRY_SKIPS = 6
+TELEMETRY_SKIP_NAMES = ["filling", "stale_audio", "bad_audio", "stale_camera", "stale_arm", "failed"]
 
 # MessageKind
 KIND_TWIST_COMMAND = 1
@@ -207,11 +209,14 @@ class Telemetry(ctypes.Structure):
         ("stage_ns", c_uint64 * TELEMETRY_STAGES),
         ("overruns", c_uint64),
         ("stage_overruns", c_uint32 * TELEMETRY_STAGES),
+        ("outcome", c_uint32),
+        ("stalls", c_uint32),
+        ("skips", c_uint32 * TELEMETRY_SKIPS),
     ]
 
     @staticmethod
     def type_name() -> str:
-        return "awm.Telemetry.v1"
+        return "awm.Telemetry.v2"
 
 
 class PianoStep(ctypes.Structure):

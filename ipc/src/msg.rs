@@ -602,10 +602,24 @@ pub const TELEMETRY_STAGE_NAMES: [&str; TELEMETRY_STAGES] = [
     "sense", "audio", "vision", "infer", "plan", "smooth", "publish", "other",
 ];
 
-/// Control-loop timing of one tick (160 bytes).
+/// Number of skip kinds counted in [`Telemetry::skips`].
+pub const TELEMETRY_SKIPS: usize = 6;
+
+/// What each [`Telemetry::skips`] slot counts (index = slot): ticks that did not hand over a
+/// chunk, by reason. [`Telemetry::outcome`] is 0 for a tick that did, else 1 + the slot.
+pub const TELEMETRY_SKIP_NAMES: [&str; TELEMETRY_SKIPS] = [
+    "filling",
+    "stale_audio",
+    "bad_audio",
+    "stale_camera",
+    "stale_arm",
+    "failed",
+];
+
+/// Control-loop timing and faults of one tick (192 bytes).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
-#[type_name("awm.Telemetry.v1")]
+#[type_name("awm.Telemetry.v2")]
 pub struct Telemetry {
     /// Kind [`MessageKind::Telemetry`]; timestamp = tick deadline.
     pub header: MsgHeader,
@@ -623,8 +637,16 @@ pub struct Telemetry {
     pub overruns: u64,
     /// Per-stage count of ticks where the stage exceeded its budget since start.
     pub stage_overruns: [u32; TELEMETRY_STAGES],
+    /// This tick: 0 = the models ran and handed over a chunk; else 1 + its
+    /// [`TELEMETRY_SKIP_NAMES`] slot (stale or bad audio, stale camera, ...).
+    pub outcome: u32,
+    /// Stalls the streamer detected since start (a gap between its cycles longer than the
+    /// daemon's stall limit: the plan was dropped and the arm restarted from rest).
+    pub stalls: u32,
+    /// Ticks of each skip kind since start ([`TELEMETRY_SKIP_NAMES`]).
+    pub skips: [u32; TELEMETRY_SKIPS],
 }
-const _: () = assert!(size_of::<Telemetry>() == 160 && align_of::<Telemetry>() == 8);
+const _: () = assert!(size_of::<Telemetry>() == 192 && align_of::<Telemetry>() == 8);
 
 impl Telemetry {
     /// All-zero counters for `tick`.
@@ -638,6 +660,9 @@ impl Telemetry {
             stage_ns: [0; TELEMETRY_STAGES],
             overruns: 0,
             stage_overruns: [0; TELEMETRY_STAGES],
+            outcome: 0,
+            stalls: 0,
+            skips: [0; TELEMETRY_SKIPS],
         }
     }
 

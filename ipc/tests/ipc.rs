@@ -575,7 +575,7 @@ fn python_ctypes_layout_matches_rust() {
     check_layout!(CameraFrameHeader; header, width, height, stride, format, byte_len, reserved);
     check_layout!(Heartbeat; header, pid, state, tick);
     check_layout!(Telemetry; header, tick, period_ns, lateness_ns, max_lateness_ns, stage_ns,
-        overruns, stage_overruns);
+        overruns, stage_overruns, outcome, stalls, skips);
     check_layout!(PianoStep; header, command, policy, episode_seed, step, action_len,
         lookahead_rows, action, future);
     check_layout!(PianoObs; header, step, status, obs_len, reward, f1, precision, recall,

@@ -30,6 +30,7 @@ fn a_daemon_stopped_for_two_seconds_restarts_from_rest_and_never_resumes_its_old
     let watch = ArmWatcher::new(&env);
     let node = env.node("hb-watcher");
     let hb = services::subscriber(&services::heartbeat(&node).unwrap()).unwrap();
+    let tel = services::subscriber(&services::telemetry(&node).unwrap()).unwrap();
     let mut driver: Proc = env.spawn(
         bin("awm-arm"),
         &["--backend", "mock"],
@@ -73,12 +74,16 @@ fn a_daemon_stopped_for_two_seconds_restarts_from_rest_and_never_resumes_its_old
     // Every command and heartbeat from after the resume, for 3 s.
     let mut after: Vec<TwistCommand> = Vec::new();
     let mut states: Vec<DaemonState> = Vec::new();
+    let mut tel_stalls = 0u32;
     let end = Instant::now() + Duration::from_secs(3);
     while Instant::now() < end {
         for c in watch.commands() {
             if c.header.timestamp().nanos() > stopped.nanos() {
                 after.push(c);
             }
+        }
+        while let Some(t) = services::receive(&tel).unwrap() {
+            tel_stalls = tel_stalls.max(t.stalls);
         }
         while let Some(h) = services::receive(&hb).unwrap() {
             if h.header.timestamp().nanos() > stopped.nanos()
@@ -127,6 +132,7 @@ fn a_daemon_stopped_for_two_seconds_restarts_from_rest_and_never_resumes_its_old
         Some(&DaemonState::Running),
         "the heartbeat did not return to Running"
     );
+    assert_eq!(tel_stalls, 1, "the telemetry does not count the stall");
     assert!(
         watch.wait_for(Duration::from_secs(10), moving).is_some(),
         "the arm did not move again after the stall\n{log}"
