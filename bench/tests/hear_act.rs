@@ -1,0 +1,98 @@
+//! The `hear_act` benchmark's plumbing, not its timing: 10 clicks into the fake ALSA microphone,
+//! through awmd (device source, the click bundle of `onnx/python/click_models.py`), each answered
+//! by a command; the report has the total and every part for each click, and the parts add up to
+//! the total. No latency is asserted (timing is measured in bench/README.md, never asserted).
+
+use std::process::Command;
+
+use awm_tests::{Build, cargo_bin, root, skip_or_fail};
+
+const CLICKS: usize = 10;
+
+#[test]
+fn every_click_is_answered_and_the_parts_add_up() {
+    let python = root().join(".venv/bin/python");
+    if !python.exists() {
+        skip_or_fail(format!(
+            "{} missing (scripts/setup-python): the click bundle cannot be made, hear_act not run",
+            python.display()
+        ));
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("awm-bench-hear-act-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let models = dir.join("click");
+    let out = Command::new(&python)
+        .arg(root().join("onnx/python/click_models.py"))
+        .arg(root().join("onnx/models/realtime"))
+        .arg(&models)
+        .output()
+        .expect("running click_models.py");
+    assert!(
+        out.status.success(),
+        "click_models.py failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // Always: an awmd of another build may speak another message schema (IncompatibleTypes).
+    let awmd = cargo_bin("awm-daemon", "awmd", Build::Always);
+    let json = dir.join("hear_act.json");
+    let out = Command::new(env!("CARGO_BIN_EXE_hear_act"))
+        .arg("--models")
+        .arg(&models)
+        .arg("--awmd")
+        .arg(&awmd)
+        .args(["--clicks", &CLICKS.to_string(), "--gap-ms", "600"])
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .expect("running hear_act");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "hear_act failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let note = |k: &str| -> usize {
+        v["notes"][k]
+            .as_str()
+            .unwrap_or_else(|| panic!("no note {k}:\n{stdout}"))
+            .parse()
+            .unwrap()
+    };
+    assert_eq!(note("clicks_sent"), CLICKS, "{stdout}");
+    assert_eq!(note("clicks_not_quiet_before"), 0, "{stdout}");
+    assert_eq!(note("clicks_missed"), 0, "{stdout}");
+    assert_eq!(note("clicks_without_tick"), 0, "{stdout}");
+    assert_eq!(note("clicks_answered"), CLICKS, "{stdout}");
+    let rows = v["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 7, "the total and six parts:\n{stdout}");
+    for r in rows {
+        assert_eq!(r["n"].as_u64(), Some(CLICKS as u64), "{r}");
+        for k in ["p50_us", "p99_us", "max_us", "mean_us"] {
+            assert!(r[k].as_f64().is_some(), "{k} of {r}");
+        }
+    }
+    assert!(
+        rows[0]["bench"]
+            .as_str()
+            .unwrap()
+            .starts_with("hear -> act")
+    );
+    // The parts telescope: their means add up to the total's (exactly, up to the JSON's
+    // rounding, unless a part had to be clamped at 0: then the report says so).
+    if v["notes"]["clock order violations (part < 0, clamped to 0)"] == "0" {
+        let sum: f64 = rows[1..]
+            .iter()
+            .map(|r| r["mean_us"].as_f64().unwrap())
+            .sum();
+        let total = rows[0]["mean_us"].as_f64().unwrap();
+        assert!(
+            (sum - total).abs() < 0.01,
+            "parts {sum} µs vs total {total} µs:\n{stdout}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
