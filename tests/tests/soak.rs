@@ -56,6 +56,11 @@ fn a_two_minute_soak_with_every_fault_passes_its_safety_verdicts() {
     let out = Command::new(&python)
         .arg(&soak)
         .args(["--minutes", "2", "--gap", "5"])
+        // Twice the stop budget: this guard runs on a shared CI machine without RT settings,
+        // beside other tests, and checks that every fault is made safe and recovered with no
+        // stale command; the 100 ms budget itself is the hour's verdict (bench/README.md, "Soak":
+        // 1 of 70 SIGSTOPs took 101.2 ms there) and tests/tests/hil.rs's.
+        .args(["--stop-budget-ms", "200"])
         .arg("--bin-dir")
         .arg(bin_dir)
         .arg("--out")
