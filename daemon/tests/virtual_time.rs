@@ -54,10 +54,9 @@ fn config_with(policy: OverrunPolicy) -> DaemonConfig {
     let calib = CALIB.get_or_init(|| {
         let shipped =
             std::fs::read_to_string(workspace_root().join("calib/arm/kinova_gen3.toml")).unwrap();
-        let (line, _) = shipped
+        let line = shipped
             .lines()
-            .map(|l| (l, ()))
-            .find(|(l, _)| l.starts_with("max_velocity"))
+            .find(|l| l.starts_with("max_velocity"))
             .expect("max_velocity in the shipped calibration");
         let text = shipped.replace(line, "max_velocity = [0.25, 0.25, 0.25, 0.8, 0.8, 0.8]");
         let dir = std::env::temp_dir().join(format!("awm-vt-{}", std::process::id()));

@@ -15,6 +15,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+
+use crate::eval_rt::{path_value, set};
 use awm_ipc::{
     ArmMode, ArmState, AwmNode, Heartbeat, IpcSettings, Telemetry, TwistCommand, services,
 };
@@ -140,43 +142,48 @@ impl RunArgs {
                 t.insert(key.to_owned(), abs(&v));
             }
         }
-        let section = |table: &mut toml::Table, name: &str| -> toml::Table {
-            match table.remove(name) {
-                Some(toml::Value::Table(t)) => t,
-                _ => toml::Table::new(),
-            }
-        };
         if let Some(mic) = &self.mic {
-            let mut a = section(&mut table, "audio");
-            for k in ["wav", "pacing", "looped"] {
-                a.remove(k);
+            if let Some(toml::Value::Table(a)) = table.get_mut("audio") {
+                for k in ["wav", "pacing", "looped"] {
+                    a.remove(k);
+                }
             }
-            a.insert("source".into(), "device".into());
-            a.insert("device".into(), mic.clone().into());
-            a.insert("sample_rate".into(), i64::from(self.mic_rate).into());
-            a.insert("format".into(), self.mic_format.clone().into());
-            a.insert("channels".into(), i64::from(self.mic_channels).into());
-            a.insert("channel".into(), 0.into());
+            set(&mut table, "audio", "source", "device".into());
+            set(&mut table, "audio", "device", mic.clone().into());
+            set(
+                &mut table,
+                "audio",
+                "sample_rate",
+                i64::from(self.mic_rate).into(),
+            );
+            set(
+                &mut table,
+                "audio",
+                "format",
+                self.mic_format.clone().into(),
+            );
+            set(
+                &mut table,
+                "audio",
+                "channels",
+                i64::from(self.mic_channels).into(),
+            );
+            set(&mut table, "audio", "channel", 0.into());
             if let Some(n) = self.mic_buffer_frames {
-                a.insert("buffer_frames".into(), i64::from(n).into());
+                set(&mut table, "audio", "buffer_frames", i64::from(n).into());
             }
-            table.insert("audio".into(), a.into());
         }
         if let Some(cam) = &self.camera {
-            let mut c = section(&mut table, "camera");
             let is_node = cam.starts_with("/dev");
-            c.insert(
-                "source".into(),
-                if is_node { "v4l2" } else { "images" }.into(),
-            );
-            c.insert("path".into(), cam.display().to_string().into());
+            let source = if is_node { "v4l2" } else { "images" };
+            set(&mut table, "camera", "source", source.into());
+            set(&mut table, "camera", "path", path_value(cam));
             if is_node {
-                c.insert("format".into(), "yuyv".into());
-                c.insert("width".into(), 640.into());
-                c.insert("height".into(), 480.into());
-                c.insert("fps".into(), 30.into());
+                set(&mut table, "camera", "format", "yuyv".into());
+                set(&mut table, "camera", "width", 640.into());
+                set(&mut table, "camera", "height", 480.into());
+                set(&mut table, "camera", "fps", 30.into());
             }
-            table.insert("camera".into(), c.into());
         }
         if let Some(m) = &self.models {
             let m = if m.is_absolute() {
@@ -184,14 +191,10 @@ impl RunArgs {
             } else {
                 std::env::current_dir()?.join(m)
             };
-            let mut p = section(&mut table, "pipeline");
-            p.insert("model_dir".into(), m.display().to_string().into());
-            table.insert("pipeline".into(), p.into());
+            set(&mut table, "pipeline", "model_dir", path_value(&m));
             let calib = m.join("calib.toml");
             if calib.is_file() {
-                let mut a = section(&mut table, "audio");
-                a.insert("calib".into(), calib.display().to_string().into());
-                table.insert("audio".into(), a.into());
+                set(&mut table, "audio", "calib", path_value(&calib));
             }
         }
         let text = toml::to_string(&table).context("writing the daemon configuration")?;
@@ -346,12 +349,7 @@ impl View {
             .and_then(|h| h.state())
             .map_or("-".to_string(), |s| format!("{s:?}"));
         let (ticks, missed) = self.last_telemetry.map_or((0, 0), |t| (t.tick, t.overruns));
-        let cmd = self.command.map_or("-".to_string(), |c| {
-            format!(
-                "v=[{:+.3} {:+.3} {:+.3}] w=[{:+.3} {:+.3} {:+.3}]",
-                c.linear[0], c.linear[1], c.linear[2], c.angular[0], c.angular[1], c.angular[2]
-            )
-        });
+        let cmd = fmt_command(self.command.as_ref());
         let arm = self.arm.map_or("-".to_string(), |a| {
             let mode = a.mode().map_or("?".to_string(), |m| format!("{m:?}"));
             format!(
@@ -368,6 +366,16 @@ impl View {
             self.commands,
         )
     }
+}
+
+/// A twist command for a status line: `v=[..] w=[..]`, or `-` before the first.
+pub(crate) fn fmt_command(c: Option<&TwistCommand>) -> String {
+    c.map_or("-".to_string(), |c| {
+        format!(
+            "v=[{:+.3} {:+.3} {:+.3}] w=[{:+.3} {:+.3} {:+.3}]",
+            c.linear[0], c.linear[1], c.linear[2], c.angular[0], c.angular[1], c.angular[2]
+        )
+    })
 }
 
 pub(crate) fn sibling(bin_dir: &Path, name: &str) -> Result<PathBuf> {

@@ -33,7 +33,7 @@ use awm_ipc::{ArmState, AwmNode, IpcSettings, Telemetry, TwistCommand, services}
 use awm_water::{SAMPLE_RATE, Scene, SceneConfig};
 use serde_json::{Value, json};
 
-use crate::chain::{Proc, sibling, wait_arm_stopped};
+use crate::chain::{Proc, fmt_command, sibling, wait_arm_stopped};
 use crate::eval::{
     Trial, WaterArgs, commands_digest, fmt3, frame_size, model_dir, scene_config, trial_seeds,
 };
@@ -73,7 +73,7 @@ pub(crate) fn ipc_root() -> Result<PathBuf> {
     }
 }
 
-fn set(table: &mut toml::Table, section: &str, key: &str, v: toml::Value) {
+pub(crate) fn set(table: &mut toml::Table, section: &str, key: &str, v: toml::Value) {
     let t = table
         .entry(section)
         .or_insert_with(|| toml::Value::Table(toml::Table::new()));
@@ -82,7 +82,7 @@ fn set(table: &mut toml::Table, section: &str, key: &str, v: toml::Value) {
     }
 }
 
-fn path_value(p: &Path) -> toml::Value {
+pub(crate) fn path_value(p: &Path) -> toml::Value {
     toml::Value::String(p.display().to_string())
 }
 
@@ -301,12 +301,7 @@ impl Topics {
 /// `awm run`'s tick status line during a bottle.
 fn live_line(index: usize, elapsed: Duration, seen: &Seen) -> String {
     let ms = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.1}ms"));
-    let cmd = seen.last_command.map_or("-".to_string(), |c| {
-        format!(
-            "v=[{:+.3} {:+.3} {:+.3}] w=[{:+.3} {:+.3} {:+.3}]",
-            c.linear[0], c.linear[1], c.linear[2], c.angular[0], c.angular[1], c.angular[2]
-        )
-    });
+    let cmd = fmt_command(seen.last_command.as_ref());
     format!(
         "awm run: bottle {} t={:.0}s ticks={} model_ticks={} tick p50={} p99={} missed={} cmd {cmd}",
         index + 1,
