@@ -26,10 +26,52 @@ fn this_thread() -> usize {
     unsafe { libc::pthread_self() as usize }
 }
 
+/// Slots of [`watch_this_thread`].
+pub const WATCH_SLOTS: usize = 8;
+static WATCHING: AtomicBool = AtomicBool::new(false);
+static WATCHED: [AtomicUsize; WATCH_SLOTS] = [const { AtomicUsize::new(0) }; WATCH_SLOTS];
+static WATCHED_ALLOCS: [AtomicU64; WATCH_SLOTS] = [const { AtomicU64::new(0) }; WATCH_SLOTS];
+
+/// From now on, every allocation of the calling thread is counted in `slot` (0..
+/// [`WATCH_SLOTS`]), for as long as the process lives: how a test proves that a long-running
+/// thread (the daemon's loop and streamer threads) allocates nothing between two readings of
+/// [`watched_allocs`]. Without the interposer installed nothing is counted. Two atomic stores
+/// and no allocation: real-time threads call it as they start.
+pub fn watch_this_thread(slot: usize) {
+    if let Some(w) = WATCHED.get(slot) {
+        w.store(this_thread(), SeqCst);
+        WATCHING.store(true, SeqCst);
+    }
+}
+
+/// Allocations counted so far in `slot` ([`watch_this_thread`]); 0 for a slot out of range.
+pub fn watched_allocs(slot: usize) -> u64 {
+    WATCHED_ALLOCS.get(slot).map_or(0, |a| a.load(SeqCst))
+}
+
+/// Whether a thread has registered in `slot`.
+pub fn is_watched(slot: usize) -> bool {
+    WATCHED.get(slot).is_some_and(|w| w.load(SeqCst) != 0)
+}
+
+#[inline(always)]
+fn note_watched() {
+    if WATCHING.load(Relaxed) {
+        let me = this_thread();
+        for (w, n) in WATCHED.iter().zip(&WATCHED_ALLOCS) {
+            if w.load(Relaxed) == me {
+                n.fetch_add(1, Relaxed);
+                return;
+            }
+        }
+    }
+}
+
 /// Called by the interposer on every allocation.
 #[doc(hidden)]
 #[inline(always)]
 pub fn note_alloc() {
+    note_watched();
     if ARMED.load(Relaxed) {
         if this_thread() == ARMED_THREAD.load(Relaxed) {
             MINE.fetch_add(1, Relaxed);

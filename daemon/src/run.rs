@@ -21,7 +21,7 @@ use awm_audio::frontend::WorkerStats;
 use awm_audio::source::{AudioSource, EventSink, SourceHandle, WavSource};
 use awm_audio::window::WindowReader;
 use awm_camera::FrameReader;
-use awm_core::MonotonicClock;
+use awm_core::{MonotonicClock, Timestamp};
 use awm_ipc::{
     ArmState, AwmNode, DaemonState, Heartbeat, IpcSettings, Svc, Telemetry, TwistCommand, services,
 };
@@ -39,7 +39,8 @@ use crate::rt::apply_rt;
 use crate::rtlog::{self, Logger, Record, RecordKind};
 use crate::stream::{ArmPositionCell, ChunkEvent, Mailbox, Outputs, StreamSettings, StreamSide};
 use crate::tick::{
-    CameraChain, SensorSpec, TickCore, TickOutcome, TickReport, audio_chain, camera_chain,
+    Begun, CameraChain, Inference, SensorSpec, TickCore, TickOutcome, TickReport, audio_chain,
+    camera_chain,
 };
 
 /// Why the daemon could not start.
@@ -805,6 +806,74 @@ fn spawn(
 // ---------------------------------------------------------------------------------------------
 // Control loop
 
+/// [`awm_core::c_alloc::watch_this_thread`] slot of the control-loop thread: a test binary with
+/// the counting C allocator reads every allocation of the thread there.
+pub const WATCH_LOOP: usize = 0;
+/// The slot of the streamer thread.
+pub const WATCH_STREAMER: usize = 1;
+/// The slot of the inference worker.
+pub const WATCH_INFERENCE: usize = 2;
+
+/// How often the idle inference worker looks for a staged tick around the time one is due
+/// (from the deadline the next tick is expected at, for one period), and otherwise.
+const INFER_POLL_DUE: Duration = Duration::from_micros(100);
+const INFER_POLL_IDLE: Duration = Duration::from_millis(1);
+
+/// The worker's RT settings: the loop's CPU affinity, and SCHED_FIFO one priority below the
+/// loop's when the loop runs under SCHED_FIFO above 1 (else the default policy), so that the
+/// loop and the streamer preempt inference. `mlockall` and the DMA-latency request are
+/// process-wide and stay with the loop.
+fn worker_rt(rt: &crate::rt::RtConfig) -> crate::rt::RtConfig {
+    crate::rt::RtConfig {
+        sched_fifo_priority: rt.sched_fifo_priority.filter(|p| *p > 1).map(|p| p - 1),
+        mlockall: false,
+        cpu_affinity: rt.cpu_affinity.clone(),
+        cpu_dma_latency_us: None,
+        spin_before_deadline_us: 0,
+    }
+}
+
+/// The inference worker: takes each staged tick from the loop thread, runs the graphs, hands
+/// the chunk straight to the streamer ([`ChunkSlot`]) and gives the [`Inference`] back. The
+/// only thread of `awmd` whose work allocates after warm-up (the engines' runs). It polls for
+/// work rather than being woken, so that the loop thread makes no system call to hand over.
+fn inference_worker(
+    sh: &Shared,
+    period_ns: u64,
+    mut staged: rtrb::Consumer<Box<Inference>>,
+    mut done: rtrb::Producer<Box<Inference>>,
+) {
+    awm_core::c_alloc::watch_this_thread(WATCH_INFERENCE);
+    let clock = MonotonicClock;
+    // The deadline from which the next staged tick is expected.
+    let mut due: Option<Timestamp> = None;
+    while !sh.stop.load(Ordering::Relaxed) {
+        match staged.pop() {
+            Ok(mut inf) => {
+                inf.run(&clock, &clock, |chunk, obs, deadline| {
+                    sh.chunk.write(chunk, obs, deadline)
+                });
+                due = Some(inf.deadline().add_nanos(period_ns));
+                let mut back = inf;
+                // The loop stages only while it holds the inference, so `done` is empty.
+                while let Err(rtrb::PushError::Full(x)) = done.push(back) {
+                    back = x;
+                    std::thread::sleep(INFER_POLL_IDLE);
+                }
+            }
+            Err(_) => {
+                let now = MonotonicClock::now();
+                let nap = match due {
+                    Some(t) if now < t => Duration::from_nanos(t.since(now)),
+                    Some(t) if now.since(t) < period_ns => INFER_POLL_DUE,
+                    _ => INFER_POLL_IDLE,
+                };
+                std::thread::sleep(nap);
+            }
+        }
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 fn control_loop(
     sh: &Shared,
@@ -849,83 +918,131 @@ fn control_loop(
             return;
         }
     };
-    sh.warmed.store(true, Ordering::Release);
-    let _ = started.send(Ok((d.h, d.a)));
-    let clock = MonotonicClock;
-
-    while !sh.stop.load(Ordering::Relaxed) {
-        let wake = periodic.wait();
-        sh.ticks.fetch_add(1, Ordering::Relaxed);
-        if wake.missed > 0 {
-            sh.missed.fetch_add(wake.missed, Ordering::Relaxed);
-            log.push(Record::new(
-                wake.woke,
-                RecordKind::MissedPeriods,
-                EV_MISSED,
-                wake.missed,
-                0.0,
-            ));
+    // The staged tick goes to the worker and comes back through two one-slot rings.
+    let (mut to_worker, staged) = rtrb::RingBuffer::<Box<Inference>>::new(1);
+    let (done, mut from_worker) = rtrb::RingBuffer::<Box<Inference>>::new(1);
+    let wrt = worker_rt(&cfg.rt);
+    std::thread::scope(|scope| {
+        let worker = std::thread::Builder::new()
+            .name("awm-infer".into())
+            .spawn_scoped(scope, move || {
+                let rep = apply_rt(&wrt);
+                tracing::info!(rt = %rep.to_string().replace('\n', "; "), "RT settings of the inference worker");
+                inference_worker(sh, period_ns, staged, done);
+            });
+        if let Err(e) = worker {
+            let _ = started.send(Err(format!("spawning thread awm-infer: {e}")));
+            return;
         }
-        if let Some((t, p)) = sh.arm_position.read() {
-            core.observe_arm(t, p);
-        }
-        let r = core.tick(&wake, &window, &mut camera, &clock, &clock, |chunk, obs| {
-            sh.chunk.write(chunk, obs, wake.deadline)
-        });
-        match r.outcome {
-            TickOutcome::Filling => {
-                sh.skip_filling.fetch_add(1, Ordering::Relaxed);
-            }
-            TickOutcome::StaleCamera => {
-                sh.window_full.store(true, Ordering::Release);
-                sh.skip_stale.fetch_add(1, Ordering::Relaxed);
-            }
-            TickOutcome::StaleAudio => {
-                sh.window_full.store(true, Ordering::Release);
-                sh.skip_stale_audio.fetch_add(1, Ordering::Relaxed);
-            }
-            TickOutcome::BadAudio => {
-                sh.window_full.store(true, Ordering::Release);
-                sh.skip_bad_audio.fetch_add(1, Ordering::Relaxed);
-            }
-            TickOutcome::StaleArm => {
-                sh.window_full.store(true, Ordering::Release);
-                sh.skip_stale_arm.fetch_add(1, Ordering::Relaxed);
-            }
-            TickOutcome::Chunk => {
-                sh.window_full.store(true, Ordering::Release);
-                sh.ok_ticks.fetch_add(1, Ordering::Relaxed);
-                hist.record(r.end.since(wake.woke));
-                let n = hist.count();
-                if n <= 20 || n.is_multiple_of(20) {
-                    sh.tick_p50_ns
-                        .store(hist.quantile(0.5).unwrap_or(0), Ordering::Relaxed);
-                    sh.tick_p99_ns
-                        .store(hist.quantile(0.99).unwrap_or(0), Ordering::Relaxed);
-                    sh.tick_max_ns.store(hist.max(), Ordering::Relaxed);
+        sh.warmed.store(true, Ordering::Release);
+        let _ = started.send(Ok((d.h, d.a)));
+        let clock = MonotonicClock;
+        awm_core::c_alloc::watch_this_thread(WATCH_LOOP);
+        let mut account = |r: &TickReport, log: &mut rtlog::Producer<Record>| {
+            match r.outcome {
+                TickOutcome::Filling => {
+                    sh.skip_filling.fetch_add(1, Ordering::Relaxed);
+                }
+                TickOutcome::StaleCamera => {
+                    sh.window_full.store(true, Ordering::Release);
+                    sh.skip_stale.fetch_add(1, Ordering::Relaxed);
+                }
+                TickOutcome::StaleAudio => {
+                    sh.window_full.store(true, Ordering::Release);
+                    sh.skip_stale_audio.fetch_add(1, Ordering::Relaxed);
+                }
+                TickOutcome::BadAudio => {
+                    sh.window_full.store(true, Ordering::Release);
+                    sh.skip_bad_audio.fetch_add(1, Ordering::Relaxed);
+                }
+                TickOutcome::StaleArm => {
+                    sh.window_full.store(true, Ordering::Release);
+                    sh.skip_stale_arm.fetch_add(1, Ordering::Relaxed);
+                }
+                TickOutcome::Chunk => {
+                    sh.window_full.store(true, Ordering::Release);
+                    sh.ok_ticks.fetch_add(1, Ordering::Relaxed);
+                    hist.record(r.end.since(r.woke));
+                    let n = hist.count();
+                    if n <= 20 || n.is_multiple_of(20) {
+                        sh.tick_p50_ns
+                            .store(hist.quantile(0.5).unwrap_or(0), Ordering::Relaxed);
+                        sh.tick_p99_ns
+                            .store(hist.quantile(0.99).unwrap_or(0), Ordering::Relaxed);
+                        sh.tick_max_ns.store(hist.max(), Ordering::Relaxed);
+                    }
+                }
+                TickOutcome::Failed(e) => {
+                    sh.window_full.store(true, Ordering::Release);
+                    sh.tick_errors.fetch_add(1, Ordering::Relaxed);
+                    let (b, c) = encode_tick_error(&e);
+                    log.push(Record::new(r.end, RecordKind::Error, EV_TICK_ERROR, b, c));
                 }
             }
-            TickOutcome::Failed(e) => {
-                sh.window_full.store(true, Ordering::Release);
-                sh.tick_errors.fetch_add(1, Ordering::Relaxed);
-                let (b, c) = encode_tick_error(&e);
-                log.push(Record::new(r.end, RecordKind::Error, EV_TICK_ERROR, b, c));
+            if r.overran(period_ns) {
+                sh.overruns.fetch_add(1, Ordering::Relaxed);
+                let work = r.end.since(r.deadline);
+                log.push(Record::new(
+                    r.end,
+                    RecordKind::Overrun,
+                    r.index,
+                    work,
+                    work as f64 / period_ns as f64,
+                ));
+            }
+        };
+
+        while !sh.stop.load(Ordering::Relaxed) {
+            let wake = periodic.wait();
+            sh.ticks.fetch_add(1, Ordering::Relaxed);
+            if wake.missed > 0 {
+                sh.missed.fetch_add(wake.missed, Ordering::Relaxed);
+                log.push(Record::new(
+                    wake.woke,
+                    RecordKind::MissedPeriods,
+                    EV_MISSED,
+                    wake.missed,
+                    0.0,
+                ));
+            }
+            // The tick the worker finished since: its report (the streamer thread publishes it
+            // as awm/telemetry; a full ring drops it).
+            if let Ok(inf) = from_worker.pop() {
+                let r = core.complete(inf);
+                account(&r, &mut log);
+                reports.push(r);
+            }
+            if let Some((t, p)) = sh.arm_position.read() {
+                core.observe_arm(t, p);
+            }
+            if !core.is_idle() {
+                // The worker still runs an earlier tick: this deadline is missed, as it was
+                // when inference ran on this thread and overran.
+                sh.missed.fetch_add(1, Ordering::Relaxed);
+                log.push(Record::new(
+                    wake.woke,
+                    RecordKind::MissedPeriods,
+                    EV_MISSED,
+                    1,
+                    0.0,
+                ));
+                continue;
+            }
+            match core.begin(&wake, &window, &mut camera, &clock, &clock) {
+                Begun::Skipped(r) => {
+                    account(&r, &mut log);
+                    reports.push(r);
+                }
+                Begun::Staged(inf) => {
+                    if let Err(rtrb::PushError::Full(inf)) = to_worker.push(inf) {
+                        // Unreachable: the ring is empty whenever the core holds the
+                        // inference. Keep it rather than lose it.
+                        core.restore(inf);
+                    }
+                }
             }
         }
-        if r.overran(period_ns) {
-            sh.overruns.fetch_add(1, Ordering::Relaxed);
-            let work = r.end.since(wake.deadline);
-            log.push(Record::new(
-                r.end,
-                RecordKind::Overrun,
-                wake.index,
-                work,
-                work as f64 / period_ns as f64,
-            ));
-        }
-        // The streamer thread publishes it as awm/telemetry (a full ring drops the report).
-        reports.push(r);
-    }
+    });
 }
 
 type Pub<T> = iceoryx2::port::publisher::Publisher<Svc, T, ()>;
@@ -1062,6 +1179,7 @@ fn streamer_loop(
         *hb_seq += 1;
     };
     let stopwatch = MonotonicClock;
+    awm_core::c_alloc::watch_this_thread(WATCH_STREAMER);
     while !sh.stop.load(Ordering::Relaxed) {
         let wake = periodic.wait();
         // A reload: swap the new settings in (no allocation here), return the old ones.

@@ -315,20 +315,95 @@ impl TickReport {
     }
 }
 
-/// The tick body's state: the pipeline, its buffers and the previous chunk (the frame
-/// condition of the next tick). All buffers are allocated in [`TickCore::new`].
+/// What the inference of one tick needs and produces: the pipeline with its staged inputs (the
+/// window snapshot, the frame condition, the image, the tool position and policy prefix written
+/// into the pipeline's own buffers) and its outputs. It is owned by one thread at a time and
+/// moves as a `Box` — allocated once in [`TickCore::new`] — between the thread that stages a
+/// tick ([`TickCore::begin`]) and the one that runs it ([`Inference::run`]): in `awmd` the loop
+/// thread and the inference worker (`crate::run`), in virtual time one thread
+/// ([`TickCore::tick`]).
 #[derive(Debug)]
-pub struct TickCore {
+pub struct Inference {
     pipeline: Pipeline,
-    seed: u64,
-    out: TickOutput,
     spec: Vec<f32>,
     frame_cond: Vec<f32>,
+    out: TickOutput,
+    /// The tick's report: filled by `begin`, completed by `run` and `TickCore::complete`.
+    report: TickReport,
+    /// The observation time of the staged window (its newest frame).
+    obs: Timestamp,
+    /// Stopwatch readings: `begin`'s end; `run`'s start, the end of the graphs' runs, and
+    /// `run`'s end (the chunk handed over).
+    t_planned: Timestamp,
+    t_start: Timestamp,
+    t_inferred: Timestamp,
+    t_delivered: Timestamp,
+    /// Stopwatch ns of the planning `begin` did (frame condition, prefix).
+    plan_ns: u64,
+    result: Result<(), TickError>,
+}
+
+impl Inference {
+    /// Runs the staged tick's graphs; on success hands the chunk to `deliver(chunk, observation
+    /// time, the tick's deadline)`. `clock` stamps the report's end (the chunk is available
+    /// from then on), `stopwatch` times the inference. Allocates nothing itself; the engine's
+    /// runs do (onnx/README.md, "Allocations"), which is why `awmd` runs this on a thread of
+    /// its own.
+    pub fn run(
+        &mut self,
+        clock: &dyn Clock,
+        stopwatch: &dyn Clock,
+        deliver: impl FnOnce(&[f32], Timestamp, Timestamp),
+    ) {
+        let t0 = stopwatch.now();
+        self.result =
+            self.pipeline
+                .tick_image_in_place(&self.spec, &self.frame_cond, &mut self.out);
+        let t1 = stopwatch.now();
+        self.report.stage_ns[STAGE_INFER] = t1.since(t0).max(1);
+        if self.result.is_ok() {
+            deliver(&self.out.actions, self.obs, self.report.deadline);
+        }
+        self.t_start = t0;
+        self.t_inferred = t1;
+        self.t_delivered = stopwatch.now();
+        self.report.end = clock.now();
+    }
+
+    /// The deadline of the staged tick.
+    pub fn deadline(&self) -> Timestamp {
+        self.report.deadline
+    }
+
+    /// The outputs of the last run.
+    pub fn output(&self) -> &TickOutput {
+        &self.out
+    }
+}
+
+/// What [`TickCore::begin`] made of a tick.
+#[derive(Debug)]
+pub enum Begun {
+    /// Nothing to infer (the window fills, a sensor is stale or bad): the finished report.
+    Skipped(TickReport),
+    /// The tick is staged: run it ([`Inference::run`]) and give it back to
+    /// [`TickCore::complete`].
+    Staged(Box<Inference>),
+}
+
+/// The tick body's state: the previous chunk (the frame condition of the next tick), the
+/// freshness limits, and the [`Inference`] when it is not out on a run. All buffers are
+/// allocated in [`TickCore::new`].
+#[derive(Debug)]
+pub struct TickCore {
+    inference: Option<Box<Inference>>,
+    seed: u64,
     prev_chunk: Vec<f32>,
     prev_obs: Option<Timestamp>,
     step_ns: u64,
     token_ns: u64,
     frame_cond_mode: FrameCondMode,
+    wants_tool_position: bool,
     max_age: Duration,
     audio_max_age_ns: u64,
     /// The newest tool position ([`TickCore::observe_arm`]) and its measurement time.
@@ -389,28 +464,64 @@ impl TickCore {
         let seed = cfg.pipeline.seed;
         pipeline.reseed(seed);
         let out = pipeline.new_output();
+        let frame_cond_mode = pipeline.meta(GraphId::WorldModelField).frame_cond;
+        let wants_tool_position = pipeline.wants_tool_position();
+        let empty = TickReport {
+            index: 0,
+            deadline: Timestamp(0),
+            woke: Timestamp(0),
+            lateness_ns: 0,
+            missed: 0,
+            outcome: TickOutcome::Filling,
+            obs: Timestamp(0),
+            stage_ns: [0; TELEMETRY_STAGES],
+            end: Timestamp(0),
+        };
         Ok(Self {
+            inference: Some(Box::new(Inference {
+                pipeline,
+                spec: vec![0.0; window_frames * bins],
+                frame_cond: vec![0.0; d.l_out * 6],
+                out,
+                report: empty,
+                obs: Timestamp(0),
+                t_planned: Timestamp(0),
+                t_start: Timestamp(0),
+                t_inferred: Timestamp(0),
+                t_delivered: Timestamp(0),
+                plan_ns: 0,
+                result: Ok(()),
+            })),
             seed,
-            out,
-            spec: vec![0.0; window_frames * bins],
-            frame_cond: vec![0.0; d.l_out * 6],
             prev_chunk: vec![0.0; d.h * d.a],
             prev_obs: None,
             step_ns: (s.chunk.step_ms * 1e6).round() as u64,
             // A future token covers T_out frames of 10 ms / L_out tokens.
             token_ns: (d.t_out as u64 * 10_000_000) / d.l_out.max(1) as u64,
-            frame_cond_mode: pipeline.meta(GraphId::WorldModelField).frame_cond,
+            frame_cond_mode,
+            wants_tool_position,
             max_age: Duration::from_millis(cfg.control.camera_max_age_ms),
             audio_max_age_ns: cfg.control.audio_max_age_ms * 1_000_000,
             arm: None,
             arm_max_age: Duration::from_millis(cfg.control.arm_state_max_age_ms),
-            pipeline,
         })
     }
 
-    /// The pipeline.
+    fn held(&self) -> &Inference {
+        self.inference
+            .as_deref()
+            .expect("TickCore: the inference is out on a run (begin without complete)")
+    }
+
+    /// Whether the [`Inference`] is here (not out on a run between [`TickCore::begin`] and
+    /// [`TickCore::complete`]).
+    pub fn is_idle(&self) -> bool {
+        self.inference.is_some()
+    }
+
+    /// The pipeline. Panics while the inference is out on a run.
     pub fn pipeline(&self) -> &Pipeline {
-        &self.pipeline
+        &self.held().pipeline
     }
 
     /// The seed the noise generator was last (re)started with.
@@ -419,9 +530,14 @@ impl TickCore {
     }
 
     /// Starts afresh: no previous chunk, the noise generator restarted with `seed` (a new
-    /// episode of a virtual run, bit-identical to a fresh load with that seed).
+    /// episode of a virtual run, bit-identical to a fresh load with that seed). Panics while
+    /// the inference is out on a run.
     pub fn reset(&mut self, seed: u64) {
-        self.pipeline.reseed(seed);
+        self.inference
+            .as_deref_mut()
+            .expect("TickCore::reset while the inference is out on a run")
+            .pipeline
+            .reseed(seed);
         self.seed = seed;
         self.prev_obs = None;
         self.prev_chunk.fill(0.0);
@@ -435,21 +551,22 @@ impl TickCore {
         self.arm = Some((t, position.map(|v| v as f32)));
     }
 
-    /// The chunk of the last successful tick (`H × 6` values).
+    /// The chunk of the last successful tick (`H × 6` values). Panics while the inference is
+    /// out on a run.
     pub fn chunk(&self) -> &[f32] {
-        &self.out.actions
+        &self.held().out.actions
     }
 
     /// The rest of the last successful tick's outputs (predicted spectrogram, latents, …).
+    /// Panics while the inference is out on a run.
     pub fn output(&self) -> &TickOutput {
-        &self.out
+        &self.held().out
     }
 
-    /// One tick at `wake`: snapshots `window` (skipped while it fills, when it holds frames
-    /// marked bad, or when its newest frame is older than `audio_max_age_ms` at `clock.now()`),
-    /// takes the latest frame of `camera` no older than `camera_max_age_ms` then, runs the pipeline and hands the chunk to
-    /// `deliver(chunk, observation time)`. `clock` is the loop's clock (real or virtual);
-    /// `stopwatch` times the stages. Allocation-free.
+    /// One tick at `wake` on the calling thread: [`TickCore::begin`], [`Inference::run`] and
+    /// [`TickCore::complete`] in a row, handing the chunk to `deliver(chunk, observation
+    /// time)`. `clock` is the loop's clock (real or virtual); `stopwatch` times the stages.
+    /// Allocation-free but for the engine's runs.
     pub fn tick(
         &mut self,
         wake: &Wake,
@@ -459,6 +576,31 @@ impl TickCore {
         stopwatch: &dyn Clock,
         deliver: impl FnOnce(&[f32], Timestamp),
     ) -> TickReport {
+        match self.begin(wake, window, camera, clock, stopwatch) {
+            Begun::Skipped(r) => r,
+            Begun::Staged(mut inf) => {
+                inf.run(clock, stopwatch, |chunk, obs, _| deliver(chunk, obs));
+                self.complete(inf)
+            }
+        }
+    }
+
+    /// Stages the tick at `wake`: snapshots `window` (skipped while it fills, when it holds
+    /// frames marked bad, or when its newest frame is older than `audio_max_age_ms` at
+    /// `clock.now()`), takes the latest frame of `camera` no older than `camera_max_age_ms`
+    /// then (straight into the image encoder's input), the tool position when the policy reads
+    /// it, and computes the frame condition and policy prefix from the previous chunk. A staged
+    /// tick takes the [`Inference`] out of the core until [`TickCore::complete`]. Allocates
+    /// nothing, takes no lock, makes no system call but the clocks. Panics while the inference
+    /// is out on a run (the caller checks [`TickCore::is_idle`]).
+    pub fn begin(
+        &mut self,
+        wake: &Wake,
+        window: &WindowReader,
+        camera: &mut FrameReader,
+        clock: &dyn Clock,
+        stopwatch: &dyn Clock,
+    ) -> Begun {
         let t_start = stopwatch.now();
         let mut r = TickReport {
             index: wake.index,
@@ -471,13 +613,18 @@ impl TickCore {
             stage_ns: [0; TELEMETRY_STAGES],
             end: wake.woke,
         };
-        let finish = |r: &mut TickReport| {
+        let finish = |mut r: TickReport| {
             let total = stopwatch.now().since(t_start).max(1);
             let staged: u64 = r.stage_ns.iter().sum();
             r.stage_ns[STAGE_OTHER] = total.saturating_sub(staged).max(1);
             r.end = clock.now();
+            Begun::Skipped(r)
         };
-        let meta = match window.snapshot(&mut self.spec) {
+        let inf = self
+            .inference
+            .as_deref_mut()
+            .expect("TickCore::begin while the inference is out on a run");
+        let meta = match window.snapshot(&mut inf.spec) {
             Ok(m) => m,
             Err(
                 WindowError::Filling { .. }
@@ -485,8 +632,7 @@ impl TickCore {
                 | WindowError::BufferSize { .. },
             ) => {
                 r.stage_ns[STAGE_SENSE] = stopwatch.now().since(t_start).max(1);
-                finish(&mut r);
-                return r;
+                return finish(r);
             }
         };
         let t_sensed = stopwatch.now();
@@ -494,18 +640,16 @@ impl TickCore {
         let now = clock.now();
         if meta.bad_frames > 0 {
             r.outcome = TickOutcome::BadAudio;
-            finish(&mut r);
-            return r;
+            return finish(r);
         }
         if now.since(meta.newest_ts) > self.audio_max_age_ns {
             r.outcome = TickOutcome::StaleAudio;
-            finish(&mut r);
-            return r;
+            return finish(r);
         }
         let fresh = match camera.latest_fresh(now, self.max_age) {
             Ok(f) => {
                 // Straight into the image encoder's input: one pass over the 602 KB tensor.
-                awm_camera::decode_f32(f.data, self.pipeline.image_input_mut())
+                awm_camera::decode_f32(f.data, inf.pipeline.image_input_mut())
             }
             Err(_) => false,
         };
@@ -513,26 +657,24 @@ impl TickCore {
         r.stage_ns[STAGE_VISION] = t_seen.since(t_sensed).max(1);
         if !fresh {
             r.outcome = TickOutcome::StaleCamera;
-            finish(&mut r);
-            return r;
+            return finish(r);
         }
-        if self.pipeline.wants_tool_position() {
+        if self.wants_tool_position {
             match self.arm {
                 Some((t, p))
                     if now.since(t) <= self.arm_max_age.as_nanos() as u64
                         && p.iter().all(|v| v.is_finite()) =>
                 {
-                    self.pipeline.set_tool_position(p);
+                    inf.pipeline.set_tool_position(p);
                 }
                 _ => {
                     r.outcome = TickOutcome::StaleArm;
-                    finish(&mut r);
-                    return r;
+                    return finish(r);
                 }
             }
         }
         fill_frame_cond(
-            &mut self.frame_cond,
+            &mut inf.frame_cond,
             self.prev_obs.map(|p| (p, &self.prev_chunk[..])),
             meta.newest_ts,
             self.step_ns,
@@ -545,30 +687,50 @@ impl TickCore {
             let shift = (meta.newest_ts.since(prev) + self.step_ns / 2) / self.step_ns.max(1);
             let shift = usize::try_from(shift).unwrap_or(usize::MAX);
             // The length is the pipeline's own H × A: this cannot fail.
-            let _ = self.pipeline.set_policy_prefix(&self.prev_chunk, shift);
+            let _ = inf.pipeline.set_policy_prefix(&self.prev_chunk, shift);
         }
         let t_planned = stopwatch.now();
-        let result = self
-            .pipeline
-            .tick_image_in_place(&self.spec, &self.frame_cond, &mut self.out);
-        let t_inferred = stopwatch.now();
-        r.stage_ns[STAGE_INFER] = t_inferred.since(t_planned).max(1);
-        match result {
+        inf.report = r;
+        inf.obs = meta.newest_ts;
+        inf.t_planned = t_planned;
+        inf.plan_ns = t_planned.since(t_seen);
+        inf.result = Ok(());
+        Begun::Staged(self.inference.take().expect("held above"))
+    }
+
+    /// Takes a staged [`Inference`] back without running it (the tick counts nowhere).
+    pub fn restore(&mut self, inf: Box<Inference>) {
+        self.inference = Some(inf);
+    }
+
+    /// Takes a run [`Inference`] back and finishes its tick's report: the outcome, the
+    /// previous chunk for the next tick's frame condition and prefix, the stage times (the
+    /// wait between `begin` and the run — the handoff to a worker — counts as
+    /// [`STAGE_OTHER`]; the time the inference waited to be taken back counts nowhere).
+    /// Allocates nothing.
+    pub fn complete(&mut self, mut inf: Box<Inference>) -> TickReport {
+        let mut r = inf.report;
+        match inf.result {
             Ok(()) => {
-                deliver(&self.out.actions, meta.newest_ts);
                 let n = self.prev_chunk.len();
-                self.prev_chunk.copy_from_slice(&self.out.actions[..n]);
-                self.prev_obs = Some(meta.newest_ts);
+                self.prev_chunk.copy_from_slice(&inf.out.actions[..n]);
+                self.prev_obs = Some(inf.obs);
                 r.outcome = TickOutcome::Chunk;
-                r.obs = meta.newest_ts;
+                r.obs = inf.obs;
             }
             Err(e) => {
                 r.outcome = TickOutcome::Failed(e);
             }
         }
-        r.stage_ns[STAGE_PLAN] =
-            (t_planned.since(t_seen) + stopwatch.now().since(t_inferred)).max(1);
-        finish(&mut r);
+        let t_done = inf.t_delivered;
+        r.stage_ns[STAGE_PLAN] = (inf.plan_ns + t_done.since(inf.t_inferred)).max(1);
+        // The tick's whole time: from the stage-1 start (begin) to now, less what is staged.
+        let begun_ns = r.stage_ns[STAGE_SENSE] + r.stage_ns[STAGE_VISION] + inf.plan_ns;
+        let total = begun_ns + inf.t_start.since(inf.t_planned) + t_done.since(inf.t_start);
+        let staged: u64 = r.stage_ns.iter().sum();
+        r.stage_ns[STAGE_OTHER] = total.saturating_sub(staged).max(1);
+        inf.report = r;
+        self.inference = Some(inf);
         r
     }
 }
