@@ -4,6 +4,8 @@
 use std::collections::HashMap;
 use std::time::Instant;
 
+use nalgebra::{Matrix3, Rotation3, Vector3};
+
 use super::{HARD_JOINT_SPEEDS, HARD_TWIST_ANGULAR, HARD_TWIST_LINEAR, JOINTS, SimConfig, State};
 use crate::messages as wire;
 use crate::units::{ReferenceFrame, Twist, deg_to_rad, rad_to_deg};
@@ -15,7 +17,8 @@ const STEP: f64 = 0.001;
 #[derive(Debug)]
 pub(super) struct Arm {
     pub(super) position: [f64; 3],
-    pub(super) rot: [[f64; 3]; 3],
+    /// Tool orientation in the base frame.
+    pub(super) rot: Rotation3<f64>,
     pub(super) twist: Option<(ReferenceFrame, Twist)>,
     pub(super) last_wire_twist: Option<wire::TwistCommand>,
     pub(super) joint_speeds: Option<[f64; JOINTS]>,
@@ -92,89 +95,33 @@ const CONTROL_MODES: [wire::ControlMode; 12] = [
     wire::ControlMode::Unspecified,
 ];
 
-type Mat = [[f64; 3]; 3];
-
-fn mat_mul(a: &Mat, b: &Mat) -> Mat {
-    let mut r = [[0.0; 3]; 3];
-    for (i, row) in r.iter_mut().enumerate() {
-        for (j, v) in row.iter_mut().enumerate() {
-            *v = (0..3).map(|k| a[i][k] * b[k][j]).sum();
-        }
-    }
-    r
+/// R = Rz(tz)·Ry(ty)·Rx(tx) from `[tx, ty, tz]`, rad (PROTOCOL.md 8: fixed-axis X-Y-Z angles):
+/// nalgebra's roll, pitch, yaw.
+fn euler_to_rot(t: [f64; 3]) -> Rotation3<f64> {
+    Rotation3::from_euler_angles(t[0], t[1], t[2])
 }
 
-fn mat_vec(a: &Mat, v: [f64; 3]) -> [f64; 3] {
-    [0, 1, 2].map(|i| a[i][0] * v[0] + a[i][1] * v[1] + a[i][2] * v[2])
-}
-
-/// R = Rz(tz)·Ry(ty)·Rx(tx), angles in rad.
-fn euler_to_rot(t: [f64; 3]) -> Mat {
-    let (sx, cx) = t[0].sin_cos();
-    let (sy, cy) = t[1].sin_cos();
-    let (sz, cz) = t[2].sin_cos();
-    [
-        [cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
-        [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
-        [-sy, cy * sx, cy * cx],
-    ]
-}
-
-pub(super) fn rot_to_euler(r: &Mat) -> [f64; 3] {
-    let ty = (-r[2][0]).atan2((r[0][0] * r[0][0] + r[1][0] * r[1][0]).sqrt());
-    let tx = r[2][1].atan2(r[2][2]);
-    let tz = r[1][0].atan2(r[0][0]);
+/// `[tx, ty, tz]` of `r` (the inverse of [`euler_to_rot`], ty in [-π/2, π/2]). Not nalgebra's
+/// `euler_angles`: it takes ty from an `asin`, which loses precision near ty = ±π/2 (4e-11 rad
+/// at 1e-6 from it) and, once |sin ty| rounds to 1 (within ~1.5e-8 of the lock), reports tz = 0
+/// with tx − tz as tx; the two `atan2`s here recover the angles up to the lock itself.
+pub(super) fn rot_to_euler(r: &Rotation3<f64>) -> [f64; 3] {
+    let m = r.matrix();
+    let ty = (-m[(2, 0)]).atan2((m[(0, 0)] * m[(0, 0)] + m[(1, 0)] * m[(1, 0)]).sqrt());
+    let tx = m[(2, 1)].atan2(m[(2, 2)]);
+    let tz = m[(1, 0)].atan2(m[(0, 0)]);
     [tx, ty, tz]
 }
 
-/// Rotation by the vector `w` (axis × angle, rad), Rodrigues' formula.
-fn rotation(w: [f64; 3]) -> Mat {
-    let theta = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
-    if theta < 1e-15 {
-        return [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-    }
-    let k = w.map(|v| v / theta);
-    let (s, c) = theta.sin_cos();
-    let v = 1.0 - c;
-    [
-        [
-            c + k[0] * k[0] * v,
-            k[0] * k[1] * v - k[2] * s,
-            k[0] * k[2] * v + k[1] * s,
-        ],
-        [
-            k[1] * k[0] * v + k[2] * s,
-            c + k[1] * k[1] * v,
-            k[1] * k[2] * v - k[0] * s,
-        ],
-        [
-            k[2] * k[0] * v - k[1] * s,
-            k[2] * k[1] * v + k[0] * s,
-            c + k[2] * k[2] * v,
-        ],
-    ]
-}
-
-/// Re-orthonormalises a rotation matrix (Gram-Schmidt on the columns).
-fn orthonormalise(r: &mut Mat) {
-    let col = |r: &Mat, j: usize| [r[0][j], r[1][j], r[2][j]];
-    let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
-    let unit = |a: [f64; 3]| {
-        let n = dot(a, a).sqrt();
-        a.map(|v| v / n)
-    };
-    let x = unit(col(r, 0));
-    let y0 = col(r, 1);
-    let d = dot(x, y0);
-    let y = unit([y0[0] - d * x[0], y0[1] - d * x[1], y0[2] - d * x[2]]);
-    let z = [
-        x[1] * y[2] - x[2] * y[1],
-        x[2] * y[0] - x[0] * y[2],
-        x[0] * y[1] - x[1] * y[0],
-    ];
-    for i in 0..3 {
-        r[i] = [x[i], y[i], z[i]];
-    }
+/// Re-orthonormalises a rotation (Gram-Schmidt on the columns: x kept in direction, y made
+/// orthogonal to it, z = x × y), undoing the rounding drift of many small rotation steps.
+fn orthonormalise(r: &Rotation3<f64>) -> Rotation3<f64> {
+    let m = r.matrix();
+    let x = m.column(0).normalize();
+    let y0 = m.column(1);
+    let y = (y0 - x * x.dot(&y0)).normalize();
+    let z = x.cross(&y);
+    Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]))
 }
 
 pub(super) fn cartesian_limits(st: &State) -> (f64, f64) {
@@ -207,10 +154,11 @@ pub(super) fn advance(st: &mut State, now: Instant) {
     let dt = dt_total / steps;
     if let Some((frame, t)) = arm.twist {
         for _ in 0..steps as u64 {
+            let in_base = |v: [f64; 3]| -> [f64; 3] { (arm.rot * Vector3::from(v)).into() };
             let (v, w) = match frame {
                 ReferenceFrame::Base => (t.linear, t.angular),
-                ReferenceFrame::Tool => (mat_vec(&arm.rot, t.linear), mat_vec(&arm.rot, t.angular)),
-                ReferenceFrame::Mixed => (t.linear, mat_vec(&arm.rot, t.angular)),
+                ReferenceFrame::Tool => (in_base(t.linear), in_base(t.angular)),
+                ReferenceFrame::Mixed => (t.linear, in_base(t.angular)),
             };
             // Never integrate above the current soft limits, even if they were lowered.
             let b = Twist {
@@ -221,12 +169,13 @@ pub(super) fn advance(st: &mut State, now: Instant) {
             for (p, v) in arm.position.iter_mut().zip(b.linear) {
                 *p += v * dt;
             }
-            arm.rot = mat_mul(&rotation(b.angular.map(|x| x * dt)), &arm.rot);
+            // The step's rotation (axis × angle in the base frame, Rodrigues) applied on the left.
+            arm.rot = Rotation3::from_scaled_axis(Vector3::from(b.angular) * dt) * arm.rot;
             arm.base_twist = b;
             arm.max_lin = arm.max_lin.max(b.linear_norm());
             arm.max_ang = arm.max_ang.max(rad_to_deg(b.angular_norm()));
         }
-        orthonormalise(&mut arm.rot);
+        arm.rot = orthonormalise(&arm.rot);
     }
     if let Some(js) = arm.joint_speeds {
         for i in 0..JOINTS {
@@ -245,21 +194,146 @@ pub(super) fn stop_motion(arm: &mut Arm) {
 
 #[cfg(test)]
 mod tests {
+    use std::f64::consts::FRAC_PI_2;
+    use std::time::Duration;
+
     use super::*;
 
-    #[test]
-    fn euler_round_trip() {
-        let t = [0.3, -0.7, 2.1];
-        let e = rot_to_euler(&euler_to_rot(t));
-        for i in 0..3 {
-            assert!((e[i] - t[i]).abs() < 1e-12, "{e:?} vs {t:?}");
+    /// Angles `[tx, ty, tz]` (rad) over the range, including ty at and next to ±π/2.
+    const ANGLES: [[f64; 3]; 10] = [
+        [0.0, 0.0, 0.0],
+        [0.3, -0.7, 2.1],
+        [-3.0, 1.2, -0.4],
+        [FRAC_PI_2, 0.0, FRAC_PI_2],
+        [2.5, -1.5, 3.1],
+        [0.4, FRAC_PI_2 - 1e-6, -1.0],
+        [-1.1, -FRAC_PI_2 + 1e-7, 0.6],
+        [0.7, FRAC_PI_2 - 1e-9, 2.0],
+        [0.2, FRAC_PI_2, 0.0],
+        [-0.9, -FRAC_PI_2, 1.3],
+    ];
+
+    /// Rz(tz)·Ry(ty)·Rx(tx) multiplied out from the three elementary rotations by hand.
+    fn direct(t: [f64; 3]) -> [[f64; 3]; 3] {
+        let (sx, cx) = t[0].sin_cos();
+        let (sy, cy) = t[1].sin_cos();
+        let (sz, cz) = t[2].sin_cos();
+        let rx = [[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]];
+        let ry = [[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]];
+        let rz = [[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]];
+        let mul = |a: [[f64; 3]; 3], b: [[f64; 3]; 3]| {
+            std::array::from_fn(|i| {
+                std::array::from_fn(|j| (0..3).map(|k| a[i][k] * b[k][j]).sum())
+            })
+        };
+        mul(rz, mul(ry, rx))
+    }
+
+    fn assert_same_rotation(r: &Rotation3<f64>, d: [[f64; 3]; 3], tol: f64, what: &str) {
+        for (i, row) in d.iter().enumerate() {
+            for (j, v) in row.iter().enumerate() {
+                let got = r.matrix()[(i, j)];
+                assert!(
+                    (got - v).abs() < tol,
+                    "{what}: R[{i}][{j}] = {got}, expected {v}"
+                );
+            }
         }
     }
 
     #[test]
-    fn rotation_about_z() {
-        let r = rotation([0.0, 0.0, std::f64::consts::FRAC_PI_2]);
-        let v = mat_vec(&r, [1.0, 0.0, 0.0]);
-        assert!((v[1] - 1.0).abs() < 1e-12 && v[0].abs() < 1e-12);
+    fn euler_to_rot_is_rz_ry_rx() {
+        for t in ANGLES {
+            assert_same_rotation(&euler_to_rot(t), direct(t), 1e-15, &format!("{t:?}"));
+        }
+    }
+
+    #[test]
+    fn rot_to_euler_inverts_euler_to_rot_up_to_the_gimbal_lock() {
+        for t in ANGLES {
+            let e = rot_to_euler(&euler_to_rot(t));
+            if (t[1].abs() - FRAC_PI_2).abs() < 1e-12 {
+                // At the lock only tx ∓ tz is defined: the angles must give the same rotation.
+                assert!((e[1] - t[1]).abs() < 1e-9, "{e:?} vs {t:?}");
+                assert_same_rotation(&euler_to_rot(e), direct(t), 1e-9, &format!("{t:?}"));
+            } else {
+                for i in 0..3 {
+                    assert!((e[i] - t[i]).abs() < 1e-9, "{e:?} vs {t:?}");
+                }
+            }
+        }
+    }
+
+    fn state_with_twist(frame: ReferenceFrame, twist: Twist, t0: Instant) -> State {
+        let mut arm = Arm::new(&SimConfig::default(), t0);
+        arm.twist = Some((frame, twist));
+        State {
+            arm,
+            sessions: HashMap::new(),
+            next_session: 1,
+            connections: HashMap::new(),
+            next_connection: 1,
+            soft: initial_soft_limits(),
+            feedback_counter: 0,
+            connection_timeouts: 0,
+            session_expiries: 0,
+            requests: 0,
+            idle_connections_closed: 0,
+            connections_refused: 0,
+        }
+    }
+
+    /// A constant twist about one axis integrates to the closed form: in the base frame the
+    /// rotation is applied on the left (R = Rot(ω t)·R0), in the tool frame on the right
+    /// (R = R0·Rot(ω t)), and the position moves by v t in the frame's axes.
+    #[test]
+    fn constant_twist_integrates_to_the_closed_form() {
+        let t0 = Instant::now();
+        let r0 = euler_to_rot(SimConfig::default().initial_pose.orientation);
+        let p0 = SimConfig::default().initial_pose.position;
+        let (v, w, secs) = ([0.01, -0.02, 0.03], [0.0, 0.0, 0.5], 0.75);
+        let rot_w = |a: f64| euler_to_rot([0.0, 0.0, a]);
+        for frame in [ReferenceFrame::Base, ReferenceFrame::Tool] {
+            let twist = Twist {
+                linear: v,
+                angular: w,
+            };
+            let mut st = state_with_twist(frame, twist, t0);
+            // Uneven calls, as the housekeeping thread and requests make them.
+            for ms in [1, 3, 10, 11, 250, 500, 749, 750] {
+                advance(&mut st, t0 + Duration::from_millis(ms));
+            }
+            let (rot, dp) = match frame {
+                ReferenceFrame::Base => (rot_w(w[2] * secs) * r0, v.map(|x| x * secs)),
+                _ => {
+                    // The tool's linear velocity turns with the tool: ∫ R0·Rz(ω s)·v ds.
+                    let (s, c) = (w[2] * secs).sin_cos();
+                    let k = w[2];
+                    let local = [
+                        (v[0] * s - v[1] * (1.0 - c)) / k,
+                        (v[0] * (1.0 - c) + v[1] * s) / k,
+                        v[2] * secs,
+                    ];
+                    (r0 * rot_w(w[2] * secs), (r0 * Vector3::from(local)).into())
+                }
+            };
+            let want: [[f64; 3]; 3] =
+                std::array::from_fn(|i| std::array::from_fn(|j| rot.matrix()[(i, j)]));
+            assert_same_rotation(&st.arm.rot, want, 1e-9, &format!("{frame:?}"));
+            // Each 1 ms step moves along the tool's axes at the step's start: the tool case
+            // is exact only to |ω|·|v|·t·step, the base case to rounding.
+            let tol = match frame {
+                ReferenceFrame::Base => 1e-12,
+                _ => w[2] * twist.linear_norm() * secs * STEP,
+            };
+            for i in 0..3 {
+                let got = st.arm.position[i] - p0[i];
+                assert!(
+                    (got - dp[i]).abs() < tol,
+                    "{frame:?}: dp[{i}] = {got}, expected {}",
+                    dp[i]
+                );
+            }
+        }
     }
 }
