@@ -92,7 +92,7 @@ def test_policy_and_autoencoder_train_steps():
 
 
 def test_residual_world_model_field_predicts_persistence_and_matches_the_fm_loss():
-    """ResidualWorldModelField (water.py): zero-initialised it predicts the newest context latent
+    """ResidualWorldModelField (water/models.py): zero-initialised it predicts the newest context latent
     for every future token; its x-space loss equals the v-space FM + velocity loss for t ≤ 0.95;
     a dropped context drops the anchor."""
     from awm_models import water
