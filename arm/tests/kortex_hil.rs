@@ -25,7 +25,7 @@ use awm_core::Timestamp;
 use awm_ipc::{ArmMode, ArmState, FaultFlags, TwistCommand};
 use awm_kortex::sim::read_motion_log;
 use awm_kortex::{ClientConfig, CyclicClient, MotionEvent, MotionKind, Pose, ReferenceFrame};
-use awm_tests::{ArmWatcher, Build, IpcEnv, Proc, cargo_bin, eventually, root, stat};
+use awm_tests::{ArmWatcher, IpcEnv, Proc, bin, eventually, root, stat};
 
 static PARALLEL: RwLock<()> = RwLock::new(());
 
@@ -38,7 +38,7 @@ const START_TIMEOUT: Duration = Duration::from_secs(60);
 const KILL_TO_STOP_DEADLINE_MS: f64 = 100.0;
 
 fn sim_exe() -> PathBuf {
-    cargo_bin("awm-kortex", "awm-kortex-sim", Build::Always)
+    bin("awm-kortex-sim")
 }
 
 /// A running `awm-kortex-sim` process.
@@ -700,7 +700,7 @@ fn wrong_credentials_are_a_clear_error() {
 #[test]
 fn awmd_drives_the_sim_through_awm_arm() {
     let _shared = PARALLEL.read().unwrap_or_else(|e| e.into_inner());
-    let awmd = cargo_bin("awm-daemon", "awmd", Build::IfMissing);
+    let awmd = bin("awmd");
     let env = IpcEnv::new("awmd");
     let w = ArmWatcher::new(&env);
     let sim = Sim::start(&env, "sim", (0, 0), &[]);

@@ -5,7 +5,7 @@
 
 use std::process::Command;
 
-use awm_tests::{Build, cargo_bin, root, skip_or_fail};
+use awm_tests::{bin, root, skip_or_fail};
 
 const CLICKS: usize = 10;
 
@@ -35,7 +35,7 @@ fn every_click_is_answered_and_the_parts_add_up() {
         String::from_utf8_lossy(&out.stderr)
     );
     // Always: an awmd of another build may speak another message schema (IncompatibleTypes).
-    let awmd = cargo_bin("awm-daemon", "awmd", Build::Always);
+    let awmd = bin("awmd");
     let json = dir.join("hear_act.json");
     let out = Command::new(env!("CARGO_BIN_EXE_hear_act"))
         .arg("--models")

@@ -11,7 +11,7 @@ use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use awm_ipc::services;
-use awm_tests::{Build, IpcEnv};
+use awm_tests::IpcEnv;
 
 const AWMD: &str = env!("CARGO_BIN_EXE_awmd");
 const TIMEOUT: Duration = Duration::from_secs(60);
@@ -246,7 +246,7 @@ fn the_installed_tree_checks_its_config_runs_and_reinstalls_to_the_same() {
     let bin_dir = Path::new(AWMD).parent().unwrap().to_path_buf();
     // awm-arm is another package's binary: built into this profile if `cargo test -p awm-daemon`
     // alone has not built it.
-    awm_tests::cargo_bin("awm-arm", "awm-arm", Build::IfMissing);
+    awm_tests::bin("awm-arm");
     let env = IpcEnv::new("install");
     let prefix = env.dir().join("prefix");
     let log = install(&prefix, &bin_dir);

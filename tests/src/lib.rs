@@ -32,17 +32,65 @@ fn profile_dir() -> PathBuf {
         .unwrap_or_default()
 }
 
-/// A binary of the workspace, built by the same `cargo test --workspace` run (cargo builds every
-/// package's binaries before it runs any test). The test binary lives in `target/<profile>/deps/`,
-/// the binaries one level up.
+/// A binary of the workspace, current: the first call of a test process runs
+/// `cargo build --workspace --all-targets` in this test's profile and target folder, which
+/// resolves features exactly as `cargo test --workspace` does — so under that command (CI's) it
+/// builds nothing and every dependency is compiled once, in one feature set; alone
+/// (`cargo test -p <package>`) it builds what is missing. The binaries live one level above the
+/// test binary (`target/<profile>/deps/`). Cargo's build lock is not held while tests run.
 pub fn bin(name: &str) -> PathBuf {
+    build_workspace_once();
     let path = profile_dir().join(name);
     assert!(
         path.exists(),
-        "{} is not built: run the tests with `cargo test --workspace` (or `cargo build --bins` first)",
+        "{} is not a binary of the workspace (after cargo build --workspace --all-targets)",
         path.display()
     );
     path
+}
+
+fn build_workspace_once() {
+    static BUILT: Mutex<bool> = Mutex::new(false);
+    let mut built = BUILT.lock().unwrap_or_else(|e| e.into_inner());
+    if *built {
+        return;
+    }
+    let dir = profile_dir();
+    let profile = dir
+        .file_name()
+        .and_then(|p| p.to_str())
+        .unwrap_or("debug")
+        .to_string();
+    let target_dir = dir.parent().map(Path::to_path_buf).unwrap_or_default();
+    let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+    let mut cmd = Command::new(cargo);
+    cmd.arg("build")
+        .arg("--manifest-path")
+        .arg(root().join("Cargo.toml"))
+        .args(["--workspace", "--all-targets"])
+        .arg("--target-dir")
+        .arg(&target_dir);
+    match profile.as_str() {
+        "debug" => cmd.args(["--profile", "dev"]),
+        "release" => cmd.arg("--release"),
+        p => cmd.args(["--profile", p]),
+    };
+    let t0 = std::time::Instant::now();
+    let out = cmd
+        .stdin(Stdio::null())
+        .output()
+        .unwrap_or_else(|e| panic!("running cargo build --workspace --all-targets: {e}"));
+    assert!(
+        out.status.success(),
+        "cargo build --workspace --all-targets ({profile}) failed ({}):\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    eprintln!(
+        "cargo build --workspace --all-targets ({profile}): {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
+    *built = true;
 }
 
 /// A binary of the workspace in this test's profile folder, if it is built (for tests that skip
@@ -84,61 +132,6 @@ pub fn skip_or_fail(reason: impl std::fmt::Display) {
         );
     }
     let _ = writeln!(std::io::stderr(), "\n*** SKIP: {reason} ***\n");
-}
-
-/// When [`cargo_bin`] runs `cargo build`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Build {
-    /// Always (cheap for small binaries; makes sure the binary is current).
-    Always,
-    /// Only if the binary does not exist yet (for binaries with heavy dependencies, which
-    /// `cargo test --workspace` builds anyway).
-    IfMissing,
-}
-
-/// A binary of another package of the workspace, built with `cargo build -p PACKAGE --bin NAME`
-/// in this test's profile and target folder (once per test process and binary), so that
-/// `cargo test -p <this package>` works alone. Cargo's build lock is not held while tests run.
-pub fn cargo_bin(package: &str, name: &str, when: Build) -> PathBuf {
-    static BUILT: Mutex<Vec<String>> = Mutex::new(Vec::new());
-    let dir = profile_dir();
-    let path = dir.join(name);
-    let mut built = BUILT.lock().unwrap_or_else(|e| e.into_inner());
-    if built.iter().any(|b| b == name) || (when == Build::IfMissing && path.exists()) {
-        return path;
-    }
-    let profile = dir
-        .file_name()
-        .and_then(|p| p.to_str())
-        .unwrap_or("debug")
-        .to_string();
-    let target_dir = dir.parent().map(Path::to_path_buf).unwrap_or_default();
-    let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
-    let mut cmd = Command::new(cargo);
-    cmd.arg("build")
-        .arg("--manifest-path")
-        .arg(root().join("Cargo.toml"))
-        .args(["-p", package, "--bin", name])
-        .arg("--target-dir")
-        .arg(&target_dir);
-    match profile.as_str() {
-        "debug" => cmd.args(["--profile", "dev"]),
-        "release" => cmd.arg("--release"),
-        p => cmd.args(["--profile", p]),
-    };
-    eprintln!("building {package}/{name} ({profile}) for the test ...");
-    let out = cmd
-        .stdin(Stdio::null())
-        .output()
-        .unwrap_or_else(|e| panic!("running cargo build for {name}: {e}"));
-    assert!(
-        out.status.success() && path.exists(),
-        "cargo build -p {package} --bin {name} failed ({}):\n{}",
-        out.status,
-        String::from_utf8_lossy(&out.stderr)
-    );
-    built.push(name.to_string());
-    path
 }
 
 /// A fresh, empty temporary folder for one test.

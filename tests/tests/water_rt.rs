@@ -15,7 +15,7 @@ use std::time::Duration;
 
 use awm_core::MonotonicClock;
 use awm_ipc::{ArmMode, ArmState, MessageKind, MsgHeader, PixelFormat, services};
-use awm_tests::{Build, IpcEnv, cargo_bin, root};
+use awm_tests::{IpcEnv, bin, root};
 use awm_water::{Scene, SceneConfig, ToolCommand, ToolPose};
 use serde_json::Value;
 
@@ -33,7 +33,7 @@ fn arm_state(pose: ToolPose) -> ArmState {
 
 #[test]
 fn the_scene_process_checks_the_arm_and_publishes_the_scene_exactly() {
-    let scene_exe = cargo_bin("awm-water", "awm-water-scene", Build::Always);
+    let scene_exe = bin("awm-water-scene");
     let env = IpcEnv::new("scene");
     let node = env.node("test-arm");
     let arm = services::publisher(&services::arm_state(&node).unwrap()).unwrap();
@@ -176,10 +176,10 @@ fn one_real_time_trial_is_decided_with_the_arm_commanded_and_every_process_stopp
         return;
     }
     // `awm` finds awmd, awm-arm and awm-water-scene next to itself.
-    let awm = cargo_bin("awm-daemon", "awm", Build::Always);
-    cargo_bin("awm-daemon", "awmd", Build::Always);
-    cargo_bin("awm-arm", "awm-arm", Build::Always);
-    cargo_bin("awm-water", "awm-water-scene", Build::Always);
+    let awm = bin("awm");
+    bin("awmd");
+    bin("awm-arm");
+    bin("awm-water-scene");
     let dir = tempfile::tempdir().unwrap();
     let out = Command::new(&awm)
         .args(["eval", "water", "--real-time", "--trials", "1", "--json"])
