@@ -1164,10 +1164,13 @@ fn streamer_loop(
     };
     let _ = started.send(Ok(()));
     let mut hb_seq = 0u64;
+    // Read once: getpid(2) is a system call.
+    let pid = std::process::id();
     let send_hb = |hb_seq: &mut u64, log: &mut rtlog::Producer<Record>, state: DaemonState| {
         let now = MonotonicClock::now();
         let tick = sh.ticks.load(Ordering::Relaxed);
-        if services::send(&ports.heartbeat, Heartbeat::new(now, *hb_seq, state, tick)).is_err() {
+        let hb = Heartbeat::of_pid(pid, now, *hb_seq, state, tick);
+        if services::send(&ports.heartbeat, hb).is_err() {
             log.push(Record::new(
                 now,
                 RecordKind::Warning,

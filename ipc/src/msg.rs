@@ -567,11 +567,23 @@ pub struct Heartbeat {
 const _: () = assert!(size_of::<Heartbeat>() == 40 && align_of::<Heartbeat>() == 8);
 
 impl Heartbeat {
-    /// A heartbeat of this process.
+    /// A heartbeat of this process (`getpid(2)` on each call; a real-time sender reads its pid
+    /// once and uses [`Heartbeat::of_pid`]).
     pub fn new(timestamp: Timestamp, sequence: u64, state: DaemonState, tick: u64) -> Self {
+        Self::of_pid(std::process::id(), timestamp, sequence, state, tick)
+    }
+
+    /// A heartbeat of process `pid`: no system call.
+    pub fn of_pid(
+        pid: u32,
+        timestamp: Timestamp,
+        sequence: u64,
+        state: DaemonState,
+        tick: u64,
+    ) -> Self {
         Self {
             header: MsgHeader::new(MessageKind::Heartbeat, timestamp, sequence),
-            pid: std::process::id(),
+            pid,
             state: state as u32,
             tick,
         }
