@@ -9,6 +9,7 @@ use awm_ipc::{
     ArmMode, ArmState, AwmNode, FaultFlags, Heartbeat, IpcError, IpcSettings, MessageKind,
     MsgHeader, TwistCommand, services,
 };
+use awm_rt::period::Periodic;
 
 use crate::ArmError;
 use crate::backend::{Backend, BackendState};
@@ -319,8 +320,8 @@ pub fn run_with<B: Backend>(
     ));
     let name = backend.name();
     let mut driver = Driver::new(backend, &cfg.driver);
-    let period = cfg.driver.loop_period_ns();
-    let mut next = MonotonicClock::now();
+    let period = Duration::from_nanos(cfg.driver.loop_period_ns());
+    let mut periodic = Periodic::new(MonotonicClock, period, Duration::ZERO)?;
     let mut report = RunReport {
         counters: Counters::default(),
         ticks: 0,
@@ -416,14 +417,10 @@ pub fn run_with<B: Backend>(
             }
         }
 
-        next = next.add_nanos(period);
-        let after = MonotonicClock::now();
-        if after >= next {
-            report.late_ticks += u64::from(after.since(next) > period);
-            next = after;
-        } else {
-            std::thread::sleep(Duration::from_nanos(next.since(after)));
-        }
+        // The next deadline not already past; a tick that ran past a whole period skips (and
+        // counts) the deadlines it missed.
+        let wake = periodic.wait();
+        report.late_ticks += u64::from(wake.missed > 0);
     }
     report.counters = driver.deadman().counters();
     driver.backend_mut().close()?;

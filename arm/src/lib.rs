@@ -25,7 +25,6 @@ pub mod driver;
 pub mod kortex;
 pub mod mock;
 pub mod orientation;
-pub mod signal;
 pub mod stop_budget;
 
 use std::path::PathBuf;
@@ -166,14 +165,12 @@ pub enum ArmError {
         /// What is wrong.
         why: String,
     },
+    /// The loop period was refused (a validated config has none that is).
+    #[error("driver.loop_rate_hz: {0}")]
+    Period(#[from] awm_rt::period::PeriodError),
     /// A signal handler could not be installed.
-    #[error("installing the handler for signal {signal}: {source}")]
-    Signal {
-        /// Signal number.
-        signal: i32,
-        /// The OS error.
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Signal(#[from] awm_rt::signals::SignalError),
 }
 
 impl ArmError {

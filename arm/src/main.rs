@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use awm_arm::{BackendKind, Config, config, driver, signal};
+use awm_arm::{BackendKind, Config, config, driver};
 use awm_ipc::IpcSettings;
 use clap::Parser;
 
@@ -44,7 +44,7 @@ fn run() -> anyhow::Result<()> {
         cfg.driver.backend = Some(b);
     }
     let backend = cfg.check_backend(&file)?;
-    let terminate = signal::install_termination_handler()?;
+    let terminate = &awm_rt::signals::install(awm_rt::signals::Reload::No)?.terminate;
     let settings = IpcSettings::from_env();
     let report = driver::run(&cfg, &settings, terminate, |line| {
         eprintln!("awm-arm: {line}")

@@ -13,7 +13,7 @@ use awm_onnx::PipelineConfig;
 use awm_streamer::{OnStall, StreamerConfig};
 use serde::Deserialize;
 
-use crate::rt::RtConfig;
+use awm_rt::sched::RtConfig;
 
 /// The bundled default configuration (`daemon/config/awmd.toml`), embedded at build time.
 pub const EMBEDDED_DEFAULT: &str = include_str!("../config/awmd.toml");

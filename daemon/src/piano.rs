@@ -49,7 +49,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use serde::Deserialize;
 
-use crate::period::{LatencyHistogram, Periodic, Summary, VirtualClock, WaitClock};
+use awm_rt::period::{LatencyHistogram, Periodic, Summary, VirtualClock, WaitClock};
 
 /// RoboPianist's control step.
 pub const CONTROL_DT_S: f64 = 0.05;

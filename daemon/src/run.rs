@@ -33,15 +33,15 @@ use crate::config::{ArmSource, AudioInput, CameraInput, ConfigError, DaemonConfi
 use crate::ipc_sensors::{
     self, AudioFrontStats, CameraSpec, CameraStats, IpcAudioSource, IpcCameraStats, SensorReporter,
 };
-use crate::notify::{Notifier, WatchdogGate, watchdog_interval};
-use crate::period::{LatencyHistogram, Periodic};
-use crate::rt::apply_rt;
-use crate::rtlog::{self, Logger, Record, RecordKind};
 use crate::stream::{ArmPositionCell, ChunkEvent, Mailbox, Outputs, StreamSettings, StreamSide};
 use crate::tick::{
     Begun, CameraChain, Inference, SensorSpec, TickCore, TickOutcome, TickReport, audio_chain,
     camera_chain,
 };
+use awm_rt::notify::{Notifier, WatchdogGate, watchdog_interval};
+use awm_rt::period::{LatencyHistogram, Periodic};
+use awm_rt::rtlog::{self, Logger, Record, RecordKind};
+use awm_rt::sched::apply_rt;
 
 /// Why the daemon could not start.
 #[derive(Debug, thiserror::Error)]
@@ -200,32 +200,10 @@ impl Shared {
 // ---------------------------------------------------------------------------------------------
 // Signals
 
-static TERMINATE: AtomicBool = AtomicBool::new(false);
-static RELOAD: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_signal(signal: libc::c_int) {
-    // Only atomic stores: async-signal-safe.
-    if signal == libc::SIGHUP {
-        RELOAD.store(true, Ordering::SeqCst);
-    } else {
-        TERMINATE.store(true, Ordering::SeqCst);
-    }
-}
-
 fn install_signal_handlers() -> Result<(&'static AtomicBool, &'static AtomicBool), RunError> {
-    for signal in [libc::SIGTERM, libc::SIGINT, libc::SIGHUP] {
-        let handler = on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
-        // SAFETY: `on_signal` only performs atomic stores (async-signal-safe); SIGTERM, SIGINT
-        // and SIGHUP are valid, catchable signals.
-        let previous = unsafe { libc::signal(signal, handler) };
-        if previous == libc::SIG_ERR {
-            return Err(RunError::Startup {
-                what: "signal handler",
-                why: std::io::Error::last_os_error().to_string(),
-            });
-        }
-    }
-    Ok((&TERMINATE, &RELOAD))
+    let flags = awm_rt::signals::install(awm_rt::signals::Reload::OnSighup)
+        .map_err(|e| startup("signal handler")(e.to_string()))?;
+    Ok((&flags.terminate, &flags.reload))
 }
 
 /// Packs a [`TickError`] into a record's `b` (graph index | kind << 8 | step << 16) and `c`
@@ -823,8 +801,8 @@ const INFER_POLL_IDLE: Duration = Duration::from_millis(1);
 /// loop's when the loop runs under SCHED_FIFO above 1 (else the default policy), so that the
 /// loop and the streamer preempt inference. `mlockall` and the DMA-latency request are
 /// process-wide and stay with the loop.
-fn worker_rt(rt: &crate::rt::RtConfig) -> crate::rt::RtConfig {
-    crate::rt::RtConfig {
+fn worker_rt(rt: &awm_rt::sched::RtConfig) -> awm_rt::sched::RtConfig {
+    awm_rt::sched::RtConfig {
         sched_fifo_priority: rt.sched_fifo_priority.filter(|p| *p > 1).map(|p| p - 1),
         mlockall: false,
         cpu_affinity: rt.cpu_affinity.clone(),

@@ -36,13 +36,13 @@ use awm_ipc::{ArmMode, ArmState, Frame, MessageKind, MsgHeader, Telemetry, Twist
 use awm_onnx::TickOutput;
 
 use crate::config::{AudioInput, DaemonConfig};
-use crate::period::{PeriodError, Periodic, VirtualClock, WaitClock};
-use crate::rtlog;
 use crate::stream::{ChunkEvent, ChunkSlot, MAX_CHUNK, Outputs, StreamSide};
 use crate::tick::{
     AudioChain, CameraChain, STAGE_AUDIO, SensorSpec, SetupError, TickCore, TickOutcome,
     TickReport, audio_chain, camera_chain, publish_frame,
 };
+use awm_rt::period::{PeriodError, Periodic, VirtualClock, WaitClock};
+use awm_rt::rtlog;
 
 /// An error raised by a [`World`] (its message says what failed).
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]

@@ -13,8 +13,8 @@ use awm_ipc::{ArmState, Frame, TELEMETRY_SKIPS, TELEMETRY_STAGES, Telemetry, Twi
 use awm_streamer::{ArmFeedback, ChunkRejected, Streamer, StreamerError, Twist};
 
 use crate::config::{DaemonConfig, OverrunPolicy, TwistFrame};
-use crate::rtlog::Consumer;
 use crate::tick::{STAGE_PUBLISH, STAGE_SMOOTH, TickReport};
+use awm_rt::rtlog::Consumer;
 
 /// Action chunk capacity of the handoff (H × A values).
 pub const MAX_CHUNK: usize = 64 * 6;

@@ -21,8 +21,8 @@ use awm_ipc::TELEMETRY_STAGES;
 use awm_onnx::{FrameCondMode, GraphId, Pipeline, TickError, TickOutput};
 
 use crate::config::DaemonConfig;
-use crate::period::Wake;
 use crate::stream::MAX_CHUNK;
+use awm_rt::period::Wake;
 
 /// Telemetry stage slot: window snapshot (`awm_ipc::TELEMETRY_STAGE_NAMES[0]`).
 pub const STAGE_SENSE: usize = 0;

@@ -21,7 +21,6 @@ use std::time::Duration;
 use awm_core::Timestamp;
 use awm_core::alloc_count::{CountingAlloc, count};
 use awm_daemon::config::{DaemonConfig, EMBEDDED_DEFAULT, OverrunPolicy, workspace_root};
-use awm_daemon::rtlog;
 use awm_daemon::sim::{
     DefaultWorld, RecordFormat, VirtualOptions, VirtualReport, VirtualRunner, World, run_virtual,
     write_commands,
@@ -29,6 +28,7 @@ use awm_daemon::sim::{
 use awm_daemon::stream::{ChunkSlot, MAX_CHUNK, Outputs, StreamSettings, StreamSide};
 use awm_daemon::tick::{TickOutcome, TickReport};
 use awm_ipc::{Telemetry, TwistCommand};
+use awm_rt::rtlog;
 
 mod common;
 
@@ -582,8 +582,8 @@ fn the_tick_body_allocates_nothing_after_warm_up() {
 /// `observe_arm` (counted too). Returns the number of model ticks.
 fn counted_tick_allocations(cfg: &DaemonConfig, arm: bool) -> usize {
     use awm_camera::FrameMeta;
-    use awm_daemon::period::{Periodic, VirtualClock};
     use awm_daemon::tick::{SensorSpec, TickCore, audio_chain, camera_chain, publish_frame};
+    use awm_rt::period::{Periodic, VirtualClock};
 
     let mut world = DefaultWorld::from_config(cfg).unwrap();
     let rate = world.audio_rate();

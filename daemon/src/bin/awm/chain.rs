@@ -11,7 +11,7 @@
 use std::os::unix::process::CommandExt as _;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
@@ -233,28 +233,6 @@ const _: () = assert!(matches!(
     b"infer"
 ));
 
-static INTERRUPTED: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_interrupt(_signal: libc::c_int) {
-    // Only an atomic store: async-signal-safe.
-    INTERRUPTED.store(true, Ordering::SeqCst);
-}
-
-fn install_interrupt_handler() -> Result<()> {
-    for signal in [libc::SIGINT, libc::SIGTERM] {
-        let handler = on_interrupt as extern "C" fn(libc::c_int) as libc::sighandler_t;
-        // SAFETY: the handler performs one atomic store (async-signal-safe); SIGINT and SIGTERM
-        // are catchable.
-        if unsafe { libc::signal(signal, handler) } == libc::SIG_ERR {
-            bail!(
-                "installing the handler of signal {signal}: {}",
-                std::io::Error::last_os_error()
-            );
-        }
-    }
-    Ok(())
-}
-
 /// A child process, SIGKILLed and reaped if still running when dropped.
 pub(crate) struct Proc {
     name: &'static str,
@@ -425,7 +403,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         }
         return crate::eval_rt::demo(args.bottles, args.seed);
     }
-    install_interrupt_handler()?;
+    let interrupted = &awm_rt::signals::install(awm_rt::signals::Reload::No)?.terminate;
     let bin_dir = match &args.bin_dir {
         Some(d) => d.clone(),
         None => std::env::current_exe()
@@ -560,7 +538,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             failure = Some(format!("awm-arm exited on its own ({s})"));
             break;
         }
-        if INTERRUPTED.load(Ordering::SeqCst) || deadline.is_some_and(|d| Instant::now() >= d) {
+        if interrupted.load(Ordering::SeqCst) || deadline.is_some_and(|d| Instant::now() >= d) {
             break;
         }
         let now = Instant::now();

@@ -1,13 +1,11 @@
 //! Logging from real-time code without `tracing`, locks or allocation.
 //!
-//! An RT thread writes fixed-size [`Record`]s (`Copy`, 40 bytes) into a lock-free single-producer /
-//! single-consumer ring ([`channel`]). When the ring is full the record is **dropped and counted**;
+//! An RT thread writes fixed-size [`Record`]s (`Copy`, 40 bytes) into a wait-free single-producer /
+//! single-consumer ring ([`channel`], `rtrb`'s). When the ring is full the record is **dropped and counted**;
 //! the writer never blocks or allocates. A logger thread ([`Logger::spawn`]) drains the ring every
 //! few milliseconds and emits each record through `tracing` (or through any sink, for tests and
 //! for other outputs), and reports newly dropped records as a warning.
 
-use std::cell::UnsafeCell;
-use std::mem::MaybeUninit;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::thread::JoinHandle;
@@ -72,60 +70,45 @@ impl Record {
     }
 }
 
-#[repr(align(64))]
+/// The counters both ends read.
 #[derive(Debug, Default)]
-struct CachePadded<T>(T);
-
-struct Ring<T> {
-    slots: Box<[UnsafeCell<MaybeUninit<T>>]>,
-    mask: u64,
-    /// Next slot the producer writes (only the producer stores it).
-    head: CachePadded<AtomicU64>,
-    /// Next slot the consumer reads (only the consumer stores it).
-    tail: CachePadded<AtomicU64>,
-    dropped: CachePadded<AtomicU64>,
+struct Stats {
+    dropped: AtomicU64,
     written: AtomicU64,
 }
 
-// SAFETY: a slot is written only by the single producer while it is outside [tail, head), and read
-// only by the single consumer while inside; head/tail hand slots over with release/acquire. `T:
-// Send` because values cross threads.
-unsafe impl<T: Copy + Send> Sync for Ring<T> {}
-// SAFETY: as above.
-unsafe impl<T: Copy + Send> Send for Ring<T> {}
-
 /// Creates a ring of at least `capacity` records (rounded up to a power of two, minimum 2). This
-/// allocates; writing never does.
+/// allocates; writing never does. The ring is `rtrb`'s wait-free SPSC ring buffer; this module adds
+/// the drop-and-count policy and the logger thread.
 pub fn channel<T: Copy + Send>(capacity: usize) -> (Producer<T>, Consumer<T>) {
     let cap = capacity.max(2).next_power_of_two();
-    let slots = (0..cap)
-        .map(|_| UnsafeCell::new(MaybeUninit::uninit()))
-        .collect();
-    let ring = Arc::new(Ring {
-        slots,
-        mask: cap as u64 - 1,
-        head: CachePadded(AtomicU64::new(0)),
-        tail: CachePadded(AtomicU64::new(0)),
-        dropped: CachePadded(AtomicU64::new(0)),
-        written: AtomicU64::new(0),
-    });
-    (Producer { ring: ring.clone() }, Consumer { ring })
+    let (tx, rx) = rtrb::RingBuffer::new(cap);
+    let stats = Arc::new(Stats::default());
+    (
+        Producer {
+            ring: tx,
+            stats: stats.clone(),
+        },
+        Consumer { ring: rx, stats },
+    )
 }
 
 /// The writing end (one per ring; the RT thread owns it).
 pub struct Producer<T> {
-    ring: Arc<Ring<T>>,
+    ring: rtrb::Producer<T>,
+    stats: Arc<Stats>,
 }
 
 /// The reading end (the logger thread owns it).
 pub struct Consumer<T> {
-    ring: Arc<Ring<T>>,
+    ring: rtrb::Consumer<T>,
+    stats: Arc<Stats>,
 }
 
 impl<T> std::fmt::Debug for Producer<T> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Producer")
-            .field("capacity", &(self.ring.mask + 1))
+            .field("capacity", &self.ring.buffer().capacity())
             .finish_non_exhaustive()
     }
 }
@@ -133,7 +116,7 @@ impl<T> std::fmt::Debug for Producer<T> {
 impl<T> std::fmt::Debug for Consumer<T> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Consumer")
-            .field("capacity", &(self.ring.mask + 1))
+            .field("capacity", &self.ring.buffer().capacity())
             .finish_non_exhaustive()
     }
 }
@@ -143,29 +126,22 @@ impl<T: Copy + Send> Producer<T> {
     /// allocation, no system call.
     #[inline]
     pub fn push(&mut self, v: T) -> bool {
-        let r = &*self.ring;
-        let head = r.head.0.load(Ordering::Relaxed);
-        let tail = r.tail.0.load(Ordering::Acquire);
-        if head - tail > r.mask {
-            r.dropped.0.fetch_add(1, Ordering::Relaxed);
+        if self.ring.push(v).is_err() {
+            self.stats.dropped.fetch_add(1, Ordering::Relaxed);
             return false;
         }
-        // SAFETY: the slot at `head` is outside [tail, head), so the consumer does not touch it
-        // until the release store below publishes it; `&mut self` makes this the only producer.
-        unsafe { (*r.slots[(head & r.mask) as usize].get()).write(v) };
-        r.head.0.store(head + 1, Ordering::Release);
-        r.written.fetch_add(1, Ordering::Relaxed);
+        self.stats.written.fetch_add(1, Ordering::Relaxed);
         true
     }
 
     /// Records dropped because the ring was full, so far.
     pub fn dropped(&self) -> u64 {
-        self.ring.dropped.0.load(Ordering::Relaxed)
+        self.stats.dropped.load(Ordering::Relaxed)
     }
 
     /// The ring's capacity.
     pub fn capacity(&self) -> usize {
-        (self.ring.mask + 1) as usize
+        self.ring.buffer().capacity()
     }
 }
 
@@ -173,17 +149,7 @@ impl<T: Copy + Send> Consumer<T> {
     /// Takes the oldest record, if any.
     #[inline]
     pub fn pop(&mut self) -> Option<T> {
-        let r = &*self.ring;
-        let tail = r.tail.0.load(Ordering::Relaxed);
-        let head = r.head.0.load(Ordering::Acquire);
-        if tail == head {
-            return None;
-        }
-        // SAFETY: `tail < head`: the producer published this slot (acquire above) and will not
-        // write it again until the release store below hands it back.
-        let v = unsafe { (*r.slots[(tail & r.mask) as usize].get()).assume_init() };
-        r.tail.0.store(tail + 1, Ordering::Release);
-        Some(v)
+        self.ring.pop().ok()
     }
 
     /// Pops every available record into `f`; returns how many.
@@ -198,17 +164,17 @@ impl<T: Copy + Send> Consumer<T> {
 
     /// Records dropped because the ring was full, so far.
     pub fn dropped(&self) -> u64 {
-        self.ring.dropped.0.load(Ordering::Relaxed)
+        self.stats.dropped.load(Ordering::Relaxed)
     }
 
     /// Records accepted by the ring, so far.
     pub fn written(&self) -> u64 {
-        self.ring.written.load(Ordering::Relaxed)
+        self.stats.written.load(Ordering::Relaxed)
     }
 
     /// Whether the producer is gone (its records may still be waiting).
     pub fn producer_gone(&self) -> bool {
-        Arc::strong_count(&self.ring) == 1
+        self.ring.is_abandoned()
     }
 }
 

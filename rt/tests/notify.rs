@@ -12,7 +12,7 @@ use std::process::Command;
 use std::time::Duration;
 
 use awm_core::Timestamp;
-use awm_daemon::notify::{
+use awm_rt::notify::{
     Notifier, NotifyError, NotifyTarget, WatchdogGate, parse_watchdog, reloading_message,
     watchdog_interval,
 };

@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use awm_core::Timestamp;
 use awm_core::alloc_count::{CountingAlloc, count};
-use awm_daemon::rtlog::{Logger, Record, RecordKind, channel};
+use awm_rt::rtlog::{Logger, Record, RecordKind, channel};
 
 #[global_allocator]
 static ALLOC: CountingAlloc = CountingAlloc;

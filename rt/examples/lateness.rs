@@ -1,14 +1,14 @@
 //! Loop lateness of the real period waker, side by side with a naive anchor.
 //!
 //! ```text
-//! cargo run --release -p awm-daemon --example lateness -- \
+//! cargo run --release -p awm-rt --example lateness -- \
 //!     --periods 1000 --period-ms 50 --fifo 80 --dma-latency --spin-us 200
 //! ```
 //!
 //! Applies the requested RT settings to the measuring thread (and prints what was applied, or why
 //! not), then runs, on that same thread and with the same settings:
 //!
-//! 1. `awm_daemon::period::Periodic` on `MonotonicClock` (absolute deadlines, optional spin):
+//! 1. `awm_rt::period::Periodic` on `MonotonicClock` (absolute deadlines, optional spin):
 //!    lateness = wake − deadline, plus the missed-period count;
 //! 2. the anchor, a naive `loop { work; thread::sleep(period) }`: its lateness against the same
 //!    ideal schedule `start + k·period` (which grows without bound: every overshoot and every bit
@@ -18,8 +18,8 @@ use std::time::Duration;
 
 use anyhow::Result;
 use awm_core::MonotonicClock;
-use awm_daemon::period::{LatencyHistogram, Periodic};
-use awm_daemon::rt::{RtConfig, apply_rt};
+use awm_rt::period::{LatencyHistogram, Periodic};
+use awm_rt::sched::{RtConfig, apply_rt};
 use clap::Parser;
 
 #[derive(Parser, Debug)]

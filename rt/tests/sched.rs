@@ -11,8 +11,8 @@ use std::time::Duration;
 
 use awm_core::alloc_count::{CountingAlloc, count};
 use awm_core::{MonotonicClock, Timestamp};
-use awm_daemon::period::{Periodic, WaitClock};
-use awm_daemon::rt::{
+use awm_rt::period::{Periodic, WaitClock};
+use awm_rt::sched::{
     Outcome, Policy, RtConfig, apply_rt, current_sched, memory_locked_kib, request_cpu_dma_latency,
     request_cpu_dma_latency_at,
 };
