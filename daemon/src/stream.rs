@@ -6,29 +6,25 @@
 //! Everything here allocates nothing after construction, takes no lock and makes no system
 //! call (the caller's [`Outputs`] does the IPC).
 
-use std::sync::atomic::{AtomicPtr, AtomicU32, AtomicU64, Ordering};
-
 use awm_core::{Clock, Timestamp};
 use awm_ipc::{ArmState, Frame, TELEMETRY_SKIPS, TELEMETRY_STAGES, Telemetry, TwistCommand};
 use awm_streamer::{ArmFeedback, ChunkRejected, Streamer, StreamerError, Twist};
 
 use crate::config::{DaemonConfig, OverrunPolicy, TwistFrame};
 use crate::tick::{STAGE_PUBLISH, STAGE_SMOOTH, TickReport};
+pub use awm_rt::cells::Mailbox;
+use awm_rt::cells::SeqCell;
 use awm_rt::rtlog::Consumer;
 
 /// Action chunk capacity of the handoff (H × A values).
 pub const MAX_CHUNK: usize = 64 * 6;
 
 /// The latest action chunk, its observation time and the deadline of the tick that computed it:
-/// one writer (the loop), one reader (the streamer). Seqlock over atomics: odd `seq` = write in
-/// progress.
+/// one writer (the inference worker, or the virtual-time driver), one reader (the streamer). An
+/// `awm_rt::cells::SeqCell` of `[obs, deadline, len, values…]` (model-checked with loom).
 #[derive(Debug)]
 pub struct ChunkSlot {
-    seq: AtomicU64,
-    obs_ns: AtomicU64,
-    deadline_ns: AtomicU64,
-    len: AtomicU64,
-    data: Box<[AtomicU32]>,
+    cell: SeqCell,
 }
 
 /// What [`ChunkSlot::read_new`] copied out.
@@ -44,108 +40,78 @@ pub struct ChunkMeta {
     pub deadline: Timestamp,
 }
 
+/// Words of a [`ChunkSlot`] before the values.
+const CHUNK_HEAD: usize = 3;
+
 impl ChunkSlot {
-    /// An empty slot for chunks of up to `cap` values.
+    /// An empty slot for chunks of up to `cap` (at most [`MAX_CHUNK`]) values.
     pub fn new(cap: usize) -> Self {
         Self {
-            seq: AtomicU64::new(0),
-            obs_ns: AtomicU64::new(0),
-            deadline_ns: AtomicU64::new(0),
-            len: AtomicU64::new(0),
-            data: (0..cap).map(|_| AtomicU32::new(0)).collect(),
+            cell: SeqCell::new(CHUNK_HEAD + cap.min(MAX_CHUNK)),
         }
     }
 
     /// Publishes `chunk` (single writer only). Wait-free, no allocation.
     pub fn write(&self, chunk: &[f32], obs: Timestamp, deadline: Timestamp) {
-        let s = self.seq.load(Ordering::Relaxed);
-        self.seq.store(s + 1, Ordering::Relaxed);
-        std::sync::atomic::fence(Ordering::Release);
-        let n = chunk.len().min(self.data.len());
-        for (cell, v) in self.data.iter().zip(&chunk[..n]) {
-            cell.store(v.to_bits(), Ordering::Relaxed);
-        }
-        self.len.store(n as u64, Ordering::Relaxed);
-        self.obs_ns.store(obs.nanos(), Ordering::Relaxed);
-        self.deadline_ns.store(deadline.nanos(), Ordering::Relaxed);
-        self.seq.store(s + 2, Ordering::Release);
+        let n = chunk.len().min(self.cell.len() - CHUNK_HEAD);
+        let head = [obs.nanos(), deadline.nanos(), n as u64];
+        let values = chunk[..n].iter().map(|v| u64::from(v.to_bits()));
+        self.cell.write(head.into_iter().chain(values));
     }
 
     /// Copies the chunk into `out` if one newer than `last_seq` is there. `None`: nothing new,
-    /// or the writer was mid-write on every retry.
+    /// or the writer was mid-write on every retry. No allocation (the copy goes through a
+    /// stack buffer).
     pub fn read_new(&self, last_seq: u64, out: &mut [f32]) -> Option<ChunkMeta> {
-        for _ in 0..4 {
-            let s1 = self.seq.load(Ordering::Acquire);
-            if s1 == last_seq || s1 == 0 {
-                return None;
-            }
-            if s1 & 1 == 1 {
-                std::hint::spin_loop();
-                continue;
-            }
-            let n = (self.len.load(Ordering::Relaxed) as usize).min(out.len());
-            for (o, cell) in out[..n].iter_mut().zip(self.data.iter()) {
-                *o = f32::from_bits(cell.load(Ordering::Relaxed));
-            }
-            let obs = Timestamp(self.obs_ns.load(Ordering::Relaxed));
-            let deadline = Timestamp(self.deadline_ns.load(Ordering::Relaxed));
-            std::sync::atomic::fence(Ordering::Acquire);
-            if self.seq.load(Ordering::Relaxed) == s1 {
-                return Some(ChunkMeta {
-                    seq: s1,
-                    len: n,
-                    obs,
-                    deadline,
-                });
-            }
+        let mut buf = [0u64; CHUNK_HEAD + MAX_CHUNK];
+        let words = &mut buf[..self.cell.len()];
+        let seq = self.cell.read(last_seq, words)?;
+        let n = (words[2] as usize).min(out.len());
+        for (o, w) in out[..n].iter_mut().zip(&words[CHUNK_HEAD..]) {
+            *o = f32::from_bits(*w as u32);
         }
-        None
+        Some(ChunkMeta {
+            seq,
+            len: n,
+            obs: Timestamp(words[0]),
+            deadline: Timestamp(words[1]),
+        })
     }
 }
 
 /// The newest measured tool position, from the streamer thread (which receives the arm state)
 /// to the control loop (a policy that reads `tool_position`, onnx/CONTRACT.md). One writer, any
-/// readers; a seqlock over atomics like [`ChunkSlot`]: wait-free, no allocation, no syscall.
-#[derive(Debug, Default)]
+/// readers; an `awm_rt::cells::SeqCell` of `[t, x, y, z]`: wait-free, no allocation, no syscall.
+#[derive(Debug)]
 pub struct ArmPositionCell {
-    seq: AtomicU64,
-    t_ns: AtomicU64,
-    xyz: [AtomicU64; 3],
+    cell: SeqCell,
+}
+
+impl Default for ArmPositionCell {
+    fn default() -> Self {
+        Self {
+            cell: SeqCell::new(4),
+        }
+    }
 }
 
 impl ArmPositionCell {
     /// Publishes the position `xyz` (m, arm base frame) measured at `t` (single writer only).
     pub fn write(&self, t: Timestamp, xyz: [f64; 3]) {
-        let s = self.seq.load(Ordering::Relaxed);
-        self.seq.store(s + 1, Ordering::Relaxed);
-        std::sync::atomic::fence(Ordering::Release);
-        self.t_ns.store(t.nanos(), Ordering::Relaxed);
-        for (cell, v) in self.xyz.iter().zip(xyz) {
-            cell.store(v.to_bits(), Ordering::Relaxed);
-        }
-        self.seq.store(s + 2, Ordering::Release);
+        self.cell.write([
+            t.nanos(),
+            xyz[0].to_bits(),
+            xyz[1].to_bits(),
+            xyz[2].to_bits(),
+        ]);
     }
 
     /// The newest position and its measurement time; `None` before the first, or when the
     /// writer was mid-write on every retry.
     pub fn read(&self) -> Option<(Timestamp, [f64; 3])> {
-        for _ in 0..4 {
-            let s1 = self.seq.load(Ordering::Acquire);
-            if s1 == 0 {
-                return None;
-            }
-            if s1 & 1 == 1 {
-                std::hint::spin_loop();
-                continue;
-            }
-            let t = Timestamp(self.t_ns.load(Ordering::Relaxed));
-            let xyz = [0, 1, 2].map(|i| f64::from_bits(self.xyz[i].load(Ordering::Relaxed)));
-            std::sync::atomic::fence(Ordering::Acquire);
-            if self.seq.load(Ordering::Relaxed) == s1 {
-                return Some((t, xyz));
-            }
-        }
-        None
+        let mut w = [0u64; 4];
+        self.cell.read(0, &mut w)?;
+        Some((Timestamp(w[0]), [1, 2, 3].map(|i| f64::from_bits(w[i]))))
     }
 }
 
@@ -605,68 +571,6 @@ impl StreamSide {
         c
     }
 }
-
-/// A single-slot, lock-free mailbox for a boxed value: the supervisor [`put`](Self::put)s
-/// (allocated off the real-time thread), the real-time thread [`take`](Self::take)s; no lock,
-/// no allocation on either side (the box moves, it is not freed by `take`).
-#[derive(Debug)]
-pub struct Mailbox<T> {
-    ptr: AtomicPtr<T>,
-}
-
-impl<T> Default for Mailbox<T> {
-    fn default() -> Self {
-        Self {
-            ptr: AtomicPtr::new(std::ptr::null_mut()),
-        }
-    }
-}
-
-impl<T> Mailbox<T> {
-    /// An empty mailbox.
-    pub fn new() -> Self {
-        Self::default()
-    }
-
-    /// Leaves `v` unless the mailbox is occupied (then `v` comes back).
-    pub fn put(&self, v: Box<T>) -> Result<(), Box<T>> {
-        let p = Box::into_raw(v);
-        match self.ptr.compare_exchange(
-            std::ptr::null_mut(),
-            p,
-            Ordering::AcqRel,
-            Ordering::Acquire,
-        ) {
-            Ok(_) => Ok(()),
-            // SAFETY: `p` came from `Box::into_raw` above and was not published.
-            Err(_) => Err(unsafe { Box::from_raw(p) }),
-        }
-    }
-
-    /// Takes the value, if any.
-    pub fn take(&self) -> Option<Box<T>> {
-        let p = self.ptr.swap(std::ptr::null_mut(), Ordering::AcqRel);
-        // SAFETY: a non-null pointer here was published by `put` from `Box::into_raw` and the
-        // swap gave this caller exclusive ownership.
-        (!p.is_null()).then(|| unsafe { Box::from_raw(p) })
-    }
-
-    /// Whether a value is waiting.
-    pub fn is_occupied(&self) -> bool {
-        !self.ptr.load(Ordering::Acquire).is_null()
-    }
-}
-
-impl<T> Drop for Mailbox<T> {
-    fn drop(&mut self) {
-        drop(self.take());
-    }
-}
-
-// SAFETY: the mailbox hands a `Box<T>` from one thread to another; `T: Send` suffices.
-unsafe impl<T: Send> Send for Mailbox<T> {}
-// SAFETY: all access goes through the atomic pointer; ownership moves with the swap.
-unsafe impl<T: Send> Sync for Mailbox<T> {}
 
 #[cfg(test)]
 mod tests {

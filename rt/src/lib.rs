@@ -12,9 +12,12 @@
 //! * [`notify`]: systemd's notify protocol over a Unix datagram socket (no libsystemd), the
 //!   watchdog interval and the [`notify::WatchdogGate`] that pings only while the loop advances.
 //! * [`signals`]: SIGTERM / SIGINT / SIGHUP as flags, one handler for every binary.
+//! * [`cells`]: the lock-free cells between threads: a sequence-locked value ([`cells::SeqCell`])
+//!   and a single-slot mailbox ([`cells::Mailbox`]), model-checked with `loom`.
 //!
 //! See `rt/README.md`.
 
+pub mod cells;
 pub mod notify;
 pub mod period;
 pub mod rtlog;

@@ -1,0 +1,1 @@
+//! Nothing but the loom model tests in `tests/` (see Cargo.toml).
