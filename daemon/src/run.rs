@@ -792,10 +792,20 @@ pub const WATCH_STREAMER: usize = 1;
 /// The slot of the inference worker.
 pub const WATCH_INFERENCE: usize = 2;
 
-/// How often the idle inference worker looks for a staged tick around the time one is due
-/// (from the deadline the next tick is expected at, for one period), and otherwise.
-const INFER_POLL_DUE: Duration = Duration::from_micros(100);
+/// How often the inference worker looks for a staged tick when none is due (before the first,
+/// or after a long gap).
 const INFER_POLL_IDLE: Duration = Duration::from_millis(1);
+
+/// How long before a deadline the inference worker wakes to wait for that tick, beyond the loop's
+/// own spin margin: its timer fires while the loop still sleeps (a wake-up on the loop's CPU at
+/// the deadline made the loop 11–13 µs late at p99, bench/README.md), and from then on it
+/// busy-polls the ring, so the staged tick is taken the moment the loop lets go of the CPU.
+const INFER_LEAD: Duration = Duration::from_micros(100);
+
+/// How long after a deadline the worker busy-polls for its tick (the loop stages within
+/// ~0.1–0.3 ms: bench/README.md, "non-inference"); after that it looks every
+/// [`INFER_POLL_IDLE`] until half a period has passed.
+const INFER_SPIN_AFTER: Duration = Duration::from_millis(2);
 
 /// The worker's RT settings: the loop's CPU affinity, and SCHED_FIFO one priority below the
 /// loop's when the loop runs under SCHED_FIFO above 1 (else the default policy), so that the
@@ -813,25 +823,29 @@ fn worker_rt(rt: &awm_rt::sched::RtConfig) -> awm_rt::sched::RtConfig {
 
 /// The inference worker: takes each staged tick from the loop thread, runs the graphs, hands
 /// the chunk straight to the streamer ([`ChunkSlot`]) and gives the [`Inference`] back. The
-/// only thread of `awmd` whose work allocates after warm-up (the engines' runs). It polls for
-/// work rather than being woken, so that the loop thread makes no system call to hand over.
+/// only thread of `awmd` whose work allocates after warm-up (the engines' runs). It is not woken
+/// (that would cost the loop a system call): it sleeps until `lead_ns` before the next deadline
+/// of the loop's grid, then polls the ring until the tick arrives or half a period has passed
+/// (busy for [`INFER_SPIN_AFTER`], then every [`INFER_POLL_IDLE`]; a skipped tick costs
+/// at most that much spinning).
 fn inference_worker(
     sh: &Shared,
     period_ns: u64,
+    lead_ns: u64,
     mut staged: rtrb::Consumer<Box<Inference>>,
     mut done: rtrb::Producer<Box<Inference>>,
 ) {
     awm_core::c_alloc::watch_this_thread(WATCH_INFERENCE);
     let clock = MonotonicClock;
-    // The deadline from which the next staged tick is expected.
-    let mut due: Option<Timestamp> = None;
+    // A deadline of the loop's grid (the last tick run), once known.
+    let mut grid: Option<Timestamp> = None;
     while !sh.stop.load(Ordering::Relaxed) {
         match staged.pop() {
             Ok(mut inf) => {
                 inf.run(&clock, &clock, |chunk, obs, deadline| {
                     sh.chunk.write(chunk, obs, deadline)
                 });
-                due = Some(inf.deadline().add_nanos(period_ns));
+                grid = Some(inf.deadline());
                 let mut back = inf;
                 // The loop stages only while it holds the inference, so `done` is empty.
                 while let Err(rtrb::PushError::Full(x)) = done.push(back) {
@@ -841,12 +855,31 @@ fn inference_worker(
             }
             Err(_) => {
                 let now = MonotonicClock::now();
-                let nap = match due {
-                    Some(t) if now < t => Duration::from_nanos(t.since(now)),
-                    Some(t) if now.since(t) < period_ns => INFER_POLL_DUE,
-                    _ => INFER_POLL_IDLE,
+                let Some(g) = grid else {
+                    std::thread::sleep(INFER_POLL_IDLE);
+                    continue;
                 };
-                std::thread::sleep(nap);
+                // The latest deadline of the grid at or before now, and the next one.
+                let k = now.since(g) / period_ns.max(1);
+                let last = g.add_nanos(k * period_ns);
+                let next = last.add_nanos(period_ns);
+                let since = now.since(last);
+                if last > g && since < INFER_SPIN_AFTER.as_nanos() as u64 {
+                    // Just after a deadline whose tick has not come yet: keep looking.
+                    std::hint::spin_loop();
+                } else if last > g && since < period_ns / 2 {
+                    // The loop is late staging it (or skips this tick): look now and then.
+                    std::thread::sleep(INFER_POLL_IDLE);
+                } else {
+                    let wake = Timestamp(next.nanos().saturating_sub(lead_ns));
+                    if wake > now {
+                        std::thread::sleep(Duration::from_nanos(wake.since(now)));
+                    }
+                    // Then spin until the tick of `next` arrives (the branch above).
+                    while MonotonicClock::now() < next && staged.is_empty() {
+                        std::hint::spin_loop();
+                    }
+                }
             }
         }
     }
@@ -900,13 +933,15 @@ fn control_loop(
     let (mut to_worker, staged) = rtrb::RingBuffer::<Box<Inference>>::new(1);
     let (done, mut from_worker) = rtrb::RingBuffer::<Box<Inference>>::new(1);
     let wrt = worker_rt(&cfg.rt);
+    let lead_ns = (u64::from(cfg.rt.spin_before_deadline_us) * 1000)
+        .saturating_add(INFER_LEAD.as_nanos() as u64);
     std::thread::scope(|scope| {
         let worker = std::thread::Builder::new()
             .name("awm-infer".into())
             .spawn_scoped(scope, move || {
                 let rep = apply_rt(&wrt);
                 tracing::info!(rt = %rep.to_string().replace('\n', "; "), "RT settings of the inference worker");
-                inference_worker(sh, period_ns, staged, done);
+                inference_worker(sh, period_ns, lead_ns, staged, done);
             });
         if let Err(e) = worker {
             let _ = started.send(Err(format!("spawning thread awm-infer: {e}")));
