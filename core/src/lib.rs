@@ -5,10 +5,13 @@
 //!   an image with the audio window it belongs to.
 //! * [`alloc_count`]: a counting global allocator for tests that prove a hot path allocates nothing.
 //! * [`c_alloc`]: a counting C allocator (`malloc` interposer) that sees C and C++ allocations too.
+//! * [`counters`]: [`counters!`], a struct of shared atomic counters and its plain snapshot,
+//!   declared once (lock- and allocation-free on the writers' side).
 
 pub mod alloc_count;
 pub mod c_alloc;
 pub mod clock;
+pub mod counters;
 pub mod geom;
 
 pub use clock::{Clock, MonotonicClock, Timestamp};
