@@ -37,7 +37,7 @@
 //! (system exclusive, clock, program change, ...) are counted, never an error.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 use crossbeam_queue::ArrayQueue;
@@ -142,32 +142,24 @@ pub struct TimedEvent {
     pub msg: Message,
 }
 
-/// What an input has seen, counted since it was created.
-#[derive(Debug, Default)]
-struct Counters {
-    received: AtomicU64,
-    queued: AtomicU64,
-    dropped_full: AtomicU64,
-    unused: AtomicU64,
-    out_of_range: AtomicU64,
-    malformed: AtomicU64,
-}
-
-/// A snapshot of an input's counters.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct InputStats {
-    /// Messages handed to [`EventSender::send_raw`].
-    pub received: u64,
-    /// Events put into the queue.
-    pub queued: u64,
-    /// Events lost because the queue was full (the loop did not drain it).
-    pub dropped_full: u64,
-    /// Messages the roll does not read.
-    pub unused: u64,
-    /// Notes outside the 88 keys.
-    pub out_of_range: u64,
-    /// Malformed messages.
-    pub malformed: u64,
+awm_core::counters! {
+    /// What an input has seen, counted since it was created.
+    struct Counters {
+        /// Messages handed to [`EventSender::send_raw`].
+        received: u64,
+        /// Events put into the queue.
+        queued: u64,
+        /// Events lost because the queue was full (the loop did not drain it).
+        dropped_full: u64,
+        /// Messages the roll does not read.
+        unused: u64,
+        /// Notes outside the 88 keys.
+        out_of_range: u64,
+        /// Malformed messages.
+        malformed: u64,
+    }
+    /// A snapshot of an input's counters.
+    pub struct InputStats;
 }
 
 /// The producing end: the port's callback owns it.
@@ -203,18 +195,6 @@ pub fn event_channel(capacity: usize) -> (EventSender, EventReceiver) {
     )
 }
 
-fn snapshot(c: &Counters) -> InputStats {
-    let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
-    InputStats {
-        received: g(&c.received),
-        queued: g(&c.queued),
-        dropped_full: g(&c.dropped_full),
-        unused: g(&c.unused),
-        out_of_range: g(&c.out_of_range),
-        malformed: g(&c.malformed),
-    }
-}
-
 impl EventSender {
     /// Parses `bytes` and queues the event at time `t` (seconds since the origin). Never blocks
     /// or allocates; what cannot be queued is counted.
@@ -246,14 +226,14 @@ impl EventSender {
 
     /// The input's counters.
     pub fn stats(&self) -> InputStats {
-        snapshot(&self.counters)
+        self.counters.counts()
     }
 }
 
 impl EventReceiver {
     /// The input's counters.
     pub fn stats(&self) -> InputStats {
-        snapshot(&self.counters)
+        self.counters.counts()
     }
 
     /// The next event whose step is at most `step` (events arrive in time order; one that belongs
