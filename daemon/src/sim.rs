@@ -153,42 +153,124 @@ pub trait World {
     }
 }
 
-impl<W: World + ?Sized> World for &mut W {
+/// A [`World`] made of another one, the wrapped world, that changes only some of its calls:
+/// every method defaults to the wrapped world's, so an implementation states only what it
+/// changes (records, corrupts, withholds) and every [`WorldWrapper`] is a [`World`] through the
+/// blanket impl below. The methods mean what [`World`]'s of the same name mean; an override
+/// reaches the wrapped world through [`WorldWrapper::wrapped_mut`].
+///
+/// Where both traits are in scope, a call such as `w.audio(..)` on a wrapper is ambiguous: write
+/// `World::audio(&mut w, ..)`.
+pub trait WorldWrapper {
+    /// The wrapped world.
+    type Inner: World + ?Sized;
+
+    /// The wrapped world.
+    fn wrapped(&self) -> &Self::Inner;
+
+    /// The wrapped world, mutably.
+    fn wrapped_mut(&mut self) -> &mut Self::Inner;
+
+    /// [`World::audio_rate`]; default: the wrapped world's.
     fn audio_rate(&self) -> u32 {
-        (**self).audio_rate()
+        self.wrapped().audio_rate()
+    }
+    /// [`World::audio`]; default: the wrapped world's.
+    fn audio(&mut self, first: u64, out: &mut [f32]) -> Result<(), WorldError> {
+        self.wrapped_mut().audio(first, out)
+    }
+    /// [`World::camera_size`]; default: the wrapped world's.
+    fn camera_size(&self) -> (u32, u32) {
+        self.wrapped().camera_size()
+    }
+    /// [`World::camera_period`]; default: the wrapped world's.
+    fn camera_period(&self) -> Duration {
+        self.wrapped().camera_period()
+    }
+    /// [`World::camera`]; default: the wrapped world's.
+    fn camera(&mut self, index: u64, t: Timestamp, rgb: &mut [u8]) -> Result<(), WorldError> {
+        self.wrapped_mut().camera(index, t, rgb)
+    }
+    /// [`World::arm_state`]; default: the wrapped world's.
+    fn arm_state(&mut self, t: Timestamp) -> Option<ArmState> {
+        self.wrapped_mut().arm_state(t)
+    }
+    /// [`World::command`]; default: the wrapped world's.
+    fn command(&mut self, cmd: &TwistCommand) {
+        self.wrapped_mut().command(cmd)
+    }
+    /// [`World::tick_work`]; default: the wrapped world's.
+    fn tick_work(&mut self, index: u64, deadline: Timestamp, ran_pipeline: bool) -> Duration {
+        self.wrapped_mut().tick_work(index, deadline, ran_pipeline)
+    }
+    /// [`World::telemetry`]; default: the wrapped world's.
+    fn telemetry(&mut self, t: &Telemetry) {
+        self.wrapped_mut().telemetry(t)
+    }
+    /// [`World::tick_output`]; default: the wrapped world's.
+    fn tick_output(&mut self, tick: &TickView<'_>) {
+        self.wrapped_mut().tick_output(tick)
+    }
+    /// [`World::finished`]; default: the wrapped world's.
+    fn finished(&self) -> bool {
+        self.wrapped().finished()
+    }
+    /// [`World::replace_chunk`]; default: the wrapped world's.
+    fn replace_chunk(&mut self, index: u64, chunk: &mut [f32]) {
+        self.wrapped_mut().replace_chunk(index, chunk)
+    }
+}
+
+/// Every [`WorldWrapper`] is a [`World`]: each call goes to the wrapper's method of the same name.
+impl<T: WorldWrapper> World for T {
+    fn audio_rate(&self) -> u32 {
+        WorldWrapper::audio_rate(self)
     }
     fn audio(&mut self, first: u64, out: &mut [f32]) -> Result<(), WorldError> {
-        (**self).audio(first, out)
+        WorldWrapper::audio(self, first, out)
     }
     fn camera_size(&self) -> (u32, u32) {
-        (**self).camera_size()
+        WorldWrapper::camera_size(self)
     }
     fn camera_period(&self) -> Duration {
-        (**self).camera_period()
+        WorldWrapper::camera_period(self)
     }
     fn camera(&mut self, index: u64, t: Timestamp, rgb: &mut [u8]) -> Result<(), WorldError> {
-        (**self).camera(index, t, rgb)
+        WorldWrapper::camera(self, index, t, rgb)
     }
     fn arm_state(&mut self, t: Timestamp) -> Option<ArmState> {
-        (**self).arm_state(t)
+        WorldWrapper::arm_state(self, t)
     }
     fn command(&mut self, cmd: &TwistCommand) {
-        (**self).command(cmd)
+        WorldWrapper::command(self, cmd)
     }
     fn tick_work(&mut self, index: u64, deadline: Timestamp, ran_pipeline: bool) -> Duration {
-        (**self).tick_work(index, deadline, ran_pipeline)
+        WorldWrapper::tick_work(self, index, deadline, ran_pipeline)
     }
     fn telemetry(&mut self, t: &Telemetry) {
-        (**self).telemetry(t)
+        WorldWrapper::telemetry(self, t)
     }
     fn tick_output(&mut self, tick: &TickView<'_>) {
-        (**self).tick_output(tick)
+        WorldWrapper::tick_output(self, tick)
     }
     fn finished(&self) -> bool {
-        (**self).finished()
+        WorldWrapper::finished(self)
     }
     fn replace_chunk(&mut self, index: u64, chunk: &mut [f32]) {
-        (**self).replace_chunk(index, chunk)
+        WorldWrapper::replace_chunk(self, index, chunk)
+    }
+}
+
+/// A borrowed world is the world itself: every call forwarded. (A `World for &mut W` impl of its
+/// own would overlap the blanket impl above, as a downstream crate may make `&mut` of its own type
+/// a [`WorldWrapper`].)
+impl<W: World + ?Sized> WorldWrapper for &mut W {
+    type Inner = W;
+    fn wrapped(&self) -> &W {
+        self
+    }
+    fn wrapped_mut(&mut self) -> &mut W {
+        self
     }
 }
 
@@ -556,7 +638,7 @@ impl VirtualRunner {
         let cfg = &self.cfg;
         let seed = opts.seed.unwrap_or(cfg.pipeline.seed);
         self.core.reset(seed);
-        let rate = world.audio_rate();
+        let rate = World::audio_rate(&*world);
         let AudioChain {
             ring: mut ring_tx,
             mut worker,
@@ -569,8 +651,9 @@ impl VirtualRunner {
             mut tensor,
             ..
         } = camera_chain(&self.sensors)?;
-        let (cam_w, cam_h) = world.camera_size();
-        let cam_period_ns = u64::try_from(world.camera_period().as_nanos()).unwrap_or(u64::MAX);
+        let (cam_w, cam_h) = World::camera_size(&*world);
+        let cam_period_ns =
+            u64::try_from(World::camera_period(&*world).as_nanos()).unwrap_or(u64::MAX);
         if cam_period_ns == 0 {
             return Err(SimError::Options("World::camera_period() is zero".into()));
         }
@@ -660,7 +743,7 @@ impl VirtualRunner {
                 });
                 report.end = wake.deadline;
             }
-            if done >= opts.ticks || world.finished() {
+            if done >= opts.ticks || World::finished(&*world) {
                 break;
             }
             // Its ready time is `free_at` ≤ `next_tick`: handed over before the loop wakes again.
