@@ -15,17 +15,15 @@
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::time::Duration;
 
 use anyhow::{Context, Result};
 use awm_audio::npy::write_npy_f32;
 use awm_audio::{FbankConfig, Frontend};
-use awm_core::Timestamp;
 use awm_daemon::config::DaemonConfig;
-use awm_daemon::sim::{TickView, World, WorldError};
+use awm_daemon::sim::{TickView, World, WorldError, WorldWrapper};
 use awm_daemon::tick::normaliser;
 use awm_daemon::water::WaterWorld;
-use awm_ipc::{ArmState, Telemetry, TwistCommand};
+use awm_ipc::TwistCommand;
 use serde_json::json;
 
 /// A [`WaterWorld`] that keeps what a recording needs.
@@ -123,26 +121,19 @@ pub fn scene_json(w: &WaterWorld) -> serde_json::Value {
     })
 }
 
-impl World for RecordingWorld {
-    fn audio_rate(&self) -> u32 {
-        self.inner.audio_rate()
+/// Records the audio, the timeline and the predictions; the rest is the water world's.
+impl WorldWrapper for RecordingWorld {
+    type Inner = WaterWorld;
+    fn wrapped(&self) -> &WaterWorld {
+        &self.inner
+    }
+    fn wrapped_mut(&mut self) -> &mut WaterWorld {
+        &mut self.inner
     }
     fn audio(&mut self, first: u64, out: &mut [f32]) -> Result<(), WorldError> {
         self.inner.audio(first, out)?;
         self.audio.extend_from_slice(out);
         Ok(())
-    }
-    fn camera_size(&self) -> (u32, u32) {
-        self.inner.camera_size()
-    }
-    fn camera_period(&self) -> Duration {
-        self.inner.camera_period()
-    }
-    fn camera(&mut self, index: u64, t: Timestamp, rgb: &mut [u8]) -> Result<(), WorldError> {
-        self.inner.camera(index, t, rgb)
-    }
-    fn arm_state(&mut self, t: Timestamp) -> Option<ArmState> {
-        self.inner.arm_state(t)
     }
     fn command(&mut self, cmd: &TwistCommand) {
         self.inner.command(cmd);
@@ -168,12 +159,6 @@ impl World for RecordingWorld {
             p[2]
         );
     }
-    fn tick_work(&mut self, index: u64, deadline: Timestamp, ran_pipeline: bool) -> Duration {
-        self.inner.tick_work(index, deadline, ran_pipeline)
-    }
-    fn telemetry(&mut self, t: &Telemetry) {
-        self.inner.telemetry(t)
-    }
     fn tick_output(&mut self, tick: &TickView<'_>) {
         if !tick.index.is_multiple_of(self.every) {
             return;
@@ -190,11 +175,5 @@ impl World for RecordingWorld {
             tick.deadline.0 as f64 * 1e-9,
             tick.frames_written
         );
-    }
-    fn replace_chunk(&mut self, index: u64, chunk: &mut [f32]) {
-        self.inner.replace_chunk(index, chunk)
-    }
-    fn finished(&self) -> bool {
-        self.inner.finished()
     }
 }

@@ -20,13 +20,12 @@
 //! without it.
 
 use std::path::Path;
-use std::time::Duration;
 
 use anyhow::{Context, Result};
 use awm_core::Timestamp;
-use awm_daemon::sim::{TickView, World, WorldError};
+use awm_daemon::sim::{TickView, World, WorldError, WorldWrapper};
 use awm_daemon::water::WaterWorld;
-use awm_ipc::{ArmState, Telemetry, TwistCommand};
+use awm_ipc::{ArmState, TwistCommand};
 use awm_water::dataset::{
     self, DemoConfig, EarlyRelease, EpisodeData, EpisodeSummary, LateRelease,
 };
@@ -94,7 +93,7 @@ impl RelabelWorld {
         // t = 0, is recorded here (rendering is a pure function of the state).
         let (w, h) = me.inner.camera_size();
         let mut rgb = vec![0u8; w as usize * h as usize * 3];
-        me.camera(0, Timestamp(0), &mut rgb)?;
+        World::camera(&mut me, 0, Timestamp(0), &mut rgb)?;
         Ok(me)
     }
 
@@ -146,20 +145,19 @@ pub fn write(root: &Path, cfg: &DemoConfig, i: usize, d: &EpisodeData) -> Result
     })
 }
 
-impl World for RelabelWorld {
-    fn audio_rate(&self) -> u32 {
-        self.inner.audio_rate()
+/// Records the episode; the rest is the water world's.
+impl WorldWrapper for RelabelWorld {
+    type Inner = WaterWorld;
+    fn wrapped(&self) -> &WaterWorld {
+        &self.inner
+    }
+    fn wrapped_mut(&mut self) -> &mut WaterWorld {
+        &mut self.inner
     }
     fn audio(&mut self, first: u64, out: &mut [f32]) -> Result<(), WorldError> {
         self.inner.audio(first, out)?;
         self.d.audio.extend_from_slice(out);
         Ok(())
-    }
-    fn camera_size(&self) -> (u32, u32) {
-        self.inner.camera_size()
-    }
-    fn camera_period(&self) -> Duration {
-        self.inner.camera_period()
     }
     fn camera(&mut self, index: u64, t: Timestamp, rgb: &mut [u8]) -> Result<(), WorldError> {
         self.inner.camera(index, t, rgb)?;
@@ -202,12 +200,6 @@ impl World for RelabelWorld {
             .extend(self.inner.twist().to_array().map(|v| v as f32));
         self.d.cycles += 1;
     }
-    fn tick_work(&mut self, index: u64, deadline: Timestamp, ran_pipeline: bool) -> Duration {
-        self.inner.tick_work(index, deadline, ran_pipeline)
-    }
-    fn telemetry(&mut self, t: &Telemetry) {
-        self.inner.telemetry(t)
-    }
     fn tick_output(&mut self, tick: &TickView<'_>) {
         let Ok(i) = usize::try_from(tick.index) else {
             return;
@@ -218,11 +210,5 @@ impl World for RelabelWorld {
         {
             dst.copy_from_slice(a);
         }
-    }
-    fn replace_chunk(&mut self, index: u64, chunk: &mut [f32]) {
-        self.inner.replace_chunk(index, chunk)
-    }
-    fn finished(&self) -> bool {
-        self.inner.finished()
     }
 }
