@@ -6,13 +6,12 @@
 //! come back afterwards. Before the fix the NaNs silently became frames at the log floor and
 //! every one of these ticks ran the policy on them.
 
-use std::time::Duration;
-
 use awm_core::Timestamp;
 use awm_daemon::config::DaemonConfig;
-use awm_daemon::sim::{DefaultWorld, VirtualOptions, VirtualRunner, World, WorldError};
+use awm_daemon::sim::{
+    DefaultWorld, VirtualOptions, VirtualRunner, World, WorldError, WorldWrapper,
+};
 use awm_daemon::tick::TickOutcome;
-use awm_ipc::{ArmState, TwistCommand};
 
 /// The default world with samples `[from, to)` replaced by NaN / +Inf / -Inf.
 struct NanWorld {
@@ -21,9 +20,13 @@ struct NanWorld {
     to: u64,
 }
 
-impl World for NanWorld {
-    fn audio_rate(&self) -> u32 {
-        self.inner.audio_rate()
+impl WorldWrapper for NanWorld {
+    type Inner = DefaultWorld;
+    fn wrapped(&self) -> &DefaultWorld {
+        &self.inner
+    }
+    fn wrapped_mut(&mut self) -> &mut DefaultWorld {
+        &mut self.inner
     }
     fn audio(&mut self, first: u64, out: &mut [f32]) -> Result<(), WorldError> {
         self.inner.audio(first, out)?;
@@ -38,21 +41,6 @@ impl World for NanWorld {
             }
         }
         Ok(())
-    }
-    fn camera_size(&self) -> (u32, u32) {
-        self.inner.camera_size()
-    }
-    fn camera_period(&self) -> Duration {
-        self.inner.camera_period()
-    }
-    fn camera(&mut self, index: u64, t: Timestamp, rgb: &mut [u8]) -> Result<(), WorldError> {
-        self.inner.camera(index, t, rgb)
-    }
-    fn arm_state(&mut self, t: Timestamp) -> Option<ArmState> {
-        self.inner.arm_state(t)
-    }
-    fn command(&mut self, cmd: &TwistCommand) {
-        self.inner.command(cmd);
     }
 }
 

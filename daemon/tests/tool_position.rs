@@ -3,15 +3,13 @@
 //! none fresh enough (`control.arm_state_max_age_ms`). Virtual time, tract, the realtime bundle
 //! with its `policy_obs` replaced by a graph that declares `tool_position`.
 
-use std::time::Duration;
-
 use awm_core::Timestamp;
 use awm_daemon::config::DaemonConfig;
 use awm_daemon::sim::{
-    DefaultWorld, VirtualOptions, VirtualReport, VirtualRunner, World, WorldError,
+    DefaultWorld, VirtualOptions, VirtualReport, VirtualRunner, World, WorldWrapper,
 };
 use awm_daemon::tick::TickOutcome;
-use awm_ipc::{ArmState, TwistCommand};
+use awm_ipc::ArmState;
 
 mod common;
 
@@ -22,21 +20,13 @@ struct ArmUntil {
     last: Option<Timestamp>,
 }
 
-impl World for ArmUntil {
-    fn audio_rate(&self) -> u32 {
-        self.inner.audio_rate()
+impl WorldWrapper for ArmUntil {
+    type Inner = DefaultWorld;
+    fn wrapped(&self) -> &DefaultWorld {
+        &self.inner
     }
-    fn audio(&mut self, first: u64, out: &mut [f32]) -> Result<(), WorldError> {
-        self.inner.audio(first, out)
-    }
-    fn camera_size(&self) -> (u32, u32) {
-        self.inner.camera_size()
-    }
-    fn camera_period(&self) -> Duration {
-        self.inner.camera_period()
-    }
-    fn camera(&mut self, index: u64, t: Timestamp, rgb: &mut [u8]) -> Result<(), WorldError> {
-        self.inner.camera(index, t, rgb)
+    fn wrapped_mut(&mut self) -> &mut DefaultWorld {
+        &mut self.inner
     }
     fn arm_state(&mut self, t: Timestamp) -> Option<ArmState> {
         let s = self.inner.arm_state(t);
@@ -45,9 +35,6 @@ impl World for ArmUntil {
         }
         self.last = Some(t);
         s
-    }
-    fn command(&mut self, cmd: &TwistCommand) {
-        self.inner.command(cmd)
     }
 }
 
