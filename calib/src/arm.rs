@@ -9,6 +9,8 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use awm_core::Frame;
+
 use crate::CalibError;
 
 /// `[arm]`: limits (required), workspace box (optional) and frames (optional, identity).
@@ -74,16 +76,6 @@ fn default_lookahead() -> f64 {
     0.25
 }
 
-/// A named frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ArmFrame {
-    /// The arm's base frame.
-    Base,
-    /// The tool frame (rotates with the measured tool orientation).
-    Tool,
-}
-
 /// `twist_arm = R_arm←policy · (R_calib · twist_policy)`, with the lever arm applied in the
 /// policy frame. The arm frame itself is the daemon's `command.frame`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -91,7 +83,7 @@ pub enum ArmFrame {
 pub struct ArmFrames {
     /// The frame the policy's twist refers to (after the calibration rotation).
     #[serde(default = "default_policy_frame")]
-    pub policy: ArmFrame,
+    pub policy: Frame,
     /// Rotation from the policy's own axes into `policy`, unit quaternion `[x, y, z, w]`.
     #[serde(default = "identity_xyzw")]
     pub calib_rotation_xyzw: [f64; 4],
@@ -100,8 +92,8 @@ pub struct ArmFrames {
     pub lever_arm_m: [f64; 3],
 }
 
-fn default_policy_frame() -> ArmFrame {
-    ArmFrame::Tool
+fn default_policy_frame() -> Frame {
+    Frame::Tool
 }
 
 fn identity_xyzw() -> [f64; 4] {

@@ -4,9 +4,10 @@
 use std::path::{Path, PathBuf};
 
 use awm_calib::{
-    ArmBoxMode, ArmCalibration, ArmFrame, ArmFrames, ArmLimits, ArmWorkspace, CalibError,
-    CalibrationFile, load_arm,
+    ArmBoxMode, ArmCalibration, ArmFrames, ArmLimits, ArmWorkspace, CalibError, CalibrationFile,
+    load_arm,
 };
+use awm_core::Frame;
 
 fn bundled() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("arm/kinova_gen3.toml")
@@ -26,7 +27,7 @@ fn sample() -> ArmCalibration {
             target_lookahead_s: 0.1,
         }),
         frames: ArmFrames {
-            policy: ArmFrame::Base,
+            policy: Frame::Base,
             calib_rotation_xyzw: [
                 0.0,
                 0.0,
@@ -44,7 +45,7 @@ fn the_bundled_arm_file_loads() {
         .unwrap()
         .expect("bundled file has [arm]");
     assert_eq!(arm.limits.max_velocity, [0.05, 0.05, 0.05, 0.1, 0.1, 0.1]);
-    assert_eq!(arm.frames.policy, ArmFrame::Tool);
+    assert_eq!(arm.frames.policy, Frame::Tool);
     let w = arm.workspace.unwrap();
     assert_eq!(w.mode, ArmBoxMode::Clip);
     // The box contains the mock arm's start pose and the origin.

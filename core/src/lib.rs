@@ -7,14 +7,17 @@
 //! * [`c_alloc`]: a counting C allocator (`malloc` interposer) that sees C and C++ allocations too.
 //! * [`counters`]: [`counters!`], a struct of shared atomic counters and its plain snapshot,
 //!   declared once (lock- and allocation-free on the writers' side).
+//! * [`frame`]: [`Frame`], the tool or base frame of a twist, one definition from config to wire.
 
 pub mod alloc_count;
 pub mod c_alloc;
 pub mod clock;
 pub mod counters;
+pub mod frame;
 pub mod geom;
 
 pub use clock::{Clock, MonotonicClock, Timestamp};
+pub use frame::Frame;
 
 /// An error and its chain of causes as one line, `outer: cause: cause`, leaving out a cause whose
 /// text the line already holds (library errors here print their cause in their own message and

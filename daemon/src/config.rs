@@ -7,7 +7,9 @@ use std::path::{Path, PathBuf};
 use awm_audio::device::{DeviceConfig, DeviceFormat};
 use awm_audio::frontend::LevelWatch;
 use awm_audio::source::Pacing;
-use awm_calib::{ArmBoxMode, ArmCalibration, ArmFrame, ArmFrames, ArmLimits, ArmWorkspace};
+use awm_calib::{ArmBoxMode, ArmCalibration, ArmFrames, ArmLimits, ArmWorkspace};
+/// The frame of the published twist (`[command] frame`) and of the arm calibration: awm-core's.
+pub use awm_core::Frame;
 use awm_camera::PixelFormat;
 use awm_onnx::PipelineConfig;
 use awm_streamer::{OnStall, StreamerConfig};
@@ -305,15 +307,6 @@ pub struct ControlToml {
     pub arm_state_max_age_ms: u64,
 }
 
-/// Frame of the published twist (and of the streamer's arm side).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum TwistFrame {
-    /// Tool frame.
-    Tool,
-    /// Base frame.
-    Base,
-}
 
 /// What the streamer does while the control loop owes it a chunk (a tick overran its period,
 /// or skipped).
@@ -334,7 +327,7 @@ pub enum OverrunPolicy {
 pub struct CommandToml {
     /// Frame of the published `TwistCommand`.
     #[serde(default = "default_frame")]
-    pub frame: TwistFrame,
+    pub frame: Frame,
     /// Zero twists published on shutdown.
     #[serde(default = "default_stop_repeats")]
     pub stop_repeats: u32,
@@ -565,8 +558,8 @@ fn default_camera_max_age_ms() -> u64 {
 fn default_arm_state_max_age_ms() -> u64 {
     100
 }
-fn default_frame() -> TwistFrame {
-    TwistFrame::Tool
+fn default_frame() -> Frame {
+    Frame::Tool
 }
 fn default_stop_repeats() -> u32 {
     5
@@ -611,19 +604,13 @@ pub fn builtin_arm() -> ArmCalibration {
         },
         workspace: None,
         frames: ArmFrames {
-            policy: ArmFrame::Tool,
+            policy: Frame::Tool,
             calib_rotation_xyzw: k.frames.calib_rotation_xyzw,
             lever_arm_m: k.frames.lever_arm_m,
         },
     }
 }
 
-fn streamer_frame(f: ArmFrame) -> awm_streamer::Frame {
-    match f {
-        ArmFrame::Base => awm_streamer::Frame::Base,
-        ArmFrame::Tool => awm_streamer::Frame::Tool,
-    }
-}
 
 impl DaemonConfig {
     /// Reads and validates `path`.
@@ -1124,11 +1111,8 @@ impl DaemonConfig {
                 },
                 target_lookahead_s: w.target_lookahead_s,
             });
-        s.frames.policy = streamer_frame(a.frames.policy);
-        s.frames.arm = match self.command.frame {
-            TwistFrame::Tool => awm_streamer::Frame::Tool,
-            TwistFrame::Base => awm_streamer::Frame::Base,
-        };
+        s.frames.policy = a.frames.policy;
+        s.frames.arm = self.command.frame;
         s.frames.calib_rotation_xyzw = a.frames.calib_rotation_xyzw;
         s.frames.lever_arm_m = a.frames.lever_arm_m;
         s.stall.on_stall = OnStall::HoldLast;
@@ -1200,7 +1184,7 @@ mod tests {
             })
         );
         assert!(c.pipeline.model_dir.exists());
-        assert_eq!(c.command.frame, TwistFrame::Tool);
+        assert_eq!(c.command.frame, Frame::Tool);
         assert_eq!(c.rt, RtConfig::default());
     }
 

@@ -10,7 +10,7 @@ use awm_core::{Clock, Timestamp};
 use awm_ipc::{ArmState, Frame, TELEMETRY_SKIPS, TELEMETRY_STAGES, Telemetry, TwistCommand};
 use awm_streamer::{ArmFeedback, ChunkRejected, Streamer, StreamerError, Twist};
 
-use crate::config::{DaemonConfig, OverrunPolicy, TwistFrame};
+use crate::config::{DaemonConfig, OverrunPolicy};
 use crate::tick::{STAGE_PUBLISH, STAGE_SMOOTH, TickReport};
 pub use awm_rt::cells::Mailbox;
 use awm_rt::cells::SeqCell;
@@ -254,12 +254,6 @@ pub struct StreamStats {
     pub max_gap_ns: u64,
 }
 
-fn ipc_frame(f: TwistFrame) -> Frame {
-    match f {
-        TwistFrame::Tool => Frame::Tool,
-        TwistFrame::Base => Frame::Base,
-    }
-}
 
 impl StreamCore {
     /// A streamer side for `cfg` (allocates).
@@ -269,7 +263,7 @@ impl StreamCore {
         Ok(Self {
             settings,
             loop_period_ns: cfg.control.period_ms * 1_000_000,
-            frame: ipc_frame(cfg.command.frame),
+            frame: cfg.command.frame,
             steps,
             chunk: vec![0.0; MAX_CHUNK].into_boxed_slice(),
             last_seq: 0,

@@ -164,15 +164,9 @@ macro_rules! wire_enum {
     };
 }
 
-wire_enum! {
-    /// The frame a [`TwistCommand`] is expressed in.
-    Frame {
-        /// The tool (end-effector) frame.
-        Tool = 1,
-        /// The robot base frame.
-        Base = 2,
-    }
-}
+/// The frame a [`TwistCommand`] is expressed in (wire values `Tool` = 1, `Base` = 2): awm-core's,
+/// the one definition the config, the calibration and the streamer use too.
+pub use awm_core::Frame;
 
 // ---------------------------------------------------------------------------------------------
 

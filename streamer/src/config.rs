@@ -145,15 +145,8 @@ pub enum BoxMode {
     Clip,
 }
 
-/// A named frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Frame {
-    /// The arm's base frame.
-    Base,
-    /// The tool frame (rotates with the measured tool orientation).
-    Tool,
-}
+/// The frame of the policy's actions and of the arm's commands: awm-core's one definition.
+pub use awm_core::Frame;
 
 /// Frames: `twist_arm = R_arm←ref · (R_calib · twist_policy)`, lever arm applied in `ref`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
