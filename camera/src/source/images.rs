@@ -11,13 +11,12 @@
 //! memory), except that a single-image source decodes once.
 
 use std::path::{Path, PathBuf};
-use std::time::Duration;
 
-use awm_core::Clock;
+use awm_core::Timestamp;
 
-use super::{CameraSource, Pacer, SourceInfo};
+use super::{Capture, FrameRequest, Pacer, Source, SourceInfo};
 use crate::convert::{decode_jpeg_with_origin, decode_png_with_origin};
-use crate::{CameraError, FrameMeta, PixelFormat};
+use crate::{CameraError, PixelFormat};
 
 /// Pacing and looping of an image sequence.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -151,16 +150,17 @@ pub fn resolve_image_spec(spec: &Path) -> Result<Vec<PathBuf>, CameraError> {
 }
 
 /// Plays PNG/JPEG images as a camera.
+pub type ImageSequenceSource = Source<ImageFiles>;
+
+/// The [`Capture`] of an [`ImageSequenceSource`]: the next file decoded when its frame is due.
 #[derive(Debug)]
-pub struct ImageSequenceSource {
+pub struct ImageFiles {
     spec: PathBuf,
     files: Vec<PathBuf>,
     cfg: ImageSequenceConfig,
-    info: SourceInfo,
     pacer: Pacer,
     /// Index of the next file to deliver.
     next: usize,
-    seq: u64,
     /// The decoded image of a single-file source.
     single: Option<Vec<u8>>,
     scratch: Vec<u8>,
@@ -181,49 +181,40 @@ impl ImageSequenceSource {
             fps: pacer.fps(),
             native_format,
         };
-        Ok(Self {
+        let capture = ImageFiles {
             single: (files.len() == 1).then_some(first),
             spec,
             files,
             cfg,
-            info,
             pacer,
             next: 0,
-            seq: 0,
             scratch: Vec::new(),
-        })
+        };
+        Ok(Source::with_capture(info, capture))
     }
 
     /// The files in playback order.
     pub fn files(&self) -> &[PathBuf] {
-        &self.files
+        &self.capture.files
     }
 }
 
-impl CameraSource for ImageSequenceSource {
-    fn info(&self) -> &SourceInfo {
-        &self.info
-    }
-
-    fn next_frame(
-        &mut self,
-        clock: &dyn Clock,
-        timeout: Duration,
-        rgb: &mut Vec<u8>,
-    ) -> Result<Option<FrameMeta>, CameraError> {
+impl Capture for ImageFiles {
+    fn capture(&mut self, req: FrameRequest<'_>) -> Result<Option<Timestamp>, CameraError> {
         if self.next >= self.files.len() {
             if !self.cfg.looped {
                 return Err(CameraError::EndOfStream {
                     spec: self.spec.clone(),
-                    frames: self.seq,
+                    frames: req.seq,
                 });
             }
             self.next = 0;
         }
-        let Some(ts) = self.pacer.wait(clock, timeout) else {
+        let Some(ts) = self.pacer.wait(req.clock, req.timeout) else {
             return Ok(None);
         };
-        let (w, h) = (self.info.width, self.info.height);
+        let (w, h) = (req.info.width, req.info.height);
+        let rgb = req.rgb;
         if let Some(img) = &self.single {
             rgb.resize(img.len(), 0);
             rgb.copy_from_slice(img);
@@ -243,14 +234,7 @@ impl CameraSource for ImageSequenceSource {
             std::mem::swap(rgb, &mut self.scratch);
         }
         self.next += 1;
-        let meta = FrameMeta {
-            ts,
-            seq: self.seq,
-            width: w,
-            height: h,
-        };
-        self.seq += 1;
-        Ok(Some(meta))
+        Ok(Some(ts))
     }
 }
 

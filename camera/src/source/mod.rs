@@ -36,7 +36,8 @@ impl SourceInfo {
 /// A camera: something that delivers RGB8 frames stamped on a [`Clock`].
 ///
 /// The intended use is one thread per source calling [`next_frame`](Self::next_frame) in a loop
-/// and publishing each frame into a [`crate::FrameWriter`].
+/// and publishing each frame into a [`crate::FrameWriter`]. Every source of this crate is a
+/// [`Source`] around a [`Capture`].
 pub trait CameraSource: Send {
     /// What this source delivers.
     fn info(&self) -> &SourceInfo;
@@ -53,17 +54,91 @@ pub trait CameraSource: Send {
     ) -> Result<Option<FrameMeta>, CameraError>;
 }
 
-impl<S: CameraSource + ?Sized> CameraSource for Box<S> {
-    fn info(&self) -> &SourceInfo {
-        (**self).info()
+/// One call for a frame, as a [`Source`] hands it to its [`Capture`].
+pub struct FrameRequest<'a> {
+    /// The clock the frame is stamped on.
+    pub clock: &'a dyn Clock,
+    /// How long to wait for the frame at most.
+    pub timeout: Duration,
+    /// Where the frame goes, as packed RGB8 of `info.rgb_len()` bytes (resize only if it differs).
+    pub rgb: &'a mut Vec<u8>,
+    /// What the source delivers (the frame size).
+    pub info: &'a SourceInfo,
+    /// The sequence number the frame will carry: the frames delivered so far.
+    pub seq: u64,
+}
+
+impl std::fmt::Debug for FrameRequest<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FrameRequest")
+            .field("timeout", &self.timeout)
+            .field("rgb_len", &self.rgb.len())
+            .field("info", self.info)
+            .field("seq", &self.seq)
+            .finish_non_exhaustive()
     }
+}
+
+/// How a [`Source`] takes a frame: the part that differs between a V4L2 device, image files and
+/// the synthetic pattern. A new kind of camera is a new `Capture`.
+pub trait Capture: Send {
+    /// Waits up to `req.timeout` for a frame and writes it into `req.rgb`; returns the time it
+    /// was taken (`req.clock.now()` then), or `None` if there is no frame within the timeout.
+    /// An error delivers no frame.
+    fn capture(&mut self, req: FrameRequest<'_>) -> Result<Option<Timestamp>, CameraError>;
+}
+
+/// A camera source: what every source shares (its [`SourceInfo`], the count of frames delivered,
+/// the stamping of each frame with its time, sequence number and size) around the [`Capture`]
+/// that takes the frames. Frame `n` delivered carries `seq == n` (from 0); calls that deliver no
+/// frame (timeout, error) do not count.
+#[derive(Debug)]
+pub struct Source<C> {
+    info: SourceInfo,
+    seq: u64,
+    pub(crate) capture: C,
+}
+
+impl<C: Capture> Source<C> {
+    /// A source delivering `info`'s frames as `capture` takes them.
+    pub fn with_capture(info: SourceInfo, capture: C) -> Self {
+        Self {
+            info,
+            seq: 0,
+            capture,
+        }
+    }
+}
+
+impl<C: Capture> CameraSource for Source<C> {
+    fn info(&self) -> &SourceInfo {
+        &self.info
+    }
+
     fn next_frame(
         &mut self,
         clock: &dyn Clock,
         timeout: Duration,
         rgb: &mut Vec<u8>,
     ) -> Result<Option<FrameMeta>, CameraError> {
-        (**self).next_frame(clock, timeout, rgb)
+        let req = FrameRequest {
+            clock,
+            timeout,
+            rgb,
+            info: &self.info,
+            seq: self.seq,
+        };
+        let Some(ts) = self.capture.capture(req)? else {
+            return Ok(None);
+        };
+        let meta = FrameMeta {
+            ts,
+            seq: self.seq,
+            width: self.info.width,
+            height: self.info.height,
+        };
+        self.seq += 1;
+        Ok(Some(meta))
     }
 }
 
@@ -155,6 +230,61 @@ impl Pacer {
 mod tests {
     use super::*;
     use awm_core::clock::ManualClock;
+
+    /// Plays back scripted outcomes, recording the sequence number each call was asked for.
+    struct Scripted {
+        outcomes: Vec<Result<Option<Timestamp>, CameraError>>,
+        asked: Vec<u64>,
+    }
+
+    impl Capture for Scripted {
+        fn capture(&mut self, req: FrameRequest<'_>) -> Result<Option<Timestamp>, CameraError> {
+            self.asked.push(req.seq);
+            req.rgb.clear();
+            req.rgb.resize(req.info.rgb_len(), req.seq as u8);
+            self.outcomes.remove(0)
+        }
+    }
+
+    #[test]
+    fn source_stamps_only_the_frames_it_delivers() {
+        let info = SourceInfo {
+            name: "scripted".to_owned(),
+            width: 3,
+            height: 2,
+            fps: None,
+            native_format: PixelFormat::Rgb8,
+        };
+        let outcomes = vec![
+            Ok(None),
+            Ok(Some(Timestamp(50))),
+            Err(CameraError::Unsupported("scripted failure")),
+            Ok(None),
+            Ok(Some(Timestamp(70))),
+        ];
+        let mut src = Source::with_capture(
+            info.clone(),
+            Scripted {
+                outcomes,
+                asked: Vec::new(),
+            },
+        );
+        assert_eq!(src.info(), &info);
+        let clock = ManualClock::new(Timestamp(0));
+        let mut rgb = Vec::new();
+        let mut next =
+            |src: &mut Source<Scripted>| src.next_frame(&clock, Duration::ZERO, &mut rgb);
+        assert_eq!(next(&mut src).unwrap(), None);
+        let m = next(&mut src).unwrap().expect("second call delivers");
+        assert_eq!((m.ts, m.seq, m.width, m.height), (Timestamp(50), 0, 3, 2));
+        assert!(matches!(next(&mut src), Err(CameraError::Unsupported(_))));
+        assert_eq!(next(&mut src).unwrap(), None);
+        let m = next(&mut src).unwrap().expect("fifth call delivers");
+        assert_eq!((m.ts, m.seq, m.width, m.height), (Timestamp(70), 1, 3, 2));
+        assert_eq!(rgb, vec![1u8; 18]);
+        // Only delivered frames advance the number the capture is asked for.
+        assert_eq!(src.capture.asked, [0, 0, 1, 1, 1]);
+    }
 
     #[test]
     fn pacer_on_manual_clock() {

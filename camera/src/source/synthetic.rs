@@ -12,13 +12,11 @@
 //! all three channels equal to byte `k` of `n as u32` (little-endian), so a consumer can read back
 //! which frame it has with [`decode_index`].
 
-use std::time::Duration;
+use awm_core::Timestamp;
 
-use awm_core::Clock;
-
-use super::{CameraSource, Pacer, SourceInfo};
+use super::{Capture, FrameRequest, Pacer, Source, SourceInfo};
 use crate::frame::image_len;
-use crate::{CameraError, FrameMeta, PixelFormat};
+use crate::{CameraError, PixelFormat};
 
 /// Size and rate of the synthetic source.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -87,11 +85,12 @@ pub fn decode_index(rgb: &[u8]) -> Option<u32> {
 }
 
 /// The synthetic source: [`render`]ed frames, one per period.
+pub type SyntheticSource = Source<Pattern>;
+
+/// The [`Capture`] of a [`SyntheticSource`]: frame `seq` [`render`]ed when it is due.
 #[derive(Debug)]
-pub struct SyntheticSource {
-    info: SourceInfo,
+pub struct Pattern {
     pacer: Pacer,
-    seq: u64,
 }
 
 impl SyntheticSource {
@@ -107,44 +106,25 @@ impl SyntheticSource {
             });
         }
         let pacer = Pacer::new(cfg.fps)?;
-        Ok(Self {
-            info: SourceInfo {
-                name: format!("synthetic {}x{}", cfg.width, cfg.height),
-                width: cfg.width,
-                height: cfg.height,
-                fps: pacer.fps(),
-                native_format: PixelFormat::Rgb8,
-            },
-            pacer,
-            seq: 0,
-        })
+        let info = SourceInfo {
+            name: format!("synthetic {}x{}", cfg.width, cfg.height),
+            width: cfg.width,
+            height: cfg.height,
+            fps: pacer.fps(),
+            native_format: PixelFormat::Rgb8,
+        };
+        Ok(Source::with_capture(info, Pattern { pacer }))
     }
 }
 
-impl CameraSource for SyntheticSource {
-    fn info(&self) -> &SourceInfo {
-        &self.info
-    }
-
-    fn next_frame(
-        &mut self,
-        clock: &dyn Clock,
-        timeout: Duration,
-        rgb: &mut Vec<u8>,
-    ) -> Result<Option<FrameMeta>, CameraError> {
-        let Some(ts) = self.pacer.wait(clock, timeout) else {
+impl Capture for Pattern {
+    fn capture(&mut self, req: FrameRequest<'_>) -> Result<Option<Timestamp>, CameraError> {
+        let Some(ts) = self.pacer.wait(req.clock, req.timeout) else {
             return Ok(None);
         };
-        let (w, h) = (self.info.width, self.info.height);
-        rgb.resize(self.info.rgb_len(), 0);
-        render(self.seq, w, h, rgb)?;
-        let meta = FrameMeta {
-            ts,
-            seq: self.seq,
-            width: w,
-            height: h,
-        };
-        self.seq += 1;
-        Ok(Some(meta))
+        let info = req.info;
+        req.rgb.resize(info.rgb_len(), 0);
+        render(req.seq, info.width, info.height, req.rgb)?;
+        Ok(Some(ts))
     }
 }
