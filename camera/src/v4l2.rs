@@ -75,6 +75,21 @@ pub struct VideoDeviceInfo {
     pub error: Option<String>,
 }
 
+impl VideoDeviceInfo {
+    /// `path` before anything is known of it.
+    fn unqueried(path: &Path) -> Self {
+        Self {
+            path: path.to_owned(),
+            driver: None,
+            card: None,
+            bus_info: None,
+            capture: false,
+            formats: Vec::new(),
+            error: None,
+        }
+    }
+}
+
 /// The `/dev/video<N>` nodes that exist, in numeric order.
 pub fn video_device_paths() -> Vec<PathBuf> {
     video_device_paths_in(Path::new("/dev"))
@@ -119,7 +134,10 @@ pub fn list_video_devices() -> Vec<VideoDeviceInfo> {
         .collect()
 }
 
-pub use imp::V4l2Source;
+pub use imp::V4l2Device;
+
+/// A streaming V4L2 capture device delivering RGB8 frames (Linux only; elsewhere `open` fails).
+pub type V4l2Source = crate::source::Source<V4l2Device>;
 
 #[cfg(target_os = "linux")]
 mod sys;
@@ -129,17 +147,17 @@ mod imp {
     use std::io;
     use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
     use std::path::{Path, PathBuf};
-    use std::time::Duration;
 
-    use awm_core::Clock;
+    use awm_core::Timestamp;
 
     use super::sys::*;
     use super::{
-        FormatDesc, V4l2Config, VideoDeviceInfo, available_devices_text, fourcc_to_string,
+        FormatDesc, V4l2Config, V4l2Source, VideoDeviceInfo, available_devices_text,
+        fourcc_to_string,
     };
     use crate::convert::{decode_jpeg_with_origin, yuyv_to_rgb_strided};
-    use crate::source::{CameraSource, SourceInfo};
-    use crate::{CameraError, FrameMeta, PixelFormat};
+    use crate::source::{Capture, FrameRequest, Source, SourceInfo};
+    use crate::{CameraError, PixelFormat};
 
     fn open_device(path: &Path) -> Result<OwnedFd, CameraError> {
         use std::os::unix::ffi::OsStrExt;
@@ -233,15 +251,7 @@ mod imp {
     }
 
     pub(super) fn describe(path: &Path) -> VideoDeviceInfo {
-        let mut info = VideoDeviceInfo {
-            path: path.to_owned(),
-            driver: None,
-            card: None,
-            bus_info: None,
-            capture: false,
-            formats: Vec::new(),
-            error: None,
-        };
+        let mut info = VideoDeviceInfo::unqueried(path);
         let fd = match open_device(path) {
             Ok(fd) => fd,
             Err(e) => {
@@ -291,15 +301,13 @@ mod imp {
         }
     }
 
-    /// A streaming V4L2 capture device delivering RGB8 frames.
+    /// The [`Capture`] of a [`V4l2Source`]: an open, streaming device with its mapped buffers.
     #[derive(Debug)]
-    pub struct V4l2Source {
+    pub struct V4l2Device {
         path: PathBuf,
-        info: SourceInfo,
         format: PixelFormat,
         bytes_per_line: usize,
         maps: Vec<Mapping>,
-        seq: u64,
         last_kernel_seq: Option<u32>,
         dropped: u64,
         streaming: bool,
@@ -309,7 +317,7 @@ mod imp {
 
     // SAFETY: the raw pointers in `maps` point into driver memory owned by this struct alone (it
     // is not shared and not `Clone`); moving the whole struct to another thread is fine.
-    unsafe impl Send for V4l2Source {}
+    unsafe impl Send for V4l2Device {}
 
     impl V4l2Source {
         /// Opens `cfg.path`, negotiates format, size and rate, maps the buffers and starts
@@ -439,35 +447,41 @@ mod imp {
                 }
                 maps.push(Mapping { ptr, len });
             }
-            let mut src = Self {
-                info: SourceInfo {
-                    name: format!("{} ({})", path.display(), c_str(&cap.card)),
-                    width,
-                    height,
-                    fps,
-                    native_format: cfg.format,
-                },
+            let mut dev = V4l2Device {
                 path: path.to_owned(),
                 format: cfg.format,
                 bytes_per_line,
                 maps,
-                seq: 0,
                 last_kernel_seq: None,
                 dropped: 0,
                 streaming: false,
                 fd,
             };
-            for index in 0..src.maps.len() as u32 {
-                src.queue(index)?;
+            for index in 0..dev.maps.len() as u32 {
+                dev.queue(index)?;
             }
             let mut ty: libc::c_int = V4L2_BUF_TYPE_VIDEO_CAPTURE as libc::c_int;
             // SAFETY: VIDIOC_STREAMON takes an `int` buffer type.
-            unsafe { xioctl(&src.fd, VIDIOC_STREAMON, &mut ty) }
+            unsafe { xioctl(&dev.fd, VIDIOC_STREAMON, &mut ty) }
                 .map_err(ioctl_err(path, "VIDIOC_STREAMON"))?;
-            src.streaming = true;
-            Ok(src)
+            dev.streaming = true;
+            let info = SourceInfo {
+                name: format!("{} ({})", path.display(), c_str(&cap.card)),
+                width,
+                height,
+                fps,
+                native_format: cfg.format,
+            };
+            Ok(Source::with_capture(info, dev))
         }
 
+        /// Frames the driver dropped (gaps in its sequence numbers) or flagged as errors.
+        pub fn dropped_frames(&self) -> u64 {
+            self.capture.dropped
+        }
+    }
+
+    impl V4l2Device {
         fn queue(&self, index: u32) -> Result<(), CameraError> {
             let mut buf = v4l2_buffer::mmap_capture(index);
             // SAFETY: VIDIOC_QBUF takes a `v4l2_buffer`.
@@ -475,16 +489,16 @@ mod imp {
                 .map_err(ioctl_err(&self.path, "VIDIOC_QBUF"))
         }
 
-        /// Frames the driver dropped (gaps in its sequence numbers) or flagged as errors.
-        pub fn dropped_frames(&self) -> u64 {
-            self.dropped
-        }
-
-        fn convert(&self, data: &[u8], rgb: &mut Vec<u8>) -> Result<(), CameraError> {
-            let (w, h) = (self.info.width, self.info.height);
+        fn convert(
+            &self,
+            info: &SourceInfo,
+            data: &[u8],
+            rgb: &mut Vec<u8>,
+        ) -> Result<(), CameraError> {
+            let (w, h) = (info.width, info.height);
             match self.format {
                 PixelFormat::Yuyv => {
-                    rgb.resize(self.info.rgb_len(), 0);
+                    rgb.resize(info.rgb_len(), 0);
                     yuyv_to_rgb_strided(data, w, h, self.bytes_per_line, rgb)
                 }
                 _ => {
@@ -502,23 +516,14 @@ mod imp {
         }
     }
 
-    impl CameraSource for V4l2Source {
-        fn info(&self) -> &SourceInfo {
-            &self.info
-        }
-
-        fn next_frame(
-            &mut self,
-            clock: &dyn Clock,
-            timeout: Duration,
-            rgb: &mut Vec<u8>,
-        ) -> Result<Option<FrameMeta>, CameraError> {
+    impl Capture for V4l2Device {
+        fn capture(&mut self, req: FrameRequest<'_>) -> Result<Option<Timestamp>, CameraError> {
             let mut pfd = libc::pollfd {
                 fd: self.fd.as_raw_fd(),
                 events: libc::POLLIN,
                 revents: 0,
             };
-            let ms = timeout.as_millis().min(i32::MAX as u128) as libc::c_int;
+            let ms = req.timeout.as_millis().min(i32::MAX as u128) as libc::c_int;
             // SAFETY: one valid pollfd.
             let rc = unsafe { libc::poll(&mut pfd, 1, ms) };
             if rc < 0 {
@@ -526,11 +531,7 @@ mod imp {
                 if e.kind() == io::ErrorKind::Interrupted {
                     return Ok(None);
                 }
-                return Err(CameraError::Ioctl {
-                    path: self.path.clone(),
-                    op: "poll",
-                    source: e,
-                });
+                return Err(ioctl_err(&self.path, "poll")(e));
             }
             if rc == 0 {
                 return Ok(None);
@@ -538,14 +539,10 @@ mod imp {
             if pfd.revents & (libc::POLLERR | libc::POLLHUP | libc::POLLNVAL) != 0
                 && pfd.revents & libc::POLLIN == 0
             {
-                return Err(CameraError::Ioctl {
-                    path: self.path.clone(),
-                    op: "poll",
-                    source: io::Error::new(
-                        io::ErrorKind::BrokenPipe,
-                        "device reported an error or was unplugged",
-                    ),
-                });
+                return Err(ioctl_err(&self.path, "poll")(io::Error::new(
+                    io::ErrorKind::BrokenPipe,
+                    "device reported an error or was unplugged",
+                )));
             }
             let mut buf = v4l2_buffer::mmap_capture(0);
             // SAFETY: VIDIOC_DQBUF takes a `v4l2_buffer`.
@@ -553,13 +550,9 @@ mod imp {
                 if e.kind() == io::ErrorKind::WouldBlock {
                     return Ok(None);
                 }
-                return Err(CameraError::Ioctl {
-                    path: self.path.clone(),
-                    op: "VIDIOC_DQBUF",
-                    source: e,
-                });
+                return Err(ioctl_err(&self.path, "VIDIOC_DQBUF")(e));
             }
-            let ts = clock.now();
+            let ts = req.clock.now();
             let index = buf.index;
             if let Some(prev) = self.last_kernel_seq {
                 self.dropped += u64::from(buf.sequence.wrapping_sub(prev).saturating_sub(1));
@@ -582,16 +575,7 @@ mod imp {
                 // SAFETY: the buffer is dequeued, so the driver does not write it until we queue it
                 // again below; `used <= map.len` bytes of the mapping are readable.
                 let data = unsafe { std::slice::from_raw_parts(map.ptr as *const u8, used) };
-                self.convert(data, rgb).map(|()| {
-                    let meta = FrameMeta {
-                        ts,
-                        seq: self.seq,
-                        width: self.info.width,
-                        height: self.info.height,
-                    };
-                    self.seq += 1;
-                    Some(meta)
-                })
+                self.convert(req.info, data, req.rgb).map(|()| Some(ts))
             };
             // Always give the buffer back, even when this frame was bad.
             self.queue(index)?;
@@ -599,7 +583,7 @@ mod imp {
         }
     }
 
-    impl Drop for V4l2Source {
+    impl Drop for V4l2Device {
         fn drop(&mut self) {
             if self.streaming {
                 let mut ty: libc::c_int = V4L2_BUF_TYPE_VIDEO_CAPTURE as libc::c_int;
@@ -620,31 +604,23 @@ mod imp {
 #[cfg(not(target_os = "linux"))]
 mod imp {
     use std::path::Path;
-    use std::time::Duration;
 
-    use awm_core::Clock;
+    use awm_core::Timestamp;
 
-    use super::{V4l2Config, VideoDeviceInfo};
-    use crate::source::{CameraSource, SourceInfo};
-    use crate::{CameraError, FrameMeta};
+    use super::{V4l2Config, V4l2Source, VideoDeviceInfo};
+    use crate::CameraError;
+    use crate::source::{Capture, FrameRequest};
 
     pub(super) fn describe(path: &Path) -> VideoDeviceInfo {
         VideoDeviceInfo {
-            path: path.to_owned(),
-            driver: None,
-            card: None,
-            bus_info: None,
-            capture: false,
-            formats: Vec::new(),
             error: Some("V4L2 is Linux-only".to_owned()),
+            ..VideoDeviceInfo::unqueried(path)
         }
     }
 
-    /// V4L2 capture (unavailable on this platform).
+    /// V4L2 capture (unavailable on this platform: no value of it is ever made).
     #[derive(Debug)]
-    pub struct V4l2Source {
-        info: SourceInfo,
-    }
+    pub struct V4l2Device(());
 
     impl V4l2Source {
         /// Always fails: V4L2 is Linux-only.
@@ -653,16 +629,8 @@ mod imp {
         }
     }
 
-    impl CameraSource for V4l2Source {
-        fn info(&self) -> &SourceInfo {
-            &self.info
-        }
-        fn next_frame(
-            &mut self,
-            _: &dyn Clock,
-            _: Duration,
-            _: &mut Vec<u8>,
-        ) -> Result<Option<FrameMeta>, CameraError> {
+    impl Capture for V4l2Device {
+        fn capture(&mut self, _: FrameRequest<'_>) -> Result<Option<Timestamp>, CameraError> {
             Err(CameraError::Unsupported("V4L2 is Linux-only"))
         }
     }
