@@ -68,7 +68,6 @@
 
 use std::fmt;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{SyncSender, sync_channel};
 use std::sync::{Arc, Mutex};
 use std::thread::{self, Thread};
 use std::time::{Duration, Instant};
@@ -80,7 +79,9 @@ use crate::AudioError;
 use crate::convert::{IntoF32, channel_samples};
 use crate::resample::check_rate;
 use crate::ring::RingProducer;
-use crate::source::{AudioSource, EventSink, SourceEvent, SourceHandle, SourceInfo};
+use crate::source::{
+    AudioSource, EventSink, Ready, SourceEvent, SourceHandle, SourceInfo, spawn_delivery,
+};
 
 /// How often the supervisor looks at the stop flag while it waits.
 const POLL: Duration = Duration::from_millis(20);
@@ -289,71 +290,27 @@ impl Backoff {
     }
 }
 
-/// Counters of a [`DeviceSource`], shared with whoever watches it (all atomics; the data
-/// callback only adds to them).
-#[derive(Debug, Default)]
-pub struct DeviceStats {
-    /// Frames pushed into the ring (all streams).
-    pub frames: AtomicU64,
-    /// Streams opened (the first one and every reopen).
-    pub opens: AtomicU64,
-    /// Capture overruns (xruns) the backend recovered from.
-    pub xruns: AtomicU64,
-    /// Fatal stream errors (each one drops the stream and reopens it with back-off), runaway
-    /// streams included.
-    pub stream_errors: AtomicU64,
-    /// Frames refused because the device delivered them faster than its clock allows (see
-    /// [`DeviceSource`], "Runaway streams").
-    pub runaway_frames: AtomicU64,
-    /// A stream is open and delivering now.
-    pub streaming: AtomicBool,
-}
-
-/// A snapshot of [`DeviceStats`].
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct DeviceCounts {
-    /// See [`DeviceStats::frames`].
-    pub frames: u64,
-    /// See [`DeviceStats::opens`].
-    pub opens: u64,
-    /// See [`DeviceStats::xruns`].
-    pub xruns: u64,
-    /// See [`DeviceStats::stream_errors`].
-    pub stream_errors: u64,
-    /// See [`DeviceStats::runaway_frames`].
-    pub runaway_frames: u64,
-    /// See [`DeviceStats::streaming`].
-    pub streaming: bool,
-}
-
-impl DeviceStats {
-    /// The counters now.
-    pub fn counts(&self) -> DeviceCounts {
-        let l = |a: &AtomicU64| a.load(Ordering::Relaxed);
-        DeviceCounts {
-            frames: l(&self.frames),
-            opens: l(&self.opens),
-            xruns: l(&self.xruns),
-            stream_errors: l(&self.stream_errors),
-            runaway_frames: l(&self.runaway_frames),
-            streaming: self.streaming.load(Ordering::Relaxed),
-        }
+awm_core::counters! {
+    /// Counters of a [`DeviceSource`], shared with whoever watches it (all atomics; the data
+    /// callback only adds to them).
+    pub struct DeviceStats {
+        /// Frames pushed into the ring (all streams).
+        pub frames: u64,
+        /// Streams opened (the first one and every reopen).
+        pub opens: u64,
+        /// Capture overruns (xruns) the backend recovered from.
+        pub xruns: u64,
+        /// Fatal stream errors (each one drops the stream and reopens it with back-off), runaway
+        /// streams included.
+        pub stream_errors: u64,
+        /// Frames refused because the device delivered them faster than its clock allows (see
+        /// [`DeviceSource`], "Runaway streams").
+        pub runaway_frames: u64,
+        /// A stream is open and delivering now.
+        pub streaming: bool,
     }
-}
-
-impl fmt::Display for DeviceCounts {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "frames={} opens={} xruns={} stream_errors={} runaway_frames={} streaming={}",
-            self.frames,
-            self.opens,
-            self.xruns,
-            self.stream_errors,
-            self.runaway_frames,
-            self.streaming
-        )
-    }
+    /// A snapshot of [`DeviceStats`].
+    pub struct DeviceCounts;
 }
 
 /// The data callback's check that a stream delivers no faster than its clock: a credit of
@@ -764,38 +721,22 @@ impl AudioSource for DeviceSource {
         ring: RingProducer,
         events: EventSink,
     ) -> Result<SourceHandle, AudioError> {
-        crate::source::check_ring(&ring, &self.info)?;
-        let stop = Arc::new(AtomicBool::new(false));
-        let (ready_tx, ready_rx) = sync_channel(1);
+        let name = self.cfg.name.clone();
         let supervisor = Supervisor {
             cfg: self.cfg,
             device: self.device,
             events,
-            stop: stop.clone(),
             stats: self.stats,
         };
-        let name = supervisor.cfg.name.clone();
-        let thread = thread::Builder::new()
-            .name("awm-audio-dev".into())
-            .spawn(move || supervisor.run(ring, ready_tx))
-            .map_err(|e| AudioError::Device {
-                name: name.clone(),
-                why: format!("cannot spawn the capture supervisor thread: {e}"),
-            })?;
-        match ready_rx.recv() {
-            Ok(Ok(())) => Ok(SourceHandle::new(stop, thread)),
-            Ok(Err(e)) => {
-                let _ = thread.join();
-                Err(e)
-            }
-            Err(_) => {
-                let _ = thread.join();
-                Err(AudioError::Device {
-                    name,
-                    why: "the capture supervisor thread ended before the stream started".into(),
-                })
-            }
-        }
+        let error = |why| AudioError::Device { name, why };
+        spawn_delivery(
+            &self.info,
+            ring,
+            "awm-audio-dev",
+            None,
+            error,
+            move |ring, stop, ready| supervisor.run(ring, &stop, ready),
+        )
     }
 }
 
@@ -956,12 +897,11 @@ struct Supervisor {
     cfg: DeviceConfig,
     device: cpal::Device,
     events: EventSink,
-    stop: Arc<AtomicBool>,
     stats: Arc<DeviceStats>,
 }
 
 impl Supervisor {
-    fn run(self, ring: RingProducer, ready: SyncSender<Result<(), AudioError>>) {
+    fn run(self, ring: RingProducer, stop: &AtomicBool, ready: Ready) {
         let home = Arc::new(Mutex::new(Some(ring)));
         let backoff = Backoff::new(
             Duration::from_millis(self.cfg.reopen_backoff_ms),
@@ -970,10 +910,10 @@ impl Supervisor {
         supervise(
             &self.cfg.name,
             &self.events,
-            &self.stop,
+            stop,
             &self.stats,
             backoff,
-            ready,
+            |r| ready.report(r),
             |shared| self.open_stream(&home, shared),
         );
     }
@@ -1033,7 +973,7 @@ fn supervise<S>(
     stop: &AtomicBool,
     stats: &Arc<DeviceStats>,
     mut backoff: Backoff,
-    ready: SyncSender<Result<(), AudioError>>,
+    ready: impl FnOnce(Result<(), AudioError>),
     mut open: impl FnMut(&Arc<StreamShared>) -> Result<S, AudioError>,
 ) {
     let mut shared = Arc::new(StreamShared::new(stats.clone()));
@@ -1041,15 +981,14 @@ fn supervise<S>(
         Ok(s) => {
             stats.opens.fetch_add(1, Ordering::Relaxed);
             stats.streaming.store(true, Ordering::Relaxed);
-            let _ = ready.send(Ok(()));
+            ready(Ok(()));
             s
         }
         Err(e) => {
-            let _ = ready.send(Err(e));
+            ready(Err(e));
             return;
         }
     };
-    drop(ready);
     let source = || name.to_string();
     events.send(SourceEvent::Started { source: source() });
     loop {
@@ -1147,6 +1086,7 @@ fn sleep_unless_stopped(d: Duration, stop: &AtomicBool) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::sync::mpsc::sync_channel;
 
     #[test]
     fn backoff_doubles_to_the_cap_and_resets() {
@@ -1257,7 +1197,9 @@ mod tests {
                 &stop2,
                 &Arc::new(DeviceStats::default()),
                 backoff,
-                ready_tx,
+                |r| {
+                    let _ = ready_tx.send(r);
+                },
                 open,
             )
         });

@@ -5,11 +5,15 @@
 //! * [`crate::device::DeviceSource`]: a cpal (ALSA) capture device.
 //! * [`WavSource`]: a WAV file, paced at real time or as fast as the consumer reads, looped or not.
 //! * [`SyntheticSource`]: generated signals for tests (tones, chirps, seeded noise, silence).
+//!
+//! Every source, here or in another crate (awmd's IPC source), starts the same way through
+//! [`spawn_delivery`]: the ring's rate checked, a named delivery thread with the stop flag of its
+//! [`SourceHandle`], and the thread's [`Ready`] report (device or node opened) awaited.
 
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::SyncSender;
+use std::sync::mpsc::{RecvTimeoutError, SyncSender, sync_channel};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
@@ -191,7 +195,7 @@ trait Generator: Send + 'static {
 }
 
 /// Refuses a ring whose rate differs from what the source delivers.
-pub(crate) fn check_ring(ring: &RingProducer, info: &SourceInfo) -> Result<(), AudioError> {
+fn check_ring(ring: &RingProducer, info: &SourceInfo) -> Result<(), AudioError> {
     if ring.sample_rate() != info.sample_rate {
         return Err(AudioError::Config {
             what: "audio source",
@@ -206,68 +210,165 @@ pub(crate) fn check_ring(ring: &RingProducer, info: &SourceInfo) -> Result<(), A
     Ok(())
 }
 
-fn spawn_paced(
+/// The delivery thread's report of how its start-up went (device or node opened, or not), which
+/// [`spawn_delivery`] waits for. Dropping it unsent fails the start.
+#[derive(Debug)]
+pub struct Ready(SyncSender<Result<(), AudioError>>);
+
+impl Ready {
+    /// Reports `result`: [`spawn_delivery`] returns the handle on `Ok`, the error otherwise (the
+    /// thread should then end).
+    pub fn report(self, result: Result<(), AudioError>) {
+        // The channel holds one report and this is the only one: the send never blocks.
+        let _ = self.0.send(result);
+    }
+
+    /// Reports success and sends [`SourceEvent::Started`] for `source` to `events`.
+    pub fn started(self, events: &EventSink, source: &str) {
+        self.report(Ok(()));
+        events.send(SourceEvent::Started {
+            source: source.to_owned(),
+        });
+    }
+}
+
+/// How every source starts: checks that `ring` runs at `info`'s rate, spawns the delivery
+/// thread `thread` running `body` (with the ring, the stop flag the returned [`SourceHandle`]
+/// sets, and the [`Ready`] report), and waits for that report (at most `open_within`, if given).
+/// The handle is returned once the thread reported success; on a failed report, a thread that
+/// ended without one, or the time running out, the thread is stopped and joined and the error
+/// returned. `error` makes the errors of the start itself (spawning, no report) from their text.
+pub fn spawn_delivery(
     info: &SourceInfo,
-    mut generator: impl Generator,
-    pacing: Pacing,
-    looped: bool,
-    mut ring: RingProducer,
-    events: EventSink,
+    ring: RingProducer,
+    thread: &str,
+    open_within: Option<Duration>,
+    error: impl FnOnce(String) -> AudioError,
+    body: impl FnOnce(RingProducer, Arc<AtomicBool>, Ready) + Send + 'static,
 ) -> Result<SourceHandle, AudioError> {
     check_ring(&ring, info)?;
     let stop = Arc::new(AtomicBool::new(false));
-    let stop2 = stop.clone();
-    let name = info.name.clone();
-    let rate = info.sample_rate as u64;
-    let block = (info.sample_rate / BLOCK_SECS_DIV).max(1) as usize;
-    let thread = std::thread::Builder::new()
-        .name("awm-audio-src".into())
-        .spawn(move || {
-            events.send(SourceEvent::Started {
-                source: name.clone(),
-            });
-            let mut buf = vec![0.0f32; block];
-            let start = MonotonicClock::now();
-            let mut delivered: u64 = 0;
-            while !stop2.load(Ordering::Acquire) {
-                let mut n = generator.fill(&mut buf);
-                if n == 0 && looped && generator.rewind() {
-                    n = generator.fill(&mut buf);
-                }
-                if n == 0 {
-                    events.send(SourceEvent::EndOfStream {
-                        source: name.clone(),
-                        samples: delivered,
-                    });
-                    return;
-                }
-                let stamp = start.add_nanos(delivered * 1_000_000_000 / rate);
-                match pacing {
-                    Pacing::RealTime => {
-                        // Deliver a block once its last sample would have been captured.
-                        let due = start.add_nanos((delivered + n as u64) * 1_000_000_000 / rate);
-                        sleep_until(due, &stop2);
-                        ring.push(&buf[..n], stamp);
-                    }
-                    Pacing::AsFastAsPossible => {
-                        while ring.free() < n {
-                            if stop2.load(Ordering::Acquire) {
-                                return;
-                            }
-                            std::thread::sleep(Duration::from_micros(200));
-                        }
-                        ring.push(&buf[..n], stamp);
-                    }
-                }
-                delivered += n as u64;
-            }
-        })
-        .map_err(|e| AudioError::Config {
-            what: "audio source",
-            why: format!("cannot spawn the delivery thread: {e}"),
-        })?;
-    Ok(SourceHandle::new(stop, thread))
+    let (ready_tx, ready_rx) = sync_channel(1);
+    let ready = Ready(ready_tx);
+    let thread_stop = stop.clone();
+    let spawned = std::thread::Builder::new()
+        .name(thread.into())
+        .spawn(move || body(ring, thread_stop, ready));
+    let handle = match spawned {
+        Ok(t) => SourceHandle::new(stop, t),
+        Err(e) => return Err(error(format!("cannot spawn the {thread} thread: {e}"))),
+    };
+    let report = match open_within {
+        Some(limit) => ready_rx.recv_timeout(limit),
+        None => ready_rx.recv().map_err(|_| RecvTimeoutError::Disconnected),
+    };
+    // An error drops `handle`, which stops and joins the thread.
+    match report {
+        Ok(Ok(())) => Ok(handle),
+        Ok(Err(e)) => Err(e),
+        Err(RecvTimeoutError::Disconnected) => Err(error(format!(
+            "the {thread} thread ended before it started delivering"
+        ))),
+        Err(RecvTimeoutError::Timeout) => Err(error(format!(
+            "the {thread} thread did not start within {:?}",
+            open_within.unwrap_or_default()
+        ))),
+    }
 }
+
+/// The file and synthetic sources: a generator delivered at a pace.
+#[derive(Debug, Clone)]
+struct Paced<G> {
+    info: SourceInfo,
+    generator: G,
+    pacing: Pacing,
+    looped: bool,
+}
+
+impl<G: Generator> Paced<G> {
+    fn start(self, ring: RingProducer, events: EventSink) -> Result<SourceHandle, AudioError> {
+        let Paced {
+            info,
+            mut generator,
+            pacing,
+            looped,
+        } = self;
+        let rate = info.sample_rate as u64;
+        let block = (info.sample_rate / BLOCK_SECS_DIV).max(1) as usize;
+        let name = info.name.clone();
+        let config = |why| AudioError::Config {
+            what: "audio source",
+            why,
+        };
+        spawn_delivery(
+            &info,
+            ring,
+            "awm-audio-src",
+            None,
+            config,
+            move |mut ring, stop, ready| {
+                ready.started(&events, &name);
+                let mut buf = vec![0.0f32; block];
+                let start = MonotonicClock::now();
+                let mut delivered: u64 = 0;
+                while !stop.load(Ordering::Acquire) {
+                    let mut n = generator.fill(&mut buf);
+                    if n == 0 && looped && generator.rewind() {
+                        n = generator.fill(&mut buf);
+                    }
+                    if n == 0 {
+                        events.send(SourceEvent::EndOfStream {
+                            source: name.clone(),
+                            samples: delivered,
+                        });
+                        return;
+                    }
+                    let stamp = start.add_nanos(delivered * 1_000_000_000 / rate);
+                    match pacing {
+                        Pacing::RealTime => {
+                            // Deliver a block once its last sample would have been captured.
+                            let due =
+                                start.add_nanos((delivered + n as u64) * 1_000_000_000 / rate);
+                            sleep_until(due, &stop);
+                            ring.push(&buf[..n], stamp);
+                        }
+                        Pacing::AsFastAsPossible => {
+                            while ring.free() < n {
+                                if stop.load(Ordering::Acquire) {
+                                    return;
+                                }
+                                std::thread::sleep(Duration::from_micros(200));
+                            }
+                            ring.push(&buf[..n], stamp);
+                        }
+                    }
+                    delivered += n as u64;
+                }
+            },
+        )
+    }
+}
+
+/// `AudioSource` for a newtype over [`Paced`].
+macro_rules! paced_source {
+    ($($source:ident),*) => {$(
+        impl AudioSource for $source {
+            fn info(&self) -> &SourceInfo {
+                &self.0.info
+            }
+
+            fn start(
+                self: Box<Self>,
+                ring: RingProducer,
+                events: EventSink,
+            ) -> Result<SourceHandle, AudioError> {
+                self.0.start(ring, events)
+            }
+        }
+    )*};
+}
+
+paced_source!(WavSource, SyntheticSource);
 
 fn sleep_until(due: Timestamp, stop: &AtomicBool) {
     loop {
@@ -280,6 +381,7 @@ fn sleep_until(due: Timestamp, stop: &AtomicBool) {
     }
 }
 
+#[derive(Debug)]
 struct BufferGen {
     samples: Arc<[f32]>,
     pos: usize,
@@ -300,12 +402,7 @@ impl Generator for BufferGen {
 
 /// A WAV file as a source.
 #[derive(Debug)]
-pub struct WavSource {
-    info: SourceInfo,
-    samples: Arc<[f32]>,
-    pacing: Pacing,
-    looped: bool,
-}
+pub struct WavSource(Paced<BufferGen>);
 
 impl WavSource {
     /// Opens and decodes `path` (channel `channel`); errors name the file.
@@ -317,7 +414,7 @@ impl WavSource {
     ) -> Result<Self, AudioError> {
         let path = path.into();
         let wav = read_wav(&path, channel)?;
-        Ok(Self {
+        Ok(Self(Paced {
             info: SourceInfo {
                 name: path.display().to_string(),
                 sample_rate: wav.sample_rate,
@@ -325,45 +422,23 @@ impl WavSource {
                 channel,
                 format: wav.format,
             },
-            samples: wav.samples.into(),
+            generator: BufferGen {
+                samples: wav.samples.into(),
+                pos: 0,
+            },
             pacing,
             looped,
-        })
+        }))
     }
 
     /// Samples in one pass of the file.
     pub fn len(&self) -> usize {
-        self.samples.len()
+        self.0.generator.samples.len()
     }
 
     /// Whether the file holds no samples (never true: empty files are refused at open).
     pub fn is_empty(&self) -> bool {
-        self.samples.is_empty()
-    }
-}
-
-impl AudioSource for WavSource {
-    fn info(&self) -> &SourceInfo {
-        &self.info
-    }
-
-    fn start(
-        self: Box<Self>,
-        ring: RingProducer,
-        events: EventSink,
-    ) -> Result<SourceHandle, AudioError> {
-        let generator = BufferGen {
-            samples: self.samples.clone(),
-            pos: 0,
-        };
-        spawn_paced(
-            &self.info,
-            generator,
-            self.pacing,
-            self.looped,
-            ring,
-            events,
-        )
+        self.0.generator.samples.is_empty()
     }
 }
 
@@ -450,6 +525,7 @@ impl Signal {
     }
 }
 
+#[derive(Debug, Clone)]
 struct SignalGen {
     signal: Signal,
     rate: f64,
@@ -477,13 +553,7 @@ impl Generator for SignalGen {
 
 /// A synthetic source: a [`Signal`] at a chosen rate, for a duration or forever.
 #[derive(Debug, Clone)]
-pub struct SyntheticSource {
-    info: SourceInfo,
-    signal: Signal,
-    samples: Option<u64>,
-    pacing: Pacing,
-    looped: bool,
-}
+pub struct SyntheticSource(Paced<SignalGen>);
 
 impl SyntheticSource {
     /// `samples = None` runs forever; `looped` restarts a finite signal at its end.
@@ -494,7 +564,7 @@ impl SyntheticSource {
         pacing: Pacing,
         looped: bool,
     ) -> Self {
-        Self {
+        Self(Paced {
             info: SourceInfo {
                 name: format!("synthetic {signal:?}"),
                 sample_rate,
@@ -502,38 +572,143 @@ impl SyntheticSource {
                 channel: 0,
                 format: "f32".into(),
             },
-            signal,
-            samples,
+            generator: SignalGen {
+                state: signal.seed_state(),
+                signal,
+                rate: sample_rate as f64,
+                index: 0,
+                end: samples,
+            },
             pacing,
             looped,
-        }
+        })
     }
 }
 
-impl AudioSource for SyntheticSource {
-    fn info(&self) -> &SourceInfo {
-        &self.info
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ring::sample_ring;
+
+    fn info(rate: u32) -> SourceInfo {
+        SourceInfo {
+            name: "test source".into(),
+            sample_rate: rate,
+            channels: 1,
+            channel: 0,
+            format: "f32".into(),
+        }
     }
 
-    fn start(
-        self: Box<Self>,
-        ring: RingProducer,
-        events: EventSink,
-    ) -> Result<SourceHandle, AudioError> {
-        let generator = SignalGen {
-            state: self.signal.seed_state(),
-            signal: self.signal.clone(),
-            rate: self.info.sample_rate as f64,
-            index: 0,
-            end: self.samples,
-        };
-        spawn_paced(
-            &self.info,
-            generator,
-            self.pacing,
-            self.looped,
-            ring,
-            events,
+    fn config(why: String) -> AudioError {
+        AudioError::Config {
+            what: "audio source",
+            why,
+        }
+    }
+
+    #[test]
+    fn a_ring_of_another_rate_is_refused_before_any_thread_starts() {
+        let (tx, _rx) = sample_ring(1024, 48_000);
+        let spawned = Arc::new(AtomicBool::new(false));
+        let s2 = spawned.clone();
+        let err = spawn_delivery(&info(44_100), tx, "t-rate", None, config, move |_, _, r| {
+            s2.store(true, Ordering::Release);
+            r.report(Ok(()));
+        })
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.contains("test source delivers 44100 Hz but the ring was made for 48000 Hz"),
+            "{err}"
+        );
+        assert!(!spawned.load(Ordering::Acquire));
+    }
+
+    #[test]
+    fn start_waits_for_the_report_and_the_handle_stops_the_thread() {
+        let (tx, mut rx) = sample_ring(1024, 8_000);
+        let (ev_tx, ev_rx) = std::sync::mpsc::sync_channel(4);
+        let events = EventSink::new(ev_tx);
+        let handle = spawn_delivery(
+            &info(8_000),
+            tx,
+            "t-ok",
+            None,
+            config,
+            move |mut ring, stop, r| {
+                ring.push(&[0.5; 10], Timestamp(1));
+                r.started(&events, "test source");
+                while !stop.load(Ordering::Acquire) {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+            },
         )
+        .unwrap();
+        // The report came after the push: the samples are there when start returns.
+        let mut out = [0.0; 16];
+        assert_eq!(rx.pop(&mut out).0, 10);
+        assert_eq!(
+            ev_rx.recv_timeout(Duration::from_secs(5)),
+            Ok(SourceEvent::Started {
+                source: "test source".into()
+            })
+        );
+        assert!(!handle.is_finished());
+        assert!(handle.stop_within(Duration::from_secs(5)));
+    }
+
+    #[test]
+    fn a_failed_report_is_the_start_error() {
+        let (tx, _rx) = sample_ring(1024, 8_000);
+        let err = spawn_delivery(&info(8_000), tx, "t-err", None, config, |_, _, r| {
+            r.report(Err(AudioError::Device {
+                name: "hw:9".into(),
+                why: "no such card".into(),
+            }));
+        })
+        .unwrap_err();
+        assert_eq!(err.to_string(), "audio device \"hw:9\": no such card");
+    }
+
+    #[test]
+    fn a_thread_that_ends_without_a_report_fails_the_start() {
+        let (tx, _rx) = sample_ring(1024, 8_000);
+        let err = spawn_delivery(&info(8_000), tx, "t-gone", None, config, |_, _, r| drop(r))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("the t-gone thread ended before it started delivering"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn a_report_that_does_not_come_in_time_fails_the_start_and_stops_the_thread() {
+        let (tx, _rx) = sample_ring(1024, 8_000);
+        let stopped = Arc::new(AtomicBool::new(false));
+        let s2 = stopped.clone();
+        let err = spawn_delivery(
+            &info(8_000),
+            tx,
+            "t-slow",
+            Some(Duration::from_millis(20)),
+            config,
+            move |_, stop, r| {
+                while !stop.load(Ordering::Acquire) {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                s2.store(true, Ordering::Release);
+                drop(r);
+            },
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.contains("the t-slow thread did not start within 20ms"),
+            "{err}"
+        );
+        // The error was returned after the thread was told to stop and joined.
+        assert!(stopped.load(Ordering::Acquire));
     }
 }
