@@ -1507,10 +1507,10 @@ impl PianoEpisode {
             tm.lateness_ns = lateness;
             tm.max_lateness_ns = max_lateness;
             let mut stage = [0u64; TELEMETRY_STAGES];
-            stage[crate::tick::STAGE_SENSE] = sense_ns.max(1);
-            stage[crate::tick::STAGE_INFER] = infer_ns.max(1);
-            stage[crate::tick::STAGE_PUBLISH] = exchange_ns.max(1);
-            stage[crate::tick::STAGE_OTHER] = total_ns
+            stage[awm_ipc::stage::SENSE] = sense_ns.max(1);
+            stage[awm_ipc::stage::INFER] = infer_ns.max(1);
+            stage[awm_ipc::stage::PUBLISH] = exchange_ns.max(1);
+            stage[awm_ipc::stage::OTHER] = total_ns
                 .saturating_sub(infer_ns + exchange_ns + check_ns)
                 .max(1);
             tm.stage_ns = stage;

@@ -38,8 +38,8 @@ use awm_onnx::TickOutput;
 use crate::config::{AudioInput, DaemonConfig};
 use crate::stream::{ChunkEvent, ChunkSlot, MAX_CHUNK, Outputs, StreamSide};
 use crate::tick::{
-    AudioChain, CameraChain, STAGE_AUDIO, SensorSpec, SetupError, TickCore, TickOutcome,
-    TickReport, audio_chain, camera_chain, publish_frame,
+    AudioChain, CameraChain, SensorSpec, SetupError, TickCore, TickOutcome, TickReport,
+    audio_chain, camera_chain, publish_frame,
 };
 use awm_rt::period::{PeriodError, Periodic, VirtualClock, WaitClock};
 use awm_rt::rtlog;
@@ -802,7 +802,7 @@ impl VirtualRunner {
                     .tick(&wake, &window, &mut cam_rx, &clock, &stopwatch, |_, obs| {
                         chunk_obs = Some(obs)
                     });
-            r.stage_ns[STAGE_AUDIO] = audio_ns;
+            r.stage_ns[awm_ipc::stage::AUDIO] = audio_ns;
             let work = world.tick_work(wake.index, wake.deadline, r.outcome.ran_pipeline());
             if r.outcome.ran_pipeline() {
                 world.tick_output(&TickView {

@@ -11,7 +11,7 @@ use awm_ipc::{ArmState, Frame, TELEMETRY_SKIPS, TELEMETRY_STAGES, Telemetry, Twi
 use awm_streamer::{ArmFeedback, ChunkRejected, Streamer, StreamerError, Twist};
 
 use crate::config::{DaemonConfig, OverrunPolicy};
-use crate::tick::{STAGE_PUBLISH, STAGE_SMOOTH, TickReport};
+use crate::tick::TickReport;
 pub use awm_rt::cells::Mailbox;
 use awm_rt::cells::SeqCell;
 use awm_rt::rtlog::Consumer;
@@ -254,7 +254,6 @@ pub struct StreamStats {
     pub max_gap_ns: u64,
 }
 
-
 impl StreamCore {
     /// A streamer side for `cfg` (allocates).
     pub fn new(cfg: &DaemonConfig) -> Result<Self, StreamerError> {
@@ -489,8 +488,8 @@ impl TelemetryAcc {
         t.lateness_ns = lateness;
         t.max_lateness_ns = self.max_lateness_ns;
         t.stage_ns = r.stage_ns;
-        t.stage_ns[STAGE_SMOOTH] = std::mem::take(&mut self.smooth_ns);
-        t.stage_ns[STAGE_PUBLISH] = std::mem::take(&mut self.publish_ns);
+        t.stage_ns[awm_ipc::stage::SMOOTH] = std::mem::take(&mut self.smooth_ns);
+        t.stage_ns[awm_ipc::stage::PUBLISH] = std::mem::take(&mut self.publish_ns);
         for (i, (ns, budget)) in t.stage_ns.iter().zip(budgets_ns).enumerate() {
             if ns > budget {
                 self.stage_overruns[i] = self.stage_overruns[i].saturating_add(1);

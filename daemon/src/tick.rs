@@ -17,30 +17,12 @@ use awm_camera::{
     PreprocessConfig, Preprocessor, frame_handoff,
 };
 use awm_core::{Clock, Timestamp};
-use awm_ipc::TELEMETRY_STAGES;
+use awm_ipc::{TELEMETRY_STAGES, stage};
 use awm_onnx::{FrameCondMode, GraphId, Pipeline, TickError, TickOutput};
 
 use crate::config::DaemonConfig;
 use crate::stream::MAX_CHUNK;
 use awm_rt::period::Wake;
-
-/// Telemetry stage slot: window snapshot (`awm_ipc::TELEMETRY_STAGE_NAMES[0]`).
-pub const STAGE_SENSE: usize = 0;
-/// Stage slot: the audio front end. It runs on its own thread in real time (0 there); the
-/// virtual-time driver runs it before each tick and reports it.
-pub const STAGE_AUDIO: usize = 1;
-/// Stage slot: camera frame handoff → model input.
-pub const STAGE_VISION: usize = 2;
-/// Stage slot: `Pipeline::tick` (all six graphs).
-pub const STAGE_INFER: usize = 3;
-/// Stage slot: frame condition + chunk handoff.
-pub const STAGE_PLAN: usize = 4;
-/// Stage slot: the streamer cycles since the previous telemetry message.
-pub const STAGE_SMOOTH: usize = 5;
-/// Stage slot: publishing those cycles' commands.
-pub const STAGE_PUBLISH: usize = 6;
-/// Stage slot: the rest of the tick (bookkeeping).
-pub const STAGE_OTHER: usize = 7;
 
 /// Why a sensor chain or the tick core could not be set up.
 #[derive(Debug, thiserror::Error)]
@@ -360,7 +342,7 @@ impl Inference {
             self.pipeline
                 .tick_image_in_place(&self.spec, &self.frame_cond, &mut self.out);
         let t1 = stopwatch.now();
-        self.report.stage_ns[STAGE_INFER] = t1.since(t0).max(1);
+        self.report.stage_ns[stage::INFER] = t1.since(t0).max(1);
         if self.result.is_ok() {
             deliver(&self.out.actions, self.obs, self.report.deadline);
         }
@@ -616,7 +598,7 @@ impl TickCore {
         let finish = |mut r: TickReport| {
             let total = stopwatch.now().since(t_start).max(1);
             let staged: u64 = r.stage_ns.iter().sum();
-            r.stage_ns[STAGE_OTHER] = total.saturating_sub(staged).max(1);
+            r.stage_ns[stage::OTHER] = total.saturating_sub(staged).max(1);
             r.end = clock.now();
             Begun::Skipped(r)
         };
@@ -631,12 +613,12 @@ impl TickCore {
                 | WindowError::Contended(_)
                 | WindowError::BufferSize { .. },
             ) => {
-                r.stage_ns[STAGE_SENSE] = stopwatch.now().since(t_start).max(1);
+                r.stage_ns[stage::SENSE] = stopwatch.now().since(t_start).max(1);
                 return finish(r);
             }
         };
         let t_sensed = stopwatch.now();
-        r.stage_ns[STAGE_SENSE] = t_sensed.since(t_start).max(1);
+        r.stage_ns[stage::SENSE] = t_sensed.since(t_start).max(1);
         let now = clock.now();
         if meta.bad_frames > 0 {
             r.outcome = TickOutcome::BadAudio;
@@ -654,7 +636,7 @@ impl TickCore {
             Err(_) => false,
         };
         let t_seen = stopwatch.now();
-        r.stage_ns[STAGE_VISION] = t_seen.since(t_sensed).max(1);
+        r.stage_ns[stage::VISION] = t_seen.since(t_sensed).max(1);
         if !fresh {
             r.outcome = TickOutcome::StaleCamera;
             return finish(r);
@@ -706,7 +688,7 @@ impl TickCore {
     /// Takes a run [`Inference`] back and finishes its tick's report: the outcome, the
     /// previous chunk for the next tick's frame condition and prefix, the stage times (the
     /// wait between `begin` and the run — the handoff to a worker — counts as
-    /// [`STAGE_OTHER`]; the time the inference waited to be taken back counts nowhere).
+    /// [`stage::OTHER`]; the time the inference waited to be taken back counts nowhere).
     /// Allocates nothing.
     pub fn complete(&mut self, mut inf: Box<Inference>) -> TickReport {
         let mut r = inf.report;
@@ -723,12 +705,12 @@ impl TickCore {
             }
         }
         let t_done = inf.t_delivered;
-        r.stage_ns[STAGE_PLAN] = (inf.plan_ns + t_done.since(inf.t_inferred)).max(1);
+        r.stage_ns[stage::PLAN] = (inf.plan_ns + t_done.since(inf.t_inferred)).max(1);
         // The tick's whole time: from the stage-1 start (begin) to now, less what is staged.
-        let begun_ns = r.stage_ns[STAGE_SENSE] + r.stage_ns[STAGE_VISION] + inf.plan_ns;
+        let begun_ns = r.stage_ns[stage::SENSE] + r.stage_ns[stage::VISION] + inf.plan_ns;
         let total = begun_ns + inf.t_start.since(inf.t_planned) + t_done.since(inf.t_start);
         let staged: u64 = r.stage_ns.iter().sum();
-        r.stage_ns[STAGE_OTHER] = total.saturating_sub(staged).max(1);
+        r.stage_ns[stage::OTHER] = total.saturating_sub(staged).max(1);
         inf.report = r;
         self.inference = Some(inf);
         r

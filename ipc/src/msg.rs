@@ -602,11 +602,41 @@ impl Heartbeat {
 /// Number of stage slots in [`Telemetry`].
 pub const TELEMETRY_STAGES: usize = 8;
 
-/// What each [`Telemetry`] stage slot measures (index = slot). Renaming a slot's meaning is a
-/// schema change.
-pub const TELEMETRY_STAGE_NAMES: [&str; TELEMETRY_STAGES] = [
-    "sense", "audio", "vision", "infer", "plan", "smooth", "publish", "other",
-];
+/// The stage slots of [`Telemetry::stage_ns`]: the index of each stage, for the daemon that
+/// fills them and every reader (the one definition; [`TELEMETRY_STAGE_NAMES`] names them).
+pub mod stage {
+    /// Window snapshot.
+    pub const SENSE: usize = 0;
+    /// The audio front end (0 in real time, where it runs on its own thread).
+    pub const AUDIO: usize = 1;
+    /// Camera frame handoff → model input.
+    pub const VISION: usize = 2;
+    /// The graphs' runs (all six).
+    pub const INFER: usize = 3;
+    /// Frame condition, policy prefix, chunk handoff.
+    pub const PLAN: usize = 4;
+    /// The streamer cycles since the previous telemetry message.
+    pub const SMOOTH: usize = 5;
+    /// Publishing those cycles' commands.
+    pub const PUBLISH: usize = 6;
+    /// The rest of the tick (bookkeeping; in `awmd` also the handoff to the inference worker).
+    pub const OTHER: usize = 7;
+}
+
+/// What each [`Telemetry`] stage slot measures (index = slot, [`stage`]). Renaming a slot's
+/// meaning is a schema change.
+pub const TELEMETRY_STAGE_NAMES: [&str; TELEMETRY_STAGES] = {
+    let mut n = [""; TELEMETRY_STAGES];
+    n[stage::SENSE] = "sense";
+    n[stage::AUDIO] = "audio";
+    n[stage::VISION] = "vision";
+    n[stage::INFER] = "infer";
+    n[stage::PLAN] = "plan";
+    n[stage::SMOOTH] = "smooth";
+    n[stage::PUBLISH] = "publish";
+    n[stage::OTHER] = "other";
+    n
+};
 
 /// Number of skip kinds counted in [`Telemetry::skips`].
 pub const TELEMETRY_SKIPS: usize = 6;

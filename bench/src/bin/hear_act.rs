@@ -52,7 +52,6 @@ const PERIOD: usize = 441;
 /// [441k, 441k + 1102), 1101 = 2·441 + 219).
 const FRAME_LAST: usize = 219;
 const STAGES_TO_CHUNK: [usize; 5] = [0, 1, 2, 3, 4]; // sense, audio, vision, infer, plan
-const STAGE_INFER: usize = 3;
 /// A command at or below this (m/s, rad/s) is "still": the click bundle's quiet chunk is 0.
 const STILL: f64 = 1e-9;
 
@@ -436,7 +435,7 @@ fn main() -> Result<()> {
     loop {
         alive(&mut awmd_proc)?;
         if let Some(t) = services::receive(&tele)?
-            && t.stage_ns[STAGE_INFER] > 0
+            && t.stage_ns[awm_ipc::stage::INFER] > 0
         {
             break;
         }
@@ -510,7 +509,7 @@ fn main() -> Result<()> {
     let mut tick_index = [0usize; 4]; // responding tick: 1st, 2nd, 3rd, later after t_f
     let model_ticks: Vec<(u64, u64, u64)> = ticks
         .iter()
-        .filter(|t| t.stage_ns[STAGE_INFER] > 0)
+        .filter(|t| t.stage_ns[awm_ipc::stage::INFER] > 0)
         .map(|t| {
             let wake = t.header.timestamp_ns.saturating_add_signed(t.lateness_ns);
             let work: u64 = STAGES_TO_CHUNK.iter().map(|&i| t.stage_ns[i]).sum();

@@ -29,9 +29,8 @@ use awm_ipc::{AwmNode, IpcSettings, TELEMETRY_STAGE_NAMES, TELEMETRY_STAGES, Tel
 const USAGE: &str = "loop [--rounds R] [--seconds S] [--rt] [--loop-cpu C] [--awmd PATH] [--json PATH] [--quick]\n\
   R rounds of S seconds idle, then S seconds with a CPU hog on the other CPUs (default 10 x 60 s)";
 
-const STAGE_INFER: usize = 3;
 /// Stages timed on the streamer thread (its cycles since the previous tick), not in the tick.
-const STREAMER_STAGES: [usize; 2] = [5, 6];
+const STREAMER_STAGES: [usize; 2] = [awm_ipc::stage::SMOOTH, awm_ipc::stage::PUBLISH];
 
 struct Opts {
     rounds: usize,
@@ -151,7 +150,7 @@ impl Phase {
         self.missed += missed_delta;
         self.lateness.push(t.lateness_ns.max(0) as u64);
         // Ticks that ran no pipeline (window still filling) carry no stage times.
-        if t.stage_ns[STAGE_INFER] == 0 {
+        if t.stage_ns[awm_ipc::stage::INFER] == 0 {
             return;
         }
         for (v, ns) in self.stages.iter_mut().zip(t.stage_ns) {
@@ -160,7 +159,8 @@ impl Phase {
         let streamer: u64 = STREAMER_STAGES.iter().map(|&i| t.stage_ns[i]).sum();
         let tick: u64 = t.stage_ns.iter().sum::<u64>() - streamer;
         self.tick.push(tick);
-        self.non_infer.push(tick - t.stage_ns[STAGE_INFER]);
+        self.non_infer
+            .push(tick - t.stage_ns[awm_ipc::stage::INFER]);
         self.streamer.push(streamer);
     }
 }
@@ -206,7 +206,7 @@ fn main() -> Result<()> {
     let t0 = Instant::now();
     let mut last_overruns = loop {
         if let Some(t) = services::receive(&sub)?
-            && t.stage_ns[STAGE_INFER] > 0
+            && t.stage_ns[awm_ipc::stage::INFER] > 0
         {
             break t.overruns;
         }

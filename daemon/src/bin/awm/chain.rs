@@ -226,13 +226,6 @@ fn models_line(dir: &Path) -> String {
     format!("awm run: models {}: {what}", dir.display())
 }
 
-/// Telemetry slot of the inference stage (`TELEMETRY_STAGE_NAMES[3] == "infer"`).
-const STAGE_INFER: usize = 3;
-const _: () = assert!(matches!(
-    awm_ipc::TELEMETRY_STAGE_NAMES[STAGE_INFER].as_bytes(),
-    b"infer"
-));
-
 /// A child process, SIGKILLed and reaped if still running when dropped.
 pub(crate) struct Proc {
     name: &'static str,
@@ -492,7 +485,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                 Some(t) => {
                     // Tick times of the ticks that ran the models; the ones that skipped (window
                     // still filling, stale camera) carry no stage times.
-                    if t.stage_ns[STAGE_INFER] > 0 {
+                    if t.stage_ns[awm_ipc::stage::INFER] > 0 {
                         view.tick_ns.push(t.stage_ns.iter().sum());
                     }
                     view.last_telemetry = Some(t);

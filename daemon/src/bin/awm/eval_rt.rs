@@ -38,13 +38,6 @@ use crate::eval::{
     Trial, WaterArgs, commands_digest, fmt3, frame_size, model_dir, scene_config, trial_seeds,
 };
 
-/// Telemetry slot of the inference stage.
-const STAGE_INFER: usize = 3;
-const _: () = assert!(matches!(
-    awm_ipc::TELEMETRY_STAGE_NAMES[STAGE_INFER].as_bytes(),
-    b"infer"
-));
-
 /// How long awmd may take to load its models and start ticking.
 const DAEMON_START: Duration = Duration::from_secs(120);
 /// How long the scene may run past its time limit (its start, the arm check, the JSON).
@@ -265,7 +258,7 @@ impl Topics {
                             seen.missed += t.tick - last - 1;
                         }
                         seen.last_tick = Some(t.tick);
-                        if t.stage_ns[STAGE_INFER] > 0 {
+                        if t.stage_ns[awm_ipc::stage::INFER] > 0 {
                             seen.model_ticks += 1;
                             seen.tick_ns.push(t.stage_ns.iter().sum());
                         }
