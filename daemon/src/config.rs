@@ -8,9 +8,9 @@ use awm_audio::device::{DeviceConfig, DeviceFormat};
 use awm_audio::frontend::LevelWatch;
 use awm_audio::source::Pacing;
 use awm_calib::{ArmBoxMode, ArmCalibration, ArmFrames, ArmLimits, ArmWorkspace};
+use awm_camera::PixelFormat;
 /// The frame of the published twist (`[command] frame`) and of the arm calibration: awm-core's.
 pub use awm_core::Frame;
-use awm_camera::PixelFormat;
 use awm_onnx::PipelineConfig;
 use awm_streamer::{OnStall, StreamerConfig};
 use serde::Deserialize;
@@ -306,7 +306,6 @@ pub struct ControlToml {
     #[serde(default = "default_arm_state_max_age_ms")]
     pub arm_state_max_age_ms: u64,
 }
-
 
 /// What the streamer does while the control loop owes it a chunk (a tick overran its period,
 /// or skipped).
@@ -610,7 +609,6 @@ pub fn builtin_arm() -> ArmCalibration {
         },
     }
 }
-
 
 impl DaemonConfig {
     /// Reads and validates `path`.
