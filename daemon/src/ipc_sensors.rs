@@ -34,7 +34,7 @@ use std::time::Duration;
 use awm_audio::AudioError;
 use awm_audio::device::{DeviceCounts, DeviceStats};
 use awm_audio::ring::RingProducer;
-use awm_audio::source::{AudioSource, EventSink, SourceEvent, SourceHandle, SourceInfo};
+use awm_audio::source::{AudioSource, EventSink, Ready, SourceHandle, SourceInfo, spawn_delivery};
 use awm_camera::v4l2::V4l2Config;
 use awm_camera::{
     CameraError, CameraSource, FrameMeta, FrameWriter, ImageSequenceConfig, Preprocessor,
@@ -64,80 +64,28 @@ fn bump(a: &AtomicU64, n: u64) {
 // ---------------------------------------------------------------------------------------------
 // Audio
 
-/// Counters of an [`IpcAudioSource`] (shared with the supervisor).
-#[derive(Debug, Default)]
-pub struct IpcAudioStats {
-    /// Chunks pushed into the ring.
-    pub chunks: AtomicU64,
-    /// Samples the ring accepted.
-    pub samples: AtomicU64,
-    /// Chunks with another `sample_rate_hz` than `audio.sample_rate` (dropped).
-    pub wrong_rate: AtomicU64,
-    /// Chunks of another channel than `audio.channel` (dropped).
-    pub other_channel: AtomicU64,
-    /// Chunks that failed `AudioChunk::check` (dropped).
-    pub invalid: AtomicU64,
-    /// Sequence gaps or restarts (each restarts the front end's chain).
-    pub gaps: AtomicU64,
-    /// Samples missing at those gaps (from the timestamps), reported to the ring as lost.
-    pub lost_samples: AtomicU64,
-    /// Failed receives.
-    pub receive_errors: AtomicU64,
-}
-
-/// A snapshot of [`IpcAudioStats`].
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct IpcAudioCounts {
-    /// See [`IpcAudioStats::chunks`].
-    pub chunks: u64,
-    /// See [`IpcAudioStats::samples`].
-    pub samples: u64,
-    /// See [`IpcAudioStats::wrong_rate`].
-    pub wrong_rate: u64,
-    /// See [`IpcAudioStats::other_channel`].
-    pub other_channel: u64,
-    /// See [`IpcAudioStats::invalid`].
-    pub invalid: u64,
-    /// See [`IpcAudioStats::gaps`].
-    pub gaps: u64,
-    /// See [`IpcAudioStats::lost_samples`].
-    pub lost_samples: u64,
-    /// See [`IpcAudioStats::receive_errors`].
-    pub receive_errors: u64,
-}
-
-impl IpcAudioStats {
-    /// The counters now.
-    pub fn counts(&self) -> IpcAudioCounts {
-        IpcAudioCounts {
-            chunks: load(&self.chunks),
-            samples: load(&self.samples),
-            wrong_rate: load(&self.wrong_rate),
-            other_channel: load(&self.other_channel),
-            invalid: load(&self.invalid),
-            gaps: load(&self.gaps),
-            lost_samples: load(&self.lost_samples),
-            receive_errors: load(&self.receive_errors),
-        }
+awm_core::counters! {
+    /// Counters of an [`IpcAudioSource`] (shared with the supervisor).
+    pub struct IpcAudioStats {
+        /// Chunks pushed into the ring.
+        pub chunks: u64,
+        /// Samples the ring accepted.
+        pub samples: u64,
+        /// Chunks with another `sample_rate_hz` than `audio.sample_rate` (dropped).
+        pub wrong_rate: u64,
+        /// Chunks of another channel than `audio.channel` (dropped).
+        pub other_channel: u64,
+        /// Chunks that failed `AudioChunk::check` (dropped).
+        pub invalid: u64,
+        /// Sequence gaps or restarts (each restarts the front end's chain).
+        pub gaps: u64,
+        /// Samples missing at those gaps (from the timestamps), reported to the ring as lost.
+        pub lost_samples: u64,
+        /// Failed receives.
+        pub receive_errors: u64,
     }
-}
-
-impl std::fmt::Display for IpcAudioCounts {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "chunks={} samples={} wrong_rate={} other_channel={} invalid={} gaps={} \
-             lost_samples={} receive_errors={}",
-            self.chunks,
-            self.samples,
-            self.wrong_rate,
-            self.other_channel,
-            self.invalid,
-            self.gaps,
-            self.lost_samples,
-            self.receive_errors
-        )
-    }
+    /// A snapshot of [`IpcAudioStats`].
+    pub struct IpcAudioCounts;
 }
 
 /// What the audio thread does with each received chunk: the rate / channel / sequence checks
@@ -260,135 +208,68 @@ impl AudioSource for IpcAudioSource {
         ring: RingProducer,
         events: EventSink,
     ) -> Result<SourceHandle, AudioError> {
-        if ring.sample_rate() != self.info.sample_rate {
-            return Err(AudioError::Config {
-                what: "audio source",
-                why: format!(
-                    "{} delivers {} Hz but the ring was made for {} Hz",
-                    self.info.name,
-                    self.info.sample_rate,
-                    ring.sample_rate()
-                ),
+        let IpcAudioSource {
+            info,
+            settings,
+            node_name,
+            channel,
+            stats,
+        } = *self;
+        let config = |why| AudioError::Config {
+            what: "audio source",
+            why,
+        };
+        let (name, rate) = (info.name.clone(), info.sample_rate);
+        let body = move |ring, stop: Arc<AtomicBool>, ready: Ready| {
+            let opened = AwmNode::open(&settings, &node_name).and_then(|node| {
+                let sub = services::subscriber(&services::audio(&node)?)?;
+                Ok((node, sub))
             });
-        }
-        let stop = Arc::new(AtomicBool::new(false));
-        let stop2 = stop.clone();
-        let (ready_tx, ready_rx) = mpsc::sync_channel::<Result<(), String>>(1);
-        let me = *self;
-        let thread = std::thread::Builder::new()
-            .name("awm-audio-ipc".into())
-            .spawn(move || {
-                let opened = AwmNode::open(&me.settings, &me.node_name).and_then(|node| {
-                    let sub = services::subscriber(&services::audio(&node)?)?;
-                    Ok((node, sub))
-                });
-                let (_node, sub) = match opened {
-                    Ok(x) => x,
-                    Err(e) => {
-                        let _ = ready_tx.send(Err(format!("{}: {e}", me.info.name)));
-                        return;
-                    }
-                };
-                let _ = ready_tx.send(Ok(()));
-                events.send(SourceEvent::Started {
-                    source: me.info.name.clone(),
-                });
-                let mut sink = ChunkSink::new(ring, me.info.sample_rate, me.channel, me.stats);
-                while !stop2.load(Ordering::Acquire) {
-                    while sink.on_receive(services::receive(&sub)) {}
-                    std::thread::sleep(POLL);
-                }
-            })
-            .map_err(|e| AudioError::Config {
-                what: "audio source",
-                why: format!("cannot spawn the IPC audio thread: {e}"),
-            })?;
-        let handle = SourceHandle::new(stop, thread);
-        match ready_rx.recv_timeout(OPEN_TIMEOUT) {
-            Ok(Ok(())) => Ok(handle),
-            Ok(Err(why)) => Err(AudioError::Config {
-                what: "audio source",
-                why,
-            }),
-            Err(_) => Err(AudioError::Config {
-                what: "audio source",
-                why: format!("the IPC audio thread did not open within {OPEN_TIMEOUT:?}"),
-            }),
-        }
+            let (_node, sub) = match opened {
+                Ok(x) => x,
+                Err(e) => return ready.report(Err(config(format!("{name}: {e}")))),
+            };
+            ready.started(&events, &name);
+            let mut sink = ChunkSink::new(ring, rate, channel, stats);
+            while !stop.load(Ordering::Acquire) {
+                while sink.on_receive(services::receive(&sub)) {}
+                std::thread::sleep(POLL);
+            }
+        };
+        spawn_delivery(
+            &info,
+            ring,
+            "awm-audio-ipc",
+            Some(OPEN_TIMEOUT),
+            config,
+            body,
+        )
     }
 }
 
 // ---------------------------------------------------------------------------------------------
 // Camera
 
-/// Counters of an [`IpcCamera`] (shared with the supervisor).
-#[derive(Debug, Default)]
-pub struct IpcCameraStats {
-    /// Frames preprocessed into the handoff.
-    pub frames: AtomicU64,
-    /// Frames of another pixel format than RGB8 (dropped).
-    pub wrong_format: AtomicU64,
-    /// Frames of another size than `camera.width × camera.height` (dropped).
-    pub wrong_size: AtomicU64,
-    /// Frames that failed `CameraFrameHeader::check` (dropped).
-    pub invalid: AtomicU64,
-    /// Sequence gaps or restarts.
-    pub gaps: AtomicU64,
-    /// Frames the preprocessing refused.
-    pub preprocess_errors: AtomicU64,
-    /// Failed receives.
-    pub receive_errors: AtomicU64,
-}
-
-/// A snapshot of [`IpcCameraStats`].
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct IpcCameraCounts {
-    /// See [`IpcCameraStats::frames`].
-    pub frames: u64,
-    /// See [`IpcCameraStats::wrong_format`].
-    pub wrong_format: u64,
-    /// See [`IpcCameraStats::wrong_size`].
-    pub wrong_size: u64,
-    /// See [`IpcCameraStats::invalid`].
-    pub invalid: u64,
-    /// See [`IpcCameraStats::gaps`].
-    pub gaps: u64,
-    /// See [`IpcCameraStats::preprocess_errors`].
-    pub preprocess_errors: u64,
-    /// See [`IpcCameraStats::receive_errors`].
-    pub receive_errors: u64,
-}
-
-impl IpcCameraStats {
-    /// The counters now.
-    pub fn counts(&self) -> IpcCameraCounts {
-        IpcCameraCounts {
-            frames: load(&self.frames),
-            wrong_format: load(&self.wrong_format),
-            wrong_size: load(&self.wrong_size),
-            invalid: load(&self.invalid),
-            gaps: load(&self.gaps),
-            preprocess_errors: load(&self.preprocess_errors),
-            receive_errors: load(&self.receive_errors),
-        }
+awm_core::counters! {
+    /// Counters of an [`IpcCamera`] (shared with the supervisor).
+    pub struct IpcCameraStats {
+        /// Frames preprocessed into the handoff.
+        pub frames: u64,
+        /// Frames of another pixel format than RGB8 (dropped).
+        pub wrong_format: u64,
+        /// Frames of another size than `camera.width × camera.height` (dropped).
+        pub wrong_size: u64,
+        /// Frames that failed `CameraFrameHeader::check` (dropped).
+        pub invalid: u64,
+        /// Sequence gaps or restarts.
+        pub gaps: u64,
+        /// Frames the preprocessing refused.
+        pub preprocess_errors: u64,
+        /// Failed receives.
+        pub receive_errors: u64,
     }
-}
-
-impl std::fmt::Display for IpcCameraCounts {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "frames={} wrong_format={} wrong_size={} invalid={} gaps={} preprocess_errors={} \
-             receive_errors={}",
-            self.frames,
-            self.wrong_format,
-            self.wrong_size,
-            self.invalid,
-            self.gaps,
-            self.preprocess_errors,
-            self.receive_errors
-        )
-    }
+    /// A snapshot of [`IpcCameraStats`].
+    pub struct IpcCameraCounts;
 }
 
 type CameraSub = iceoryx2::port::subscriber::Subscriber<Svc, [u8], CameraFrameHeader>;
