@@ -1,8 +1,9 @@
 //! The `[arm]` section: what the command streamer needs to know about the arm it drives — the
 //! per-axis motion limits, the workspace box and the policy-frame → arm-frame transform.
 //!
-//! The types are plain data (no dependency on the streamer); `awmd` maps them onto
-//! `awm_streamer::StreamerConfig`. [`ArmCalibration::validate`] checks every value and names the
+//! The limits and the workspace box are the streamer's own types (`awm_streamer::LimitsConfig`,
+//! `WorkspaceConfig`, `BoxMode`: described once, handed to the streamer as they are read); the
+//! frames are awm-core's `Frame`. [`ArmCalibration::validate`] checks every value and names the
 //! field (`arm.limits.max_velocity[2]`) in its error.
 
 use std::path::Path;
@@ -10,6 +11,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use awm_core::Frame;
+pub use awm_streamer::{BoxMode, LimitsConfig, WorkspaceConfig};
 
 use crate::CalibError;
 
@@ -18,62 +20,15 @@ use crate::CalibError;
 #[serde(deny_unknown_fields)]
 pub struct ArmCalibration {
     /// `[arm.limits]`: per-axis velocity, acceleration and jerk limits.
-    pub limits: ArmLimits,
+    pub limits: LimitsConfig,
     /// `[arm.workspace]`: an axis-aligned box on the tool position in the base frame; absent =
     /// no box.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub workspace: Option<ArmWorkspace>,
+    pub workspace: Option<WorkspaceConfig>,
     /// `[arm.frames]`: the policy frame → arm frame transform; absent = the policy commands the
     /// tool point in the tool frame, no calibration rotation, no lever arm.
     #[serde(default)]
     pub frames: ArmFrames,
-}
-
-/// Per-axis limits `[vx, vy, vz, wx, wy, wz]` in the arm's command frame (m/s, m/s², m/s³;
-/// rad/s, rad/s², rad/s³). Every value must be finite and > 0.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ArmLimits {
-    /// Velocity clamp.
-    pub max_velocity: [f64; 6],
-    /// Acceleration limit (the jerk-limited smoother's).
-    pub max_acceleration: [f64; 6],
-    /// Jerk limit.
-    pub max_jerk: [f64; 6],
-}
-
-/// What the box does to a linear velocity component that would leave it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ArmBoxMode {
-    /// The outward component becomes zero.
-    Zero,
-    /// The outward component is reduced so that the tool lands on the wall.
-    Clip,
-}
-
-/// Axis-aligned box on the tool position in the arm's base frame (m).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ArmWorkspace {
-    /// Lower corner.
-    pub min_m: [f64; 3],
-    /// Upper corner (each axis > `min_m`).
-    pub max_m: [f64; 3],
-    /// Enforcement.
-    #[serde(default = "default_box_mode")]
-    pub mode: ArmBoxMode,
-    /// Look-ahead of the check on the smoother's target (s), ≥ 0.
-    #[serde(default = "default_lookahead")]
-    pub target_lookahead_s: f64,
-}
-
-fn default_box_mode() -> ArmBoxMode {
-    ArmBoxMode::Clip
-}
-
-fn default_lookahead() -> f64 {
-    0.25
 }
 
 /// `twist_arm = R_arm←policy · (R_calib · twist_policy)`, with the lever arm applied in the

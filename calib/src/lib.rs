@@ -10,7 +10,7 @@ pub mod arm;
 
 use std::path::{Path, PathBuf};
 
-pub use arm::{ArmBoxMode, ArmCalibration, ArmFrames, ArmLimits, ArmWorkspace};
+pub use arm::{ArmCalibration, ArmFrames, BoxMode, LimitsConfig, WorkspaceConfig};
 
 use awm_audio::frontend::Frontend;
 use awm_audio::normalise::Normaliser;

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use awm_calib::{
-    ArmBoxMode, ArmCalibration, ArmFrames, ArmLimits, ArmWorkspace, CalibError, CalibrationFile,
+    ArmCalibration, ArmFrames, BoxMode, CalibError, CalibrationFile, LimitsConfig, WorkspaceConfig,
     load_arm,
 };
 use awm_core::Frame;
@@ -15,15 +15,15 @@ fn bundled() -> PathBuf {
 
 fn sample() -> ArmCalibration {
     ArmCalibration {
-        limits: ArmLimits {
+        limits: LimitsConfig {
             max_velocity: [0.2, 0.2, 0.2, 0.5, 0.5, 0.5],
             max_acceleration: [1.0; 6],
             max_jerk: [9.0; 6],
         },
-        workspace: Some(ArmWorkspace {
+        workspace: Some(WorkspaceConfig {
             min_m: [0.1, -0.4, 0.0],
             max_m: [0.7, 0.4, 0.6],
-            mode: ArmBoxMode::Zero,
+            mode: BoxMode::Zero,
             target_lookahead_s: 0.1,
         }),
         frames: ArmFrames {
@@ -47,7 +47,7 @@ fn the_bundled_arm_file_loads() {
     assert_eq!(arm.limits.max_velocity, [0.05, 0.05, 0.05, 0.1, 0.1, 0.1]);
     assert_eq!(arm.frames.policy, Frame::Tool);
     let w = arm.workspace.unwrap();
-    assert_eq!(w.mode, ArmBoxMode::Clip);
+    assert_eq!(w.mode, BoxMode::Clip);
     // The box contains the mock arm's start pose and the origin.
     for p in [[0.4, 0.0, 0.3], [0.0; 3]] {
         assert!((0..3).all(|i| w.min_m[i] < p[i] && p[i] < w.max_m[i]));

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use awm_audio::device::{DeviceConfig, DeviceFormat};
 use awm_audio::frontend::LevelWatch;
 use awm_audio::source::Pacing;
-use awm_calib::{ArmBoxMode, ArmCalibration, ArmFrames, ArmLimits, ArmWorkspace};
+use awm_calib::{ArmCalibration, ArmFrames, LimitsConfig};
 use awm_camera::PixelFormat;
 /// The frame of the published twist (`[command] frame`) and of the arm calibration: awm-core's.
 pub use awm_core::Frame;
@@ -593,7 +593,7 @@ pub const BUILTIN_MAX_VELOCITY: [f64; 6] = [0.05, 0.05, 0.05, 0.1, 0.1, 0.1];
 pub fn builtin_arm() -> ArmCalibration {
     let k = StreamerConfig::kinova_default();
     ArmCalibration {
-        limits: ArmLimits {
+        limits: LimitsConfig {
             // The stop budget's velocity limits (those of calib/arm/kinova_gen3.toml; arm/README.md,
             // "Why these thresholds"), not the streamer library's generic 0.25 m/s / 0.8 rad/s:
             // awmd without a calibration file must stop the arm as fast as with the shipped one.
@@ -1095,20 +1095,8 @@ impl DaemonConfig {
         s.rate_hz = self.command.rate_hz;
         s.blend.decay_per_s = self.command.ensemble_decay_per_s;
         let a = &self.arm;
-        s.limits.max_velocity = a.limits.max_velocity;
-        s.limits.max_acceleration = a.limits.max_acceleration;
-        s.limits.max_jerk = a.limits.max_jerk;
-        s.workspace = a
-            .workspace
-            .map(|w: ArmWorkspace| awm_streamer::WorkspaceConfig {
-                min_m: w.min_m,
-                max_m: w.max_m,
-                mode: match w.mode {
-                    ArmBoxMode::Zero => awm_streamer::BoxMode::Zero,
-                    ArmBoxMode::Clip => awm_streamer::BoxMode::Clip,
-                },
-                target_lookahead_s: w.target_lookahead_s,
-            });
+        s.limits = a.limits;
+        s.workspace = a.workspace;
         s.frames.policy = a.frames.policy;
         s.frames.arm = self.command.frame;
         s.frames.calib_rotation_xyzw = a.frames.calib_rotation_xyzw;

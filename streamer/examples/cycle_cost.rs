@@ -53,7 +53,7 @@ fn main() {
         mode: BoxMode::Clip,
         target_lookahead_s: 0.25,
     });
-    let sync = cfg.limits.synchronization;
+    let sync = cfg.synchronization;
     let (amax, jmax) = (cfg.limits.max_acceleration, cfg.limits.max_jerk);
     let dt = 1.0 / cfg.rate_hz;
     let mut s = Streamer::new(cfg).unwrap();

@@ -23,8 +23,12 @@ pub struct StreamerConfig {
     pub blend: BlendConfig,
     /// What to do when no fresh chunk arrives.
     pub stall: StallConfig,
-    /// Per-axis kinematic limits, in the arm's command frame.
+    /// Per-axis kinematic limits, in the arm's command frame (the `[limits]` of the arm
+    /// calibration, awm-calib: one definition).
     pub limits: LimitsConfig,
+    /// How ruckig synchronises the six axes.
+    #[serde(default)]
+    pub synchronization: Synchronization,
     /// Optional workspace box on the tool position (arm base frame).
     #[serde(default)]
     pub workspace: Option<WorkspaceConfig>,
@@ -110,9 +114,6 @@ pub struct LimitsConfig {
     pub max_acceleration: [f64; 6],
     /// Given to ruckig.
     pub max_jerk: [f64; 6],
-    /// Ruckig's axis synchronisation.
-    #[serde(default)]
-    pub synchronization: Synchronization,
 }
 
 /// Axis-aligned box on the tool position in the arm's base frame.
@@ -123,7 +124,8 @@ pub struct WorkspaceConfig {
     pub min_m: [f64; 3],
     /// Upper corner (m).
     pub max_m: [f64; 3],
-    /// What happens to a linear component that would leave the box.
+    /// What happens to a linear component that would leave the box (default `clip`).
+    #[serde(default = "default_box_mode")]
     pub mode: BoxMode,
     /// Look-ahead of the check on ruckig's *target* (s), so that ruckig brakes smoothly before
     /// the wall; the output is checked over one period regardless.
@@ -133,6 +135,10 @@ pub struct WorkspaceConfig {
 
 fn default_lookahead() -> f64 {
     0.25
+}
+
+fn default_box_mode() -> BoxMode {
+    BoxMode::Clip
 }
 
 /// Box enforcement per base axis.
@@ -196,8 +202,8 @@ impl StreamerConfig {
                 max_velocity: [0.25, 0.25, 0.25, 0.8, 0.8, 0.8],
                 max_acceleration: [1.0, 1.0, 1.0, 3.0, 3.0, 3.0],
                 max_jerk: [10.0, 10.0, 10.0, 30.0, 30.0, 30.0],
-                synchronization: Synchronization::Phase,
             },
+            synchronization: Synchronization::Phase,
             workspace: None,
             frames: FramesConfig {
                 policy: Frame::Tool,

@@ -343,7 +343,7 @@ impl Streamer {
             d.period_s,
             &l.max_acceleration,
             &l.max_jerk,
-            l.synchronization,
+            cfg.synchronization,
         )?;
         Ok(Streamer {
             ring: vec![EMPTY_SLOT; b.capacity].into_boxed_slice(),

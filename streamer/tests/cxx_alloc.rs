@@ -173,7 +173,7 @@ fn streamer_cycles_allocate_nothing_rust_or_cxx() {
                 c.frames.policy = Frame::Base;
                 c.frames.arm = Frame::Tool;
                 c.workspace.as_mut().unwrap().mode = BoxMode::Zero;
-                c.limits.synchronization = Synchronization::None;
+                c.synchronization = Synchronization::None;
                 c
             },
             "base_to_tool",

@@ -221,7 +221,7 @@ fn ruckig_respects_acceleration_and_jerk_and_reaches_target() {
         Synchronization::None,
     ] {
         let mut c = plain();
-        c.limits.synchronization = sync;
+        c.synchronization = sync;
         // Velocity clamp out of the way (it is a hard safety net that may cut an overshoot).
         let vrange = [0.5, 0.5, 0.5, 1.0, 1.0, 1.0];
         c.limits.max_acceleration = [1.0, 1.5, 2.0, 3.0, 3.0, 4.0];
