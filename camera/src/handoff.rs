@@ -1,88 +1,39 @@
-//! Lock-free latest-frame handoff between the camera thread and the control loop: a triple
-//! buffer of pre-allocated frame slots exchanged through one atomic byte.
+//! Lock-free latest-frame handoff between the camera thread and the control loop: the
+//! `triple_buffer` crate's wait-free triple buffer of pre-allocated frame slots.
 //!
-//! The writer ([`FrameWriter`]) fills its private slot and publishes it with one atomic swap; it
-//! never waits. The reader ([`FrameReader`]) takes the most recently published slot with one
-//! atomic swap when there is something new, and otherwise keeps reading the slot it has; it never
-//! waits either. Frames the reader did not get to in time are overwritten (latest wins), which is
-//! what a control loop wants from a camera.
-//!
-//! # Protocol
-//!
-//! Three slots. At any instant each slot index is held by exactly one party: the writer
-//! (`FrameWriter::write`), the reader (`FrameReader::read`), or the shared "back" position
-//! (`Shared::back`, low two bits). Bit `NEW` of `back` says the back slot holds a frame the reader
-//! has not taken yet. Publishing swaps the writer's slot into `back` (setting `NEW`) and takes
-//! whatever was there as its next slot; taking swaps the reader's slot into `back` (clearing
-//! `NEW`) and reads what was there. Both swaps are `AcqRel` read-modify-writes on the same atomic,
-//! so every exchange synchronises with the one before it: the writer's stores into a slot happen
-//! before the reader's loads from it, and the reader's loads from a slot happen before the writer
-//! next stores into it.
+//! The writer ([`FrameWriter`]) fills its private slot in place and publishes it; it never waits.
+//! The reader ([`FrameReader`]) takes the most recently published slot when there is something
+//! new, and otherwise keeps reading the slot it has; it never waits either. Frames the reader did
+//! not get to in time are overwritten (latest wins), which is what a control loop wants from a
+//! camera. (Until issue 26 this was a triple buffer of our own over one atomic byte; the crate is
+//! the same protocol, well kept and tested upstream.)
 
-use std::cell::UnsafeCell;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicU8, Ordering};
 use std::time::Duration;
 
 use awm_core::Timestamp;
 
 use crate::{CameraError, FrameMeta};
 
-const INDEX_MASK: u8 = 0b011;
-const NEW: u8 = 0b100;
-
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 struct Slot {
     meta: FrameMeta,
     len: usize,
     data: Box<[u8]>,
 }
 
-struct Shared {
-    slots: [UnsafeCell<Slot>; 3],
-    back: AtomicU8,
-    capacity: usize,
-}
-
-// SAFETY: a slot is only accessed through the index its holder owns under the protocol in the
-// module docs: the writer touches only `slots[write]`, the reader only `slots[read]`, and the
-// back slot is touched by nobody until an `AcqRel` swap hands it to one side. The three indices
-// are always distinct (a swap exchanges two of them), so no slot is ever accessed by both
-// threads at once, and the swaps order every hand-over. `Slot` itself is `Send` (plain data).
-unsafe impl Sync for Shared {}
-
-impl std::fmt::Debug for Shared {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Shared")
-            .field("back", &self.back.load(Ordering::Relaxed))
-            .field("capacity", &self.capacity)
-            .finish_non_exhaustive()
-    }
-}
-
 /// Creates a handoff whose slots each hold up to `capacity` bytes (e.g. the largest RGB8 frame,
 /// `width * height * 3`). All memory is allocated here; publishing and reading allocate nothing.
 pub fn frame_handoff(capacity: usize) -> (FrameWriter, FrameReader) {
-    let slot = || {
-        UnsafeCell::new(Slot {
-            meta: FrameMeta::default(),
-            len: 0,
-            data: vec![0u8; capacity].into_boxed_slice(),
-        })
+    let empty = Slot {
+        meta: FrameMeta::default(),
+        len: 0,
+        data: vec![0u8; capacity].into_boxed_slice(),
     };
-    let shared = Arc::new(Shared {
-        slots: [slot(), slot(), slot()],
-        back: AtomicU8::new(1),
-        capacity,
-    });
+    let (input, output) = triple_buffer::triple_buffer(&empty);
     (
-        FrameWriter {
-            shared: Arc::clone(&shared),
-            write: 0,
-        },
+        FrameWriter { input, capacity },
         FrameReader {
-            shared,
-            read: 2,
+            output,
             has_frame: false,
         },
     )
@@ -91,50 +42,44 @@ pub fn frame_handoff(capacity: usize) -> (FrameWriter, FrameReader) {
 /// The producer end (camera thread). Not `Clone`: one writer.
 #[derive(Debug)]
 pub struct FrameWriter {
-    shared: Arc<Shared>,
-    write: u8,
+    input: triple_buffer::Input<Slot>,
+    capacity: usize,
 }
 
 impl FrameWriter {
     /// Slot capacity in bytes.
     pub fn capacity(&self) -> usize {
-        self.shared.capacity
+        self.capacity
     }
 
     /// The writer's private slot, all `capacity` bytes, to fill in place before
     /// [`commit`](Self::commit) (saves a copy when a conversion can write straight into it).
     pub fn slot_mut(&mut self) -> &mut [u8] {
-        // SAFETY: `self.write` is owned by the writer (see `Shared`'s Sync impl); `&mut self`
-        // makes this the only live reference into that slot from the writer side.
-        unsafe { &mut (*self.shared.slots[self.write as usize].get()).data }
+        &mut self.input.input_buffer_mut().data
     }
 
     /// Publishes the first `len` bytes of the private slot as the frame `meta`, making it the
     /// latest. Never blocks.
     pub fn commit(&mut self, meta: FrameMeta, len: usize) -> Result<(), CameraError> {
-        if len > self.shared.capacity {
+        if len > self.capacity {
             return Err(CameraError::FrameTooLarge {
                 len,
-                capacity: self.shared.capacity,
+                capacity: self.capacity,
             });
         }
-        {
-            // SAFETY: as in `slot_mut`; the reference ends before the swap hands the slot over.
-            let slot = unsafe { &mut *self.shared.slots[self.write as usize].get() };
-            slot.meta = meta;
-            slot.len = len;
-        }
-        let prev = self.shared.back.swap(self.write | NEW, Ordering::AcqRel);
-        self.write = prev & INDEX_MASK;
+        let slot = self.input.input_buffer_mut();
+        slot.meta = meta;
+        slot.len = len;
+        self.input.publish();
         Ok(())
     }
 
     /// Copies `data` into the private slot and publishes it as the frame `meta`. Never blocks.
     pub fn publish(&mut self, meta: FrameMeta, data: &[u8]) -> Result<(), CameraError> {
-        if data.len() > self.shared.capacity {
+        if data.len() > self.capacity {
             return Err(CameraError::FrameTooLarge {
                 len: data.len(),
-                capacity: self.shared.capacity,
+                capacity: self.capacity,
             });
         }
         self.slot_mut()[..data.len()].copy_from_slice(data);
@@ -169,33 +114,24 @@ pub struct LatestFrame<'a> {
 /// The consumer end (control loop). Not `Clone`: one reader.
 #[derive(Debug)]
 pub struct FrameReader {
-    shared: Arc<Shared>,
-    read: u8,
+    output: triple_buffer::Output<Slot>,
     has_frame: bool,
 }
 
 impl FrameReader {
     /// Whether a frame newer than the one last read is waiting. One atomic load.
     pub fn has_new(&self) -> bool {
-        self.shared.back.load(Ordering::Acquire) & NEW != 0
+        self.output.updated()
     }
 
     /// The latest complete frame, or `None` if none has been published yet. Never blocks.
     pub fn latest(&mut self) -> Option<LatestFrame<'_>> {
-        let is_new = if self.has_new() {
-            let prev = self.shared.back.swap(self.read, Ordering::AcqRel);
-            self.read = prev & INDEX_MASK;
-            self.has_frame = true;
-            true
-        } else {
-            false
-        };
+        let is_new = self.output.update();
+        self.has_frame |= is_new;
         if !self.has_frame {
             return None;
         }
-        // SAFETY: `self.read` is owned by the reader; the returned borrow is tied to `&mut self`,
-        // so the reader cannot hand the slot back while it is in use.
-        let slot = unsafe { &*self.shared.slots[self.read as usize].get() };
+        let slot = self.output.output_buffer();
         Some(LatestFrame {
             meta: slot.meta,
             data: &slot.data[..slot.len],
