@@ -267,20 +267,7 @@ mod tests {
     fn state_with_twist(frame: ReferenceFrame, twist: Twist, t0: Instant) -> State {
         let mut arm = Arm::new(&SimConfig::default(), t0);
         arm.twist = Some((frame, twist));
-        State {
-            arm,
-            sessions: HashMap::new(),
-            next_session: 1,
-            connections: HashMap::new(),
-            next_connection: 1,
-            soft: initial_soft_limits(),
-            feedback_counter: 0,
-            connection_timeouts: 0,
-            session_expiries: 0,
-            requests: 0,
-            idle_connections_closed: 0,
-            connections_refused: 0,
-        }
+        State::new(arm)
     }
 
     /// A constant twist about one axis integrates to the closed form: in the base frame the

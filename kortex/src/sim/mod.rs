@@ -222,6 +222,27 @@ struct State {
     connections_refused: u64,
 }
 
+impl State {
+    /// A fresh state around `arm`: no sessions or connections, the initial soft limits, zero
+    /// counters.
+    fn new(arm: Arm) -> Self {
+        Self {
+            arm,
+            sessions: HashMap::new(),
+            next_session: 1,
+            connections: HashMap::new(),
+            next_connection: 1,
+            soft: kinematics::initial_soft_limits(),
+            feedback_counter: 0,
+            connection_timeouts: 0,
+            session_expiries: 0,
+            requests: 0,
+            idle_connections_closed: 0,
+            connections_refused: 0,
+        }
+    }
+}
+
 /// What every simulator thread holds.
 #[derive(Debug)]
 struct Shared {
@@ -276,20 +297,7 @@ impl Simulator {
                 addr: udp_addr,
                 source,
             })?;
-        let state = State {
-            arm: Arm::new(&config, Instant::now()),
-            sessions: HashMap::new(),
-            next_session: 1,
-            connections: HashMap::new(),
-            next_connection: 1,
-            soft: kinematics::initial_soft_limits(),
-            feedback_counter: 0,
-            connection_timeouts: 0,
-            session_expiries: 0,
-            requests: 0,
-            idle_connections_closed: 0,
-            connections_refused: 0,
-        };
+        let state = State::new(Arm::new(&config, Instant::now()));
         let motion_log = match &config.motion_log {
             None => None,
             Some(path) => Some(Mutex::new(
