@@ -569,15 +569,17 @@ fn a_hung_driver_loop_sends_nothing_and_the_arm_times_the_motion_out() {
         &env,
         &sim,
         "",
-        "session_inactivity_timeout_ms = 800\nconnection_inactivity_timeout_ms = 400\n\
+        // The session timeout is 20 keep-alive intervals: a CI machine once starved the driver
+        // (or the simulator) for 800 ms, the session timeout this test had, while idle.
+        "session_inactivity_timeout_ms = 2000\nconnection_inactivity_timeout_ms = 400\n\
          keep_alive_interval_ms = 100",
     );
     let mut arm = spawn_arm(&env, &cfg, true);
     w.wait_for(START_TIMEOUT, |s| s.mode() == Some(ArmMode::Idle))
         .unwrap_or_else(|| panic!("the arm never connected\n{}", arm_log(&env)));
 
-    // Idle for three session timeouts: the loop's keep-alives hold the TCP session.
-    let states = w.collect(Duration::from_millis(2400));
+    // Idle for two session timeouts: the loop's keep-alives hold the TCP session.
+    let states = w.collect(Duration::from_millis(4000));
     assert!(
         states.iter().all(|s| s.mode() == Some(ArmMode::Idle)),
         "not steadily Idle\n{}",

@@ -305,6 +305,23 @@ pub struct ControlToml {
     /// For a policy that reads the tool position: an arm state older than this skips the tick.
     #[serde(default = "default_arm_state_max_age_ms")]
     pub arm_state_max_age_ms: u64,
+    /// When a tick starts (awmd's real-time loop; the virtual-time runners keep the period).
+    #[serde(default)]
+    pub trigger: Trigger,
+}
+
+/// `control.trigger`: what starts a tick of the real-time loop.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Trigger {
+    /// On the fixed grid of `period_ms` (the paper's loop).
+    #[default]
+    Period,
+    /// As soon as the front end has written a new spectrogram frame and the inference worker
+    /// is idle (about one tick per frame hop, bounded by the inference time), and at the latest
+    /// `period_ms` after the previous tick. Cuts the wait between a sound and the tick that
+    /// hears it from up to a period to up to one inference; costs inference on every frame.
+    Audio,
 }
 
 /// What the streamer does while the control loop owes it a chunk (a tick overran its period,

@@ -29,7 +29,7 @@ use awm_onnx::{GraphId, TickError};
 
 pub use crate::stream::{ChunkSlot, MAX_CHUNK};
 
-use crate::config::{ArmSource, AudioInput, CameraInput, ConfigError, DaemonConfig};
+use crate::config::{ArmSource, AudioInput, CameraInput, ConfigError, DaemonConfig, Trigger};
 use crate::ipc_sensors::{
     self, AudioFrontStats, CameraSpec, CameraStats, IpcAudioSource, IpcCameraStats, SensorReporter,
 };
@@ -39,7 +39,7 @@ use crate::tick::{
     camera_chain,
 };
 use awm_rt::notify::{Notifier, WatchdogGate, watchdog_interval};
-use awm_rt::period::{LatencyHistogram, Periodic};
+use awm_rt::period::{LatencyHistogram, Periodic, WaitClock};
 use awm_rt::rtlog::{self, Logger, Record, RecordKind};
 use awm_rt::sched::apply_rt;
 
@@ -806,6 +806,11 @@ const INFER_LEAD: Duration = Duration::from_micros(100);
 /// ~0.1–0.3 ms: bench/README.md, "non-inference"); after that it looks every
 /// [`INFER_POLL_IDLE`] until half a period has passed.
 const INFER_SPIN_AFTER: Duration = Duration::from_millis(2);
+/// With `control.trigger = "audio"`: how often the idle worker looks for a staged tick, and how
+/// often the loop looks for a new spectrogram frame (both sleep on the clock in between: a
+/// tick may start at any time, so there is no deadline to sleep to).
+const EVENT_POLL: Duration = Duration::from_micros(250);
+const EVENT_POLL_NS: u64 = EVENT_POLL.as_nanos() as u64;
 
 /// The worker's RT settings: the loop's CPU affinity, and SCHED_FIFO one priority below the
 /// loop's when the loop runs under SCHED_FIFO above 1 (else the default policy), so that the
@@ -828,10 +833,13 @@ fn worker_rt(rt: &awm_rt::sched::RtConfig) -> awm_rt::sched::RtConfig {
 /// of the loop's grid, then polls the ring until the tick arrives or half a period has passed
 /// (busy for [`INFER_SPIN_AFTER`], then every [`INFER_POLL_IDLE`]; a skipped tick costs
 /// at most that much spinning).
+/// With `control.trigger = "audio"` (`on_event`) a tick can arrive at any time: the idle worker
+/// looks every [`EVENT_POLL`] instead.
 fn inference_worker(
     sh: &Shared,
     period_ns: u64,
     lead_ns: u64,
+    on_event: bool,
     mut staged: rtrb::Consumer<Box<Inference>>,
     mut done: rtrb::Producer<Box<Inference>>,
 ) {
@@ -852,6 +860,9 @@ fn inference_worker(
                     back = x;
                     std::thread::sleep(INFER_POLL_IDLE);
                 }
+            }
+            Err(_) if on_event => {
+                WaitClock::wait_until(&clock, MonotonicClock::now().add_nanos(EVENT_POLL_NS));
             }
             Err(_) => {
                 let now = MonotonicClock::now();
@@ -935,13 +946,14 @@ fn control_loop(
     let wrt = worker_rt(&cfg.rt);
     let lead_ns = (u64::from(cfg.rt.spin_before_deadline_us) * 1000)
         .saturating_add(INFER_LEAD.as_nanos() as u64);
+    let on_event = cfg.control.trigger == Trigger::Audio;
     std::thread::scope(|scope| {
         let worker = std::thread::Builder::new()
             .name("awm-infer".into())
             .spawn_scoped(scope, move || {
                 let rep = apply_rt(&wrt);
                 tracing::info!(rt = %rep.to_string().replace('\n', "; "), "RT settings of the inference worker");
-                inference_worker(sh, period_ns, lead_ns, staged, done);
+                inference_worker(sh, period_ns, lead_ns, on_event, staged, done);
             });
         if let Err(e) = worker {
             let _ = started.send(Err(format!("spawning thread awm-infer: {e}")));
@@ -1005,8 +1017,34 @@ fn control_loop(
             }
         };
 
+        // The newest frame the last tick could see (`trigger = "audio"`).
+        let mut heard = 0u64;
         while !sh.stop.load(Ordering::Relaxed) {
-            let wake = periodic.wait();
+            let wake = if on_event {
+                // Until the next deadline, or a new frame with the worker idle, whichever comes
+                // first (only clock reads and clock sleeps: no wake-up from the front end).
+                loop {
+                    if let Ok(inf) = from_worker.pop() {
+                        let r = core.complete(inf);
+                        account(&r, &mut log);
+                        reports.push(r);
+                    }
+                    let now = MonotonicClock::now();
+                    let deadline = periodic.next_deadline();
+                    if now >= deadline || sh.stop.load(Ordering::Relaxed) {
+                        break periodic.wait();
+                    }
+                    if core.is_idle() && window.frames_written() > heard {
+                        break periodic.tick_now();
+                    }
+                    WaitClock::wait_until(&clock, deadline.min(now.add_nanos(EVENT_POLL_NS)));
+                }
+            } else {
+                periodic.wait()
+            };
+            if on_event {
+                heard = window.frames_written();
+            }
             sh.ticks.fetch_add(1, Ordering::Relaxed);
             if wake.missed > 0 {
                 sh.missed.fetch_add(wake.missed, Ordering::Relaxed);

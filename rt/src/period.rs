@@ -177,11 +177,14 @@ pub struct Wake {
 pub struct Periodic<C: WaitClock> {
     clock: C,
     start: Timestamp,
+    /// The index whose deadline is `start` (0, until [`Periodic::tick_now`] re-anchors the grid).
+    base_index: u64,
     period_ns: u64,
     spin_ns: u64,
     next_index: u64,
     missed_total: u64,
     wakes: u64,
+    early: u64,
     lateness: LatencyHistogram,
 }
 
@@ -210,17 +213,46 @@ impl<C: WaitClock> Periodic<C> {
         Ok(Self {
             clock,
             start,
+            base_index: 0,
             period_ns,
             spin_ns,
             next_index: 1,
             missed_total: 0,
             wakes: 0,
+            early: 0,
             lateness: LatencyHistogram::new(),
         })
     }
 
     fn deadline_of(&self, index: u64) -> Timestamp {
-        self.start.add_nanos(index.saturating_mul(self.period_ns))
+        let k = index.saturating_sub(self.base_index);
+        self.start.add_nanos(k.saturating_mul(self.period_ns))
+    }
+
+    /// Serves the next index now, ahead of its deadline (an event-triggered tick: the loop saw
+    /// new input), and re-anchors the grid on it: the following deadline is one period after
+    /// now, so the period stays the longest gap between ticks. The wake's `deadline` and `woke`
+    /// are now, its lateness 0 (not recorded in the histogram), nothing missed. If the next
+    /// deadline has already passed, this is [`Periodic::wait`] (which counts what was missed).
+    /// Allocates nothing; one clock read.
+    pub fn tick_now(&mut self) -> Wake {
+        let now = self.clock.now();
+        if now >= self.deadline_of(self.next_index) {
+            return self.wait();
+        }
+        let index = self.next_index;
+        self.start = now;
+        self.base_index = index;
+        self.next_index += 1;
+        self.wakes += 1;
+        self.early += 1;
+        Wake {
+            index,
+            deadline: now,
+            woke: now,
+            lateness_ns: 0,
+            missed: 0,
+        }
     }
 
     /// Sleeps until the next deadline that is not already past (skipping and counting any that
@@ -281,6 +313,11 @@ impl<C: WaitClock> Periodic<C> {
     /// Wakes so far.
     pub fn wakes(&self) -> u64 {
         self.wakes
+    }
+
+    /// Wakes served ahead of their deadline by [`Periodic::tick_now`] (a part of [`Periodic::wakes`]).
+    pub fn early_wakes(&self) -> u64 {
+        self.early
     }
 
     /// The lateness histogram of every wake so far.
@@ -516,6 +553,35 @@ mod tests {
             assert_eq!(p.lateness().summary().max, 0);
             assert_eq!(p.wakes(), 100);
         }
+    }
+
+    #[test]
+    fn tick_now_serves_early_and_reanchors_the_grid_on_it() {
+        let mut p = waker(0);
+        let t0 = 1_000 * MS;
+        assert_eq!(p.wait().deadline, Timestamp(t0 + 50 * MS)); // index 1
+        p.clock().advance(12 * MS);
+        let w = p.tick_now(); // 38 ms before index 2's deadline
+        assert_eq!((w.index, w.deadline, w.woke), (2, Timestamp(t0 + 62 * MS), w.deadline));
+        assert_eq!((w.lateness_ns, w.missed), (0, 0));
+        // The period is now the longest gap: the next deadline is 50 ms after the early tick.
+        assert_eq!(p.next_deadline(), Timestamp(t0 + 112 * MS));
+        let w = p.wait();
+        assert_eq!((w.index, w.deadline), (3, Timestamp(t0 + 112 * MS)));
+        // Early ticks in a row keep the index counting and never move a deadline backwards.
+        for k in 4..200u64 {
+            p.clock().advance(10 * MS);
+            let w = p.tick_now();
+            assert_eq!(w.index, k);
+            assert_eq!(p.next_deadline(), w.deadline.add_nanos(50 * MS));
+        }
+        assert_eq!((p.early_wakes(), p.wakes(), p.missed_total()), (197, 199, 0));
+        // Past its deadline, tick_now is wait(): the overrun is counted, not hidden.
+        p.clock().advance(120 * MS);
+        let w = p.tick_now();
+        assert_eq!(w.missed, 2);
+        assert_eq!(p.missed_total(), 2);
+        assert_eq!(p.early_wakes(), 197);
     }
 
     #[test]

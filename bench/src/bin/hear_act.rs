@@ -9,7 +9,11 @@
 //!
 //! ```text
 //! hear_act --models DIR [--clicks N] [--awmd PATH] [--json PATH] [--gap-ms G] [--jitter-ms J]
+//!          [--trigger period|audio|both] [--blocks K] [--poll-ms P]
 //! ```
+//!
+//! `--trigger both` runs awmd with `control.trigger = "period"` and `"audio"` in K alternating
+//! blocks each (a fresh awmd per block) and reports both sides and their ratio.
 //!
 //! Times (all `CLOCK_MONOTONIC`, shared with awmd):
 //! * `t_a`: the write into the FIFO of the 441-sample period holding the click's first sample
@@ -43,8 +47,11 @@ use awm_core::MonotonicClock;
 use awm_ipc::{AwmNode, IpcSettings, Telemetry, TwistCommand, services};
 
 const USAGE: &str = "hear_act --models DIR [--clicks N] [--awmd PATH] [--json PATH] [--gap-ms G] [--jitter-ms J]\n\
-  N clicks (default 200) into a fake ALSA microphone, G + U[0, J) ms apart (default 600 + 400),\n\
-  through awmd (source = \"device\") with the click bundle DIR (onnx/python/click_models.py)";
+  [--trigger period|audio|both] [--blocks K] [--poll-ms P]\n\
+  N clicks (default 200) per trigger into a fake ALSA microphone, G + U[0, J) ms apart (default\n\
+  600 + 400), through awmd (source = \"device\", control.trigger as given, default period;\n\
+  both: K alternating blocks per trigger, a fresh awmd each; audio.poll_ms P, default 5 as shipped)\n\
+  with the click bundle DIR (onnx/python/click_models.py)";
 
 const RATE: u32 = 44_100;
 const PERIOD: usize = 441;
@@ -65,6 +72,9 @@ struct Opts {
     burst_ms: f64,
     amplitude: f64,
     noise: f64,
+    triggers: Vec<Trigger>,
+    blocks: usize,
+    poll_ms: u64,
 }
 
 fn parse() -> Result<Opts> {
@@ -78,6 +88,9 @@ fn parse() -> Result<Opts> {
         burst_ms: 20.0,
         amplitude: 0.5,
         noise: 1e-4,
+        triggers: vec![Trigger::Period],
+        blocks: 1,
+        poll_ms: 5,
     };
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
@@ -89,6 +102,16 @@ fn parse() -> Result<Opts> {
             "--json" => o.json = Some(val("--json")?.into()),
             "--gap-ms" => o.gap_ms = val("--gap-ms")?.parse().context("--gap-ms")?,
             "--jitter-ms" => o.jitter_ms = val("--jitter-ms")?.parse().context("--jitter-ms")?,
+            "--trigger" => {
+                o.triggers = match val("--trigger")?.as_str() {
+                    "period" => vec![Trigger::Period],
+                    "audio" => vec![Trigger::Audio],
+                    "both" => vec![Trigger::Period, Trigger::Audio],
+                    t => bail!("--trigger {t}: period, audio or both"),
+                }
+            }
+            "--blocks" => o.blocks = val("--blocks")?.parse().context("--blocks")?,
+            "--poll-ms" => o.poll_ms = val("--poll-ms")?.parse().context("--poll-ms")?,
             "-h" | "--help" => {
                 println!("{USAGE}");
                 std::process::exit(0);
@@ -96,8 +119,8 @@ fn parse() -> Result<Opts> {
             other => bail!("unknown argument {other}\n{USAGE}"),
         }
     }
-    if o.clicks == 0 {
-        bail!("--clicks must be positive");
+    if o.clicks == 0 || o.blocks == 0 || o.blocks > o.clicks {
+        bail!("--clicks and --blocks must be positive, --blocks at most --clicks");
     }
     if o.models.as_os_str().is_empty() {
         bail!("--models DIR is required (make it with onnx/python/click_models.py)\n{USAGE}");
@@ -137,16 +160,21 @@ impl Drop for Kill {
 /// The shipped configuration with the microphone on the fake device, the click bundle and zero
 /// policy noise (the quiet chunk exactly 0); everything else (50 ms period, 40 Hz streamer,
 /// tract, no RT settings) as shipped.
-fn config(dir: &Path, models: &Path) -> Result<PathBuf> {
+fn config(dir: &Path, models: &Path, trigger: Trigger, poll_ms: u64) -> Result<PathBuf> {
     let root = root()?;
     let bundled = std::fs::read_to_string(root.join("daemon/config/awmd.toml"))
         .context("reading daemon/config/awmd.toml")?;
     let wav_line = "wav = \"audio/tests/golden/chirp_200_4000_2s.f32.wav\"";
     let model_line = "model_dir = \"onnx/models/realtime\"";
-    if !bundled.contains(wav_line) || !bundled.contains(model_line) {
-        bail!(
-            "daemon/config/awmd.toml no longer has `{wav_line}` and `{model_line}`: update hear_act's config()"
-        );
+    let period_line = "period_ms = 50\n";
+    let poll_line = "poll_ms = 5\n";
+    for line in [wav_line, model_line, period_line, poll_line] {
+        if !bundled.contains(line) {
+            bail!(
+                "daemon/config/awmd.toml no longer has `{}`: update hear_act's config()",
+                line.trim_end()
+            );
+        }
     }
     let models = models
         .canonicalize()
@@ -166,6 +194,11 @@ fn config(dir: &Path, models: &Path) -> Result<PathBuf> {
                 models.display()
             ),
         )
+        .replace(
+            period_line,
+            &format!("{period_line}trigger = \"{}\"\n", trigger.name()),
+        )
+        .replace(poll_line, &format!("poll_ms = {poll_ms}\n"))
         .replace("\"calib/", &format!("\"{}/calib/", root.display()));
     let p = dir.join("awmd-hear-act.toml");
     std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
@@ -223,6 +256,7 @@ struct FeedPlan {
     burst: usize,
     amplitude: f64,
     noise: f64,
+    seed: u64,
 }
 
 /// Writes one period per 10 ms into the FIFO (absolute schedule), clicks once `start` is set.
@@ -234,7 +268,7 @@ fn feed(
     shared: Arc<Mutex<Shared>>,
 ) {
     let mut fifo = fifo;
-    let mut rng = Rng(0x9E37_79B9_7F4A_7C15);
+    let mut rng = Rng(plan.seed | 1);
     let period = Duration::from_nanos(PERIOD as u64 * 1_000_000_000 / RATE as u64);
     let mut due = Instant::now();
     let mut buf = vec![0u8; PERIOD * 2];
@@ -323,6 +357,71 @@ fn moving(c: &TwistCommand) -> bool {
     c.linear.iter().chain(&c.angular).any(|v| v.abs() > STILL)
 }
 
+/// `control.trigger` of the awmd under test.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Trigger {
+    Period,
+    Audio,
+}
+
+impl Trigger {
+    fn name(self) -> &'static str {
+        match self {
+            Trigger::Period => "period",
+            Trigger::Audio => "audio",
+        }
+    }
+}
+
+/// One answered click: the total and the six parts (ns), and which tick answered it (0: the
+/// first that ran the models after the click's first frame was written).
+#[derive(Debug, Clone, Copy)]
+struct Answer {
+    total: u64,
+    parts: [u64; 6],
+    tick: usize,
+}
+
+/// What one awmd run (a block of clicks) gave.
+#[derive(Debug, Default)]
+struct Block {
+    answers: Vec<Answer>,
+    sent: usize,
+    missed: usize,
+    not_quiet: usize,
+    no_tick: usize,
+    negative: usize,
+    max_backlog: usize,
+    click_backlog: usize,
+    dropped_periods: u64,
+    late_writes: u64,
+    ticks: usize,
+    model_ticks: usize,
+    lost: u64,
+    overruns: u64,
+    log: PathBuf,
+}
+
+impl Block {
+    fn add(&mut self, b: Block) {
+        self.answers.extend(b.answers);
+        self.sent += b.sent;
+        self.missed += b.missed;
+        self.not_quiet += b.not_quiet;
+        self.no_tick += b.no_tick;
+        self.negative += b.negative;
+        self.max_backlog = self.max_backlog.max(b.max_backlog);
+        self.click_backlog = self.click_backlog.max(b.click_backlog);
+        self.dropped_periods += b.dropped_periods;
+        self.late_writes += b.late_writes;
+        self.ticks += b.ticks;
+        self.model_ticks += b.model_ticks;
+        self.lost += b.lost;
+        self.overruns += b.overruns;
+        self.log = b.log;
+    }
+}
+
 fn main() -> Result<()> {
     let o = parse()?;
     let exe = std::env::current_exe()?;
@@ -335,7 +434,120 @@ fn main() -> Result<()> {
             awmd.display()
         );
     }
-    let dir = std::env::temp_dir().join(format!("awm-bench-hear-act-{}", std::process::id()));
+    // Several triggers: alternating blocks (period, audio, period, ...), each a fresh awmd, so
+    // that the machine's noise falls on both sides alike.
+    let mut totals: Vec<(Trigger, Block)> = o.triggers.iter().map(|&t| (t, Block::default())).collect();
+    let per_block = o.clicks.div_ceil(o.blocks);
+    let mut tag = 0;
+    for b in 0..o.blocks {
+        let n = per_block.min(o.clicks - b * per_block);
+        if n == 0 {
+            break;
+        }
+        for (t, acc) in totals.iter_mut() {
+            eprintln!("hear_act: block {}/{}, trigger {}, {n} clicks", b + 1, o.blocks, t.name());
+            acc.add(block(&o, &awmd, *t, n, tag)?);
+            tag += 1;
+        }
+    }
+
+    let mut rep = Report::new("hear_act");
+    rep.note(
+        "what",
+        format!(
+            "clicks ({} ms of noise at {}, background noise {}) into a fake ALSA microphone \
+             (FIFO, period {PERIOD} at {RATE} Hz) -> awmd (source = device, audio.poll_ms {}, \
+             click bundle {}, shipped 50 ms period, tract) -> awm/twist_cmd received here \
+             (polled every 0.2 ms); {} block(s) per trigger, alternating, a fresh awmd each",
+            o.burst_ms,
+            o.amplitude,
+            o.noise,
+            o.poll_ms,
+            o.models.display(),
+            o.blocks,
+        ),
+    );
+    let names = [
+        "ALSA period (sound -> its period written)",
+        "fbank hop (-> period completing its first frame)",
+        "wait for the tick (-> responding tick wakes)",
+        "inference (wake -> chunk handed off)",
+        "wait for the streamer (-> command computed)",
+        "publish (-> command received)",
+    ];
+    let mut summaries = Vec::new();
+    for (t, b) in &totals {
+        let k = |key: &str| format!("{}: {key}", t.name());
+        rep.note(&k("clicks_sent"), b.sent.to_string());
+        rep.note(&k("clicks_answered"), b.answers.len().to_string());
+        rep.note(&k("clicks_missed"), b.missed.to_string());
+        rep.note(&k("clicks_not_quiet_before"), b.not_quiet.to_string());
+        rep.note(&k("clicks_without_tick"), b.no_tick.to_string());
+        let mut by_tick = [0usize; 4];
+        for a in &b.answers {
+            by_tick[a.tick.min(3)] += 1;
+        }
+        rep.note(
+            &k("responding tick (after the click's first frame)"),
+            format!(
+                "1st {}, 2nd {}, 3rd {}, later {}",
+                by_tick[0], by_tick[1], by_tick[2], by_tick[3]
+            ),
+        );
+        rep.note(
+            &k("clock order violations (part < 0, clamped to 0)"),
+            b.negative.to_string(),
+        );
+        rep.note(
+            &k("feeder"),
+            format!(
+                "max FIFO backlog after a write {} B, after a click's write {} B (one period = {} B); \
+                 periods dropped {}, written > 1 period late {}",
+                b.max_backlog,
+                b.click_backlog,
+                PERIOD * 2,
+                b.dropped_periods,
+                b.late_writes
+            ),
+        );
+        rep.note(
+            &k("telemetry"),
+            format!(
+                "{} ticks ({} ran the models), {} lost; overruns {}",
+                b.ticks, b.model_ticks, b.lost, b.overruns
+            ),
+        );
+        rep.note(&k("awmd log (last block)"), b.log.display().to_string());
+        let mut total: Vec<u64> = b.answers.iter().map(|a| a.total).collect();
+        let s = rep.row("hear -> act (sound -> command received)", t.name(), &mut total);
+        summaries.push((*t, s));
+        for (i, name) in names.iter().enumerate() {
+            let mut v: Vec<u64> = b.answers.iter().map(|a| a.parts[i]).collect();
+            rep.row(name, t.name(), &mut v);
+        }
+    }
+    rep.note("load average", load_average());
+    if let [(ta, a), (tb, b)] = summaries[..] {
+        rep.ratio(
+            "hear -> act",
+            &format!("{}/{}", ta.name(), tb.name()),
+            &a,
+            &b,
+        );
+    }
+    print!("{}", rep.table());
+    if let Some(p) = &o.json {
+        std::fs::write(p, rep.json()).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
+/// One awmd with `trigger`, `clicks` clicks through it.
+fn block(o: &Opts, awmd: &Path, trigger: Trigger, clicks: usize, tag: usize) -> Result<Block> {
+    let dir = std::env::temp_dir().join(format!(
+        "awm-bench-hear-act-{}-{tag}",
+        std::process::id()
+    ));
     std::fs::create_dir_all(&dir)?;
     // The fake microphone's .asoundrc and FIFO, from the script (one definition of the PCM).
     let mic = root()?.join("scripts/alsa-fifo-mic");
@@ -374,10 +586,10 @@ fn main() -> Result<()> {
         .custom_flags(libc::O_NONBLOCK)
         .open(dir.join("mic.fifo"))
         .context("opening the microphone FIFO")?;
-    let cfg = config(&dir, &o.models)?;
+    let cfg = config(&dir, &o.models, trigger, o.poll_ms)?;
     let settings = IpcSettings::new(
         dir.join("iceoryx2"),
-        format!("bench_hear_act_{}", std::process::id()),
+        format!("bench_hear_act_{}_{tag}", std::process::id()),
     );
     let node = AwmNode::open(&settings, "bench-hear-act")?;
     let twist = services::subscriber(&services::twist_cmd(&node)?)?;
@@ -387,12 +599,13 @@ fn main() -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     let shared = Arc::new(Mutex::new(Shared::default()));
     let plan = FeedPlan {
-        clicks: o.clicks,
+        clicks,
         gap: o.gap_ms * 1e-3,
         jitter: o.jitter_ms * 1e-3,
         burst: (o.burst_ms * 1e-3 * RATE as f64) as usize,
         amplitude: o.amplitude,
         noise: o.noise,
+        seed: 0x9E37_79B9_7F4A_7C15 ^ (tag as u64).wrapping_mul(0x1000_0000_01B3),
     };
     let feeder = {
         let (start, stop, shared) = (start.clone(), stop.clone(), shared.clone());
@@ -400,11 +613,19 @@ fn main() -> Result<()> {
             .name("mic-feeder".into())
             .spawn(move || feed(fifo, plan, start, stop, shared))?
     };
+    // Stops the feeder however this block ends.
+    struct StopOnDrop(Arc<AtomicBool>);
+    impl Drop for StopOnDrop {
+        fn drop(&mut self) {
+            self.0.store(true, Ordering::Relaxed);
+        }
+    }
+    let _stop_feeder = StopOnDrop(stop.clone());
 
     let log_path = dir.join("awmd.log");
     let log = File::create(&log_path)?;
     let mut awmd_proc = Kill(
-        Command::new(&awmd)
+        Command::new(awmd)
             .arg("--config")
             .arg(&cfg)
             .env("HOME", &dir)
@@ -455,7 +676,6 @@ fn main() -> Result<()> {
     }
     shared.lock().unwrap_or_else(|e| e.into_inner()).max_backlog = 0;
     start.store(true, Ordering::Relaxed);
-    eprintln!("hear_act: awmd ready, {} clicks ...", o.clicks);
 
     let mut cmds: Vec<Cmd> = Vec::new();
     let mut ticks: Vec<Telemetry> = Vec::new();
@@ -483,17 +703,17 @@ fn main() -> Result<()> {
             seen = n;
             deadline = Instant::now() + per_click;
             if seen.is_multiple_of(20) {
-                eprintln!("hear_act: {seen}/{} clicks", o.clicks);
+                eprintln!("hear_act: {seen}/{clicks} clicks");
             }
         }
-        if seen >= o.clicks && done_at.is_none() {
+        if seen >= clicks && done_at.is_none() {
             done_at = Some(Instant::now());
         }
         if done_at.is_some_and(|d| d.elapsed() > Duration::from_millis(1500)) {
             break;
         }
         if Instant::now() > deadline {
-            bail!("the feeder stopped clicking at {seen}/{}", o.clicks);
+            bail!("the feeder stopped clicking at {seen}/{clicks}");
         }
         alive(&mut awmd_proc)?;
         std::thread::sleep(Duration::from_micros(200));
@@ -503,10 +723,21 @@ fn main() -> Result<()> {
     let sh = std::mem::take(&mut *shared.lock().unwrap_or_else(|e| e.into_inner()));
 
     // Per click: the response and its parts.
-    let mut total = Vec::new();
-    let mut parts: [Vec<u64>; 6] = Default::default();
-    let (mut missed, mut not_quiet, mut no_tick, mut negative) = (0usize, 0usize, 0usize, 0usize);
-    let mut tick_index = [0usize; 4]; // responding tick: 1st, 2nd, 3rd, later after t_f
+    let mut out = Block {
+        sent: sh.clicks.len(),
+        max_backlog: sh.max_backlog,
+        click_backlog: sh.clicks.iter().map(|c| c.backlog).max().unwrap_or(0),
+        dropped_periods: sh.dropped_periods,
+        late_writes: sh.late_writes,
+        ticks: ticks.len(),
+        lost: ticks
+            .windows(2)
+            .map(|w| w[1].tick.saturating_sub(w[0].tick + 1))
+            .sum::<u64>(),
+        overruns: ticks.last().map_or(0, |t| t.overruns),
+        log: log_path.clone(),
+        ..Block::default()
+    };
     let model_ticks: Vec<(u64, u64, u64)> = ticks
         .iter()
         .filter(|t| t.stage_ns[awm_ipc::stage::INFER] > 0)
@@ -516,7 +747,7 @@ fn main() -> Result<()> {
             (t.header.timestamp_ns, wake, wake + work)
         })
         .collect();
-    let period_ns = ticks.first().map_or(50_000_000, |t| t.period_ns);
+    out.model_ticks = model_ticks.len();
     for (i, c) in sh.clicks.iter().enumerate() {
         let next = sh.clicks.get(i + 1).map_or(u64::MAX, |n| n.t_s);
         // Armed: the last command before the click was still.
@@ -526,14 +757,14 @@ fn main() -> Result<()> {
             .find(|m| m.computed < c.t_s)
             .is_some_and(|m| m.moving)
         {
-            not_quiet += 1;
+            out.not_quiet += 1;
             continue;
         }
         let Some(r) = cmds
             .iter()
             .find(|m| m.computed > c.t_s && m.computed < next && m.moving)
         else {
-            missed += 1;
+            out.missed += 1;
             continue;
         };
         let Some(&(d, wake, ready)) = model_ticks
@@ -541,113 +772,37 @@ fn main() -> Result<()> {
             .filter(|(_, _, ready)| *ready <= r.computed)
             .max_by_key(|(_, _, ready)| *ready)
         else {
-            no_tick += 1;
+            out.no_tick += 1;
             continue;
         };
         let t_f = if c.t_f == 0 { c.t_a } else { c.t_f };
         if wake < t_f || r.computed < ready || r.recv < r.computed {
-            negative += 1;
+            out.negative += 1;
         }
-        let first_deadline_after = model_ticks
+        // Model ticks that woke after the frame was written and before the responding one.
+        let tick = model_ticks
             .iter()
-            .map(|(d, _, _)| *d)
-            .filter(|&d| d > t_f)
-            .min()
-            .unwrap_or(d);
-        let k = (d.saturating_sub(first_deadline_after) + period_ns / 2) / period_ns.max(1);
-        tick_index[(k as usize).min(3)] += 1;
-        total.push(r.recv - c.t_s);
-        parts[0].push(c.t_a - c.t_s);
-        parts[1].push(t_f - c.t_a);
-        parts[2].push(wake.saturating_sub(t_f));
-        parts[3].push(ready.saturating_sub(wake));
-        parts[4].push(r.computed.saturating_sub(ready));
-        parts[5].push(r.recv.saturating_sub(r.computed));
-    }
-
-    let mut rep = Report::new("hear_act");
-    rep.note(
-        "what",
-        format!(
-            "clicks ({} ms of noise at {}, background noise {}) into a fake ALSA microphone \
-             (FIFO, period {PERIOD} at {RATE} Hz) -> awmd (source = device, click bundle {}, \
-             shipped 50 ms period, tract) -> awm/twist_cmd received here (polled every 0.2 ms)",
-            o.burst_ms,
-            o.amplitude,
-            o.noise,
-            o.models.display()
-        ),
-    );
-    rep.note("clicks_sent", sh.clicks.len().to_string());
-    rep.note("clicks_answered", total.len().to_string());
-    rep.note("clicks_missed", missed.to_string());
-    rep.note("clicks_not_quiet_before", not_quiet.to_string());
-    rep.note("clicks_without_tick", no_tick.to_string());
-    rep.note(
-        "responding tick (after the click's first frame)",
-        format!(
-            "1st {}, 2nd {}, 3rd {}, later {}",
-            tick_index[0], tick_index[1], tick_index[2], tick_index[3]
-        ),
-    );
-    rep.note(
-        "clock order violations (part < 0, clamped to 0)",
-        negative.to_string(),
-    );
-    rep.note(
-        "feeder",
-        format!(
-            "max FIFO backlog after a write {} B, after a click's write {} B (one period = {} B); \
-             periods dropped {}, written > 1 period late {}",
-            sh.max_backlog,
-            sh.clicks.iter().map(|c| c.backlog).max().unwrap_or(0),
-            PERIOD * 2,
-            sh.dropped_periods,
-            sh.late_writes
-        ),
-    );
-    let lost = ticks
-        .windows(2)
-        .map(|w| w[1].tick.saturating_sub(w[0].tick + 1))
-        .sum::<u64>();
-    rep.note(
-        "telemetry",
-        format!(
-            "{} ticks ({} ran the models), {} lost; overruns {}",
-            ticks.len(),
-            model_ticks.len(),
-            lost,
-            ticks.last().map_or(0, |t| t.overruns)
-        ),
-    );
-    rep.note("load average", load_average());
-    rep.note("awmd log", log_path.display().to_string());
-    rep.row(
-        "hear -> act (sound -> command received)",
-        "total",
-        &mut total,
-    );
-    let names = [
-        "ALSA period (sound -> its period written)",
-        "fbank hop (-> period completing its first frame)",
-        "wait for the tick (-> responding tick wakes)",
-        "inference (wake -> chunk handed off)",
-        "wait for the streamer (-> command computed)",
-        "publish (-> command received)",
-    ];
-    for (name, v) in names.iter().zip(parts.iter_mut()) {
-        rep.row(name, "part", v);
-    }
-    print!("{}", rep.table());
-    if let Some(p) = &o.json {
-        std::fs::write(p, rep.json()).with_context(|| format!("writing {}", p.display()))?;
+            .filter(|(dd, w, _)| *w > t_f && *dd < d)
+            .count();
+        out.answers.push(Answer {
+            total: r.recv - c.t_s,
+            parts: [
+                c.t_a - c.t_s,
+                t_f - c.t_a,
+                wake.saturating_sub(t_f),
+                ready.saturating_sub(wake),
+                r.computed.saturating_sub(ready),
+                r.recv.saturating_sub(r.computed),
+            ],
+            tick,
+        });
     }
     drop(awmd_proc);
     drop(twist);
     drop(tele);
     drop(node);
     let _ = std::fs::remove_dir_all(dir.join("iceoryx2"));
-    Ok(())
+    Ok(out)
 }
 
 fn load_average() -> String {
