@@ -1204,6 +1204,26 @@ mod tests {
     }
 
     #[test]
+    fn the_trigger_is_period_by_default_audio_on_request_and_nothing_else() {
+        assert_eq!(
+            DaemonConfig::embedded_default().unwrap().control.trigger,
+            Trigger::Period
+        );
+        let audio =
+            EMBEDDED_DEFAULT.replace("period_ms = 50\n", "period_ms = 50\ntrigger = \"audio\"\n");
+        let c = DaemonConfig::parse(&audio, Path::new("x.toml"), &workspace_root()).unwrap();
+        assert_eq!(c.control.trigger, Trigger::Audio);
+        let bad = audio.replace("\"audio\"", "\"clap\"");
+        let e = DaemonConfig::parse(&bad, Path::new("x.toml"), &workspace_root())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("x.toml") && e.contains("trigger") && e.contains("clap"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn range_error_names_field() {
         let text = EMBEDDED_DEFAULT.replace("period_ms = 50", "period_ms = 0");
         let e = DaemonConfig::parse(&text, Path::new("x.toml"), &workspace_root())

@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use awm_daemon::config::EMBEDDED_DEFAULT;
 use awm_ipc::{DaemonState, services};
 use awm_tests::{IpcEnv, skip_or_fail};
 
@@ -64,15 +65,48 @@ fn calls(trace: &Path) -> BTreeMap<String, usize> {
 
 #[test]
 fn the_loop_and_streamer_threads_call_only_the_clock() {
+    check("rtsys", None);
+}
+
+/// `control.trigger = "audio"`: the loop then polls the window on the clock between deadlines
+/// (no wake-up from the front end, so still no futex), and starts ticks ahead of the grid.
+#[test]
+fn with_the_audio_trigger_the_loop_still_calls_only_the_clock_and_ticks_early() {
+    let text =
+        EMBEDDED_DEFAULT.replace("period_ms = 50\n", "period_ms = 50\ntrigger = \"audio\"\n");
+    assert_ne!(
+        text, EMBEDDED_DEFAULT,
+        "the default config has no `period_ms = 50` line"
+    );
+    let deadlines = check("rtsys-audio", Some(&text));
+    // Ticks ahead of the 50 ms grid: some consecutive ticks less than a period apart (the
+    // WAV source delivers a frame every 10 ms; a tick takes far less than 50 ms here).
+    let early = deadlines
+        .windows(2)
+        .filter(|w| w[1].saturating_sub(w[0]) < 50_000_000)
+        .count();
+    assert!(
+        early > 0,
+        "no tick started before its 50 ms deadline with trigger = \"audio\": {deadlines:?}"
+    );
+}
+
+/// Traces the three threads of an awmd on the default config (or `config`); returns the
+/// deadlines of the model ticks seen while traced.
+fn check(name: &str, config: Option<&str>) -> Vec<u64> {
     let Some(strace) = strace() else {
         skip_or_fail("strace is not installed (scripts/setup installs it)");
-        return;
+        return Vec::new();
     };
-    let env = IpcEnv::new("rtsys");
+    let env = IpcEnv::new(name);
     let node = env.node("rt-syscalls-test");
     let hb = services::subscriber(&services::heartbeat(&node).unwrap()).unwrap();
     let telemetry = services::subscriber(&services::telemetry(&node).unwrap()).unwrap();
-    let mut d = env.spawn(AWMD, &[] as &[&str], "awmd", Stdio::null());
+    let args: Vec<std::ffi::OsString> = match config {
+        Some(text) => vec!["--config".into(), env.write("awmd.toml", text).into()],
+        None => Vec::new(),
+    };
+    let mut d = env.spawn(AWMD, &args, "awmd", Stdio::null());
 
     // Warm-up: Running, and 20 model ticks.
     let deadline = Instant::now() + Duration::from_secs(90);
@@ -119,10 +153,14 @@ fn the_loop_and_streamer_threads_call_only_the_clock() {
         .collect();
     let t0 = Instant::now();
     let mut chunks_traced = 0;
+    let mut deadlines = Vec::new();
     while t0.elapsed() < Duration::from_secs(3) {
         while services::receive(&hb).unwrap().is_some() {}
         while let Some(t) = services::receive(&telemetry).unwrap() {
             chunks_traced += usize::from(t.outcome == 0);
+            if t.outcome == 0 {
+                deadlines.push(t.header.timestamp_ns);
+            }
         }
         std::thread::sleep(Duration::from_millis(10));
     }
@@ -168,4 +206,5 @@ fn the_loop_and_streamer_threads_call_only_the_clock() {
             traces[i].display()
         );
     }
+    deadlines
 }

@@ -562,7 +562,10 @@ mod tests {
         assert_eq!(p.wait().deadline, Timestamp(t0 + 50 * MS)); // index 1
         p.clock().advance(12 * MS);
         let w = p.tick_now(); // 38 ms before index 2's deadline
-        assert_eq!((w.index, w.deadline, w.woke), (2, Timestamp(t0 + 62 * MS), w.deadline));
+        assert_eq!(
+            (w.index, w.deadline, w.woke),
+            (2, Timestamp(t0 + 62 * MS), w.deadline)
+        );
         assert_eq!((w.lateness_ns, w.missed), (0, 0));
         // The period is now the longest gap: the next deadline is 50 ms after the early tick.
         assert_eq!(p.next_deadline(), Timestamp(t0 + 112 * MS));
@@ -575,7 +578,10 @@ mod tests {
             assert_eq!(w.index, k);
             assert_eq!(p.next_deadline(), w.deadline.add_nanos(50 * MS));
         }
-        assert_eq!((p.early_wakes(), p.wakes(), p.missed_total()), (197, 199, 0));
+        assert_eq!(
+            (p.early_wakes(), p.wakes(), p.missed_total()),
+            (197, 199, 0)
+        );
         // Past its deadline, tick_now is wait(): the overrun is counted, not hidden.
         p.clock().advance(120 * MS);
         let w = p.tick_now();

@@ -436,7 +436,8 @@ fn main() -> Result<()> {
     }
     // Several triggers: alternating blocks (period, audio, period, ...), each a fresh awmd, so
     // that the machine's noise falls on both sides alike.
-    let mut totals: Vec<(Trigger, Block)> = o.triggers.iter().map(|&t| (t, Block::default())).collect();
+    let mut totals: Vec<(Trigger, Block)> =
+        o.triggers.iter().map(|&t| (t, Block::default())).collect();
     let per_block = o.clicks.div_ceil(o.blocks);
     let mut tag = 0;
     for b in 0..o.blocks {
@@ -445,7 +446,12 @@ fn main() -> Result<()> {
             break;
         }
         for (t, acc) in totals.iter_mut() {
-            eprintln!("hear_act: block {}/{}, trigger {}, {n} clicks", b + 1, o.blocks, t.name());
+            eprintln!(
+                "hear_act: block {}/{}, trigger {}, {n} clicks",
+                b + 1,
+                o.blocks,
+                t.name()
+            );
             acc.add(block(&o, &awmd, *t, n, tag)?);
             tag += 1;
         }
@@ -519,7 +525,11 @@ fn main() -> Result<()> {
         );
         rep.note(&k("awmd log (last block)"), b.log.display().to_string());
         let mut total: Vec<u64> = b.answers.iter().map(|a| a.total).collect();
-        let s = rep.row("hear -> act (sound -> command received)", t.name(), &mut total);
+        let s = rep.row(
+            "hear -> act (sound -> command received)",
+            t.name(),
+            &mut total,
+        );
         summaries.push((*t, s));
         for (i, name) in names.iter().enumerate() {
             let mut v: Vec<u64> = b.answers.iter().map(|a| a.parts[i]).collect();
@@ -544,10 +554,7 @@ fn main() -> Result<()> {
 
 /// One awmd with `trigger`, `clicks` clicks through it.
 fn block(o: &Opts, awmd: &Path, trigger: Trigger, clicks: usize, tag: usize) -> Result<Block> {
-    let dir = std::env::temp_dir().join(format!(
-        "awm-bench-hear-act-{}-{tag}",
-        std::process::id()
-    ));
+    let dir = std::env::temp_dir().join(format!("awm-bench-hear-act-{}-{tag}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     // The fake microphone's .asoundrc and FIFO, from the script (one definition of the PCM).
     let mic = root()?.join("scripts/alsa-fifo-mic");
