@@ -9,19 +9,21 @@
 //!
 //! ```text
 //! hear_act --models DIR [--clicks N] [--awmd PATH] [--json PATH] [--gap-ms G] [--jitter-ms J]
-//!          [--trigger period|audio|both] [--blocks K] [--poll-ms P]
+//!          [--trigger period|audio|both] [--blocks K] [--poll-ms P] [--period-frames F]
 //! ```
 //!
 //! `--trigger both` runs awmd with `control.trigger = "period"` and `"audio"` in K alternating
 //! blocks each (a fresh awmd per block) and reports both sides and their ratio.
 //!
 //! Times (all `CLOCK_MONOTONIC`, shared with awmd):
-//! * `t_a`: the write into the FIFO of the 441-sample period holding the click's first sample
-//!   (the moment the sound card would hand that period over); the click's first sample sits at
-//!   offset `j` in it, so it was heard at `t_s = t_a − (441 − j) / 44100 s`.
+//! * `t_a`: the write into the FIFO of the period (F samples, `--period-frames`, 441 by default)
+//!   holding the click's first sample (the moment the sound card would hand that period over);
+//!   the click's first sample sits at offset `j` in it, so it was heard at
+//!   `t_s = t_a − (F − j) / 44100 s`.
 //! * `t_f`: the write of the period that completes the first fbank frame (25 ms, hop 10 ms)
-//!   holding that sample: the same period when the frame ends in it, else the next one (assumes
-//!   awmd's frame grid starts on a period boundary: it reads whole periods).
+//!   holding that sample: the same period when the frame ends in it, else a later one (awmd's
+//!   frame grid starts at the first sample it read, the feeder's sample 0: a refused write is
+//!   retried, never skipped).
 //! * the responding tick: among the telemetry of ticks that ran the models, the one whose chunk
 //!   was ready last before the command was computed; wake = deadline + lateness, ready = wake +
 //!   sense + audio + vision + infer + plan.
@@ -47,17 +49,27 @@ use awm_core::MonotonicClock;
 use awm_ipc::{AwmNode, IpcSettings, Telemetry, TwistCommand, services};
 
 const USAGE: &str = "hear_act --models DIR [--clicks N] [--awmd PATH] [--json PATH] [--gap-ms G] [--jitter-ms J]\n\
-  [--trigger period|audio|both] [--blocks K] [--poll-ms P]\n\
+  [--trigger period|audio|both] [--blocks K] [--poll-ms P] [--period-frames F]\n\
   N clicks (default 200) per trigger into a fake ALSA microphone, G + U[0, J) ms apart (default\n\
   600 + 400), through awmd (source = \"device\", control.trigger as given, default period;\n\
-  both: K alternating blocks per trigger, a fresh awmd each; audio.poll_ms P, default 5 as shipped)\n\
+  both: K alternating blocks per trigger, a fresh awmd each; audio.poll_ms P, default 5 as shipped;\n\
+  the microphone's ALSA period and awmd's buffer_frames F, default 441 = 10 ms)\n\
   with the click bundle DIR (onnx/python/click_models.py)";
 
 const RATE: u32 = 44_100;
+/// The fake microphone's default ALSA period (`--period-frames`): 10 ms.
 const PERIOD: usize = 441;
-/// Offset in a period of the last sample of every fbank frame (frame k: samples
-/// [441k, 441k + 1102), 1101 = 2·441 + 219).
-const FRAME_LAST: usize = 219;
+/// The fbank frame grid at 44.1 kHz: frame k holds samples [HOP·k, HOP·k + WIN) (25 ms
+/// window, 10 ms shift; awmd reads whole periods from the stream's start, so the grid starts at
+/// the first sample written).
+const HOP: u64 = 441;
+const WIN: u64 = 1102;
+
+/// The last sample of the earliest-ending frame that holds sample `s`.
+fn first_frame_end(s: u64) -> u64 {
+    let k = s.saturating_sub(WIN - 1).div_ceil(HOP);
+    HOP * k + WIN - 1
+}
 const STAGES_TO_CHUNK: [usize; 5] = [0, 1, 2, 3, 4]; // sense, audio, vision, infer, plan
 /// A command at or below this (m/s, rad/s) is "still": the click bundle's quiet chunk is 0.
 const STILL: f64 = 1e-9;
@@ -75,6 +87,7 @@ struct Opts {
     triggers: Vec<Trigger>,
     blocks: usize,
     poll_ms: u64,
+    period_frames: usize,
 }
 
 fn parse() -> Result<Opts> {
@@ -91,6 +104,7 @@ fn parse() -> Result<Opts> {
         triggers: vec![Trigger::Period],
         blocks: 1,
         poll_ms: 5,
+        period_frames: PERIOD,
     };
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
@@ -112,12 +126,18 @@ fn parse() -> Result<Opts> {
             }
             "--blocks" => o.blocks = val("--blocks")?.parse().context("--blocks")?,
             "--poll-ms" => o.poll_ms = val("--poll-ms")?.parse().context("--poll-ms")?,
+            "--period-frames" => {
+                o.period_frames = val("--period-frames")?.parse().context("--period-frames")?
+            }
             "-h" | "--help" => {
                 println!("{USAGE}");
                 std::process::exit(0);
             }
             other => bail!("unknown argument {other}\n{USAGE}"),
         }
+    }
+    if !(32..=4410).contains(&o.period_frames) {
+        bail!("--period-frames must be 32..=4410 (0.7 to 100 ms at 44.1 kHz)");
     }
     if o.clicks == 0 || o.blocks == 0 || o.blocks > o.clicks {
         bail!("--clicks and --blocks must be positive, --blocks at most --clicks");
@@ -160,7 +180,13 @@ impl Drop for Kill {
 /// The shipped configuration with the microphone on the fake device, the click bundle and zero
 /// policy noise (the quiet chunk exactly 0); everything else (50 ms period, 40 Hz streamer,
 /// tract, no RT settings) as shipped.
-fn config(dir: &Path, models: &Path, trigger: Trigger, poll_ms: u64) -> Result<PathBuf> {
+fn config(
+    dir: &Path,
+    models: &Path,
+    trigger: Trigger,
+    poll_ms: u64,
+    period: usize,
+) -> Result<PathBuf> {
     let root = root()?;
     let bundled = std::fs::read_to_string(root.join("daemon/config/awmd.toml"))
         .context("reading daemon/config/awmd.toml")?;
@@ -184,7 +210,7 @@ fn config(dir: &Path, models: &Path, trigger: Trigger, poll_ms: u64) -> Result<P
             wav_line,
             &format!(
                 "source = \"device\"\ndevice = \"mic\"\nsample_rate = {RATE}\nformat = \"i16\"\n\
-                 buffer_frames = {PERIOD}"
+                 buffer_frames = {period}"
             ),
         )
         .replace(
@@ -257,9 +283,12 @@ struct FeedPlan {
     amplitude: f64,
     noise: f64,
     seed: u64,
+    period: usize,
 }
 
-/// Writes one period per 10 ms into the FIFO (absolute schedule), clicks once `start` is set.
+/// Writes one period per period time into the FIFO (absolute schedule), clicks once `start` is
+/// set. A period the FIFO refused (full) is written again at the next slot, not regenerated, so
+/// that `sample` counts exactly the stream awmd reads (its frame grid starts at sample 0).
 fn feed(
     fifo: File,
     plan: FeedPlan,
@@ -269,22 +298,30 @@ fn feed(
 ) {
     let mut fifo = fifo;
     let mut rng = Rng(plan.seed | 1);
-    let period = Duration::from_nanos(PERIOD as u64 * 1_000_000_000 / RATE as u64);
+    let frames = plan.period;
+    let period = Duration::from_nanos(frames as u64 * 1_000_000_000 / RATE as u64);
     let mut due = Instant::now();
-    let mut buf = vec![0u8; PERIOD * 2];
+    let mut buf = vec![0u8; frames * 2];
     let mut sample: u64 = 0; // index of the next sample written
     let mut next_click: Option<u64> = None;
     let mut click_end: u64 = 0;
     let mut sent = 0usize;
-    // A click whose first frame ends in the next period: fill its t_f at that write.
-    let mut pending_frame: Option<usize> = None;
+    // The click whose first frame is not complete yet, and that frame's last sample: its t_f
+    // is the write of the period holding that sample.
+    let mut pending_frame: Option<(usize, u64)> = None;
+    let mut onset = None;
+    let mut fresh = true; // buf holds the period starting at `sample`, not yet written
     while !stop.load(Ordering::Relaxed) {
-        if next_click.is_none() && sent < plan.clicks && start.load(Ordering::Relaxed) {
+        if !fresh {
+            // The last write was refused: retry the same period.
+        } else if next_click.is_none() && sent < plan.clicks && start.load(Ordering::Relaxed) {
             let gap_s = plan.gap + plan.jitter * rng.unit();
             next_click = Some(sample + (gap_s * RATE as f64) as u64);
         }
-        let mut onset = None;
-        for i in 0..PERIOD {
+        if fresh {
+            onset = None;
+        }
+        for i in (0..frames).filter(|_| fresh) {
             let s = sample + i as u64;
             if next_click == Some(s) {
                 onset = Some(i);
@@ -320,25 +357,30 @@ fn feed(
                 sh.late_writes += 1;
             }
             sh.max_backlog = sh.max_backlog.max(backlog);
-            if let Some(k) = pending_frame.take()
-                && let Some(c) = sh.clicks.get_mut(k)
-            {
-                c.t_f = t;
-            }
-            if let Some(j) = onset {
-                let heard = t.saturating_sub((PERIOD - j) as u64 * 1_000_000_000 / RATE as u64);
+            fresh = written;
+            if let Some(j) = onset.filter(|_| written) {
+                let heard = t.saturating_sub((frames - j) as u64 * 1_000_000_000 / RATE as u64);
                 sh.clicks.push(Click {
                     t_s: heard,
                     t_a: t,
-                    t_f: if j <= FRAME_LAST { t } else { 0 },
+                    t_f: 0,
                     backlog,
                 });
-                if j > FRAME_LAST {
-                    pending_frame = Some(sh.clicks.len() - 1);
+                pending_frame = Some((sh.clicks.len() - 1, first_frame_end(sample + j as u64)));
+            }
+            if written
+                && let Some((k, end)) = pending_frame
+                && end < sample + frames as u64
+            {
+                if let Some(c) = sh.clicks.get_mut(k) {
+                    c.t_f = t;
                 }
+                pending_frame = None;
             }
         }
-        sample += PERIOD as u64;
+        if written {
+            sample += frames as u64;
+        }
         due += period;
         if Instant::now() > due + Duration::from_millis(100) {
             due = Instant::now(); // far behind (stopped): do not burst
@@ -462,12 +504,13 @@ fn main() -> Result<()> {
         "what",
         format!(
             "clicks ({} ms of noise at {}, background noise {}) into a fake ALSA microphone \
-             (FIFO, period {PERIOD} at {RATE} Hz) -> awmd (source = device, audio.poll_ms {}, \
+             (FIFO, period {} at {RATE} Hz = buffer_frames) -> awmd (source = device, audio.poll_ms {}, \
              click bundle {}, shipped 50 ms period, tract) -> awm/twist_cmd received here \
              (polled every 0.2 ms); {} block(s) per trigger, alternating, a fresh awmd each",
             o.burst_ms,
             o.amplitude,
             o.noise,
+            o.period_frames,
             o.poll_ms,
             o.models.display(),
             o.blocks,
@@ -511,7 +554,7 @@ fn main() -> Result<()> {
                  periods dropped {}, written > 1 period late {}",
                 b.max_backlog,
                 b.click_backlog,
-                PERIOD * 2,
+                o.period_frames * 2,
                 b.dropped_periods,
                 b.late_writes
             ),
@@ -572,7 +615,7 @@ fn block(o: &Opts, awmd: &Path, trigger: Trigger, clicks: usize, tag: usize) -> 
             "--format",
             "S16_LE",
             "--period",
-            &PERIOD.to_string(),
+            &o.period_frames.to_string(),
             "--seconds",
             "0",
         ])
@@ -593,7 +636,7 @@ fn block(o: &Opts, awmd: &Path, trigger: Trigger, clicks: usize, tag: usize) -> 
         .custom_flags(libc::O_NONBLOCK)
         .open(dir.join("mic.fifo"))
         .context("opening the microphone FIFO")?;
-    let cfg = config(&dir, &o.models, trigger, o.poll_ms)?;
+    let cfg = config(&dir, &o.models, trigger, o.poll_ms, o.period_frames)?;
     let settings = IpcSettings::new(
         dir.join("iceoryx2"),
         format!("bench_hear_act_{}_{tag}", std::process::id()),
@@ -613,6 +656,7 @@ fn block(o: &Opts, awmd: &Path, trigger: Trigger, clicks: usize, tag: usize) -> 
         amplitude: o.amplitude,
         noise: o.noise,
         seed: 0x9E37_79B9_7F4A_7C15 ^ (tag as u64).wrapping_mul(0x1000_0000_01B3),
+        period: o.period_frames,
     };
     let feeder = {
         let (start, stop, shared) = (start.clone(), stop.clone(), shared.clone());
