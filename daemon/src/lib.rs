@@ -8,18 +8,14 @@
 //! * [`sim`]: virtual time — the same loop on a virtual clock against a [`sim::World`],
 //!   deterministic, as fast as the models run.
 //!
-//! * [`piano`]: the piano duet's task profile — the same waker and graph runtime with a MIDI
-//!   front end, the MIDI world model and RoboPianist as a lock-step process over iceoryx2.
-//!
-//! See `daemon/README.md` for the design and the unit files in `daemon/systemd/`.
+//! The task profiles (the water scene, the piano duet) and the `awm` tool are in `awm-tasks`
+//! (tasks/). See `daemon/README.md` for the design and the unit files in `daemon/systemd/`.
 
 // awmd, the control-loop daemon: its configuration, the tick and streamer bodies shared by the
 // real-time threads and the virtual-time driver, the threads, and virtual time.
 pub mod config;
 pub mod ipc_sensors;
-pub mod piano;
 pub mod run;
 pub mod sim;
 pub mod stream;
 pub mod tick;
-pub mod water;

@@ -244,8 +244,9 @@ fn exec_start(unit: &Path) -> String {
 #[test]
 fn the_installed_tree_checks_its_config_runs_and_reinstalls_to_the_same() {
     let bin_dir = Path::new(AWMD).parent().unwrap().to_path_buf();
-    // awm-arm is another package's binary: built into this profile if `cargo test -p awm-daemon`
-    // alone has not built it.
+    // awm (awm-tasks) and awm-arm are other packages' binaries: built into this profile if
+    // `cargo test -p awm-daemon` alone has not built them.
+    awm_tests::bin("awm");
     awm_tests::bin("awm-arm");
     let env = IpcEnv::new("install");
     let prefix = env.dir().join("prefix");

@@ -33,7 +33,7 @@ ALLOWED_OPS = {"Add", "Concat", "Constant", "Conv", "Cos", "Div", "Erf", "Gather
 def _binaries():
     missing = [str(p) for p in (DEMOS_BIN, AWM_BIN) if not p.exists()]
     if missing:
-        pytest.skip(f"not built: {', '.join(missing)} — run `cargo build -p awm-daemon --bin awm "
+        pytest.skip(f"not built: {', '.join(missing)} — run `cargo build -p awm-tasks --bin awm "
                     f"-p awm-water --bin awm-water-demos` (or set AWM_WATER_DEMOS / AWM_BIN)")
 
 
@@ -680,7 +680,7 @@ def test_binaries_are_built_from_this_checkout_before_use(tmp_path, monkeypatch)
     assert water.find_binary("awm") == REPO / "target" / "release" / "awm"
     assert log.read_text().splitlines() == [
         "build --release --quiet -p awm-water --bin awm-water-demos",
-        "build --release --quiet -p awm-daemon --bin awm",
+        "build --release --quiet -p awm-tasks --bin awm",
     ]
     explicit = tmp_path / "my-demos"
     explicit.write_text("")
@@ -689,7 +689,7 @@ def test_binaries_are_built_from_this_checkout_before_use(tmp_path, monkeypatch)
     with pytest.raises(FileNotFoundError, match="no such binary"):
         water.find_binary("awm", tmp_path / "missing")
     monkeypatch.setenv("FAKE_CARGO_RC", "3")
-    with pytest.raises(RuntimeError, match=r"cargo build --release --quiet -p awm-daemon --bin awm.*failed \(3\)"):
+    with pytest.raises(RuntimeError, match=r"cargo build --release --quiet -p awm-tasks --bin awm.*failed \(3\)"):
         water.find_binary("awm")
 
 

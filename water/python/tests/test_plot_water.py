@@ -17,7 +17,7 @@ AWM = Path(os.environ.get("AWM_BIN", REPO / "target" / "debug" / "awm"))
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
     if not AWM.exists():
-        pytest.skip(f"{AWM} is not built: run `cargo build -p awm-daemon --bin awm` (or set AWM_BIN)")
+        pytest.skip(f"{AWM} is not built: run `cargo build -p awm-tasks --bin awm` (or set AWM_BIN)")
     out = tmp_path_factory.mktemp("rec")
     models = REPO / "onnx" / "models" / ("water" if (REPO / "onnx/models/water/manifest.json").exists()
                                          else "realtime")

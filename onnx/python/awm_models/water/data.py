@@ -69,7 +69,7 @@ KEEP_TAIL_S = 1.0
 # Binaries and features
 # --------------------------------------------------------------------------------------------------
 # The workspace package of each binary the training runs.
-BINARY_PACKAGES = {"awm": "awm-daemon", "awm-water-demos": "awm-water"}
+BINARY_PACKAGES = {"awm": "awm-tasks", "awm-water-demos": "awm-water"}
 
 
 def find_binary(name: str, explicit: str | os.PathLike | None = None) -> Path:

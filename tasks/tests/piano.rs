@@ -1,4 +1,4 @@
-//! The piano profile (`awm_daemon::piano`) against the real RoboPianist simulator process
+//! The piano profile (`awm_tasks::piano`) against the real RoboPianist simulator process
 //! (`midi/python/sim_server.py`, the project's `.venv`) over iceoryx2: the scripted pianist fed
 //! the daemon's ground-truth lookahead matches RoboPianist run in-process, the daemon's front end
 //! agrees with the simulator's goal at every step, an imported actor graph drives the hands, and a
@@ -11,14 +11,14 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use awm_daemon::config::workspace_root;
-use awm_daemon::piano::{
+use awm_ipc::{IpcSettings, PIANO_ROW, services};
+use awm_midi::{LoadOptions, PianoRoll, RollConfig, Song};
+use awm_onnx::EngineConfig;
+use awm_tasks::piano::{
     EpisodeOptions, FutureSource, GroundTruthFuture, LivePartner, Lookahead, MidiIn, PianoError,
     PolicySpec, SimSpec, expand_future, load_roll, midi_step_k, past_blocks, run_real_time,
     run_virtual,
 };
-use awm_ipc::{IpcSettings, PIANO_ROW, services};
-use awm_midi::{LoadOptions, PianoRoll, RollConfig, Song};
-use awm_onnx::EngineConfig;
 
 fn python() -> PathBuf {
     let py = workspace_root().join(".venv/bin/python");

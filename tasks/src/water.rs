@@ -12,7 +12,7 @@
 //!   time and reports the tool pose and the twist in force; [`World::command`] turns the
 //!   published [`TwistCommand`] from its frame (`command.frame`) into the base frame with the
 //!   tool orientation at its time and holds it until the next one (a perfect velocity-controlled
-//!   arm, like [`crate::sim::KinematicArm`]).
+//!   arm, like [`awm_daemon::sim::KinematicArm`]).
 //! * **End**: [`World::finished`] once the scene's outcome is decided, so the run stops there.
 //!
 //! Time is the scene's sample clock: virtual time `t` (the run starting at 0) is sample
@@ -28,7 +28,7 @@ use awm_water::{
     ToolTwist,
 };
 
-use crate::sim::{World, WorldError};
+use awm_daemon::sim::{World, WorldError};
 
 /// Options of a [`WaterWorld`].
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -1,5 +1,5 @@
 //! `awm eval piano`: one episode of a RoboPianist song through the daemon's piano profile
-//! (`awm_daemon::piano`) in virtual time: the MIDI front end and the lookahead in this process,
+//! (`awm_tasks::piano`) in virtual time: the MIDI front end and the lookahead in this process,
 //! the simulator (`midi/python/sim_server.py`) in its own, over iceoryx2 in lock step. Prints
 //! RoboPianist's own key-press F1, precision and recall. See midi/README.md, "Evaluation".
 
@@ -7,11 +7,11 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use awm_daemon::config::workspace_root;
-use awm_daemon::piano::{
-    EpisodeOptions, Lookahead, MidiIn, PolicySpec, SimSpec, run_real_time, run_virtual,
-};
 use awm_ipc::IpcSettings;
 use awm_onnx::{EngineConfig, EngineKind};
+use awm_tasks::piano::{
+    EpisodeOptions, Lookahead, MidiIn, PolicySpec, SimSpec, run_real_time, run_virtual,
+};
 use serde_json::json;
 
 /// The bundled MIDI world model.

@@ -1,6 +1,6 @@
 //! `awm eval water`: closed-loop trials of the water-filling scene in virtual time, through the
 //! daemon's own tick and streamer code (`awm_daemon::sim::VirtualRunner` against
-//! `awm_daemon::water::WaterWorld`), deterministic per seed. See water/README.md, "Evaluation".
+//! `awm_tasks::water::WaterWorld`), deterministic per seed. See water/README.md, "Evaluation".
 
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -11,8 +11,8 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use awm_daemon::config::{DaemonConfig, workspace_root};
 use awm_daemon::sim::{VirtualOptions, VirtualRunner};
-use awm_daemon::water::{WaterWorld, WaterWorldOptions};
 use awm_onnx::EngineKind;
+use awm_tasks::water::{WaterWorld, WaterWorldOptions};
 use awm_water::{ExpertConfig, Failure, Scene, SceneConfig, Status};
 
 use crate::record::{RecordingWorld, scene_json, trial_dir};

@@ -1,4 +1,4 @@
-//! `awm eval water` and its world (`awm_daemon::water::WaterWorld`).
+//! `awm eval water` and its world (`awm_tasks::water::WaterWorld`).
 //!
 //! * the world: driven by the scripted expert through its `World` calls (tool- and base-frame
 //!   commands), the episode succeeds and `finished()` turns true; its audio is the scene's;
@@ -15,8 +15,8 @@ use std::process::{Command, Output};
 
 use awm_core::Timestamp;
 use awm_daemon::sim::World;
-use awm_daemon::water::{WaterWorld, WaterWorldOptions, sample_of};
 use awm_ipc::{Frame, TwistCommand};
+use awm_tasks::water::{WaterWorld, WaterWorldOptions, sample_of};
 use awm_water::{Expert, ExpertConfig, Scene, SceneConfig, Status};
 use serde_json::Value;
 

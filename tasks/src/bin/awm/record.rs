@@ -22,8 +22,8 @@ use awm_audio::{FbankConfig, Frontend};
 use awm_daemon::config::DaemonConfig;
 use awm_daemon::sim::{TickView, World, WorldError, WorldWrapper};
 use awm_daemon::tick::normaliser;
-use awm_daemon::water::WaterWorld;
 use awm_ipc::TwistCommand;
+use awm_tasks::water::WaterWorld;
 use serde_json::json;
 
 /// A [`WaterWorld`] that keeps what a recording needs.
