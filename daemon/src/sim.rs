@@ -608,6 +608,14 @@ pub struct VirtualRunner {
 impl VirtualRunner {
     /// Loads the models of `cfg`.
     pub fn new(cfg: &DaemonConfig) -> Result<Self, SimError> {
+        if cfg.control.trigger != crate::config::Trigger::Period {
+            tracing::warn!(
+                "control.trigger = {:?} applies to awmd's real-time loop only: virtual time \
+                 ticks on the {} ms period grid",
+                cfg.control.trigger,
+                cfg.control.period_ms
+            );
+        }
         let sensors = SensorSpec::from_bundle(cfg)?;
         let image_len = camera_chain(&sensors)?.image_len;
         let core = TickCore::load(
