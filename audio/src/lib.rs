@@ -20,6 +20,7 @@ pub mod npy;
 pub mod resample;
 pub mod ring;
 pub mod source;
+mod sync;
 pub mod wav;
 pub mod window;
 

@@ -7,14 +7,12 @@
 //! always reported, never silent. Each push also records a timestamp anchor (absolute sample
 //! index, monotonic time of that sample), from which the consumer derives the time of any sample.
 
-use std::cell::UnsafeCell;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering, fence};
+use crate::sync::{Arc, AtomicU64, Ordering, SampleCell, fence, spin};
 
 use awm_core::Timestamp;
 
 struct Shared {
-    buf: Box<[UnsafeCell<f32>]>,
+    buf: Box<[SampleCell]>,
     mask: u64,
     rate: u32,
     /// Samples written so far (only the producer stores).
@@ -44,7 +42,7 @@ unsafe impl Send for Shared {}
 pub fn sample_ring(capacity: usize, sample_rate: u32) -> (RingProducer, RingConsumer) {
     let cap = capacity.max(2).next_power_of_two();
     let shared = Arc::new(Shared {
-        buf: (0..cap).map(|_| UnsafeCell::new(0.0)).collect(),
+        buf: (0..cap).map(|_| SampleCell::new(0.0)).collect(),
         mask: cap as u64 - 1,
         rate: sample_rate.max(1),
         head: AtomicU64::new(0),
@@ -117,7 +115,7 @@ impl RingProducer {
         for (i, x) in samples.take(written).enumerate() {
             let slot = &s.buf[((head + i as u64) & s.mask) as usize];
             // SAFETY: slots in [head, tail + cap) belong to the producer until `head` moves.
-            unsafe { *slot.get() = x };
+            unsafe { slot.write(x) };
         }
         s.head.store(head + written as u64, Ordering::Release);
         if written < n {
@@ -220,7 +218,7 @@ impl RingConsumer {
         for (i, o) in out[..n].iter_mut().enumerate() {
             let slot = &s.buf[((tail + i as u64) & s.mask) as usize];
             // SAFETY: slots in [tail, head) were published by the producer's Release store of head.
-            *o = unsafe { *slot.get() };
+            *o = unsafe { slot.read() };
         }
         s.tail.store(tail + n as u64, Ordering::Release);
         (n, tail)
@@ -238,7 +236,7 @@ impl RingConsumer {
             if s1 == s2 && s1.is_multiple_of(2) {
                 break (idx, ns);
             }
-            std::hint::spin_loop();
+            spin();
         };
         let rate = s.rate as i128;
         let offset_ns = (index as i128 - a_idx as i128) * 1_000_000_000 / rate;

@@ -7,8 +7,7 @@
 //! any slot it copied; if it did (the reader was stalled for `slack` frames), it retries. Cells are
 //! `AtomicU32` holding `f32` bits, so a racing read is never undefined behaviour, only discarded.
 
-use std::sync::Arc;
-use std::sync::atomic::{AtomicU32, AtomicU64, Ordering, fence};
+use crate::sync::{Arc, AtomicU32, AtomicU64, Ordering, fence, spin};
 
 use awm_core::Timestamp;
 
@@ -224,7 +223,7 @@ impl WindowReader {
                     retries,
                 });
             }
-            std::hint::spin_loop();
+            spin();
         }
         Err(WindowError::Contended(MAX_RETRIES))
     }
