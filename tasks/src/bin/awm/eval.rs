@@ -3,7 +3,6 @@
 //! `awm_tasks::water::WaterWorld`), deterministic per seed. See water/README.md, "Evaluation".
 
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
@@ -15,6 +14,7 @@ use awm_onnx::EngineKind;
 use awm_tasks::water::{WaterWorld, WaterWorldOptions};
 use awm_water::{ExpertConfig, Failure, Scene, SceneConfig, Status};
 
+use crate::eval_report::{self, Lines, LoopCounts, Results, Summary, Trial};
 use crate::record::{RecordingWorld, scene_json, trial_dir};
 use crate::relabel::RelabelWorld;
 use serde_json::{Value, json};
@@ -182,29 +182,6 @@ pub(crate) fn status_name(s: Status) -> &'static str {
     }
 }
 
-pub(crate) fn num(v: Option<f64>) -> Value {
-    match v {
-        Some(x) if x.is_finite() => json!(x),
-        _ => Value::Null,
-    }
-}
-
-/// FNV-1a (64-bit) over every command's time and twist bits: equal digests = the same commands.
-pub(crate) fn commands_digest(cmds: &[awm_ipc::TwistCommand]) -> String {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for c in cmds {
-        let words = std::iter::once(c.header.timestamp_ns)
-            .chain(c.linear.iter().chain(&c.angular).map(|x| x.to_bits()));
-        for w in words {
-            for b in w.to_le_bytes() {
-                h ^= u64::from(b);
-                h = h.wrapping_mul(0x0000_0100_0000_01b3);
-            }
-        }
-    }
-    format!("{h:016x}")
-}
-
 /// The scene configuration of `args` (`--time-limit`).
 pub(crate) fn scene_config(args: &WaterArgs) -> Result<SceneConfig> {
     let mut scene_cfg = SceneConfig::default();
@@ -227,10 +204,6 @@ pub(crate) fn trial_seeds(args: &WaterArgs) -> Result<Vec<u64>> {
                 .context("--seed + --trials overflows u64")
         })
         .collect()
-}
-
-pub(crate) fn fmt3(v: Option<f64>) -> String {
-    v.map_or_else(|| "-".into(), |x| format!("{x:.3}"))
 }
 
 /// Runs `awm eval water`.
@@ -314,8 +287,11 @@ pub fn run(args: WaterArgs) -> Result<()> {
         }
     }
     let mut relabelled = Vec::new();
-    let mut per_trial = Vec::new();
-    let mut successes = 0u64;
+    let mut results = Results::new(if args.json {
+        Lines::Quiet
+    } else {
+        Lines::Trials
+    });
     let mut load_s = 0.0f64;
     let mut out = std::io::stdout().lock();
     let next = AtomicUsize::new(0);
@@ -363,32 +339,16 @@ pub fn run(args: WaterArgs) -> Result<()> {
         let mut pending: BTreeMap<usize, Trial> = BTreeMap::new();
         for (i, r) in rx {
             pending.insert(i, r?);
-            while let Some(t) = pending.remove(&per_trial.len()) {
-                let i = per_trial.len();
-                if t.success {
-                    successes += 1;
-                }
-                relabelled.extend(t.relabelled);
-                if !args.json {
-                    writeln!(out, "trial {i} seed {}: {}", seeds[i], t.line)?;
-                    out.flush()?;
-                }
-                per_trial.push(json!({ "trial": i, "seed": seeds[i] }));
-                if let (Some(Value::Object(dst)), Value::Object(src)) =
-                    (per_trial.last_mut(), t.json)
-                {
-                    dst.extend(src);
-                }
+            while let Some(mut t) = pending.remove(&results.len()) {
+                let i = results.len();
+                relabelled.extend(t.relabelled.take());
+                results.add(&mut out, i, seeds[i], t)?;
             }
         }
         Ok(())
     })?;
-    if per_trial.len() as u64 != args.trials {
-        bail!(
-            "only {} of {} trials finished",
-            per_trial.len(),
-            args.trials
-        );
+    if results.len() as u64 != args.trials {
+        bail!("only {} of {} trials finished", results.len(), args.trials);
     }
     if let Some(root) = &args.relabel {
         let source = json!({
@@ -405,39 +365,21 @@ pub fn run(args: WaterArgs) -> Result<()> {
             .with_context(|| format!("writing {}/dataset.json", root.display()))?;
     }
     let wall = wall0.elapsed().as_secs_f64();
-    if args.json {
-        let v = json!({
-            "format": "awm-eval-water",
-            "version": 1,
-            "trials": args.trials,
-            "successes": successes,
-            "baseline": args.baseline,
+    let summary = Summary {
+        args: &args,
+        models: &dir,
+        calib: cfg.audio.calib.as_deref(),
+        time_limit_s: scene_cfg.time_limit_s,
+        jobs,
+        camera_size: side,
+        extra: json!({
             "expert": args.expert,
             "expert_react": args.expert_react,
-            "models": dir.display().to_string(),
-            "calib": cfg.audio.calib.as_ref().map(|p| p.display().to_string()),
-            "seed": args.seed,
-            "seeds": "trial i: scene seed and model noise seed = seed + i",
-            "time_limit_s": scene_cfg.time_limit_s,
-            "jobs": jobs,
             "engine": cfg.pipeline.engine.engine.name(),
-            "camera_size": side,
-            "per_trial": per_trial,
-        });
-        writeln!(out, "{v}")?;
-        eprintln!(
-            "awm eval: {successes}/{} successes, wall {wall:.1} s (model load {load_s:.1} s; {jobs} jobs)",
-            args.trials
-        );
-    } else {
-        writeln!(out, "successes {successes}/{}", args.trials)?;
-        writeln!(
-            out,
-            "wall {wall:.1} s (model load {load_s:.1} s; {jobs} jobs; models {})",
-            dir.display()
-        )?;
-    }
-    Ok(())
+        }),
+        wall_note: format!("model load {load_s:.1} s; {jobs} jobs"),
+    };
+    results.finish(&mut out, wall, summary)
 }
 
 /// What every trial shares.
@@ -451,15 +393,6 @@ struct TrialSetup<'a> {
     /// `--relabel DIR`, and how its episodes are described.
     relabel: Option<&'a Path>,
     demo: awm_water::dataset::DemoConfig,
-}
-
-/// One finished trial: its outcome line, its JSON fields and whether it succeeded.
-pub(crate) struct Trial {
-    pub(crate) line: String,
-    pub(crate) json: Value,
-    pub(crate) success: bool,
-    /// With --relabel: the episode's line of the dataset's index.
-    pub(crate) relabelled: Option<awm_water::dataset::EpisodeSummary>,
 }
 
 impl TrialSetup<'_> {
@@ -506,43 +439,27 @@ impl TrialSetup<'_> {
             bail!("{e}");
         }
         let o = world.scene().outcome();
-        let status = status_name(o.status);
         let model_ticks = report
             .ticks
             .iter()
             .filter(|t| t.outcome.ran_pipeline())
             .count();
-        let line = format!(
-            "{status} level_at_release={} final_level={:.3} t_release={}",
-            fmt3(o.level_at_release),
-            o.final_level,
-            fmt3(o.release_time_s)
-        );
-        let json = json!({
-            "status": status,
-            "success": o.status == Status::Success,
-            "decided_at_s": num(o.decided_at_s),
-            "final_level": num(Some(o.final_level)),
-            "level_at_release": num(o.level_at_release),
-            "release_time_s": num(o.release_time_s),
-            "first_press_s": num(o.first_press_s),
-            "presses": o.presses,
-            "spilled_l": num(Some(o.spilled_l)),
-            "over_travel": o.over_travel,
-            "fill_rate_per_s": num(Some(fill_rate)),
-            "ticks": report.ticks.len(),
-            "model_ticks": model_ticks,
-            "missed": report.missed,
-            "commands": report.commands.len(),
-            "commands_fnv1a": commands_digest(&report.commands),
-            "tool_final_m": world.scene().tool_pose().position,
-            "virtual_s": report.end.0 as f64 * 1e-9,
-        });
+        // The outcome as awm-water-scene writes it (real time), with the runner's end time as
+        // the scene's.
+        let mut scene = awm_water::dataset::outcome_json(&o);
+        scene["status"] = json!(status_name(o.status));
+        scene["fill_rate_per_s"] = json!(fill_rate);
+        scene["tool_final_m"] = json!(world.scene().tool_pose().position);
+        scene["scene_s"] = json!(report.end.0 as f64 * 1e-9);
+        let counts = LoopCounts {
+            ticks: report.ticks.len() as u64,
+            model_ticks: model_ticks as u64,
+            missed: report.missed,
+            commands: &report.commands,
+        };
         Ok(Trial {
-            line,
-            json,
-            success: o.status == Status::Success,
             relabelled,
+            ..eval_report::trial(&scene, &counts)
         })
     }
 }

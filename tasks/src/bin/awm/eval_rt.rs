@@ -21,7 +21,6 @@
 //! spectrogram window, no stored chunks and a streamer at rest, as a virtual trial does. The
 //! cost is a model load per trial (about a second in release).
 
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
@@ -34,9 +33,8 @@ use awm_water::{SAMPLE_RATE, Scene, SceneConfig};
 use serde_json::{Value, json};
 
 use crate::chain::{Proc, fmt_command, sibling, wait_arm_stopped};
-use crate::eval::{
-    Trial, WaterArgs, commands_digest, fmt3, frame_size, model_dir, scene_config, trial_seeds,
-};
+use crate::eval::{WaterArgs, frame_size, model_dir, scene_config, trial_seeds};
+use crate::eval_report::{self, Lines, LoopCounts, Results, Summary, Trial};
 
 /// How long awmd may take to load its models and start ticking.
 const DAEMON_START: Duration = Duration::from_secs(120);
@@ -404,30 +402,18 @@ fn run_with(args: &WaterArgs, live: bool) -> Result<()> {
         }
     };
     let mut out = std::io::stdout().lock();
-    let mut per_trial = Vec::new();
-    let mut successes = 0u64;
+    let mut results = Results::new(match (live, args.json) {
+        (true, _) => Lines::Bottles,
+        (false, true) => Lines::Quiet,
+        (false, false) => Lines::Trials,
+    });
     let mut result = Ok(());
     for (i, &seed) in seeds.iter().enumerate() {
         match setup
             .trial(i, seed)
             .with_context(|| format!("trial {i} (seed {seed}, real time)"))
         {
-            Ok(t) => {
-                if t.success {
-                    successes += 1;
-                }
-                if live {
-                    writeln!(out, "awm run: bottle {} (seed {seed}): {}", i + 1, t.line)?;
-                } else if !args.json {
-                    writeln!(out, "trial {i} seed {seed}: {}", t.line)?;
-                    out.flush()?;
-                }
-                let mut v = json!({ "trial": i, "seed": seed });
-                if let (Value::Object(dst), Value::Object(src)) = (&mut v, t.json) {
-                    dst.extend(src);
-                }
-                per_trial.push(v);
-            }
+            Ok(t) => results.add(&mut out, i, seed, t)?,
             Err(e) => {
                 result = Err(e);
                 break;
@@ -444,43 +430,17 @@ fn run_with(args: &WaterArgs, live: bool) -> Result<()> {
     }
     result?;
     let wall = wall0.elapsed().as_secs_f64();
-    if live {
-        writeln!(
-            out,
-            "awm run: {successes}/{} bottles filled, wall {wall:.1} s",
-            args.trials
-        )?;
-    } else if args.json {
-        let v = json!({
-            "format": "awm-eval-water",
-            "version": 1,
-            "real_time": true,
-            "trials": args.trials,
-            "successes": successes,
-            "baseline": args.baseline,
-            "models": models.display().to_string(),
-            "calib": calib.as_ref().map(|p| p.display().to_string()),
-            "seed": args.seed,
-            "seeds": "trial i: scene seed and model noise seed = seed + i",
-            "time_limit_s": setup.scene_cfg.time_limit_s,
-            "jobs": 1,
-            "camera_size": side,
-            "per_trial": per_trial,
-        });
-        writeln!(out, "{v}")?;
-        eprintln!(
-            "awm eval: {successes}/{} successes, wall {wall:.1} s (real time)",
-            args.trials
-        );
-    } else {
-        writeln!(out, "successes {successes}/{}", args.trials)?;
-        writeln!(
-            out,
-            "wall {wall:.1} s (real time; models {})",
-            models.display()
-        )?;
-    }
-    Ok(())
+    let summary = Summary {
+        args,
+        models: &models,
+        calib: calib.as_deref(),
+        time_limit_s: setup.scene_cfg.time_limit_s,
+        jobs: 1,
+        camera_size: side,
+        extra: json!({ "real_time": true }),
+        wall_note: "real time".into(),
+    };
+    results.finish(&mut out, wall, summary)
 }
 
 impl Setup {
@@ -660,42 +620,18 @@ impl Setup {
         )
         .with_context(|| format!("parsing {}", scene_path.display()))?;
         let f = |k: &str| sj.get(k).cloned().unwrap_or(Value::Null);
-        let status = sj
-            .get("status")
-            .and_then(Value::as_str)
-            .unwrap_or("time-limit")
-            .to_owned();
-        let success = sj.get("success").and_then(Value::as_bool).unwrap_or(false);
-        let line = format!(
-            "{status} level_at_release={} final_level={} t_release={}",
-            fmt3(sj.get("level_at_release").and_then(Value::as_f64)),
-            fmt3(sj.get("final_level").and_then(Value::as_f64)),
-            fmt3(sj.get("release_time_s").and_then(Value::as_f64)),
-        );
         let last_zero = seen
             .last_command
             .as_ref()
             .is_some_and(|c| c.linear.iter().chain(&c.angular).all(|v| *v == 0.0));
-        let json = json!({
-            "status": status,
-            "success": success,
-            "decided_at_s": f("decided_at_s"),
-            "final_level": f("final_level"),
-            "level_at_release": f("level_at_release"),
-            "release_time_s": f("release_time_s"),
-            "first_press_s": f("first_press_s"),
-            "presses": f("presses"),
-            "spilled_l": f("spilled_l"),
-            "over_travel": f("over_travel"),
-            "fill_rate_per_s": f("fill_rate_per_s"),
-            "ticks": seen.ticks,
-            "model_ticks": seen.model_ticks,
-            "missed": seen.missed,
-            "commands": seen.commands.len(),
-            "commands_fnv1a": commands_digest(&seen.commands),
-            "tool_final_m": f("tool_final_m"),
-            // The scene's time when it ended (in real time: the trial's wall-clock span).
-            "virtual_s": f("scene_s"),
+        let counts = LoopCounts {
+            ticks: seen.ticks,
+            model_ticks: seen.model_ticks,
+            missed: seen.missed,
+            commands: &seen.commands,
+        };
+        let mut trial = eval_report::trial(&sj, &counts);
+        let rt = json!({
             "real_time": true,
             "wall_s": t_start.elapsed().as_secs_f64(),
             "overruns": seen.last_telemetry.map_or(0, |t| t.overruns),
@@ -712,12 +648,10 @@ impl Setup {
             "malformed_messages": seen.bad_messages,
             "processes_exited": true,
         });
-        Ok(Trial {
-            line,
-            json,
-            success,
-            relabelled: None,
-        })
+        if let (Value::Object(dst), Value::Object(src)) = (&mut trial.json, rt) {
+            dst.extend(src);
+        }
+        Ok(trial)
     }
 }
 

@@ -14,6 +14,7 @@
 mod chain;
 mod eval;
 mod eval_piano;
+mod eval_report;
 mod eval_rt;
 mod record;
 mod relabel;
