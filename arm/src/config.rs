@@ -28,12 +28,12 @@
 
 use std::path::{Path, PathBuf};
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::ArmError;
 
 /// The whole file.
-#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
     /// `[driver]`.
@@ -46,7 +46,7 @@ pub struct Config {
 }
 
 /// Which [`Backend`](crate::Backend) drives the arm (`[driver] backend`, or `--backend`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum BackendKind {
     /// [`MockBackend`](crate::MockBackend): a simulated arm inside the driver.
@@ -81,7 +81,7 @@ impl std::str::FromStr for BackendKind {
 }
 
 /// `[driver]`: loop rate and dead-man thresholds.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DriverConfig {
     /// The backend; no default: `None` until the file or `--backend` names one, and
@@ -127,7 +127,7 @@ impl DriverConfig {
 }
 
 /// `[mock]`: the mock backend's model.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MockConfig {
     /// Integration rate, Hz.
@@ -175,7 +175,7 @@ impl Default for MockConfig {
 }
 
 /// Where the Kortex backend reads the arm's state from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum FeedbackChannel {
     /// `BaseCyclic.RefreshFeedback` over UDP (port 10001, its own session): pose, measured
@@ -187,7 +187,7 @@ pub enum FeedbackChannel {
 }
 
 /// `[kortex]`: the Kinova Gen3 backend (`awm_kortex` client). Every field is optional.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct KortexConfig {
     /// The arm's IP address (factory default 192.168.1.10).
@@ -547,6 +547,18 @@ mod tests {
 
     fn parse(s: &str) -> Result<Config, ArmError> {
         Config::parse(s, Path::new("/etc/awm/arm.toml"))
+    }
+
+    #[test]
+    fn a_config_round_trips_through_its_toml_text() {
+        let kortex = include_str!("../config/kortex.toml");
+        let mut stops = Config::default();
+        stops.mock.stop_max_m = [0.612, f64::INFINITY, f64::INFINITY];
+        stops.mock.initial_position = [0.45, -0.08, 0.42];
+        for cfg in [parse("").unwrap(), parse(kortex).unwrap(), stops] {
+            let text = toml::to_string(&cfg).unwrap();
+            assert_eq!(parse(&text).unwrap(), cfg, "{text}");
+        }
     }
 
     #[test]

@@ -13,7 +13,7 @@ use awm_camera::PixelFormat;
 pub use awm_core::Frame;
 use awm_onnx::PipelineConfig;
 use awm_streamer::{OnStall, StreamerConfig};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use awm_rt::sched::RtConfig;
 
@@ -86,7 +86,7 @@ pub enum ConfigError {
 }
 
 /// `audio.source`: where the microphone's samples come from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum AudioSourceKind {
     /// `audio.wav`, played as the microphone (the default).
@@ -99,7 +99,7 @@ pub enum AudioSourceKind {
 }
 
 /// `camera.source`: where the camera's frames come from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CameraSourceKind {
     /// The synthetic test pattern at `camera.fps`.
@@ -180,7 +180,7 @@ pub enum CameraInput {
 }
 
 /// `camera.format` of a V4L2 camera.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum V4l2Format {
     /// YUYV 4:2:2.
@@ -190,7 +190,7 @@ pub enum V4l2Format {
 }
 
 /// `[audio]`: the microphone (a WAV file stands in for it, or audio chunks over IPC).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct AudioToml {
     /// `wav` (default), `ipc` or `device`.
@@ -259,7 +259,7 @@ pub struct AudioToml {
 }
 
 /// `[camera]`: the synthetic source, image files, a V4L2 camera or frames over IPC.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct CameraToml {
     /// `"synthetic"`, `"images"`, `"v4l2"` or `"ipc"`.
@@ -289,7 +289,7 @@ pub struct CameraToml {
 }
 
 /// `[control]`: the 50 ms loop.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ControlToml {
     /// Loop period.
@@ -311,7 +311,7 @@ pub struct ControlToml {
 }
 
 /// `control.trigger`: what starts a tick of the real-time loop.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Trigger {
     /// On the fixed grid of `period_ms` (the paper's loop).
@@ -326,7 +326,7 @@ pub enum Trigger {
 
 /// What the streamer does while the control loop owes it a chunk (a tick overran its period,
 /// or skipped).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum OverrunPolicy {
     /// Keep executing what the stored chunks still cover (the previous chunk's remaining steps)
@@ -338,7 +338,7 @@ pub enum OverrunPolicy {
 }
 
 /// `[command]`: the streamer thread.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct CommandToml {
     /// Frame of the published `TwistCommand`.
@@ -373,7 +373,7 @@ pub struct CommandToml {
 }
 
 /// `[log]`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LogToml {
     /// `tracing` filter directives (`info`, `awm::rt=debug,info`); `RUST_LOG` overrides it.
@@ -389,7 +389,7 @@ impl Default for LogToml {
 }
 
 /// `[telemetry]`: the per-tick `awm/telemetry` message.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TelemetryToml {
     /// Budget of each stage (`awm_ipc::TELEMETRY_STAGE_NAMES` order), µs; a tick whose stage
@@ -407,7 +407,7 @@ impl Default for TelemetryToml {
 }
 
 /// `[virtual]`: the virtual-time mode (`awmd --virtual-time`, `awm_daemon::sim`).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct VirtualToml {
     /// Simulated work of every tick, ms: the virtual clock advances by it inside the tick, so
@@ -455,7 +455,7 @@ impl std::fmt::Display for ArmSource {
 }
 
 /// `[ipc]`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct IpcToml {
     /// iceoryx2 node name.
@@ -464,7 +464,7 @@ pub struct IpcToml {
 }
 
 /// The file as written.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct DaemonToml {
     /// `[audio]`.
@@ -492,6 +492,15 @@ pub struct DaemonToml {
     /// `[virtual]`.
     #[serde(default, rename = "virtual")]
     pub virtual_time: VirtualToml,
+}
+
+impl DaemonToml {
+    /// The file as TOML text, for a program that writes a configuration (`awm eval water
+    /// --real-time`): parse a base file into this struct, change fields, write this text.
+    /// [`DaemonConfig::parse`] reads it back (absent optional fields are left out).
+    pub fn to_toml_string(&self) -> Result<String, toml::ser::Error> {
+        toml::to_string(self)
+    }
 }
 
 /// The validated configuration; paths are resolved and exist.
@@ -1589,5 +1598,15 @@ mod tests {
         let rate = EMBEDDED_DEFAULT.replace("channel = 0", "channel = 0\nsample_rate = 44100");
         let e = parse(&rate).unwrap_err().to_string();
         assert!(e.contains("audio.sample_rate"), "{e}");
+    }
+
+    #[test]
+    fn the_raw_file_round_trips_through_its_toml_text() {
+        let raw: DaemonToml = toml::from_str(EMBEDDED_DEFAULT).unwrap();
+        let text = raw.to_toml_string().unwrap();
+        let again: DaemonToml = toml::from_str(&text).unwrap();
+        assert_eq!(again, raw, "{text}");
+        let written = DaemonConfig::parse(&text, Path::new(EMBEDDED_SOURCE), &workspace_root());
+        assert_eq!(written.unwrap(), DaemonConfig::embedded_default().unwrap());
     }
 }

@@ -16,7 +16,6 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 
-use crate::eval_rt::{path_value, set};
 use awm_ipc::{
     ArmMode, ArmState, AwmNode, Heartbeat, IpcSettings, Telemetry, TwistCommand, services,
 };
@@ -210,6 +209,20 @@ impl RunArgs {
         println!("{}", models_line(&cfg.pipeline.model_dir));
         Ok(Some(path))
     }
+}
+
+/// Sets `section.key` of a configuration table (the section created if absent).
+fn set(table: &mut toml::Table, section: &str, key: &str, v: toml::Value) {
+    let t = table
+        .entry(section)
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    if let toml::Value::Table(t) = t {
+        t.insert(key.to_owned(), v);
+    }
+}
+
+fn path_value(p: &Path) -> toml::Value {
+    toml::Value::String(p.display().to_string())
 }
 
 /// Which models drive the arm, and whether they were trained (the manifest's `trained`).

@@ -27,7 +27,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use awm_core::geom;
-use awm_daemon::config::{DaemonConfig, EMBEDDED_DEFAULT, EMBEDDED_SOURCE};
+use awm_daemon::config::{
+    AudioSourceKind, CameraSourceKind, DaemonConfig, DaemonToml, EMBEDDED_DEFAULT, EMBEDDED_SOURCE,
+};
 use awm_ipc::{ArmState, AwmNode, IpcSettings, Telemetry, TwistCommand, services};
 use awm_water::{SAMPLE_RATE, Scene, SceneConfig};
 use serde_json::{Value, json};
@@ -64,27 +66,14 @@ pub(crate) fn ipc_root() -> Result<PathBuf> {
     }
 }
 
-pub(crate) fn set(table: &mut toml::Table, section: &str, key: &str, v: toml::Value) {
-    let t = table
-        .entry(section)
-        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
-    if let toml::Value::Table(t) = t {
-        t.insert(key.to_owned(), v);
-    }
+/// The daemon configuration of the trials: the base configuration (embedded or `--config`)
+/// with IPC sensors, the models, their calibration, those paths absolute (the file is written
+/// elsewhere); `pipeline.seed` is set per trial.
+struct TrialDaemonConfig {
+    raw: DaemonToml,
 }
 
-pub(crate) fn path_value(p: &Path) -> toml::Value {
-    toml::Value::String(p.display().to_string())
-}
-
-/// The daemon configuration of the trials, as TOML text: the base configuration (embedded or
-/// `--config`) with IPC sensors, the models, their calibration, every path absolute (the file
-/// is written elsewhere); `pipeline.seed` is set per trial.
-struct DaemonToml {
-    table: toml::Table,
-}
-
-impl DaemonToml {
+impl TrialDaemonConfig {
     fn new(args: &WaterArgs, models: &Path, side: u32) -> Result<(Self, DaemonConfig)> {
         let (text, cfg) = match &args.config {
             Some(p) => (
@@ -100,40 +89,38 @@ impl DaemonToml {
             .config
             .as_ref()
             .map_or(EMBEDDED_SOURCE.to_owned(), |p| p.display().to_string());
-        let mut table: toml::Table = text.parse().with_context(|| format!("parsing {name}"))?;
-        if let Some(toml::Value::Table(a)) = table.get_mut("audio") {
-            a.remove("wav");
-        }
-        set(&mut table, "audio", "source", "ipc".into());
-        set(
-            &mut table,
-            "audio",
-            "sample_rate",
-            toml::Value::Integer(i64::from(SAMPLE_RATE)),
-        );
-        set(&mut table, "audio", "channel", toml::Value::Integer(0));
+        let mut raw: DaemonToml =
+            toml::from_str(&text).with_context(|| format!("parsing {name}"))?;
+        raw.audio.source = AudioSourceKind::Ipc;
+        raw.audio.wav = None;
+        raw.audio.sample_rate = Some(SAMPLE_RATE);
+        raw.audio.channel = 0;
         let calib = models.join("calib.toml");
-        match (calib.is_file(), &cfg.audio.calib) {
-            (true, _) => set(&mut table, "audio", "calib", path_value(&calib)),
-            (false, Some(c)) => set(&mut table, "audio", "calib", path_value(c)),
-            (false, None) => {}
+        if calib.is_file() {
+            raw.audio.calib = Some(calib);
+        } else if let Some(c) = &cfg.audio.calib {
+            raw.audio.calib = Some(c.clone());
         }
-        set(&mut table, "camera", "source", "ipc".into());
-        set(&mut table, "camera", "width", i64::from(side).into());
-        set(&mut table, "camera", "height", i64::from(side).into());
-        set(&mut table, "pipeline", "model_dir", path_value(models));
+        raw.camera.source = CameraSourceKind::Ipc;
+        raw.camera.width = side;
+        raw.camera.height = side;
+        raw.pipeline.model_dir = models.to_path_buf();
         if let Some(c) = &cfg.command.calib {
-            set(&mut table, "command", "calib", path_value(c));
+            raw.command.calib = Some(c.clone());
         }
-        Ok((Self { table }, cfg))
+        Ok((Self { raw }, cfg))
     }
 
     /// The file of the trial of `seed`, validated as awmd will.
     fn write(&self, path: &Path, seed: u64) -> Result<DaemonConfig> {
-        let mut t = self.table.clone();
-        let s = i64::try_from(seed).context("--seed: the daemon's pipeline.seed is an i64")?;
-        set(&mut t, "pipeline", "seed", s.into());
-        let text = toml::to_string(&t).context("writing the daemon configuration")?;
+        if i64::try_from(seed).is_err() {
+            bail!("--seed: the daemon's pipeline.seed is a TOML integer (at most i64::MAX)");
+        }
+        let mut raw = self.raw.clone();
+        raw.pipeline.seed = seed;
+        let text = raw
+            .to_toml_string()
+            .context("writing the daemon configuration")?;
         std::fs::write(path, &text).with_context(|| format!("writing {}", path.display()))?;
         let base = path.parent().unwrap_or(Path::new("."));
         DaemonConfig::parse(&text, path, base)
@@ -147,22 +134,17 @@ impl DaemonToml {
 /// rests against the face while the policy pushes the button, instead of integrating the push
 /// into a pose behind it that a retract would first have to undo.
 fn arm_toml(position: [f64; 3], orientation: [f64; 4], scene: &SceneConfig) -> Result<String> {
-    let arr = |v: &[f64]| toml::Value::Array(v.iter().map(|x| toml::Value::Float(*x)).collect());
-    let mut mock = toml::Table::new();
-    mock.insert("initial_position".into(), arr(&position));
-    mock.insert("initial_orientation".into(), arr(&orientation));
+    let mut cfg = awm_arm::Config::default();
+    cfg.mock.initial_position = position;
+    cfg.mock.initial_orientation = orientation;
     if let Some((axis, face)) = face_stop(scene) {
-        let (key, mut stop) = if face.push > 0.0 {
-            ("stop_max_m", [f64::INFINITY; 3])
+        if face.push > 0.0 {
+            cfg.mock.stop_max_m[axis] = face.at;
         } else {
-            ("stop_min_m", [f64::NEG_INFINITY; 3])
-        };
-        stop[axis] = face.at;
-        mock.insert(key.into(), arr(&stop));
+            cfg.mock.stop_min_m[axis] = face.at;
+        }
     }
-    let mut t = toml::Table::new();
-    t.insert("mock".into(), toml::Value::Table(mock));
-    toml::to_string(&t).context("writing the arm configuration")
+    toml::to_string(&cfg).context("writing the arm configuration")
 }
 
 /// Where the dispenser's face stops the tool along one base axis.
@@ -321,7 +303,7 @@ struct Setup {
     arm: PathBuf,
     scene: PathBuf,
     root: PathBuf,
-    daemon: DaemonToml,
+    daemon: TrialDaemonConfig,
     scene_cfg: SceneConfig,
     side: u32,
     dir: PathBuf,
@@ -368,7 +350,7 @@ fn run_with(args: &WaterArgs, live: bool) -> Result<()> {
     let wall0 = Instant::now();
     let models = model_dir(args)?;
     let side = frame_size(&models)?;
-    let (daemon, cfg) = DaemonToml::new(args, &models, side)?;
+    let (daemon, cfg) = TrialDaemonConfig::new(args, &models, side)?;
     let scene_cfg = scene_config(args)?;
     if args.jobs.is_some_and(|j| j > 1) {
         eprintln!("awm eval: --real-time runs one trial at a time (--jobs is ignored)");
@@ -659,35 +641,37 @@ impl Setup {
 mod tests {
     use super::*;
 
-    fn mock_table(text: &str) -> toml::Table {
-        let t: toml::Table = toml::from_str(text).unwrap();
-        t["mock"].as_table().unwrap().clone()
+    fn mock(text: &str) -> awm_arm::MockConfig {
+        awm_arm::Config::parse(text, Path::new("arm.toml"))
+            .unwrap()
+            .mock
     }
 
     #[test]
     fn the_mock_arm_gets_the_dispenser_face_as_a_rigid_stop() {
         let mut scene = SceneConfig::default();
         let q = [0.0, 0.5f64.sqrt(), 0.0, 0.5f64.sqrt()];
-        let m = mock_table(&arm_toml([0.45, -0.08, 0.42], q, &scene).unwrap());
-        let stop: Vec<f64> = m["stop_max_m"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_float().unwrap())
-            .collect();
+        let m = mock(&arm_toml([0.45, -0.08, 0.42], q, &scene).unwrap());
+        assert_eq!(
+            (m.initial_position, m.initial_orientation),
+            ([0.45, -0.08, 0.42], q)
+        );
+        let stop = m.stop_max_m;
         assert!((stop[0] - 0.612).abs() < 1e-12, "{stop:?}");
         assert_eq!(&stop[1..], &[f64::INFINITY, f64::INFINITY]);
-        assert!(!m.contains_key("stop_min_m"));
+        assert_eq!(m.stop_min_m, [f64::NEG_INFINITY; 3]);
         // Pushed along -y: a lower stop on y.
         scene.dispenser.button_axis = [0.0, -2.0, 0.0];
-        let m = mock_table(&arm_toml([0.45, -0.08, 0.42], q, &scene).unwrap());
-        let stop = m["stop_min_m"].as_array().unwrap();
+        let m = mock(&arm_toml([0.45, -0.08, 0.42], q, &scene).unwrap());
+        let stop = m.stop_min_m;
         let y = scene.dispenser.button_position_m[1] - scene.dispenser.button_travel_m;
-        assert!((stop[1].as_float().unwrap() - y).abs() < 1e-12, "{stop:?}");
-        assert_eq!(stop[0].as_float().unwrap(), f64::NEG_INFINITY);
+        assert!((stop[1] - y).abs() < 1e-12, "{stop:?}");
+        assert_eq!(stop[0], f64::NEG_INFINITY);
+        assert_eq!(m.stop_max_m, [f64::INFINITY; 3]);
         // An oblique axis: no stop along a base axis fits, none is set.
         scene.dispenser.button_axis = [1.0, 1.0, 0.0];
-        let m = mock_table(&arm_toml([0.45, -0.08, 0.42], q, &scene).unwrap());
-        assert!(!m.contains_key("stop_max_m") && !m.contains_key("stop_min_m"));
+        let m = mock(&arm_toml([0.45, -0.08, 0.42], q, &scene).unwrap());
+        assert_eq!(m.stop_min_m, [f64::NEG_INFINITY; 3]);
+        assert_eq!(m.stop_max_m, [f64::INFINITY; 3]);
     }
 }
