@@ -1017,24 +1017,21 @@ fn control_loop(
             }
         };
 
-        // The newest frame the last tick could see (`trigger = "audio"`).
+        // Frames written when the last tick woke (`trigger = "audio"` waits for more).
         let mut heard = 0u64;
         while !sh.stop.load(Ordering::Relaxed) {
             let wake = if on_event {
-                // Until the next deadline, or a new frame with the worker idle, whichever comes
-                // first (only clock reads and clock sleeps: no wake-up from the front end).
+                // Until the next deadline, or a new frame with the worker done (its tick is
+                // taken back below), whichever comes first; only clock reads and clock sleeps,
+                // no wake-up from the front end.
                 loop {
-                    if let Ok(inf) = from_worker.pop() {
-                        let r = core.complete(inf);
-                        account(&r, &mut log);
-                        reports.push(r);
-                    }
                     let now = MonotonicClock::now();
                     let deadline = periodic.next_deadline();
                     if now >= deadline || sh.stop.load(Ordering::Relaxed) {
                         break periodic.wait();
                     }
-                    if core.is_idle() && window.frames_written() > heard {
+                    let worker_done = core.is_idle() || !from_worker.is_empty();
+                    if worker_done && window.frames_written() > heard {
                         break periodic.tick_now();
                     }
                     WaitClock::wait_until(&clock, deadline.min(now.add_nanos(EVENT_POLL_NS)));
@@ -1042,9 +1039,7 @@ fn control_loop(
             } else {
                 periodic.wait()
             };
-            if on_event {
-                heard = window.frames_written();
-            }
+            heard = window.frames_written();
             sh.ticks.fetch_add(1, Ordering::Relaxed);
             if wake.missed > 0 {
                 sh.missed.fetch_add(wake.missed, Ordering::Relaxed);

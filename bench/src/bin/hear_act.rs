@@ -310,31 +310,30 @@ fn feed(
     // is the write of the period holding that sample.
     let mut pending_frame: Option<(usize, u64)> = None;
     let mut onset = None;
-    let mut fresh = true; // buf holds the period starting at `sample`, not yet written
+    // false after a refused write: `buf` still holds the period starting at `sample`, retried.
+    let mut fresh = true;
     while !stop.load(Ordering::Relaxed) {
-        if !fresh {
-            // The last write was refused: retry the same period.
-        } else if next_click.is_none() && sent < plan.clicks && start.load(Ordering::Relaxed) {
-            let gap_s = plan.gap + plan.jitter * rng.unit();
-            next_click = Some(sample + (gap_s * RATE as f64) as u64);
-        }
         if fresh {
             onset = None;
-        }
-        for i in (0..frames).filter(|_| fresh) {
-            let s = sample + i as u64;
-            if next_click == Some(s) {
-                onset = Some(i);
-                click_end = s + plan.burst as u64;
-                next_click = None;
-                sent += 1;
+            if next_click.is_none() && sent < plan.clicks && start.load(Ordering::Relaxed) {
+                let gap_s = plan.gap + plan.jitter * rng.unit();
+                next_click = Some(sample + (gap_s * RATE as f64) as u64);
             }
-            let mut x = plan.noise * (2.0 * rng.unit() - 1.0);
-            if s < click_end {
-                x += plan.amplitude * (2.0 * rng.unit() - 1.0);
+            for i in 0..frames {
+                let s = sample + i as u64;
+                if next_click == Some(s) {
+                    onset = Some(i);
+                    click_end = s + plan.burst as u64;
+                    next_click = None;
+                    sent += 1;
+                }
+                let mut x = plan.noise * (2.0 * rng.unit() - 1.0);
+                if s < click_end {
+                    x += plan.amplitude * (2.0 * rng.unit() - 1.0);
+                }
+                let v = (x * 32767.0).round().clamp(-32767.0, 32767.0) as i16;
+                buf[2 * i..2 * i + 2].copy_from_slice(&v.to_le_bytes());
             }
-            let v = (x * 32767.0).round().clamp(-32767.0, 32767.0) as i16;
-            buf[2 * i..2 * i + 2].copy_from_slice(&v.to_le_bytes());
         }
         let now = Instant::now();
         if due > now {
