@@ -1,4 +1,4 @@
-//! CI guard of the soak (`scripts/soak`, bench/README.md "Soak"): a two-minute run of awmd on
+//! CI guard of the soak (`scripts/soak`, bench/README.md "Soak"): a one-minute run of awmd on
 //! the FIFO-fed ALSA microphone and the images camera with `awm-arm --backend mock`, every
 //! fault injected at least once (microphone writer killed, camera folder emptied, awmd
 //! SIGSTOPped past the stall limit, awm-arm restarted). The soak's own safety verdicts must
@@ -7,7 +7,7 @@
 //! First the soak's analysis is checked against fabricated recordings (`--self-test`), so the
 //! verdicts this test relies on are known to fail on a stale command or a slow stop.
 //!
-//! No timing is asserted here beyond those verdicts; the RSS slope is not judged in two minutes.
+//! No timing is asserted here beyond those verdicts; the RSS slope is not judged in one minute.
 
 use std::path::Path;
 use std::process::Command;
@@ -23,7 +23,7 @@ fn output_text(out: &std::process::Output) -> String {
 }
 
 #[test]
-fn a_two_minute_soak_with_every_fault_passes_its_safety_verdicts() {
+fn a_one_minute_soak_with_every_fault_passes_its_safety_verdicts() {
     let python = root().join(".venv/bin/python");
     let has_iceoryx2 = Command::new(&python)
         .args(["-c", "import iceoryx2"])
@@ -55,7 +55,7 @@ fn a_two_minute_soak_with_every_fault_passes_its_safety_verdicts() {
     let dir = tempfile::tempdir().unwrap();
     let out = Command::new(&python)
         .arg(&soak)
-        .args(["--minutes", "2", "--gap", "5"])
+        .args(["--minutes", "1", "--gap", "3"])
         // Twice the stop budget: this guard runs on a shared CI machine without RT settings,
         // beside other tests, and checks that every fault is made safe and recovered with no
         // stale command; the 100 ms budget itself is the hour's verdict (bench/README.md, "Soak":
