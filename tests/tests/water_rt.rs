@@ -232,6 +232,24 @@ fn one_real_time_trial_is_decided_with_the_arm_commanded_and_every_process_stopp
     let success = t["success"].as_bool().unwrap();
     assert_eq!(success, status == "success");
     assert_eq!(v["successes"].as_u64(), Some(u64::from(success)));
+    // One trial: the rate is 0 or 1, and its 95 % Wilson interval [0, 0.79] or [0.21, 1].
+    let rate = v["success_rate"].as_f64().expect("success_rate");
+    assert_eq!(rate, if success { 1.0 } else { 0.0 });
+    let ci: Vec<f64> = v["success_rate_wilson95"]
+        .as_array()
+        .expect("success_rate_wilson95")
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    let expect = if success {
+        [0.2065, 1.0]
+    } else {
+        [0.0, 0.7935]
+    };
+    assert!(
+        ci.len() == 2 && (ci[0] - expect[0]).abs() < 1e-3 && (ci[1] - expect[1]).abs() < 1e-3,
+        "{ci:?}"
+    );
     let scene_s = t["virtual_s"].as_f64().unwrap();
     assert!(scene_s > 0.0 && scene_s <= 21.0, "scene time {scene_s}");
     if status != "time-limit" {

@@ -39,6 +39,37 @@ pub(crate) fn commands_digest(cmds: &[TwistCommand]) -> String {
     format!("{h:016x}")
 }
 
+/// The 95 % Wilson score interval of a success rate, `(low, high)` in [0, 1] (Wilson 1927;
+/// unlike the normal approximation it stays inside [0, 1] and is not empty at 0/n or n/n).
+/// `None` for zero trials.
+pub(crate) fn wilson95(successes: u64, trials: u64) -> Option<(f64, f64)> {
+    if trials == 0 {
+        return None;
+    }
+    // The 97.5 % quantile of the standard normal.
+    const Z: f64 = 1.959_963_984_540_054;
+    let n = trials as f64;
+    let p = successes.min(trials) as f64 / n;
+    let z2 = Z * Z;
+    let denom = 1.0 + z2 / n;
+    let center = (p + z2 / (2.0 * n)) / denom;
+    let half = Z * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt() / denom;
+    Some(((center - half).max(0.0), (center + half).min(1.0)))
+}
+
+/// `96.7 % (95 % CI 83.3-99.4 %)`, or `-` for zero trials.
+pub(crate) fn fmt_rate(successes: u64, trials: u64) -> String {
+    match wilson95(successes, trials) {
+        None => "-".into(),
+        Some((lo, hi)) => format!(
+            "{:.1} % (95 % Wilson interval {:.1}-{:.1} %)",
+            100.0 * successes as f64 / trials as f64,
+            100.0 * lo,
+            100.0 * hi
+        ),
+    }
+}
+
 /// What the daemon's loop did during a trial.
 pub(crate) struct LoopCounts<'a> {
     pub(crate) ticks: u64,
@@ -175,6 +206,8 @@ impl Results {
     /// filled).
     pub(crate) fn finish(self, out: &mut impl Write, wall: f64, s: Summary<'_>) -> Result<()> {
         let (successes, trials) = (self.successes, s.args.trials);
+        let rate = (trials > 0).then(|| successes as f64 / trials as f64);
+        let wilson = wilson95(successes, trials).map(|(lo, hi)| [lo, hi]);
         if self.lines == Lines::Bottles {
             writeln!(
                 out,
@@ -186,6 +219,8 @@ impl Results {
                 "version": 1,
                 "trials": trials,
                 "successes": successes,
+                "success_rate": rate,
+                "success_rate_wilson95": wilson,
                 "baseline": s.args.baseline,
                 "models": s.models.display().to_string(),
                 "calib": s.calib.map(|p| p.display().to_string()),
@@ -205,7 +240,11 @@ impl Results {
                 s.wall_note
             );
         } else {
-            writeln!(out, "successes {successes}/{trials}")?;
+            writeln!(
+                out,
+                "successes {successes}/{trials}: {}",
+                fmt_rate(successes, trials)
+            )?;
             writeln!(
                 out,
                 "wall {wall:.1} s ({}; models {})",
@@ -214,5 +253,50 @@ impl Results {
             )?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_wilson_interval_matches_the_formula_at_known_points() {
+        // 29/30: p = 0.967, [0.833, 0.994] (the score interval, computed by hand).
+        let (lo, hi) = wilson95(29, 30).unwrap();
+        assert!(
+            (lo - 0.8333).abs() < 5e-4 && (hi - 0.9941).abs() < 5e-4,
+            "{lo} {hi}"
+        );
+        // 0/10: [0, 0.2775], and the mirror image for 10/10.
+        let (lo, hi) = wilson95(0, 10).unwrap();
+        assert!(lo.abs() < 1e-12 && (hi - 0.2775).abs() < 5e-4, "{lo} {hi}");
+        let (lo, hi) = wilson95(10, 10).unwrap();
+        assert!(
+            (lo - 0.7225).abs() < 5e-4 && (hi - 1.0).abs() < 1e-12,
+            "{lo} {hi}"
+        );
+        // 100/200: symmetric about 0.5, half-width 0.0689.
+        let (lo, hi) = wilson95(100, 200).unwrap();
+        assert!(
+            (lo + hi - 1.0).abs() < 1e-12 && (hi - 0.5689).abs() < 5e-4,
+            "{lo} {hi}"
+        );
+        assert_eq!(wilson95(0, 0), None);
+    }
+
+    #[test]
+    fn the_interval_narrows_with_more_trials_and_always_holds_the_rate() {
+        let mut last = 1.0;
+        for n in [10u64, 30, 100, 300, 1000] {
+            let k = n * 9 / 10;
+            let (lo, hi) = wilson95(k, n).unwrap();
+            assert!(lo < 0.9 && 0.9 < hi && hi - lo < last, "{n}: {lo} {hi}");
+            last = hi - lo;
+        }
+        assert_eq!(
+            fmt_rate(29, 30),
+            "96.7 % (95 % Wilson interval 83.3-99.4 %)"
+        );
     }
 }
