@@ -8,6 +8,9 @@
 //! * [`counters`]: [`counters!`], a struct of shared atomic counters and its plain snapshot,
 //!   declared once (lock- and allocation-free on the writers' side).
 //! * [`frame`]: [`Frame`], the tool or base frame of a twist, one definition from config to wire.
+//! * [`twist`]: [`Twist`], a 6-DoF velocity (`f64`, or `f32` as published), and [`FramedTwist`],
+//!   a twist with its frame; one definition for every stage (wire messages stay with their
+//!   protocols).
 
 pub mod alloc_count;
 pub mod c_alloc;
@@ -15,9 +18,11 @@ pub mod clock;
 pub mod counters;
 pub mod frame;
 pub mod geom;
+pub mod twist;
 
 pub use clock::{Clock, MonotonicClock, Timestamp};
 pub use frame::Frame;
+pub use twist::{FramedTwist, Twist};
 
 /// An error and its chain of causes as one line, `outer: cause: cause`, leaving out a cause whose
 /// text the line already holds (library errors here print their cause in their own message and
