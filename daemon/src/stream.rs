@@ -6,9 +6,9 @@
 //! Everything here allocates nothing after construction, takes no lock and makes no system
 //! call (the caller's [`Outputs`] does the IPC).
 
-use awm_core::{Clock, Timestamp};
+use awm_core::{Clock, Timestamp, Twist};
 use awm_ipc::{ArmState, Frame, TELEMETRY_SKIPS, TELEMETRY_STAGES, Telemetry, TwistCommand};
-use awm_streamer::{ArmFeedback, ChunkRejected, Streamer, StreamerError, Twist};
+use awm_streamer::{ArmFeedback, ChunkRejected, Streamer, StreamerError};
 
 use crate::config::{DaemonConfig, OverrunPolicy};
 use crate::tick::TickReport;
@@ -184,7 +184,7 @@ pub struct CycleOut {
     /// The command to publish (timestamp = the cycle's time, sequence = the cycle's number).
     pub cmd: TwistCommand,
     /// The same twist in `f32`, as the streamer computed it.
-    pub twist: Twist,
+    pub twist: Twist<f32>,
     /// The loop owed a chunk at this cycle (a tick overran its period, or skipped).
     pub late: bool,
     /// Target scale the overrun policy applied (1 unless late with `decay`).

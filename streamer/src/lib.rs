@@ -17,7 +17,7 @@
 pub mod config;
 pub mod otg;
 
-use awm_core::Timestamp;
+use awm_core::{Timestamp, Twist};
 use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
 
 pub use config::{
@@ -90,30 +90,6 @@ impl ArmFeedback {
     };
 }
 
-/// A twist in the arm's frame, ready to publish (m/s, rad/s).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct Twist {
-    /// `[vx, vy, vz]` (m/s).
-    pub linear: [f32; 3],
-    /// `[wx, wy, wz]` (rad/s).
-    pub angular: [f32; 3],
-}
-
-impl Twist {
-    /// The zero twist.
-    pub const ZERO: Twist = Twist {
-        linear: [0.0; 3],
-        angular: [0.0; 3],
-    };
-
-    /// `[vx, vy, vz, wx, wy, wz]`.
-    pub fn to_array(self) -> [f32; 6] {
-        let [a, b, c] = self.linear;
-        let [d, e, f] = self.angular;
-        [a, b, c, d, e, f]
-    }
-}
-
 /// Where the last cycle's target came from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Source {
@@ -143,7 +119,7 @@ pub struct CycleReport {
     /// Ruckig's target (arm frame, after the target limits).
     pub target: [f64; 6],
     /// The published twist.
-    pub output: Twist,
+    pub output: Twist<f32>,
 }
 
 /// Counters since construction.
@@ -623,7 +599,7 @@ impl Streamer {
         changed
     }
 
-    fn fault(&mut self, source_counter: fn(&mut StreamerStats)) -> Twist {
+    fn fault(&mut self, source_counter: fn(&mut StreamerStats)) -> Twist<f32> {
         source_counter(&mut self.stats);
         self.vel = [0.0; 6];
         self.acc = [0.0; 6];
@@ -639,7 +615,7 @@ impl Streamer {
 
     /// One arm period: the twist to publish now, in the arm's frame. `measured` is the tool pose
     /// at `now`. Never fails: on any doubt the result is [`Twist::ZERO`].
-    pub fn cycle(&mut self, now: Timestamp, measured: &ArmFeedback) -> Twist {
+    pub fn cycle(&mut self, now: Timestamp, measured: &ArmFeedback) -> Twist<f32> {
         self.cycle_scaled(now, measured, 1.0)
     }
 
@@ -652,7 +628,7 @@ impl Streamer {
         now: Timestamp,
         measured: &ArmFeedback,
         target_scale: f64,
-    ) -> Twist {
+    ) -> Twist<f32> {
         let target_scale = if target_scale.is_nan() {
             0.0
         } else {
@@ -744,13 +720,8 @@ impl Streamer {
         }
 
         // 6. Finite check, also of the published f32 values.
-        let out = Twist {
-            linear: [vel[0] as f32, vel[1] as f32, vel[2] as f32],
-            angular: [vel[3] as f32, vel[4] as f32, vel[5] as f32],
-        };
-        if vel.iter().chain(acc.iter()).any(|v| !v.is_finite())
-            || out.to_array().iter().any(|v| !v.is_finite())
-        {
+        let out = Twist::from_array(vel).to_f32();
+        if vel.iter().chain(acc.iter()).any(|v| !v.is_finite()) || !out.is_finite() {
             return self.fault(|s| s.nonfinite_cycles += 1);
         }
         self.vel = vel;

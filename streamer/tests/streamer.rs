@@ -5,7 +5,7 @@
 
 mod common;
 
-use awm_core::Timestamp;
+use awm_core::{Timestamp, Twist};
 use awm_streamer::*;
 use common::*;
 
