@@ -4,35 +4,10 @@
 //! [`MockBackend`](crate::mock::MockBackend)) is pure logic that unit tests drive with a virtual
 //! clock; a hardware backend ignores it (or uses it for keep-alive pacing).
 
-use awm_core::Timestamp;
-use awm_ipc::{ArmMode, Frame};
+use awm_core::{FramedTwist, Timestamp};
+use awm_ipc::ArmMode;
 
 use crate::ArmError;
-
-/// A Cartesian velocity command: `linear` in m/s, `angular` in rad/s, in `frame`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Twist {
-    /// Linear velocity x, y, z, m/s.
-    pub linear: [f64; 3],
-    /// Angular velocity about x, y, z, rad/s.
-    pub angular: [f64; 3],
-    /// Frame the components are expressed in.
-    pub frame: Frame,
-}
-
-impl Twist {
-    /// The zero twist (in the base frame).
-    pub const ZERO: Self = Self {
-        linear: [0.0; 3],
-        angular: [0.0; 3],
-        frame: Frame::Base,
-    };
-
-    /// Every component is exactly zero.
-    pub fn is_zero(&self) -> bool {
-        self.linear.iter().chain(&self.angular).all(|v| *v == 0.0)
-    }
-}
 
 /// What a backend reports about the arm.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -49,7 +24,7 @@ pub struct BackendState {
     pub twist_angular: [f64; 3],
     /// The set-point the arm is executing right now (after its latency): the mock reports it in
     /// the base frame, the Kortex backend as sent (in its own frame, after clamping).
-    pub active_setpoint: Twist,
+    pub active_setpoint: FramedTwist,
     /// Backend-level mode: `Velocity` while a set-point is active, `Idle` after `stop`,
     /// `Fault` / `Disconnected` from a hardware backend. The driver may override it with its own
     /// view (e.g. `Holding` after a dead-man stop).
@@ -87,7 +62,7 @@ pub trait Backend {
     /// Streams a velocity set-point received at `now`. A set-point persists until the next one or
     /// [`stop`](Self::stop) (Kortex semantics: the arm has no watchdog of its own; the driver's
     /// dead-man is the watchdog).
-    fn send_twist(&mut self, now: Timestamp, twist: Twist) -> Result<(), ArmError>;
+    fn send_twist(&mut self, now: Timestamp, twist: FramedTwist) -> Result<(), ArmError>;
 
     /// Commands zero velocity and stops (Kortex `halt`: zero twist then `Stop`).
     fn stop(&mut self, now: Timestamp) -> Result<(), ArmError>;

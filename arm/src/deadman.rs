@@ -21,10 +21,8 @@
 //! ([`DeadMan::command_failed`]). So a reconnect never resumes the pre-disconnect set-point: the
 //! driver must see a fresh command newer than the reconnect.
 
-use awm_core::Timestamp;
+use awm_core::{FramedTwist, Timestamp, Twist};
 use awm_ipc::{ArmMode, DaemonState, FaultFlags, Heartbeat, IpcError, TwistCommand};
-
-use crate::backend::Twist;
 
 /// What the backend must do after an input or a check.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -32,7 +30,7 @@ pub enum Action {
     /// Nothing changes.
     None,
     /// Stream this set-point.
-    Send(Twist),
+    Send(FramedTwist),
     /// Zero twist and stop.
     Stop,
 }
@@ -241,12 +239,12 @@ impl DeadMan {
         self.active = Some(cmd);
         self.ever_active = true;
         self.fault_flags &= !(FaultFlags::COMMAND_TIMEOUT | FaultFlags::INVALID_COMMAND);
-        Action::Send(Twist {
+        let twist = Twist {
             linear: cmd.linear,
             angular: cmd.angular,
-            // `check()` passed, so the frame is known.
-            frame: cmd.frame().unwrap_or(awm_ipc::Frame::Base),
-        })
+        };
+        // `check()` passed, so the frame is known.
+        Action::Send(twist.in_frame(cmd.frame().unwrap_or(awm_ipc::Frame::Base)))
     }
 
     /// The periodic check at `now`: stops a moving arm whose command or heartbeat went stale.

@@ -4,7 +4,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use awm_core::{MonotonicClock, Timestamp};
+use awm_core::{FramedTwist, MonotonicClock, Timestamp};
 use awm_ipc::{
     ArmMode, ArmState, AwmNode, FaultFlags, Heartbeat, IpcError, IpcSettings, MessageKind,
     MsgHeader, TwistCommand, services,
@@ -165,7 +165,7 @@ impl<B: Backend> Driver<B> {
             orientation: [0.0, 0.0, 0.0, 1.0],
             twist_linear: [0.0; 3],
             twist_angular: [0.0; 3],
-            active_setpoint: crate::backend::Twist::ZERO,
+            active_setpoint: FramedTwist::ZERO,
             mode: ArmMode::Disconnected,
             fault_flags: 0,
             connected_since: None,
@@ -479,7 +479,7 @@ mod tests {
     #[derive(Debug, Default)]
     struct LinkBackend {
         up_since: Option<Timestamp>,
-        sent: Vec<(Timestamp, crate::backend::Twist)>,
+        sent: Vec<(Timestamp, FramedTwist)>,
         stops: u32,
         moving: bool,
     }
@@ -489,11 +489,7 @@ mod tests {
             "link"
         }
 
-        fn send_twist(
-            &mut self,
-            now: Timestamp,
-            twist: crate::backend::Twist,
-        ) -> Result<(), ArmError> {
+        fn send_twist(&mut self, now: Timestamp, twist: FramedTwist) -> Result<(), ArmError> {
             if self.up_since.is_none() {
                 return Err(ArmError::LinkLost {
                     backend: "link",
@@ -525,7 +521,7 @@ mod tests {
                 orientation: [0.0, 0.0, 0.0, 1.0],
                 twist_linear: [v, 0.0, 0.0],
                 twist_angular: [0.0; 3],
-                active_setpoint: crate::backend::Twist::ZERO,
+                active_setpoint: FramedTwist::ZERO,
                 mode: if self.up_since.is_some() {
                     ArmMode::Idle
                 } else {

@@ -35,7 +35,7 @@ use std::collections::VecDeque;
 use std::net::{IpAddr, SocketAddr};
 use std::time::{Duration, Instant};
 
-use awm_core::{MonotonicClock, Timestamp};
+use awm_core::{FramedTwist, MonotonicClock, Timestamp, Twist};
 use awm_ipc::{ArmMode, FaultFlags, Frame};
 use awm_kortex::codes::sub_code;
 use awm_kortex::messages as wire;
@@ -45,7 +45,7 @@ use awm_kortex::{
 };
 
 use crate::ArmError;
-use crate::backend::{Backend, BackendState, Twist};
+use crate::backend::{Backend, BackendState};
 use crate::config::{FeedbackChannel, KortexConfig};
 use crate::orientation::euler_xyz_to_quaternion;
 
@@ -94,7 +94,7 @@ pub struct KortexBackend {
     next_attempt: Instant,
     failed_attempts: u64,
     last: BackendState,
-    setpoint: Twist,
+    setpoint: FramedTwist,
     refusal_flags: u32,
     log: VecDeque<String>,
     stats: KortexStats,
@@ -138,7 +138,7 @@ pub fn client_config(cfg: &KortexConfig) -> Result<ClientConfig, ArmError> {
 /// Zero twist then Stop. `Stop` is what counts: `ROBOT_NOT_MOVING` is success, and so is a zero
 /// twist refused because the arm is in fault (it is not moving then).
 fn halt(c: &mut Client) -> Result<(), KortexError> {
-    let zero = c.send_twist(ReferenceFrame::Base, &awm_kortex::Twist::ZERO);
+    let zero = c.send_twist(ReferenceFrame::Base, &Twist::ZERO);
     if let Err(e) = &zero
         && e.is_connection_lost()
     {
@@ -194,12 +194,12 @@ impl KortexBackend {
                 orientation: [0.0, 0.0, 0.0, 1.0],
                 twist_linear: [0.0; 3],
                 twist_angular: [0.0; 3],
-                active_setpoint: Twist::ZERO,
+                active_setpoint: FramedTwist::ZERO,
                 mode: ArmMode::Disconnected,
                 fault_flags: FaultFlags::COMMUNICATION,
                 connected_since: None,
             },
-            setpoint: Twist::ZERO,
+            setpoint: FramedTwist::ZERO,
             refusal_flags: 0,
             log: VecDeque::new(),
             stats: KortexStats::default(),
@@ -301,7 +301,7 @@ impl KortexBackend {
             return;
         }
         self.stats.link_losses += 1;
-        self.setpoint = Twist::ZERO;
+        self.setpoint = FramedTwist::ZERO;
         let delay = self.backoff.next_delay();
         self.next_attempt = Instant::now() + delay;
         self.note(format!(
@@ -346,7 +346,7 @@ impl KortexBackend {
                     link.tcp.session_id(),
                     notes.iter().map(|n| format!("; {n}")).collect::<String>(),
                 ));
-                self.setpoint = Twist::ZERO;
+                self.setpoint = FramedTwist::ZERO;
                 self.refusal_flags = 0;
                 self.link = Some(link);
                 Ok(())
@@ -442,7 +442,7 @@ impl KortexBackend {
             timestamp: now,
             twist_linear: [0.0; 3],
             twist_angular: [0.0; 3],
-            active_setpoint: Twist::ZERO,
+            active_setpoint: FramedTwist::ZERO,
             mode: ArmMode::Disconnected,
             fault_flags: FaultFlags::COMMUNICATION,
             connected_since: None,
@@ -487,7 +487,7 @@ impl Backend for KortexBackend {
         NAME
     }
 
-    fn send_twist(&mut self, _now: Timestamp, twist: Twist) -> Result<(), ArmError> {
+    fn send_twist(&mut self, _now: Timestamp, twist: FramedTwist) -> Result<(), ArmError> {
         let Some(link) = &mut self.link else {
             return Err(self.not_connected("send_twist"));
         };
@@ -495,10 +495,7 @@ impl Backend for KortexBackend {
             Frame::Base => ReferenceFrame::Base,
             Frame::Tool => ReferenceFrame::Tool,
         };
-        let mut t = awm_kortex::Twist {
-            linear: twist.linear,
-            angular: twist.angular,
-        };
+        let mut t = twist.twist;
         if let Some((l, a)) = link.limits {
             t = t.saturated(l, a);
         }
@@ -506,11 +503,7 @@ impl Backend for KortexBackend {
             Ok(()) => {
                 self.stats.twists += 1;
                 self.refusal_flags = 0;
-                self.setpoint = Twist {
-                    linear: t.linear,
-                    angular: t.angular,
-                    frame: twist.frame,
-                };
+                self.setpoint = t.in_frame(twist.frame);
                 Ok(())
             }
             Err(e) => Err(self.fail("send_twist", e)),
@@ -518,7 +511,7 @@ impl Backend for KortexBackend {
     }
 
     fn stop(&mut self, _now: Timestamp) -> Result<(), ArmError> {
-        self.setpoint = Twist::ZERO;
+        self.setpoint = FramedTwist::ZERO;
         // Disconnected: nothing to send now. Every new session is halted before anything else,
         // and the arm's connection inactivity timeout stops the old session's motion.
         let Some(link) = &mut self.link else {
@@ -641,6 +634,15 @@ mod tests {
         v
     }
 
+    /// `v` m/s along the base x axis.
+    fn base_x(v: f64) -> FramedTwist {
+        Twist {
+            linear: [v, 0.0, 0.0],
+            ..Twist::ZERO
+        }
+        .in_frame(Frame::Base)
+    }
+
     fn wait_until(mut cond: impl FnMut() -> bool) -> bool {
         let end = Instant::now() + Duration::from_secs(20);
         while Instant::now() < end {
@@ -671,8 +673,8 @@ mod tests {
         let tw = Twist {
             linear: [0.0, 0.03, 0.0],
             angular: [0.0, 0.0, 0.5],
-            frame: Frame::Tool,
-        };
+        }
+        .in_frame(Frame::Tool);
         b.send_twist(now(), tw).unwrap();
         let w = sim.snapshot().last_wire_twist.unwrap();
         assert_eq!(
@@ -688,7 +690,7 @@ mod tests {
         // A base-frame twist goes out as BASE; Stop = zero twist + Stop.
         b.send_twist(
             now(),
-            Twist {
+            FramedTwist {
                 frame: Frame::Base,
                 ..tw
             },
@@ -717,8 +719,8 @@ mod tests {
             Twist {
                 linear: [3.0, 4.0, 0.0],
                 angular: [0.0, 0.0, -10.0],
-                frame: Frame::Base,
-            },
+            }
+            .in_frame(Frame::Base),
         )
         .unwrap();
         let t = sim.snapshot().last_wire_twist.unwrap().twist.unwrap();
@@ -761,15 +763,7 @@ mod tests {
         let s = b.read_state(now()).unwrap();
         assert_eq!(s.mode, ArmMode::Fault);
         assert_ne!(s.fault_flags & FaultFlags::CONTROLLER, 0);
-        let e = b
-            .send_twist(
-                now(),
-                Twist {
-                    linear: [0.01, 0.0, 0.0],
-                    ..Twist::ZERO
-                },
-            )
-            .unwrap_err();
+        let e = b.send_twist(now(), base_x(0.01)).unwrap_err();
         assert!(matches!(e, ArmError::ArmFault { .. }), "{e}");
         assert!(!e.is_fatal());
         assert!(e.to_string().contains("ROBOT_IN_FAULT"), "{e}");
@@ -788,15 +782,7 @@ mod tests {
             ..config(&sim)
         })
         .unwrap();
-        let e = b
-            .send_twist(
-                now(),
-                Twist {
-                    linear: [0.01, 0.0, 0.0],
-                    ..Twist::ZERO
-                },
-            )
-            .unwrap_err();
+        let e = b.send_twist(now(), base_x(0.01)).unwrap_err();
         assert!(matches!(e, ArmError::WrongServoingMode { .. }), "{e}");
         assert!(e.to_string().contains("WRONG_SERVOING_MODE"), "{e}");
         let s = b.read_state(now()).unwrap();
@@ -812,14 +798,7 @@ mod tests {
                 .iter()
                 .any(|l| l.contains("set to single-level")),
         );
-        b.send_twist(
-            now(),
-            Twist {
-                linear: [0.01, 0.0, 0.0],
-                ..Twist::ZERO
-            },
-        )
-        .unwrap();
+        b.send_twist(now(), base_x(0.01)).unwrap();
     }
 
     #[test]
@@ -845,14 +824,7 @@ mod tests {
         let (tcp, udp) = (sim.tcp_addr().port(), sim.udp_addr().port());
         let mut b = KortexBackend::new(&cfg).unwrap();
         let first = b.read_state(now()).unwrap();
-        b.send_twist(
-            now(),
-            Twist {
-                linear: [0.05, 0.0, 0.0],
-                ..Twist::ZERO
-            },
-        )
-        .unwrap();
+        b.send_twist(now(), base_x(0.05)).unwrap();
         assert!(sim.snapshot().is_moving());
         sim.shutdown();
         // The link loss shows on the next read (feedback or keep-alive) or send.
@@ -863,7 +835,7 @@ mod tests {
         assert_eq!(s.fault_flags, FaultFlags::COMMUNICATION);
         assert!(s.is_still() && s.connected_since.is_none());
         assert!(matches!(
-            b.send_twist(now(), Twist::ZERO),
+            b.send_twist(now(), FramedTwist::ZERO),
             Err(ArmError::LinkLost { .. })
         ));
         b.stop(now()).unwrap();

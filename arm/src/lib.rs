@@ -29,7 +29,7 @@ pub mod stop_budget;
 
 use std::path::PathBuf;
 
-pub use backend::{Backend, BackendState, Twist};
+pub use backend::{Backend, BackendState};
 pub use config::{BackendKind, Config, DriverConfig, FeedbackChannel, KortexConfig, MockConfig};
 pub use deadman::{Action, Counters, DeadMan, TripReason};
 pub use driver::Driver;

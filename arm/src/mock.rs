@@ -13,16 +13,16 @@
 
 use std::collections::VecDeque;
 
-use awm_core::{Timestamp, geom};
+use awm_core::{FramedTwist, Timestamp, geom};
 use awm_ipc::{ArmMode, Frame};
 
 use crate::ArmError;
-use crate::backend::{Backend, BackendState, Twist};
+use crate::backend::{Backend, BackendState};
 use crate::config::MockConfig;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Setpoint {
-    Twist(Twist),
+    Twist(FramedTwist),
     Stop,
 }
 
@@ -96,13 +96,13 @@ impl MockBackend {
         let dt = self.step_ns as f64 * 1e-9;
         let (target_lin, target_ang) = match self.active {
             Setpoint::Stop => ([0.0; 3], [0.0; 3]),
-            Setpoint::Twist(tw) => match tw.frame {
-                Frame::Base => (tw.linear, tw.angular),
-                Frame::Tool => (
-                    rotate(self.orientation, tw.linear),
-                    rotate(self.orientation, tw.angular),
-                ),
-            },
+            Setpoint::Twist(tw) => {
+                let base = match tw.frame {
+                    Frame::Base => tw.twist,
+                    Frame::Tool => tw.twist.rotated(self.orientation),
+                };
+                (base.linear, base.angular)
+            }
         };
         for i in 0..3 {
             self.vel_lin[i] = approach(
@@ -148,13 +148,8 @@ impl Backend for MockBackend {
         "mock"
     }
 
-    fn send_twist(&mut self, now: Timestamp, twist: Twist) -> Result<(), ArmError> {
-        let finite = twist
-            .linear
-            .iter()
-            .chain(&twist.angular)
-            .all(|v| v.is_finite());
-        if !finite {
+    fn send_twist(&mut self, now: Timestamp, twist: FramedTwist) -> Result<(), ArmError> {
+        if !twist.twist.is_finite() {
             return Err(ArmError::Backend {
                 backend: "mock",
                 op: "send_twist",
@@ -174,7 +169,7 @@ impl Backend for MockBackend {
         self.start(now);
         self.advance(now);
         let (active_setpoint, mode) = match self.active {
-            Setpoint::Stop => (Twist::ZERO, ArmMode::Idle),
+            Setpoint::Stop => (FramedTwist::ZERO, ArmMode::Idle),
             Setpoint::Twist(tw) => (tw, ArmMode::Velocity),
         };
         Ok(BackendState {
@@ -201,11 +196,6 @@ fn approach(v: f64, target: f64, max_dv: f64) -> f64 {
     }
 }
 
-/// Rotates `v` by the unit quaternion `q` (`q v q*`).
-pub fn rotate(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
-    geom::rotate(q, v)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -225,12 +215,8 @@ mod tests {
         }
     }
 
-    fn tw(linear: [f64; 3], angular: [f64; 3], frame: Frame) -> Twist {
-        Twist {
-            linear,
-            angular,
-            frame,
-        }
+    fn tw(linear: [f64; 3], angular: [f64; 3], frame: Frame) -> FramedTwist {
+        awm_core::Twist { linear, angular }.in_frame(frame)
     }
 
     #[test]

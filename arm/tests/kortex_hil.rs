@@ -21,10 +21,12 @@ use std::sync::RwLock;
 use std::time::{Duration, Instant};
 
 use awm_arm::orientation::quaternion_to_euler_xyz;
-use awm_core::Timestamp;
+use awm_core::{Timestamp, Twist};
 use awm_ipc::{ArmMode, ArmState, FaultFlags, TwistCommand};
 use awm_kortex::sim::read_motion_log;
-use awm_kortex::{ClientConfig, CyclicClient, MotionEvent, MotionKind, Pose, ReferenceFrame};
+use awm_kortex::{
+    ClientConfig, CyclicClient, MotionEvent, MotionKind, Pose, ReferenceFrame, twist_to_wire,
+};
 use awm_tests::{ArmWatcher, IpcEnv, Proc, bin, eventually, root, stat};
 
 static PARALLEL: RwLock<()> = RwLock::new(());
@@ -736,12 +738,13 @@ fn awmd_drives_the_sim_through_awm_arm() {
             .iter()
             .filter(|t| {
                 cmds.iter().any(|c| {
-                    let s = awm_kortex::Twist {
-                        linear: c.linear,
-                        angular: c.angular,
-                    }
-                    .saturated(0.5, awm_kortex::units::deg_to_rad(100.0))
-                    .to_wire();
+                    let s = twist_to_wire(
+                        &Twist {
+                            linear: c.linear,
+                            angular: c.angular,
+                        }
+                        .saturated(0.5, awm_kortex::units::deg_to_rad(100.0)),
+                    );
                     t.1 == ReferenceFrame::Tool
                         && t.2 == [s.linear_x, s.linear_y, s.linear_z]
                         && t.3 == [s.angular_x, s.angular_y, s.angular_z]

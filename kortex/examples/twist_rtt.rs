@@ -14,10 +14,13 @@ use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use awm_core::Twist;
 use awm_kortex::codes::rpc;
 use awm_kortex::frame::{self, Frame};
 use awm_kortex::messages as wire;
-use awm_kortex::{Client, ClientConfig, CyclicClient, ReferenceFrame, SimConfig, Simulator, Twist};
+use awm_kortex::{
+    Client, ClientConfig, CyclicClient, ReferenceFrame, SimConfig, Simulator, twist_to_wire,
+};
 use clap::Parser;
 use prost::Message;
 
@@ -109,7 +112,7 @@ fn rtt(calls: usize) -> anyhow::Result<()> {
     // Same sizes as a SendTwistCommand exchange: request with a full twist, Empty response.
     let cmd = wire::TwistCommand {
         reference_frame: ReferenceFrame::Base.to_wire() as i32,
-        twist: Some(twist_at(1.0).to_wire()),
+        twist: Some(twist_to_wire(&twist_at(1.0))),
         duration: 0,
     };
     let req = frame::encode_tcp(&Frame::request(

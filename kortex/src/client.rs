@@ -31,13 +31,14 @@ use std::io::{ErrorKind, Read, Write};
 use std::net::{Shutdown, SocketAddr, TcpStream, UdpSocket};
 use std::time::{Duration, Instant};
 
+use awm_core::Twist;
 use prost::Message;
 
 use crate::codes::{frame_type, rpc, sub_code};
 use crate::error::KortexError;
 use crate::frame::{self, Frame, FrameDecoder, FrameError, HeaderFields};
 use crate::messages as wire;
-use crate::units::{CyclicFeedback, KinematicLimits, Pose, ReferenceFrame, Twist};
+use crate::units::{CyclicFeedback, KinematicLimits, Pose, ReferenceFrame, twist_to_wire};
 
 /// Default TCP port of the arm.
 pub const DEFAULT_TCP_PORT: u16 = 10000;
@@ -305,7 +306,7 @@ fn twist_command(frame: ReferenceFrame, twist: &Twist) -> Result<wire::TwistComm
     }
     Ok(wire::TwistCommand {
         reference_frame: frame.to_wire() as i32,
-        twist: Some(twist.to_wire()),
+        twist: Some(twist_to_wire(twist)),
         duration: 0,
     })
 }

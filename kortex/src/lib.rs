@@ -21,4 +21,6 @@ pub mod units;
 pub use client::{Backoff, Client, ClientConfig, CyclicClient, Notification, ServoingMode};
 pub use error::KortexError;
 pub use sim::{MotionEvent, MotionKind, OverLimit, SimConfig, SimSnapshot, Simulator};
-pub use units::{CyclicFeedback, KinematicLimits, Pose, ReferenceFrame, Twist};
+pub use units::{
+    CyclicFeedback, KinematicLimits, Pose, ReferenceFrame, twist_from_wire, twist_to_wire,
+};

@@ -2,7 +2,10 @@
 //!
 //! awm works in m, m/s, rad and rad/s. Kortex sends angles in **degrees** and angular rates in
 //! **deg/s**. Every conversion happens here, at the protocol boundary, and nowhere else: the
-//! client's public API takes and returns only these SI types.
+//! client's public API takes and returns only these SI types. The twist is awm's one
+//! [`awm_core::Twist`]; [`twist_to_wire`] and [`twist_from_wire`] convert it here.
+
+use awm_core::Twist;
 
 use crate::messages as wire;
 
@@ -51,89 +54,32 @@ impl ReferenceFrame {
     }
 }
 
-/// A Cartesian velocity: `linear` in m/s, `angular` in rad/s.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct Twist {
-    /// Linear velocity, m/s.
-    pub linear: [f64; 3],
-    /// Angular velocity, rad/s.
-    pub angular: [f64; 3],
-}
-
-fn norm(v: [f64; 3]) -> f64 {
-    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
-}
-
-fn scaled_to(v: [f64; 3], max: f64) -> [f64; 3] {
-    let n = norm(v);
-    if n > max && n > 0.0 {
-        let k = max / n;
-        [v[0] * k, v[1] * k, v[2] * k]
-    } else {
-        v
+/// The wire `Base.Twist` of an SI twist (rad/s to deg/s for the angular part, each component
+/// rounded to `f32`).
+pub fn twist_to_wire(t: &Twist) -> wire::Twist {
+    wire::Twist {
+        linear_x: t.linear[0] as f32,
+        linear_y: t.linear[1] as f32,
+        linear_z: t.linear[2] as f32,
+        angular_x: rad_to_deg(t.angular[0]) as f32,
+        angular_y: rad_to_deg(t.angular[1]) as f32,
+        angular_z: rad_to_deg(t.angular[2]) as f32,
     }
 }
 
-impl Twist {
-    /// The zero twist (stops motion).
-    pub const ZERO: Self = Self {
-        linear: [0.0; 3],
-        angular: [0.0; 3],
-    };
-
-    /// Norm of the linear part, m/s.
-    pub fn linear_norm(&self) -> f64 {
-        norm(self.linear)
-    }
-
-    /// Norm of the angular part, rad/s.
-    pub fn angular_norm(&self) -> f64 {
-        norm(self.angular)
-    }
-
-    /// Whether every component is finite.
-    pub fn is_finite(&self) -> bool {
-        self.linear
-            .iter()
-            .chain(&self.angular)
-            .all(|v| v.is_finite())
-    }
-
-    /// Scales the linear part so its norm is at most `max_linear` (m/s) and the angular part so
-    /// its norm is at most `max_angular` (rad/s), preserving direction (PROTOCOL.md 9.4).
-    pub fn saturated(&self, max_linear: f64, max_angular: f64) -> Self {
-        Self {
-            linear: scaled_to(self.linear, max_linear),
-            angular: scaled_to(self.angular, max_angular),
-        }
-    }
-
-    /// The wire `Base.Twist` (deg/s for the angular part).
-    pub fn to_wire(&self) -> wire::Twist {
-        wire::Twist {
-            linear_x: self.linear[0] as f32,
-            linear_y: self.linear[1] as f32,
-            linear_z: self.linear[2] as f32,
-            angular_x: rad_to_deg(self.angular[0]) as f32,
-            angular_y: rad_to_deg(self.angular[1]) as f32,
-            angular_z: rad_to_deg(self.angular[2]) as f32,
-        }
-    }
-
-    /// From a wire `Base.Twist` (deg/s to rad/s).
-    pub fn from_wire(t: &wire::Twist) -> Self {
-        Self {
-            linear: [
-                f64::from(t.linear_x),
-                f64::from(t.linear_y),
-                f64::from(t.linear_z),
-            ],
-            angular: [
-                deg_to_rad(f64::from(t.angular_x)),
-                deg_to_rad(f64::from(t.angular_y)),
-                deg_to_rad(f64::from(t.angular_z)),
-            ],
-        }
+/// The SI twist of a wire `Base.Twist` (deg/s to rad/s).
+pub fn twist_from_wire(t: &wire::Twist) -> Twist {
+    Twist {
+        linear: [
+            f64::from(t.linear_x),
+            f64::from(t.linear_y),
+            f64::from(t.linear_z),
+        ],
+        angular: [
+            deg_to_rad(f64::from(t.angular_x)),
+            deg_to_rad(f64::from(t.angular_y)),
+            deg_to_rad(f64::from(t.angular_z)),
+        ],
     }
 }
 
@@ -282,7 +228,7 @@ impl CyclicFeedback {
                 b.commanded_tool_pose_theta_y,
                 b.commanded_tool_pose_theta_z,
             ),
-            tool_twist: Twist::from_wire(&wire::Twist {
+            tool_twist: twist_from_wire(&wire::Twist {
                 linear_x: b.tool_twist_linear_x,
                 linear_y: b.tool_twist_linear_y,
                 linear_z: b.tool_twist_linear_z,
@@ -315,21 +261,9 @@ mod tests {
             linear: [0.0; 3],
             angular: [0.0, 0.0, 0.5],
         };
-        let w = t.to_wire();
+        let w = twist_to_wire(&t);
         assert!((w.angular_z - 28.647_89).abs() < 1e-4);
-        let back = Twist::from_wire(&w);
+        let back = twist_from_wire(&w);
         assert!((back.angular[2] - 0.5).abs() < 1e-6);
-    }
-
-    #[test]
-    fn saturation_preserves_direction() {
-        let t = Twist {
-            linear: [3.0, 4.0, 0.0],
-            angular: [0.0, 0.0, -10.0],
-        };
-        let s = t.saturated(0.5, 1.0);
-        assert!((s.linear_norm() - 0.5).abs() < 1e-12);
-        assert!((s.linear[0] / s.linear[1] - 0.75).abs() < 1e-12);
-        assert!((s.angular[2] + 1.0).abs() < 1e-12);
     }
 }

@@ -10,8 +10,9 @@ use std::io::{ErrorKind, Read};
 use std::net::{SocketAddr, TcpStream};
 use std::time::Duration;
 
+use awm_core::Twist;
 use awm_kortex::sim::MAX_TCP_CONNECTIONS;
-use awm_kortex::{Client, ClientConfig, ReferenceFrame, SimConfig, Twist};
+use awm_kortex::{Client, ClientConfig, ReferenceFrame, SimConfig};
 use common::{LOOPBACK, config, eventually, sim_with};
 
 const LONG: Duration = Duration::from_secs(10);

@@ -8,13 +8,14 @@ use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::time::{Duration, Instant};
 
+use awm_core::Twist;
 use awm_kortex::codes::{frame_type, rpc, sub_code, uid};
 use awm_kortex::frame::{self, Frame};
 use awm_kortex::messages as wire;
 use awm_kortex::units::{deg_to_rad, rad_to_deg};
 use awm_kortex::{
     Client, CyclicClient, KortexError, Notification, OverLimit, ReferenceFrame, ServoingMode,
-    SimConfig, Twist,
+    SimConfig,
 };
 use common::{client, config, eventually, sim, sim_with};
 use prost::Message;

@@ -7,11 +7,12 @@ use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::time::Duration;
 
+use awm_core::Twist;
 use awm_kortex::codes::{frame_type, rpc};
 use awm_kortex::frame::{self, Frame, FrameDecoder, HeaderFields};
 use awm_kortex::messages as wire;
-use awm_kortex::units::deg_to_rad;
-use awm_kortex::{Client, ClientConfig, KortexError, Notification, ReferenceFrame, Twist};
+use awm_kortex::units::{deg_to_rad, twist_from_wire, twist_to_wire};
+use awm_kortex::{Client, ClientConfig, KortexError, Notification, ReferenceFrame};
 use common::{LOOPBACK, hex};
 use prost::Message;
 
@@ -59,7 +60,7 @@ fn v1_send_twist_encode_decode() {
     };
     let cmd = wire::TwistCommand {
         reference_frame: ReferenceFrame::Tool.to_wire() as i32,
-        twist: Some(twist.to_wire()),
+        twist: Some(twist_to_wire(&twist)),
         duration: 0,
     };
     let f = Frame::request(1, 42, rpc::SEND_TWIST_COMMAND, cmd.encode_to_vec());
@@ -85,7 +86,7 @@ fn v1_send_twist_encode_decode() {
     let t = c.twist.unwrap();
     assert_eq!(t.linear_y.to_bits(), 0x3cf5_c28f);
     assert_eq!(t.angular_z, 5.0);
-    let si = Twist::from_wire(&t);
+    let si = twist_from_wire(&t);
     assert!((si.angular[2] - deg_to_rad(5.0)).abs() < 1e-9);
     assert_eq!(frame::decode_udp(&hex(V1)[12..]).unwrap(), d);
 }

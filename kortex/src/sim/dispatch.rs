@@ -12,7 +12,7 @@ use super::{
 };
 use crate::codes::{error_code, rpc, sub_code};
 use crate::messages as wire;
-use crate::units::{Pose, ReferenceFrame, Twist, rad_to_deg};
+use crate::units::{Pose, ReferenceFrame, rad_to_deg, twist_from_wire};
 
 /// An RPC failure: code, sub-code and the text of the `Error` payload.
 pub(super) struct Refusal {
@@ -195,7 +195,7 @@ pub(super) fn serve(
                     ),
                 ));
             };
-            let t = Twist::from_wire(&cmd.twist.unwrap_or_default());
+            let t = twist_from_wire(&cmd.twist.unwrap_or_default());
             if !t.is_finite() {
                 return Err(device(
                     sub_code::INVALID_PARAM,

@@ -4,11 +4,12 @@
 use std::collections::HashMap;
 use std::time::Instant;
 
+use awm_core::Twist;
 use nalgebra::{Matrix3, Rotation3, Vector3};
 
 use super::{HARD_JOINT_SPEEDS, HARD_TWIST_ANGULAR, HARD_TWIST_LINEAR, JOINTS, SimConfig, State};
 use crate::messages as wire;
-use crate::units::{ReferenceFrame, Twist, deg_to_rad, rad_to_deg};
+use crate::units::{ReferenceFrame, deg_to_rad, rad_to_deg};
 
 /// Integration step, s: a set-point is integrated in steps of at most this.
 const STEP: f64 = 0.001;

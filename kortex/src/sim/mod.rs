@@ -44,8 +44,10 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use awm_core::Twist;
+
 use crate::messages as wire;
-use crate::units::{Pose, ReferenceFrame, Twist, deg_to_rad};
+use crate::units::{Pose, ReferenceFrame, deg_to_rad};
 
 use kinematics::{Arm, advance, rot_to_euler, stop_motion};
 pub use motion_log::{MotionEvent, MotionKind, read_motion_log};
