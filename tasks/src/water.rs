@@ -21,11 +21,10 @@
 
 use std::time::Duration;
 
-use awm_core::{Timestamp, geom};
+use awm_core::{Timestamp, Twist};
 use awm_ipc::{ArmMode, ArmState, Frame, MessageKind, MsgHeader, TwistCommand};
 use awm_water::{
     ActionFrame, CHUNK_STEPS, Expert, ExpertConfig, Resume, SAMPLE_RATE, Scene, ToolCommand,
-    ToolTwist,
 };
 
 use awm_daemon::sim::{World, WorldError};
@@ -68,7 +67,7 @@ pub struct WaterWorld {
     scene: Scene,
     opts: WaterWorldOptions,
     /// The twist in force, base frame.
-    twist: ToolTwist,
+    twist: Twist,
     error: Option<WorldError>,
     seq: u64,
     commands: u64,
@@ -106,7 +105,7 @@ impl WaterWorld {
         Ok(Self {
             scene,
             opts,
-            twist: ToolTwist::ZERO,
+            twist: Twist::ZERO,
             error: None,
             seq: 0,
             commands: 0,
@@ -121,7 +120,7 @@ impl WaterWorld {
     }
 
     /// The twist in force, base frame.
-    pub fn twist(&self) -> ToolTwist {
+    pub fn twist(&self) -> Twist {
         self.twist
     }
 
@@ -223,18 +222,18 @@ impl World for WaterWorld {
         self.commands += 1;
         let r = self.advance_to(sample_of(Timestamp(cmd.header.timestamp_ns)));
         self.keep(r);
-        let (linear, angular) = match cmd.frame() {
-            Some(Frame::Tool) => {
-                let q = self.scene.tool_pose().orientation;
-                (geom::rotate(q, cmd.linear), geom::rotate(q, cmd.angular))
-            }
-            _ => (cmd.linear, cmd.angular),
+        let twist = Twist {
+            linear: cmd.linear,
+            angular: cmd.angular,
         };
-        let finite = linear.iter().chain(&angular).all(|x| x.is_finite());
-        self.twist = if finite {
-            ToolTwist { linear, angular }
+        let twist = match cmd.frame() {
+            Some(Frame::Tool) => twist.rotated(self.scene.tool_pose().orientation),
+            _ => twist,
+        };
+        self.twist = if twist.is_finite() {
+            twist
         } else {
-            ToolTwist::ZERO
+            Twist::ZERO
         };
     }
 

@@ -13,7 +13,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use awm_core::Timestamp;
+use awm_core::{Timestamp, Twist};
 use awm_daemon::sim::World;
 use awm_ipc::{Frame, TwistCommand};
 use awm_tasks::water::{WaterWorld, WaterWorldOptions, sample_of};
@@ -84,7 +84,7 @@ fn drive_with_expert(world: &mut WaterWorld, frame: Frame) -> Vec<f32> {
             let s = world.arm_state(t).unwrap();
             let tw = expert.act(world.scene().physics());
             let tw = match frame {
-                Frame::Tool => tw.to_tool_frame(s.orientation),
+                Frame::Tool => tw.rotated_inv(s.orientation),
                 Frame::Base => tw,
             };
             world.command(&TwistCommand::new(t, cycle, frame, tw.linear, tw.angular));
@@ -111,10 +111,7 @@ fn the_expert_succeeds_through_the_world_in_both_frames() {
             let mut again = Scene::new(&SceneConfig::default(), seed).unwrap();
             let mut direct = vec![0f32; 441];
             again
-                .step_samples(
-                    441,
-                    awm_water::ToolCommand::Twist(awm_water::ToolTwist::ZERO),
-                )
+                .step_samples(441, awm_water::ToolCommand::Twist(Twist::ZERO))
                 .unwrap();
             again.audio(&mut direct).unwrap();
             assert_eq!(direct, audio[..441], "the first, motionless 10 ms");

@@ -19,11 +19,12 @@
 //! [`Expert::chunk`]: the next 16 × 50 ms of the expert's own plan, the policy's output shape
 //! (`[16, 6]`, tool frame by default as in the ONNX contract).
 
+use awm_core::Twist;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{WaterError, param};
 use crate::math::{self, Quat, V3};
-use crate::physics::{Physics, ToolCommand, ToolTwist};
+use crate::physics::{Physics, ToolCommand};
 
 /// Steps of an action chunk (the policy's horizon `H`).
 pub const CHUNK_STEPS: usize = 16;
@@ -253,7 +254,7 @@ enum Mode {
 pub struct Expert {
     cfg: ExpertConfig,
     phase: Phase,
-    last: ToolTwist,
+    last: Twist,
     home: V3,
     orientation: Quat,
     mode: Mode,
@@ -269,7 +270,7 @@ impl Expert {
         Ok(Expert {
             cfg,
             phase: Phase::Approach,
-            last: ToolTwist::ZERO,
+            last: Twist::ZERO,
             home: pose.position,
             orientation: pose.orientation,
             mode: Mode::Decide,
@@ -288,13 +289,13 @@ impl Expert {
     }
 
     /// The last twist [`Expert::act`] returned.
-    pub fn last_twist(&self) -> ToolTwist {
+    pub fn last_twist(&self) -> Twist {
         self.last
     }
 
     /// The twist for the next control period (base frame). Call once per period, then step the
     /// scene by `control_period_s` with it.
-    pub fn act(&mut self, physics: &Physics) -> ToolTwist {
+    pub fn act(&mut self, physics: &Physics) -> Twist {
         self.cycles += 1;
         let (button, axis) = physics.button_frame();
         let standoff = math::sub(button, math::scale(axis, self.cfg.standoff_m));
@@ -337,7 +338,7 @@ impl Expert {
             _ => self.goto(p, target, vmax),
         };
         let angular = self.hold_orientation(physics.tool_pose().orientation);
-        self.last = ToolTwist { linear, angular };
+        self.last = Twist { linear, angular };
         self.last
     }
 
@@ -379,7 +380,7 @@ impl Expert {
     ///   point, else [`Phase::Approach`];
     /// * otherwise the bottle is done: [`Phase::Retract`] in that zone in front of the button,
     ///   else [`Phase::Return`] (then [`Phase::Done`] at home).
-    pub fn resume(&self, physics: &Physics, in_force: ToolTwist, resume: Resume) -> Expert {
+    pub fn resume(&self, physics: &Physics, in_force: Twist, resume: Resume) -> Expert {
         let mut e = self.clone();
         e.mode = Mode::Decide;
         e.last = in_force;
@@ -542,7 +543,7 @@ impl Expert {
                 let tw = e.act(&p);
                 let expressed = match frame {
                     ActionFrame::Base => tw,
-                    ActionFrame::Tool => tw.to_tool_frame(p.tool_pose().orientation),
+                    ActionFrame::Tool => tw.rotated_inv(p.tool_pose().orientation),
                 };
                 for (s, v) in sum.iter_mut().zip(expressed.to_array()) {
                     *s += v;

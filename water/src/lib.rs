@@ -31,7 +31,5 @@ pub use error::WaterError;
 pub use expert::{
     ActionFrame, CHUNK_STEP_S, CHUNK_STEPS, Expert, ExpertConfig, Phase, ReleaseRule, Resume,
 };
-pub use physics::{
-    Event, EventKind, Failure, Outcome, Physics, Status, ToolCommand, ToolPose, ToolTwist,
-};
+pub use physics::{Event, EventKind, Failure, Outcome, Physics, Status, ToolCommand, ToolPose};
 pub use scene::Scene;

@@ -16,6 +16,7 @@
 //!
 //! Every instant is logged as an [`Event`], which the audio synthesiser reads back, sample-exactly.
 
+use awm_core::Twist;
 use serde::Serialize;
 
 use crate::config::{EpisodeParams, SAMPLE_RATE, SceneConfig};
@@ -36,51 +37,11 @@ pub struct ToolPose {
     pub orientation: Quat,
 }
 
-/// A tool velocity in the **base frame**: `linear` m/s, `angular` rad/s.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
-pub struct ToolTwist {
-    /// Linear velocity of the tool point, m/s.
-    pub linear: V3,
-    /// Angular velocity, rad/s.
-    pub angular: V3,
-}
-
-impl ToolTwist {
-    /// The zero twist.
-    pub const ZERO: ToolTwist = ToolTwist {
-        linear: [0.0; 3],
-        angular: [0.0; 3],
-    };
-
-    /// `[vx, vy, vz, wx, wy, wz]`.
-    pub fn to_array(&self) -> [f64; 6] {
-        let [a, b, c] = self.linear;
-        let [d, e, f] = self.angular;
-        [a, b, c, d, e, f]
-    }
-
-    /// The same twist expressed in the tool frame of `orientation` (`R_base←tool`): `Rᵀ v`, `Rᵀ ω`.
-    pub fn to_tool_frame(&self, orientation: Quat) -> ToolTwist {
-        ToolTwist {
-            linear: math::rotate_inv(orientation, self.linear),
-            angular: math::rotate_inv(orientation, self.angular),
-        }
-    }
-
-    /// A tool-frame twist expressed in the base frame: `R v`, `R ω`.
-    pub fn from_tool_frame(tool: &ToolTwist, orientation: Quat) -> ToolTwist {
-        ToolTwist {
-            linear: math::rotate(orientation, tool.linear),
-            angular: math::rotate(orientation, tool.angular),
-        }
-    }
-}
-
 /// What moves the tool during a step.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum ToolCommand {
-    /// Integrate this base-frame twist kinematically over the step.
-    Twist(ToolTwist),
+    /// Integrate this base-frame twist (m/s, rad/s) kinematically over the step.
+    Twist(Twist),
     /// The measured pose at the end of the step (e.g. `ArmState`); the tool point moves on a
     /// straight line from the previous pose to it during the step.
     Pose(ToolPose),

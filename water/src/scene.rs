@@ -11,9 +11,10 @@ use crate::rng::derive_seed;
 /// One episode of the water-filling scene.
 ///
 /// ```
-/// use awm_water::{Scene, SceneConfig, ToolCommand, ToolTwist};
+/// use awm_core::Twist;
+/// use awm_water::{Scene, SceneConfig, ToolCommand};
 /// let mut scene = Scene::new(&SceneConfig::default(), 7).unwrap();
-/// scene.step(0.025, ToolCommand::Twist(ToolTwist::ZERO)).unwrap(); // 25 ms
+/// scene.step(0.025, ToolCommand::Twist(Twist::ZERO)).unwrap(); // 25 ms
 /// let mut mic = vec![0.0f32; scene.audio_ready() as usize];      // 1102 or 1103 samples
 /// scene.audio(&mut mic).unwrap();
 /// let mut rgb = vec![0u8; 64 * 64 * 3];

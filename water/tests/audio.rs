@@ -3,11 +3,12 @@
 
 use std::sync::Arc;
 
+use awm_core::Twist;
 use awm_core::alloc_count::{CountingAlloc, count};
 use awm_water::math;
 use awm_water::{
-    EpisodeParams, EventKind, SAMPLE_RATE, Scene, SceneConfig, ToolCommand, ToolPose, ToolTwist,
-    WaterError, resonance_hz,
+    EpisodeParams, EventKind, SAMPLE_RATE, Scene, SceneConfig, ToolCommand, ToolPose, WaterError,
+    resonance_hz,
 };
 use rustfft::num_complex::Complex;
 use rustfft::{Fft, FftPlanner};
@@ -136,7 +137,7 @@ fn no_flow_no_resonance_and_flow_noise_only_while_flowing() {
     let prm = slow_params(&cfg);
     let mut s = Scene::with_params(&cfg, prm, 12).unwrap();
     // 1 s away from the button, then hold it until 3 s.
-    s.step(1.0, ToolCommand::Twist(ToolTwist::ZERO)).unwrap();
+    s.step(1.0, ToolCommand::Twist(Twist::ZERO)).unwrap();
     press_and_hold(&mut s, 3.0);
     let mut audio = vec![0.0f32; s.audio_ready() as usize];
     s.audio(&mut audio).unwrap();
@@ -158,7 +159,7 @@ fn no_flow_no_resonance_and_flow_noise_only_while_flowing() {
 fn press_and_release_click() {
     let cfg = SceneConfig::default();
     let mut s = Scene::with_params(&cfg, slow_params(&cfg), 13).unwrap();
-    s.step(0.5, ToolCommand::Twist(ToolTwist::ZERO)).unwrap();
+    s.step(0.5, ToolCommand::Twist(Twist::ZERO)).unwrap();
     press_and_hold(&mut s, 1.0);
     s.step(0.05, pose_at(&cfg, -0.01)).unwrap();
     s.step(0.5, pose_at(&cfg, -0.01)).unwrap();
@@ -183,7 +184,7 @@ fn driven_scene(seed: u64) -> Scene {
     // Press at 0.5 s, hold, release at 1.5 s, wait: clicks, flow start/stop, resonance.
     let cfg = SceneConfig::default();
     let mut s = Scene::new(&cfg, seed).unwrap();
-    s.step(0.5, ToolCommand::Twist(ToolTwist::ZERO)).unwrap();
+    s.step(0.5, ToolCommand::Twist(Twist::ZERO)).unwrap();
     press_and_hold(&mut s, 1.5);
     s.step(0.025, pose_at(&cfg, -0.01)).unwrap();
     s.step(1.0, pose_at(&cfg, -0.01)).unwrap();
@@ -251,7 +252,7 @@ fn any_chunking_gives_the_same_samples() {
         w.resize(at + d.audio_ready() as usize, 0.0);
         d.audio(&mut w[at..]).unwrap();
     };
-    d.step(0.5, ToolCommand::Twist(ToolTwist::ZERO)).unwrap();
+    d.step(0.5, ToolCommand::Twist(Twist::ZERO)).unwrap();
     read(&mut d, &mut w);
     while d.time_s() < 1.5 - 1e-9 {
         d.step(0.025, pose_at(&cfg, 0.008)).unwrap();

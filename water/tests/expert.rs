@@ -1,14 +1,15 @@
 //! The scripted expert and the reactive baseline: anticipation is necessary; the expert's twists
 //! are within the arm's limits; its chunks are its own future.
 
+use awm_core::Twist;
 use awm_water::math;
 use awm_water::{
     ActionFrame, CHUNK_STEPS, Expert, ExpertConfig, Failure, Outcome, Phase, ReleaseRule, Resume,
-    Scene, SceneConfig, Status, ToolCommand, ToolPose, ToolTwist,
+    Scene, SceneConfig, Status, ToolCommand, ToolPose,
 };
 
 /// Runs an episode to the end (outcome decided and the expert back home, or the time limit).
-fn run(seed: u64, ecfg: ExpertConfig) -> (Outcome, Vec<ToolTwist>) {
+fn run(seed: u64, ecfg: ExpertConfig) -> (Outcome, Vec<Twist>) {
     let cfg = SceneConfig::default();
     let mut s = Scene::new(&cfg, seed).unwrap();
     let mut e = Expert::new(ecfg, s.physics()).unwrap();
@@ -80,7 +81,7 @@ fn twists_stay_within_the_gen3_and_streamer_limits() {
     for seed in 0..10 {
         let (o, twists) = run(seed, cfg);
         assert!(o.success());
-        let mut prev = ToolTwist::ZERO;
+        let mut prev = Twist::ZERO;
         for tw in &twists {
             assert!(math::norm(tw.linear) <= awm_water::expert::GEN3_MAX_LINEAR_M_S);
             assert!(math::norm(tw.angular) <= awm_water::expert::GEN3_MAX_ANGULAR_RAD_S);
@@ -96,7 +97,7 @@ fn twists_stay_within_the_gen3_and_streamer_limits() {
             );
             prev = *tw;
         }
-        assert_eq!(*twists.last().unwrap(), ToolTwist::ZERO, "ends at rest");
+        assert_eq!(*twists.last().unwrap(), Twist::ZERO, "ends at rest");
     }
 }
 
@@ -114,18 +115,18 @@ fn a_chunk_is_the_experts_own_next_800_ms() {
         let base = e.chunk(s.physics(), ActionFrame::Base);
         for _ in 0..2 {
             let tw = e.act(s.physics());
-            executed.push(tw.to_tool_frame(s.tool_pose().orientation));
+            executed.push(tw.rotated_inv(s.tool_pose().orientation));
             s.step(0.025, ToolCommand::Twist(tw)).unwrap();
         }
         // Base and tool chunks are the same motion in two frames (constant orientation here).
         let last = chunks.last().unwrap();
         let q = cfg.tool.orientation_xyzw;
         for k in 0..CHUNK_STEPS {
-            let b = ToolTwist {
+            let b = Twist {
                 linear: [0, 1, 2].map(|i| f64::from(base[k][i])),
                 angular: [3, 4, 5].map(|i| f64::from(base[k][i])),
             };
-            let t = b.to_tool_frame(q).to_array();
+            let t = b.rotated_inv(q).to_array();
             for i in 0..6 {
                 assert!((t[i] - f64::from(last[k][i])).abs() < 1e-6);
             }
@@ -200,7 +201,7 @@ fn expert_config_is_validated() {
 
 /// Drives the scene with an expert re-made by [`Expert::resume`] from the state at every control
 /// period (what DAgger's labels would make the arm do) until the outcome is decided.
-fn drive_resumed(s: &mut Scene, home: &Expert, mut in_force: ToolTwist) -> Outcome {
+fn drive_resumed(s: &mut Scene, home: &Expert, mut in_force: Twist) -> Outcome {
     let cfg = SceneConfig::default();
     let dt = home.config().control_period_s;
     while !s.done() && s.time_s() < cfg.time_limit_s + 1.0 {
@@ -384,15 +385,15 @@ fn holding_the_expert_keeps_pushing_the_button_against_its_stop() {
     let d = math::sub([button[0] + 0.009, button[1], button[2]], p);
     s.step(
         1.0,
-        ToolCommand::Twist(ToolTwist {
+        ToolCommand::Twist(Twist {
             linear: d,
             angular: [0.0; 3],
         }),
     )
     .unwrap();
     assert!(s.button_pressed());
-    let mut e = home.resume(s.physics(), ToolTwist::ZERO, Resume::for_scene(&cfg));
-    let mut twist = ToolTwist::ZERO;
+    let mut e = home.resume(s.physics(), Twist::ZERO, Resume::for_scene(&cfg));
+    let mut twist = Twist::ZERO;
     for _ in 0..40 {
         twist = e.act(s.physics());
         s.step(ecfg.control_period_s, ToolCommand::Twist(twist))
@@ -405,7 +406,7 @@ fn holding_the_expert_keeps_pushing_the_button_against_its_stop() {
     // A twist straight into the face moves nothing.
     s.step(
         0.5,
-        ToolCommand::Twist(ToolTwist {
+        ToolCommand::Twist(Twist {
             linear: math::scale(axis, 0.1),
             angular: [0.0; 3],
         }),

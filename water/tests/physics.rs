@@ -1,10 +1,11 @@
 //! The physics: press/release at exact samples, the valve and release delays, the level, the
 //! outcome rules, the clock, input validation.
 
+use awm_core::Twist;
 use awm_water::math;
 use awm_water::{
     EpisodeParams, EventKind, Failure, Physics, SAMPLE_RATE, Scene, SceneConfig, Status,
-    ToolCommand, ToolPose, ToolTwist, WaterError,
+    ToolCommand, ToolPose, WaterError,
 };
 
 const FS: f64 = SAMPLE_RATE as f64;
@@ -81,7 +82,7 @@ fn press_valve_release_delays_are_sample_exact() {
     assert_eq!(p.events()[2].sample, release);
     assert_eq!(p.events()[2].kind, EventKind::Release);
     assert!(p.flowing(), "still flowing during the release delay");
-    p.step(1.0, ToolCommand::Twist(ToolTwist::ZERO)).unwrap();
+    p.step(1.0, ToolCommand::Twist(Twist::ZERO)).unwrap();
     let stop = release + (0.4 * FS).round() as u64;
     assert_eq!(p.events()[3].sample, stop);
     assert_eq!(p.events()[3].kind, EventKind::FlowStop);
@@ -143,7 +144,7 @@ fn a_tap_shorter_than_the_delays_never_opens_the_valve() {
         .unwrap();
     p.step(0.1, ToolCommand::Pose(on_button(&cfg, -0.01, 0.0)))
         .unwrap();
-    p.step(2.0, ToolCommand::Twist(ToolTwist::ZERO)).unwrap();
+    p.step(2.0, ToolCommand::Twist(Twist::ZERO)).unwrap();
     let k: Vec<EventKind> = p.events().iter().map(|e| e.kind).collect();
     assert_eq!(k, vec![EventKind::Press, EventKind::Release]);
     assert_eq!(p.level(), 0.1);
@@ -174,7 +175,7 @@ fn holding_too_long_overflows_and_never_pressing_times_out() {
 
     let mut q = Physics::new(&cfg, prm).unwrap();
     for _ in 0..(cfg.time_limit_s / 0.5) as usize + 1 {
-        q.step(0.5, ToolCommand::Twist(ToolTwist::ZERO)).unwrap();
+        q.step(0.5, ToolCommand::Twist(Twist::ZERO)).unwrap();
     }
     let o = q.outcome();
     assert_eq!(o.status, Status::Failed(Failure::TimeLimit));
@@ -226,7 +227,7 @@ fn twist_and_pose_commands_agree() {
     let target = on_button(&cfg, -0.02, 0.0).position;
     let v = math::scale(math::sub(target, start.position), 1.0 / 2.0);
     let mut pos = start.position;
-    let mut push = |tw: ToolTwist, steps: usize| {
+    let mut push = |tw: Twist, steps: usize| {
         for _ in 0..steps {
             a.step(0.025, ToolCommand::Twist(tw)).unwrap();
             pos = math::add(pos, math::scale(tw.linear, 0.025));
@@ -240,16 +241,16 @@ fn twist_and_pose_commands_agree() {
             .unwrap();
         }
     };
-    let twist = |v| ToolTwist {
+    let twist = |v| Twist {
         linear: v,
         angular: [0.0; 3],
     };
     push(twist(v), 80);
     let axis = cfg.button_axis_unit();
     push(twist(math::scale(axis, 0.045)), 25);
-    push(ToolTwist::ZERO, 40);
+    push(Twist::ZERO, 40);
     push(twist(math::scale(axis, -0.045)), 25);
-    push(ToolTwist::ZERO, 40);
+    push(Twist::ZERO, 40);
     assert_eq!(a.events(), b.events());
     assert_eq!(a.events().len(), 4, "{:?}", a.events());
     assert!((a.tool_pose().position[0] - b.tool_pose().position[0]).abs() < 1e-12);
@@ -261,16 +262,15 @@ fn the_clock_is_the_sample_clock_without_drift() {
     let cfg = SceneConfig::default();
     let mut s = Scene::new(&cfg, 3).unwrap();
     for i in 1..=400u64 {
-        s.step(0.025, ToolCommand::Twist(ToolTwist::ZERO)).unwrap();
+        s.step(0.025, ToolCommand::Twist(Twist::ZERO)).unwrap();
         if i % 2 == 0 {
             assert_eq!(s.sample(), i / 2 * 2205, "50 ms = 2205 samples");
         }
     }
     assert_eq!(s.sample(), 441_000);
-    s.step_samples(7, ToolCommand::Twist(ToolTwist::ZERO))
-        .unwrap();
+    s.step_samples(7, ToolCommand::Twist(Twist::ZERO)).unwrap();
     assert_eq!(s.sample(), 441_007);
-    s.step(0.001, ToolCommand::Twist(ToolTwist::ZERO)).unwrap();
+    s.step(0.001, ToolCommand::Twist(Twist::ZERO)).unwrap();
     assert_eq!(s.sample(), 441_007 + 44);
 }
 
@@ -278,13 +278,13 @@ fn the_clock_is_the_sample_clock_without_drift() {
 fn bad_inputs_are_errors_not_panics() {
     let cfg = SceneConfig::default();
     let mut s = Scene::new(&cfg, 1).unwrap();
-    let zero = ToolCommand::Twist(ToolTwist::ZERO);
+    let zero = ToolCommand::Twist(Twist::ZERO);
     for dt in [0.0, -1.0, f64::NAN, f64::INFINITY, 61.0] {
         let e = s.step(dt, zero).unwrap_err();
         assert!(matches!(e, WaterError::InvalidInput { .. }), "{e}");
     }
     assert!(s.step_samples(0, zero).is_err());
-    let nan = ToolTwist {
+    let nan = Twist {
         linear: [f64::NAN, 0.0, 0.0],
         angular: [0.0; 3],
     };

@@ -1,7 +1,8 @@
 //! The camera image: the level cannot be seen; the tool and the button state can.
 
+use awm_core::Twist;
 use awm_water::math;
-use awm_water::{Scene, SceneConfig, ToolCommand, ToolPose, ToolTwist, WaterError};
+use awm_water::{Scene, SceneConfig, ToolCommand, ToolPose, WaterError};
 
 fn frame(s: &mut Scene, w: usize, h: usize) -> Vec<u8> {
     let mut rgb = vec![0u8; w * h * 3];
@@ -58,7 +59,7 @@ fn the_tool_and_the_button_are_visible() {
     // Move the tool 5 cm along y.
     s.step(
         0.5,
-        ToolCommand::Twist(ToolTwist {
+        ToolCommand::Twist(Twist {
             linear: [0.0, 0.1, 0.0],
             angular: [0.0; 3],
         }),
