@@ -200,9 +200,9 @@ fn the_text_report_has_a_line_per_trial_and_the_count() {
         assert!(lines[0].contains(key), "{out}");
     }
     assert!(
-        lines
-            .iter()
-            .any(|l| l.starts_with("successes ") && l.ends_with("/1")),
+        lines.iter().any(|l| l.starts_with("successes ")
+            && (l.contains("/1: 0.0 % (95 % Wilson interval 0.0-79.3 %)")
+                || l.contains("/1: 100.0 % (95 % Wilson interval 20.7-100.0 %)"))),
         "{out}"
     );
     assert!(lines.iter().any(|l| l.starts_with("wall ")), "{out}");
