@@ -1,6 +1,26 @@
 //! The configuration of `awmd`: TOML (`deny_unknown_fields` everywhere), validated at start-up
-//! into [`DaemonConfig`]. Relative paths are resolved against the config file's folder first,
-//! then the workspace root (where the bundled WAV and models live), then the working directory.
+//! into [`DaemonConfig`].
+//!
+//! # Paths
+//!
+//! Every path of a configuration (`audio.wav`, `audio.calib`, `camera.path`,
+//! `pipeline.model_dir`, `command.calib`) is resolved once, against one base, and must exist:
+//!
+//! - an absolute path is taken as is;
+//! - in a config file, a relative path is taken against that file's folder, and nothing else:
+//!   not the working directory (a systemd unit has none worth the name) and not the tree awmd
+//!   was built in. A path missing there is a [`ConfigError::Missing`] naming the file, the
+//!   field and the one path tried;
+//! - the embedded default ([`EMBEDDED_DEFAULT`], used by `awmd` without `--config`) names the
+//!   bundled WAV, models and arm calibration relative to the workspace root of the build
+//!   ([`workspace_root`]), and is the only configuration resolved there. The bundled file
+//!   itself (`daemon/config/awmd.toml` in that build tree, the embedded default's source) reads
+//!   the same way when loaded as a file; a copy of it anywhere else is an ordinary config file.
+//!
+//! An installed `awmd` run without `--config` on a machine without its build tree therefore
+//! fails at start-up with a [`ConfigError::Missing`] that names the missing path and says to pass
+//! `--config FILE`; `scripts/install` writes `/etc/awm/awmd.toml` with absolute paths into the
+//! share dir, and the systemd unit passes it.
 
 use std::path::{Path, PathBuf};
 
@@ -50,7 +70,7 @@ pub enum ConfigError {
         /// toml's message.
         message: String,
     },
-    /// A value outside its range, or a path that does not exist.
+    /// A value outside its range.
     #[error("config {}: field `{field}`: {why}", path.display())]
     Invalid {
         /// The file.
@@ -59,6 +79,18 @@ pub enum ConfigError {
         field: &'static str,
         /// What is wrong.
         why: String,
+    },
+    /// A path the config names does not exist where it resolves to (the module doc, "Paths").
+    #[error("config {}: field `{field}`: {} does not exist ({hint})", path.display(), tried.display())]
+    Missing {
+        /// The file (or [`EMBEDDED_SOURCE`]).
+        path: PathBuf,
+        /// The dotted field.
+        field: &'static str,
+        /// The one path tried: the absolute path, or the relative one joined to its base.
+        tried: PathBuf,
+        /// How relative paths of this configuration resolve, and what to do.
+        hint: String,
     },
     /// The calibration file the config names was refused (its message names that file and
     /// the field in it).
@@ -501,6 +533,26 @@ impl DaemonToml {
     pub fn to_toml_string(&self) -> Result<String, toml::ser::Error> {
         toml::to_string(self)
     }
+
+    /// Joins every relative path (`audio.wav`, `audio.calib`, an image camera's `camera.path`,
+    /// `pipeline.model_dir`, `command.calib`) to `base`, as [`DaemonConfig::parse`] resolves
+    /// them, without checking that they exist: for a copy of a file written elsewhere, with
+    /// `base` = [`base_of`] the original (or [`workspace_root`] for the embedded default).
+    pub fn make_paths_absolute(&mut self, base: &Path) {
+        let images = self.camera.source == CameraSourceKind::Images;
+        let paths = [
+            self.audio.wav.as_mut(),
+            self.audio.calib.as_mut(),
+            self.camera.path.as_mut().filter(|_| images),
+            Some(&mut self.pipeline.model_dir),
+            self.command.calib.as_mut(),
+        ];
+        for p in paths.into_iter().flatten() {
+            if p.is_relative() {
+                *p = base.join(&*p);
+            }
+        }
+    }
 }
 
 /// The validated configuration; paths are resolved and exist.
@@ -637,20 +689,19 @@ pub fn builtin_arm() -> ArmCalibration {
 }
 
 impl DaemonConfig {
-    /// Reads and validates `path`.
+    /// Reads and validates `path`; its relative paths resolve against its folder (made absolute
+    /// from the working directory when `path` is relative), or against the workspace root when
+    /// `path` is the bundled `daemon/config/awmd.toml` of the build tree (see [`base_of`]).
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
             path: path.to_path_buf(),
             source,
         })?;
-        let base = path
-            .parent()
-            .filter(|p| !p.as_os_str().is_empty())
-            .unwrap_or(Path::new("."));
-        Self::parse(&text, path, base)
+        Self::parse(&text, path, &base_of(path))
     }
 
-    /// The embedded default, relative paths under the build's workspace root.
+    /// The embedded default, relative paths under the build's workspace root (and only there:
+    /// without that tree this fails, naming the missing path, and `--config FILE` is needed).
     pub fn embedded_default() -> Result<Self, ConfigError> {
         Self::parse(
             EMBEDDED_DEFAULT,
@@ -659,7 +710,8 @@ impl DaemonConfig {
         )
     }
 
-    /// Parses and validates `text` (named `path` in errors); relative paths resolve against `base`.
+    /// Parses and validates `text` (named `path` in errors); relative paths resolve against
+    /// `base` and nothing else.
     pub fn parse(text: &str, path: &Path, base: &Path) -> Result<Self, ConfigError> {
         let raw: DaemonToml = toml::from_str(text).map_err(|e| ConfigError::Parse {
             path: path.to_path_buf(),
@@ -670,6 +722,7 @@ impl DaemonConfig {
             field,
             why,
         };
+        let resolve = |field: &'static str, p: &Path| resolve(path, base, field, p);
         let mut audio = raw.audio;
         if audio.source != AudioSourceKind::Device {
             let device_only: [(&'static str, bool); 6] = [
@@ -715,7 +768,7 @@ impl DaemonConfig {
                     .wav
                     .as_ref()
                     .ok_or_else(|| invalid("audio.wav", "required with source = \"wav\"".into()))?;
-                let wav = resolve(base, wav).ok_or_else(|| invalid("audio.wav", not_found(wav)))?;
+                let wav = resolve("audio.wav", wav)?;
                 audio.wav = Some(wav.clone());
                 AudioInput::Wav(wav)
             }
@@ -824,8 +877,7 @@ impl DaemonConfig {
             ));
         }
         if let Some(c) = &audio.calib {
-            audio.calib =
-                Some(resolve(base, c).ok_or_else(|| invalid("audio.calib", not_found(c)))?);
+            audio.calib = Some(resolve("audio.calib", c)?);
         }
         if audio.window_frames == 0 || audio.window_frames > 4096 {
             return Err(invalid("audio.window_frames", "must be 1..=4096".into()));
@@ -885,18 +937,17 @@ impl DaemonConfig {
                     .file_name()
                     .and_then(|n| n.to_str())
                     .is_some_and(|n| n.contains(['*', '?']));
-                let resolved = if is_glob {
+                let path = if is_glob {
                     let dir = p.parent().unwrap_or(Path::new(""));
                     let dir = if dir.as_os_str().is_empty() {
-                        Some(base.to_path_buf())
+                        base.to_path_buf()
                     } else {
-                        resolve(base, dir)
+                        resolve("camera.path", dir)?
                     };
-                    dir.map(|d| d.join(p.file_name().unwrap_or_default()))
+                    dir.join(p.file_name().unwrap_or_default())
                 } else {
-                    resolve(base, &p)
+                    resolve("camera.path", &p)?
                 };
-                let path = resolved.ok_or_else(|| invalid("camera.path", not_found(&p)))?;
                 camera.path = Some(path.clone());
                 CameraInput::Images {
                     path,
@@ -947,8 +998,7 @@ impl DaemonConfig {
             }
         };
         let mut pipeline = raw.pipeline;
-        pipeline.model_dir = resolve(base, &pipeline.model_dir)
-            .ok_or_else(|| invalid("pipeline.model_dir", not_found(&pipeline.model_dir)))?;
+        pipeline.model_dir = resolve("pipeline.model_dir", &pipeline.model_dir)?;
         let control = raw.control;
         if control.period_ms == 0 || control.period_ms > 10_000 {
             return Err(invalid("control.period_ms", "must be 1..=10000".into()));
@@ -1006,8 +1056,7 @@ impl DaemonConfig {
         let (arm, arm_source) = match &command.calib {
             None => (builtin_arm(), ArmSource::BuiltIn),
             Some(c) => {
-                let file =
-                    resolve(base, c).ok_or_else(|| invalid("command.calib", not_found(c)))?;
+                let file = resolve("command.calib", c)?;
                 command.calib = Some(file.clone());
                 match awm_calib::load_arm(&file).map_err(|source| ConfigError::Calib {
                     path: path.to_path_buf(),
@@ -1161,23 +1210,59 @@ impl DaemonConfig {
     }
 }
 
-fn not_found(p: &Path) -> String {
-    format!(
-        "{} not found (relative paths are tried against the config file's folder, {} and the working directory)",
-        p.display(),
-        workspace_root().display()
-    )
+/// The bundled configuration file in the build tree (the embedded default's source).
+fn bundled_file() -> PathBuf {
+    workspace_root().join("daemon/config/awmd.toml")
 }
 
-/// An absolute path as is if it exists; a relative one against `base`, the workspace root, then
-/// the working directory, the first that exists.
-fn resolve(base: &Path, p: &Path) -> Option<PathBuf> {
-    if p.is_absolute() {
-        return p.exists().then(|| p.to_path_buf());
+/// The base of the relative paths of the config file `file`: the bundled
+/// `daemon/config/awmd.toml` of the build tree resolves against [`workspace_root`] (as the
+/// embedded default, its copy, does); any other file against its own folder, made absolute.
+pub fn base_of(file: &Path) -> PathBuf {
+    let bundled = std::fs::canonicalize(bundled_file());
+    if bundled.is_ok() && std::fs::canonicalize(file).ok() == bundled.ok() {
+        return workspace_root();
     }
-    [base.join(p), workspace_root().join(p), p.to_path_buf()]
-        .into_iter()
-        .find(|c| c.exists())
+    let file = std::path::absolute(file).unwrap_or_else(|_| file.to_path_buf());
+    file.parent().map(Path::to_path_buf).unwrap_or_default()
+}
+
+/// `p` of `field` in the configuration `source`: as is when absolute, else `base.join(p)`; the
+/// one candidate must exist.
+fn resolve(
+    source: &Path,
+    base: &Path,
+    field: &'static str,
+    p: &Path,
+) -> Result<PathBuf, ConfigError> {
+    let tried = if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        base.join(p)
+    };
+    if tried.exists() {
+        return Ok(tried);
+    }
+    let hint = if p.is_absolute() {
+        "an absolute path is taken as is".to_owned()
+    } else if source == Path::new(EMBEDDED_SOURCE) {
+        format!(
+            "the embedded default's relative paths are under the workspace root of the build, {}; \
+             without that tree pass --config FILE (scripts/install writes /etc/awm/awmd.toml)",
+            base.display()
+        )
+    } else {
+        format!(
+            "relative paths in this file are taken against {} only",
+            base.display()
+        )
+    };
+    Err(ConfigError::Missing {
+        path: source.to_path_buf(),
+        field,
+        tried,
+        hint,
+    })
 }
 
 #[cfg(test)]
@@ -1608,5 +1693,149 @@ mod tests {
         assert_eq!(again, raw, "{text}");
         let written = DaemonConfig::parse(&text, Path::new(EMBEDDED_SOURCE), &workspace_root());
         assert_eq!(written.unwrap(), DaemonConfig::embedded_default().unwrap());
+    }
+
+    /// The embedded default with `model_dir` and `command.calib` absolute (into the workspace)
+    /// and `[audio]` given by `audio`: a config file to write anywhere.
+    fn file_text(audio: &str) -> String {
+        let root = workspace_root();
+        let text = EMBEDDED_DEFAULT
+            .replace(
+                "model_dir = \"onnx/models/realtime\"",
+                &format!(
+                    "model_dir = \"{}\"",
+                    root.join("onnx/models/realtime").display()
+                ),
+            )
+            .replace(
+                "calib = \"calib/arm/kinova_gen3.toml\"",
+                &format!(
+                    "calib = \"{}\"",
+                    root.join("calib/arm/kinova_gen3.toml").display()
+                ),
+            )
+            .replace(
+                "wav = \"audio/tests/golden/chirp_200_4000_2s.f32.wav\"",
+                audio,
+            );
+        assert!(text.contains(audio));
+        text
+    }
+
+    const WAV: &str = "audio/tests/golden/chirp_200_4000_2s.f32.wav";
+
+    #[test]
+    fn a_relative_path_in_a_config_file_resolves_beside_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir(dir.path().join("sounds")).unwrap();
+        let wav = dir.path().join("sounds/mic.wav");
+        std::fs::copy(workspace_root().join(WAV), &wav).unwrap();
+        let file = dir.path().join("awmd.toml");
+        std::fs::write(&file, file_text("wav = \"sounds/mic.wav\"")).unwrap();
+        let c = DaemonConfig::load(&file).unwrap();
+        assert_eq!(c.audio_input, AudioInput::Wav(wav.clone()));
+        assert_eq!(c.audio.wav.as_deref(), Some(wav.as_path()));
+        assert_eq!(base_of(&file), dir.path());
+        // A copy written elsewhere through DaemonToml, its paths made absolute against the
+        // original's base, names the same files.
+        let mut raw: DaemonToml = toml::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+        raw.make_paths_absolute(&base_of(&file));
+        let elsewhere = tempfile::tempdir().unwrap();
+        let copy = elsewhere.path().join("copy.toml");
+        std::fs::write(&copy, raw.to_toml_string().unwrap()).unwrap();
+        let again = DaemonConfig::load(&copy).unwrap();
+        assert_eq!(again.audio_input, c.audio_input);
+        assert_eq!(again.pipeline, c.pipeline);
+        assert_eq!(again.command, c.command);
+    }
+
+    #[test]
+    fn a_relative_path_only_under_the_workspace_root_or_the_cwd_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("awmd.toml");
+        // Under the workspace root only (the old second candidate).
+        assert!(workspace_root().join(WAV).exists());
+        std::fs::write(&file, file_text(&format!("wav = \"{WAV}\""))).unwrap();
+        let e = DaemonConfig::load(&file).unwrap_err();
+        match &e {
+            ConfigError::Missing {
+                path, field, tried, ..
+            } => {
+                assert_eq!(path, &file);
+                assert_eq!(*field, "audio.wav");
+                assert_eq!(tried, &dir.path().join(WAV));
+            }
+            other => panic!("{other:?}"),
+        }
+        let msg = e.to_string();
+        for part in [
+            file.display().to_string(),
+            "`audio.wav`".into(),
+            dir.path().join(WAV).display().to_string(),
+        ] {
+            assert!(msg.contains(&part), "{part}: {msg}");
+        }
+        // Under the working directory (the crate's folder under cargo test) and the workspace
+        // root, not beside the file: refused as well.
+        assert!(Path::new("Cargo.toml").is_file());
+        let abs_wav = workspace_root().join(WAV);
+        let text = file_text(&format!(
+            "wav = \"{}\"\ncalib = \"Cargo.toml\"",
+            abs_wav.display()
+        ));
+        std::fs::write(&file, text).unwrap();
+        let e = DaemonConfig::load(&file).unwrap_err();
+        assert!(
+            matches!(&e, ConfigError::Missing { field: "audio.calib", tried, .. }
+                if tried == &dir.path().join("Cargo.toml")),
+            "{e:?}"
+        );
+        let msg = e.to_string();
+        assert!(
+            msg.contains(&file.display().to_string()) && msg.contains("`audio.calib`"),
+            "{msg}"
+        );
+        // An absolute path that does not exist: the path itself.
+        let gone = dir.path().join("gone.wav");
+        std::fs::write(&file, file_text(&format!("wav = \"{}\"", gone.display()))).unwrap();
+        let e = DaemonConfig::load(&file).unwrap_err();
+        assert!(
+            matches!(&e, ConfigError::Missing { field: "audio.wav", tried, .. } if tried == &gone),
+            "{e:?}"
+        );
+    }
+
+    #[test]
+    fn the_bundled_file_resolves_against_the_workspace_root_and_a_copy_of_it_does_not() {
+        let bundled = workspace_root().join("daemon/config/awmd.toml");
+        assert_eq!(base_of(&bundled), workspace_root());
+        let c = DaemonConfig::load(&bundled).unwrap();
+        let embedded = DaemonConfig::embedded_default().unwrap();
+        assert_eq!(c.audio_input, embedded.audio_input);
+        assert_eq!(c.pipeline, embedded.pipeline);
+        let dir = tempfile::tempdir().unwrap();
+        let copy = dir.path().join("awmd.toml");
+        std::fs::copy(&bundled, &copy).unwrap();
+        let e = DaemonConfig::load(&copy).unwrap_err();
+        assert!(
+            matches!(&e, ConfigError::Missing { path, .. } if path == &copy),
+            "{e:?}"
+        );
+    }
+
+    #[test]
+    fn the_embedded_default_without_its_build_tree_says_to_pass_a_config_file() {
+        let gone = Path::new("/nonexistent/awm-build-tree");
+        let e =
+            DaemonConfig::parse(EMBEDDED_DEFAULT, Path::new(EMBEDDED_SOURCE), gone).unwrap_err();
+        assert!(
+            matches!(&e, ConfigError::Missing { field: "audio.wav", tried, .. }
+                if tried == &gone.join(WAV)),
+            "{e:?}"
+        );
+        let msg = e.to_string();
+        assert!(msg.contains(EMBEDDED_SOURCE), "{msg}");
+        assert!(msg.contains("pass --config FILE"), "{msg}");
+        assert!(msg.contains(&gone.join(WAV).display().to_string()), "{msg}");
     }
 }

@@ -131,7 +131,7 @@ fn malformed_config_refuses_to_start_naming_key_and_file() {
     let env = IpcEnv::new("badcfg");
     let text = std::fs::read_to_string(bundled_config()).unwrap();
     let text = text.replace("[control]\n", "[control]\nbogus_period_key = 3\n");
-    let path = env.write("awmd-bad.toml", &text);
+    let path = env.write_config("awmd-bad.toml", &text);
     let mut d = awmd(&env, &path);
     let status = d.wait_timeout(TIMEOUT, || {});
     let log = env.log("awmd");

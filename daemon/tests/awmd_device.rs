@@ -137,7 +137,7 @@ fn awmd_captures_an_alsa_device_exactly_and_survives_it_going_away() {
          buffer_frames = 441",
     );
     assert!(text.contains("device = \"mic\""));
-    let config = env.write("awmd.toml", &text);
+    let config = env.write_config("awmd.toml", &text);
     let cfg = DaemonConfig::load(&config).unwrap();
 
     let mut mic = start_mic(&env, &wav);

@@ -61,7 +61,7 @@ fn an_image_sequence_that_ends_makes_the_ticks_skip_as_stale() {
         "source = \"images\"\npath = \"{}\"\nlooped = false\nfps = 10.0",
         frames.display()
     ));
-    let config = env.write("awmd.toml", &text);
+    let config = env.write_config("awmd.toml", &text);
     let mut d = env.spawn(
         AWMD,
         &["--config".as_ref(), config.as_os_str()],
@@ -101,7 +101,7 @@ fn a_missing_v4l2_node_fails_the_start_naming_the_device_path() {
         "source = \"v4l2\"\npath = \"{node}\"\nformat = \"mjpeg\"\nwidth = 640\nheight = 480\n\
          fps = 30.0"
     ));
-    let config = env.write("awmd.toml", &text);
+    let config = env.write_config("awmd.toml", &text);
     let mut d = env.spawn(
         AWMD,
         &["--config".as_ref(), config.as_os_str()],

@@ -301,7 +301,7 @@ fn ipc_config() -> String {
 #[test]
 fn awmd_runs_its_models_on_ipc_audio_and_camera_only_once_they_arrive() {
     let env = IpcEnv::new("awmdipc");
-    let config = env.write("awmd.toml", &ipc_config());
+    let config = env.write_config("awmd.toml", &ipc_config());
     let node = env.node("test-sensors");
     let telemetry = services::subscriber(&services::telemetry(&node).unwrap()).unwrap();
     let mic = services::publisher(&services::audio(&node).unwrap()).unwrap();

@@ -154,11 +154,14 @@ fn sighup_reloads_limits_and_refuses_bad_configs_keeping_the_old() {
     let dir = env.dir();
     let calib = dir.join("cell.toml");
     std::fs::write(&calib, calib_with(VMAX, VMAX)).unwrap();
+    // This copy resolves its relative paths against its own folder: the calibration beside it
+    // by name, the bundled WAV and models made absolute.
     let base = std::fs::read_to_string(bundled_config()).unwrap().replace(
         "calib = \"calib/arm/kinova_gen3.toml\"",
-        &format!("calib = {:?}", calib.display().to_string()),
+        "calib = \"cell.toml\"",
     );
-    assert!(base.contains("cell.toml"));
+    let base = awm_tests::absolute_config_paths(&base);
+    assert!(base.contains("calib = \"cell.toml\""));
     let config = dir.join("awmd.toml");
     std::fs::write(&config, &base).unwrap();
     let sock_path = dir.join("notify.sock");

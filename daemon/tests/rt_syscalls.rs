@@ -103,7 +103,10 @@ fn check(name: &str, config: Option<&str>) -> Vec<u64> {
     let hb = services::subscriber(&services::heartbeat(&node).unwrap()).unwrap();
     let telemetry = services::subscriber(&services::telemetry(&node).unwrap()).unwrap();
     let args: Vec<std::ffi::OsString> = match config {
-        Some(text) => vec!["--config".into(), env.write("awmd.toml", text).into()],
+        Some(text) => vec![
+            "--config".into(),
+            env.write_config("awmd.toml", text).into(),
+        ],
         None => Vec::new(),
     };
     let mut d = env.spawn(AWMD, &args, "awmd", Stdio::null());

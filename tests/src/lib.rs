@@ -22,6 +22,36 @@ pub fn root() -> PathBuf {
         .unwrap_or_default()
 }
 
+/// `text` (an awmd configuration: the bundled `daemon/config/awmd.toml`, edited) with every
+/// relative path value of a `wav`, `calib`, `model_dir` or `path` key that names a file or folder
+/// under the workspace root made absolute into it. awmd resolves a config file's relative paths
+/// against that file's folder only, so a test that writes the bundled text elsewhere needs this.
+pub fn absolute_config_paths(text: &str) -> String {
+    let root = root();
+    let mut out = String::with_capacity(text.len() + 256);
+    for line in text.split_inclusive('\n') {
+        out.push_str(&absolute_path_line(&root, line).unwrap_or_else(|| line.to_owned()));
+    }
+    out
+}
+
+/// `line` with its path value made absolute, if it is `KEY = "relative/path"` with a path key
+/// and the path exists under `root`.
+fn absolute_path_line(root: &Path, line: &str) -> Option<String> {
+    let (key, rest) = line.split_once('=')?;
+    if !["wav", "calib", "model_dir", "path"].contains(&key.trim()) {
+        return None;
+    }
+    let value = rest.trim_start().strip_prefix('"')?;
+    let (value, tail) = value.split_once('"')?;
+    let rel = Path::new(value);
+    if value.is_empty() || rel.is_absolute() || !root.join(rel).exists() {
+        return None;
+    }
+    let abs = root.join(rel).display().to_string();
+    Some(format!("{key}= \"{abs}\"{tail}"))
+}
+
 /// `target/<profile>/`: where cargo puts the binaries of the profile this test was built with
 /// (the test binary itself lives in `target/<profile>/deps/`).
 fn profile_dir() -> PathBuf {
@@ -301,6 +331,13 @@ impl IpcEnv {
         p
     }
 
+    /// Writes the awmd configuration `text` (the bundled one, edited) to `name` in the temp dir
+    /// with its workspace-relative paths made absolute ([`absolute_config_paths`]), and returns
+    /// the path: a config file's relative paths resolve against its own folder only.
+    pub fn write_config(&self, name: &str, text: &str) -> PathBuf {
+        self.write(name, &absolute_config_paths(text))
+    }
+
     /// The path of `name`.log in the temp dir.
     pub fn log_path(&self, name: &str) -> PathBuf {
         self.dir.path().join(format!("{name}.log"))
@@ -491,7 +528,27 @@ pub fn eventually<T>(within: Duration, mut cond: impl FnMut() -> Option<T>) -> O
 
 #[cfg(test)]
 mod tests {
-    use super::ci_is_on;
+    use super::{absolute_config_paths, ci_is_on, root};
+
+    #[test]
+    fn the_bundled_config_paths_are_made_absolute_into_the_workspace_and_nothing_else() {
+        let text = "wav = \"audio/tests/golden/chirp_200_4000_2s.f32.wav\"\n\
+                    model_dir = \"onnx/models/realtime\"   # the bundle\n\
+                    calib = \"no/such/file.toml\"\n\
+                    path = \"/dev/video0\"\n\
+                    level = \"info\"\n";
+        let r = root().display().to_string();
+        assert_eq!(
+            absolute_config_paths(text),
+            format!(
+                "wav = \"{r}/audio/tests/golden/chirp_200_4000_2s.f32.wav\"\n\
+                 model_dir = \"{r}/onnx/models/realtime\"   # the bundle\n\
+                 calib = \"no/such/file.toml\"\n\
+                 path = \"/dev/video0\"\n\
+                 level = \"info\"\n"
+            )
+        );
+    }
 
     #[test]
     fn ci_is_on_for_true_and_any_other_word_and_off_for_unset_empty_0_false_no() {

@@ -37,20 +37,20 @@ fn python() -> PathBuf {
     p
 }
 
-/// The bundled awmd config with `model_dir` replaced (absolute paths, so it can live anywhere).
+/// The bundled awmd config with `model_dir` replaced (absolute paths, so it can live anywhere:
+/// a config file's relative paths resolve against its own folder).
 fn config_with_models(env: &IpcEnv, models: &Path) -> PathBuf {
     let text = std::fs::read_to_string(root().join("daemon/config/awmd.toml")).unwrap();
-    let root = root();
     let mut out = String::new();
     for line in text.lines() {
         if line.trim_start().starts_with("model_dir") {
             out.push_str(&format!("model_dir = \"{}\"\n", models.display()));
         } else {
-            out.push_str(&line.replace("\"audio/", &format!("\"{}/audio/", root.display())));
+            out.push_str(line);
             out.push('\n');
         }
     }
-    env.write("awmd.toml", &out)
+    env.write_config("awmd.toml", &out)
 }
 
 fn fault_models(env: &IpcEnv, args: &[&str]) -> PathBuf {

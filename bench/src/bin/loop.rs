@@ -114,9 +114,11 @@ fn config(dir: &Path, rt: bool, loop_cpu: usize) -> Result<PathBuf> {
             text.push('\n');
         }
     }
-    // Relative paths of the bundled config resolve against the workspace root.
+    // The bundled config's paths are relative to the workspace root; this copy's would resolve
+    // against its own folder: absolute.
     text = text.replace("\"audio/", &format!("\"{}/audio/", root.display()));
     text = text.replace("\"onnx/", &format!("\"{}/onnx/", root.display()));
+    text = text.replace("\"calib/", &format!("\"{}/calib/", root.display()));
     text.push_str("\n[rt]\n");
     if rt {
         text.push_str(&format!(

@@ -16,6 +16,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 
+use awm_daemon::config::{
+    AudioSourceKind, CameraSourceKind, DaemonConfig, DaemonToml, EMBEDDED_DEFAULT, EMBEDDED_SOURCE,
+    V4l2Format, base_of, workspace_root,
+};
 use awm_ipc::{
     ArmMode, ArmState, AwmNode, Heartbeat, IpcSettings, Telemetry, TwistCommand, services,
 };
@@ -94,13 +98,17 @@ impl RunArgs {
     }
 
     /// The daemon's configuration file: `--config` as given when nothing overrides it, else a
-    /// copy with `--mic`, `--camera` and `--models` applied (every path absolute), written next
-    /// to the run's iceoryx2 root and validated as awmd will.
+    /// copy with `--mic`, `--camera` and `--models` applied, written next to the run's iceoryx2
+    /// root and validated as awmd will. The copy is the base file (`--config` or the embedded
+    /// default) read into [`DaemonToml`], its relative paths made absolute against the base's
+    /// own base ([`base_of`], or the workspace root for the embedded default), the fields set,
+    /// written back: every path in it absolute, the command line's against this command's
+    /// working directory.
     fn daemon_config(&self, near: &Path) -> Result<Option<PathBuf>> {
         if self.mic.is_none() && self.camera.is_none() && self.models.is_none() {
             let cfg = match &self.config {
-                Some(p) => awm_daemon::config::DaemonConfig::load(p)?,
-                None => awm_daemon::config::DaemonConfig::embedded_default()?,
+                Some(p) => DaemonConfig::load(p)?,
+                None => DaemonConfig::embedded_default()?,
             };
             println!("{}", models_line(&cfg.pipeline.model_dir));
             return Ok(self.config.clone());
@@ -109,120 +117,77 @@ impl RunArgs {
             Some(p) => (
                 std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
                 p.display().to_string(),
-                p.parent().map(Path::to_path_buf).unwrap_or_default(),
+                base_of(p),
             ),
             None => (
-                awm_daemon::config::EMBEDDED_DEFAULT.to_owned(),
-                awm_daemon::config::EMBEDDED_SOURCE.to_owned(),
-                awm_daemon::config::workspace_root(),
+                EMBEDDED_DEFAULT.to_owned(),
+                EMBEDDED_SOURCE.to_owned(),
+                workspace_root(),
             ),
         };
-        let mut table: toml::Table = text.parse().with_context(|| format!("parsing {name}"))?;
+        let mut raw: DaemonToml =
+            toml::from_str(&text).with_context(|| format!("parsing {name}"))?;
         // Relative paths of the base file, made absolute: the copy lives elsewhere.
-        let abs = |p: &str| -> toml::Value {
-            let p = Path::new(p);
-            let p = if p.is_absolute() {
-                p.to_path_buf()
-            } else {
-                base.join(p)
-            };
-            toml::Value::String(p.display().to_string())
-        };
-        for (section, key) in [
-            ("audio", "wav"),
-            ("audio", "calib"),
-            ("pipeline", "model_dir"),
-            ("command", "calib"),
-            ("camera", "path"),
-        ] {
-            if let Some(toml::Value::Table(t)) = table.get_mut(section)
-                && let Some(toml::Value::String(v)) = t.get(key).cloned()
-            {
-                t.insert(key.to_owned(), abs(&v));
-            }
-        }
+        raw.make_paths_absolute(&base);
         if let Some(mic) = &self.mic {
-            if let Some(toml::Value::Table(a)) = table.get_mut("audio") {
-                for k in ["wav", "pacing", "looped"] {
-                    a.remove(k);
-                }
-            }
-            set(&mut table, "audio", "source", "device".into());
-            set(&mut table, "audio", "device", mic.clone().into());
-            set(
-                &mut table,
-                "audio",
-                "sample_rate",
-                i64::from(self.mic_rate).into(),
+            let a = &mut raw.audio;
+            a.source = AudioSourceKind::Device;
+            a.wav = None;
+            a.device = Some(mic.clone());
+            a.sample_rate = Some(self.mic_rate);
+            a.format = Some(
+                toml::Value::String(self.mic_format.clone())
+                    .try_into()
+                    .with_context(|| format!("--mic-format {}", self.mic_format))?,
             );
-            set(
-                &mut table,
-                "audio",
-                "format",
-                self.mic_format.clone().into(),
-            );
-            set(
-                &mut table,
-                "audio",
-                "channels",
-                i64::from(self.mic_channels).into(),
-            );
-            set(&mut table, "audio", "channel", 0.into());
+            a.channels = Some(self.mic_channels);
+            a.channel = 0;
             if let Some(n) = self.mic_buffer_frames {
-                set(&mut table, "audio", "buffer_frames", i64::from(n).into());
+                a.buffer_frames = Some(n);
             }
         }
         if let Some(cam) = &self.camera {
-            let is_node = cam.starts_with("/dev");
-            let source = if is_node { "v4l2" } else { "images" };
-            set(&mut table, "camera", "source", source.into());
-            set(&mut table, "camera", "path", path_value(cam));
-            if is_node {
-                set(&mut table, "camera", "format", "yuyv".into());
-                set(&mut table, "camera", "width", 640.into());
-                set(&mut table, "camera", "height", 480.into());
-                set(&mut table, "camera", "fps", 30.into());
+            let c = &mut raw.camera;
+            if cam.starts_with("/dev") {
+                c.source = CameraSourceKind::V4l2;
+                c.path = Some(cam.clone());
+                c.format = Some(V4l2Format::Yuyv);
+                c.width = 640;
+                c.height = 480;
+                c.fps = 30.0;
+            } else {
+                c.source = CameraSourceKind::Images;
+                c.path = Some(absolute(cam, "--camera")?);
             }
         }
         if let Some(m) = &self.models {
-            let m = if m.is_absolute() {
-                m.clone()
-            } else {
-                std::env::current_dir()?.join(m)
-            };
-            set(&mut table, "pipeline", "model_dir", path_value(&m));
+            let m = absolute(m, "--models")?;
             let calib = m.join("calib.toml");
             if calib.is_file() {
-                set(&mut table, "audio", "calib", path_value(&calib));
+                raw.audio.calib = Some(calib);
             }
+            raw.pipeline.model_dir = m;
         }
-        let text = toml::to_string(&table).context("writing the daemon configuration")?;
+        let text = raw
+            .to_toml_string()
+            .context("writing the daemon configuration")?;
         let dir = near.parent().unwrap_or(near);
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let path = dir.join(format!("awm-run-{}.toml", std::process::id()));
         std::fs::write(&path, &text).with_context(|| format!("writing {}", path.display()))?;
-        let cfg =
-            awm_daemon::config::DaemonConfig::parse(&text, &path, dir).with_context(|| {
-                format!("the daemon configuration of this run ({})", path.display())
-            })?;
+        let cfg = DaemonConfig::load(&path).with_context(|| {
+            format!("the daemon configuration of this run ({})", path.display())
+        })?;
         println!("awm run: awmd configuration {}", path.display());
         println!("{}", models_line(&cfg.pipeline.model_dir));
         Ok(Some(path))
     }
 }
 
-/// Sets `section.key` of a configuration table (the section created if absent).
-fn set(table: &mut toml::Table, section: &str, key: &str, v: toml::Value) {
-    let t = table
-        .entry(section)
-        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
-    if let toml::Value::Table(t) = t {
-        t.insert(key.to_owned(), v);
-    }
-}
-
-fn path_value(p: &Path) -> toml::Value {
-    toml::Value::String(p.display().to_string())
+/// A path given on the command line, absolute (a relative one is the user's, against the
+/// working directory of this command): it goes into a config file elsewhere.
+fn absolute(p: &Path, what: &str) -> Result<PathBuf> {
+    std::path::absolute(p).with_context(|| format!("{what} {}", p.display()))
 }
 
 /// Which models drive the arm, and whether they were trained (the manifest's `trained`).
@@ -618,4 +583,69 @@ pub fn run(args: RunArgs) -> Result<()> {
         bail!("the arm did not report zero velocity within 3 s of the daemon's stop");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser as _;
+
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        run: RunArgs,
+    }
+
+    fn run_args(args: &[&str]) -> RunArgs {
+        Cli::try_parse_from(std::iter::once("awm-run").chain(args.iter().copied()))
+            .unwrap()
+            .run
+    }
+
+    #[test]
+    fn the_run_config_is_the_base_file_typed_with_every_path_absolute() {
+        let root = workspace_root();
+        let dir = tempfile::tempdir().unwrap();
+        // A config file naming its WAV and arm calibration beside it, relatively.
+        let wav = "audio/tests/golden/chirp_200_4000_2s.f32.wav";
+        std::fs::copy(root.join(wav), dir.path().join("mic.wav")).unwrap();
+        std::fs::copy(
+            root.join("calib/arm/kinova_gen3.toml"),
+            dir.path().join("arm.toml"),
+        )
+        .unwrap();
+        std::fs::create_dir(dir.path().join("frames")).unwrap();
+        let text = EMBEDDED_DEFAULT
+            .replace(&format!("wav = \"{wav}\""), "wav = \"mic.wav\"")
+            .replace("calib/arm/kinova_gen3.toml", "arm.toml");
+        assert!(text.contains("\"mic.wav\"") && text.contains("\"arm.toml\""));
+        let base = dir.path().join("base.toml");
+        std::fs::write(&base, text).unwrap();
+        let models = root.join("onnx/models/realtime");
+        let near = dir.path().join("run/iceoryx2");
+        let frames = dir.path().join("frames");
+        let args = run_args(&[
+            "--config",
+            base.to_str().unwrap(),
+            "--models",
+            models.to_str().unwrap(),
+            "--camera",
+            frames.to_str().unwrap(),
+        ]);
+        let path = args.daemon_config(&near).unwrap().unwrap();
+        assert_eq!(path.parent(), Some(dir.path().join("run").as_path()));
+        let raw: DaemonToml = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(raw.audio.wav, Some(dir.path().join("mic.wav")));
+        assert_eq!(raw.command.calib, Some(dir.path().join("arm.toml")));
+        assert_eq!(raw.pipeline.model_dir, models);
+        assert_eq!(raw.camera.source, CameraSourceKind::Images);
+        assert_eq!(raw.camera.path, Some(frames));
+        // Everything else is the base file's (whose model_dir would not resolve beside it:
+        // --models replaced it).
+        let base_raw: DaemonToml =
+            toml::from_str(&std::fs::read_to_string(&base).unwrap()).unwrap();
+        assert_eq!(raw.control, base_raw.control);
+        assert_eq!(raw.command.rate_hz, base_raw.command.rate_hz);
+        assert_eq!(raw.telemetry, base_raw.telemetry);
+    }
 }
