@@ -962,6 +962,17 @@ impl DaemonConfig {
                         "required with source = \"v4l2\": the device node, e.g. /dev/video0".into(),
                     )
                 })?;
+                // A device node: never looked up relative to a folder or the working directory.
+                if !path.is_absolute() {
+                    return Err(invalid(
+                        "camera.path",
+                        format!(
+                            "{}: a V4L2 device must be an absolute path (e.g. /dev/video0 or \
+                             /dev/v4l/by-id/...)",
+                            path.display()
+                        ),
+                    ));
+                }
                 CameraInput::V4l2 {
                     path,
                     format: match camera.format.unwrap_or(V4l2Format::Yuyv) {
@@ -1643,6 +1654,7 @@ mod tests {
                 "camera.path",
             ),
             ("source = \"v4l2\"", "camera.path"),
+            ("source = \"v4l2\"\npath = \"video0\"", "absolute path"),
             (
                 "source = \"v4l2\"\npath = \"/dev/video0\"\nformat = \"h264\"",
                 "format",

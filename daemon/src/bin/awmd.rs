@@ -32,8 +32,9 @@ use tracing_subscriber::prelude::*;
 #[derive(Debug, Parser)]
 #[command(name = "awmd", about = "The awm control-loop daemon")]
 struct Args {
-    /// Configuration file (TOML). Default: `daemon/config/awmd.toml` if it exists in the working
-    /// directory, else the copy embedded at build time.
+    /// Configuration file (TOML). Default: the copy of `daemon/config/awmd.toml` embedded at
+    /// build time (its relative paths resolve in the build tree; an installed service passes
+    /// --config).
     #[arg(long, conflicts_with = "check_config")]
     config: Option<PathBuf>,
     /// Load and validate FILE, check its sources, calibration files and model bundle without
@@ -200,14 +201,9 @@ fn run(args: Args) -> anyhow::Result<()> {
         .init();
     let cfg = match &args.config {
         Some(p) => DaemonConfig::load(p)?,
-        None => {
-            let local = PathBuf::from("daemon/config/awmd.toml");
-            if local.exists() {
-                DaemonConfig::load(&local)?
-            } else {
-                DaemonConfig::embedded_default()?
-            }
-        }
+        // The embedded default, whatever the working directory holds (an installed service
+        // passes --config; daemon/src/config.rs says where the default's paths resolve).
+        None => DaemonConfig::embedded_default()?,
     };
     let apply = move |level: &str| -> Result<bool, String> {
         if rust_log {
