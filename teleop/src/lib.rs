@@ -11,8 +11,8 @@
 //! (dead-banded, scaled, norm-clamped), the dead-man, the buttons held and the label events
 //! (start/stop/success/failure/quit, each edge reported once).
 //!
-//! The twist is a plain `[f64; 6]`, `[vx, vy, vz, wx, wy, wz]` in m/s and rad/s: this crate does
-//! not depend on `awm_core::Twist` yet.
+//! The twist is awm-core's [`Twist`] (`linear` m/s, `angular` rad/s), the one twist type of the
+//! workspace.
 //!
 //! None of this has met real hardware; the tests speak the wire formats through sockets, pipes
 //! and a pseudo-terminal.
@@ -26,15 +26,10 @@ pub mod spacenav;
 use std::io;
 
 use awm_core::Timestamp;
+pub use awm_core::Twist;
 
 pub use config::{AnyDevice, DeviceKind, OpenError, TeleopConfig};
 pub use mapping::{AxisMap, ConfigError, Mapping};
-
-/// A twist `[vx, vy, vz, wx, wy, wz]`: m/s then rad/s.
-pub type Twist6 = [f64; 6];
-
-/// The zero twist.
-pub const ZERO_TWIST: Twist6 = [0.0; 6];
 
 /// Number of axis slots in [`Inputs`] (evdev's `ABS_CNT`: every ABS code fits).
 pub const MAX_AXES: usize = 64;
@@ -258,7 +253,7 @@ impl Events {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TeleopState {
     /// `[vx, vy, vz, wx, wy, wz]`, m/s and rad/s; zero unless `deadman`.
-    pub twist: Twist6,
+    pub twist: Twist,
     /// The dead-man button is held and the device is not stale.
     pub deadman: bool,
     /// No report for longer than the mapping's `stale_after_ms`.
@@ -275,7 +270,7 @@ impl TeleopState {
     /// Zero twist, dead-man released, nothing held: what to command when polling failed.
     pub fn zero(now: Timestamp) -> Self {
         Self {
-            twist: ZERO_TWIST,
+            twist: Twist::ZERO,
             deadman: false,
             stale: false,
             buttons: Buttons::new(),
@@ -354,7 +349,7 @@ impl<D: Device> Teleop<D> {
                     value,
                 })?
         } else {
-            ZERO_TWIST
+            Twist::ZERO
         };
         let presses = self.device.take_presses();
         let edge = |b: Option<u16>| b.is_some_and(|c| presses.contains(c));

@@ -3,7 +3,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::{MAX_AXES, MAX_BUTTONS, Twist6, ZERO_TWIST};
+use awm_core::geom::clamp_norm;
+
+use crate::{MAX_AXES, MAX_BUTTONS, Twist};
 
 /// Where one twist component comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -129,17 +131,6 @@ pub fn dead_band(x: f64, d: f64) -> f64 {
     }
 }
 
-/// `v` scaled down so its Euclidean norm is at most `max`.
-pub fn clamp_norm3(v: [f64; 3], max: f64) -> [f64; 3] {
-    let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-    if n > max && n > 0.0 {
-        let k = max / n;
-        [v[0] * k, v[1] * k, v[2] * k]
-    } else {
-        v
-    }
-}
-
 impl Mapping {
     /// The six component maps in twist order.
     pub fn components(&self) -> [Option<AxisMap>; 6] {
@@ -202,8 +193,8 @@ impl Mapping {
 
     /// The twist for `axes`, ignoring the dead-man. `Err((axis, value))` when an axis the
     /// mapping reads is NaN or infinite.
-    pub fn twist(&self, axes: &[f64; MAX_AXES]) -> Result<Twist6, (usize, f64)> {
-        let mut t = ZERO_TWIST;
+    pub fn twist(&self, axes: &[f64; MAX_AXES]) -> Result<Twist, (usize, f64)> {
+        let mut t = [0.0; 6];
         for (out, m) in t.iter_mut().zip(self.components()) {
             let Some(m) = m else { continue };
             let x = axes[m.source];
@@ -213,9 +204,10 @@ impl Mapping {
             let x = dead_band(x.clamp(-1.0, 1.0), m.dead_band);
             *out = if m.invert { -x } else { x } * m.scale;
         }
-        let lin = clamp_norm3([t[0], t[1], t[2]], self.max_linear);
-        let ang = clamp_norm3([t[3], t[4], t[5]], self.max_angular);
-        Ok([lin[0], lin[1], lin[2], ang[0], ang[1], ang[2]])
+        Ok(Twist {
+            linear: clamp_norm([t[0], t[1], t[2]], self.max_linear),
+            angular: clamp_norm([t[3], t[4], t[5]], self.max_angular),
+        })
     }
 }
 
@@ -232,12 +224,5 @@ mod tests {
         assert!((dead_band(1.0, d) - 1.0).abs() < 1e-12);
         assert!((dead_band(-1.0, d) + 1.0).abs() < 1e-12);
         assert!((dead_band(0.6, d) - 0.5).abs() < 1e-12);
-    }
-
-    #[test]
-    fn clamp_keeps_direction() {
-        let v = clamp_norm3([3.0, 4.0, 0.0], 1.0);
-        assert!((v[0] - 0.6).abs() < 1e-12 && (v[1] - 0.8).abs() < 1e-12);
-        assert_eq!(clamp_norm3([0.3, 0.4, 0.0], 1.0), [0.3, 0.4, 0.0]);
     }
 }

@@ -82,7 +82,7 @@ fn records_apply_at_syn_report() {
     );
     let s = t.poll(ms(1)).unwrap();
     assert!(!s.deadman);
-    assert_eq!(s.twist, [0.0; 6]);
+    assert_eq!(s.twist.to_array(), [0.0; 6]);
     assert_eq!(
         t.device().inputs().axes[abs::Y as usize],
         0.0,
@@ -94,17 +94,17 @@ fn records_apply_at_syn_report() {
     assert!(s.deadman);
     let want_vx = 0.1 * -stick(-32768);
     let want_vy = 0.1 * -stick(16384);
-    assert!((s.twist[0] - want_vx).abs() < 1e-9, "{:?}", s.twist);
-    assert!((s.twist[1] - want_vy).abs() < 1e-9, "{:?}", s.twist);
+    assert!((s.twist.linear[0] - want_vx).abs() < 1e-9, "{:?}", s.twist);
+    assert!((s.twist.linear[1] - want_vy).abs() < 1e-9, "{:?}", s.twist);
     assert!(
-        (s.twist[0] - 0.1).abs() < 1e-9,
+        (s.twist.linear[0] - 0.1).abs() < 1e-9,
         "full forward is full speed"
     );
     // Next report: only ABS_RX moves; the others keep their values.
     send(&mut w, &[abs_ev(abs::RX, 32767), InputEvent::syn()]);
     let s = t.poll(ms(3)).unwrap();
-    assert!((s.twist[0] - want_vx).abs() < 1e-9);
-    assert!((s.twist[5] + 0.5).abs() < 1e-9, "{:?}", s.twist);
+    assert!((s.twist.linear[0] - want_vx).abs() < 1e-9);
+    assert!((s.twist.angular[2] + 0.5).abs() < 1e-9, "{:?}", s.twist);
     // Two reports in one read: the last wins.
     send(
         &mut w,
@@ -116,8 +116,8 @@ fn records_apply_at_syn_report() {
         ],
     );
     let s = t.poll(ms(4)).unwrap();
-    assert_eq!(s.twist[0], 0.0);
-    assert_eq!(s.twist[5], 0.0);
+    assert_eq!(s.twist.linear[0], 0.0);
+    assert_eq!(s.twist.angular[2], 0.0);
     assert_eq!(t.device().counts().reports, 4);
 }
 
@@ -131,18 +131,22 @@ fn dead_band_and_deadman_release() {
     );
     let s = t.poll(ms(1)).unwrap();
     assert!(s.deadman);
-    assert_eq!(s.twist, [0.0; 6]);
+    assert_eq!(s.twist.to_array(), [0.0; 6]);
     // Just past it: small, not a step.
     send(&mut w, &[abs_ev(abs::Y, -3700), InputEvent::syn()]);
     let s = t.poll(ms(2)).unwrap();
-    assert!(s.twist[0] > 0.0 && s.twist[0] < 0.002, "{:?}", s.twist);
+    assert!(
+        s.twist.linear[0] > 0.0 && s.twist.linear[0] < 0.002,
+        "{:?}",
+        s.twist
+    );
     // Full deflection, then the dead-man released with the stick still deflected.
     send(&mut w, &[abs_ev(abs::Y, -32768), InputEvent::syn()]);
-    assert!(t.poll(ms(3)).unwrap().twist[0] > 0.09);
+    assert!(t.poll(ms(3)).unwrap().twist.linear[0] > 0.09);
     send(&mut w, &[key(btn::TL, 0), InputEvent::syn()]);
     let s = t.poll(ms(4)).unwrap();
     assert!(!s.deadman);
-    assert_eq!(s.twist, [0.0; 6]);
+    assert_eq!(s.twist.to_array(), [0.0; 6]);
     assert_eq!(t.device().inputs().axes[abs::Y as usize], -1.0);
 }
 
@@ -190,8 +194,8 @@ fn unknown_event_types_are_ignored() {
     );
     let s = t.poll(ms(1)).unwrap();
     assert!(s.deadman);
-    assert!((s.twist[0] - 0.1).abs() < 1e-9);
-    assert_eq!(s.twist[1..], [0.0; 5]);
+    assert!((s.twist.linear[0] - 0.1).abs() < 1e-9);
+    assert_eq!(s.twist.to_array()[1..], [0.0; 5]);
     assert_eq!(t.device().counts().skipped, 4);
 }
 
@@ -202,7 +206,7 @@ fn syn_dropped_resets_to_neutral() {
         &mut w,
         &[key(btn::TL, 1), abs_ev(abs::Y, -32768), InputEvent::syn()],
     );
-    assert!(t.poll(ms(1)).unwrap().twist[0] > 0.09);
+    assert!(t.poll(ms(1)).unwrap().twist.linear[0] > 0.09);
     send(
         &mut w,
         &[
@@ -213,7 +217,7 @@ fn syn_dropped_resets_to_neutral() {
     );
     let s = t.poll(ms(2)).unwrap();
     assert!(!s.deadman);
-    assert_eq!(s.twist, [0.0; 6]);
+    assert_eq!(s.twist.to_array(), [0.0; 6]);
     assert_eq!(
         t.device().inputs().axes[abs::X as usize],
         0.0,
@@ -225,7 +229,7 @@ fn syn_dropped_resets_to_neutral() {
         &mut w,
         &[key(btn::TL, 1), abs_ev(abs::X, 32767), InputEvent::syn()],
     );
-    assert!(t.poll(ms(3)).unwrap().twist[1] < -0.09);
+    assert!(t.poll(ms(3)).unwrap().twist.linear[1] < -0.09);
 }
 
 #[test]
@@ -250,7 +254,7 @@ fn truncated_record_at_eof_is_an_error() {
     );
     assert!(text.contains("/dev/input/event-test"), "{text}");
     let (z, _) = t.poll_or_zero(ms(3));
-    assert!(!z.deadman && z.twist == [0.0; 6]);
+    assert!(!z.deadman && z.twist.to_array() == [0.0; 6]);
 }
 
 #[test]

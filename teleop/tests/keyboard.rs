@@ -38,22 +38,22 @@ fn keys_to_twist_with_toggled_deadman() {
     w.write_all(b"w").unwrap();
     let s = t.poll(ms(0)).unwrap();
     assert!(!s.deadman, "dead-man starts off");
-    assert_eq!(s.twist, [0.0; 6]);
+    assert_eq!(s.twist.to_array(), [0.0; 6]);
     assert_eq!(t.device().inputs().axes[0], 1.0);
     w.write_all(b" ").unwrap();
     let s = t.poll(ms(10)).unwrap();
     assert!(s.deadman);
-    assert_eq!(s.twist, [0.05, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    assert_eq!(s.twist.to_array(), [0.05, 0.0, 0.0, 0.0, 0.0, 0.0]);
     // Rotation keys; minus keys give minus.
     w.write_all(b"k").unwrap();
     let s = t.poll(ms(20)).unwrap();
-    assert_eq!(s.twist, [0.05, 0.0, 0.0, -0.25, 0.0, 0.0]);
+    assert_eq!(s.twist.to_array(), [0.05, 0.0, 0.0, -0.25, 0.0, 0.0]);
     // Uppercase counts (caps lock); w is still held, so (vx, vy) is clamped to 0.05 m/s.
     w.write_all(b"D").unwrap();
     let s = t.poll(ms(30)).unwrap();
     let h = 0.05 / 2f64.sqrt();
     assert!(
-        (s.twist[0] - h).abs() < 1e-12 && (s.twist[1] + h).abs() < 1e-12,
+        (s.twist.linear[0] - h).abs() < 1e-12 && (s.twist.linear[1] + h).abs() < 1e-12,
         "{:?}",
         s.twist
     );
@@ -62,7 +62,7 @@ fn keys_to_twist_with_toggled_deadman() {
     // Within the first-repeat window the second space would read as a repeat: wait past it.
     let s = t.poll(ms(700)).unwrap();
     assert!(!s.deadman, "space at 700 ms after 10 ms is a new press");
-    assert_eq!(s.twist, [0.0; 6]);
+    assert_eq!(s.twist.to_array(), [0.0; 6]);
 }
 
 #[test]
@@ -72,18 +72,18 @@ fn repeat_timeout_releases() {
     w.write_all(b" ").unwrap();
     assert!(t.poll(ms(0)).unwrap().deadman);
     w.write_all(b"r").unwrap();
-    assert_eq!(t.poll(ms(1000)).unwrap().twist[2], 0.05);
+    assert_eq!(t.poll(ms(1000)).unwrap().twist.linear[2], 0.05);
     // No repeat yet: held up to 600 ms after the byte.
-    assert_eq!(t.poll(ms(1600)).unwrap().twist[2], 0.05);
-    assert_eq!(t.poll(ms(1601)).unwrap().twist[2], 0.0);
+    assert_eq!(t.poll(ms(1600)).unwrap().twist.linear[2], 0.05);
+    assert_eq!(t.poll(ms(1601)).unwrap().twist.linear[2], 0.0);
     // A repeating key: released 100 ms after its last repeat.
     w.write_all(b"f").unwrap();
-    assert_eq!(t.poll(ms(2000)).unwrap().twist[2], -0.05);
+    assert_eq!(t.poll(ms(2000)).unwrap().twist.linear[2], -0.05);
     w.write_all(b"f").unwrap();
-    assert_eq!(t.poll(ms(2050)).unwrap().twist[2], -0.05);
-    assert_eq!(t.poll(ms(2150)).unwrap().twist[2], -0.05);
+    assert_eq!(t.poll(ms(2050)).unwrap().twist.linear[2], -0.05);
+    assert_eq!(t.poll(ms(2150)).unwrap().twist.linear[2], -0.05);
     let s = t.poll(ms(2151)).unwrap();
-    assert_eq!(s.twist[2], 0.0);
+    assert_eq!(s.twist.linear[2], 0.0);
     assert!(s.deadman, "toggle mode keeps the dead-man on");
 }
 
@@ -97,12 +97,12 @@ fn hold_mode_deadman_releases_with_the_key() {
     w.write_all(b" w").unwrap();
     let s = t.poll(ms(0)).unwrap();
     assert!(s.deadman);
-    assert_eq!(s.twist[0], 0.05);
+    assert_eq!(s.twist.linear[0], 0.05);
     w.write_all(b" ").unwrap();
     assert!(t.poll(ms(550)).unwrap().deadman);
     // The space repeats, w does not: w goes at 600, the dead-man 100 ms after its repeat.
     let s = t.poll(ms(601)).unwrap();
-    assert!(s.deadman && s.twist[0] == 0.0);
+    assert!(s.deadman && s.twist.linear[0] == 0.0);
     let s = t.poll(ms(651)).unwrap();
     assert!(!s.deadman);
 }
@@ -133,10 +133,10 @@ fn escape_sequences_are_not_keys() {
     w.write_all(b" \x1b[A\x1b[15~\x1bOD").unwrap();
     let s = t.poll(ms(0)).unwrap();
     assert!(s.deadman);
-    assert_eq!(s.twist, [0.0; 6]);
+    assert_eq!(s.twist.to_array(), [0.0; 6]);
     w.write_all(b"a").unwrap();
     assert_eq!(
-        t.poll(ms(10)).unwrap().twist[1],
+        t.poll(ms(10)).unwrap().twist.linear[1],
         0.05,
         "a after the sequences is a key"
     );
@@ -148,7 +148,7 @@ fn end_of_input_is_disconnected() {
     w.write_all(b" w").unwrap();
     drop(w);
     assert_eq!(
-        t.poll(ms(0)).unwrap().twist[0],
+        t.poll(ms(0)).unwrap().twist.linear[0],
         0.05,
         "keys before the end count"
     );
@@ -253,13 +253,13 @@ fn keys_through_a_raw_mode_pty() {
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
     let s = loop {
         let s = t.poll(ms(1)).unwrap();
-        if s.twist[5] != 0.0 || std::time::Instant::now() > deadline {
+        if s.twist.angular[2] != 0.0 || std::time::Instant::now() > deadline {
             break s;
         }
         std::thread::sleep(std::time::Duration::from_millis(2));
     };
     assert!(s.deadman);
-    assert_eq!(s.twist, [0.0, 0.0, 0.0, 0.0, 0.0, 0.25]);
+    assert_eq!(s.twist.to_array(), [0.0, 0.0, 0.0, 0.0, 0.0, 0.25]);
     drop(raw);
     assert!(lflag(&slave) & libc::ICANON != 0);
 }

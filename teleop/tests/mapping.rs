@@ -95,7 +95,7 @@ fn dead_band_has_no_jump() {
     let n = 10_000;
     for i in 0..=n {
         axes[0] = i as f64 / n as f64;
-        let vx = m.twist(&axes).unwrap()[0];
+        let vx = m.twist(&axes).unwrap().linear[0];
         if axes[0] <= 0.2 {
             assert_eq!(vx, 0.0, "inside the band at {}", axes[0]);
         }
@@ -110,10 +110,10 @@ fn dead_band_has_no_jump() {
     }
     assert!((prev - 0.2).abs() < 1e-12, "full deflection is full scale");
     axes[0] = -1.0;
-    assert!((m.twist(&axes).unwrap()[0] + 0.2).abs() < 1e-12);
+    assert!((m.twist(&axes).unwrap().linear[0] + 0.2).abs() < 1e-12);
     // Values past ±1 are clamped to ±1 first.
     axes[0] = 3.0;
-    assert!((m.twist(&axes).unwrap()[0] - 0.2).abs() < 1e-12);
+    assert!((m.twist(&axes).unwrap().linear[0] - 0.2).abs() < 1e-12);
 }
 
 #[test]
@@ -124,7 +124,7 @@ fn norms_are_clamped_separately_keeping_direction() {
     axes[2] = 1.0; // vz -0.2 (inverted)
     axes[3] = 0.3; // wx 0.3
     axes[4] = 0.4; // wy 0.4 → |w| = 0.5: at the limit, unchanged
-    let t = m.twist(&axes).unwrap();
+    let t = m.twist(&axes).unwrap().to_array();
     assert!((norm(&t[..3]) - 0.1).abs() < 1e-12, "{t:?}");
     assert!(
         (t[1] + t[2]).abs() < 1e-12 && t[1] > 0.0,
@@ -135,7 +135,7 @@ fn norms_are_clamped_separately_keeping_direction() {
         "{t:?}"
     );
     axes[4] = 1.0;
-    let t = m.twist(&axes).unwrap();
+    let t = m.twist(&axes).unwrap().to_array();
     assert!((norm(&t[3..]) - 0.5).abs() < 1e-12, "{t:?}");
     assert!((t[4] / t[3] - 1.0 / 0.3).abs() < 1e-9);
 }
@@ -154,21 +154,21 @@ fn non_finite_input_is_refused_and_zeroed() {
         let (z, err) = t.poll_or_zero(ms(2));
         // The bad value is still the device's state: still refused, zero commanded.
         assert!(err.is_some());
-        assert_eq!(z.twist, [0.0; 6]);
+        assert_eq!(z.twist.to_array(), [0.0; 6]);
         assert!(!z.deadman);
     }
     // A good report: the start press made during the bad ones is still reported.
     t.device_mut().report(&[(0, 1.0)], &[DM, 1]);
     let s = t.poll(ms(3)).unwrap();
     assert!(s.events.start, "label press kept across refused polls");
-    assert!((s.twist[0] - 0.1).abs() < 1e-12);
+    assert!((s.twist.linear[0] - 0.1).abs() < 1e-12);
     // An unmapped axis may be anything.
     t.device_mut().report(&[(0, 1.0), (9, f64::NAN)], &[DM]);
     assert!(t.poll(ms(4)).is_ok());
     // Not finite but the dead-man is up: zero, no error (the twist is not computed).
     t.device_mut().report(&[(0, f64::NAN)], &[]);
     let s = t.poll(ms(5)).unwrap();
-    assert_eq!(s.twist, [0.0; 6]);
+    assert_eq!(s.twist.to_array(), [0.0; 6]);
 }
 
 #[test]
@@ -180,12 +180,12 @@ fn stale_device_gives_zero_and_no_deadman() {
     assert!(s.stale && !s.deadman, "no report yet is stale");
     t.device_mut().report(&[(0, 1.0)], &[DM]);
     let s = t.poll(ms(1000)).unwrap();
-    assert!(!s.stale && s.deadman && s.twist[0] > 0.0);
+    assert!(!s.stale && s.deadman && s.twist.linear[0] > 0.0);
     let s = t.poll(ms(1050)).unwrap();
-    assert!(!s.stale && s.deadman && s.twist[0] > 0.0);
+    assert!(!s.stale && s.deadman && s.twist.linear[0] > 0.0);
     let s = t.poll(ms(1051)).unwrap();
     assert!(s.stale && !s.deadman);
-    assert_eq!(s.twist, [0.0; 6]);
+    assert_eq!(s.twist.to_array(), [0.0; 6]);
     // A fresh report recovers.
     t.device_mut().report(&[(0, 1.0)], &[DM]);
     assert!(t.poll(ms(1060)).unwrap().deadman);
@@ -197,10 +197,10 @@ fn deadman_released_is_zero() {
     t.device_mut().report(&[(0, 1.0), (3, 1.0)], &[]);
     let s = t.poll(ms(1)).unwrap();
     assert!(!s.deadman);
-    assert_eq!(s.twist, [0.0; 6]);
+    assert_eq!(s.twist.to_array(), [0.0; 6]);
     t.device_mut().report(&[(0, 1.0), (3, 1.0)], &[DM]);
     let s = t.poll(ms(2)).unwrap();
-    assert!(s.deadman && s.twist[0] > 0.0 && s.twist[3] > 0.0);
+    assert!(s.deadman && s.twist.linear[0] > 0.0 && s.twist.angular[0] > 0.0);
 }
 
 #[test]

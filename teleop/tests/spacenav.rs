@@ -105,14 +105,16 @@ fn motion_buttons_partial_writes_then_disconnected() {
     let mut now = 0;
 
     let s = t.poll(ms(now)).unwrap();
-    assert_eq!(s.twist, [0.0; 6]);
+    assert_eq!(s.twist.to_array(), [0.0; 6]);
     assert!(!s.deadman);
 
     go_tx.send(()).unwrap();
-    let s = poll_until(&mut t, &mut now, "first motion", |s| s.twist[0] != 0.0);
+    let s = poll_until(&mut t, &mut now, "first motion", |s| {
+        s.twist.linear[0] != 0.0
+    });
     assert!(s.deadman);
     let want = [0.1 * db(0.5), 0.0, 0.1 * db(-1.0), 0.0, 0.0, 0.5 * db(0.2)];
-    assert!(close(s.twist, want), "{:?} vs {want:?}", s.twist);
+    assert!(close(s.twist.to_array(), want), "{:?} vs {want:?}", s.twist);
     assert_eq!(t.device().last_period_ms(), 16);
 
     go_tx.send(()).unwrap();
@@ -130,25 +132,31 @@ fn motion_buttons_partial_writes_then_disconnected() {
     now += 1;
     let s = t.poll(ms(now)).unwrap();
     assert!(
-        close(s.twist, want),
+        close(s.twist.to_array(), want),
         "half an event must not apply: {:?}",
         s.twist
     );
     go_tx.send(()).unwrap();
-    let s = poll_until(&mut t, &mut now, "split motion", |s| s.twist[1] != 0.0);
+    let s = poll_until(&mut t, &mut now, "split motion", |s| {
+        s.twist.linear[1] != 0.0
+    });
     let want2 = [0.0, 0.1 * db(-1.0), 0.0, 0.5 * db(0.1), 0.0, 0.0];
-    assert!(close(s.twist, want2), "{:?} vs {want2:?}", s.twist);
+    assert!(
+        close(s.twist.to_array(), want2),
+        "{:?} vs {want2:?}",
+        s.twist
+    );
 
     go_tx.send(()).unwrap();
     let s = poll_until(&mut t, &mut now, "dead-man release", |s| !s.deadman);
-    assert_eq!(s.twist, [0.0; 6], "released dead-man gives zero");
+    assert_eq!(s.twist.to_array(), [0.0; 6], "released dead-man gives zero");
 
     go_tx.send(()).unwrap();
     daemon.join().unwrap();
     // The events before the close are delivered first...
     now += 1;
     let s = t.poll(ms(now)).unwrap();
-    assert_eq!(s.twist, [0.0; 6]);
+    assert_eq!(s.twist.to_array(), [0.0; 6]);
     assert_eq!(t.device().inputs().axes[0], 1.0);
     let c = t.device().counts();
     assert_eq!((c.motion, c.buttons, c.skipped), (3, 4, 1));
@@ -242,12 +250,12 @@ fn stale_without_reports_zeroes_and_releases() {
     let mut t = Teleop::new(SpaceNav::connect(&cfg).unwrap(), m).unwrap();
     let _s = daemon.join().unwrap();
     let mut now = 1000;
-    let s = poll_until(&mut t, &mut now, "motion", |s| s.twist[0] != 0.0);
-    assert!((s.twist[0] - 0.1).abs() < 1e-12 && s.deadman && !s.stale);
+    let s = poll_until(&mut t, &mut now, "motion", |s| s.twist.linear[0] != 0.0);
+    assert!((s.twist.linear[0] - 0.1).abs() < 1e-12 && s.deadman && !s.stale);
     let t0 = now;
     let s = t.poll(ms(t0 + 100)).unwrap();
     assert!(s.deadman && !s.stale, "not stale at the limit");
     let s = t.poll(ms(t0 + 101)).unwrap();
     assert!(s.stale && !s.deadman);
-    assert_eq!(s.twist, [0.0; 6]);
+    assert_eq!(s.twist.to_array(), [0.0; 6]);
 }
