@@ -44,6 +44,7 @@ use awm_core::{MonotonicClock, Timestamp};
 use awm_ipc::{
     AudioChunk, AwmNode, CameraFrameHeader, IpcError, IpcSettings, PixelFormat, Svc, services,
 };
+use awm_rt::cells::SeqCell;
 
 use crate::config::CameraInput;
 use crate::tick::publish_frame;
@@ -660,115 +661,88 @@ impl std::fmt::Display for FeatureDigest {
     }
 }
 
-/// The front-end worker's counters as the front-end thread publishes them after each poll.
-#[derive(Debug, Default)]
-pub struct AudioFrontStats {
-    frames: AtomicU64,
-    gaps: AtomicU64,
-    nonfinite: AtomicU64,
-    bad_frames: AtomicU64,
-    disowned: AtomicU64,
-    silence_episodes: AtomicU64,
-    clip_episodes: AtomicU64,
-    silent_now: AtomicBool,
-    clipping_now: AtomicBool,
-    /// Seqlock over the digest (odd while written).
-    digest_seq: AtomicU64,
-    digest_frames: AtomicU64,
-    digest_hash: AtomicU64,
+awm_core::counters! {
+    /// The front-end worker's counters as the front-end thread publishes them after each poll
+    /// (awm-audio's [`WorkerStats`](awm_audio::frontend::WorkerStats), less the ring's dropped
+    /// samples, which the gaps count).
+    pub struct AudioFrontCounters {
+        /// Frames written to the window.
+        pub frames: u64,
+        /// Chain restarts (ring overruns, IPC gaps, device reopens).
+        pub gaps: u64,
+        /// Non-finite (NaN, ±Inf) samples, replaced by 0; their frames are marked bad.
+        pub nonfinite_samples: u64,
+        /// Frames marked bad.
+        pub bad_frames: u64,
+        /// Times the source disowned its recent samples (a runaway device).
+        pub disowned: u64,
+        /// Silence episodes longer than `audio.silence_max_s`.
+        pub silence_episodes: u64,
+        /// Clipping episodes longer than `audio.clip_max_s`.
+        pub clip_episodes: u64,
+        /// Silent now.
+        pub silent_now: bool,
+        /// Clipping now.
+        pub clipping_now: bool,
+    }
+    /// A snapshot of [`AudioFrontCounters`].
+    pub struct AudioFrontCounts;
 }
 
-/// A snapshot of [`AudioFrontStats`].
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct AudioFrontCounts {
-    /// Frames written to the window.
-    pub frames: u64,
-    /// Chain restarts (ring overruns, IPC gaps, device reopens).
-    pub gaps: u64,
-    /// Non-finite (NaN, ±Inf) samples, replaced by 0; their frames are marked bad.
-    pub nonfinite: u64,
-    /// Frames marked bad.
-    pub bad_frames: u64,
-    /// Times the source disowned its recent samples (a runaway device).
-    pub disowned: u64,
-    /// Silence episodes longer than `audio.silence_max_s`.
-    pub silence_episodes: u64,
-    /// Clipping episodes longer than `audio.clip_max_s`.
-    pub clip_episodes: u64,
-    /// Silent now.
-    pub silent_now: bool,
-    /// Clipping now.
-    pub clipping_now: bool,
+/// What the front-end thread publishes after each poll: its counters, and the digest of the
+/// features since the chain's last restart in a [`SeqCell`] (frames, hash: one consistent pair).
+#[derive(Debug)]
+pub struct AudioFrontStats {
+    counters: AudioFrontCounters,
+    digest: SeqCell,
+}
+
+impl Default for AudioFrontStats {
+    fn default() -> Self {
+        let digest = SeqCell::new(2);
+        // Read as 0 frames / hash 0 until the first publish.
+        digest.write([0, 0]);
+        Self {
+            counters: AudioFrontCounters::default(),
+            digest,
+        }
+    }
 }
 
 impl AudioFrontStats {
     /// Publishes the worker's counters and the digest (front-end thread; atomics only).
     pub fn publish(&self, w: &awm_audio::frontend::WorkerStats, d: &FeatureDigest) {
         let r = Ordering::Relaxed;
-        self.frames.store(w.frames, r);
-        self.gaps.store(w.gaps, r);
-        self.nonfinite.store(w.nonfinite_samples, r);
-        self.bad_frames.store(w.bad_frames, r);
-        self.disowned.store(w.disowned, r);
-        self.silence_episodes.store(w.silence_episodes, r);
-        self.clip_episodes.store(w.clip_episodes, r);
-        self.silent_now.store(w.silent_now, r);
-        self.clipping_now.store(w.clipping_now, r);
-        let seq = self.digest_seq.load(r);
-        self.digest_seq.store(seq + 1, r);
-        std::sync::atomic::fence(Ordering::Release);
-        self.digest_frames.store(d.frames, r);
-        self.digest_hash.store(d.hash, r);
-        self.digest_seq.store(seq + 2, Ordering::Release);
+        let c = &self.counters;
+        c.frames.store(w.frames, r);
+        c.gaps.store(w.gaps, r);
+        c.nonfinite_samples.store(w.nonfinite_samples, r);
+        c.bad_frames.store(w.bad_frames, r);
+        c.disowned.store(w.disowned, r);
+        c.silence_episodes.store(w.silence_episodes, r);
+        c.clip_episodes.store(w.clip_episodes, r);
+        c.silent_now.store(w.silent_now, r);
+        c.clipping_now.store(w.clipping_now, r);
+        self.digest.write([d.frames, d.hash]);
     }
 
     /// The counters now.
     pub fn counts(&self) -> AudioFrontCounts {
-        let r = Ordering::Relaxed;
-        AudioFrontCounts {
-            frames: self.frames.load(r),
-            gaps: self.gaps.load(r),
-            nonfinite: self.nonfinite.load(r),
-            bad_frames: self.bad_frames.load(r),
-            disowned: self.disowned.load(r),
-            silence_episodes: self.silence_episodes.load(r),
-            clip_episodes: self.clip_episodes.load(r),
-            silent_now: self.silent_now.load(r),
-            clipping_now: self.clipping_now.load(r),
-        }
+        self.counters.counts()
     }
 
-    /// The newest published digest.
+    /// The newest published digest (the supervisor's; retries while a write is in progress).
     pub fn digest(&self) -> FeatureDigest {
+        let mut w = [0u64; 2];
         loop {
-            let s1 = self.digest_seq.load(Ordering::Acquire);
-            let frames = self.digest_frames.load(Ordering::Relaxed);
-            let hash = self.digest_hash.load(Ordering::Relaxed);
-            std::sync::atomic::fence(Ordering::Acquire);
-            if s1.is_multiple_of(2) && self.digest_seq.load(Ordering::Relaxed) == s1 {
-                return FeatureDigest { frames, hash };
+            if self.digest.read(0, &mut w).is_some() {
+                return FeatureDigest {
+                    frames: w[0],
+                    hash: w[1],
+                };
             }
             std::hint::spin_loop();
         }
-    }
-}
-
-impl std::fmt::Display for AudioFrontCounts {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "frames={} gaps={} nonfinite_samples={} bad_frames={} disowned={} \
-             silence_episodes={} clip_episodes={} silent_now={} clipping_now={}",
-            self.frames,
-            self.gaps,
-            self.nonfinite,
-            self.bad_frames,
-            self.disowned,
-            self.silence_episodes,
-            self.clip_episodes,
-            self.silent_now,
-            self.clipping_now
-        )
     }
 }
 
@@ -825,7 +799,7 @@ impl SensorReporter {
                 " audio_frames={} features={} nonfinite_samples={} bad_audio_frames={}",
                 c.frames,
                 f.digest(),
-                c.nonfinite,
+                c.nonfinite_samples,
                 c.bad_frames
             ));
         }
@@ -850,11 +824,11 @@ impl SensorReporter {
     pub fn check(&mut self) {
         if let Some((stats, last)) = &mut self.front {
             let now = stats.counts();
-            if now.nonfinite > last.nonfinite {
+            if now.nonfinite_samples > last.nonfinite_samples {
                 tracing::warn!(
                     "microphone: {} non-finite (NaN/Inf) samples since the last report; the \
                      windows holding their frames are not given to the models: {now}",
-                    now.nonfinite - last.nonfinite
+                    now.nonfinite_samples - last.nonfinite_samples
                 );
             }
             if now.disowned > last.disowned {
