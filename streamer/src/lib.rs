@@ -11,6 +11,10 @@
 //! 5. **output limits** — per-axis velocity clamp; workspace box over one period;
 //! 6. **finite check** — anything non-finite: zero twist.
 //!
+//! [`Streamer::cycle_target`] runs steps 2–6 on a target the caller gives (a teleoperation
+//! twist, in the policy frame like a blended chunk step) in place of step 1; the stored chunks
+//! are neither read nor changed. Both share one body.
+//!
 //! Every method after [`Streamer::new`] is allocation-free (Rust and C++; `tests/cxx_alloc.rs`),
 //! reads no clock and is deterministic.
 
@@ -107,6 +111,8 @@ pub enum Source {
     Expired,
     /// Invalid feedback, a ruckig error or a non-finite value: the output is the zero twist.
     Fault,
+    /// The caller's target ([`Streamer::cycle_target`]), not the chunks.
+    Direct,
 }
 
 /// Diagnostics of the last cycle.
@@ -155,6 +161,17 @@ pub struct StreamerStats {
     pub workspace_target_limited_cycles: u64,
     /// Cycles where the workspace box changed the output.
     pub workspace_output_limited_cycles: u64,
+    /// Cycles run by [`Streamer::cycle_target`] (included in `cycles`).
+    pub direct_cycles: u64,
+}
+
+/// Where a cycle's policy-frame target comes from (step 1).
+#[derive(Debug, Clone, Copy)]
+enum Step1 {
+    /// The blend of the stored chunks, multiplied by this scale (in `[0, 1]`).
+    Blend(f64),
+    /// The caller's target.
+    Direct([f64; 6]),
 }
 
 /// One stored chunk.
@@ -634,6 +651,27 @@ impl Streamer {
         } else {
             target_scale.clamp(0.0, 1.0)
         };
+        self.cycle_with(now, measured, Step1::Blend(target_scale))
+    }
+
+    /// One arm period on a target the caller gives instead of the chunks: `target`
+    /// `[vx, vy, vz, wx, wy, wz]` (m/s, rad/s) in the **policy frame** (`frames.policy`), as a
+    /// blended chunk step would be. It goes through the same frames (calibration rotation, lever
+    /// arm, policy → arm frame), target limits, workspace box, ruckig and output limits as
+    /// [`cycle`](Self::cycle); a zero target brings the arm to rest within the jerk limits, a
+    /// non-finite one gives the zero twist ([`Source::Fault`]). The stored chunks are neither
+    /// read nor changed. Allocation-free, deterministic.
+    pub fn cycle_target(
+        &mut self,
+        now: Timestamp,
+        measured: &ArmFeedback,
+        target: [f64; 6],
+    ) -> Twist<f32> {
+        self.cycle_with(now, measured, Step1::Direct(target))
+    }
+
+    /// The body of every cycle: feedback, step 1 as `step1` says, then steps 2–6.
+    fn cycle_with(&mut self, now: Timestamp, measured: &ArmFeedback, step1: Step1) -> Twist<f32> {
         self.stats.cycles += 1;
 
         // Feedback.
@@ -654,17 +692,24 @@ impl Streamer {
             return self.fault(|s| s.feedback_invalid_cycles += 1);
         }
 
-        // 1. Blend.
-        let (mut policy_target, source, n) = self.blend(now.nanos());
-        if target_scale != 1.0 {
-            for v in policy_target.iter_mut() {
-                *v *= target_scale;
+        // 1. Blend (or the caller's target).
+        let (policy_target, source, n) = match step1 {
+            Step1::Blend(target_scale) => {
+                let (mut policy_target, source, n) = self.blend(now.nanos());
+                if target_scale != 1.0 {
+                    for v in policy_target.iter_mut() {
+                        *v *= target_scale;
+                    }
+                }
+                (policy_target, source, n)
             }
-        }
+            Step1::Direct(t) => (t, Source::Direct, 0),
+        };
         match source {
             Source::Stalled => self.stats.stalled_cycles += 1,
             Source::Expired => self.stats.expired_cycles += 1,
             Source::NoChunk | Source::Uncovered => self.stats.idle_cycles += 1,
+            Source::Direct => self.stats.direct_cycles += 1,
             Source::Fresh | Source::Fault => {}
         }
 

@@ -106,7 +106,8 @@ fn positive_control_ruckig_constructor_and_streamer_new() {
 /// A workload that runs every branch of the cycle: ensembling over overlapping chunks, tool → base
 /// rotation with a changing orientation, calibration rotation + lever arm, target and output
 /// velocity clamps, the workspace box on target and output, stalls (hold and decay), max-age
-/// expiry, rejected NaN / wrong-length / outdated chunks, and invalid feedback.
+/// expiry, rejected NaN / wrong-length / outdated chunks, invalid feedback, and direct targets
+/// (`cycle_target`, finite and not).
 fn workload(s: &mut Streamer, rng: &mut Rng, k0: u64, cycles: u64, pos: &mut [f64; 3]) -> u64 {
     let mut sum = 0u64;
     for k in k0..k0 + cycles {
@@ -136,7 +137,20 @@ fn workload(s: &mut Streamer, rng: &mut Rng, k0: u64, cycles: u64, pos: &mut [f6
         if k % 997 == 0 {
             fb.tool_orientation_xyzw = [f64::NAN; 4];
         }
-        let o = s.cycle(Timestamp(now), &fb);
+        // Every fifth cycle a direct (teleoperation) target instead of the chunks, now and
+        // then non-finite.
+        let o = if k % 5 == 0 {
+            let mut target = [0.0; 6];
+            for v in target.iter_mut() {
+                *v = rng.next() * 0.4;
+            }
+            if k % 85 == 0 {
+                target[2] = f64::INFINITY;
+            }
+            s.cycle_target(Timestamp(now), &fb, target)
+        } else {
+            s.cycle(Timestamp(now), &fb)
+        };
         for i in 0..3 {
             pos[i] = (pos[i] + o.linear[i] as f64 * 0.025).clamp(-0.6, 0.9);
         }
@@ -210,6 +224,13 @@ fn streamer_cycles_allocate_nothing_rust_or_cxx() {
         assert!(st.stalled_cycles > before.stalled_cycles);
         assert!(st.expired_cycles > before.expired_cycles);
         assert!(st.feedback_invalid_cycles > before.feedback_invalid_cycles);
+        // One in five, less the few whose feedback was refused before the target was taken.
+        let direct = st.direct_cycles - before.direct_cycles;
+        assert!(
+            direct > cycles / 5 - 10 && direct <= cycles / 5,
+            "{name}: {direct}"
+        );
+        assert!(st.nonfinite_cycles > before.nonfinite_cycles);
         assert!(
             st.workspace_target_limited_cycles > before.workspace_target_limited_cycles,
             "{name}: {st:?}"
