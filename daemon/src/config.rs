@@ -80,6 +80,16 @@ pub enum ConfigError {
         /// What is wrong.
         why: String,
     },
+    /// A `[teleop]` value awm-teleop refuses (the field is a dotted path built at run time).
+    #[error("config {}: field `{field}`: {why}", path.display())]
+    InvalidTeleop {
+        /// The file.
+        path: PathBuf,
+        /// The dotted field (`teleop.mapping.vx.scale`).
+        field: String,
+        /// What is wrong.
+        why: String,
+    },
     /// A path the config names does not exist where it resolves to (the module doc, "Paths").
     #[error("config {}: field `{field}`: {} does not exist ({hint})", path.display(), tried.display())]
     Missing {
@@ -340,6 +350,79 @@ pub struct ControlToml {
     /// When a tick starts (awmd's real-time loop; the virtual-time runners keep the period).
     #[serde(default)]
     pub trigger: Trigger,
+    /// What drives the arm: the policy (the default) or a teleoperation device (`[teleop]`).
+    #[serde(default)]
+    pub mode: ControlMode,
+}
+
+/// `control.mode`: where the streamer's target comes from.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControlMode {
+    /// The models: each tick's action chunk, blended by the streamer (the paper's loop).
+    #[default]
+    Policy,
+    /// The `[teleop]` device's twist, read by the `awm-teleop` thread: no inference runs and no
+    /// chunk is submitted; the same frames, limits, workspace box and ruckig apply
+    /// (daemon/README.md, "Teleop mode").
+    Teleop,
+}
+
+impl std::fmt::Display for ControlMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            ControlMode::Policy => "policy",
+            ControlMode::Teleop => "teleop",
+        })
+    }
+}
+
+/// `[teleop]`: awm-teleop's `TeleopConfig` (the device, its settings and the mapping) plus what
+/// the daemon adds. Required with `control.mode = "teleop"`; validated (not used) otherwise.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TeleopToml {
+    /// Which device to open (`"spacenav"`, `"gamepad"`, `"keyboard"`).
+    pub device: awm_teleop::DeviceKind,
+    /// `[teleop.spacenav]` (defaults when absent).
+    #[serde(default)]
+    pub spacenav: Option<awm_teleop::spacenav::SpaceNavConfig>,
+    /// `[teleop.gamepad]` (required for `device = "gamepad"`).
+    #[serde(default)]
+    pub gamepad: Option<awm_teleop::evdev::GamepadConfig>,
+    /// `[teleop.keyboard]` (defaults when absent).
+    #[serde(default)]
+    pub keyboard: Option<awm_teleop::keyboard::KeyboardConfig>,
+    /// `[teleop.mapping]` (the device's default mapping when absent).
+    #[serde(default)]
+    pub mapping: Option<awm_teleop::Mapping>,
+    /// A teleop state older than this (ms) when a streamer cycle reads it gives a zero target:
+    /// the teleop thread stopped publishing (starved, stuck in a read).
+    #[serde(default = "default_teleop_max_age_ms")]
+    pub max_age_ms: u64,
+    /// How often the teleop thread polls the device, ms.
+    #[serde(default = "default_teleop_poll_ms")]
+    pub poll_ms: u64,
+    /// After a device error, the first reopen is tried this long after (ms), doubling up to
+    /// `reopen_backoff_max_ms`.
+    #[serde(default = "default_teleop_reopen_ms")]
+    pub reopen_backoff_ms: u64,
+    /// The longest wait between two reopen attempts, ms.
+    #[serde(default = "default_teleop_reopen_max_ms")]
+    pub reopen_backoff_max_ms: u64,
+}
+
+impl TeleopToml {
+    /// The table awm-teleop opens the device from.
+    pub fn device_config(&self) -> awm_teleop::TeleopConfig {
+        awm_teleop::TeleopConfig {
+            device: self.device,
+            spacenav: self.spacenav.clone(),
+            gamepad: self.gamepad.clone(),
+            keyboard: self.keyboard.clone(),
+            mapping: self.mapping.clone(),
+        }
+    }
 }
 
 /// `control.trigger`: what starts a tick of the real-time loop.
@@ -524,6 +607,9 @@ pub struct DaemonToml {
     /// `[virtual]`.
     #[serde(default, rename = "virtual")]
     pub virtual_time: VirtualToml,
+    /// `[teleop]` (required with `control.mode = "teleop"`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teleop: Option<TeleopToml>,
 }
 
 impl DaemonToml {
@@ -588,6 +674,8 @@ pub struct DaemonConfig {
     pub telemetry: TelemetryToml,
     /// `[virtual]`.
     pub virtual_time: VirtualToml,
+    /// `[teleop]`, validated (required with `control.mode = "teleop"`).
+    pub teleop: Option<TeleopToml>,
 }
 
 fn yes() -> bool {
@@ -655,6 +743,19 @@ fn default_on_overrun() -> OverrunPolicy {
 }
 fn default_overrun_tau_ms() -> f64 {
     100.0
+}
+fn default_teleop_max_age_ms() -> u64 {
+    // Four streamer periods at 40 Hz, twenty teleop polls.
+    100
+}
+fn default_teleop_poll_ms() -> u64 {
+    5
+}
+fn default_teleop_reopen_ms() -> u64 {
+    200
+}
+fn default_teleop_reopen_max_ms() -> u64 {
+    5_000
 }
 fn default_stall_reset_ms() -> f64 {
     // Three 40 Hz periods: above the arm driver's command-age dead-man (two periods, 50 ms),
@@ -1128,6 +1229,57 @@ impl DaemonConfig {
                 format!("must be a unit quaternion [x, y, z, w] (norm {qn})"),
             ));
         }
+        let teleop = raw.teleop;
+        if control.mode == ControlMode::Teleop && teleop.is_none() {
+            return Err(invalid(
+                "teleop",
+                "control.mode = \"teleop\" needs a [teleop] table naming the device \
+                 (device = \"spacenav\", \"gamepad\" or \"keyboard\")"
+                    .into(),
+            ));
+        }
+        if let Some(t) = &teleop {
+            if t.poll_ms == 0 || t.poll_ms > 100 {
+                return Err(invalid(
+                    "teleop.poll_ms",
+                    format!("{}: must be 1..=100", t.poll_ms),
+                ));
+            }
+            if t.max_age_ms <= t.poll_ms || t.max_age_ms > 10_000 {
+                return Err(invalid(
+                    "teleop.max_age_ms",
+                    format!(
+                        "{}: must be above teleop.poll_ms ({}) and at most 10000",
+                        t.max_age_ms, t.poll_ms
+                    ),
+                ));
+            }
+            if !(1..=60_000).contains(&t.reopen_backoff_ms) {
+                return Err(invalid(
+                    "teleop.reopen_backoff_ms",
+                    format!("{}: must be 1..=60000", t.reopen_backoff_ms),
+                ));
+            }
+            if t.reopen_backoff_max_ms < t.reopen_backoff_ms || t.reopen_backoff_max_ms > 600_000 {
+                return Err(invalid(
+                    "teleop.reopen_backoff_max_ms",
+                    format!(
+                        "{}: must be at least teleop.reopen_backoff_ms ({}) and at most 600000",
+                        t.reopen_backoff_max_ms, t.reopen_backoff_ms
+                    ),
+                ));
+            }
+            // awm-teleop's own checks; its message names the field (`mapping.vx.scale`, ...).
+            if let Err(e) = t.device_config().validate() {
+                let awm_teleop::ConfigError::Invalid { field, why } = e;
+                let field = field.strip_prefix("teleop.").unwrap_or(&field).to_owned();
+                return Err(ConfigError::InvalidTeleop {
+                    path: path.to_path_buf(),
+                    field: format!("teleop.{field}"),
+                    why,
+                });
+            }
+        }
         let cfg = Self {
             source: path.to_path_buf(),
             audio,
@@ -1144,6 +1296,7 @@ impl DaemonConfig {
             log: raw.log,
             telemetry: raw.telemetry,
             virtual_time: raw.virtual_time,
+            teleop,
         };
         // The streamer's own validation, with the field it names.
         if let Err(e) = awm_streamer::Streamer::new(cfg.streamer_config()) {
@@ -1193,7 +1346,7 @@ impl DaemonConfig {
 
     /// Refuses `new` as a reload of `self` if it changes anything only a restart may change:
     /// `[audio]`, `[camera]`, `[pipeline]` (models, engine, seed), `[control]` (the period),
-    /// `[ipc]`, `[rt]`, `command.frame`, `command.rate_hz`. Reloadable: the rest of
+    /// `[ipc]`, `[rt]`, `[teleop]`, `command.frame`, `command.rate_hz`. Reloadable: the rest of
     /// `[command]` (the arm calibration file and its content: limits, workspace box, frames;
     /// the overrun policy and its decay; stop repeats), `[log]`, `[telemetry]`, `[virtual]`.
     pub fn check_reload(&self, new: &DaemonConfig) -> Result<(), ConfigError> {
@@ -1201,8 +1354,9 @@ impl DaemonConfig {
             path: new.source.clone(),
             field,
         };
-        let checks: [(&'static str, bool); 8] = [
+        let checks: [(&'static str, bool); 9] = [
             ("audio", self.audio == new.audio),
+            ("teleop", self.teleop == new.teleop),
             ("camera", self.camera == new.camera),
             ("pipeline", self.pipeline == new.pipeline),
             ("control", self.control == new.control),
@@ -1477,6 +1631,115 @@ mod tests {
             let e = old.check_reload(&new).unwrap_err().to_string();
             assert!(e.contains(field) && e.contains("not reloadable"), "{e}");
         }
+    }
+
+    /// The embedded default in `mode` with `teleop` appended (a `[teleop]` table or nothing).
+    fn with_mode(mode: &str, teleop: &str) -> String {
+        let t = EMBEDDED_DEFAULT.replace(
+            "period_ms = 50\n",
+            &format!("period_ms = 50\nmode = \"{mode}\"\n"),
+        );
+        assert_ne!(t, EMBEDDED_DEFAULT);
+        format!("{t}\n{teleop}\n")
+    }
+
+    #[test]
+    fn the_mode_is_policy_by_default_and_teleop_needs_a_valid_teleop_table() {
+        let c = parse(EMBEDDED_DEFAULT).unwrap();
+        assert_eq!(
+            (c.control.mode, c.teleop.as_ref()),
+            (ControlMode::Policy, None)
+        );
+        assert_eq!(
+            parse(&with_mode("policy", "")).unwrap().control.mode,
+            ControlMode::Policy
+        );
+
+        let spnav =
+            "[teleop]\ndevice = \"spacenav\"\n[teleop.spacenav]\nsocket = \"/tmp/s.sock\"\n";
+        let c = parse(&with_mode("teleop", spnav)).unwrap();
+        assert_eq!(c.control.mode, ControlMode::Teleop);
+        let t = c.teleop.as_ref().unwrap();
+        assert_eq!((t.max_age_ms, t.poll_ms), (100, 5));
+        let d = t.device_config();
+        assert_eq!(d.device, awm_teleop::DeviceKind::Spacenav);
+        assert_eq!(
+            d.spacenav.unwrap().socket,
+            std::path::PathBuf::from("/tmp/s.sock")
+        );
+        // The table round-trips through the file's TOML text.
+        let raw: DaemonToml = toml::from_str(&with_mode("teleop", spnav)).unwrap();
+        let back: DaemonToml = toml::from_str(&raw.to_toml_string().unwrap()).unwrap();
+        assert_eq!(back, raw);
+        // A [teleop] table in policy mode is validated and kept (unused).
+        assert!(parse(&with_mode("policy", spnav)).unwrap().teleop.is_some());
+
+        let err = |text: String| parse(&text).unwrap_err().to_string();
+        let e = err(with_mode("teleop", ""));
+        assert!(
+            e.contains("t.toml") && e.contains("`teleop`") && e.contains("control.mode"),
+            "{e}"
+        );
+        let e = err(with_mode("remote", ""));
+        assert!(e.contains("t.toml") && e.contains("remote"), "{e}");
+        for (table, field) in [
+            (format!("{spnav}"), ""),
+            ("[teleop]\ndevice = \"spacenav\"\nmax_age_ms = 5\n".into(), "`teleop.max_age_ms`"),
+            ("[teleop]\ndevice = \"spacenav\"\npoll_ms = 0\n".into(), "`teleop.poll_ms`"),
+            (
+                "[teleop]\ndevice = \"spacenav\"\nreopen_backoff_ms = 500\nreopen_backoff_max_ms = 100\n"
+                    .into(),
+                "`teleop.reopen_backoff_max_ms`",
+            ),
+            ("[teleop]\ndevice = \"gamepad\"\n".into(), "`teleop.gamepad`"),
+            (
+                "[teleop]\ndevice = \"spacenav\"\n[teleop.spacenav]\nfull_scale = -1.0\n".into(),
+                "`teleop.spacenav.full_scale`",
+            ),
+            (
+                "[teleop]\ndevice = \"spacenav\"\n[teleop.mapping]\nmax_linear = 0.1\nmax_angular = 0.5\ndeadman = 0\nvx = { source = 0, scale = 0.1, dead_band = 1.5 }\n"
+                    .into(),
+                "`teleop.mapping.vx",
+            ),
+        ] {
+            if field.is_empty() {
+                parse(&with_mode("teleop", &table)).unwrap();
+                continue;
+            }
+            let e = err(with_mode("teleop", &table));
+            assert!(e.contains("t.toml") && e.contains(field), "{field}: {e}");
+        }
+        // Unknown keys, in the daemon's part of the table and in awm-teleop's.
+        let e = err(with_mode(
+            "teleop",
+            "[teleop]\ndevice = \"spacenav\"\nmax_age = 5\n",
+        ));
+        assert!(e.contains("t.toml") && e.contains("max_age"), "{e}");
+        let e = err(with_mode(
+            "teleop",
+            "[teleop]\ndevice = \"spacenav\"\n[teleop.spacenav]\nsock = \"/x\"\n",
+        ));
+        assert!(e.contains("t.toml") && e.contains("sock"), "{e}");
+
+        // Neither the mode nor the table is reloadable.
+        let old = parse(&with_mode("teleop", spnav)).unwrap();
+        let e = old
+            .check_reload(&parse(&with_mode("policy", spnav)).unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("`control`") && e.contains("not reloadable"),
+            "{e}"
+        );
+        let other = spnav.replace("/tmp/s.sock", "/tmp/t.sock");
+        let e = old
+            .check_reload(&parse(&with_mode("teleop", &other)).unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("`teleop`") && e.contains("not reloadable"),
+            "{e}"
+        );
     }
 
     /// The embedded default with `audio.source = "ipc"` plus `audio` in place of its `wav`
