@@ -21,6 +21,7 @@
 use crate::config::{AudioConfig, EpisodeParams, SAMPLE_RATE};
 use crate::physics::{Event, EventKind, LevelTrack};
 use crate::rng::SplitMix64;
+use crate::variants::{self, Profile};
 
 const FS: f64 = SAMPLE_RATE as f64;
 const CLICK_LEN: u32 = SAMPLE_RATE / 40;
@@ -32,11 +33,26 @@ const WOBBLE_HZ: f64 = 4.0;
 /// RMS of a value uniform in [-1, 1).
 const UNIFORM_RMS: f64 = 0.577_350_269_189_625_8;
 
-/// The fundamental of the air column above the water, Hz: `c / (4 · (H · (1 − level) + e · r))`.
+/// The fundamental of the air column above the water, Hz: for the cylinder
+/// `c / (4 · (H · (1 − level) + e · r))`; for a bottle with a neck the quarter wave of the neck
+/// while the surface is in it, the neck over its cavity below (see
+/// `variants::necked_resonance`).
 pub fn resonance_hz(audio: &AudioConfig, params: &EpisodeParams, level: f64) -> f64 {
+    if !params.shape.is_cylinder() {
+        return variants::shaped_resonance_hz(audio, params, level);
+    }
     let air = params.bottle_height_m * (1.0 - level.clamp(0.0, 1.0))
         + audio.end_correction * params.bottle_radius_m;
     audio.speed_of_sound_m_s / (4.0 * air.max(1e-4))
+}
+
+/// The resonance of a shaped bottle, per sample: its profile, its neck and the last solution.
+#[derive(Debug, Clone)]
+struct ShapedPitch {
+    profile: Profile,
+    neck: Option<(f64, f64)>,
+    volume: f64,
+    guess: f64,
 }
 
 /// A biquad in transposed direct form II (f64).
@@ -115,6 +131,12 @@ pub(crate) struct AudioSynth {
     height: f64,
     air_extra: f64,
     c: f64,
+    end_correction: f64,
+    radius: f64,
+    /// `None`: the cylinder (the original formula).
+    shaped: Option<ShapedPitch>,
+    /// The flow noise follows the flow rate (a varying law only).
+    varying_flow: bool,
 }
 
 impl AudioSynth {
@@ -154,6 +176,20 @@ impl AudioSynth {
             height: params.bottle_height_m,
             air_extra: cfg.end_correction * params.bottle_radius_m,
             c: cfg.speed_of_sound_m_s,
+            end_correction: cfg.end_correction,
+            radius: params.bottle_radius_m,
+            shaped: (!params.shape.is_cylinder()).then(|| {
+                let profile = params
+                    .shape
+                    .profile(params.bottle_height_m, params.bottle_radius_m);
+                ShapedPitch {
+                    profile,
+                    neck: profile.neck(),
+                    volume: profile.volume_m3(),
+                    guess: 0.0,
+                }
+            }),
+            varying_flow: !params.flow.is_constant(),
         }
     }
 
@@ -209,10 +245,38 @@ impl AudioSynth {
             };
             self.env += (target - self.env) * coef;
 
-            let flow = self.env * self.flow_gain * self.band.process(f64::from(n_flow));
+            let mut flow = self.env * self.flow_gain * self.band.process(f64::from(n_flow));
+            if self.varying_flow {
+                flow *= self.level.relative_flow(n);
+            }
 
             let level = self.level.level(n);
-            let f0 = self.c / (4.0 * (self.height * (1.0 - level) + self.air_extra).max(1e-4));
+            let f0 = match &mut self.shaped {
+                None => self.c / (4.0 * (self.height * (1.0 - level) + self.air_extra).max(1e-4)),
+                Some(sp) => {
+                    let h = sp
+                        .profile
+                        .height_of_volume(level.clamp(0.0, 1.0) * sp.volume);
+                    match sp.neck {
+                        Some(neck) => {
+                            let (f, x) = variants::necked_resonance(
+                                &sp.profile,
+                                neck,
+                                self.c,
+                                self.end_correction,
+                                h,
+                                sp.guess,
+                            );
+                            sp.guess = x;
+                            f
+                        }
+                        None => {
+                            let air = (sp.profile.height() - h) + self.end_correction * self.radius;
+                            self.c / (4.0 * air.max(1e-4))
+                        }
+                    }
+                }
+            };
             self.phase += f0 / FS;
             self.phase -= self.phase.floor();
             self.wobble += (f64::from(n_wobble) - self.wobble) * self.wobble_coef;

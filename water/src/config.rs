@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{WaterError, param};
 use crate::math::{self, Quat, V3};
 use crate::rng::{SplitMix64, derive_seed};
+use crate::variants::{BottleShape, BottleVariants, FlowLaw, FlowVariants, SuccessRule};
 
 /// The audio sample rate of the scene (the front end's rate), Hz.
 pub const SAMPLE_RATE: u32 = 44_100;
@@ -28,7 +29,7 @@ impl Range {
         Self { min, max }
     }
 
-    fn check(&self, field: &str, lo: f64, hi: f64) -> Result<(), WaterError> {
+    pub(crate) fn check(&self, field: &str, lo: f64, hi: f64) -> Result<(), WaterError> {
         if !(self.min.is_finite() && self.max.is_finite()) {
             return Err(param(field, "bounds must be finite"));
         }
@@ -170,6 +171,15 @@ pub struct SceneConfig {
     pub time_limit_s: f64,
     /// Success window on the level when the water stops: `[0.9, 1.0]`.
     pub success_level: Range,
+    /// The bottle shapes drawn per episode (default: the cylinder only).
+    #[serde(default)]
+    pub bottle: BottleVariants,
+    /// The flow laws drawn per episode (default: the constant flow only).
+    #[serde(default)]
+    pub flow: FlowVariants,
+    /// `window` (default: top-ups allowed) or `one-press`.
+    #[serde(default)]
+    pub success_rule: SuccessRule,
 }
 
 impl Default for SceneConfig {
@@ -223,6 +233,9 @@ impl Default for SceneConfig {
             },
             time_limit_s: 30.0,
             success_level: Range::new(0.9, 1.0),
+            bottle: BottleVariants::default(),
+            flow: FlowVariants::default(),
+            success_rule: SuccessRule::Window,
         }
     }
 }
@@ -359,6 +372,8 @@ impl SceneConfig {
             return Err(param("time_limit_s", "must be <= 3600 s"));
         }
         self.success_level.check("success_level", 0.0, 1.0)?;
+        self.bottle.validate()?;
+        self.flow.validate()?;
         Ok(())
     }
 
@@ -371,7 +386,10 @@ impl SceneConfig {
     ///
     /// Draw order (fixed, so a seed keeps its meaning): bottle height, bottle radius, full-fill
     /// time (→ flow rate), start level, valve delay, release delay, audio gain, tool jitter x, y,
-    /// z — each uniform in its range, from the SplitMix64 stream `derive_seed(seed, 1)`.
+    /// z — each uniform in its range, from the SplitMix64 stream `derive_seed(seed, 1)`. The
+    /// bottle's shape (kind, then its parameters) comes from the stream `derive_seed(seed, 3)`
+    /// and the flow law from `derive_seed(seed, 4)`, so adding them moved none of the draws
+    /// above (stream 2 is the audio noise).
     pub fn draw(&self, seed: u64) -> Result<EpisodeParams, WaterError> {
         self.validate()?;
         let r = &self.ranges;
@@ -380,7 +398,9 @@ impl SceneConfig {
         let bottle_height_m = pick(&r.bottle_height_m);
         let bottle_radius_m = pick(&r.bottle_radius_m);
         let full_fill_time_s = pick(&r.full_fill_time_s);
-        let volume_l = std::f64::consts::PI * bottle_radius_m.powi(2) * bottle_height_m * 1000.0;
+        let shape = self.bottle.draw(derive_seed(seed, 3));
+        let flow = self.flow.draw(derive_seed(seed, 4));
+        let volume_l = shape_volume_l(&shape, bottle_height_m, bottle_radius_m);
         let flow_rate_l_per_s = volume_l / full_fill_time_s;
         let start_level = pick(&r.start_level);
         let valve_delay_s = pick(&r.valve_delay_s);
@@ -401,6 +421,8 @@ impl SceneConfig {
             release_delay_s,
             audio_gain_db,
             tool_start_position_m: start,
+            shape,
+            flow,
         })
     }
 }
@@ -439,12 +461,27 @@ pub struct EpisodeParams {
     pub audio_gain_db: f64,
     /// The tool point's start position, m.
     pub tool_start_position_m: V3,
+    /// The bottle's shape (absent in JSON: the cylinder).
+    #[serde(default, skip_serializing_if = "BottleShape::is_cylinder")]
+    pub shape: BottleShape,
+    /// The flow law (absent in JSON: constant).
+    #[serde(default, skip_serializing_if = "FlowLaw::is_constant")]
+    pub flow: FlowLaw,
+}
+
+/// The volume of a bottle, litres; the cylinder by its original expression `π r² H · 1000`.
+fn shape_volume_l(shape: &BottleShape, height: f64, radius: f64) -> f64 {
+    match shape {
+        BottleShape::Cylinder => std::f64::consts::PI * radius.powi(2) * height * 1000.0,
+        _ => shape.profile(height, radius).volume_m3() * 1000.0,
+    }
 }
 
 impl EpisodeParams {
-    /// Volume of the bottle (to the brim), litres: `π r² H · 1000`.
+    /// Volume of the bottle (to the brim), litres: `π r² H · 1000` for the cylinder, the
+    /// profile's volume for the other shapes.
     pub fn volume_l(&self) -> f64 {
-        std::f64::consts::PI * self.bottle_radius_m.powi(2) * self.bottle_height_m * 1000.0
+        shape_volume_l(&self.shape, self.bottle_height_m, self.bottle_radius_m)
     }
 
     /// Rise of the level while flowing, fraction per second (`flow_rate / volume`).
@@ -508,6 +545,8 @@ impl EpisodeParams {
             }
         }
         finite3("params.tool_start_position_m", &self.tool_start_position_m)?;
+        cfg.bottle.check(&self.shape)?;
+        cfg.flow.check(&self.flow)?;
         Ok(())
     }
 }

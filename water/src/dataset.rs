@@ -451,13 +451,16 @@ fn write_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), WaterErro
     awm_audio::npy::write_npy_f32(path, shape, data).map_err(|e| io_err(path, e))
 }
 
-/// The status as one word: `success`, `overflow`, `time_limit` or `running`.
+/// The status as one word: `success`, `overflow`, `time_limit`, `second_press`,
+/// `outside_window` (the last two: the `one-press` rule) or `running`.
 pub fn status_name(s: Status) -> &'static str {
     match s {
         Status::Running => "running",
         Status::Success => "success",
         Status::Failed(Failure::Overflow) => "overflow",
         Status::Failed(Failure::TimeLimit) => "time_limit",
+        Status::Failed(Failure::SecondPress) => "second_press",
+        Status::Failed(Failure::OutsideWindow) => "outside_window",
     }
 }
 

@@ -9,6 +9,8 @@
 //! * [`audio`]: the microphone signal, synthesised sample-exactly from the physics' events.
 //! * [`render`]: the camera image (the bottle is opaque: the level cannot be seen).
 //! * [`scene`]: [`Scene`], the three behind one API.
+//! * [`variants`]: bottle shapes, flow laws and the success rule of the scene variants;
+//!   [`presets`]: the named scenes (`default`, `shapes`, `flow`, `hard`).
 //! * [`expert`]: the scripted expert (privileged) and the reactive baseline.
 //! * [`dataset`]: recording demonstrations and the on-disk format (`awm-water-demos`).
 //!
@@ -21,9 +23,11 @@ pub mod error;
 pub mod expert;
 pub use awm_core::geom as math;
 pub mod physics;
+pub mod presets;
 pub mod render;
 pub mod rng;
 pub mod scene;
+pub mod variants;
 
 pub use audio::resonance_hz;
 pub use config::{EpisodeParams, Range, SAMPLE_RATE, SceneConfig};
@@ -32,4 +36,8 @@ pub use expert::{
     ActionFrame, CHUNK_STEP_S, CHUNK_STEPS, Expert, ExpertConfig, Phase, ReleaseRule, Resume,
 };
 pub use physics::{Event, EventKind, Failure, Outcome, Physics, Status, ToolCommand, ToolPose};
+pub use presets::{ScenePreset, scene_preset, scene_presets};
 pub use scene::Scene;
+pub use variants::{
+    BottleShape, BottleVariants, FlowKind, FlowLaw, FlowVariants, Profile, ShapeKind, SuccessRule,
+};

@@ -22,6 +22,7 @@ use serde::Serialize;
 use crate::config::{EpisodeParams, SAMPLE_RATE, SceneConfig};
 use crate::error::WaterError;
 use crate::math::{self, Quat, V3};
+use crate::variants::{LawState, SuccessRule};
 
 /// Off-axis hysteresis of the release condition, m.
 const LATERAL_HYSTERESIS_M: f64 = 0.001;
@@ -80,6 +81,11 @@ pub enum Failure {
     Overflow,
     /// Not decided within the time limit (never filled to the window, or still pressed).
     TimeLimit,
+    /// `one-press` rule: the button was pressed a second time (decided at that press).
+    SecondPress,
+    /// `one-press` rule: the water stopped outside the success window, below it or above it
+    /// without overflowing (decided at that stop; no top-up can follow).
+    OutsideWindow,
 }
 
 /// The episode's state of decision.
@@ -146,10 +152,14 @@ pub(crate) struct LevelTrack {
     n_full: u64,
     /// Spill of closed segments, fraction of the volume.
     spilled_closed: f64,
+    /// A flow law other than the constant one (`None`: the original linear segments).
+    law: Option<LawState>,
+    /// Samples of flow in the closed segments (the head law's clock).
+    open_closed: u64,
 }
 
 impl LevelTrack {
-    pub(crate) fn new(start_level: f64, k_per_sample: f64) -> Self {
+    pub(crate) fn new(start_level: f64, k_per_sample: f64, law: Option<LawState>) -> Self {
         Self {
             k: k_per_sample,
             flowing: false,
@@ -157,6 +167,29 @@ impl LevelTrack {
             seg_level: start_level.clamp(0.0, 1.0),
             n_full: u64::MAX,
             spilled_closed: 0.0,
+            law,
+            open_closed: 0,
+        }
+    }
+
+    /// The rise of the level in the open segment from its start to sample `n` (a varying law).
+    fn rise(law: &LawState, k: f64, seg_n: u64, open_closed: u64, n: u64) -> f64 {
+        let open = n.saturating_sub(seg_n);
+        law.cumulative(k, n.max(seg_n), open_closed + open) - law.cumulative(k, seg_n, open_closed)
+    }
+
+    /// The flow now relative to its nominal rate (1 for the constant flow; 0 when not flowing).
+    pub(crate) fn relative_flow(&self, n: u64) -> f64 {
+        match &self.law {
+            None => 1.0,
+            Some(law) => {
+                let open = if self.flowing {
+                    self.open_closed + n.saturating_sub(self.seg_n)
+                } else {
+                    self.open_closed
+                };
+                law.relative_flow(self.k, n, open)
+            }
         }
     }
 
@@ -173,6 +206,8 @@ impl LevelTrack {
             self.seg_level
         } else if n >= self.n_full {
             1.0
+        } else if let Some(law) = &self.law {
+            (self.seg_level + Self::rise(law, self.k, self.seg_n, self.open_closed, n)).min(1.0)
         } else {
             (self.seg_level + self.k * n.saturating_sub(self.seg_n) as f64).min(1.0)
         }
@@ -180,7 +215,11 @@ impl LevelTrack {
 
     fn open_spill(&self, n: u64) -> f64 {
         if self.flowing && n > self.n_full {
-            (self.seg_level + self.k * (n - self.seg_n) as f64 - 1.0).max(0.0)
+            let rise = match &self.law {
+                Some(law) => Self::rise(law, self.k, self.seg_n, self.open_closed, n),
+                None => self.k * (n - self.seg_n) as f64,
+            };
+            (self.seg_level + rise - 1.0).max(0.0)
         } else {
             0.0
         }
@@ -197,6 +236,11 @@ impl LevelTrack {
         }
         self.flowing = true;
         self.seg_n = n;
+        if let Some(law) = &mut self.law {
+            law.on_start(n);
+            self.n_full = self.first_full(n);
+            return;
+        }
         let need = ((1.0 - self.seg_level) / self.k).ceil();
         self.n_full = if need <= 0.0 {
             n
@@ -207,12 +251,47 @@ impl LevelTrack {
         };
     }
 
+    /// A varying law: the first sample `>= n` at which the open segment (starting at `n`)
+    /// reaches the brim (the rise is non-decreasing: exponential then binary search), or
+    /// `u64::MAX` when it never does (a drained tank).
+    fn first_full(&self, n: u64) -> u64 {
+        let Some(law) = &self.law else {
+            return u64::MAX;
+        };
+        let full = |m: u64| self.seg_level + Self::rise(law, self.k, n, self.open_closed, m) >= 1.0;
+        if full(n) {
+            return n;
+        }
+        let (mut lo, mut step) = (n, 1u64);
+        loop {
+            let hi = n.saturating_add(step);
+            if full(hi) {
+                let mut hi = hi;
+                while hi - lo > 1 {
+                    let mid = lo + (hi - lo) / 2;
+                    if full(mid) {
+                        hi = mid;
+                    } else {
+                        lo = mid;
+                    }
+                }
+                return hi;
+            }
+            lo = hi;
+            if step >= 1 << 40 {
+                return u64::MAX;
+            }
+            step *= 2;
+        }
+    }
+
     pub(crate) fn stop(&mut self, n: u64) {
         if !self.flowing {
             return;
         }
         self.spilled_closed += self.open_spill(n);
         self.seg_level = self.level(n);
+        self.open_closed += n.saturating_sub(self.seg_n);
         self.seg_n = n;
         self.flowing = false;
         self.n_full = u64::MAX;
@@ -269,6 +348,8 @@ pub struct Physics {
     button: Button,
     success_min: f64,
     success_max: f64,
+    rule: SuccessRule,
+    law: Option<LawState>,
     volume_l: f64,
     k_per_sample: f64,
     valve_delay: u64,
@@ -315,6 +396,7 @@ impl Physics {
         };
         let volume_l = params.volume_l();
         let k = params.fill_rate_per_s() / SAMPLE_RATE as f64;
+        let law = LawState::new(&params.flow, SAMPLE_RATE as f64);
         let pose = ToolPose {
             position: params.tool_start_position_m,
             orientation: math::qnormalize(cfg.tool.orientation_xyzw),
@@ -324,6 +406,8 @@ impl Physics {
             button,
             success_min: cfg.success_level.min,
             success_max: cfg.success_level.max,
+            rule: cfg.success_rule,
+            law,
             volume_l,
             k_per_sample: k,
             valve_delay: samples_of(params.valve_delay_s),
@@ -336,7 +420,7 @@ impl Physics {
             windows_open: 0,
             window_id: 0,
             pending: Vec::with_capacity(16),
-            level: LevelTrack::new(params.start_level, k),
+            level: LevelTrack::new(params.start_level, k, law),
             overflow_logged: false,
             events: Vec::with_capacity(64),
             outcome: Outcome {
@@ -527,6 +611,9 @@ impl Physics {
             if self.outcome.status == Status::Running {
                 self.outcome.presses += 1;
                 self.outcome.first_press_s.get_or_insert(seconds_of(m));
+                if self.rule == SuccessRule::OnePress && self.outcome.presses > 1 {
+                    self.decide(m, Status::Failed(Failure::SecondPress));
+                }
             }
             self.window_id = self.window_id.wrapping_add(1);
             self.schedule(Pending {
@@ -565,12 +652,12 @@ impl Physics {
                 self.level.stop(s);
                 self.log(s, EventKind::FlowStop);
                 let level = self.level.level(s);
-                if self.outcome.status == Status::Running
-                    && !self.overflow_logged
-                    && level >= self.success_min
-                    && level <= self.success_max
-                {
-                    self.decide(s, Status::Success);
+                if self.outcome.status == Status::Running && !self.overflow_logged {
+                    if level >= self.success_min && level <= self.success_max {
+                        self.decide(s, Status::Success);
+                    } else if self.rule == SuccessRule::OnePress {
+                        self.decide(s, Status::Failed(Failure::OutsideWindow));
+                    }
                 }
             }
         }
@@ -656,6 +743,17 @@ impl Physics {
         }
     }
 
+    /// The flow now relative to the episode's nominal `flow_rate_l_per_s` (1 for the constant
+    /// flow; the law's value when the valve is closed).
+    pub fn relative_flow(&self) -> f64 {
+        self.level.relative_flow(self.n)
+    }
+
+    /// The success rule of the episode.
+    pub fn success_rule(&self) -> SuccessRule {
+        self.rule
+    }
+
     /// Water is flowing now.
     pub fn flowing(&self) -> bool {
         self.level.flowing()
@@ -702,7 +800,7 @@ impl Physics {
 
     /// A level track at the episode's start, for the audio to replay the events on.
     pub(crate) fn initial_level_track(&self) -> LevelTrack {
-        LevelTrack::new(self.params.start_level, self.k_per_sample)
+        LevelTrack::new(self.params.start_level, self.k_per_sample, self.law)
     }
 }
 

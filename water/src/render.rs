@@ -197,6 +197,63 @@ impl Target<'_> {
     }
 }
 
+impl Target<'_> {
+    /// An upright solid of revolution as `sides`-gon frustums through the profile's points,
+    /// closed by the top disc.
+    fn lathe(
+        &mut self,
+        base: V3,
+        profile: &crate::variants::Profile,
+        sides: usize,
+        wall: Rgb,
+        top: Rgb,
+    ) {
+        let tau = std::f64::consts::TAU;
+        let at = |i: usize, z: f64, r: f64| {
+            let a = tau * i as f64 / sides as f64;
+            [base[0] + r * a.cos(), base[1] + r * a.sin(), base[2] + z]
+        };
+        // No allocation per frame: the profile has at most 4 points.
+        let mut buf = [(0.0, 0.0); 4];
+        let mut len = 0;
+        for (slot, p) in buf.iter_mut().zip(profile.points()) {
+            *slot = p;
+            len += 1;
+        }
+        let pts = &buf[..len];
+        for w in pts.windows(2) {
+            let ((z0, r0), (z1, r1)) = (w[0], w[1]);
+            if z1 <= z0 {
+                continue;
+            }
+            let slope = (r1 - r0) / (z1 - z0);
+            for i in 0..sides {
+                let mid = tau * (i as f64 + 0.5) / sides as f64;
+                let n = math::normalize([mid.cos(), mid.sin(), -slope]);
+                self.quad(
+                    [
+                        at(i, z0, r0),
+                        at(i + 1, z0, r0),
+                        at(i + 1, z1, r1),
+                        at(i, z1, r1),
+                    ],
+                    n,
+                    wall,
+                );
+            }
+        }
+        let (zt, rt) = pts[pts.len() - 1];
+        let top_c = [base[0], base[1], base[2] + zt];
+        for i in 0..sides {
+            self.tri(
+                [top_c, at(i, zt, rt), at(i + 1, zt, rt)],
+                [0.0, 0.0, 1.0],
+                top,
+            );
+        }
+    }
+}
+
 fn box_from_ranges(t: &mut Target<'_>, axes: [V3; 3], lo: [f64; 3], hi: [f64; 3], color: Rgb) {
     // Coordinates along `axes` → centre and half-extents in the base frame.
     let mut center = [0.0; 3];
@@ -356,15 +413,22 @@ impl Renderer {
         let color = if lit { BUTTON_LIT } else { BUTTON_IDLE };
         t.oriented_box(cap_center, baxes, [0.5 * len, r, r], color);
 
-        // Bottle (opaque; the mouth is a dark disc whatever the level).
-        t.prism(
-            d.bottle_base_m,
-            params.bottle_radius_m,
-            params.bottle_height_m,
-            20,
-            BOTTLE,
-            BOTTLE_MOUTH,
-        );
+        // Bottle (opaque; the mouth is a dark disc whatever the level): its outline only.
+        if params.shape.is_cylinder() {
+            t.prism(
+                d.bottle_base_m,
+                params.bottle_radius_m,
+                params.bottle_height_m,
+                20,
+                BOTTLE,
+                BOTTLE_MOUTH,
+            );
+        } else {
+            let profile = params
+                .shape
+                .profile(params.bottle_height_m, params.bottle_radius_m);
+            t.lathe(d.bottle_base_m, &profile, 20, BOTTLE, BOTTLE_MOUTH);
+        }
 
         // Tool: z_tool points from the wrist to the tip.
         let pose = physics.tool_pose();

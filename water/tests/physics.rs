@@ -24,6 +24,8 @@ fn params(cfg: &SceneConfig) -> EpisodeParams {
         release_delay_s: 0.4,
         audio_gain_db: 0.0,
         tool_start_position_m: cfg.tool.start_position_m,
+        shape: Default::default(),
+        flow: Default::default(),
     }
 }
 

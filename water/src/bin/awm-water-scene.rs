@@ -68,6 +68,8 @@ fn status_name(s: Status) -> &'static str {
         Status::Failed(Failure::Overflow) => "overflow",
         // Undecided at the end counts as the time limit (as in `awm eval water`).
         Status::Failed(Failure::TimeLimit) | Status::Running => "time-limit",
+        Status::Failed(Failure::SecondPress) => "second-press",
+        Status::Failed(Failure::OutsideWindow) => "outside-window",
     }
 }
 
