@@ -4,7 +4,8 @@
 //! * [`tick`] / [`stream`]: the body of a control tick (window + frame → pipeline → chunk) and
 //!   of a streamer cycle (chunk → overrun policy → streamer → command, telemetry), shared by
 //! * [`run`]: `awmd`'s real-time threads, SIGHUP reload, and its sensor sources over IPC
-//!   ([`ipc_sensors`]), and
+//!   ([`ipc_sensors`]), and teleop mode's device thread and its handoff to the streamer
+//!   ([`teleop`]), and
 //! * [`sim`]: virtual time — the same loop on a virtual clock against a [`sim::World`],
 //!   deterministic, as fast as the models run.
 //!
@@ -18,4 +19,5 @@ pub mod ipc_sensors;
 pub mod run;
 pub mod sim;
 pub mod stream;
+pub mod teleop;
 pub mod tick;

@@ -7,6 +7,11 @@
 //! [`StreamSide::cycle`] — the same functions the virtual-time driver ([`crate::sim`]) runs.
 //! The loop and the streamer never call `tracing`: they write [`rtlog`] records.
 //!
+//! In teleop mode (`[control] mode = "teleop"`) the `awm-teleop` thread ([`crate::teleop`])
+//! polls the device and the streamer takes its twist as the target
+//! ([`StreamSide::cycle_target`]); the loop keeps sensing but runs no inference (its worker is
+//! not started) and hands over no chunk.
+//!
 //! Signals: SIGTERM / SIGINT stop (zero twists, heartbeat `Stopping`); SIGHUP reloads what is
 //! safe to reload ([`DaemonConfig::check_reload`]) with `RELOADING=1` … `READY=1`.
 
@@ -29,11 +34,14 @@ use awm_onnx::{GraphId, TickError};
 
 pub use crate::stream::{ChunkSlot, MAX_CHUNK};
 
-use crate::config::{ArmSource, AudioInput, CameraInput, ConfigError, DaemonConfig, Trigger};
+use crate::config::{
+    ArmSource, AudioInput, CameraInput, ConfigError, ControlMode, DaemonConfig, Trigger,
+};
 use crate::ipc_sensors::{
     self, AudioFrontStats, CameraSpec, CameraStats, IpcAudioSource, IpcCameraStats, SensorReporter,
 };
 use crate::stream::{ArmPositionCell, ChunkEvent, Mailbox, Outputs, StreamSettings, StreamSide};
+use crate::teleop::{TeleopLink, TeleopSample};
 use crate::tick::{
     Begun, CameraChain, Inference, SensorSpec, TickCore, TickOutcome, TickReport, audio_chain,
     camera_chain,
@@ -153,10 +161,21 @@ pub struct Shared {
     pub incoming: Mailbox<StreamSettings>,
     /// The settings a reload replaced (streamer thread → supervisor, which drops them).
     pub retired: Mailbox<StreamSettings>,
+    /// `control.mode`.
+    pub mode: ControlMode,
+    /// Teleop mode: the device thread's newest state and its counters.
+    pub teleop: Arc<TeleopLink>,
+    /// Teleop mode: streamer cycles that took the device's twist as the target.
+    pub teleop_engaged_cycles: AtomicU64,
+    /// Teleop mode: streamer cycles with a zero target (dead-man released, stale, failed or an
+    /// old state).
+    pub teleop_zero_cycles: AtomicU64,
+    /// Teleop mode: loop ticks whose sensing succeeded (no inference runs on them).
+    pub sensed_ticks: AtomicU64,
 }
 
 impl Shared {
-    fn new() -> Self {
+    fn new(mode: ControlMode) -> Self {
         Self {
             stop: AtomicBool::new(false),
             ticks: AtomicU64::new(0),
@@ -189,6 +208,11 @@ impl Shared {
             chunk: ChunkSlot::new(MAX_CHUNK),
             incoming: Mailbox::new(),
             retired: Mailbox::new(),
+            mode,
+            teleop: Arc::new(TeleopLink::default()),
+            teleop_engaged_cycles: AtomicU64::new(0),
+            teleop_zero_cycles: AtomicU64::new(0),
+            sensed_ticks: AtomicU64::new(0),
         }
     }
 
@@ -352,12 +376,26 @@ pub fn run(cfg: DaemonConfig) -> Result<(), RunError> {
 /// [`run`] with the binary's hooks (log-level reload).
 pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
     let (term, reload) = install_signal_handlers()?;
-    let shared = Arc::new(Shared::new());
+    let shared = Arc::new(Shared::new(cfg.control.mode));
     let notifier = Notifier::from_env().map_err(|e| startup("NOTIFY_SOCKET")(e.to_string()))?;
     if !notifier.is_enabled() {
         tracing::info!("NOTIFY_SOCKET not set: systemd notifications off");
     }
-    tracing::info!(config = %cfg.source.display(), "awmd starting");
+    tracing::info!(config = %cfg.source.display(), mode = %cfg.control.mode, "awmd starting");
+    // Teleop mode: the device is opened first, so that one that cannot be opened fails the
+    // start-up naming it (later failures are reopened by the teleop thread).
+    let teleop_dev = match (&cfg.control.mode, &cfg.teleop) {
+        (ControlMode::Teleop, Some(t)) => Some((
+            t.clone(),
+            crate::teleop::open(t).map_err(|e| startup("teleop device")(e.to_string()))?,
+        )),
+        (ControlMode::Teleop, None) => {
+            return Err(startup("teleop")(
+                "control.mode = \"teleop\" without a [teleop] table".into(),
+            ));
+        }
+        (ControlMode::Policy, _) => None,
+    };
     if cfg.audio.calib.is_none() {
         tracing::info!(
             "no audio.calib configured: normalising with the built-in \
@@ -532,12 +570,26 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
         streamer_loop(&sh, &scfg, str_log_tx, rep_rx, stx);
     })?;
 
-    let threads = Threads {
+    let mut threads = Threads {
         shared: shared.clone(),
         list: vec![loop_thread, streamer_thread, camera_thread, frontend_thread],
         audio: Some(audio_handle),
         loggers: vec![loop_logger, str_logger],
     };
+    if let Some((tcfg, dev)) = teleop_dev {
+        let sh = shared.clone();
+        let link = shared.teleop.clone();
+        match crate::teleop::spawn(tcfg, dev, link, move || sh.stop.load(Ordering::Relaxed)) {
+            Ok(t) => threads.list.push(t),
+            Err(source) => {
+                threads.shutdown();
+                return Err(RunError::Spawn {
+                    name: "awm-teleop",
+                    source,
+                });
+            }
+        }
+    }
 
     // --- start-up: both the loop (pipeline) and the streamer (IPC) must report
     let mut pipeline_ok = None;
@@ -694,12 +746,22 @@ fn reload_config(
 
 fn status_line(s: &Shared, sensors: &str) {
     let t = s.twist();
+    let mode = match s.mode {
+        ControlMode::Policy => String::new(),
+        ControlMode::Teleop => format!(
+            " mode=teleop sensed={} teleop_engaged_cycles={} teleop_zero_cycles={} {}",
+            s.sensed_ticks.load(Ordering::Relaxed),
+            s.teleop_engaged_cycles.load(Ordering::Relaxed),
+            s.teleop_zero_cycles.load(Ordering::Relaxed),
+            s.teleop.stats.status_fields()
+        ),
+    };
     tracing::info!(
         "status: ticks={} ok={} tick_p50={:.2}ms tick_p99={:.2}ms tick_max={:.2}ms missed={} \
          overruns={} skipped_filling={} skipped_stale={} skipped_stale_arm={} skipped_stale_audio={} \
          skipped_bad_audio={} tick_errors={} commands={} \
          late_cycles={} arm_states={} chunks_rejected={} stalls={} stall_max={:.1}ms \
-         stale_chunks={} telemetry={} reloads={} cmd=[{:.4} {:.4} {:.4} | {:.4} {:.4} {:.4}]{}",
+         stale_chunks={} telemetry={} reloads={} cmd=[{:.4} {:.4} {:.4} | {:.4} {:.4} {:.4}]{}{}",
         s.ticks.load(Ordering::Relaxed),
         s.ok_ticks.load(Ordering::Relaxed),
         s.tick_p50_ns.load(Ordering::Relaxed) as f64 / 1e6,
@@ -728,6 +790,7 @@ fn status_line(s: &Shared, sensors: &str) {
         t[3],
         t[4],
         t[5],
+        mode,
         sensors,
     );
 }
@@ -947,17 +1010,26 @@ fn control_loop(
     let lead_ns = (u64::from(cfg.rt.spin_before_deadline_us) * 1000)
         .saturating_add(INFER_LEAD.as_nanos() as u64);
     let on_event = cfg.control.trigger == Trigger::Audio;
+    // Teleop mode: no inference worker; a staged tick is taken straight back (sensing only).
+    let teleop = cfg.control.mode == ControlMode::Teleop;
     std::thread::scope(|scope| {
-        let worker = std::thread::Builder::new()
-            .name("awm-infer".into())
-            .spawn_scoped(scope, move || {
-                let rep = apply_rt(&wrt);
-                tracing::info!(rt = %rep.to_string().replace('\n', "; "), "RT settings of the inference worker");
-                inference_worker(sh, period_ns, lead_ns, on_event, staged, done);
-            });
-        if let Err(e) = worker {
-            let _ = started.send(Err(format!("spawning thread awm-infer: {e}")));
-            return;
+        if !teleop {
+            let worker = std::thread::Builder::new()
+                .name("awm-infer".into())
+                .spawn_scoped(scope, move || {
+                    let rep = apply_rt(&wrt);
+                    tracing::info!(rt = %rep.to_string().replace('\n', "; "), "RT settings of the inference worker");
+                    inference_worker(sh, period_ns, lead_ns, on_event, staged, done);
+                });
+            if let Err(e) = worker {
+                let _ = started.send(Err(format!("spawning thread awm-infer: {e}")));
+                return;
+            }
+        } else {
+            drop((staged, done));
+            tracing::info!(
+                "teleop mode: the loop senses, no inference runs, no chunk is handed over"
+            );
         }
         sh.warmed.store(true, Ordering::Release);
         let _ = started.send(Ok((d.h, d.a)));
@@ -1078,6 +1150,12 @@ fn control_loop(
                 Begun::Skipped(r) => {
                     account(&r, &mut log);
                     reports.push(r);
+                }
+                Begun::Staged(inf) if teleop => {
+                    // The sensors delivered; nothing runs on them in teleop mode.
+                    sh.window_full.store(true, Ordering::Release);
+                    sh.sensed_ticks.fetch_add(1, Ordering::Relaxed);
+                    core.restore(inf);
                 }
                 Begun::Staged(inf) => {
                     if let Err(rtrb::PushError::Full(inf)) = to_worker.push(inf) {
@@ -1228,6 +1306,10 @@ fn streamer_loop(
         *hb_seq += 1;
     };
     let stopwatch = MonotonicClock;
+    let teleop = cfg.control.mode == ControlMode::Teleop;
+    let teleop_max_age_ns = cfg.teleop.as_ref().map_or(0, |t| t.max_age_ms * 1_000_000);
+    // The newest teleop state read (kept when a read meets a write on every retry).
+    let mut teleop_state: Option<TeleopSample> = None;
     awm_core::c_alloc::watch_this_thread(WATCH_STREAMER);
     while !sh.stop.load(Ordering::Relaxed) {
         let wake = periodic.wait();
@@ -1272,17 +1354,34 @@ fn streamer_loop(
             }
         }
         let now = MonotonicClock::now();
-        let out = side.cycle(
-            now,
-            &sh.chunk,
-            &mut reports,
-            &stopwatch,
-            &mut IpcOut {
-                sh,
-                ports: &ports,
-                log: &mut log,
-            },
-        );
+        let mut ipc_out = IpcOut {
+            sh,
+            ports: &ports,
+            log: &mut log,
+        };
+        let out = if teleop {
+            // The device's twist when the dead-man is held and the state is fresh; else zero
+            // (ruckig brings the arm to rest). The chunk slot is never read.
+            if let Some(s) = sh.teleop.cell.read() {
+                teleop_state = Some(s);
+            }
+            let target = teleop_state.and_then(|s| s.target(now, teleop_max_age_ns));
+            let counter = if target.is_some() {
+                &sh.teleop_engaged_cycles
+            } else {
+                &sh.teleop_zero_cycles
+            };
+            counter.fetch_add(1, Ordering::Relaxed);
+            side.cycle_target(
+                now,
+                target.unwrap_or([0.0; 6]),
+                &mut reports,
+                &stopwatch,
+                &mut ipc_out,
+            )
+        } else {
+            side.cycle(now, &sh.chunk, &mut reports, &stopwatch, &mut ipc_out)
+        };
         if let ChunkEvent::Rejected(m, _) = out.chunk {
             sh.chunks_rejected.fetch_add(1, Ordering::Relaxed);
             log.push(Record::new(

@@ -354,15 +354,7 @@ impl StreamCore {
             .settings
             .streamer
             .cycle_scaled(now, &self.feedback, scale);
-        let cmd = TwistCommand::new(
-            now,
-            self.seq,
-            self.frame,
-            tw.linear.map(f64::from),
-            tw.angular.map(f64::from),
-        );
-        self.seq += 1;
-        self.stats.commands += 1;
+        let cmd = self.command(now, tw);
         CycleOut {
             cmd,
             twist: tw,
@@ -372,6 +364,43 @@ impl StreamCore {
             stall,
             recovering: self.resumed_at.is_some(),
         }
+    }
+
+    /// One streamer cycle of teleop mode at `now`: `target` (policy frame, m/s and rad/s; zero
+    /// to stop) through `Streamer::cycle_target`, with the same stall handling; no chunk is read
+    /// or used. Allocation-free.
+    pub fn cycle_target(&mut self, now: Timestamp, target: [f64; 6]) -> CycleOut {
+        let stall = self.detect_stall(now);
+        // No plan to wait for in teleop mode: the arm moves again on the next target, from rest.
+        self.resumed_at = None;
+        let tw = self
+            .settings
+            .streamer
+            .cycle_target(now, &self.feedback, target);
+        let cmd = self.command(now, tw);
+        CycleOut {
+            cmd,
+            twist: tw,
+            late: false,
+            scale: 1.0,
+            chunk: ChunkEvent::None,
+            stall,
+            recovering: false,
+        }
+    }
+
+    /// The command of twist `tw` at `now`, numbered.
+    fn command(&mut self, now: Timestamp, tw: Twist<f32>) -> TwistCommand {
+        let cmd = TwistCommand::new(
+            now,
+            self.seq,
+            self.frame,
+            tw.linear.map(f64::from),
+            tw.angular.map(f64::from),
+        );
+        self.seq += 1;
+        self.stats.commands += 1;
+        cmd
     }
 
     /// Checks the gap since the previous cycle; after a stall, drops the plan and the motion
@@ -549,8 +578,33 @@ impl StreamSide {
         stopwatch: &dyn Clock,
         out: &mut O,
     ) -> CycleOut {
+        self.cycle_with(reports, stopwatch, out, |core| core.cycle(now, slot))
+    }
+
+    /// Teleop mode's cycle: [`StreamCore::cycle_target`] in place of [`StreamCore::cycle`],
+    /// then the twist and the telemetry as in [`cycle`](Self::cycle). Allocation-free.
+    pub fn cycle_target<O: Outputs + ?Sized>(
+        &mut self,
+        now: Timestamp,
+        target: [f64; 6],
+        reports: &mut Consumer<TickReport>,
+        stopwatch: &dyn Clock,
+        out: &mut O,
+    ) -> CycleOut {
+        self.cycle_with(reports, stopwatch, out, |core| {
+            core.cycle_target(now, target)
+        })
+    }
+
+    fn cycle_with<O: Outputs + ?Sized>(
+        &mut self,
+        reports: &mut Consumer<TickReport>,
+        stopwatch: &dyn Clock,
+        out: &mut O,
+        run: impl FnOnce(&mut StreamCore) -> CycleOut,
+    ) -> CycleOut {
         let t0 = stopwatch.now();
-        let c = self.core.cycle(now, slot);
+        let c = run(&mut self.core);
         let t1 = stopwatch.now();
         out.twist(&c.cmd);
         let t2 = stopwatch.now();
@@ -656,6 +710,34 @@ mod tests {
         let s = core.stats();
         assert_eq!((s.stalls, s.stale_chunks), (1, 1));
         assert_eq!(s.max_gap_ns, 2_000 * MS);
+    }
+
+    #[test]
+    fn teleop_cycles_ignore_the_chunk_slot_and_stop_on_a_zero_target() {
+        let cfg = DaemonConfig::embedded_default().unwrap();
+        let mut core = StreamCore::new(&cfg).unwrap();
+        let slot = ChunkSlot::new(MAX_CHUNK);
+        slot.write(&chunk(core.steps, 0.2), Timestamp(0), Timestamp(0));
+        let mut t = 1_000 * MS;
+        let mut last = None;
+        for _ in 0..40 {
+            last = Some(core.cycle_target(Timestamp(t), [0.0, 0.03, 0.0, 0.0, 0.0, 0.0]));
+            t += 25 * MS;
+        }
+        let moving = last.unwrap();
+        assert!((moving.twist.linear[1] - 0.03).abs() < 1e-6, "{moving:?}");
+        assert_eq!(moving.chunk, ChunkEvent::None);
+        assert_eq!(core.stats().chunks_accepted, 0);
+        let mut n = 0;
+        while speed(&core.cycle_target(Timestamp(t), [0.0; 6])) > 0.0 {
+            t += 25 * MS;
+            n += 1;
+            assert!(n < 40, "not at rest after 1 s");
+        }
+        // A stall restarts from rest, without waiting for a plan.
+        let c = core.cycle_target(Timestamp(t + 2_000 * MS), [0.0, 0.03, 0.0, 0.0, 0.0, 0.0]);
+        assert!(c.stall.is_some() && !c.recovering);
+        assert!(speed(&c) > 0.0 && speed(&c) < 0.03);
     }
 
     #[test]
