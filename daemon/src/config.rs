@@ -1683,7 +1683,7 @@ mod tests {
         let e = err(with_mode("remote", ""));
         assert!(e.contains("t.toml") && e.contains("remote"), "{e}");
         for (table, field) in [
-            (format!("{spnav}"), ""),
+            (spnav.to_string(), ""),
             ("[teleop]\ndevice = \"spacenav\"\nmax_age_ms = 5\n".into(), "`teleop.max_age_ms`"),
             ("[teleop]\ndevice = \"spacenav\"\npoll_ms = 0\n".into(), "`teleop.poll_ms`"),
             (
