@@ -60,8 +60,8 @@ pub fn scene_presets() -> Vec<ScenePreset> {
         ScenePreset {
             name: "flow",
             summary: "cylinder; flow drawn from head (q0 sqrt(head), head drop 0.3-0.7 per \
-                      bottle) / pulsing (depth 0.2-0.5, 0.4-1.5 Hz) / step (x0.5-2.0 at \
-                      0.5-4.0 s after the first flow); window rule [0.90, 1.00]",
+                      bottle) / pulsing (depth 0.4-0.7, 0.6-1.2 Hz) / step (x0.4-2.5 at \
+                      1-8 s after the first flow); window rule [0.90, 1.00]",
             config: flow(),
         },
         ScenePreset {

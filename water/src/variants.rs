@@ -424,10 +424,12 @@ impl Default for FlowVariants {
         FlowVariants {
             laws: vec![FlowKind::Constant],
             head_drop: Range::new(0.3, 0.7),
-            pulse_depth: Range::new(0.2, 0.5),
-            pulse_hz: Range::new(0.4, 1.5),
-            step_after_s: Range::new(0.5, 4.0),
-            step_factor: Range::new(0.5, 2.0),
+            // A period of 0.8 – 1.7 s, comparable with the release delay plus the retract
+            // (~0.55 s): the flow during the delay is not the flow heard before the release.
+            pulse_depth: Range::new(0.4, 0.7),
+            pulse_hz: Range::new(0.6, 1.2),
+            step_after_s: Range::new(1.0, 8.0),
+            step_factor: Range::new(0.4, 2.5),
         }
     }
 }

@@ -302,12 +302,12 @@ fn overflow_is_at_the_exact_sample_for_a_varying_flow() {
     for law in [
         FlowLaw::Head { head_drop: 0.6 },
         FlowLaw::Pulsing {
-            depth: 0.4,
+            depth: 0.5,
             freq_hz: 0.9,
             phase_rad: 2.0,
         },
         FlowLaw::Step {
-            after_s: 0.5,
+            after_s: 1.5,
             factor: 0.6,
         },
     ] {
@@ -607,7 +607,7 @@ fn the_shaped_audio_with_a_varying_flow_does_not_allocate() {
         (
             FLASK,
             FlowLaw::Pulsing {
-                depth: 0.3,
+                depth: 0.5,
                 freq_hz: 1.0,
                 phase_rad: 0.0,
             },
@@ -615,7 +615,7 @@ fn the_shaped_audio_with_a_varying_flow_does_not_allocate() {
         (
             SHOULDERED,
             FlowLaw::Step {
-                after_s: 0.5,
+                after_s: 1.0,
                 factor: 1.5,
             },
         ),
