@@ -11,8 +11,8 @@ use anyhow::{Context, Result, bail};
 use awm_daemon::config::{DaemonConfig, workspace_root};
 use awm_daemon::sim::{VirtualOptions, VirtualRunner};
 use awm_onnx::EngineKind;
-use awm_tasks::water::{WaterWorld, WaterWorldOptions};
-use awm_water::{ExpertConfig, Failure, Scene, SceneConfig, Status};
+use awm_tasks::water::{ArmLag, LatencyModel, WaterWorld, WaterWorldOptions};
+use awm_water::{ExpertConfig, Failure, Scene, SceneConfig, Status, scene_presets};
 
 use crate::eval_report::{self, Lines, LoopCounts, Results, Summary, Trial};
 use crate::record::{RecordingWorld, scene_json, trial_dir};
@@ -28,9 +28,234 @@ pub const DEFAULT_SEED: u64 = 10_000;
 const WATER_MODELS: &str = "onnx/models/water";
 const BASELINE_MODELS: &str = "onnx/models/water-baseline";
 const FALLBACK_MODELS: &str = "onnx/models/realtime";
+/// The models trained for `--scene hard` and their no-lookahead twin.
+const HARD_MODELS: &str = "onnx/models/water-hard";
+const HARD_BASELINE_MODELS: &str = "onnx/models/water-hard-baseline";
+
+/// A scene of `--scene`: awm-water's scene preset with the delays the evaluation adds and the
+/// models trained for it.
+pub(crate) struct EvalScene {
+    pub(crate) preset: awm_water::ScenePreset,
+    /// The arm's twist response (`None`: a perfect arm).
+    pub(crate) arm_lag: Option<ArmLag>,
+    /// The measured inference latency drawn per model tick (`None`: the configuration's
+    /// `virtual.tick_work_ms`, fixed).
+    pub(crate) latency: Option<&'static str>,
+    /// Default model folders: the lookahead policy and the baseline (workspace-relative).
+    pub(crate) models: &'static str,
+    pub(crate) baseline_models: &'static str,
+}
+
+/// Every `--scene`: awm-water's presets; `hard` adds the Gen3 arm lag and tract's measured
+/// latency, and has its own models.
+pub(crate) fn eval_scenes() -> Vec<EvalScene> {
+    scene_presets()
+        .into_iter()
+        .map(|preset| {
+            let hard = preset.name == "hard";
+            EvalScene {
+                preset,
+                arm_lag: hard.then_some(ArmLag::GEN3_ASSUMED),
+                latency: hard.then_some("tract"),
+                models: if hard { HARD_MODELS } else { WATER_MODELS },
+                baseline_models: if hard {
+                    HARD_BASELINE_MODELS
+                } else {
+                    BASELINE_MODELS
+                },
+            }
+        })
+        .collect()
+}
+
+/// The `--scene` named `name`, or an error naming the known ones.
+pub(crate) fn eval_scene(name: &str) -> Result<EvalScene> {
+    let mut all = eval_scenes();
+    match all.iter().position(|s| s.preset.name == name) {
+        Some(i) => Ok(all.swap_remove(i)),
+        None => bail!(
+            "--scene {name:?}: no such scene (known: {})",
+            all.iter()
+                .map(|s| s.preset.name)
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    }
+}
+
+/// The delays of a trial: the scene's, or `--arm-lag-ms` / `--latency`.
+pub(crate) struct Delays {
+    pub(crate) arm_lag: Option<ArmLag>,
+    pub(crate) latency: LatencyModel,
+    /// How the latency was chosen (`config`, `fixed:MS`, a measured name).
+    pub(crate) latency_source: String,
+}
+
+impl Delays {
+    /// The delays of `scene` under `args`' overrides; `tick_work` is the configuration's.
+    pub(crate) fn new(args: &WaterArgs, scene: &EvalScene, tick_work: Duration) -> Result<Self> {
+        let arm_lag = match args.arm_lag_ms.as_deref() {
+            None => scene.arm_lag,
+            Some(s) => parse_arm_lag(s)?,
+        };
+        let (latency, latency_source) = match (args.latency.as_deref(), scene.latency) {
+            (Some(s), _) => (parse_latency(s)?, s.to_string()),
+            (None, Some(name)) => (
+                LatencyModel::measured(name).with_context(|| format!("--scene {}", args.scene))?,
+                name.to_string(),
+            ),
+            (None, None) => (LatencyModel::Fixed(tick_work), "config".to_string()),
+        };
+        Ok(Self {
+            arm_lag,
+            latency,
+            latency_source,
+        })
+    }
+
+    /// The JSON fields `arm_lag` and `latency`.
+    pub(crate) fn json(&self) -> Value {
+        json!({
+            "arm_lag": self.arm_lag.map(|l| json!({
+                "model": "first order plus dead time (assumed Gen3 twist response unless overridden)",
+                "dead_time_ms": l.dead_time.as_secs_f64() * 1e3,
+                "tau_ms": l.tau.as_secs_f64() * 1e3,
+            })),
+            "latency": {
+                "source": self.latency_source,
+                "kind": match self.latency {
+                    LatencyModel::Fixed(_) => "fixed",
+                    LatencyModel::Empirical { .. } => "empirical",
+                },
+                "samples": match &self.latency {
+                    LatencyModel::Fixed(_) => 1,
+                    LatencyModel::Empirical { samples_ns } => samples_ns.len(),
+                },
+                "mean_ms": self.latency.mean_ns() * 1e-6,
+                "p50_ms": self.latency.quantile_ns(0.5) as f64 * 1e-6,
+                "p99_ms": self.latency.quantile_ns(0.99) as f64 * 1e-6,
+            },
+        })
+    }
+
+    /// One line: `arm lag 40 ms dead time + 50 ms time constant; latency tract (...)`.
+    pub(crate) fn describe(&self) -> String {
+        let lag = match self.arm_lag {
+            None => "perfect arm".to_string(),
+            Some(l) => format!(
+                "arm lag {:.0} ms dead time + {:.0} ms time constant",
+                l.dead_time.as_secs_f64() * 1e3,
+                l.tau.as_secs_f64() * 1e3
+            ),
+        };
+        let lat = match &self.latency {
+            LatencyModel::Fixed(d) => format!("tick work fixed {:.1} ms", d.as_secs_f64() * 1e3),
+            LatencyModel::Empirical { samples_ns } => format!(
+                "tick work drawn from {} ({} samples: mean {:.1} ms, median {:.1} ms, p99 {:.1} ms)",
+                self.latency_source,
+                samples_ns.len(),
+                self.latency.mean_ns() * 1e-6,
+                self.latency.quantile_ns(0.5) as f64 * 1e-6,
+                self.latency.quantile_ns(0.99) as f64 * 1e-6
+            ),
+        };
+        format!("{lag}; {lat}")
+    }
+}
+
+/// `--arm-lag-ms D,TAU` (ms each), or `none`/`off`.
+fn parse_arm_lag(s: &str) -> Result<Option<ArmLag>> {
+    if matches!(s, "none" | "off") {
+        return Ok(None);
+    }
+    let ms = |v: &str| -> Result<Duration> {
+        let x: f64 = v
+            .trim()
+            .parse()
+            .with_context(|| format!("--arm-lag-ms {s}: {v:?} is not a number of ms"))?;
+        if !(x.is_finite() && (0.0..=1000.0).contains(&x)) {
+            bail!("--arm-lag-ms {s}: {x} ms must be in [0, 1000]");
+        }
+        Ok(Duration::from_secs_f64(x * 1e-3))
+    };
+    let Some((d, tau)) = s.split_once(',') else {
+        bail!("--arm-lag-ms {s}: expected D,TAU (dead time and time constant, ms), or none");
+    };
+    let lag = ArmLag {
+        dead_time: ms(d)?,
+        tau: ms(tau)?,
+    };
+    lag.validate()
+        .with_context(|| format!("--arm-lag-ms {s}"))?;
+    Ok(Some(lag))
+}
+
+/// `--latency fixed:MS` or the name of a measured distribution (`tract`).
+fn parse_latency(s: &str) -> Result<LatencyModel> {
+    if let Some(v) = s.strip_prefix("fixed:") {
+        let x: f64 = v
+            .parse()
+            .with_context(|| format!("--latency {s}: {v:?} is not a number of ms"))?;
+        if !(x.is_finite() && (0.0..=10_000.0).contains(&x)) {
+            bail!("--latency {s}: {x} ms must be in [0, 10000]");
+        }
+        return Ok(LatencyModel::Fixed(Duration::from_secs_f64(x * 1e-3)));
+    }
+    LatencyModel::measured(s).with_context(|| format!("--latency {s} (or fixed:MS)"))
+}
+
+/// `--list-scenes`: each scene's name, summary, ranges, delays and models.
+fn list_scenes(args: &WaterArgs, tick_work: Duration) -> Result<()> {
+    let base = serde_json::to_value(SceneConfig::default())?;
+    for s in eval_scenes() {
+        println!("{}: {}", s.preset.name, s.preset.summary);
+        let v = serde_json::to_value(&s.preset.config)?;
+        if let Some(Value::Object(r)) = v.get("ranges") {
+            let parts: Vec<String> = r
+                .iter()
+                .map(|(k, v)| format!("{k} {}", fmt_range(v)))
+                .collect();
+            println!("  ranges: {}", parts.join(", "));
+        }
+        if let (Value::Object(cfg), Value::Object(def)) = (&v, &base) {
+            let other: Vec<String> = cfg
+                .iter()
+                .filter(|(k, v)| *k != "ranges" && def.get(*k) != Some(*v))
+                .map(|(k, v)| format!("{k} {v}"))
+                .collect();
+            if !other.is_empty() {
+                println!("  differs from default in: {}", other.join(", "));
+            }
+        }
+        let scene_args = WaterArgs {
+            scene: s.preset.name.to_string(),
+            arm_lag_ms: None,
+            latency: None,
+            ..args.clone()
+        };
+        println!(
+            "  delays: {}",
+            Delays::new(&scene_args, &s, tick_work)?.describe()
+        );
+        println!("  models: {} (--baseline: {})", s.models, s.baseline_models);
+    }
+    Ok(())
+}
+
+/// A range `{min, max}` as `min..max` (or the value when fixed), anything else as JSON.
+fn fmt_range(v: &Value) -> String {
+    match (
+        v.get("min").and_then(Value::as_f64),
+        v.get("max").and_then(Value::as_f64),
+    ) {
+        (Some(a), Some(b)) if a == b => format!("{a}"),
+        (Some(a), Some(b)) => format!("{a}..{b}"),
+        _ => v.to_string(),
+    }
+}
 
 /// `awm eval water` options.
-#[derive(clap::Args, Debug)]
+#[derive(clap::Args, Debug, Clone)]
 pub struct WaterArgs {
     /// Number of trials.
     #[arg(long, default_value_t = 30)]
@@ -97,6 +322,29 @@ pub struct WaterArgs {
     /// a fixed level could reach, at best
     #[arg(long, value_name = "LEVEL", requires = "expert")]
     pub expert_react: Option<f64>,
+    /// The scene preset (--list-scenes prints them): awm-water's scene variants with the
+    /// delays the evaluation adds. `default` is today's scene with no delays; `hard` adds the
+    /// arm lag and the measured inference latency of tract, and its default models are
+    /// onnx/models/water-hard (--baseline: onnx/models/water-hard-baseline)
+    #[arg(long, default_value = "default", value_name = "NAME")]
+    pub scene: String,
+    /// Print every --scene with its summary, ranges, delays and default models, and exit
+    #[arg(long)]
+    pub list_scenes: bool,
+    /// The arm's twist response, overriding the scene's: dead time and first-order time
+    /// constant, ms (`40,50`), or `none` (a perfect arm). Virtual time only
+    #[arg(long, value_name = "D,TAU")]
+    pub arm_lag_ms: Option<String>,
+    /// The simulated inference latency of each model tick, overriding the scene's: `fixed:MS`
+    /// or a measured distribution drawn per tick (`tract`: tasks/data/latency-tract.json).
+    /// Virtual time only
+    #[arg(long, value_name = "fixed:MS|NAME")]
+    pub latency: Option<String>,
+    /// Write the measured work of every tick that ran the models (the sense, vision,
+    /// inference, plan and other stages of its telemetry, wall clock) to FILE as a latency
+    /// file (the format of tasks/data/latency-*.json; how it was measured goes with it)
+    #[arg(long, value_name = "FILE", hide = true)]
+    pub latency_out: Option<PathBuf>,
 }
 
 /// A path as given if it exists, else under the workspace root.
@@ -110,13 +358,26 @@ fn locate(p: &Path) -> PathBuf {
 }
 
 pub(crate) fn model_dir(args: &WaterArgs) -> Result<PathBuf> {
+    let scene = eval_scene(&args.scene)?;
     let dir = match (&args.models, args.baseline) {
         (Some(m), _) => locate(m),
         (None, true) => {
-            let d = workspace_root().join(BASELINE_MODELS);
+            let d = workspace_root().join(scene.baseline_models);
             if !d.is_dir() {
                 bail!(
-                    "--baseline: the baseline models {} do not exist (train them: onnx/python/train_water.py), or name a folder with --models",
+                    "--baseline: the baseline models {} of --scene {} do not exist (train them: onnx/python/train_water.py), or name a folder with --models",
+                    d.display(),
+                    args.scene
+                );
+            }
+            d
+        }
+        (None, false) if scene.models != WATER_MODELS => {
+            let d = workspace_root().join(scene.models);
+            if !d.is_dir() {
+                bail!(
+                    "--scene {}: its models {} do not exist (train them: onnx/python/train_water.py), or name a folder with --models",
+                    args.scene,
                     d.display()
                 );
             }
@@ -177,14 +438,17 @@ pub(crate) fn status_name(s: Status) -> &'static str {
     match s {
         Status::Success => "success",
         Status::Failed(Failure::Overflow) => "overflow",
+        // The one-press rule's failures (`--scene` presets with it, e.g. `hard`).
+        Status::Failed(Failure::SecondPress) => "second-press",
+        Status::Failed(Failure::OutsideWindow) => "outside-window",
         // Undecided at the end of the run counts as the time limit.
         Status::Failed(Failure::TimeLimit) | Status::Running => "time-limit",
     }
 }
 
-/// The scene configuration of `args` (`--time-limit`).
+/// The scene configuration of `args` (`--scene`, `--time-limit`).
 pub(crate) fn scene_config(args: &WaterArgs) -> Result<SceneConfig> {
-    let mut scene_cfg = SceneConfig::default();
+    let mut scene_cfg = eval_scene(&args.scene)?.preset.config;
     if let Some(t) = args.time_limit {
         if !(t.is_finite() && t > 0.0 && t <= 3600.0) {
             bail!("--time-limit {t}: must be in (0, 3600] seconds");
@@ -208,6 +472,7 @@ pub(crate) fn trial_seeds(args: &WaterArgs) -> Result<Vec<u64>> {
 
 /// Runs `awm eval water`.
 pub fn run(args: WaterArgs) -> Result<()> {
+    let scene = eval_scene(&args.scene)?;
     if args.real_time {
         if args.relabel.is_some() {
             bail!("--relabel: virtual time only (not with --real-time)");
@@ -215,14 +480,27 @@ pub fn run(args: WaterArgs) -> Result<()> {
         if args.expert {
             bail!("--expert: virtual time only (not with --real-time)");
         }
+        if args.scene != "default" || args.arm_lag_ms.is_some() || args.latency.is_some() {
+            bail!(
+                "--scene, --arm-lag-ms, --latency: virtual time only (not with --real-time, whose scene process runs the default scene and whose delays are real)"
+            );
+        }
+        if args.latency_out.is_some() {
+            bail!("--latency-out: virtual time only (not with --real-time)");
+        }
         return crate::eval_rt::run(&args);
     }
     let wall0 = Instant::now();
-    let dir = model_dir(&args)?;
     let mut cfg = match &args.config {
         Some(p) => DaemonConfig::load(p)?,
         None => DaemonConfig::embedded_default()?,
     };
+    let tick_work = Duration::from_secs_f64(cfg.virtual_time.tick_work_ms * 1e-3);
+    if args.list_scenes {
+        return list_scenes(&args, tick_work);
+    }
+    let delays = Delays::new(&args, &scene, tick_work)?;
+    let dir = model_dir(&args)?;
     cfg.pipeline.model_dir = dir.clone();
     if args.record.is_some() {
         // A recording keeps predicted spectrograms, which only the decoder makes; the commands
@@ -246,7 +524,9 @@ pub fn run(args: WaterArgs) -> Result<()> {
     let wopts = WaterWorldOptions {
         camera_size: (side, side),
         camera_period: Duration::from_millis(cfg.control.period_ms),
-        tick_work: Duration::from_secs_f64(cfg.virtual_time.tick_work_ms * 1e-3),
+        latency: delays.latency.clone(),
+        seed: 0,
+        arm_lag: delays.arm_lag,
         expert_chunks: match (args.expert, args.expert_react) {
             (false, _) => None,
             (true, Some(l)) if l.is_finite() && l > 0.0 && l <= 1.0 => {
@@ -276,6 +556,7 @@ pub fn run(args: WaterArgs) -> Result<()> {
         record: args.record.as_deref().map(|d| (d, args.record_every)),
         relabel: args.relabel.as_deref(),
         demo: crate::relabel::demo_config(&scene_cfg, side as usize),
+        measure: args.latency_out.is_some(),
     };
     if let Some(root) = &args.relabel {
         std::fs::create_dir_all(root).with_context(|| format!("creating {}", root.display()))?;
@@ -287,6 +568,7 @@ pub fn run(args: WaterArgs) -> Result<()> {
         }
     }
     let mut relabelled = Vec::new();
+    let mut measured_ns: Vec<u64> = Vec::new();
     let mut results = Results::new(if args.json {
         Lines::Quiet
     } else {
@@ -342,6 +624,7 @@ pub fn run(args: WaterArgs) -> Result<()> {
             while let Some(mut t) = pending.remove(&results.len()) {
                 let i = results.len();
                 relabelled.extend(t.relabelled.take());
+                measured_ns.append(&mut t.measured_ns);
                 results.add(&mut out, i, seeds[i], t)?;
             }
         }
@@ -364,7 +647,19 @@ pub fn run(args: WaterArgs) -> Result<()> {
         awm_water::dataset::write_index(root, &trial.demo, args.seed, &relabelled, source)
             .with_context(|| format!("writing {}/dataset.json", root.display()))?;
     }
+    if let Some(path) = &args.latency_out {
+        write_latency(path, &args, &cfg, &dir, &measured_ns)?;
+    }
     let wall = wall0.elapsed().as_secs_f64();
+    let mut extra = json!({
+        "expert": args.expert,
+        "expert_react": args.expert_react,
+        "engine": cfg.pipeline.engine.engine.name(),
+        "scene": args.scene,
+    });
+    if let (Value::Object(dst), Value::Object(src)) = (&mut extra, delays.json()) {
+        dst.extend(src);
+    }
     let summary = Summary {
         args: &args,
         models: &dir,
@@ -372,11 +667,7 @@ pub fn run(args: WaterArgs) -> Result<()> {
         time_limit_s: scene_cfg.time_limit_s,
         jobs,
         camera_size: side,
-        extra: json!({
-            "expert": args.expert,
-            "expert_react": args.expert_react,
-            "engine": cfg.pipeline.engine.engine.name(),
-        }),
+        extra,
         wall_note: format!("model load {load_s:.1} s; {jobs} jobs"),
     };
     results.finish(&mut out, wall, summary)
@@ -393,6 +684,8 @@ struct TrialSetup<'a> {
     /// `--relabel DIR`, and how its episodes are described.
     relabel: Option<&'a Path>,
     demo: awm_water::dataset::DemoConfig,
+    /// `--latency-out`: keep each model tick's measured work.
+    measure: bool,
 }
 
 impl TrialSetup<'_> {
@@ -401,7 +694,13 @@ impl TrialSetup<'_> {
         let scene =
             Scene::new(self.scene, seed).with_context(|| format!("scene of seed {seed}"))?;
         let fill_rate = scene.params().fill_rate_per_s();
-        let world = WaterWorld::new(scene, self.world)?;
+        let world = WaterWorld::new(
+            scene,
+            WaterWorldOptions {
+                seed,
+                ..self.world.clone()
+            },
+        )?;
         let opts = VirtualOptions {
             seed: Some(seed),
             ..VirtualOptions::ticks(self.ticks)
@@ -457,9 +756,82 @@ impl TrialSetup<'_> {
             missed: report.missed,
             commands: &report.commands,
         };
-        Ok(Trial {
+        let mut t = Trial {
             relabelled,
             ..eval_report::trial(&scene, &counts)
-        })
+        };
+        // The simulated work of the model ticks (the latency model's draws).
+        let work_ms: Vec<f64> = report
+            .ticks
+            .iter()
+            .filter(|t| t.outcome.ran_pipeline())
+            .map(|t| t.end.0.saturating_sub(t.deadline.0) as f64 * 1e-6)
+            .collect();
+        t.json["tick_work_mean_ms"] =
+            json!(work_ms.iter().sum::<f64>() / work_ms.len().max(1) as f64);
+        t.json["tick_work_max_ms"] = json!(work_ms.iter().copied().fold(0.0, f64::max));
+        if self.measure {
+            // Each model tick's measured work (wall clock): what the real loop spends between
+            // its deadline and the chunk's handoff; the audio front end runs on its own thread
+            // in real time, the streamer's stages are not the tick's.
+            use awm_ipc::stage;
+            t.measured_ns = report
+                .telemetry
+                .iter()
+                .filter(|m| m.outcome == 0)
+                .map(|m| {
+                    [
+                        stage::SENSE,
+                        stage::VISION,
+                        stage::INFER,
+                        stage::PLAN,
+                        stage::OTHER,
+                    ]
+                    .iter()
+                    .map(|&i| m.stage_ns[i])
+                    .sum()
+                })
+                .collect();
+        }
+        Ok(t)
     }
+}
+
+/// `--latency-out FILE`: the measured work of the model ticks as a latency file.
+fn write_latency(
+    path: &Path,
+    args: &WaterArgs,
+    cfg: &DaemonConfig,
+    models: &Path,
+    samples_ns: &[u64],
+) -> Result<()> {
+    if samples_ns.is_empty() {
+        bail!("--latency-out: no tick ran the models");
+    }
+    let m = LatencyModel::Empirical {
+        samples_ns: samples_ns.to_vec(),
+    };
+    let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
+    // The machine's load when the run ended (other processes lengthen the wall-clock work).
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    let v = json!({
+        "format": "awm-latency",
+        "version": 1,
+        "engine": cfg.pipeline.engine.engine.name(),
+        "what": "wall-clock work of every tick that ran the models (telemetry stages sense + vision + infer + plan + other; not the audio front end, which has its own thread in real time, nor the streamer's stages), from awm eval water in virtual time",
+        "command": std::env::args().collect::<Vec<_>>(),
+        "models": models.display().to_string(),
+        "trials": args.trials,
+        "seed": args.seed,
+        "cpus": cpus,
+        "loadavg_at_end": load.trim(),
+        "build": if cfg!(debug_assertions) { "dev" } else { "release" },
+        "mean_ms": m.mean_ns() * 1e-6,
+        "p50_ms": m.quantile_ns(0.5) as f64 * 1e-6,
+        "p90_ms": m.quantile_ns(0.9) as f64 * 1e-6,
+        "p99_ms": m.quantile_ns(0.99) as f64 * 1e-6,
+        "max_ms": m.quantile_ns(1.0) as f64 * 1e-6,
+        "samples_ns": samples_ns,
+    });
+    std::fs::write(path, format!("{v}\n")).with_context(|| format!("writing {}", path.display()))
 }

@@ -17,6 +17,8 @@ pub(crate) struct Trial {
     pub(crate) success: bool,
     /// With --relabel: the episode's line of the dataset's index.
     pub(crate) relabelled: Option<awm_water::dataset::EpisodeSummary>,
+    /// With --latency-out: the measured work of each tick that ran the models, ns.
+    pub(crate) measured_ns: Vec<u64>,
 }
 
 pub(crate) fn fmt3(v: Option<f64>) -> String {
@@ -125,6 +127,7 @@ pub(crate) fn trial(scene: &Value, counts: &LoopCounts<'_>) -> Trial {
         json,
         success,
         relabelled: None,
+        measured_ns: Vec::new(),
     }
 }
 
