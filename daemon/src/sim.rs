@@ -608,6 +608,14 @@ pub struct VirtualRunner {
 impl VirtualRunner {
     /// Loads the models of `cfg`.
     pub fn new(cfg: &DaemonConfig) -> Result<Self, SimError> {
+        if cfg.control.mode != crate::config::ControlMode::Policy {
+            return Err(SimError::Options(format!(
+                "{}: control.mode = \"{}\": virtual time runs the policy; teleoperation needs \
+                 awmd's real-time loop and a device",
+                cfg.source.display(),
+                cfg.control.mode
+            )));
+        }
         if cfg.control.trigger != crate::config::Trigger::Period {
             tracing::warn!(
                 "control.trigger = {:?} applies to awmd's real-time loop only: virtual time \

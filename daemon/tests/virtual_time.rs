@@ -656,3 +656,18 @@ fn counted_tick_allocations(cfg: &DaemonConfig, arm: bool) -> usize {
     assert!(counted >= 8, "{counted} model ticks");
     counted
 }
+
+#[test]
+fn virtual_time_refuses_a_teleop_config_naming_the_mode() {
+    // Teleoperation needs a device and the real-time loop: a virtual-time run of such a config
+    // must not quietly run the policy instead.
+    let text = EMBEDDED_DEFAULT.replace("period_ms = 50\n", "period_ms = 50\nmode = \"teleop\"\n")
+        + "\n[teleop]\ndevice = \"spacenav\"\n";
+    let cfg = DaemonConfig::parse(&text, Path::new("/etc/awm/teleop.toml"), &workspace_root())
+        .expect("a valid teleop config");
+    let e = VirtualRunner::new(&cfg).unwrap_err().to_string();
+    assert!(
+        e.contains("/etc/awm/teleop.toml") && e.contains("control.mode = \"teleop\""),
+        "{e}"
+    );
+}
