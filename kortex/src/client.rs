@@ -196,6 +196,42 @@ impl ServoingMode {
     }
 }
 
+/// Admittance mode (`Base.AdmittanceMode`, PROTOCOL.md section 12): how the arm yields to a
+/// hand pushing it (kinesthetic teaching).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AdmittanceMode {
+    /// `UNSPECIFIED_ADMITTANCE_MODE` (0): leaves admittance (the arm holds its pose).
+    Unspecified,
+    /// `CARTESIAN` (1): the tool follows the hand in Cartesian space.
+    Cartesian,
+    /// `JOINT` (2).
+    Joint,
+    /// `NULL_SPACE` (3).
+    NullSpace,
+}
+
+impl AdmittanceMode {
+    /// The wire value.
+    pub fn to_wire(self) -> i32 {
+        match self {
+            Self::Unspecified => wire::AdmittanceMode::Unspecified as i32,
+            Self::Cartesian => wire::AdmittanceMode::Cartesian as i32,
+            Self::Joint => wire::AdmittanceMode::Joint as i32,
+            Self::NullSpace => wire::AdmittanceMode::NullSpace as i32,
+        }
+    }
+
+    /// From the wire value (`None` for an unknown one).
+    pub fn from_wire(v: i32) -> Option<Self> {
+        Some(match wire::AdmittanceMode::try_from(v).ok()? {
+            wire::AdmittanceMode::Unspecified => Self::Unspecified,
+            wire::AdmittanceMode::Cartesian => Self::Cartesian,
+            wire::AdmittanceMode::Joint => Self::Joint,
+            wire::AdmittanceMode::NullSpace => Self::NullSpace,
+        })
+    }
+}
+
 /// A notification received from the arm.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Notification {
@@ -715,6 +751,16 @@ impl Client {
         self.call_empty(rpc::SET_SERVOING_MODE, &msg)
     }
 
+    /// `Base.SetAdmittance`: enters admittance `mode` (the arm then follows a hand pushing it
+    /// and refuses commanded motion, PROTOCOL.md section 12), or leaves it with
+    /// [`AdmittanceMode::Unspecified`]. Sent in single-level servoing, like twist commands.
+    pub fn set_admittance(&mut self, mode: AdmittanceMode) -> Result<(), KortexError> {
+        let msg = wire::Admittance {
+            admittance_mode: mode.to_wire(),
+        };
+        self.call_empty(rpc::SET_ADMITTANCE, &msg)
+    }
+
     /// `Base.GetServoingMode` (`None` for an unspecified or unknown value).
     pub fn get_servoing_mode(&mut self) -> Result<Option<ServoingMode>, KortexError> {
         let m: wire::ServoingModeInformation =
@@ -812,6 +858,16 @@ impl Client {
             twist_angular_soft_limit: crate::units::rad_to_deg(limit) as f32,
         };
         self.call_empty(rpc::SET_TWIST_ANGULAR_SOFT_LIMIT, &msg)
+    }
+
+    /// `ControlConfig.GetControlMode`: the wire `ControlMode` value (compare with
+    /// [`wire::ControlMode`]; 6 is CARTESIAN_ADMITTANCE).
+    pub fn get_control_mode(&mut self) -> Result<i32, KortexError> {
+        let m: wire::ControlModeInformation = self.query(
+            rpc::GET_CONTROL_MODE,
+            "ControlConfig.ControlModeInformation",
+        )?;
+        Ok(m.control_mode)
     }
 
     // ------------------------------------------------------------ notifications

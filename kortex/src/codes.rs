@@ -39,6 +39,8 @@ pub mod rpc {
     pub const APPLY_EMERGENCY_STOP: u32 = uid(BASE, 145);
     /// Base.ClearFaults.
     pub const CLEAR_FAULTS: u32 = uid(BASE, 146);
+    /// Base.SetAdmittance (PROTOCOL.md section 12).
+    pub const SET_ADMITTANCE: u32 = uid(BASE, 139);
     /// Base.SetServoingMode.
     pub const SET_SERVOING_MODE: u32 = uid(BASE, 152);
     /// Base.GetServoingMode.
@@ -101,6 +103,7 @@ pub mod rpc {
             STOP => "Base.Stop",
             APPLY_EMERGENCY_STOP => "Base.ApplyEmergencyStop",
             CLEAR_FAULTS => "Base.ClearFaults",
+            SET_ADMITTANCE => "Base.SetAdmittance",
             SET_SERVOING_MODE => "Base.SetServoingMode",
             GET_SERVOING_MODE => "Base.GetServoingMode",
             GET_MEASURED_CARTESIAN_POSE => "Base.GetMeasuredCartesianPose",

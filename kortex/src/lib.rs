@@ -18,9 +18,11 @@ pub mod messages;
 pub mod sim;
 pub mod units;
 
-pub use client::{Backoff, Client, ClientConfig, CyclicClient, Notification, ServoingMode};
+pub use client::{
+    AdmittanceMode, Backoff, Client, ClientConfig, CyclicClient, Notification, ServoingMode,
+};
 pub use error::KortexError;
-pub use sim::{MotionEvent, MotionKind, OverLimit, SimConfig, SimSnapshot, Simulator};
+pub use sim::{HandScript, MotionEvent, MotionKind, OverLimit, SimConfig, SimSnapshot, Simulator};
 pub use units::{
     CyclicFeedback, KinematicLimits, Pose, ReferenceFrame, twist_from_wire, twist_to_wire,
 };

@@ -278,6 +278,24 @@ pub struct ServoingModeNotification {
     pub connection: Option<Connection>,
 }
 
+/// `Base.AdmittanceMode` (PROTOCOL.md section 12).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, prost::Enumeration)]
+#[repr(i32)]
+pub enum AdmittanceMode {
+    /// `UNSPECIFIED_ADMITTANCE_MODE`: leaves admittance.
+    Unspecified = 0,
+    Cartesian = 1,
+    Joint = 2,
+    NullSpace = 3,
+}
+
+/// `Base.Admittance`, the request of `Base.SetAdmittance`.
+#[derive(Clone, Copy, PartialEq, Eq, prost::Message)]
+pub struct Admittance {
+    #[prost(enumeration = "AdmittanceMode", tag = "1")]
+    pub admittance_mode: i32,
+}
+
 // ---------------------------------------------------------------- BaseCyclic
 
 /// `BaseCyclic.ActuatorCommand`.

@@ -12,7 +12,7 @@ use awm_kortex::codes::{frame_type, rpc};
 use awm_kortex::frame::{self, Frame, FrameDecoder, HeaderFields};
 use awm_kortex::messages as wire;
 use awm_kortex::units::{deg_to_rad, twist_from_wire, twist_to_wire};
-use awm_kortex::{Client, ClientConfig, KortexError, Notification, ReferenceFrame};
+use awm_kortex::{AdmittanceMode, Client, ClientConfig, KortexError, Notification, ReferenceFrame};
 use common::{LOOPBACK, hex};
 use prost::Message;
 
@@ -277,6 +277,78 @@ fn client_speaks_the_vectors() {
             timestamp: Some((1_700_000_000, 250_000)),
         }]
     );
+    drop(client);
+    arm.join().unwrap();
+}
+
+/// PROTOCOL.md section 12: `Base.SetAdmittance` (rpc 139, uid 0x2008b) with `Base.Admittance`,
+/// payload `08 01` for CARTESIAN; session 7, message id 2. Written by hand from sections 2 and
+/// 12 (header: frame_info 0x11000000, message_info 0x00070002, service_info 0x1002008b,
+/// payload_info 2).
+const SET_ADMITTANCE_CARTESIAN: &str = "07 78 45 74 52 6f 4b 07 00 00 00 1a 0a 14 0d 00 00 00 11
+15 02 00 07 00 1d 8b 00 02 10 25 02 00 00 00 12 02 08 01";
+/// The same with UNSPECIFIED (0, the proto3 default: empty payload, no payload field), message
+/// id 3.
+const SET_ADMITTANCE_UNSPECIFIED: &str = "07 78 45 74 52 6f 4b 07 00 00 00 11 0a 0f 0d 00 00 00 11
+15 03 00 07 00 1d 8b 00 02 10";
+
+#[test]
+fn set_admittance_encode_decode() {
+    assert_eq!(rpc::SET_ADMITTANCE, 0x2008b);
+    assert_eq!(rpc::name(rpc::SET_ADMITTANCE), "Base.SetAdmittance");
+    let msg = wire::Admittance {
+        admittance_mode: AdmittanceMode::Cartesian.to_wire(),
+    };
+    assert_eq!(msg.encode_to_vec(), [0x08, 0x01]);
+    let f = Frame::request(7, 2, rpc::SET_ADMITTANCE, msg.encode_to_vec());
+    assert_eq!(
+        frame::encode_tcp(&f).unwrap(),
+        hex(SET_ADMITTANCE_CARTESIAN)
+    );
+    let d = decode_one(&hex(SET_ADMITTANCE_CARTESIAN));
+    let h = d.fields();
+    assert_eq!((h.service_id(), h.rpc_id(), h.uid), (2, 139, 0x2008b));
+    assert_eq!(wire::Admittance::decode(d.payload.as_slice()).unwrap(), msg);
+    for (m, v) in [
+        (AdmittanceMode::Unspecified, 0),
+        (AdmittanceMode::Cartesian, 1),
+        (AdmittanceMode::Joint, 2),
+        (AdmittanceMode::NullSpace, 3),
+    ] {
+        assert_eq!(m.to_wire(), v);
+        assert_eq!(AdmittanceMode::from_wire(v), Some(m));
+    }
+    assert_eq!(AdmittanceMode::from_wire(4), None);
+}
+
+/// The real client writes SetAdmittance byte for byte as section 12 gives it (and the empty
+/// UNSPECIFIED form), and maps the Common.Empty response to `Ok`.
+#[test]
+fn client_writes_set_admittance_byte_for_byte() {
+    let listener = TcpListener::bind(SocketAddr::new(LOOPBACK, 0)).unwrap();
+    let port = listener.local_addr().unwrap().port();
+    let arm = std::thread::spawn(move || {
+        let (mut s, _) = listener.accept().unwrap();
+        assert_eq!(read_message(&mut s), hex(V2), "CreateSession bytes");
+        s.write_all(&hex(V3)).unwrap();
+        for (want, id) in [
+            (SET_ADMITTANCE_CARTESIAN, 2u16),
+            (SET_ADMITTANCE_UNSPECIFIED, 3),
+        ] {
+            assert_eq!(read_message(&mut s), hex(want), "SetAdmittance bytes");
+            let empty = response(7, id, rpc::SET_ADMITTANCE, Vec::new());
+            s.write_all(&frame::encode_tcp(&empty).unwrap()).unwrap();
+        }
+        let mut rest = Vec::new();
+        let _ = s.read_to_end(&mut rest);
+    });
+    let mut c = ClientConfig::for_ports(LOOPBACK, port, port);
+    c.session_inactivity_timeout = Duration::from_millis(60000);
+    c.connection_inactivity_timeout = Duration::from_millis(2000);
+    c.call_timeout = Duration::from_secs(5);
+    let mut client = Client::connect(c).unwrap();
+    client.set_admittance(AdmittanceMode::Cartesian).unwrap();
+    client.set_admittance(AdmittanceMode::Unspecified).unwrap();
     drop(client);
     arm.join().unwrap();
 }

@@ -9,7 +9,7 @@ use std::net::{IpAddr, SocketAddr};
 use std::path::PathBuf;
 
 use anyhow::Context;
-use awm_kortex::{OverLimit, SimConfig, Simulator};
+use awm_kortex::{HandScript, OverLimit, SimConfig, Simulator};
 use clap::Parser;
 
 /// A simulated Kinova Gen3 speaking the Kortex protocol.
@@ -42,10 +42,17 @@ struct Args {
     /// slot is taken a newcomer evicts the longest session-less connection anyway).
     #[arg(long, default_value_t = 5000)]
     sessionless_timeout_ms: u64,
+    /// The scripted hand of CARTESIAN admittance: rows `t_s, vx, vy, vz, wx, wy, wz` (seconds
+    /// since entering admittance; base-frame twist in m/s and rad/s; each row holds until the
+    /// next, the last for ever). Without it the arm stays still in admittance. See
+    /// kortex/README.md, "Admittance".
+    #[arg(long, value_name = "FILE")]
+    hand: Option<PathBuf>,
 }
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
+    let hand = args.hand.as_deref().map(HandScript::load).transpose()?;
     let config = SimConfig {
         tcp_addr: SocketAddr::new(args.bind, args.tcp_port),
         udp_addr: SocketAddr::new(args.bind, args.udp_port),
@@ -58,6 +65,7 @@ fn main() -> anyhow::Result<()> {
         },
         motion_log: args.motion_log,
         sessionless_timeout: std::time::Duration::from_millis(args.sessionless_timeout_ms),
+        hand,
         ..SimConfig::default()
     };
     let sim = Simulator::start(config).context("starting the simulator")?;

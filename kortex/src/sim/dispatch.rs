@@ -46,11 +46,11 @@ pub(super) fn decode<M: Message + Default>(payload: &[u8], what: &str) -> Result
     })
 }
 
-fn require_motion_ready(st: &State) -> Result<(), Refusal> {
+fn require_single_level_ready(st: &State, what: &str) -> Result<(), Refusal> {
     if st.arm.mode != wire::ServoingMode::SingleLevelServoing as i32 {
         return Err(device(
             sub_code::WRONG_SERVOING_MODE,
-            "twist and joint-speed commands need single-level servoing",
+            format!("{what} need single-level servoing"),
         ));
     }
     if st.arm.state == wire::ArmState::InFault as i32 {
@@ -60,6 +60,31 @@ fn require_motion_ready(st: &State) -> Result<(), Refusal> {
         ));
     }
     Ok(())
+}
+
+/// Commanded motion needs single-level servoing, no fault, and the arm out of admittance
+/// (mock convention, PROTOCOL.md 12: hand guidance and commanded motion are not mixed; refused
+/// with ERROR_DEVICE / ROBOT_MOVEMENT_IN_PROGRESS, the hand being the motion in progress).
+fn require_motion_ready(st: &State) -> Result<(), Refusal> {
+    require_single_level_ready(st, "twist and joint-speed commands")?;
+    if let Some((m, _)) = st.arm.admittance {
+        return Err(device(
+            sub_code::ROBOT_MOVEMENT_IN_PROGRESS,
+            format!(
+                "the arm is in admittance mode {m} (hand guiding); leave it with \
+                 SetAdmittance(UNSPECIFIED) or Stop first"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Leaves admittance if session `sid` entered it (its session ended): the arm holds.
+pub(super) fn session_gone(shared: &Shared, st: &mut State, sid: u16) {
+    if st.arm.admittance.is_some() && st.arm.motion_owner == Some(sid) {
+        stop_motion(&mut st.arm);
+        shared.log_motion(sid, MotionKind::Admittance(0));
+    }
 }
 
 fn feedback(st: &mut State, frame_id: Option<u32>) -> wire::Feedback {
@@ -155,8 +180,50 @@ pub(super) fn serve(
     match uid {
         rpc::CLOSE_SESSION => {
             st.sessions.remove(&sid);
+            session_gone(shared, st, sid);
             shared.log_motion(sid, MotionKind::SessionClosed);
             empty
+        }
+        rpc::SET_ADMITTANCE => {
+            let a: wire::Admittance = decode(payload, "Base.Admittance")?;
+            match wire::AdmittanceMode::try_from(a.admittance_mode) {
+                Ok(wire::AdmittanceMode::Unspecified) => {
+                    // Leaves admittance (mock convention); the arm holds. A no-op outside it.
+                    if st.arm.admittance.take().is_some() {
+                        st.arm.base_twist = awm_core::Twist::ZERO;
+                        st.arm.motion_owner = None;
+                        shared.log_motion(sid, MotionKind::Admittance(0));
+                    }
+                    empty
+                }
+                Ok(wire::AdmittanceMode::Cartesian) => {
+                    require_single_level_ready(st, "SetAdmittance")?;
+                    if st.arm.admittance.is_none() {
+                        // Commanded motion ends; the hand's clock starts now.
+                        st.arm.twist = None;
+                        st.arm.joint_speeds = None;
+                        st.arm.admittance = Some((a.admittance_mode, st.arm.last_update));
+                        shared.log_motion(sid, MotionKind::Admittance(a.admittance_mode));
+                    }
+                    // Re-sent while in it (a new session, say): the hand's clock goes on, the
+                    // sender owns it.
+                    st.arm.motion_owner = Some(sid);
+                    empty
+                }
+                Ok(m @ (wire::AdmittanceMode::Joint | wire::AdmittanceMode::NullSpace)) => {
+                    Err(device(
+                        sub_code::UNIMPLEMENTED,
+                        format!(
+                            "admittance mode {} ({m:?}) is not simulated; only CARTESIAN (1)",
+                            a.admittance_mode
+                        ),
+                    ))
+                }
+                Err(_) => Err(device(
+                    sub_code::INVALID_PARAM,
+                    format!("admittance mode {} is not valid", a.admittance_mode),
+                )),
+            }
         }
         rpc::KEEP_ALIVE => empty,
         rpc::GET_CONNECTIONS => {
@@ -497,7 +564,9 @@ pub(super) fn serve(
             }
         }
         rpc::GET_CONTROL_MODE => {
-            let m = if st.arm.twist.is_some() {
+            let m = if st.arm.admittance.is_some() {
+                wire::ControlMode::CartesianAdmittance
+            } else if st.arm.twist.is_some() {
                 wire::ControlMode::CartesianJoystick
             } else if st.arm.joint_speeds.is_some() {
                 wire::ControlMode::AngularJoystick

@@ -28,7 +28,12 @@ pub(super) struct Arm {
     pub(super) state: i32,
     pub(super) mode: i32,
     pub(super) fault_a: u32,
+    /// The session whose motion this is (twist, joint speeds, or the admittance it entered):
+    /// its connection timeout or its end stops it.
     pub(super) motion_owner: Option<u16>,
+    /// In admittance: the wire `AdmittanceMode` (CARTESIAN only: the simulator refuses the
+    /// others) and when it was entered (the hand script's time 0).
+    pub(super) admittance: Option<(i32, Instant)>,
     pub(super) last_update: Instant,
     pub(super) max_lin: f64,
     pub(super) max_ang: f64,
@@ -50,6 +55,7 @@ impl Arm {
             mode: wire::ServoingMode::SingleLevelServoing as i32,
             fault_a: 0,
             motion_owner: None,
+            admittance: None,
             last_update: now,
             max_lin: 0.0,
             max_ang: 0.0,
@@ -138,14 +144,15 @@ pub(super) fn joint_limits(st: &State) -> [f64; JOINTS] {
     std::array::from_fn(|i| f64::from(l.joint_speed_limits.get(i).copied().unwrap_or(0.0)))
 }
 
-/// Integrates the active set-point up to `now` in steps of at most 1 ms.
+/// Integrates the active set-point (or, in admittance, the scripted hand) up to `now` in steps
+/// of at most 1 ms.
 pub(super) fn advance(st: &mut State, now: Instant) {
-    let dt_total = now
-        .saturating_duration_since(st.arm.last_update)
-        .as_secs_f64();
+    let prev = st.arm.last_update;
+    let dt_total = now.saturating_duration_since(prev).as_secs_f64();
     st.arm.last_update = now;
     let (max_lin, max_ang) = cartesian_limits(st);
     let jl = joint_limits(st);
+    let hand = st.hand.clone();
     let arm = &mut st.arm;
     arm.base_twist = Twist::ZERO;
     if dt_total <= 0.0 {
@@ -153,6 +160,19 @@ pub(super) fn advance(st: &mut State, now: Instant) {
     }
     let steps = (dt_total / STEP).ceil().max(1.0);
     let dt = dt_total / steps;
+    // Moves the tool by the base-frame twist `b` (saturated to the soft limits) for `dt`.
+    let step = |arm: &mut Arm, b: Twist| {
+        // Never integrate above the current soft limits, even if they were lowered.
+        let b = b.saturated(max_lin, max_ang);
+        for (p, v) in arm.position.iter_mut().zip(b.linear) {
+            *p += v * dt;
+        }
+        // The step's rotation (axis × angle in the base frame, Rodrigues) applied on the left.
+        arm.rot = Rotation3::from_scaled_axis(Vector3::from(b.angular) * dt) * arm.rot;
+        arm.base_twist = b;
+        arm.max_lin = arm.max_lin.max(b.linear_norm());
+        arm.max_ang = arm.max_ang.max(rad_to_deg(b.angular_norm()));
+    };
     if let Some((frame, t)) = arm.twist {
         for _ in 0..steps as u64 {
             let in_base = |v: [f64; 3]| -> [f64; 3] { (arm.rot * Vector3::from(v)).into() };
@@ -161,20 +181,20 @@ pub(super) fn advance(st: &mut State, now: Instant) {
                 ReferenceFrame::Tool => (in_base(t.linear), in_base(t.angular)),
                 ReferenceFrame::Mixed => (t.linear, in_base(t.angular)),
             };
-            // Never integrate above the current soft limits, even if they were lowered.
-            let b = Twist {
-                linear: v,
-                angular: w,
-            }
-            .saturated(max_lin, max_ang);
-            for (p, v) in arm.position.iter_mut().zip(b.linear) {
-                *p += v * dt;
-            }
-            // The step's rotation (axis × angle in the base frame, Rodrigues) applied on the left.
-            arm.rot = Rotation3::from_scaled_axis(Vector3::from(b.angular) * dt) * arm.rot;
-            arm.base_twist = b;
-            arm.max_lin = arm.max_lin.max(b.linear_norm());
-            arm.max_ang = arm.max_ang.max(rad_to_deg(b.angular_norm()));
+            step(
+                arm,
+                Twist {
+                    linear: v,
+                    angular: w,
+                },
+            );
+        }
+        arm.rot = orthonormalise(&arm.rot);
+    } else if let (Some((_, since)), Some(hand)) = (arm.admittance, hand) {
+        // The hand's twist at each step's midpoint, in the base frame.
+        let t0 = prev.saturating_duration_since(since).as_secs_f64();
+        for k in 0..steps as u64 {
+            step(arm, hand.twist_at(t0 + (k as f64 + 0.5) * dt));
         }
         arm.rot = orthonormalise(&arm.rot);
     }
@@ -186,7 +206,9 @@ pub(super) fn advance(st: &mut State, now: Instant) {
     }
 }
 
+/// Stops every motion, admittance included (the arm holds its pose).
 pub(super) fn stop_motion(arm: &mut Arm) {
+    arm.admittance = None;
     arm.twist = None;
     arm.joint_speeds = None;
     arm.base_twist = Twist::ZERO;

@@ -17,6 +17,10 @@
 //!   longest session-less one, so idle connections cannot lock clients out.
 //! * Unknown services and methods are answered with UNSUPPORTED_SERVICE / UNSUPPORTED_METHOD;
 //!   garbage on TCP closes that connection only.
+//! * Admittance (`Base.SetAdmittance`, PROTOCOL.md 12): in CARTESIAN admittance the tool follows
+//!   a scripted hand ([`SimConfig::hand`], `--hand FILE`, [`HandScript`]) and twist / joint-speed
+//!   commands are refused; UNSPECIFIED, Stop, a fault, a servoing-mode change and the loss of
+//!   the session that entered it leave it (the arm holds). JOINT and NULL_SPACE are refused.
 //! * Optionally a motion log ([`SimConfig::motion_log`], `--motion-log`): every set-point change
 //!   and session event as a line stamped with the simulator's own `CLOCK_MONOTONIC`
 //!   ([`MotionEvent`], [`read_motion_log`]), for tests in other processes.
@@ -30,6 +34,7 @@
 //! subscriptions' notifications, `motion_log` the log.
 
 mod dispatch;
+mod hand;
 mod kinematics;
 mod motion_log;
 mod notify;
@@ -49,6 +54,7 @@ use awm_core::Twist;
 use crate::messages as wire;
 use crate::units::{Pose, ReferenceFrame, deg_to_rad};
 
+pub use hand::{HandError, HandScript};
 use kinematics::{Arm, advance, rot_to_euler, stop_motion};
 pub use motion_log::{MotionEvent, MotionKind, read_motion_log};
 use notify::{flush, set_arm_state};
@@ -111,6 +117,9 @@ pub struct SimConfig {
     /// whose sessions are all past their connection inactivity timeout; only when every slot
     /// holds a session that is alive by its own timeouts is the newcomer refused (closed).
     pub sessionless_timeout: Duration,
+    /// The scripted hand of CARTESIAN admittance (`--hand FILE`, [`HandScript`]): the tool
+    /// follows it while the arm is in admittance. `None`: the arm stays still in admittance.
+    pub hand: Option<HandScript>,
 }
 
 impl Default for SimConfig {
@@ -130,6 +139,7 @@ impl Default for SimConfig {
             initial_joints: [0.0, 15.0, 180.0, 230.0, 0.0, 55.0, 90.0],
             motion_log: None,
             sessionless_timeout: Duration::from_secs(5),
+            hand: None,
         }
     }
 }
@@ -174,6 +184,10 @@ pub struct SimSnapshot {
     pub arm_state: i32,
     /// Servoing mode (wire value).
     pub servoing_mode: i32,
+    /// The admittance mode the arm is in (wire `AdmittanceMode`), if any.
+    pub admittance: Option<i32>,
+    /// The session that entered it (or owns the twist / joint-speed motion), if any.
+    pub motion_owner: Option<u16>,
     /// Live sessions.
     pub sessions: usize,
     /// Connection inactivity timeouts that stopped motion.
@@ -196,7 +210,8 @@ pub struct SimSnapshot {
 }
 
 impl SimSnapshot {
-    /// Whether a twist or joint-speed set-point is active (and non-zero).
+    /// Whether a twist or joint-speed set-point is active (and non-zero). Admittance is not a
+    /// set-point: see [`SimSnapshot::admittance`].
     pub fn is_moving(&self) -> bool {
         self.twist
             .is_some_and(|(_, t)| t.linear_norm() > 0.0 || t.angular_norm() > 0.0)
@@ -211,6 +226,8 @@ impl SimSnapshot {
 #[derive(Debug)]
 struct State {
     arm: Arm,
+    /// The scripted hand of admittance mode.
+    hand: Option<Arc<hand::HandScript>>,
     sessions: HashMap<u16, Session>,
     next_session: u16,
     connections: HashMap<u32, Connection>,
@@ -230,6 +247,7 @@ impl State {
     fn new(arm: Arm) -> Self {
         Self {
             arm,
+            hand: None,
             sessions: HashMap::new(),
             next_session: 1,
             connections: HashMap::new(),
@@ -299,7 +317,8 @@ impl Simulator {
                 addr: udp_addr,
                 source,
             })?;
-        let state = State::new(Arm::new(&config, Instant::now()));
+        let mut state = State::new(Arm::new(&config, Instant::now()));
+        state.hand = config.hand.clone().map(Arc::new);
         let motion_log = match &config.motion_log {
             None => None,
             Some(path) => Some(Mutex::new(
@@ -375,6 +394,8 @@ impl Simulator {
             joint_speeds_deg: a.joint_speeds,
             arm_state: a.state,
             servoing_mode: a.mode,
+            admittance: a.admittance.map(|(m, _)| m),
+            motion_owner: a.motion_owner,
             sessions: st.sessions.values().filter(|s| !s.disconnected).count(),
             connection_timeouts: st.connection_timeouts,
             session_expiries: st.session_expiries,

@@ -75,6 +75,11 @@ pub enum MotionKind {
     ServoingMode(i32),
     /// The connection inactivity timeout of the session stopped its motion.
     ConnectionTimeout,
+    /// `Base.SetAdmittance` entered admittance with this wire `AdmittanceMode` (1 CARTESIAN),
+    /// or 0: admittance was left by `SetAdmittance(UNSPECIFIED)` or because the session that
+    /// entered it ended (Stop, a fault, a servoing-mode change and a connection timeout leave it
+    /// too; they are logged as themselves).
+    Admittance(i32),
 }
 
 fn frame_name(f: ReferenceFrame) -> &'static str {
@@ -100,7 +105,8 @@ impl MotionEvent {
             | MotionKind::EmergencyStop
             | MotionKind::Fault
             | MotionKind::ServoingMode(_)
-            | MotionKind::ConnectionTimeout => true,
+            | MotionKind::ConnectionTimeout
+            | MotionKind::Admittance(0) => true,
             MotionKind::Twist {
                 linear,
                 angular_deg,
@@ -114,7 +120,7 @@ impl MotionEvent {
     pub fn starts_motion(&self) -> bool {
         matches!(
             self.kind,
-            MotionKind::Twist { .. } | MotionKind::JointSpeeds
+            MotionKind::Twist { .. } | MotionKind::JointSpeeds | MotionKind::Admittance(_)
         ) && !self.stops_motion()
     }
 
@@ -149,6 +155,7 @@ impl MotionEvent {
             MotionKind::Fault => write!(l, "fault"),
             MotionKind::ServoingMode(m) => write!(l, "servoing_mode {m}"),
             MotionKind::ConnectionTimeout => write!(l, "connection_timeout"),
+            MotionKind::Admittance(m) => write!(l, "admittance {m}"),
         };
         let _ = writeln!(l, " session={}", self.session);
         l
@@ -188,6 +195,7 @@ impl MotionEvent {
             ("fault", []) => MotionKind::Fault,
             ("servoing_mode", [m]) => MotionKind::ServoingMode(m.parse().ok()?),
             ("connection_timeout", []) => MotionKind::ConnectionTimeout,
+            ("admittance", [m]) => MotionKind::Admittance(m.parse().ok()?),
             _ => return None,
         };
         Some(Self {
@@ -228,6 +236,8 @@ mod tests {
             MotionKind::Fault,
             MotionKind::ServoingMode(3),
             MotionKind::ConnectionTimeout,
+            MotionKind::Admittance(1),
+            MotionKind::Admittance(0),
         ] {
             let e = MotionEvent {
                 t_ns: 123_456_789_012,

@@ -155,6 +155,7 @@ pub(super) fn housekeeping_loop(shared: &Shared) {
         st.connection_timeouts += timeouts;
         for (id, disconnected) in expired {
             st.sessions.remove(&id);
+            super::dispatch::session_gone(shared, &mut st, id);
             shared.log_motion(id, MotionKind::SessionExpired);
             if !disconnected {
                 st.session_expiries += 1;
