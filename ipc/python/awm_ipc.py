@@ -32,7 +32,7 @@ import sys
 import time
 from ctypes import c_double, c_float, c_int64, c_uint8, c_uint32, c_uint64
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 DEFAULT_ROOT_PATH = "/run/awm/iceoryx2/"
 ROOT_PATH_ENV = "AWM_IPC_ROOT"
 DEFAULT_NAMESPACE = "awm"
@@ -79,7 +79,14 @@ PIANO_POLICIES = {1: "daemon", 2: "scripted"}
 PIANO_STATUSES = {1: "running", 2: "last", 3: "stopped", 4: "error"}
 
 FRAMES = {1: "tool", 2: "base"}
-ARM_MODES = {1: "idle", 2: "velocity", 3: "holding", 4: "fault", 5: "disconnected"}
+ARM_MODES = {
+    1: "idle",
+    2: "velocity",
+    3: "holding",
+    4: "fault",
+    5: "disconnected",
+    6: "guided",
+}
 PIXEL_FORMATS = {1: "rgb8", 2: "bgr8", 3: "gray8"}
 DAEMON_STATES = {1: "starting", 2: "running", 3: "degraded", 4: "stopping", 5: "faulted"}
 FAULT_FLAGS = {
@@ -140,7 +147,7 @@ class ArmState(ctypes.Structure):
 
     @staticmethod
     def type_name() -> str:
-        return "awm.ArmState.v1"
+        return "awm.ArmState.v2"
 
 
 class AudioChunk(ctypes.Structure):
@@ -457,7 +464,13 @@ def layout() -> dict:
         k: {kk: vv for kk, vv in v.items() if kk != "struct"} | {"struct": v["struct"].__name__}
         for k, v in SERVICES.items()
     }
-    return {"schema_version": SCHEMA_VERSION, "structs": structs, "services": services}
+    enums = {"ArmMode": {str(k): v for k, v in ARM_MODES.items()}}
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "structs": structs,
+        "services": services,
+        "enums": enums,
+    }
 
 
 def listen(args) -> int:

@@ -19,7 +19,7 @@ use crate::IpcError;
 /// type, order or of a message's size; the iceoryx2 type names carry it too (`awm.TwistCommand.v1`),
 /// so peers built against different versions fail to open the service with `IncompatibleTypes`
 /// instead of misreading memory.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// Which message a header belongs to (a cross-check against a payload being read as the wrong
 /// type).
@@ -243,6 +243,10 @@ wire_enum! {
         Fault = 4,
         /// The driver lost its connection to the arm.
         Disconnected = 5,
+        /// The arm is hand-guided (Kortex admittance, kinesthetic teaching): the pose and twist
+        /// are the operator's motion, and the driver sends no twist (every command is refused).
+        /// Added in schema version 2.
+        Guided = 6,
     }
 }
 
@@ -272,7 +276,7 @@ impl FaultFlags {
 /// into the base frame.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("awm.ArmState.v1")]
+#[type_name("awm.ArmState.v2")]
 pub struct ArmState {
     /// Kind [`MessageKind::ArmState`]; timestamp = when the state was measured.
     pub header: MsgHeader,

@@ -581,6 +581,15 @@ fn python_ctypes_layout_matches_rust() {
     check_layout!(PianoObs; header, step, status, obs_len, reward, f1, precision, recall,
         song_steps, observation, error);
 
+    // The Python names of ArmMode cover exactly the Rust values (a new mode needs its name).
+    let py_modes = v["enums"]["ArmMode"].as_object().unwrap();
+    assert_eq!(py_modes.len(), ArmMode::ALL.len(), "ArmMode names {py_modes:?}");
+    for m in ArmMode::ALL {
+        let name = py_modes[&(*m as u32).to_string()].as_str();
+        let want = format!("{m:?}").to_lowercase();
+        assert_eq!(name, Some(want.as_str()), "python name of ArmMode::{m:?}");
+    }
+
     // Service limits agree too (an opener may not ask for more than the creator granted).
     let py_services = v["services"].as_object().unwrap();
     assert_eq!(py_services.len(), services::ALL.len());
