@@ -583,7 +583,11 @@ fn python_ctypes_layout_matches_rust() {
 
     // The Python names of ArmMode cover exactly the Rust values (a new mode needs its name).
     let py_modes = v["enums"]["ArmMode"].as_object().unwrap();
-    assert_eq!(py_modes.len(), ArmMode::ALL.len(), "ArmMode names {py_modes:?}");
+    assert_eq!(
+        py_modes.len(),
+        ArmMode::ALL.len(),
+        "ArmMode names {py_modes:?}"
+    );
     for m in ArmMode::ALL {
         let name = py_modes[&(*m as u32).to_string()].as_str();
         let want = format!("{m:?}").to_lowercase();
