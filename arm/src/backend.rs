@@ -26,8 +26,9 @@ pub struct BackendState {
     /// the base frame, the Kortex backend as sent (in its own frame, after clamping).
     pub active_setpoint: FramedTwist,
     /// Backend-level mode: `Velocity` while a set-point is active, `Idle` after `stop`,
-    /// `Fault` / `Disconnected` from a hardware backend. The driver may override it with its own
-    /// view (e.g. `Holding` after a dead-man stop).
+    /// `Fault` / `Disconnected` / `Guided` (hand-guided: admittance) from a hardware backend.
+    /// The driver may override it with its own view (e.g. `Holding` after a dead-man stop);
+    /// `Fault`, `Disconnected` and `Guided` it publishes as they are.
     pub mode: ArmMode,
     /// Backend fault bits ([`awm_ipc::FaultFlags`]).
     pub fault_flags: u32,
@@ -66,6 +67,13 @@ pub trait Backend {
 
     /// Commands zero velocity and stops (Kortex `halt`: zero twist then `Stop`).
     fn stop(&mut self, now: Timestamp) -> Result<(), ArmError>;
+
+    /// Shutdown (SIGTERM): leave whatever the backend put the arm in and stop it so it holds.
+    /// Called once, instead of [`stop`](Self::stop); the default is `stop`. The Kortex backend
+    /// leaves admittance here (and never again enters it).
+    fn shutdown(&mut self, now: Timestamp) -> Result<(), ArmError> {
+        self.stop(now)
+    }
 
     /// The arm's state at `now` (a simulating backend advances its model up to `now` first).
     /// Called once per driver tick, so a backend drives its own keep-alive and reconnect

@@ -186,6 +186,20 @@ pub enum FeedbackChannel {
     Tcp,
 }
 
+/// `kortex.admittance`: kinesthetic teaching, the arm guided by hand (PROTOCOL.md 12).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Admittance {
+    /// Normal operation: the driver streams the daemon's twists (the default).
+    #[default]
+    Off,
+    /// `Base.SetAdmittance(CARTESIAN)` after every connect: the operator moves the tool by hand,
+    /// ArmState (mode `Guided`) carries the measured pose and twist, and **no twist is ever
+    /// sent** (every command is refused and counted). On shutdown the driver leaves admittance
+    /// (`SetAdmittance(UNSPECIFIED)`, then zero twist + `Stop`) so the arm holds.
+    Cartesian,
+}
+
 /// `[kortex]`: the Kinova Gen3 backend (`awm_kortex` client). Every field is optional.
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
@@ -224,6 +238,8 @@ pub struct KortexConfig {
     /// Read the arm's Cartesian soft limits on every connect and saturate each twist to them
     /// (PROTOCOL.md 9.4: a client should clamp below the limits itself).
     pub clamp_to_soft_limits: bool,
+    /// Kinesthetic teaching: `"off"` (default) or `"cartesian"` (see [`Admittance`]).
+    pub admittance: Admittance,
 }
 
 impl Default for KortexConfig {
@@ -244,6 +260,7 @@ impl Default for KortexConfig {
             set_single_level_servoing: true,
             feedback: FeedbackChannel::Udp,
             clamp_to_soft_limits: true,
+            admittance: Admittance::Off,
         }
     }
 }
@@ -693,5 +710,21 @@ mod tests {
         assert_eq!(c.driver.backend, Some(BackendKind::Kortex));
         assert_eq!(c.kortex, Some(KortexConfig::default()));
         assert!("ros".parse::<BackendKind>().unwrap_err().contains("mock"));
+    }
+
+    #[test]
+    fn admittance_is_off_by_default_and_cartesian_when_asked() {
+        assert_eq!(KortexConfig::default().admittance, Admittance::Off);
+        let c = parse("[kortex]\nadmittance = \"cartesian\"\n").unwrap();
+        assert_eq!(c.kortex.unwrap().admittance, Admittance::Cartesian);
+        let c = parse("[kortex]\nadmittance = \"off\"\n").unwrap();
+        assert_eq!(c.kortex.unwrap().admittance, Admittance::Off);
+        let e = parse("[kortex]\nadmittance = \"joint\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("kortex.admittance") && e.contains("cartesian"),
+            "{e}"
+        );
     }
 }

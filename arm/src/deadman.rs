@@ -14,8 +14,8 @@
 //! rule above. The heartbeat's pid identifies the daemon process: a restarted daemon starts its
 //! sequence again, so the sequence rule restarts with a new pid (the timestamp rule does not).
 //!
-//! The arm side: while the backend reports the arm unavailable (link lost, arm in fault) every
-//! command is refused ([`DeadMan::arm_unavailable`]); when it is back, only commands stamped
+//! The arm side: while the backend reports the arm unavailable (link lost, arm in fault, or
+//! hand-guided in admittance: [`DeadMan::arm_guided`]) every command is refused ([`DeadMan::arm_unavailable`]); when it is back, only commands stamped
 //! **after** the new link was established (and after the last unavailable tick) are executed
 //! ([`DeadMan::arm_available`]). A command the arm refused stops the arm the same way
 //! ([`DeadMan::command_failed`]). So a reconnect never resumes the pre-disconnect set-point: the
@@ -67,6 +67,8 @@ pub struct Counters {
     /// Valid, fresh commands refused because the arm was unavailable (link down, fault) or
     /// because they were stamped before the arm became available again.
     pub unavailable: u64,
+    /// Valid, fresh commands refused because the arm is hand-guided (admittance): never sent.
+    pub guided: u64,
     /// Dead-man stops of a moving arm (command timeout, heartbeat loss, arm unavailable or
     /// command refused by the arm).
     pub trips: u64,
@@ -89,6 +91,8 @@ pub enum TripReason {
     ArmFault,
     /// The arm (or the link) refused the command being sent.
     CommandFailed,
+    /// The arm is hand-guided (admittance).
+    Guided,
 }
 
 /// The supervisor. See the module docs.
@@ -111,6 +115,8 @@ pub struct DeadMan {
     counters: Counters,
     /// The backend reports the arm unavailable: refuse every command.
     unavailable: bool,
+    /// ... because it is hand-guided (counted apart).
+    guided: bool,
     /// Commands stamped at or before this are never executed (the last time the arm was
     /// unavailable or refused a command, or the start of the current link).
     barrier: Option<Timestamp>,
@@ -132,6 +138,7 @@ impl DeadMan {
             last_trip: None,
             counters: Counters::default(),
             unavailable: false,
+            guided: false,
             barrier: None,
         }
     }
@@ -217,6 +224,10 @@ impl DeadMan {
             self.counters.stale += 1;
             return Action::None;
         }
+        if self.guided {
+            self.counters.guided += 1;
+            return Action::None;
+        }
         if self.unavailable || self.barrier.is_some_and(|b| ts <= b) {
             self.counters.unavailable += 1;
             return Action::None;
@@ -268,14 +279,25 @@ impl DeadMan {
     /// execute a command stamped at or before `now`.
     pub fn arm_unavailable(&mut self, now: Timestamp, reason: TripReason) -> Action {
         self.unavailable = true;
+        self.guided = false;
         self.raise_barrier(now);
         self.stop(reason, true)
+    }
+
+    /// The backend reports the arm hand-guided at `now` (admittance): like
+    /// [`arm_unavailable`](Self::arm_unavailable), every command is refused (counted as
+    /// [`Counters::guided`]) and none stamped at or before `now` ever executes.
+    pub fn arm_guided(&mut self, now: Timestamp) -> Action {
+        let a = self.arm_unavailable(now, TripReason::Guided);
+        self.guided = true;
+        a
     }
 
     /// The backend reports the arm available, on a link established at `since`: commands
     /// stamped after `since` (and after the last unavailable tick) may execute again.
     pub fn arm_available(&mut self, since: Timestamp) {
         self.unavailable = false;
+        self.guided = false;
         self.raise_barrier(since);
     }
 
@@ -381,6 +403,32 @@ mod tests {
         // A fresh command without a fresh heartbeat does not resume.
         assert_eq!(d.on_command(at(1070), cmd(1070, 99)), Action::None);
         assert_eq!(d.counters().no_heartbeat, 1);
+    }
+
+    #[test]
+    fn while_guided_every_command_is_refused_and_counted_apart() {
+        let mut d = dm();
+        d.on_heartbeat(hb(1000, 7));
+        assert!(matches!(
+            d.on_command(at(1000), cmd(1000, 1)),
+            Action::Send(_)
+        ));
+        // The arm turns hand-guided: the moving arm is stopped once, then nothing executes.
+        assert_eq!(d.arm_guided(at(1005)), Action::Stop);
+        assert_eq!(d.last_trip(), Some(TripReason::Guided));
+        for t in [1010, 1020, 1030] {
+            d.on_heartbeat(hb(t, 7));
+            assert_eq!(d.on_command(at(t), cmd(t, t)), Action::None);
+            assert_eq!(d.arm_guided(at(t)), Action::None);
+        }
+        assert_eq!((d.counters().guided, d.counters().unavailable), (3, 0));
+        // Guidance over (a new link since 1035): only newer commands execute.
+        d.arm_available(at(1035));
+        d.on_heartbeat(hb(1040, 7));
+        assert!(matches!(
+            d.on_command(at(1040), cmd(1040, 2000)),
+            Action::Send(_)
+        ));
     }
 
     #[test]

@@ -101,6 +101,11 @@ impl<B: Backend> Driver<B> {
         };
         self.last = Some(s);
         match s.mode {
+            ArmMode::Guided => {
+                // Hand-guided: no command is executed, none is sent.
+                let a = self.deadman.arm_guided(now);
+                self.apply(now, a)?;
+            }
             ArmMode::Disconnected | ArmMode::Fault => {
                 let reason = if s.mode == ArmMode::Fault {
                     TripReason::ArmFault
@@ -120,12 +125,15 @@ impl<B: Backend> Driver<B> {
         Ok(self.arm_state(&s))
     }
 
-    /// Zero twist + stop (shutdown); keep calling [`finish_tick`](Self::finish_tick) until the
-    /// arm is still.
+    /// Zero twist + stop (shutdown, [`Backend::shutdown`]: the Kortex backend leaves admittance
+    /// first); keep calling [`finish_tick`](Self::finish_tick) until the arm is still.
     pub fn shutdown(&mut self, now: Timestamp) -> Result<(), ArmError> {
         self.pending = Action::None;
-        let a = self.deadman.shutdown();
-        self.apply(now, a)
+        let _ = self.deadman.shutdown();
+        match self.backend.shutdown(now) {
+            Ok(()) => Ok(()),
+            Err(e) => self.keep(e),
+        }
     }
 
     /// A non-fatal error is kept for [`drain_errors`](Self::drain_errors); a fatal one returned.
@@ -179,7 +187,7 @@ impl<B: Backend> Driver<B> {
 
     fn arm_state(&mut self, s: &BackendState) -> ArmState {
         let mode = match s.mode {
-            m @ (ArmMode::Fault | ArmMode::Disconnected) => m,
+            m @ (ArmMode::Fault | ArmMode::Disconnected | ArmMode::Guided) => m,
             _ => self.deadman.mode(),
         };
         let msg = ArmState {
@@ -377,7 +385,9 @@ pub fn run_with<B: Backend>(
             report.disconnected_ticks += 1;
         }
         if mode != was_mode {
-            if mode == Some(ArmMode::Disconnected) || was_mode == Some(ArmMode::Disconnected) {
+            let notable =
+                |m: Option<ArmMode>| matches!(m, Some(ArmMode::Disconnected | ArmMode::Guided));
+            if notable(mode) || notable(was_mode) {
                 let name =
                     |m: Option<ArmMode>| m.map_or("unknown".to_string(), |m| format!("{m:?}"));
                 log(&format!("arm {} (was {})", name(mode), name(was_mode)));
@@ -398,6 +408,7 @@ pub fn run_with<B: Backend>(
                     Some(TripReason::LinkLost) => "link to the arm lost",
                     Some(TripReason::ArmFault) => "arm in fault",
                     Some(TripReason::CommandFailed) => "command refused by the arm",
+                    Some(TripReason::Guided) => "arm hand-guided (admittance)",
                     None => "stopped",
                 };
                 log(&format!("dead-man stop: {why}"));

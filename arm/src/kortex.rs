@@ -40,13 +40,13 @@ use awm_ipc::{ArmMode, FaultFlags, Frame};
 use awm_kortex::codes::sub_code;
 use awm_kortex::messages as wire;
 use awm_kortex::{
-    Backoff, Client, ClientConfig, CyclicClient, CyclicFeedback, KortexError, ReferenceFrame,
-    ServoingMode,
+    AdmittanceMode, Backoff, Client, ClientConfig, CyclicClient, CyclicFeedback, KortexError,
+    ReferenceFrame, ServoingMode,
 };
 
 use crate::ArmError;
 use crate::backend::{Backend, BackendState};
-use crate::config::{FeedbackChannel, KortexConfig};
+use crate::config::{Admittance, FeedbackChannel, KortexConfig};
 use crate::orientation::euler_xyz_to_quaternion;
 
 /// The backend's name in logs and errors.
@@ -72,6 +72,10 @@ pub struct KortexStats {
     pub keep_alives: u64,
     /// Commands the arm refused.
     pub refusals: u64,
+    /// `SetAdmittance(CARTESIAN)` accepted (`kortex.admittance`; once per connect).
+    pub admittance_entries: u64,
+    /// Twists refused by the backend itself because the arm is hand-guided (never sent).
+    pub guided_refusals: u64,
 }
 
 #[derive(Debug)]
@@ -82,6 +86,10 @@ struct Link {
     since: Timestamp,
     /// The arm's Cartesian soft limits (m/s, rad/s), if clamping.
     limits: Option<(f64, f64)>,
+    /// `kortex.admittance`: the arm accepted `SetAdmittance(CARTESIAN)` on this link.
+    guided: bool,
+    /// When to try `SetAdmittance` again after a refusal.
+    admittance_retry: Instant,
 }
 
 /// A Kinova Gen3 behind the [`Backend`] trait. See the module docs.
@@ -96,6 +104,8 @@ pub struct KortexBackend {
     last: BackendState,
     setpoint: FramedTwist,
     refusal_flags: u32,
+    /// [`Backend::shutdown`] ran: admittance is left and never entered again.
+    shut: bool,
     log: VecDeque<String>,
     stats: KortexStats,
 }
@@ -155,6 +165,15 @@ fn halt(c: &mut Client) -> Result<(), KortexError> {
     }
 }
 
+/// `Stop` alone (`ROBOT_NOT_MOVING` is success): what the admittance mode sends instead of
+/// [`halt`], since it never sends a twist. `Stop` also leaves admittance (mock convention).
+fn stop_only(c: &mut Client) -> Result<(), KortexError> {
+    match c.stop() {
+        Err(e) if e.server_codes().map(|(_, s)| s) == Some(sub_code::ROBOT_NOT_MOVING) => Ok(()),
+        r => r,
+    }
+}
+
 /// An error's text without the `backend kortex: ` prefix (the log already names the backend).
 fn plain(e: &ArmError) -> String {
     let s = e.to_string();
@@ -201,6 +220,7 @@ impl KortexBackend {
             },
             setpoint: FramedTwist::ZERO,
             refusal_flags: 0,
+            shut: false,
             log: VecDeque::new(),
             stats: KortexStats::default(),
         };
@@ -221,6 +241,22 @@ impl KortexBackend {
     /// Counters.
     pub fn stats(&self) -> KortexStats {
         self.stats
+    }
+
+    /// `kortex.admittance` is on and shutdown has not left it: the arm is (to be) hand-guided
+    /// and the backend sends no twist.
+    fn teaching(&self) -> bool {
+        self.cfg.admittance != Admittance::Off && !self.shut
+    }
+
+    /// Whether the arm is in admittance on the current link.
+    pub fn is_guided(&self) -> bool {
+        self.link.as_ref().is_some_and(|l| l.guided)
+    }
+
+    /// One `SetAdmittance(CARTESIAN)` on `tcp`.
+    fn enter_admittance(tcp: &mut Client) -> Result<(), KortexError> {
+        tcp.set_admittance(AdmittanceMode::Cartesian)
     }
 
     fn note(&mut self, line: String) {
@@ -404,8 +440,16 @@ impl KortexBackend {
             }
         }
         // A clean slate: stop whatever set-point the arm may still hold (from our previous
-        // session, whose connection timeout may not have fired yet). Nothing is resumed.
-        if let Err(e) = halt(&mut tcp) {
+        // session, whose connection timeout may not have fired yet). Nothing is resumed. In
+        // admittance mode `Stop` alone: no twist is ever sent (and Stop leaves an admittance the
+        // old session may have left behind).
+        let teaching = self.teaching();
+        let clean = if teaching {
+            stop_only(&mut tcp)
+        } else {
+            halt(&mut tcp)
+        };
+        if let Err(e) = clean {
             soft("halt", e, &mut notes)?;
         }
         let mut limits = None;
@@ -426,12 +470,29 @@ impl KortexBackend {
             }
             limits = limits.filter(|&(l, a)| l.is_finite() && a.is_finite() && l > 0.0 && a > 0.0);
         }
+        let mut guided = false;
+        if teaching {
+            match Self::enter_admittance(&mut tcp) {
+                Ok(()) => {
+                    guided = true;
+                    self.stats.admittance_entries += 1;
+                    notes.push(
+                        "CARTESIAN admittance entered (kortex.admittance): the arm is hand-guided, \
+                         no twist is sent"
+                            .into(),
+                    );
+                }
+                Err(e) => soft("set_admittance", e, &mut notes)?,
+            }
+        }
         Ok((
             Link {
                 tcp,
                 udp,
                 since: MonotonicClock::now(),
                 limits,
+                guided,
+                admittance_retry: Instant::now() + ms(self.cfg.reconnect_backoff_max_ms),
             },
             notes,
         ))
@@ -461,8 +522,12 @@ impl KortexBackend {
             });
         }
         let fault = fb.arm_state == wire::ArmState::InFault as i32 || fb.fault_banks != [0, 0];
-        let mode = if fault {
+        // Admittance configured but refused: the arm is neither guided nor to be commanded.
+        let not_guided = self.teaching() && !self.is_guided();
+        let mode = if fault || not_guided {
             ArmMode::Fault
+        } else if self.teaching() {
+            ArmMode::Guided
         } else if self.setpoint.is_zero() {
             ArmMode::Idle
         } else {
@@ -476,7 +541,12 @@ impl KortexBackend {
             twist_angular: w,
             active_setpoint: self.setpoint,
             mode,
-            fault_flags: self.refusal_flags | if fault { FaultFlags::CONTROLLER } else { 0 },
+            fault_flags: self.refusal_flags
+                | if fault || not_guided {
+                    FaultFlags::CONTROLLER
+                } else {
+                    0
+                },
             connected_since: Some(since),
         })
     }
@@ -488,6 +558,14 @@ impl Backend for KortexBackend {
     }
 
     fn send_twist(&mut self, _now: Timestamp, twist: FramedTwist) -> Result<(), ArmError> {
+        if self.cfg.admittance != Admittance::Off {
+            // Teaching: never a twist (the driver refuses commands before they get here).
+            self.stats.guided_refusals += 1;
+            return Err(ArmError::Guided {
+                backend: NAME,
+                op: "send_twist",
+            });
+        }
         let Some(link) = &mut self.link else {
             return Err(self.not_connected("send_twist"));
         };
@@ -517,8 +595,50 @@ impl Backend for KortexBackend {
         let Some(link) = &mut self.link else {
             return Ok(());
         };
+        if self.cfg.admittance != Admittance::Off {
+            if !self.shut {
+                // Hand-guided: nothing commanded to stop, and Stop would leave admittance.
+                return Ok(());
+            }
+            self.stats.stops += 1;
+            return stop_only(&mut link.tcp).map_err(|e| self.fail("stop", e));
+        }
         self.stats.stops += 1;
         halt(&mut link.tcp).map_err(|e| self.fail("stop", e))
+    }
+
+    fn shutdown(&mut self, now: Timestamp) -> Result<(), ArmError> {
+        if self.cfg.admittance == Admittance::Off {
+            return self.stop(now);
+        }
+        self.shut = true;
+        self.setpoint = FramedTwist::ZERO;
+        let Some(link) = &mut self.link else {
+            // The arm leaves admittance when it loses our session (mock convention).
+            return Ok(());
+        };
+        let was_guided = std::mem::replace(&mut link.guided, false);
+        let left = if was_guided {
+            link.tcp.set_admittance(AdmittanceMode::Unspecified)
+        } else {
+            Ok(())
+        };
+        // Stop in any case: it also leaves admittance, and holds.
+        self.stats.stops += 1;
+        let stopped = stop_only(&mut link.tcp);
+        match (left, stopped) {
+            (Ok(()), Ok(())) => {
+                if was_guided {
+                    self.note(
+                        "left admittance (SetAdmittance UNSPECIFIED) and sent Stop: the arm holds"
+                            .into(),
+                    );
+                }
+                Ok(())
+            }
+            (Err(e), _) => Err(self.fail("set_admittance", e)),
+            (_, Err(e)) => Err(self.fail("stop", e)),
+        }
     }
 
     fn read_state(&mut self, now: Timestamp) -> Result<BackendState, ArmError> {
@@ -539,6 +659,31 @@ impl Backend for KortexBackend {
                 return Err(e);
             }
         }
+        if self.cfg.admittance != Admittance::Off
+            && !self.shut
+            && !link.guided
+            && Instant::now() >= link.admittance_retry
+        {
+            // SetAdmittance was refused on connect (a fault, say): try again, paced.
+            link.admittance_retry = Instant::now() + ms(self.cfg.reconnect_backoff_max_ms);
+            match Self::enter_admittance(&mut link.tcp) {
+                Ok(()) => {
+                    link.guided = true;
+                    self.stats.admittance_entries += 1;
+                    self.note("CARTESIAN admittance entered: the arm is hand-guided".into());
+                }
+                Err(e) => {
+                    let e = self.fail("set_admittance", e);
+                    if self.link.is_none() {
+                        return Ok(self.disconnected_state(now));
+                    }
+                    self.note(plain(&e));
+                }
+            }
+        }
+        let Some(link) = &mut self.link else {
+            return Ok(self.disconnected_state(now));
+        };
         let since = link.since;
         let fb = match &mut link.udp {
             Some(u) => u
@@ -875,5 +1020,97 @@ mod tests {
         );
         assert_eq!(b.stats().connects, 2);
         assert_eq!(b.stats().link_losses, 1);
+    }
+
+    fn sim_with_hand(hand: &str) -> Simulator {
+        Simulator::start(SimConfig {
+            tcp_addr: SocketAddr::new(LO, 0),
+            udp_addr: SocketAddr::new(LO, 0),
+            hand: Some(awm_kortex::HandScript::parse(hand, std::path::Path::new("hand")).unwrap()),
+            ..SimConfig::default()
+        })
+        .unwrap()
+    }
+
+    fn teaching(sim: &Simulator) -> KortexConfig {
+        KortexConfig {
+            admittance: Admittance::Cartesian,
+            ..config(sim)
+        }
+    }
+
+    /// With `kortex.admittance = "cartesian"`: admittance on connect, mode `Guided` with the
+    /// hand's twist, no twist ever sent (refused by the backend itself), `stop` leaves the arm
+    /// guided, `shutdown` leaves admittance and the arm holds.
+    #[test]
+    fn admittance_guides_the_arm_and_never_sends_a_twist() {
+        let sim = sim_with_hand("0 0.01 0 0 0 0 0\n");
+        let mut b = KortexBackend::new(&teaching(&sim)).unwrap();
+        assert!(b.is_guided(), "{:?}", log_of(&mut b));
+        assert_eq!(sim.snapshot().admittance, Some(1));
+        assert!(
+            log_of(&mut b)
+                .iter()
+                .any(|l| l.contains("admittance entered"))
+        );
+        assert!(wait_until(|| {
+            let s = b.read_state(now()).unwrap();
+            s.mode == ArmMode::Guided && (s.twist_linear[0] - 0.01).abs() < 1e-6
+        }));
+        let e = b.send_twist(now(), base_x(0.02)).unwrap_err();
+        assert!(matches!(e, ArmError::Guided { .. }) && !e.is_fatal(), "{e}");
+        b.stop(now()).unwrap();
+        assert_eq!(sim.snapshot().admittance, Some(1), "stop left admittance");
+        assert!(sim.snapshot().last_wire_twist.is_none(), "a twist was sent");
+        assert_eq!(b.stats().guided_refusals, 1);
+
+        b.shutdown(now()).unwrap();
+        assert_eq!(sim.snapshot().admittance, None);
+        let p = sim.snapshot().pose;
+        assert!(wait_until(|| b.read_state(now()).unwrap().is_still()));
+        std::thread::sleep(Duration::from_millis(50));
+        assert_eq!(sim.snapshot().pose, p, "the arm moved after shutdown");
+        assert_eq!(b.read_state(now()).unwrap().mode, ArmMode::Idle);
+        assert!(log_of(&mut b).iter().any(|l| l.contains("left admittance")));
+        assert!(sim.snapshot().last_wire_twist.is_none(), "a twist was sent");
+        b.close().unwrap();
+    }
+
+    /// A refused SetAdmittance (wrong servoing mode) reports `Fault` and is retried; a restart
+    /// of the arm re-enters admittance on the new session.
+    #[test]
+    fn admittance_is_retried_after_a_refusal_and_entered_again_after_a_reconnect() {
+        let sim = sim_with_hand("0 0 0 0 0 0 0\n");
+        let (tcp, udp) = (sim.tcp_addr().port(), sim.udp_addr().port());
+        let mut other = Client::connect(client_config(&config(&sim)).unwrap()).unwrap();
+        other.set_servoing_mode(ServoingMode::LowLevel).unwrap();
+        let cfg = KortexConfig {
+            set_single_level_servoing: false,
+            ..teaching(&sim)
+        };
+        let mut b = KortexBackend::new(&cfg).unwrap();
+        assert!(!b.is_guided());
+        let s = b.read_state(now()).unwrap();
+        assert_eq!(s.mode, ArmMode::Fault);
+        assert_ne!(s.fault_flags & FaultFlags::CONTROLLER, 0);
+        other.set_servoing_mode(ServoingMode::SingleLevel).unwrap();
+        assert!(wait_until(
+            || b.read_state(now()).unwrap().mode == ArmMode::Guided
+        ));
+        assert_eq!(b.stats().admittance_entries, 1);
+        drop(other);
+
+        sim.shutdown();
+        assert!(wait_until(|| {
+            b.read_state(now())
+                .is_ok_and(|s| s.mode == ArmMode::Disconnected)
+        }));
+        let sim = sim_on(tcp, udp, "admin");
+        assert!(wait_until(
+            || b.read_state(now()).unwrap().mode == ArmMode::Guided
+        ));
+        assert_eq!(sim.snapshot().admittance, Some(1));
+        assert_eq!(b.stats().admittance_entries, 2);
+        assert!(sim.snapshot().last_wire_twist.is_none(), "a twist was sent");
     }
 }

@@ -30,7 +30,9 @@ pub mod stop_budget;
 use std::path::PathBuf;
 
 pub use backend::{Backend, BackendState};
-pub use config::{BackendKind, Config, DriverConfig, FeedbackChannel, KortexConfig, MockConfig};
+pub use config::{
+    Admittance, BackendKind, Config, DriverConfig, FeedbackChannel, KortexConfig, MockConfig,
+};
 pub use deadman::{Action, Counters, DeadMan, TripReason};
 pub use driver::Driver;
 pub use kortex::KortexBackend;
@@ -155,6 +157,17 @@ pub enum ArmError {
         /// The arm's answer, with the names of both codes and its text.
         why: String,
     },
+    /// The arm is hand-guided (`kortex.admittance`): the driver sends no twist while it is.
+    #[error(
+        "backend {backend}: {op}: the arm is hand-guided (kortex.admittance = \"cartesian\"); \
+         no twist is sent"
+    )]
+    Guided {
+        /// Backend name.
+        backend: &'static str,
+        /// Operation.
+        op: &'static str,
+    },
     /// The arm's feedback is unusable (a non-finite pose, ...).
     #[error("backend {backend}: feedback from {addr} is unusable: {why}")]
     BadFeedback {
@@ -184,6 +197,7 @@ impl ArmError {
                 | Self::WrongServoingMode { .. }
                 | Self::ArmFault { .. }
                 | Self::ArmRefused { .. }
+                | Self::Guided { .. }
                 | Self::BadFeedback { .. }
         )
     }

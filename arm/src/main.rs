@@ -52,7 +52,7 @@ fn run() -> anyhow::Result<()> {
     let c = report.counters;
     println!(
         "awm-arm stats: backend={} ticks={} late_ticks={} commands={} accepted={} stale={} \
-         replayed={} invalid={} no_heartbeat={} unavailable={} heartbeats={} \
+         replayed={} invalid={} no_heartbeat={} unavailable={} guided={} heartbeats={} \
          invalid_heartbeats={} trips={} backend_errors={} disconnected_ticks={} still_at_exit={}",
         backend.name(),
         report.ticks,
@@ -64,6 +64,7 @@ fn run() -> anyhow::Result<()> {
         c.invalid,
         c.no_heartbeat,
         c.unavailable,
+        c.guided,
         c.heartbeats,
         c.invalid_heartbeats,
         c.trips,
