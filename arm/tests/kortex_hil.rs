@@ -796,3 +796,153 @@ fn awmd_drives_the_sim_through_awm_arm() {
     assert!(status.success(), "{status:?}\n{}", arm_log(&env));
     assert!(stat(&out, "accepted") >= 40, "{out}");
 }
+
+/// The hand of the kinesthetic-teaching test (seconds since the arm entered admittance; base
+/// frame, m/s and rad/s): 3 s at 2 cm/s along +x, 1.5 s turning 0.1 rad/s about z while sinking
+/// 1 cm/s, then 1 cm/s along +y for ever (the hand still pushing when awm-arm is told to stop).
+const HAND: &str = "# t_s  vx    vy    vz     wx  wy  wz
+0.0    0.02  0     0      0   0   0
+3.0    0     0     -0.01  0   0   0.1
+4.5    0     0.01  0      0   0   0
+";
+
+/// The script's rows as `(linear, angular)`.
+const HAND_ROWS: [([f64; 3], [f64; 3]); 3] = [
+    ([0.02, 0.0, 0.0], [0.0; 3]),
+    ([0.0, 0.0, -0.01], [0.0, 0.0, 0.1]),
+    ([0.0, 0.01, 0.0], [0.0; 3]),
+];
+
+/// Which of the hand's rows the measured twist is. Tolerance 1e-6: the simulator reports the
+/// row's twist exactly, through f32 on the wire (relative 6e-8) and deg/s for the angular part;
+/// a wrong frame, unit (57×) or row is off by far more.
+fn hand_row(s: &ArmState) -> Option<usize> {
+    HAND_ROWS.iter().position(|(v, w)| {
+        (0..3)
+            .all(|i| close(s.twist_linear[i], v[i], 1e-6) && close(s.twist_angular[i], w[i], 1e-6))
+    })
+}
+
+/// `awm-kortex-sim --hand FILE` + `awm-arm` with `kortex.admittance = "cartesian"`: ArmState
+/// (mode Guided) follows the hand's script, the fake daemon's twists are refused and counted and
+/// never reach the arm (no SendTwistCommand at all in the simulator's log), and SIGTERM leaves
+/// admittance so the arm holds although the hand still pushes.
+#[test]
+fn kinesthetic_teaching_follows_the_hand_refuses_twists_and_sigterm_leaves_admittance() {
+    let _shared = PARALLEL.read().unwrap_or_else(|e| e.into_inner());
+    let env = IpcEnv::new("guided");
+    let w = ArmWatcher::new(&env);
+    let hand = env.write("hand.csv", HAND);
+    let hand_arg = hand.display().to_string();
+    let sim = Sim::start(&env, "sim", (0, 0), &["--hand", &hand_arg]);
+    let cfg = arm_config(&env, &sim, "", "admittance = \"cartesian\"");
+    let mut arm = spawn_arm(&env, &cfg, true);
+    let (_, first) = w
+        .wait_for(START_TIMEOUT, |s| s.mode() == Some(ArmMode::Guided))
+        .unwrap_or_else(|| panic!("the arm never became guided\n{}", arm_log(&env)));
+    assert_eq!(first.fault_flags, 0);
+    // A daemon streams twists all along: every one is refused.
+    let _d = env.spawn(DAEMON, &[] as &[&str], "daemon", Stdio::null());
+
+    // Until the last row: every ArmState is Guided, its twist one of the script's rows, in the
+    // script's order.
+    let mut seen = Vec::new();
+    let (_, last_row) = w
+        .wait_for(Duration::from_secs(30), |s| {
+            assert_eq!(s.mode(), Some(ArmMode::Guided), "{s:?}");
+            let row = hand_row(s).unwrap_or_else(|| {
+                panic!(
+                    "measured twist {:?} {:?} is none of the hand's rows",
+                    s.twist_linear, s.twist_angular
+                )
+            });
+            if seen.last() != Some(&row) {
+                seen.push(row);
+            }
+            row == 2
+        })
+        .unwrap_or_else(|| panic!("the hand's last row never showed\n{}", arm_log(&env)));
+    assert!(
+        seen.windows(2).all(|p| p[0] < p[1]),
+        "rows out of order: {seen:?}"
+    );
+    eprintln!("hand rows seen in ArmState: {seen:?}");
+
+    // Where rows 0 and 1 took the tool, independent of timing: x + 0.02 × 3 = +6 cm, z − 0.01
+    // × 1.5 = −1.5 cm, yaw + 0.1 × 1.5 = +0.15 rad, from the simulator's start pose. Each row
+    // boundary may be off by one 1 ms integration step (2e-5 m, 1e-4 rad at most).
+    let p0 = [0.576, 0.0013, 0.434];
+    assert!(
+        close(last_row.position[0], p0[0] + 0.06, 1e-4),
+        "{:?}",
+        last_row.position
+    );
+    assert!(
+        close(last_row.position[2], p0[2] - 0.015, 1e-4),
+        "{:?}",
+        last_row.position
+    );
+    let e = quaternion_to_euler_xyz(last_row.orientation);
+    assert!(close(e[2], 90f64.to_radians() + 0.15, 2e-4), "{e:?}");
+    assert!(
+        close(e[0], 90f64.to_radians(), 1e-4) && close(e[1], 0.0, 1e-4),
+        "{e:?}"
+    );
+    // ArmState agrees with the simulator's own feedback (y moves: compare x, z, attitude).
+    let mut probe = sim.probe();
+    let s = w.collect(Duration::from_millis(100));
+    let p = pose(&mut probe);
+    let last = s.last().unwrap();
+    assert!(
+        close(last.position[0], p.position[0], 1e-6)
+            && close(last.position[2], p.position[2], 1e-6)
+    );
+    assert!(
+        close(last.position[1], p.position[1], 0.01 * 0.2),
+        "{last:?} vs {p:?}"
+    );
+
+    // SIGTERM: admittance left (SetAdmittance UNSPECIFIED, then Stop); the hand keeps pushing in
+    // the script but the arm holds.
+    std::thread::sleep(Duration::from_millis(300));
+    let (status, out) = arm.sigterm_and_wait();
+    eprintln!("{out}");
+    assert!(status.success(), "awm-arm: {status:?}\n{}", arm_log(&env));
+    assert!(stat(&out, "guided") > 0, "{out}");
+    assert_eq!(stat(&out, "accepted"), 0, "{out}");
+    assert_eq!(stat(&out, "still_at_exit"), 1, "{out}");
+    let held = pose(&mut probe);
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(
+        pose(&mut probe),
+        held,
+        "the arm moved after leaving admittance"
+    );
+
+    let ev = sim.events();
+    assert!(
+        twists(&ev).is_empty(),
+        "twists reached the arm: {:?}",
+        twists(&ev)
+    );
+    let entered = ev
+        .iter()
+        .position(|e| e.kind == MotionKind::Admittance(1))
+        .unwrap_or_else(|| panic!("never entered admittance: {ev:?}"));
+    let tail = &ev[entered..];
+    let left = tail
+        .iter()
+        .position(|e| e.kind == MotionKind::Admittance(0))
+        .unwrap_or_else(|| panic!("admittance never left: {tail:?}"));
+    assert!(
+        tail[left..].iter().any(|e| e.kind == MotionKind::Stop),
+        "{tail:?}"
+    );
+    assert!(
+        tail.iter().any(|e| e.kind == MotionKind::SessionClosed),
+        "{tail:?}"
+    );
+    let log = arm_log(&env);
+    assert!(log.contains("admittance entered"), "{log}");
+    assert!(log.contains("left admittance"), "{log}");
+}
