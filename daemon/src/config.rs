@@ -521,7 +521,7 @@ impl Default for TelemetryToml {
     }
 }
 
-/// `[virtual]`: the virtual-time mode (`awmd --virtual-time`, `awm_daemon::sim`).
+/// `[virtual]`: the virtual-time mode (`awmd --virtual-time`, `awm_daemon::virtual_time`).
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct VirtualToml {

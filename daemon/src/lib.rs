@@ -6,7 +6,7 @@
 //! * [`run`]: `awmd`'s real-time threads, SIGHUP reload, and its sensor sources over IPC
 //!   ([`ipc_sensors`]), and teleop mode's device thread and its handoff to the streamer
 //!   ([`teleop`]), and
-//! * [`sim`]: virtual time — the same loop on a virtual clock against a [`sim::World`],
+//! * [`virtual_time`]: virtual time — the same loop on a virtual clock against a [`virtual_time::World`],
 //!   deterministic, as fast as the models run.
 //!
 //! The task profiles (the water scene, the piano duet) and the `awm` tool are in `awm-tasks`
@@ -17,7 +17,7 @@
 pub mod config;
 pub mod ipc_sensors;
 pub mod run;
-pub mod sim;
 pub mod stream;
 pub mod teleop;
 pub mod tick;
+pub mod virtual_time;

@@ -4,7 +4,7 @@
 //! The loop runs every tick through [`TickCore::tick`] and hands action chunks to the streamer
 //! thread through [`ChunkSlot`] (a seqlock of atomics) and its tick reports through an SPSC ring;
 //! the streamer thread owns every iceoryx2 port and runs each cycle through
-//! [`StreamSide::cycle`] — the same functions the virtual-time driver ([`crate::sim`]) runs.
+//! [`StreamSide::cycle`] — the same functions the virtual-time driver ([`crate::virtual_time`]) runs.
 //! The loop and the streamer never call `tracing`: they write [`rtlog`] records.
 //!
 //! In teleop mode (`[control] mode = "teleop"`) the `awm-teleop` thread ([`crate::teleop`])

@@ -1,5 +1,5 @@
 //! The streamer side of a control tick, shared by the real-time streamer thread
-//! ([`crate::run`]) and the virtual-time driver ([`crate::sim`]): the chunk handoff
+//! ([`crate::run`]) and the virtual-time driver ([`crate::virtual_time`]): the chunk handoff
 //! ([`ChunkSlot`]), the command streamer with the overrun policy ([`StreamCore`]), the per-tick
 //! telemetry ([`TelemetryAcc`]) and one streamer cycle ([`StreamSide::cycle`]).
 //!
@@ -541,7 +541,7 @@ impl TelemetryAcc {
 }
 
 /// Where a streamer cycle's messages go: iceoryx2 publishers on the streamer thread, the
-/// [`crate::sim::World`] (and the report) in virtual time.
+/// [`crate::virtual_time::World`] (and the report) in virtual time.
 pub trait Outputs {
     /// Publishes a twist command.
     fn twist(&mut self, cmd: &TwistCommand);

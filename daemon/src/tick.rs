@@ -1,6 +1,6 @@
 //! The body of one control tick — snapshot the spectrogram window and the paired camera frame →
 //! `Pipeline::tick` → action chunk — and the sensor chains that feed it, shared by the real-time
-//! loop ([`crate::run`]) and the virtual-time driver ([`crate::sim`]): both build their audio
+//! loop ([`crate::run`]) and the virtual-time driver ([`crate::virtual_time`]): both build their audio
 //! chain with [`audio_chain`], their camera handoff with [`camera_chain`] / [`publish_frame`],
 //! and run every tick through [`TickCore::tick`].
 //!

@@ -8,10 +8,10 @@
 
 use awm_core::Timestamp;
 use awm_daemon::config::DaemonConfig;
-use awm_daemon::sim::{
+use awm_daemon::tick::TickOutcome;
+use awm_daemon::virtual_time::{
     DefaultWorld, VirtualOptions, VirtualRunner, World, WorldError, WorldWrapper,
 };
-use awm_daemon::tick::TickOutcome;
 
 /// The default world with samples `[from, to)` replaced by NaN / +Inf / -Inf.
 struct NanWorld {

@@ -5,10 +5,10 @@
 
 use awm_core::Timestamp;
 use awm_daemon::config::DaemonConfig;
-use awm_daemon::sim::{
+use awm_daemon::tick::TickOutcome;
+use awm_daemon::virtual_time::{
     DefaultWorld, VirtualOptions, VirtualReport, VirtualRunner, World, WorldWrapper,
 };
-use awm_daemon::tick::TickOutcome;
 use awm_ipc::ArmState;
 
 mod common;

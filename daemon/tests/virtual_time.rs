@@ -1,4 +1,4 @@
-//! Virtual-time mode (`awm_daemon::sim`, `awmd --virtual-time`): the same loop on a virtual
+//! Virtual-time mode (`awm_daemon::virtual_time`, `awmd --virtual-time`): the same loop on a virtual
 //! clock with the bundled default configuration (WAV microphone, synthetic camera, bundled
 //! models on tract, kinematic arm).
 //!
@@ -21,12 +21,12 @@ use std::time::Duration;
 use awm_core::Timestamp;
 use awm_core::alloc_count::{CountingAlloc, count};
 use awm_daemon::config::{DaemonConfig, EMBEDDED_DEFAULT, OverrunPolicy, workspace_root};
-use awm_daemon::sim::{
+use awm_daemon::stream::{ChunkSlot, MAX_CHUNK, Outputs, StreamSettings, StreamSide};
+use awm_daemon::tick::{TickOutcome, TickReport};
+use awm_daemon::virtual_time::{
     DefaultWorld, RecordFormat, VirtualOptions, VirtualReport, VirtualRunner, World, run_virtual,
     write_commands,
 };
-use awm_daemon::stream::{ChunkSlot, MAX_CHUNK, Outputs, StreamSettings, StreamSide};
-use awm_daemon::tick::{TickOutcome, TickReport};
 use awm_ipc::{Telemetry, TwistCommand};
 use awm_rt::rtlog;
 

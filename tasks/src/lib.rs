@@ -1,7 +1,7 @@
 //! The task profiles — the water scene and the piano duet — on awmd's tick/streamer/virtual
 //! time, and the `awm` tool.
 //!
-//! * [`water`]: the water-filling scene as a virtual-time [`awm_daemon::sim::World`]
+//! * [`water`]: the water-filling scene as a virtual-time [`awm_daemon::virtual_time::World`]
 //!   (`awm eval water`).
 //! * [`piano`]: the piano duet's task profile — the same waker and graph runtime with a MIDI
 //!   front end, the MIDI world model and RoboPianist as a lock-step process over iceoryx2

@@ -12,7 +12,7 @@
 //!   time and reports the tool pose and the twist in force; [`World::command`] turns the
 //!   published [`TwistCommand`] from its frame (`command.frame`) into the base frame with the
 //!   tool orientation at its time and holds it until the next one (a perfect velocity-controlled
-//!   arm, like [`awm_daemon::sim::KinematicArm`]). With [`WaterWorldOptions::arm_lag`] the
+//!   arm, like [`awm_daemon::virtual_time::KinematicArm`]). With [`WaterWorldOptions::arm_lag`] the
 //!   command reaches the tool through the Gen3 twist-response model instead ([`ArmLag`]: dead
 //!   time, then a first-order lag), and the arm state reports the lagged (actual) twist.
 //! * **Inference latency**: [`World::tick_work`] of a tick that ran the models is drawn from
@@ -33,7 +33,7 @@ use awm_water::{
     ActionFrame, CHUNK_STEPS, Expert, ExpertConfig, Resume, SAMPLE_RATE, Scene, ToolCommand,
 };
 
-use awm_daemon::sim::{World, WorldError};
+use awm_daemon::virtual_time::{World, WorldError};
 
 /// The Gen3's response to a streamed twist, first order plus dead time: a command published at
 /// `t` starts to act at `t + dead_time`, and from then the tool's twist `v` follows the

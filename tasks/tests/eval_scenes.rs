@@ -16,7 +16,7 @@ use std::process::{Command, Output};
 use std::time::Duration;
 
 use awm_core::{Timestamp, Twist};
-use awm_daemon::sim::World;
+use awm_daemon::virtual_time::World;
 use awm_ipc::{Frame, TwistCommand};
 use awm_tasks::water::{ArmLag, LatencyModel, WaterWorld, WaterWorldOptions};
 use awm_water::{Scene, SceneConfig, ToolCommand};

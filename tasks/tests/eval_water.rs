@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use awm_core::{Timestamp, Twist};
-use awm_daemon::sim::World;
+use awm_daemon::virtual_time::World;
 use awm_ipc::{Frame, TwistCommand};
 use awm_tasks::water::{WaterWorld, WaterWorldOptions, sample_of};
 use awm_water::{Expert, ExpertConfig, Scene, SceneConfig, Status};

@@ -20,10 +20,12 @@ use awm_camera::{SourceSpec, open_source};
 use awm_core::Timestamp;
 use awm_daemon::config::{AudioInput, CameraInput, DaemonConfig};
 use awm_daemon::ipc_sensors::source_spec;
-use awm_daemon::sim::{DefaultWorld, RecordFormat, VirtualOptions, record_to_file, run_virtual};
 use awm_daemon::stream::StreamSettings;
 use awm_daemon::tick::TickOutcome;
 use awm_daemon::tick::{SensorSpec, TickCore, camera_chain, normaliser};
+use awm_daemon::virtual_time::{
+    DefaultWorld, RecordFormat, VirtualOptions, record_to_file, run_virtual,
+};
 use awm_onnx::{GraphId, Integrity};
 use clap::Parser;
 use tracing_subscriber::EnvFilter;

@@ -766,7 +766,7 @@ def test_smoke_bundles_read_the_tool_position(smoke):
 
 def test_tool_positions_are_the_newest_arm_state_before_each_tick():
     """`tool_positions`: tick i sees streamer cycle 2i - 1 (the cycles before the deadline run
-    first in daemon/src/sim.rs), tick 0 cycle 0; the module standardises by its baked centre;
+    first in daemon/src/virtual_time.rs), tick 0 cycle 0; the module standardises by its baked centre;
     a policy_obs without the input refuses one."""
     import torch
 

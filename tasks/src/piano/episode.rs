@@ -2,7 +2,7 @@
 //! it plays, the lookahead source and the actor loaded ([`EpisodeOptions`]), then one 50 ms
 //! period per step until the simulator reports the last step ([`PianoReport`]).
 //!
-//! Shared with awmd's loop (daemon/src/tick.rs, run.rs, sim.rs): the waker ([`Periodic`] on a
+//! Shared with awmd's loop (daemon/src/tick.rs, run.rs, virtual_time.rs): the waker ([`Periodic`] on a
 //! [`VirtualClock`] or the monotonic clock), the `awm/telemetry` record ([`Telemetry`], its stage
 //! slots by `awm_ipc::stage` id) and the graph engine (`awm_onnx`). Its own loop: it runs in lock
 //! step with a simulator process and sends joint targets at 20 Hz, not twist chunks through the

@@ -268,7 +268,7 @@ def preprocess_images(frames: np.ndarray, cfg: ModelConfig) -> torch.Tensor:
 def tool_positions(ep) -> np.ndarray:
     """[T, 3] the tool position the daemon's tick `i` sees: the newest arm state before the tick,
     that of streamer cycle ``per·i − 1`` (the cycles strictly before the deadline run first;
-    daemon/src/sim.rs), cycle 0's at tick 0."""
+    daemon/src/virtual_time.rs), cycle 0's at tick 0."""
     t = ep.n_ticks
     per = max(1, ep.cycle_pose.shape[0] // max(1, t))
     idx = np.maximum(np.arange(t) * per - 1, 0)

@@ -1,5 +1,5 @@
 //! `awm eval water`: closed-loop trials of the water-filling scene in virtual time, through the
-//! daemon's own tick and streamer code (`awm_daemon::sim::VirtualRunner` against
+//! daemon's own tick and streamer code (`awm_daemon::virtual_time::VirtualRunner` against
 //! `awm_tasks::water::WaterWorld`), deterministic per seed. See water/README.md, "Evaluation".
 
 use std::collections::BTreeMap;
@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use awm_daemon::config::{DaemonConfig, workspace_root};
-use awm_daemon::sim::{VirtualOptions, VirtualRunner};
+use awm_daemon::virtual_time::{VirtualOptions, VirtualRunner};
 use awm_onnx::EngineKind;
 use awm_tasks::water::{ArmLag, LatencyModel, WaterWorld, WaterWorldOptions};
 use awm_water::{ExpertConfig, Failure, Scene, SceneConfig, Status, scene_presets};

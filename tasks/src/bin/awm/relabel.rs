@@ -23,7 +23,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use awm_core::Timestamp;
-use awm_daemon::sim::{TickView, World, WorldError, WorldWrapper};
+use awm_daemon::virtual_time::{TickView, World, WorldError, WorldWrapper};
 use awm_ipc::{ArmState, TwistCommand};
 use awm_tasks::water::WaterWorld;
 use awm_water::dataset::{

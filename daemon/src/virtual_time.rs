@@ -51,7 +51,7 @@ pub struct WorldError(pub String);
 
 /// Why a virtual run could not run or stopped.
 #[derive(Debug, thiserror::Error)]
-pub enum SimError {
+pub enum VirtualTimeError {
     /// Setting up the sensor chains or the models failed.
     #[error("virtual time: {0}")]
     Setup(#[from] SetupError),
@@ -401,7 +401,7 @@ pub struct DefaultWorld {
 
 impl DefaultWorld {
     /// From the configuration (reads the WAV file).
-    pub fn from_config(cfg: &DaemonConfig) -> Result<Self, SimError> {
+    pub fn from_config(cfg: &DaemonConfig) -> Result<Self, VirtualTimeError> {
         let path = match &cfg.audio_input {
             AudioInput::Wav(p) => p,
             AudioInput::Ipc { .. } | AudioInput::Device(_) => {
@@ -607,9 +607,9 @@ pub struct VirtualRunner {
 
 impl VirtualRunner {
     /// Loads the models of `cfg`.
-    pub fn new(cfg: &DaemonConfig) -> Result<Self, SimError> {
+    pub fn new(cfg: &DaemonConfig) -> Result<Self, VirtualTimeError> {
         if cfg.control.mode != crate::config::ControlMode::Policy {
-            return Err(SimError::Options(format!(
+            return Err(VirtualTimeError::Options(format!(
                 "{}: control.mode = \"{}\": virtual time runs the policy; teleoperation needs \
                  awmd's real-time loop and a device",
                 cfg.source.display(),
@@ -649,7 +649,7 @@ impl VirtualRunner {
         &mut self,
         world: &mut W,
         opts: &VirtualOptions,
-    ) -> Result<VirtualReport, SimError> {
+    ) -> Result<VirtualReport, VirtualTimeError> {
         let wall0 = Instant::now();
         let cfg = &self.cfg;
         let seed = opts.seed.unwrap_or(cfg.pipeline.seed);
@@ -671,10 +671,12 @@ impl VirtualRunner {
         let cam_period_ns =
             u64::try_from(World::camera_period(&*world).as_nanos()).unwrap_or(u64::MAX);
         if cam_period_ns == 0 {
-            return Err(SimError::Options("World::camera_period() is zero".into()));
+            return Err(VirtualTimeError::Options(
+                "World::camera_period() is zero".into(),
+            ));
         }
         if cam_w == 0 || cam_h == 0 || cam_w > 8192 || cam_h > 8192 {
-            return Err(SimError::Options(format!(
+            return Err(VirtualTimeError::Options(format!(
                 "World::camera_size() {cam_w}×{cam_h}: must be 1..=8192 each"
             )));
         }
@@ -801,13 +803,13 @@ impl VirtualRunner {
                     height: cam_h,
                 };
                 publish_frame(&mut pre, &mut tensor, &mut cam_tx, &rgb, meta)
-                    .map_err(|source| SimError::Camera { t_ns: t.0, source })?;
+                    .map_err(|source| VirtualTimeError::Camera { t_ns: t.0, source })?;
                 next_frame = frame + 1;
             }
             // The tick.
             let wake = loop_waker.wait();
             if wake.deadline != next_tick {
-                return Err(SimError::Options(format!(
+                return Err(VirtualTimeError::Options(format!(
                     "internal: the waker served {} ns, the schedule expected {} ns",
                     wake.deadline.0, next_tick.0
                 )));
@@ -863,7 +865,7 @@ pub fn run_virtual<W: World + ?Sized>(
     cfg: &DaemonConfig,
     world: &mut W,
     opts: &VirtualOptions,
-) -> Result<VirtualReport, SimError> {
+) -> Result<VirtualReport, VirtualTimeError> {
     VirtualRunner::new(cfg)?.run(world, opts)
 }
 
