@@ -279,3 +279,25 @@ fn joint_and_null_space_are_refused_and_the_mode_rules_apply() {
     c.clear_faults().unwrap();
     c.set_admittance(AdmittanceMode::Cartesian).unwrap();
 }
+
+/// `awm-kortex-sim --hand FILE` refuses a bad file at start, naming the file and the line.
+#[test]
+fn the_binary_refuses_a_bad_hand_file_naming_file_and_line() {
+    let dir = std::env::temp_dir().join(format!("awm-kortex-hand-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let bad = dir.join("hand.csv");
+    std::fs::write(&bad, "0 0 0 0 0 0 0\n0.5 0.01 0 0 0 0\n").unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_awm-kortex-sim"))
+        .args(["--tcp-port", "0", "--udp-port", "0", "--hand"])
+        .arg(&bad)
+        .env_remove("RUST_BACKTRACE")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains(&format!("hand file {}, line 2: 6 fields", bad.display())),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
