@@ -20,6 +20,10 @@ use awm_tasks::water::{WaterWorld, WaterWorldOptions, sample_of};
 use awm_water::{Expert, ExpertConfig, Scene, SceneConfig, Status};
 use serde_json::Value;
 
+/// The scene presets and the delays (`scenes.rs`), in this test binary to share its helpers.
+#[path = "eval_water/scenes.rs"]
+mod scenes;
+
 const AWM: &str = env!("CARGO_BIN_EXE_awm");
 
 fn root() -> PathBuf {

@@ -11,8 +11,7 @@
 //!
 //! Nothing here asserts wall-clock timing.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 use std::time::Duration;
 
 use awm_core::{Timestamp, Twist};
@@ -20,55 +19,14 @@ use awm_daemon::virtual_time::World;
 use awm_ipc::{Frame, TwistCommand};
 use awm_tasks::water::{ArmLag, LatencyModel, WaterWorld, WaterWorldOptions};
 use awm_water::{Scene, SceneConfig, ToolCommand};
+
 use serde_json::Value;
 
-const AWM: &str = env!("CARGO_BIN_EXE_awm");
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn realtime() -> String {
-    root()
-        .join("onnx/models/realtime")
-        .to_str()
-        .unwrap()
-        .to_string()
-}
-
-/// `awm eval water ARGS`, with `--time-limit 2` unless ARGS set one.
-fn eval(args: &[&str]) -> Output {
-    let limit: &[&str] = if args.iter().any(|a| a.starts_with("--time-limit")) {
-        &[]
-    } else {
-        &["--time-limit", "2"]
-    };
-    Command::new(AWM)
-        .args(["eval", "water"])
-        .args(limit)
-        .args(args)
-        .current_dir(root())
-        .output()
-        .unwrap()
-}
-
-fn ok(out: &Output) -> String {
-    assert!(
-        out.status.success(),
-        "awm eval failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout.clone()).unwrap()
-}
+use super::{eval, json, ok, realtime, root};
 
 fn err(out: &Output) -> String {
     assert!(!out.status.success(), "awm eval should have failed");
     String::from_utf8_lossy(&out.stderr).into_owned()
-}
-
-fn json(stdout: &str) -> Value {
-    assert_eq!(stdout.lines().count(), 1, "one JSON object: {stdout}");
-    serde_json::from_str(stdout).unwrap()
 }
 
 fn ms(t: u64) -> Timestamp {
@@ -211,7 +169,7 @@ fn without_the_arm_lag_the_world_is_the_perfect_arm() {
 
 #[test]
 fn the_default_scene_gives_todays_commands_bit_for_bit() {
-    let m = realtime();
+    let m = realtime().to_str().unwrap().to_string();
     let base = ["--trials", "2", "--seed", "5", "--json", "--models", &m];
     let plain = json(&ok(&eval(&base)));
     let named = json(&ok(&eval(&[&base[..], &["--scene", "default"]].concat())));
@@ -286,7 +244,7 @@ fn the_latency_is_drawn_per_model_tick_deterministically_per_seed() {
 
     // Through the eval: the draws set the model ticks' work, deterministically per seed, and
     // change the commands.
-    let m = realtime();
+    let m = realtime().to_str().unwrap().to_string();
     let base = ["--trials", "1", "--seed", "5", "--json", "--models", &m];
     let drawn = [&base[..], &["--latency", "tract"]].concat();
     let a = json(&ok(&eval(&drawn)));
@@ -376,7 +334,7 @@ fn the_hard_scene_needs_its_models_or_runs_on_a_named_bundle() {
         let e = err(&eval(&["--trials", "1", "--scene", "hard", "--baseline"]));
         assert!(e.contains("onnx/models/water-hard-baseline"), "{e}");
     }
-    let m = realtime();
+    let m = realtime().to_str().unwrap().to_string();
     let v = json(&ok(&eval(&[
         "--trials", "2", "--seed", "3", "--json", "--scene", "hard", "--models", &m,
     ])));
