@@ -38,6 +38,23 @@ struct Probe {
 }
 
 impl Probe {
+    /// Publishes the arm at rest at the tool's start pose, then sleeps 10 ms (the probe's
+    /// cadence).
+    fn arm_at_rest_then_sleep(&mut self) {
+        let s = ArmState {
+            header: MsgHeader::new(MessageKind::ArmState, MonotonicClock::now(), self.seq),
+            position: [0.45, -0.08, 0.42],
+            orientation: [0.0, 0.0, 0.0, 1.0],
+            twist_linear: [0.0; 3],
+            twist_angular: [0.0; 3],
+            mode: ArmMode::Idle as u32,
+            fault_flags: 0,
+        };
+        self.seq += 1;
+        services::send(&self.arm, s).unwrap();
+        std::thread::sleep(Duration::from_millis(10));
+    }
+
     /// Receives everything, publishing an arm state every 10 ms, until `n` more telemetry
     /// messages with a chunk (outcome 0) have arrived.
     fn run(
@@ -66,18 +83,7 @@ impl Probe {
             while services::receive(&self.heartbeat).unwrap().is_some() {
                 seen.sends += 1;
             }
-            let s = ArmState {
-                header: MsgHeader::new(MessageKind::ArmState, MonotonicClock::now(), self.seq),
-                position: [0.45, -0.08, 0.42],
-                orientation: [0.0, 0.0, 0.0, 1.0],
-                twist_linear: [0.0; 3],
-                twist_angular: [0.0; 3],
-                mode: ArmMode::Idle as u32,
-                fault_flags: 0,
-            };
-            self.seq += 1;
-            services::send(&self.arm, s).unwrap();
-            std::thread::sleep(Duration::from_millis(10));
+            self.arm_at_rest_then_sleep();
         }
         seen
     }
@@ -228,18 +234,7 @@ pub fn teleop_streamer_allocates_only_in_sends(name: &str) {
                 send(SpnavEvent::Motion([0, 0, 350, 0, 0, 0], 100));
             }
             k += 1;
-            let st = ArmState {
-                header: MsgHeader::new(MessageKind::ArmState, MonotonicClock::now(), probe.seq),
-                position: [0.45, -0.08, 0.42],
-                orientation: [0.0, 0.0, 0.0, 1.0],
-                twist_linear: [0.0; 3],
-                twist_angular: [0.0; 3],
-                mode: ArmMode::Idle as u32,
-                fault_flags: 0,
-            };
-            probe.seq += 1;
-            services::send(&probe.arm, st).unwrap();
-            std::thread::sleep(Duration::from_millis(10));
+            probe.arm_at_rest_then_sleep();
         }
         seen
     };
