@@ -23,9 +23,8 @@ use awm_core::Timestamp;
 use serde::{Deserialize, Serialize};
 
 use crate::mapping::dead_band;
-use crate::{
-    AxisMap, Buttons, ConfigError, Device, DeviceError, Inputs, MAX_AXES, Mapping, read_available,
-};
+use crate::stream::{Link, Stream, Wire, link_in_field};
+use crate::{AxisMap, Buttons, ConfigError, DeviceError, Inputs, MAX_AXES, Mapping};
 
 #[cfg(not(target_pointer_width = "64"))]
 compile_error!("awm-teleop's evdev reader assumes the 64-bit input_event layout (24 bytes)");
@@ -279,18 +278,11 @@ pub struct GamepadCounts {
 /// non-blocking pipe): `WouldBlock` ends a poll.
 #[derive(Debug)]
 pub struct Gamepad<R> {
-    reader: R,
-    who: String,
+    link: Link<R>,
     axes: [Option<AbsAxis>; MAX_AXES],
-    partial: [u8; EVENT_BYTES],
-    have: usize,
     stage: Inputs,
     stage_presses: Buttons,
     dropping: bool,
-    inputs: Inputs,
-    presses: Buttons,
-    pending: Option<DeviceError>,
-    failed: bool,
     last_time: (i64, i64),
     counts: GamepadCounts,
 }
@@ -327,18 +319,11 @@ impl<R: Read> Gamepad<R> {
             axes[a.code as usize] = Some(*a);
         }
         Ok(Self {
-            reader,
-            who,
+            link: Link::new(reader, who),
             axes,
-            partial: [0; EVENT_BYTES],
-            have: 0,
             stage: Inputs::default(),
             stage_presses: Buttons::new(),
             dropping: false,
-            inputs: Inputs::default(),
-            presses: Buttons::new(),
-            pending: None,
-            failed: false,
             last_time: (0, 0),
             counts: GamepadCounts::default(),
         })
@@ -364,9 +349,9 @@ impl<R: Read> Gamepad<R> {
                         self.stage = Inputs::default();
                         self.stage_presses.clear();
                     }
-                    self.inputs.axes = self.stage.axes;
-                    self.inputs.buttons = self.stage.buttons;
-                    self.presses.union_with(&self.stage_presses);
+                    self.link.inputs.axes = self.stage.axes;
+                    self.link.inputs.buttons = self.stage.buttons;
+                    self.link.presses.union_with(&self.stage_presses);
                     self.stage_presses.clear();
                     self.last_time = (ev.sec, ev.usec);
                     self.counts.reports += 1;
@@ -403,101 +388,21 @@ impl<R: Read> Gamepad<R> {
         }
         false
     }
-
-    fn feed(&mut self, mut bytes: &[u8]) -> bool {
-        let mut any = false;
-        while !bytes.is_empty() {
-            let take = (EVENT_BYTES - self.have).min(bytes.len());
-            self.partial[self.have..self.have + take].copy_from_slice(&bytes[..take]);
-            self.have += take;
-            bytes = &bytes[take..];
-            if self.have == EVENT_BYTES {
-                self.have = 0;
-                let ev = InputEvent::decode(&self.partial);
-                any |= self.apply(ev);
-            }
-        }
-        any
-    }
 }
 
-impl<R: Read> Device for Gamepad<R> {
-    fn poll(&mut self, now: Timestamp) -> Result<bool, DeviceError> {
-        if let Some(e) = self.pending.take() {
-            self.failed = true;
-            return Err(e);
-        }
-        if self.failed {
-            return Err(DeviceError::Disconnected {
-                device: self.who.clone(),
-                why: "already disconnected".into(),
-            });
-        }
-        let mut any = false;
-        let mut chunk = [0u8; 64 * EVENT_BYTES];
-        let err = loop {
-            match read_available(&mut self.reader, &mut chunk) {
-                Ok((n, eof)) => {
-                    any |= self.feed(&chunk[..n]);
-                    if eof {
-                        break Some(if self.have > 0 {
-                            DeviceError::Truncated {
-                                device: self.who.clone(),
-                                record: "input_event",
-                                have: self.have,
-                                need: EVENT_BYTES,
-                            }
-                        } else {
-                            DeviceError::Disconnected {
-                                device: self.who.clone(),
-                                why: "end of stream".into(),
-                            }
-                        });
-                    }
-                    if n < chunk.len() {
-                        break None;
-                    }
-                }
-                Err(e) if crate::is_gone(&e) => {
-                    break Some(DeviceError::Disconnected {
-                        device: self.who.clone(),
-                        why: e.to_string(),
-                    });
-                }
-                Err(source) => {
-                    break Some(DeviceError::Read {
-                        device: self.who.clone(),
-                        source,
-                    });
-                }
-            }
-        };
-        if any {
-            self.inputs.last_report = Some(now);
-        }
-        match err {
-            Some(e) if any => {
-                self.pending = Some(e);
-                Ok(true)
-            }
-            Some(e) => {
-                self.failed = true;
-                Err(e)
-            }
-            None => Ok(any),
-        }
-    }
+impl<R: Read> Stream for Gamepad<R> {
+    type Reader = R;
+    const WIRE: Wire = Wire {
+        chunk: 64 * EVENT_BYTES,
+        record: EVENT_BYTES,
+        record_name: "input_event",
+        end: "end of stream",
+    };
 
-    fn inputs(&self) -> &Inputs {
-        &self.inputs
-    }
+    link_in_field!(R);
 
-    fn take_presses(&mut self) -> Buttons {
-        std::mem::take(&mut self.presses)
-    }
-
-    fn describe(&self) -> &str {
-        &self.who
+    fn record(&mut self, rec: &[u8], _now: Timestamp) -> bool {
+        self.apply(InputEvent::decode(rec.try_into().expect("one input_event")))
     }
 }
 

@@ -21,9 +21,10 @@ use awm_core::Timestamp;
 use serde::{Deserialize, Serialize};
 
 use crate::mapping::COMPONENTS;
-use crate::{AxisMap, Buttons, ConfigError, Device, DeviceError, Inputs, Mapping, read_available};
+use crate::stream::{Link, Stream, Wire, link_in_field};
+use crate::{AxisMap, Buttons, ConfigError, DeviceError, Mapping};
 
-/// The keyboard's button codes (its [`Inputs::buttons`]).
+/// The keyboard's button codes (its [`Inputs::buttons`](crate::Inputs::buttons)).
 pub mod buttons {
     /// The dead-man key (held, or toggled on).
     pub const DEADMAN: u16 = 0;
@@ -226,8 +227,7 @@ enum EscState {
 /// Keys read from `R` (non-blocking: `WouldBlock` ends a poll).
 #[derive(Debug)]
 pub struct Keyboard<R> {
-    reader: R,
-    who: String,
+    link: Link<R>,
     table: [Role; 128],
     mode: DeadmanMode,
     first_repeat_ns: u64,
@@ -235,10 +235,6 @@ pub struct Keyboard<R> {
     held: [Option<Held>; 128],
     toggled: bool,
     esc: EscState,
-    inputs: Inputs,
-    presses: Buttons,
-    pending: Option<DeviceError>,
-    failed: bool,
     _raw: Option<RawMode>,
 }
 
@@ -277,8 +273,7 @@ impl<R: Read> Keyboard<R> {
             source,
         })?;
         Ok(Self {
-            reader,
-            who,
+            link: Link::new(reader, who),
             table,
             mode: cfg.deadman_mode,
             first_repeat_ns: cfg.first_repeat_ms * 1_000_000,
@@ -286,10 +281,6 @@ impl<R: Read> Keyboard<R> {
             held: [None; 128],
             toggled: false,
             esc: EscState::Ground,
-            inputs: Inputs::default(),
-            presses: Buttons::new(),
-            pending: None,
-            failed: false,
             _raw: None,
         })
     }
@@ -351,7 +342,7 @@ impl<R: Read> Keyboard<R> {
                     repeated: false,
                 });
                 if let Role::Button(code) = self.table[b as usize] {
-                    self.presses.set(code, true);
+                    self.link.presses.set(code, true);
                     if code == buttons::DEADMAN && self.mode == DeadmanMode::Toggle {
                         self.toggled = !self.toggled;
                     }
@@ -393,85 +384,33 @@ impl<R: Read> Keyboard<R> {
         if self.mode == DeadmanMode::Toggle {
             held_buttons.set(buttons::DEADMAN, self.toggled);
         }
-        self.inputs.axes[..6].copy_from_slice(&axes);
-        self.inputs.buttons = held_buttons;
+        self.link.inputs.axes[..6].copy_from_slice(&axes);
+        self.link.inputs.buttons = held_buttons;
     }
 }
 
-impl<R: Read> Device for Keyboard<R> {
-    fn poll(&mut self, now: Timestamp) -> Result<bool, DeviceError> {
-        if let Some(e) = self.pending.take() {
-            self.failed = true;
-            return Err(e);
-        }
-        if self.failed {
-            return Err(DeviceError::Disconnected {
-                device: self.who.clone(),
-                why: "already disconnected".into(),
-            });
-        }
-        let mut got = 0usize;
-        let mut chunk = [0u8; 256];
-        let err = loop {
-            match read_available(&mut self.reader, &mut chunk) {
-                Ok((n, eof)) => {
-                    for &b in &chunk[..n] {
-                        self.key(b, now);
-                    }
-                    got += n;
-                    if eof {
-                        break Some(DeviceError::Disconnected {
-                            device: self.who.clone(),
-                            why: "end of input".into(),
-                        });
-                    }
-                    if n < chunk.len() {
-                        break None;
-                    }
-                }
-                Err(e) if crate::is_gone(&e) => {
-                    break Some(DeviceError::Disconnected {
-                        device: self.who.clone(),
-                        why: e.to_string(),
-                    });
-                }
-                Err(source) => {
-                    break Some(DeviceError::Read {
-                        device: self.who.clone(),
-                        source,
-                    });
-                }
-            }
-        };
-        let before = (self.inputs.axes, self.inputs.buttons);
+impl<R: Read> Stream for Keyboard<R> {
+    type Reader = R;
+    const WIRE: Wire = Wire {
+        chunk: 256,
+        record: 1,
+        record_name: "key byte",
+        end: "end of input",
+    };
+
+    link_in_field!(R);
+
+    /// Every byte counts as a report, a key or not (`last_report` is the last byte's time).
+    fn record(&mut self, rec: &[u8], now: Timestamp) -> bool {
+        self.key(rec[0], now);
+        true
+    }
+
+    /// Releases the keys whose repeats stopped; reports a change of the axes or buttons.
+    fn settle(&mut self, now: Timestamp) -> bool {
+        let before = (self.link.inputs.axes, self.link.inputs.buttons);
         self.expire_and_build(now);
-        if got > 0 {
-            self.inputs.last_report = Some(now);
-        }
-        let any = got > 0 || before != (self.inputs.axes, self.inputs.buttons);
-        match err {
-            Some(e) if got > 0 => {
-                self.pending = Some(e);
-                Ok(true)
-            }
-            Some(e) => {
-                self.failed = true;
-                Err(e)
-            }
-            None => Ok(any),
-        }
-    }
-
-    fn inputs(&self) -> &Inputs {
-        &self.inputs
-    }
-
-    fn take_presses(&mut self) -> Buttons {
-        std::mem::take(&mut self.presses)
-    }
-
-    fn describe(&self) -> &str {
-        &self.who
+        before != (self.link.inputs.axes, self.link.inputs.buttons)
     }
 }
 

@@ -22,6 +22,7 @@ pub mod evdev;
 pub mod keyboard;
 pub mod mapping;
 pub mod spacenav;
+mod stream;
 
 use std::io;
 
@@ -122,7 +123,8 @@ impl Default for Inputs {
     }
 }
 
-/// A teleoperation input device read without blocking.
+/// A teleoperation input device read without blocking. The crate's three devices share one
+/// implementation of it (the crate-private `stream` module).
 pub trait Device {
     /// Reads everything the device has sent so far without blocking and folds the complete
     /// reports into [`Device::inputs`]. `Ok(true)` when at least one report arrived. An error
@@ -377,43 +379,4 @@ impl<D: Device> Teleop<D> {
             Err(e) => (TeleopState::zero(now), Some(e)),
         }
     }
-}
-
-/// Reads from `r` into `buf` until it would block, retrying on `EINTR`. Returns the bytes read
-/// and whether the stream ended (`read` returned 0).
-pub(crate) fn read_available(
-    r: &mut impl io::Read,
-    buf: &mut [u8],
-) -> Result<(usize, bool), io::Error> {
-    let mut n = 0;
-    while n < buf.len() {
-        match r.read(&mut buf[n..]) {
-            Ok(0) => return Ok((n, true)),
-            Ok(k) => n += k,
-            Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
-            Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
-            Err(e) => {
-                if n > 0 {
-                    // Deliver what was read; the error recurs on the next read.
-                    break;
-                }
-                return Err(e);
-            }
-        }
-    }
-    Ok((n, false))
-}
-
-/// Whether an I/O error means the peer or device went away.
-pub(crate) fn is_gone(e: &io::Error) -> bool {
-    matches!(
-        e.raw_os_error(),
-        Some(libc::ECONNRESET | libc::ENODEV | libc::EPIPE | libc::ENOTCONN | libc::EIO)
-    ) || matches!(
-        e.kind(),
-        io::ErrorKind::ConnectionReset
-            | io::ErrorKind::BrokenPipe
-            | io::ErrorKind::NotConnected
-            | io::ErrorKind::UnexpectedEof
-    )
 }

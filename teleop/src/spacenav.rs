@@ -20,7 +20,8 @@ use std::path::{Path, PathBuf};
 use awm_core::Timestamp;
 use serde::{Deserialize, Serialize};
 
-use crate::{AxisMap, Buttons, Device, DeviceError, Inputs, Mapping, read_available};
+use crate::stream::{Link, Stream, Wire, link_in_field};
+use crate::{AxisMap, DeviceError, Mapping};
 
 /// spacenavd's default socket (libspnav's `SPNAV_SOCK_PATH`).
 pub const DEFAULT_SOCKET: &str = "/var/run/spnav.sock";
@@ -132,15 +133,8 @@ pub struct SpaceNavCounts {
 /// A connection to spacenavd.
 #[derive(Debug)]
 pub struct SpaceNav {
-    stream: UnixStream,
-    who: String,
+    link: Link<UnixStream>,
     full_scale: f64,
-    partial: [u8; EVENT_BYTES],
-    have: usize,
-    inputs: Inputs,
-    presses: Buttons,
-    pending: Option<DeviceError>,
-    failed: bool,
     last_period_ms: i32,
     counts: SpaceNavCounts,
 }
@@ -171,19 +165,12 @@ impl SpaceNav {
                 source,
             })?;
         Ok(Self {
-            stream,
-            who,
+            link: Link::new(stream, who),
             full_scale: if full_scale.is_finite() && full_scale > 0.0 {
                 full_scale
             } else {
                 default_full_scale()
             },
-            partial: [0; EVENT_BYTES],
-            have: 0,
-            inputs: Inputs::default(),
-            presses: Buttons::new(),
-            pending: None,
-            failed: false,
             last_period_ms: 0,
             counts: SpaceNavCounts::default(),
         })
@@ -202,7 +189,7 @@ impl SpaceNav {
     fn apply(&mut self, ev: SpnavEvent) {
         match ev {
             SpnavEvent::Motion(m, period) => {
-                for (a, v) in self.inputs.axes.iter_mut().zip(m) {
+                for (a, v) in self.link.inputs.axes.iter_mut().zip(m) {
                     *a = (v as f64 / self.full_scale).clamp(-1.0, 1.0);
                 }
                 self.last_period_ms = period;
@@ -211,9 +198,9 @@ impl SpaceNav {
             SpnavEvent::Press(n) | SpnavEvent::Release(n) => {
                 let on = matches!(ev, SpnavEvent::Press(_));
                 match u16::try_from(n) {
-                    Ok(b) if self.inputs.buttons.set(b, on) => {
+                    Ok(b) if self.link.inputs.buttons.set(b, on) => {
                         if on {
-                            self.presses.set(b, true);
+                            self.link.presses.set(b, true);
                         }
                         self.counts.buttons += 1;
                     }
@@ -223,106 +210,26 @@ impl SpaceNav {
             SpnavEvent::Other(_) => self.counts.skipped += 1,
         }
     }
-
-    fn feed(&mut self, mut bytes: &[u8]) -> bool {
-        let mut any = false;
-        while !bytes.is_empty() {
-            let take = (EVENT_BYTES - self.have).min(bytes.len());
-            self.partial[self.have..self.have + take].copy_from_slice(&bytes[..take]);
-            self.have += take;
-            bytes = &bytes[take..];
-            if self.have == EVENT_BYTES {
-                self.have = 0;
-                let ev = SpnavEvent::decode(&self.partial);
-                self.apply(ev);
-                any = true;
-            }
-        }
-        any
-    }
 }
 
 fn describe(path: &Path) -> String {
     format!("spacenavd socket {}", path.display())
 }
 
-impl Device for SpaceNav {
-    fn poll(&mut self, now: Timestamp) -> Result<bool, DeviceError> {
-        if let Some(e) = self.pending.take() {
-            self.failed = true;
-            return Err(e);
-        }
-        if self.failed {
-            return Err(DeviceError::Disconnected {
-                device: self.who.clone(),
-                why: "already disconnected".into(),
-            });
-        }
-        let mut any = false;
-        let mut chunk = [0u8; 32 * EVENT_BYTES];
-        let err = loop {
-            match read_available(&mut self.stream, &mut chunk) {
-                Ok((n, eof)) => {
-                    any |= self.feed(&chunk[..n]);
-                    if eof {
-                        break Some(if self.have > 0 {
-                            DeviceError::Truncated {
-                                device: self.who.clone(),
-                                record: "spacenavd event",
-                                have: self.have,
-                                need: EVENT_BYTES,
-                            }
-                        } else {
-                            DeviceError::Disconnected {
-                                device: self.who.clone(),
-                                why: "the daemon closed the connection".into(),
-                            }
-                        });
-                    }
-                    if n < chunk.len() {
-                        break None;
-                    }
-                }
-                Err(e) if crate::is_gone(&e) => {
-                    break Some(DeviceError::Disconnected {
-                        device: self.who.clone(),
-                        why: e.to_string(),
-                    });
-                }
-                Err(source) => {
-                    break Some(DeviceError::Read {
-                        device: self.who.clone(),
-                        source,
-                    });
-                }
-            }
-        };
-        if any {
-            self.inputs.last_report = Some(now);
-        }
-        match err {
-            Some(e) if any => {
-                self.pending = Some(e);
-                Ok(true)
-            }
-            Some(e) => {
-                self.failed = true;
-                Err(e)
-            }
-            None => Ok(any),
-        }
-    }
+impl Stream for SpaceNav {
+    type Reader = UnixStream;
+    const WIRE: Wire = Wire {
+        chunk: 32 * EVENT_BYTES,
+        record: EVENT_BYTES,
+        record_name: "spacenavd event",
+        end: "the daemon closed the connection",
+    };
 
-    fn inputs(&self) -> &Inputs {
-        &self.inputs
-    }
+    link_in_field!(UnixStream);
 
-    fn take_presses(&mut self) -> Buttons {
-        std::mem::take(&mut self.presses)
-    }
-
-    fn describe(&self) -> &str {
-        &self.who
+    fn record(&mut self, rec: &[u8], _now: Timestamp) -> bool {
+        self.apply(SpnavEvent::decode(rec.try_into().expect("one event")));
+        true
     }
 }
 
