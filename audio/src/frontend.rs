@@ -153,6 +153,28 @@ pub struct WorkerStats {
     pub clipping_now: bool,
 }
 
+impl std::fmt::Display for WorkerStats {
+    /// `frames=… gaps=… dropped_samples=… nonfinite_samples=… bad_frames=… disowned=…
+    /// silence_episodes=… clip_episodes=… silent_now=… clipping_now=…`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "frames={} gaps={} dropped_samples={} nonfinite_samples={} bad_frames={} \
+             disowned={} silence_episodes={} clip_episodes={} silent_now={} clipping_now={}",
+            self.frames,
+            self.gaps,
+            self.dropped_samples,
+            self.nonfinite_samples,
+            self.bad_frames,
+            self.disowned,
+            self.silence_episodes,
+            self.clip_episodes,
+            self.silent_now,
+            self.clipping_now
+        )
+    }
+}
+
 /// What counts as a microphone delivering silence or clipping, on the input samples in blocks
 /// of the worker's chunk (10 ms): a block is *silent* when its peak `|x|` is at most
 /// `silence_level`, *clipped* when its peak reaches `clip_level`. An episode starts when the

@@ -33,6 +33,7 @@ use std::time::Duration;
 
 use awm_audio::AudioError;
 use awm_audio::device::{DeviceCounts, DeviceStats};
+use awm_audio::frontend::WorkerStats;
 use awm_audio::ring::RingProducer;
 use awm_audio::source::{AudioSource, EventSink, Ready, SourceHandle, SourceInfo, spawn_delivery};
 use awm_camera::v4l2::V4l2Config;
@@ -661,87 +662,77 @@ impl std::fmt::Display for FeatureDigest {
     }
 }
 
-awm_core::counters! {
-    /// The front-end worker's counters as the front-end thread publishes them after each poll
-    /// (awm-audio's [`WorkerStats`](awm_audio::frontend::WorkerStats), less the ring's dropped
-    /// samples, which the gaps count).
-    pub struct AudioFrontCounters {
-        /// Frames written to the window.
-        pub frames: u64,
-        /// Chain restarts (ring overruns, IPC gaps, device reopens).
-        pub gaps: u64,
-        /// Non-finite (NaN, ±Inf) samples, replaced by 0; their frames are marked bad.
-        pub nonfinite_samples: u64,
-        /// Frames marked bad.
-        pub bad_frames: u64,
-        /// Times the source disowned its recent samples (a runaway device).
-        pub disowned: u64,
-        /// Silence episodes longer than `audio.silence_max_s`.
-        pub silence_episodes: u64,
-        /// Clipping episodes longer than `audio.clip_max_s`.
-        pub clip_episodes: u64,
-        /// Silent now.
-        pub silent_now: bool,
-        /// Clipping now.
-        pub clipping_now: bool,
-    }
-    /// A snapshot of [`AudioFrontCounters`].
-    pub struct AudioFrontCounts;
-}
-
-/// What the front-end thread publishes after each poll: its counters, and the digest of the
-/// features since the chain's last restart in a [`SeqCell`] (frames, hash: one consistent pair).
+/// What the front-end thread publishes after each poll: the worker's counters
+/// ([`WorkerStats`]) and the digest of the features since the chain's last restart, as one
+/// consistent snapshot in a [`SeqCell`] (awm-rt's, model-checked with loom).
 #[derive(Debug)]
 pub struct AudioFrontStats {
-    counters: AudioFrontCounters,
-    digest: SeqCell,
+    cell: SeqCell,
 }
+
+/// Words of an [`AudioFrontStats`] snapshot: ten counters, then the digest's frames and hash.
+const FRONT_WORDS: usize = 12;
 
 impl Default for AudioFrontStats {
     fn default() -> Self {
-        let digest = SeqCell::new(2);
-        // Read as 0 frames / hash 0 until the first publish.
-        digest.write([0, 0]);
-        Self {
-            counters: AudioFrontCounters::default(),
-            digest,
-        }
+        let cell = SeqCell::new(FRONT_WORDS);
+        // All zero (0 frames, digest hash 0) until the first publish.
+        cell.write([0; FRONT_WORDS]);
+        Self { cell }
     }
 }
 
 impl AudioFrontStats {
     /// Publishes the worker's counters and the digest (front-end thread; atomics only).
-    pub fn publish(&self, w: &awm_audio::frontend::WorkerStats, d: &FeatureDigest) {
-        let r = Ordering::Relaxed;
-        let c = &self.counters;
-        c.frames.store(w.frames, r);
-        c.gaps.store(w.gaps, r);
-        c.nonfinite_samples.store(w.nonfinite_samples, r);
-        c.bad_frames.store(w.bad_frames, r);
-        c.disowned.store(w.disowned, r);
-        c.silence_episodes.store(w.silence_episodes, r);
-        c.clip_episodes.store(w.clip_episodes, r);
-        c.silent_now.store(w.silent_now, r);
-        c.clipping_now.store(w.clipping_now, r);
-        self.digest.write([d.frames, d.hash]);
+    pub fn publish(&self, w: &WorkerStats, d: &FeatureDigest) {
+        self.cell.write([
+            w.frames,
+            w.gaps,
+            w.dropped_samples,
+            w.nonfinite_samples,
+            w.bad_frames,
+            w.disowned,
+            w.silence_episodes,
+            w.clip_episodes,
+            u64::from(w.silent_now),
+            u64::from(w.clipping_now),
+            d.frames,
+            d.hash,
+        ]);
+    }
+
+    /// The newest snapshot (the supervisor's; retries while a write is in progress).
+    fn snapshot(&self) -> [u64; FRONT_WORDS] {
+        let mut w = [0u64; FRONT_WORDS];
+        while self.cell.read(0, &mut w).is_none() {
+            std::hint::spin_loop();
+        }
+        w
     }
 
     /// The counters now.
-    pub fn counts(&self) -> AudioFrontCounts {
-        self.counters.counts()
+    pub fn counts(&self) -> WorkerStats {
+        let w = self.snapshot();
+        WorkerStats {
+            frames: w[0],
+            gaps: w[1],
+            dropped_samples: w[2],
+            nonfinite_samples: w[3],
+            bad_frames: w[4],
+            disowned: w[5],
+            silence_episodes: w[6],
+            clip_episodes: w[7],
+            silent_now: w[8] != 0,
+            clipping_now: w[9] != 0,
+        }
     }
 
-    /// The newest published digest (the supervisor's; retries while a write is in progress).
+    /// The newest published digest.
     pub fn digest(&self) -> FeatureDigest {
-        let mut w = [0u64; 2];
-        loop {
-            if self.digest.read(0, &mut w).is_some() {
-                return FeatureDigest {
-                    frames: w[0],
-                    hash: w[1],
-                };
-            }
-            std::hint::spin_loop();
+        let w = self.snapshot();
+        FeatureDigest {
+            frames: w[10],
+            hash: w[11],
         }
     }
 }
@@ -755,7 +746,7 @@ impl AudioFrontStats {
 pub struct SensorReporter {
     audio: Option<(Arc<IpcAudioStats>, IpcAudioCounts)>,
     camera: Option<(Arc<IpcCameraStats>, IpcCameraCounts)>,
-    front: Option<(Arc<AudioFrontStats>, AudioFrontCounts)>,
+    front: Option<(Arc<AudioFrontStats>, WorkerStats)>,
     device: Option<(Arc<DeviceStats>, DeviceCounts)>,
     /// The camera thread's counters, its frame count at the last change and when that was.
     cam_thread: Option<(Arc<CameraStats>, u64, u64, std::time::Instant, bool)>,
@@ -773,7 +764,7 @@ impl SensorReporter {
 
     /// Also watches the audio front end (non-finite samples, bad frames, silence, clipping).
     pub fn with_front_end(mut self, front: Arc<AudioFrontStats>) -> Self {
-        self.front = Some((front, AudioFrontCounts::default()));
+        self.front = Some((front, WorkerStats::default()));
         self
     }
 
@@ -940,6 +931,37 @@ mod tests {
     fn chunk(seq: u64, ts_ns: u64, rate: u32, channel: u32, n: usize) -> AudioChunk {
         let s: Vec<f32> = (0..n).map(|i| (seq as f32) + i as f32 * 1e-4).collect();
         AudioChunk::new(Timestamp(ts_ns), seq, rate, channel, &s).unwrap()
+    }
+
+    #[test]
+    fn the_front_end_snapshot_returns_what_was_published() {
+        let f = AudioFrontStats::default();
+        assert_eq!(f.counts(), WorkerStats::default());
+        assert_eq!((f.digest().frames, f.digest().hash), (0, 0));
+        let w = WorkerStats {
+            frames: 1,
+            gaps: 2,
+            dropped_samples: 3,
+            nonfinite_samples: 4,
+            bad_frames: 5,
+            disowned: 6,
+            silence_episodes: 7,
+            clip_episodes: 8,
+            silent_now: true,
+            clipping_now: false,
+        };
+        let d = FeatureDigest {
+            frames: 9,
+            hash: 0xfeed_beef,
+        };
+        f.publish(&w, &d);
+        assert_eq!(f.counts(), w);
+        assert_eq!((f.digest().frames, f.digest().hash), (9, 0xfeed_beef));
+        assert_eq!(
+            w.to_string(),
+            "frames=1 gaps=2 dropped_samples=3 nonfinite_samples=4 bad_frames=5 disowned=6 \
+             silence_episodes=7 clip_episodes=8 silent_now=true clipping_now=false"
+        );
     }
 
     #[test]
