@@ -8,7 +8,8 @@
 //! * [`ReleaseRule::Anticipate`]: at every control period while holding, roll a clone of the
 //!   physics forward "hold one more period, then retract" until the water stops; if that would end
 //!   above `target_level`, retract now. The water then stops within one period's rise below the
-//!   target, whatever the release delay.
+//!   target, whatever the release delay. With [`ExpertConfig::actuation_delay_s`] (an arm lag
+//!   and latency known in advance) the rollout holds that much longer before it retracts.
 //! * [`ReleaseRule::React`]: retract once the level is at or above `threshold` — an ideal listener
 //!   with no latency that releases on hearing "full"; the release delay still lets water in.
 //!
@@ -117,6 +118,18 @@ pub struct ExpertConfig {
     pub hold_push_m: f64,
     /// When to let go.
     pub release: ReleaseRule,
+    /// A known delay between the expert's decision and the retract acting on the tool, s (the
+    /// arm's dead time and twist response, the inference latency): [`ReleaseRule::Anticipate`]
+    /// then rolls out "hold one more period, then this delay (rounded to control periods), then
+    /// retract", i.e. it lets go when the water would stop above the target if the retract
+    /// started that much later than the decision. 0 (the default, left out of the JSON): the
+    /// retract acts at once, the expert as it was. [`ReleaseRule::React`] ignores it.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub actuation_delay_s: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 impl Default for ExpertConfig {
@@ -135,6 +148,7 @@ impl Default for ExpertConfig {
             hold_depth_m: 0.012,
             hold_push_m: 0.002,
             release: ReleaseRule::Anticipate { target_level: 0.95 },
+            actuation_delay_s: 0.0,
         }
     }
 }
@@ -150,6 +164,11 @@ impl ExpertConfig {
             release: ReleaseRule::React { threshold },
             ..ExpertConfig::default()
         }
+    }
+
+    /// [`ExpertConfig::actuation_delay_s`] in whole control periods (rounded to the nearest).
+    pub fn actuation_delay_periods(&self) -> u32 {
+        (self.actuation_delay_s / self.control_period_s).round() as u32
     }
 
     /// Checks every field.
@@ -207,6 +226,12 @@ impl ExpertConfig {
             return Err(param(
                 "hold_push_m",
                 format!("{} must be in [0, 0.02] m", self.hold_push_m),
+            ));
+        }
+        if !(self.actuation_delay_s.is_finite() && (0.0..=1.0).contains(&self.actuation_delay_s)) {
+            return Err(param(
+                "expert.actuation_delay_s",
+                format!("{} must be in [0, 1] s", self.actuation_delay_s),
             ));
         }
         match self.release {
@@ -424,7 +449,10 @@ impl Expert {
             Mode::Decide => match self.cfg.release {
                 ReleaseRule::React { threshold } => physics.level() >= threshold,
                 ReleaseRule::Anticipate { target_level } => {
-                    self.final_level_if_released_after(physics, 1) > target_level
+                    // The retract decided now acts `actuation_delay_s` later: roll out holding
+                    // that much longer (0: "one more period, then retract").
+                    let hold = 1 + self.cfg.actuation_delay_periods();
+                    self.final_level_if_released_after(physics, hold) > target_level
                 }
             },
         }

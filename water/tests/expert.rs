@@ -415,3 +415,90 @@ fn holding_the_expert_keeps_pushing_the_button_against_its_stop() {
     assert!((s.physics().button_depth_m() - 0.012).abs() < 1e-9);
     assert!(s.outcome().over_travel);
 }
+
+/// Runs `ecfg` on `seed` of the default scene, its retract acting `lag` periods after each
+/// decision (the arm holds on that long: [`Expert::delay_release`]); every chunk on the way
+/// and the outcome.
+fn run_lagged(seed: u64, ecfg: ExpertConfig, lag: u32) -> (Outcome, Vec<[[f32; 6]; CHUNK_STEPS]>) {
+    let cfg = SceneConfig::default();
+    let mut s = Scene::new(&cfg, seed).unwrap();
+    let mut e = Expert::new(ecfg, s.physics()).unwrap();
+    let mut chunks = Vec::new();
+    let mut delayed = false;
+    while !(s.done() && e.phase() == Phase::Done) && s.time_s() < cfg.time_limit_s + 1.0 {
+        if e.phase() == Phase::Hold {
+            chunks.push(e.chunk(s.physics(), ActionFrame::Tool));
+        }
+        if !delayed && e.release_due(s.physics()) {
+            e.delay_release(lag);
+            delayed = true;
+        }
+        let tw = e.act(s.physics());
+        s.step(ecfg.control_period_s, ToolCommand::Twist(tw))
+            .unwrap();
+    }
+    (s.outcome(), chunks)
+}
+
+#[test]
+fn without_an_actuation_delay_the_expert_is_unchanged() {
+    let naive = ExpertConfig::default();
+    assert_eq!(naive.actuation_delay_s, 0.0);
+    // Left out of the JSON when 0 (a dataset's `expert` is as before); parsed as 0 when absent.
+    let j = serde_json::to_value(naive).unwrap();
+    assert!(j.get("actuation_delay_s").is_none(), "{j}");
+    assert_eq!(serde_json::from_value::<ExpertConfig>(j).unwrap(), naive);
+    // Under half a control period rounds to none: the same chunks, state for state.
+    let small = ExpertConfig {
+        actuation_delay_s: 0.01,
+        ..naive
+    };
+    for seed in [0, 7] {
+        let (a, ca) = run_lagged(seed, naive, 0);
+        let (b, cb) = run_lagged(seed, small, 0);
+        assert_eq!(a, b, "seed {seed}");
+        assert!(ca.len() > 20);
+        assert_eq!(ca, cb, "seed {seed}");
+    }
+}
+
+#[test]
+fn an_expert_allowing_for_an_actuation_delay_releases_earlier_and_stops_at_its_target() {
+    let dt = ExpertConfig::default().control_period_s;
+    let lag = 4u32;
+    let aware = ExpertConfig {
+        actuation_delay_s: lag as f64 * dt,
+        ..ExpertConfig::default()
+    };
+    assert_eq!(aware.actuation_delay_periods(), lag);
+    for seed in 0..10 {
+        // The naive expert under the lag runs on past its target; the aware one decides
+        // `lag` periods earlier, at a lower level, and stops as the naive one does unlagged.
+        let (naive, _) = run_lagged(seed, ExpertConfig::default(), lag);
+        let (unlagged, _) = run_lagged(seed, ExpertConfig::default(), 0);
+        let (o, _) = run_lagged(seed, aware, lag);
+        assert!(naive.final_level > 0.955, "seed {seed}: {naive:?}");
+        assert!(
+            o.level_at_release.unwrap() < naive.level_at_release.unwrap() - 0.01,
+            "seed {seed}: {o:?} against {naive:?}"
+        );
+        assert_eq!(o.status, Status::Success, "seed {seed}: {o:?}");
+        assert!(
+            (0.93..=0.95).contains(&o.final_level),
+            "seed {seed}: stops within one period's rise below 0.95: {o:?} (unlagged {})",
+            unlagged.final_level
+        );
+    }
+    // Its chunk already backs off at the state where the naive expert still holds on.
+    let cfg = SceneConfig::default();
+    let mut s = Scene::new(&cfg, 3).unwrap();
+    let mut e = Expert::new(aware, s.physics()).unwrap();
+    while !e.release_due(s.physics()) {
+        let tw = e.act(s.physics());
+        s.step(dt, ToolCommand::Twist(tw)).unwrap();
+    }
+    let mut naive = Expert::new(ExpertConfig::default(), s.physics()).unwrap();
+    naive = naive.resume(s.physics(), e.last_twist(), Resume::for_scene(&cfg));
+    assert!(!naive.release_due(s.physics()));
+    assert_eq!(naive.phase(), Phase::Hold);
+}

@@ -370,3 +370,55 @@ fn the_hard_scene_needs_its_models_or_runs_on_a_named_bundle() {
     let e = err(&eval(&["--trials", "1", "--scene", "hard", "--real-time"]));
     assert!(e.contains("--scene"), "{e}");
 }
+
+#[test]
+fn the_expert_allows_for_the_scenes_delays_unless_told_otherwise() {
+    let m = realtime().to_str().unwrap().to_string();
+    let base = [
+        "--trials", "1", "--seed", "3", "--json", "--scene", "hard", "--models", &m, "--expert",
+    ];
+    // Default: the arm lag's dead time + time constant + the latency model's mean; the
+    // one-press window's centre as the target.
+    let v = json(&ok(&eval(&base)));
+    let mean = v["latency"]["mean_ms"].as_f64().unwrap();
+    let d = v["expert_delay_ms"].as_f64().unwrap();
+    assert!(
+        (d - (40.0 + 50.0 + mean)).abs() < 1e-9,
+        "{d} (latency {mean})"
+    );
+    assert!((v["expert_target_level"].as_f64().unwrap() - 0.94).abs() < 1e-12);
+    // The override reaches the JSON (0: the naive expert).
+    for (flag, want) in [("0", 0.0), ("75", 75.0)] {
+        let v = json(&ok(&eval(
+            &[&base[..], &["--expert-delay-ms", flag]].concat(),
+        )));
+        assert_eq!(v["expert_delay_ms"], want, "--expert-delay-ms {flag}");
+    }
+    // No delays: none to allow for; the window rule keeps the target 0.95.
+    let v = json(&ok(&eval(&[
+        "--trials", "1", "--seed", "3", "--json", "--models", &m, "--expert",
+    ])));
+    assert_eq!(v["expert_delay_ms"], 0.0);
+    assert_eq!(v["expert_target_level"], 0.95);
+    // Without --expert (or with the reactive rule) there is no delay to report.
+    let v = json(&ok(&eval(&[
+        "--trials", "1", "--seed", "3", "--json", "--models", &m,
+    ])));
+    assert_eq!(v["expert_delay_ms"], Value::Null);
+    let v = json(&ok(&eval(
+        &[&base[..], &["--expert-react", "0.85"]].concat(),
+    )));
+    assert_eq!(v["expert_delay_ms"], Value::Null);
+    // It needs --expert, and a delay in [0, 1000] ms.
+    let e = err(&eval(&[
+        "--trials",
+        "1",
+        "--models",
+        &m,
+        "--expert-delay-ms",
+        "50",
+    ]));
+    assert!(e.contains("--expert"), "{e}");
+    let e = err(&eval(&[&base[..], &["--expert-delay-ms", "2000"]].concat()));
+    assert!(e.contains("--expert-delay-ms"), "{e}");
+}

@@ -12,7 +12,9 @@ use awm_daemon::config::{DaemonConfig, workspace_root};
 use awm_daemon::virtual_time::{VirtualOptions, VirtualRunner};
 use awm_onnx::EngineKind;
 use awm_tasks::water::{ArmLag, LatencyModel, WaterWorld, WaterWorldOptions};
-use awm_water::{ExpertConfig, Failure, Scene, SceneConfig, Status, scene_presets};
+use awm_water::{
+    ExpertConfig, Failure, ReleaseRule, Scene, SceneConfig, Status, SuccessRule, scene_presets,
+};
 
 use crate::eval_report::{self, Lines, LoopCounts, Results, Summary, Trial};
 use crate::record::{RecordingWorld, scene_json, trial_dir};
@@ -161,6 +163,62 @@ impl Delays {
         };
         format!("{lag}; {lat}")
     }
+
+    /// The actuation delay the trial adds to a decision, ms: the arm lag's dead time plus its
+    /// time constant (a first-order-plus-dead-time response's mean delay to a step) plus the
+    /// latency model's mean tick work when the scene or `--latency` chose one (the
+    /// configuration's fixed `virtual.tick_work_ms` counts as none: `default` adds no delay).
+    pub(crate) fn actuation_delay_ms(&self) -> f64 {
+        let lag = self
+            .arm_lag
+            .map_or(0.0, |l| (l.dead_time + l.tau).as_secs_f64() * 1e3);
+        let work = if self.latency_source == "config" {
+            0.0
+        } else {
+            self.latency.mean_ns() * 1e-6
+        };
+        lag + work
+    }
+}
+
+/// The expert `--expert` runs: the reactive rule with `--expert-react`, else the anticipating
+/// expert allowing for `--expert-delay-ms` (default: `delays`' actuation delay) and aiming at
+/// `--expert-target` (default: on a one-press scene the centre of the success window; a window
+/// rule keeps the default target 0.95). `None` without `--expert`.
+pub(crate) fn expert_config(
+    args: &WaterArgs,
+    scene: &SceneConfig,
+    delays: &Delays,
+) -> Result<Option<ExpertConfig>> {
+    if !args.expert {
+        return Ok(None);
+    }
+    if let Some(l) = args.expert_react {
+        if !(l.is_finite() && l > 0.0 && l <= 1.0) {
+            bail!("--expert-react {l}: must be a level in (0, 1]");
+        }
+        return Ok(Some(ExpertConfig::reactive(l)));
+    }
+    let delay_ms = match args.expert_delay_ms {
+        Some(ms) if !(ms.is_finite() && (0.0..=1000.0).contains(&ms)) => {
+            bail!("--expert-delay-ms {ms}: must be in [0, 1000] ms")
+        }
+        Some(ms) => ms,
+        None => delays.actuation_delay_ms(),
+    };
+    let mut e = ExpertConfig {
+        actuation_delay_s: delay_ms * 1e-3,
+        ..ExpertConfig::default()
+    };
+    if let Some(l) = args.expert_target {
+        e.release = ReleaseRule::Anticipate { target_level: l };
+    } else if scene.success_rule == SuccessRule::OnePress {
+        e.release = ReleaseRule::Anticipate {
+            target_level: 0.5 * (scene.success_level.min + scene.success_level.max),
+        };
+    }
+    e.validate().context("--expert")?;
+    Ok(Some(e))
 }
 
 /// `--arm-lag-ms D,TAU` (ms each), or `none`/`off`.
@@ -322,6 +380,22 @@ pub struct WaterArgs {
     /// a fixed level could reach, at best
     #[arg(long, value_name = "LEVEL", requires = "expert")]
     pub expert_react: Option<f64>,
+    /// With --expert: the actuation delay the anticipating expert allows for, ms (its rollout
+    /// starts the retract that much after the decision: awm_water::ExpertConfig::
+    /// actuation_delay_s). Default: the delays the trial adds — the arm lag's dead time plus
+    /// its time constant, plus the mean of a --latency / scene latency model (0 on a scene
+    /// without delays). 0: the naive expert, whose retract acts at once
+    #[arg(long, value_name = "MS", requires = "expert")]
+    pub expert_delay_ms: Option<f64>,
+    /// With --expert: the level the anticipating expert aims to stop at. Default: the centre
+    /// of the success window on a one-press scene (hard: 0.94), else 0.95
+    #[arg(
+        long,
+        value_name = "LEVEL",
+        requires = "expert",
+        conflicts_with = "expert_react"
+    )]
+    pub expert_target: Option<f64>,
     /// The scene preset (--list-scenes prints them): awm-water's scene variants with the
     /// delays the evaluation adds. `default` is today's scene with no delays; `hard` adds the
     /// arm lag and the measured inference latency of tract, and its default models are
@@ -521,20 +595,14 @@ pub fn run(args: WaterArgs) -> Result<()> {
     let period_s = cfg.control.period_ms as f64 * 1e-3;
     // Enough ticks that the scene is stepped past its time limit (it decides there).
     let ticks = (scene_cfg.time_limit_s / period_s).ceil() as u64 + 2;
+    let expert = expert_config(&args, &scene_cfg, &delays)?;
     let wopts = WaterWorldOptions {
         camera_size: (side, side),
         camera_period: Duration::from_millis(cfg.control.period_ms),
         latency: delays.latency.clone(),
         seed: 0,
         arm_lag: delays.arm_lag,
-        expert_chunks: match (args.expert, args.expert_react) {
-            (false, _) => None,
-            (true, Some(l)) if l.is_finite() && l > 0.0 && l <= 1.0 => {
-                Some(ExpertConfig::reactive(l))
-            }
-            (true, Some(l)) => bail!("--expert-react {l}: must be a level in (0, 1]"),
-            (true, None) => Some(ExpertConfig::default()),
-        },
+        expert_chunks: expert,
     };
 
     let jobs = match args.jobs {
@@ -654,6 +722,15 @@ pub fn run(args: WaterArgs) -> Result<()> {
     let mut extra = json!({
         "expert": args.expert,
         "expert_react": args.expert_react,
+        // The anticipating expert's actuation delay and target (null: no --expert, or the
+        // reactive rule).
+        "expert_delay_ms": expert
+            .filter(|e| matches!(e.release, ReleaseRule::Anticipate { .. }))
+            .map(|e| e.actuation_delay_s * 1e3),
+        "expert_target_level": expert.and_then(|e| match e.release {
+            ReleaseRule::Anticipate { target_level } => Some(target_level),
+            ReleaseRule::React { .. } => None,
+        }),
         "engine": cfg.pipeline.engine.engine.name(),
         "scene": args.scene,
     });
