@@ -5,6 +5,7 @@ contract validation and a tick through onnxruntime. Plus checks of the bundled t
 import dataclasses
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -708,6 +709,10 @@ def test_closed_loop_ticks_replay_in_python(tmp_path):
         pytest.skip("no trained water bundle")
     conf = (REPO / "daemon" / "config" / "awmd.toml").read_text()
     assert "\nseed = 0\n" in conf
+    # A copy elsewhere resolves its relative paths against its own folder only (the daemon's
+    # config rule): point the bundled file's WAV, models and calibration at the repository.
+    conf = re.sub(r'^(\s*(?:wav|model_dir|calib|path)\s*=\s*")(?!/)', lambda m: m.group(1) + str(REPO) + "/",
+                  conf, flags=re.M)
     cfg_file = tmp_path / "zero-noise.toml"
     cfg_file.write_text(conf.replace("\nseed = 0\n", '\nseed = 0\nworld_noise = "zero"\npolicy_noise = "zero"\n', 1))
     rdir = tmp_path / "relabel"
