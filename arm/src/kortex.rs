@@ -47,7 +47,7 @@ use awm_kortex::{
 use crate::ArmError;
 use crate::backend::{Backend, BackendState};
 use crate::config::{Admittance, FeedbackChannel, KortexConfig};
-use crate::orientation::euler_xyz_to_quaternion;
+use awm_core::euler::euler_xyz_to_quaternion;
 
 /// The backend's name in logs and errors.
 pub const NAME: &str = "kortex";

@@ -9,7 +9,7 @@
 //! * [`mock`]: [`MockBackend`], a kinematic tool model with latency and per-axis limits.
 //! * [`kortex`]: [`KortexBackend`], a Kinova Gen3 over the Kortex protocol (`awm-kortex`), with
 //!   reconnect and backoff.
-//! * [`orientation`]: Kortex's fixed-axis X-Y-Z Euler angles ↔ awm's quaternion.
+//! * Kortex's fixed-axis X-Y-Z Euler angles ↔ awm's quaternion: [`awm_core::euler`].
 //! * [`deadman`]: [`DeadMan`], the pure command/heartbeat supervision logic.
 //! * [`driver`]: [`Driver`] (dead-man + backend → `ArmState`, pure) and [`driver::run`], the
 //!   iceoryx2 loop.
@@ -24,7 +24,6 @@ pub mod deadman;
 pub mod driver;
 pub mod kortex;
 pub mod mock;
-pub mod orientation;
 pub mod stop_budget;
 
 use std::path::PathBuf;

@@ -20,7 +20,7 @@ use std::process::Stdio;
 use std::sync::RwLock;
 use std::time::{Duration, Instant};
 
-use awm_arm::orientation::quaternion_to_euler_xyz;
+use awm_core::euler::quaternion_to_euler_xyz;
 use awm_core::{Timestamp, Twist};
 use awm_ipc::{ArmMode, ArmState, FaultFlags, TwistCommand};
 use awm_kortex::sim::read_motion_log;

@@ -7,6 +7,10 @@
 //! * [`c_alloc`]: a counting C allocator (`malloc` interposer) that sees C and C++ allocations too.
 //! * [`counters`]: [`counters!`], a struct of shared atomic counters and its plain snapshot,
 //!   declared once (lock- and allocation-free on the writers' side).
+//! * [`geom`] and [`euler`]: the rotation math, once: vectors and unit quaternions `[x, y, z, w]`
+//!   (rotate, compose, rotation vectors, integration), and Kortex's fixed-axis X-Y-Z Euler
+//!   angles ↔ quaternion / matrix. nalgebra stays inside the streamer's and the Kortex
+//!   simulator's matrix code.
 //! * [`frame`]: [`Frame`], the tool or base frame of a twist, one definition from config to wire.
 //! * [`twist`]: [`Twist`], a 6-DoF velocity (`f64`, or `f32` as published), and [`FramedTwist`],
 //!   a twist with its frame; one definition for every stage (wire messages stay with their
@@ -16,6 +20,7 @@ pub mod alloc_count;
 pub mod c_alloc;
 pub mod clock;
 pub mod counters;
+pub mod euler;
 pub mod frame;
 pub mod geom;
 pub mod twist;

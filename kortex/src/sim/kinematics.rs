@@ -5,6 +5,7 @@ use std::collections::HashMap;
 use std::time::Instant;
 
 use awm_core::Twist;
+use awm_core::euler::matrix_to_euler_xyz;
 use nalgebra::{Matrix3, Rotation3, Vector3};
 
 use super::{HARD_JOINT_SPEEDS, HARD_TWIST_ANGULAR, HARD_TWIST_LINEAR, JOINTS, SimConfig, State};
@@ -108,16 +109,13 @@ fn euler_to_rot(t: [f64; 3]) -> Rotation3<f64> {
     Rotation3::from_euler_angles(t[0], t[1], t[2])
 }
 
-/// `[tx, ty, tz]` of `r` (the inverse of [`euler_to_rot`], ty in [-π/2, π/2]). Not nalgebra's
-/// `euler_angles`: it takes ty from an `asin`, which loses precision near ty = ±π/2 (4e-11 rad
-/// at 1e-6 from it) and, once |sin ty| rounds to 1 (within ~1.5e-8 of the lock), reports tz = 0
-/// with tx − tz as tx; the two `atan2`s here recover the angles up to the lock itself.
+/// `[tx, ty, tz]` of `r` (the inverse of [`euler_to_rot`], ty in [-π/2, π/2]): awm-core's
+/// [`matrix_to_euler_xyz`] (the arm driver's convention, one implementation). Not nalgebra's
+/// `euler_angles`, which takes ty from an `asin` and loses precision near ty = ±π/2.
 pub(super) fn rot_to_euler(r: &Rotation3<f64>) -> [f64; 3] {
     let m = r.matrix();
-    let ty = (-m[(2, 0)]).atan2((m[(0, 0)] * m[(0, 0)] + m[(1, 0)] * m[(1, 0)]).sqrt());
-    let tx = m[(2, 1)].atan2(m[(2, 2)]);
-    let tz = m[(1, 0)].atan2(m[(0, 0)]);
-    [tx, ty, tz]
+    let rows = [0, 1, 2].map(|i| [m[(i, 0)], m[(i, 1)], m[(i, 2)]]);
+    matrix_to_euler_xyz(&rows)
 }
 
 /// Re-orthonormalises a rotation (Gram-Schmidt on the columns: x kept in direction, y made

@@ -1,4 +1,5 @@
-//! Kortex's Euler angles ↔ awm's unit quaternion.
+//! Kortex's Euler angles ↔ awm's unit quaternion (the one place of this convention: awm-arm's
+//! Kortex backend and the Kortex simulator both use it; the quaternion algebra is [`crate::geom`]).
 //!
 //! Kortex reports the tool orientation as fixed-axis X-Y-Z angles `(θx, θy, θz)` (PROTOCOL.md
 //! 8.3, `Base.Pose`, and the same in `BaseCyclic.BaseFeedback`): the rotation matrix is
@@ -32,7 +33,14 @@ pub fn euler_xyz_to_quaternion(theta: [f64; 3]) -> [f64; 4] {
 /// `θz` is not determined by the rotation; this returns `θx = 0` and the whole remaining
 /// rotation in `θz`, which reproduces the same rotation.
 pub fn quaternion_to_euler_xyz(q: [f64; 4]) -> [f64; 3] {
-    let r = quaternion_to_matrix(q);
+    matrix_to_euler_xyz(&quaternion_to_matrix(q))
+}
+
+/// `(θx, θy, θz)` of a rotation matrix `R = Rz·Ry·Rx` (row-major), as
+/// [`quaternion_to_euler_xyz`]: two `atan2`s rather than an `asin` for θy, which keeps full
+/// precision up to the gimbal lock (an `asin` loses 4e-11 rad at 1e-6 from it); in the lock
+/// itself θx = 0 and the remaining rotation goes into θz.
+pub fn matrix_to_euler_xyz(r: &[[f64; 3]; 3]) -> [f64; 3] {
     let ty = (-r[2][0]).atan2((r[0][0] * r[0][0] + r[1][0] * r[1][0]).sqrt());
     if r[0][0].hypot(r[1][0]) < 1e-12 {
         // Gimbal lock: cos θy = 0. Put the whole remaining rotation into θz (θx = 0).
@@ -67,9 +75,7 @@ pub fn quaternion_to_matrix(q: [f64; 4]) -> [[f64; 3]; 3] {
     ]
 }
 
-fn norm(q: [f64; 4]) -> f64 {
-    q.iter().map(|v| v * v).sum::<f64>().sqrt()
-}
+use crate::geom::qnorm as norm;
 
 fn canonical(q: [f64; 4]) -> [f64; 4] {
     let n = norm(q);
