@@ -846,10 +846,22 @@ fn kinesthetic_teaching_follows_the_hand_refuses_twists_and_sigterm_leaves_admit
 
     // Until the last row: every ArmState is Guided, its twist one of the script's rows, in the
     // script's order.
+    // A state at rest (zero twist) is the hand not pushing in that feedback cycle (the cycle
+    // that entered admittance, or a hold while a starved session is re-established on a loaded
+    // machine); every moving state must be one of the script's rows.
     let mut seen = Vec::new();
+    let mut at_rest = 0u32;
     let (_, last_row) = w
         .wait_for(Duration::from_secs(30), |s| {
             assert_eq!(s.mode(), Some(ArmMode::Guided), "{s:?}");
+            if s.twist_linear
+                .iter()
+                .chain(&s.twist_angular)
+                .all(|v| *v == 0.0)
+            {
+                at_rest += 1;
+                return false;
+            }
             let row = hand_row(s).unwrap_or_else(|| {
                 panic!(
                     "measured twist {:?} {:?} is none of the hand's rows",
@@ -866,7 +878,7 @@ fn kinesthetic_teaching_follows_the_hand_refuses_twists_and_sigterm_leaves_admit
         seen.windows(2).all(|p| p[0] < p[1]),
         "rows out of order: {seen:?}"
     );
-    eprintln!("hand rows seen in ArmState: {seen:?}");
+    eprintln!("hand rows seen in ArmState: {seen:?} ({at_rest} states at rest)");
 
     // Where rows 0 and 1 took the tool, independent of timing: x + 0.02 × 3 = +6 cm, z − 0.01
     // × 1.5 = −1.5 cm, yaw + 0.1 × 1.5 = +0.15 rad, from the simulator's start pose. Each row
