@@ -54,6 +54,7 @@ KIND_HEARTBEAT = 5
 KIND_TELEMETRY = 6
 KIND_PIANO_STEP = 7
 KIND_PIANO_OBS = 8
+KIND_TELEOP_STATE = 9
 
 # The piano duet (issue 7): PianoStep / PianoObs capacities (msg.rs PIANO_*)
 PIANO_ACTION_MAX = 48
@@ -88,6 +89,11 @@ ARM_MODES = {
     6: "guided",
 }
 PIXEL_FORMATS = {1: "rgb8", 2: "bgr8", 3: "gray8"}
+# TeleopState (msg.rs): device kinds, flag bits, event slots (bit 1 << slot, count per slot)
+TELEOP_DEVICES = {1: "spacenav", 2: "gamepad", 3: "keyboard"}
+TELEOP_FLAGS = {1 << 0: "deadman", 1 << 1: "stale", 1 << 2: "failed"}
+TELEOP_EVENTS = 5
+TELEOP_EVENT_NAMES = ["start", "stop", "success", "failure", "quit"]
 DAEMON_STATES = {1: "starting", 2: "running", 3: "degraded", 4: "stopping", 5: "faulted"}
 FAULT_FLAGS = {
     1 << 0: "estop",
@@ -226,6 +232,27 @@ class Telemetry(ctypes.Structure):
         return "awm.Telemetry.v2"
 
 
+class TeleopState(ctypes.Structure):
+    """One teleop device poll of awmd (128 bytes): the device's twist before the streamer's
+    limits, flags, this poll's label events and their running counts."""
+
+    KIND = KIND_TELEOP_STATE
+    _fields_ = [
+        ("header", MsgHeader),
+        ("linear", c_double * 3),
+        ("angular", c_double * 3),
+        ("device", c_uint32),
+        ("flags", c_uint32),
+        ("events", c_uint32),
+        ("reserved", c_uint32),
+        ("event_counts", c_uint64 * TELEOP_EVENTS),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "awm.TeleopState.v1"
+
+
 class PianoStep(ctypes.Structure):
     """Daemon -> RoboPianist simulator, one per control step (5944 bytes)."""
 
@@ -283,7 +310,7 @@ class PianoObs(ctypes.Structure):
 
 
 STRUCTS = [MsgHeader, TwistCommand, ArmState, AudioChunk, CameraFrameHeader, Heartbeat, Telemetry,
-           PianoStep, PianoObs]
+           PianoStep, PianoObs, TeleopState]
 
 # Mirror of ipc/src/services.rs: suffix, payload struct, limits.
 SERVICES = {
@@ -303,6 +330,8 @@ SERVICES = {
                        subscriber_buffer=4, subscriber_max_borrowed=2, history=0, max_nodes=8),
     "piano_obs": dict(suffix="piano_obs", struct=PianoObs, max_publishers=2, max_subscribers=2,
                       subscriber_buffer=4, subscriber_max_borrowed=2, history=0, max_nodes=8),
+    "teleop": dict(suffix="teleop", struct=TeleopState, max_publishers=2, max_subscribers=4,
+                   subscriber_buffer=64, subscriber_max_borrowed=4, history=0, max_nodes=16),
 }
 
 

@@ -42,6 +42,8 @@ pub enum MessageKind {
     PianoStep = 7,
     /// [`PianoObs`].
     PianoObs = 8,
+    /// [`TeleopState`].
+    TeleopState = 9,
 }
 
 impl MessageKind {
@@ -56,6 +58,7 @@ impl MessageKind {
             6 => Self::Telemetry,
             7 => Self::PianoStep,
             8 => Self::PianoObs,
+            9 => Self::TeleopState,
             _ => return None,
         })
     }
@@ -71,6 +74,7 @@ impl MessageKind {
             Self::Telemetry => "Telemetry",
             Self::PianoStep => "PianoStep",
             Self::PianoObs => "PianoObs",
+            Self::TeleopState => "TeleopState",
         }
     }
 }
@@ -713,6 +717,162 @@ impl Telemetry {
 }
 
 // ---------------------------------------------------------------------------------------------
+// Teleoperation (issue 23): what the teleop device commanded, for recorders and viewers.
+
+wire_enum! {
+    /// The kind of teleop device a [`TeleopState`] comes from (awm-teleop's `DeviceKind`).
+    TeleopDevice {
+        /// A 3Dconnexion SpaceMouse through spacenavd.
+        Spacenav = 1,
+        /// An evdev gamepad.
+        Gamepad = 2,
+        /// A terminal's keyboard.
+        Keyboard = 3,
+    }
+}
+
+/// Bits of [`TeleopState::flags`].
+#[derive(Debug, Clone, Copy)]
+pub struct TeleopFlags;
+
+impl TeleopFlags {
+    /// The dead-man button is held (and the device is not stale).
+    pub const DEADMAN: u32 = 1 << 0;
+    /// No report from the device for longer than its mapping's `stale_after_ms`.
+    pub const STALE: u32 = 1 << 1;
+    /// The poll failed, or the device is closed and being reopened (the twist is zero).
+    pub const FAILED: u32 = 1 << 2;
+    /// Every defined bit.
+    pub const ALL: u32 = (1 << 3) - 1;
+}
+
+/// Number of label events counted in [`TeleopState::event_counts`].
+pub const TELEOP_EVENTS: usize = 5;
+
+/// The label events of a [`TeleopState`]: slot `i` of [`TeleopState::event_counts`] counts
+/// `TELEOP_EVENT_NAMES[i]`, bit `1 << i` of [`TeleopState::events`] is set when it happened in
+/// this poll. Renaming or reordering a slot is a schema change.
+pub const TELEOP_EVENT_NAMES: [&str; TELEOP_EVENTS] =
+    ["start", "stop", "success", "failure", "quit"];
+
+/// Slots of [`TELEOP_EVENT_NAMES`] (indices into [`TeleopState::event_counts`]).
+pub mod teleop_event {
+    /// Start an episode.
+    pub const START: usize = 0;
+    /// Stop the episode.
+    pub const STOP: usize = 1;
+    /// Label the episode a success.
+    pub const SUCCESS: usize = 2;
+    /// Label the episode a failure.
+    pub const FAILURE: usize = 3;
+    /// Quit (end the session).
+    pub const QUIT: usize = 4;
+}
+
+/// One poll of the teleop device in `awmd`'s teleop mode (128 bytes), published by its teleop
+/// thread on `awm/teleop` after every poll.
+///
+/// The twist is the device's, as mapped (dead-banded, scaled, norm-clamped by awm-teleop)
+/// **before** the streamer's limits, frames and ruckig: the operator's command, not the executed
+/// one (that is `awm/twist_cmd`). It is zero unless the dead-man is held.
+///
+/// **Events are not lost to a slow subscriber**: the service overwrites the oldest queued sample
+/// when a subscriber's buffer is full (safe overflow), so a reader may miss samples, but every
+/// sample carries the running count of each label event since `awmd` started
+/// ([`TeleopState::event_counts`]). A subscriber compares the counts of the sample it receives
+/// with those of the previous one it received: the difference is how many presses of each label
+/// happened in between, whether or not it saw the samples that carried the `events` bits. A gap
+/// in `header.sequence` shows that samples were missed.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("awm.TeleopState.v1")]
+pub struct TeleopState {
+    /// Kind [`MessageKind::TeleopState`]; timestamp = when the device was polled.
+    pub header: MsgHeader,
+    /// Commanded linear velocity x, y, z, m/s (the teleop mapping's frame, see daemon/README.md).
+    pub linear: [f64; 3],
+    /// Commanded angular velocity about x, y, z, rad/s.
+    pub angular: [f64; 3],
+    /// [`TeleopDevice`] as `u32`.
+    pub device: u32,
+    /// [`TeleopFlags`] bits.
+    pub flags: u32,
+    /// Label events of this poll: bit `1 << i` for slot `i` of [`TELEOP_EVENT_NAMES`].
+    pub events: u32,
+    /// Zero.
+    pub reserved: u32,
+    /// Running count of each label event since the publisher started ([`TELEOP_EVENT_NAMES`]
+    /// order); never decreases for one publisher.
+    pub event_counts: [u64; TELEOP_EVENTS],
+}
+const _: () = assert!(size_of::<TeleopState>() == 128 && align_of::<TeleopState>() == 8);
+
+impl TeleopState {
+    /// A state of the current schema: no flags, no events, zero counts.
+    pub const fn new(
+        timestamp: Timestamp,
+        sequence: u64,
+        device: TeleopDevice,
+        linear: [f64; 3],
+        angular: [f64; 3],
+    ) -> Self {
+        Self {
+            header: MsgHeader::new(MessageKind::TeleopState, timestamp, sequence),
+            linear,
+            angular,
+            device: device as u32,
+            flags: 0,
+            events: 0,
+            reserved: 0,
+            event_counts: [0; TELEOP_EVENTS],
+        }
+    }
+
+    /// The device kind, if known.
+    pub fn device(&self) -> Option<TeleopDevice> {
+        TeleopDevice::from_u32(self.device)
+    }
+
+    /// Whether the dead-man is held.
+    pub const fn deadman(&self) -> bool {
+        self.flags & TeleopFlags::DEADMAN != 0
+    }
+
+    /// Whether the device is stale.
+    pub const fn stale(&self) -> bool {
+        self.flags & TeleopFlags::STALE != 0
+    }
+
+    /// Whether the poll failed (or the device is being reopened).
+    pub const fn failed(&self) -> bool {
+        self.flags & TeleopFlags::FAILED != 0
+    }
+
+    /// Whether event slot `slot` ([`teleop_event`]) happened in this poll.
+    pub const fn has_event(&self, slot: usize) -> bool {
+        slot < TELEOP_EVENTS && self.events & (1 << slot) != 0
+    }
+
+    /// Rejects a wrong schema version or kind, NaN/Inf twist components, an unknown device and
+    /// undefined flag or event bits.
+    pub fn check(&self) -> Result<(), IpcError> {
+        const M: &str = "TeleopState";
+        self.header.check(MessageKind::TeleopState)?;
+        finite(M, "linear", &self.linear)?;
+        finite(M, "angular", &self.angular)?;
+        self.device()
+            .ok_or_else(|| unknown(M, "device", self.device))?;
+        if self.flags & !TeleopFlags::ALL != 0 {
+            return Err(unknown(M, "flags", self.flags));
+        }
+        if self.events & !((1 << TELEOP_EVENTS) - 1) != 0 {
+            return Err(unknown(M, "events", self.events));
+        }
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
 // The piano duet (issue 7): the daemon and the RoboPianist simulator process in lock step.
 
 /// Values of a RoboPianist action: 22 joint targets per Shadow Hand (right, then left) and the
@@ -1032,5 +1192,93 @@ mod tests {
         assert!(hb.check().is_ok());
         assert_eq!(hb.pid, std::process::id());
         assert!(Telemetry::new(Timestamp(1), 0, 1, 1).check().is_ok());
+    }
+
+    fn teleop() -> TeleopState {
+        let mut t = TeleopState::new(
+            Timestamp(7),
+            3,
+            TeleopDevice::Spacenav,
+            [0.01, 0.0, -0.02],
+            [0.0, 0.1, 0.0],
+        );
+        t.flags = TeleopFlags::DEADMAN;
+        t.events = 1 << teleop_event::SUCCESS;
+        t.event_counts[teleop_event::SUCCESS] = 2;
+        t
+    }
+
+    #[test]
+    fn teleop_state_layout_and_check() {
+        assert_eq!(size_of::<TeleopState>(), 128);
+        assert_eq!(std::mem::offset_of!(TeleopState, linear), 24);
+        assert_eq!(std::mem::offset_of!(TeleopState, device), 72);
+        assert_eq!(std::mem::offset_of!(TeleopState, events), 80);
+        assert_eq!(std::mem::offset_of!(TeleopState, event_counts), 88);
+        let t = teleop();
+        assert!(t.check().is_ok());
+        assert!(t.deadman() && !t.stale() && !t.failed());
+        assert!(t.has_event(teleop_event::SUCCESS) && !t.has_event(teleop_event::START));
+        assert!(!t.has_event(TELEOP_EVENTS));
+
+        let mut b = teleop();
+        b.linear[2] = f64::NAN;
+        assert!(matches!(
+            b.check(),
+            Err(IpcError::NonFinite {
+                message: "TeleopState",
+                field: "linear",
+                index: 2
+            })
+        ));
+        let mut b = teleop();
+        b.angular[0] = f64::NEG_INFINITY;
+        assert!(matches!(
+            b.check(),
+            Err(IpcError::NonFinite {
+                field: "angular",
+                ..
+            })
+        ));
+        let mut b = teleop();
+        b.header.kind = MessageKind::TwistCommand as u32;
+        assert!(matches!(
+            b.check(),
+            Err(IpcError::WrongKind { found: 1, .. })
+        ));
+        let mut b = teleop();
+        b.header.schema_version = 1;
+        assert!(matches!(
+            b.check(),
+            Err(IpcError::SchemaVersion { found: 1, .. })
+        ));
+        let mut b = teleop();
+        b.device = 4;
+        assert!(matches!(
+            b.check(),
+            Err(IpcError::UnknownEnum {
+                field: "device",
+                value: 4,
+                ..
+            })
+        ));
+        let mut b = teleop();
+        b.flags = 1 << 3;
+        assert!(matches!(
+            b.check(),
+            Err(IpcError::UnknownEnum { field: "flags", .. })
+        ));
+        let mut b = teleop();
+        b.events = 1 << TELEOP_EVENTS;
+        assert!(matches!(
+            b.check(),
+            Err(IpcError::UnknownEnum {
+                field: "events",
+                ..
+            })
+        ));
+        let z: TeleopState = unsafe { std::mem::zeroed() };
+        assert!(z.check().is_err());
+        assert_eq!(MessageKind::from_u32(9), Some(MessageKind::TeleopState));
     }
 }

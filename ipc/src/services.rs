@@ -149,9 +149,25 @@ pub const PIANO_OBS: ServiceSpec = ServiceSpec {
     max_nodes: 8,
 };
 
+/// `awm/teleop`: [`TeleopState`] from `awmd`'s teleop thread, one per device poll (every
+/// `teleop.poll_ms`, 5 ms by default), for recorders and viewers. 64 samples ≈ 320 ms at 200 Hz,
+/// so a recorder draining it every control period (50 ms) or a viewer at 10 Hz keeps every
+/// poll; one that falls further behind loses samples but no label event (the running counts in
+/// every sample, [`TeleopState`]). No history: a late subscriber starts from the next poll.
+/// Subscribers: a recorder and one or two viewers (awmd itself does not subscribe).
+pub const TELEOP: ServiceSpec = ServiceSpec {
+    suffix: "teleop",
+    max_publishers: 2,
+    max_subscribers: 4,
+    subscriber_buffer: 64,
+    subscriber_max_borrowed: 4,
+    history: 0,
+    max_nodes: 16,
+};
+
 /// Every service, for tools that list or remove them.
-pub const ALL: [ServiceSpec; 8] = [
-    TWIST_CMD, ARM_STATE, AUDIO, CAMERA, HEARTBEAT, TELEMETRY, PIANO_STEP, PIANO_OBS,
+pub const ALL: [ServiceSpec; 9] = [
+    TWIST_CMD, ARM_STATE, AUDIO, CAMERA, HEARTBEAT, TELEMETRY, PIANO_STEP, PIANO_OBS, TELEOP,
 ];
 
 /// A fixed-size message and the service it travels on.
@@ -179,6 +195,7 @@ message!(Heartbeat, HEARTBEAT);
 message!(Telemetry, TELEMETRY);
 message!(PianoStep, PIANO_STEP);
 message!(PianoObs, PIANO_OBS);
+message!(TeleopState, TELEOP);
 
 /// Opens (or creates) `awm/piano_step`.
 pub fn piano_step(node: &AwmNode) -> Result<Service<PianoStep>, IpcError> {
@@ -328,6 +345,11 @@ pub fn heartbeat(node: &AwmNode) -> Result<Service<Heartbeat>, IpcError> {
 /// `awm/telemetry`.
 pub fn telemetry(node: &AwmNode) -> Result<Service<Telemetry>, IpcError> {
     open::<Telemetry>(node)
+}
+
+/// `awm/teleop`.
+pub fn teleop(node: &AwmNode) -> Result<Service<TeleopState>, IpcError> {
+    open::<TeleopState>(node)
 }
 
 /// `awm/camera`: user header [`CameraFrameHeader`], payload a `[u8]` slice.
