@@ -12,6 +12,7 @@
 //!   the real processes in wall-clock time (`eval_rt.rs`).
 
 mod chain;
+mod dataset;
 mod eval;
 mod eval_piano;
 mod eval_report;
@@ -79,6 +80,11 @@ enum Command {
     Eval {
         #[command(subcommand)]
         what: EvalCommand,
+    },
+    /// A recorded dataset (`awm record`): `info DIR`, `check DIR [--json]`.
+    Dataset {
+        #[command(subcommand)]
+        what: dataset::DatasetCommand,
     },
     /// Capture from a live ALSA device through the daemon's real-time front end (ring, resampler,
     /// fbank, normaliser) and write every frame to a float32 .npy of shape [frames, 128].
@@ -186,6 +192,7 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Devices => devices(),
+        Command::Dataset { what } => dataset::run(what),
         Command::Eval {
             what: EvalCommand::Water(args),
         } => eval::run(args),
