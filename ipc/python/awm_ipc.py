@@ -319,7 +319,7 @@ SERVICES = {
     "arm_state": dict(suffix="arm_state", struct=ArmState, max_publishers=2, max_subscribers=4,
                       subscriber_buffer=4, subscriber_max_borrowed=2, history=1, max_nodes=16),
     "audio": dict(suffix="audio", struct=AudioChunk, max_publishers=2, max_subscribers=4,
-                  subscriber_buffer=16, subscriber_max_borrowed=4, history=0, max_nodes=16),
+                  subscriber_buffer=64, subscriber_max_borrowed=4, history=0, max_nodes=16),
     "camera": dict(suffix="camera", struct=CameraFrameHeader, max_publishers=2, max_subscribers=4,
                    subscriber_buffer=2, subscriber_max_borrowed=1, history=0, max_nodes=16),
     "heartbeat": dict(suffix="heartbeat", struct=Heartbeat, max_publishers=2, max_subscribers=8,

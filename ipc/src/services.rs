@@ -77,19 +77,25 @@ pub const ARM_STATE: ServiceSpec = ServiceSpec {
     max_nodes: 16,
 };
 
-/// `awm/audio`: [`AudioChunk`] from an audio capture process. 16 chunks of 1024 samples ≈ 370 ms
-/// of buffering at 44.1 kHz.
+/// `awm/audio`: [`AudioChunk`] from an audio capture process, or from `awmd` itself when it owns
+/// the microphone (`[ipc] publish_sensors`). 64 chunks of 1024 samples ≈ 1.5 s of buffering at
+/// 44.1 kHz (0.34 s at 192 kHz): enough for a recorder to ride out a disk stall without losing
+/// audio (16, before recorders, was 370 ms); it costs 64 × 4 KB per subscriber. Subscribers:
+/// `awmd` (only with `source = "ipc"`, and then it does not publish), a recorder, a viewer.
 pub const AUDIO: ServiceSpec = ServiceSpec {
     suffix: "audio",
     max_publishers: 2,
     max_subscribers: 4,
-    subscriber_buffer: 16,
+    subscriber_buffer: 64,
     subscriber_max_borrowed: 4,
     history: 0,
     max_nodes: 16,
 };
 
-/// `awm/camera`: [`CameraFrameHeader`] + pixel slice. Each sample reserves
+/// `awm/camera`: [`CameraFrameHeader`] + pixel slice, from a capture process or from `awmd`
+/// when it owns the camera (`[ipc] publish_sensors`). Buffer 2: a subscriber wants the newest
+/// frame (the recorder samples at the control rate, a viewer at its own), and every queued
+/// sample is 900 KB of shared memory. Each sample reserves
 /// [`CAMERA_MAX_BYTES`]; a publisher preallocates about (subscribers × buffer + borrowed + 2)
 /// samples, ≈ 12 MB here.
 pub const CAMERA: ServiceSpec = ServiceSpec {
