@@ -203,6 +203,22 @@ impl LevelWatch {
     };
 }
 
+/// One block of input samples as [`FrontendWorker::poll_with`] took it from the ring.
+#[derive(Debug, Clone, Copy)]
+pub struct InputBlock<'a> {
+    /// The samples, in capture order; a non-finite sample is already replaced by 0 (and counted
+    /// in [`WorkerStats::nonfinite_samples`]), as the front end sees it.
+    pub samples: &'a [f32],
+    /// Absolute ring index of `samples[0]`.
+    pub index: u64,
+    /// Capture time of `samples[0]`: the source's timestamp of its newest push, moved to this
+    /// sample at the ring's nominal rate ([`crate::ring::RingConsumer::timestamp_of`]).
+    pub timestamp: Timestamp,
+    /// Samples were lost between the previous block and this one (the ring overran, or the
+    /// source reported lost input); `index` and `timestamp` jump over them.
+    pub after_gap: bool,
+}
+
 /// Input samples (absolute ring indices, inclusive) whose frames are bad.
 #[derive(Debug, Clone, Copy)]
 struct Poison {
@@ -220,6 +236,8 @@ pub struct FrontendWorker {
     /// Ring index of the first sample since the last (re)start of the chain.
     base_index: u64,
     seen_overrun_events: u64,
+    /// An overrun was seen and no input block has been handed to `on_input` since.
+    input_gap: bool,
     seen_disowned: u64,
     poison: Option<Poison>,
     /// Input samples around a bad one whose frames are bad too: the resampler's reach.
@@ -254,6 +272,7 @@ impl FrontendWorker {
             chunk: vec![0.0; chunk_len.max(1)],
             base_index,
             seen_overrun_events: 0,
+            input_gap: false,
             seen_disowned: 0,
             poison: None,
             margin,
@@ -328,12 +347,25 @@ impl FrontendWorker {
 
     /// As [`FrontendWorker::poll`], and also hands each frame (its index since the last restart,
     /// its first sample's time, its values) to `on_frame` after it went into the window.
-    pub fn poll_each(&mut self, mut on_frame: impl FnMut(u64, Timestamp, &[f32])) -> u64 {
+    pub fn poll_each(&mut self, on_frame: impl FnMut(u64, Timestamp, &[f32])) -> u64 {
+        self.poll_with(|_| {}, on_frame)
+    }
+
+    /// As [`FrontendWorker::poll_each`], and also hands every block of input samples taken from
+    /// the ring to `on_input` before the front end processes it ([`InputBlock`]: the source's
+    /// samples in order, each exactly once, with their capture time), e.g. to republish what the
+    /// microphone delivered. Allocation-free itself; what `on_input` does is the caller's.
+    pub fn poll_with(
+        &mut self,
+        mut on_input: impl FnMut(&InputBlock<'_>),
+        mut on_frame: impl FnMut(u64, Timestamp, &[f32]),
+    ) -> u64 {
         let before = self.stats.frames;
         loop {
             let over = self.ring.overruns();
             if over.events != self.seen_overrun_events {
                 // Samples are missing: the chain's state no longer matches the signal.
+                self.input_gap = true;
                 self.seen_overrun_events = over.events;
                 self.stats.gaps += 1;
                 self.stats.dropped_samples = over.samples;
@@ -366,6 +398,12 @@ impl FrontendWorker {
             if let Some(lo) = bad_lo {
                 self.add_poison(lo, bad_hi);
             }
+            on_input(&InputBlock {
+                samples: &self.chunk[..n],
+                index: first,
+                timestamp: self.ring.timestamp_of(first),
+                after_gap: std::mem::take(&mut self.input_gap),
+            });
             if self.watch.silence_after_s > 0.0 || self.watch.clip_after_s > 0.0 {
                 let chunk = std::mem::take(&mut self.chunk);
                 self.watch_level(&chunk[..n]);
@@ -410,4 +448,61 @@ impl FrontendWorker {
 pub fn frame_start(stream_start: Timestamp, frame_index: u64, frame_shift: usize) -> Timestamp {
     stream_start
         .add_nanos(frame_index * frame_shift as u64 * 1_000_000_000 / FBANK_SAMPLE_RATE as u64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ring::sample_ring;
+    use crate::window::spectrogram_window;
+
+    #[test]
+    fn poll_with_hands_over_every_input_sample_once_with_its_time_and_gaps() {
+        let rate = 44_100;
+        let (mut tx, rx) = sample_ring(4096, rate);
+        let (w, _r) = spectrogram_window(4, crate::N_MELS, 4);
+        let fe = Frontend::new(rate, FbankConfig::default(), None, "test").unwrap();
+        let mut worker = FrontendWorker::new(rx, fe, w, 441);
+        let signal: Vec<f32> = (0..3000).map(|i| i as f32 * 1e-4).collect();
+        let t0 = Timestamp(7_000_000_000);
+        tx.push(&signal[..1000], t0);
+        tx.push(&signal[1000..], t0.add_nanos(1000 * 1_000_000_000 / 44_100));
+        let mut got = Vec::new();
+        let mut blocks = Vec::new();
+        worker.poll_with(
+            |b| {
+                got.extend_from_slice(b.samples);
+                blocks.push((b.index, b.timestamp, b.after_gap, b.samples.len()));
+            },
+            |_, _, _| {},
+        );
+        assert_eq!(got, signal);
+        assert!(blocks.iter().all(|b| b.3 <= 441 && !b.2), "{blocks:?}");
+        assert_eq!(blocks[0].0, 0);
+        assert_eq!(blocks[1].0, 441);
+        // Sample 441's time at the nominal rate from the newest anchor (sample 1000).
+        assert_eq!(blocks[1].1, tx_time(t0, 441, rate));
+
+        // An overrun (more than the ring holds): the next block says so; the one after does not.
+        tx.push(&[0.25; 5000], t0.add_nanos(1_000_000_000));
+        blocks.clear();
+        worker.poll_with(
+            |b| blocks.push((b.index, b.timestamp, b.after_gap, 0)),
+            |_, _, _| {},
+        );
+        assert!(blocks[0].2, "{blocks:?}");
+        assert!(blocks[1..].iter().all(|b| !b.2), "{blocks:?}");
+        // A NaN reaches on_input as 0 (AudioChunk and every consumer want finite samples).
+        tx.push(&[f32::NAN, 0.5], t0.add_nanos(2_000_000_000));
+        let mut last = Vec::new();
+        worker.poll_with(|b| last.extend_from_slice(b.samples), |_, _, _| {});
+        assert_eq!(last, [0.0, 0.5]);
+    }
+
+    fn tx_time(t0: Timestamp, index: u64, rate: u32) -> Timestamp {
+        // The anchor of the second push: sample 1000 at t0 + 1000 / rate.
+        let a = t0.add_nanos(1000 * 1_000_000_000 / u64::from(rate));
+        let back = (1000 - index) as i128 * 1_000_000_000 / i128::from(rate);
+        Timestamp((a.0 as i128 - back) as u64)
+    }
 }

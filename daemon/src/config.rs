@@ -576,6 +576,16 @@ pub struct IpcToml {
     /// iceoryx2 node name.
     #[serde(default = "default_node_name")]
     pub node_name: String,
+    /// Publish the sensors awmd owns (an ALSA or WAV microphone, a synthetic, image-file or V4L2
+    /// camera) on `awm/audio` and `awm/camera`, from the front-end and camera threads (never the
+    /// loop or the streamer). Default true: a recorder or a viewer then subscribes to the same
+    /// service whatever the source, nobody has to remember to switch it on before the episode
+    /// it wants to keep, and with no subscriber it costs one shared-memory copy per 10 ms block
+    /// and per frame; the services' safe overflow means a slow subscriber never blocks awmd.
+    /// `false` turns it off (e.g. a second awmd on the same namespace, or a frame budget that
+    /// cannot spare the copy). A source that is `ipc` is never republished.
+    #[serde(default = "yes")]
+    pub publish_sensors: bool,
 }
 
 /// The file as written.
@@ -1631,6 +1641,26 @@ mod tests {
             let e = old.check_reload(&new).unwrap_err().to_string();
             assert!(e.contains(field) && e.contains("not reloadable"), "{e}");
         }
+    }
+
+    #[test]
+    fn publish_sensors_defaults_on_and_can_be_turned_off() {
+        assert!(parse(EMBEDDED_DEFAULT).unwrap().ipc.publish_sensors);
+        let without = EMBEDDED_DEFAULT.replace("publish_sensors = true\n", "");
+        assert_ne!(without, EMBEDDED_DEFAULT);
+        assert!(parse(&without).unwrap().ipc.publish_sensors, "default true");
+        let off = EMBEDDED_DEFAULT.replace("publish_sensors = true", "publish_sensors = false");
+        assert!(!parse(&off).unwrap().ipc.publish_sensors);
+        let typo = EMBEDDED_DEFAULT.replace("publish_sensors = true", "publish_sensor = true");
+        let e = parse(&typo).unwrap_err().to_string();
+        assert!(e.contains("publish_sensor"), "{e}");
+        // Not reloadable (it decides which ports the threads open at start-up).
+        let e = parse(EMBEDDED_DEFAULT)
+            .unwrap()
+            .check_reload(&parse(&off).unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("`ipc`") && e.contains("not reloadable"), "{e}");
     }
 
     /// The embedded default in `mode` with `teleop` appended (a `[teleop]` table or nothing).

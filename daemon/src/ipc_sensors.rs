@@ -19,6 +19,24 @@
 //!   (so the preprocessor never rebuilds its tables, i.e. never allocates); others, invalid
 //!   frames and sequence gaps are counted.
 //!
+//! * **Publishing awmd's own sensors** ([`AudioTee`], [`CameraTee`], `[ipc] publish_sensors`):
+//!   when awmd owns the microphone (ALSA device, WAV file) or the camera (synthetic, image files,
+//!   V4L2), it publishes what it captured on the same services, `awm/audio` and `awm/camera`, so
+//!   that a recorder or a viewer subscribes to one service whatever the source. The audio tee
+//!   runs on the front-end thread (`awm-frontend`): every block the front end takes from the
+//!   sample ring ([`awm_audio::frontend::InputBlock`]) goes into [`AudioChunk`]s of
+//!   [`AUDIO_MAX_SAMPLES`] samples (the last before a gap may be shorter), timestamp = capture
+//!   time of the chunk's first sample, sequence +1 per chunk, and +2 where samples were lost
+//!   before it (the ring overran), so that a subscriber sees the loss as a sequence gap, exactly
+//!   as [`ChunkSink`] reads one. The camera
+//!   tee runs on the camera thread: each captured RGB8 frame, as captured (before the model's
+//!   crop, resize and normalisation), with the source's timestamp and a sequence +1 per frame. A
+//!   frame larger than [`CAMERA_MAX_BYTES`] (640×480 RGB8) cannot travel on `awm/camera`: the tee
+//!   is not opened and awmd says so at start-up. Neither tee ever runs on `awm-loop` or
+//!   `awm-streamer`; the services use safe overflow, so a slow or absent subscriber never blocks
+//!   a send. A source that is `ipc` is never republished (its publisher already is on the
+//!   service). Send errors are counted ([`PublishStats`]), not logged.
+//!
 //! Both threads allocate nothing after start-up, take no lock and never call `tracing`: every
 //! anomaly is an atomic counter ([`IpcAudioStats`], [`IpcCameraStats`]) that the supervisor
 //! reports ([`SensorReporter`]). Each thread opens its own iceoryx2 node (`<ipc.node_name>-audio`,
@@ -33,6 +51,7 @@ use std::time::Duration;
 
 use awm_audio::AudioError;
 use awm_audio::device::{DeviceCounts, DeviceStats};
+use awm_audio::frontend::InputBlock;
 use awm_audio::frontend::WorkerStats;
 use awm_audio::ring::RingProducer;
 use awm_audio::source::{AudioSource, EventSink, Ready, SourceHandle, SourceInfo, spawn_delivery};
@@ -43,7 +62,8 @@ use awm_camera::{
 };
 use awm_core::{MonotonicClock, Timestamp};
 use awm_ipc::{
-    AudioChunk, AwmNode, CameraFrameHeader, IpcError, IpcSettings, PixelFormat, Svc, services,
+    AUDIO_MAX_SAMPLES, AudioChunk, AwmNode, CAMERA_MAX_BYTES, CameraFrameHeader, IpcError,
+    IpcSettings, PixelFormat, Svc, services,
 };
 use awm_rt::cells::SeqCell;
 
@@ -250,6 +270,183 @@ impl AudioSource for IpcAudioSource {
 }
 
 // ---------------------------------------------------------------------------------------------
+// Publishing awmd's own sensors (`[ipc] publish_sensors`)
+
+awm_core::counters! {
+    /// Counters of the sensor tees (shared with the supervisor's status line).
+    pub struct PublishStats {
+        /// `AudioChunk`s sent on `awm/audio`.
+        pub audio_chunks: u64,
+        /// Samples in them.
+        pub audio_samples: u64,
+        /// Places where input was lost before a chunk (the sequence skips one there).
+        pub audio_gaps: u64,
+        /// Frames sent on `awm/camera`.
+        pub camera_frames: u64,
+        /// Loans or sends that failed (the sample is dropped; the thread goes on).
+        pub send_errors: u64,
+    }
+    /// A snapshot of [`PublishStats`].
+    pub struct PublishCounts;
+}
+
+/// Where a tee publishes: the iceoryx2 root and namespace, its own node's name, its counters.
+#[derive(Debug, Clone)]
+pub struct TeeSpec {
+    /// The iceoryx2 root and namespace.
+    pub settings: IpcSettings,
+    /// The publishing thread's own node.
+    pub node_name: String,
+    /// Counters.
+    pub stats: Arc<PublishStats>,
+}
+
+type AudioPub = iceoryx2::port::publisher::Publisher<Svc, AudioChunk, ()>;
+type CameraPub = iceoryx2::port::publisher::Publisher<Svc, [u8], CameraFrameHeader>;
+
+/// Publishes the microphone's input blocks on `awm/audio` (create it on the front-end thread):
+/// the samples are gathered into full chunks of [`AUDIO_MAX_SAMPLES`] (23 ms at 44.1 kHz), so
+/// that the service's 64-chunk buffer holds 1.5 s for a subscriber; a chunk is sent early only
+/// before a gap (and at the end, [`AudioTee::flush`]).
+pub struct AudioTee {
+    _node: AwmNode,
+    publisher: AudioPub,
+    /// The chunk being filled (its header timestamp = its first sample's capture time).
+    pending: AudioChunk,
+    /// Sequence of the next chunk.
+    seq: u64,
+    ns_per_sample: f64,
+    stats: Arc<PublishStats>,
+}
+
+impl std::fmt::Debug for AudioTee {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("AudioTee")
+            .field("rate", &self.pending.sample_rate_hz)
+            .field("channel", &self.pending.channel)
+            .field("seq", &self.seq)
+            .finish_non_exhaustive()
+    }
+}
+
+impl AudioTee {
+    /// Opens `spec`'s node and a publisher on `awm/audio` for samples of `rate` Hz from input
+    /// channel `channel`.
+    pub fn open(spec: &TeeSpec, rate: u32, channel: u32) -> Result<Self, IpcError> {
+        let node = AwmNode::open(&spec.settings, &spec.node_name)?;
+        let publisher = services::publisher(&services::audio(&node)?)?;
+        let pending = AudioChunk::new(Timestamp(0), 0, rate, channel, &[])?;
+        Ok(Self {
+            _node: node,
+            publisher,
+            pending,
+            seq: 0,
+            ns_per_sample: 1e9 / f64::from(rate.max(1)),
+            stats: spec.stats.clone(),
+        })
+    }
+
+    /// Adds one input block; sends every chunk that became full.
+    pub fn publish(&mut self, b: &InputBlock<'_>) {
+        if b.after_gap && self.seq + u64::from(self.pending.count) > 0 {
+            // Samples are missing before this block: what came before goes out as it is, and
+            // the sequence skips one, the subscriber's sign of the hole (timestamps tell its
+            // length).
+            self.flush();
+            self.seq += 1;
+            bump(&self.stats.audio_gaps, 1);
+        }
+        let mut rest = b.samples;
+        let mut offset = 0usize;
+        while !rest.is_empty() {
+            let have = self.pending.count as usize;
+            if have == 0 {
+                let ns = (offset as f64 * self.ns_per_sample).round() as u64;
+                self.pending.header.timestamp_ns = b.timestamp.add_nanos(ns).0;
+            }
+            let take = rest.len().min(AUDIO_MAX_SAMPLES - have);
+            self.pending.samples[have..have + take].copy_from_slice(&rest[..take]);
+            self.pending.count += take as u32;
+            rest = &rest[take..];
+            offset += take;
+            if self.pending.count as usize == AUDIO_MAX_SAMPLES {
+                self.flush();
+            }
+        }
+    }
+
+    /// Sends the partly filled chunk, if any.
+    pub fn flush(&mut self) {
+        let n = self.pending.count;
+        if n == 0 {
+            return;
+        }
+        self.pending.header.sequence = self.seq;
+        self.seq += 1;
+        match services::send(&self.publisher, self.pending) {
+            Ok(()) => {
+                bump(&self.stats.audio_chunks, 1);
+                bump(&self.stats.audio_samples, u64::from(n));
+            }
+            Err(_) => bump(&self.stats.send_errors, 1),
+        }
+        self.pending.count = 0;
+    }
+}
+
+impl Drop for AudioTee {
+    fn drop(&mut self) {
+        self.flush();
+    }
+}
+
+/// Publishes the camera's captured frames on `awm/camera` (create it on the camera thread).
+pub struct CameraTee {
+    _node: AwmNode,
+    publisher: CameraPub,
+    seq: u64,
+    stats: Arc<PublishStats>,
+}
+
+impl std::fmt::Debug for CameraTee {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CameraTee")
+            .field("seq", &self.seq)
+            .finish_non_exhaustive()
+    }
+}
+
+impl CameraTee {
+    /// Opens `spec`'s node and a camera publisher (its samples preallocated).
+    pub fn open(spec: &TeeSpec) -> Result<Self, IpcError> {
+        let node = AwmNode::open(&spec.settings, &spec.node_name)?;
+        let publisher = services::camera_publisher(&services::camera(&node)?)?;
+        Ok(Self {
+            _node: node,
+            publisher,
+            seq: 0,
+            stats: spec.stats.clone(),
+        })
+    }
+
+    /// Publishes one tightly packed RGB8 frame of `meta.width × meta.height`.
+    pub fn publish(&mut self, rgb: &[u8], meta: &FrameMeta) {
+        let h = CameraFrameHeader::new(
+            meta.ts,
+            self.seq,
+            meta.width,
+            meta.height,
+            PixelFormat::Rgb8,
+        );
+        self.seq += 1;
+        match services::send_camera_frame(&self.publisher, h, rgb) {
+            Ok(()) => bump(&self.stats.camera_frames, 1),
+            Err(_) => bump(&self.stats.send_errors, 1),
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
 // Camera
 
 awm_core::counters! {
@@ -447,12 +644,13 @@ enum Pump {
     Source {
         source: Box<dyn CameraSource>,
         rgb: Vec<u8>,
+        tee: Option<CameraTee>,
     },
     Ipc(IpcCamera),
 }
 
 impl Pump {
-    fn open(spec: CameraSpec) -> Result<(Self, u32, u32), String> {
+    fn open(spec: CameraSpec, tee: Option<TeeSpec>) -> Result<(Self, u32, u32), String> {
         match spec {
             CameraSpec::Ipc {
                 settings,
@@ -480,7 +678,24 @@ impl Pump {
                 let info = source.info();
                 let (w, h) = (info.width, info.height);
                 let rgb = vec![0; info.rgb_len()];
-                Ok((Pump::Source { source, rgb }, w, h))
+                let tee = match tee {
+                    Some(_) if info.rgb_len() > CAMERA_MAX_BYTES => {
+                        tracing::warn!(
+                            "camera: {w}×{h} RGB8 frames ({} bytes) are larger than awm/camera                              carries ({CAMERA_MAX_BYTES} bytes, 640×480): they are not published                              (ipc.publish_sensors)",
+                            info.rgb_len()
+                        );
+                        None
+                    }
+                    Some(t) => {
+                        let service = t.settings.service_name(services::CAMERA.suffix);
+                        Some(
+                            CameraTee::open(&t)
+                                .map_err(|e| format!("publishing on {service}: {e}"))?,
+                        )
+                    }
+                    None => None,
+                };
+                Ok((Pump::Source { source, rgb, tee }, w, h))
             }
         }
     }
@@ -498,9 +713,12 @@ impl Pump {
                 std::thread::sleep(POLL);
                 Ok(n)
             }
-            Pump::Source { source, rgb } => {
+            Pump::Source { source, rgb, tee } => {
                 match source.next_frame(&MonotonicClock, Duration::from_millis(100), rgb)? {
                     Some(meta) => {
+                        if let Some(t) = tee {
+                            t.publish(rgb, &meta);
+                        }
                         publish_frame(pre, tensor, tx, rgb, meta)?;
                         Ok(1)
                     }
@@ -552,9 +770,11 @@ pub fn source_spec(input: &CameraInput) -> Result<SourceSpec, String> {
 /// whether that worked (an error names the device path, the files or the service), then hands
 /// every frame through the same preprocessing and latest-frame handoff until `stop` says so.
 /// Source errors are counted in `stats` (the supervisor warns); a finite source's end sets
-/// `stats.ended` and the thread idles: its frames go stale and the ticks skip.
+/// `stats.ended` and the thread idles: its frames go stale and the ticks skip. With `tee`, a
+/// source that is not IPC also publishes each captured frame on `awm/camera` ([`CameraTee`]).
 pub fn spawn_camera(
     spec: CameraSpec,
+    tee: Option<TeeSpec>,
     stats: Arc<CameraStats>,
     mut pre: Preprocessor,
     mut tensor: Vec<f32>,
@@ -565,7 +785,7 @@ pub fn spawn_camera(
     let thread = std::thread::Builder::new()
         .name("awm-camera".into())
         .spawn(move || {
-            let (mut pump, w, h) = match Pump::open(spec) {
+            let (mut pump, w, h) = match Pump::open(spec, tee) {
                 Ok(x) => x,
                 Err(e) => {
                     let _ = ready_tx.send(Err(e));
@@ -750,6 +970,8 @@ pub struct SensorReporter {
     device: Option<(Arc<DeviceStats>, DeviceCounts)>,
     /// The camera thread's counters, its frame count at the last change and when that was.
     cam_thread: Option<(Arc<CameraStats>, u64, u64, std::time::Instant, bool)>,
+    /// The sensor tees' counters and their send errors at the last report.
+    publish: Option<(Arc<PublishStats>, u64)>,
 }
 
 impl SensorReporter {
@@ -777,6 +999,12 @@ impl SensorReporter {
     /// Also watches the camera thread (errors, end of a finite source, a stall).
     pub fn with_camera(mut self, camera: Arc<CameraStats>) -> Self {
         self.cam_thread = Some((camera, 0, 0, std::time::Instant::now(), false));
+        self
+    }
+
+    /// Also reports the sensor tees (`[ipc] publish_sensors`).
+    pub fn with_publish(mut self, publish: Option<Arc<PublishStats>>) -> Self {
+        self.publish = publish.map(|p| (p, 0));
         self
     }
 
@@ -808,11 +1036,26 @@ impl SensorReporter {
                 load(&c.errors)
             ));
         }
+        if let Some((p, _)) = &self.publish {
+            let c = p.counts();
+            out.push_str(&format!(
+                " published_audio_chunks={} published_audio_gaps={} published_camera_frames={} \
+                 publish_errors={}",
+                c.audio_chunks, c.audio_gaps, c.camera_frames, c.send_errors
+            ));
+        }
         out
     }
 
     /// Warns about anomalies since the last call.
     pub fn check(&mut self) {
+        if let Some((stats, last)) = &mut self.publish {
+            let now = stats.counts();
+            if now.send_errors > *last {
+                tracing::warn!("publishing the sensors: sends failed: {now}");
+            }
+            *last = now.send_errors;
+        }
         if let Some((stats, last)) = &mut self.front {
             let now = stats.counts();
             if now.nonfinite_samples > last.nonfinite_samples {
@@ -919,6 +1162,9 @@ impl SensorReporter {
         }
         if let Some((stats, _)) = &self.camera {
             tracing::info!("ipc camera totals: {}", stats.counts());
+        }
+        if let Some((stats, _)) = &self.publish {
+            tracing::info!("published sensor totals: {}", stats.counts());
         }
     }
 }

@@ -39,6 +39,7 @@ use crate::config::{
 };
 use crate::ipc_sensors::{
     self, AudioFrontStats, CameraSpec, CameraStats, IpcAudioSource, IpcCameraStats, SensorReporter,
+    TeeSpec,
 };
 use crate::stream::{ArmPositionCell, ChunkEvent, Mailbox, Outputs, StreamSettings, StreamSide};
 use crate::teleop::{TeleopLink, TeleopSample};
@@ -449,6 +450,24 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
     };
     let rate = source.info().sample_rate;
     let name = source.info().name.clone();
+    let source_channel = u32::from(source.info().channel);
+    // `[ipc] publish_sensors`: what awmd itself captures goes out on awm/audio and awm/camera
+    // (an IPC source is never republished: its publisher already is there).
+    let publish_stats = cfg
+        .ipc
+        .publish_sensors
+        .then(|| Arc::new(ipc_sensors::PublishStats::default()));
+    let tee = |suffix: &str| {
+        publish_stats.as_ref().map(|stats| TeeSpec {
+            settings: IpcSettings::from_env(),
+            node_name: format!("{}-{suffix}", cfg.ipc.node_name),
+            stats: stats.clone(),
+        })
+    };
+    let audio_tee = match cfg.audio_input {
+        AudioInput::Ipc { .. } => None,
+        AudioInput::Wav(_) | AudioInput::Device(_) => tee("audio"),
+    };
     let chain =
         audio_chain(&cfg, &sensors, rate, &name).map_err(|e| startup("audio")(e.to_string()))?;
     let mut worker = chain.worker;
@@ -462,12 +481,34 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
     let sh = shared.clone();
     let front = Arc::new(AudioFrontStats::default());
     let front2 = front.clone();
+    let (tee_tx, tee_rx) = mpsc::sync_channel::<Result<(), String>>(1);
     let frontend_thread = spawn("awm-frontend", move || {
+        // The audio tee's port lives on this thread (iceoryx2 ports are single-threaded).
+        let mut tee = match audio_tee.map(|t| {
+            let service = t.settings.service_name(awm_ipc::services::AUDIO.suffix);
+            ipc_sensors::AudioTee::open(&t, rate, source_channel)
+                .map_err(|e| format!("publishing on {service}: {e}"))
+        }) {
+            Some(Err(e)) => {
+                let _ = tee_tx.send(Err(e));
+                return;
+            }
+            Some(Ok(t)) => Some(t),
+            None => None,
+        };
+        let _ = tee_tx.send(Ok(()));
         // FNV-1a over the bits of every frame since the chain's last (re)start: the status
         // line's `features=N/digest`, to compare a live run with `awm fbank` bit for bit.
         let mut digest = ipc_sensors::FeatureDigest::default();
         while !sh.stop.load(Ordering::Relaxed) {
-            worker.poll_each(|index, _, frame| digest.add(index, frame));
+            worker.poll_with(
+                |block| {
+                    if let Some(t) = &mut tee {
+                        t.publish(block);
+                    }
+                },
+                |index, _, frame| digest.add(index, frame),
+            );
             front2.publish(&worker.stats(), &digest);
             for ev in erx.try_iter() {
                 tracing::info!(?ev, "audio source event");
@@ -485,6 +526,24 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
         );
     })?;
 
+    match tee_rx.recv_timeout(Duration::from_secs(10)) {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) => {
+            shared.stop.store(true, Ordering::SeqCst);
+            let _ = frontend_thread.join();
+            stop_audio(audio_handle);
+            return Err(startup("audio publisher")(e));
+        }
+        Err(_) => {
+            shared.stop.store(true, Ordering::SeqCst);
+            let _ = frontend_thread.join();
+            stop_audio(audio_handle);
+            return Err(startup("audio publisher")(
+                "the front-end thread did not open awm/audio within 10 s".into(),
+            ));
+        }
+    }
+
     // --- camera: synthetic or awm/camera, through the same preprocessing and handoff
     let CameraChain {
         pre,
@@ -494,6 +553,10 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
         tensor,
     } = camera_chain(&sensors).map_err(|e| startup("camera preprocess")(e.to_string()))?;
     let mut ipc_camera_stats = None;
+    let camera_tee = match cfg.camera_input {
+        CameraInput::Ipc { .. } => None,
+        _ => tee("camera"),
+    };
     let spec = match &cfg.camera_input {
         CameraInput::Ipc { width, height } => {
             let stats = Arc::new(IpcCameraStats::default());
@@ -510,10 +573,15 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
     };
     let camera_stats = Arc::new(CameraStats::default());
     let sh = shared.clone();
-    let started =
-        ipc_sensors::spawn_camera(spec, camera_stats.clone(), pre, tensor, cam_tx, move || {
-            sh.stop.load(Ordering::Relaxed)
-        });
+    let started = ipc_sensors::spawn_camera(
+        spec,
+        camera_tee,
+        camera_stats.clone(),
+        pre,
+        tensor,
+        cam_tx,
+        move || sh.stop.load(Ordering::Relaxed),
+    );
     let camera_thread = match started {
         Ok(t) => t,
         Err(e) => {
@@ -526,7 +594,8 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
     let mut sensors = SensorReporter::new(ipc_audio_stats, ipc_camera_stats)
         .with_front_end(front)
         .with_device(device_stats)
-        .with_camera(camera_stats);
+        .with_camera(camera_stats)
+        .with_publish(publish_stats);
 
     // --- control loop (loads the pipeline on its own thread, then runs)
     let (ltx, lrx) = mpsc::sync_channel::<Result<(usize, usize), String>>(1);
@@ -579,14 +648,17 @@ pub fn run_with(cfg: DaemonConfig, hooks: RunHooks) -> Result<(), RunError> {
     if let Some((tcfg, dev)) = teleop_dev {
         let sh = shared.clone();
         let link = shared.teleop.clone();
-        match crate::teleop::spawn(tcfg, dev, link, move || sh.stop.load(Ordering::Relaxed)) {
+        let publish = crate::teleop::TeleopPublish {
+            settings: IpcSettings::from_env(),
+            node_name: format!("{}-teleop", cfg.ipc.node_name),
+        };
+        match crate::teleop::spawn(tcfg, dev, link, publish, move || {
+            sh.stop.load(Ordering::Relaxed)
+        }) {
             Ok(t) => threads.list.push(t),
-            Err(source) => {
+            Err(e) => {
                 threads.shutdown();
-                return Err(RunError::Spawn {
-                    name: "awm-teleop",
-                    source,
-                });
+                return Err(startup("teleop")(e));
             }
         }
     }

@@ -13,6 +13,15 @@
 //! later, the recorder) and logged with `tracing` on this thread, one line each. There is no
 //! event queue: a reader that needs every edge compares the counters between two reads.
 //!
+//! **Published on `awm/teleop`** (for recorders and viewers): after every poll the thread sends
+//! an `awm_ipc::TeleopState` from its own iceoryx2 node (`<ipc.node_name>-teleop`): the device's
+//! twist as mapped, before the streamer's limits; dead-man, stale, failed; this poll's label
+//! events and the running count of each (the [`TeleopStats`] counters after this poll). The
+//! service overwrites the oldest sample for a subscriber that falls behind, so the counts are
+//! what makes the events lossless for it: it compares them between two samples it received.
+//! A failed poll (or a device being reopened) publishes zero with `failed`, as the cell does.
+//! Sends never block (safe overflow); a failed send is counted (`publish_errors`).
+//!
 //! **Device errors.** A poll that fails (spacenavd closed or reset its socket, the pad was
 //! unplugged, the terminal's input ended) publishes a zero twist with `failed` set, logs the
 //! error, drops the device and tries to reopen it after `teleop.reopen_backoff_ms`, doubling up
@@ -29,8 +38,12 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use awm_core::{MonotonicClock, Timestamp};
+use awm_ipc::{
+    AwmNode, IpcSettings, TeleopDevice, TeleopFlags, TeleopState as TeleopMsg, services,
+    teleop_event,
+};
 use awm_rt::cells::SeqCell;
-use awm_teleop::{AnyDevice, Device, Events, Teleop, TeleopError, TeleopState};
+use awm_teleop::{AnyDevice, Device, DeviceKind, Events, Teleop, TeleopError, TeleopState};
 
 use crate::config::TeleopToml;
 
@@ -169,6 +182,10 @@ pub struct TeleopStats {
     pub failure: AtomicU64,
     /// `quit` presses.
     pub quit: AtomicU64,
+    /// `TeleopState` messages sent on `awm/teleop`.
+    pub published: AtomicU64,
+    /// Sends on `awm/teleop` that failed (the sample is dropped).
+    pub publish_errors: AtomicU64,
 }
 
 impl TeleopStats {
@@ -178,7 +195,8 @@ impl TeleopStats {
         let l = |a: &AtomicU64| a.load(Ordering::Relaxed);
         format!(
             "teleop_polls={} teleop_deadman={} teleop_stale={} teleop_errors={} teleop_opens={} \
-             teleop_failed={} teleop_events={}/{}/{}/{}/{}",
+             teleop_failed={} teleop_events={}/{}/{}/{}/{} teleop_published={} \
+             teleop_publish_errors={}",
             l(&self.polls),
             l(&self.deadman_polls),
             l(&self.stale_polls),
@@ -190,7 +208,20 @@ impl TeleopStats {
             l(&self.success),
             l(&self.failure),
             l(&self.quit),
+            l(&self.published),
+            l(&self.publish_errors),
         )
+    }
+
+    /// The running count of each label event, in `awm_ipc::TELEOP_EVENT_NAMES` order.
+    pub fn event_counts(&self) -> [u64; awm_ipc::TELEOP_EVENTS] {
+        let mut c = [0; awm_ipc::TELEOP_EVENTS];
+        c[teleop_event::START] = self.start.load(Ordering::Relaxed);
+        c[teleop_event::STOP] = self.stop.load(Ordering::Relaxed);
+        c[teleop_event::SUCCESS] = self.success.load(Ordering::Relaxed);
+        c[teleop_event::FAILURE] = self.failure.load(Ordering::Relaxed);
+        c[teleop_event::QUIT] = self.quit.load(Ordering::Relaxed);
+        c
     }
 
     fn count_events(&self, e: &Events) {
@@ -218,18 +249,102 @@ pub struct TeleopLink {
     pub stats: TeleopStats,
 }
 
+/// The wire value of a device kind.
+pub fn wire_device(kind: DeviceKind) -> TeleopDevice {
+    match kind {
+        DeviceKind::Spacenav => TeleopDevice::Spacenav,
+        DeviceKind::Gamepad => TeleopDevice::Gamepad,
+        DeviceKind::Keyboard => TeleopDevice::Keyboard,
+    }
+}
+
+/// The `awm/teleop` message of one poll: `s`, this poll's `events` and the counts after them.
+pub fn message(
+    device: TeleopDevice,
+    sequence: u64,
+    s: &TeleopSample,
+    events: &Events,
+    counts: [u64; awm_ipc::TELEOP_EVENTS],
+) -> TeleopMsg {
+    let t = s.twist;
+    let mut m = TeleopMsg::new(
+        s.timestamp,
+        sequence,
+        device,
+        [t[0], t[1], t[2]],
+        [t[3], t[4], t[5]],
+    );
+    m.flags = s.flags() as u32 & TeleopFlags::ALL;
+    let bit = |on: bool, slot: usize| if on { 1u32 << slot } else { 0 };
+    m.events = bit(events.start, teleop_event::START)
+        | bit(events.stop, teleop_event::STOP)
+        | bit(events.success, teleop_event::SUCCESS)
+        | bit(events.failure, teleop_event::FAILURE)
+        | bit(events.quit, teleop_event::QUIT);
+    m.event_counts = counts;
+    m
+}
+
+/// The `awm/teleop` publisher of the teleop thread (created on it).
+struct Publish {
+    _node: AwmNode,
+    publisher: iceoryx2::port::publisher::Publisher<awm_ipc::Svc, TeleopMsg, ()>,
+    device: TeleopDevice,
+    seq: u64,
+}
+
+impl Publish {
+    fn open(settings: &IpcSettings, node_name: &str, device: TeleopDevice) -> Result<Self, String> {
+        let service = settings.service_name(services::TELEOP.suffix);
+        let open = || -> Result<_, awm_ipc::IpcError> {
+            let node = AwmNode::open(settings, node_name)?;
+            let publisher = services::publisher(&services::teleop(&node)?)?;
+            Ok((node, publisher))
+        };
+        let (node, publisher) = open().map_err(|e| format!("publishing on {service}: {e}"))?;
+        Ok(Self {
+            _node: node,
+            publisher,
+            device,
+            seq: 0,
+        })
+    }
+
+    fn send(&mut self, s: &TeleopSample, events: &Events, st: &TeleopStats) {
+        let m = message(self.device, self.seq, s, events, st.event_counts());
+        self.seq += 1;
+        match services::send(&self.publisher, m) {
+            Ok(()) => st.published.fetch_add(1, Ordering::Relaxed),
+            Err(_) => st.publish_errors.fetch_add(1, Ordering::Relaxed),
+        };
+    }
+}
+
+/// Where the teleop thread publishes `awm/teleop`: the iceoryx2 root and namespace and its own
+/// node's name.
+#[derive(Debug, Clone)]
+pub struct TeleopPublish {
+    /// The iceoryx2 root and namespace.
+    pub settings: IpcSettings,
+    /// The thread's node (`<ipc.node_name>-teleop`).
+    pub node_name: String,
+}
+
 /// Opens the configured device (at start-up: an error fails it, naming the device).
 pub fn open(cfg: &TeleopToml) -> Result<Teleop<AnyDevice>, awm_teleop::OpenError> {
     cfg.device_config().open()
 }
 
 /// Starts the `awm-teleop` thread on the opened device `dev`; it runs until `stop()` is true.
+/// The thread opens its `awm/teleop` publisher first; an error (spawning, or the publisher)
+/// is returned, naming the service.
 pub fn spawn(
     cfg: TeleopToml,
     dev: Teleop<AnyDevice>,
     link: Arc<TeleopLink>,
+    publish: TeleopPublish,
     stop: impl Fn() -> bool + Send + 'static,
-) -> std::io::Result<JoinHandle<()>> {
+) -> Result<JoinHandle<()>, String> {
     link.stats.opens.fetch_add(1, Ordering::Relaxed);
     tracing::info!(
         target: "awm::teleop",
@@ -238,15 +353,37 @@ pub fn spawn(
         max_age_ms = cfg.max_age_ms,
         "teleop device open"
     );
-    std::thread::Builder::new()
+    let device = wire_device(cfg.device);
+    let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<Result<(), String>>(1);
+    let thread = std::thread::Builder::new()
         .name("awm-teleop".into())
-        .spawn(move || device_loop(&cfg, Some(dev), &link, stop))
+        .spawn(move || {
+            let out = match Publish::open(&publish.settings, &publish.node_name, device) {
+                Ok(p) => p,
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                    return;
+                }
+            };
+            let _ = ready_tx.send(Ok(()));
+            device_loop(&cfg, Some(dev), &link, out, stop)
+        })
+        .map_err(|e| format!("spawning awm-teleop: {e}"))?;
+    match ready_rx.recv_timeout(Duration::from_secs(10)) {
+        Ok(Ok(())) => Ok(thread),
+        Ok(Err(e)) => {
+            let _ = thread.join();
+            Err(e)
+        }
+        Err(_) => Err("the teleop thread did not open awm/teleop within 10 s".into()),
+    }
 }
 
 fn device_loop(
     cfg: &TeleopToml,
     mut dev: Option<Teleop<AnyDevice>>,
     link: &TeleopLink,
+    mut out: Publish,
     stop: impl Fn() -> bool,
 ) {
     let poll = Duration::from_millis(cfg.poll_ms);
@@ -267,11 +404,15 @@ fn device_loop(
                 if s.stale {
                     st.stale_polls.fetch_add(1, Ordering::Relaxed);
                 }
-                link.cell.write(&TeleopSample::from_state(&s));
+                let sample = TeleopSample::from_state(&s);
+                link.cell.write(&sample);
                 st.count_events(&s.events);
+                out.send(&sample, &s.events, st);
             }
             Some(Err(e)) => {
-                link.cell.write(&TeleopSample::failed(now));
+                let sample = TeleopSample::failed(now);
+                link.cell.write(&sample);
+                out.send(&sample, &Events::default(), st);
                 st.errors.fetch_add(1, Ordering::Relaxed);
                 if matches!(e, TeleopError::NonFinite { .. }) {
                     tracing::warn!(target: "awm::teleop", "{e}; zero target for this poll");
@@ -286,7 +427,9 @@ fn device_loop(
                 }
             }
             None => {
-                link.cell.write(&TeleopSample::failed(now));
+                let sample = TeleopSample::failed(now);
+                link.cell.write(&sample);
+                out.send(&sample, &Events::default(), st);
                 if now >= next_open {
                     match open(cfg) {
                         Ok(d) => {
@@ -322,8 +465,9 @@ fn device_loop(
         }
         std::thread::sleep(poll);
     }
-    link.cell
-        .write(&TeleopSample::failed(MonotonicClock::now()));
+    let last = TeleopSample::failed(MonotonicClock::now());
+    link.cell.write(&last);
+    out.send(&last, &Events::default(), st);
     let l = |a: &AtomicU64| a.load(Ordering::Relaxed);
     tracing::info!(
         target: "awm::teleop",
@@ -339,6 +483,46 @@ mod tests {
     use super::*;
 
     const MS: u64 = 1_000_000;
+
+    #[test]
+    fn the_message_carries_the_sample_events_and_counts() {
+        let s = TeleopSample {
+            timestamp: Timestamp(5 * MS),
+            twist: [0.01, -0.02, 0.03, 0.1, -0.2, 0.3],
+            deadman: true,
+            stale: false,
+            failed: false,
+        };
+        let ev = Events {
+            success: true,
+            quit: true,
+            ..Events::default()
+        };
+        let m = message(TeleopDevice::Keyboard, 9, &s, &ev, [1, 2, 3, 4, 5]);
+        m.check().unwrap();
+        assert_eq!(m.header.sequence, 9);
+        assert_eq!(m.header.timestamp(), Timestamp(5 * MS));
+        assert_eq!(
+            (m.linear, m.angular),
+            ([0.01, -0.02, 0.03], [0.1, -0.2, 0.3])
+        );
+        assert!(m.deadman() && !m.stale() && !m.failed());
+        assert_eq!(
+            m.events,
+            (1 << teleop_event::SUCCESS) | (1 << teleop_event::QUIT)
+        );
+        assert_eq!(m.event_counts, [1, 2, 3, 4, 5]);
+        assert_eq!(m.device(), Some(TeleopDevice::Keyboard));
+        let f = message(
+            TeleopDevice::Spacenav,
+            0,
+            &TeleopSample::failed(Timestamp(1)),
+            &Events::default(),
+            [0; 5],
+        );
+        assert!(f.failed() && !f.deadman() && f.events == 0);
+        assert_eq!(wire_device(DeviceKind::Gamepad), TeleopDevice::Gamepad);
+    }
 
     #[test]
     fn the_cell_round_trips_every_field() {

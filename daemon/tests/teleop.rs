@@ -435,3 +435,141 @@ fn teleop_start_up_errors_name_the_file_and_the_field_or_the_device() {
         "the error does not name the device:\n{log}"
     );
 }
+
+/// `[teleop.mapping]` with every label on its own spacenavd button (1 start, 2 stop, 3 success,
+/// 4 failure, 5 quit), staleness off, vy from the puck's y at the default 0.1 m/s.
+fn labelled_table(socket: &Path) -> String {
+    format!(
+        "{}[teleop.mapping]\nmax_linear = 0.1\nmax_angular = 0.5\ndeadman = 0\nstart = 1\n\
+         stop = 2\nsuccess = 3\nfailure = 4\nquit = 5\nstale_after_ms = 0\n\
+         [teleop.mapping.vy]\nsource = 1\nscale = 0.1\ndead_band = 0.1\n",
+        spacenav_table(socket)
+    )
+}
+
+#[test]
+fn awm_teleop_carries_the_device_twist_and_every_label_event_once() {
+    use awm_ipc::{TELEOP_EVENTS, TeleopDevice, TeleopState, teleop_event};
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let env = IpcEnv::new("teleop-pub");
+    let sock = env.dir().join("spnav.sock");
+    let listener = UnixListener::bind(&sock).unwrap();
+    let cfg = env.write_config("awmd.toml", &teleop_config(&labelled_table(&sock)));
+    let node = env.node("teleop-sub");
+    let sub = services::subscriber(&services::teleop(&node).unwrap()).unwrap();
+    let mut d = awmd(&env, &cfg);
+    let mut conn = accept(&listener, &env, &mut d);
+    let mut seen: Vec<TeleopState> = Vec::new();
+    let until = |what: &str,
+                 d: &mut Proc,
+                 seen: &mut Vec<TeleopState>,
+                 f: &dyn Fn(&[TeleopState]) -> bool| {
+        let deadline = Instant::now() + TIMEOUT;
+        loop {
+            while let Some(m) = services::receive(&sub).expect("an invalid TeleopState") {
+                seen.push(m);
+            }
+            if f(seen) {
+                return;
+            }
+            assert!(
+                d.try_wait().is_none(),
+                "awmd exited ({what}):\n{}",
+                env.log("awmd")
+            );
+            assert!(
+                Instant::now() < deadline,
+                "{what} within {TIMEOUT:?}:\n{}",
+                env.log("awmd")
+            );
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    };
+    until("the first polls", &mut d, &mut seen, &|s| s.len() >= 5);
+    assert!(
+        seen.iter()
+            .all(|m| m.device() == Some(TeleopDevice::Spacenav))
+    );
+    assert!(
+        seen.iter()
+            .all(|m| !m.deadman() && m.linear == [0.0; 3] && m.events == 0)
+    );
+
+    // Dead-man held, the puck fully along -y: the device's -0.1 m/s, before the streamer's
+    // 0.05 m/s clamp (the executed command is awm/twist_cmd's business, not this service's).
+    let send = |c: &mut UnixStream, e: SpnavEvent| c.write_all(&e.encode()).unwrap();
+    send(&mut conn, SpnavEvent::Press(0));
+    send(&mut conn, SpnavEvent::Motion([0, -350, 0, 0, 0, 0], 100));
+    until("the twist", &mut d, &mut seen, &|s| {
+        s.last().is_some_and(|m| m.deadman() && m.linear[1] < -0.09)
+    });
+    let m = *seen.last().unwrap();
+    assert!((m.linear[1] + 0.1).abs() < 1e-9, "{m:?}");
+    assert_eq!([m.linear[0], m.linear[2]], [0.0, 0.0]);
+    assert_eq!(m.angular, [0.0; 3]);
+    assert!(!m.stale() && !m.failed());
+    send(&mut conn, SpnavEvent::Release(0));
+    until("the dead-man released", &mut d, &mut seen, &|s| {
+        s.last()
+            .is_some_and(|m| !m.deadman() && m.linear == [0.0; 3])
+    });
+
+    // Each label button pressed and released once (success twice), with polls in between.
+    let n0 = seen.len();
+    for (button, times) in [(1, 1), (2, 1), (3, 2), (4, 1), (5, 1)] {
+        for _ in 0..times {
+            send(&mut conn, SpnavEvent::Press(button));
+            send(&mut conn, SpnavEvent::Release(button));
+            let before = seen.last().unwrap().header.sequence;
+            until("a few polls", &mut d, &mut seen, &|s| {
+                s.last().is_some_and(|m| m.header.sequence >= before + 3)
+            });
+        }
+    }
+    let want: [u64; TELEOP_EVENTS] = {
+        let mut w = [1; TELEOP_EVENTS];
+        w[teleop_event::SUCCESS] = 2;
+        w
+    };
+    until("every count", &mut d, &mut seen, &|s| {
+        s.last().is_some_and(|m| m.event_counts == want)
+    });
+    let after = &seen[n0..];
+    // No sample was missed (contiguous sequence), and each press shows exactly once: one
+    // sample with its bit, the count rising by one there and nowhere else.
+    for w in seen.windows(2) {
+        assert_eq!(
+            w[1].header.sequence,
+            w[0].header.sequence + 1,
+            "a missed poll"
+        );
+        for slot in 0..TELEOP_EVENTS {
+            let rise = w[1].event_counts[slot] - w[0].event_counts[slot];
+            assert_eq!(
+                rise,
+                u64::from(w[1].has_event(slot)),
+                "slot {slot}: {:?}",
+                w[1]
+            );
+        }
+    }
+    for (slot, n) in want.iter().enumerate() {
+        let bits = after.iter().filter(|m| m.has_event(slot)).count() as u64;
+        assert_eq!(bits, *n, "slot {slot}");
+    }
+    assert_eq!(seen[0].event_counts, [0; TELEOP_EVENTS]);
+    d.signal(libc::SIGTERM);
+    let st = d.wait_timeout(TIMEOUT, || {});
+    assert!(st.success(), "awmd exit {st:?}:\n{}", env.log("awmd"));
+    // Every status line (one a second, if any came) counts no failed send.
+    for l in env
+        .log("awmd")
+        .lines()
+        .filter(|l| l.contains("teleop_publish_errors="))
+    {
+        assert!(
+            l.contains("teleop_publish_errors=0 ") || l.ends_with("teleop_publish_errors=0"),
+            "{l}"
+        );
+    }
+}
