@@ -5,15 +5,18 @@
 //! * the bundled WAV (looped, paced in real time) and a 320×240 synthetic camera: the chunks a
 //!   subscriber receives carry exactly the file's samples, in order, with no gap in the
 //!   sequence, each stamped with its first sample's capture time (the WAV source's ideal clock);
-//!   the frames come as captured (320×240 RGB8, not the model's input size) with increasing
-//!   sequence and timestamps;
+//!   the frames come as captured (320×240 RGB8, not the model's input size; every pixel the
+//!   synthetic pattern's frame) with increasing sequence and timestamps;
+//! * a real ALSA capture device (the FIFO-fed `file` plugin of `scripts/alsa-fifo-mic`, as in
+//!   `tests/awmd_device.rs`) playing a 16-bit WAV: the chunks carry exactly the WAV's samples
+//!   from its first, in order, with no gap, stamped with increasing capture times;
 //! * `publish_sensors = false`: awmd runs on both sensors and nothing is published;
 //! * `[audio] source = "ipc"`: awmd takes this test's chunks and does not republish them (the
 //!   only chunks on the service are the test's own), while its synthetic camera is published.
 //!
 //! No timing is asserted: every wait is a generous timeout.
 
-use std::process::Stdio;
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use awm_core::{MonotonicClock, Timestamp};
@@ -64,6 +67,10 @@ struct Subs {
     camera: Subscriber<Svc, [u8], CameraFrameHeader>,
     chunks: Vec<AudioChunk>,
     frames: Vec<CameraFrameHeader>,
+    /// Per frame: the synthetic pattern's frame index read from its pixels, and whether every
+    /// pixel equals that frame as the source renders it.
+    pattern: Vec<(u32, bool)>,
+    scratch: Vec<u8>,
 }
 
 impl Subs {
@@ -73,6 +80,8 @@ impl Subs {
             camera: services::camera_subscriber(&services::camera(node).unwrap()).unwrap(),
             chunks: Vec::new(),
             frames: Vec::new(),
+            pattern: Vec::new(),
+            scratch: Vec::new(),
         }
     }
 
@@ -83,6 +92,18 @@ impl Subs {
         while let Some(s) = self.camera.receive().unwrap() {
             let h = *s.user_header();
             h.check(s.payload().len()).expect("an invalid camera frame");
+            let px = s.payload();
+            let index = awm_camera::source::synthetic::decode_index(px).unwrap();
+            self.scratch.resize(px.len(), 0);
+            let same = awm_camera::source::synthetic::render(
+                u64::from(index),
+                h.width,
+                h.height,
+                &mut self.scratch,
+            )
+            .is_ok()
+                && self.scratch == px;
+            self.pattern.push((index, same));
             self.frames.push(h);
         }
     }
@@ -175,6 +196,11 @@ fn awmd_publishes_the_wav_it_plays_and_the_frames_it_captures() {
         subs.frames[0].header.sequence, 0,
         "the first frame was not seen"
     );
+    // Pixel for pixel the synthetic source's frames, in its order.
+    assert!(subs.pattern.iter().all(|p| p.1), "{:?}", subs.pattern);
+    for w in subs.pattern.windows(2) {
+        assert!(w[1].0 > w[0].0, "{:?}", subs.pattern);
+    }
 
     // The status line counts what went out.
     let line = newest_status(&env).expect("no status line");
@@ -292,5 +318,106 @@ fn an_ipc_audio_source_is_not_republished_but_the_own_camera_is() {
             .iter()
             .all(|h| (h.width, h.height) == (320, 240))
     );
+    stop(&env, &mut d);
+}
+
+/// Starts the fake microphone in the env's dir playing `wav` (44.1 kHz mono S16, 441-frame
+/// periods); waits for its asoundrc.
+fn start_mic(env: &IpcEnv, wav: &std::path::Path) -> Proc {
+    let mut cmd = Command::new(root().join("scripts/alsa-fifo-mic"));
+    cmd.arg(env.dir())
+        .args(["--name", "mic", "--rate", "44100", "--channels", "1"])
+        .args(["--format", "S16_LE", "--period", "441"])
+        .arg("--wav")
+        .arg(wav);
+    let p = env.spawn_command(cmd, "mic", Stdio::null());
+    let asoundrc = env.dir().join(".asoundrc");
+    let t0 = Instant::now();
+    while !asoundrc.exists() {
+        assert!(
+            t0.elapsed() < TIMEOUT,
+            "the fake microphone did not write {}:\n{}",
+            asoundrc.display(),
+            env.log("mic")
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    p
+}
+
+#[test]
+fn awmd_publishes_what_an_alsa_microphone_delivers_exactly() {
+    use awm_audio::source::Signal;
+    let env = IpcEnv::new("pub-device");
+    // 20 s of a chirp plus seeded noise, 16-bit (below half scale: the fake microphone's float
+    // round trip gives back exactly these integers).
+    let rate = 44_100;
+    let n = rate as usize * 20;
+    let chirp = Signal::Chirp {
+        f0: 200.0,
+        f1: 5000.0,
+        seconds: 20.0,
+        amplitude: 0.4,
+    }
+    .render(rate, n);
+    let noise = Signal::Noise {
+        seed: 11,
+        amplitude: 0.05,
+    }
+    .render(rate, n);
+    let pcm: Vec<i32> = chirp
+        .iter()
+        .zip(&noise)
+        .map(|(a, b)| ((a + b) * 32767.0) as i32)
+        .collect();
+    let wav = env.dir().join("mic.wav");
+    awm_audio::wav::write_wav_int(&wav, &pcm, rate, 1, 16).unwrap();
+    let samples = awm_audio::wav::read_wav(&wav, 0).unwrap().samples;
+
+    let text = config(|t| {
+        t.replace(
+            &format!("wav = \"{WAV}\""),
+            "source = \"device\"\ndevice = \"mic\"\nsample_rate = 44100\nformat = \"i16\"\n\
+             buffer_frames = 441",
+        )
+    });
+    assert!(text.contains("device = \"mic\""));
+    let config = env.write_config("awmd.toml", &text);
+    let _mic = start_mic(&env, &wav);
+    let node = env.node("pub-test");
+    let mut subs = Subs::new(&node);
+    let mut cmd = env.command(AWMD);
+    cmd.arg("--config")
+        .arg(&config)
+        .env("HOME", env.dir())
+        .env_remove("ALSA_CONFIG_PATH");
+    let mut d = env.spawn_command(cmd, "awmd", Stdio::null());
+    subs.until("3 s of the microphone", &env, &mut d, |s| {
+        s.chunks.iter().map(|c| c.count as usize).sum::<usize>() >= 3 * rate as usize
+    });
+    let mut i = 0usize;
+    for (k, c) in subs.chunks.iter().enumerate() {
+        assert_eq!(c.header.sequence, k as u64, "a gap before chunk {k}");
+        assert_eq!((c.sample_rate_hz, c.channel), (rate, 0));
+        assert_eq!(c.count as usize, AUDIO_MAX_SAMPLES, "chunk {k} not full");
+        for (j, x) in c.samples().iter().enumerate() {
+            assert_eq!(
+                x.to_bits(),
+                samples[i + j].to_bits(),
+                "chunk {k} sample {j} (file sample {})",
+                i + j
+            );
+        }
+        i += c.count as usize;
+    }
+    for w in subs.chunks.windows(2) {
+        assert!(
+            w[1].header.timestamp_ns > w[0].header.timestamp_ns,
+            "{:?}",
+            w[1].header
+        );
+    }
+    let line = newest_status(&env).expect("no status line");
+    assert_eq!(num(&line, "device_errors"), 0, "{line}");
     stop(&env, &mut d);
 }
