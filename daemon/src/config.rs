@@ -580,8 +580,9 @@ pub struct IpcToml {
     /// camera) on `awm/audio` and `awm/camera`, from the front-end and camera threads (never the
     /// loop or the streamer). Default true: a recorder or a viewer then subscribes to the same
     /// service whatever the source, nobody has to remember to switch it on before the episode
-    /// it wants to keep, and with no subscriber it costs one shared-memory copy per 10 ms block
-    /// and per frame; the services' safe overflow means a slow subscriber never blocks awmd.
+    /// it wants to keep, and with no subscriber it costs a read of the service's subscriber
+    /// count per chunk and frame (a copy into shared memory while someone subscribes); the
+    /// services' safe overflow means a slow subscriber never blocks awmd.
     /// `false` turns it off (e.g. a second awmd on the same namespace, or a frame budget that
     /// cannot spare the copy). A source that is `ipc` is never republished.
     #[serde(default = "yes")]

@@ -33,8 +33,9 @@
 //!   crop, resize and normalisation), with the source's timestamp and a sequence +1 per frame. A
 //!   frame larger than [`CAMERA_MAX_BYTES`] (640×480 RGB8) cannot travel on `awm/camera`: the tee
 //!   is not opened and awmd says so at start-up. Neither tee ever runs on `awm-loop` or
-//!   `awm-streamer`; the services use safe overflow, so a slow or absent subscriber never blocks
-//!   a send. A source that is `ipc` is never republished (its publisher already is on the
+//!   `awm-streamer`; the services use safe overflow, so a slow subscriber never blocks a send,
+//!   and with no subscriber at all (the service's subscriber count, read from its shared
+//!   dynamic config) the tee skips the copy: an unwatched sensor costs that read. A source that is `ipc` is never republished (its publisher already is on the
 //!   service). Send errors are counted ([`PublishStats`]), not logged.
 //!
 //! Both threads allocate nothing after start-up, take no lock and never call `tracing`: every
@@ -66,6 +67,7 @@ use awm_ipc::{
     IpcSettings, PixelFormat, Svc, services,
 };
 use awm_rt::cells::SeqCell;
+use iceoryx2::prelude::PortFactory as _;
 
 use crate::config::CameraInput;
 use crate::tick::publish_frame;
@@ -310,6 +312,7 @@ type CameraPub = iceoryx2::port::publisher::Publisher<Svc, [u8], CameraFrameHead
 /// before a gap (and at the end, [`AudioTee::flush`]).
 pub struct AudioTee {
     _node: AwmNode,
+    service: services::Service<AudioChunk>,
     publisher: AudioPub,
     /// The chunk being filled (its header timestamp = its first sample's capture time).
     pending: AudioChunk,
@@ -334,10 +337,12 @@ impl AudioTee {
     /// channel `channel`.
     pub fn open(spec: &TeeSpec, rate: u32, channel: u32) -> Result<Self, IpcError> {
         let node = AwmNode::open(&spec.settings, &spec.node_name)?;
-        let publisher = services::publisher(&services::audio(&node)?)?;
+        let service = services::audio(&node)?;
+        let publisher = services::publisher(&service)?;
         let pending = AudioChunk::new(Timestamp(0), 0, rate, channel, &[])?;
         Ok(Self {
             _node: node,
+            service,
             publisher,
             pending,
             seq: 0,
@@ -383,6 +388,11 @@ impl AudioTee {
         }
         self.pending.header.sequence = self.seq;
         self.seq += 1;
+        // Nobody subscribes: skip the copy (the sequence still counts the chunk).
+        if self.service.dynamic_config().number_of_subscribers() == 0 {
+            self.pending.count = 0;
+            return;
+        }
         match services::send(&self.publisher, self.pending) {
             Ok(()) => {
                 bump(&self.stats.audio_chunks, 1);
@@ -403,6 +413,7 @@ impl Drop for AudioTee {
 /// Publishes the camera's captured frames on `awm/camera` (create it on the camera thread).
 pub struct CameraTee {
     _node: AwmNode,
+    service: services::CameraService,
     publisher: CameraPub,
     seq: u64,
     stats: Arc<PublishStats>,
@@ -420,9 +431,11 @@ impl CameraTee {
     /// Opens `spec`'s node and a camera publisher (its samples preallocated).
     pub fn open(spec: &TeeSpec) -> Result<Self, IpcError> {
         let node = AwmNode::open(&spec.settings, &spec.node_name)?;
-        let publisher = services::camera_publisher(&services::camera(&node)?)?;
+        let service = services::camera(&node)?;
+        let publisher = services::camera_publisher(&service)?;
         Ok(Self {
             _node: node,
+            service,
             publisher,
             seq: 0,
             stats: spec.stats.clone(),
@@ -439,6 +452,10 @@ impl CameraTee {
             PixelFormat::Rgb8,
         );
         self.seq += 1;
+        // Nobody subscribes: skip the 900 KB copy (the sequence still counts the frame).
+        if self.service.dynamic_config().number_of_subscribers() == 0 {
+            return;
+        }
         match services::send_camera_frame(&self.publisher, h, rgb) {
             Ok(()) => bump(&self.stats.camera_frames, 1),
             Err(_) => bump(&self.stats.send_errors, 1),
