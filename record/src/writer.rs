@@ -70,10 +70,10 @@ impl DatasetConfig {
         if self.image_width == 0 || self.image_height == 0 {
             return bad("image size", "must be > 0");
         }
-        if let Some(a) = self.audio {
-            if a.sample_rate == 0 || a.channels == 0 {
-                return bad("audio", "sample rate and channels must be > 0");
-            }
+        if let Some(a) = self.audio
+            && (a.sample_rate == 0 || a.channels == 0)
+        {
+            return bad("audio", "sample rate and channels must be > 0");
         }
         Ok(())
     }
@@ -853,7 +853,7 @@ impl EpisodeWriter<'_> {
             });
         };
         let ch = usize::from(a.channels);
-        if samples.len() % ch != 0 {
+        if !samples.len().is_multiple_of(ch) {
             return Err(RecordError::Invalid {
                 what: format!("episode {ep}: audio block"),
                 message: format!(
