@@ -1034,6 +1034,10 @@ impl EpisodeWriter<'_> {
             &self.staging.join("COMMIT.json"),
             &serde_json::to_vec_pretty(&commit).unwrap_or_default(),
         )?;
+        if testing::CRASH_AFTER_COMMIT.load(std::sync::atomic::Ordering::Relaxed) {
+            // SAFETY: _exit ends the process at once (no destructors, no flush: as a crash).
+            unsafe { libc::_exit(99) };
+        }
 
         // 4. and 5.
         apply_renames(&root, &commit.renames)?;
@@ -1052,4 +1056,14 @@ impl EpisodeWriter<'_> {
         );
         Ok(meta)
     }
+}
+
+/// Fault injection for the crash tests (not for use outside them).
+#[doc(hidden)]
+pub mod testing {
+    use std::sync::atomic::AtomicBool;
+
+    /// When set, [`EpisodeWriter::finish`](super::EpisodeWriter::finish) ends the process (`_exit`)
+    /// right after its commit point (`COMMIT.json` written, no rename done yet).
+    pub static CRASH_AFTER_COMMIT: AtomicBool = AtomicBool::new(false);
 }

@@ -14,6 +14,59 @@ use awm_record::{Dataset, DatasetReader, Label, Recovered, check};
 use common::*;
 
 const CHILD_ENV: &str = "AWM_RECORD_CRASH_CHILD";
+const COMMIT_CHILD_ENV: &str = "AWM_RECORD_COMMIT_CRASH_CHILD";
+
+/// The child of the second test: two episodes, then a third that dies at its commit point.
+#[test]
+fn commit_crash_child() {
+    let Some(dir) = std::env::var_os(COMMIT_CHILD_ENV) else {
+        return;
+    };
+    let mut ds = two_episodes(std::path::Path::new(&dir));
+    awm_record::writer::testing::CRASH_AFTER_COMMIT
+        .store(true, std::sync::atomic::Ordering::Relaxed);
+    record_episode(&mut ds, 2, "pour the water", 7, Label::Success, None);
+    unreachable!("finish aborts the process after its commit point");
+}
+
+#[test]
+fn crash_after_the_commit_point_completes_the_episode_on_open() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("ds");
+    let out = Command::new(std::env::current_exe().unwrap())
+        .args([
+            "--exact",
+            "commit_crash_child",
+            "--nocapture",
+            "--test-threads=1",
+        ])
+        .env(COMMIT_CHILD_ENV, &dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(!out.success(), "the child should have aborted");
+    assert!(dir.join("awm/staging/episode-000002/COMMIT.json").exists());
+    // Nothing renamed yet: readers still see two episodes.
+    assert_eq!(DatasetReader::open(&dir).unwrap().episodes().len(), 2);
+
+    let ds = Dataset::open(&dir).unwrap();
+    assert_eq!(ds.recovered(), [Recovered::Completed { episode_index: 2 }]);
+    assert_eq!(ds.episodes().len(), 3);
+    drop(ds);
+    let rd = DatasetReader::open(&dir).unwrap();
+    assert_eq!(rd.episodes()[2].length, 7);
+    let f = rd.read_frames(2, false).unwrap();
+    assert!(
+        f.iter()
+            .enumerate()
+            .all(|(i, f)| f.state == state(2, i as u64))
+    );
+    assert_eq!(rd.read_audio(2).unwrap().samples[0], sample(2, 0));
+    let rep = check(&dir);
+    assert!(rep.ok(), "{:#?}", rep.errors);
+    assert!(rep.staging.is_empty() && rep.interrupted.is_empty());
+}
 
 /// The child: two finished episodes, then a third that is being written (with row groups and
 /// audio already on disk) when it is killed.
