@@ -123,10 +123,11 @@ fn killed_mid_episode_keeps_earlier_episodes_and_marks_the_interrupted_one() {
     };
     assert!(moved.starts_with(dir.join("awm/interrupted")));
     assert!(moved.join("INTERRUPTED.json").exists());
-    assert!(
-        moved.join("data.parquet").exists(),
-        "the partial data stays for inspection"
-    );
+    // The partial data stays for inspection; its first row groups (4 frames each) were on disk
+    // before the kill: frames stream to the file, they are not held until the finish.
+    let partial = std::fs::metadata(moved.join("data.parquet")).unwrap().len();
+    let one_png = 200; // a 32x24 PNG of this pattern is larger than this
+    assert!(partial > 8 * one_png, "{partial} bytes of partial data");
     assert_eq!(ds.info().awm.interrupted_episodes, 1);
     assert_eq!(ds.episodes().len(), 2);
     // Recording goes on: the next episode takes index 2.
