@@ -363,6 +363,10 @@ pub enum Label {
     Failure,
     /// Stopped without a label.
     Unlabelled,
+    /// Ended by the recorder because the teleop device failed or went stale mid-episode
+    /// (`awm record`, record/README.md "Recorder"): the frames are complete up to the loss.
+    #[serde(rename = "device_lost")]
+    DeviceLost,
 }
 
 impl Label {
@@ -372,6 +376,7 @@ impl Label {
             Label::Success => "success",
             Label::Failure => "failure",
             Label::Unlabelled => "unlabelled",
+            Label::DeviceLost => "device_lost",
         }
     }
 
@@ -381,6 +386,7 @@ impl Label {
             "success" => Label::Success,
             "failure" => Label::Failure,
             "unlabelled" => Label::Unlabelled,
+            "device_lost" => Label::DeviceLost,
             _ => return None,
         })
     }

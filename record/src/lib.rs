@@ -4,11 +4,14 @@
 //!
 //! * [`Dataset`] / [`EpisodeWriter`]: create or open a dataset, record an episode, finish it
 //!   with a [`Label`] or abort it.
+//! * [`Recorder`]: `awm record`'s process: awmd's services → episodes (record/README.md,
+//!   "Recorder").
 //! * [`DatasetReader`] / [`check`]: read it back and check it (`awm dataset info|check`).
 
 pub mod error;
 pub mod layout;
 pub mod reader;
+pub mod recorder;
 pub mod stats;
 pub mod table;
 pub mod writer;
@@ -17,6 +20,9 @@ pub use error::{RecordError, Result};
 pub use layout::{AudioGap, Drops, EpisodeAudio, EpisodeMeta, Info, Label, SampleFormat};
 pub use reader::{
     AudioData, CheckReport, DatasetReader, EpisodeReport, FrameRecord, check, decode_png,
+};
+pub use recorder::{
+    EpisodeEnd, EpisodeSummary, Recorder, RecorderConfig, RecorderError, SessionSummary,
 };
 pub use writer::{
     AudioConfig, AudioSamples, Dataset, DatasetConfig, EpisodeWriter, FrameRow, Recovered, Stream,
