@@ -35,9 +35,11 @@ CONTEXT_DROPOUT = 0.5
 
 
 def fm_sample(x1: torch.Tensor, generator: torch.Generator | None = None):
-    """(x_t, t, u) for clean targets x1: x0 ~ N(0, I), t ~ U[0, 1] per sample."""
-    x0 = torch.randn(x1.shape, generator=generator, dtype=x1.dtype)
-    t = torch.rand((x1.shape[0],), generator=generator, dtype=x1.dtype)
+    """(x_t, t, u) for clean targets x1: x0 ~ N(0, I), t ~ U[0, 1] per sample. The noise is drawn
+    on the generator's device (the CPU for ``None``) and moved to x1's, so a run on CUDA with a CPU
+    generator draws the same numbers as on the CPU (there the move is a no-op)."""
+    x0 = torch.randn(x1.shape, generator=generator, dtype=x1.dtype).to(x1.device)
+    t = torch.rand((x1.shape[0],), generator=generator, dtype=x1.dtype).to(x1.device)
     tb = t.reshape(-1, *([1] * (x1.dim() - 1)))
     return (1 - tb) * x0 + tb * x1, t, x1 - x0
 
@@ -61,7 +63,7 @@ def world_model_loss(field: nn.Module, future: torch.Tensor, context: torch.Tens
                      p_drop: float = CONTEXT_DROPOUT, generator: torch.Generator | None = None):
     """Returns (total, {"fm": ..., "v": ...})."""
     x_t, t, u = fm_sample(future, generator)
-    keep = (torch.rand((future.shape[0],), generator=generator) >= p_drop).to(future.dtype)
+    keep = (torch.rand((future.shape[0],), generator=generator) >= p_drop).to(future.device, future.dtype)
     if hasattr(field, "predict_future"):
         # A field that predicts the clean future x1_hat and returns v = (x1_hat − x_t)/(1 − t):
         # the same two losses written on x1_hat (v − u = (x1_hat − x1)/(1 − t); L_v is already

@@ -1,0 +1,121 @@
+"""`python -m awm_models.train --dataset DIR --out BUNDLE`: the command line."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shlex
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from ..water.data import find_binary
+from ..water.export import export_bundle
+from ..water.training import PRESETS, TrainConfig
+from . import dataset as rds
+from . import distributed
+from .episodes import FRAME_COND, load_episodes
+from .stages import train
+
+NOTES = ("Trained from a recorded dataset (awm record: LeRobot v3.0 frames + WAV audio) with "
+         "`python -m awm_models.train`, no privileged labels: the operator's recorded actions, the "
+         "recordings' audio and camera. The policy reads current and predicted future audio latents "
+         "and the camera image.")
+
+
+def config(size: str, steps: int | None, ae: int | None, wm: int | None, pol: int | None,
+           batch: int | None, seed: int, lr: float | None) -> TrainConfig:
+    """The size's defaults (realtime: the water trainer's bundled run; tiny: its smoke preset),
+    without the water-only supervision (pitch labels, release-phase weights)."""
+    if size == "realtime":
+        tc = TrainConfig()
+    elif size == "tiny":
+        tc = PRESETS["smoke"]
+    else:
+        raise ValueError(f"--size {size!r}: realtime or tiny")
+    tc = dataclasses.replace(tc, ae_pitch_weight=0.0, release_weight=1.0, frame_cond=FRAME_COND, seed=seed)
+    over = {}
+    for key, v in (("ae_steps", ae), ("wm_steps", wm), ("policy_steps", pol)):
+        if v is not None or steps is not None:
+            over[key] = v if v is not None else steps
+    if batch is not None:
+        over.update(ae_batch=batch, wm_batch=batch, policy_batch=batch)
+    if lr is not None:
+        over["lr"] = lr
+    for key, v in over.items():
+        if key.endswith("_steps") and v < 1 or key.endswith("_batch") and v < 1:
+            raise ValueError(f"{key} {v}: at least 1")
+    return dataclasses.replace(tc, **over)
+
+
+def parse(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m awm_models.train", description=__doc__)
+    p.add_argument("--dataset", type=Path, required=True, help="a dataset folder written by awm record")
+    p.add_argument("--out", type=Path, required=True, help="the bundle folder to write")
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    p.add_argument("--size", default="realtime", choices=("realtime", "tiny"))
+    p.add_argument("--steps", type=int, help="steps of every stage (default: the size's)")
+    p.add_argument("--ae-steps", type=int)
+    p.add_argument("--wm-steps", type=int)
+    p.add_argument("--policy-steps", type=int)
+    p.add_argument("--batch", type=int, help="global batch of every stage (default: the size's)")
+    p.add_argument("--micro-batches", type=int, default=1,
+                   help="micro-batches per process and step (gradient accumulation); the global batch "
+                        "is split into processes x micro-batches")
+    p.add_argument("--lr", type=float)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--awm", type=Path, help="the awm binary (default: target/release/awm, built by cargo)")
+    p.add_argument("--work", type=Path, help="features and calibration (default: a temporary folder)")
+    p.add_argument("--save-state", type=Path, help="also write the trained modules' state dicts here")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    if args.micro_batches < 1:
+        raise SystemExit(f"--micro-batches {args.micro_batches}: at least 1")
+    tc = config(args.size, args.steps, args.ae_steps, args.wm_steps, args.policy_steps, args.batch,
+                args.seed, args.lr)
+    dd = distributed.setup(args.device)
+    log = print if dd.main else (lambda *a, **k: None)
+    try:
+        t_start = time.perf_counter()
+        ds = rds.load(args.dataset)
+        awm = find_binary("awm", args.awm)
+        with tempfile.TemporaryDirectory(prefix="awm-train-") as tmp:
+            # Each rank its own folder: the features are the same, computed without a race.
+            work = (args.work or Path(tmp)) / f"rank-{dd.rank}"
+            calib, episodes = load_episodes(ds, work, awm, tc.cfg, log)
+            torch.manual_seed(tc.seed)
+            result = train(episodes, tc, dd, args.micro_batches, log)
+            if dd.main:
+                rec = result["record"]
+                rec["dataset"] = ds.summary()
+                rec["wall_s"] = round(time.perf_counter() - t_start, 1)
+                cmd = "python -m awm_models.train " + shlex.join(sys.argv[1:] if argv is None else argv)
+                manifest = export_bundle(result["models"], tc.cfg, args.out, variant="lookahead", seed=tc.seed,
+                                         command=cmd, dataset=ds.summary(), calib=calib, training=rec,
+                                         notes=NOTES, frame_cond=FRAME_COND)
+                if args.save_state:
+                    torch.save({k: v.state_dict() for k, v in result["models"].items()}, args.save_state)
+                log(f"bundle: {args.out} ({manifest['total_bytes'] / 1e6:.1f} MB), "
+                    f"{rec['wall_s']:.0f} s; losses " +
+                    json.dumps({k: v["final"] for k, v in rec["stages"].items() if "final" in v}))
+            dd.barrier()
+    finally:
+        distributed.teardown(dd)
+    return 0
+
+
+def run(argv: list[str] | None = None) -> int:
+    """`main` with a bad dataset, a missing binary or a bad setting as one line on stderr and exit
+    status 2 (`python -m awm_models.train`)."""
+    try:
+        return main(argv)
+    except (ValueError, FileNotFoundError, RuntimeError) as e:  # DatasetError is a ValueError
+        print(f"error: {e}", file=sys.stderr)
+        return 2

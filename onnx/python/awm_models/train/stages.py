@@ -1,0 +1,170 @@
+"""The three stages on recorded episodes: the autoencoder (reconstruction), the world model
+(future latents from past audio) and the policy (action chunks from the current and predicted
+future audio, the image). The models, losses, latent standardisation, tick encoding and
+world-model rollouts are the water trainer's (`water.models`, `water.training`, `losses`); what
+differs from it is only what a recording lacks — no privileged labels: no pitch auxiliary on
+the autoencoder, uniform tick draws for the policy (the water trainer weights the expert's release
+phase, which a recording does not have) — and that each step runs through `distributed` (DDP,
+micro-batches).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+import torch
+from torch import nn
+
+from .. import losses
+from ..water.data import EpisodeData, preprocess_images
+from ..water.models import build_models, build_policy
+from ..water.training import (Curve, TrainConfig, _stage_record, action_scale, chunk_policy_loss, encode_ticks,
+                              predict_futures, standardise_latents)
+from .distributed import Dist
+from .episodes import FRAME_COND
+
+
+class AutoencoderObjective(nn.Module):
+    def __init__(self, enc: nn.Module, dec: nn.Module) -> None:
+        super().__init__()
+        self.enc, self.dec = enc, dec
+
+    def forward(self, parts):
+        return torch.stack([losses.autoencoder_loss(self.enc, self.dec, spec) for spec, _ in parts]).mean()
+
+
+class WorldModelObjective(nn.Module):
+    def __init__(self, wm: nn.Module, tc: TrainConfig) -> None:
+        super().__init__()
+        self.wm, self.tc = wm, tc
+
+    def forward(self, parts):
+        tc = self.tc
+        return torch.stack([losses.world_model_loss(self.wm, fut, cur, fc, tc.lambda_fm, tc.lambda_v,
+                                                    tc.context_dropout, gen)[0]
+                            for (fut, cur, fc), gen in parts]).mean()
+
+
+class PolicyObjective(nn.Module):
+    def __init__(self, policy: dict[str, nn.Module]) -> None:
+        super().__init__()
+        self.image_encoder, self.policy_obs = policy["image_encoder"], policy["policy_obs"]
+        self.policy_field = policy["policy_field"]
+
+    def forward(self, parts):
+        return torch.stack([chunk_policy_loss(self.policy_obs, self.policy_field, cur, fut,
+                                              self.image_encoder(img), acts, gen)
+                            for (cur, fut, img, acts), gen in parts]).mean()
+
+
+def _noise_seed(seed: int, stage: int, step: int, micro: int) -> int:
+    return ((seed * 7919 + stage) * 1_000_003 + step) * 4099 + micro
+
+
+def run_stage(name: str, stage: int, objective: nn.Module, steps: int, batch: int, tc: TrainConfig,
+              dd: Dist, micro_batches: int, draw, make, log) -> dict:
+    """``steps`` optimiser steps of ``objective``: ``draw(step)`` gives the global batch's sample
+    keys (the same on every rank), ``make(keys)`` a micro-batch's tensors (CPU)."""
+    parts_total = dd.world * micro_batches
+    if batch % parts_total:
+        raise ValueError(f"{name}: batch {batch} is not a multiple of {parts_total} micro-batches "
+                         f"({dd.world} processes x {micro_batches})")
+    per = batch // parts_total
+    model = dd.wrap(objective)
+    objective.train()
+    params = [p for p in objective.parameters() if p.requires_grad]
+    opt = losses.make_optimizer(params, lr=tc.lr, weight_decay=tc.weight_decay)
+    sched = losses.make_scheduler(opt, steps, min(tc.warmup_steps, max(1, steps // 5)))
+    curve = Curve(max(1, min(tc.log_every, steps)))
+    log(f"{name}: {steps} steps, batch {batch} ({dd.world} x {micro_batches} micro-batches of {per})")
+    t0 = time.perf_counter()
+    for step in range(steps):
+        keys = draw(step)
+        parts = []
+        for m in range(dd.rank * micro_batches, (dd.rank + 1) * micro_batches):
+            tensors = tuple(x.to(dd.device) for x in make(keys[m * per: (m + 1) * per]))
+            parts.append((tensors[0] if len(tensors) == 1 else tensors,
+                          torch.Generator().manual_seed(_noise_seed(tc.seed, stage, step, m))))
+        loss = dd.mean(losses.train_step(lambda: model(parts), opt, sched, tc.max_grad_norm))
+        if not math.isfinite(loss):
+            raise FloatingPointError(f"{name}: loss is {loss} at step {step}")
+        curve.add(step, loss)
+        if curve.points and not curve.buf and (len(curve.points) % 10 == 0 or step + 1 == steps):
+            log(f"  {name} step {step + 1:5d}/{steps}  loss {curve.points[-1]['loss']:.4f}  "
+                f"({time.perf_counter() - t0:.0f} s)")
+    objective.eval()
+    objective.to("cpu")
+    return _stage_record(steps, batch, time.perf_counter() - t0, curve)
+
+
+def train(episodes: list[EpisodeData], tc: TrainConfig, dd: Dist, micro_batches: int = 1, log=print) -> dict:
+    """Autoencoder, world model and the (lookahead) policy; returns the six modules and the record.
+    Everything outside the optimiser steps (latent standardisation, tick encoding, world-model
+    rollouts) runs on the CPU, identically on every rank."""
+    cfg = tc.cfg
+    rng = np.random.default_rng(tc.seed)
+    gen = torch.Generator().manual_seed(tc.seed)
+    m = build_models(cfg, tc.seed, tc.frame_cond_init_gain, tc.world_model_parametrisation)
+    enc, dec, wm = m["audio_encoder"], m["audio_decoder"], m["world_model_field"]
+    record: dict = {"train_config": dataclasses.asdict(tc), "micro_batches": micro_batches,
+                    "world_size": dd.world, "device": str(dd.device.type), "frame_cond": FRAME_COND,
+                    "stages": {}}
+
+    # 1. Autoencoder: random T_out crops of the padded feature streams.
+    def ae_draw(step):
+        q = rng.integers(len(episodes), size=tc.ae_batch)
+        return [(int(k), int(rng.integers(episodes[k].padded.shape[0] - cfg.t_out + 1))) for k in q]
+
+    def ae_make(keys):
+        return (torch.from_numpy(np.stack([episodes[k].padded[o: o + cfg.t_out] for k, o in keys])[:, None]),)
+
+    record["stages"]["autoencoder"] = run_stage("autoencoder", 0, AutoencoderObjective(enc, dec), tc.ae_steps,
+                                                tc.ae_batch, tc, dd, micro_batches, ae_draw, ae_make, log)
+
+    # Latents of every tick (encoder frozen, standardised per channel).
+    t0 = time.perf_counter()
+    index = [(k, int(i)) for k, e in enumerate(episodes) for i in e.train_ticks]
+    pick = rng.choice(len(index), min(len(index), 2048), replace=False)
+    sample = torch.from_numpy(np.stack([episodes[index[j][0]].window(index[j][1], cfg.t_in) for j in pick])[:, None])
+    record["latent_standardisation"] = standardise_latents(enc, dec, sample)
+    lat = encode_ticks(enc, episodes, index, cfg)
+    record["stages"]["latents"] = {"ticks": len(index), "wall_s": round(time.perf_counter() - t0, 1)}
+    log(f"latents of {len(index)} ticks in {time.perf_counter() - t0:.0f} s")
+
+    # 2. World model: future latents from the current window and the frame condition.
+    def wm_draw(step):
+        return rng.integers(len(index), size=tc.wm_batch)
+
+    def wm_make(j):
+        jt = torch.from_numpy(np.asarray(j))
+        return lat.future[jt], lat.current[jt], lat.frame_cond[jt]
+
+    record["stages"]["world_model"] = run_stage("world model", 1, WorldModelObjective(wm, tc), tc.wm_steps,
+                                                tc.wm_batch, tc, dd, micro_batches, wm_draw, wm_make, log)
+
+    # 3. Policy, on the world model's predicted futures (what it gets at run time).
+    t0 = time.perf_counter()
+    lat = dataclasses.replace(lat, future=predict_futures(wm, lat, cfg.world_model_steps, gen))
+    record["stages"]["predicted_futures"] = {"ticks": len(index), "steps": cfg.world_model_steps,
+                                             "wall_s": round(time.perf_counter() - t0, 1)}
+    scale = action_scale(lat.actions)
+    record["action_scale"] = scale
+    policy = build_policy(tc.policy_cfg, tc.policy_seeds[0], True, scale, "chunk")
+    prng = np.random.default_rng(tc.policy_seeds[0] + 17)
+
+    def p_draw(step):
+        return prng.integers(len(index), size=tc.policy_batch)
+
+    def p_make(j):
+        jt = torch.from_numpy(np.asarray(j))
+        imgs = preprocess_images(np.stack([episodes[index[q][0]].frames[index[q][1]] for q in j]), cfg)
+        return lat.current[jt], lat.future[jt], imgs, lat.actions[jt]
+
+    record["stages"]["policy"] = run_stage("policy", 2, PolicyObjective(policy), tc.policy_steps, tc.policy_batch,
+                                           tc, dd, micro_batches, p_draw, p_make, log)
+    for mod in policy.values():
+        mod.eval()
+    return {"models": {**m, **policy}, "record": record}

@@ -1,0 +1,347 @@
+"""Training from a recorded dataset (issue 23, `python -m awm_models.train`): a tiny dataset in the
+awm-record layout (record/README.md) written here with pyarrow and a hand-made WAV, trained at
+the tiny size for a few steps on the CPU, exported and checked (manifest, contract, ONNX Runtime);
+the same run under `torchrun --nproc_per_node 2` (gloo) against one process on the same global
+batch; and bad datasets refused naming the file and field."""
+
+import io
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+from PIL import Image
+
+from awm_models.contract import load_contract, profile_graphs, validate_file
+from awm_models.onnx_export import sha256_bytes
+from awm_models.runtime import load_sessions, ort_tick
+from awm_models.train import DatasetError
+from awm_models.train import dataset as rds
+from awm_models.train.cli import main as train_main
+from awm_models.train.cli import run as train_run
+from awm_models.train.episodes import chunk_actions
+
+REPO = Path(__file__).resolve().parents[3]
+PYDIR = REPO / "onnx" / "python"
+AWM_BIN = Path(os.environ.get("AWM_BIN", REPO / "target" / "debug" / "awm"))
+FPS = 20
+W, H = 32, 24
+STATE_NAMES = ["x", "y", "z", "theta_x", "theta_y", "theta_z", "vx", "vy", "vz", "wx", "wy", "wz"]
+TWIST_NAMES = ["vx", "vy", "vz", "wx", "wy", "wz"]
+# Two episodes of 48 kHz f32 audio (awmd's format; the front end resamples to 44.1 kHz), one
+# with a recorded gap.
+RATE = 48_000
+EPISODES = [dict(frames=36, gaps=[]), dict(frames=30, gaps=[{"at": 24_000, "missing": 2_400}])]
+LEAD_S = 0.05  # audio from 50 ms before frame 0 to 50 ms after the last
+STEPS = ["--ae-steps", "2", "--wm-steps", "2", "--policy-steps", "2", "--batch", "4"]
+
+
+def _awm():
+    if not AWM_BIN.exists():
+        pytest.skip(f"not built: {AWM_BIN} — run `cargo build -p awm-tasks --bin awm` (or set AWM_BIN)")
+    return AWM_BIN
+
+
+# --------------------------------------------------------------------------------------------------
+# A dataset in the awm-record layout
+# --------------------------------------------------------------------------------------------------
+def _wav(path: Path, samples: np.ndarray, rate: int, fmt: str) -> None:
+    if fmt == "i16":
+        data, tag, bits = (np.clip(samples, -1, 1) * 32767).astype("<i2").tobytes(), 1, 16
+    else:
+        data, tag, bits = samples.astype("<f4").tobytes(), 3, 32
+    block = bits // 8
+    fmt_chunk = (tag.to_bytes(2, "little") + (1).to_bytes(2, "little") + rate.to_bytes(4, "little")
+                 + (rate * block).to_bytes(4, "little") + block.to_bytes(2, "little") + bits.to_bytes(2, "little"))
+    body = b"WAVE" + b"fmt " + len(fmt_chunk).to_bytes(4, "little") + fmt_chunk + b"data" + \
+        len(data).to_bytes(4, "little") + data
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(b"RIFF" + len(body).to_bytes(4, "little") + body)
+
+
+def _png(rgb: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def _list(values: np.ndarray, n: int) -> pa.Array:
+    return pa.array([list(map(float, v)) for v in values], pa.list_(pa.float32()))
+
+
+def write_dataset(root: Path, episodes=EPISODES, seed: int = 3) -> Path:
+    """The layout of record/README.md: meta/info.json, stats.json, tasks and episodes tables,
+    data/chunk-000/file-EEE.parquet (images as PNG structs), audio/chunk-000/file-EEE.wav."""
+    rng = np.random.default_rng(seed)
+    index0, ep_rows = 0, []
+    for e, spec in enumerate(episodes):
+        n = spec["frames"]
+        start_ns = 1_000_000_000 * (10 + 10 * e)
+        mono = start_ns + np.arange(n, dtype=np.int64) * (1_000_000_000 // FPS)
+        t = np.arange(n) / FPS
+        # The operator moves down (vz < 0) for a second, then holds, then up.
+        action = np.zeros((n, 6), np.float32)
+        action[:, 2] = np.where(t < 1.0, -0.05, np.where(t < 1.4, 0.0, 0.04))
+        action[:, 0] = 0.01 * np.sin(t)
+        state = np.zeros((n, 12), np.float32)
+        state[:, :3] = [0.45, 0.0, 0.3] + np.cumsum(action[:, :3], axis=0) / FPS
+        state[:, 6:] = action
+        imgs = [_png(np.clip(rng.integers(0, 255, (H, W, 3)) // 4 + 40 * (i % 5), 0, 255).astype(np.uint8))
+                for i in range(n)]
+        table = pa.table({
+            "observation.state": _list(state, 12),
+            "action": _list(action, 6),
+            "observation.images.camera": pa.array([{"bytes": b, "path": None} for b in imgs],
+                                                  pa.struct([("bytes", pa.binary()), ("path", pa.string())])),
+            "timestamp": pa.array((np.arange(n) / FPS).astype(np.float32)),
+            "frame_index": pa.array(np.arange(n, dtype=np.int64)),
+            "episode_index": pa.array(np.full(n, e, np.int64)),
+            "index": pa.array(index0 + np.arange(n, dtype=np.int64)),
+            "task_index": pa.array(np.zeros(n, np.int64)),
+            "awm.executed_twist": _list(action, 6),
+            "awm.arm_mode": pa.array(np.zeros(n, np.int64)),
+            "awm.monotonic_ns": pa.array(mono),
+        })
+        if spec.get("drop_action"):
+            table = table.drop_columns(["action"])
+        data = root / "data" / "chunk-000" / f"file-{e:03d}.parquet"
+        data.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(table, data, compression="none")
+        # A rising tone over noise; the WAV holds only the received samples (gaps not filled).
+        rate = RATE
+        total = int((n / FPS + 2 * LEAD_S) * rate)
+        missing = sum(g["missing"] for g in spec["gaps"])
+        ts = np.arange(total) / rate
+        tone = 0.3 * np.sin(2 * np.pi * (400 + 300 * ts) * ts)
+        audio = (tone + 0.02 * rng.standard_normal(total)).astype(np.float32)
+        keep = np.ones(total, bool)
+        for g in spec["gaps"]:
+            keep[g["at"]: g["at"] + g["missing"]] = False
+        audio = audio[keep]
+        wav_rel = f"audio/chunk-000/file-{e:03d}.wav"
+        if not spec.get("no_wav"):
+            _wav(root / wav_rel, audio, rate, "f32")
+        first_ns = int(start_ns - LEAD_S * 1e9)
+        ep_rows.append({
+            "episode_index": e, "tasks": ["fill the bottle"], "length": 0 if spec.get("empty") else n,
+            "data/chunk_index": 0, "data/file_index": e, "dataset_from_index": index0,
+            "dataset_to_index": index0 + n, "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
+            "awm/label": "success", "awm/start_monotonic_ns": int(mono[0]), "awm/audio/path": wav_rel,
+            "awm/audio/sample_rate": rate, "awm/audio/first_sample_ns": first_ns,
+            "awm/audio/frames": int(total - missing), "awm/audio/dropped_samples": missing,
+            "awm/audio/gaps": json.dumps(spec["gaps"]), "awm/dropped/frames": 0, "awm/dropped/camera": 0,
+            "awm/dropped/arm_state": 0, "awm/dropped/teleop": 0, "awm/dropped/executed": 0})
+        index0 += n
+    (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.Table.from_pylist(ep_rows), root / rds.EPISODES, compression="none")
+    pq.write_table(pa.table({"task_index": pa.array([0], pa.int64()),
+                             "__index_level_0__": pa.array(["fill the bottle"])}), root / rds.TASKS,
+                   compression="none")
+    feat = lambda dtype, shape, names=None: {"dtype": dtype, "shape": shape, "names": names}  # noqa: E731
+    features = {"observation.state": feat("float32", [12], STATE_NAMES),
+                "action": feat("float32", [6], TWIST_NAMES),
+                "observation.images.camera": feat("image", [H, W, 3], ["height", "width", "channels"]),
+                "timestamp": feat("float32", [1]), "frame_index": feat("int64", [1]),
+                "episode_index": feat("int64", [1]), "index": feat("int64", [1]),
+                "task_index": feat("int64", [1]), "awm.executed_twist": feat("float32", [6], TWIST_NAMES),
+                "awm.arm_mode": feat("int64", [1]), "awm.monotonic_ns": feat("int64", [1])}
+    if any(s.get("drop_action") for s in episodes):
+        del features["action"]
+    info = {"codebase_version": "v3.0", "robot_type": "kinova_gen3", "total_episodes": len(episodes),
+            "total_frames": index0, "total_tasks": 1, "chunks_size": 1000, "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 200, "fps": FPS, "splits": {"train": f"0:{len(episodes)}"},
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet", "video_path": None,
+            "features": features,
+            "awm": {"version": 1, "image_width": W, "image_height": H,
+                    "audio": {"path": "audio/chunk-{chunk_index:03d}/file-{file_index:03d}.wav",
+                              "sample_rate": RATE, "channels": 1, "format": "f32"},
+                    "interrupted_episodes": 0, "description": "test"}}
+    (root / rds.INFO).write_text(json.dumps(info, indent=2))
+    (root / "meta" / "stats.json").write_text("{}")
+    return root
+
+
+# --------------------------------------------------------------------------------------------------
+# Training
+# --------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    awm = _awm()
+    root = tmp_path_factory.mktemp("train-recorded")
+    ds = write_dataset(root / "dataset")
+    out = root / "bundle"
+    # Two micro-batches of 2: the reference of the two-process run below.
+    rc = train_main(["--dataset", str(ds), "--out", str(out), "--size", "tiny", *STEPS, "--micro-batches", "2",
+                     "--awm", str(awm), "--work", str(root / "work"), "--save-state", str(root / "state.pt")])
+    assert rc == 0
+    return {"root": root, "dataset": ds, "out": out, "state": root / "state.pt", "awm": awm}
+
+
+def test_bundle_is_the_contract_and_runs_in_onnxruntime(trained):
+    out = trained["out"]
+    m = json.loads((out / "manifest.json").read_text())
+    contract = load_contract()
+    assert m["trained"] is True and m["variant"] == "lookahead" and m["model_config"] == "tiny"
+    assert m["contract_version"] == contract["contract_version"]
+    assert m["frame_cond"] == "hold"
+    assert m["dataset"]["episodes"] == 2 and m["dataset"]["frames"] == 66 and m["dataset"]["fps"] == FPS
+    assert m["dataset"]["image_size"] == [W, H] and m["dataset"]["tasks"] == ["fill the bottle"]
+    assert "python -m awm_models.train" in m["command"] and "--size tiny" in m["command"]
+    for stage in ("autoencoder", "world_model", "policy"):
+        assert m["training"][stage]["steps"] == 2 and m["training"][stage]["batch"] == 4
+    for graph in profile_graphs("water"):
+        g = m["graphs"][graph]
+        data = (out / g["file"]).read_bytes()
+        assert sha256_bytes(data) == g["sha256"] and g["trained"] is True
+        validate_file(out / g["file"], graph)
+        meta = {p.key: p.value for p in onnx.load(str(out / g["file"])).metadata_props}
+        assert meta["awm.trained"] == "true"
+    # The calibration is the recordings' own (awm calib audio over the dataset's WAVs).
+    calib = (out / "calib.toml").read_text()
+    assert 'format = "awm-calibration"' in calib and "file-000.wav" in calib and "file-001.wav" in calib
+    assert m["calib"]["sha256"] == sha256_bytes((out / "calib.toml").read_bytes())
+    training = json.loads((out / "training.json").read_text())
+    assert training["train_config"]["ae_pitch_weight"] == 0.0  # no privileged labels
+    assert training["world_size"] == 1 and training["micro_batches"] == 2
+    # One tick through ONNX Runtime: finite chunk of the contract's shape.
+    d = m["dims"]
+    rng = np.random.default_rng(0)
+    s = load_sessions(out)
+    res = ort_tick(s, rng.uniform(-1, 1, (1, 1, d["T_in"], d["M"])).astype(np.float32),
+                   rng.standard_normal((1, 3, 224, 224)).astype(np.float32),
+                   np.zeros((1, d["L_out"], d["C_f"]), np.float32),
+                   rng.standard_normal((1, d["L_out"], d["C"])).astype(np.float32),
+                   rng.standard_normal((1, d["H"], d["A"])).astype(np.float32),
+                   m["default_steps"]["world_model_field"], m["default_steps"]["policy_field"])
+    chunk = res["actions"] if isinstance(res, dict) else res[-1]
+    chunk = np.asarray(chunk)
+    assert chunk.shape == (1, d["H"], d["A"]) and np.isfinite(chunk).all()
+
+
+def test_torchrun_two_processes_equal_one(trained):
+    """`torchrun --nproc_per_node 2` (gloo, CPU), one micro-batch each, against the fixture's one
+    process with two micro-batches of the same global batch: the same samples, the same noise
+    per micro-batch, gradients averaged over the same four samples. Only the summation order of
+    the gradient (gloo's all-reduce against autograd's accumulation) differs, ~1e-7 relative in
+    float32; through 6 AdamW steps, whose update is ~lr per step whatever the gradient's size,
+    it stays far below the lr (1e-3) a single differing step would show: weights agree to
+    atol 1e-5, the logged losses to 1e-4 relative."""
+    root = trained["root"]
+    if shutil.which("torchrun") is None and not (Path(sys.executable).parent / "torchrun").exists():
+        pytest.skip("torchrun is not installed")
+    torchrun = shutil.which("torchrun") or str(Path(sys.executable).parent / "torchrun")
+    out = root / "ddp-bundle"
+    env = {**os.environ, "PYTHONPATH": str(PYDIR), "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([torchrun, "--standalone", "--nproc_per_node", "2", "-m", "awm_models.train",
+                        "--dataset", str(trained["dataset"]), "--out", str(out), "--size", "tiny", *STEPS,
+                        "--micro-batches", "1", "--awm", str(trained["awm"]), "--work", str(root / "ddp-work"),
+                        "--save-state", str(root / "ddp-state.pt")],
+                       cwd=PYDIR, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    one, two = torch.load(trained["state"]), torch.load(root / "ddp-state.pt")
+    assert one.keys() == two.keys()
+    worst = 0.0
+    for mod in one:
+        for k, v in one[mod].items():
+            diff = float((v.float() - two[mod][k].float()).abs().max()) if v.numel() else 0.0
+            worst = max(worst, diff)
+            assert diff <= 1e-5, (mod, k, diff)
+    # The weights moved (the comparison is not of two untrained models).
+    a = json.loads((trained["out"] / "training.json").read_text())
+    b = json.loads((out / "training.json").read_text())
+    assert b["world_size"] == 2 and b["micro_batches"] == 1
+    for stage in ("autoencoder", "world_model", "policy"):
+        la = [p["loss"] for p in a["stages"][stage]["curve"]]
+        lb = [p["loss"] for p in b["stages"][stage]["curve"]]
+        assert len(la) == len(lb) == 2
+        np.testing.assert_allclose(lb, la, rtol=1e-4, err_msg=stage)
+    print(f"largest weight difference, 2 processes against 1: {worst:.2e}")
+
+
+def test_written_dataset_passes_awm_dataset_check(tmp_path):
+    # The test's writer follows the layout the Rust reader checks (so the trainer is tested on
+    # what awm record writes, not on a private variant of it).
+    awm = _awm()
+    ds = write_dataset(tmp_path / "ds")
+    r = subprocess.run([str(awm), "dataset", "check", str(ds)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+# --------------------------------------------------------------------------------------------------
+# The data path and bad input
+# --------------------------------------------------------------------------------------------------
+def test_chunks_are_the_recorded_actions_at_the_chunk_step():
+    a = np.arange(5 * 6, dtype=np.float32).reshape(5, 6)
+    c = chunk_actions(a, 20, 4)  # 20 fps: the 50 ms step is one frame
+    np.testing.assert_array_equal(c[1, :4], np.concatenate([a[1:5], np.zeros((0, 6))]))
+    np.testing.assert_array_equal(c[3, 2:], 0.0)  # past the last frame: stopped
+    c = chunk_actions(a, 40, 2)  # 40 fps: two frames a step
+    np.testing.assert_array_equal(c[0, 1], a[2])
+    c = chunk_actions(a, 10, 2)  # 10 fps: half a frame a step, interpolated
+    np.testing.assert_allclose(c[0, 1], (a[0] + a[1]) / 2)
+
+
+def test_audio_position_skips_recorded_gaps(tmp_path):
+    ds = rds.load(write_dataset(tmp_path / "ds"))
+    e0, e1 = ds.episodes
+    # Episode 0: no gap; frame 0 is LEAD_S after the first sample.
+    assert rds.audio_position(e0, e0.monotonic_ns[:1])[0] == pytest.approx(LEAD_S * RATE)
+    # Episode 1: 2400 samples missing at WAV sample 24000 (0.5 s): later frames are 2400 earlier
+    # in the WAV, earlier ones where the clock says.
+    pos = rds.audio_position(e1, e1.monotonic_ns)
+    assert pos[0] == pytest.approx(LEAD_S * RATE)
+    assert pos[-1] == pytest.approx((LEAD_S + 29 / FPS) * RATE - 2_400)
+    mid = rds.audio_position(e1, np.array([e1.first_sample_ns + 510_000_000]))[0]  # inside the gap
+    assert mid == pytest.approx(24_000)
+    assert e1.images[0].shape == (H, W, 3) and e1.images[0].dtype == np.uint8
+
+
+def _bad(tmp_path, **change):
+    eps = [dict(EPISODES[0]), dict(EPISODES[1], **change)]
+    return write_dataset(tmp_path / "ds", eps)
+
+
+def test_missing_wav_names_the_file(tmp_path):
+    root = _bad(tmp_path, no_wav=True)
+    with pytest.raises(DatasetError, match=r"file-001\.wav: awm/audio/path: missing \(episode 1"):
+        rds.load(root)
+
+
+def test_no_action_column_names_the_field(tmp_path):
+    root = _bad(tmp_path, drop_action=True)
+    with pytest.raises(DatasetError, match=r"meta/info\.json: features\.action: missing"):
+        rds.load(root)
+    # A data file without the column, with info.json still listing it.
+    info = json.loads((root / rds.INFO).read_text())
+    info["features"]["action"] = {"dtype": "float32", "shape": [6], "names": TWIST_NAMES}
+    (root / rds.INFO).write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match=r"data/chunk-000/file-001\.parquet: action: no such column"):
+        rds.load(root)
+
+
+def test_episode_without_frames_names_the_episode(tmp_path, capsys):
+    root = _bad(tmp_path, empty=True)
+    with pytest.raises(DatasetError, match=r"meta/episodes/chunk-000/file-000\.parquet: length: episode 1 has no frames"):
+        rds.load(root)
+    # The command line (`python -m awm_models.train` runs `run`) says the same and exits 2
+    # before any training.
+    rc = train_run(["--dataset", str(root), "--out", str(tmp_path / "b"), "--size", "tiny", "--awm", "/nonexistent"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "length: episode 1 has no frames" in err, err
+    assert not (tmp_path / "b").exists()
+
+
+def test_truncated_wav_names_the_file(tmp_path):
+    root = write_dataset(tmp_path / "ds")
+    wav = root / "audio" / "chunk-000" / "file-001.wav"
+    wav.write_bytes(wav.read_bytes()[:-4000])
+    with pytest.raises(DatasetError, match=r"file-001\.wav: frames: .*truncated"):
+        rds.load(root)
