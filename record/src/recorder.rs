@@ -16,7 +16,6 @@
 //! never delays awmd.
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use awm_core::MonotonicClock;
@@ -533,12 +532,12 @@ impl Recorder {
     }
 
     /// Drains the streams every 2 ms for `d` (or until `stop`).
-    fn pump(&mut self, d: Duration, stop: &AtomicBool) -> Result<()> {
+    fn pump(&mut self, d: Duration, stop: &mut dyn FnMut() -> bool) -> Result<()> {
         let end = MonotonicClock::now().0 as i64 + d.as_nanos() as i64;
         loop {
             self.streams.drain()?;
             let now = MonotonicClock::now().0 as i64;
-            if now >= end || stop.load(Ordering::SeqCst) {
+            if now >= end || stop() {
                 return Ok(());
             }
             std::thread::sleep(Duration::from_nanos((end - now).min(2_000_000) as u64));
@@ -546,12 +545,16 @@ impl Recorder {
     }
 
     /// Waits for a start (with a camera frame and an arm state at hand), a quit or `stop`.
-    fn idle(&mut self, summary: &mut SessionSummary, stop: &AtomicBool) -> Result<Idle> {
+    fn idle(
+        &mut self,
+        summary: &mut SessionSummary,
+        stop: &mut dyn FnMut() -> bool,
+    ) -> Result<Idle> {
         loop {
             self.pump(Duration::from_millis(2), stop)?;
             self.streams.audio.clear();
             self.streams.reset_missed();
-            if stop.load(Ordering::SeqCst) {
+            if stop() {
                 return Ok(Idle::Signal);
             }
             for slot in [
@@ -576,7 +579,7 @@ impl Recorder {
                     MonotonicClock::now().0 as i64 + self.config.start_timeout.as_nanos() as i64;
                 while (self.streams.camera.newest.is_none() || self.streams.arm.newest.is_none())
                     && MonotonicClock::now().0 as i64 <= deadline
-                    && !stop.load(Ordering::SeqCst)
+                    && !stop()
                 {
                     self.pump(Duration::from_millis(10), stop)?;
                 }
@@ -615,16 +618,16 @@ impl Recorder {
         }
     }
 
-    /// Records until a quit press or `stop` (SIGINT/SIGTERM). `on_episode` is called with each
-    /// committed episode.
+    /// Records until a quit press or until `stop` returns true (SIGINT/SIGTERM, the daemon
+    /// gone; polled every couple of ms). `on_episode` is called with each committed episode.
     pub fn run(
         &mut self,
-        stop: &AtomicBool,
+        mut stop: impl FnMut() -> bool,
         mut on_episode: impl FnMut(&EpisodeSummary),
     ) -> Result<SessionSummary> {
         let mut summary = SessionSummary::default();
         // Before the dataset exists: the first start fixes the image size and the audio rate.
-        match self.idle(&mut summary, stop)? {
+        match self.idle(&mut summary, &mut stop)? {
             Idle::Start => {}
             Idle::Quit => {
                 summary.quit = true;
@@ -649,7 +652,7 @@ impl Recorder {
             let ep = ds.begin_episode(&self.config.task)?;
             let index = ep.episode_index();
             tracing::info!(target: "awm::record", "episode {index}: started");
-            let (out, ep) = self.episode(ep, stop)?;
+            let (out, ep) = self.episode(ep, &mut stop)?;
             let last_ns = self.last_frame_ns;
             let meta = ep.finish(out.label);
             match meta {
@@ -681,7 +684,7 @@ impl Recorder {
                     EpisodeEnd::Quit => Idle::Quit,
                     EpisodeEnd::Signal => Idle::Signal,
                     EpisodeEnd::Stopped | EpisodeEnd::DeviceLost => {
-                        self.idle(&mut summary, stop)?
+                        self.idle(&mut summary, &mut stop)?
                     }
                 }
             };
@@ -703,7 +706,7 @@ impl Recorder {
     fn episode<'a>(
         &mut self,
         mut ep: EpisodeWriter<'a>,
-        stop: &AtomicBool,
+        stop: &mut dyn FnMut() -> bool,
     ) -> Result<(EpisodeOutcome, EpisodeWriter<'a>)> {
         let period = self.period_ns();
         let stale = self.stale_ns();
@@ -718,7 +721,7 @@ impl Recorder {
             for c in self.streams.audio.drain(..) {
                 ep.push_audio(c.header.timestamp_ns as i64, AudioSamples::F32(c.samples()))?;
             }
-            if stop.load(Ordering::SeqCst) {
+            if stop() {
                 break EpisodeEnd::Signal;
             }
             // Labels during the episode: the last press wins.
@@ -782,7 +785,7 @@ impl Recorder {
                     start_next = true;
                     break;
                 }
-                if self.streams.events[teleop_event::QUIT] > 0 || stop.load(Ordering::SeqCst) {
+                if self.streams.events[teleop_event::QUIT] > 0 || stop() {
                     break;
                 }
             }

@@ -18,6 +18,7 @@ mod eval_piano;
 mod eval_report;
 mod eval_rt;
 mod record;
+mod record_cmd;
 mod relabel;
 
 use std::path::PathBuf;
@@ -81,6 +82,9 @@ enum Command {
         #[command(subcommand)]
         what: EvalCommand,
     },
+    /// Record teleoperated episodes (sound, images, arm state, teleop and executed commands)
+    /// into a LeRobot-format dataset: starts awmd in teleop mode (or --attach to a running one).
+    Record(record_cmd::RecordArgs),
     /// A recorded dataset (`awm record`): `info DIR`, `check DIR [--json]`.
     Dataset {
         #[command(subcommand)]
@@ -192,6 +196,7 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Devices => devices(),
+        Command::Record(args) => record_cmd::run(args),
         Command::Dataset { what } => dataset::run(what),
         Command::Eval {
             what: EvalCommand::Water(args),
