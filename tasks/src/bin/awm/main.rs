@@ -10,6 +10,8 @@
 //! * `awm eval water --trials N --seed S [--json] [--baseline] [--models DIR]`: closed-loop
 //!   trials of the water-filling scene in virtual time (`eval.rs`); with `--real-time`, through
 //!   the real processes in wall-clock time (`eval_rt.rs`).
+//! * `awm replay DIR [--episode N] [--models BUNDLE]`: a recorded episode through the daemon's
+//!   chain in virtual time against the recorded commands (`replay.rs`).
 
 mod chain;
 mod dataset;
@@ -20,6 +22,7 @@ mod eval_rt;
 mod record;
 mod record_cmd;
 mod relabel;
+mod replay;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -90,6 +93,10 @@ enum Command {
         #[command(subcommand)]
         what: dataset::DatasetCommand,
     },
+    /// Replay a recorded episode (`awm record`) through the daemon's own front end, tick and
+    /// streamer in virtual time, deterministically, and report per tick where the models'
+    /// commands differ from the recorded ones.
+    Replay(replay::ReplayArgs),
     /// Capture from a live ALSA device through the daemon's real-time front end (ring, resampler,
     /// fbank, normaliser) and write every frame to a float32 .npy of shape [frames, 128].
     Capture {
@@ -198,6 +205,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Devices => devices(),
         Command::Record(args) => record_cmd::run(args),
         Command::Dataset { what } => dataset::run(what),
+        Command::Replay(args) => replay::run(args),
         Command::Eval {
             what: EvalCommand::Water(args),
         } => eval::run(args),
