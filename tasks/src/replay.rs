@@ -295,12 +295,20 @@ impl Episode {
 
     /// Virtual time of the start: frame 0's `awm.monotonic_ns`.
     pub fn start(&self) -> Timestamp {
-        Timestamp(self.frames.first().map_or(0, |f| f.monotonic_ns.max(0) as u64))
+        Timestamp(
+            self.frames
+                .first()
+                .map_or(0, |f| f.monotonic_ns.max(0) as u64),
+        )
     }
 
     /// Virtual time of the last frame.
     pub fn end(&self) -> Timestamp {
-        Timestamp(self.frames.last().map_or(0, |f| f.monotonic_ns.max(0) as u64))
+        Timestamp(
+            self.frames
+                .last()
+                .map_or(0, |f| f.monotonic_ns.max(0) as u64),
+        )
     }
 
     /// Ticks of a `period` loop from [`Episode::start`] whose deadlines are at or before the
@@ -381,14 +389,10 @@ impl World for ReplayWorld<'_> {
         let k = usize::try_from(index).unwrap_or(usize::MAX).min(n - 1);
         let where_ = || format!("{} frame {k}", self.ep.data_path.display());
         let png = self.ep.frames[k].image_png.as_deref().ok_or_else(|| {
-            WorldError(format!(
-                "{}: observation.images.camera not read",
-                where_()
-            ))
+            WorldError(format!("{}: observation.images.camera not read", where_()))
         })?;
-        let (w, h, pixels) = decode_png(png).map_err(|e| {
-            WorldError(format!("{}: observation.images.camera: {e}", where_()))
-        })?;
+        let (w, h, pixels) = decode_png(png)
+            .map_err(|e| WorldError(format!("{}: observation.images.camera: {e}", where_())))?;
         if (w, h) != (self.ep.width, self.ep.height) || pixels.len() != rgb.len() {
             return Err(WorldError(format!(
                 "{}: observation.images.camera is {w}×{h}, info.json says {}×{}",

@@ -4,7 +4,8 @@
 //!   (4 s), its microphone, camera frames, arm state (at the 20 Hz frame times, which is what the
 //!   models were fed) and executed commands written with awm-record. Replayed twice through the
 //!   binary: the same JSON and CSV, byte for byte. Replayed with the same models and seed: the
-//!   commands the models give equal the recorded ones to 1e-5 (see `TOLERANCE`).
+//!   commands the models give are the recorded run's, bit for bit, and equal the recorded
+//!   (f32) executed twists to 1e-8 (see `TOLERANCE`).
 //! * A gap in the recorded audio replays as silence, later samples at their recorded time.
 //! * A recording that does not fit the bundle (image size, audio rate, no audio) and a missing
 //!   episode are refused, naming the file and field, before anything runs.
@@ -19,7 +20,9 @@ use awm_core::euler::quaternion_to_euler_xyz;
 use awm_daemon::config::DaemonConfig;
 use awm_daemon::virtual_time::{VirtualOptions, VirtualRunner, World, WorldError, WorldWrapper};
 use awm_ipc::{ArmMode, ArmState, TwistCommand};
-use awm_record::{AudioConfig, AudioSamples, Dataset, DatasetConfig, FrameRow, Label, SampleFormat};
+use awm_record::{
+    AudioConfig, AudioSamples, Dataset, DatasetConfig, FrameRow, Label, SampleFormat,
+};
 use awm_tasks::replay::{BundleNeeds, Episode};
 use awm_tasks::water::{WaterWorld, WaterWorldOptions};
 use awm_water::{Scene, SceneConfig};
@@ -28,12 +31,13 @@ use serde_json::Value;
 const AWM: &str = env!("CARGO_BIN_EXE_awm");
 
 /// The largest difference (norm of the 6-vector, m/s and rad/s) allowed between the replayed
-/// commands and the ones recorded from the same models: the recorded twists are f32 (a rounding
-/// of ~1e-8 at these speeds), and the arm state is recorded as f32 with Kortex's Euler angles in
-/// degrees, so the streamer's orientation feedback differs from the original run's by ~1e-7 rad.
-/// The models see the same audio, images and (f32) tool position bit for bit; a world feeding
-/// anything else (a frame off by one, audio shifted by a block) moves commands by 1e-3 or more.
-const TOLERANCE: f64 = 1e-5;
+/// commands and the ones recorded from the same models: the f32 rounding of the recorded twists
+/// (≤ 0.1 · 2⁻²⁴ ≈ 6e-9 at these speeds). The models see the same audio, images and (f32) tool
+/// position bit for bit; the streamer's orientation feedback is the recorded f32 Euler angles in
+/// degrees, ~1e-7 rad off the original run's, which only the workspace box would use. Measured:
+/// 0 exactly (the replay gives the run's commands bit for bit, asserted through the digest too);
+/// with the camera frame off by one, 4e-5.
+const TOLERANCE: f64 = 1e-8;
 
 const SEED: u64 = 10_003;
 
@@ -108,8 +112,12 @@ impl WorldWrapper for Recorder {
     }
     fn arm_state(&mut self, t: Timestamp) -> Option<ArmState> {
         let s = self.inner.arm_state(t)?;
-        if t.0 % FRAME_NS == 0 {
-            assert_eq!(self.states.len() as u64, t.0 / FRAME_NS, "a frame time skipped");
+        if t.0.is_multiple_of(FRAME_NS) {
+            assert_eq!(
+                self.states.len() as u64,
+                t.0 / FRAME_NS,
+                "a frame time skipped"
+            );
             self.states.push(s);
             self.first = None;
             Some(s)
@@ -211,6 +219,20 @@ fn record_water_episode(dir: &Path, ticks: u64) -> Vec<TwistCommand> {
     rec.commands
 }
 
+/// FNV-1a (64-bit) over every command's time and twist bits, as `awm replay` prints it.
+fn digest(cmds: &[TwistCommand]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for c in cmds {
+        let words = std::iter::once(c.header.timestamp_ns)
+            .chain(c.linear.iter().chain(&c.angular).map(|x| x.to_bits()));
+        for b in words.flat_map(u64::to_le_bytes) {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+    format!("{h:016x}")
+}
+
 fn replay(args: &[&str]) -> Output {
     Command::new(AWM)
         .arg("replay")
@@ -273,7 +295,11 @@ fn a_recording_of_the_water_models_replays_bit_identically_and_to_its_own_comman
     assert_eq!(a, b, "two replays differ");
     let csv_a = std::fs::read_to_string(&csv[0]).unwrap();
     assert_eq!(csv_a, std::fs::read_to_string(&csv[1]).unwrap());
-    assert_eq!(csv_a.lines().count() as u64, ticks + 2, "a header and a row per frame");
+    assert_eq!(
+        csv_a.lines().count() as u64,
+        ticks + 2,
+        "a header and a row per frame"
+    );
     let v: Value = serde_json::from_str(a.trim()).unwrap();
     assert_eq!(v["ticks"].as_u64(), Some(ticks));
     assert_eq!(v["frames"].as_u64(), Some(ticks + 1));
@@ -282,12 +308,19 @@ fn a_recording_of_the_water_models_replays_bit_identically_and_to_its_own_comman
     assert!(v["model_ticks"].as_u64().unwrap() > 20, "{v}");
     // The same commands as the recorded run: the world fed what was recorded.
     assert_eq!(v["commands"].as_u64(), Some(original.len() as u64));
+    assert_eq!(
+        v["commands_fnv1a"].as_str(),
+        Some(digest(&original).as_str()),
+        "the replay's commands differ from the recorded run's"
+    );
     let max = v["executed"]["max"].as_f64().unwrap();
     assert!(max <= TOLERANCE, "replayed vs recorded: max {max}: {v}");
     assert_eq!(v["executed"]["over"].as_u64(), Some(0), "{v}");
     // The recording moved the arm: the comparison is not of zeros.
     assert!(
-        original.iter().any(|c| c.linear.iter().chain(&c.angular).any(|x| x.abs() > 1e-3)),
+        original
+            .iter()
+            .any(|c| c.linear.iter().chain(&c.angular).any(|x| x.abs() > 1e-3)),
         "the models commanded nothing"
     );
     // Against the (zero) teleop action, the commands show.
@@ -308,13 +341,18 @@ fn a_recording_of_the_water_models_replays_bit_identically_and_to_its_own_comman
     );
 
     // Another seed gives other commands (the digest sees them).
-    let c = ok(&replay(&[ds_s, "--models", models_s, "--seed", "1", "--json"]));
+    let c = ok(&replay(&[
+        ds_s, "--models", models_s, "--seed", "1", "--json",
+    ]));
     let w: Value = serde_json::from_str(c.trim()).unwrap();
     assert_ne!(w["commands_fnv1a"], v["commands_fnv1a"]);
     // The text report names the summary.
     let text = ok(&replay(&[ds_s, "--models", models_s, "--seed", &seed]));
     assert!(text.contains("vs recorded executed twist: rms"), "{text}");
-    assert!(text.contains(v["commands_fnv1a"].as_str().unwrap()), "{text}");
+    assert!(
+        text.contains(v["commands_fnv1a"].as_str().unwrap()),
+        "{text}"
+    );
 }
 
 /// A small dataset: `frames` frames of `w`×`h` at 20 Hz from 1 s, and audio at `rate` (none
@@ -379,11 +417,19 @@ fn a_counted_audio_gap_replays_as_silence_and_later_samples_keep_their_time() {
     // Blocks 0..10 at their times, then 30 ms (1440 samples) of silence, then block 10 on.
     let n = 480;
     for b in 0..10 {
-        assert!(ep.audio[b * n..(b + 1) * n].iter().all(|&x| x == (b + 1) as f32));
+        assert!(
+            ep.audio[b * n..(b + 1) * n]
+                .iter()
+                .all(|&x| x == (b + 1) as f32)
+        );
     }
     assert!(ep.audio[10 * n..13 * n].iter().all(|&x| x == 0.0));
     assert!(ep.audio[13 * n..14 * n].iter().all(|&x| x == 11.0));
-    assert!(ep.audio[(13 + 19) * n..(14 + 19) * n].iter().all(|&x| x == 30.0));
+    assert!(
+        ep.audio[(13 + 19) * n..(14 + 19) * n]
+            .iter()
+            .all(|&x| x == 30.0)
+    );
     // After the WAV's last sample: silence.
     assert!(ep.audio[(14 + 19) * n..].iter().all(|&x| x == 0.0));
     // 6 frames 50 ms apart: the replay's 5 ticks end at the last frame.
