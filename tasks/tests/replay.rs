@@ -484,3 +484,65 @@ fn a_recording_that_does_not_fit_the_bundle_or_a_missing_episode_is_refused() {
     let e = refused(&replay(&[p, "--models", d.path().to_str().unwrap()]));
     assert!(e.contains("no manifest.json"), "{e}");
 }
+
+#[test]
+fn i16_audio_is_scaled_to_full_scale_and_the_configured_channel_is_played() {
+    let d = tmp("i16");
+    let mut ds = Dataset::create(
+        d.path(),
+        DatasetConfig {
+            fps: 20,
+            robot_type: "test".into(),
+            image_width: 8,
+            image_height: 8,
+            audio: Some(AudioConfig {
+                sample_rate: 44_100,
+                channels: 2,
+                format: SampleFormat::I16,
+            }),
+        },
+    )
+    .unwrap();
+    let mut ep = ds.begin_episode("t").unwrap();
+    // Starts 20 ms after frame 0: 882 samples of silence first. Left 1000, right -16384.
+    let block: Vec<i16> = (0..441).flat_map(|_| [1000i16, -16_384]).collect();
+    for b in 0..10i64 {
+        ep.push_audio(20_000_000 + b * 10_000_000, AudioSamples::I16(&block))
+            .unwrap();
+    }
+    let img = vec![0u8; 8 * 8 * 3];
+    for k in 0..3i64 {
+        ep.push_frame(&FrameRow {
+            monotonic_ns: k * 50_000_000,
+            state: [0.0; 12],
+            action: [0.0; 6],
+            executed: [0.0; 6],
+            arm_mode: ArmMode::Velocity as i64,
+            image_rgb: &img,
+        })
+        .unwrap();
+    }
+    ep.finish(Label::Unlabelled).unwrap();
+    let needs = BundleNeeds {
+        manifest: PathBuf::from("unused/manifest.json"),
+        frame_size: None,
+    };
+    let right = Episode::load(d.path(), 0, &needs, 1).unwrap();
+    assert!(right.audio[..882].iter().all(|&x| x == 0.0));
+    assert!(right.audio[882..882 + 4410].iter().all(|&x| x == -0.5));
+    assert!(right.audio[882 + 4410..].iter().all(|&x| x == 0.0));
+    let left = Episode::load(d.path(), 0, &needs, 0).unwrap();
+    assert!(
+        left.audio[882..882 + 4410]
+            .iter()
+            .all(|&x| x == 1000.0 / 32_768.0)
+    );
+    // A channel the WAV does not have is refused, naming the field.
+    let e = Episode::load(d.path(), 0, &needs, 2)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("meta/info.json") && e.contains("awm.audio.channels"),
+        "{e}"
+    );
+}
