@@ -228,12 +228,19 @@ def test_bundle_is_the_contract_and_runs_in_onnxruntime(trained):
 
 def test_torchrun_two_processes_equal_one(trained):
     """`torchrun --nproc_per_node 2` (gloo, CPU), one micro-batch each, against the fixture's one
-    process with two micro-batches of the same global batch: the same samples, the same noise
-    per micro-batch, gradients averaged over the same four samples. Only the summation order of
-    the gradient (gloo's all-reduce against autograd's accumulation) differs, ~1e-7 relative in
-    float32; through 6 AdamW steps, whose update is ~lr per step whatever the gradient's size,
-    it stays far below the lr (1e-3) a single differing step would show: weights agree to
-    atol 1e-5, the logged losses to 1e-4 relative."""
+    process with two micro-batches of the same global batch: the same samples and the same noise
+    per micro-batch, the gradient the mean over the same four samples. What differs is only the
+    float32 summation order (gloo's all-reduce and a mean of two rank means, against one
+    process's mean of two micro-batch means).
+
+    Tolerance, max |weight difference| <= 1e-5: the rounding differences of ~1e-7 relative pass
+    through AdamW, whose early steps move a weight by ~lr (1e-3) times m / sqrt(v), a ratio that
+    magnifies rounding where a gradient component is near zero; the largest seen is 1.5e-6 (the
+    autoencoder, which has no noise: the same as one process with one micro-batch against two).
+    A run that got anything else wrong — other samples, or other noise for a sample (one process
+    with one micro-batch, whose noise comes from one generator: 4e-3 in the world model and the
+    policy field) — is off by a good part of lr, 100x the tolerance. The logged losses agree to
+    1e-4 relative."""
     root = trained["root"]
     if shutil.which("torchrun") is None and not (Path(sys.executable).parent / "torchrun").exists():
         pytest.skip("torchrun is not installed")
@@ -254,7 +261,6 @@ def test_torchrun_two_processes_equal_one(trained):
             diff = float((v.float() - two[mod][k].float()).abs().max()) if v.numel() else 0.0
             worst = max(worst, diff)
             assert diff <= 1e-5, (mod, k, diff)
-    # The weights moved (the comparison is not of two untrained models).
     a = json.loads((trained["out"] / "training.json").read_text())
     b = json.loads((out / "training.json").read_text())
     assert b["world_size"] == 2 and b["micro_batches"] == 1

@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import json
 import shlex
+import shutil
 import sys
 import tempfile
 import time
@@ -18,7 +19,7 @@ from ..water.export import export_bundle
 from ..water.training import PRESETS, TrainConfig
 from . import dataset as rds
 from . import distributed
-from .episodes import FRAME_COND, load_episodes
+from .episodes import FRAME_COND, compute_features, load_episodes
 from .stages import train
 
 NOTES = ("Trained from a recorded dataset (awm record: LeRobot v3.0 frames + WAV audio) with "
@@ -82,32 +83,43 @@ def main(argv: list[str] | None = None) -> int:
                 args.seed, args.lr)
     dd = distributed.setup(args.device)
     log = print if dd.main else (lambda *a, **k: None)
+    tmp = None
     try:
         t_start = time.perf_counter()
         ds = rds.load(args.dataset)
-        awm = find_binary("awm", args.awm)
-        with tempfile.TemporaryDirectory(prefix="awm-train-") as tmp:
-            # Each rank its own folder: the features are the same, computed without a race.
-            work = (args.work or Path(tmp)) / f"rank-{dd.rank}"
-            calib, episodes = load_episodes(ds, work, awm, tc.cfg, log)
-            torch.manual_seed(tc.seed)
-            result = train(episodes, tc, dd, args.micro_batches, log)
-            if dd.main:
-                rec = result["record"]
-                rec["dataset"] = ds.summary()
-                rec["wall_s"] = round(time.perf_counter() - t_start, 1)
-                cmd = "python -m awm_models.train " + shlex.join(sys.argv[1:] if argv is None else argv)
-                manifest = export_bundle(result["models"], tc.cfg, args.out, variant="lookahead", seed=tc.seed,
-                                         command=cmd, dataset=ds.summary(), calib=calib, training=rec,
-                                         notes=NOTES, frame_cond=FRAME_COND)
-                if args.save_state:
-                    torch.save({k: v.state_dict() for k, v in result["models"].items()}, args.save_state)
-                log(f"bundle: {args.out} ({manifest['total_bytes'] / 1e6:.1f} MB), "
-                    f"{rec['wall_s']:.0f} s; losses " +
-                    json.dumps({k: v["final"] for k, v in rec["stages"].items() if "final" in v}))
-            dd.barrier()
+        # Rank 0 computes the calibration and the features (the same for every rank) into a
+        # folder every rank reads.
+        if dd.main:
+            awm = find_binary("awm", args.awm)
+            if args.work is None:
+                tmp = tempfile.mkdtemp(prefix="awm-train-")
+            work = args.work or Path(tmp)
+            calib = compute_features(ds, work, awm)
+            log(f"calibration and features via {awm}")
+        work = Path(dd.broadcast(str(work) if dd.main else None))
+        dd.barrier()
+        calib = work / "calib.toml"
+        episodes = load_episodes(ds, work, tc.cfg, log)
+        torch.manual_seed(tc.seed)
+        result = train(episodes, tc, dd, args.micro_batches, log)
+        if dd.main:
+            rec = result["record"]
+            rec["dataset"] = ds.summary()
+            rec["wall_s"] = round(time.perf_counter() - t_start, 1)
+            cmd = "python -m awm_models.train " + shlex.join(sys.argv[1:] if argv is None else argv)
+            manifest = export_bundle(result["models"], tc.cfg, args.out, variant="lookahead", seed=tc.seed,
+                                     command=cmd, dataset=ds.summary(), calib=calib, training=rec,
+                                     notes=NOTES, frame_cond=FRAME_COND)
+            if args.save_state:
+                torch.save({k: v.state_dict() for k, v in result["models"].items()}, args.save_state)
+            log(f"bundle: {args.out} ({manifest['total_bytes'] / 1e6:.1f} MB), "
+                f"{rec['wall_s']:.0f} s; losses " +
+                json.dumps({k: v["final"] for k, v in rec["stages"].items() if "final" in v}))
+        dd.barrier()
     finally:
         distributed.teardown(dd)
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
     return 0
 
 

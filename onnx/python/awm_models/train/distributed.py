@@ -42,9 +42,9 @@ class Dist:
         module.to(self.device)
         if not self.active:
             return module
-        # find_unused_parameters: a micro-batch may leave a parameter out (the world model's null
-        # context token when no sample's context is dropped).
-        return nn.parallel.DistributedDataParallel(module, find_unused_parameters=True)
+        # Every parameter takes part in every step (the world model's null context token too: it
+        # is mixed in by the keep mask); were one left out, DDP would fail the step, not skip it.
+        return nn.parallel.DistributedDataParallel(module)
 
     def mean(self, value: float) -> float:
         """The mean of ``value`` over the ranks (a logged loss)."""
@@ -53,6 +53,14 @@ class Dist:
         t = torch.tensor([value], dtype=torch.float64, device=self.device)
         dist.all_reduce(t)
         return float(t.item()) / self.world
+
+    def broadcast(self, obj):
+        """Rank 0's ``obj`` on every rank."""
+        if not self.active:
+            return obj
+        box = [obj]
+        dist.broadcast_object_list(box, src=0)
+        return box[0]
 
     def barrier(self) -> None:
         if self.active:

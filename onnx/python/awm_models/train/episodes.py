@@ -71,14 +71,21 @@ def episode_data(ep: rds.RecordedEpisode, feats: np.ndarray, fps: int, cfg: Mode
               "audio": str(ep.wav_path)})
 
 
-def load_episodes(ds: rds.RecordedDataset, work: Path, awm: Path, cfg: ModelConfig,
-                  log=print) -> tuple[Path, list[EpisodeData]]:
-    """The calibration over the recordings' WAVs (``work/calib.toml``) and every episode's data."""
+def feature_path(work: Path, ep: rds.RecordedEpisode) -> Path:
+    return work / "features" / f"episode-{ep.index:06d}.npy"
+
+
+def compute_features(ds: rds.RecordedDataset, work: Path, awm: Path) -> Path:
+    """The calibration over the recordings' WAVs (``work/calib.toml``) and every episode's
+    normalised features (``work/features/``), through the awm binary."""
     calib = calibrate(ds.root / "audio", work / "calib.toml", awm)
-    out = []
     for ep in ds.episodes:
-        feats = fbank(ep.wav_path, work / "features" / f"episode-{ep.index:06d}.npy", calib, awm)
-        out.append(episode_data(ep, feats, ds.fps, cfg))
-    log(f"{len(out)} episodes, {sum(e.actions.shape[0] for e in out)} frames at {ds.fps} fps, "
-        f"features via {awm}")
-    return calib, out
+        fbank(ep.wav_path, feature_path(work, ep), calib, awm)
+    return calib
+
+
+def load_episodes(ds: rds.RecordedDataset, work: Path, cfg: ModelConfig, log=print) -> list[EpisodeData]:
+    """Every episode's data from the features `compute_features` wrote."""
+    out = [episode_data(ep, np.load(feature_path(work, ep)), ds.fps, cfg) for ep in ds.episodes]
+    log(f"{len(out)} episodes, {sum(e.actions.shape[0] for e in out)} frames at {ds.fps} fps")
+    return out
