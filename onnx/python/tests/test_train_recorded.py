@@ -22,7 +22,7 @@ from PIL import Image
 
 from awm_models.contract import load_contract, profile_graphs, validate_file
 from awm_models.onnx_export import sha256_bytes
-from awm_models.runtime import load_sessions, ort_tick
+from awm_models.runtime import load_sessions, ort_tick, wants_tool_position
 from awm_models.train import DatasetError
 from awm_models.train import dataset as rds
 from awm_models.train.cli import main as train_main
@@ -220,9 +220,15 @@ def test_bundle_is_the_contract_and_runs_in_onnxruntime(trained):
                    np.zeros((1, d["L_out"], d["C_f"]), np.float32),
                    rng.standard_normal((1, d["L_out"], d["C"])).astype(np.float32),
                    rng.standard_normal((1, d["H"], d["A"])).astype(np.float32),
-                   m["default_steps"]["world_model_field"], m["default_steps"]["policy_field"])
-    chunk = res["actions"] if isinstance(res, dict) else res[-1]
-    chunk = np.asarray(chunk)
+                   m["default_steps"]["world_model_field"], m["default_steps"]["policy_field"],
+                   tool_position=np.array([[0.45, 0.0, 0.28]], np.float32))
+    # The policy reads the recorded state's tool position (the contract's optional input),
+    # standardised around the recordings' median.
+    assert wants_tool_position(s["policy_obs"])
+    centre = training["tool_position"]["centre_m"]
+    pos = np.concatenate([e.state[:, :3] for e in rds.load(trained["dataset"]).episodes])
+    np.testing.assert_allclose(centre, np.median(pos, axis=0), atol=1e-3)  # torch's median: the lower middle
+    chunk = np.asarray(res["actions"])
     assert chunk.shape == (1, d["H"], d["A"]) and np.isfinite(chunk).all()
 
 

@@ -24,8 +24,8 @@ from .stages import train
 
 NOTES = ("Trained from a recorded dataset (awm record: LeRobot v3.0 frames + WAV audio) with "
          "`python -m awm_models.train`, no privileged labels: the operator's recorded actions, the "
-         "recordings' audio and camera. The policy reads current and predicted future audio latents "
-         "and the camera image.")
+         "recordings' audio, camera and arm state. The policy reads current and predicted future audio "
+         "latents, the camera image and (unless trained with --no-tool-position) the tool position.")
 
 
 def config(size: str, steps: int | None, ae: int | None, wm: int | None, pol: int | None,
@@ -71,6 +71,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--awm", type=Path, help="the awm binary (default: target/release/awm, built by cargo)")
     p.add_argument("--work", type=Path, help="features and calibration (default: a temporary folder)")
+    p.add_argument("--no-tool-position", action="store_true",
+                   help="the policy without the recorded tool position (policy_obs without the optional input)")
     p.add_argument("--save-state", type=Path, help="also write the trained modules' state dicts here")
     return p.parse_args(argv)
 
@@ -101,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         calib = work / "calib.toml"
         episodes = load_episodes(ds, work, tc.cfg, log)
         torch.manual_seed(tc.seed)
-        result = train(episodes, tc, dd, args.micro_batches, log)
+        result = train(episodes, tc, dd, args.micro_batches, log, tool_position=not args.no_tool_position)
         if dd.main:
             rec = result["record"]
             rec["dataset"] = ds.summary()

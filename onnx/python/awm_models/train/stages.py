@@ -1,6 +1,6 @@
 """The three stages on recorded episodes: the autoencoder (reconstruction), the world model
 (future latents from past audio) and the policy (action chunks from the current and predicted
-future audio, the image). The models, losses, latent standardisation, tick encoding and
+future audio, the image and the arm's tool position). The models, losses, latent standardisation, tick encoding and
 world-model rollouts are the water trainer's (`water.models`, `water.training`, `losses`); what
 differs from it is only what a recording lacks — no privileged labels: no pitch auxiliary on
 the autoencoder, uniform tick draws for the policy (the water trainer weights the expert's release
@@ -11,6 +11,7 @@ micro-batches).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 
@@ -20,7 +21,7 @@ from torch import nn
 
 from .. import losses
 from ..water.data import EpisodeData, preprocess_images
-from ..water.models import build_models, build_policy
+from ..water.models import TOOL_POSITION_SCALE_M, build_models, build_policy
 from ..water.training import (Curve, TrainConfig, _stage_record, action_scale, chunk_policy_loss, encode_ticks,
                               predict_futures, standardise_latents)
 from .distributed import Dist
@@ -55,9 +56,13 @@ class PolicyObjective(nn.Module):
         self.policy_field = policy["policy_field"]
 
     def forward(self, parts):
-        return torch.stack([chunk_policy_loss(self.policy_obs, self.policy_field, cur, fut,
-                                              self.image_encoder(img), acts, gen)
-                            for (cur, fut, img, acts), gen in parts]).mean()
+        out = []
+        for (cur, fut, img, acts, tool), gen in parts:
+            obs = self.policy_obs
+            if "tool_position" in getattr(obs, "optional_inputs", ()):
+                obs = functools.partial(obs, tool_position=tool)
+            out.append(chunk_policy_loss(obs, self.policy_field, cur, fut, self.image_encoder(img), acts, gen))
+        return torch.stack(out).mean()
 
 
 def _noise_seed(seed: int, stage: int, step: int, micro: int) -> int:
@@ -100,8 +105,12 @@ def run_stage(name: str, stage: int, objective: nn.Module, steps: int, batch: in
     return _stage_record(steps, batch, time.perf_counter() - t0, curve)
 
 
-def train(episodes: list[EpisodeData], tc: TrainConfig, dd: Dist, micro_batches: int = 1, log=print) -> dict:
+def train(episodes: list[EpisodeData], tc: TrainConfig, dd: Dist, micro_batches: int = 1, log=print,
+          tool_position: bool = True) -> dict:
     """Autoencoder, world model and the (lookahead) policy; returns the six modules and the record.
+    With ``tool_position`` the policy also reads the recorded state's tool position (the
+    contract's optional policy_obs input, `water.models.add_tool_position`), standardised around
+    the recordings' median position.
     Everything outside the optimiser steps (latent standardisation, tick encoding, world-model
     rollouts) runs on the CPU, identically on every rank."""
     cfg = tc.cfg
@@ -152,7 +161,11 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, dd: Dist, micro_batches:
                                              "wall_s": round(time.perf_counter() - t0, 1)}
     scale = action_scale(lat.actions)
     record["action_scale"] = scale
-    policy = build_policy(tc.policy_cfg, tc.policy_seeds[0], True, scale, "chunk")
+    centre = None
+    if tool_position:
+        centre = [float(v) for v in lat.tool.median(dim=0).values]
+        record["tool_position"] = {"centre_m": centre, "scale_m": TOOL_POSITION_SCALE_M}
+    policy = build_policy(tc.policy_cfg, tc.policy_seeds[0], True, scale, "chunk", tool_centre=centre)
     prng = np.random.default_rng(tc.policy_seeds[0] + 17)
 
     def p_draw(step):
@@ -161,7 +174,7 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, dd: Dist, micro_batches:
     def p_make(j):
         jt = torch.from_numpy(np.asarray(j))
         imgs = preprocess_images(np.stack([episodes[index[q][0]].frames[index[q][1]] for q in j]), cfg)
-        return lat.current[jt], lat.future[jt], imgs, lat.actions[jt]
+        return lat.current[jt], lat.future[jt], imgs, lat.actions[jt], lat.tool[jt]
 
     record["stages"]["policy"] = run_stage("policy", 2, PolicyObjective(policy), tc.policy_steps, tc.policy_batch,
                                            tc, dd, micro_batches, p_draw, p_make, log)
