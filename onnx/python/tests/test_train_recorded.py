@@ -193,7 +193,8 @@ def test_bundle_is_the_contract_and_runs_in_onnxruntime(trained):
     assert m["contract_version"] == contract["contract_version"]
     assert m["frame_cond"] == "hold"
     assert m["dataset"]["episodes"] == 2 and m["dataset"]["frames"] == 66 and m["dataset"]["fps"] == FPS
-    assert m["dataset"]["image_size"] == [W, H] and m["dataset"]["tasks"] == ["fill the bottle"]
+    assert m["dataset"]["camera"] == {"width": W, "height": H} and m["dataset"]["tasks"] == ["fill the bottle"]
+    assert m["camera"]["frame_size"] is None  # not square: no single side to declare
     assert "python -m awm_models.train" in m["command"] and "--size tiny" in m["command"]
     for stage in ("autoencoder", "world_model", "policy"):
         assert m["training"][stage]["steps"] == 2 and m["training"][stage]["batch"] == 4
@@ -276,6 +277,16 @@ def test_torchrun_two_processes_equal_one(trained):
         assert len(la) == len(lb) == 2
         np.testing.assert_allclose(lb, la, rtol=1e-4, err_msg=stage)
     print(f"largest weight difference, 2 processes against 1: {worst:.2e}")
+
+
+def test_daemon_replays_the_recording_through_the_bundle(trained):
+    # `awm replay`: the daemon's own front end, tick and model loading on the recorded episode
+    # with the trained bundle (and its calib.toml) — what a lab runs before deploying it.
+    r = subprocess.run([str(trained["awm"]), "replay", str(trained["dataset"]), "--episode", "0", "--models",
+                        str(trained["out"]), "--json"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["frames"] == 36 and rep["model_ticks"] > 0 and rep["missed"] == 0, rep
 
 
 def test_written_dataset_passes_awm_dataset_check(tmp_path):

@@ -93,7 +93,11 @@ class RecordedDataset:
     def summary(self) -> dict:
         return {"format": "awm-record (LeRobot v3.0 + WAV)", "path": str(self.root), "fps": self.fps,
                 "episodes": len(self.episodes), "frames": int(sum(e.n_frames for e in self.episodes)),
-                "tasks": self.tasks, "image_size": [self.image_size[1], self.image_size[0]],
+                "tasks": self.tasks,
+                # `image_size` is the manifest's camera.frame_size: the side of square frames (what
+                # awm eval and awm replay compare), null for others; `camera` has both sides.
+                "image_size": self.image_size[1] if self.image_size[0] == self.image_size[1] else None,
+                "camera": {"width": self.image_size[1], "height": self.image_size[0]},
                 "audio": self.audio, "seed": None,
                 "labels": {k: sum(e.label == k for e in self.episodes)
                            for k in sorted({e.label for e in self.episodes})}}
