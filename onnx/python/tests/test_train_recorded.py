@@ -39,7 +39,8 @@ TWIST_NAMES = ["vx", "vy", "vz", "wx", "wy", "wz"]
 # Two episodes of 48 kHz f32 audio (awmd's format; the front end resamples to 44.1 kHz), one
 # with a recorded gap.
 RATE = 48_000
-EPISODES = [dict(frames=36, gaps=[]), dict(frames=30, gaps=[{"at": 24_000, "missing": 2_400}])]
+# Episode 1 is labelled a failure: the audio models learn from it, the policy does not.
+EPISODES = [dict(frames=36, gaps=[]), dict(frames=30, gaps=[{"at": 24_000, "missing": 2_400}], label="failure")]
 LEAD_S = 0.05  # audio from 50 ms before frame 0 to 50 ms after the last
 STEPS = ["--ae-steps", "2", "--wm-steps", "2", "--policy-steps", "2", "--batch", "4"]
 
@@ -134,7 +135,7 @@ def write_dataset(root: Path, episodes=EPISODES, seed: int = 3) -> Path:
             "episode_index": e, "tasks": ["fill the bottle"], "length": 0 if spec.get("empty") else n,
             "data/chunk_index": 0, "data/file_index": e, "dataset_from_index": index0,
             "dataset_to_index": index0 + n, "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
-            "awm/label": "success", "awm/start_monotonic_ns": int(mono[0]), "awm/audio/path": wav_rel,
+            "awm/label": spec.get("label", "success"), "awm/start_monotonic_ns": int(mono[0]), "awm/audio/path": wav_rel,
             "awm/audio/sample_rate": rate, "awm/audio/first_sample_ns": first_ns,
             "awm/audio/frames": int(total - missing), "awm/audio/dropped_samples": missing,
             "awm/audio/gaps": json.dumps(spec["gaps"]), "awm/dropped/frames": 0, "awm/dropped/camera": 0,
@@ -212,6 +213,7 @@ def test_bundle_is_the_contract_and_runs_in_onnxruntime(trained):
     training = json.loads((out / "training.json").read_text())
     assert training["train_config"]["ae_pitch_weight"] == 0.0  # no privileged labels
     assert training["world_size"] == 1 and training["micro_batches"] == 2
+    assert training["policy_episodes"] == [0] and training["stages"]["latents"]["ticks"] == 66
     # One tick through ONNX Runtime: finite chunk of the contract's shape.
     d = m["dims"]
     rng = np.random.default_rng(0)

@@ -73,6 +73,9 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--work", type=Path, help="features and calibration (default: a temporary folder)")
     p.add_argument("--no-tool-position", action="store_true",
                    help="the policy without the recorded tool position (policy_obs without the optional input)")
+    p.add_argument("--policy-labels", default="success,unlabelled",
+                   help="episode labels (awm/label) the policy imitates, comma-separated; the audio "
+                        "models learn from every episode (default: success,unlabelled)")
     p.add_argument("--save-state", type=Path, help="also write the trained modules' state dicts here")
     return p.parse_args(argv)
 
@@ -103,7 +106,8 @@ def main(argv: list[str] | None = None) -> int:
         calib = work / "calib.toml"
         episodes = load_episodes(ds, work, tc.cfg, log)
         torch.manual_seed(tc.seed)
-        result = train(episodes, tc, dd, args.micro_batches, log, tool_position=not args.no_tool_position)
+        result = train(episodes, tc, dd, args.micro_batches, log, tool_position=not args.no_tool_position,
+                       policy_labels=tuple(x.strip() for x in args.policy_labels.split(",") if x.strip()))
         if dd.main:
             rec = result["record"]
             rec["dataset"] = ds.summary()

@@ -105,12 +105,17 @@ def run_stage(name: str, stage: int, objective: nn.Module, steps: int, batch: in
     return _stage_record(steps, batch, time.perf_counter() - t0, curve)
 
 
+POLICY_LABELS = ("success", "unlabelled")
+
+
 def train(episodes: list[EpisodeData], tc: TrainConfig, dd: Dist, micro_batches: int = 1, log=print,
-          tool_position: bool = True) -> dict:
+          tool_position: bool = True, policy_labels: tuple[str, ...] = POLICY_LABELS) -> dict:
     """Autoencoder, world model and the (lookahead) policy; returns the six modules and the record.
     With ``tool_position`` the policy also reads the recorded state's tool position (the
     contract's optional policy_obs input, `water.models.add_tool_position`), standardised around
-    the recordings' median position.
+    the recordings' median position. The autoencoder and the world model learn from every
+    episode (what is heard is real whatever the outcome); the policy imitates only the episodes
+    whose label is in ``policy_labels`` (by default not `failure` or `device_lost`).
     Everything outside the optimiser steps (latent standardisation, tick encoding, world-model
     rollouts) runs on the CPU, identically on every rank."""
     cfg = tc.cfg
@@ -167,9 +172,16 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, dd: Dist, micro_batches:
         record["tool_position"] = {"centre_m": centre, "scale_m": TOOL_POSITION_SCALE_M}
     policy = build_policy(tc.policy_cfg, tc.policy_seeds[0], True, scale, "chunk", tool_centre=centre)
     prng = np.random.default_rng(tc.policy_seeds[0] + 17)
+    policy_eps = [k for k, e in enumerate(episodes) if e.meta.get("label") in policy_labels]
+    if not policy_eps:
+        raise ValueError(f"no episode to train the policy on: none is labelled {' or '.join(policy_labels)} "
+                         f"(labels: {sorted({str(e.meta.get('label')) for e in episodes})})")
+    ticks = np.array([j for j, (k, _) in enumerate(index) if k in set(policy_eps)])
+    record["policy_episodes"] = [int(episodes[k].meta.get("episode_index", k)) for k in policy_eps]
+    log(f"policy on {len(policy_eps)} of {len(episodes)} episodes ({len(ticks)} ticks; labels {', '.join(policy_labels)})")
 
     def p_draw(step):
-        return prng.integers(len(index), size=tc.policy_batch)
+        return ticks[prng.integers(len(ticks), size=tc.policy_batch)]
 
     def p_make(j):
         jt = torch.from_numpy(np.asarray(j))
