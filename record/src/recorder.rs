@@ -76,7 +76,7 @@ pub struct RecorderConfig {
     /// `info.json`'s `robot_type`.
     pub robot_type: String,
     /// A stream with no new sample for more than this many frame periods counts one loss per
-    /// frame; the teleop stream silent or stale that long ends the episode (default 4).
+    /// frame; the teleop stream silent that long ends the episode (default 4).
     pub stale_periods: u32,
     /// How long after a stop a success/failure press still labels the stopped episode (the
     /// episode is committed when it passes, or at the next start, quit or signal).
@@ -130,7 +130,8 @@ pub enum EpisodeEnd {
     Stopped,
     /// The operator's quit.
     Quit,
-    /// The teleop device failed or went stale (label [`Label::DeviceLost`]).
+    /// The teleop device failed, went stale under a held dead-man, or awmd's teleop stream
+    /// went silent (label [`Label::DeviceLost`]).
     DeviceLost,
     /// SIGINT/SIGTERM (committed with the label it had).
     Signal,
@@ -299,6 +300,10 @@ struct Streams {
     /// Label events not yet handled (from the count differences).
     events: [u64; TELEOP_EVENTS],
     last_counts: Option<[u64; TELEOP_EVENTS]>,
+    /// Whether the newest fresh teleop sample had the dead-man held.
+    deadman_held: bool,
+    /// The teleop device went stale while the dead-man was held (cleared by the episode).
+    went_stale: bool,
     /// (width, height) a camera frame must have, once the dataset exists.
     image_size: Option<(u32, u32)>,
     /// (rate, channel) of the audio, once known.
@@ -339,6 +344,8 @@ impl Streams {
             arm: Track::default(),
             events: [0; TELEOP_EVENTS],
             last_counts: None,
+            deadman_held: false,
+            went_stale: false,
             image_size: None,
             audio_format: None,
             refused: 0,
@@ -425,6 +432,13 @@ impl Streams {
                         }
                     }
                     self.last_counts = Some(t.event_counts);
+                    // Stale while the dead-man was held: the device stopped reporting under
+                    // the operator's hand (a puck at rest, dead-man released, going stale is
+                    // normal for spacenavd and not a loss).
+                    if t.stale() && self.deadman_held {
+                        self.went_stale = true;
+                    }
+                    self.deadman_held = !t.stale() && t.deadman();
                     self.teleop.take(t, t.header.sequence, now);
                 }
                 Err(e @ IpcError::Receive { .. }) => return Err(ipc("awm/teleop: receive")(e)),
@@ -714,6 +728,7 @@ impl Recorder {
         self.streams.reset_missed();
         // Audio received before the start belongs to no episode.
         self.streams.audio.clear();
+        self.streams.went_stale = false;
         let mut next = MonotonicClock::now().0 as i64;
         let mut teleop_bad_since: Option<i64> = None;
         let end = loop {
@@ -740,12 +755,13 @@ impl Recorder {
             // A start during an episode is ignored (it is already running).
             while self.streams.take_event(teleop_event::START) {}
             let now = MonotonicClock::now().0 as i64;
-            // The teleop device: failed at once; stale or silent for more than stale_ns.
+            // The teleop device: failed, or stale under a held dead-man, at once; no
+            // TeleopState at all for more than stale_ns (awmd's teleop thread gone).
             let t = &self.streams.teleop;
-            if t.newest.is_some_and(|t| t.failed()) {
+            if t.newest.is_some_and(|t| t.failed()) || self.streams.went_stale {
                 break EpisodeEnd::DeviceLost;
             }
-            let bad = t.stale(now, stale) || t.newest.is_some_and(|t| t.stale());
+            let bad = t.stale(now, stale);
             match (bad, teleop_bad_since) {
                 (true, None) => teleop_bad_since = Some(now),
                 (true, Some(t0)) if now - t0 > stale => break EpisodeEnd::DeviceLost,
