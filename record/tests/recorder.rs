@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 
 use awm_ipc::{Svc, TeleopState, TwistCommand, services};
 use awm_record::{DatasetReader, Label, check, decode_png};
-use awm_tests::{IpcEnv, Proc, bin_if_built, root, skip_or_fail};
+use awm_tests::{IpcEnv, Proc, bin, root, skip_or_fail};
 use iceoryx2::port::subscriber::Subscriber;
 use serde_json::json;
 
@@ -34,16 +34,10 @@ const STOP: i32 = 2;
 const SUCCESS: i32 = 3;
 const FAILURE: i32 = 4;
 
-fn bins(names: &[&str]) -> Option<Vec<PathBuf>> {
-    let found: Vec<_> = names.iter().map(|n| bin_if_built(n)).collect();
-    if found.iter().any(Option::is_none) {
-        skip_or_fail(format!(
-            "{names:?} are not all built next to the test binary (cargo build --bins): awm \
-             record end to end was NOT tested"
-        ));
-        return None;
-    }
-    Some(found.into_iter().flatten().collect())
+/// The workspace's binaries, current (`awm_tests::bin` builds the workspace once if needed, as
+/// `cargo test --workspace` has already done).
+fn bins(names: &[&str]) -> Vec<PathBuf> {
+    names.iter().map(|n| bin(n)).collect()
 }
 
 /// The bundled awmd config (policy mode: `awm record` switches it to teleop), a 160×120 camera,
@@ -454,9 +448,7 @@ fn lerobot_opens(dir: &Path) {
 #[test]
 fn awm_record_writes_labelled_episodes_from_awmd_in_teleop_mode() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let Some(b) = bins(&["awm", "awmd", "awm-arm", "awm-kortex-sim"]) else {
-        return;
-    };
+    let b = bins(&["awm", "awmd", "awm-arm", "awm-kortex-sim"]);
     let env = IpcEnv::new("record");
     let sock = env.dir().join("spnav.sock");
     let listener = UnixListener::bind(&sock).unwrap();
@@ -627,9 +619,7 @@ fn awm_record_writes_labelled_episodes_from_awmd_in_teleop_mode() {
 #[test]
 fn a_killed_recorder_leaves_the_earlier_episodes_intact_and_the_dataset_opens() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let Some(b) = bins(&["awm", "awmd", "awm-arm"]) else {
-        return;
-    };
+    let b = bins(&["awm", "awmd", "awm-arm"]);
     let env = IpcEnv::new("record-kill");
     let sock = env.dir().join("spnav.sock");
     let listener = UnixListener::bind(&sock).unwrap();
