@@ -18,7 +18,9 @@ def parser() -> argparse.ArgumentParser:
         prog="awm view",
         description="A recorded episode (`awm record`), optionally with its replay (`awm replay --record`), "
                     "or a running daemon (--live), on one timeline in Rerun. Saves a .rrd by default; "
-                    "--spawn opens the Rerun viewer.")
+                    "--spawn opens the Rerun viewer.",
+        epilog="`awm view` runs this with the project's .venv python; it also takes --python PATH (or $AWM_PYTHON) "
+               "to choose another interpreter.")
     p.add_argument("dir", nargs="?", help="the dataset folder (`awm record --out DIR`)")
     p.add_argument("--episode", type=int, default=0, help="the episode to show (default 0)")
     p.add_argument("--replay", metavar="REPLAY_DIR",

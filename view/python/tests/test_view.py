@@ -306,3 +306,47 @@ def test_live_logs_audio_camera_and_twist(tmp_path):
         assert "monotonic" in timelines[entity]
     assert rows.get("audio/spectrogram_numpy", 0) >= 1, rows
     assert rows.get("telemetry/lateness_ms", 0) == 0  # nothing published there
+
+
+# --------------------------------------------------------------------------------------------------
+# `awm view` (tasks/src/bin/awm/view.rs)
+# --------------------------------------------------------------------------------------------------
+def _awm_with_view() -> Path:
+    awm = _awm()
+    r = subprocess.run([str(awm), "view", "--help"], capture_output=True, text=True, timeout=60)
+    if "unrecognized subcommand" in r.stderr:
+        pytest.skip(f"{awm} predates `awm view`: run `cargo build -p awm-tasks --bin awm`")
+    return awm
+
+
+def test_awm_view_runs_the_package_with_the_venv(dataset, tmp_path):
+    awm = _awm_with_view()
+    rrd, png = tmp_path / "awm.rrd", tmp_path / "awm.png"
+    env = {k: v for k, v in os.environ.items() if k not in ("AWM_BIN", "AWM_PYTHON", "PYTHONPATH")}
+    r = subprocess.run([str(awm), "view", str(dataset), "--episode", "1", "--save", str(rrd), "--png", str(png),
+                        "--python", sys.executable], capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 0, r.stderr
+    rows, _ = read_rrd(rrd)
+    assert rows["camera"] == FRAMES[1] and rows["audio/spectrogram"] == FRAMES[1]
+    with Image.open(png) as im:
+        assert im.size == (1200, 900)
+    # awm_view's own errors come through with its exit status.
+    r = subprocess.run([str(awm), "view", str(dataset), "--episode", "9", "--save", str(rrd),
+                        "--python", sys.executable], capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode != 0 and "no episode 9" in r.stderr, r.stderr
+
+
+def test_awm_view_names_a_missing_interpreter_or_rerun(tmp_path):
+    awm = _awm_with_view()
+    env = {k: v for k, v in os.environ.items() if k != "AWM_PYTHON"}
+    r = subprocess.run([str(awm), "view", "--live", "--python", str(tmp_path / "nopython")],
+                       capture_output=True, text=True, env=env, timeout=60)
+    assert r.returncode != 0 and "nopython: no Python interpreter" in r.stderr and "scripts/setup-python" in r.stderr, \
+        r.stderr
+    # An interpreter without rerun-sdk: one whose module search finds nothing.
+    fake = tmp_path / "python-without-rerun"
+    fake.write_text("#!/bin/sh\nexit 1\n")
+    fake.chmod(0o755)
+    r = subprocess.run([str(awm), "view", "--live"], capture_output=True, text=True,
+                       env=dict(env, AWM_PYTHON=str(fake)), timeout=60)
+    assert r.returncode != 0 and "rerun-sdk is not installed" in r.stderr and "AWM_PYTHON" in r.stderr, r.stderr
