@@ -127,12 +127,18 @@ impl Rig {
 
     /// Starts `awm record` (stdout into a file, stderr with awmd's log into rec.log).
     fn record(&mut self, awm: &Path, config: &Path, out: &Path) {
+        self.record_with(awm, &["--config".as_ref(), config.as_os_str()], out);
+    }
+
+    /// `awm record ARGS --out OUT --task … --label-grace-s 1`.
+    fn record_with(&mut self, awm: &Path, args: &[&std::ffi::OsStr], out: &Path) {
         let mut cmd = self.env.command(awm);
-        cmd.args(["record", "--config"])
-            .arg(config)
-            .arg("--out")
-            .arg(out)
-            .args(["--task", "fill the bottle", "--label-grace-s", "1"]);
+        cmd.arg("record").args(args).arg("--out").arg(out).args([
+            "--task",
+            "fill the bottle",
+            "--label-grace-s",
+            "1",
+        ]);
         let stdout = Stdio::from(File::create(&self.stdout).unwrap());
         self.rec = Some(self.env.spawn_command(cmd, "rec", stdout));
     }
@@ -654,4 +660,53 @@ fn a_killed_recorder_leaves_the_earlier_episodes_intact_and_the_dataset_opens() 
         "{:?}",
         ds.recovered()
     );
+}
+
+#[test]
+fn awm_record_attach_records_from_a_running_awmd_and_leaves_it_running() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let b = bins(&["awm", "awmd", "awm-arm"]);
+    let env = IpcEnv::new("record-attach");
+    let sock = env.dir().join("spnav.sock");
+    let listener = UnixListener::bind(&sock).unwrap();
+    // awmd as its unit would run it: already in teleop mode.
+    let cfg = awmd_config(&env, &sock);
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let text = text.replacen("period_ms = 50\n", "period_ms = 50\nmode = \"teleop\"\n", 1);
+    std::fs::write(&cfg, text).unwrap();
+    let _arm = env.spawn(&b[2], &["--backend", "mock"], "arm", Stdio::null());
+    let mut awmd = env.spawn(
+        &b[1],
+        &["--config".as_ref(), cfg.as_os_str()],
+        "rec",
+        Stdio::null(),
+    );
+    let out = env.dir().join("dataset");
+    let mut rig = Rig::new(env);
+    rig.record_with(&b[0], &["--attach".as_ref()], &out);
+    rig.accept(&listener);
+    rig.wait_ready();
+    rig.episode(Duration::from_millis(400), Some(FAILURE));
+    rig.wait_out("awm record: episode 0:");
+    rig.press(5);
+    let st = rig.rec.take().unwrap().wait_timeout(TIMEOUT, || {});
+    assert!(
+        st.success(),
+        "{st:?}:\n{}\n{}",
+        rig.out(),
+        rig.env.log("rec")
+    );
+    assert!(rig.out().contains("ended by quit"), "{}", rig.out());
+    let rd = DatasetReader::open(&out).unwrap();
+    assert_eq!(rd.episodes().len(), 1);
+    assert_eq!(rd.episodes()[0].label, Label::Failure);
+    assert!(check(&out).ok());
+    // The recorder never owned awmd: it is still running.
+    assert!(
+        awmd.try_wait().is_none(),
+        "awmd stopped:\n{}",
+        rig.env.log("rec")
+    );
+    let (st, _) = awmd.sigterm_and_wait();
+    assert!(st.success(), "awmd exit {st:?}");
 }
