@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import csv
 import importlib.util
-import json
 import os
 import subprocess
 import sys
@@ -181,7 +180,9 @@ def load_episode(dataset: Path, episode: int, replay: Path | None, awm: Path) ->
     rep = _read_replay(Path(replay)) if replay is not None else None
     import pyarrow.parquet as pq
 
-    t = pq.read_table(ep.data_path, columns=None)
+    # The two columns the training reader does not keep (the images are not read again).
+    extra = [c for c in ("awm.executed_twist", "awm.arm_mode") if c in pq.read_schema(ep.data_path).names]
+    t = pq.read_table(ep.data_path, columns=extra)
     executed = rds._floats(t, ep.data_path, "awm.executed_twist", 6) if "awm.executed_twist" in t.column_names \
         else np.full_like(ep.action, np.nan)
     mode = np.asarray(t.column("awm.arm_mode").to_numpy(), np.int64) if "awm.arm_mode" in t.column_names \

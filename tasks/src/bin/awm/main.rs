@@ -12,6 +12,7 @@
 //!   the real processes in wall-clock time (`eval_rt.rs`).
 //! * `awm replay DIR [--episode N] [--models BUNDLE]`: a recorded episode through the daemon's
 //!   chain in virtual time against the recorded commands (`replay.rs`).
+//! * `awm view DIR | --live`: a recording, its replay or a running daemon in Rerun (`view.rs`).
 
 mod chain;
 mod dataset;
@@ -23,6 +24,7 @@ mod record;
 mod record_cmd;
 mod relabel;
 mod replay;
+mod view;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -97,6 +99,10 @@ enum Command {
     /// streamer in virtual time, deterministically, and report per tick where the models'
     /// commands differ from the recorded ones.
     Replay(replay::ReplayArgs),
+    /// A recorded episode (with its `awm replay --record` predictions) or a running daemon
+    /// (--live) on one timeline in Rerun: saves a .rrd (--spawn opens the viewer), --png renders a
+    /// picture. Runs view/python's awm_view with the project's .venv python; `awm view --help`.
+    View(view::ViewArgs),
     /// Capture from a live ALSA device through the daemon's real-time front end (ring, resampler,
     /// fbank, normaliser) and write every frame to a float32 .npy of shape [frames, 128].
     Capture {
@@ -206,6 +212,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Record(args) => record_cmd::run(args),
         Command::Dataset { what } => dataset::run(what),
         Command::Replay(args) => replay::run(args),
+        Command::View(args) => view::run(args),
         Command::Eval {
             what: EvalCommand::Water(args),
         } => eval::run(args),
