@@ -24,8 +24,8 @@ from PIL import Image  # noqa: E402
 REPO = Path(__file__).resolve().parents[3]
 PYDIR = REPO / "view" / "python"
 AWM_BIN = Path(os.environ.get("AWM_BIN", REPO / "target" / "debug" / "awm"))
-FPS, W, H, RATE = 20, 32, 24, 48_000
-FRAMES = [30, 24]
+FPS, W, H, RATE = 20, 112, 112, 48_000  # 112 x 112: the bundled water models' camera (awm replay)
+FRAMES = [30, 80]
 TASK = "fill the bottle"
 TWIST = ["vx", "vy", "vz", "wx", "wy", "wz"]
 STATE = ["x", "y", "z", "theta_x", "theta_y", "theta_z"] + TWIST
@@ -89,15 +89,18 @@ def make_dataset(root: Path, frames=FRAMES) -> Path:
                      "awm/label": ["success", "failure"][e], "awm/start_monotonic_ns": int(mono[0]),
                      "awm/audio/path": f"audio/chunk-000/file-{e:03d}.wav", "awm/audio/sample_rate": RATE,
                      "awm/audio/first_sample_ns": int(start - 100_000_000), "awm/audio/frames": total,
-                     "awm/audio/dropped_samples": 0, "awm/audio/gaps": "[]"})
+                     "awm/audio/dropped_samples": 0, "awm/audio/gaps": "[]", "awm/dropped/frames": 0,
+                     "awm/dropped/camera": 0, "awm/dropped/arm_state": 0, "awm/dropped/teleop": 0,
+                     "awm/dropped/executed": 0})
         index0 += n
     (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.Table.from_pylist(rows), root / "meta/episodes/chunk-000/file-000.parquet")
+    pq.write_table(pa.Table.from_pylist(rows), root / "meta/episodes/chunk-000/file-000.parquet", compression="none")
     pq.write_table(pa.table({"task_index": pa.array([0], pa.int64()), "__index_level_0__": pa.array([TASK])}),
-                   root / "meta/tasks.parquet")
+                   root / "meta/tasks.parquet", compression="none")
     f = lambda dtype, shape, names=None: {"dtype": dtype, "shape": shape, "names": names}  # noqa: E731
     info = {"codebase_version": "v3.0", "robot_type": "kinova_gen3", "total_episodes": len(frames),
-            "total_frames": index0, "total_tasks": 1, "chunks_size": 1000, "fps": FPS,
+            "total_frames": index0, "total_tasks": 1, "chunks_size": 1000, "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 200, "fps": FPS, "splits": {"train": f"0:{len(frames)}"},
             "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet", "video_path": None,
             "features": {"observation.state": f("float32", [12], STATE), "action": f("float32", [6], TWIST),
                          "observation.images.camera": f("image", [H, W, 3], ["height", "width", "channels"]),
@@ -107,7 +110,8 @@ def make_dataset(root: Path, frames=FRAMES) -> Path:
                          "awm.monotonic_ns": f("int64", [1])},
             "awm": {"version": 1, "image_width": W, "image_height": H,
                     "audio": {"path": "audio/chunk-{chunk_index:03d}/file-{file_index:03d}.wav",
-                              "sample_rate": RATE, "channels": 1, "format": "f32"}}}
+                              "sample_rate": RATE, "channels": 1, "format": "f32"},
+                    "interrupted_episodes": 0, "description": "awm_view test"}}
     (root / "meta" / "info.json").write_text(json.dumps(info))
     return root
 
@@ -157,9 +161,25 @@ def dataset(tmp_path_factory):
     return make_dataset(tmp_path_factory.mktemp("view") / "dataset")
 
 
-def test_recorded_episode_with_replay(dataset, tmp_path):
+def _ort_env() -> dict:
+    env = dict(os.environ)
+    if not env.get("ORT_DYLIB_PATH"):
+        r = subprocess.run([str(REPO / "scripts" / "setup-python"), "--print-ort-dylib"], capture_output=True,
+                           text=True, timeout=600)
+        assert r.returncode == 0, r.stderr
+        env["ORT_DYLIB_PATH"] = r.stdout.strip().splitlines()[-1]
+    return env
+
+
+def test_recorded_episode_with_its_replay(dataset, tmp_path):
+    """Episode 1 through the real `awm replay --record` with the bundled water models, then viewed."""
     awm = _awm()
-    rep = make_replay(tmp_path / "replay")
+    rep = tmp_path / "replay"
+    r = subprocess.run([str(awm), "replay", str(dataset), "--episode", "1", "--record", str(rep),
+                        "--record-every", "4"], capture_output=True, text=True, env=_ort_env(), timeout=300)
+    assert r.returncode == 0, r.stderr
+    ticks = [int(line.split(",")[1]) for line in (rep / "predictions.csv").read_text().splitlines()[1:]]
+    assert len(ticks) >= 5, f"too few model ticks recorded: {ticks}"
     rrd, png = tmp_path / "ep1.rrd", tmp_path / "ep1.png"
     r = run_view(dataset, "--episode", 1, "--replay", rep, "--save", rrd, "--png", png, "--awm", awm)
     out = json.loads(r.stdout.strip().splitlines()[-1])
@@ -169,9 +189,18 @@ def test_recorded_episode_with_replay(dataset, tmp_path):
               "arm/mode"):
         assert rows.get(e) == n, (e, rows)
         assert {"monotonic", "frame"} <= timelines[e], (e, timelines[e])
-    assert rows["world_model/predicted"] == 4 and rows["world_model/heard"] == 4
+    assert rows["world_model/predicted"] == rows["world_model/heard"] == len(ticks)
     assert rows["episode"] == 1
     assert out["rows"]["camera"] == n and out["saved"] == str(rrd)
+    # The predictions sit at their ticks on the frame timeline.
+    from rerun.chunk import RrdReader
+
+    frames = []
+    for chunk in RrdReader(rrd).stream():
+        if chunk.entity_path.lstrip("/") == "world_model/predicted" and not chunk.is_static:
+            b = chunk.to_record_batch()
+            frames += b.column(b.schema.names.index("frame")).to_pylist()
+    assert sorted(frames) == ticks
     with Image.open(png) as im:
         assert im.size == (1200, 900)
         a = np.asarray(im.convert("RGB"))
@@ -321,15 +350,13 @@ def _awm_with_view() -> Path:
 
 def test_awm_view_runs_the_package_with_the_venv(dataset, tmp_path):
     awm = _awm_with_view()
-    rrd, png = tmp_path / "awm.rrd", tmp_path / "awm.png"
+    rrd = tmp_path / "awm.rrd"
     env = {k: v for k, v in os.environ.items() if k not in ("AWM_BIN", "AWM_PYTHON", "PYTHONPATH")}
-    r = subprocess.run([str(awm), "view", str(dataset), "--episode", "1", "--save", str(rrd), "--png", str(png),
-                        "--python", sys.executable], capture_output=True, text=True, env=env, timeout=120)
+    r = subprocess.run([str(awm), "view", str(dataset), "--save", str(rrd), "--python", sys.executable],
+                       capture_output=True, text=True, env=env, timeout=120)
     assert r.returncode == 0, r.stderr
     rows, _ = read_rrd(rrd)
-    assert rows["camera"] == FRAMES[1] and rows["audio/spectrogram"] == FRAMES[1]
-    with Image.open(png) as im:
-        assert im.size == (1200, 900)
+    assert rows["camera"] == FRAMES[0] and rows["audio/spectrogram"] == FRAMES[0]
     # awm_view's own errors come through with its exit status.
     r = subprocess.run([str(awm), "view", str(dataset), "--episode", "9", "--save", str(rrd),
                         "--python", sys.executable], capture_output=True, text=True, env=env, timeout=120)
