@@ -157,6 +157,7 @@ impl Puck {
 /// One status line of `awm-water-scene --status-every-ms`.
 #[derive(Debug, Clone, Copy)]
 struct SceneStatus {
+    /// Seconds: the line's scene time (0.1 s resolution), replaced by its arrival time.
     t: f64,
     level: f64,
     pressed: bool,
@@ -434,10 +435,14 @@ impl Setup {
         let mut releases = 0u32;
         let mut presses_seen = 0u32;
         let mut last: Option<SceneStatus> = None;
+        let t_scene = Instant::now();
         let scene_exit = loop {
             puck.pump()?;
             while let Ok(line) = rx.try_recv() {
-                if let Some(s) = parse_status(&line) {
+                if let Some(mut s) = parse_status(&line) {
+                    // The line prints the scene time to 0.1 s only: the rate uses the time the
+                    // line arrived (every 20 ms, through a pipe).
+                    s.t = t_scene.elapsed().as_secs_f64();
                     last = Some(s);
                     history.push((s.t, s.level));
                 }
