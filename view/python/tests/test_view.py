@@ -201,6 +201,12 @@ def test_recorded_episode_with_its_replay(dataset, tmp_path):
             b = chunk.to_record_batch()
             frames += b.column(b.schema.names.index("frame")).to_pylist()
     assert sorted(frames) == ticks
+    # The viewer's own loader accepts the file (`rerun rrd verify`, the CLI in the wheel).
+    cli = Path(sys.executable).with_name("rerun")
+    if not cli.exists():
+        pytest.skip(f"{cli}: rerun-sdk's CLI missing")
+    v = subprocess.run([str(cli), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=60)
+    assert v.returncode == 0 and "verified without error" in v.stdout + v.stderr, v.stdout + v.stderr
     with Image.open(png) as im:
         assert im.size == (1200, 900)
         a = np.asarray(im.convert("RGB"))
