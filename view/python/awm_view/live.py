@@ -201,6 +201,7 @@ def main_live(args, rec) -> dict:
         while deadline is None or time.monotonic() < deadline:
             if live.poll() == 0:
                 time.sleep(0.002)
+        live.poll()  # what is queued at the deadline is shown too (a viewer starved of CPU)
     except KeyboardInterrupt:
         pass
     out = dict(live.counts)

@@ -282,14 +282,14 @@ def test_live_logs_audio_camera_and_twist(tmp_path):
     ready = tmp_path / "ready"
     rrd = tmp_path / "live.rrd"
     env = dict(os.environ, PYTHONPATH=str(PYDIR))
-    proc = subprocess.Popen([sys.executable, "-m", "awm_view", "--live", "--seconds", "2.5", "--root", root,
+    proc = subprocess.Popen([sys.executable, "-m", "awm_view", "--live", "--seconds", "3", "--root", root,
                              "--namespace", ns, "--save", str(rrd), "--ready-file", str(ready)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + 120  # generous: CI runs this suite at nice 19 beside cargo test
         while not ready.exists():
             assert proc.poll() is None, proc.communicate()
-            assert time.monotonic() < deadline, "the viewer did not subscribe in 30 s"
+            assert time.monotonic() < deadline, "the viewer did not subscribe in 120 s"
             time.sleep(0.02)
         sent = {"twist": 0, "audio": 0, "camera": 0}
         seq = 0
@@ -324,7 +324,7 @@ def test_live_logs_audio_camera_and_twist(tmp_path):
             s.assume_init().send()
             sent["camera"] += 1
             time.sleep(0.05)
-        out, err = proc.communicate(timeout=30)
+        out, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
