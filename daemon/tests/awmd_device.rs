@@ -20,8 +20,7 @@ use std::time::{Duration, Instant};
 
 use awm_audio::FbankConfig;
 use awm_audio::frontend::Frontend;
-use awm_audio::source::Signal;
-use awm_audio::wav::{read_wav, write_wav_int};
+use awm_audio::wav::read_wav;
 use awm_daemon::config::{DaemonConfig, EMBEDDED_DEFAULT};
 use awm_daemon::ipc_sensors::FeatureDigest;
 use awm_daemon::tick::normaliser;
@@ -108,28 +107,9 @@ fn still(c: &TwistCommand) -> bool {
 #[test]
 fn awmd_captures_an_alsa_device_exactly_and_survives_it_going_away() {
     let env = IpcEnv::new("awmd-device");
-    // 30 s of a chirp plus seeded noise, 16-bit mono (below half scale: the fake microphone's
-    // float round trip gives back exactly these integers).
-    let n = RATE as usize * 30;
-    let chirp = Signal::Chirp {
-        f0: 150.0,
-        f1: 6000.0,
-        seconds: 30.0,
-        amplitude: 0.4,
-    }
-    .render(RATE, n);
-    let noise = Signal::Noise {
-        seed: 5,
-        amplitude: 0.05,
-    }
-    .render(RATE, n);
-    let pcm: Vec<i32> = chirp
-        .iter()
-        .zip(&noise)
-        .map(|(a, b)| ((a + b) * 32767.0) as i32)
-        .collect();
+    // 30 s of a chirp plus seeded noise, 16-bit mono (exact through the fake microphone).
     let wav = env.dir().join("mic.wav");
-    write_wav_int(&wav, &pcm, RATE, 1, 16).unwrap();
+    awm_tests::chirp_wav(&wav, RATE, 30.0, 150.0, 6000.0, 5);
 
     let text = EMBEDDED_DEFAULT.replace(
         "wav = \"audio/tests/golden/chirp_200_4000_2s.f32.wav\"",

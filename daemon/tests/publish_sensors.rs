@@ -347,31 +347,11 @@ fn start_mic(env: &IpcEnv, wav: &std::path::Path) -> Proc {
 
 #[test]
 fn awmd_publishes_what_an_alsa_microphone_delivers_exactly() {
-    use awm_audio::source::Signal;
     let env = IpcEnv::new("pub-device");
-    // 20 s of a chirp plus seeded noise, 16-bit (below half scale: the fake microphone's float
-    // round trip gives back exactly these integers).
+    // 20 s of a chirp plus seeded noise, 16-bit (exact through the fake microphone).
     let rate = 44_100;
-    let n = rate as usize * 20;
-    let chirp = Signal::Chirp {
-        f0: 200.0,
-        f1: 5000.0,
-        seconds: 20.0,
-        amplitude: 0.4,
-    }
-    .render(rate, n);
-    let noise = Signal::Noise {
-        seed: 11,
-        amplitude: 0.05,
-    }
-    .render(rate, n);
-    let pcm: Vec<i32> = chirp
-        .iter()
-        .zip(&noise)
-        .map(|(a, b)| ((a + b) * 32767.0) as i32)
-        .collect();
     let wav = env.dir().join("mic.wav");
-    awm_audio::wav::write_wav_int(&wav, &pcm, rate, 1, 16).unwrap();
+    awm_tests::chirp_wav(&wav, rate, 20.0, 200.0, 5000.0, 11);
     let samples = awm_audio::wav::read_wav(&wav, 0).unwrap().samples;
 
     let text = config(|t| {

@@ -165,6 +165,35 @@ pub fn skip_or_fail(reason: impl std::fmt::Display) {
 }
 
 /// A fresh, empty temporary folder for one test.
+/// A test microphone signal: a linear chirp `f0 → f1` Hz (amplitude 0.4) plus seeded noise
+/// (amplitude 0.05), `seconds` long at `rate`, as 16-bit mono written to `path`. Returns the
+/// samples as written. Below half scale, so a fake microphone's float round trip gives back
+/// exactly these integers.
+pub fn chirp_wav(path: &Path, rate: u32, seconds: f64, f0: f64, f1: f64, seed: u64) -> Vec<i32> {
+    use awm_audio::source::Signal;
+    let n = (f64::from(rate) * seconds).round() as usize;
+    let chirp = Signal::Chirp {
+        f0,
+        f1,
+        seconds,
+        amplitude: 0.4,
+    }
+    .render(rate, n);
+    let noise = Signal::Noise {
+        seed,
+        amplitude: 0.05,
+    }
+    .render(rate, n);
+    let pcm: Vec<i32> = chirp
+        .iter()
+        .zip(&noise)
+        .map(|(a, b)| ((a + b) * 32767.0) as i32)
+        .collect();
+    awm_audio::wav::write_wav_int(path, &pcm, rate, 1, 16)
+        .unwrap_or_else(|e| panic!("writing {}: {e}", path.display()));
+    pcm
+}
+
 pub fn tmpdir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("awm-e2e-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);

@@ -7,8 +7,6 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use awm_audio::npy::read_npy;
-use awm_audio::source::Signal;
-use awm_audio::wav::write_wav_int;
 use awm_tests::{bin, root, tmpdir};
 
 struct KillOnDrop(Child);
@@ -23,26 +21,8 @@ impl Drop for KillOnDrop {
 fn run_live_capture(rate: u32, period: u32, name: &str) {
     let dir = tmpdir(name);
     // 3 s of a chirp plus seeded noise, 16-bit mono.
-    let n = rate as usize * 3;
-    let chirp = Signal::Chirp {
-        f0: 150.0,
-        f1: 6000.0,
-        seconds: 3.0,
-        amplitude: 0.4,
-    }
-    .render(rate, n);
-    let noise = Signal::Noise {
-        seed: 11,
-        amplitude: 0.05,
-    }
-    .render(rate, n);
-    let pcm: Vec<i32> = chirp
-        .iter()
-        .zip(&noise)
-        .map(|(a, b)| ((a + b) * 32767.0) as i32)
-        .collect();
     let wav = dir.join("signal.wav");
-    write_wav_int(&wav, &pcm, rate, 1, 16).unwrap();
+    awm_tests::chirp_wav(&wav, rate, 3.0, 150.0, 6000.0, 11);
 
     let mic = Command::new(root().join("scripts/alsa-fifo-mic"))
         .arg(&dir)
