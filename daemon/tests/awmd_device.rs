@@ -15,7 +15,7 @@
 //!
 //! No timing is asserted: every wait is a generous timeout.
 
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 use awm_audio::FbankConfig;
@@ -25,41 +25,11 @@ use awm_daemon::config::{DaemonConfig, EMBEDDED_DEFAULT};
 use awm_daemon::ipc_sensors::FeatureDigest;
 use awm_daemon::tick::normaliser;
 use awm_ipc::{TwistCommand, services};
-use awm_tests::{IpcEnv, Proc, root};
+use awm_tests::{IpcEnv, Proc};
 
 const AWMD: &str = env!("CARGO_BIN_EXE_awmd");
 const TIMEOUT: Duration = Duration::from_secs(90);
 const RATE: u32 = 44_100;
-
-/// Starts the fake microphone in `dir` playing `wav`; waits for its asoundrc.
-fn start_mic(env: &IpcEnv, wav: &std::path::Path) -> Proc {
-    let mut cmd = Command::new(root().join("scripts/alsa-fifo-mic"));
-    cmd.arg(env.dir())
-        .args([
-            "--name",
-            "mic",
-            "--rate",
-            &RATE.to_string(),
-            "--channels",
-            "1",
-        ])
-        .args(["--format", "S16_LE", "--period", "441"])
-        .arg("--wav")
-        .arg(wav);
-    let p = env.spawn_command(cmd, "mic", Stdio::null());
-    let asoundrc = env.dir().join(".asoundrc");
-    let t0 = Instant::now();
-    while !asoundrc.exists() {
-        assert!(
-            t0.elapsed() < TIMEOUT,
-            "the fake microphone did not write {}:\n{}",
-            asoundrc.display(),
-            env.log("mic")
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    p
-}
 
 /// `key=value` of the newest status line of the log.
 fn newest_status(log: &str) -> Option<&str> {
@@ -120,7 +90,7 @@ fn awmd_captures_an_alsa_device_exactly_and_survives_it_going_away() {
     let config = env.write_config("awmd.toml", &text);
     let cfg = DaemonConfig::load(&config).unwrap();
 
-    let mut mic = start_mic(&env, &wav);
+    let mut mic = env.start_fifo_mic(&wav);
     let node = env.node("test-watcher");
     let twist = services::subscriber(&services::twist_cmd(&node).unwrap()).unwrap();
     let mut cmd = env.command(AWMD);
@@ -203,7 +173,7 @@ fn awmd_captures_an_alsa_device_exactly_and_survives_it_going_away() {
 
     // 3. It comes back: reopened, the models run again.
     drop(mic);
-    let _mic = start_mic(&env, &wav);
+    let _mic = env.start_fifo_mic(&wav);
     let line = wait_status(&env, &mut d, "model ticks after the reopen", |l| {
         num(l, "device_opens") >= 2 && num(l, "ok") > ok_gone + 5
     });

@@ -16,7 +16,7 @@
 //!
 //! No timing is asserted: every wait is a generous timeout.
 
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 use awm_core::{MonotonicClock, Timestamp};
@@ -321,30 +321,6 @@ fn an_ipc_audio_source_is_not_republished_but_the_own_camera_is() {
     stop(&env, &mut d);
 }
 
-/// Starts the fake microphone in the env's dir playing `wav` (44.1 kHz mono S16, 441-frame
-/// periods); waits for its asoundrc.
-fn start_mic(env: &IpcEnv, wav: &std::path::Path) -> Proc {
-    let mut cmd = Command::new(root().join("scripts/alsa-fifo-mic"));
-    cmd.arg(env.dir())
-        .args(["--name", "mic", "--rate", "44100", "--channels", "1"])
-        .args(["--format", "S16_LE", "--period", "441"])
-        .arg("--wav")
-        .arg(wav);
-    let p = env.spawn_command(cmd, "mic", Stdio::null());
-    let asoundrc = env.dir().join(".asoundrc");
-    let t0 = Instant::now();
-    while !asoundrc.exists() {
-        assert!(
-            t0.elapsed() < TIMEOUT,
-            "the fake microphone did not write {}:\n{}",
-            asoundrc.display(),
-            env.log("mic")
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    p
-}
-
 #[test]
 fn awmd_publishes_what_an_alsa_microphone_delivers_exactly() {
     let env = IpcEnv::new("pub-device");
@@ -363,7 +339,7 @@ fn awmd_publishes_what_an_alsa_microphone_delivers_exactly() {
     });
     assert!(text.contains("device = \"mic\""));
     let config = env.write_config("awmd.toml", &text);
-    let _mic = start_mic(&env, &wav);
+    let _mic = env.start_fifo_mic(&wav);
     let node = env.node("pub-test");
     let mut subs = Subs::new(&node);
     let mut cmd = env.command(AWMD);

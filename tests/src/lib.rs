@@ -392,6 +392,32 @@ impl IpcEnv {
 
     /// Spawns `cmd` (from [`command`](Self::command), with further arguments or variables: a
     /// `NOTIFY_SOCKET`, say) with stderr into `name`.log (appended) and the given stdout.
+    /// Starts `scripts/alsa-fifo-mic` in this folder: an ALSA capture device `mic` (44.1 kHz,
+    /// mono, S16_LE, 441-frame periods) fed with `wav` in real time, for an awmd with
+    /// `[audio] source = "device"`, `device = "mic"`. Waits (up to 90 s) for the `.asoundrc` the
+    /// script writes; its log is `log("mic")`.
+    pub fn start_fifo_mic(&self, wav: &Path) -> Proc {
+        let mut cmd = Command::new(root().join("scripts/alsa-fifo-mic"));
+        cmd.arg(self.dir())
+            .args(["--name", "mic", "--rate", "44100", "--channels", "1"])
+            .args(["--format", "S16_LE", "--period", "441"])
+            .arg("--wav")
+            .arg(wav);
+        let p = self.spawn_command(cmd, "mic", Stdio::null());
+        let asoundrc = self.dir().join(".asoundrc");
+        let t0 = Instant::now();
+        while !asoundrc.exists() {
+            assert!(
+                t0.elapsed() < Duration::from_secs(90),
+                "the fake microphone did not write {}:\n{}",
+                asoundrc.display(),
+                self.log("mic")
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        p
+    }
+
     pub fn spawn_command(&self, mut cmd: Command, name: &str, stdout: Stdio) -> Proc {
         let log = std::fs::OpenOptions::new()
             .create(true)
