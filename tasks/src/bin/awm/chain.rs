@@ -327,6 +327,18 @@ pub(crate) fn fmt_command(c: Option<&TwistCommand>) -> String {
     })
 }
 
+/// The folder of the workspace binaries awm starts: `explicit` (`--bin-dir`), else awm's own.
+pub(crate) fn bin_dir(explicit: Option<&PathBuf>) -> Result<PathBuf> {
+    Ok(match explicit {
+        Some(d) => d.clone(),
+        None => std::env::current_exe()
+            .context("locating the awm executable")?
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default(),
+    })
+}
+
 pub(crate) fn sibling(bin_dir: &Path, name: &str) -> Result<PathBuf> {
     let p = bin_dir.join(name);
     if !p.is_file() {
@@ -375,14 +387,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         return crate::eval_rt::demo(args.bottles, args.seed);
     }
     let interrupted = &awm_rt::signals::install(awm_rt::signals::Reload::No)?.terminate;
-    let bin_dir = match &args.bin_dir {
-        Some(d) => d.clone(),
-        None => std::env::current_exe()
-            .context("locating the awm executable")?
-            .parent()
-            .map(Path::to_path_buf)
-            .unwrap_or_default(),
-    };
+    let bin_dir = bin_dir(args.bin_dir.as_ref())?;
     let awmd_exe = sibling(&bin_dir, "awmd")?;
     let arm_exe = sibling(&bin_dir, "awm-arm")?;
 

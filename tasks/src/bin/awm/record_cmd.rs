@@ -16,7 +16,7 @@ use awm_daemon::config::{ControlMode, DaemonConfig, DaemonToml, base_of};
 use awm_ipc::IpcSettings;
 use awm_record::{Recorder, RecorderConfig};
 
-use crate::chain::{Proc, sibling};
+use crate::chain::{Proc, bin_dir, sibling};
 
 /// Options of `awm record`.
 #[derive(clap::Args, Debug)]
@@ -95,14 +95,7 @@ pub fn run(args: RecordArgs) -> Result<()> {
         (None, false) => bail!("--config AWMD.toml is required (or --attach to a running awmd)"),
         (None, true) => None,
         (Some(c), false) => {
-            let bin_dir = match &args.bin_dir {
-                Some(d) => d.clone(),
-                None => std::env::current_exe()
-                    .context("locating the awm executable")?
-                    .parent()
-                    .map(Path::to_path_buf)
-                    .unwrap_or_default(),
-            };
+            let bin_dir = bin_dir(args.bin_dir.as_ref())?;
             let awmd = sibling(&bin_dir, "awmd")?;
             let out_abs = std::path::absolute(&args.out)
                 .with_context(|| format!("--out {}", args.out.display()))?;
