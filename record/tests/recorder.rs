@@ -7,6 +7,7 @@
 //! `awm/twist_cmd` itself), the WAV, the synthetic pattern, `check` and LeRobot's reader.
 //! Every wait is a generous timeout, never a pass criterion; no timing is asserted.
 
+use awm_teleop::spacenav::SpnavEvent;
 use std::collections::HashSet;
 use std::fs::File;
 use std::io::{BufRead as _, Write as _};
@@ -60,20 +61,15 @@ fn awmd_config(env: &IpcEnv, socket: &Path) -> PathBuf {
     env.write_config("awmd.toml", &format!("{text}\n{teleop}"))
 }
 
+/// spacenavd's protocol-0 event (awm-teleop's own encoder): kind 0 motion (100 ms period),
+/// 1 press, 2 release of button `a`.
 fn encode(kind: i32, a: i32, motion: [i32; 6]) -> [u8; 32] {
-    let mut d = [0i32; 8];
-    d[0] = kind;
-    if kind == 0 {
-        d[1..7].copy_from_slice(&motion);
-        d[7] = 100;
-    } else {
-        d[1] = a;
+    match kind {
+        0 => SpnavEvent::Motion(motion, 100),
+        1 => SpnavEvent::Press(a),
+        _ => SpnavEvent::Release(a),
     }
-    let mut out = [0u8; 32];
-    for (i, v) in d.iter().enumerate() {
-        out[i * 4..i * 4 + 4].copy_from_slice(&v.to_ne_bytes());
-    }
-    out
+    .encode()
 }
 
 /// The test's side: the stand-in spacenavd's connection, the processes, and what awmd published.

@@ -29,6 +29,7 @@
 //!
 //! Prints one JSON line per episode on stdout and a summary object at the end (`--summary`).
 
+use awm_teleop::spacenav::SpnavEvent;
 use std::io::{BufRead, BufReader, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
@@ -92,20 +93,15 @@ const FULL: i32 = 350;
 const REPEAT: Duration = Duration::from_millis(50);
 const START_TIMEOUT: Duration = Duration::from_secs(60);
 
+/// spacenavd's protocol-0 event (awm-teleop's own encoder): kind 0 the puck's z deflection
+/// (repeat period in ms), 1 press, 2 release of button `a`.
 fn encode(kind: i32, a: i32, z: i32) -> [u8; 32] {
-    let mut d = [0i32; 8];
-    d[0] = kind;
-    if kind == 0 {
-        d[3] = z;
-        d[7] = REPEAT.as_millis() as i32;
-    } else {
-        d[1] = a;
+    match kind {
+        0 => SpnavEvent::Motion([0, 0, z, 0, 0, 0], REPEAT.as_millis() as i32),
+        1 => SpnavEvent::Press(a),
+        _ => SpnavEvent::Release(a),
     }
-    let mut out = [0u8; 32];
-    for (i, v) in d.iter().enumerate() {
-        out[i * 4..i * 4 + 4].copy_from_slice(&v.to_ne_bytes());
-    }
-    out
+    .encode()
 }
 
 /// The stand-in SpaceMouse: the connection awmd opened, and the puck's z deflection.
