@@ -90,6 +90,14 @@ pub struct DemoConfig {
     pub late_release: LateRelease,
     /// Early-release perturbation of some other episodes (off by default).
     pub early_release: EarlyRelease,
+    /// The delay between a decision and its effect on the tool in the scene the demonstrations
+    /// are for (the arm's twist response and the inference latency; `awm eval water --scene
+    /// hard` adds 102.5 ms), s, in `[0, 1]`. Every episode's executed release then comes this
+    /// much (rounded to control periods) after the expert's decision, as the arm would let go,
+    /// while the recorded chunks are the decision itself ("retract now"). Give the expert the
+    /// same [`ExpertConfig::actuation_delay_s`] so it decides that much ahead. 0 (default):
+    /// the release acts at once, the demonstrations as before.
+    pub execution_delay_s: f64,
 }
 
 /// A demonstration perturbation (DART-style): in a fraction of the episodes the executed
@@ -252,6 +260,7 @@ impl Default for DemoConfig {
             tail_s: 0.25,
             late_release: LateRelease::OFF,
             early_release: EarlyRelease::OFF,
+            execution_delay_s: 0.0,
         }
     }
 }
@@ -295,6 +304,16 @@ pub struct EpisodeData {
     pub state: Vec<f32>,
 }
 
+fn validate_execution_delay(d: f64) -> Result<(), WaterError> {
+    if !(d.is_finite() && (0.0..=1.0).contains(&d)) {
+        return Err(crate::error::param(
+            "execution_delay_s",
+            format!("{d} s must be in [0, 1]"),
+        ));
+    }
+    Ok(())
+}
+
 /// Runs the expert over the episode of `seed` and records it.
 ///
 /// Tick `i` is at `t_i = i · 50 ms`: the state row, the frame and the chunk are taken at `t_i`
@@ -314,8 +333,12 @@ pub fn record_episode(cfg: &DemoConfig, seed: u64) -> Result<EpisodeData, WaterE
     }
     cfg.late_release.validate()?;
     cfg.early_release.validate(&cfg.late_release, &cfg.scene)?;
+    validate_execution_delay(cfg.execution_delay_s)?;
     let late = cfg.late_release.delay_for(seed);
-    let mut late_pending = late;
+    // The executed release lags the decision by the scene's delay plus the perturbation's.
+    let hold_on = late.unwrap_or(0.0) + cfg.execution_delay_s;
+    let mut late_pending = (hold_on > 0.0).then_some(hold_on);
+    let label_decision = late_pending.is_some();
     let early = cfg.early_release.level_for(seed, &cfg.late_release);
     let mut early_pending = early;
     // Between the early release and the expert taking over again at the stand-off point.
@@ -365,7 +388,7 @@ pub fn record_episode(cfg: &DemoConfig, seed: u64) -> Result<EpisodeData, WaterE
                     .chunk(scene.physics(), ActionFrame::Tool),
                 EarlyLabels::Executed => plan,
             }
-        } else if late.is_some() {
+        } else if label_decision {
             expert.deciding().chunk(scene.physics(), ActionFrame::Tool)
         } else {
             plan
@@ -605,6 +628,7 @@ pub fn write_dataset(
     cfg.expert.validate()?;
     cfg.late_release.validate()?;
     cfg.early_release.validate(&cfg.late_release, &cfg.scene)?;
+    validate_execution_delay(cfg.execution_delay_s)?;
     std::fs::create_dir_all(out).map_err(|e| io_err(out, e))?;
     let mut list = Vec::with_capacity(episodes);
     for i in 0..episodes {
@@ -681,6 +705,7 @@ pub fn write_index(
             },
         },
         "early_released": list.iter().filter(|e| e.early_release_level.is_some()).count(),
+        "execution_delay_s": cfg.execution_delay_s,
     });
     if !source.is_null() {
         meta["source"] = source;

@@ -423,3 +423,139 @@ fn an_early_release_lets_go_below_the_band_then_the_expert_tops_up() {
         assert!(err.contains("early_release"), "{err}");
     }
 }
+
+/// Demonstrations for a scene with a decision-to-tool delay (`DemoConfig::execution_delay_s`,
+/// `--expert-delay-ms`): the expert decides that much ahead, the executed release lags its
+/// decision by it, and the recorded chunks are the decision. The water then stops where the
+/// expert aims, as it would through the delayed arm; the undelayed expert aiming alike stops
+/// about as high, and the delay-aware decision comes earlier.
+#[test]
+fn an_execution_delay_labels_the_decision_and_releases_that_much_later() {
+    use awm_water::physics::EventKind;
+    use awm_water::{ExpertConfig, ReleaseRule, scene_preset};
+    let scene = scene_preset("hard").unwrap().config;
+    let aim = ExpertConfig {
+        release: ReleaseRule::Anticipate { target_level: 0.94 },
+        ..ExpertConfig::default()
+    };
+    let plain = DemoConfig {
+        scene: scene.clone(),
+        expert: aim,
+        image_size: 16,
+        ..DemoConfig::default()
+    };
+    let delay = 0.1;
+    let delayed = DemoConfig {
+        expert: ExpertConfig {
+            actuation_delay_s: delay,
+            ..aim
+        },
+        execution_delay_s: delay,
+        ..plain.clone()
+    };
+    let mut label_leads = 0;
+    for seed in [3u64, 11, 12] {
+        let p = record_episode(&plain, seed).unwrap();
+        let d = record_episode(&delayed, seed).unwrap();
+        assert!(p.outcome.success() && d.outcome.success(), "seed {seed}");
+        for o in [&p.outcome, &d.outcome] {
+            assert!(
+                (o.final_level - 0.94).abs() < 0.02,
+                "seed {seed}: stops at {}",
+                o.final_level
+            );
+        }
+        // The delay-aware expert decides ~0.1 s (2 ticks) ahead: its label retracts (-z) that
+        // much before the plain expert's (1 to 3 ticks: the release's rounding to 25 ms periods).
+        let first_retract = |e: &awm_water::dataset::EpisodeData| {
+            (0..e.ticks)
+                .find(|&i| e.actions[i * 96 + 2] < -1e-3)
+                .unwrap()
+        };
+        let (lp, ld) = (first_retract(&p), first_retract(&d));
+        assert!(
+            (1..=3).contains(&(lp - ld)),
+            "seed {seed}: labels retract at tick {lp} plain, {ld} delayed"
+        );
+        label_leads += lp - ld;
+        // ... and its executed release lags that decision by the delay, so the button comes out
+        // when the plain expert's does (within two control periods); the same expert without
+        // the execution delay lets go ~0.1 s earlier.
+        let early = record_episode(
+            &DemoConfig {
+                execution_delay_s: 0.0,
+                ..delayed.clone()
+            },
+            seed,
+        )
+        .unwrap();
+        let (rp, rd, re) = (
+            first_event(&p, EventKind::Release),
+            first_event(&d, EventKind::Release),
+            first_event(&early, EventKind::Release),
+        );
+        assert!(
+            (rd - rp).abs() <= 0.051,
+            "seed {seed}: release {rp:.3} plain, {rd:.3} delayed"
+        );
+        assert!(
+            rd - re >= 0.075,
+            "seed {seed}: release {re:.3} without the execution delay"
+        );
+    }
+    assert!(
+        label_leads >= 3,
+        "{label_leads} ticks label the early decision"
+    );
+    let bad = DemoConfig {
+        execution_delay_s: 1.5,
+        ..plain
+    };
+    let e = record_episode(&bad, 1).unwrap_err().to_string();
+    assert!(e.contains("execution_delay_s"), "{e}");
+}
+
+#[test]
+fn the_binary_records_a_scene_preset_with_the_delay() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("hard");
+    let run = |extra: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_awm-water-demos"))
+            .args([
+                "--episodes",
+                "1",
+                "--seed",
+                "5",
+                "--image-size",
+                "16",
+                "--out",
+            ])
+            .arg(&out)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let o = run(&["--scene", "hard", "--expert-delay-ms", "102.5"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let index = json(&out.join("dataset.json"));
+    assert_eq!(index["scene_config"]["success_rule"], "one-press");
+    assert!((index["execution_delay_s"].as_f64().unwrap() - 0.1025).abs() < 1e-12);
+    assert!((index["expert"]["actuation_delay_s"].as_f64().unwrap() - 0.1025).abs() < 1e-12);
+    // One press: the expert aims at the centre of [0.90, 0.98].
+    assert_eq!(
+        index["expert"]["release"]["anticipate"]["target_level"],
+        0.94
+    );
+    for (args, what) in [
+        (&["--scene", "nope", "--force"][..], "unknown scene `nope`"),
+        (
+            &["--expert-delay-ms=-1", "--force"][..],
+            "--expert-delay-ms -1",
+        ),
+    ] {
+        let o = run(args);
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(what), "{args:?}: {err}");
+    }
+}

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use awm_water::dataset::{self, DemoConfig, EarlyLabels, EarlyRelease, LateRelease, status_name};
+use awm_water::{ExpertConfig, ReleaseRule, SuccessRule, scene_preset};
 
 fn parse_range(s: &str) -> Result<(f64, f64), String> {
     let (a, b) = s
@@ -54,6 +55,20 @@ struct Args {
     /// they happen) or "resumed" (the resumed expert's decision: push back in).
     #[arg(long, default_value = "executed", value_parser = ["executed", "resumed"])]
     early_release_labels: String,
+    /// The scene preset (`default`, `shapes`, `flow`, `hard`: `awm eval water --list-scenes`).
+    #[arg(long, default_value = "default")]
+    scene: String,
+    /// The delay between a decision and the tool's response in the scene the demonstrations are
+    /// for, ms (`awm eval water --scene hard --expert` uses 102.5: the assumed arm lag's dead
+    /// time and time constant plus the measured mean inference latency). The expert decides
+    /// that much ahead and the executed release lags its decision by it; the chunks recorded
+    /// are the decision. Default 0.
+    #[arg(long, default_value_t = 0.0)]
+    expert_delay_ms: f64,
+    /// The level the expert aims the water to stop at (default: the centre of the success
+    /// window on a one-press scene, as `awm eval water --expert`; else the expert's 0.95).
+    #[arg(long)]
+    expert_target: Option<f64>,
     /// Overwrite an existing dataset in --out.
     #[arg(long)]
     force: bool,
@@ -70,7 +85,33 @@ fn main() -> anyhow::Result<()> {
             args.out.display()
         );
     }
+    if !(args.expert_delay_ms.is_finite() && (0.0..=1000.0).contains(&args.expert_delay_ms)) {
+        bail!(
+            "--expert-delay-ms {}: must be in [0, 1000] ms",
+            args.expert_delay_ms
+        );
+    }
+    let scene = scene_preset(&args.scene)
+        .with_context(|| format!("--scene {}", args.scene))?
+        .config;
+    let mut expert = ExpertConfig {
+        actuation_delay_s: args.expert_delay_ms * 1e-3,
+        ..ExpertConfig::default()
+    };
+    if let Some(l) = args.expert_target {
+        expert.release = ReleaseRule::Anticipate { target_level: l };
+    } else if scene.success_rule == SuccessRule::OnePress {
+        expert.release = ReleaseRule::Anticipate {
+            target_level: 0.5 * (scene.success_level.min + scene.success_level.max),
+        };
+    }
+    expert
+        .validate()
+        .context("--expert-delay-ms / --expert-target")?;
     let cfg = DemoConfig {
+        scene,
+        expert,
+        execution_delay_s: args.expert_delay_ms * 1e-3,
         image_size: args.image_size,
         tail_s: args.tail_s,
         late_release: LateRelease {
@@ -88,7 +129,6 @@ fn main() -> anyhow::Result<()> {
                 EarlyLabels::Executed
             },
         },
-        ..DemoConfig::default()
     };
     let list = dataset::write_dataset(&args.out, &cfg, args.episodes, args.seed, |e| {
         let o = &e.outcome;

@@ -54,6 +54,7 @@ pub fn demo_config(scene: &SceneConfig, image_size: usize) -> DemoConfig {
         tail_s: 0.0,
         late_release: LateRelease::OFF,
         early_release: EarlyRelease::OFF,
+        execution_delay_s: 0.0,
     }
 }
 
