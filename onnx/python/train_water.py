@@ -44,6 +44,12 @@ LATE_RELEASE_S = (0.1, 0.8)
 EARLY_RELEASE_LEVEL = (0.7, 0.88)
 # ... and the policies train on 100 further episodes (cross-fitting, water.train).
 POLICY_EPISODES = 100
+# awm-water's scene presets (`awm eval water --list-scenes`).
+SCENES = ("default", "shapes", "flow", "hard")
+# The delay the expert allows for per scene, ms, unless --expert-delay-ms: what `awm eval water
+# --scene hard --expert` gives it (the assumed arm lag's 40 ms dead time + 50 ms time constant +
+# the tract latency model's 12.5 ms mean); the other presets add no delay.
+SCENE_EXPERT_DELAY_MS = {"hard": 102.5}
 
 
 def rel(p: Path) -> str:
@@ -56,14 +62,19 @@ def rel(p: Path) -> str:
 
 def cmd_train(a: argparse.Namespace) -> int:
     t_start = time.perf_counter()
-    if not (a.out or a.baseline_out):
-        print("error: train: give --out, --baseline-out or both (the bundles to write)", file=sys.stderr)
+    if not (a.out or a.baseline_out or a.present_out):
+        print("error: train: give --out, --baseline-out, --present-out or several (the bundles to write)",
+              file=sys.stderr)
+        return 2
+    delay_ms = SCENE_EXPERT_DELAY_MS.get(a.scene, 0.0) if a.expert_delay_ms is None else a.expert_delay_ms
+    if not 0.0 <= delay_ms <= 1000.0:
+        print(f"error: train: --expert-delay-ms {delay_ms}: in [0, 1000]", file=sys.stderr)
         return 2
     torch.set_num_threads(a.threads)
     tc = water.PRESETS[a.preset]
     overrides = {k: getattr(a, k) for k in ("ae_steps", "wm_steps", "policy_steps", "release_weight", "ae_pitch_weight",
                                             "policy_train_seed", "policy_members", "policy_obs_depth",
-                                            "release_rate_power", "policy_future_dropout")
+                                            "release_rate_power", "policy_future_dropout", "policy_future")
                  if getattr(a, k) is not None}
     if a.policy_obs_deltas:
         overrides["policy_obs_deltas"] = True
@@ -104,7 +115,8 @@ def cmd_train(a: argparse.Namespace) -> int:
                 water.generate_demos(demos, a.episodes, a.seed, a.image_size, a.tail_s,
                                      water.find_binary("awm-water-demos", a.demos_bin) if a.demos_bin else None,
                                      a.late_release_fraction, a.late_release_s,
-                                     a.early_release_fraction, a.early_release_level, a.early_release_labels)
+                                     a.early_release_fraction, a.early_release_level, a.early_release_labels,
+                                     a.scene, delay_ms)
                 log(f"generated {a.episodes} episodes (seeds {a.seed}..{a.seed + a.episodes - 1}) in "
                     f"{time.perf_counter() - t_start:.0f} s")
             calib = water.calibrate(demos, work / "calib.toml", awm)
@@ -127,7 +139,7 @@ def cmd_train(a: argparse.Namespace) -> int:
             water.generate_demos(pdemos, a.policy_episodes, pol_seed, a.image_size, a.tail_s,
                                  water.find_binary("awm-water-demos", a.demos_bin) if a.demos_bin else None,
                                  a.late_release_fraction, a.late_release_s,
-                                 pol_early, a.early_release_level, a.early_release_labels)
+                                 pol_early, a.early_release_level, a.early_release_labels, a.scene, delay_ms)
             policy_episodes = water.load_demos(pdemos, calib, awm, work / "policy-features", cfg, log, tc.frame_cond)
             pol_ds = {"seeds": [pol_seed, pol_seed + a.policy_episodes - 1], "episodes": a.policy_episodes,
                       "ticks": int(sum(e.frames.shape[0] for e in policy_episodes)),
@@ -162,9 +174,14 @@ def cmd_train(a: argparse.Namespace) -> int:
             "early_released": ds_meta.get("early_released", 0),
             "image_size": ds_meta["image_size"],
             "tail_s": ds_meta["tail_s"],
+            "scene": a.scene if not a.demos else None,
+            "expert": ds_meta.get("expert"),
+            "execution_delay_s": ds_meta.get("execution_delay_s", 0.0),
             "ticks": int(sum(e["ticks"] for e in ds_meta["episodes"])),
             "command": (f"awm-water-demos --episodes {len(ds_meta['episodes'])} --seed {ds_meta['seed']} "
                         f"--image-size {ds_meta['image_size']} --tail-s {ds_meta['tail_s']}" +
+                        (f" --scene {a.scene}" if not a.demos and a.scene != "default" else "") +
+                        (f" --expert-delay-ms {1e3 * d:g}" if (d := ds_meta.get("execution_delay_s", 0.0)) else "") +
                         (f" --late-release-fraction {lr['fraction']} --late-release-s {lr['min_s']},{lr['max_s']}"
                          if (lr := ds_meta.get("late_release")) and lr["fraction"] > 0 else "") +
                         (f" --early-release-fraction {er['fraction']} --early-release-level {er['min_level']},{er['max_level']}"
@@ -180,7 +197,8 @@ def cmd_train(a: argparse.Namespace) -> int:
             dataset["policy_demos"] = pol_ds
         if relabelled:
             dataset["relabelled"] = relabelled
-        variants = tuple(v for v, folder in (("lookahead", a.out), ("no_lookahead", a.baseline_out)) if folder)
+        variants = tuple(v for v, folder in (("lookahead", a.out), ("no_lookahead", a.baseline_out),
+                                             ("present", a.present_out)) if folder)
         result = water.train(episodes, tc, log, policy_episodes, pretrained, variants,
                              parallel=a.policy_jobs > 1)
         if a.checkpoint:
@@ -194,6 +212,10 @@ def cmd_train(a: argparse.Namespace) -> int:
         if a.resume:
             argv += ["--resume", rel(a.resume)]
         argv += ["--demos", a.demos] if a.demos else ["--episodes", str(a.episodes), "--seed", str(a.seed)]
+        if a.scene != "default":
+            argv += ["--scene", a.scene]
+        if a.expert_delay_ms is not None:
+            argv += ["--expert-delay-ms", f"{a.expert_delay_ms:g}"]
         if not a.demos and a.image_size != 112:
             argv += ["--image-size", str(a.image_size)]
         if not a.demos and a.tail_s != 3.0:
@@ -226,6 +248,8 @@ def cmd_train(a: argparse.Namespace) -> int:
             argv += ["--out", rel(a.out)]
         if a.baseline_out:
             argv += ["--baseline-out", rel(a.baseline_out)]
+        if a.present_out:
+            argv += ["--present-out", rel(a.present_out)]
         command = shlex.join(argv)
         record = dict(result["record"], command=command, dataset=dataset,
                       wall_s_training=round(train_wall, 1), threads=a.threads,
@@ -234,6 +258,8 @@ def cmd_train(a: argparse.Namespace) -> int:
         bundles = [(Path(a.out), "lookahead", pols["lookahead"], water.LOOKAHEAD_NOTES)] if a.out else []
         if a.baseline_out:
             bundles.append((Path(a.baseline_out), "no_lookahead", pols["no_lookahead"], water.BASELINE_NOTES))
+        if a.present_out:
+            bundles.append((Path(a.present_out), "present", pols["present"], water.PRESENT_NOTES))
         total, cache = 0, {}
         for out, variant, pol, notes in bundles:
             manifest = water.export_bundle({**m, **pol}, cfg, out, variant=variant, seed=tc.seed,
@@ -250,7 +276,8 @@ def cmd_train(a: argparse.Namespace) -> int:
                     mout = Path(a.members_out) / f"{variant}-member{k}"
                     water.export_bundle({**m, **pol}, cfg, mout, variant=variant, seed=tc.seed,
                                         command=command, dataset=dataset, calib=calib, training=record,
-                                        notes=f"member {k} of the ensemble in {a.out if variant == 'lookahead' else a.baseline_out}",
+                                        notes=f"member {k} of the ensemble in "
+                                              f"{ {'lookahead': a.out, 'no_lookahead': a.baseline_out}.get(variant, a.present_out)}",
                                         cache=cache, frame_cond=tc.frame_cond, policy_cfg=tc.policy_cfg)
                     log(f"{variant} member {k} -> {mout}")
     log(f"done in {time.perf_counter() - t_start:.0f} s (training {train_wall:.0f} s); "
@@ -354,6 +381,14 @@ def main(argv: list[str] | None = None) -> int:
                    help="labels while an early release backs off: the executed back-off and top-up, or the "
                         "resumed expert's decision (push back in)")
     t.add_argument("--preset", choices=sorted(water.PRESETS), default="bundled")
+    t.add_argument("--scene", choices=SCENES, default="default",
+                   help="the scene preset the demonstrations are recorded in (awm eval water --list-scenes)")
+    t.add_argument("--expert-delay-ms", type=float,
+                   help="the delay the expert allows for, ms; its executed release lags its decision by it "
+                        "(default: 102.5 on --scene hard, as awm eval water --scene hard --expert; else 0)")
+    t.add_argument("--policy-future", choices=("predicted", "truth"),
+                   help="the future latents the policies train on: the world model's predictions "
+                        "(default) or the encoded recorded future (the paper's recipe)")
     t.add_argument("--ae-steps", type=int)
     t.add_argument("--wm-steps", type=int)
     t.add_argument("--policy-steps", type=int)
@@ -411,6 +446,9 @@ def main(argv: list[str] | None = None) -> int:
                         "the policies (their demonstrations and calibration come from it)")
     t.add_argument("--out", type=Path, help="the lookahead bundle's folder (its policy is trained only "
                    "when it is given)")
+    t.add_argument("--present-out", type=Path,
+                   help="the repeat-the-present bundle's folder: policy_obs reads the current latents "
+                        "repeated in place of the prediction (what the world model adds beyond the present)")
     t.add_argument("--baseline-out", type=Path, help="the no-lookahead baseline bundle's folder (likewise; "
                    "one run per bundle gives what one run with both gives)")
     t.set_defaults(func=cmd_train)

@@ -50,9 +50,10 @@ def smoke(tmp_path_factory):
                            "--tail-s", "0.25", "--late-release-fraction", "1.0",
                            "--ae-pitch-weight", "1", "--policy-obs-deltas", "--policy-tool-position",
                            "--work", str(root / "work"), "--checkpoint", str(root / "checkpoint.pt"),
-                           "--out", str(out), "--baseline-out", str(base)])
+                           "--out", str(out), "--baseline-out", str(base), "--present-out", str(root / "present")])
     assert rc == 0
-    return {"root": root, "demos": demos, "out": out, "base": base, "checkpoint": root / "checkpoint.pt"}
+    return {"root": root, "demos": demos, "out": out, "base": base, "present": root / "present",
+            "checkpoint": root / "checkpoint.pt"}
 
 
 def test_generated_demos_can_release_early_and_top_up(tmp_path):
@@ -140,6 +141,67 @@ def test_baseline_shares_audio_graphs_and_ignores_the_future(smoke):
     for g in ("audio_encoder", "world_model_field", "audio_decoder"):
         assert a[g]["sha256"] == b[g]["sha256"], g
     _assert_future_ignored(smoke["base"], expect_ignored=True)
+
+
+def test_present_bundle_shares_audio_graphs_and_ignores_the_prediction(smoke):
+    a = json.loads((smoke["out"] / "manifest.json").read_text())
+    p = json.loads((smoke["present"] / "manifest.json").read_text())
+    assert p["variant"] == "present" and "--present-out" in p["command"]
+    for g in ("audio_encoder", "world_model_field", "audio_decoder"):
+        assert a["graphs"][g]["sha256"] == p["graphs"][g]["sha256"], g
+    assert a["graphs"]["policy_obs"]["sha256"] != p["graphs"]["policy_obs"]["sha256"]
+    training = json.loads((smoke["present"] / "training.json").read_text())
+    assert training["stages"]["policy_present"]["curve"]
+    _assert_future_ignored(smoke["present"], expect_ignored=True)
+    _, out = _tick(smoke["present"])
+    assert out["actions"].shape == (1, 16, 6) and np.all(np.isfinite(out["actions"]))
+
+
+def test_repeat_present_tiles_the_current_tokens():
+    cur = torch.arange(2 * 3 * 2, dtype=torch.float32).reshape(2, 3, 2)
+    r = water.repeat_present(cur, 7)
+    assert r.shape == (2, 7, 2)
+    assert torch.equal(r[:, :3], cur) and torch.equal(r[:, 3:6], cur) and torch.equal(r[:, 6], cur[:, 0])
+    assert torch.equal(water.repeat_present(cur, 3), cur)
+    assert torch.equal(water.repeat_present(cur, 6), torch.cat([cur, cur], 1))
+
+
+@pytest.mark.parametrize("deltas", [False, True])
+def test_present_policy_obs_is_the_lookahead_fed_the_present(deltas):
+    """The "present" variant: the lookahead policy_obs (same weights, same architecture) with
+    the current tokens repeated in place of the prediction; what it is given as the future
+    does not matter."""
+    cfg = water.TINY
+    look = water.build_policy(cfg, 0, "lookahead", None, "chunk", deltas=deltas)["policy_obs"].eval()
+    pres = water.build_policy(cfg, 0, "present", None, "chunk", deltas=deltas)["policy_obs"].eval()
+    assert isinstance(pres, water.models.PresentPolicyObsMixin)
+    # Every variant starts from the same weights.
+    assert all(torch.equal(v, pres.state_dict()[k]) for k, v in look.state_dict().items())
+    g = torch.Generator().manual_seed(1)
+    cur = torch.randn(2, cfg.l_in, cfg.latent_channels, generator=g)
+    fut = torch.randn(2, cfg.l_out, cfg.latent_channels, generator=g)
+    img = torch.randn(2, cfg.image_features, generator=g)
+    with torch.no_grad():
+        want = look(cur, water.repeat_present(cur, cfg.l_out), img)
+        assert torch.allclose(pres(cur, fut, img), want, atol=1e-6)
+        assert torch.allclose(pres(cur, fut * 3.0 - 1.0, img), want, atol=1e-6)
+        assert not torch.allclose(look(cur, fut, img), want, atol=1e-4)
+    with pytest.raises(ValueError, match="policy variant 'sideways'"):
+        water.build_policy(cfg, 0, "sideways")
+
+
+def test_generated_demos_for_a_scene_preset_with_its_delay(tmp_path):
+    """train_water's --scene and --expert-delay-ms reach awm-water-demos (dataset.json says so)."""
+    _binaries()
+    demos = tmp_path / "hard"
+    cmd = water.generate_demos(demos, episodes=1, seed=5, image_size=16, tail_s=0.25, binary=DEMOS_BIN,
+                               scene="hard", expert_delay_ms=102.5)
+    assert cmd[-4:] == ["--scene", "hard", "--expert-delay-ms", "102.5"]
+    meta = json.loads((demos / "dataset.json").read_text())
+    assert meta["scene_config"]["success_rule"] == "one-press"
+    assert meta["execution_delay_s"] == pytest.approx(0.1025)
+    assert meta["expert"]["actuation_delay_s"] == pytest.approx(0.1025)
+    assert train_water.SCENE_EXPERT_DELAY_MS["hard"] == 102.5
 
 
 def _assert_future_ignored(folder: Path, expect_ignored: bool):

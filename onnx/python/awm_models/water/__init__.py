@@ -18,10 +18,10 @@ The imports go one way: `training` uses `data` and `models`, `export` uses `mode
 from .data import (CHUNK_STEP_S, FRAME_COND_MODES, FRAME_S, LOG_PITCH_CENTRE, PHASE_HOLD, REPO, TICK_S,
                    EpisodeData, calibrate, fill_frame_cond, fill_rate_per_s, find_binary, generate_demos,
                    load_demos, pitch_labels, preprocess_images, run_tool, token_pitch, tool_positions, wd)
-from .export import BASELINE_NOTES, LOOKAHEAD_NOTES, MAX_BUNDLE_BYTES, POLICY_GRAPHS, export_bundle
+from .export import BASELINE_NOTES, LOOKAHEAD_NOTES, MAX_BUNDLE_BYTES, POLICY_GRAPHS, PRESENT_NOTES, export_bundle
 from .models import (MODEL_CONFIGS, REALTIME_TRAINED, TINY, TOOL_POSITION_SCALE_M, ChunkPolicyField,
-                     DeltaPolicyObs, NoLookaheadDeltaPolicyObs, PolicyObs, ResidualWorldModelField, ToolEmbed,
-                     add_tool_position, build_models, build_policy, ensemble_policy)
+                     DeltaPolicyObs, NoLookaheadDeltaPolicyObs, POLICY_VARIANTS, PolicyObs, PresentPolicyObs,
+                     ResidualWorldModelField, ToolEmbed, add_tool_position, repeat_present, build_models, build_policy, ensemble_policy)
 from .training import (PRESETS, RESUME_KEYS, autoencoder_pitch_loss, check_resumable, chunk_policy_loss,
                        drop_future, load_checkpoint, release_weights, save_checkpoint, train)
 
@@ -32,11 +32,11 @@ __all__ = [
     "load_demos", "pitch_labels", "preprocess_images", "run_tool", "token_pitch", "tool_positions", "wd",
     # models
     "MODEL_CONFIGS", "REALTIME_TRAINED", "TINY", "TOOL_POSITION_SCALE_M", "ChunkPolicyField",
-    "DeltaPolicyObs", "NoLookaheadDeltaPolicyObs", "PolicyObs", "ResidualWorldModelField", "ToolEmbed",
-    "add_tool_position", "build_models", "build_policy", "ensemble_policy",
+    "DeltaPolicyObs", "NoLookaheadDeltaPolicyObs", "POLICY_VARIANTS", "PolicyObs", "PresentPolicyObs",
+    "ResidualWorldModelField", "ToolEmbed", "add_tool_position", "repeat_present", "build_models", "build_policy", "ensemble_policy",
     # training
     "PRESETS", "RESUME_KEYS", "autoencoder_pitch_loss", "check_resumable", "chunk_policy_loss", "drop_future",
     "load_checkpoint", "release_weights", "save_checkpoint", "train",
     # export
-    "BASELINE_NOTES", "LOOKAHEAD_NOTES", "MAX_BUNDLE_BYTES", "POLICY_GRAPHS", "export_bundle",
+    "BASELINE_NOTES", "LOOKAHEAD_NOTES", "MAX_BUNDLE_BYTES", "PRESENT_NOTES", "POLICY_GRAPHS", "export_bundle",
 ]

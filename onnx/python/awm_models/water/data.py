@@ -112,10 +112,17 @@ def generate_demos(out: Path, episodes: int, seed: int, image_size: int = 112, t
                    binary: Path | None = None, late_release_fraction: float = 0.0,
                    late_release_s: tuple[float, float] = (0.1, 0.8), early_release_fraction: float = 0.0,
                    early_release_level: tuple[float, float] = (0.7, 0.88),
-                   early_release_labels: str = "executed") -> list[str]:
+                   early_release_labels: str = "executed", scene: str = "default",
+                   expert_delay_ms: float = 0.0) -> list[str]:
+    """`awm-water-demos` into ``out``; ``scene`` is the preset, ``expert_delay_ms`` the delay the
+    expert allows for (and the executed release lags by). Returns the command."""
     exe = find_binary("awm-water-demos", binary)
     cmd = [str(exe), "--episodes", str(episodes), "--seed", str(seed), "--out", str(out),
            "--image-size", str(image_size), "--tail-s", str(tail_s), "--force"]
+    if scene != "default":
+        cmd += ["--scene", scene]
+    if expert_delay_ms:
+        cmd += ["--expert-delay-ms", f"{expert_delay_ms:g}"]
     if late_release_fraction > 0:
         cmd += ["--late-release-fraction", str(late_release_fraction),
                 "--late-release-s", f"{late_release_s[0]},{late_release_s[1]}"]

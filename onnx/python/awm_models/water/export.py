@@ -112,3 +112,7 @@ LOOKAHEAD_NOTES = ("Trained on awm-water-demos expert demonstrations (onnx/pytho
 BASELINE_NOTES = ("No-lookahead baseline: the same graphs as ../water except policy_obs, whose "
                   "future_latents input is multiplied by zero (the predicted future cannot reach the "
                   "policy; the daemon runs the graph set unchanged). Policy trained like ../water's.")
+PRESENT_NOTES = ("Repeat-the-present policy: the same graphs as ../water except policy_obs, which replaces "
+                 "future_latents by the current latents repeated over the future's tokens (the input is "
+                 "kept, multiplied by zero; the daemon runs the graph set unchanged). It sees only the "
+                 "present, in the lookahead policy's architecture. Policy trained like ../water's.")

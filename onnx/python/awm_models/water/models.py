@@ -49,6 +49,32 @@ class NoLookaheadPolicyObs(PolicyObs):
         return super().forward(current_latents, future_latents * 0.0, image_features, tool_position)
 
 
+def repeat_present(current: torch.Tensor, l_out: int) -> torch.Tensor:
+    """The "repeat the present" prediction: the current latent tokens [B, L_in, C] played again
+    and again over the future's L_out tokens (the trivial predictor "it will keep sounding as it
+    does now"; ``water_check``'s repeat-last). Concat and, when L_in does not divide L_out, Slice."""
+    l_in = current.shape[1]
+    reps = -(-l_out // l_in)
+    tiled = torch.cat([current] * reps, dim=1) if reps > 1 else current
+    return tiled if reps * l_in == l_out else tiled[:, :l_out]
+
+
+class PresentPolicyObsMixin:
+    """policy_obs of the "repeat the present" variant: the future input is replaced by the
+    present repeated (`repeat_present`), so the policy has the lookahead policy's architecture
+    and a future-shaped input, but what reaches it is only what the present window holds. The
+    graph keeps the contract's inputs (the future enters multiplied by zero) and the daemon runs
+    it unchanged; it isolates what the world model's prediction adds beyond seeing the present."""
+
+    def forward(self, current_latents, future_latents, image_features, tool_position=None):
+        present = repeat_present(current_latents, self.cfg.l_out) + future_latents * 0.0
+        return super().forward(current_latents, present, image_features, tool_position)
+
+
+class PresentPolicyObs(PresentPolicyObsMixin, PolicyObs):
+    """`PresentPolicyObsMixin` on the plain policy_obs."""
+
+
 class DeltaPolicyObs(PolicyObs):
     """policy_obs whose every latent token also enters with its change from the token before it
     (the current and the predicted tokens as one sequence along time; the first token's change
@@ -236,6 +262,18 @@ class ResidualWorldModelField(WorldModelField):
         return (x1_hat + x_t * -1.0) / (t * -1.0 + 1.0).reshape(-1, 1, 1)
 
 
+class PresentDeltaPolicyObs(PresentPolicyObsMixin, DeltaPolicyObs):
+    """`PresentPolicyObsMixin` on `DeltaPolicyObs`."""
+
+
+# The policy variants: name -> (policy_obs class, policy_obs class with token deltas).
+POLICY_VARIANTS = {
+    "lookahead": (PolicyObs, DeltaPolicyObs),
+    "no_lookahead": (NoLookaheadPolicyObs, NoLookaheadDeltaPolicyObs),
+    "present": (PresentPolicyObs, PresentDeltaPolicyObs),
+}
+
+
 def build_models(cfg: ModelConfig, seed: int, frame_cond_gain: float,
                  wm_parametrisation: str = "residual") -> dict[str, nn.Module]:
     if wm_parametrisation not in ("residual", "velocity"):
@@ -251,16 +289,18 @@ def build_models(cfg: ModelConfig, seed: int, frame_cond_gain: float,
     return m
 
 
-def build_policy(cfg: ModelConfig, seed: int, lookahead: bool, scale=None,
+def build_policy(cfg: ModelConfig, seed: int, variant: str | bool, scale=None,
                  parametrisation: str = "chunk", deltas: bool = False,
                  tool_centre=None) -> dict[str, nn.Module]:
-    """The three policy graphs; ``tool_centre`` (the press pose, m) gives policy_obs the optional
-    tool_position input (`add_tool_position`)."""
+    """The three policy graphs of ``variant`` (`POLICY_VARIANTS`; True / False: "lookahead" /
+    "no_lookahead"); ``tool_centre`` (the press pose, m) gives policy_obs the optional
+    tool_position input (`add_tool_position`). Every variant starts from the same weights."""
+    if isinstance(variant, bool):
+        variant = "lookahead" if variant else "no_lookahead"
+    if variant not in POLICY_VARIANTS:
+        raise ValueError(f"policy variant {variant!r}: one of {', '.join(POLICY_VARIANTS)}")
     torch.manual_seed(seed + 1)
-    if deltas:
-        obs = DeltaPolicyObs if lookahead else NoLookaheadDeltaPolicyObs
-    else:
-        obs = PolicyObs if lookahead else NoLookaheadPolicyObs
+    obs = POLICY_VARIANTS[variant][1 if deltas else 0]
     image, obs = ImageEncoder(cfg), obs(cfg)
     if tool_centre is not None:
         add_tool_position(obs, tool_centre)

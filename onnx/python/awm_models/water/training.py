@@ -544,10 +544,9 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
     pcfg = tc.policy_cfg
     for k, pseed in enumerate(tc.policy_seeds):
         trained = {}
-        for variant, lookahead in (("lookahead", True), ("no_lookahead", False)):
-            if variant in variants:
-                trained[variant] = build_policy(pcfg, pseed, lookahead, scale, tc.policy_parametrisation,
-                                                tc.policy_obs_deltas, centre)
+        for variant in variants:
+            trained[variant] = build_policy(pcfg, pseed, variant, scale, tc.policy_parametrisation,
+                                            tc.policy_obs_deltas, centre)
         if tc.policy_members > 1:
             log(f"ensemble member {k + 1} of {tc.policy_members} (policy seed {pseed})")
         member_tc = dataclasses.replace(tc, policy_train_seed=pseed, policy_members=1)
