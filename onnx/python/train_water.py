@@ -300,7 +300,9 @@ def cmd_check(a: argparse.Namespace) -> int:
         work = Path(a.work) if a.work else Path(tmp)
         demos = Path(a.demos) if a.demos else work / "demos"
         if not a.demos:
-            water.generate_demos(demos, a.episodes, a.seed, a.image_size, a.tail_s)
+            delay_ms = SCENE_EXPERT_DELAY_MS.get(a.scene, 0.0) if a.expert_delay_ms is None else a.expert_delay_ms
+            water.generate_demos(demos, a.episodes, a.seed, a.image_size, a.tail_s, scene=a.scene,
+                                 expert_delay_ms=delay_ms)
         for b in bundles:
             manifest = json.loads((b / "manifest.json").read_text())
             cfg = water.MODEL_CONFIGS[manifest["model_config"]]
@@ -467,6 +469,8 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--image-size", type=int, default=112)
     c.add_argument("--tail-s", type=float, default=3.0)
     c.add_argument("--noise-seed", type=int, default=0)
+    c.add_argument("--scene", choices=SCENES, default="default", help="the held-out episodes' scene preset")
+    c.add_argument("--expert-delay-ms", type=float, help="as for train (default: the scene's)")
     c.add_argument("--awm")
     c.add_argument("--work")
     c.add_argument("--json", help="write the full report here")
