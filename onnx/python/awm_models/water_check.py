@@ -25,6 +25,23 @@ from the expert's previous chunk. Measured:
   `expert final level + fill rate × (policy release − expert release)` (success if in [0.9, 1.0)).
   Open loop — after the first decision the recorded observations are the expert's, so only the
   first release tick is meaningful; the closed-loop evaluation is `awm eval water`.
+* **The release click** (``click`` in ``summarise``): does the world model predict the button's
+  release click before it is heard? The scene (water/src/audio.rs) clicks at every press (2.6 kHz)
+  and release (1.9 kHz): a damped sinusoid (τ = 3 ms) plus a white-noise burst (τ = 0.8 ms), 25 ms
+  long, amplitude 0.5 against flow noise of 0.05 RMS band-passed at 1.2 kHz; at the release the
+  water still runs (the valve closes 0.35-0.45 s later). In the features the click is one frame
+  (the one whose window centre is nearest the onset, ``click_frame``) that stands out over the
+  frames on both sides above 12 kHz, where the water's noise has rolled off (``detect_clicks``:
+  the mean excess over the context medians in those bins, peak-picked above
+  ``CLICK_THRESHOLD``). On the ground-truth features of every episode the detector is checked
+  against the release event (``ground_truth``: found within ±2 frames). At every tick where the
+  release's frame lies in the predicted window at lead L = (click frame − first predicted frame) ×
+  10 ms > 0, the click is looked for in the world model's 256 predicted frames (after the
+  observed window's last frames, as context) and counts as predicted if a detection lies within
+  ±``CLICK_TOLERANCE_FRAMES`` (5) frames of it; the same for repeat-last (the floor: it cannot
+  predict a click that is not yet heard), the decoder on the encoded true future (the ceiling)
+  and the true future itself (the detector's own check). ``before_heard``: the fraction of
+  releases predicted at every tick of the last ``BEFORE_HEARD_S`` (0.25 s) before they are heard.
 """
 
 from __future__ import annotations
@@ -117,6 +134,119 @@ def image_tensor(frame: np.ndarray, cfg) -> np.ndarray:
     return water.preprocess_images(frame[None], cfg).numpy().astype(np.float32)
 
 
+# --------------------------------------------------------------------------------------------------
+# The release click
+# --------------------------------------------------------------------------------------------------
+# Bins where the click's noise burst stands out while the water runs: above 12 kHz the flow noise
+# (band-pass at 1.2 kHz) has rolled off. On 50 held-out default-scene episodes the click frame's
+# mean excess there is 0.16-0.23 (normalised log-Mel units), the largest elsewhere 0.023.
+CLICK_BINS = np.where(HZ >= 12000.0)[0]
+CLICK_THRESHOLD = 0.08
+CLICK_GAP = 2  # frames on each side of a candidate left out of its context (the click's spread)
+CLICK_CONTEXT = 5  # frames of context on each side (their median, per bin)
+CLICK_MIN_SEPARATION = 5  # frames between two detections (the larger one is kept)
+CLICK_TOLERANCE_FRAMES = 5  # a predicted click within this many frames of the true one is a hit
+GROUND_TRUTH_TOLERANCE_FRAMES = 2
+CLICK_CONTEXT_FRAMES = CLICK_GAP + CLICK_CONTEXT  # observed frames put before a prediction
+CLICK_LEAD_BINS_S = ((0.0, 0.25), (0.25, 0.5), (0.5, 1.0), (1.0, 2.56))
+BEFORE_HEARD_S = 0.25
+CLICK_PREDICTORS = ("world_model", "repeat_last", "decode_true_future", "true_future")
+
+
+def click_frame(sample: int) -> int:
+    """The feature frame of a click starting at audio ``sample``: the frame whose window centre
+    (frame f covers samples [441 f, 441 f + 1102)) is nearest the onset. On the ground truth the
+    detector's peak is at this frame in every episode checked."""
+    return int(round((sample - water.wd.FBANK_FRAME_LENGTH / 2) / water.wd.FBANK_FRAME_SHIFT))
+
+
+def click_score(frames: np.ndarray) -> np.ndarray:
+    """[F, 128] normalised log-Mel -> [F]: how far each frame stands above the frames on both of
+    its sides in CLICK_BINS: per bin the frame minus the larger of the medians of the
+    CLICK_CONTEXT frames before and after it (CLICK_GAP frames left out on each side), averaged
+    over the bins. A step (the water starting) stands above one side only and scores ~0; a
+    transient scores its height. The array's ends repeat its first / last frame as context, so a
+    click in the last CLICK_GAP + 1 frames has no "after" to stand above (give context there)."""
+    x = np.asarray(frames, np.float32)
+    if x.ndim != 2 or x.shape[1] != len(HZ):
+        raise ValueError(f"click_score: frames of shape {x.shape}, expected [frames, {len(HZ)}]")
+    f = x.shape[0]
+    if f == 0:
+        return np.zeros(0, np.float32)
+    x = x[:, CLICK_BINS]
+    pad = CLICK_GAP + CLICK_CONTEXT
+    med = np.median(np.lib.stride_tricks.sliding_window_view(
+        np.pad(x, ((pad, pad), (0, 0)), mode="edge"), CLICK_CONTEXT, axis=0), axis=-1)
+    before, after = med[:f], med[CLICK_CONTEXT + 2 * CLICK_GAP + 1:][:f]
+    return (x - np.maximum(before, after)).mean(axis=1)
+
+
+def detect_clicks(frames: np.ndarray, threshold: float = CLICK_THRESHOLD) -> np.ndarray:
+    """Frames of the button clicks in [F, 128] normalised log-Mel: the peaks of ``click_score``
+    above ``threshold``, at least CLICK_MIN_SEPARATION frames apart (of two closer ones the
+    higher is kept). Both clicks share the broadband burst, so a press (2.6 kHz) is found as well
+    as a release (1.9 kHz); which one a detection is follows from its time (the press comes
+    seconds before the release)."""
+    s = click_score(frames)
+    picked: list[int] = []
+    for j in np.argsort(-s, kind="stable"):
+        if s[j] <= threshold:
+            break
+        if all(abs(int(j) - k) >= CLICK_MIN_SEPARATION for k in picked):
+            picked.append(int(j))
+    return np.array(sorted(picked), np.int64)
+
+
+def event_frames(ep, kind: str) -> list[int]:
+    """``click_frame`` of every event of ``kind`` ("press" / "release") in the episode's meta."""
+    return [click_frame(int(e["sample"])) for e in ep.meta["events"] if e["kind"] == kind]
+
+
+def ground_truth_clicks(ep: water.EpisodeData, t_in: int) -> dict:
+    """``detect_clicks`` on the episode's own features (``ep.padded`` less its T_in frames of
+    front padding) against its press and release events: for each release the nearest
+    detection's offset (frames; None without detections) and whether it is within
+    ±GROUND_TRUTH_TOLERANCE_FRAMES, and the detections near neither event (spurious)."""
+    det = detect_clicks(ep.padded[t_in: t_in + ep.n_frames])
+    releases, presses = event_frames(ep, "release"), event_frames(ep, "press")
+    rows = []
+    for c in releases:
+        off = int(det[np.argmin(np.abs(det - c))] - c) if det.size else None
+        rows.append({"frame": c, "offset_frames": off,
+                     "found": off is not None and abs(off) <= GROUND_TRUTH_TOLERANCE_FRAMES})
+    spurious = [int(d) for d in det
+                if all(abs(int(d) - c) > GROUND_TRUTH_TOLERANCE_FRAMES for c in releases + presses)]
+    return {"releases": rows, "detections": [int(d) for d in det], "spurious": spurious}
+
+
+def click_in_prediction(context: np.ndarray, pred: np.ndarray, true_index: int,
+                        tolerance: int = CLICK_TOLERANCE_FRAMES) -> dict:
+    """Whether ``pred`` ([T_out, 128], frame 0 the first predicted frame) has the click at
+    ``true_index``: detections in ``pred`` (with the observed ``context`` frames before it, so
+    that its first frames have a past) within ±tolerance frames. Returns hit, the nearest
+    detection's error in frames (predicted − true, None without detections in ``pred``) and the
+    score's peak within the tolerance (how much of a click there is, hit or not)."""
+    k = len(context)
+    x = np.concatenate([context, pred]) if k else pred
+    det = detect_clicks(x)
+    det = det[det >= k] - k
+    err = int(det[np.argmin(np.abs(det - true_index))] - true_index) if det.size else None
+    s = click_score(x)[k:]
+    lo, hi = max(0, true_index - tolerance), min(len(pred), true_index + tolerance + 1)
+    return {"hit": err is not None and abs(err) <= tolerance, "error_frames": err,
+            "score": float(s[lo:hi].max()) if hi > lo else None}
+
+
+def false_clicks(context: np.ndarray, pred: np.ndarray, true_indices: list[int],
+                 tolerance: int = CLICK_TOLERANCE_FRAMES) -> int:
+    """Detections in ``pred`` farther than ``tolerance`` frames from every true click (press or
+    release) at ``true_indices`` (window frames, any range)."""
+    k = len(context)
+    det = detect_clicks(np.concatenate([context, pred]) if k else pred)
+    det = det[det >= k] - k
+    return int(sum(all(abs(int(d) - c) > tolerance for c in true_indices) for d in det))
+
+
 def run_episode(sessions: dict, ep: water.EpisodeData, cfg, steps: tuple[int, int], seed: int,
                 frame_cond: str = "expert", wm_metrics: bool = True, mode: str = "plan") -> dict:
     """All daemon ticks of one episode through the graphs; returns per-tick records.
@@ -129,6 +259,8 @@ def run_episode(sessions: dict, ep: water.EpisodeData, cfg, steps: tuple[int, in
     token_s = cfg.t_out * water.FRAME_S / cfg.l_out
     recs = []
     prev = None
+    releases = event_frames(ep, "release")
+    clicks = sorted(releases + event_frames(ep, "press"))
     for i in range(ep.frames.shape[0]):
         n = int(ep.n_avail[i])
         if n < t_in:
@@ -167,8 +299,33 @@ def run_episode(sessions: dict, ep: water.EpisodeData, cfg, steps: tuple[int, in
                               float(np.median(pitch_hz(truth[k - 2:k + 3]))),
                               float(np.median(pitch_hz(spec[0, 0, -5:]))))
             rec["pitch"] = pit
+            rec["click"] = _tick_clicks(spec[0, 0], {"world_model": pred, "repeat_last": np.repeat(last[None], t_out, 0),
+                                                      "decode_true_future": dec, "true_future": truth},
+                                        n, releases, clicks)
         recs.append(rec)
-    return {"ticks": recs}
+    out = {"ticks": recs}
+    if wm_metrics:
+        out["release_click"] = ground_truth_clicks(ep, t_in)
+    return out
+
+
+def _tick_clicks(window: np.ndarray, preds: dict[str, np.ndarray], n: int, releases: list[int],
+                 clicks: list[int]) -> dict:
+    """One tick's click records: for each release whose frame lies in the predicted window at
+    lead > 0 and has the frames after it that ``click_score`` needs to tell it from a step
+    (``releases[k] - n`` in [1, T_out - CLICK_GAP - 1), lead <= 2.52 s), each predictor's
+    ``click_in_prediction``; and each predictor's false detections (``false_clicks``) against
+    every click, press or release."""
+    ctx = window[-CLICK_CONTEXT_FRAMES:]
+    t_out = len(next(iter(preds.values())))
+    ahead = []
+    for k, c in enumerate(releases):
+        j = c - n
+        if 0 < j < t_out - CLICK_GAP - 1:
+            ahead.append({"release": k, "index": j, "lead_s": j * water.FRAME_S,
+                          **{name: click_in_prediction(ctx, p, j) for name, p in preds.items()}})
+    return {"releases_ahead": ahead,
+            "false": {name: false_clicks(ctx, p, [c - n for c in clicks]) for name, p in preds.items()}}
 
 
 PROBE_TOKENS = {0.5: 6, 1.0: 12, 2.0: 25}  # future token k covers [80 k, 80 (k + 1)) ms from now
@@ -282,7 +439,73 @@ def summarise(results: list[dict]) -> dict:
                 "mean_predicted_rise_hz": float(np.mean(pred - last)),
                 "trend_corr": float(np.corrcoef(pred - last, trend_true)[0, 1]) if len(rows) > 2 else None,
             }
-    return {"ticks_compared": len(recs), "mse": mse, "pitch": pitch}
+    return {"ticks_compared": len(recs), "mse": mse, "pitch": pitch, "click": summarise_clicks(results)}
+
+
+def _lead_bin(lead_s: float) -> str | None:
+    for lo, hi in CLICK_LEAD_BINS_S:
+        if lo < lead_s <= hi + 1e-9:
+            return f"{lo:g}-{hi:g}s"
+    return None
+
+
+def summarise_clicks(results: list[dict]) -> dict:
+    """The release click over the episodes' ``run_episode`` results: the detector on the ground
+    truth; per lead bin ((lo, hi] s) each predictor's hit rate, n and mean |timing error| of its
+    hits (frames); ``before_heard``: per predictor the fraction of releases predicted at every
+    tick with lead in (0, BEFORE_HEARD_S], and the mean over releases of ``predicted_from_s`` (the
+    largest lead from which every tick on to the click predicts it, 0 if the last one misses);
+    false detections per tick (away from every press and release)."""
+    gt = [r for res in results if "release_click" in res for r in res["release_click"]["releases"]]
+    spurious = sum(len(res["release_click"]["spurious"]) for res in results if "release_click" in res)
+    out = {"tolerance_frames": CLICK_TOLERANCE_FRAMES, "threshold": CLICK_THRESHOLD,
+           "ground_truth": {"episodes": sum("release_click" in res for res in results), "releases": len(gt),
+                            "found_within_2_frames": sum(r["found"] for r in gt),
+                            "offsets_frames": sorted(r["offset_frames"] for r in gt if r["offset_frames"] is not None),
+                            "spurious_detections": spurious}}
+    rows = []  # (episode, release, lead_s, {predictor: record})
+    false = {name: [] for name in CLICK_PREDICTORS}
+    for e, res in enumerate(results):
+        for r in res["ticks"]:
+            if "click" not in r:
+                continue
+            for name, v in r["click"]["false"].items():
+                false[name].append(v)
+            rows += [(e, a["release"], a["lead_s"], a) for a in r["click"]["releases_ahead"]]
+    leads = {}
+    for lo, hi in CLICK_LEAD_BINS_S:
+        sel = [a for _, _, lead, a in rows if _lead_bin(lead) == f"{lo:g}-{hi:g}s"]
+        b = {"n": len(sel)}
+        for name in CLICK_PREDICTORS:
+            hits = [a[name] for a in sel if a[name]["hit"]]
+            b[name] = len(hits) / len(sel) if sel else None
+            b[f"{name}_mean_abs_error_frames"] = float(np.mean([abs(h["error_frames"]) for h in hits])) if hits else None
+        leads[f"{lo:g}-{hi:g}s"] = b
+    out["lead_bins"] = leads
+    groups: dict[tuple[int, int], list] = {}
+    for e, k, lead, a in rows:
+        groups.setdefault((e, k), []).append((lead, a))
+    before = {"window_s": BEFORE_HEARD_S, "releases": 0}
+    for name in CLICK_PREDICTORS:
+        every, from_s = [], []
+        for ticks in groups.values():
+            ticks = sorted(ticks, key=lambda t: t[0])
+            last = [a[name]["hit"] for lead, a in ticks if lead <= BEFORE_HEARD_S + 1e-9]
+            if not last:
+                continue
+            every.append(all(last))
+            run = 0.0
+            for lead, a in ticks:  # from the click backwards (shortest lead first)
+                if not a[name]["hit"]:
+                    break
+                run = lead
+            from_s.append(run)
+        before["releases"] = len(every)
+        before[name] = float(np.mean(every)) if every else None
+        before[f"{name}_mean_predicted_from_s"] = float(np.mean(from_s)) if from_s else None
+    out["before_heard"] = before
+    out["false_detections_per_tick"] = {name: float(np.mean(v)) if v else None for name, v in false.items()}
+    return out
 
 
 def check(model_dir: Path, episodes: list[water.EpisodeData], seed: int = 0, log=print,
