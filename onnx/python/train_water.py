@@ -70,9 +70,17 @@ def cmd_train(a: argparse.Namespace) -> int:
     if not 0.0 <= delay_ms <= 1000.0:
         print(f"error: train: --expert-delay-ms {delay_ms}: in [0, 1000]", file=sys.stderr)
         return 2
+    from awm_models.water.training import resolve_device
+
+    try:
+        device = resolve_device(a.device)
+    except ValueError as e:
+        print(f"error: train: --device {a.device}: {e}", file=sys.stderr)
+        return 2
     torch.set_num_threads(a.threads)
     tc = water.PRESETS[a.preset]
-    overrides = {k: getattr(a, k) for k in ("ae_steps", "wm_steps", "policy_steps", "release_weight", "ae_pitch_weight",
+    overrides = {k: getattr(a, k) for k in ("model", "ae_steps", "wm_steps", "policy_steps", "ae_batch", "wm_batch",
+                                            "policy_batch", "max_ticks", "release_weight", "ae_pitch_weight",
                                             "policy_train_seed", "policy_members", "policy_obs_depth",
                                             "release_rate_power", "policy_future_dropout", "policy_future")
                  if getattr(a, k) is not None}
@@ -199,8 +207,9 @@ def cmd_train(a: argparse.Namespace) -> int:
             dataset["relabelled"] = relabelled
         variants = tuple(v for v, folder in (("lookahead", a.out), ("no_lookahead", a.baseline_out),
                                              ("present", a.present_out)) if folder)
+        log(f"model {tc.model}, training on {device}")
         result = water.train(episodes, tc, log, policy_episodes, pretrained, variants,
-                             parallel=a.policy_jobs > 1)
+                             parallel=a.policy_jobs > 1, device=device)
         if a.checkpoint:
             water.save_checkpoint(result["checkpoint"], Path(a.checkpoint), calib=Path(calib).read_text(),
                                   dataset_meta=ds_meta, dataset={k: v for k, v in dataset.items()
@@ -239,6 +248,8 @@ def cmd_train(a: argparse.Namespace) -> int:
             argv += ["--policy-seed", str(a.policy_seed)]
         if a.preset != "bundled":
             argv += ["--preset", a.preset]
+        if a.device != "cpu":
+            argv += ["--device", a.device]
         for k, v in overrides.items():
             argv += [f"--{k.replace('_', '-')}"] if v is True else \
                 [f"--{'train-seed' if k == 'seed' else k.replace('_', '-')}", str(v)]
@@ -282,7 +293,9 @@ def cmd_train(a: argparse.Namespace) -> int:
                     log(f"{variant} member {k} -> {mout}")
     log(f"done in {time.perf_counter() - t_start:.0f} s (training {train_wall:.0f} s); "
         f"bundles {total / 1e6:.2f} MB")
-    if total > water.MAX_BUNDLE_BYTES:
+    # The size limit is the committed bundles' (onnx/models); the paper configuration's bundles
+    # (hundreds of MB) are never committed.
+    if total > water.MAX_BUNDLE_BYTES and cfg.name != "paper":
         print(f"error: bundles are {total} bytes, over {water.MAX_BUNDLE_BYTES}", file=sys.stderr)
         return 1
     return 0
@@ -383,6 +396,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="labels while an early release backs off: the executed back-off and top-up, or the "
                         "resumed expert's decision (push back in)")
     t.add_argument("--preset", choices=sorted(water.PRESETS), default="bundled")
+    t.add_argument("--model", choices=sorted(water.MODEL_CONFIGS),
+                   help="the model configuration (water.MODEL_CONFIGS; default: the preset's, realtime for "
+                        "bundled, tiny for smoke); paper: the paper-size models, for a GPU (--device cuda)")
+    t.add_argument("--device", default="cpu",
+                   help="where the models train: cpu (default), cuda or cuda:N; the export runs on the CPU")
     t.add_argument("--scene", choices=SCENES, default="default",
                    help="the scene preset the demonstrations are recorded in (awm eval water --list-scenes)")
     t.add_argument("--expert-delay-ms", type=float,
@@ -394,6 +412,12 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--ae-steps", type=int)
     t.add_argument("--wm-steps", type=int)
     t.add_argument("--policy-steps", type=int)
+    t.add_argument("--ae-batch", type=int, help="autoencoder batch (default: the preset's)")
+    t.add_argument("--wm-batch", type=int, help="world-model batch (default: the preset's)")
+    t.add_argument("--policy-batch", type=int, help="policy batch (default: the preset's)")
+    t.add_argument("--max-ticks", type=int,
+                   help="train on at most this many ticks of each episode set, evenly spaced (default 0: all; "
+                        "a smoke run of --model paper on a CPU)")
     t.add_argument("--train-seed", type=int)
     t.add_argument("--policy-train-seed", type=int,
                    help="the policies' own training seed (initialisation, draws, noise; default: "

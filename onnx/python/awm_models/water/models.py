@@ -17,7 +17,7 @@ import dataclasses
 import torch
 from torch import nn
 
-from ..config import REALTIME, ModelConfig, TransformerSpec
+from ..config import PAPER, REALTIME, ModelConfig, TransformerSpec
 from ..models import AudioDecoder, AudioEncoder, ImageEncoder, PolicyField, PolicyObs, WorldModelField
 
 # A tiny configuration for the CI smoke training (same contract dims T/M/L/H/A, small widths).
@@ -36,7 +36,12 @@ TINY = ModelConfig(
     adaln_zero_init=True,
 )
 REALTIME_TRAINED = dataclasses.replace(REALTIME, adaln_zero_init=True)
-MODEL_CONFIGS = {"realtime": REALTIME_TRAINED, "tiny": TINY}
+# "paper": the paper-size configuration (ViT-B encoder, 8 x 512 DiT world model, ResNet-18-like
+# image encoder; the same contract dims T_in/T_out/M/H/A/C_f as realtime, wider C/D_img/D_obs),
+# initialised for training like realtime. Its bundles are far over MAX_BUNDLE_BYTES (meant for a
+# GPU, never committed; onnx/python/README.md).
+MODEL_CONFIGS = {"realtime": REALTIME_TRAINED, "tiny": TINY,
+                 "paper": dataclasses.replace(PAPER, adaln_zero_init=True)}
 
 
 # --------------------------------------------------------------------------------------------------

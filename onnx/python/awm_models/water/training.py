@@ -113,11 +113,21 @@ class TrainConfig:
     # baseline reads no future, so it comes out the same. 0 = off; drawn from its own generator,
     # so at 0 nothing else changes.
     policy_future_dropout: float = 0.0
+    # At most this many training ticks of each set of episodes (the world model's, the
+    # policies'), evenly spaced (`limit_ticks`); 0 = all. Every tick costs encoder passes and,
+    # with predicted futures, world-model passes: a smoke run of the paper configuration on a
+    # CPU keeps a few.
+    max_ticks: int = 0
     log_every: int = 50
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.policy_future_dropout < 1.0:
             raise ValueError(f"policy_future_dropout {self.policy_future_dropout}: in [0, 1)")
+        for name in ("ae_batch", "wm_batch", "policy_batch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} {getattr(self, name)}: at least 1")
+        if self.max_ticks < 0:
+            raise ValueError(f"max_ticks {self.max_ticks}: at least 0 (0: all ticks)")
 
     @property
     def cfg(self) -> ModelConfig:
@@ -171,7 +181,8 @@ def action_scale(actions: torch.Tensor, floor: float = ACTION_SCALE_FLOOR) -> li
 def standardise_latents(enc: AudioEncoder, dec: AudioDecoder, specs: torch.Tensor) -> dict:
     """Folds per-channel (z − mean)/std of the encoder's latents into enc.to_latent and the inverse
     into dec.from_latent (exact: both are Linear layers), so the flow targets have unit scale."""
-    z = torch.cat([enc(s) for s in specs.split(64)]).reshape(-1, enc.cfg.latent_channels)
+    device = module_device(enc)
+    z = torch.cat([enc(s.to(device)) for s in specs.split(64)]).reshape(-1, enc.cfg.latent_channels)
     mu, sd = z.mean(0), z.std(0).clamp_min(1e-4)
     enc.to_latent.weight.div_(sd[:, None])
     enc.to_latent.bias.sub_(mu).div_(sd)
@@ -240,9 +251,42 @@ class Latents:
     tool: torch.Tensor
 
 
-def _stage_record(steps: int, batch: int, wall: float, curve: Curve) -> dict:
-    return {"steps": steps, "batch": batch, "wall_s": round(wall, 1), "curve": curve.points,
-            "final": curve.final()}
+def _stage_record(steps: int, batch: int, wall: float, curve: Curve, device: torch.device | None = None) -> dict:
+    """A stage's record; ``device``, where it trained, is recorded when given."""
+    rec = {"steps": steps, "batch": batch, "wall_s": round(wall, 1)}
+    if device is not None:
+        rec["device"] = str(device)
+    return {**rec, "curve": curve.points, "final": curve.final()}
+
+
+def limit_ticks(index: list, n: int) -> list:
+    """At most ``n`` entries of ``index``, evenly spaced from the first to the last; all of them
+    for ``n`` = 0."""
+    if not n or len(index) <= n:
+        return index
+    keep = np.unique(np.linspace(0, len(index) - 1, n).round().astype(np.int64))
+    return [index[j] for j in keep]
+
+
+def module_device(module: nn.Module) -> torch.device:
+    """The device of ``module``'s parameters (the CPU for a module without any)."""
+    return next((p.device for p in module.parameters()), torch.device("cpu"))
+
+
+def resolve_device(name: str) -> torch.device:
+    """``name`` ("cpu", "cuda" or "cuda:N") as a torch device; a ValueError saying why when it is
+    not one of those, or CUDA is asked for and torch has none (or not that many)."""
+    if name == "cpu":
+        return torch.device("cpu")
+    head, sep, index = name.partition(":")
+    if head != "cuda" or (sep and not index.isdigit()):
+        raise ValueError(f"{name!r}: cpu, cuda or cuda:N")
+    if not torch.cuda.is_available():
+        raise ValueError(f"{name!r}: torch.cuda.is_available() is false (no CUDA device, or a CPU-only torch "
+                         f"{torch.__version__})")
+    if index and int(index) >= torch.cuda.device_count():
+        raise ValueError(f"{name!r}: torch sees {torch.cuda.device_count()} CUDA device(s)")
+    return torch.device(name)
 
 
 def autoencoder_pitch_loss(enc: AudioEncoder, dec: AudioDecoder, head: nn.Module, spec_out: torch.Tensor,
@@ -269,9 +313,10 @@ def train_autoencoder(enc: AudioEncoder, dec: AudioDecoder, episodes: list[Episo
     crop_eps = [e for e in episodes if e.padded.shape[0] >= cfg.t_out]
     aux = tc.ae_pitch_weight > 0
     labels = [pitch_labels(e, cfg.t_in) for e in crop_eps] if aux else None
+    device = module_device(enc)
     with torch.random.fork_rng():  # the global stream (and so the bundles without it) unchanged
         torch.manual_seed(tc.seed + 29)
-        head = nn.Linear(cfg.latent_channels, 1)
+        head = nn.Linear(cfg.latent_channels, 1).to(device)
 
     def batch(b: int) -> tuple[torch.Tensor, torch.Tensor]:
         out = np.empty((b, 1, cfg.t_out, cfg.n_mels), np.float32)
@@ -283,7 +328,7 @@ def train_autoencoder(enc: AudioEncoder, dec: AudioDecoder, episodes: list[Episo
             out[j, 0] = e.padded[o: o + cfg.t_out]
             if aux:
                 pitch[j] = token_pitch(labels[q], o, cfg.t_out, cfg.frames_per_latent)
-        return torch.from_numpy(out), torch.from_numpy(pitch)
+        return torch.from_numpy(out).to(device), torch.from_numpy(pitch).to(device)
 
     def loss(step):
         if not aux:
@@ -296,21 +341,22 @@ def train_autoencoder(enc: AudioEncoder, dec: AudioDecoder, episodes: list[Episo
     params = list(enc.parameters()) + list(dec.parameters()) + (list(head.parameters()) if aux else [])
     curve, wall = _loop("autoencoder", params, tc.ae_steps, tc, loss, log)
     enc.eval(), dec.eval()
-    return _stage_record(tc.ae_steps, tc.ae_batch, wall, curve)
+    return _stage_record(tc.ae_steps, tc.ae_batch, wall, curve, device)
 
 
 @torch.no_grad()
 def encode_ticks(enc: AudioEncoder, episodes: list[EpisodeData], index: list, cfg: ModelConfig) -> Latents:
     cur = np.empty((len(index), cfg.l_in, cfg.latent_channels), np.float32)
     fut = np.empty((len(index), cfg.l_out, cfg.latent_channels), np.float32)
+    device = module_device(enc)
     for s in range(0, len(index), 256):
         chunk = index[s: s + 256]
         w = np.stack([episodes[k].window(i, cfg.t_in) for k, i in chunk])[:, None]
         f = np.stack([episodes[k].future(i, cfg.t_in, cfg.t_out) for k, i in chunk])[:, None]
-        cur[s: s + len(chunk)] = enc(torch.from_numpy(w)).numpy()
-        halves = [enc(torch.from_numpy(np.ascontiguousarray(h)))
+        cur[s: s + len(chunk)] = enc(torch.from_numpy(w).to(device)).cpu().numpy()
+        halves = [enc(torch.from_numpy(np.ascontiguousarray(h)).to(device))
                   for h in np.split(f, cfg.t_out // cfg.t_in, axis=2)]
-        fut[s: s + len(chunk)] = torch.cat(halves, dim=1).numpy()
+        fut[s: s + len(chunk)] = torch.cat(halves, dim=1).cpu().numpy()
     fcond = np.stack([episodes[k].frame_cond[i] for k, i in index])
     acts = np.stack([episodes[k].actions[i] for k, i in index])
     tool = np.stack([episodes[k].tool_pos[i] for k, i in index]).astype(np.float32)
@@ -320,16 +366,18 @@ def encode_ticks(enc: AudioEncoder, episodes: list[EpisodeData], index: list, cf
 def train_world_model(wm: WorldModelField, lat: Latents, tc: TrainConfig, rng: np.random.Generator,
                       gen: torch.Generator, log=print) -> dict:
     wm.train()
+    device = module_device(wm)
     log(f"world model: {tc.wm_steps} steps, batch {tc.wm_batch}")
 
     def loss(step):
+        # The latents stay on the CPU; each batch goes to the model's device.
         j = torch.from_numpy(rng.integers(len(lat.index), size=tc.wm_batch))
-        return losses.world_model_loss(wm, lat.future[j], lat.current[j], lat.frame_cond[j], tc.lambda_fm,
-                                       tc.lambda_v, tc.context_dropout, gen)
+        fut, cur, fc = (x[j].to(device) for x in (lat.future, lat.current, lat.frame_cond))
+        return losses.world_model_loss(wm, fut, cur, fc, tc.lambda_fm, tc.lambda_v, tc.context_dropout, gen)
 
     curve, wall = _loop("world model", wm.parameters(), tc.wm_steps, tc, loss, log)
     wm.eval()
-    return _stage_record(tc.wm_steps, tc.wm_batch, wall, curve)
+    return _stage_record(tc.wm_steps, tc.wm_batch, wall, curve, device)
 
 
 def release_weights(episodes: list[EpisodeData], index: list, tc: TrainConfig) -> np.ndarray:
@@ -371,6 +419,7 @@ def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[Epi
     steps = tc.policy_steps
     seed = tc.policy_seeds[0]
     rng = np.random.default_rng(seed + 17)
+    device = module_device(next(iter(policies.values()))["policy_field"])
     state = {}
     for name, p in policies.items():
         for mod in p.values():
@@ -396,9 +445,10 @@ def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[Epi
                 j = rng.integers(len(lat.index), size=tc.policy_batch)
             else:
                 j = rng.choice(len(lat.index), size=tc.policy_batch, p=p_tick)
-            imgs = preprocess_images(np.stack([episodes[lat.index[q][0]].frames[lat.index[q][1]] for q in j]), cfg)
+            imgs = preprocess_images(np.stack([episodes[lat.index[q][0]].frames[lat.index[q][1]] for q in j]),
+                                     cfg).to(device)
             jt = torch.from_numpy(j)
-            cur, fut, acts, tool = lat.current[jt], lat.future[jt], lat.actions[jt], lat.tool[jt]
+            cur, fut, acts, tool = (x[jt].to(device) for x in (lat.current, lat.future, lat.actions, lat.tool))
             if tc.policy_future_dropout:
                 fut = drop_future(fut, tc.policy_future_dropout, drop_gen)
 
@@ -432,35 +482,44 @@ def train_policies(policies: dict[str, dict[str, nn.Module]], episodes: list[Epi
     for p in policies.values():
         for mod in p.values():
             mod.eval()
-    return {name: _stage_record(steps, tc.policy_batch, wall, st["curve"]) for name, st in state.items()}
+    return {name: _stage_record(steps, tc.policy_batch, wall, st["curve"], device) for name, st in state.items()}
 
 
 def drop_future(future: torch.Tensor, p: float, gen: torch.Generator) -> torch.Tensor:
     """``future`` [B, T, D] with each sample's tokens zeroed with probability ``p`` (one draw per
     sample; the others untouched)."""
-    keep = torch.rand(future.shape[0], generator=gen) >= p
-    return future * keep.to(future.dtype).reshape(-1, *([1] * (future.dim() - 1)))
+    keep = torch.rand(future.shape[0], generator=gen) >= p  # drawn on the CPU generator's device
+    return future * keep.to(future.device, future.dtype).reshape(-1, *([1] * (future.dim() - 1)))
 
 
 @torch.no_grad()
 def predict_futures(wm: WorldModelField, lat: Latents, steps: int, gen: torch.Generator,
                     batch: int = 512) -> torch.Tensor:
-    """The world model's future latents at every tick (Euler from N(0, I), as the daemon runs it)."""
+    """The world model's future latents at every tick (Euler from N(0, I), as the daemon runs it),
+    computed on the model's device (the noise drawn on the CPU generator) and returned on the CPU."""
     from ..integrate import integrate
 
+    device = module_device(wm)
     out = torch.empty_like(lat.future)
     for s in range(0, len(lat.index), batch):
         sl = slice(s, s + batch)
-        x0 = torch.randn(lat.future[sl].shape, generator=gen)
-        cur, fc = lat.current[sl], lat.frame_cond[sl]
-        out[sl] = integrate(lambda x, t: wm(x, t, cur, fc), x0, steps)
+        x0 = torch.randn(lat.future[sl].shape, generator=gen).to(device)
+        cur, fc = lat.current[sl].to(device), lat.frame_cond[sl].to(device)
+        # integrate makes t on the CPU; it goes to the model's device with x.
+        out[sl] = integrate(lambda x, t: wm(x, t.to(x.device), cur, fc), x0, steps).cpu()
     return out
 
 
 def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
           policy_episodes: list[EpisodeData] | None = None, pretrained: dict | None = None,
-          variants: tuple[str, ...] = ("lookahead", "no_lookahead"), parallel: bool = False) -> dict:
+          variants: tuple[str, ...] = ("lookahead", "no_lookahead"), parallel: bool = False,
+          device: torch.device | str = "cpu") -> dict:
     """Trains the autoencoder, world model and both policies; returns modules and the record.
+
+    ``device``: where the modules, the batches and the noise live while training (the noise is
+    drawn on the CPU generators and moved, so every device draws the same numbers). The
+    modules are built and come back on the CPU (export, checkpoint); the latents of the
+    training ticks stay on the CPU and each batch is moved. The record says the device.
 
     ``policy_episodes`` (cross-fitting): the policies train on these episodes instead, with the
     world model's predictions of futures it was not trained on — what it gives at run time. On
@@ -472,34 +531,41 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
     generator continues where that run's did, so the policies come out as that run's would
     have on the same policy episodes. The result's ``checkpoint`` is what a later run resumes."""
     cfg = tc.cfg
+    device = torch.device(device)
     rng = np.random.default_rng(tc.seed)
     gen = torch.Generator().manual_seed(tc.seed)
     m = build_models(cfg, tc.seed, tc.frame_cond_init_gain, tc.world_model_parametrisation)
-    record: dict = {"train_config": dataclasses.asdict(tc), "stages": {}}
+    record: dict = {"train_config": dataclasses.asdict(tc), "device": str(device), "stages": {}}
+    if pretrained is not None:
+        check_resumable(pretrained, tc)
+        for name, mod in m.items():
+            mod.load_state_dict(pretrained["models"][name])
+    for mod in m.values():
+        mod.to(device)
     enc, dec = m["audio_encoder"], m["audio_decoder"]
     if pretrained is None:
         record["stages"]["autoencoder"] = train_autoencoder(enc, dec, episodes, tc, rng, log)
 
         # Latents of every training tick (encoder frozen, standardised).
         t0 = time.perf_counter()
-        index = [(k, int(i)) for k, e in enumerate(episodes) for i in e.train_ticks]
+        index = limit_ticks([(k, int(i)) for k, e in enumerate(episodes) for i in e.train_ticks], tc.max_ticks)
         pick = rng.choice(len(index), min(len(index), 2048), replace=False)
         sample = torch.from_numpy(np.stack([episodes[index[j][0]].window(index[j][1], cfg.t_in) for j in pick])[:, None])
         record["latent_standardisation"] = standardise_latents(enc, dec, sample)
         lat = encode_ticks(enc, episodes, index, cfg)
         log(f"latents of {len(index)} ticks in {time.perf_counter() - t0:.0f} s "
             f"(future latents: mean {lat.future.mean():.3f}, std {lat.future.std():.3f})")
-        record["stages"]["latents"] = {"ticks": len(index), "wall_s": round(time.perf_counter() - t0, 1)}
+        record["stages"]["latents"] = {"ticks": len(index), "wall_s": round(time.perf_counter() - t0, 1),
+                                       "device": str(device)}
 
         record["stages"]["world_model"] = train_world_model(m["world_model_field"], lat, tc, rng, gen, log)
     else:
-        check_resumable(pretrained, tc)
-        for name, mod in m.items():
-            mod.load_state_dict(pretrained["models"][name])
+        for mod in m.values():
             mod.eval()
         gen.set_state(pretrained["gen_state"])
         for k in ("autoencoder", "latents", "world_model"):
-            record["stages"][k] = pretrained["record"]["stages"][k]
+            # Checkpoints from before --device were all trained on the CPU.
+            record["stages"][k] = {"device": "cpu", **pretrained["record"]["stages"][k]}
         record["latent_standardisation"] = pretrained["record"]["latent_standardisation"]
         record["resumed"] = pretrained.get("source", "a checkpoint")
         log(f"autoencoder and world model from {record['resumed']}")
@@ -507,7 +573,8 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
             policy_episodes = episodes
     checkpoint = {
         "format": CHECKPOINT_FORMAT,
-        "models": {name: {k: v.clone() for k, v in mod.state_dict().items()} for name, mod in m.items()},
+        "models": {name: {k: v.detach().cpu().clone() for k, v in mod.state_dict().items()}
+                   for name, mod in m.items()},
         "gen_state": gen.get_state().clone(),
         "record": {"stages": {k: record["stages"][k] for k in ("autoencoder", "latents", "world_model")},
                    "latent_standardisation": record["latent_standardisation"]},
@@ -517,17 +584,18 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
     if policy_episodes is not None:
         t0 = time.perf_counter()
         episodes = policy_episodes
-        index = [(k, int(i)) for k, e in enumerate(episodes) for i in e.train_ticks]
+        index = limit_ticks([(k, int(i)) for k, e in enumerate(episodes) for i in e.train_ticks], tc.max_ticks)
         lat = encode_ticks(enc, episodes, index, cfg)
         record["stages"]["policy_latents"] = {"episodes": len(episodes), "ticks": len(index),
-                                              "wall_s": round(time.perf_counter() - t0, 1)}
+                                              "wall_s": round(time.perf_counter() - t0, 1), "device": str(device)}
         log(f"policy episodes: latents of {len(index)} ticks of {len(episodes)} episodes the world "
             f"model did not see, in {time.perf_counter() - t0:.0f} s")
     if tc.policy_future == "predicted":
         t0 = time.perf_counter()
         lat = dataclasses.replace(lat, future=predict_futures(m["world_model_field"], lat, cfg.world_model_steps, gen))
         record["stages"]["predicted_futures"] = {"ticks": len(index), "steps": cfg.world_model_steps,
-                                                 "wall_s": round(time.perf_counter() - t0, 1)}
+                                                 "wall_s": round(time.perf_counter() - t0, 1),
+                                                 "device": str(device)}
         log(f"world-model futures of {len(index)} ticks in {time.perf_counter() - t0:.0f} s")
     elif tc.policy_future != "truth":
         raise ValueError(f"policy_future {tc.policy_future!r}: 'predicted' or 'truth'")
@@ -547,12 +615,17 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, log=print,
         for variant in variants:
             trained[variant] = build_policy(pcfg, pseed, variant, scale, tc.policy_parametrisation,
                                             tc.policy_obs_deltas, centre)
+            for mod in trained[variant].values():
+                mod.to(device)
         if tc.policy_members > 1:
             log(f"ensemble member {k + 1} of {tc.policy_members} (policy seed {pseed})")
         member_tc = dataclasses.replace(tc, policy_train_seed=pseed, policy_members=1)
         for variant, rec in train_policies(trained, episodes, lat, member_tc, log, parallel).items():
             record["stages"][f"policy_{variant}" + (f"_member{k}" if k else "")] = rec
             members.setdefault(variant, []).append(trained[variant])
+    # Back on the CPU for the export.
+    for mod in [*m.values(), *(mod for ms in members.values() for p in ms for mod in p.values())]:
+        mod.cpu()
     for variant, ms in members.items():
         policies[variant] = ms[0] if len(ms) == 1 else ensemble_policy(ms)
     return {"models": m, "policies": policies, "members": members, "record": record, "checkpoint": checkpoint}
@@ -562,7 +635,7 @@ CHECKPOINT_FORMAT = "awm-water-checkpoint-1"
 # What the autoencoder and the world model depend on: a checkpoint resumes only a run that agrees.
 RESUME_KEYS = ("model", "ae_steps", "wm_steps", "ae_batch", "wm_batch", "lr", "weight_decay", "warmup_steps",
                "lambda_fm", "lambda_v", "context_dropout", "max_grad_norm", "frame_cond_init_gain",
-               "world_model_parametrisation", "ae_pitch_weight", "seed", "frame_cond")
+               "world_model_parametrisation", "ae_pitch_weight", "seed", "frame_cond", "max_ticks")
 
 
 # Settings whose default changed after checkpoints without them were written.
