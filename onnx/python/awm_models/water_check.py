@@ -139,7 +139,7 @@ def image_tensor(frame: np.ndarray, cfg) -> np.ndarray:
 # --------------------------------------------------------------------------------------------------
 # Bins where the click's noise burst stands out while the water runs: above 12 kHz the flow noise
 # (band-pass at 1.2 kHz) has rolled off. On 50 held-out default-scene episodes the click frame's
-# mean excess there is 0.16-0.23 (normalised log-Mel units), the largest elsewhere 0.023.
+# mean excess there is 0.155-0.23 (normalised log-Mel units), the largest elsewhere 0.023.
 CLICK_BINS = np.where(HZ >= 12000.0)[0]
 CLICK_THRESHOLD = 0.08
 CLICK_GAP = 2  # frames on each side of a candidate left out of its context (the click's spread)
@@ -451,11 +451,13 @@ def _lead_bin(lead_s: float) -> str | None:
 
 def summarise_clicks(results: list[dict]) -> dict:
     """The release click over the episodes' ``run_episode`` results: the detector on the ground
-    truth; per lead bin ((lo, hi] s) each predictor's hit rate, n and mean |timing error| of its
-    hits (frames); ``before_heard``: per predictor the fraction of releases predicted at every
-    tick with lead in (0, BEFORE_HEARD_S], and the mean over releases of ``predicted_from_s`` (the
-    largest lead from which every tick on to the click predicts it, 0 if the last one misses);
-    false detections per tick (away from every press and release)."""
+    truth; per lead bin ((lo, hi] s) each predictor's hit rate, n, mean |timing error| of its
+    hits (frames) and mean ``click_score`` peak within the tolerance (how much click there is,
+    against CLICK_THRESHOLD; the true features' release clicks score 0.155-0.23);
+    ``before_heard``: per predictor the fraction of releases predicted at every tick with lead in
+    (0, BEFORE_HEARD_S], and the mean over releases of ``predicted_from_s`` (the largest lead from
+    which every tick on to the click predicts it, 0 if the last one misses); false detections per
+    tick (away from every press and release)."""
     gt = [r for res in results if "release_click" in res for r in res["release_click"]["releases"]]
     spurious = sum(len(res["release_click"]["spurious"]) for res in results if "release_click" in res)
     out = {"tolerance_frames": CLICK_TOLERANCE_FRAMES, "threshold": CLICK_THRESHOLD,
@@ -480,6 +482,8 @@ def summarise_clicks(results: list[dict]) -> dict:
             hits = [a[name] for a in sel if a[name]["hit"]]
             b[name] = len(hits) / len(sel) if sel else None
             b[f"{name}_mean_abs_error_frames"] = float(np.mean([abs(h["error_frames"]) for h in hits])) if hits else None
+            scores = [a[name]["score"] for a in sel if a[name]["score"] is not None]
+            b[f"{name}_mean_score"] = float(np.mean(scores)) if scores else None
         leads[f"{lo:g}-{hi:g}s"] = b
     out["lead_bins"] = leads
     groups: dict[tuple[int, int], list] = {}
