@@ -333,6 +333,20 @@ def cmd_check(a: argparse.Namespace) -> int:
                     print(f"  pitch {h}: MAE world model {p['mae_hz_world_model']:.0f} Hz vs repeat-last "
                           f"{p['mae_hz_repeat_last']:.0f} Hz (n {p['n']}; true rise {p['mean_true_rise_hz']:.0f} Hz, "
                           f"predicted {p['mean_predicted_rise_hz']:.0f} Hz, corr {p['trend_corr']:.2f})")
+                if ck := wmr.get("click"):
+                    gt = ck["ground_truth"]
+                    print(f"  release click: the detector on the true features found {gt['found_within_2_frames']}/"
+                          f"{gt['releases']} within ±2 frames ({gt['spurious_detections']} spurious); predicted within "
+                          f"±{ck['tolerance_frames']} frames by world model / repeat-last / decoded true future:")
+                    for lead, v in ck["lead_bins"].items():
+                        rates = " / ".join("-" if v[k] is None else f"{100 * v[k]:.0f} %"
+                                           for k in ("world_model", "repeat_last", "decode_true_future"))
+                        print(f"    lead {lead}: {rates} (n {v['n']}; mean score {v['world_model_mean_score'] or 0:.3f}, "
+                              f"true future {v['true_future_mean_score'] or 0:.3f})")
+                    bh = ck["before_heard"]
+                    print(f"    predicted at every tick of its last {bh['window_s']:g} s before it is heard: world model "
+                          f"{bh['world_model']}, repeat-last {bh['repeat_last']}, decoded true future "
+                          f"{bh['decode_true_future']} (of {bh['releases']} releases)")
             if ap_ := r.get("autoencoder_pitch"):
                 print(f"  autoencoder pitch over {ap_['ticks']} flowing ticks: features "
                       f"{100 * ap_['features_median_rel_err']:.1f} % (median error), reconstruction "
