@@ -326,13 +326,23 @@ fn an_unknown_scene_names_the_known_ones() {
 
 #[test]
 fn the_hard_scene_needs_its_models_or_runs_on_a_named_bundle() {
-    if !root().join("onnx/models/water-hard").is_dir() {
-        let e = err(&eval(&["--trials", "1", "--scene", "hard"]));
-        assert!(e.contains("onnx/models/water-hard"), "{e}");
-    }
-    if !root().join("onnx/models/water-hard-baseline").is_dir() {
-        let e = err(&eval(&["--trials", "1", "--scene", "hard", "--baseline"]));
-        assert!(e.contains("onnx/models/water-hard-baseline"), "{e}");
+    // Its default models are the bundles trained for it (committed), --baseline their
+    // no-lookahead twin; without them the error names the folder.
+    for (extra, folder) in [
+        (&[][..], "onnx/models/water-hard"),
+        (&["--baseline"][..], "onnx/models/water-hard-baseline"),
+    ] {
+        let mut args = vec!["--trials", "1", "--seed", "3", "--json", "--scene", "hard"];
+        args.extend_from_slice(extra);
+        if root().join(folder).is_dir() {
+            let v = json(&ok(&eval(&args)));
+            let models = v["models"].as_str().unwrap();
+            assert!(models.ends_with(folder), "{folder}: {models}");
+            assert_eq!(v["per_trial"].as_array().unwrap().len(), 1);
+        } else {
+            let e = err(&eval(&args));
+            assert!(e.contains(folder), "{e}");
+        }
     }
     let m = realtime().to_str().unwrap().to_string();
     let v = json(&ok(&eval(&[
