@@ -1,26 +1,34 @@
 //! Concurrent stress test of the triple buffer: no torn frames, sequence never goes backwards.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use awm_camera::{FrameMeta, frame_handoff};
 use awm_core::Timestamp;
 
 const CAP: usize = 64 * 1024;
+/// The producer runs at least `run_for` and until the reader has seen this many new frames (or
+/// a minute has passed), so a loaded machine stretches the run instead of thinning it.
+const MIN_NEW_FRAMES: u64 = 200;
 
 #[test]
 fn no_torn_frames_and_monotonic_seq() {
     let (mut tx, mut rx) = frame_handoff(CAP);
     let done = Arc::new(AtomicBool::new(false));
+    let seen_new = Arc::new(AtomicU64::new(0));
     let run_for = Duration::from_millis(1500);
+    let give_up = Duration::from_secs(60);
 
     let producer = {
         let done = Arc::clone(&done);
+        let seen_new = Arc::clone(&seen_new);
         std::thread::spawn(move || {
             let start = Instant::now();
             let mut seq = 0u64;
-            while start.elapsed() < run_for {
+            while start.elapsed() < run_for
+                || (seen_new.load(Ordering::Relaxed) < MIN_NEW_FRAMES && start.elapsed() < give_up)
+            {
                 // Varying lengths, every byte = low byte of seq, and the length encodes seq too.
                 let len = CAP - (seq % 1000) as usize;
                 let b = seq as u8;
@@ -65,6 +73,7 @@ fn no_torn_frames_and_monotonic_seq() {
                 if f.is_new {
                     assert!(seq > prev, "new frame {seq} after {prev}");
                     new_frames += 1;
+                    seen_new.store(new_frames, Ordering::Relaxed);
                 } else {
                     assert_eq!(seq, prev, "repeat read changed frame");
                 }
@@ -80,7 +89,7 @@ fn no_torn_frames_and_monotonic_seq() {
     let f = rx.latest().unwrap();
     assert_eq!(f.meta.seq, produced - 1);
     assert!(
-        produced > 1000 && reads > 1000 && new_frames > 100,
+        produced > 1000 && reads > 1000 && new_frames >= MIN_NEW_FRAMES,
         "produced {produced}, reads {reads}, new {new_frames}"
     );
 }
