@@ -55,7 +55,13 @@ def bundle_info(models: Path) -> dict:
     variant = m.get("variant")
     if variant not in VARIANTS:
         raise ValueError(f"{path}: variant {variant!r} is not one of {', '.join(VARIANTS)}")
-    tc = (m.get("training") or {}).get("train_config") or {}
+    # The training settings are in the bundle's training.json (train_water.py writes it beside
+    # the manifest); the manifest's own "training" holds the stages only.
+    tpath = Path(models) / "training.json"
+    try:
+        tc = json.loads(tpath.read_text()).get("train_config") or {}
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{tpath}: the bundle's training record is unreadable ({e})") from None
     policy_seed = tc.get("policy_train_seed")
     return {"variant": variant, "seed": m.get("seed"),
             "policy_seed": m.get("seed") if policy_seed is None else policy_seed,

@@ -27,9 +27,10 @@ def test_wilson_at_known_points():
 def _bundle(tmp: Path, name: str, variant: str, policy_seed) -> Path:
     d = tmp / name
     d.mkdir()
-    tc = {"policy_train_seed": policy_seed}
+    # As train_water.py writes them: the settings in training.json, the stages in the manifest.
     (d / "manifest.json").write_text(json.dumps({"variant": variant, "seed": 0, "command": "x",
-                                                 "training": {"train_config": tc}}))
+                                                 "training": {"autoencoder": {}}}))
+    (d / "training.json").write_text(json.dumps({"train_config": {"seed": 0, "policy_train_seed": policy_seed}}))
     return d
 
 
@@ -73,6 +74,9 @@ def test_summary_groups_by_variant_and_seed(tmp_path):
     bad = _bundle(tmp_path, "bad", "sideways", None)
     with pytest.raises(ValueError, match="variant 'sideways'"):
         thesis.bundle_info(bad)
+    (tmp_path / "a1" / "training.json").unlink()
+    with pytest.raises(ValueError, match="a1/training.json"):
+        thesis.bundle_info(tmp_path / "a1")
 
 
 def test_guard_runs_the_committed_hard_bundles(tmp_path):
