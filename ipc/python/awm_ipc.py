@@ -58,7 +58,7 @@ KIND_TELEOP_STATE = 9
 
 # The piano duet (issue 7): PianoStep / PianoObs capacities (msg.rs PIANO_*)
 PIANO_ACTION_MAX = 48
-PIANO_LOOKAHEAD_MAX = 16
+PIANO_LOOKAHEAD_MAX = 128
 PIANO_ROW = 89
 PIANO_OBS_MAX = 1536
 PIANO_ERROR_BYTES = 128
@@ -254,7 +254,7 @@ class TeleopState(ctypes.Structure):
 
 
 class PianoStep(ctypes.Structure):
-    """Daemon -> RoboPianist simulator, one per control step (5944 bytes)."""
+    """Daemon -> RoboPianist simulator, one per control step (45816 bytes)."""
 
     KIND = KIND_PIANO_STEP
     _fields_ = [
@@ -271,7 +271,7 @@ class PianoStep(ctypes.Structure):
 
     @staticmethod
     def type_name() -> str:
-        return "awm.PianoStep.v1"
+        return "awm.PianoStep.v2"
 
 
 class PianoObs(ctypes.Structure):

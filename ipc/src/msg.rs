@@ -878,8 +878,9 @@ impl TeleopState {
 /// Values of a RoboPianist action: 22 joint targets per Shadow Hand (right, then left) and the
 /// sustain pedal (45), rounded up to 48.
 pub const PIANO_ACTION_MAX: usize = 48;
-/// Rows of 89 (88 keys + sustain) of lookahead a [`PianoStep`] carries at most.
-pub const PIANO_LOOKAHEAD_MAX: usize = 16;
+/// Rows of 89 (88 keys + sustain) of lookahead a [`PianoStep`] carries at most: 6.4 s of 50 ms
+/// steps, the whole future the bundled MIDI world model predicts (64 blocks of 2 steps).
+pub const PIANO_LOOKAHEAD_MAX: usize = 128;
 /// Width of one goal row: 88 keys and the sustain pedal.
 pub const PIANO_ROW: usize = 89;
 /// Floats of a flattened RoboPianist observation a [`PianoObs`] carries at most.
@@ -924,10 +925,10 @@ wire_enum! {
     }
 }
 
-/// Daemon → simulator, one per control step (5 944 bytes).
+/// Daemon → simulator, one per control step (45 816 bytes).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("awm.PianoStep.v1")]
+#[type_name("awm.PianoStep.v2")]
 pub struct PianoStep {
     /// Kind [`MessageKind::PianoStep`]; timestamp = the daemon's (virtual) time of the step;
     /// sequence = request number, echoed by the answer.
@@ -949,7 +950,7 @@ pub struct PianoStep {
     /// Lookahead rows t+1 … t+`lookahead_rows`, 89 values each ([`PianoPolicy::Scripted`]).
     pub future: [f32; PIANO_LOOKAHEAD_MAX * PIANO_ROW],
 }
-const _: () = assert!(size_of::<PianoStep>() == 5944 && align_of::<PianoStep>() == 8);
+const _: () = assert!(size_of::<PianoStep>() == 45816 && align_of::<PianoStep>() == 8);
 
 impl PianoStep {
     /// A request of the current schema with no action and no lookahead.

@@ -249,14 +249,14 @@ def scripted_sim(sims):
 
 
 def test_startup_failure_is_a_json_line(tmp_path):
-    p = subprocess.run([sys.executable, str(SERVER), "--song", "twinkle", "--horizon", "99",
+    p = subprocess.run([sys.executable, str(SERVER), "--song", "twinkle", "--horizon", "129",
                         "--root", str(tmp_path / "iox")], capture_output=True, text=True, timeout=60)
     import json
 
     assert p.returncode == 2, p.stderr
     lines = p.stdout.splitlines()
     assert len(lines) == 1 and json.loads(lines[0]) == {
-        "ready": False, "error": "--horizon 99 is not in 0..16"}
+        "ready": False, "error": "--horizon 129 is not in 0..128"}
 
 
 def test_ready_line(daemon_sim, reference):

@@ -28,7 +28,7 @@ pub struct PianoArgs {
     /// model's generated notes (worldmodel) or nowhere (none).
     #[arg(long, default_value = "groundtruth")]
     pub lookahead: Lookahead,
-    /// Lookahead rows (50 ms control steps), at most 16.
+    /// Lookahead rows (50 ms control steps), at most 128 (6.4 s).
     #[arg(long, default_value_t = 10)]
     pub horizon: usize,
     /// The policy: scripted (the scripted pianist beside the simulator; it is not a trained SAC
