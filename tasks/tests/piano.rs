@@ -459,3 +459,64 @@ fn each_step_publishes_its_telemetry_on_the_daemons_service() {
         assert_eq!((stage("audio"), stage("vision")), (0, 0), "{t:?}");
     }
 }
+
+/// `awm eval piano --json` run as a user runs it; the one JSON object it prints.
+fn eval_piano_json(args: &[&str]) -> serde_json::Value {
+    let out = Command::new(env!("CARGO_BIN_EXE_awm"))
+        .args(["eval", "piano", "--song", "twinkle", "--json"])
+        .args(args)
+        .env("MUJOCO_GL", "disable")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "awm eval piano {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(out.stdout.trim_ascii()).unwrap_or_else(|e| {
+        panic!(
+            "awm eval piano {args:?} printed no single JSON object ({e}):\n{}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    })
+}
+
+#[test]
+fn lookahead_all_runs_the_three_sources_in_one_deterministic_run() {
+    // Twinkle's notes start at step 293: 310 steps hold its first notes.
+    let all = eval_piano_json(&["--lookahead", "all", "--max-steps", "310"]);
+    assert_eq!(all["lookahead"], "all", "{all}");
+    let runs = &all["runs"];
+    for (name, horizon) in [("groundtruth", 10), ("worldmodel", 10), ("none", 0)] {
+        let r = &runs[name];
+        assert_eq!(r["lookahead"], name, "{all}");
+        assert_eq!(r["steps"], 310, "{name}: {r}");
+        assert_eq!(r["horizon"], horizon, "{name}: {r}");
+        assert_eq!(r["goal_mismatches"], 0, "{name}: {r}");
+        assert_eq!(all["f1"][name], r["f1"], "the summary is the run's own F1");
+    }
+    let f1 = |k: &str| all["f1"][k].as_f64().unwrap();
+    let (g, w, n) = (f1("groundtruth"), f1("worldmodel"), f1("none"));
+    if g != n {
+        let closed = all["gap_closed"].as_f64().unwrap();
+        assert!(((w - n) / (g - n) - closed).abs() < 1e-12, "{all}");
+    } else {
+        assert!(all["gap_closed"].is_null(), "{all}");
+    }
+    // The same seed and prefix run alone gives the same numbers, to the bit.
+    let none = eval_piano_json(&["--lookahead", "none", "--max-steps", "310"]);
+    for k in ["f1", "precision", "recall", "reward"] {
+        assert_eq!(
+            none[k], runs["none"][k],
+            "{k}: alone {none} vs in all {all}"
+        );
+    }
+    // A bad value names the choices.
+    let out = Command::new(env!("CARGO_BIN_EXE_awm"))
+        .args(["eval", "piano", "--song", "twinkle", "--lookahead", "some"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(e.contains("groundtruth") && e.contains("all"), "{e}");
+}

@@ -25,9 +25,11 @@ pub struct PianoArgs {
     #[arg(long, value_parser = ["twinkle", "nocturne"])]
     pub song: String,
     /// Where the policy's lookahead comes from: the song itself (groundtruth), the MIDI world
-    /// model's generated notes (worldmodel) or nowhere (none).
+    /// model's generated notes (worldmodel), nowhere (none), or `all`: the three, one episode
+    /// each on the same seed, in one run (with --json, one object holding the three and the
+    /// share of the none → groundtruth F1 gap the world model closes).
     #[arg(long, default_value = "groundtruth")]
-    pub lookahead: Lookahead,
+    pub lookahead: LookaheadArg,
     /// Lookahead rows (50 ms control steps), at most 128 (6.4 s).
     #[arg(long, default_value_t = 10)]
     pub horizon: usize,
@@ -67,9 +69,115 @@ pub struct PianoArgs {
     pub sim_fault: Option<String>,
 }
 
+/// `--lookahead`: one source, or all three.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LookaheadArg {
+    /// One episode with this source.
+    One(Lookahead),
+    /// Ground truth, world model and none, in that order.
+    All,
+}
+
+impl std::str::FromStr for LookaheadArg {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        if s == "all" {
+            return Ok(LookaheadArg::All);
+        }
+        s.parse::<Lookahead>()
+            .map(LookaheadArg::One)
+            .map_err(|e| format!("{e}, or all"))
+    }
+}
+
+/// The share of the gap between no lookahead and ground-truth lookahead that the world model's
+/// lookahead closes: `(wm − none) / (gt − none)`; `None` where the gap is 0 (undefined).
+pub fn gap_closed(groundtruth: f64, worldmodel: f64, none: f64) -> Option<f64> {
+    let gap = groundtruth - none;
+    (gap != 0.0).then(|| (worldmodel - none) / gap)
+}
+
 pub fn run(args: PianoArgs) -> Result<()> {
+    let which: Vec<Lookahead> = match args.lookahead {
+        LookaheadArg::One(l) => vec![l],
+        LookaheadArg::All => vec![
+            Lookahead::GroundTruth,
+            Lookahead::WorldModel,
+            Lookahead::None,
+        ],
+    };
+    if args.midi_in.is_some() && !which.contains(&Lookahead::WorldModel) {
+        anyhow::bail!("--midi-in needs --lookahead worldmodel (or all)");
+    }
+    let mut runs = Vec::with_capacity(which.len());
+    for lookahead in which {
+        let v = run_one(&args, lookahead)?;
+        runs.push((lookahead, v));
+    }
+    if args.json {
+        if let [(_, v)] = runs.as_slice() {
+            println!("{v}");
+        } else {
+            let f1 = |l: Lookahead| {
+                runs.iter()
+                    .find(|(k, _)| *k == l)
+                    .and_then(|(_, v)| v["f1"].as_f64())
+                    .unwrap_or(f64::NAN)
+            };
+            let closed = gap_closed(
+                f1(Lookahead::GroundTruth),
+                f1(Lookahead::WorldModel),
+                f1(Lookahead::None),
+            );
+            let mut by = serde_json::Map::new();
+            for (l, v) in &runs {
+                by.insert(l.name().to_string(), v.clone());
+            }
+            let v = json!({
+                "song": args.song,
+                "lookahead": "all",
+                "horizon": args.horizon,
+                "seed": args.seed,
+                "policy": runs[0].1["policy"],
+                "f1": {
+                    "groundtruth": f1(Lookahead::GroundTruth),
+                    "worldmodel": f1(Lookahead::WorldModel),
+                    "none": f1(Lookahead::None),
+                },
+                "gap_closed": closed,
+                "runs": by,
+            });
+            println!("{v}");
+        }
+    } else if runs.len() > 1 {
+        let f1 = |l: Lookahead| {
+            runs.iter()
+                .find(|(k, _)| *k == l)
+                .and_then(|(_, v)| v["f1"].as_f64())
+                .unwrap_or(f64::NAN)
+        };
+        let (g, w, n) = (
+            f1(Lookahead::GroundTruth),
+            f1(Lookahead::WorldModel),
+            f1(Lookahead::None),
+        );
+        match gap_closed(g, w, n) {
+            Some(c) => println!(
+                "f1: groundtruth {g:.4}  worldmodel {w:.4}  none {n:.4}; the world model closes {:.0} % of the none → groundtruth gap",
+                c * 100.0
+            ),
+            None => println!(
+                "f1: groundtruth {g:.4}  worldmodel {w:.4}  none {n:.4}; no gap between none and groundtruth"
+            ),
+        }
+    }
+    Ok(())
+}
+
+/// One episode; prints the human summary unless `--json`, and returns the JSON object.
+fn run_one(args: &PianoArgs, lookahead: Lookahead) -> Result<serde_json::Value> {
     let root = workspace_root();
-    let ns = format!("awm_piano_{}", std::process::id());
+    let ns = format!("awm_piano_{}_{}", std::process::id(), lookahead.name());
     let ipc = IpcSettings::new(crate::eval_rt::ipc_root()?, ns);
     let mut sim = SimSpec::new(&root, &args.song, ipc);
     sim.seed = args.seed;
@@ -92,7 +200,7 @@ pub fn run(args: PianoArgs) -> Result<()> {
     };
     let opts = EpisodeOptions {
         sim,
-        lookahead: args.lookahead,
+        lookahead,
         horizon: args.horizon,
         policy: match &args.actor {
             Some(p) => PolicySpec::Actor(p.clone()),
@@ -103,7 +211,11 @@ pub fn run(args: PianoArgs) -> Result<()> {
             .clone()
             .unwrap_or_else(|| root.join(MIDI_MODEL)),
         engine,
-        midi_in: args.midi_in.clone(),
+        midi_in: if lookahead == Lookahead::WorldModel {
+            args.midi_in.clone()
+        } else {
+            None
+        },
     };
     let run = if args.real_time {
         run_real_time
@@ -114,53 +226,51 @@ pub fn run(args: PianoArgs) -> Result<()> {
         format!(
             "awm eval piano --song {} --lookahead {}",
             args.song,
-            args.lookahead.name()
+            lookahead.name()
         )
     })?;
     let policy = match &args.actor {
         Some(p) => format!("actor {}", p.display()),
         None => "scripted".to_string(),
     };
-    if args.json {
-        let v = json!({
-            "song": args.song,
-            "lookahead": args.lookahead.name(),
-            "horizon": if args.lookahead == Lookahead::None { 0 } else { args.horizon },
-            "policy": policy,
-            "f1": r.f1,
-            "precision": r.precision,
-            "recall": r.recall,
-            "steps": r.steps,
-            "song_steps": r.song_steps,
-            "reward": r.reward,
-            "real_time": args.real_time,
-            "missed_periods": r.missed_periods,
-            "goal_mismatches": r.goal_mismatches,
-            "clipped_actions": r.clipped,
-            "step_us": {"p50": r.step_ns.p50 as f64 / 1e3, "p99": r.step_ns.p99 as f64 / 1e3, "max": r.step_ns.max as f64 / 1e3},
-            "lookahead_us": {"p50": r.lookahead_ns.p50 as f64 / 1e3, "p99": r.lookahead_ns.p99 as f64 / 1e3, "max": r.lookahead_ns.max as f64 / 1e3},
-            "wall_s": r.wall.as_secs_f64(),
-            "midi_in": r.live.map(|l| json!({
-                "source": match &args.midi_in {
-                    Some(MidiIn::Port(p)) => format!("port:{p}"),
-                    _ => "replay".to_string(),
-                },
-                "steps_heard": l.roll.steps,
-                "events": l.roll.events,
-                "late_events": l.roll.late,
-                "received": l.input.received,
-                "dropped_queue_full": l.input.dropped_full,
-                "skipped": l.input.unused + l.input.out_of_range + l.input.malformed,
-                "steps_differing_from_song": l.differs_from_song,
-            })),
-        });
-        println!("{v}");
-    } else {
+    let v = json!({
+        "song": args.song,
+        "lookahead": lookahead.name(),
+        "horizon": if lookahead == Lookahead::None { 0 } else { args.horizon },
+        "policy": policy,
+        "f1": r.f1,
+        "precision": r.precision,
+        "recall": r.recall,
+        "steps": r.steps,
+        "song_steps": r.song_steps,
+        "reward": r.reward,
+        "real_time": args.real_time,
+        "missed_periods": r.missed_periods,
+        "goal_mismatches": r.goal_mismatches,
+        "clipped_actions": r.clipped,
+        "step_us": {"p50": r.step_ns.p50 as f64 / 1e3, "p99": r.step_ns.p99 as f64 / 1e3, "max": r.step_ns.max as f64 / 1e3},
+        "lookahead_us": {"p50": r.lookahead_ns.p50 as f64 / 1e3, "p99": r.lookahead_ns.p99 as f64 / 1e3, "max": r.lookahead_ns.max as f64 / 1e3},
+        "wall_s": r.wall.as_secs_f64(),
+        "midi_in": r.live.map(|l| json!({
+            "source": match &args.midi_in {
+                Some(MidiIn::Port(p)) => format!("port:{p}"),
+                _ => "replay".to_string(),
+            },
+            "steps_heard": l.roll.steps,
+            "events": l.roll.events,
+            "late_events": l.roll.late,
+            "received": l.input.received,
+            "dropped_queue_full": l.input.dropped_full,
+            "skipped": l.input.unused + l.input.out_of_range + l.input.malformed,
+            "steps_differing_from_song": l.differs_from_song,
+        })),
+    });
+    if !args.json {
         println!(
             "{} ({} lookahead, horizon {}, policy {policy}): {} of {} steps",
             args.song,
-            args.lookahead.name(),
-            if args.lookahead == Lookahead::None {
+            lookahead.name(),
+            if lookahead == Lookahead::None {
                 0
             } else {
                 args.horizon
@@ -200,5 +310,5 @@ pub fn run(args: PianoArgs) -> Result<()> {
             );
         }
     }
-    Ok(())
+    Ok(v)
 }
