@@ -24,7 +24,7 @@ use awm_rt::period::{LatencyHistogram, Periodic, Summary, VirtualClock, WaitCloc
 use super::live::check_port;
 use super::{
     Actor, FutureSource, GroundTruthFuture, LivePartner, LiveReport, Lookahead, MidiIn, NoFuture,
-    PianoError, PolicySpec, Ready, SimProcess, SimSpec, WorldModelFuture,
+    PianoError, PolicySpec, Ready, SimProcess, SimSpec, WorldModelFuture, WorldModelGraph,
 };
 
 const CONTROL_DT_NS: u64 = 50_000_000;
@@ -150,6 +150,16 @@ impl PianoEpisode {
             PolicySpec::Actor(_) => 0,
         };
         spec.lazy_policy = matches!(opts.policy, PolicySpec::Actor(_));
+        // The world model loads first (seconds in tract): the simulator's idle timeout starts
+        // with its ready line and must not count it.
+        let mut wm_graph = match opts.lookahead {
+            Lookahead::WorldModel => Some(WorldModelGraph::load(
+                &opts.world_model,
+                &opts.engine,
+                horizon,
+            )?),
+            _ => None,
+        };
         let sim = SimProcess::start(&spec)?;
         let roll = Arc::new(load_roll(&sim.ready().midi)?);
         if roll.n_steps() as u64 != sim.ready().song_steps {
@@ -164,12 +174,10 @@ impl PianoEpisode {
             Lookahead::None => Box::new(NoFuture),
             Lookahead::GroundTruth => Box::new(GroundTruthFuture::new(Arc::clone(&roll), horizon)),
             Lookahead::WorldModel => {
-                let wm = WorldModelFuture::load(
-                    Arc::clone(&roll),
-                    &opts.world_model,
-                    &opts.engine,
-                    horizon,
-                )?;
+                let graph = wm_graph.take().ok_or_else(|| {
+                    PianoError::Options("the world model was not loaded".to_string())
+                })?;
+                let wm = WorldModelFuture::new(Arc::clone(&roll), graph);
                 match &opts.midi_in {
                     None => Box::new(wm),
                     Some(input) => Box::new(wm.with_live(LivePartner::new(

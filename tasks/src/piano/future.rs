@@ -157,14 +157,20 @@ pub fn expand_future_lagged(prob: &[f32], future: usize, k: usize, lag: usize, r
     }
 }
 
-impl WorldModelFuture {
+/// A loaded `midi_world_model` graph, not yet bound to a song's roll: loading it (seconds in tract)
+/// comes before the simulator starts, so the simulator's idle timeout never counts it.
+#[derive(Debug)]
+pub struct WorldModelGraph {
+    session: GraphSession,
+    horizon: usize,
+    k: usize,
+    past: usize,
+    future: usize,
+}
+
+impl WorldModelGraph {
     /// Loads `midi_world_model.onnx` (checked against the contract) for `horizon` rows.
-    pub fn load(
-        roll: Arc<PianoRoll>,
-        path: &Path,
-        engine: &EngineConfig,
-        horizon: usize,
-    ) -> Result<Self, PianoError> {
+    pub fn load(path: &Path, engine: &EngineConfig, horizon: usize) -> Result<Self, PianoError> {
         let session = load_graph(engine, GraphId::MidiWorldModel, path)?;
         let meta = session.meta();
         let dim = |d: &str| meta.dims.get(d).copied().unwrap_or(0) as usize;
@@ -190,6 +196,39 @@ impl WorldModelFuture {
             )));
         }
         Ok(Self {
+            session,
+            horizon,
+            k,
+            past,
+            future,
+        })
+    }
+}
+
+impl WorldModelFuture {
+    /// Loads `midi_world_model.onnx` (checked against the contract) for `horizon` rows.
+    pub fn load(
+        roll: Arc<PianoRoll>,
+        path: &Path,
+        engine: &EngineConfig,
+        horizon: usize,
+    ) -> Result<Self, PianoError> {
+        Ok(Self::new(
+            roll,
+            WorldModelGraph::load(path, engine, horizon)?,
+        ))
+    }
+
+    /// Binds a loaded graph to the song's roll.
+    pub fn new(roll: Arc<PianoRoll>, graph: WorldModelGraph) -> Self {
+        let WorldModelGraph {
+            session,
+            horizon,
+            k,
+            past,
+            future,
+        } = graph;
+        Self {
             roll,
             live: None,
             session,
@@ -197,7 +236,7 @@ impl WorldModelFuture {
             k,
             past,
             future,
-        })
+        }
     }
 
     /// Reads the past from a live partner instead of the song's roll (see [`LivePartner`]).

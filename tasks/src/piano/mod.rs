@@ -50,8 +50,8 @@ pub use episode::{
     EpisodeOptions, PianoEpisode, PianoReport, load_roll, run_real_time, run_virtual,
 };
 pub use future::{
-    FutureSource, GroundTruthFuture, KeyRows, NoFuture, WorldModelFuture, expand_future,
-    expand_future_lagged, midi_step_k, past_blocks,
+    FutureSource, GroundTruthFuture, KeyRows, NoFuture, WorldModelFuture, WorldModelGraph,
+    expand_future, expand_future_lagged, midi_step_k, past_blocks,
 };
 pub use live::{LivePartner, LiveReport, MidiIn};
 pub use sim_process::{Ready, SimProcess, SimSpec};
