@@ -188,7 +188,9 @@ def data_summary(pieces: list[dict], train_rolls: list, val_rolls: list, tc: Tra
         "groups": groups,
         "pieces": {g: sorted({p['name'].split('/')[0] + '/' + p['name'].split('/')[1]
                               for p in pieces if p['group'] == g}) for g in groups if g != "chorales"},
-        "validation_rule": "every 20th chorale (sorted) and " + ", ".join(mw.VAL_KEYBOARD),
+        "validation_rule": "every 20th chorale (sorted), every 20th piece of the v2 groups, and "
+                           + ", ".join(mw.VAL_KEYBOARD),
+        "dropped": "pieces whose melody holds the Twinkle tune's opening (midi_wm.has_twinkle)",
         "renderings_per_piece": tc.renderings,
         "augment": dataclasses.asdict(aug),
         "train_control_steps": int(sum(len(r) for r in train_rolls)),
@@ -202,18 +204,21 @@ def cmd_train(a: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = mw.MidiWMConfig(k=a.k, name="smoke" if a.smoke else "realtime")
+    cfg = mw.MidiWMConfig(k=a.k, name="smoke" if a.smoke else "realtime", copy_lags=a.copy_lags)
+    corpus = a.corpus or mw.DEFAULT_CORPUS
     tc = TrainConfig()
     if a.smoke:
         tc = dataclasses.replace(tc, steps=a.steps or 4, free_running_from=2, batch=8, renderings=1,
                                  val_windows=16)
-        pieces = mw.load_corpus(a.cache, limit=2, groups=("chorales",), log=log)
+        pieces = mw.load_corpus(a.cache, limit=2, groups=("chorales",), log=log, corpus=corpus)
         for p in pieces:  # one for training, one for validation
             p["val"] = p is pieces[-1]
     else:
         if a.steps:
             tc = dataclasses.replace(tc, steps=a.steps)
-        pieces = mw.load_corpus(a.cache, log=log)
+        pieces = mw.load_corpus(a.cache, log=log, corpus=corpus)
+    if a.renderings is not None:
+        tc = dataclasses.replace(tc, renderings=a.renderings)
     if a.free_running_from is not None:
         tc = dataclasses.replace(tc, free_running_from=a.free_running_from)
     if a.prev_dropout is not None:
@@ -237,6 +242,7 @@ def cmd_train(a: argparse.Namespace) -> int:
              else "music21 corpus only (no window of the evaluation songs)"}
     m = mw.export_onnx(model, trained=True, seed=a.seed, extra_meta=extra)
     data = m.SerializeToString()
+    extra_data = {"corpus": corpus, "groups": list(mw.CORPORA[corpus])}
     path = out / MODEL_FILE
     path.write_bytes(data)
     validate_file(path, mw.GRAPH)
@@ -258,7 +264,7 @@ def cmd_train(a: argparse.Namespace) -> int:
         "ops": sorted({n.op_type for n in m.graph.node}),
         "seed": a.seed,
         "train": dataclasses.asdict(tc),
-        "data": data_summary(pieces, train_rolls, val_rolls, tc, a.include_songs),
+        "data": {**extra_data, **data_summary(pieces, train_rolls, val_rolls, tc, a.include_songs)},
         "training": info,
         "command": "nice -n 19 .venv/bin/python onnx/python/train_midi.py " + shlex.join(sys.argv[1:]),
         "torch": torch.__version__.split("+")[0],
@@ -468,6 +474,12 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--include-songs", action="store_true",
                    help="in-sample experiment: the two songs join the training data")
     t.add_argument("--cache", default=None, help="corpus cache folder (default target/midi_wm_cache)")
+    t.add_argument("--corpus", default=None, choices=sorted(mw.CORPORA),
+                   help=f"training corpus (midi_wm.CORPORA; default {mw.DEFAULT_CORPUS})")
+    t.add_argument("--copy-lags", type=int, default=0,
+                   help="the decoder's copy input over lags 1..N world-model steps (0: off)")
+    t.add_argument("--renderings", type=int, default=None,
+                   help="seeded performances per piece (default 3)")
     t.add_argument("--time-limit", type=float, default=600.0, help="fail if training runs longer (s)")
     e = sub.add_parser("eval", help="note F1 table on both songs (JSON)")
     e.add_argument("--model", default=str(REPO / "onnx/models/midi" / MODEL_FILE))

@@ -221,10 +221,15 @@ def song_notes(song: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 # The music21 corpus
 
 
-# Polyphonic pieces of music21's corpus. "chorales": Bach's four-part chorales (every .mxl/.krn/.xml
-# under bach/, the .rntxt analyses left out). "keyboard": the piano pieces and songs with piano.
-# "quartets": two string quartets (four voices, faster figuration). None of them is the Twinkle
-# tune or Chopin's Nocturne Op. 9 No. 2 (the evaluation songs).
+# The training corpus: what music21's corpus (PyPI) ships, in groups.
+# "chorales": Bach's four-part chorales (every .mxl/.krn/.xml under bach/, the .rntxt analyses left
+# out). "keyboard": the piano pieces and songs with piano. "quartets": string quartets (four voices,
+# faster figuration). Corpus v2 (issue 25) adds: "quartets2", every other quartet movement music21
+# ships (Beethoven, Haydn, Mozart); "madrigals", Monteverdi's five-voice madrigals; "folk", the
+# monophonic folk tunes of the Essen collection and O'Neill's 1850 (thousands of short tunes: the
+# phrase repetition and steady meter of a children's song, which the art music lacks). None is
+# Chopin's Nocturne Op. 9 No. 2; a piece whose melody contains the Twinkle tune's opening is
+# dropped (``has_twinkle``), so neither evaluation song is seen in training.
 KEYBOARD = (
     "mozart/k545", "joplin/maple_leaf_rag", "chopin/mazurka06-2", "schumann_clara/polonaise_op1n1",
     "schumann_clara/polonaise_op1n2", "schumann_clara/polonaise_op1n3", "schumann_clara/polonaise_op1n4",
@@ -232,70 +237,130 @@ KEYBOARD = (
     "schumann_robert/dichterliebe_no2",
 )
 QUARTETS = ("haydn/opus74no1", "mozart/k458")
-# Held out of training, for choosing k and watching the fit (every 20th chorale and one piano piece).
+QUARTETS2 = ("beethoven", "haydn", "mozart")  # every movement not already in KEYBOARD/QUARTETS
+MADRIGALS = ("monteverdi",)
+FOLK = ("essenFolksong", "oneills1850")
+# Groups of each corpus version. v1: the bundled model's (issue 7).
+CORPORA = {
+    "v1": ("chorales", "keyboard", "quartets"),
+    "v2": ("chorales", "keyboard", "quartets", "quartets2", "madrigals", "folk"),
+}
+DEFAULT_CORPUS = "v1"
+# Held out of training, for choosing k and watching the fit (every 20th chorale and one piano piece;
+# every 20th piece of the v2 groups).
 VAL_KEYBOARD = ("chopin/mazurka06-2",)
 CORPUS_VERSION = 1
+# The Twinkle tune's opening as melodic intervals (C C G G A A G: 0 +7 0 +2 0 -2).
+TWINKLE_INTERVALS = (0, 7, 0, 2, 0, -2)
+# essen's test files are parser tests, not songs.
+_SKIP_FILES = ("test0", "test1", "testd", "teste")
 
 
-def corpus_paths() -> list[tuple[str, str, Path]]:
+def _best_files(root: Path, w: str, pref: dict) -> dict:
+    base = root / w
+    files = sorted(base.rglob("*")) if base.is_dir() else sorted(base.parent.glob(base.name + ".*"))
+    best: dict[str, Path] = {}
+    for f in files:
+        if f.suffix not in pref:
+            continue
+        stem = str(f.relative_to(root).with_suffix(""))
+        if stem not in best or pref[f.suffix] < pref[best[stem].suffix]:
+            best[stem] = f
+    return best
+
+
+def corpus_paths(groups: Sequence[str] | None = None) -> list[tuple[str, str, Path]]:
     """(group, name, path) of every corpus file used, sorted, one file per piece (the first of a
-    piece's formats in .mxl, .xml, .krn order)."""
+    piece's formats in .mxl, .xml, .krn order; .abc for the folk collections, one file holding many
+    tunes)."""
     from music21 import corpus
 
+    groups = CORPORA["v1"] if groups is None else tuple(groups)
     root = Path(corpus.__file__).parent
     out = []
     seen = set()
     pref = {".mxl": 0, ".xml": 1, ".musicxml": 1, ".krn": 2}
-    chorales = sorted((p for p in corpus.getComposer("bach") if p.suffix in pref),
-                      key=lambda p: (str(p.with_suffix("")), pref[p.suffix]))
-    for p in chorales:
-        name = str(p.relative_to(root).with_suffix(""))
-        if name not in seen:
-            seen.add(name)
-            out.append(("chorales", name, p))
+    if "chorales" in groups:
+        chorales = sorted((p for p in corpus.getComposer("bach") if p.suffix in pref),
+                          key=lambda p: (str(p.with_suffix("")), pref[p.suffix]))
+        for p in chorales:
+            name = str(p.relative_to(root).with_suffix(""))
+            if name not in seen:
+                seen.add(name)
+                out.append(("chorales", name, p))
+    taken = set()
     for group, works in (("keyboard", KEYBOARD), ("quartets", QUARTETS)):
         for w in works:
-            base = root / w
-            files = sorted(base.rglob("*")) if base.is_dir() else sorted(base.parent.glob(base.name + ".*"))
-            best: dict[str, Path] = {}
-            for f in files:
-                if f.suffix not in pref:
-                    continue
-                stem = str(f.relative_to(root).with_suffix(""))
-                if stem not in best or pref[f.suffix] < pref[best[stem].suffix]:
-                    best[stem] = f
+            best = _best_files(root, w, pref)
             if not best:
                 raise FileNotFoundError(f"music21 corpus has no {w}")
-            for stem in sorted(best):
-                out.append((group, stem, best[stem]))
+            taken.update(best)
+            if group in groups:
+                out.extend((group, stem, best[stem]) for stem in sorted(best))
+    for group, works, p2 in (("quartets2", QUARTETS2, pref), ("madrigals", MADRIGALS, pref),
+                             ("folk", FOLK, {".abc": 0})):
+        if group not in groups:
+            continue
+        for w in works:
+            best = _best_files(root, w, p2)
+            if not best:
+                raise FileNotFoundError(f"music21 corpus has no {w}")
+            out.extend((group, stem, best[stem]) for stem in sorted(best)
+                       if stem not in taken and Path(stem).name not in _SKIP_FILES)
     return out
 
 
 def is_validation(name: str, index_in_group: int, group: str) -> bool:
-    if group == "chorales":
+    if group in ("chorales", "quartets2", "madrigals", "folk"):
         return index_in_group % 20 == 0
     return any(name.startswith(v) for v in VAL_KEYBOARD)
 
 
+def _notes_of(score) -> dict:
+    flat = score.stripTies().flatten()
+    pitch, on, off = [], [], []
+    for el in flat.notes:
+        if type(el).__name__ == "ChordSymbol":  # an abc chord name, not a sounding note
+            continue
+        ql = float(el.duration.quarterLength)
+        if ql <= 0:  # grace notes
+            continue
+        o = float(el.offset)
+        for p in el.pitches:
+            pitch.append(int(p.midi))
+            on.append(o)
+            off.append(o + ql)
+    return {"pitch": pitch, "on": on, "off": off}
+
+
+def has_twinkle(piece: dict) -> bool:
+    """True where the melody (the highest pitch at each onset) contains the Twinkle tune's opening
+    intervals in any key (``TWINKLE_INTERVALS``): such a piece would leak the evaluation song."""
+    by: dict[float, int] = {}
+    for p, o in zip(piece["pitch"], piece["on"]):
+        by[o] = max(by.get(o, -1), p)
+    mel = [by[o] for o in sorted(by)]
+    iv = tuple(b - a for a, b in zip(mel, mel[1:]))
+    n = len(TWINKLE_INTERVALS)
+    return any(iv[i : i + n] == TWINKLE_INTERVALS for i in range(len(iv) - n + 1))
+
+
 def parse_piece(path: Path) -> dict:
     """A corpus file -> its notes in quarter lengths: pitch (MIDI), onset, offset (ties joined)."""
-    from music21 import converter
+    return parse_file(path)[0][1]
+
+
+def parse_file(path: Path) -> list[tuple[str, dict]]:
+    """A corpus file -> [(suffix, notes)]: one entry for a score, one per tune (suffix ``#i``) for
+    an abc collection (an Opus)."""
+    from music21 import converter, stream
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         s = converter.parse(str(path))
-        flat = s.stripTies().flatten()
-        pitch, on, off = [], [], []
-        for el in flat.notes:
-            ql = float(el.duration.quarterLength)
-            if ql <= 0:  # grace notes
-                continue
-            o = float(el.offset)
-            for p in el.pitches:
-                pitch.append(int(p.midi))
-                on.append(o)
-                off.append(o + ql)
-    return {"pitch": pitch, "on": on, "off": off}
+        if isinstance(s, stream.Opus):
+            return [(f"#{i}", _notes_of(sc)) for i, sc in enumerate(s.scores)]
+        return [("", _notes_of(s))]
 
 
 def default_cache_dir() -> Path:
@@ -303,40 +368,61 @@ def default_cache_dir() -> Path:
 
 
 def load_corpus(cache_dir: Path | None = None, limit: int | None = None,
-                groups: Sequence[str] | None = None, log=print) -> list[dict]:
+                groups: Sequence[str] | None = None, log=print,
+                corpus: str = DEFAULT_CORPUS) -> list[dict]:
     """Every piece of ``corpus_paths()`` as {group, name, val, pitch, on, off}, parsed once and
-    cached (gzip JSON under ``cache_dir``, default ``target/midi_wm_cache/``, git-ignored).
-    ``groups`` keeps only those groups, ``limit`` the first ``limit`` pieces of each (the smoke
-    run)."""
+    cached per group (gzip JSON under ``cache_dir``, default ``target/midi_wm_cache/``,
+    git-ignored). ``corpus`` picks the groups (``CORPORA``: "v1", the bundled model's, or "v2");
+    ``groups`` keeps only those of them, ``limit`` the first ``limit`` files of each (the smoke
+    run). A piece whose melody holds the Twinkle tune's opening (``has_twinkle``) is dropped."""
     import music21
 
+    if corpus not in CORPORA:
+        raise ValueError(f"unknown corpus {corpus!r}: expected one of {sorted(CORPORA)}")
     cache_dir = Path(cache_dir or default_cache_dir())
     cache_dir.mkdir(parents=True, exist_ok=True)
-    paths = [x for x in corpus_paths() if groups is None or x[0] in groups]
+    use = [g for g in CORPORA[corpus] if groups is None or g in groups]
+    paths = corpus_paths(use)
+    if corpus == "v1" and groups is None and limit is None:  # the v1 cache: one file for all
+        key = hashlib.sha256(json.dumps([CORPUS_VERSION, music21.__version__,
+                                         [n for _, n, _ in paths]]).encode()).hexdigest()[:16]
+        old = cache_dir / f"corpus-{key}.json.gz"
+        if old.exists():
+            return json.loads(gzip.decompress(old.read_bytes()))
+    by: dict[str, list] = {}
+    for g, n, p in paths:
+        by.setdefault(g, []).append((g, n, p))
     if limit is not None:
-        by: dict[str, list] = {}
-        for g, n, p in paths:
-            by.setdefault(g, []).append((g, n, p))
-        paths = [x for g in by for x in by[g][:limit]]
-    key = hashlib.sha256(json.dumps([CORPUS_VERSION, music21.__version__,
-                                     [n for _, n, _ in paths]]).encode()).hexdigest()[:16]
-    cache = cache_dir / f"corpus-{key}.json.gz"
-    if cache.exists():
-        return json.loads(gzip.decompress(cache.read_bytes()))
+        by = {g: v[:limit] for g, v in by.items()}
     import time
 
-    t0 = time.time()
     pieces = []
-    counters: dict[str, int] = {}
-    for group, name, path in paths:
-        i = counters.get(group, 0)
-        counters[group] = i + 1
-        notes = parse_piece(path)
-        if not notes["pitch"]:
+    for g in use:
+        files = by.get(g, [])
+        key = hashlib.sha256(json.dumps([CORPUS_VERSION, music21.__version__, g,
+                                         [n for _, n, _ in files]]).encode()).hexdigest()[:16]
+        cache = cache_dir / f"corpus-{g}-{key}.json.gz"
+        if cache.exists():
+            pieces += json.loads(gzip.decompress(cache.read_bytes()))
             continue
-        pieces.append({"group": group, "name": name, "val": is_validation(name, i, group), **notes})
-    cache.write_bytes(gzip.compress(json.dumps(pieces).encode()))
-    log(f"parsed {len(pieces)} corpus pieces in {time.time() - t0:.0f} s -> {cache}")
+        t0 = time.time()
+        got = []
+        i = 0
+        dropped = 0
+        for group, name, path in files:
+            for suffix, notes in parse_file(path):
+                val = is_validation(name, i, group)  # counted over every entry, as v1 counted files
+                i += 1
+                if not notes["pitch"]:
+                    continue
+                if has_twinkle(notes):
+                    dropped += 1
+                    continue
+                got.append({"group": group, "name": name + suffix, "val": val, **notes})
+        cache.write_bytes(gzip.compress(json.dumps(got).encode()))
+        log(f"parsed {len(got)} {g} pieces ({dropped} dropped: the Twinkle tune) in "
+            f"{time.time() - t0:.0f} s -> {cache}")
+        pieces += got
     return pieces
 
 
@@ -426,6 +512,10 @@ class MidiWMConfig:
     cond_hidden: int = 96
     dec_hidden: int = 160
     enc_frame: int = 4
+    # The copy input (issue 25; 0 = off, the bundled v1 model): lags 1 .. copy_lags blocks. At each
+    # future step the decoder also reads the roll copy_lags .. 1 blocks back (past, then its own
+    # rows), weighted by a softmax over lags of how well the past repeats at each lag.
+    copy_lags: int = 0
 
     def dims(self) -> dict[str, int]:
         return {"F": self.F, "K": K_KEYS, "P": self.P}
@@ -490,7 +580,39 @@ class MidiWorldModel(nn.Module):
         self.dec_we = _param(Hc, 4 * Hd)
         self.dec_b = _param(4 * Hd)
         self.out = nn.Linear(Hd, K)
+        if cfg.copy_lags:
+            if not 1 <= cfg.copy_lags <= cfg.P:
+                raise ValueError(f"copy_lags = {cfg.copy_lags} is not in 1 .. P = {cfg.P}")
+            L = cfg.copy_lags
+            self.dec_wc = _param(K, 4 * Hd)  # the copy row's part of the decoder's input
+            self.copy_sim_frames = _param(1)  # weight of the rows' self-similarity at a lag
+            self.copy_sim_onsets = _param(1)  # weight of the onsets' self-similarity at a lag
+            self.copy_bias = _param(L)  # a prior over lags (index l = lag l + 1)
+            self.copy_gain = _param(1)  # direct logit path of the copy row
+            self.prev_gain = _param(1)  # direct logit path of the previous row
+            P = cfg.P
+            # constants of lag_weights: for lag l+1, the flat indices (i, i - lag) of the Gram
+            # matrix (padded with an index to a zero), and the masks summing |x_i|^2 over i >= lag
+            # and over i < P - lag
+            idx = torch.full((L, P), P * P, dtype=torch.int64)
+            m_hi = torch.zeros(P, L)
+            m_lo = torch.zeros(P, L)
+            for lag in range(1, L + 1):
+                i = torch.arange(lag, P)
+                idx[lag - 1, : P - lag] = i * P + (i - lag)
+                m_hi[lag:, lag - 1] = 1.0
+                m_lo[: P - lag, lag - 1] = 1.0
+            self.register_buffer("_lag_idx", idx, persistent=False)
+            self.register_buffer("_lag_hi", m_hi, persistent=False)
+            self.register_buffer("_lag_lo", m_lo, persistent=False)
         with torch.no_grad():
+            if cfg.copy_lags:
+                self.dec_wc.uniform_(-1 / math.sqrt(Hd), 1 / math.sqrt(Hd))
+                self.copy_sim_frames.fill_(4.0)
+                self.copy_sim_onsets.fill_(4.0)
+                self.copy_bias.zero_()
+                self.copy_gain.zero_()
+                self.prev_gain.zero_()
             for w, fan in ((self.enc_wx, He), (self.enc_wh, He), (self.enc_wx_r, He), (self.enc_wh_r, He),
                            (self.cond_wh, Hc), (self.dec_wxh, Hd), (self.dec_we, Hd)):
                 w.uniform_(-1 / math.sqrt(fan), 1 / math.sqrt(fan))
@@ -504,6 +626,32 @@ class MidiWorldModel(nn.Module):
     def _frames(self, past: torch.Tensor) -> torch.Tensor:
         B, P, K = past.shape
         return past.reshape(B, P // self.cfg.enc_frame, self.cfg.enc_frame * K)
+
+    def lag_weights(self, past: torch.Tensor) -> torch.Tensor:
+        """``[B, L]``, index ``l`` = lag ``L - l`` blocks (oldest first, the order of the last ``L``
+        rows): a softmax over lags of ``w_f cos_frames + w_o cos_onsets + copy_bias``, where ``cos``
+        at a lag is the cosine similarity of the past with itself shifted by that lag, of the rows
+        and of the onsets ``relu(x_i - x_{i-1})``. The lagged products are diagonals of the Gram
+        matrix, gathered by constant indices (a dozen graph nodes for all lags)."""
+        B, P, K = past.shape
+        ons = torch.relu(past - torch.cat([torch.zeros(B, 1, K), past[:, :-1]], dim=1))
+        feats = []
+        for x in (past, ons):
+            gram = torch.bmm(x, x.transpose(1, 2)).reshape(B, P * P)
+            gram = torch.cat([gram, torch.zeros(B, 1)], dim=1)
+            num = gram[:, self._lag_idx].sum(-1)  # [B, L]
+            r = (x * x).sum(-1)  # [B, P]
+            den = torch.sqrt((r @ self._lag_hi) * (r @ self._lag_lo) + 1e-6)
+            feats.append(num / den)  # index lag - 1
+        logit = self.copy_sim_frames * feats[0] + self.copy_sim_onsets * feats[1] + self.copy_bias
+        return torch.softmax(logit, dim=-1).flip(-1)
+
+    def copy_rows(self, past: torch.Tensor, future: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """Teacher forcing: the copy row of each future step ``[B, F, 88]`` from the true rows."""
+        P, L = self.cfg.P, self.cfg.copy_lags
+        seq = torch.cat([past, future], dim=1)
+        win = seq.unfold(1, L, 1)[:, P - L : P - L + future.shape[1]]  # [B, F, 88, L], oldest first
+        return torch.einsum("bfkl,bl->bfk", win, w)
 
     def posterior(self, past: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """q(z | past): (mu, logvar) [B, Z], with the fused bidirectional LSTM (training)."""
@@ -546,15 +694,38 @@ class MidiWorldModel(nn.Module):
         nb = F // BAR
         if prev is None:
             prev = torch.cat([past[:, -1:], future[:, :-1]], dim=1)
-        x = torch.cat([prev, emb.repeat_interleave(BAR, dim=1)], dim=-1).reshape(B * nb, BAR, -1)
+        parts, w_in = [prev], [self.dec_wxh[:K]]
+        if self.cfg.copy_lags:
+            cp = self.copy_rows(past, future, self.lag_weights(past))
+            parts.append(cp)
+            w_in.append(self.dec_wc)
+        x = torch.cat(parts + [emb.repeat_interleave(BAR, dim=1)], dim=-1).reshape(B * nb, BAR, -1)
         h0, c0 = self.bar_state(emb)  # [B, nb, Hd]
-        w_ih = torch.cat([self.dec_wxh[:K], self.dec_we], dim=0).t()
+        w_ih = torch.cat(w_in + [self.dec_we], dim=0).t()
         w_hh = self.dec_wxh[K:].t()
         y, _, _ = torch.lstm(x, (h0.reshape(1, B * nb, Hd), c0.reshape(1, B * nb, Hd)),
                              [w_ih, w_hh, self.dec_b, torch.zeros(4 * Hd)],
                              True, 1, 0.0, self.training, False, True)
         logits = self.out(y.reshape(B, F, Hd))
+        if self.cfg.copy_lags:
+            logits = logits + self.copy_gain * cp + self.prev_gain * prev
         return logits, mu, logvar
+
+    def _step(self, bar_bias, prev, h, c, win, w):
+        """One decoder step of the unrolled decodes: (logit, h, c); ``win`` = the last
+        ``copy_lags`` rows ``[B, L, 88]`` (copy models)."""
+        Hd = self.cfg.dec_hidden
+        g = torch.addmm(bar_bias, torch.cat([prev, h], dim=-1), self.dec_wxh)
+        cp = None
+        if self.cfg.copy_lags:
+            # [B, 88]; the export (B = 1) keeps the window 2-D: one MatMul
+            cp = w @ win if win.dim() == 2 else torch.bmm(w.unsqueeze(1), win).squeeze(1)
+            g = g + cp @ self.dec_wc
+        h, c = _cell(g, c, Hd)
+        logit = self.out(h)
+        if cp is not None:
+            logit = logit + self.copy_gain * cp + self.prev_gain * prev
+        return logit, h, c
 
     def free_running(self, past: torch.Tensor, future: torch.Tensor, teacher: float = 0.0,
                      sample: bool = True, gen: torch.Generator | None = None):
@@ -568,19 +739,23 @@ class MidiWorldModel(nn.Module):
         mu, logvar = self.posterior(past)
         z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if sample else mu
         prev = past[:, -1]
+        L = self.cfg.copy_lags
+        w = self.lag_weights(past) if L else None
+        win = past[:, past.shape[1] - L :] if L else None
         out = []
         for bar, e in enumerate(self.conductor(z)):
             h, c = self.bar_state(e)
             bar_bias = torch.addmm(self.dec_b, e, self.dec_we)
             for j in range(BAR):
-                h, c = _cell(torch.addmm(bar_bias, torch.cat([prev, h], dim=-1), self.dec_wxh), c, Hd)
-                logit = self.out(h)
+                logit, h, c = self._step(bar_bias, prev, h, c, win, w)
                 out.append(logit)
                 prev = (logit.detach() >= 0).to(torch.float32)
                 if teacher > 0:
                     s = bar * BAR + j
                     use = (torch.rand(B, 1, generator=gen) < teacher).to(torch.float32)
                     prev = use * future[:, s] + (1 - use) * prev
+                if L:
+                    win = torch.cat([win[:, 1:], prev.unsqueeze(1)], dim=1)
         return torch.stack(out, dim=1), mu, logvar
 
     # -- the deterministic decode (exported) -----------------------------------------------------
@@ -610,15 +785,21 @@ class MidiWorldModel(nn.Module):
         Hd = self.cfg.dec_hidden
         z = self.encode_mean(past_roll)
         prev = past_roll[:, P - 1 : P, :].reshape(B, K)
+        L = self.cfg.copy_lags
+        w = self.lag_weights(past_roll) if L else None
+        win = (past_roll[0, P - L :] if B == 1 else past_roll[:, P - L :]) if L else None
         probs = []
         for e in self.conductor(z):
             h, c = self.bar_state(e)
             bar_bias = torch.addmm(self.dec_b, e, self.dec_we)  # [B, 4Hd], the bar's constant part
             for _ in range(BAR):
-                h, c = _cell(torch.addmm(bar_bias, torch.cat([prev, h], dim=-1), self.dec_wxh), c, Hd)
-                p = torch.sigmoid(self.out(h))
+                logit, h, c = self._step(bar_bias, prev, h, c, win, w)
+                p = torch.sigmoid(logit)
                 probs.append(p)
                 prev = (p >= 0.5).to(torch.float32)
+                if L:
+                    win = (torch.cat([win[1:], prev], dim=0) if win.dim() == 2
+                           else torch.cat([win[:, 1:], prev.unsqueeze(1)], dim=1))
         return torch.stack(probs, dim=1) if B > 1 else torch.cat(probs, dim=0).reshape(1, self.cfg.F, K)
 
 

@@ -274,3 +274,99 @@ def test_transition_weight_singles_out_onsets_and_releases():
     plain = mw.vae_loss(logits, fut, mu, logvar, 0.0, 0.0)[1]
     weighted = mw.vae_loss(logits, fut, mu, logvar, 0.0, 0.0, weight=w)[1]
     assert weighted.item() == pytest.approx(plain.item() * (1 + 0.5 + 1 + 3) / 4)
+
+
+# -- the copy input (issue 25) -------------------------------------------------------------------
+
+
+def copy_model(seed: int = 0, lags: int = 8) -> mw.MidiWorldModel:
+    torch.manual_seed(seed)
+    m = mw.MidiWorldModel(small_cfg(copy_lags=lags))
+    with torch.no_grad():  # away from the zero initial gains, so every path matters
+        for p in m.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    return m.eval()
+
+
+def test_copy_lag_weights_find_the_period_of_a_periodic_past():
+    m = copy_model()
+    with torch.no_grad():
+        m.copy_bias.zero_()
+        m.copy_sim_frames.fill_(20.0)
+        m.copy_sim_onsets.fill_(20.0)
+    past = torch.zeros(1, 16, K)
+    for i in range(16):  # a 5-step figure: keys 40, 44, 47, 44, 52
+        past[0, i, (40, 44, 47, 44, 52)[i % 5]] = 1
+    w = m.lag_weights(past)[0]  # index l = lag L - l
+    lag = 8 - int(w.argmax())
+    assert lag == 5, w
+    # the copy row at the first future step is the row 5 steps back, i.e. the figure goes on
+    fut = torch.zeros(1, 32, K)
+    for j in range(32):
+        fut[0, j, (40, 44, 47, 44, 52)[(16 + j) % 5]] = 1
+    cp = m.copy_rows(past, fut, m.lag_weights(past))
+    torch.testing.assert_close(cp[0].argmax(-1), fut[0].argmax(-1))
+
+
+def test_copy_model_decodes_equal_the_training_pass_and_onnxruntime():
+    m = copy_model(1)
+    past = (torch.rand(3, 16, K) < 0.1).float()
+    fut = (torch.rand(3, 32, K) < 0.1).float()
+    with torch.no_grad():
+        tf, _, _ = m.teacher_forced(past, fut, sample=False)
+        fr, _, _ = m.free_running(past, fut, teacher=1.0, sample=False)
+        torch.testing.assert_close(fr, tf, atol=1e-5, rtol=0)  # fed the truth, the same logits
+        p = m(past)
+        # the greedy decode = the training pass fed its own rows (copy rows from them too)
+        own = (p >= 0.5).float()
+        prev = torch.cat([past[:, -1:], own[:, :-1]], dim=1)
+        cp = m.copy_rows(past, own, m.lag_weights(past))
+        assert cp.shape == (3, 32, K)
+        tf_own, _, _ = m.teacher_forced(past, own, sample=False, prev=prev)
+        torch.testing.assert_close(torch.sigmoid(tf_own), p, atol=1e-5, rtol=0)
+        torch.testing.assert_close(m(past[1:2]), p[1:2], atol=1e-6, rtol=0)  # batch 1 path
+    onx = mw.export_onnx(m, trained=False, seed=1)
+    ops = {n.op_type for n in onx.graph.node}
+    assert not ops & {"LSTM", "Loop", "If", "Scan", "Shape", "Expand", "Where"}, ops
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(onx.SerializeToString(), providers=["CPUExecutionProvider"])
+    got = sess.run(None, {"past_roll": past[1:2].numpy()})[0]
+    np.testing.assert_allclose(got, p[1:2].numpy(), atol=1e-5, rtol=0)
+    back = mw.load_from_onnx(onx)
+    for (n, a), (_, b) in zip(m.named_parameters(), back.named_parameters()):
+        torch.testing.assert_close(a.detach(), b, atol=0, rtol=0, msg=n)
+    m.train()
+    logits, mu, logvar = m.teacher_forced(past, fut)
+    mw.vae_loss(logits, fut, mu, logvar, 0.2, 4.0)[0].backward()
+    assert all(q.grad is not None for q in m.parameters())
+
+
+def test_a_bad_copy_lag_count_is_refused():
+    with pytest.raises(ValueError, match="copy_lags"):
+        mw.MidiWorldModel(small_cfg(copy_lags=17))  # P = 16
+
+
+def test_the_twinkle_filter_finds_the_tune_in_any_key_and_nothing_else():
+    tw = {"pitch": [65, 65, 72, 72, 74, 74, 72], "on": [0, 1, 2, 3, 4, 5, 6]}  # in F
+    assert mw.has_twinkle(tw)
+    chord = {"pitch": [50, 65, 65, 72, 72, 74, 74, 72], "on": [0, 0, 1, 2, 3, 4, 5, 6]}
+    assert mw.has_twinkle(chord), "a bass under the melody does not hide it"
+    assert not mw.has_twinkle({"pitch": [60, 60, 67, 67, 69, 69, 65], "on": list(range(7))})
+    assert not mw.has_twinkle({"pitch": [60, 62, 64, 65, 67], "on": list(range(5))})
+
+
+def test_corpus_v2_adds_groups_and_keeps_v1_apart():
+    v1 = mw.corpus_paths(mw.CORPORA["v1"])
+    v2 = mw.corpus_paths(mw.CORPORA["v2"])
+    n1 = {n for _, n, _ in v1}
+    assert n1 <= {n for _, n, _ in v2}
+    groups = {g for g, _, _ in v2}
+    assert groups == set(mw.CORPORA["v2"])
+    extra = [n for g, n, _ in v2 if g not in mw.CORPORA["v1"]]
+    assert len(extra) == len(set(extra)) and not set(extra) & n1, "no piece twice"
+    assert not any("chopin" in n for n in extra), "the Nocturne's composer stays out"
+    assert mw.is_validation("essenFolksong/kinder0", 40, "folk")
+    assert not mw.is_validation("essenFolksong/kinder0", 41, "folk")
+    with pytest.raises(ValueError, match="unknown corpus"):
+        mw.load_corpus(corpus="v9")
