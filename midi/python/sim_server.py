@@ -96,6 +96,10 @@ class _Parser(argparse.ArgumentParser):
         raise _ArgError(message)
 
 
+# Future goal rows an observation may carry: (1 + 16) * 89 + 177 other floats fit PianoObs's 1536.
+OBS_LOOKAHEAD_MAX = 16
+
+
 def parse_args(argv):
     ap = _Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--song", required=True, choices=sorted(SONGS))
@@ -111,12 +115,17 @@ def parse_args(argv):
     ap.add_argument("--fault", default=None, help="test hook: stall@N, die@N or raise@N")
     ap.add_argument("--max-steps", type=int, default=None,
                     help="end the episode with Last at this step (a prefix)")
+    ap.add_argument("--obs-lookahead", type=int, default=1,
+                    help="RoboPianist's n_steps_lookahead: future rows in the observation's goal "
+                         f"(default 1, the task's; 0..{OBS_LOOKAHEAD_MAX}; an imported actor's)")
     ap.add_argument("--lazy-policy", action="store_true",
                     help="build the scripted policy at the first Scripted Reset, not before the "
                          "ready line (a Daemon-policy run starts ~6 s sooner)")
     args = ap.parse_args(argv)
     if not 0 <= args.horizon <= ipc.PIANO_LOOKAHEAD_MAX:
         raise _ArgError(f"--horizon {args.horizon} is not in 0..{ipc.PIANO_LOOKAHEAD_MAX}")
+    if not 0 <= args.obs_lookahead <= OBS_LOOKAHEAD_MAX:
+        raise _ArgError(f"--obs-lookahead {args.obs_lookahead} is not in 0..{OBS_LOOKAHEAD_MAX}")
     if args.max_steps is not None and args.max_steps < 1:
         raise _ArgError(f"--max-steps {args.max_steps} must be >= 1")
     if not args.idle_timeout > 0:
@@ -413,6 +422,7 @@ def ready_line(args, server) -> dict:
         "obs_len": server.obs_len,
         "action_dim": ACTION_DIM,
         "horizon": args.horizon,
+        "obs_lookahead": args.obs_lookahead,
         "pid": os.getpid(),
     }
 
@@ -440,7 +450,9 @@ def main(argv=None) -> int:
         from robopianist import suite
         from robopianist.wrappers import evaluation
 
-        env = evaluation.MidiEvaluationWrapper(suite.load(SONGS[args.song], seed=args.seed))
+        env = evaluation.MidiEvaluationWrapper(suite.load(
+            SONGS[args.song], seed=args.seed,
+            task_kwargs={"n_steps_lookahead": args.obs_lookahead}))
         server = Server(args, env)
         if not args.lazy_policy:
             env.reset()  # as eval_piano: the policy calibrates on the freshly reset scene

@@ -43,12 +43,13 @@ SONG_ENVS = {
 }
 
 
-def obs_layout_of_env(song: str) -> list[list]:
-    """``[[key, size], ...]`` of the song's environment, in the (sorted) order sim_server.py flattens."""
+def obs_layout_of_env(song: str, obs_lookahead: int = 1) -> list[list]:
+    """``[[key, size], ...]`` of the song's environment, in the (sorted) order sim_server.py flattens;
+    ``obs_lookahead`` is RoboPianist's ``n_steps_lookahead`` (the goal is ``(1 + it) x 89``)."""
     os.environ.setdefault("MUJOCO_GL", "disable")
     from robopianist import suite
 
-    env = suite.load(SONG_ENVS[song], seed=0)
+    env = suite.load(SONG_ENVS[song], seed=0, task_kwargs={"n_steps_lookahead": int(obs_lookahead)})
     spec = env.observation_spec()
     return [[k, int(np.prod(spec[k].shape))] for k in sorted(spec)]
 
@@ -96,9 +97,11 @@ def main(argv=None) -> int:
                     help="export a random-weight MLP (a trained actor goes through export_actor())")
     ap.add_argument("--song", choices=sorted(SONG_ENVS), default="twinkle")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--obs-lookahead", type=int, default=1,
+                    help="future goal rows in the observation (n_steps_lookahead; default 1)")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
-    layout = obs_layout_of_env(args.song)
+    layout = obs_layout_of_env(args.song, args.obs_lookahead)
     d_o = sum(n for _, n in layout)
     export_actor(RandomActor(d_o, seed=args.seed), layout, args.out, trained=False,
                  model_config="random")

@@ -15,9 +15,9 @@ use awm_ipc::{IpcSettings, PIANO_ROW, services};
 use awm_midi::{LoadOptions, PianoRoll, RollConfig, Song};
 use awm_onnx::EngineConfig;
 use awm_tasks::piano::{
-    EpisodeOptions, FutureSource, GroundTruthFuture, LivePartner, Lookahead, MidiIn, PianoError,
-    PolicySpec, SimSpec, expand_future, load_roll, midi_step_k, past_blocks, run_real_time,
-    run_virtual,
+    Actor, EpisodeOptions, FutureSource, GroundTruthFuture, LivePartner, Lookahead, MidiIn,
+    PianoError, PolicySpec, SimSpec, expand_future, load_roll, midi_step_k, past_blocks,
+    run_real_time, run_virtual,
 };
 
 fn python() -> PathBuf {
@@ -278,6 +278,34 @@ fn an_imported_actor_graph_drives_the_hands() {
     let r = run_virtual(&o).unwrap();
     assert_eq!(r.steps, 20);
     assert!(r.f1.is_finite() && r.reward.is_finite());
+    // An actor that reads 3 future goal rows: the simulator builds its observation so (the ready
+    // line is checked), and the daemon's lookahead fills those rows.
+    let actor3 = dir.path().join("actor3.onnx");
+    let out = Command::new(python())
+        .arg(workspace_root().join("onnx/python/export_piano_actor.py"))
+        .args([
+            "--random",
+            "--song",
+            "twinkle",
+            "--obs-lookahead",
+            "3",
+            "--out",
+        ])
+        .arg(&actor3)
+        .env("MUJOCO_GL", "disable")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut o = options("actor3", dir.path(), "twinkle", Lookahead::GroundTruth);
+    o.policy = PolicySpec::Actor(actor3.clone());
+    o.sim.max_steps = Some(20);
+    let r = run_virtual(&o).unwrap();
+    assert_eq!((r.steps, r.goal_mismatches), (20, 0));
+    assert_eq!(r.lookahead_ns.count, 20, "the lookahead ran each step");
     // A graph of another contract entry is refused at load, naming what it expected.
     let mut o = options("notactor", dir.path(), "twinkle", Lookahead::None);
     o.policy = PolicySpec::Actor(o.world_model.clone());
@@ -519,4 +547,80 @@ fn lookahead_all_runs_the_three_sources_in_one_deterministic_run() {
     assert!(!out.status.success());
     let e = String::from_utf8_lossy(&out.stderr);
     assert!(e.contains("groundtruth") && e.contains("all"), "{e}");
+}
+
+/// A `piano_actor` graph whose action 0 is the sum of its goal's row 0 and action 1 the sum of
+/// its future goal rows (times 0.01, through tanh), written by export_actor.
+fn probe_actor(path: &Path, goal_rows: usize) {
+    let code = format!(
+        "import sys, torch\n\
+         sys.path.insert(0, 'onnx/python')\n\
+         from pathlib import Path\n\
+         from export_piano_actor import export_actor\n\
+         G = {goal_rows} * 89\n\
+         layout = [['fingering', 10], ['goal', G], ['lh_shadow_hand/joints_pos', 26], \
+                   ['piano/state', 88], ['piano/sustain_state', 1], ['rh_shadow_hand/joints_pos', 26]]\n\
+         class M(torch.nn.Module):\n\
+         \x20   def forward(self, o):\n\
+         \x20       g = o[:, 10:10 + G]\n\
+         \x20       a = g[:, :89].sum(-1, keepdim=True) * 0.01\n\
+         \x20       b = g[:, 89:].sum(-1, keepdim=True) * 0.01\n\
+         \x20       return torch.tanh(torch.cat([a, b, o[:, :43] * 0], dim=-1))\n\
+         export_actor(M(), layout, Path(sys.argv[1]), trained=False, model_config='probe')\n"
+    );
+    let out = Command::new(python())
+        .current_dir(workspace_root())
+        .args(["-c", &code])
+        .arg(path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn the_actor_reads_the_daemons_lookahead_in_its_future_goal_rows() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("probe.onnx");
+    probe_actor(&path, 4);
+    let mut actor = Actor::open(&path, &EngineConfig::default()).unwrap();
+    assert_eq!(actor.obs_lookahead(), 3);
+    let d_o = 10 + 4 * PIANO_ROW + 26 + 88 + 1 + 26;
+    let obs = vec![1.0f32; d_o]; // the simulator's goal: every cell on, row 0 and the future
+    let mut future = vec![0.0f32; 3 * PIANO_ROW];
+    for i in [3, 100, 200, 201, 266] {
+        future[i] = 1.0;
+    }
+    let mut action = [0.0f32; 48];
+    actor
+        .act_with_future(0, &obs, &future, &mut action)
+        .unwrap();
+    assert!(
+        (action[0] - 0.89f32.tanh()).abs() < 1e-6,
+        "row 0 stays the simulator's: {action:?}"
+    );
+    assert!(
+        (action[1] - 0.05f32.tanh()).abs() < 1e-6,
+        "rows 1..3 are the daemon's: {action:?}"
+    );
+    // No lookahead (an empty future): the future rows are zero, not the simulator's.
+    actor.act_with_future(1, &obs, &[], &mut action).unwrap();
+    assert_eq!(action[1], 0.0, "{action:?}");
+    assert!((action[0] - 0.89f32.tanh()).abs() < 1e-6);
+    // A goal that is not whole rows is refused, naming it.
+    let bad = dir.path().join("bad.onnx");
+    probe_actor(&bad, 2);
+    let bytes = std::fs::read(&bad).unwrap();
+    let badp = dir.path().join("bad2.onnx");
+    // Same length, so the protobuf framing holds; only the layout's goal size changes.
+    let mut raw = bytes.clone();
+    let pat: &[u8] = b"[\"goal\", 178]";
+    let at = bytes.windows(pat.len()).position(|w| w == pat).unwrap() + "[\"goal\", ".len();
+    raw[at..at + 3].copy_from_slice(b"177");
+    std::fs::write(&badp, &raw).unwrap();
+    let e = Actor::open(&badp, &EngineConfig::default()).unwrap_err();
+    assert!(e.to_string().contains("goal has 177 values"), "{e}");
 }

@@ -271,8 +271,9 @@ def test_ready_line(daemon_sim, reference):
     assert [k for k, _ in r["obs_layout"]] == sorted(spec)
     assert {k: n for k, n in r["obs_layout"]} == {k: int(np.prod(v.shape)) for k, v in spec.items()}
     assert r["obs_len"] == sum(n for _, n in r["obs_layout"]) == 329
+    assert r["obs_lookahead"] == 1  # RoboPianist's default n_steps_lookahead: a goal of 2 rows
     assert set(r) == {"ready", "song", "env", "midi", "control_timestep", "song_steps",
-                      "obs_layout", "obs_len", "action_dim", "horizon", "pid"}
+                      "obs_layout", "obs_len", "action_dim", "horizon", "obs_lookahead", "pid"}
 
 
 def test_reset_answer(daemon_sim, reference):

@@ -6,6 +6,8 @@ use std::path::Path;
 
 use awm_onnx::{EngineConfig, GraphId, GraphSession};
 
+use awm_ipc::PIANO_ROW;
+
 use super::{PianoError, Ready, load_graph};
 
 /// A `piano_actor` graph checked against the simulator's observation layout and action size.
@@ -15,15 +17,94 @@ pub struct Actor {
     obs_len: usize,
     pub(super) action_len: usize,
     clipped: u64,
+    layout: Vec<(String, usize)>,
+    goal_offset: usize,
+    obs_lookahead: usize,
+    obs: Vec<f32>,
 }
+
+/// Future goal rows an actor's observation may carry (as `sim_server.py`'s
+/// `OBS_LOOKAHEAD_MAX`: `(1 + 16) × 89` goal values and the rest fit a `PianoObs`).
+pub const OBS_LOOKAHEAD_MAX: usize = 16;
 
 impl Actor {
     /// Loads `path` and checks `D_o`, `A_p` and `awm.obs_layout` against the simulator's.
     pub fn load(path: &Path, engine: &EngineConfig, ready: &Ready) -> Result<Self, PianoError> {
+        let actor = Self::open(path, engine)?;
+        actor.check(path, ready)?;
+        Ok(actor)
+    }
+
+    /// Loads `path` (checked against the contract), before any simulator exists: its
+    /// [`Self::obs_lookahead`] says how the simulator must build the observation.
+    pub fn open(path: &Path, engine: &EngineConfig) -> Result<Self, PianoError> {
         let session = load_graph(engine, GraphId::PianoActor, path)?;
         let meta = session.meta();
         let d_o = meta.dims.get("D_o").copied().unwrap_or(0) as usize;
         let a_p = meta.dims.get("A_p").copied().unwrap_or(0) as usize;
+        let layout = match meta
+            .raw
+            .get("awm.obs_layout")
+            .map(|s| serde_json::from_str::<Vec<(String, usize)>>(s))
+        {
+            Some(Ok(layout)) => layout,
+            Some(Err(e)) => {
+                return Err(PianoError::Mismatch(format!(
+                    "{}: awm.obs_layout is not a list of [key, size]: {e}",
+                    path.display()
+                )));
+            }
+            None => {
+                return Err(PianoError::Mismatch(format!(
+                    "{}: awm.obs_layout missing",
+                    path.display()
+                )));
+            }
+        };
+        let mut goal = None;
+        let mut off = 0;
+        for (key, n) in &layout {
+            if key == "goal" {
+                if *n == 0 || n % PIANO_ROW != 0 || n / PIANO_ROW - 1 > OBS_LOOKAHEAD_MAX {
+                    return Err(PianoError::Mismatch(format!(
+                        "{}: awm.obs_layout goal has {n} values: expected (1 + H) × {PIANO_ROW}, \
+                         H at most {OBS_LOOKAHEAD_MAX}",
+                        path.display()
+                    )));
+                }
+                goal = Some((off, n / PIANO_ROW - 1));
+            }
+            off += n;
+        }
+        let Some((goal_offset, obs_lookahead)) = goal else {
+            return Err(PianoError::Mismatch(format!(
+                "{}: awm.obs_layout has no goal",
+                path.display()
+            )));
+        };
+        Ok(Self {
+            session,
+            obs_len: d_o,
+            action_len: a_p,
+            clipped: 0,
+            layout,
+            goal_offset,
+            obs_lookahead,
+            obs: vec![0.0; d_o],
+        })
+    }
+
+    /// Future goal rows the actor reads (its layout's goal is `(1 + H) × 89`): the simulator
+    /// builds the observation with this lookahead and the daemon overwrites those rows with its
+    /// own lookahead source each step.
+    pub fn obs_lookahead(&self) -> usize {
+        self.obs_lookahead
+    }
+
+    /// Checks `D_o`, `A_p` and `awm.obs_layout` against the simulator's ready line.
+    pub fn check(&self, path: &Path, ready: &Ready) -> Result<(), PianoError> {
+        let (d_o, a_p) = (self.obs_len, self.action_len);
+        let meta = self.session.meta();
         let mut bad = Vec::new();
         if d_o != ready.obs_len {
             bad.push(format!(
@@ -40,18 +121,11 @@ impl Actor {
         if a_p > awm_ipc::PIANO_ACTION_MAX {
             bad.push(format!("A_p {a_p} exceeds {}", awm_ipc::PIANO_ACTION_MAX));
         }
-        match meta
-            .raw
-            .get("awm.obs_layout")
-            .map(|s| serde_json::from_str::<Vec<(String, usize)>>(s))
-        {
-            Some(Ok(layout)) if layout == ready.obs_layout => {}
-            Some(Ok(layout)) => bad.push(format!(
-                "awm.obs_layout: the graph reads {layout:?}, the simulator sends {:?}",
-                ready.obs_layout
-            )),
-            Some(Err(e)) => bad.push(format!("awm.obs_layout is not a list of [key, size]: {e}")),
-            None => bad.push("awm.obs_layout missing".into()),
+        if self.layout != ready.obs_layout {
+            bad.push(format!(
+                "awm.obs_layout: the graph reads {:?}, the simulator sends {:?}",
+                self.layout, ready.obs_layout
+            ));
         }
         match meta.raw.get("awm.action_space").map(String::as_str) {
             Some("canonical_[-1,1]") => {}
@@ -66,12 +140,30 @@ impl Actor {
                 bad.join("; ")
             )));
         }
-        Ok(Self {
-            session,
-            obs_len: d_o,
-            action_len: a_p,
-            clipped: 0,
-        })
+        Ok(())
+    }
+
+    /// Runs the actor on the simulator's observation `obs` with goal rows 1 … H replaced by
+    /// `future` (the daemon's lookahead rows t+1 …, `rows × 89`; rows past `future` are zero: no
+    /// lookahead) and writes the action (clipped to [-1, 1]) into `action`. No allocation.
+    pub fn act_with_future(
+        &mut self,
+        t: u64,
+        obs: &[f32],
+        future: &[f32],
+        action: &mut [f32],
+    ) -> Result<(), PianoError> {
+        let n = self.obs_len;
+        let mut buf = std::mem::take(&mut self.obs);
+        buf.copy_from_slice(&obs[..n]);
+        let rows = &mut buf
+            [self.goal_offset + PIANO_ROW..self.goal_offset + (1 + self.obs_lookahead) * PIANO_ROW];
+        let m = future.len().min(rows.len());
+        rows[..m].copy_from_slice(&future[..m]);
+        rows[m..].fill(0.0);
+        let r = self.act(t, &buf, action);
+        self.obs = buf;
+        r
     }
 
     /// Runs the actor on `obs` and writes the action (clipped to [-1, 1]) into `action`.

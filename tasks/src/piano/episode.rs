@@ -121,9 +121,25 @@ impl PianoEpisode {
 
     /// [`Self::prepare`] for a run on the wall clock (`real_time`) or in virtual time.
     pub fn prepare_for(opts: &EpisodeOptions, real_time: bool) -> Result<PianoEpisode, PianoError> {
-        let horizon = match opts.lookahead {
-            Lookahead::None => 0,
-            _ => opts.horizon,
+        // An imported actor loads first: its observation layout says how many future goal rows
+        // it reads, and that is the lookahead's horizon (the daemon overwrites those rows).
+        let actor = match &opts.policy {
+            PolicySpec::Scripted => None,
+            PolicySpec::Actor(p) => Some(Actor::open(p, &opts.engine)?),
+        };
+        let horizon = match (opts.lookahead, &actor) {
+            (Lookahead::None, _) => 0,
+            (l, Some(a)) => {
+                if a.obs_lookahead() == 0 {
+                    return Err(PianoError::Options(format!(
+                        "the actor's observation has no future goal rows: it plays with \
+                         --lookahead none, not {}",
+                        l.name()
+                    )));
+                }
+                a.obs_lookahead()
+            }
+            (_, None) => opts.horizon,
         };
         if opts.lookahead != Lookahead::None && horizon == 0 {
             return Err(PianoError::Options(format!(
@@ -150,6 +166,7 @@ impl PianoEpisode {
             PolicySpec::Actor(_) => 0,
         };
         spec.lazy_policy = matches!(opts.policy, PolicySpec::Actor(_));
+        spec.obs_lookahead = actor.as_ref().map_or(1, Actor::obs_lookahead);
         // The world model loads first (seconds in tract): the simulator's idle timeout starts
         // with its ready line and must not count it.
         let mut wm_graph = match opts.lookahead {
@@ -188,10 +205,9 @@ impl PianoEpisode {
                 }
             }
         };
-        let actor = match &opts.policy {
-            PolicySpec::Scripted => None,
-            PolicySpec::Actor(p) => Some(Actor::load(p, &opts.engine, sim.ready())?),
-        };
+        if let (Some(a), PolicySpec::Actor(p)) = (&actor, &opts.policy) {
+            a.check(p, sim.ready())?;
+        }
         let mut off = 0;
         let mut goal_offset = None;
         for (key, n) in &sim.ready().obs_layout {
@@ -270,7 +286,12 @@ impl PianoEpisode {
             look_hist.record(tl.elapsed().as_nanos() as u64);
             if let Some(actor) = self.actor.as_mut() {
                 req.action_len = actor.action_len as u32;
-                actor.act(t, &obs.observation[..obs.obs_len as usize], &mut req.action)?;
+                actor.act_with_future(
+                    t,
+                    &obs.observation[..obs.obs_len as usize],
+                    &req.future[..h * PIANO_ROW],
+                    &mut req.action,
+                )?;
             }
             let infer_ns = tl.elapsed().as_nanos() as u64;
             let tx = Instant::now();

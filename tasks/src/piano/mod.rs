@@ -45,7 +45,7 @@ mod future;
 mod live;
 mod sim_process;
 
-pub use actor::Actor;
+pub use actor::{Actor, OBS_LOOKAHEAD_MAX};
 pub use episode::{
     EpisodeOptions, PianoEpisode, PianoReport, load_roll, run_real_time, run_virtual,
 };

@@ -44,9 +44,17 @@ pub struct Ready {
     pub action_dim: usize,
     /// Lookahead rows the scripted policy reads.
     pub horizon: usize,
+    /// Future rows in the observation's goal (RoboPianist's `n_steps_lookahead`; 1 when the
+    /// ready line predates the field).
+    #[serde(default = "one")]
+    pub obs_lookahead: usize,
     /// The simulator's process id.
     #[serde(default)]
     pub pid: u32,
+}
+
+fn one() -> usize {
+    1
 }
 
 #[derive(Debug, Deserialize)]
@@ -69,6 +77,9 @@ pub struct SimSpec {
     pub song: String,
     /// Lookahead rows the scripted policy reads (0: none).
     pub horizon: usize,
+    /// Future goal rows in the observation (RoboPianist's `n_steps_lookahead`, default 1): an
+    /// imported actor's, which the daemon overwrites with its own lookahead each step.
+    pub obs_lookahead: usize,
     /// Episode seed.
     pub seed: u64,
     /// End the episode after this many steps.
@@ -98,6 +109,7 @@ impl SimSpec {
             server: root.join("midi/python/sim_server.py"),
             song: song.to_string(),
             horizon: 0,
+            obs_lookahead: 1,
             seed: 0,
             max_steps: None,
             fault: None,
@@ -176,6 +188,8 @@ impl SimProcess {
             .arg(&spec.song)
             .arg("--horizon")
             .arg(spec.horizon.to_string())
+            .arg("--obs-lookahead")
+            .arg(spec.obs_lookahead.to_string())
             .arg("--seed")
             .arg(spec.seed.to_string())
             .arg("--idle-timeout")
@@ -303,6 +317,16 @@ impl SimProcess {
                 &mut child,
                 "ready line",
                 format!("horizon {} (asked for {})", ready.horizon, spec.horizon),
+            ));
+        }
+        if ready.obs_lookahead != spec.obs_lookahead {
+            return Err(fail(
+                &mut child,
+                "ready line",
+                format!(
+                    "obs_lookahead {} (asked for {})",
+                    ready.obs_lookahead, spec.obs_lookahead
+                ),
             ));
         }
         if (ready.control_timestep - CONTROL_DT_S).abs() > 1e-9 {
