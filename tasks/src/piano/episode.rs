@@ -40,6 +40,8 @@ pub struct PianoReport {
     pub recall: f64,
     /// Control steps run.
     pub steps: u64,
+    /// Lookahead rows the policy read each step (an imported actor's own goal rows).
+    pub horizon: usize,
     /// Steps of the song.
     pub song_steps: u64,
     /// Sum of RoboPianist's rewards.
@@ -353,6 +355,7 @@ impl PianoEpisode {
             precision: obs.precision,
             recall: obs.recall,
             steps: t,
+            horizon: h,
             song_steps,
             reward,
             goal_mismatches: mismatches,

@@ -30,7 +30,8 @@ pub struct PianoArgs {
     /// share of the none → groundtruth F1 gap the world model closes).
     #[arg(long, default_value = "groundtruth")]
     pub lookahead: LookaheadArg,
-    /// Lookahead rows (50 ms control steps), at most 128 (6.4 s).
+    /// Lookahead rows (50 ms control steps), at most 128 (6.4 s). With --actor the actor's own
+    /// future goal rows set it (its awm.obs_layout).
     #[arg(long, default_value_t = 10)]
     pub horizon: usize,
     /// The policy: scripted (the scripted pianist beside the simulator; it is not a trained SAC
@@ -136,7 +137,7 @@ pub fn run(args: PianoArgs) -> Result<()> {
             let v = json!({
                 "song": args.song,
                 "lookahead": "all",
-                "horizon": args.horizon,
+                "horizon": runs[0].1["horizon"],
                 "seed": args.seed,
                 "policy": runs[0].1["policy"],
                 "f1": {
@@ -236,7 +237,7 @@ fn run_one(args: &PianoArgs, lookahead: Lookahead) -> Result<serde_json::Value> 
     let v = json!({
         "song": args.song,
         "lookahead": lookahead.name(),
-        "horizon": if lookahead == Lookahead::None { 0 } else { args.horizon },
+        "horizon": r.horizon,
         "policy": policy,
         "f1": r.f1,
         "precision": r.precision,
@@ -270,11 +271,7 @@ fn run_one(args: &PianoArgs, lookahead: Lookahead) -> Result<serde_json::Value> 
             "{} ({} lookahead, horizon {}, policy {policy}): {} of {} steps",
             args.song,
             lookahead.name(),
-            if lookahead == Lookahead::None {
-                0
-            } else {
-                args.horizon
-            },
+            r.horizon,
             r.steps,
             r.song_steps
         );
