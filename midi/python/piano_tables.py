@@ -5,7 +5,8 @@
     piano_tables.py block --name NAME --from FILE.md --readme midi/README.md
 
 ``piano``: every ``DIR/piano-*.json`` is one ``awm eval piano --lookahead all --json`` object (one
-song, one policy); the table has a row per (song, policy) with the F1 (precision / recall) of the
+song, one policy), or a single-lookahead one (an actor whose observation has no future rows
+plays ``none`` only); the table has a row per (song, policy) with the F1 (precision / recall) of the
 ground-truth, world-model and no-lookahead runs and the share of the none -> ground-truth gap the
 world model closes. ``block``: a markdown file (e.g. ``eval_midi_wm.py --markdown``'s table) goes
 into the block as it is.
@@ -54,9 +55,15 @@ def load_run(path: Path) -> dict:
         v = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise TableError(f"{path}: not a JSON object from awm eval piano --json: {e}") from e
-    if v.get("lookahead") != "all" or not isinstance(v.get("runs"), dict):
-        raise TableError(f"{path}: not an `awm eval piano --lookahead all --json` object "
-                         f"(lookahead = {v.get('lookahead')!r})")
+    la = v.get("lookahead")
+    if la in LOOKAHEADS:  # one run (an actor without future rows plays none only)
+        lack = [k for k in ("song", "f1", "precision", "recall", "steps") if k not in v]
+        if lack:
+            raise TableError(f"{path}: a single run lacks {lack}")
+        return {"song": v["song"], "lookahead": la, "horizon": v.get("horizon", 0),
+                "policy": v.get("policy"), "runs": {la: v}, "gap_closed": None}
+    if la != "all" or not isinstance(v.get("runs"), dict):
+        raise TableError(f"{path}: not an `awm eval piano --json` object (lookahead = {la!r})")
     missing = [k for k in LOOKAHEADS if k not in v["runs"]]
     if missing:
         raise TableError(f"{path}: runs lack {missing}")
@@ -71,11 +78,12 @@ def piano_table(runs: list[dict]) -> str:
     for v in sorted(runs, key=lambda v: (v["song"], str(v["policy"]))):
         cells = []
         for k in LOOKAHEADS:
-            r = v["runs"][k]
-            cells.append(f"{_f(r['f1'])} ({_f(r['precision'])} / {_f(r['recall'])})")
+            r = v["runs"].get(k)
+            cells.append("—" if r is None else
+                         f"{_f(r['f1'])} ({_f(r['precision'])} / {_f(r['recall'])})")
         g = v.get("gap_closed")
-        gap = "— (no gap)" if g is None else f"{100 * g:.0f} %"
-        steps = v["runs"]["groundtruth"]["steps"]
+        gap = ("—" if len(v["runs"]) == 1 else "— (no gap)") if g is None else f"{100 * g:.0f} %"
+        steps = next(iter(v["runs"].values()))["steps"]
         rows.append(f"| {v['song']} | {v['policy']} | {v['horizon']} | " + " | ".join(cells)
                     + f" | {gap} | {steps} |")
     return head + "\n" + "\n".join(rows)

@@ -57,3 +57,13 @@ def test_the_cli_writes_the_readme_from_the_files_and_refuses_bad_ones(tmp_path)
     (d / "piano-bad.json").write_text(json.dumps({"lookahead": "groundtruth", "f1": 0.9}))
     assert pt.main(["piano", "--in", str(d), "--readme", str(readme)]) == 2
     assert readme.read_text() == text, "a bad file changes nothing"
+
+
+def test_a_single_run_fills_its_own_column_only(tmp_path):
+    one = {"song": "twinkle", "lookahead": "none", "horizon": 0, "policy": "actor a",
+           "f1": 0.8, "precision": 1.0, "recall": 0.8, "steps": 451}
+    p = tmp_path / "piano-one.json"
+    p.write_text(json.dumps(one))
+    t = pt.piano_table([pt.load_run(p)])
+    row = t.splitlines()[2]
+    assert row == "| twinkle | actor a | 0 | — | — | 0.800 (1.000 / 0.800) | — | 451 |", row
