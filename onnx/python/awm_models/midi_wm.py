@@ -474,8 +474,9 @@ class Windows:
             ts = np.arange(0, n - F * k)
             starts.append(base + pad + ts)
             base += pad + n
-        self.buf = (torch.from_numpy(np.concatenate(parts).astype(np.float32)) if parts
-                    else torch.zeros(0, K_KEYS))
+        # 0/1 rows kept as bytes (a float copy of corpus v2 would take ~8 GB); gather converts
+        self.buf = (torch.from_numpy(np.concatenate(parts).astype(np.uint8)) if parts
+                    else torch.zeros(0, K_KEYS, dtype=torch.uint8))
         self.raw = np.concatenate(raw) if raw else np.zeros((0, K_KEYS), bool)
         self.anchor = np.concatenate(starts) if starts else np.zeros(0, np.int64)
         self.past_off = -(P - 1 - np.arange(P)) * k
@@ -487,7 +488,8 @@ class Windows:
     def gather(self, anchors: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         pi = anchors[:, None] + self.past_off[None, :]
         fi = anchors[:, None] + self.fut_off[None, :]
-        return self.buf[torch.from_numpy(pi)], self.buf[torch.from_numpy(fi)]
+        return (self.buf[torch.from_numpy(pi)].to(torch.float32),
+                self.buf[torch.from_numpy(fi)].to(torch.float32))
 
     def control_future(self, anchors: np.ndarray, horizon: int) -> np.ndarray:
         """The control rows t+1 .. t+horizon of each window, bool [N, horizon, 88]."""
