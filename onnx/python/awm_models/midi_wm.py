@@ -518,6 +518,10 @@ class MidiWMConfig:
     # future step the decoder also reads the roll copy_lags .. 1 blocks back (past, then its own
     # rows), weighted by a softmax over lags of how well the past repeats at each lag.
     copy_lags: int = 0
+    # The decode's onset bias (issue 25; 0 = off): added to the logit of a key that is off in the
+    # previous row, in the unrolled decodes only (training is unchanged), so a new note is emitted
+    # at a lower probability than a held one. A decoding choice, measured in midi/README.md.
+    onset_bias: float = 0.0
 
     def dims(self) -> dict[str, int]:
         return {"F": self.F, "K": K_KEYS, "P": self.P}
@@ -727,6 +731,8 @@ class MidiWorldModel(nn.Module):
         logit = self.out(h)
         if cp is not None:
             logit = logit + self.copy_gain * cp + self.prev_gain * prev
+        if self.cfg.onset_bias:
+            logit = logit + self.cfg.onset_bias * (1.0 - prev)
         return logit, h, c
 
     def free_running(self, past: torch.Tensor, future: torch.Tensor, teacher: float = 0.0,

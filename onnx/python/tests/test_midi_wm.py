@@ -370,3 +370,22 @@ def test_corpus_v2_adds_groups_and_keeps_v1_apart():
     assert not mw.is_validation("essenFolksong/kinder0", 41, "folk")
     with pytest.raises(ValueError, match="unknown corpus"):
         mw.load_corpus(corpus="v9")
+
+
+def test_the_onset_bias_lowers_the_bar_for_new_notes_only():
+    torch.manual_seed(3)
+    m = mw.MidiWorldModel(small_cfg()).eval()
+    past = torch.zeros(1, 16, K)
+    past[0, -1, 40] = 1  # one key sounding
+    big = mw.MidiWorldModel(small_cfg(onset_bias=50.0)).eval()
+    big.load_state_dict(m.state_dict())
+    with torch.no_grad():
+        p0, p1 = m(past), big(past)
+    # every key off in the previous row comes on at the first step; a sounding key's logit is
+    # untouched there, so its probability is the plain model's
+    assert (p1[0, 0] >= 0.5).sum() >= K - 1
+    torch.testing.assert_close(p1[0, 0, 40], p0[0, 0, 40])
+    # training is unchanged by the bias
+    fut = torch.zeros(1, 32, K)
+    torch.testing.assert_close(m.teacher_forced(past, fut, sample=False)[0],
+                               big.teacher_forced(past, fut, sample=False)[0])
