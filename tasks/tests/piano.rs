@@ -256,14 +256,15 @@ fn real_time_paces_the_steps_at_20_hz() {
     assert!(r.wall.as_secs_f64() >= paced * 0.9, "{r:?}");
 }
 
-#[test]
-fn an_imported_actor_graph_drives_the_hands() {
-    let dir = tempfile::tempdir().unwrap();
-    let actor = dir.path().join("actor.onnx");
+/// A random-weight `piano_actor` for Twinkle whose observation carries `obs_lookahead` future
+/// goal rows (`export_piano_actor.py --random`).
+fn export_random_actor(path: &Path, obs_lookahead: usize) {
     let out = Command::new(python())
         .arg(workspace_root().join("onnx/python/export_piano_actor.py"))
-        .args(["--random", "--song", "twinkle", "--out"])
-        .arg(&actor)
+        .args(["--random", "--song", "twinkle", "--obs-lookahead"])
+        .arg(obs_lookahead.to_string())
+        .arg("--out")
+        .arg(path)
         .env("MUJOCO_GL", "disable")
         .output()
         .unwrap();
@@ -272,6 +273,13 @@ fn an_imported_actor_graph_drives_the_hands() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+}
+
+#[test]
+fn an_imported_actor_graph_drives_the_hands() {
+    let dir = tempfile::tempdir().unwrap();
+    let actor = dir.path().join("actor.onnx");
+    export_random_actor(&actor, 1);
     let mut o = options("actor", dir.path(), "twinkle", Lookahead::None);
     o.policy = PolicySpec::Actor(actor);
     o.sim.max_steps = Some(20);
@@ -281,25 +289,7 @@ fn an_imported_actor_graph_drives_the_hands() {
     // An actor that reads 3 future goal rows: the simulator builds its observation so (the ready
     // line is checked), and the daemon's lookahead fills those rows.
     let actor3 = dir.path().join("actor3.onnx");
-    let out = Command::new(python())
-        .arg(workspace_root().join("onnx/python/export_piano_actor.py"))
-        .args([
-            "--random",
-            "--song",
-            "twinkle",
-            "--obs-lookahead",
-            "3",
-            "--out",
-        ])
-        .arg(&actor3)
-        .env("MUJOCO_GL", "disable")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    export_random_actor(&actor3, 3);
     let mut o = options("actor3", dir.path(), "twinkle", Lookahead::GroundTruth);
     o.policy = PolicySpec::Actor(actor3.clone());
     o.sim.max_steps = Some(20);
