@@ -259,20 +259,26 @@ fn real_time_paces_the_steps_at_20_hz() {
 /// A random-weight `piano_actor` for Twinkle whose observation carries `obs_lookahead` future
 /// goal rows (`export_piano_actor.py --random`).
 fn export_random_actor(path: &Path, obs_lookahead: usize) {
-    let out = Command::new(python())
-        .arg(workspace_root().join("onnx/python/export_piano_actor.py"))
-        .args(["--random", "--song", "twinkle", "--obs-lookahead"])
-        .arg(obs_lookahead.to_string())
-        .arg("--out")
-        .arg(path)
-        .env("MUJOCO_GL", "disable")
-        .output()
-        .unwrap();
+    succeeds(
+        Command::new(python())
+            .arg(workspace_root().join("onnx/python/export_piano_actor.py"))
+            .args(["--random", "--song", "twinkle", "--obs-lookahead"])
+            .arg(obs_lookahead.to_string())
+            .arg("--out")
+            .arg(path)
+            .env("MUJOCO_GL", "disable"),
+    );
+}
+
+/// Runs `cmd` and fails the test with its stderr unless it exits 0.
+fn succeeds(cmd: &mut Command) -> std::process::Output {
+    let out = cmd.output().unwrap();
     assert!(
         out.status.success(),
-        "{}",
+        "{cmd:?}: {}",
         String::from_utf8_lossy(&out.stderr)
     );
+    out
 }
 
 #[test]
@@ -480,16 +486,11 @@ fn each_step_publishes_its_telemetry_on_the_daemons_service() {
 
 /// `awm eval piano --json` run as a user runs it; the one JSON object it prints.
 fn eval_piano_json(args: &[&str]) -> serde_json::Value {
-    let out = Command::new(env!("CARGO_BIN_EXE_awm"))
-        .args(["eval", "piano", "--song", "twinkle", "--json"])
-        .args(args)
-        .env("MUJOCO_GL", "disable")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "awm eval piano {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
+    let out = succeeds(
+        Command::new(env!("CARGO_BIN_EXE_awm"))
+            .args(["eval", "piano", "--song", "twinkle", "--json"])
+            .args(args)
+            .env("MUJOCO_GL", "disable"),
     );
     serde_json::from_slice(out.stdout.trim_ascii()).unwrap_or_else(|e| {
         panic!(
@@ -558,16 +559,11 @@ fn probe_actor(path: &Path, goal_rows: usize) {
          \x20       return torch.tanh(torch.cat([a, b, o[:, :43] * 0], dim=-1))\n\
          export_actor(M(), layout, Path(sys.argv[1]), trained=False, model_config='probe')\n"
     );
-    let out = Command::new(python())
-        .current_dir(workspace_root())
-        .args(["-c", &code])
-        .arg(path)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    succeeds(
+        Command::new(python())
+            .current_dir(workspace_root())
+            .args(["-c", &code])
+            .arg(path),
     );
 }
 
