@@ -65,11 +65,26 @@ def run_episode(
             on_step(env, policy, timestep, action)
         timestep = env.step(action)
         steps += 1
+    m = episode_metrics(env, timestep, steps)
+    return {
+        "song": song,
+        "lookahead": lookahead,
+        "horizon": H,
+        "policy": "scripted",
+        **m,
+        "song_steps": n_song,
+        "wall_s": round(time.monotonic() - t0, 2),
+    }
+
+
+def episode_metrics(env, timestep, steps: int) -> dict:
+    """RoboPianist's F1/precision/recall at the end of an episode of ``steps`` steps: the
+    wrapper's ``get_musical_metrics`` at the last step, or on a prefix (``--max-steps``) the same
+    wrapper computation on the steps that ran (``prefix`` true)."""
     if timestep.last():
         m = env.get_musical_metrics()
         prefix = False
     else:
-        # A prefix: the same wrapper computation, on the steps that ran.
         task = env.task
         notes, task._notes = task._notes, task._notes[:steps]
         try:
@@ -78,19 +93,9 @@ def run_episode(
             task._notes = notes
         m = {"precision": k.precision, "recall": k.recall, "f1": k.f1}
         prefix = True
-    return {
-        "song": song,
-        "lookahead": lookahead,
-        "horizon": H,
-        "policy": "scripted",
-        "f1": float(m["f1"]),
-        "precision": float(m["precision"]),
-        "recall": float(m["recall"]),
-        "steps": steps,
-        "song_steps": n_song,
-        "prefix": prefix,
-        "wall_s": round(time.monotonic() - t0, 2),
-    }
+    return {"f1": float(m["f1"]), "precision": float(m["precision"]),
+            "recall": float(m["recall"]), "steps": steps,
+            "song_steps": len(env.task._notes), "prefix": prefix}
 
 
 def main(argv=None) -> int:

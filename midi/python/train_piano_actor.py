@@ -78,7 +78,7 @@ sys.path.insert(0, str(HERE.parents[1] / "onnx" / "python"))
 
 import numpy as np  # noqa: E402
 
-from eval_piano import SONGS  # noqa: E402
+from eval_piano import SONGS, episode_metrics  # noqa: E402
 
 ACTION_DIM = 45
 ROW = 89  # 88 keys + the sustain pedal: one goal row
@@ -143,26 +143,6 @@ def to_canon(action, lo, hi) -> np.ndarray:
     span = hi - lo
     safe = np.where(span > 0, span, 1.0)
     return np.where(span > 0, 2.0 * (np.asarray(action, dtype=np.float64) - lo) / safe - 1.0, 0.0)
-
-
-def episode_metrics(env, timestep, steps: int) -> dict:
-    """RoboPianist's F1/precision/recall, as ``eval_piano.run_episode`` reads them (a prefix:
-    the wrapper's own computation on the steps played)."""
-    if timestep.last():
-        m = env.get_musical_metrics()
-        prefix = False
-    else:
-        task = env.task
-        notes, task._notes = task._notes, task._notes[:steps]
-        try:
-            k = env._compute_key_press_metrics()
-        finally:
-            task._notes = notes
-        m = {"precision": k.precision, "recall": k.recall, "f1": k.f1}
-        prefix = True
-    return {"f1": float(m["f1"]), "precision": float(m["precision"]),
-            "recall": float(m["recall"]), "steps": steps,
-            "song_steps": len(env.task._notes), "prefix": prefix}
 
 
 class ObsFuture:
