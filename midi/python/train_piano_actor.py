@@ -145,6 +145,18 @@ def to_canon(action, lo, hi) -> np.ndarray:
     return np.where(span > 0, 2.0 * (np.asarray(action, dtype=np.float64) - lo) / safe - 1.0, 0.0)
 
 
+def record_head(args, mode: str, songs, device) -> dict:
+    """The first fields of a training.json: the command, the mode and its setting."""
+    return {
+        "command": "train_piano_actor.py " + " ".join(getattr(args, "argv", sys.argv[1:])),
+        "mode": mode,
+        "songs": songs,
+        "horizon": args.horizon,
+        "seed": args.seed,
+        "device": str(device),
+    }
+
+
 class ObsFuture:
     """The teacher's ``FutureRoll``: goal rows 1..H of the observation it is shown."""
 
@@ -421,12 +433,7 @@ def imitate(args, stages=None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     path = export(student, layout, out, f"imitate-H{args.horizon}")
     record = {
-        "command": "train_piano_actor.py " + " ".join(getattr(args, "argv", sys.argv[1:])),
-        "mode": "imitate",
-        "songs": songs,
-        "horizon": args.horizon,
-        "seed": args.seed,
-        "device": str(device),
+        **record_head(args, "imitate", songs, device),
         "torch_threads": torch.get_num_threads(),
         "teacher": {"policy": "ScriptedPianist", **teacher_source(),
                     "lookahead": "goal rows 1..H (ground truth)" if args.horizon else "none",
@@ -618,12 +625,7 @@ def sac(args) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     path = export(actor, layout, out, f"sac-H{args.horizon}")
     record = {
-        "command": "train_piano_actor.py " + " ".join(getattr(args, "argv", sys.argv[1:])),
-        "mode": "sac",
-        "songs": songs,
-        "horizon": args.horizon,
-        "seed": args.seed,
-        "device": str(device),
+        **record_head(args, "sac", songs, device),
         "steps": args.steps,
         "hyper": {k: getattr(args, k) for k in ("hidden", "depth", "lr", "batch", "discount",
                                                 "tau", "init_temperature", "warmstart",
