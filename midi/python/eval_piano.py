@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """One episode of a whole song in RoboPianist, played by the scripted policy (issue 7, step 2).
 
-    eval_piano.py --song twinkle|nocturne --lookahead groundtruth|none [--horizon 10] [--json]
+    eval_piano.py --song twinkle|nocturne --lookahead groundtruth|none [--horizon 20] [--json]
 
 The environment is RoboPianist's own (``robopianist.suite.load``, default task settings: control
 timestep 0.05 s, ``n_steps_lookahead`` 1), and the numbers are RoboPianist's own: its
@@ -31,8 +31,11 @@ SONGS = {
 }
 
 
+DEFAULT_HORIZON = 20  # 1 s: chosen by measurement (midi/README.md, "Scripted policy and F1")
+
+
 def run_episode(
-    song: str, lookahead: str, horizon: int = 10, max_steps=None, seed: int = 0, on_step=None
+    song: str, lookahead: str, horizon: int = DEFAULT_HORIZON, max_steps=None, seed: int = 0, on_step=None
 ):
     """Runs one episode; returns RoboPianist's metrics and the run's facts as a dict.
 
@@ -47,6 +50,8 @@ def run_episode(
         raise ValueError(f"unknown song {song!r}; choose from {sorted(SONGS)}")
     if lookahead not in ("groundtruth", "none"):
         raise ValueError(f"unknown lookahead {lookahead!r}; choose groundtruth or none")
+    if lookahead == "groundtruth" and horizon < 1:
+        raise ValueError(f"horizon {horizon}: the ground-truth lookahead needs at least 1 step")
     t0 = time.monotonic()
     env = evaluation.MidiEvaluationWrapper(suite.load(SONGS[song], seed=seed))
     timestep = env.reset()
@@ -102,7 +107,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--song", required=True, choices=sorted(SONGS))
     ap.add_argument("--lookahead", required=True, choices=["groundtruth", "none"])
-    ap.add_argument("--horizon", type=int, default=10, help="lookahead steps (groundtruth); default 10 = 0.5 s")
+    ap.add_argument("--horizon", type=int, default=DEFAULT_HORIZON,
+                    help=f"lookahead steps (groundtruth); default {DEFAULT_HORIZON} = {DEFAULT_HORIZON * 0.05:g} s")
     ap.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (a prefix)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="print one JSON object")

@@ -1,8 +1,11 @@
-"""The scripted RoboPianist policy (issue 7, step 2): runs, stays in bounds, pre-positions, plays.
+"""The scripted RoboPianist policy: its slide model, and on Twinkle it runs, stays in bounds,
+pre-positions and pre-shapes with the lookahead, and plays better with it than without.
 
-Each test runs the first ``STEPS`` control steps of Twinkle Twinkle (Rousseau) in RoboPianist.
-The song is silent until step 293, so 400 steps hold its first ~100 steps of notes (both hands,
-all ten fingers' shares of the opening bars). Skipped when robopianist does not import.
+The episode tests run the first ``STEPS`` control steps of Twinkle Twinkle (Rousseau) in
+RoboPianist, once with the ground-truth lookahead (``HORIZON`` steps) and once without. The song
+is silent until step 293, so 400 steps hold its first ~100 steps of notes (both hands, the
+opening bars). They are skipped when robopianist does not import; the slide-model tests need
+numpy only.
 """
 
 from __future__ import annotations
@@ -17,22 +20,73 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "disable")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-pytest.importorskip("robopianist", reason="robopianist is not installed (see midi/README.md, Setup)")
-pytest.importorskip("robopianist.suite", reason="robopianist.suite does not import")
-
-import eval_piano  # noqa: E402
+import piano_policy  # noqa: E402
 
 STEPS = 400
-HORIZON = 10
-# Measured on 2026-12-17 for the 400-step prefix (seed 0): F1 0.953 with groundtruth lookahead,
-# 0.923 without. The floor is set well below, so that it holds across MuJoCo builds and machines,
-# but above what silence scores: a policy that presses nothing gets 0.7575 on this prefix (303 of
-# its 400 steps have no note, and RoboPianist counts a step with no note and no press as 1).
-F1_FLOOR = 0.85
+HORIZON = 20
+# Measured on 2026-12-25 for the 400-step prefix (seed 0): F1 0.9902 with the ground-truth
+# lookahead, 0.9657 without (+0.024). The margin asserted is half of that, for other MuJoCo
+# builds and machines; a policy that presses nothing gets 0.7575 on this prefix (303 of its 400
+# steps have no note, and RoboPianist counts a step with no note and no press as 1).
+F1_FLOOR = 0.9
+F1_MARGIN = 0.012
+
+
+# ------------------------------------------------------------------- the slide model (numpy)
+
+
+def _servo(mass=3.5, damping=67.5, kp=300.0, dt=0.005, nsub=10):
+    """A position servo's control-step model, composed as ``_identify_slides`` does."""
+    den = mass + dt * damping
+    ad = np.array([[1 - dt * dt * kp / den, dt * mass / den], [-dt * kp / den, mass / den]])
+    bd = np.array([dt * dt * kp / den, dt * kp / den])
+    A, B = np.eye(2), np.zeros(2)
+    for _ in range(nsub):
+        A, B = ad @ A, ad @ B + bd
+    return A, B
+
+
+def test_slide_command_brings_the_slide_to_rest_at_its_goal():
+    A, B = _servo()
+    slide = piano_policy._Slide(A, B, -0.76, 0.46, dmax=0.3, nmax=12)
+    for goal in (0.02, -0.1, 0.25):
+        s = np.array([0.0, 0.0])
+        for step in range(12):
+            u, _ = slide.command(float(s[0]), float(s[1]), goal)
+            assert -0.76 <= u <= 0.46 and abs(u - goal) <= 0.3 + 1e-9
+            s = A @ s + B * u
+        assert abs(s[0] - goal) < 1e-4 and abs(s[1]) < 1e-3, (goal, s)
+    # the plain servo (command = goal) is far slower: after 3 steps it has covered 40 % of a
+    # 0.25 m move, the planner 70 %
+    s_plain, s_plan = np.zeros(2), np.zeros(2)
+    for _ in range(3):
+        s_plain = A @ s_plain + B * 0.25
+        s_plan = A @ s_plan + B * slide.command(float(s_plan[0]), float(s_plan[1]), 0.25)[0]
+    assert s_plain[0] < 0.5 * 0.25 and s_plan[0] > 0.6 * 0.25, (s_plain, s_plan)
+
+
+def test_slide_observer_recovers_the_velocity_from_positions():
+    A, B = _servo()
+    slide = piano_policy._Slide(A, B, -0.76, 0.46, dmax=0.3, nmax=12)
+    rng = np.random.default_rng(0)
+    s, v_est = np.array([0.0, 0.0]), 0.0
+    for _ in range(20):
+        u = float(rng.uniform(-0.3, 0.3))
+        s_next = A @ s + B * u
+        v_est = slide.observe(float(s[0]), v_est, float(s_next[0]))
+        s = s_next
+    assert abs(v_est - s[1]) < 1e-9, (v_est, s[1])
+
+
+# ------------------------------------------------------------------------ episodes (robopianist)
 
 
 def _run(lookahead: str):
-    log = {"actions": [], "q_tx": [], "t": [], "spec": None, "notes": None}
+    pytest.importorskip("robopianist", reason="robopianist is not installed (see midi/README.md, Setup)")
+    pytest.importorskip("robopianist.suite", reason="robopianist.suite does not import")
+    import eval_piano
+
+    log = {"actions": [], "q_tx": [], "assigned": [], "spec": None, "notes": None, "policy": None}
 
     def on_step(env, policy, timestep, action):
         if log["spec"] is None:
@@ -41,6 +95,7 @@ def _run(lookahead: str):
             log["policy"] = policy
         log["actions"].append(np.array(action, copy=True))
         log["q_tx"].append(list(policy.q_tx))
+        log["assigned"].append([dict(a) for a in policy.assigned])
 
     r = eval_piano.run_episode("twinkle", lookahead, HORIZON, max_steps=STEPS, on_step=on_step)
     return r, log
@@ -58,6 +113,7 @@ def test_short_episode_runs(runs):
         assert r["policy"] == "scripted"
         assert len(log["actions"]) == STEPS
         assert 0.0 <= r["f1"] <= 1.0
+    assert runs["groundtruth"][0]["horizon"] == HORIZON and runs["none"][0]["horizon"] == 0
 
 
 def test_actions_inside_action_spec(runs):
@@ -70,42 +126,67 @@ def test_actions_inside_action_spec(runs):
         assert np.all(a <= spec.maximum + 1e-9), name
 
 
-def _onset_distances(log):
-    """|forearm - required position| at each onset that a hand reaches from rest."""
-    policy = log["policy"]
+def _onsets(log):
+    """(step, hand, key, finger) for each key a hand starts, with the finger the policy gave it."""
     notes = log["notes"]
-    q = np.array(log["q_tx"])  # forearm positions read at each step's observation
     out = []
     for t in range(1, STEPS):
-        for hi, hand in enumerate(policy.hands):
-            mine = [n for n in notes[t] if (n.fingering < 5) == (hi == 0)]
-            before = [n for n in notes[t - 1] if (n.fingering < 5) == (hi == 0)]
-            if not mine or before:
-                continue
-            fingers = [n.fingering % 5 for n in mine]
-            if policy.cfg.thumb_to_index and 1 not in fingers:
-                fingers = [1 if f == 0 else f for f in fingers]  # as the policy plays them
-            req = np.mean(
-                [
-                    hand.required_tx(n.key, f, policy.aim_y, policy.black)
-                    for n, f in zip(mine, fingers)
-                ]
-            )
-            out.append(abs(q[t, hi] - hand.clip_tx(req)))
-    return np.array(out)
+        before = {n.key for n in notes[t - 1]}
+        for hi in (0, 1):
+            for k, f in log["assigned"][t][hi].items():
+                if k not in before:
+                    out.append((t, hi, k, f))
+    return out
+
+
+def _onset_distances(log):
+    """|forearm - the position its key needs| at each onset (the observation of that step)."""
+    policy = log["policy"]
+    q = np.array(log["q_tx"])
+    return np.array([abs(q[t, hi] - policy._req(policy.hands[hi], k, f)) for t, hi, k, f in _onsets(log)])
 
 
 def test_lookahead_prepositions_the_forearm(runs):
     d_look = _onset_distances(runs["groundtruth"][1])
     d_none = _onset_distances(runs["none"][1])
-    assert len(d_look) == len(d_none) and len(d_look) >= 10
-    # With the lookahead the forearm is already (nearly) there when the note starts; without it
-    # the hand is still where its previous note was.
+    assert len(d_look) >= 15 and len(d_none) >= 15
+    tol = runs["none"][1]["policy"].cfg.tx_tolerance
     print("forearm distance at onset, m: lookahead", d_look.round(4), "none", d_none.round(4))
-    assert d_look.mean() < 0.5 * d_none.mean(), (d_look.mean(), d_none.mean())
-    assert np.median(d_look) < 0.005
+    # With the lookahead the forearm is mostly there when the note starts (measured: mean 4 mm,
+    # 2 of 21 onsets out of reach, both where the plan gives up a held key to move early);
+    # without it the hand is often still where its last note was (mean 11 mm, 6 of 19 out of
+    # reach).
+    out_look, out_none = np.mean(d_look > tol), np.mean(d_none > tol)
+    assert d_look.mean() < 0.6 * d_none.mean(), (d_look.mean(), d_none.mean())
+    assert out_none > 0.15 and out_look < 0.5 * out_none, (out_look, out_none)
 
 
-def test_f1_with_groundtruth_lookahead_above_floor(runs):
-    r, _ = runs["groundtruth"]
-    assert r["f1"] > F1_FLOOR, r
+def _preshaped(log):
+    """For each onset on a white key: was its finger already in its ready pose a step before?"""
+    policy = log["policy"]
+    out = []
+    for t, hi, k, f in _onsets(log):
+        if policy.black[k]:
+            continue
+        h = policy.hands[hi]
+        offset = 0 if hi == 0 else policy.n_act[0]
+        idx = [offset + h.act_index[n] for n in h.fingers[f].act_names]
+        out.append(bool(np.allclose(log["actions"][t - 1][idx], h.fingers[f].ready[False])))
+    return np.array(out)
+
+
+def test_lookahead_preshapes_the_fingers(runs):
+    ready_look = _preshaped(runs["groundtruth"][1])
+    ready_none = _preshaped(runs["none"][1])
+    print("pre-shaped onsets: lookahead", ready_look.mean(), "none", ready_none.mean())
+    # A finger pressing a white key from its ready pose gets the key down within the onset's
+    # step; from idle it needs two. Measured: 18 of 21 onsets with lookahead, none without.
+    assert ready_look.mean() > 0.6
+    assert ready_none.mean() < 0.1
+
+
+def test_groundtruth_lookahead_plays_better_than_none(runs):
+    look, none = runs["groundtruth"][0], runs["none"][0]
+    print("prefix F1: lookahead", look["f1"], "none", none["f1"])
+    assert look["f1"] > F1_FLOOR, look
+    assert look["f1"] - none["f1"] > F1_MARGIN, (look["f1"], none["f1"])
