@@ -24,7 +24,7 @@ import piano_policy  # noqa: E402
 
 STEPS = 400
 HORIZON = 20
-# Measured on 2026-12-25 for the 400-step prefix (seed 0): F1 0.9902 with the ground-truth
+# Measured on 2026-12-24 for the 400-step prefix (seed 0): F1 0.9902 with the ground-truth
 # lookahead, 0.9657 without (+0.024). The margin asserted is half of that, for other MuJoCo
 # builds and machines; a policy that presses nothing gets 0.7575 on this prefix (303 of its 400
 # steps have no note, and RoboPianist counts a step with no note and no press as 1).
