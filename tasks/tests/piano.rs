@@ -506,7 +506,7 @@ fn lookahead_all_runs_the_three_sources_in_one_deterministic_run() {
     let all = eval_piano_json(&["--lookahead", "all", "--max-steps", "310"]);
     assert_eq!(all["lookahead"], "all", "{all}");
     let runs = &all["runs"];
-    for (name, horizon) in [("groundtruth", 10), ("worldmodel", 10), ("none", 0)] {
+    for (name, horizon) in [("groundtruth", 20), ("worldmodel", 20), ("none", 0)] {
         let r = &runs[name];
         assert_eq!(r["lookahead"], name, "{all}");
         assert_eq!(r["steps"], 310, "{name}: {r}");

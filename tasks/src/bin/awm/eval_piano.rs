@@ -31,8 +31,9 @@ pub struct PianoArgs {
     #[arg(long, default_value = "groundtruth")]
     pub lookahead: LookaheadArg,
     /// Lookahead rows (50 ms control steps), at most 128 (6.4 s). With --actor the actor's own
-    /// future goal rows set it (its awm.obs_layout).
-    #[arg(long, default_value_t = 10)]
+    /// future goal rows set it (its awm.obs_layout). Default 20 (1 s), the scripted pianist's
+    /// (midi/README.md, "Scripted policy and F1").
+    #[arg(long, default_value_t = 20)]
     pub horizon: usize,
     /// The policy: scripted (the scripted pianist beside the simulator; it is not a trained SAC
     /// agent) or an imported actor graph (--actor FILE, the contract's piano_actor).
