@@ -250,6 +250,8 @@ fn the_node_cost_script_counts_the_ticks_nodes_from_the_bundle() {
             .unwrap()
             .parse()
             .unwrap();
-        assert!(per.is_finite() && per > 0.0, "{l}");
+        // A number, not its sign: timing is never asserted in a test (on a loaded machine the
+        // 101-node chain has measured faster than the 1-node one, -0.28 us per node).
+        assert!(per.is_finite(), "{l}");
     }
 }
