@@ -294,6 +294,19 @@ class _Hand:
             action[i] = v
 
 
+def servo_model(mass: float, damping: float, kp: float, dt: float, nsub: int):
+    """A position servo on a mass with damping, discretised (semi-implicit Euler, step ``dt``) and
+    composed over ``nsub`` physics steps: the control step's ``x' = A x + B u`` for the state
+    (position, velocity) and the commanded position ``u``."""
+    den = mass + dt * damping
+    ad = np.array([[1 - dt * dt * kp / den, dt * mass / den], [-dt * kp / den, mass / den]])
+    bd = np.array([dt * dt * kp / den, dt * kp / den])
+    A, B = np.eye(2), np.zeros(2)
+    for _ in range(nsub):
+        A, B = ad @ A, ad @ B + bd
+    return A, B
+
+
 class _Slide:
     """A forearm slide's position servo over one control step, as a linear model measured at
     start-up: s' = A s + B u, s = (position, velocity), u = the actuator's target (held for the
@@ -542,12 +555,7 @@ class ScriptedPianist:
                 if not np.isfinite(v1) or v1 * step <= 0:
                     raise RuntimeError(f"{h.side} hand {name}: the slide did not move when commanded")
                 mass = dt * kp * step / v1 - dt * damping
-                den = mass + dt * damping
-                ad = np.array([[1 - dt * dt * kp / den, dt * mass / den], [-dt * kp / den, mass / den]])
-                bd = np.array([dt * dt * kp / den, dt * kp / den])
-                A, B = np.eye(2), np.zeros(2)
-                for _ in range(nsub):
-                    A, B = ad @ A, ad @ B + bd
+                A, B = servo_model(mass, damping, kp, dt, nsub)
                 slide = _Slide(A, B, lo, hi, self.cfg.slide_dmax, self.cfg.slide_nmax)
                 slide.soft = self.cfg.slide_soft
                 if name == "forearm_tx":

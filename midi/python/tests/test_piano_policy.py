@@ -36,14 +36,8 @@ F1_MARGIN = 0.012
 
 
 def _servo(mass=3.5, damping=67.5, kp=300.0, dt=0.005, nsub=10):
-    """A position servo's control-step model, composed as ``_identify_slides`` does."""
-    den = mass + dt * damping
-    ad = np.array([[1 - dt * dt * kp / den, dt * mass / den], [-dt * kp / den, mass / den]])
-    bd = np.array([dt * dt * kp / den, dt * kp / den])
-    A, B = np.eye(2), np.zeros(2)
-    for _ in range(nsub):
-        A, B = ad @ A, ad @ B + bd
-    return A, B
+    """A position servo's control-step model, as ``_identify_slides`` composes it."""
+    return piano_policy.servo_model(mass, damping, kp, dt, nsub)
 
 
 def test_slide_command_brings_the_slide_to_rest_at_its_goal():
