@@ -377,6 +377,9 @@ class PolicyConfig:
     thumb_x_offset: float = -0.03  # the thumb lands ~3 cm in front of its kinematic aim
     slide_ty: float = 0.01  # forearm_ty for white keys (m); +ty moves the fingertips away from the player
     slide_ty_black: float = 0.03  # forearm_ty while the hand's notes include a black key (m)
+    # The hands that play (the duet's robot plays one hand's part: the other hand's fingers
+    # never appear in the fingering vector, so no lookahead key may be guessed onto it).
+    hands: Tuple[str, ...] = ("right", "left")
     seed: int = 0
 
 
@@ -619,6 +622,8 @@ class ScriptedPianist:
             return key, hand, finger
         best = None
         for hi, h in enumerate(self.hands):
+            if h.side not in self.cfg.hands:
+                continue
             for f in range(1, 5):  # the thumbs do not press (``_Hand.finger_order``)
                 tx = h.required_tx(key, f, self.aim_y, self.black)
                 if h.clip_tx(tx) != tx:
@@ -627,7 +632,10 @@ class ScriptedPianist:
                 if best is None or cost < best[0]:
                     best = (cost, hi, f)
         if best is None:
-            return key, (0 if self.key_y[key] > 0 else 1), 2
+            side = 0 if self.key_y[key] > 0 else 1
+            if self.hands[side].side not in self.cfg.hands:
+                side = 1 - side
+            return key, side, 2
         return key, best[1], best[2]
 
     # ------------------------------------------------------------------ step

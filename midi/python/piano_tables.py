@@ -61,7 +61,8 @@ def load_run(path: Path) -> dict:
         if lack:
             raise TableError(f"{path}: a single run lacks {lack}")
         return {"song": v["song"], "lookahead": la, "horizon": v.get("horizon", 0),
-                "policy": v.get("policy"), "runs": {la: v}, "gap_closed": None}
+                "policy": v.get("policy"), "part": v.get("part", "both"), "runs": {la: v},
+                "gap_closed": None}
     if la != "all" or not isinstance(v.get("runs"), dict):
         raise TableError(f"{path}: not an `awm eval piano --json` object (lookahead = {la!r})")
     missing = [k for k in LOOKAHEADS if k not in v["runs"]]
@@ -70,12 +71,17 @@ def load_run(path: Path) -> dict:
     return v
 
 
+def _part(v: dict) -> str:
+    """The robot's part: ``both`` (the whole song) or the duet's hand (``--duet``)."""
+    return v.get("part") or next(iter(v["runs"].values())).get("part") or "both"
+
+
 def piano_table(runs: list[dict]) -> str:
     """Markdown: one row per (song, policy), sorted by song then policy."""
     head = ("| song | policy | horizon | ground-truth lookahead | world-model lookahead | "
             "no lookahead | gap closed by the world model | steps |\n|---|---|---|---|---|---|---|---|")
     rows = []
-    for v in sorted(runs, key=lambda v: (v["song"], str(v["policy"]))):
+    for v in sorted(runs, key=lambda v: (v["song"], _part(v), str(v["policy"]))):
         cells = []
         for k in LOOKAHEADS:
             r = v["runs"].get(k)
@@ -84,7 +90,8 @@ def piano_table(runs: list[dict]) -> str:
         g = v.get("gap_closed")
         gap = ("—" if len(v["runs"]) == 1 else "— (no gap)") if g is None else f"{100 * g:.0f} %"
         steps = next(iter(v["runs"].values()))["steps"]
-        rows.append(f"| {v['song']} | {v['policy']} | {v['horizon']} | " + " | ".join(cells)
+        song = v["song"] if _part(v) == "both" else f"{v['song']} (duet: robot {_part(v)} hand)"
+        rows.append(f"| {song} | {v['policy']} | {v['horizon']} | " + " | ".join(cells)
                     + f" | {gap} | {steps} |")
     return head + "\n" + "\n".join(rows)
 

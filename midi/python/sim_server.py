@@ -3,11 +3,15 @@
 
     sim_server.py --song twinkle|nocturne --horizon H [--root PATH] [--namespace NS] [--seed S]
                   [--idle-timeout SECONDS] [--fault stall@N|die@N|raise@N] [--max-steps N]
-                  [--lazy-policy]
+                  [--lazy-policy] [--part left|right]
 
 The environment is built as ``eval_piano.py`` builds it:
 ``MidiEvaluationWrapper(suite.load("RoboPianist-debug-<Song>-v0", seed=S))``, default task
-settings (control timestep 0.05 s), ``MUJOCO_GL=disable``. The server then opens its iceoryx2
+settings (control timestep 0.05 s), ``MUJOCO_GL=disable``. ``--part left|right`` (the duet,
+issue 25) plays only that hand's notes of the song: the notes whose RoboPianist finger is 5..9
+(left) or 0..4 (right), the rest of the NoteSequence (its length, tempo, pedal) unchanged, built
+as ``suite.load`` builds a task (``PianoWithShadowHands`` in ``composer_utils.Environment``); the
+goals, the reward and the F1 are then the robot's part alone. The server then opens its iceoryx2
 node (root ``--root`` / ``$AWM_IPC_ROOT`` / ``/run/awm/iceoryx2/``), a subscriber on
 ``<namespace>/piano_step`` and a publisher on ``<namespace>/piano_obs`` (the limits of
 ``ipc/src/services.rs``; whoever starts first creates the service), and prints exactly one JSON
@@ -75,6 +79,7 @@ MIDI_FILES = {  # robopianist/music/library.py: twinkle_twinkle_rousseau, noctur
     "nocturne": ("rousseau", "nocturne-trimmed.mid"),
 }
 ACTION_DIM = 45
+HANDS = {"right": range(0, 5), "left": range(5, 10)}  # RoboPianist fingers (NoteSequence part)
 EXIT_OK, EXIT_FATAL, EXIT_STARTUP, EXIT_ORPHAN, EXIT_DIE_HOOK = 0, 1, 2, 3, 7
 FAST_POLL_S = 100e-6  # sleep between empty polls right after an answer
 SLOW_POLL_S = 1e-3  # ... once no request came for FAST_WINDOW_S
@@ -118,6 +123,9 @@ def parse_args(argv):
     ap.add_argument("--obs-lookahead", type=int, default=1,
                     help="RoboPianist's n_steps_lookahead: future rows in the observation's goal "
                          f"(default 1, the task's; 0..{OBS_LOOKAHEAD_MAX}; an imported actor's)")
+    ap.add_argument("--part", choices=sorted(HANDS), default=None,
+                    help="play only this hand's notes of the song (the duet: the partner plays "
+                         "the other hand); default: the whole song")
     ap.add_argument("--lazy-policy", action="store_true",
                     help="build the scripted policy at the first Scripted Reset, not before the "
                          "ready line (a Daemon-policy run starts ~6 s sooner)")
@@ -197,6 +205,7 @@ class Server:
         self.policy = None
         self.future = DaemonFuture(args.horizon)
         self.served = 0
+        self.fingering = []  # the whole song's, in note order (build_env)
 
     # ------------------------------------------------------------------ answers
 
@@ -259,8 +268,9 @@ class Server:
         from piano_policy import PolicyConfig, ScriptedPianist
 
         t0 = time.monotonic()
+        hands = ("right", "left") if self.args.part is None else (self.args.part,)
         self.policy = ScriptedPianist(self.env, self.args.horizon, future=self.future,
-                                      config=PolicyConfig(seed=self.args.seed))
+                                      config=PolicyConfig(seed=self.args.seed, hands=hands))
         log(f"scripted policy built (H={self.args.horizon}) in {time.monotonic() - t0:.1f} s")
 
     def reset(self, req):
@@ -404,6 +414,41 @@ class Server:
             last_activity = time.monotonic()
 
 
+def build_env(args):
+    """The evaluation environment of ``--song`` (only ``--part``'s notes, when given) and the
+    whole song's fingering: each note's finger in NoteSequence order, the order in which the
+    daemon's MIDI front end reads the file's notes, so that it can split the parts too."""
+    from robopianist import music, suite
+    from robopianist.wrappers import evaluation
+
+    name = SONGS[args.song]
+    task_kwargs = {"n_steps_lookahead": args.obs_lookahead}
+    stem = name.removeprefix("RoboPianist-debug-").removesuffix("-v0")
+    song = music.load(stem)
+    fingering = [int(n.part) for n in song.seq.notes]
+    if args.part is None:
+        return evaluation.MidiEvaluationWrapper(
+            suite.load(name, seed=args.seed, task_kwargs=task_kwargs)), fingering
+    from mujoco_utils import composer_utils
+    from note_seq.protobuf import music_pb2
+    from robopianist.music import midi_file
+    from robopianist.suite.tasks import piano_with_shadow_hands
+
+    keep = HANDS[args.part]
+    seq = music_pb2.NoteSequence()
+    seq.CopyFrom(song.seq)
+    del seq.notes[:]
+    seq.notes.extend(n for n in song.seq.notes if n.part in keep)
+    if not seq.notes:
+        raise RuntimeError(f"{args.song} has no {args.part}-hand notes")
+    task = piano_with_shadow_hands.PianoWithShadowHands(midi=midi_file.MidiFile(seq=seq),
+                                                        **task_kwargs)
+    env = composer_utils.Environment(task=task, random_state=args.seed,
+                                     strip_singleton_obs_buffer_dim=True,
+                                     recompile_physics=False, legacy_step=True)
+    return evaluation.MidiEvaluationWrapper(env), fingering
+
+
 def ready_line(args, server) -> dict:
     from robopianist.music import library
 
@@ -423,6 +468,8 @@ def ready_line(args, server) -> dict:
         "action_dim": ACTION_DIM,
         "horizon": args.horizon,
         "obs_lookahead": args.obs_lookahead,
+        "part": args.part or "both",
+        "fingering": server.fingering,
         "pid": os.getpid(),
     }
 
@@ -447,13 +494,9 @@ def main(argv=None) -> int:
     t0 = time.monotonic()
     try:
         args = parse_args(argv)
-        from robopianist import suite
-        from robopianist.wrappers import evaluation
-
-        env = evaluation.MidiEvaluationWrapper(suite.load(
-            SONGS[args.song], seed=args.seed,
-            task_kwargs={"n_steps_lookahead": args.obs_lookahead}))
+        env, fingering = build_env(args)
         server = Server(args, env)
+        server.fingering = fingering
         if not args.lazy_policy:
             env.reset()  # as eval_piano: the policy calibrates on the freshly reset scene
             server.build_policy()

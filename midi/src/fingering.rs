@@ -168,3 +168,154 @@ pub fn to_text(song: &Song) -> String {
 fn small_int(s: &str, max: u8) -> Option<u8> {
     s.parse::<u8>().ok().filter(|v| *v <= max)
 }
+
+/// A hand of the pianist, by RoboPianist's finger numbers: 0..=4 the right hand's, 5..=9 the
+/// left's. The duet splits a song into the hands' parts ([`Song::part`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Hand {
+    /// Fingers 5..=9.
+    Left,
+    /// Fingers 0..=4.
+    Right,
+}
+
+impl Hand {
+    /// Whether `finger` (0..=9) is one of this hand's.
+    pub const fn plays(self, finger: u8) -> bool {
+        match self {
+            Hand::Right => finger <= 4,
+            Hand::Left => finger >= 5 && finger <= 9,
+        }
+    }
+
+    /// The other hand.
+    pub const fn other(self) -> Hand {
+        match self {
+            Hand::Left => Hand::Right,
+            Hand::Right => Hand::Left,
+        }
+    }
+
+    /// `left` or `right`.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Hand::Left => "left",
+            Hand::Right => "right",
+        }
+    }
+}
+
+impl std::str::FromStr for Hand {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "left" => Ok(Hand::Left),
+            "right" => Ok(Hand::Right),
+            _ => Err(format!("unknown hand {s:?}: expected left or right")),
+        }
+    }
+}
+
+/// Sets each note's finger from `fingers`, one per note in [`Song::notes`] order (the
+/// NoteSequence order, as RoboPianist's library annotates its songs); `source` names where the
+/// list came from in errors. The count must match and every finger be 0..=9.
+pub fn set_in_order(song: &mut Song, source: &str, fingers: &[u8]) -> Result<(), MidiError> {
+    let err = |why: String| MidiError::Fingering {
+        path: source.to_string(),
+        why,
+    };
+    if fingers.len() != song.notes.len() {
+        return Err(err(format!(
+            "{} fingers for the {} notes of {}",
+            fingers.len(),
+            song.notes.len(),
+            song.name
+        )));
+    }
+    if let Some((i, f)) = fingers.iter().enumerate().find(|(_, f)| **f > 9) {
+        return Err(err(format!("note {i}: finger {f} is not 0..=9")));
+    }
+    for (n, &f) in song.notes.iter_mut().zip(fingers) {
+        n.finger = f;
+    }
+    Ok(())
+}
+
+impl Song {
+    /// The part `hand` plays: the notes whose finger is one of its fingers, in the same order;
+    /// the sustain events and the length (`total_time`) unchanged, so that the part's roll lies
+    /// on the whole song's time grid.
+    pub fn part(&self, hand: Hand) -> Song {
+        Song {
+            name: format!("{} ({} hand)", self.name, hand.name()),
+            notes: self
+                .notes
+                .iter()
+                .filter(|n| hand.plays(n.finger))
+                .cloned()
+                .collect(),
+            ..self.clone()
+        }
+    }
+}
+
+#[cfg(test)]
+mod part_tests {
+    use super::*;
+    use crate::{LoadOptions, OutOfRange};
+
+    fn song() -> Song {
+        // Two notes on one track: C4 then E4, 480 ticks per quarter, 120 bpm.
+        let mut smf = vec![];
+        smf.extend_from_slice(b"MThd\0\0\0\x06\0\0\0\x01\x01\xe0");
+        let track: &[u8] = &[
+            0x00, 0x90, 60, 80, 0x83, 0x60, 0x80, 60, 0, 0x00, 0x90, 64, 80, 0x83, 0x60, 0x80, 64,
+            0, 0x00, 0xff, 0x2f, 0x00,
+        ];
+        smf.extend_from_slice(b"MTrk");
+        smf.extend_from_slice(&(track.len() as u32).to_be_bytes());
+        smf.extend_from_slice(track);
+        Song::from_bytes(
+            "two.mid",
+            &smf,
+            &LoadOptions {
+                out_of_range: OutOfRange::Drop,
+            },
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn a_part_keeps_its_hands_notes_and_the_songs_length() {
+        let mut s = song();
+        set_in_order(&mut s, "ready line", &[1, 7]).unwrap();
+        let right = s.part(Hand::Right);
+        let left = s.part(Hand::Left);
+        assert_eq!(
+            right.notes.iter().map(|n| n.pitch).collect::<Vec<_>>(),
+            [60]
+        );
+        assert_eq!(left.notes.iter().map(|n| n.pitch).collect::<Vec<_>>(), [64]);
+        assert_eq!(right.total_time, s.total_time);
+        assert_eq!(left.total_time, s.total_time);
+        assert!(Hand::Left.plays(9) && !Hand::Left.plays(4) && !Hand::Left.plays(10));
+        assert_eq!("left".parse::<Hand>(), Ok(Hand::Left));
+        assert!("both".parse::<Hand>().is_err());
+    }
+
+    #[test]
+    fn fingers_in_order_are_refused_when_they_do_not_fit() {
+        let mut s = song();
+        let e = set_in_order(&mut s, "ready line", &[1])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("ready line") && e.contains("1 fingers for the 2 notes"),
+            "{e}"
+        );
+        let e = set_in_order(&mut s, "ready line", &[1, 12])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("note 1: finger 12"), "{e}");
+    }
+}

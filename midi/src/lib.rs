@@ -33,6 +33,7 @@ pub mod roll;
 pub mod smf;
 
 pub use error::MidiError;
+pub use fingering::Hand;
 pub use live::{EventReceiver, EventSender, LiveRoll, event_channel};
 pub use roll::{DEFAULT_DT, FINGERING_LEN, GOAL_ROW, MAX_STEPS, PianoRoll, RollConfig};
 pub use smf::{

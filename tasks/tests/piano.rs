@@ -15,9 +15,9 @@ use awm_ipc::{IpcSettings, PIANO_ROW, services};
 use awm_midi::{LoadOptions, PianoRoll, RollConfig, Song};
 use awm_onnx::EngineConfig;
 use awm_tasks::piano::{
-    Actor, EpisodeOptions, FutureSource, GroundTruthFuture, LivePartner, Lookahead, MidiIn,
-    PianoError, PolicySpec, SimSpec, expand_future, load_roll, midi_step_k, past_blocks,
-    run_real_time, run_virtual,
+    Actor, EpisodeOptions, FutureSource, GroundTruthFuture, Hand, LivePartner, Lookahead, MidiIn,
+    PartFilter, PianoEpisode, PianoError, PolicySpec, SimSpec, expand_future, load_parts,
+    load_roll, midi_step_k, or_past_blocks, past_blocks, run_real_time, run_virtual,
 };
 
 fn python() -> PathBuf {
@@ -47,6 +47,7 @@ fn options(tag: &str, dir: &Path, song: &str, lookahead: Lookahead) -> EpisodeOp
         world_model: workspace_root().join("onnx/models/midi/midi_world_model.onnx"),
         engine: EngineConfig::default(),
         midi_in: None,
+        duet: None,
     }
 }
 
@@ -609,4 +610,128 @@ fn the_actor_reads_the_daemons_lookahead_in_its_future_goal_rows() {
     std::fs::write(&badp, &raw).unwrap();
     let e = Actor::open(&badp, &EngineConfig::default()).unwrap_err();
     assert!(e.to_string().contains("goal has 177 values"), "{e}");
+}
+
+#[test]
+fn the_part_filter_gives_each_predicted_key_to_the_nearer_part() {
+    // The robot plays the left hand around C3 (key 27); its partner the right hand around
+    // C5 (key 51): their rolls are what each part has played so far.
+    let own = roll_of(&[(48, 0, 4), (50, 4, 4)]); // C3, D3
+    let partner = roll_of(&[(72, 0, 8)]); // C5
+    let mut f = PartFilter::new(Hand::Left);
+    // The priors alone: C3 (27) and C5 (51); the boundary is key 39 (C4), which goes to the robot.
+    assert!(f.is_own(39) && !f.is_own(40) && f.is_own(0) && !f.is_own(87));
+    f.hear(&own, &partner, 7, 7);
+    let (o, p) = f.means();
+    assert!(
+        (o - (27.0 + 4.0 * 27.0 + 4.0 * 29.0) / 9.0).abs() < 1e-9,
+        "{o}"
+    );
+    assert!((p - 51.0).abs() < 1e-9, "{p}");
+    // Counting again up to the same steps changes nothing.
+    f.hear(&own, &partner, 7, 7);
+    assert_eq!(f.means(), (o, p));
+    let mut rows = vec![0f32; 2 * PIANO_ROW];
+    for k in [20, 39, 40, 60] {
+        rows[k] = 1.0;
+        rows[PIANO_ROW + k] = 1.0;
+    }
+    rows[88] = 1.0; // the pedal column is not a key: left alone
+    f.keep_own(&mut rows);
+    let on: Vec<usize> = (0..88).filter(|&k| rows[k] == 1.0).collect();
+    assert_eq!(on, [20, 39], "the boundary is (27.9 + 51) / 2 = 39.4");
+    assert_eq!(rows[PIANO_ROW + 40], 0.0);
+    assert_eq!(rows[88], 1.0);
+    // The robot on the right hand: the mirror image.
+    let mut r = PartFilter::new(Hand::Right);
+    r.hear(&partner, &own, 7, 7);
+    assert!(r.is_own(60) && !r.is_own(20));
+}
+
+#[test]
+fn or_past_blocks_adds_the_robots_own_part_to_the_partners() {
+    let partner = roll_of(&[(72, 0, 2)]);
+    let own = roll_of(&[(48, 2, 2)]);
+    let mut out = vec![0f32; 2 * 88];
+    past_blocks(&partner, 3, 2, 2, &mut out);
+    or_past_blocks(&own, 3, 2, 2, &mut out);
+    let on: Vec<(usize, usize)> = (0..2)
+        .flat_map(|b| (0..88).map(move |k| (b, k)))
+        .filter(|&(b, k)| out[b * 88 + k] == 1.0)
+        .collect();
+    assert_eq!(on, [(0, 51), (1, 27)]);
+}
+
+#[test]
+fn load_parts_refuses_a_fingering_that_does_not_fit_or_leaves_a_hand_empty() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("two.mid");
+    std::fs::write(&path, smf(&[(60, 0, 2), (48, 0, 2)])).unwrap();
+    let (own, partner) = load_parts(&path, &[1, 7], Hand::Left).unwrap();
+    assert_eq!(own.notes.len(), 1);
+    assert_eq!(partner.notes.len(), 1);
+    assert_ne!(own.notes[0].pitch, partner.notes[0].pitch);
+    let e = load_parts(&path, &[1], Hand::Left).unwrap_err().to_string();
+    assert!(e.contains("1 fingers for the 2 notes"), "{e}");
+    let e = load_parts(&path, &[1, 2], Hand::Left)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("needs notes in both hands"), "{e}");
+}
+
+#[test]
+fn the_duet_plays_the_robots_hand_and_hears_the_partners_through_the_live_path() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = options("duet", dir.path(), "twinkle", Lookahead::WorldModel);
+    o.duet = Some(Hand::Left);
+    // The file's music starts at 14.7 s (step 294); 400 steps hear both hands' first bars.
+    o.sim.max_steps = Some(400);
+    let ep = PianoEpisode::prepare(&o).unwrap();
+    let ready = ep.ready().clone();
+    assert_eq!(ready.part, "left");
+    assert_eq!(ready.fingering.len(), 34, "Twinkle's 34 notes, both hands");
+    let (own, partner) = load_parts(&ready.midi, &ready.fingering, Hand::Left).unwrap();
+    assert_eq!((own.notes.len(), partner.notes.len()), (15, 19));
+    assert!(own.notes.iter().all(|n| n.finger >= 5));
+    // The daemon's roll is the robot's part: its keys are the left hand's, none of the right's.
+    let keys = |roll: &PianoRoll| -> std::collections::BTreeSet<usize> {
+        (0..roll.n_steps())
+            .flat_map(|t| (0..88).filter(move |&k| roll.is_on(t, k)))
+            .collect()
+    };
+    let own_keys: std::collections::BTreeSet<usize> = own
+        .notes
+        .iter()
+        .map(|n| usize::from(n.pitch) - 21)
+        .collect();
+    assert_eq!(keys(ep.roll()), own_keys);
+    assert_eq!(
+        ep.roll().n_steps(),
+        451,
+        "the part keeps the whole song's length"
+    );
+    let r = ep
+        .run(awm_rt::period::VirtualClock::new(awm_core::Timestamp(
+            1_000_000_000,
+        )))
+        .unwrap();
+    assert_eq!(r.steps, 400);
+    assert_eq!(
+        r.goal_mismatches, 0,
+        "the simulator's goals are the robot's part, step for step"
+    );
+    let live = r.live.expect("the partner is heard through the live path");
+    assert_eq!(live.input.received, live.roll.events);
+    // The partner's notes up to step 400 (20 s): each one's note-on and note-off, and the
+    // pedal's changes, all of it heard and none late.
+    let heard_notes = partner.notes.iter().filter(|n| n.end < 19.9).count() as u64;
+    assert!(heard_notes >= 10, "{heard_notes}");
+    assert!(
+        live.roll.events >= 2 * heard_notes && live.roll.late == 0,
+        "{live:?}"
+    );
+    assert_eq!(
+        live.differs_from_song, 0,
+        "what was heard is the partner's part alone, step for step"
+    );
 }

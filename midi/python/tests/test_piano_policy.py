@@ -184,3 +184,20 @@ def test_groundtruth_lookahead_plays_better_than_none(runs):
     print("prefix F1: lookahead", look["f1"], "none", none["f1"])
     assert look["f1"] > F1_FLOOR, look
     assert look["f1"] - none["f1"] > F1_MARGIN, (look["f1"], none["f1"])
+
+
+def test_a_one_hand_pianist_guesses_every_lookahead_key_onto_that_hand(runs):
+    """The duet (``PolicyConfig.hands``): a key not yet played goes only to a hand that plays."""
+    import dataclasses
+
+    policy = runs["groundtruth"][1]["policy"]
+    keep = policy.cfg, dict(policy.memory)
+    try:
+        both = {policy._guess(k)[1] for k in range(88)}
+        assert both == {0, 1}, "with both hands, each takes the keys on its side"
+        for side, idx in (("left", 1), ("right", 0)):
+            policy.cfg = dataclasses.replace(keep[0], hands=(side,))
+            policy.memory = {}
+            assert {policy._guess(k)[1] for k in range(88)} == {idx}, side
+    finally:
+        policy.cfg, policy.memory = keep

@@ -67,3 +67,12 @@ def test_a_single_run_fills_its_own_column_only(tmp_path):
     t = pt.piano_table([pt.load_run(p)])
     row = t.splitlines()[2]
     assert row == "| twinkle | actor a | 0 | — | — | 0.800 (1.000 / 0.800) | — | 451 |", row
+
+
+def test_a_duet_run_names_the_robots_part_in_its_row():
+    duet = dict(run("twinkle", "scripted", 0.96, 0.91, 0.93), part="left")
+    t = pt.piano_table([duet, run("twinkle", "scripted", 0.95, 0.92, 0.90)])
+    rows = t.splitlines()[2:]
+    assert rows[0].startswith("| twinkle | scripted | 10 |"), rows
+    assert rows[1].startswith("| twinkle (duet: robot left hand) | scripted | 10 | 0.960"), rows
+    assert "| -67 % |" in rows[1]

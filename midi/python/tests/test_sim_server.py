@@ -272,8 +272,10 @@ def test_ready_line(daemon_sim, reference):
     assert {k: n for k, n in r["obs_layout"]} == {k: int(np.prod(v.shape)) for k, v in spec.items()}
     assert r["obs_len"] == sum(n for _, n in r["obs_layout"]) == 329
     assert r["obs_lookahead"] == 1  # RoboPianist's default n_steps_lookahead: a goal of 2 rows
+    assert r["part"] == "both" and len(r["fingering"]) == 34  # Twinkle's notes, both hands
     assert set(r) == {"ready", "song", "env", "midi", "control_timestep", "song_steps",
-                      "obs_layout", "obs_len", "action_dim", "horizon", "obs_lookahead", "pid"}
+                      "obs_layout", "obs_len", "action_dim", "horizon", "obs_lookahead", "part",
+                      "fingering", "pid"}
 
 
 def test_reset_answer(daemon_sim, reference):
@@ -423,3 +425,40 @@ def test_stall_hook_and_parent_gone_exit_3(sims):
     finally:
         if _alive(pid):
             os.kill(pid, 9)
+
+
+def test_a_part_plays_one_hands_notes_on_the_whole_songs_grid():
+    """``--part``: the duet's robot plays one hand; its goals are that hand's notes alone."""
+    import types
+
+    sys.path.insert(0, str(PY_DIR))
+    import sim_server
+
+    def env_of(part):
+        return sim_server.build_env(types.SimpleNamespace(song="twinkle", part=part,
+                                                          obs_lookahead=1, seed=0))
+
+    whole, fingering = env_of(None)
+    notes = lambda env: [n for step in env.task._notes for n in step]  # noqa: E731
+    assert len(fingering) == 34 and set(fingering) <= set(range(10))
+    for part, fingers in (("left", range(5, 10)), ("right", range(0, 5))):
+        env, f = env_of(part)
+        assert f == fingering, "the ready line's fingering is always the whole song's"
+        assert len(env.task._notes) == len(whole.task._notes) == TWINKLE_STEPS
+        got = notes(env)
+        assert got and all(n.fingering in fingers for n in got), part
+        # each step's notes are the whole song's notes of that hand
+        for a, b in zip(env.task._notes, whole.task._notes):
+            assert [(n.key, n.fingering) for n in a] == [
+                (n.key, n.fingering) for n in b if n.fingering in fingers]
+
+
+def test_an_unknown_part_is_a_json_line(tmp_path):
+    p = subprocess.run([sys.executable, str(SERVER), "--song", "twinkle", "--horizon", "0",
+                        "--part", "both", "--root", str(tmp_path / "iox")],
+                       capture_output=True, text=True, timeout=60)
+    import json
+
+    assert p.returncode == 2, p.stderr
+    line = json.loads(p.stdout.splitlines()[0])
+    assert line["ready"] is False and "--part" in line["error"], line

@@ -23,8 +23,9 @@ use awm_rt::period::{LatencyHistogram, Periodic, Summary, VirtualClock, WaitCloc
 
 use super::live::check_port;
 use super::{
-    Actor, FutureSource, GroundTruthFuture, LivePartner, LiveReport, Lookahead, MidiIn, NoFuture,
-    PianoError, PolicySpec, Ready, SimProcess, SimSpec, WorldModelFuture, WorldModelGraph,
+    Actor, FutureSource, GroundTruthFuture, Hand, LivePartner, LiveReport, Lookahead, MidiIn,
+    NoFuture, PianoError, PolicySpec, Ready, SimProcess, SimSpec, WorldModelFuture,
+    WorldModelGraph,
 };
 
 const CONTROL_DT_NS: u64 = 50_000_000;
@@ -100,6 +101,12 @@ pub struct EpisodeOptions {
     /// Hear the partner through the live MIDI path instead of reading the song's roll
     /// ([`Lookahead::WorldModel`] only).
     pub midi_in: Option<MidiIn>,
+    /// The duet (issue 25): the robot plays this hand's part of the song (the simulator's
+    /// goals and F1 are that part alone) and hears the other hand's part, its partner, through
+    /// the live MIDI path (`midi_in`, a replay when `None`); the world model predicts from both
+    /// parts' past and the robot's lookahead keeps its own part's keys ([`PartFilter`]).
+    /// `None`: the robot plays the whole song.
+    pub duet: Option<Hand>,
 }
 
 /// Loads the song through the daemon's front end as RoboPianist loads it (notes outside the 88
@@ -112,6 +119,31 @@ pub fn load_roll(midi: &Path) -> Result<PianoRoll, PianoError> {
         },
     )?;
     Ok(PianoRoll::build(&song, &RollConfig::default())?)
+}
+
+/// The duet's two parts of `midi` (loaded as [`load_roll`] loads it): the notes `hand` plays and
+/// the other hand's, split by `fingering`, the simulator's fingers in NoteSequence order (its ready
+/// line's).
+pub fn load_parts(midi: &Path, fingering: &[u8], hand: Hand) -> Result<(Song, Song), PianoError> {
+    let mut song = Song::from_file(
+        midi,
+        &LoadOptions {
+            out_of_range: OutOfRange::Drop,
+        },
+    )?;
+    awm_midi::fingering::set_in_order(&mut song, "the simulator's ready line", fingering)?;
+    let (own, partner) = (song.part(hand), song.part(hand.other()));
+    if own.notes.is_empty() || partner.notes.is_empty() {
+        return Err(PianoError::Mismatch(format!(
+            "{}: the duet needs notes in both hands ({} {}, {} {})",
+            midi.display(),
+            own.notes.len(),
+            hand.name(),
+            partner.notes.len(),
+            hand.other().name()
+        )));
+    }
+    Ok((own, partner))
 }
 
 impl PianoEpisode {
@@ -163,6 +195,7 @@ impl PianoEpisode {
             }
         }
         let mut spec = opts.sim.clone();
+        spec.part = opts.duet;
         spec.horizon = match opts.policy {
             PolicySpec::Scripted => horizon,
             PolicySpec::Actor(_) => 0,
@@ -180,7 +213,17 @@ impl PianoEpisode {
             _ => None,
         };
         let sim = SimProcess::start(&spec)?;
-        let roll = Arc::new(load_roll(&sim.ready().midi)?);
+        let (roll, partner) = match opts.duet {
+            None => (load_roll(&sim.ready().midi)?, None),
+            Some(hand) => {
+                let (own, partner) = load_parts(&sim.ready().midi, &sim.ready().fingering, hand)?;
+                (
+                    PianoRoll::build(&own, &RollConfig::default())?,
+                    Some(partner),
+                )
+            }
+        };
+        let roll = Arc::new(roll);
         if roll.n_steps() as u64 != sim.ready().song_steps {
             return Err(PianoError::Mismatch(format!(
                 "{}: the daemon's roll has {} steps, the simulator's episode {}",
@@ -196,14 +239,26 @@ impl PianoEpisode {
                 let graph = wm_graph.take().ok_or_else(|| {
                     PianoError::Options("the world model was not loaded".to_string())
                 })?;
-                let wm = WorldModelFuture::new(Arc::clone(&roll), graph);
-                match &opts.midi_in {
-                    None => Box::new(wm),
-                    Some(input) => Box::new(wm.with_live(LivePartner::new(
-                        input.clone(),
-                        &sim.ready().midi,
-                        real_time,
-                    )?)),
+                match (&partner, &opts.midi_in) {
+                    (None, None) => Box::new(WorldModelFuture::new(Arc::clone(&roll), graph)),
+                    (None, Some(input)) => {
+                        Box::new(WorldModelFuture::new(Arc::clone(&roll), graph).with_live(
+                            LivePartner::new(input.clone(), &sim.ready().midi, real_time)?,
+                        ))
+                    }
+                    (Some(part), input) => {
+                        let hand = opts.duet.ok_or_else(|| {
+                            PianoError::Options("a partner without a duet".to_string())
+                        })?;
+                        let partner_roll =
+                            Arc::new(PianoRoll::build(part, &RollConfig::default())?);
+                        let input = input.clone().unwrap_or(MidiIn::Replay);
+                        Box::new(
+                            WorldModelFuture::new(partner_roll, graph)
+                                .with_duet(Arc::clone(&roll), hand)
+                                .with_live(LivePartner::from_song(input, part, real_time)?),
+                        )
+                    }
                 }
             }
         };

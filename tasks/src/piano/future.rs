@@ -7,7 +7,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use awm_ipc::PIANO_ROW;
-use awm_midi::{LiveRoll, NUM_KEYS, PianoRoll};
+use awm_midi::{Hand, LiveRoll, NUM_KEYS, PianoRoll};
 use awm_onnx::{EngineConfig, GraphId, GraphSession};
 
 use super::{CONTROL_DT_S, LivePartner, LiveReport, PianoError, load_graph};
@@ -66,6 +66,7 @@ impl FutureSource for GroundTruthFuture {
 pub struct WorldModelFuture {
     roll: Arc<PianoRoll>,
     live: Option<LivePartner>,
+    duet: Option<Duet>,
     session: GraphSession,
     horizon: usize,
     k: usize,
@@ -93,6 +94,18 @@ pub fn midi_step_k(step_s: &str) -> Result<usize, String> {
 /// steps before 0 or past the roll are silent. `out` is `past × 88`, oldest block first.
 pub fn past_blocks<R: KeyRows + ?Sized>(roll: &R, t: u64, past: usize, k: usize, out: &mut [f32]) {
     out.fill(0.0);
+    or_past_blocks(roll, t, past, k, out);
+}
+
+/// [`past_blocks`] added onto what `out` holds (a key is 1 where either says so): the duet's
+/// input is the partner's past and the robot's own.
+pub fn or_past_blocks<R: KeyRows + ?Sized>(
+    roll: &R,
+    t: u64,
+    past: usize,
+    k: usize,
+    out: &mut [f32],
+) {
     let t = t as i64;
     for b in 0..past {
         let first = t + 1 - ((past - b) * k) as i64;
@@ -231,6 +244,7 @@ impl WorldModelFuture {
         Self {
             roll,
             live: None,
+            duet: None,
             session,
             horizon,
             k,
@@ -242,6 +256,18 @@ impl WorldModelFuture {
     /// Reads the past from a live partner instead of the song's roll (see [`LivePartner`]).
     pub fn with_live(mut self, live: LivePartner) -> Self {
         self.live = Some(live);
+        self
+    }
+
+    /// The duet (issue 25): `self`'s roll is the partner's part (heard live when
+    /// [`Self::with_live`] is set), `own` the robot's part, played by `hand`. The world model
+    /// reads both parts' past as one roll, predicts how the music goes on, and the robot's
+    /// lookahead keeps only the predicted keys of its own part ([`PartFilter`]).
+    pub fn with_duet(mut self, own: Arc<PianoRoll>, hand: Hand) -> Self {
+        self.duet = Some(Duet {
+            own,
+            filter: PartFilter::new(hand),
+        });
         self
     }
 
@@ -274,6 +300,10 @@ impl FutureSource for WorldModelFuture {
         let lag = match self.live.as_mut() {
             None => {
                 past_blocks(&*self.roll, t, self.past, self.k, self.session.input_mut(0));
+                if let Some(d) = &mut self.duet {
+                    or_past_blocks(&*d.own, t, self.past, self.k, self.session.input_mut(0));
+                    d.filter.hear(&*d.own, &*self.roll, t, t);
+                }
                 0
             }
             Some(live) => {
@@ -290,6 +320,14 @@ impl FutureSource for WorldModelFuture {
                     ),
                     None => self.session.input_mut(0).fill(0.0),
                 }
+                if let Some(d) = &mut self.duet {
+                    // The robot's own part is known to the step it plays now: its past, on the
+                    // same blocks as the partner's (the input's last block ends at t − 1).
+                    if let Some(last) = t.checked_sub(1) {
+                        or_past_blocks(&*d.own, last, self.past, self.k, self.session.input_mut(0));
+                    }
+                    d.filter.hear(&*d.own, live.roll(), t, t.saturating_sub(1));
+                }
                 1
             }
         };
@@ -297,10 +335,121 @@ impl FutureSource for WorldModelFuture {
             .run()
             .map_err(|source| PianoError::Graph { step: t, source })?;
         expand_future_lagged(self.session.output(0), self.future, self.k, lag, rows);
+        if let Some(d) = &self.duet {
+            d.filter.keep_own(rows);
+        }
         Ok(())
     }
     fn live_report(&self) -> Option<LiveReport> {
         WorldModelFuture::live_report(self)
+    }
+}
+
+#[derive(Debug)]
+struct Duet {
+    own: Arc<PianoRoll>,
+    filter: PartFilter,
+}
+
+/// Which predicted keys are the robot's part in the duet: a key belongs to the part whose mean
+/// sounding key so far is nearer (a tie goes to the robot). Each part's mean starts from one
+/// step of a prior key (MIDI 48 for the left hand, 72 for the right, C3 and C5) and then counts
+/// every key-step heard: the robot's own part up to the step it plays, the partner's up to what
+/// has been heard. Causal, deterministic, allocation-free.
+#[derive(Debug, Clone)]
+pub struct PartFilter {
+    hand: Hand,
+    /// (sum of key indices, count) of the robot's part, then the partner's.
+    own: (f64, f64),
+    partner: (f64, f64),
+    /// The next step to count, per part.
+    next_own: u64,
+    next_partner: u64,
+}
+
+/// The prior mean key (0-based, 0 = A0) of a hand's part.
+const fn prior_key(hand: Hand) -> f64 {
+    match hand {
+        Hand::Left => 27.0,  // MIDI 48, C3
+        Hand::Right => 51.0, // MIDI 72, C5
+    }
+}
+
+/// Key `k` is at least as near mean `own` as mean `other`.
+fn nearer(k: usize, own: f64, other: f64) -> bool {
+    let k = k as f64;
+    (k - own).abs() <= (k - other).abs()
+}
+
+impl PartFilter {
+    /// A filter for the robot playing `hand`'s part.
+    pub fn new(hand: Hand) -> Self {
+        Self {
+            hand,
+            own: (prior_key(hand), 1.0),
+            partner: (prior_key(hand.other()), 1.0),
+            next_own: 0,
+            next_partner: 0,
+        }
+    }
+
+    /// Counts the robot's part's steps up to `own_until` and the partner's up to
+    /// `partner_until` (inclusive; steps a roll does not know are skipped).
+    pub fn hear<A: KeyRows + ?Sized, B: KeyRows + ?Sized>(
+        &mut self,
+        own: &A,
+        partner: &B,
+        own_until: u64,
+        partner_until: u64,
+    ) {
+        fn count<R: KeyRows + ?Sized>(roll: &R, next: &mut u64, until: u64, acc: &mut (f64, f64)) {
+            while *next <= until {
+                if let Some(keys) = usize::try_from(*next).ok().and_then(|s| roll.key_row(s)) {
+                    for (k, &v) in keys.iter().enumerate() {
+                        if v > 0 {
+                            acc.0 += k as f64;
+                            acc.1 += 1.0;
+                        }
+                    }
+                }
+                *next += 1;
+            }
+        }
+        count(own, &mut self.next_own, own_until, &mut self.own);
+        count(
+            partner,
+            &mut self.next_partner,
+            partner_until,
+            &mut self.partner,
+        );
+    }
+
+    /// The mean keys so far: (the robot's part, the partner's).
+    pub fn means(&self) -> (f64, f64) {
+        (self.own.0 / self.own.1, self.partner.0 / self.partner.1)
+    }
+
+    /// Whether key `k` (0-based) is the robot's.
+    pub fn is_own(&self, k: usize) -> bool {
+        let (o, p) = self.means();
+        nearer(k, o, p)
+    }
+
+    /// Zeroes the keys of `rows` (89 values each) that are the partner's.
+    pub fn keep_own(&self, rows: &mut [f32]) {
+        let (o, p) = self.means();
+        for row in rows.chunks_exact_mut(PIANO_ROW) {
+            for (k, v) in row[..NUM_KEYS].iter_mut().enumerate() {
+                if !nearer(k, o, p) {
+                    *v = 0.0;
+                }
+            }
+        }
+    }
+
+    /// The hand the robot plays.
+    pub fn hand(&self) -> Hand {
+        self.hand
     }
 }
 

@@ -110,19 +110,38 @@ impl LivePartner {
     /// runs on the wall clock (a port needs it). A missing port is an error here, before the
     /// episode starts.
     pub fn new(input: MidiIn, song: &Path, real_time: bool) -> Result<Self, PianoError> {
-        let mut messages = Vec::new();
         match &input {
             MidiIn::Replay => {
-                let s = Song::from_file(
-                    song,
-                    &LoadOptions {
-                        out_of_range: OutOfRange::Drop,
-                    },
-                )?;
-                messages = awm_midi::live::song_messages(&s);
+                let opts = LoadOptions {
+                    out_of_range: OutOfRange::Drop,
+                };
+                Self::from_song(input, &Song::from_file(song, &opts)?, real_time)
             }
-            MidiIn::Port(name) => check_port(name, real_time)?,
+            MidiIn::Port(name) => {
+                check_port(name, real_time)?;
+                Self::with_messages(input, Vec::new(), real_time)
+            }
         }
+    }
+
+    /// [`Self::new`] with the song already loaded: a replay plays `song`'s notes (in the duet,
+    /// the partner's part alone); a port ignores it.
+    pub fn from_song(input: MidiIn, song: &Song, real_time: bool) -> Result<Self, PianoError> {
+        let messages = match &input {
+            MidiIn::Replay => awm_midi::live::song_messages(song),
+            MidiIn::Port(name) => {
+                check_port(name, real_time)?;
+                Vec::new()
+            }
+        };
+        Self::with_messages(input, messages, real_time)
+    }
+
+    fn with_messages(
+        input: MidiIn,
+        messages: Vec<(f64, [u8; 3])>,
+        real_time: bool,
+    ) -> Result<Self, PianoError> {
         let (tx, rx) = event_channel(4096);
         Ok(Self {
             // 1024 steps (51 s) of history: more than any world model's window.

@@ -46,12 +46,13 @@ mod live;
 mod sim_process;
 
 pub use actor::{Actor, OBS_LOOKAHEAD_MAX};
+pub use awm_midi::Hand;
 pub use episode::{
-    EpisodeOptions, PianoEpisode, PianoReport, load_roll, run_real_time, run_virtual,
+    EpisodeOptions, PianoEpisode, PianoReport, load_parts, load_roll, run_real_time, run_virtual,
 };
 pub use future::{
-    FutureSource, GroundTruthFuture, KeyRows, NoFuture, WorldModelFuture, WorldModelGraph,
-    expand_future, expand_future_lagged, midi_step_k, past_blocks,
+    FutureSource, GroundTruthFuture, KeyRows, NoFuture, PartFilter, WorldModelFuture,
+    WorldModelGraph, expand_future, expand_future_lagged, midi_step_k, or_past_blocks, past_blocks,
 };
 pub use live::{LivePartner, LiveReport, MidiIn};
 pub use sim_process::{Ready, SimProcess, SimSpec};

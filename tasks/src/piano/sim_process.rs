@@ -20,6 +20,8 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use serde::Deserialize;
 
+use awm_midi::Hand;
+
 use super::{CONTROL_DT_S, PianoError};
 
 /// The simulator's ready line (the first line of its stdout).
@@ -48,6 +50,14 @@ pub struct Ready {
     /// ready line predates the field).
     #[serde(default = "one")]
     pub obs_lookahead: usize,
+    /// The hand whose part the simulator plays (`left`, `right`), or `both` (the whole song;
+    /// also when the ready line predates the field).
+    #[serde(default = "both")]
+    pub part: String,
+    /// The whole song's fingers, one per note in NoteSequence order (how the daemon splits the
+    /// parts; empty when the ready line predates the field).
+    #[serde(default)]
+    pub fingering: Vec<u8>,
     /// The simulator's process id.
     #[serde(default)]
     pub pid: u32,
@@ -55,6 +65,10 @@ pub struct Ready {
 
 fn one() -> usize {
     1
+}
+
+fn both() -> String {
+    "both".to_string()
 }
 
 #[derive(Debug, Deserialize)]
@@ -89,6 +103,8 @@ pub struct SimSpec {
     /// Build the scripted pianist only at the first Scripted reset (`--lazy-policy`; saves its
     /// ~6 s calibration when an actor graph plays).
     pub lazy_policy: bool,
+    /// Play only this hand's part of the song (the duet, `--part`); `None`: the whole song.
+    pub part: Option<Hand>,
     /// The iceoryx2 root and namespace of this run (private per run).
     pub ipc: IpcSettings,
     /// Start-up limit (RoboPianist's import and MuJoCo's model compile take seconds).
@@ -114,6 +130,7 @@ impl SimSpec {
             max_steps: None,
             fault: None,
             lazy_policy: false,
+            part: None,
             ipc,
             ready_timeout: Duration::from_secs(120),
             step_timeout: Duration::from_secs(10),
@@ -211,6 +228,9 @@ impl SimProcess {
         }
         if spec.lazy_policy {
             cmd.arg("--lazy-policy");
+        }
+        if let Some(hand) = spec.part {
+            cmd.arg("--part").arg(hand.name());
         }
         let mut child = cmd.spawn().map_err(|e| PianoError::Start {
             what: "spawn",
@@ -327,6 +347,14 @@ impl SimProcess {
                     "obs_lookahead {} (asked for {})",
                     ready.obs_lookahead, spec.obs_lookahead
                 ),
+            ));
+        }
+        let part = spec.part.map_or("both", Hand::name);
+        if ready.part != part {
+            return Err(fail(
+                &mut child,
+                "ready line",
+                format!("part {:?} (asked for {part:?})", ready.part),
             ));
         }
         if (ready.control_timestep - CONTROL_DT_S).abs() > 1e-9 {

@@ -10,7 +10,7 @@ use awm_daemon::config::workspace_root;
 use awm_ipc::IpcSettings;
 use awm_onnx::{EngineConfig, EngineKind};
 use awm_tasks::piano::{
-    EpisodeOptions, Lookahead, MidiIn, PolicySpec, SimSpec, run_real_time, run_virtual,
+    EpisodeOptions, Hand, Lookahead, MidiIn, PolicySpec, SimSpec, run_real_time, run_virtual,
 };
 use serde_json::json;
 
@@ -66,6 +66,13 @@ pub struct PianoArgs {
     /// whose name contains NAME (ALSA sequencer; needs --real-time). Needs --lookahead worldmodel.
     #[arg(long, value_name = "replay|port:NAME")]
     pub midi_in: Option<MidiIn>,
+    /// The duet: the robot plays this hand's part (left or right; RoboPianist's fingering says
+    /// which notes are whose) and its partner the other hand's, heard through the live MIDI path
+    /// (--midi-in; default replay, the mock keyboard). The world model predicts from both parts'
+    /// past and the robot's lookahead keeps its own part's keys; goals and F1 are the robot's
+    /// part alone.
+    #[arg(long, value_name = "left|right")]
+    pub duet: Option<Hand>,
     /// A fault for the simulator to act out (tests): stall@N, die@N or raise@N.
     #[arg(long, hide = true)]
     pub sim_fault: Option<String>,
@@ -141,6 +148,7 @@ pub fn run(args: PianoArgs) -> Result<()> {
                 "horizon": runs[0].1["horizon"],
                 "seed": args.seed,
                 "policy": runs[0].1["policy"],
+                "part": args.duet.map_or("both", Hand::name),
                 "f1": {
                     "groundtruth": f1(Lookahead::GroundTruth),
                     "worldmodel": f1(Lookahead::WorldModel),
@@ -218,6 +226,7 @@ fn run_one(args: &PianoArgs, lookahead: Lookahead) -> Result<serde_json::Value> 
         } else {
             None
         },
+        duet: args.duet,
     };
     let run = if args.real_time {
         run_real_time
@@ -240,6 +249,7 @@ fn run_one(args: &PianoArgs, lookahead: Lookahead) -> Result<serde_json::Value> 
         "lookahead": lookahead.name(),
         "horizon": r.horizon,
         "policy": policy,
+        "part": args.duet.map_or("both", Hand::name),
         "f1": r.f1,
         "precision": r.precision,
         "recall": r.recall,
