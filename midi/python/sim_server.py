@@ -8,10 +8,8 @@
 The environment is built as ``eval_piano.py`` builds it:
 ``MidiEvaluationWrapper(suite.load("RoboPianist-debug-<Song>-v0", seed=S))``, default task
 settings (control timestep 0.05 s), ``MUJOCO_GL=disable``. ``--part left|right`` (the duet,
-issue 25) plays only that hand's notes of the song: the notes whose RoboPianist finger is 5..9
-(left) or 0..4 (right), the rest of the NoteSequence (its length, tempo, pedal) unchanged, built
-as ``suite.load`` builds a task (``PianoWithShadowHands`` in ``composer_utils.Environment``); the
-goals, the reward and the F1 are then the robot's part alone. The server then opens its iceoryx2
+issue 25) plays only that hand's notes of the song (``piano_env.make``): the goals, the reward and
+the F1 are then the robot's part alone, and the scripted pianist plays with that hand only. The server then opens its iceoryx2
 node (root ``--root`` / ``$AWM_IPC_ROOT`` / ``/run/awm/iceoryx2/``), a subscriber on
 ``<namespace>/piano_step`` and a publisher on ``<namespace>/piano_obs`` (the limits of
 ``ipc/src/services.rs``; whoever starts first creates the service), and prints exactly one JSON
@@ -79,7 +77,7 @@ MIDI_FILES = {  # robopianist/music/library.py: twinkle_twinkle_rousseau, noctur
     "nocturne": ("rousseau", "nocturne-trimmed.mid"),
 }
 ACTION_DIM = 45
-HANDS = {"right": range(0, 5), "left": range(5, 10)}  # RoboPianist fingers (NoteSequence part)
+HANDS = ("left", "right")  # --part (piano_env.HANDS)
 EXIT_OK, EXIT_FATAL, EXIT_STARTUP, EXIT_ORPHAN, EXIT_DIE_HOOK = 0, 1, 2, 3, 7
 FAST_POLL_S = 100e-6  # sleep between empty polls right after an answer
 SLOW_POLL_S = 1e-3  # ... once no request came for FAST_WINDOW_S
@@ -268,7 +266,9 @@ class Server:
         from piano_policy import PolicyConfig, ScriptedPianist
 
         t0 = time.monotonic()
-        hands = ("right", "left") if self.args.part is None else (self.args.part,)
+        import piano_env
+
+        hands = piano_env.hands(self.args.part)
         self.policy = ScriptedPianist(self.env, self.args.horizon, future=self.future,
                                       config=PolicyConfig(seed=self.args.seed, hands=hands))
         log(f"scripted policy built (H={self.args.horizon}) in {time.monotonic() - t0:.1f} s")
@@ -415,38 +415,11 @@ class Server:
 
 
 def build_env(args):
-    """The evaluation environment of ``--song`` (only ``--part``'s notes, when given) and the
-    whole song's fingering: each note's finger in NoteSequence order, the order in which the
-    daemon's MIDI front end reads the file's notes, so that it can split the parts too."""
-    from robopianist import music, suite
-    from robopianist.wrappers import evaluation
+    """``piano_env.make`` for the arguments: (environment, the whole song's fingering)."""
+    import piano_env
 
-    name = SONGS[args.song]
-    task_kwargs = {"n_steps_lookahead": args.obs_lookahead}
-    stem = name.removeprefix("RoboPianist-debug-").removesuffix("-v0")
-    song = music.load(stem)
-    fingering = [int(n.part) for n in song.seq.notes]
-    if args.part is None:
-        return evaluation.MidiEvaluationWrapper(
-            suite.load(name, seed=args.seed, task_kwargs=task_kwargs)), fingering
-    from mujoco_utils import composer_utils
-    from note_seq.protobuf import music_pb2
-    from robopianist.music import midi_file
-    from robopianist.suite.tasks import piano_with_shadow_hands
-
-    keep = HANDS[args.part]
-    seq = music_pb2.NoteSequence()
-    seq.CopyFrom(song.seq)
-    del seq.notes[:]
-    seq.notes.extend(n for n in song.seq.notes if n.part in keep)
-    if not seq.notes:
-        raise RuntimeError(f"{args.song} has no {args.part}-hand notes")
-    task = piano_with_shadow_hands.PianoWithShadowHands(midi=midi_file.MidiFile(seq=seq),
-                                                        **task_kwargs)
-    env = composer_utils.Environment(task=task, random_state=args.seed,
-                                     strip_singleton_obs_buffer_dim=True,
-                                     recompile_physics=False, legacy_step=True)
-    return evaluation.MidiEvaluationWrapper(env), fingering
+    return piano_env.make(args.song, part=args.part, obs_lookahead=args.obs_lookahead,
+                          seed=args.seed)
 
 
 def ready_line(args, server) -> dict:

@@ -102,15 +102,14 @@ def song_list(song: str) -> list[str]:
     return [song]
 
 
-def make_env(song: str, horizon: int, seed: int):
-    """``eval_piano.py``'s environment with ``n_steps_lookahead = horizon``."""
-    from robopianist import suite
-    from robopianist.wrappers import evaluation
+def make_env(song: str, horizon: int, seed: int, part=None):
+    """``eval_piano.py``'s environment with ``n_steps_lookahead = horizon``; with ``part`` (the
+    duet) only that hand's notes (``piano_env.make``, as the daemon's simulator builds it)."""
+    import piano_env
 
     if horizon < 0:
         raise UsageError(f"--horizon {horizon}: must be >= 0")
-    return evaluation.MidiEvaluationWrapper(
-        suite.load(SONGS[song], seed=seed, task_kwargs={"n_steps_lookahead": int(horizon)}))
+    return piano_env.make(song, part=part, obs_lookahead=int(horizon), seed=seed)[0]
 
 
 def obs_layout(env) -> list[list]:
@@ -152,6 +151,7 @@ def record_head(args, mode: str, songs, device) -> dict:
         "mode": mode,
         "songs": songs,
         "horizon": args.horizon,
+        "part": getattr(args, "part", None) or "both",
         "seed": args.seed,
         "device": str(device),
     }
@@ -175,11 +175,12 @@ class ObsFuture:
 class Stage:
     """One song's environment and its teacher, built once and reused for every rollout."""
 
-    def __init__(self, song: str, horizon: int, seed: int, teacher_samples=None) -> None:
+    def __init__(self, song: str, horizon: int, seed: int, teacher_samples=None,
+                 part=None) -> None:
         from piano_policy import PolicyConfig, ScriptedPianist
 
         self.song, self.horizon, self.seed = song, horizon, seed
-        self.env = make_env(song, horizon, seed)
+        self.env = make_env(song, horizon, seed, part)
         self.layout = obs_layout(self.env)
         spec = self.env.action_spec()
         if spec.shape != (ACTION_DIM,):
@@ -188,7 +189,9 @@ class Stage:
         self.hi = np.asarray(spec.maximum, dtype=np.float64)
         self._reset_env()
         self.future = ObsFuture(horizon)
-        cfg = PolicyConfig(seed=seed)
+        import piano_env
+
+        cfg = PolicyConfig(seed=seed, hands=piano_env.hands(part))
         if teacher_samples is not None:
             cfg.n_samples = int(teacher_samples)  # a cheaper pose search, for smoke tests only
         self.teacher = ScriptedPianist(self.env, horizon, future=self.future, config=cfg)
@@ -341,8 +344,8 @@ def log(msg: str) -> None:
 # ---------------------------------------------------------------- imitate
 
 
-def build_stages(songs, horizon, seed, teacher_samples=None):
-    stages = [Stage(s, horizon, seed, teacher_samples) for s in songs]
+def build_stages(songs, horizon, seed, teacher_samples=None, part=None):
+    stages = [Stage(s, horizon, seed, teacher_samples, part) for s in songs]
     for st in stages[1:]:
         if st.layout != stages[0].layout:
             raise RuntimeError(f"observation layouts differ: {stages[0].song} {stages[0].layout}, "
@@ -362,7 +365,8 @@ def imitate(args, stages=None) -> dict:
     songs = song_list(args.song)
     seed_torch(args.seed)
     if stages is None:
-        stages = build_stages(songs, args.horizon, args.seed, args.teacher_samples)
+        stages = build_stages(songs, args.horizon, args.seed, args.teacher_samples,
+                              getattr(args, "part", None))
     layout = stages[0].layout
     log(f"imitate: songs {songs}, H={args.horizon}, D_o={sum(n for _, n in layout)}, "
         f"built in {time.monotonic() - t_start:.1f} s")
@@ -470,7 +474,7 @@ def sac(args) -> dict:
     songs = song_list(args.song)
     seed_torch(args.seed)
     rng = np.random.default_rng(args.seed)
-    envs = [make_env(s, args.horizon, args.seed) for s in songs]
+    envs = [make_env(s, args.horizon, args.seed, args.part) for s in songs]
     layout = obs_layout(envs[0])
     for s, e in zip(songs, envs):
         if obs_layout(e) != layout:
@@ -648,7 +652,8 @@ def sac(args) -> dict:
 # ---------------------------------------------------------------- eval
 
 
-def evaluate(actor_path: Path, song: str, horizon=None, seed: int = 0, max_steps=None) -> dict:
+def evaluate(actor_path: Path, song: str, horizon=None, seed: int = 0, max_steps=None,
+             part=None) -> dict:
     """The exported actor, in-process with onnxruntime, one episode of ``song``."""
     import onnx
     import onnxruntime as ort
@@ -666,7 +671,7 @@ def evaluate(actor_path: Path, song: str, horizon=None, seed: int = 0, max_steps
     if horizon is not None and horizon != h_graph:
         raise UsageError(f"--horizon {horizon}: {actor_path} reads {h_graph} lookahead rows "
                          f"(its awm.obs_layout goal has {(h_graph + 1) * ROW} values)")
-    env = make_env(song, h_graph, seed)
+    env = make_env(song, h_graph, seed, part)
     if obs_layout(env) != layout:
         raise UsageError(f"{actor_path}: awm.obs_layout {layout} differs from the environment's "
                          f"{obs_layout(env)}")
@@ -689,7 +694,8 @@ def evaluate(actor_path: Path, song: str, horizon=None, seed: int = 0, max_steps
         clipped += int(np.sum(np.abs(a) > 1.0))
         ts = env.step(to_spec(a, lo, hi))
         steps += 1
-    r = {"actor": str(actor_path), "song": song, "horizon": h_graph, "seed": seed,
+    r = {"actor": str(actor_path), "song": song, "part": part or "both", "horizon": h_graph,
+         "seed": seed,
          "policy": meta.get("awm.model_config", "imported")}
     r.update(episode_metrics(env, ts, steps))
     r["clipped_values"] = clipped
@@ -719,6 +725,8 @@ def parse_args(argv):
     im.add_argument("--updates", type=int, default=1500, help="gradient steps per iteration")
     im.add_argument("--batch", type=int, default=256)
     im.add_argument("--lr", type=float, default=1e-3)
+    im.add_argument("--part", choices=["left", "right"], default=None,
+                    help="the duet: imitate playing only this hand's part (default: the song)")
     im.add_argument("--teacher-samples", type=int, default=None,
                     help="the teacher's pose-search samples (default PolicyConfig's; fewer for "
                          "smoke tests only)")
@@ -744,6 +752,8 @@ def parse_args(argv):
     sc.add_argument("--max-episode-steps", type=int, default=None,
                     help="cut episodes (and the final evaluation) at this many steps")
     sc.add_argument("--no-eval", action="store_true", help="skip the final whole-song evaluation")
+    sc.add_argument("--part", choices=["left", "right"], default=None,
+                    help="the duet: learn to play only this hand's part (default: the song)")
 
     ev = sub.add_parser("eval", help="run an exported actor in-process; RoboPianist's F1 as JSON")
     ev.add_argument("--actor", type=Path, required=True)
@@ -751,6 +761,8 @@ def parse_args(argv):
     ev.add_argument("--horizon", type=int, default=None, help="must match the graph's layout")
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--max-steps", type=int, default=None)
+    ev.add_argument("--part", choices=["left", "right"], default=None,
+                    help="the duet: play only this hand's part (default: the song)")
     args = ap.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
     return args
@@ -788,7 +800,8 @@ def _run(args, out) -> int:
             emit({"out": str(args.out), "final": r["final"], "wall_s": r["wall_s"]})
         else:
             for s in song_list(args.song):
-                emit(evaluate(args.actor, s, args.horizon, args.seed, args.max_steps))
+                emit(evaluate(args.actor, s, args.horizon, args.seed, args.max_steps,
+                              args.part))
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

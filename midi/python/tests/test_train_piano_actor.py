@@ -208,3 +208,18 @@ def test_cuda_is_refused_naming_device(tmp_path, monkeypatch, capfd):
         err = capfd.readouterr().err
         assert f"--device {cmd[4]}" in err and "no CUDA device" in err, err
     assert not (tmp_path / "piano_actor.onnx").exists()
+
+
+def test_a_duet_stage_imitates_one_hands_part():
+    """``--part left``: the environment is the left hand's part (the daemon's duet simulator's,
+    ``piano_env.make``), and the teacher plays with that hand only."""
+    st = tpa.Stage(SONG, HORIZON, 0, teacher_samples=300, part="left")
+    notes = [n for step in st.env.task._notes for n in step]
+    assert notes and all(5 <= n.fingering <= 9 for n in notes)
+    assert st.teacher.cfg.hands == ("left",)
+    r = st.rollout(max_steps=STEPS)
+    assert r["obs"].shape == (STEPS, sum(n for _, n in st.layout))
+    # the right hand never gets a key to play: its fingering columns stay 0 at every step
+    fing = [k for k, _ in st.layout].index("fingering")
+    off = sum(n for _, n in st.layout[:fing])
+    assert r["obs"][:, off:off + 5].max() == 0.0 and r["obs"][:, off + 5:off + 10].max() == 1.0
