@@ -386,6 +386,9 @@ impl GraphSession {
                     unsupported.join(", ")
                 )));
             }
+            if let Some(why) = tract_analysis_panics(bytes) {
+                return Err(load_err(why));
+            }
         }
         let ort_err =
             |e: ort::Error<ort::session::builder::SessionBuilder>| load_err(e.to_string());
@@ -709,6 +712,36 @@ fn value_len(v: *mut OrtValue) -> Result<usize, ()> {
     // SAFETY: release what GetTensorTypeAndShape created.
     unsafe { (api.ReleaseTensorTypeAndShapeInfo)(info) };
     r.map(|()| n).map_err(|_| ())
+}
+
+/// Runs tract's own analysis of the graph (parse, then type and shape inference: tens of ms for
+/// a 2,000-node graph in a release build, against seconds for the optimisation that follows)
+/// under `catch_unwind`, and returns why it panicked, if it did. ort-tract runs the same analysis
+/// inside an `extern "C"` function, where a panic cannot unwind and aborts the process: tract
+/// 0.23.10 divides by zero on a ReduceSum or ReduceMean over an axis of size 0 (a graph that sums
+/// the rows of an empty slice). An analysis that fails without panicking is left to the loader,
+/// which reports it with the engine's own message.
+pub fn tract_analysis_panics(bytes: &[u8]) -> Option<String> {
+    use tract_onnx::prelude::{Framework, InferenceModelExt};
+    let run = std::panic::catch_unwind(|| {
+        let model = tract_onnx::onnx().model_for_read(&mut &bytes[..]).ok()?;
+        model.into_typed().err()
+    });
+    match run {
+        Ok(_) => None,
+        Err(payload) => {
+            let msg = payload
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| payload.downcast_ref::<&str>().map(|s| (*s).to_string()))
+                .unwrap_or_else(|| "(no message)".to_string());
+            Some(format!(
+                "tract panicked analysing the graph ({msg}); loaded through ort-tract it would \
+                 abort the process. tract 0.23 does this on a ReduceSum or ReduceMean over an \
+                 axis of size 0: re-export without it, or use --engine onnxruntime"
+            ))
+        }
+    }
 }
 
 /// Operators of the graph that tract's ONNX front end does not know.

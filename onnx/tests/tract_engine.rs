@@ -208,6 +208,38 @@ fn unsupported_operator_names_graph_and_op() {
 }
 
 #[test]
+fn a_graph_that_makes_tracts_analysis_panic_is_an_error_not_an_abort() {
+    // Through ort-tract this graph aborts the process (a panic in an `extern "C"` function);
+    // the loader's own analysis catches it first and names the graph, the file and the cause.
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(dir.path(), "image_encoder", &image_encoder_empty_sum());
+    let e = load(GraphId::ImageEncoder, &p).unwrap_err();
+    let s = e.to_string();
+    assert!(
+        matches!(
+            e,
+            OnnxError::Load {
+                engine: "tract",
+                ..
+            }
+        ),
+        "{e:?}"
+    );
+    assert!(
+        s.contains("graph image_encoder")
+            && s.contains(&p.display().to_string())
+            && s.contains("tract panicked analysing the graph")
+            && s.contains("divide by zero"),
+        "{s}"
+    );
+    // The same analysis passes the bundle's own graphs.
+    assert_eq!(
+        awm_onnx::engine::tract_analysis_panics(&image_encoder(false).to_bytes()),
+        None
+    );
+}
+
+#[test]
 fn missing_and_corrupt_files_fail_pipeline_load() {
     let dir = tempfile::tempdir().unwrap();
     write_all(dir.path(), false);

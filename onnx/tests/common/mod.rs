@@ -259,3 +259,24 @@ pub fn write_all(dir: &Path, log_image: bool) {
 pub fn sym(s: &str) -> Dim {
     Dim::Symbolic(s.to_string())
 }
+
+/// An image encoder that adds the sum of an empty slice of its features (0 + x = x): a graph
+/// tract 0.23.10's analysis divides by zero on (a ReduceSum over an axis of size 0).
+pub fn image_encoder_empty_sum() -> Graph {
+    let mut g = Graph::new(13);
+    g.input("image", F32, &fixed(&[1, 3, 224, 224]))
+        .output("features", F32, &fixed(&[1, D_IMG]))
+        .init_i64("one", &[1], &[1])
+        .node("GlobalAveragePool", &["image"], &["p"], &[])
+        .node("Flatten", &["p"], &["f"], &[("axis", Attr::Int(1))])
+        .node("Slice", &["f", "one", "one", "one"], &["empty"], &[])
+        .node(
+            "ReduceSum",
+            &["empty", "one"],
+            &["z"],
+            &[("keepdims", Attr::Int(1))],
+        )
+        .node("Add", &["f", "z"], &["features"], &[]);
+    meta(&mut g, "image_encoder");
+    g
+}
