@@ -217,8 +217,9 @@ def test_a_duet_stage_imitates_one_hands_part():
     notes = [n for step in st.env.task._notes for n in step]
     assert notes and all(5 <= n.fingering <= 9 for n in notes)
     assert st.teacher.cfg.hands == ("left",)
-    r = st.rollout(max_steps=STEPS)
-    assert r["obs"].shape == (STEPS, sum(n for _, n in st.layout))
+    steps = 240  # the left hand's first notes are at steps 206, 220 and 232
+    r = st.rollout(max_steps=steps)
+    assert r["obs"].shape == (steps, sum(n for _, n in st.layout))
     # the right hand never gets a key to play: its fingering columns stay 0 at every step
     fing = [k for k, _ in st.layout].index("fingering")
     off = sum(n for _, n in st.layout[:fing])
