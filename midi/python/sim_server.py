@@ -99,8 +99,10 @@ class _Parser(argparse.ArgumentParser):
         raise _ArgError(message)
 
 
-# Future goal rows an observation may carry: (1 + 16) * 89 + 177 other floats fit PianoObs's 1536.
-OBS_LOOKAHEAD_MAX = 16
+# Future goal rows an observation may carry: (1 + 14) * 89 goal values and 151 others (fingering
+# 10, the hands' joints 2 * 26, the keys 88 and the pedal) make 1486, which fits PianoObs's 1536;
+# H = 15 makes 1575, which does not (actor.rs OBS_LOOKAHEAD_MAX).
+OBS_LOOKAHEAD_MAX = 14
 
 
 def parse_args(argv):

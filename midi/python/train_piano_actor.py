@@ -82,6 +82,7 @@ from eval_piano import SONGS, episode_metrics  # noqa: E402
 
 ACTION_DIM = 45
 ROW = 89  # 88 keys + the sustain pedal: one goal row
+OBS_LOOKAHEAD_MAX = 14  # sim_server.OBS_LOOKAHEAD_MAX, the daemon's cap (a test checks they agree)
 JOINT_KEYS = ("lh_shadow_hand/joints_pos", "rh_shadow_hand/joints_pos")
 OUT_STD_FLOOR = 0.02
 IN_STD_FLOOR = 0.01
@@ -107,8 +108,9 @@ def make_env(song: str, horizon: int, seed: int, part=None):
     duet) only that hand's notes (``piano_env.make``, as the daemon's simulator builds it)."""
     import piano_env
 
-    if horizon < 0:
-        raise UsageError(f"--horizon {horizon}: must be >= 0")
+    if not 0 <= horizon <= OBS_LOOKAHEAD_MAX:
+        raise UsageError(f"--horizon {horizon}: must be in 0..{OBS_LOOKAHEAD_MAX} (the future goal "
+                         "rows the daemon's PianoObs carries: sim_server.OBS_LOOKAHEAD_MAX)")
     return piano_env.make(song, part=part, obs_lookahead=int(horizon), seed=seed)[0]
 
 

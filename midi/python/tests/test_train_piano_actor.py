@@ -224,3 +224,16 @@ def test_a_duet_stage_imitates_one_hands_part():
     fing = [k for k, _ in st.layout].index("fingering")
     off = sum(n for _, n in st.layout[:fing])
     assert r["obs"][:, off:off + 5].max() == 0.0 and r["obs"][:, off + 5:off + 10].max() == 1.0
+
+
+def test_the_horizon_cap_is_the_daemons_and_what_a_piano_obs_holds():
+    sys.path.insert(0, str(ROOT / "ipc" / "python"))
+    import awm_ipc
+    import sim_server
+
+    assert tpa.OBS_LOOKAHEAD_MAX == sim_server.OBS_LOOKAHEAD_MAX == 14
+    # RoboPianist's observation: (1 + H) goal rows and 151 other values
+    other = 10 + 2 * 26 + 88 + 1
+    assert (1 + 14) * tpa.ROW + other <= awm_ipc.PIANO_OBS_MAX < (1 + 15) * tpa.ROW + other
+    with pytest.raises(tpa.UsageError, match="--horizon 15: must be in 0..14"):
+        tpa.make_env(SONG, 15, 0)

@@ -24,8 +24,10 @@ pub struct Actor {
 }
 
 /// Future goal rows an actor's observation may carry (as `sim_server.py`'s
-/// `OBS_LOOKAHEAD_MAX`: `(1 + 16) × 89` goal values and the rest fit a `PianoObs`).
-pub const OBS_LOOKAHEAD_MAX: usize = 16;
+/// `OBS_LOOKAHEAD_MAX`): RoboPianist's observation is `(1 + H) × 89` goal values and 151 others
+/// (fingering 10, the two hands' joints 2 × 26, the piano's 88 keys and its pedal), and
+/// `(1 + 14) × 89 + 151 = 1,486` fits a `PianoObs` (1,536); `H = 15` does not (1,575).
+pub const OBS_LOOKAHEAD_MAX: usize = 14;
 
 impl Actor {
     /// Loads `path` and checks `D_o`, `A_p` and `awm.obs_layout` against the simulator's.
