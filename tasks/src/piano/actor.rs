@@ -29,6 +29,11 @@ pub struct Actor {
 /// `(1 + 14) × 89 + 151 = 1,486` fits a `PianoObs` (1,536); `H = 15` does not (1,575).
 pub const OBS_LOOKAHEAD_MAX: usize = 14;
 
+/// RoboPianist's observation values besides the goal rows.
+const OBS_OTHER: usize = 10 + 2 * 26 + 88 + 1;
+const _: () = assert!((1 + OBS_LOOKAHEAD_MAX) * PIANO_ROW + OBS_OTHER <= awm_ipc::PIANO_OBS_MAX);
+const _: () = assert!((2 + OBS_LOOKAHEAD_MAX) * PIANO_ROW + OBS_OTHER > awm_ipc::PIANO_OBS_MAX);
+
 impl Actor {
     /// Loads `path` and checks `D_o`, `A_p` and `awm.obs_layout` against the simulator's.
     pub fn load(path: &Path, engine: &EngineConfig, ready: &Ready) -> Result<Self, PianoError> {
