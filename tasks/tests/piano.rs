@@ -12,13 +12,16 @@ use std::time::{Duration, Instant};
 
 use awm_daemon::config::workspace_root;
 use awm_ipc::{IpcSettings, PIANO_ROW, services};
-use awm_midi::{LoadOptions, PianoRoll, RollConfig, Song};
+use awm_midi::PianoRoll;
 use awm_onnx::EngineConfig;
 use awm_tasks::piano::{
     Actor, EpisodeOptions, FutureSource, GroundTruthFuture, Hand, LivePartner, Lookahead, MidiIn,
     PartFilter, PianoEpisode, PianoError, PolicySpec, SimSpec, expand_future, load_parts,
     load_roll, midi_step_k, or_past_blocks, past_blocks, run_real_time, run_virtual,
 };
+
+mod piano_common;
+use piano_common::{roll_of, smf};
 
 fn python() -> PathBuf {
     let py = workspace_root().join(".venv/bin/python");
@@ -52,45 +55,6 @@ fn options(tag: &str, dir: &Path, song: &str, lookahead: Lookahead) -> EpisodeOp
 }
 
 // --- a tiny Standard MIDI File: 480 ticks per quarter at 120 bpm, so one 50 ms step = 48 ticks.
-
-fn vlq(mut v: u32, out: &mut Vec<u8>) {
-    let mut bytes = vec![(v & 0x7f) as u8];
-    v >>= 7;
-    while v > 0 {
-        bytes.push(((v & 0x7f) as u8) | 0x80);
-        v >>= 7;
-    }
-    out.extend(bytes.iter().rev());
-}
-
-/// `notes`: (MIDI pitch, first step, steps held).
-fn smf(notes: &[(u8, u32, u32)]) -> Vec<u8> {
-    let mut ev: Vec<(u32, [u8; 3])> = Vec::new();
-    for &(p, s, d) in notes {
-        ev.push((s * 48, [0x90, p, 80]));
-        ev.push(((s + d) * 48, [0x80, p, 0]));
-    }
-    ev.sort_by_key(|(t, m)| (*t, m[0] == 0x90));
-    let mut trk = Vec::new();
-    let mut now = 0;
-    for (t, m) in ev {
-        vlq(t - now, &mut trk);
-        now = t;
-        trk.extend(m);
-    }
-    trk.extend([0x00, 0xff, 0x2f, 0x00]);
-    let mut f = b"MThd".to_vec();
-    f.extend([0, 0, 0, 6, 0, 0, 0, 1, 0x01, 0xe0]);
-    f.extend(b"MTrk");
-    f.extend((trk.len() as u32).to_be_bytes());
-    f.extend(trk);
-    f
-}
-
-fn roll_of(notes: &[(u8, u32, u32)]) -> PianoRoll {
-    let song = Song::from_bytes("test.mid", &smf(notes), &LoadOptions::default()).unwrap();
-    PianoRoll::build(&song, &RollConfig::default()).unwrap()
-}
 
 #[test]
 fn past_blocks_or_the_steps_of_each_block_and_end_at_the_current_step() {
