@@ -2,7 +2,8 @@
 """A learned RoboPianist actor (issue 25): imitation of the scripted pianist with DAgger, or SAC.
 
     train_piano_actor.py imitate --song twinkle|nocturne|both --horizon H --iterations N --out DIR
-                                 [--seed S] [--device cpu|cuda] [--max-steps N] [--hidden 256] ...
+                                 [--part left|right] [--seed S] [--device cpu|cuda]
+                                 [--max-steps N] [--hidden 256] ...
     train_piano_actor.py sac --song twinkle|nocturne|both --device cuda --steps N --out DIR [...]
     train_piano_actor.py eval --actor FILE --song twinkle|nocturne|both [--horizon H] [--seed S]
 
@@ -15,7 +16,9 @@ default task settings, ``MidiEvaluationWrapper``) with RoboPianist's ``n_steps_l
 there. With H = 0 the goal is the current row alone (89 values): the "no lookahead" actor is
 trained on that observation, RoboPianist's own for ``n_steps_lookahead = 0``, not on a longer
 goal with zeroed rows. The observation holds nothing song-specific, so one actor is trained on
-both songs (``--song both``).
+both songs (``--song both``). H is at most 14 (``OBS_LOOKAHEAD_MAX``: what the daemon's
+``PianoObs`` carries). ``--part left|right`` (imitate, sac, eval) is the duet's environment, the
+simulator's ``--part`` (``piano_env.make``: only that hand's notes), with a one-hand teacher.
 
 **The action** is canonical, [-1, 1] per actuator (22 per hand, right then left, then the
 pedal), mapped onto the action spec as ``dm_env_wrappers.CanonicalSpecWrapper(clip=True)`` does,
