@@ -433,3 +433,60 @@ fn notes_keep_note_seq_order_instrument_by_instrument() {
     let order: Vec<(u8, usize)> = song.notes.iter().map(|n| (n.pitch, n.track)).collect();
     assert_eq!(order, vec![(60, 1), (62, 1), (64, 1), (48, 2)]);
 }
+
+fn two_notes() -> Song {
+    // C4 then E4, one after the other, on one track.
+    load(&format0(
+        Track::new()
+            .on(0, 0, C4, 80)
+            .off(4 * S, 0, C4)
+            .on(0, 0, E4, 80)
+            .off(4 * S, 0, E4)
+            .end(0),
+    ))
+}
+
+#[test]
+fn a_part_keeps_its_hands_notes_and_the_songs_length() {
+    let mut s = two_notes();
+    fingering::set_in_order(&mut s, "ready line", &[1, 7]).unwrap();
+    let right = s.part(awm_midi::Hand::Right);
+    let left = s.part(awm_midi::Hand::Left);
+    assert_eq!(
+        right.notes.iter().map(|n| n.pitch).collect::<Vec<_>>(),
+        [C4]
+    );
+    assert_eq!(left.notes.iter().map(|n| n.pitch).collect::<Vec<_>>(), [E4]);
+    assert_eq!(right.total_time, s.total_time);
+    assert_eq!(left.total_time, s.total_time);
+    // Each part's roll lies on the whole song's grid.
+    let (whole, l) = (roll(&s), roll(&left));
+    assert_eq!(l.n_steps(), whole.n_steps());
+    assert!(l.is_on(5, KEY_E4) && !l.is_on(1, KEY_C4));
+    use awm_midi::Hand;
+    assert!(Hand::Left.plays(9) && !Hand::Left.plays(4) && !Hand::Left.plays(10));
+    assert!(Hand::Right.plays(0) && !Hand::Right.plays(5));
+    assert_eq!(Hand::Left.other(), Hand::Right);
+    assert_eq!("left".parse::<Hand>(), Ok(Hand::Left));
+    assert!("both".parse::<Hand>().is_err());
+}
+
+#[test]
+fn fingers_in_order_are_refused_when_they_do_not_fit() {
+    let mut s = two_notes();
+    let e = fingering::set_in_order(&mut s, "ready line", &[1])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("ready line") && e.contains("1 fingers for the 2 notes"),
+        "{e}"
+    );
+    let e = fingering::set_in_order(&mut s, "ready line", &[1, 12])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("note 1: finger 12"), "{e}");
+    assert!(matches!(
+        fingering::set_in_order(&mut s, "x", &[]),
+        Err(MidiError::Fingering { .. })
+    ));
+}
