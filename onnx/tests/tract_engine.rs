@@ -185,12 +185,14 @@ fn nan_in_a_tick_leaves_the_callers_outputs_untouched() {
     assert_eq!(out, before);
 }
 
-#[test]
-fn unsupported_operator_names_graph_and_op() {
+/// Writes `g` as the image encoder, loads it on tract and returns the load error's text and the
+/// file (the error must be an `OnnxError::Load` of the tract engine).
+fn tract_load_error(
+    g: &awm_onnx::proto::build::Graph,
+) -> (String, tempfile::TempDir, std::path::PathBuf) {
     let dir = tempfile::tempdir().unwrap();
-    let p = write(dir.path(), "image_encoder", &image_encoder_det());
+    let p = write(dir.path(), "image_encoder", g);
     let e = load(GraphId::ImageEncoder, &p).unwrap_err();
-    let s = e.to_string();
     assert!(
         matches!(
             e,
@@ -201,6 +203,12 @@ fn unsupported_operator_names_graph_and_op() {
         ),
         "{e:?}"
     );
+    (e.to_string(), dir, p)
+}
+
+#[test]
+fn unsupported_operator_names_graph_and_op() {
+    let (s, _dir, _) = tract_load_error(&image_encoder_det());
     assert!(
         s.contains("graph image_encoder") && s.contains("Det"),
         "{s}"
@@ -211,20 +219,7 @@ fn unsupported_operator_names_graph_and_op() {
 fn a_graph_that_makes_tracts_analysis_panic_is_an_error_not_an_abort() {
     // Through ort-tract this graph aborts the process (a panic in an `extern "C"` function);
     // the loader's own analysis catches it first and names the graph, the file and the cause.
-    let dir = tempfile::tempdir().unwrap();
-    let p = write(dir.path(), "image_encoder", &image_encoder_empty_sum());
-    let e = load(GraphId::ImageEncoder, &p).unwrap_err();
-    let s = e.to_string();
-    assert!(
-        matches!(
-            e,
-            OnnxError::Load {
-                engine: "tract",
-                ..
-            }
-        ),
-        "{e:?}"
-    );
+    let (s, _dir, p) = tract_load_error(&image_encoder_empty_sum());
     assert!(
         s.contains("graph image_encoder")
             && s.contains(&p.display().to_string())
