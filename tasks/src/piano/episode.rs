@@ -219,7 +219,7 @@ impl PianoEpisode {
                 let (own, partner) = load_parts(&sim.ready().midi, &sim.ready().fingering, hand)?;
                 (
                     PianoRoll::build(&own, &RollConfig::default())?,
-                    Some(partner),
+                    Some((partner, hand)),
                 )
             }
         };
@@ -246,16 +246,13 @@ impl PianoEpisode {
                             LivePartner::new(input.clone(), &sim.ready().midi, real_time)?,
                         ))
                     }
-                    (Some(part), input) => {
-                        let hand = opts.duet.ok_or_else(|| {
-                            PianoError::Options("a partner without a duet".to_string())
-                        })?;
+                    (Some((part, hand)), input) => {
                         let partner_roll =
                             Arc::new(PianoRoll::build(part, &RollConfig::default())?);
                         let input = input.clone().unwrap_or(MidiIn::Replay);
                         Box::new(
                             WorldModelFuture::new(partner_roll, graph)
-                                .with_duet(Arc::clone(&roll), hand)
+                                .with_duet(Arc::clone(&roll), *hand)
                                 .with_live(LivePartner::from_song(input, part, real_time)?),
                         )
                     }

@@ -358,7 +358,6 @@ struct Duet {
 /// has been heard. Causal, deterministic, allocation-free.
 #[derive(Debug, Clone)]
 pub struct PartFilter {
-    hand: Hand,
     /// (sum of key indices, count) of the robot's part, then the partner's.
     own: (f64, f64),
     partner: (f64, f64),
@@ -385,7 +384,6 @@ impl PartFilter {
     /// A filter for the robot playing `hand`'s part.
     pub fn new(hand: Hand) -> Self {
         Self {
-            hand,
             own: (prior_key(hand), 1.0),
             partner: (prior_key(hand.other()), 1.0),
             next_own: 0,
@@ -445,11 +443,6 @@ impl PartFilter {
                 }
             }
         }
-    }
-
-    /// The hand the robot plays.
-    pub fn hand(&self) -> Hand {
-        self.hand
     }
 }
 
