@@ -25,9 +25,11 @@ from awm_models.onnx_export import sha256_bytes
 from awm_models.runtime import load_sessions, ort_tick, wants_tool_position
 from awm_models.train import DatasetError
 from awm_models.train import dataset as rds
+from awm_models.train.cli import config as train_config
 from awm_models.train.cli import main as train_main
 from awm_models.train.cli import run as train_run
 from awm_models.train.episodes import chunk_actions
+from awm_models.train.stages import drop_futures, policy_keys
 
 REPO = Path(__file__).resolve().parents[3]
 PYDIR = REPO / "onnx" / "python"
@@ -212,6 +214,9 @@ def test_bundle_is_the_contract_and_runs_in_onnxruntime(trained):
     assert m["calib"]["sha256"] == sha256_bytes((out / "calib.toml").read_bytes())
     training = json.loads((out / "training.json").read_text())
     assert training["train_config"]["ae_pitch_weight"] == 0.0  # no privileged labels
+    # The bundled recipe's future dropout, also at the tiny size (so the two-process test below
+    # checks that every rank drops the same samples).
+    assert training["train_config"]["policy_future_dropout"] == 0.25
     assert training["world_size"] == 1 and training["micro_batches"] == 2
     assert training["policy_episodes"] == [0] and training["stages"]["latents"]["ticks"] == 66
     # One tick through ONNX Runtime: finite chunk of the contract's shape.
@@ -298,6 +303,33 @@ def test_written_dataset_passes_awm_dataset_check(tmp_path):
     ds = write_dataset(tmp_path / "ds")
     r = subprocess.run([str(awm), "dataset", "check", str(ds)], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_realtime_size_takes_the_bundled_recipes_policy_settings():
+    tc = train_config("realtime", None, None, None, None, None, 0, None)
+    assert (tc.policy_obs_depth, tc.policy_future_dropout, tc.ae_pitch_weight, tc.release_weight) == (2, 0.25, 0.0, 1.0)
+    assert tc.policy_cfg.policy_obs.depth == 2
+    tc = train_config("realtime", None, None, None, None, None, 0, None, policy_obs_depth=0, policy_future_dropout=0.0)
+    assert (tc.policy_obs_depth, tc.policy_future_dropout) == (0, 0.0)
+    assert tc.policy_cfg.policy_obs.depth == tc.cfg.policy_obs.depth
+    with pytest.raises(ValueError, match="policy-obs-depth -1"):
+        train_config("tiny", None, None, None, None, None, 0, None, policy_obs_depth=-1)
+    with pytest.raises(ValueError, match="policy_future_dropout 1"):
+        train_config("tiny", None, None, None, None, None, 0, None, policy_future_dropout=1.0)
+
+
+def test_policy_keys_drop_whole_samples_at_the_given_rate():
+    ticks = np.array([3, 7, 11, 40])
+    keys = policy_keys(np.random.default_rng(0), ticks, 4000, 0.25)
+    assert keys.shape == (4000, 2) and set(np.unique(keys[:, 0])) == set(ticks.tolist())
+    assert set(np.unique(keys[:, 1])) == {0, 1}
+    assert abs(keys[:, 1].mean() - 0.25) < 0.03
+    # The same generator state gives the same keys (what every rank relies on).
+    np.testing.assert_array_equal(keys, policy_keys(np.random.default_rng(0), ticks, 4000, 0.25))
+    assert not policy_keys(np.random.default_rng(0), ticks, 100, 0.0)[:, 1].any()
+    fut = torch.randn(4, 3, 5)
+    out = drop_futures(fut, np.array([0, 1, 0, 1]))
+    assert torch.equal(out[[0, 2]], fut[[0, 2]]) and not out[[1, 3]].any()
 
 
 # --------------------------------------------------------------------------------------------------

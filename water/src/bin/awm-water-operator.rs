@@ -125,6 +125,23 @@ impl Puck {
         std::thread::sleep(Duration::from_millis(60));
         Ok(())
     }
+    /// `press` for the button that ends the session (quit): awmd acts on the press and may have
+    /// closed the connection before the release is written, so a broken pipe or a reset on the
+    /// release is the expected end, not an error (whether awm record then exits is checked by
+    /// the caller).
+    fn press_last(&mut self, button: i32) -> Result<()> {
+        self.send(1, button, 0)?;
+        std::thread::sleep(Duration::from_millis(30));
+        if let Err(e) = self.conn.write_all(&encode(2, button, 0)) {
+            if !matches!(
+                e.kind(),
+                std::io::ErrorKind::BrokenPipe | std::io::ErrorKind::ConnectionReset
+            ) {
+                return Err(e).context("writing to awmd's spacenav connection");
+            }
+        }
+        Ok(())
+    }
     fn hold(&mut self, on: bool) -> Result<()> {
         if on != self.held {
             self.send(if on { 1 } else { 2 }, DEADMAN, 0)?;
@@ -493,7 +510,7 @@ impl Setup {
         puck.press(STOP)?;
         puck.press(if success { SUCCESS } else { FAILURE })?;
         std::thread::sleep(Duration::from_millis(200));
-        puck.press(QUIT)?;
+        puck.press_last(QUIT)?;
         let t2 = Instant::now();
         let rec_status = loop {
             if let Some(s) = rec.exited()? {

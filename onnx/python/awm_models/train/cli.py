@@ -28,17 +28,30 @@ NOTES = ("Trained from a recorded dataset (awm record: LeRobot v3.0 frames + WAV
          "latents, the camera image and (unless trained with --no-tool-position) the tool position.")
 
 
+# The bundled water recipe's policy settings that need no privileged label (onnx/models/water's
+# manifest: `--policy-obs-depth 2 --policy-future-dropout 0.25`), per size.
+POLICY_OBS_DEPTH = {"realtime": 2, "tiny": 0}
+POLICY_FUTURE_DROPOUT = {"realtime": 0.25, "tiny": 0.25}
+
+
 def config(size: str, steps: int | None, ae: int | None, wm: int | None, pol: int | None,
-           batch: int | None, seed: int, lr: float | None) -> TrainConfig:
+           batch: int | None, seed: int, lr: float | None, policy_obs_depth: int | None = None,
+           policy_future_dropout: float | None = None) -> TrainConfig:
     """The size's defaults (realtime: the water trainer's bundled run; tiny: its smoke preset),
-    without the water-only supervision (pitch labels, release-phase weights)."""
+    without the water-only supervision (pitch labels, release-phase weights), with the bundled
+    recipe's policy depth and future dropout unless given."""
     if size == "realtime":
         tc = TrainConfig()
     elif size == "tiny":
         tc = PRESETS["smoke"]
     else:
         raise ValueError(f"--size {size!r}: realtime or tiny")
-    tc = dataclasses.replace(tc, ae_pitch_weight=0.0, release_weight=1.0, frame_cond=FRAME_COND, seed=seed)
+    depth = POLICY_OBS_DEPTH[size] if policy_obs_depth is None else policy_obs_depth
+    dropout = POLICY_FUTURE_DROPOUT[size] if policy_future_dropout is None else policy_future_dropout
+    if depth < 0:
+        raise ValueError(f"--policy-obs-depth {depth}: at least 0 (0: the model configuration's)")
+    tc = dataclasses.replace(tc, ae_pitch_weight=0.0, release_weight=1.0, frame_cond=FRAME_COND, seed=seed,
+                             policy_obs_depth=depth, policy_future_dropout=dropout)
     over = {}
     for key, v in (("ae_steps", ae), ("wm_steps", wm), ("policy_steps", pol)):
         if v is not None or steps is not None:
@@ -68,6 +81,11 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
                    help="micro-batches per process and step (gradient accumulation); the global batch "
                         "is split into processes x micro-batches")
     p.add_argument("--lr", type=float)
+    p.add_argument("--policy-obs-depth", type=int,
+                   help="transformer blocks of policy_obs (0: the model configuration's; default: realtime 2, tiny 0)")
+    p.add_argument("--policy-future-dropout", type=float,
+                   help="probability that a policy sample's predicted future is zeroed, so the policy also "
+                        "reads the present (default 0.25, the bundled water recipe's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--awm", type=Path, help="the awm binary (default: target/release/awm, built by cargo)")
     p.add_argument("--work", type=Path, help="features and calibration (default: a temporary folder)")
@@ -85,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.micro_batches < 1:
         raise SystemExit(f"--micro-batches {args.micro_batches}: at least 1")
     tc = config(args.size, args.steps, args.ae_steps, args.wm_steps, args.policy_steps, args.batch,
-                args.seed, args.lr)
+                args.seed, args.lr, args.policy_obs_depth, args.policy_future_dropout)
     dd = distributed.setup(args.device)
     log = print if dd.main else (lambda *a, **k: None)
     tmp = None

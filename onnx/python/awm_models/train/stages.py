@@ -108,6 +108,23 @@ def run_stage(name: str, stage: int, objective: nn.Module, steps: int, batch: in
 POLICY_LABELS = ("success", "unlabelled")
 
 
+def policy_keys(prng: np.random.Generator, ticks: np.ndarray, batch: int, future_dropout: float) -> np.ndarray:
+    """One policy step's global batch as keys ``[batch, 2]``: the tick drawn uniformly from
+    ``ticks`` and whether that sample's future is dropped (probability ``future_dropout``, the
+    water trainer's future dropout). The drop is part of the key, drawn once for the global batch,
+    so every rank and every micro-batch split sees the same samples dropped."""
+    j = ticks[prng.integers(len(ticks), size=batch)]
+    drop = prng.random(batch) < future_dropout if future_dropout else np.zeros(batch, bool)
+    return np.stack([j, drop.astype(j.dtype)], axis=1)
+
+
+def drop_futures(future: torch.Tensor, drop: np.ndarray) -> torch.Tensor:
+    """``future`` [B, T, D] with the samples whose ``drop`` flag is set zeroed (the standardised
+    latents' mean), the others untouched."""
+    keep = torch.from_numpy(~np.asarray(drop, bool)).to(future.dtype)
+    return future * keep.reshape(-1, *([1] * (future.dim() - 1)))
+
+
 def train(episodes: list[EpisodeData], tc: TrainConfig, dd: Dist, micro_batches: int = 1, log=print,
           tool_position: bool = True, policy_labels: tuple[str, ...] = POLICY_LABELS) -> dict:
     """Autoencoder, world model and the (lookahead) policy; returns the six modules and the record.
@@ -180,13 +197,17 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, dd: Dist, micro_batches:
     record["policy_episodes"] = [int(episodes[k].meta.get("episode_index", k)) for k in policy_eps]
     log(f"policy on {len(policy_eps)} of {len(episodes)} episodes ({len(ticks)} ticks; labels {', '.join(policy_labels)})")
 
-    def p_draw(step):
-        return ticks[prng.integers(len(ticks), size=tc.policy_batch)]
+    if tc.policy_future_dropout:
+        log(f"policy future dropout {tc.policy_future_dropout:g}")
 
-    def p_make(j):
+    def p_draw(step):
+        return policy_keys(prng, ticks, tc.policy_batch, tc.policy_future_dropout)
+
+    def p_make(keys):
+        j, drop = keys[:, 0], keys[:, 1]
         jt = torch.from_numpy(np.asarray(j))
         imgs = preprocess_images(np.stack([episodes[index[q][0]].frames[index[q][1]] for q in j]), cfg)
-        return lat.current[jt], lat.future[jt], imgs, lat.actions[jt], lat.tool[jt]
+        return lat.current[jt], drop_futures(lat.future[jt], drop), imgs, lat.actions[jt], lat.tool[jt]
 
     record["stages"]["policy"] = run_stage("policy", 2, PolicyObjective(policy), tc.policy_steps, tc.policy_batch,
                                            tc, dd, micro_batches, p_draw, p_make, log)
