@@ -29,7 +29,7 @@ from awm_models.train.cli import config as train_config
 from awm_models.train.cli import main as train_main
 from awm_models.train.cli import run as train_run
 from awm_models.train.episodes import chunk_actions
-from awm_models.train.stages import drop_futures, policy_keys
+from awm_models.train.stages import change_weights, drop_futures, policy_keys
 
 REPO = Path(__file__).resolve().parents[3]
 PYDIR = REPO / "onnx" / "python"
@@ -330,6 +330,27 @@ def test_policy_keys_drop_whole_samples_at_the_given_rate():
     fut = torch.randn(4, 3, 5)
     out = drop_futures(fut, np.array([0, 1, 0, 1]))
     assert torch.equal(out[[0, 2]], fut[[0, 2]]) and not out[[1, 3]].any()
+
+
+def test_change_weights_mark_the_chunks_that_hold_a_press_or_a_release():
+    # Four ticks' chunks of 4 steps, vz only: holding, a release inside the chunk, retracting,
+    # a press inside the chunk; a small wobble is not a change.
+    vz = [[0.05, 0.05, 0.05, 0.05], [0.05, 0.05, -0.05, -0.05], [-0.05, -0.05, -0.05, -0.05],
+          [0.0, 0.0, 0.05, 0.05], [0.05, 0.049, 0.051, 0.05]]
+    acts = torch.zeros(len(vz), 4, 6)
+    acts[:, :, 2] = torch.tensor(vz)
+    scale = [0.03] * 6
+    np.testing.assert_array_equal(change_weights(acts, scale, 4.0), [1, 4, 1, 4, 1])
+    np.testing.assert_array_equal(change_weights(acts, scale, 1.0), [1, 1, 1, 1, 1])
+    # The weighted draw follows the weights: ticks 1 and 3 carry 8 of 11 parts.
+    w = change_weights(acts, scale, 4.0)
+    keys = policy_keys(np.random.default_rng(1), np.arange(5), 20000, 0.0, w / w.sum())
+    assert abs(np.isin(keys[:, 0], [1, 3]).mean() - 8 / 11) < 0.02
+
+
+def test_change_weight_below_one_is_refused(tmp_path, capsys):
+    rc = train_run(["--dataset", str(tmp_path), "--out", str(tmp_path / "b"), "--change-weight", "0.5"])
+    assert rc == 2 and "--change-weight 0.5" in capsys.readouterr().err
 
 
 # --------------------------------------------------------------------------------------------------

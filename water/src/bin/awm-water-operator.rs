@@ -23,7 +23,10 @@
 //! and pulls back when the level, extrapolated `--lead-s` ahead at its recent rate, reaches
 //! `--target-level` (the water keeps running for the valve's release delay after the button
 //! comes up, so a human who lets go "at full" overflows). A fill that stops short of 90 % is
-//! topped up with another press. When the scene has decided (its process exits) the operator
+//! topped up with another press. With `--early-release-fraction F` the operator lets go early on
+//! purpose in that fraction of the episodes (the first release aimed at a level drawn from
+//! `--early-release-level`, default 0.70-0.85) and then tops up: a teacher demonstrating the
+//! recovery from letting go too soon. When the scene has decided (its process exits) the operator
 //! releases the dead-man, presses stop, then success or failure as the scene's outcome says, then
 //! quit; `awm record` commits the episode and exits, and the arm driver is stopped.
 //!
@@ -72,12 +75,51 @@ struct Args {
     /// release delay, the retract and the command path's latency).
     #[arg(long, default_value_t = 0.85)]
     lead_s: f64,
+    /// Fraction of the episodes in which the operator lets go early on purpose (at a level drawn
+    /// from `--early-release-level`) and then tops the bottle up by its rule: demonstrations of
+    /// the recovery a policy needs after letting go too soon (a second press), which the
+    /// operator's own releases almost never show. Chosen per seed, so the same seeds give the
+    /// same episodes. 0 = never.
+    #[arg(long, default_value_t = 0.0)]
+    early_release_fraction: f64,
+    /// The range the early release's target level is drawn from, `MIN,MAX` (below the 0.90 band).
+    #[arg(long, default_value = "0.70,0.85", value_parser = parse_range)]
+    early_release_level: (f64, f64),
     /// The task string of the episodes.
     #[arg(long, default_value = "fill the bottle")]
     task: String,
     /// Write the summary JSON here too.
     #[arg(long)]
     summary: Option<PathBuf>,
+}
+
+fn parse_range(text: &str) -> std::result::Result<(f64, f64), String> {
+    let (a, b) = text
+        .split_once(',')
+        .ok_or_else(|| format!("{text:?}: MIN,MAX"))?;
+    let lo: f64 = a.trim().parse().map_err(|e| format!("{a:?}: {e}"))?;
+    let hi: f64 = b.trim().parse().map_err(|e| format!("{b:?}: {e}"))?;
+    if !(0.0 < lo && lo <= hi && hi < 0.9) {
+        return Err(format!(
+            "{text:?}: need 0 < MIN <= MAX < 0.90 (below the success band)"
+        ));
+    }
+    Ok((lo, hi))
+}
+
+/// Two uniform draws in [0, 1) from the episode's seed (splitmix64), for the early release:
+/// whether it happens, and its level. Independent of the scene's own draws.
+fn seed_uniforms(seed: u64) -> (f64, f64) {
+    let mut x = seed ^ 0x0e41_7e1e_a5e0_0000;
+    let mut next = || {
+        x = x.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = x;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^= z >> 31;
+        (z >> 11) as f64 / (1u64 << 53) as f64
+    };
+    (next(), next())
 }
 
 /// Buttons of the operator's SpaceMouse (the config's `[teleop.mapping]`).
@@ -445,6 +487,11 @@ impl Setup {
         }
         let mut phase = Phase::Approach;
         let mut history: Vec<(f64, f64)> = Vec::new();
+        // The first release's target: early on purpose in a drawn fraction of the episodes.
+        let (u_pick, u_level) = seed_uniforms(seed);
+        let (lo, hi) = self.args.early_release_level;
+        let early_target =
+            (u_pick < self.args.early_release_fraction).then(|| lo + (hi - lo) * u_level);
         let mut releases = 0u32;
         let mut presses_seen = 0u32;
         let mut last: Option<SceneStatus> = None;
@@ -479,8 +526,11 @@ impl Setup {
                             .rev()
                             .find(|(t, _)| s.t - t >= 0.3)
                             .map_or(0.0, |(t, l)| (s.level - l) / (s.t - t).max(1e-3));
-                        if s.flowing && s.level + rate * self.args.lead_s >= self.args.target_level
-                        {
+                        let target = match early_target {
+                            Some(level) if releases == 0 => level,
+                            _ => self.args.target_level,
+                        };
+                        if s.flowing && s.level + rate * self.args.lead_s >= target {
                             puck.set(-FULL)?;
                             releases += 1;
                             phase = Phase::Retract(Instant::now());
@@ -547,6 +597,7 @@ impl Setup {
             "fill_rate_per_s": outcome["fill_rate_per_s"],
             "operator_releases": releases,
             "operator_presses": presses_seen,
+            "early_release_target": early_target,
             "label": label,
             "recorder": episode_line,
             "awmd_connect_s": t_awmd,
@@ -560,6 +611,9 @@ fn main() -> Result<()> {
     let args: Args = clap::Parser::parse();
     if args.episodes == 0 {
         bail!("--episodes must be at least 1");
+    }
+    if !(0.0..=1.0).contains(&args.early_release_fraction) {
+        bail!("--early-release-fraction must be in [0, 1]");
     }
     if !(0.0..=1.0).contains(&args.target_level) || !args.lead_s.is_finite() || args.lead_s < 0.0 {
         bail!("--target-level must be in [0, 1] and --lead-s finite and >= 0");

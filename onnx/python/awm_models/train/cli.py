@@ -91,6 +91,9 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--work", type=Path, help="features and calibration (default: a temporary folder)")
     p.add_argument("--no-tool-position", action="store_true",
                    help="the policy without the recorded tool position (policy_obs without the optional input)")
+    p.add_argument("--change-weight", type=float, default=1.0,
+                   help="draw the policy's ticks whose recorded chunk holds a change of command (a press, a "
+                        "release) this many times as often as the others (label-free; default 1: uniform)")
     p.add_argument("--policy-labels", default="success,unlabelled",
                    help="episode labels (awm/label) the policy imitates, comma-separated; the audio "
                         "models learn from every episode (default: success,unlabelled)")
@@ -102,6 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     if args.micro_batches < 1:
         raise SystemExit(f"--micro-batches {args.micro_batches}: at least 1")
+    if not (args.change_weight >= 1.0 and args.change_weight < float("inf")):
+        raise ValueError(f"--change-weight {args.change_weight}: a finite number, at least 1")
     tc = config(args.size, args.steps, args.ae_steps, args.wm_steps, args.policy_steps, args.batch,
                 args.seed, args.lr, args.policy_obs_depth, args.policy_future_dropout)
     dd = distributed.setup(args.device)
@@ -125,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
         episodes = load_episodes(ds, work, tc.cfg, log)
         torch.manual_seed(tc.seed)
         result = train(episodes, tc, dd, args.micro_batches, log, tool_position=not args.no_tool_position,
-                       policy_labels=tuple(x.strip() for x in args.policy_labels.split(",") if x.strip()))
+                       policy_labels=tuple(x.strip() for x in args.policy_labels.split(",") if x.strip()),
+                       change_weight=args.change_weight)
         if dd.main:
             rec = result["record"]
             rec["dataset"] = ds.summary()

@@ -108,12 +108,30 @@ def run_stage(name: str, stage: int, objective: nn.Module, steps: int, batch: in
 POLICY_LABELS = ("success", "unlabelled")
 
 
-def policy_keys(prng: np.random.Generator, ticks: np.ndarray, batch: int, future_dropout: float) -> np.ndarray:
-    """One policy step's global batch as keys ``[batch, 2]``: the tick drawn uniformly from
-    ``ticks`` and whether that sample's future is dropped (probability ``future_dropout``, the
-    water trainer's future dropout). The drop is part of the key, drawn once for the global batch,
-    so every rank and every micro-batch split sees the same samples dropped."""
-    j = ticks[prng.integers(len(ticks), size=batch)]
+# A chunk "holds a change" where two consecutive steps differ by more than this many action
+# scales on some axis (the operator's press or release inside the chunk's 0.8 s).
+CHANGE_THRESHOLD = 0.5
+
+
+def change_weights(actions: torch.Tensor, scale: list[float], weight: float) -> np.ndarray:
+    """Per tick, ``weight`` where its recorded chunk [H, A] holds a change of command (two
+    consecutive steps more than CHANGE_THRESHOLD action scales apart on an axis), 1 elsewhere.
+    Label-free: it is read from the recorded actions alone. It stands in for the water trainer's
+    release-phase weights (which come from the simulator's expert phase): the decisions the audio
+    must time — when to press, when to let go — are a few percent of the ticks."""
+    a = actions.numpy() / np.asarray(scale, np.float32)
+    jump = np.abs(np.diff(a, axis=1)).max(axis=(1, 2)) if a.shape[1] > 1 else np.zeros(a.shape[0])
+    return np.where(jump > CHANGE_THRESHOLD, weight, 1.0)
+
+
+def policy_keys(prng: np.random.Generator, ticks: np.ndarray, batch: int, future_dropout: float,
+                p: np.ndarray | None = None) -> np.ndarray:
+    """One policy step's global batch as keys ``[batch, 2]``: the tick drawn from ``ticks``
+    (uniformly, or with probabilities ``p``) and whether that sample's future is dropped
+    (probability ``future_dropout``, the water trainer's future dropout). The drop is part of the
+    key, drawn once for the global batch, so every rank and every micro-batch split sees the same
+    samples dropped."""
+    j = ticks[prng.integers(len(ticks), size=batch)] if p is None else ticks[prng.choice(len(ticks), batch, p=p)]
     drop = prng.random(batch) < future_dropout if future_dropout else np.zeros(batch, bool)
     return np.stack([j, drop.astype(j.dtype)], axis=1)
 
@@ -126,13 +144,15 @@ def drop_futures(future: torch.Tensor, drop: np.ndarray) -> torch.Tensor:
 
 
 def train(episodes: list[EpisodeData], tc: TrainConfig, dd: Dist, micro_batches: int = 1, log=print,
-          tool_position: bool = True, policy_labels: tuple[str, ...] = POLICY_LABELS) -> dict:
+          tool_position: bool = True, policy_labels: tuple[str, ...] = POLICY_LABELS,
+          change_weight: float = 1.0) -> dict:
     """Autoencoder, world model and the (lookahead) policy; returns the six modules and the record.
     With ``tool_position`` the policy also reads the recorded state's tool position (the
     contract's optional policy_obs input, `water.models.add_tool_position`), standardised around
     the recordings' median position. The autoencoder and the world model learn from every
     episode (what is heard is real whatever the outcome); the policy imitates only the episodes
-    whose label is in ``policy_labels`` (by default not `failure` or `device_lost`).
+    whose label is in ``policy_labels`` (by default not `failure` or `device_lost`), drawing the
+    ticks whose chunk holds a change of command ``change_weight`` times as often (`change_weights`).
     Everything outside the optimiser steps (latent standardisation, tick encoding, world-model
     rollouts) runs on the CPU, identically on every rank."""
     cfg = tc.cfg
@@ -199,9 +219,17 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, dd: Dist, micro_batches:
 
     if tc.policy_future_dropout:
         log(f"policy future dropout {tc.policy_future_dropout:g}")
+    p_tick = None
+    if change_weight != 1.0:
+        w = change_weights(lat.actions[torch.from_numpy(ticks)], scale, change_weight)
+        p_tick = w / w.sum()
+        record["policy_change_weight"] = {"weight": change_weight, "threshold_scales": CHANGE_THRESHOLD,
+                                          "ticks": int((w > 1).sum()), "draw_share": float(p_tick[w > 1].sum())}
+        log(f"policy: {int((w > 1).sum())} of {len(w)} ticks hold a change of command, weight {change_weight:g} "
+            f"({100 * p_tick[w > 1].sum():.0f} % of the draws)")
 
     def p_draw(step):
-        return policy_keys(prng, ticks, tc.policy_batch, tc.policy_future_dropout)
+        return policy_keys(prng, ticks, tc.policy_batch, tc.policy_future_dropout, p_tick)
 
     def p_make(keys):
         j, drop = keys[:, 0], keys[:, 1]
