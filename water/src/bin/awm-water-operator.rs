@@ -174,15 +174,17 @@ impl Puck {
     fn press_last(&mut self, button: i32) -> Result<()> {
         self.send(1, button, 0)?;
         std::thread::sleep(Duration::from_millis(30));
-        if let Err(e) = self.conn.write_all(&encode(2, button, 0)) {
-            if !matches!(
-                e.kind(),
-                std::io::ErrorKind::BrokenPipe | std::io::ErrorKind::ConnectionReset
-            ) {
-                return Err(e).context("writing to awmd's spacenav connection");
+        match self.conn.write_all(&encode(2, button, 0)) {
+            Err(e)
+                if !matches!(
+                    e.kind(),
+                    std::io::ErrorKind::BrokenPipe | std::io::ErrorKind::ConnectionReset
+                ) =>
+            {
+                Err(e).context("writing to awmd's spacenav connection")
             }
+            _ => Ok(()),
         }
-        Ok(())
     }
     fn hold(&mut self, on: bool) -> Result<()> {
         if on != self.held {
@@ -491,7 +493,7 @@ impl Setup {
         let (u_pick, u_level) = seed_uniforms(seed);
         let (lo, hi) = self.args.early_release_level;
         let early_target =
-            (u_pick < self.args.early_release_fraction).then(|| lo + (hi - lo) * u_level);
+            (u_pick < self.args.early_release_fraction).then_some(lo + (hi - lo) * u_level);
         let mut releases = 0u32;
         let mut presses_seen = 0u32;
         let mut last: Option<SceneStatus> = None;
