@@ -41,6 +41,7 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+use awm_water::rng::SplitMix64;
 use awm_water::{Scene, SceneConfig};
 use serde_json::{Value, json};
 
@@ -107,20 +108,8 @@ fn parse_range(text: &str) -> std::result::Result<(f64, f64), String> {
     Ok((lo, hi))
 }
 
-/// Two uniform draws in [0, 1) from the episode's seed (splitmix64), for the early release:
-/// whether it happens, and its level. Independent of the scene's own draws.
-fn seed_uniforms(seed: u64) -> (f64, f64) {
-    let mut x = seed ^ 0x0e41_7e1e_a5e0_0000;
-    let mut next = || {
-        x = x.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = x;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^= z >> 31;
-        (z >> 11) as f64 / (1u64 << 53) as f64
-    };
-    (next(), next())
-}
+/// XOR'd into the episode's seed for the early release's draws (whether, and at what level).
+const EARLY_RELEASE_STREAM: u64 = 0x0e41_7e1e_a5e0_0000;
 
 /// Buttons of the operator's SpaceMouse (the config's `[teleop.mapping]`).
 const DEADMAN: i32 = 0;
@@ -490,10 +479,11 @@ impl Setup {
         let mut phase = Phase::Approach;
         let mut history: Vec<(f64, f64)> = Vec::new();
         // The first release's target: early on purpose in a drawn fraction of the episodes.
-        let (u_pick, u_level) = seed_uniforms(seed);
+        // Its own SplitMix64 stream of the seed, independent of the scene's draws.
+        let mut draws = SplitMix64::new(seed ^ EARLY_RELEASE_STREAM);
+        let picked = draws.uniform() < self.args.early_release_fraction;
         let (lo, hi) = self.args.early_release_level;
-        let early_target =
-            (u_pick < self.args.early_release_fraction).then_some(lo + (hi - lo) * u_level);
+        let early_target = picked.then_some(draws.range(lo, hi));
         let mut releases = 0u32;
         let mut presses_seen = 0u32;
         let mut last: Option<SceneStatus> = None;

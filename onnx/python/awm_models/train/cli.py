@@ -29,9 +29,10 @@ NOTES = ("Trained from a recorded dataset (awm record: LeRobot v3.0 frames + WAV
 
 
 # The bundled water recipe's policy settings that need no privileged label (onnx/models/water's
-# manifest: `--policy-obs-depth 2 --policy-future-dropout 0.25`), per size.
+# manifest: `--policy-obs-depth 2 --policy-future-dropout 0.25`): the depth per size, the dropout
+# at both.
 POLICY_OBS_DEPTH = {"realtime": 2, "tiny": 0}
-POLICY_FUTURE_DROPOUT = {"realtime": 0.25, "tiny": 0.25}
+POLICY_FUTURE_DROPOUT = 0.25
 
 
 def config(size: str, steps: int | None, ae: int | None, wm: int | None, pol: int | None,
@@ -47,7 +48,7 @@ def config(size: str, steps: int | None, ae: int | None, wm: int | None, pol: in
     else:
         raise ValueError(f"--size {size!r}: realtime or tiny")
     depth = POLICY_OBS_DEPTH[size] if policy_obs_depth is None else policy_obs_depth
-    dropout = POLICY_FUTURE_DROPOUT[size] if policy_future_dropout is None else policy_future_dropout
+    dropout = POLICY_FUTURE_DROPOUT if policy_future_dropout is None else policy_future_dropout
     if depth < 0:
         raise ValueError(f"--policy-obs-depth {depth}: at least 0 (0: the model configuration's)")
     tc = dataclasses.replace(tc, ae_pitch_weight=0.0, release_weight=1.0, frame_cond=FRAME_COND, seed=seed,
