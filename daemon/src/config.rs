@@ -410,6 +410,35 @@ pub struct TeleopToml {
     /// The longest wait between two reopen attempts, ms.
     #[serde(default = "default_teleop_reopen_max_ms")]
     pub reopen_backoff_max_ms: u64,
+    /// `[teleop.lag]`: DART-style lag injection for recording demonstrations (off when absent).
+    #[serde(default)]
+    pub lag: Option<TeleopLagToml>,
+}
+
+/// `[teleop.lag]`: in a drawn fraction of the episodes (a `start` press to the next `stop`,
+/// `quit` or device failure) the streamer is given the device's twist of `lag` ago, `lag` drawn
+/// uniformly from `[min_ms, max_ms]` per episode, while `awm/teleop` carries the device's twist
+/// now and the lag (`TeleopState::lag_ms`): the demonstrations then visit the states a late
+/// policy finds itself in (the button still held after the operator let go), labelled with the
+/// operator's correction (DART, Laskey et al. 2017). The dead-man is never delayed: released, the
+/// target is zero at once and nothing from before it is replayed. Draws are keyed by `seed` and
+/// the episode number `first_episode + k` (the `k`-th start this daemon saw); `awm record` sets
+/// `first_episode` to the number of episodes its dataset already holds.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TeleopLagToml {
+    /// The fraction of episodes that are lagged, 0..=1.
+    pub episode_fraction: f64,
+    /// The shortest lag, ms (at least `teleop.poll_ms`).
+    pub min_ms: u32,
+    /// The longest lag, ms (at most `awm_ipc::TELEOP_LAG_MAX_MS`).
+    pub max_ms: u32,
+    /// The draws' seed.
+    #[serde(default)]
+    pub seed: u64,
+    /// The episode number of this daemon's first start.
+    #[serde(default)]
+    pub first_episode: u64,
 }
 
 impl TeleopToml {
@@ -1280,6 +1309,34 @@ impl DaemonConfig {
                     ),
                 ));
             }
+            if let Some(l) = &t.lag {
+                if !(0.0..=1.0).contains(&l.episode_fraction) {
+                    return Err(invalid(
+                        "teleop.lag.episode_fraction",
+                        format!("{}: must be in [0, 1]", l.episode_fraction),
+                    ));
+                }
+                if u64::from(l.min_ms) < t.poll_ms || l.min_ms > l.max_ms {
+                    return Err(invalid(
+                        "teleop.lag.min_ms",
+                        format!(
+                            "{}: must be at least teleop.poll_ms ({}) and at most \
+                             teleop.lag.max_ms ({})",
+                            l.min_ms, t.poll_ms, l.max_ms
+                        ),
+                    ));
+                }
+                if l.max_ms > awm_ipc::TELEOP_LAG_MAX_MS {
+                    return Err(invalid(
+                        "teleop.lag.max_ms",
+                        format!(
+                            "{}: must be at most {} (awm_ipc::TELEOP_LAG_MAX_MS)",
+                            l.max_ms,
+                            awm_ipc::TELEOP_LAG_MAX_MS
+                        ),
+                    ));
+                }
+            }
             // awm-teleop's own checks; its message names the field (`mapping.vx.scale`, ...).
             if let Err(e) = t.device_config().validate() {
                 let awm_teleop::ConfigError::Invalid { field, why } = e;
@@ -1723,6 +1780,30 @@ mod tests {
                 "`teleop.reopen_backoff_max_ms`",
             ),
             ("[teleop]\ndevice = \"gamepad\"\n".into(), "`teleop.gamepad`"),
+            (
+                format!("{spnav}[teleop.lag]\nepisode_fraction = 0.35\nmin_ms = 100\nmax_ms = 800\nseed = 3\n"),
+                "",
+            ),
+            (
+                format!("{spnav}[teleop.lag]\nepisode_fraction = 1.5\nmin_ms = 100\nmax_ms = 800\n"),
+                "`teleop.lag.episode_fraction`",
+            ),
+            (
+                format!("{spnav}[teleop.lag]\nepisode_fraction = 0.5\nmin_ms = 900\nmax_ms = 800\n"),
+                "`teleop.lag.min_ms`",
+            ),
+            (
+                format!("{spnav}[teleop.lag]\nepisode_fraction = 0.5\nmin_ms = 2\nmax_ms = 800\n"),
+                "`teleop.lag.min_ms`",
+            ),
+            (
+                format!("{spnav}[teleop.lag]\nepisode_fraction = 0.5\nmin_ms = 100\nmax_ms = 2001\n"),
+                "`teleop.lag.max_ms`",
+            ),
+            (
+                format!("{spnav}[teleop.lag]\nepisode_fraction = 0.5\nmin_ms = 100\nmax_ms = 800\nlag = 3\n"),
+                "lag",
+            ),
             (
                 "[teleop]\ndevice = \"spacenav\"\n[teleop.spacenav]\nfull_scale = -1.0\n".into(),
                 "`teleop.spacenav.full_scale`",

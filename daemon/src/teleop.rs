@@ -22,6 +22,15 @@
 //! A failed poll (or a device being reopened) publishes zero with `failed`, as the cell does.
 //! Sends never block (safe overflow); a failed send is counted (`publish_errors`).
 //!
+//! **Lag injection** (`[teleop.lag]`, off unless configured; for recording demonstrations): in
+//! a drawn fraction of the episodes (a `start` press to the next `stop`, `quit` or device
+//! failure) the cell the streamer reads gets the device's twist of `lag` ago ([`LagInjector`];
+//! the twist of the start press until `lag` has passed), while `awm/teleop` carries the device's
+//! twist now and `lag_ms`. The flags are never delayed: with the dead-man released (or the device
+//! stale or failed) the target is zero at once, and the history is dropped, so nothing from
+//! before the release is replayed after it. DART (Laskey et al. 2017): the recording then holds
+//! states the operator alone never visits, labelled with the operator's own commands.
+//!
 //! **Device errors.** A poll that fails (spacenavd closed or reset its socket, the pad was
 //! unplugged, the terminal's input ended) publishes a zero twist with `failed` set, logs the
 //! error, drops the device and tries to reopen it after `teleop.reopen_backoff_ms`, doubling up
@@ -32,6 +41,7 @@
 //! The first open happens at start-up ([`open`]): a device that cannot be opened then fails the
 //! start-up naming it, as a camera that cannot be opened does.
 
+use std::collections::VecDeque;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::thread::JoinHandle;
@@ -45,7 +55,7 @@ use awm_ipc::{
 use awm_rt::cells::SeqCell;
 use awm_teleop::{AnyDevice, Device, DeviceKind, Events, Teleop, TeleopError, TeleopState};
 
-use crate::config::TeleopToml;
+use crate::config::{TeleopLagToml, TeleopToml};
 
 /// Flag bit: the dead-man button is held (and the device is not stale).
 pub const FLAG_DEADMAN: u64 = 1;
@@ -265,6 +275,7 @@ pub fn message(
     s: &TeleopSample,
     events: &Events,
     counts: [u64; awm_ipc::TELEOP_EVENTS],
+    lag_ms: u32,
 ) -> TeleopMsg {
     let t = s.twist;
     let mut m = TeleopMsg::new(
@@ -282,7 +293,123 @@ pub fn message(
         | bit(events.failure, teleop_event::FAILURE)
         | bit(events.quit, teleop_event::QUIT);
     m.event_counts = counts;
+    m.lag_ms = lag_ms;
     m
+}
+
+/// `[teleop.lag]` on the teleop thread: which episodes are lagged, by how much, and the twist the
+/// streamer is given meanwhile (module docs). Its history is allocated once, at
+/// construction, for `max_ms` of polls.
+#[derive(Debug)]
+pub struct LagInjector {
+    cfg: Option<TeleopLagToml>,
+    /// `(poll time, device twist)` of the polls since the episode's start or the last dead-man
+    /// release, oldest first; trimmed to the newest at or before `now − lag`.
+    history: VecDeque<(Timestamp, [f64; 6])>,
+    /// Until a history entry is `lag` old: the start press's twist (zero after a release).
+    hold: [f64; 6],
+    /// The current episode's lag, ns; 0: not lagged (or no episode).
+    lag_ns: u64,
+    in_episode: bool,
+    /// Episodes started since this daemon started.
+    starts: u64,
+}
+
+impl LagInjector {
+    /// For `cfg` (`None`: never lags) at `poll_ms` polls.
+    pub fn new(cfg: Option<TeleopLagToml>, poll_ms: u64) -> Self {
+        let cap = cfg
+            .as_ref()
+            .map_or(0, |c| u64::from(c.max_ms) / poll_ms.max(1) + 4) as usize;
+        Self {
+            cfg,
+            history: VecDeque::with_capacity(cap),
+            hold: [0.0; 6],
+            lag_ns: 0,
+            in_episode: false,
+            starts: 0,
+        }
+    }
+
+    /// The lag of episode number `episode` in ms, `None` if it is not lagged: drawn from
+    /// `awm_onnx::Noise` seeded by `seed` and `episode` (the same on every run and machine).
+    pub fn draw(cfg: &TeleopLagToml, episode: u64) -> Option<u32> {
+        let mut n = awm_onnx::Noise::new(cfg.seed ^ episode.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        if n.uniform() > cfg.episode_fraction {
+            return None;
+        }
+        let span = f64::from(cfg.max_ms - cfg.min_ms);
+        // uniform() is in (0, 1]: 1 − u covers [0, 1).
+        Some(cfg.min_ms + ((1.0 - n.uniform()) * (span + 1.0)).floor().min(span) as u32)
+    }
+
+    /// The current episode's lag, ms (0: none).
+    pub fn lag_ms(&self) -> u32 {
+        (self.lag_ns / 1_000_000) as u32
+    }
+
+    /// The device failed (or is being reopened): the episode ends, as the recorder ends it.
+    pub fn device_failed(&mut self) {
+        self.in_episode = false;
+        self.lag_ns = 0;
+        self.history.clear();
+    }
+
+    /// One successful poll `s` with its label `events`: the sample for the streamer (the twist
+    /// lagged when the episode is, the timestamp and flags as polled) and the lag in ms.
+    pub fn apply(&mut self, s: &TeleopSample, events: &Events) -> (TeleopSample, u32) {
+        if events.stop || events.quit {
+            self.in_episode = false;
+            self.lag_ns = 0;
+        }
+        if events.start && !self.in_episode {
+            self.in_episode = true;
+            let episode = self.cfg.as_ref().map(|c| c.first_episode + self.starts);
+            self.starts += 1;
+            self.lag_ns = match (&self.cfg, episode) {
+                (Some(c), Some(e)) => Self::draw(c, e).map_or(0, |ms| u64::from(ms) * 1_000_000),
+                _ => 0,
+            };
+            self.history.clear();
+            self.hold = s.twist;
+            if self.lag_ns > 0 {
+                tracing::info!(
+                    target: "awm::teleop",
+                    episode = episode.unwrap_or(0),
+                    lag_ms = self.lag_ms(),
+                    "teleop lag injection: this episode's executed command lags the device's"
+                );
+            }
+        }
+        if self.lag_ns == 0 {
+            return (*s, 0);
+        }
+        if !s.deadman || s.stale || s.failed {
+            // Never delayed, and nothing from before it replayed after it.
+            self.history.clear();
+            self.hold = [0.0; 6];
+            return (
+                TeleopSample {
+                    twist: [0.0; 6],
+                    ..*s
+                },
+                self.lag_ms(),
+            );
+        }
+        if self.history.len() == self.history.capacity() {
+            self.history.pop_front();
+        }
+        self.history.push_back((s.timestamp, s.twist));
+        let cutoff = s.timestamp.nanos().saturating_sub(self.lag_ns);
+        while self.history.len() >= 2 && self.history[1].0.nanos() <= cutoff {
+            self.history.pop_front();
+        }
+        let twist = match self.history.front() {
+            Some(&(t, tw)) if t.nanos() <= cutoff => tw,
+            _ => self.hold,
+        };
+        (TeleopSample { twist, ..*s }, self.lag_ms())
+    }
 }
 
 /// The `awm/teleop` publisher of the teleop thread (created on it).
@@ -310,8 +437,8 @@ impl Publish {
         })
     }
 
-    fn send(&mut self, s: &TeleopSample, events: &Events, st: &TeleopStats) {
-        let m = message(self.device, self.seq, s, events, st.event_counts());
+    fn send(&mut self, s: &TeleopSample, events: &Events, lag_ms: u32, st: &TeleopStats) {
+        let m = message(self.device, self.seq, s, events, st.event_counts(), lag_ms);
         self.seq += 1;
         match services::send(&self.publisher, m) {
             Ok(()) => st.published.fetch_add(1, Ordering::Relaxed),
@@ -392,6 +519,7 @@ fn device_loop(
     let mut backoff = first_backoff;
     let mut next_open = MonotonicClock::now();
     let mut last_open_error = String::new();
+    let mut lag = LagInjector::new(cfg.lag.clone(), cfg.poll_ms);
     let st = &link.stats;
     while !stop() {
         let now = MonotonicClock::now();
@@ -405,14 +533,16 @@ fn device_loop(
                     st.stale_polls.fetch_add(1, Ordering::Relaxed);
                 }
                 let sample = TeleopSample::from_state(&s);
-                link.cell.write(&sample);
+                let (executed, lag_ms) = lag.apply(&sample, &s.events);
+                link.cell.write(&executed);
                 st.count_events(&s.events);
-                out.send(&sample, &s.events, st);
+                out.send(&sample, &s.events, lag_ms, st);
             }
             Some(Err(e)) => {
+                lag.device_failed();
                 let sample = TeleopSample::failed(now);
                 link.cell.write(&sample);
-                out.send(&sample, &Events::default(), st);
+                out.send(&sample, &Events::default(), 0, st);
                 st.errors.fetch_add(1, Ordering::Relaxed);
                 if matches!(e, TeleopError::NonFinite { .. }) {
                     tracing::warn!(target: "awm::teleop", "{e}; zero target for this poll");
@@ -427,9 +557,10 @@ fn device_loop(
                 }
             }
             None => {
+                lag.device_failed();
                 let sample = TeleopSample::failed(now);
                 link.cell.write(&sample);
-                out.send(&sample, &Events::default(), st);
+                out.send(&sample, &Events::default(), 0, st);
                 if now >= next_open {
                     match open(cfg) {
                         Ok(d) => {
@@ -467,7 +598,7 @@ fn device_loop(
     }
     let last = TeleopSample::failed(MonotonicClock::now());
     link.cell.write(&last);
-    out.send(&last, &Events::default(), st);
+    out.send(&last, &Events::default(), 0, st);
     let l = |a: &AtomicU64| a.load(Ordering::Relaxed);
     tracing::info!(
         target: "awm::teleop",
@@ -498,7 +629,7 @@ mod tests {
             quit: true,
             ..Events::default()
         };
-        let m = message(TeleopDevice::Keyboard, 9, &s, &ev, [1, 2, 3, 4, 5]);
+        let m = message(TeleopDevice::Keyboard, 9, &s, &ev, [1, 2, 3, 4, 5], 250);
         m.check().unwrap();
         assert_eq!(m.header.sequence, 9);
         assert_eq!(m.header.timestamp(), Timestamp(5 * MS));
@@ -512,6 +643,7 @@ mod tests {
             (1 << teleop_event::SUCCESS) | (1 << teleop_event::QUIT)
         );
         assert_eq!(m.event_counts, [1, 2, 3, 4, 5]);
+        assert_eq!(m.lag_ms, 250);
         assert_eq!(m.device(), Some(TeleopDevice::Keyboard));
         let f = message(
             TeleopDevice::Spacenav,
@@ -519,9 +651,177 @@ mod tests {
             &TeleopSample::failed(Timestamp(1)),
             &Events::default(),
             [0; 5],
+            0,
         );
         assert!(f.failed() && !f.deadman() && f.events == 0);
         assert_eq!(wire_device(DeviceKind::Gamepad), TeleopDevice::Gamepad);
+    }
+
+    fn lag_cfg(fraction: f64, min_ms: u32, max_ms: u32) -> TeleopLagToml {
+        TeleopLagToml {
+            episode_fraction: fraction,
+            min_ms,
+            max_ms,
+            seed: 7,
+            first_episode: 0,
+        }
+    }
+
+    fn held(t_ms: u64, vz: f64) -> TeleopSample {
+        TeleopSample {
+            timestamp: Timestamp(t_ms * MS),
+            twist: [0.0, 0.0, vz, 0.0, 0.0, 0.0],
+            deadman: true,
+            stale: false,
+            failed: false,
+        }
+    }
+
+    const START: Events = Events {
+        start: true,
+        stop: false,
+        success: false,
+        failure: false,
+        quit: false,
+    };
+    const NONE: Events = Events {
+        start: false,
+        stop: false,
+        success: false,
+        failure: false,
+        quit: false,
+    };
+
+    #[test]
+    fn lag_draws_are_keyed_by_seed_and_episode_and_stay_in_range() {
+        let c = lag_cfg(0.35, 100, 800);
+        let draws: Vec<Option<u32>> = (0..4000).map(|e| LagInjector::draw(&c, e)).collect();
+        assert_eq!(
+            draws,
+            (0..4000)
+                .map(|e| LagInjector::draw(&c, e))
+                .collect::<Vec<_>>()
+        );
+        let lagged: Vec<u32> = draws.iter().flatten().copied().collect();
+        let rate = lagged.len() as f64 / 4000.0;
+        assert!((0.32..0.38).contains(&rate), "lagged fraction {rate}");
+        assert!(lagged.iter().all(|l| (100..=800).contains(l)));
+        assert!(*lagged.iter().min().unwrap() < 110 && *lagged.iter().max().unwrap() > 790);
+        let other = TeleopLagToml {
+            seed: 8,
+            ..c.clone()
+        };
+        assert_ne!(
+            draws[..64],
+            (0..64)
+                .map(|e| LagInjector::draw(&other, e))
+                .collect::<Vec<_>>()[..]
+        );
+        assert!((0..200).all(|e| LagInjector::draw(&lag_cfg(0.0, 100, 800), e).is_none()));
+        assert!((0..200).all(|e| LagInjector::draw(&lag_cfg(1.0, 300, 300), e) == Some(300)));
+        // The k-th start of a daemon told `first_episode = 5` is episode 5 + k.
+        let at5 = TeleopLagToml {
+            first_episode: 5,
+            ..lag_cfg(0.5, 100, 800)
+        };
+        let mut inj = LagInjector::new(Some(at5.clone()), 10);
+        for k in 0..6u64 {
+            let (_, lag) = inj.apply(&held(1000 * k, 0.0), &START);
+            assert_eq!(
+                lag,
+                LagInjector::draw(&at5, 5 + k).unwrap_or(0),
+                "start {k}"
+            );
+            inj.apply(&held(1000 * k + 500, 0.0), &Events { stop: true, ..NONE });
+        }
+    }
+
+    #[test]
+    fn a_lagged_episode_gives_the_streamer_the_device_twist_of_lag_ago() {
+        let mut inj = LagInjector::new(Some(lag_cfg(1.0, 100, 100)), 10);
+        // Before any start nothing is lagged.
+        assert_eq!(inj.apply(&held(0, 0.3), &NONE), (held(0, 0.3), 0));
+        // The start press's twist is held until 100 ms have passed, then the device's of 100 ms
+        // ago follows (the device's twist at t ms is t / 1000 from 10 ms on).
+        let (out, lag) = inj.apply(&held(1000, 0.05), &START);
+        assert_eq!((out.twist[2], lag), (0.05, 100));
+        for t in (1010..=1400).step_by(10) {
+            let dev = held(t, t as f64 / 1000.0);
+            let (out, lag) = inj.apply(&dev, &NONE);
+            assert_eq!(lag, 100);
+            assert_eq!((out.timestamp, out.deadman), (dev.timestamp, true));
+            let want = if t <= 1100 {
+                0.05
+            } else {
+                (t - 100) as f64 / 1000.0
+            };
+            assert_eq!(out.twist[2], want, "t = {t} ms");
+        }
+        // A stop ends the lag at once: the device's twist passes through.
+        let (out, lag) = inj.apply(&held(1410, 0.9), &Events { stop: true, ..NONE });
+        assert_eq!((out.twist[2], lag), (0.9, 0));
+        assert_eq!(inj.apply(&held(1420, 0.8), &NONE).0.twist[2], 0.8);
+    }
+
+    #[test]
+    fn the_deadman_is_never_delayed_and_nothing_is_replayed_after_it() {
+        let mut inj = LagInjector::new(Some(lag_cfg(1.0, 200, 200)), 10);
+        inj.apply(&held(0, 0.0), &START);
+        for t in (10..=500).step_by(10) {
+            inj.apply(&held(t, 0.04), &NONE);
+        }
+        assert_eq!(inj.apply(&held(510, -0.04), &NONE).0.twist[2], 0.04);
+        // Released: zero at once, not 200 ms later.
+        let off = TeleopSample {
+            deadman: false,
+            twist: [0.0; 6],
+            ..held(520, 0.0)
+        };
+        let (out, lag) = inj.apply(&off, &NONE);
+        assert_eq!((out.twist, out.deadman, lag), ([0.0; 6], false, 200));
+        // Stale or failed: zero at once too (the streamer zeroes on the flags as well).
+        for bad in [
+            TeleopSample {
+                stale: true,
+                ..held(530, 0.04)
+            },
+            TeleopSample {
+                failed: true,
+                ..held(540, 0.04)
+            },
+        ] {
+            assert_eq!(inj.apply(&bad, &NONE).0.twist, [0.0; 6], "{bad:?}");
+        }
+        // Pressed again: zero for 200 ms (what came before the release is gone), then the
+        // device's twist of 200 ms ago.
+        for t in (550..=760).step_by(10) {
+            let (out, _) = inj.apply(&held(t, -0.02), &NONE);
+            assert_eq!(
+                out.twist[2],
+                if t < 750 { 0.0 } else { -0.02 },
+                "t = {t} ms"
+            );
+        }
+        // A device failure ends the episode's lag.
+        inj.device_failed();
+        assert_eq!(inj.apply(&held(770, 0.07), &NONE), (held(770, 0.07), 0));
+    }
+
+    #[test]
+    fn without_a_lag_table_or_in_an_unlagged_episode_the_twist_passes_through() {
+        let mut none = LagInjector::new(None, 10);
+        let mut zero = LagInjector::new(Some(lag_cfg(0.0, 100, 800)), 10);
+        for inj in [&mut none, &mut zero] {
+            for (t, ev) in [(0, START), (10, NONE), (20, NONE)] {
+                let s = held(t, 0.01 * t as f64);
+                assert_eq!(inj.apply(&s, &ev), (s, 0));
+            }
+        }
+        // A start during an episode draws nothing new: the episode keeps its lag.
+        let mut inj = LagInjector::new(Some(lag_cfg(1.0, 300, 300)), 10);
+        inj.apply(&held(0, 0.0), &START);
+        assert_eq!(inj.apply(&held(100, 0.5), &START).0.twist[2], 0.0);
+        assert_eq!(inj.starts, 1);
     }
 
     #[test]

@@ -79,7 +79,9 @@ struct Rig {
     arm: Subscriber<Svc, ArmState, ()>,
     hb: Subscriber<Svc, Heartbeat, ()>,
     telemetry: Subscriber<Svc, Telemetry, ()>,
+    teleop: Subscriber<Svc, awm_ipc::TeleopState, ()>,
     cmds: Vec<TwistCommand>,
+    teleops: Vec<awm_ipc::TeleopState>,
     states: Vec<ArmState>,
     running: bool,
     telemetry_chunks: u64,
@@ -98,7 +100,9 @@ impl Rig {
             arm: services::subscriber(&services::arm_state(&node).unwrap()).unwrap(),
             hb: services::subscriber(&services::heartbeat(&node).unwrap()).unwrap(),
             telemetry: services::subscriber(&services::telemetry(&node).unwrap()).unwrap(),
+            teleop: services::subscriber(&services::teleop(&node).unwrap()).unwrap(),
             cmds: Vec::new(),
+            teleops: Vec::new(),
             states: Vec::new(),
             running: false,
             telemetry_chunks: 0,
@@ -131,6 +135,9 @@ impl Rig {
         }
         while let Some(s) = services::receive(&self.arm).unwrap() {
             self.states.push(s);
+        }
+        while let Some(t) = services::receive(&self.teleop).unwrap() {
+            self.teleops.push(t);
         }
         while let Some(h) = services::receive(&self.hb).unwrap() {
             self.running |= h.state() == Some(DaemonState::Running);
@@ -572,4 +579,133 @@ fn awm_teleop_carries_the_device_twist_and_every_label_event_once() {
             "{l}"
         );
     }
+}
+
+#[test]
+fn a_lagged_episode_executes_the_device_twist_late_and_never_replays_across_the_deadman() {
+    const LAG_MS: u64 = 400;
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let Some(arm) = awm_arm() else { return };
+    let env = IpcEnv::new("teleop-lag");
+    let sock = env.dir().join("spnav.sock");
+    let listener = UnixListener::bind(&sock).unwrap();
+    let table = format!(
+        "{}[teleop.lag]\nepisode_fraction = 1.0\nmin_ms = {LAG_MS}\nmax_ms = {LAG_MS}\n",
+        labelled_table(&sock)
+    );
+    let cfg = env.write_config("awmd.toml", &teleop_config(&table));
+    let (mut rig, _node) = Rig::new(&env);
+    let mut a = env.spawn(&arm, &["--backend", "mock"], "arm", Stdio::null());
+    let mut d = awmd(&env, &cfg);
+    rig.conn = Some(accept(&listener, &env, &mut d));
+    rig.until("heartbeat Running", &env, &mut [&mut d, &mut a], |r| {
+        r.running && !r.states.is_empty() && !r.teleops.is_empty()
+    });
+    assert!(
+        rig.teleops.iter().all(|t| t.lag_ms == 0),
+        "lagged before a start"
+    );
+
+    // Start (button 1): this episode is lagged (fraction 1), every poll from the start press on
+    // says so.
+    rig.send(SpnavEvent::Press(1));
+    rig.send(SpnavEvent::Release(1));
+    rig.until("the start", &env, &mut [&mut d, &mut a], |r| {
+        r.teleops.last().is_some_and(|t| t.event_counts[0] == 1)
+    });
+    let started = rig
+        .teleops
+        .iter()
+        .position(|t| t.event_counts[0] == 1)
+        .unwrap();
+    assert!(rig.teleops[..started].iter().all(|t| t.lag_ms == 0));
+
+    // Dead-man and the puck along -y: awm/teleop carries the device's -0.1 m/s at once; the
+    // streamer is given it LAG_MS later, so no command moves before the device's first non-zero
+    // poll plus the lag (its cell holds the twist of that long ago).
+    rig.send(SpnavEvent::Press(0));
+    rig.motion = Some([0, -350, 0, 0, 0, 0]);
+    rig.cmds.clear();
+    rig.until("vy at the clamp", &env, &mut [&mut d, &mut a], |r| {
+        r.cmds.iter().any(|c| (c.linear[1] + VMAX).abs() < 1e-6)
+    });
+    let t_dev = rig
+        .teleops
+        .iter()
+        .find(|t| t.deadman() && t.linear[1] < -0.09)
+        .expect("the device's twist on awm/teleop")
+        .header
+        .timestamp_ns;
+    let t_exec = rig
+        .cmds
+        .iter()
+        .find(|c| speed(c) > 0.0)
+        .unwrap()
+        .header
+        .timestamp_ns;
+    eprintln!(
+        "device twist at {t_dev} ns, first executed motion {:.1} ms later (lag {LAG_MS} ms)",
+        (t_exec - t_dev) as f64 / 1e6
+    );
+    assert!(
+        t_exec >= t_dev + LAG_MS * 1_000_000,
+        "moved {:.1} ms after the device, before the {LAG_MS} ms lag",
+        (t_exec - t_dev) as f64 / 1e6
+    );
+    assert!(
+        rig.teleops[started..]
+            .iter()
+            .all(|t| t.lag_ms == LAG_MS as u32),
+        "a poll of the lagged episode without its lag"
+    );
+
+    // The dead-man released for less than the lag, the puck centred, the dead-man held again:
+    // the arm comes to rest and stays there. Nothing from before the release is replayed (a
+    // plain delay line would resume -y for the rest of the lag after the second press).
+    rig.motion = None;
+    rig.send(SpnavEvent::Release(0));
+    rig.send(SpnavEvent::Motion([0; 6], 100));
+    let n = rig.cmds.len();
+    rig.until("zero after the release", &env, &mut [&mut d, &mut a], |r| {
+        r.cmds[n..].iter().any(at_rest)
+    });
+    rig.send(SpnavEvent::Press(0));
+    let rest = rig.cmds.len();
+    rig.pump_for(Duration::from_millis(2 * LAG_MS));
+    assert!(
+        rig.cmds.len() > rest + 10,
+        "{} commands",
+        rig.cmds.len() - rest
+    );
+    assert!(
+        rig.cmds[rest..].iter().all(at_rest),
+        "moved after the dead-man was pressed again: {:?}",
+        rig.cmds[rest..].iter().find(|c| !at_rest(c))
+    );
+
+    // Stop (button 2): the lag ends with the episode.
+    rig.send(SpnavEvent::Release(0));
+    rig.send(SpnavEvent::Press(2));
+    rig.send(SpnavEvent::Release(2));
+    rig.until("the stop", &env, &mut [&mut d, &mut a], |r| {
+        r.teleops.last().is_some_and(|t| t.event_counts[1] == 1)
+    });
+    let stopped = rig
+        .teleops
+        .iter()
+        .position(|t| t.event_counts[1] == 1)
+        .unwrap();
+    rig.pump_for(Duration::from_millis(100));
+    assert!(rig.teleops[stopped..].iter().all(|t| t.lag_ms == 0));
+    assert!(d.try_wait().is_none(), "awmd died:\n{}", env.log("awmd"));
+    assert!(
+        env.log("awmd").contains("teleop lag injection"),
+        "{}",
+        env.log("awmd")
+    );
+    d.signal(libc::SIGTERM);
+    let st = d.wait_timeout(TIMEOUT, || rig.pump());
+    a.signal(libc::SIGTERM);
+    let _ = a.wait_timeout(TIMEOUT, || {});
+    assert!(st.success(), "awmd exit {st:?}:\n{}", env.log("awmd"));
 }

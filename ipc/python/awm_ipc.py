@@ -32,7 +32,7 @@ import sys
 import time
 from ctypes import c_double, c_float, c_int64, c_uint8, c_uint32, c_uint64
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 DEFAULT_ROOT_PATH = "/run/awm/iceoryx2/"
 ROOT_PATH_ENV = "AWM_IPC_ROOT"
 DEFAULT_NAMESPACE = "awm"
@@ -234,7 +234,8 @@ class Telemetry(ctypes.Structure):
 
 class TeleopState(ctypes.Structure):
     """One teleop device poll of awmd (128 bytes): the device's twist before the streamer's
-    limits, flags, this poll's label events and their running counts."""
+    limits, flags, this poll's label events, the lag injected into the executed command (ms, 0:
+    none) and the events' running counts."""
 
     KIND = KIND_TELEOP_STATE
     _fields_ = [
@@ -244,13 +245,13 @@ class TeleopState(ctypes.Structure):
         ("device", c_uint32),
         ("flags", c_uint32),
         ("events", c_uint32),
-        ("reserved", c_uint32),
+        ("lag_ms", c_uint32),
         ("event_counts", c_uint64 * TELEOP_EVENTS),
     ]
 
     @staticmethod
     def type_name() -> str:
-        return "awm.TeleopState.v1"
+        return "awm.TeleopState.v2"
 
 
 class PianoStep(ctypes.Structure):

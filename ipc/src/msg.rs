@@ -19,7 +19,7 @@ use crate::IpcError;
 /// type, order or of a message's size; the iceoryx2 type names carry it too (`awm.TwistCommand.v1`),
 /// so peers built against different versions fail to open the service with `IncompatibleTypes`
 /// instead of misreading memory.
-pub const SCHEMA_VERSION: u32 = 2;
+pub const SCHEMA_VERSION: u32 = 3;
 
 /// Which message a header belongs to (a cross-check against a payload being read as the wrong
 /// type).
@@ -746,6 +746,9 @@ impl TeleopFlags {
     pub const ALL: u32 = (1 << 3) - 1;
 }
 
+/// The longest lag [`TeleopState::lag_ms`] may carry, ms (daemon's `[teleop.lag]` refuses more).
+pub const TELEOP_LAG_MAX_MS: u32 = 2_000;
+
 /// Number of label events counted in [`TeleopState::event_counts`].
 pub const TELEOP_EVENTS: usize = 5;
 
@@ -785,7 +788,7 @@ pub mod teleop_event {
 /// in `header.sequence` shows that samples were missed.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("awm.TeleopState.v1")]
+#[type_name("awm.TeleopState.v2")]
 pub struct TeleopState {
     /// Kind [`MessageKind::TeleopState`]; timestamp = when the device was polled.
     pub header: MsgHeader,
@@ -799,8 +802,10 @@ pub struct TeleopState {
     pub flags: u32,
     /// Label events of this poll: bit `1 << i` for slot `i` of [`TELEOP_EVENT_NAMES`].
     pub events: u32,
-    /// Zero.
-    pub reserved: u32,
+    /// The lag injected into the executed command at this poll, ms (`[teleop.lag]`,
+    /// daemon/README.md): the streamer is given the device's twist of this long ago while this
+    /// message carries the device's twist now. 0: none. At most [`TELEOP_LAG_MAX_MS`].
+    pub lag_ms: u32,
     /// Running count of each label event since the publisher started ([`TELEOP_EVENT_NAMES`]
     /// order); never decreases for one publisher.
     pub event_counts: [u64; TELEOP_EVENTS],
@@ -823,7 +828,7 @@ impl TeleopState {
             device: device as u32,
             flags: 0,
             events: 0,
-            reserved: 0,
+            lag_ms: 0,
             event_counts: [0; TELEOP_EVENTS],
         }
     }
@@ -867,6 +872,14 @@ impl TeleopState {
         }
         if self.events & !((1 << TELEOP_EVENTS) - 1) != 0 {
             return Err(unknown(M, "events", self.events));
+        }
+        if self.lag_ms > TELEOP_LAG_MAX_MS {
+            return Err(IpcError::OutOfRange {
+                message: M,
+                field: "lag_ms",
+                value: self.lag_ms.into(),
+                max: TELEOP_LAG_MAX_MS.into(),
+            });
         }
         Ok(())
     }
@@ -1215,6 +1228,7 @@ mod tests {
         assert_eq!(std::mem::offset_of!(TeleopState, linear), 24);
         assert_eq!(std::mem::offset_of!(TeleopState, device), 72);
         assert_eq!(std::mem::offset_of!(TeleopState, events), 80);
+        assert_eq!(std::mem::offset_of!(TeleopState, lag_ms), 84);
         assert_eq!(std::mem::offset_of!(TeleopState, event_counts), 88);
         let t = teleop();
         assert!(t.check().is_ok());
@@ -1252,6 +1266,19 @@ mod tests {
         assert!(matches!(
             b.check(),
             Err(IpcError::SchemaVersion { found: 1, .. })
+        ));
+        let mut b = teleop();
+        b.lag_ms = TELEOP_LAG_MAX_MS;
+        assert!(b.check().is_ok());
+        b.lag_ms = TELEOP_LAG_MAX_MS + 1;
+        assert!(matches!(
+            b.check(),
+            Err(IpcError::OutOfRange {
+                field: "lag_ms",
+                value: 2_001,
+                max: 2_000,
+                ..
+            })
         ));
         let mut b = teleop();
         b.device = 4;

@@ -580,7 +580,7 @@ fn python_ctypes_layout_matches_rust() {
         lookahead_rows, action, future);
     check_layout!(PianoObs; header, step, status, obs_len, reward, f1, precision, recall,
         song_steps, observation, error);
-    check_layout!(TeleopState; header, linear, angular, device, flags, events, reserved,
+    check_layout!(TeleopState; header, linear, angular, device, flags, events, lag_ms,
         event_counts);
 
     // The Python names of ArmMode cover exactly the Rust values (a new mode needs its name).

@@ -453,6 +453,10 @@ pub struct EpisodeMeta {
     pub start_ns: i64,
     /// Counted losses of the other streams.
     pub drops: Drops,
+    /// The lag awmd injected into the executed commands during the episode, ms (`[teleop.lag]`;
+    /// 0: none, and in datasets recorded before the column existed): the `action` column is the
+    /// operator's command, the arm executed it this much later.
+    pub lag_ms: u32,
     /// The audio, when the dataset records audio.
     pub audio: Option<EpisodeAudio>,
 }
@@ -485,6 +489,8 @@ pub mod ep_col {
     pub const DROPPED_TELEOP: &str = "awm/dropped/teleop";
     /// See [`crate::Drops::executed`].
     pub const DROPPED_EXECUTED: &str = "awm/dropped/executed";
+    /// See [`crate::EpisodeMeta::lag_ms`] (optional when reading).
+    pub const TELEOP_LAG_MS: &str = "awm/teleop/lag_ms";
 }
 
 /// Writes the episodes table (all rows) to `path`.
@@ -544,6 +550,7 @@ pub fn write_episodes(path: &Path, info: &Info, eps: &[EpisodeMeta]) -> Result<(
         (ep_col::DROPPED_ARM, i(&|e| e.drops.arm_state as i64)),
         (ep_col::DROPPED_TELEOP, i(&|e| e.drops.teleop as i64)),
         (ep_col::DROPPED_EXECUTED, i(&|e| e.drops.executed as i64)),
+        (ep_col::TELEOP_LAG_MS, i(&|e| i64::from(e.lag_ms))),
     ];
     write_table(path, &cols, Vec::new())
 }
@@ -551,6 +558,7 @@ pub fn write_episodes(path: &Path, info: &Info, eps: &[EpisodeMeta]) -> Result<(
 /// Reads the episodes table at `path` (rows in file order).
 pub fn read_episodes(path: &Path, has_audio: bool) -> Result<Vec<EpisodeMeta>> {
     let t = TableReader::open(path)?;
+    let has_lag = t.column_names().iter().any(|n| n == ep_col::TELEOP_LAG_MS);
     let mut eps = Vec::new();
     t.for_each_row(None, |_, r| {
         let u = |name: &str| -> Result<u64> {
@@ -590,6 +598,19 @@ pub fn read_episodes(path: &Path, has_audio: bool) -> Result<Vec<EpisodeMeta>> {
                 arm_state: u(ep_col::DROPPED_ARM)?,
                 teleop: u(ep_col::DROPPED_TELEOP)?,
                 executed: u(ep_col::DROPPED_EXECUTED)?,
+            },
+            lag_ms: if has_lag {
+                let v = u(ep_col::TELEOP_LAG_MS)?;
+                if v > u64::from(awm_ipc::TELEOP_LAG_MAX_MS) {
+                    return Err(RecordError::field(
+                        path,
+                        ep_col::TELEOP_LAG_MS,
+                        format!("{v} ms: above {} ms", awm_ipc::TELEOP_LAG_MAX_MS),
+                    ));
+                }
+                v as u32
+            } else {
+                0
             },
             audio,
         });

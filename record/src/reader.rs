@@ -385,6 +385,8 @@ pub struct EpisodeReport {
     pub frame_gaps: u64,
     /// Counted losses of the other streams.
     pub drops: Drops,
+    /// The lag awmd injected into the executed commands, ms (0: none; `awm/teleop/lag_ms`).
+    pub lag_ms: u32,
     /// Audio, when recorded.
     pub audio: Option<AudioReport>,
     /// Errors (the episode is damaged).
@@ -545,6 +547,7 @@ fn check_episode(ds: &DatasetReader, ep: &EpisodeMeta) -> EpisodeReport {
         max_frame_interval_error_ms: 0.0,
         frame_gaps: 0,
         drops: ep.drops,
+        lag_ms: ep.lag_ms,
         audio: None,
         errors: Vec::new(),
         warnings: Vec::new(),

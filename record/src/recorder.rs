@@ -872,6 +872,7 @@ impl Recorder {
         }
         let mut action = [0f32; 6];
         if let Some(t) = &s.teleop.newest {
+            ep.note_lag(t.lag_ms);
             for i in 0..3 {
                 action[i] = t.linear[i] as f32;
                 action[3 + i] = t.angular[i] as f32;

@@ -422,6 +422,7 @@ impl Dataset {
             start_ns: 0,
             last_ns: None,
             drops: Drops::default(),
+            lag_ms: 0,
             audio,
             stats: acc,
             rows_per_group: DEFAULT_ROWS_PER_GROUP,
@@ -638,6 +639,7 @@ pub struct EpisodeWriter<'a> {
     start_ns: i64,
     last_ns: Option<i64>,
     drops: Drops,
+    lag_ms: u32,
     audio: Option<AudioState>,
     stats: Stats,
     rows_per_group: usize,
@@ -926,6 +928,12 @@ impl EpisodeWriter<'_> {
         }
     }
 
+    /// Notes the lag awmd injected into the executed commands (`TeleopState::lag_ms`, ms); the
+    /// episode records the largest noted (`awm/teleop/lag_ms`; 0 when none).
+    pub fn note_lag(&mut self, lag_ms: u32) {
+        self.lag_ms = self.lag_ms.max(lag_ms);
+    }
+
     /// Discards the episode (its staging folder is removed).
     pub fn abort(mut self) -> Result<()> {
         self.table = None;
@@ -984,6 +992,7 @@ impl EpisodeWriter<'_> {
             label,
             start_ns: self.start_ns,
             drops: self.drops,
+            lag_ms: self.lag_ms,
             audio: audio_meta,
         };
         // The new meta state.

@@ -139,3 +139,18 @@ fn data_file_of_another_episode() {
         "{e}"
     );
 }
+
+#[test]
+fn a_teleop_lag_beyond_the_limit_names_the_field() {
+    let (_t, dir) = fresh();
+    let rd = DatasetReader::open(&dir).unwrap();
+    let mut eps = rd.episodes().to_vec();
+    eps[1].lag_ms = awm_ipc::TELEOP_LAG_MAX_MS + 1;
+    let p = dir.join(awm_record::layout::EPISODES_PATH);
+    awm_record::layout::write_episodes(&p, rd.info(), &eps).unwrap();
+    let e = errors(&dir);
+    assert!(
+        e.contains("file-000.parquet") && e.contains("awm/teleop/lag_ms") && e.contains("2001"),
+        "{e}"
+    );
+}

@@ -128,10 +128,22 @@ fn reopened_dataset_appends_and_abort_leaves_nothing() {
     let ep = ds.begin_episode("nothing").unwrap();
     let err = ep.finish(Label::Success).unwrap_err();
     assert!(err.to_string().contains("no frames"), "{err}");
+    // An episode recorded with awmd's teleop lag: the largest noted is kept.
+    record_episode_lagged(
+        &mut ds,
+        3,
+        "pour the water",
+        6,
+        Label::Failure,
+        None,
+        &[120, 250, 0],
+    );
     drop(ds);
 
     let rd = DatasetReader::open(&dir).unwrap();
-    assert_eq!(rd.episodes().len(), 3);
+    assert_eq!(rd.episodes().len(), 4);
+    let lags: Vec<u32> = rd.episodes().iter().map(|e| e.lag_ms).collect();
+    assert_eq!(lags, [0, 0, 0, 250]);
     assert_eq!(
         rd.tasks().len(),
         2,
@@ -145,6 +157,7 @@ fn reopened_dataset_appends_and_abort_leaves_nothing() {
     let rep = check(&dir);
     assert!(rep.ok(), "{:#?}", rep.errors);
     assert!(rep.staging.is_empty());
+    assert_eq!(rep.episodes[3].lag_ms, 250);
 
     // A different configuration is refused.
     let mut other = config(true);

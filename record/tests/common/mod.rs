@@ -85,7 +85,23 @@ pub fn record_episode(
     label: Label,
     skip_block: Option<usize>,
 ) -> awm_record::EpisodeMeta {
+    record_episode_lagged(ds, e, task, frames, label, skip_block, &[])
+}
+
+/// [`record_episode`], noting each of `lags_ms` (awmd's `TeleopState::lag_ms`) on the way.
+pub fn record_episode_lagged(
+    ds: &mut Dataset,
+    e: u64,
+    task: &str,
+    frames: u64,
+    label: Label,
+    skip_block: Option<usize>,
+    lags_ms: &[u32],
+) -> awm_record::EpisodeMeta {
     let mut ep = ds.begin_episode(task).unwrap();
+    for &l in lags_ms {
+        ep.note_lag(l);
+    }
     assert_eq!(ep.episode_index(), e);
     ep.set_rows_per_group(8);
     let audio = ep.has_audio();

@@ -79,8 +79,13 @@ fn info(dir: &std::path::Path) -> Result<()> {
                 a.dropped_samples
             )
         });
+        let lag = if e.lag_ms > 0 {
+            format!(", commands lagged {} ms", e.lag_ms)
+        } else {
+            String::new()
+        };
         println!(
-            "  episode {:>4}: {:>6} frames ({:.2} s), {:<10} {:?}{audio}",
+            "  episode {:>4}: {:>6} frames ({:.2} s), {:<10} {:?}{audio}{lag}",
             e.episode_index,
             e.length,
             e.length as f64 / f64::from(i.fps),
@@ -101,7 +106,7 @@ fn print_check(rep: &CheckReport) {
         rep.fps
     );
     println!(
-        "{:>7} {:>7} {:>8} {:>9} {:>5} {:>6} {:>9} {:>9} {:>9}  label",
+        "{:>7} {:>7} {:>8} {:>9} {:>5} {:>6} {:>9} {:>9} {:>9} {:>6}  label",
         "episode",
         "frames",
         "dur s",
@@ -110,7 +115,8 @@ fn print_check(rep: &CheckReport) {
         "drops",
         "a.drops",
         "a.sync ms",
-        "a.dur ms"
+        "a.dur ms",
+        "lag ms"
     );
     for e in &rep.episodes {
         let d = e.drops;
@@ -126,7 +132,7 @@ fn print_check(rep: &CheckReport) {
                 )
             });
         println!(
-            "{:>7} {:>7} {:>8.2} {:>9.1} {:>5} {:>6} {:>9} {:>9} {:>9}  {}",
+            "{:>7} {:>7} {:>8.2} {:>9.1} {:>5} {:>6} {:>9} {:>9} {:>9} {:>6}  {}",
             e.episode_index,
             e.frames,
             e.duration_s,
@@ -136,6 +142,7 @@ fn print_check(rep: &CheckReport) {
             ad,
             sync,
             dur,
+            e.lag_ms,
             e.label
         );
     }

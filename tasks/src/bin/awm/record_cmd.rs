@@ -46,8 +46,10 @@ pub struct RecordArgs {
 }
 
 /// The configuration awmd is started with: `config` in teleop mode, written next to `out`'s
-/// parent as `awm-record-<pid>.toml`, and validated as awmd will.
-fn teleop_config(config: &Path, near: &Path) -> Result<PathBuf> {
+/// parent as `awm-record-<pid>.toml`, and validated as awmd will. With `[teleop.lag]`, its
+/// `first_episode` is set to the number of episodes `out` already holds, so the lag draws follow
+/// the dataset's episode indices however many sessions recorded it.
+fn teleop_config(config: &Path, near: &Path, out: &Path) -> Result<PathBuf> {
     let text =
         std::fs::read_to_string(config).with_context(|| format!("reading {}", config.display()))?;
     let mut raw: DaemonToml =
@@ -62,6 +64,16 @@ fn teleop_config(config: &Path, near: &Path) -> Result<PathBuf> {
     raw.make_paths_absolute(&base_of(config));
     raw.control.mode = ControlMode::Teleop;
     raw.ipc.publish_sensors = true;
+    if let Some(lag) = raw.teleop.as_mut().and_then(|t| t.lag.as_mut()) {
+        lag.first_episode = if out.join("meta/info.json").exists() {
+            awm_record::DatasetReader::open(out)
+                .with_context(|| format!("reading the dataset {}", out.display()))?
+                .info()
+                .total_episodes
+        } else {
+            0
+        };
+    }
     let text = raw
         .to_toml_string()
         .context("writing the daemon configuration")?;
@@ -100,7 +112,7 @@ pub fn run(args: RecordArgs) -> Result<()> {
             let out_abs = std::path::absolute(&args.out)
                 .with_context(|| format!("--out {}", args.out.display()))?;
             let near = out_abs.parent().unwrap_or(&out_abs).to_path_buf();
-            Some((awmd, teleop_config(c, &near)?))
+            Some((awmd, teleop_config(c, &near, &out_abs)?))
         }
     };
     // Subscribed before awmd starts: nothing it publishes is missed.
@@ -163,4 +175,87 @@ pub fn run(args: RecordArgs) -> Result<()> {
         bail!("awmd exited on its own ({s}); the episodes recorded until then are kept");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use awm_daemon::config::workspace_root;
+    use awm_record::{Dataset, DatasetConfig, FrameRow, Label};
+
+    /// The bundled config with every path absolute and a `[teleop]` table (lagged when `lag`).
+    fn config(dir: &Path, lag: bool) -> PathBuf {
+        let bundled = workspace_root().join("daemon/config/awmd.toml");
+        let mut raw: DaemonToml =
+            toml::from_str(&std::fs::read_to_string(&bundled).unwrap()).unwrap();
+        raw.make_paths_absolute(&base_of(&bundled));
+        let mut text = raw.to_toml_string().unwrap();
+        text.push_str("\n[teleop]\ndevice = \"keyboard\"\n");
+        if lag {
+            text.push_str(
+                "[teleop.lag]\nepisode_fraction = 0.35\nmin_ms = 100\nmax_ms = 800\nseed = 4\n\
+                 first_episode = 99\n",
+            );
+        }
+        let p = dir.join(if lag { "lagged.toml" } else { "plain.toml" });
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    fn dataset_with(out: &Path, episodes: u64) {
+        let mut ds = Dataset::create(
+            out,
+            DatasetConfig {
+                fps: 20,
+                robot_type: "kinova_gen3".into(),
+                image_width: 8,
+                image_height: 8,
+                audio: None,
+            },
+        )
+        .unwrap();
+        let img = [0u8; 8 * 8 * 3];
+        for e in 0..episodes {
+            let mut ep = ds.begin_episode("fill the bottle").unwrap();
+            ep.push_frame(&FrameRow {
+                monotonic_ns: 1_000_000_000 * (e as i64 + 1),
+                state: [0.0; 12],
+                action: [0.0; 6],
+                executed: [0.0; 6],
+                arm_mode: 1,
+                image_rgb: &img,
+            })
+            .unwrap();
+            ep.finish(Label::Success).unwrap();
+        }
+    }
+
+    fn first_episode(path: &Path) -> Option<u64> {
+        let raw: DaemonToml = toml::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        Some(raw.teleop?.lag?.first_episode)
+    }
+
+    #[test]
+    fn the_lag_draws_continue_from_the_datasets_episode_count() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = config(dir.path(), true);
+        let out = dir.path().join("dataset");
+        // A new dataset: the first start is episode 0, whatever the file said.
+        let p = teleop_config(&cfg, dir.path(), &out).unwrap();
+        assert_eq!(first_episode(&p), Some(0));
+        // A dataset of three episodes: the next start is episode 3.
+        dataset_with(&out, 3);
+        let p = teleop_config(&cfg, dir.path(), &out).unwrap();
+        assert_eq!(first_episode(&p), Some(3));
+        let raw: DaemonToml = toml::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        assert_eq!(raw.control.mode, ControlMode::Teleop);
+        // Without [teleop.lag] nothing is added.
+        let plain = config(dir.path(), false);
+        let p = teleop_config(&plain, dir.path(), &out).unwrap();
+        assert_eq!(first_episode(&p), None);
+        // A damaged dataset is an error naming it, not episode 0.
+        std::fs::write(out.join("meta/info.json"), "{").unwrap();
+        let e = format!("{:#}", teleop_config(&cfg, dir.path(), &out).unwrap_err());
+        assert!(e.contains("dataset") && e.contains("info.json"), "{e}");
+    }
 }
