@@ -2,8 +2,10 @@
 awm-record layout (record/README.md) written here with pyarrow and a hand-made WAV, trained at
 the tiny size for a few steps on the CPU, exported and checked (manifest, contract, ONNX Runtime);
 the same run under `torchrun --nproc_per_node 2` (gloo) against one process on the same global
-batch; and bad datasets refused naming the file and field."""
+batch; episodes recorded with a teleop lag (awm/teleop/lag_ms: the frame condition from the
+lagged command, the policy episodes they add); and bad datasets refused naming the file and field."""
 
+import dataclasses
 import io
 import json
 import os
@@ -27,9 +29,10 @@ from awm_models.train import DatasetError
 from awm_models.train import dataset as rds
 from awm_models.train.cli import config as train_config
 from awm_models.train.cli import main as train_main
+from awm_models.train.cli import parse as train_parse
 from awm_models.train.cli import run as train_run
-from awm_models.train.episodes import chunk_actions
-from awm_models.train.stages import change_weights, drop_futures, policy_keys
+from awm_models.train.episodes import chunk_actions, episode_data, lagged_actions
+from awm_models.train.stages import change_weights, drop_futures, policy_episode_indices, policy_keys
 
 REPO = Path(__file__).resolve().parents[3]
 PYDIR = REPO / "onnx" / "python"
@@ -82,7 +85,11 @@ def _list(values: np.ndarray, n: int) -> pa.Array:
 
 def write_dataset(root: Path, episodes=EPISODES, seed: int = 3) -> Path:
     """The layout of record/README.md: meta/info.json, stats.json, tasks and episodes tables,
-    data/chunk-000/file-EEE.parquet (images as PNG structs), audio/chunk-000/file-EEE.wav."""
+    data/chunk-000/file-EEE.parquet (images as PNG structs), audio/chunk-000/file-EEE.wav.
+    An episode's ``lag_ms`` is written as the episodes table's `awm/teleop/lag_ms` (0 for the
+    episodes that set none); with no episode setting it the column is absent, the layout of
+    datasets recorded before it."""
+    with_lag = any("lag_ms" in s for s in episodes)
     rng = np.random.default_rng(seed)
     index0, ep_rows = 0, []
     for e, spec in enumerate(episodes):
@@ -142,6 +149,8 @@ def write_dataset(root: Path, episodes=EPISODES, seed: int = 3) -> Path:
             "awm/audio/frames": int(total - missing), "awm/audio/dropped_samples": missing,
             "awm/audio/gaps": json.dumps(spec["gaps"]), "awm/dropped/frames": 0, "awm/dropped/camera": 0,
             "awm/dropped/arm_state": 0, "awm/dropped/teleop": 0, "awm/dropped/executed": 0})
+        if with_lag:
+            ep_rows[-1][rds.LAG_MS] = spec.get("lag_ms", 0)
         index0 += n
     (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.Table.from_pylist(ep_rows), root / rds.EPISODES, compression="none")
@@ -296,6 +305,29 @@ def test_daemon_replays_the_recording_through_the_bundle(trained):
     assert rep["frames"] == 36 and rep["model_ticks"] > 0 and rep["missed"] == 0, rep
 
 
+@pytest.mark.parametrize("mode", ["train", "labels"])
+def test_lagged_failure_is_imitated_unless_lagged_episodes_labels(tmp_path, mode):
+    # Episode 1 is a failure recorded with a 300 ms teleop lag: by default the policy imitates it
+    # (the labels are the operator's corrections), with `--lagged-episodes labels` it does not
+    # (not in --policy-labels); the bundle's records say which and how many.
+    awm = _awm()
+    ds = write_dataset(tmp_path / "ds", [EPISODES[0], dict(EPISODES[1], lag_ms=300)])
+    out = tmp_path / "bundle"
+    rc = train_main(["--dataset", str(ds), "--out", str(out), "--size", "tiny", "--ae-steps", "1", "--wm-steps", "1",
+                     "--policy-steps", "1", "--batch", "2", "--awm", str(awm), "--work", str(tmp_path / "work"),
+                     "--lagged-episodes", mode])
+    assert rc == 0
+    training = json.loads((out / "training.json").read_text())
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["dataset"]["lagged_episodes"] == 1 and training["dataset"]["lagged_episodes"] == 1
+    lagged = training["policy_lagged_episodes"]
+    assert lagged["mode"] == mode and lagged["lagged_in_dataset"] == 1
+    if mode == "train":
+        assert training["policy_episodes"] == [0, 1] and lagged["episodes"] == [1]
+    else:
+        assert training["policy_episodes"] == [0] and lagged["episodes"] == []
+
+
 def test_written_dataset_passes_awm_dataset_check(tmp_path):
     # The test's writer follows the layout the Rust reader checks (so the trainer is tested on
     # what awm record writes, not on a private variant of it).
@@ -423,3 +455,114 @@ def test_truncated_wav_names_the_file(tmp_path):
     wav.write_bytes(wav.read_bytes()[:-4000])
     with pytest.raises(DatasetError, match=r"file-001\.wav: frames: .*truncated"):
         rds.load(root)
+
+
+# --------------------------------------------------------------------------------------------------
+# Episodes recorded with a teleop lag (awm/teleop/lag_ms)
+# --------------------------------------------------------------------------------------------------
+def test_lag_column_is_read_and_absent_means_no_lag(tmp_path):
+    # Recorded before the column: no such column, no lag.
+    old = write_dataset(tmp_path / "old")
+    assert rds.LAG_MS not in pq.read_table(old / rds.EPISODES).column_names
+    ds = rds.load(old)
+    assert [e.lag_ms for e in ds.episodes] == [0, 0] and ds.summary()["lagged_episodes"] == 0
+    new = write_dataset(tmp_path / "new", [EPISODES[0], dict(EPISODES[1], lag_ms=450)])
+    assert pq.read_table(new / rds.EPISODES).schema.field(rds.LAG_MS).type == pa.int64()
+    ds = rds.load(new)
+    assert [e.lag_ms for e in ds.episodes] == [0, 450] and ds.summary()["lagged_episodes"] == 1
+    # The largest lag accepted.
+    assert rds.load(write_dataset(tmp_path / "max", [EPISODES[0], dict(EPISODES[1], lag_ms=60_000)])
+                    ).episodes[1].lag_ms == 60_000
+
+
+@pytest.mark.parametrize("value, what", [
+    (None, "episode 1: null"), (-1, "episode 1: -1 ms: outside 0..60000"),
+    (60_001, "episode 1: 60001 ms: outside 0..60000"),
+    # A fraction makes the column float (the recorder writes int64): refused, the value named.
+    (250.5, r"double column, not an integer number of milliseconds \(int64\) \(episode 1: 250\.5\)")])
+def test_bad_lag_names_the_field(tmp_path, value, what):
+    root = _bad(tmp_path, lag_ms=value)
+    with pytest.raises(DatasetError, match=r"meta/episodes/chunk-000/file-000\.parquet: awm/teleop/lag_ms: " + what):
+        rds.load(root)
+
+
+def test_lagged_actions_are_the_command_of_lag_ago():
+    # Irregular frame times (ms after t_0, a CLOCK_MONOTONIC-sized start) and a distinct command
+    # per frame and axis.
+    t_ms = np.array([0, 50, 100, 160, 200, 250, 330, 350, 400, 450])
+    mono = 987_654_321_000 + t_ms * 1_000_000
+    a = (np.arange(10)[:, None] ** 2 * np.arange(1, 7)[None, :]).astype(np.float32)
+    assert lagged_actions(a, mono, 0) is a  # no lag: the recorded command itself
+    # 150 ms: frame 7 (350 ms) executes frame 4's command (200 ms); frame 8 (400 ms) frame 5's
+    # (250 ms); frames before t_0 + 150 ms hold the first command.
+    lag = lagged_actions(a, mono, 150)
+    assert lag.shape == a.shape and lag.dtype == np.float32
+    np.testing.assert_array_equal(lag[:3], np.broadcast_to(a[0], (3, 6)))
+    np.testing.assert_array_equal(lag[7], a[4])
+    np.testing.assert_array_equal(lag[8], a[5])
+    # Between frames, linear on the time axis: frame 3 (160 ms) at 10 ms, a fifth of the way to
+    # frame 1; frame 9 (450 ms) at 300 ms, 5/8 of the way from frame 5 (250) to 6 (330).
+    np.testing.assert_allclose(lag[3], a[0] + (a[1] - a[0]) * 0.2, rtol=1e-6)
+    np.testing.assert_allclose(lag[9], a[5] + (a[6] - a[5]) * 50 / 80, rtol=1e-6)
+    # Longer than the episode: every frame holds the first command (nothing from before t_0).
+    np.testing.assert_array_equal(lagged_actions(a, mono, 2_000), np.broadcast_to(a[0], a.shape))
+    with pytest.raises(ValueError, match="lag_ms -1"):
+        lagged_actions(a, mono, -1)
+
+
+def test_frame_condition_of_a_lagged_episode_is_the_lagged_command(tmp_path):
+    cfg = train_config("tiny", None, None, None, None, None, 0, None).cfg
+    ds = rds.load(write_dataset(tmp_path / "ds", [dict(EPISODES[0], lag_ms=200), EPISODES[1]]))
+    ep = ds.episodes[0]
+    feats = np.zeros((200, cfg.n_mels), np.float32)
+    d = episode_data(ep, feats, FPS, cfg)
+    plain = episode_data(dataclasses.replace(ep, lag_ms=0), feats, FPS, cfg)
+    lagged = lagged_actions(ep.action, ep.monotonic_ns, 200)
+    # 200 ms at 20 fps is 4 frames: the command executed at frame i is the operator's of frame
+    # i - 4, the first one before.
+    np.testing.assert_array_equal(lagged[4:], ep.action[:-4])
+    np.testing.assert_array_equal(lagged[:4], np.broadcast_to(ep.action[0], (4, 6)))
+    # The policy's chunks stay the recorded, unlagged command, lagged or not.
+    np.testing.assert_array_equal(d.actions, chunk_actions(ep.action, FPS, cfg.horizon))
+    np.testing.assert_array_equal(plain.actions, d.actions)
+    # "hold": every token of frame i's condition is the command executed at frame i (the previous
+    # frame's chunk one frame on), zero at frame 0 (no previous chunk).
+    assert d.frame_cond.shape == (ep.n_frames, cfg.l_out, 6)
+    assert not d.frame_cond[0].any()
+    np.testing.assert_array_equal(d.frame_cond[1:], np.broadcast_to(lagged[1:, None], d.frame_cond[1:].shape))
+    np.testing.assert_array_equal(plain.frame_cond[1:],
+                                  np.broadcast_to(ep.action[1:, None], plain.frame_cond[1:].shape))
+    assert not np.array_equal(d.frame_cond, plain.frame_cond)  # the lag moves the press and the release
+    assert d.meta["lag_ms"] == 200 and plain.meta["lag_ms"] == 0
+
+
+def test_policy_episode_selection_of_lagged_episodes(tmp_path):
+    cfg = train_config("tiny", None, None, None, None, None, 0, None).cfg
+    specs = [dict(label="success"), dict(label="failure"), dict(label="failure", lag_ms=300),
+             dict(label="device_lost", lag_ms=300), dict(label="success", lag_ms=300), dict(label="unlabelled")]
+    ds = rds.load(write_dataset(tmp_path / "ds", [dict(frames=6, gaps=[], **s) for s in specs]))
+    eps = [episode_data(e, np.zeros((80, cfg.n_mels), np.float32), FPS, cfg) for e in ds.episodes]
+    labels = ("success", "unlabelled")
+    # train (the default): the lagged failure too; the unlagged failure and the lagged
+    # device_lost not.
+    assert policy_episode_indices(eps, labels) == [0, 2, 4, 5]
+    assert policy_episode_indices(eps, labels, "train") == [0, 2, 4, 5]
+    # labels: lagged episodes selected by --policy-labels like the others.
+    assert policy_episode_indices(eps, labels, "labels") == [0, 4, 5]
+    assert policy_episode_indices(eps, ("success", "failure"), "labels") == [0, 1, 2, 4]
+    # A lagged device_lost is never imitated under train, even when its label is asked for.
+    assert policy_episode_indices(eps, ("device_lost",), "train") == [2]
+    # Episodes without a lag in their meta (the simulator's) are selected by label alone.
+    sim = [dataclasses.replace(eps[1], meta={"label": "failure"}), dataclasses.replace(eps[0], meta={"label": "success"})]
+    assert policy_episode_indices(sim, labels) == [1]
+    with pytest.raises(ValueError, match="--lagged-episodes 'all'"):
+        policy_episode_indices(eps, labels, "all")
+
+
+def test_lagged_episodes_flag(tmp_path, capsys):
+    base = ["--dataset", str(tmp_path), "--out", str(tmp_path / "b")]
+    assert train_parse(base).lagged_episodes == "train"
+    assert train_parse(base + ["--lagged-episodes", "labels"]).lagged_episodes == "labels"
+    with pytest.raises(SystemExit):
+        train_parse(base + ["--lagged-episodes", "all"])
+    assert "invalid choice: 'all'" in capsys.readouterr().err

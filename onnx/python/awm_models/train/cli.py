@@ -20,7 +20,7 @@ from ..water.training import PRESETS, TrainConfig
 from . import dataset as rds
 from . import distributed
 from .episodes import FRAME_COND, compute_features, load_episodes
-from .stages import train
+from .stages import LAGGED_EPISODES, train
 
 NOTES = ("Trained from a recorded dataset (awm record: LeRobot v3.0 frames + WAV audio) with "
          "`python -m awm_models.train`, no privileged labels: the operator's recorded actions, the "
@@ -98,6 +98,11 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--policy-labels", default="success,unlabelled",
                    help="episode labels (awm/label) the policy imitates, comma-separated; the audio "
                         "models learn from every episode (default: success,unlabelled)")
+    p.add_argument("--lagged-episodes", default="train", choices=LAGGED_EPISODES,
+                   help="the episodes recorded with a teleop lag (awm/teleop/lag_ms > 0): train: the policy "
+                        "imitates them when labelled as --policy-labels says or failure (the lag's doing; the "
+                        "labels are the operator's corrections), never device_lost; labels: selected by "
+                        "--policy-labels like the others (default: train)")
     p.add_argument("--save-state", type=Path, help="also write the trained modules' state dicts here")
     return p.parse_args(argv)
 
@@ -132,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         torch.manual_seed(tc.seed)
         result = train(episodes, tc, dd, args.micro_batches, log, tool_position=not args.no_tool_position,
                        policy_labels=tuple(x.strip() for x in args.policy_labels.split(",") if x.strip()),
-                       change_weight=args.change_weight)
+                       change_weight=args.change_weight, lagged_episodes=args.lagged_episodes)
         if dd.main:
             rec = result["record"]
             rec["dataset"] = ds.summary()

@@ -3,8 +3,9 @@ one WAV per episode) for training, every file and field checked before any work 
 
 Only what a recording holds is read: the frames' `observation.state`, `action`,
 `observation.images.camera` (PNG in the table, decoded lazily), `awm.monotonic_ns`, and per
-episode its WAV and the audio columns of the episodes table (`awm/audio/*`). No privileged
-simulator state exists here, and none is needed.
+episode its WAV, the audio columns of the episodes table (`awm/audio/*`), its label and the
+teleop lag in force (`awm/teleop/lag_ms`, 0 in datasets recorded before the column). No
+privileged simulator state exists here, and none is needed.
 
 A bad dataset is a `DatasetError` whose message starts with the file and names the field.
 """
@@ -13,11 +14,13 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import wave
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 INFO = "meta/info.json"
@@ -29,6 +32,11 @@ DATA_COLUMNS = (STATE, ACTION, IMAGE, FRAME_INDEX, MONOTONIC)
 EPISODE_COLUMNS = ("episode_index", "length", "data/chunk_index", "data/file_index", "awm/audio/path",
                    "awm/audio/sample_rate", "awm/audio/first_sample_ns", "awm/audio/frames",
                    "awm/audio/gaps")
+# Per episode, the lag (ms) by which the command the arm executed followed the operator's
+# (DART-style lag injection; the `action` column stays the operator's own command). Optional: a
+# dataset recorded before it has no such column, and its episodes have no lag.
+LAG_MS = "awm/teleop/lag_ms"
+MAX_LAG_MS = 60_000  # a minute: anything longer is not a lag a recording would inject
 STATE_DIM, ACTION_DIM = 12, 6
 
 
@@ -75,6 +83,7 @@ class RecordedEpisode:
     sample_rate: int
     first_sample_ns: int
     gaps: list  # [{"at": WAV sample frame, "missing": n}]
+    lag_ms: int = 0  # the teleop lag in force during the episode (`awm/teleop/lag_ms`), 0: none
 
     @property
     def n_frames(self) -> int:
@@ -100,7 +109,9 @@ class RecordedDataset:
                 "camera": {"width": self.image_size[1], "height": self.image_size[0]},
                 "audio": self.audio, "seed": None,
                 "labels": {k: sum(e.label == k for e in self.episodes)
-                           for k in sorted({e.label for e in self.episodes})}}
+                           for k in sorted({e.label for e in self.episodes})},
+                # Episodes recorded with a teleop lag in force (`awm/teleop/lag_ms` > 0).
+                "lagged_episodes": sum(e.lag_ms > 0 for e in self.episodes)}
 
 
 def _read_table(path: Path, what: str):
@@ -127,6 +138,35 @@ def _floats(table, path: Path, column: str, dim: int) -> np.ndarray:
         row = int(np.nonzero(~np.isfinite(out).all(axis=1))[0][0])
         raise _err(path, column, f"non-finite value in row {row}")
     return out
+
+
+def _check_lag_column(table, path: Path) -> None:
+    """`awm/teleop/lag_ms`, where present, is a column of integers (the recorder writes int64):
+    a float column is refused, naming its first value that is not a whole number if any."""
+    if LAG_MS not in table.column_names:
+        return
+    typ = table.schema.field(LAG_MS).type
+    if pa.types.is_integer(typ):
+        return
+    first = ""
+    for e, v in zip(table.column("episode_index").to_pylist(), table.column(LAG_MS).to_pylist()):
+        if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v == int(v)):
+            first = f" (episode {e}: {v!r})"
+            break
+    raise _err(path, LAG_MS, f"{typ} column, not an integer number of milliseconds (int64){first}")
+
+
+def _lag_ms(row: dict, path: Path, where: str) -> int:
+    """The episode's `awm/teleop/lag_ms`: 0 where the column is absent (recorded before it), else
+    a whole number of milliseconds in [0, MAX_LAG_MS] (`_check_lag_column` checked the type)."""
+    if LAG_MS not in row:
+        return 0
+    v = row[LAG_MS]
+    if v is None:
+        raise _err(path, LAG_MS, f"{where}: null (0 is no lag)")
+    if v < 0 or v > MAX_LAG_MS:
+        raise _err(path, LAG_MS, f"{where}: {v} ms: outside 0..{MAX_LAG_MS}")
+    return int(v)
 
 
 def load(root: Path | str) -> RecordedDataset:
@@ -167,6 +207,7 @@ def load(root: Path | str) -> RecordedDataset:
     for c in EPISODE_COLUMNS:
         if c not in ep_t.column_names:
             raise _err(ep_path, c, "no such column")
+    _check_lag_column(ep_t, ep_path)
     rows = ep_t.to_pylist()
     if not rows:
         raise _err(ep_path, "episode_index", "the dataset has no finished episode")
@@ -174,6 +215,7 @@ def load(root: Path | str) -> RecordedDataset:
     for r in rows:
         e = int(r["episode_index"])
         where = f"episode {e}"
+        lag_ms = _lag_ms(r, ep_path, where)
         data_path = root / "data" / f"chunk-{int(r['data/chunk_index']):03d}" / f"file-{int(r['data/file_index']):03d}.parquet"
         if int(r["length"]) == 0:
             raise _err(ep_path, "length", f"{where} has no frames")
@@ -225,7 +267,7 @@ def load(root: Path | str) -> RecordedDataset:
             index=e, task=tasks.get(int(t.column("task_index")[0].as_py()), "") if "task_index" in t.column_names else "",
             label=str(r.get("awm/label", "unlabelled")), data_path=data_path, wav_path=wav_path,
             state=state, action=action, monotonic_ns=mono, images=PngFrames(pngs, (h, w), data_path),
-            sample_rate=rate, first_sample_ns=int(r["awm/audio/first_sample_ns"]), gaps=gaps))
+            sample_rate=rate, first_sample_ns=int(r["awm/audio/first_sample_ns"]), gaps=gaps, lag_ms=lag_ms))
     return RecordedDataset(root=root, fps=fps, image_size=(h, w), audio=dict(audio),
                            tasks=[tasks[k] for k in sorted(tasks)], episodes=episodes)
 

@@ -13,7 +13,11 @@ features, the future the world model must predict, the frame condition, the acti
   (50 ms) from frame i on, linearly interpolated between frames when the dataset's fps is not
   20 Hz, zero past the episode's end (the operator has stopped).
 * **Frame condition** ("hold", the bundled world models' mode): the previous frame's chunk at its
-  age, i.e. the commanded twist now (`water.data.fill_frame_cond`).
+  age, i.e. the commanded twist now (`water.data.fill_frame_cond`). It is built from what the
+  streamer was given: in an episode recorded with a teleop lag L (`awm/teleop/lag_ms`) that is
+  the operator's command of L ago (`lagged_actions`), so the world model learns what is heard
+  when the arm does what it did; the policy's chunks stay the operator's own, unlagged command
+  (the label).
 * **Camera**: the frame's PNG, decoded when a batch needs it, through
   `water.data.preprocess_images` (the daemon's Preprocessor).
 """
@@ -49,6 +53,22 @@ def chunk_actions(action: np.ndarray, fps: int, horizon: int, step_s: float = CH
     return np.ascontiguousarray(out, np.float32)
 
 
+def lagged_actions(action: np.ndarray, monotonic_ns: np.ndarray, lag_ms: int) -> np.ndarray:
+    """[T, 6]: the command the streamer was given at each frame of an episode recorded with a
+    teleop lag of ``lag_ms``: the recorded (operator's) ``action`` at max(t_i - lag, t_0),
+    linearly interpolated per axis on ``monotonic_ns`` between frames. t_0, the first frame's
+    time, stands in for the `start` press: the daemon never replays a command from before the
+    start, it holds the start's. ``lag_ms`` 0 returns ``action`` itself."""
+    if lag_ms < 0:
+        raise ValueError(f"lag_ms {lag_ms}: at least 0")
+    if lag_ms == 0:
+        return action
+    t = (np.asarray(monotonic_ns, np.int64) - int(monotonic_ns[0])).astype(np.float64)
+    at = np.maximum(t - lag_ms * 1e6, 0.0)
+    out = np.stack([np.interp(at, t, action[:, k].astype(np.float64)) for k in range(action.shape[1])], axis=1)
+    return np.ascontiguousarray(out, np.float32)
+
+
 def episode_data(ep: rds.RecordedEpisode, feats: np.ndarray, fps: int, cfg: ModelConfig) -> EpisodeData:
     """The water trainer's `EpisodeData` of a recorded episode (no privileged columns: `ticks`
     holds the recorded state, named as the dataset names it)."""
@@ -58,8 +78,11 @@ def episode_data(ep: rds.RecordedEpisode, feats: np.ndarray, fps: int, cfg: Mode
     n_avail = np.clip(rds.fbank_frames_at(pos, FBANK_FRAME_LENGTH, FBANK_FRAME_SHIFT), 0, feats.shape[0])
     padded = pad_features(feats, None, cfg.t_in, cfg.t_out)
     actions = chunk_actions(ep.action, fps, cfg.horizon)
+    # The frame condition is what the streamer was given: under a teleop lag, the lagged command.
+    given = actions if ep.lag_ms == 0 else chunk_actions(lagged_actions(ep.action, ep.monotonic_ns, ep.lag_ms),
+                                                         fps, cfg.horizon)
     token_s = cfg.t_out * FRAME_S / cfg.l_out
-    fc = np.stack([fill_frame_cond(actions[i - 1] if i > 0 else None, 1.0 / fps, cfg.l_out, token_s,
+    fc = np.stack([fill_frame_cond(given[i - 1] if i > 0 else None, 1.0 / fps, cfg.l_out, token_s,
                                    mode=FRAME_COND) for i in range(ep.n_frames)])
     return EpisodeData(
         name=f"episode-{ep.index:06d}", seed=ep.index, padded=padded, n_frames=feats.shape[0],
@@ -68,7 +91,7 @@ def episode_data(ep: rds.RecordedEpisode, feats: np.ndarray, fps: int, cfg: Mode
         tool_pos=np.ascontiguousarray(ep.state[:, :3], np.float32),
         tick_columns=["x", "y", "z", "theta_x", "theta_y", "theta_z", "vx", "vy", "vz", "wx", "wy", "wz"],
         meta={"episode_index": ep.index, "task": ep.task, "label": ep.label, "data": str(ep.data_path),
-              "audio": str(ep.wav_path)})
+              "audio": str(ep.wav_path), "lag_ms": ep.lag_ms})
 
 
 def feature_path(work: Path, ep: rds.RecordedEpisode) -> Path:
@@ -87,5 +110,8 @@ def compute_features(ds: rds.RecordedDataset, work: Path, awm: Path) -> Path:
 def load_episodes(ds: rds.RecordedDataset, work: Path, cfg: ModelConfig, log=print) -> list[EpisodeData]:
     """Every episode's data from the features `compute_features` wrote."""
     out = [episode_data(ep, np.load(feature_path(work, ep)), ds.fps, cfg) for ep in ds.episodes]
-    log(f"{len(out)} episodes, {sum(e.actions.shape[0] for e in out)} frames at {ds.fps} fps")
+    lagged = [e for e in ds.episodes if e.lag_ms > 0]
+    log(f"{len(out)} episodes, {sum(e.actions.shape[0] for e in out)} frames at {ds.fps} fps"
+        + (f"; {len(lagged)} recorded with a teleop lag ({min(e.lag_ms for e in lagged)}-"
+           f"{max(e.lag_ms for e in lagged)} ms: frame condition from the lagged command)" if lagged else ""))
     return out

@@ -106,6 +106,31 @@ def run_stage(name: str, stage: int, objective: nn.Module, steps: int, batch: in
 
 
 POLICY_LABELS = ("success", "unlabelled")
+# What the policy does with the episodes recorded with a teleop lag (`awm/teleop/lag_ms` > 0):
+# "train": imitate them when labelled as `policy_labels` say or `failure` (the outcome is the
+# injected lag's doing; the labels are the operator's corrections), never `device_lost`;
+# "labels": select them by `policy_labels` like the others.
+LAGGED_EPISODES = ("train", "labels")
+
+
+def policy_episode_indices(episodes: list[EpisodeData], policy_labels: tuple[str, ...],
+                           lagged: str = "train") -> list[int]:
+    """The indices of the episodes the policy imitates: those whose label (``meta["label"]``) is
+    in ``policy_labels``; with ``lagged`` "train" also a lagged episode (``meta["lag_ms"]`` > 0)
+    labelled `failure`, and never a lagged `device_lost` (the recorder ended it because the device
+    failed: what follows the loss is no correction). With "labels" lagged episodes are selected
+    like the others. An episode without ``lag_ms`` in its meta (the simulator's) has no lag."""
+    if lagged not in LAGGED_EPISODES:
+        raise ValueError(f"--lagged-episodes {lagged!r}: one of {', '.join(LAGGED_EPISODES)}")
+    out = []
+    for k, e in enumerate(episodes):
+        label = e.meta.get("label")
+        if lagged == "train" and int(e.meta.get("lag_ms", 0)) > 0:
+            if label != "device_lost" and (label in policy_labels or label == "failure"):
+                out.append(k)
+        elif label in policy_labels:
+            out.append(k)
+    return out
 
 
 # A chunk "holds a change" where two consecutive steps differ by more than this many action
@@ -145,17 +170,20 @@ def drop_futures(future: torch.Tensor, drop: np.ndarray) -> torch.Tensor:
 
 def train(episodes: list[EpisodeData], tc: TrainConfig, dd: Dist, micro_batches: int = 1, log=print,
           tool_position: bool = True, policy_labels: tuple[str, ...] = POLICY_LABELS,
-          change_weight: float = 1.0) -> dict:
+          change_weight: float = 1.0, lagged_episodes: str = "train") -> dict:
     """Autoencoder, world model and the (lookahead) policy; returns the six modules and the record.
     With ``tool_position`` the policy also reads the recorded state's tool position (the
     contract's optional policy_obs input, `water.models.add_tool_position`), standardised around
     the recordings' median position. The autoencoder and the world model learn from every
     episode (what is heard is real whatever the outcome); the policy imitates only the episodes
-    whose label is in ``policy_labels`` (by default not `failure` or `device_lost`), drawing the
-    ticks whose chunk holds a change of command ``change_weight`` times as often (`change_weights`).
+    whose label is in ``policy_labels`` (by default not `failure` or `device_lost`) and, with
+    ``lagged_episodes`` "train", the lagged `failure` episodes (`policy_episode_indices`), drawing
+    the ticks whose chunk holds a change of command ``change_weight`` times as often (`change_weights`).
     Everything outside the optimiser steps (latent standardisation, tick encoding, world-model
     rollouts) runs on the CPU, identically on every rank."""
     cfg = tc.cfg
+    if lagged_episodes not in LAGGED_EPISODES:
+        raise ValueError(f"--lagged-episodes {lagged_episodes!r}: one of {', '.join(LAGGED_EPISODES)}")
     rng = np.random.default_rng(tc.seed)
     gen = torch.Generator().manual_seed(tc.seed)
     m = build_models(cfg, tc.seed, tc.frame_cond_init_gain, tc.world_model_parametrisation)
@@ -209,13 +237,21 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, dd: Dist, micro_batches:
         record["tool_position"] = {"centre_m": centre, "scale_m": TOOL_POSITION_SCALE_M}
     policy = build_policy(tc.policy_cfg, tc.policy_seeds[0], True, scale, "chunk", tool_centre=centre)
     prng = np.random.default_rng(tc.policy_seeds[0] + 17)
-    policy_eps = [k for k, e in enumerate(episodes) if e.meta.get("label") in policy_labels]
+    policy_eps = policy_episode_indices(episodes, policy_labels, lagged_episodes)
     if not policy_eps:
-        raise ValueError(f"no episode to train the policy on: none is labelled {' or '.join(policy_labels)} "
-                         f"(labels: {sorted({str(e.meta.get('label')) for e in episodes})})")
+        raise ValueError(f"no episode to train the policy on: none is labelled {' or '.join(policy_labels)}"
+                         + (" nor is a lagged failure" if lagged_episodes == "train" else "")
+                         + f" (labels: {sorted({str(e.meta.get('label')) for e in episodes})})")
     ticks = np.array([j for j, (k, _) in enumerate(index) if k in set(policy_eps)])
-    record["policy_episodes"] = [int(episodes[k].meta.get("episode_index", k)) for k in policy_eps]
-    log(f"policy on {len(policy_eps)} of {len(episodes)} episodes ({len(ticks)} ticks; labels {', '.join(policy_labels)})")
+    ep_index = lambda k: int(episodes[k].meta.get("episode_index", k))  # noqa: E731
+    record["policy_episodes"] = [ep_index(k) for k in policy_eps]
+    # The lagged episodes the policy imitates, of those recorded (`awm/teleop/lag_ms` > 0).
+    n_lagged = sum(int(e.meta.get("lag_ms", 0)) > 0 for e in episodes)
+    lagged = [k for k in policy_eps if int(episodes[k].meta.get("lag_ms", 0)) > 0]
+    record["policy_lagged_episodes"] = {"mode": lagged_episodes, "episodes": [ep_index(k) for k in lagged],
+                                        "lagged_in_dataset": n_lagged}
+    log(f"policy on {len(policy_eps)} of {len(episodes)} episodes ({len(ticks)} ticks; labels {', '.join(policy_labels)}; "
+        f"{len(lagged)} of the {n_lagged} lagged, --lagged-episodes {lagged_episodes})")
 
     if tc.policy_future_dropout:
         log(f"policy future dropout {tc.policy_future_dropout:g}")
