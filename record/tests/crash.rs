@@ -25,7 +25,7 @@ fn commit_crash_child() {
     let mut ds = two_episodes(std::path::Path::new(&dir));
     awm_record::writer::testing::CRASH_AFTER_COMMIT
         .store(true, std::sync::atomic::Ordering::Relaxed);
-    record_episode(&mut ds, 2, "pour the water", 7, Label::Success, None);
+    record_episode(&mut ds, 2, "pour the water", 7, Label::Success, None, &[]);
     unreachable!("finish aborts the process after its commit point");
 }
 
@@ -131,7 +131,7 @@ fn killed_mid_episode_keeps_earlier_episodes_and_marks_the_interrupted_one() {
     assert_eq!(ds.info().awm.interrupted_episodes, 1);
     assert_eq!(ds.episodes().len(), 2);
     // Recording goes on: the next episode takes index 2.
-    record_episode(&mut ds, 2, "fill the bottle", 5, Label::Success, None);
+    record_episode(&mut ds, 2, "fill the bottle", 5, Label::Success, None, &[]);
     drop(ds);
 
     let rd = DatasetReader::open(&dir).unwrap();

@@ -123,13 +123,21 @@ fn reopened_dataset_appends_and_abort_leaves_nothing() {
     let mut ep = ds.begin_episode("pour the water").unwrap();
     push_frame(&mut ep, 2, 0);
     ep.abort().unwrap();
-    record_episode(&mut ds, 2, "pour the water", 12, Label::Unlabelled, None);
+    record_episode(
+        &mut ds,
+        2,
+        "pour the water",
+        12,
+        Label::Unlabelled,
+        None,
+        &[],
+    );
     // An episode without frames is refused, and discarded.
     let ep = ds.begin_episode("nothing").unwrap();
     let err = ep.finish(Label::Success).unwrap_err();
     assert!(err.to_string().contains("no frames"), "{err}");
     // An episode recorded with awmd's teleop lag: the largest noted is kept.
-    record_episode_lagged(
+    record_episode(
         &mut ds,
         3,
         "pour the water",

@@ -76,20 +76,9 @@ pub fn push_frame(ep: &mut awm_record::EpisodeWriter<'_>, e: u64, i: u64) {
 }
 
 /// Records episode `e` (`frames` frames, audio covering them from 2 ms before frame 0, with
-/// block `skip_block` never delivered when given) and finishes it with `label`.
+/// block `skip_block` never delivered when given), noting each of `lags_ms` (awmd's
+/// `TeleopState::lag_ms`), and finishes it with `label`.
 pub fn record_episode(
-    ds: &mut Dataset,
-    e: u64,
-    task: &str,
-    frames: u64,
-    label: Label,
-    skip_block: Option<usize>,
-) -> awm_record::EpisodeMeta {
-    record_episode_lagged(ds, e, task, frames, label, skip_block, &[])
-}
-
-/// [`record_episode`], noting each of `lags_ms` (awmd's `TeleopState::lag_ms`) on the way.
-pub fn record_episode_lagged(
     ds: &mut Dataset,
     e: u64,
     task: &str,
@@ -132,7 +121,15 @@ pub fn record_episode_lagged(
 /// A dataset of two episodes (tasks "pour" and "fill"), 30 and 23 frames, with audio.
 pub fn two_episodes(dir: &Path) -> Dataset {
     let mut ds = Dataset::create(dir, config(true)).unwrap();
-    record_episode(&mut ds, 0, "pour the water", 30, Label::Success, None);
-    record_episode(&mut ds, 1, "fill the bottle", 23, Label::Failure, Some(5));
+    record_episode(&mut ds, 0, "pour the water", 30, Label::Success, None, &[]);
+    record_episode(
+        &mut ds,
+        1,
+        "fill the bottle",
+        23,
+        Label::Failure,
+        Some(5),
+        &[],
+    );
     ds
 }
