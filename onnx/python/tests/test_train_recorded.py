@@ -471,13 +471,13 @@ def test_lag_column_is_read_and_absent_means_no_lag(tmp_path):
     ds = rds.load(new)
     assert [e.lag_ms for e in ds.episodes] == [0, 450] and ds.summary()["lagged_episodes"] == 1
     # The largest lag accepted.
-    assert rds.load(write_dataset(tmp_path / "max", [EPISODES[0], dict(EPISODES[1], lag_ms=60_000)])
-                    ).episodes[1].lag_ms == 60_000
+    assert rds.load(write_dataset(tmp_path / "max", [EPISODES[0], dict(EPISODES[1], lag_ms=2_000)])
+                    ).episodes[1].lag_ms == 2_000
 
 
 @pytest.mark.parametrize("value, what", [
-    (None, "episode 1: null"), (-1, "episode 1: -1 ms: outside 0..60000"),
-    (60_001, "episode 1: 60001 ms: outside 0..60000"),
+    (None, "episode 1: null"), (-1, "episode 1: -1 ms: outside 0..2000"),
+    (2_001, "episode 1: 2001 ms: outside 0..2000"),
     # A fraction makes the column float (the recorder writes int64): refused, the value named.
     (250.5, r"double column, not an integer number of milliseconds \(int64\) \(episode 1: 250\.5\)")])
 def test_bad_lag_names_the_field(tmp_path, value, what):

@@ -36,7 +36,7 @@ EPISODE_COLUMNS = ("episode_index", "length", "data/chunk_index", "data/file_ind
 # (DART-style lag injection; the `action` column stays the operator's own command). Optional: a
 # dataset recorded before it has no such column, and its episodes have no lag.
 LAG_MS = "awm/teleop/lag_ms"
-MAX_LAG_MS = 60_000  # a minute: anything longer is not a lag a recording would inject
+MAX_LAG_MS = 2_000  # awm_ipc::TELEOP_LAG_MAX_MS: awmd injects no longer lag, awm-record refuses one
 STATE_DIM, ACTION_DIM = 12, 6
 
 
