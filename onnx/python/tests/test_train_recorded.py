@@ -566,3 +566,70 @@ def test_lagged_episodes_flag(tmp_path, capsys):
     with pytest.raises(SystemExit):
         train_parse(base + ["--lagged-episodes", "all"])
     assert "invalid choice: 'all'" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------------
+# The label-free pitch auxiliary (--ae-pitch-weight)
+# --------------------------------------------------------------------------------------------------
+def test_feature_pitch_labels_are_the_features_own_resonance():
+    from types import SimpleNamespace
+
+    from awm_models import water_check as wc
+    from awm_models.train.stages import feature_pitch_labels
+    from awm_models.water.data import LOG_PITCH_CENTRE
+
+    t_in, n, t_out = 4, 6, 3
+    rng = np.random.default_rng(0)
+    padded = rng.uniform(-1, -0.5, (t_in + n + t_out, 128)).astype(np.float32)
+    # Frame 2 holds a resonance at candidate 40: its 1st, 3rd and 5th harmonics' bins are loud.
+    k = 40
+    f0 = float(wc.PITCH_CANDIDATES_HZ[k])
+    for b in (wc._B1[k], wc._B3[k], wc._B5[k] if wc._HAS5[k] else None):
+        if b is not None:
+            padded[t_in + 2, int(np.floor(b)): int(np.floor(b)) + 2] = 1.0
+    lab = feature_pitch_labels(SimpleNamespace(padded=padded, n_frames=n), t_in)
+    assert lab.shape == (t_in + n + t_out,)
+    assert np.isnan(lab[:t_in]).all() and np.isnan(lab[t_in + n:]).all()
+    assert np.isfinite(lab[t_in: t_in + n]).all()
+    np.testing.assert_allclose(lab[t_in: t_in + n], np.log(wc.pitch_hz(padded[t_in: t_in + n])) - LOG_PITCH_CENTRE,
+                               rtol=0, atol=1e-6)
+    # Candidates a few Hz apart share mel bins: the label is that resonance within a few percent.
+    assert abs(np.exp(lab[t_in + 2] + LOG_PITCH_CENTRE) / f0 - 1) < 0.05, np.exp(lab[t_in + 2] + LOG_PITCH_CENTRE)
+
+
+def test_ae_pitch_weight_adds_the_regression_and_trains_its_head():
+    from awm_models.train.stages import AutoencoderObjective
+    from awm_models.water.models import MODEL_CONFIGS, build_models
+
+    cfg = MODEL_CONFIGS["tiny"]
+    m = build_models(cfg, 0, 10.0, "residual")
+    spec = torch.randn(2, 1, cfg.t_out, cfg.n_mels)
+    pitch = torch.full((2, cfg.l_out), 0.5)
+    pitch[1, 0] = float("nan")  # a token without a label is ignored
+    gen = torch.Generator().manual_seed(0)
+    plain = AutoencoderObjective(m["audio_encoder"], m["audio_decoder"])
+    with_pitch = AutoencoderObjective(m["audio_encoder"], m["audio_decoder"], 1.0, head_seed=3)
+    rec = plain([(spec, gen)])
+    total = with_pitch([((spec, pitch), gen)])
+    assert torch.isfinite(total) and float(total.detach()) > float(rec.detach())
+    total.backward()
+    assert with_pitch.head.weight.grad is not None and float(with_pitch.head.weight.grad.abs().sum()) > 0
+    assert not hasattr(plain, "head")
+    # The CLI: recorded in training.json; a negative weight refused.
+    tc = train_config("tiny", None, None, None, None, None, 0, None, ae_pitch_weight=0.5)
+    assert tc.ae_pitch_weight == 0.5
+    with pytest.raises(ValueError, match="ae-pitch-weight -1"):
+        train_config("tiny", None, None, None, None, None, 0, None, ae_pitch_weight=-1.0)
+
+
+def test_training_with_the_pitch_auxiliary_records_it(tmp_path):
+    awm = _awm()
+    ds = write_dataset(tmp_path / "ds")
+    out = tmp_path / "bundle"
+    rc = train_main(["--dataset", str(ds), "--out", str(out), "--size", "tiny", "--ae-steps", "2", "--wm-steps", "1",
+                     "--policy-steps", "1", "--batch", "2", "--awm", str(awm), "--work", str(tmp_path / "work"),
+                     "--ae-pitch-weight", "1"])
+    assert rc == 0
+    training = json.loads((out / "training.json").read_text())
+    assert training["autoencoder_pitch"]["weight"] == 1.0
+    assert training["train_config"]["ae_pitch_weight"] == 1.0

@@ -37,7 +37,7 @@ POLICY_FUTURE_DROPOUT = 0.25
 
 def config(size: str, steps: int | None, ae: int | None, wm: int | None, pol: int | None,
            batch: int | None, seed: int, lr: float | None, policy_obs_depth: int | None = None,
-           policy_future_dropout: float | None = None) -> TrainConfig:
+           policy_future_dropout: float | None = None, ae_pitch_weight: float = 0.0) -> TrainConfig:
     """The size's defaults (realtime: the water trainer's bundled run; tiny: its smoke preset),
     without the water-only supervision (pitch labels, release-phase weights), with the bundled
     recipe's policy depth and future dropout unless given."""
@@ -51,7 +51,9 @@ def config(size: str, steps: int | None, ae: int | None, wm: int | None, pol: in
     dropout = POLICY_FUTURE_DROPOUT if policy_future_dropout is None else policy_future_dropout
     if depth < 0:
         raise ValueError(f"--policy-obs-depth {depth}: at least 0 (0: the model configuration's)")
-    tc = dataclasses.replace(tc, ae_pitch_weight=0.0, release_weight=1.0, frame_cond=FRAME_COND, seed=seed,
+    if not (0.0 <= ae_pitch_weight < float("inf")):
+        raise ValueError(f"--ae-pitch-weight {ae_pitch_weight}: a finite number, at least 0")
+    tc = dataclasses.replace(tc, ae_pitch_weight=ae_pitch_weight, release_weight=1.0, frame_cond=FRAME_COND, seed=seed,
                              policy_obs_depth=depth, policy_future_dropout=dropout)
     over = {}
     for key, v in (("ae_steps", ae), ("wm_steps", wm), ("policy_steps", pol)):
@@ -103,6 +105,10 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
                         "imitates them when labelled as --policy-labels says or failure (the lag's doing; the "
                         "labels are the operator's corrections), never device_lost; labels: selected by "
                         "--policy-labels like the others (default: train)")
+    p.add_argument("--ae-pitch-weight", type=float, default=0.0,
+                   help="weight of the autoencoder's auxiliary regression of each latent token's pitch, taken "
+                        "from the recorded features themselves (label-free; stages.feature_pitch_labels); "
+                        "0: off (default)")
     p.add_argument("--save-state", type=Path, help="also write the trained modules' state dicts here")
     return p.parse_args(argv)
 
@@ -114,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.change_weight >= 1.0 and args.change_weight < float("inf")):
         raise ValueError(f"--change-weight {args.change_weight}: a finite number, at least 1")
     tc = config(args.size, args.steps, args.ae_steps, args.wm_steps, args.policy_steps, args.batch,
-                args.seed, args.lr, args.policy_obs_depth, args.policy_future_dropout)
+                args.seed, args.lr, args.policy_obs_depth, args.policy_future_dropout, args.ae_pitch_weight)
     dd = distributed.setup(args.device)
     log = print if dd.main else (lambda *a, **k: None)
     tmp = None

@@ -2,10 +2,11 @@
 (future latents from past audio) and the policy (action chunks from the current and predicted
 future audio, the image and the arm's tool position). The models, losses, latent standardisation, tick encoding and
 world-model rollouts are the water trainer's (`water.models`, `water.training`, `losses`); what
-differs from it is only what a recording lacks — no privileged labels: no pitch auxiliary on
-the autoencoder, uniform tick draws for the policy (the water trainer weights the expert's release
-phase, which a recording does not have) — and that each step runs through `distributed` (DDP,
-micro-batches).
+differs from it is only what a recording lacks — no privileged labels: the autoencoder's pitch
+auxiliary, when on (`--ae-pitch-weight`), takes its target from the recorded features themselves
+(`feature_pitch_labels`) instead of the simulator's level; the policy's ticks are drawn uniformly
+(the water trainer weights the expert's release phase, which a recording does not have) — and
+that each step runs through `distributed` (DDP, micro-batches).
 """
 
 from __future__ import annotations
@@ -20,21 +21,46 @@ import torch
 from torch import nn
 
 from .. import losses
-from ..water.data import EpisodeData, preprocess_images
+from ..water.data import LOG_PITCH_CENTRE, EpisodeData, preprocess_images, token_pitch
 from ..water.models import TOOL_POSITION_SCALE_M, build_models, build_policy
-from ..water.training import (Curve, TrainConfig, _stage_record, action_scale, chunk_policy_loss, encode_ticks,
-                              predict_futures, standardise_latents)
+from ..water.training import (Curve, TrainConfig, _stage_record, action_scale, autoencoder_pitch_loss,
+                              chunk_policy_loss, encode_ticks, predict_futures, standardise_latents)
+from ..water_check import pitch_hz
 from .distributed import Dist
 from .episodes import FRAME_COND
 
 
+def feature_pitch_labels(e: EpisodeData, t_in: int) -> np.ndarray:
+    """Per row of ``e.padded``: log(f0) − LOG_PITCH_CENTRE of the strongest odd-harmonic resonance
+    in that very frame of the features (`water_check.pitch_hz`), NaN in the padding. Label-free:
+    computed from the recorded audio alone, on every frame (with no water running it is whatever
+    the background's strongest line is). The water trainer's `pitch_labels` take the same target
+    from the simulator's privileged level; without it the real-time autoencoder's latents do not
+    carry the resonance (a linear probe of a recorded bundle's latents: 13 % median pitch error,
+    the water bundle's with the privileged labels 3 %; water/README.md)."""
+    out = np.full(e.padded.shape[0], np.nan, np.float32)
+    feats = e.padded[t_in: t_in + e.n_frames]
+    out[t_in: t_in + e.n_frames] = np.log(pitch_hz(feats)) - LOG_PITCH_CENTRE
+    return out
+
+
 class AutoencoderObjective(nn.Module):
-    def __init__(self, enc: nn.Module, dec: nn.Module) -> None:
+    """Reconstruction; with ``pitch_weight`` > 0 plus the latents' regression of the features'
+    own pitch (`feature_pitch_labels`) through a linear head (training only: not exported)."""
+
+    def __init__(self, enc: nn.Module, dec: nn.Module, pitch_weight: float = 0.0, head_seed: int = 0) -> None:
         super().__init__()
-        self.enc, self.dec = enc, dec
+        self.enc, self.dec, self.pitch_weight = enc, dec, pitch_weight
+        if pitch_weight > 0:
+            with torch.random.fork_rng():
+                torch.manual_seed(head_seed)
+                self.head = nn.Linear(enc.cfg.latent_channels, 1)
 
     def forward(self, parts):
-        return torch.stack([losses.autoencoder_loss(self.enc, self.dec, spec) for spec, _ in parts]).mean()
+        if self.pitch_weight <= 0:
+            return torch.stack([losses.autoencoder_loss(self.enc, self.dec, spec) for spec, _ in parts]).mean()
+        return torch.stack([autoencoder_pitch_loss(self.enc, self.dec, self.head, spec, pitch, self.pitch_weight)[0]
+                            for (spec, pitch), _ in parts]).mean()
 
 
 class WorldModelObjective(nn.Module):
@@ -197,11 +223,21 @@ def train(episodes: list[EpisodeData], tc: TrainConfig, dd: Dist, micro_batches:
         q = rng.integers(len(episodes), size=tc.ae_batch)
         return [(int(k), int(rng.integers(episodes[k].padded.shape[0] - cfg.t_out + 1))) for k in q]
 
-    def ae_make(keys):
-        return (torch.from_numpy(np.stack([episodes[k].padded[o: o + cfg.t_out] for k, o in keys])[:, None]),)
+    pitch = [feature_pitch_labels(e, cfg.t_in) for e in episodes] if tc.ae_pitch_weight > 0 else None
 
-    record["stages"]["autoencoder"] = run_stage("autoencoder", 0, AutoencoderObjective(enc, dec), tc.ae_steps,
+    def ae_make(keys):
+        spec = torch.from_numpy(np.stack([episodes[k].padded[o: o + cfg.t_out] for k, o in keys])[:, None])
+        if pitch is None:
+            return (spec,)
+        return spec, torch.from_numpy(np.stack([token_pitch(pitch[k], o, cfg.t_out, cfg.frames_per_latent)
+                                                for k, o in keys]))
+
+    if pitch is not None:
+        log(f"autoencoder: + the features' own pitch regressed from the latents, weight {tc.ae_pitch_weight:g}")
+    objective = AutoencoderObjective(enc, dec, tc.ae_pitch_weight, tc.seed + 29)
+    record["stages"]["autoencoder"] = run_stage("autoencoder", 0, objective, tc.ae_steps,
                                                 tc.ae_batch, tc, dd, micro_batches, ae_draw, ae_make, log)
+    record["autoencoder_pitch"] = {"weight": tc.ae_pitch_weight, "target": "features (water_check.pitch_hz)"}
 
     # Latents of every tick (encoder frozen, standardised per channel).
     t0 = time.perf_counter()
