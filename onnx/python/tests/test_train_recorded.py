@@ -339,7 +339,9 @@ def test_written_dataset_passes_awm_dataset_check(tmp_path):
 
 def test_realtime_size_takes_the_bundled_recipes_policy_settings():
     tc = train_config("realtime", None, None, None, None, None, 0, None)
-    assert (tc.policy_obs_depth, tc.policy_future_dropout, tc.ae_pitch_weight, tc.release_weight) == (2, 0.25, 0.0, 1.0)
+    assert (tc.policy_obs_depth, tc.policy_future_dropout, tc.ae_pitch_weight, tc.release_weight) == (2, 0.25, 1.0, 1.0)
+    assert train_config("tiny", None, None, None, None, None, 0, None).ae_pitch_weight == 0.0
+    assert train_config("realtime", None, None, None, None, None, 0, None, ae_pitch_weight=0.0).ae_pitch_weight == 0.0
     assert tc.policy_cfg.policy_obs.depth == 2
     tc = train_config("realtime", None, None, None, None, None, 0, None, policy_obs_depth=0, policy_future_dropout=0.0)
     assert (tc.policy_obs_depth, tc.policy_future_dropout) == (0, 0.0)

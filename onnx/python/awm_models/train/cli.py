@@ -33,14 +33,20 @@ NOTES = ("Trained from a recorded dataset (awm record: LeRobot v3.0 frames + WAV
 # at both.
 POLICY_OBS_DEPTH = {"realtime": 2, "tiny": 0}
 POLICY_FUTURE_DROPOUT = 0.25
+# The autoencoder's label-free pitch auxiliary (stages.feature_pitch_labels) at the sim recipe's
+# weight: on a 100-episode recording it took `awm eval water` from 11 to 24 of 30 (seed 0) and a
+# linear probe of the latents' pitch from 13.2 % to 5.0 % median error (water/README.md,
+# "Teaching it by demonstration"). Off at the tiny size (the CI smoke runs: a few steps).
+AE_PITCH_WEIGHT = {"realtime": 1.0, "tiny": 0.0}
 
 
 def config(size: str, steps: int | None, ae: int | None, wm: int | None, pol: int | None,
            batch: int | None, seed: int, lr: float | None, policy_obs_depth: int | None = None,
-           policy_future_dropout: float | None = None, ae_pitch_weight: float = 0.0) -> TrainConfig:
+           policy_future_dropout: float | None = None, ae_pitch_weight: float | None = None) -> TrainConfig:
     """The size's defaults (realtime: the water trainer's bundled run; tiny: its smoke preset),
-    without the water-only supervision (pitch labels, release-phase weights), with the bundled
-    recipe's policy depth and future dropout unless given."""
+    without the water-only supervision (the simulator's pitch labels, release-phase weights), with
+    the bundled recipe's policy depth and future dropout and the label-free pitch auxiliary's
+    weight (`AE_PITCH_WEIGHT`) unless given."""
     if size == "realtime":
         tc = TrainConfig()
     elif size == "tiny":
@@ -51,6 +57,8 @@ def config(size: str, steps: int | None, ae: int | None, wm: int | None, pol: in
     dropout = POLICY_FUTURE_DROPOUT if policy_future_dropout is None else policy_future_dropout
     if depth < 0:
         raise ValueError(f"--policy-obs-depth {depth}: at least 0 (0: the model configuration's)")
+    if ae_pitch_weight is None:
+        ae_pitch_weight = AE_PITCH_WEIGHT[size]
     if not (0.0 <= ae_pitch_weight < float("inf")):
         raise ValueError(f"--ae-pitch-weight {ae_pitch_weight}: a finite number, at least 0")
     tc = dataclasses.replace(tc, ae_pitch_weight=ae_pitch_weight, release_weight=1.0, frame_cond=FRAME_COND, seed=seed,
@@ -105,10 +113,10 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
                         "imitates them when labelled as --policy-labels says or failure (the lag's doing; the "
                         "labels are the operator's corrections), never device_lost; labels: selected by "
                         "--policy-labels like the others (default: train)")
-    p.add_argument("--ae-pitch-weight", type=float, default=0.0,
+    p.add_argument("--ae-pitch-weight", type=float,
                    help="weight of the autoencoder's auxiliary regression of each latent token's pitch, taken "
                         "from the recorded features themselves (label-free; stages.feature_pitch_labels); "
-                        "0: off (default)")
+                        "0: off (default: 1 at the realtime size, 0 at tiny)")
     p.add_argument("--save-state", type=Path, help="also write the trained modules' state dicts here")
     return p.parse_args(argv)
 
