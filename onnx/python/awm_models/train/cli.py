@@ -34,7 +34,7 @@ NOTES = ("Trained from a recorded dataset (awm record: LeRobot v3.0 frames + WAV
 POLICY_OBS_DEPTH = {"realtime": 2, "tiny": 0}
 POLICY_FUTURE_DROPOUT = 0.25
 # The autoencoder's label-free pitch auxiliary (stages.feature_pitch_labels) at the sim recipe's
-# weight: on a 100-episode recording it took `awm eval water` from 11 to 24 of 30 (seed 0) and a
+# weight: on a 100-episode recording it took `awm eval water` from 11 to 24 of 30 (seeds 0, 1) and a
 # linear probe of the latents' pitch from 13.2 % to 5.0 % median error (water/README.md,
 # "Teaching it by demonstration"). Off at the tiny size (the CI smoke runs: a few steps).
 AE_PITCH_WEIGHT = {"realtime": 1.0, "tiny": 0.0}
