@@ -364,19 +364,19 @@ impl LagInjector {
         }
         if events.start && !self.in_episode {
             self.in_episode = true;
-            let episode = self.cfg.as_ref().map(|c| c.first_episode + self.starts);
-            self.starts += 1;
-            self.lag_ns = match (&self.cfg, episode) {
-                (Some(c), Some(e)) => Self::draw(c, e).map_or(0, |ms| u64::from(ms) * 1_000_000),
-                _ => 0,
-            };
             self.history.clear();
             self.hold = s.twist;
-            if self.lag_ns > 0 {
+            let k = self.starts;
+            self.starts += 1;
+            self.lag_ns = 0;
+            if let Some(c) = &self.cfg
+                && let Some(ms) = Self::draw(c, c.first_episode + k)
+            {
+                self.lag_ns = u64::from(ms) * 1_000_000;
                 tracing::info!(
                     target: "awm::teleop",
-                    episode = episode.unwrap_or(0),
-                    lag_ms = self.lag_ms(),
+                    episode = c.first_episode + k,
+                    lag_ms = ms,
                     "teleop lag injection: this episode's executed command lags the device's"
                 );
             }

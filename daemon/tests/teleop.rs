@@ -182,6 +182,18 @@ impl Rig {
         }
     }
 
+    /// Waits for the first press of label `slot` on awm/teleop; the index of the state that
+    /// counts it.
+    fn first_press(&mut self, slot: usize, env: &IpcEnv, procs: &mut [&mut Proc]) -> usize {
+        self.until("the press on awm/teleop", env, procs, |r| {
+            r.teleops.last().is_some_and(|t| t.event_counts[slot] == 1)
+        });
+        self.teleops
+            .iter()
+            .position(|t| t.event_counts[slot] == 1)
+            .unwrap()
+    }
+
     /// Pumps for `d`.
     fn pump_for(&mut self, d: Duration) {
         let end = Instant::now() + d;
@@ -610,14 +622,7 @@ fn a_lagged_episode_executes_the_device_twist_late_and_never_replays_across_the_
     // says so.
     rig.send(SpnavEvent::Press(1));
     rig.send(SpnavEvent::Release(1));
-    rig.until("the start", &env, &mut [&mut d, &mut a], |r| {
-        r.teleops.last().is_some_and(|t| t.event_counts[0] == 1)
-    });
-    let started = rig
-        .teleops
-        .iter()
-        .position(|t| t.event_counts[0] == 1)
-        .unwrap();
+    let started = rig.first_press(0, &env, &mut [&mut d, &mut a]);
     assert!(rig.teleops[..started].iter().all(|t| t.lag_ms == 0));
 
     // Dead-man and the puck along -y: awm/teleop carries the device's -0.1 m/s at once; the
@@ -687,14 +692,7 @@ fn a_lagged_episode_executes_the_device_twist_late_and_never_replays_across_the_
     rig.send(SpnavEvent::Release(0));
     rig.send(SpnavEvent::Press(2));
     rig.send(SpnavEvent::Release(2));
-    rig.until("the stop", &env, &mut [&mut d, &mut a], |r| {
-        r.teleops.last().is_some_and(|t| t.event_counts[1] == 1)
-    });
-    let stopped = rig
-        .teleops
-        .iter()
-        .position(|t| t.event_counts[1] == 1)
-        .unwrap();
+    let stopped = rig.first_press(1, &env, &mut [&mut d, &mut a]);
     rig.pump_for(Duration::from_millis(100));
     assert!(rig.teleops[stopped..].iter().all(|t| t.lag_ms == 0));
     assert!(d.try_wait().is_none(), "awmd died:\n{}", env.log("awmd"));
